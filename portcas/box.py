@@ -1,0 +1,503 @@
+"""The box file: cameras, instruments, workspace and the box-to-patient mapping.
+
+A box file is TOML. ``load_box(None)`` gives the default box (``portcas/data/default_box.toml``,
+the paper's layout). Every problem raises ``ConfigError`` naming the file, the field, the value and
+the fix, e.g. ``box.toml: cameras[2].intrinsics.fov_deg = 0; expected 1-179 degrees``.
+
+Schema (units in the names)::
+
+    [box]        id, name, sync_capture
+    [[cameras]]  id, fps
+      [cameras.intrinsics]  model = "pinhole": width_px, height_px, and fov_deg or
+                                   fx_px, fy_px, cx_px, cy_px, dist = [k1, k2, p1, p2, k3]
+                            model = "ocamcalib": file = "calib_results.txt" (relative to the
+                                   box file), or inline ss, invpol, center_row_px,
+                                   center_col_px, affine_cde, width_px, height_px
+      [cameras.pose]        one of: sphere = {centre_mm, radius_mm, polar_deg, azimuth_deg}
+                                    position_mm + look_at_mm [+ up]
+                                    position_mm + R_box_from_cam (3x3, camera -> box)
+    [[instruments]] name, port_mm, marker_diameter_mm, marker_rgb,
+                    marker_hsv_low, marker_hsv_high (OpenCV HSV, hue 0-179; low hue > high hue
+                    means the range wraps through 0, as red does)
+    [workspace]  min_mm, max_mm
+    [patient]    scale, offset_mm, rotation_deg (box frame -> simulator patient frame)
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from portcas.camera import (
+    Camera,
+    CameraModel,
+    CameraPose,
+    FloatArray,
+    OCamCalibModel,
+    PinholeModel,
+    load_ocamcalib,
+    look_at_rotation,
+)
+from portcas.errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = [
+    "Box",
+    "Instrument",
+    "PatientMapping",
+    "Workspace",
+    "box_to_dict",
+    "default_box_path",
+    "dump_box",
+    "load_box",
+    "loads_box",
+    "parse_box",
+    "write_box",
+]
+
+_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+
+
+@dataclass(frozen=True)
+class Instrument:
+    """One tracked instrument: marker colour and the port (remote centre of motion)."""
+
+    name: str
+    port_mm: FloatArray
+    marker_diameter_mm: float
+    marker_rgb: tuple[int, int, int]
+    marker_hsv_low: tuple[int, int, int]
+    marker_hsv_high: tuple[int, int, int]
+
+    @property
+    def hue_wraps(self) -> bool:
+        return self.marker_hsv_low[0] > self.marker_hsv_high[0]
+
+
+@dataclass(frozen=True)
+class Workspace:
+    min_mm: FloatArray
+    max_mm: FloatArray
+
+    @property
+    def centre_mm(self) -> FloatArray:
+        return (self.min_mm + self.max_mm) / 2.0
+
+    def contains(self, p_mm: FloatArray, margin_mm: float = 0.0) -> np.ndarray:
+        p = np.atleast_2d(p_mm)
+        lo = self.min_mm - margin_mm
+        hi = self.max_mm + margin_mm
+        return np.all((p >= lo) & (p <= hi), axis=1)  # type: ignore[no-any-return]
+
+
+@dataclass(frozen=True)
+class PatientMapping:
+    """Box frame -> patient frame: ``p_patient = scale * R @ p_box + offset``."""
+
+    scale: float = 1.0
+    offset_mm: FloatArray = field(default_factory=lambda: np.zeros(3))
+    rotation_deg: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def R_patient_from_box(self) -> FloatArray:
+        rx, ry, rz = np.radians(self.rotation_deg)
+        cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+        Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+        Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+        Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+        return Rz @ Ry @ Rx  # type: ignore[no-any-return]
+
+    def to_patient(self, p_box_mm: FloatArray) -> FloatArray:
+        p = np.asarray(p_box_mm, dtype=np.float64)
+        return self.scale * p @ self.R_patient_from_box.T + self.offset_mm  # type: ignore[no-any-return]
+
+
+@dataclass(frozen=True)
+class Box:
+    """A whole box: what every service needs to know about the hardware."""
+
+    id: str
+    name: str
+    cameras: tuple[Camera, ...]
+    instruments: tuple[Instrument, ...]
+    workspace: Workspace
+    patient: PatientMapping = field(default_factory=PatientMapping)
+    sync_capture: bool = False
+    source: str = "<memory>"
+
+    def camera(self, camera_id: str) -> Camera:
+        for cam in self.cameras:
+            if cam.id == camera_id:
+                return cam
+        known = ", ".join(c.id for c in self.cameras)
+        raise ConfigError(f"{self.source}: no camera {camera_id!r}; the box has {known}")
+
+    def instrument(self, name: str) -> Instrument:
+        for inst in self.instruments:
+            if inst.name == name:
+                return inst
+        known = ", ".join(i.name for i in self.instruments)
+        raise ConfigError(f"{self.source}: no instrument {name!r}; the box has {known}")
+
+    @property
+    def camera_ids(self) -> tuple[str, ...]:
+        return tuple(c.id for c in self.cameras)
+
+    @property
+    def instrument_names(self) -> tuple[str, ...]:
+        return tuple(i.name for i in self.instruments)
+
+    def with_cameras(self, cameras: Sequence[Camera]) -> Box:
+        return Box(self.id, self.name, tuple(cameras), self.instruments, self.workspace,
+                   self.patient, self.sync_capture, self.source)  # fmt: skip
+
+
+def default_box_path() -> Path:
+    return Path(str(resources.files("portcas") / "data" / "default_box.toml"))
+
+
+class _Fields:
+    """Typed access to one TOML table with errors that name the field path."""
+
+    def __init__(self, table: Any, where: str, source: str) -> None:
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{source}: {where} must be a table; got {type(table).__name__}")
+        self.t = table
+        self.where = where
+        self.source = source
+
+    def _name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def fail(self, key: str, value: object, expected: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {self._name(key)} = {value!r}; expected {expected}")
+
+    def has(self, key: str) -> bool:
+        return key in self.t
+
+    def number(self, key: str, lo: float, hi: float, default: float | None = None) -> float:
+        if key not in self.t:
+            if default is None:
+                raise ConfigError(f"{self.source}: {self._name(key)} is missing; add a number in {lo}-{hi}")
+            return default
+        v = self.t[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise self.fail(key, v, f"a number in {lo}-{hi}")
+        if not lo <= v <= hi:
+            raise self.fail(key, v, f"{lo}-{hi}")
+        return float(v)
+
+    def integer(self, key: str, lo: int, hi: int, default: int | None = None) -> int:
+        if key not in self.t and default is not None:
+            return default
+        v = self.t.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise self.fail(key, v, f"an integer in {lo}-{hi}")
+        return int(v)
+
+    def text(self, key: str, default: str | None = None, pattern: re.Pattern[str] | None = None) -> str:
+        if key not in self.t and default is not None:
+            return default
+        v = self.t.get(key)
+        if not isinstance(v, str) or not v:
+            raise self.fail(key, v, "a non-empty string")
+        if pattern is not None and not pattern.match(v):
+            raise self.fail(key, v, "letters, digits, '-' or '_' (at most 32)")
+        return v
+
+    def boolean(self, key: str, default: bool) -> bool:
+        v = self.t.get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(key, v, "true or false")
+        return v
+
+    def vector(self, key: str, n: int, lo: float = -1e6, hi: float = 1e6,
+               default: Sequence[float] | None = None) -> FloatArray:  # fmt: skip
+        if key not in self.t and default is not None:
+            return np.asarray(default, dtype=np.float64)
+        v = self.t.get(key)
+        ok = (
+            isinstance(v, list)
+            and len(v) == n
+            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+        )
+        if not ok or not all(math.isfinite(x) and lo <= x <= hi for x in v):  # type: ignore[union-attr]
+            raise self.fail(key, v, f"a list of {n} numbers in {lo}-{hi}")
+        return np.asarray(v, dtype=np.float64)
+
+    def matrix(self, key: str) -> FloatArray:
+        v = self.t.get(key)
+        try:
+            m = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise self.fail(key, v, "a 3x3 list of numbers") from None
+        if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+            raise self.fail(key, v, "a 3x3 list of numbers")
+        return m
+
+    def sub(self, key: str, optional: bool = False) -> _Fields | None:
+        if key not in self.t:
+            if optional:
+                return None
+            raise ConfigError(f"{self.source}: [{self._name(key)}] is missing")
+        return _Fields(self.t[key], self._name(key), self.source)
+
+    def unknown(self, allowed: set[str]) -> None:
+        extra = sorted(set(self.t) - allowed)
+        if extra:
+            raise ConfigError(
+                f"{self.source}: {self.where or 'top level'} has unknown field(s) {extra}; "
+                f"allowed: {sorted(allowed)}"
+            )
+
+
+def _parse_intrinsics(f: _Fields, base_dir: Path | None) -> CameraModel:
+    model = f.text("model")
+    if model == "pinhole":
+        f.unknown({"model", "width_px", "height_px", "fov_deg", "fx_px", "fy_px", "cx_px",
+                   "cy_px", "dist"})  # fmt: skip
+        w = f.integer("width_px", 16, 16384)
+        h = f.integer("height_px", 16, 16384)
+        if f.has("fov_deg"):
+            return PinholeModel.from_fov(w, h, f.number("fov_deg", 1.0, 179.0))
+        dist = f.t.get("dist", [])
+        if not isinstance(dist, list) or len(dist) > 8 or not all(
+            isinstance(x, int | float) and math.isfinite(x) for x in dist
+        ):
+            raise f.fail("dist", dist, "a list of up to 8 numbers (k1, k2, p1, p2, k3, ...)")
+        return PinholeModel(
+            w, h,
+            f.number("fx_px", 1.0, 1e6), f.number("fy_px", 1.0, 1e6),
+            f.number("cx_px", -w, 2 * w), f.number("cy_px", -h, 2 * h),
+            tuple(float(x) for x in dist),
+        )  # fmt: skip
+    if model == "ocamcalib":
+        if f.has("file"):
+            rel = Path(f.text("file"))
+            path = rel if rel.is_absolute() or base_dir is None else base_dir / rel
+            if not path.exists():
+                raise ConfigError(f"{f.source}: {f.where}.file = {str(rel)!r}: {path} does not exist")
+            return load_ocamcalib(path)
+        f.unknown({"model", "width_px", "height_px", "ss", "invpol", "center_row_px",
+                   "center_col_px", "affine_cde"})  # fmt: skip
+        ss = f.t.get("ss")
+        if not isinstance(ss, list) or len(ss) < 2:
+            raise f.fail("ss", ss, "a list of polynomial coefficients a0, a1, a2, ...")
+        invpol = f.t.get("invpol", [])
+        cde = f.vector("affine_cde", 3, default=(1.0, 0.0, 0.0))
+        w = f.integer("width_px", 16, 16384)
+        h = f.integer("height_px", 16, 16384)
+        return OCamCalibModel(
+            w, h, tuple(float(x) for x in ss), tuple(float(x) for x in invpol),
+            f.number("center_row_px", -h, 2 * h), f.number("center_col_px", -w, 2 * w),
+            float(cde[0]), float(cde[1]), float(cde[2]),
+        )  # fmt: skip
+    raise f.fail("model", model, '"pinhole" or "ocamcalib"')
+
+
+def _parse_pose(f: _Fields) -> CameraPose:
+    f.unknown({"sphere", "position_mm", "look_at_mm", "up", "R_box_from_cam"})
+    up = f.vector("up", 3, default=(0.0, 0.0, 1.0))
+    sphere = f.sub("sphere", optional=True)
+    if sphere is not None:
+        centre = sphere.vector("centre_mm", 3)
+        radius = sphere.number("radius_mm", 1.0, 1e4)
+        polar = math.radians(sphere.number("polar_deg", 0.0, 180.0))
+        azim = math.radians(sphere.number("azimuth_deg", -360.0, 360.0))
+        pos = centre + radius * np.array(
+            [math.sin(polar) * math.cos(azim), math.sin(polar) * math.sin(azim), math.cos(polar)]
+        )
+        return CameraPose(look_at_rotation(pos, centre, up), pos)
+    pos = f.vector("position_mm", 3)
+    if f.has("R_box_from_cam"):
+        R = f.matrix("R_box_from_cam")
+        try:
+            return CameraPose(R, pos)
+        except ConfigError as exc:
+            raise ConfigError(f"{f.source}: {f.where}.R_box_from_cam: {exc}") from None
+    if f.has("look_at_mm"):
+        return CameraPose(look_at_rotation(pos, f.vector("look_at_mm", 3), up), pos)
+    raise ConfigError(
+        f"{f.source}: {f.where} needs a sphere table, look_at_mm or R_box_from_cam besides "
+        "position_mm"
+    )
+
+
+def _hsv(f: _Fields, key: str) -> tuple[int, int, int]:
+    v = f.vector(key, 3, 0.0, 255.0)
+    if v[0] > 179:
+        raise f.fail(key, list(v), "OpenCV HSV: hue 0-179, saturation and value 0-255")
+    return (int(v[0]), int(v[1]), int(v[2]))
+
+
+def parse_box(data: Mapping[str, Any], source: str = "<memory>", base_dir: Path | None = None) -> Box:
+    """Validate a parsed box document and build a ``Box``."""
+    top = _Fields(data, "", source)
+    top.unknown({"box", "cameras", "instruments", "workspace", "patient"})
+    meta = top.sub("box")
+    assert meta is not None
+    meta.unknown({"id", "name", "sync_capture"})
+    box_id = meta.text("id", pattern=_ID_RE)
+    cams_raw = data.get("cameras")
+    if not isinstance(cams_raw, list) or not cams_raw:
+        raise ConfigError(f"{source}: [[cameras]] is missing; a box needs at least 2 cameras")
+    cameras: list[Camera] = []
+    for i, raw in enumerate(cams_raw):
+        cf = _Fields(raw, f"cameras[{i}]", source)
+        cf.unknown({"id", "fps", "intrinsics", "pose"})
+        cam_id = cf.text("id", pattern=_ID_RE)
+        if any(c.id == cam_id for c in cameras):
+            raise cf.fail("id", cam_id, "a camera id used once only")
+        intr = cf.sub("intrinsics")
+        pose = cf.sub("pose")
+        assert intr is not None and pose is not None
+        cameras.append(
+            Camera(cam_id, _parse_intrinsics(intr, base_dir), _parse_pose(pose),
+                   cf.number("fps", 1.0, 1000.0, default=30.0))  # fmt: skip
+        )
+    if len(cameras) < 2:
+        raise ConfigError(f"{source}: only {len(cameras)} camera; triangulation needs at least 2")
+    insts_raw = data.get("instruments")
+    if not isinstance(insts_raw, list) or not insts_raw:
+        raise ConfigError(f"{source}: [[instruments]] is missing; add at least one instrument")
+    instruments: list[Instrument] = []
+    for i, raw in enumerate(insts_raw):
+        inf = _Fields(raw, f"instruments[{i}]", source)
+        inf.unknown({"name", "port_mm", "marker_diameter_mm", "marker_rgb", "marker_hsv_low",
+                     "marker_hsv_high"})  # fmt: skip
+        name = inf.text("name", pattern=_ID_RE)
+        if any(x.name == name for x in instruments):
+            raise inf.fail("name", name, "an instrument name used once only")
+        rgb = inf.vector("marker_rgb", 3, 0.0, 255.0, default=(0, 200, 0))
+        instruments.append(
+            Instrument(
+                name=name,
+                port_mm=inf.vector("port_mm", 3),
+                marker_diameter_mm=inf.number("marker_diameter_mm", 1.0, 50.0, default=8.0),
+                marker_rgb=(int(rgb[0]), int(rgb[1]), int(rgb[2])),
+                marker_hsv_low=_hsv(inf, "marker_hsv_low"),
+                marker_hsv_high=_hsv(inf, "marker_hsv_high"),
+            )
+        )
+    ws = top.sub("workspace")
+    assert ws is not None
+    ws.unknown({"min_mm", "max_mm"})
+    ws_min, ws_max = ws.vector("min_mm", 3), ws.vector("max_mm", 3)
+    if np.any(ws_min >= ws_max):
+        raise ConfigError(f"{source}: workspace.min_mm {list(ws_min)} must be below max_mm {list(ws_max)}")
+    pat = top.sub("patient", optional=True)
+    patient = PatientMapping()
+    if pat is not None:
+        pat.unknown({"scale", "offset_mm", "rotation_deg"})
+        patient = PatientMapping(
+            pat.number("scale", 0.01, 100.0, default=1.0),
+            pat.vector("offset_mm", 3, default=(0.0, 0.0, 0.0)),
+            pat.vector("rotation_deg", 3, -360.0, 360.0, default=(0.0, 0.0, 0.0)),
+        )
+    return Box(
+        id=box_id,
+        name=meta.text("name", default=box_id),
+        cameras=tuple(cameras),
+        instruments=tuple(instruments),
+        workspace=Workspace(ws_min, ws_max),
+        patient=patient,
+        sync_capture=meta.boolean("sync_capture", False),
+        source=source,
+    )
+
+
+def load_box(path: str | Path | None = None) -> Box:
+    """Load and validate a box file; ``None`` loads the default box."""
+    p = default_box_path() if path is None else Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(
+            f"{p}: cannot read box file ({exc.strerror}); pass --box with an existing file, "
+            "or omit it for the default box"
+        ) from None
+    return loads_box(raw.decode("utf-8", errors="replace"), str(p), p.parent)
+
+
+def loads_box(text: str, source: str = "<memory>", base_dir: Path | None = None) -> Box:
+    """Parse box-file TOML text (e.g. what the ``config/box`` queryable serves)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    return parse_box(data, source, base_dir)
+
+
+def box_to_dict(box: Box) -> dict[str, Any]:
+    """Canonical, self-contained form: explicit intrinsics and ``R_box_from_cam`` poses."""
+    return {
+        "box": {"id": box.id, "name": box.name, "sync_capture": box.sync_capture},
+        "cameras": [
+            {
+                "id": c.id,
+                "fps": c.fps,
+                "intrinsics": c.model.to_dict(),
+                "pose": {
+                    "position_mm": [float(x) for x in c.pose.position_mm],
+                    "R_box_from_cam": [[float(x) for x in row] for row in c.pose.R_box_from_cam],
+                },
+            }
+            for c in box.cameras
+        ],
+        "instruments": [
+            {
+                "name": i.name,
+                "port_mm": [float(x) for x in i.port_mm],
+                "marker_diameter_mm": i.marker_diameter_mm,
+                "marker_rgb": list(i.marker_rgb),
+                "marker_hsv_low": list(i.marker_hsv_low),
+                "marker_hsv_high": list(i.marker_hsv_high),
+            }
+            for i in box.instruments
+        ],
+        "workspace": {
+            "min_mm": [float(x) for x in box.workspace.min_mm],
+            "max_mm": [float(x) for x in box.workspace.max_mm],
+        },
+        "patient": {
+            "scale": box.patient.scale,
+            "offset_mm": [float(x) for x in box.patient.offset_mm],
+            "rotation_deg": [float(x) for x in box.patient.rotation_deg],
+        },
+    }
+
+
+def dump_box(box: Box) -> str:
+    """TOML text of ``box`` that ``loads_box`` reads back to an equal box."""
+    return tomli_w.dumps(box_to_dict(box))
+
+
+def write_box(box: Box, path: str | Path, backup: bool = True) -> Path | None:
+    """Write ``box`` to ``path``; an existing file is kept as ``<name>.bak-<n>``. Returns the backup."""
+    p = Path(path)
+    text = "# PortCAS box file (written by portcas)\n" + dump_box(box)
+    loads_box(text, str(p))  # never write a file we could not read back
+    saved: Path | None = None
+    if backup and p.exists():
+        n = 1
+        while (saved := p.with_name(f"{p.name}.bak-{n}")).exists():
+            n += 1
+        shutil.copy2(p, saved)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(p)
+    return saved

@@ -1,0 +1,448 @@
+"""Camera models behind one interface, and camera poses in the box frame.
+
+Conventions (binding for every service):
+
+- Pixels ``uv_px`` are ``(N, 2)`` arrays, ``u`` = column, ``v`` = row, origin at the centre of the
+  top-left pixel.
+- The camera frame is right-handed: ``x`` along ``+u`` (right in the image), ``y`` along ``+v``
+  (down), ``z`` forward along the optical axis. Rays are ``(N, 3)`` unit vectors in that frame.
+- ``CameraPose`` holds ``R_box_from_cam`` (the paper's matrix ``A`` of Eq. 5) and the camera centre
+  ``position_mm`` (the paper's ``d_i`` of Eq. 6) in the box frame.
+
+Models:
+
+- ``OCamCalibModel``: Scaramuzza's polynomial model exactly as the OCamCalib toolbox and the paper's
+  Eq. 1-4. Files store the centre as (row, column) and use their own axes (x down the rows, y along
+  the columns, z out of the lens towards the viewer); we convert at load time.
+- ``PinholeModel``: OpenCV pinhole with ``k1, k2, p1, p2[, k3[, k4, k5, k6]]`` distortion, in numpy
+  (no OpenCV import) so the triangulator's host needs no OpenCV.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from portcas.errors import ConfigError
+
+FloatArray = NDArray[np.float64]
+
+__all__ = [
+    "Camera",
+    "CameraModel",
+    "CameraPose",
+    "OCamCalibModel",
+    "PinholeModel",
+    "load_ocamcalib",
+    "look_at_rotation",
+    "save_ocamcalib",
+]
+
+
+def _as_points(a: object, width: int, name: str) -> FloatArray:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.ndim == 1 and arr.shape[0] == width:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != width:
+        raise ValueError(f"{name} must have shape (N, {width}); got {arr.shape}")
+    return arr
+
+
+@runtime_checkable
+class CameraModel(Protocol):
+    """Intrinsic model: pixels <-> unit rays in the camera frame."""
+
+    width_px: int
+    height_px: int
+
+    def pixel_to_ray(self, uv_px: FloatArray) -> FloatArray:
+        """(N, 2) pixels -> (N, 3) unit rays in the camera frame."""
+        ...
+
+    def project(self, xyz_cam: FloatArray) -> FloatArray:
+        """(N, 3) points in the camera frame -> (N, 2) pixels; NaN for points it cannot image."""
+        ...
+
+    def to_dict(self) -> dict[str, object]:
+        """Box-file representation (the ``[cameras.intrinsics]`` table)."""
+        ...
+
+
+@dataclass(frozen=True)
+class PinholeModel:
+    """OpenCV pinhole camera with radial and tangential distortion.
+
+    ``dist`` follows OpenCV's order ``(k1, k2, p1, p2, k3, k4, k5, k6)``; shorter tuples are padded
+    with zeros. ``pixel_to_ray`` inverts the distortion by Newton iterations to ~1e-12 in
+    normalised coordinates.
+    """
+
+    width_px: int
+    height_px: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    dist: tuple[float, ...] = ()
+
+    @classmethod
+    def from_fov(cls, width_px: int, height_px: int, hfov_deg: float) -> PinholeModel:
+        """Distortion-free camera with the principal point at the image centre."""
+        if not 1.0 < hfov_deg < 179.0:
+            raise ConfigError(f"fov_deg = {hfov_deg}; expected 1-179 degrees for a pinhole camera")
+        fx = (width_px / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+        return cls(width_px, height_px, fx, fx, (width_px - 1) / 2.0, (height_px - 1) / 2.0)
+
+    @classmethod
+    def from_matrix(
+        cls, width_px: int, height_px: int, K: Sequence[Sequence[float]], dist: Sequence[float]
+    ) -> PinholeModel:
+        K_arr = np.asarray(K, dtype=np.float64)
+        return cls(
+            width_px,
+            height_px,
+            float(K_arr[0, 0]),
+            float(K_arr[1, 1]),
+            float(K_arr[0, 2]),
+            float(K_arr[1, 2]),
+            tuple(float(x) for x in np.ravel(dist)),
+        )
+
+    @property
+    def K(self) -> FloatArray:
+        return np.array(
+            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
+        )
+
+    def _coeffs(self) -> tuple[float, ...]:
+        d = tuple(self.dist) + (0.0,) * (8 - len(self.dist))
+        return d[:8]
+
+    def _distort(self, xy: FloatArray) -> FloatArray:
+        k1, k2, p1, p2, k3, k4, k5, k6 = self._coeffs()
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd, yd], axis=1)
+
+    def _undistort(self, xyd: FloatArray) -> FloatArray:
+        if not any(self._coeffs()):
+            return xyd.copy()
+        xy = xyd.copy()
+        eps = 1e-7
+        for _ in range(20):
+            f = self._distort(xy) - xyd
+            # Numerical 2x2 Jacobian per point; cheap and exact enough for Newton.
+            jx = (self._distort(xy + [eps, 0.0]) - self._distort(xy - [eps, 0.0])) / (2 * eps)
+            jy = (self._distort(xy + [0.0, eps]) - self._distort(xy - [0.0, eps])) / (2 * eps)
+            a, c = jx[:, 0], jx[:, 1]
+            b, d = jy[:, 0], jy[:, 1]
+            det = a * d - b * c
+            det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+            dx = (d * f[:, 0] - b * f[:, 1]) / det
+            dy = (-c * f[:, 0] + a * f[:, 1]) / det
+            xy[:, 0] -= dx
+            xy[:, 1] -= dy
+            if np.nanmax(np.abs(f)) < 1e-13:
+                break
+        return xy
+
+    def pixel_to_ray(self, uv_px: FloatArray) -> FloatArray:
+        uv = _as_points(uv_px, 2, "uv_px")
+        xyd = np.stack(
+            [(uv[:, 0] - self.cx_px) / self.fx_px, (uv[:, 1] - self.cy_px) / self.fy_px], axis=1
+        )
+        xy = self._undistort(xyd)
+        rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+    def project(self, xyz_cam: FloatArray) -> FloatArray:
+        p = _as_points(xyz_cam, 3, "xyz_cam")
+        z = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = p[:, :2] / z[:, None]
+        uv = self._distort(xy)
+        out = np.stack([uv[:, 0] * self.fx_px + self.cx_px, uv[:, 1] * self.fy_px + self.cy_px], 1)
+        out[z <= 1e-9] = np.nan
+        return out
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "model": "pinhole",
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "fx_px": self.fx_px,
+            "fy_px": self.fy_px,
+            "cx_px": self.cx_px,
+            "cy_px": self.cy_px,
+            "dist": list(self.dist),
+        }
+
+
+# OCamCalib axes (x down the rows, y along columns, z backwards) -> ours (x right, y down, z fwd).
+_OURS_FROM_OCAM = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@dataclass(frozen=True)
+class OCamCalibModel:
+    """Scaramuzza / OCamCalib omnidirectional polynomial model (paper Eq. 1-4).
+
+    Attributes follow ``calib_results.txt``: ``ss`` = ``a0, a1(=0), a2, ...`` of the direct
+    polynomial (``a0 < 0`` in the C toolbox), ``invpol`` the fitted inverse polynomial (used only as
+    Newton's first guess), ``center_row_px`` / ``center_col_px`` the distortion centre in the file's
+    (row, column) order, and the affine stretch ``c, d, e``.
+    """
+
+    width_px: int
+    height_px: int
+    ss: tuple[float, ...]
+    invpol: tuple[float, ...]
+    center_row_px: float
+    center_col_px: float
+    c: float = 1.0
+    d: float = 0.0
+    e: float = 0.0
+
+    def _ocam_cam2world(self, rows: FloatArray, cols: FloatArray) -> FloatArray:
+        inv_det = 1.0 / (self.c - self.d * self.e)
+        dr = rows - self.center_row_px
+        dc = cols - self.center_col_px
+        xp = inv_det * (dr - self.d * dc)
+        yp = inv_det * (-self.e * dr + self.c * dc)
+        rho = np.hypot(xp, yp)
+        zp = np.polynomial.polynomial.polyval(rho, np.asarray(self.ss))
+        v = np.stack([xp, yp, zp], axis=1)
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    def pixel_to_ray(self, uv_px: FloatArray) -> FloatArray:
+        uv = _as_points(uv_px, 2, "uv_px")
+        ocam = self._ocam_cam2world(uv[:, 1], uv[:, 0])
+        return ocam @ _OURS_FROM_OCAM.T
+
+    def _rho_for_ratio(self, m: FloatArray) -> FloatArray:
+        """Solve P(rho) = m * rho for rho > 0, where m = z_ocam / |xy|; vectorised Newton."""
+        ss = np.asarray(self.ss)
+        theta = np.arctan(m)
+        if len(self.invpol):
+            rho = np.polynomial.polynomial.polyval(theta, np.asarray(self.invpol))
+        else:
+            rho = np.full_like(m, 0.25 * max(self.width_px, self.height_px))
+        dss = np.polynomial.polynomial.polyder(ss)
+        for _ in range(30):
+            f = np.polynomial.polynomial.polyval(rho, ss) - m * rho
+            fp = np.polynomial.polynomial.polyval(rho, dss) - m
+            fp = np.where(np.abs(fp) < 1e-12, 1e-12, fp)
+            step = f / fp
+            rho = rho - step
+            if np.nanmax(np.abs(step), initial=0.0) < 1e-10:
+                break
+        return rho
+
+    def project(self, xyz_cam: FloatArray) -> FloatArray:
+        p = _as_points(xyz_cam, 3, "xyz_cam")
+        ocam = p @ _OURS_FROM_OCAM  # ours -> ocam (orthonormal inverse)
+        X, Y, Z = ocam[:, 0], ocam[:, 1], ocam[:, 2]
+        norm = np.hypot(X, Y)
+        out = np.empty((len(p), 2))
+        on_axis = norm < 1e-12
+        safe = np.where(on_axis, 1.0, norm)
+        rho = self._rho_for_ratio(Z / safe)
+        x = X / safe * rho
+        y = Y / safe * rho
+        rows = x * self.c + y * self.d + self.center_row_px
+        cols = x * self.e + y + self.center_col_px
+        rows = np.where(on_axis, self.center_row_px, rows)
+        cols = np.where(on_axis, self.center_col_px, cols)
+        out[:, 0] = cols
+        out[:, 1] = rows
+        bad = ~np.isfinite(rho) | (rho < 0) | (on_axis & (Z >= 0))
+        out[bad] = np.nan
+        return out
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "model": "ocamcalib",
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "ss": list(self.ss),
+            "invpol": list(self.invpol),
+            "center_row_px": self.center_row_px,
+            "center_col_px": self.center_col_px,
+            "affine_cde": [self.c, self.d, self.e],
+        }
+
+
+def _numbers(line: str, path: Path, what: str) -> list[float]:
+    try:
+        return [float(t) for t in line.split()]
+    except ValueError as exc:
+        raise ConfigError(f"{path}: cannot read {what} from line {line!r}: {exc}") from None
+
+
+def load_ocamcalib(path: str | Path) -> OCamCalibModel:
+    """Read an OCamCalib ``calib_results.txt`` (C-toolbox format) into an ``OCamCalibModel``."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read OCamCalib file: {exc.strerror}") from None
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    if len(lines) < 5:
+        raise ConfigError(
+            f"{p}: expected 5 data lines (ss, invpol, centre, affine, size); found {len(lines)}. "
+            "Export calib_results.txt from OCamCalib's 'Export data' button."
+        )
+    ss_line = _numbers(lines[0], p, "the direct polynomial")
+    inv_line = _numbers(lines[1], p, "the inverse polynomial")
+    centre = _numbers(lines[2], p, "the centre")
+    affine = _numbers(lines[3], p, "the affine parameters")
+    size = _numbers(lines[4], p, "the image size")
+    n_ss, n_inv = int(ss_line[0]), int(inv_line[0])
+    if len(ss_line) != n_ss + 1 or n_ss < 2:
+        raise ConfigError(f"{p}: direct polynomial says {n_ss} coefficients, has {len(ss_line) - 1}")
+    if len(inv_line) != n_inv + 1:
+        raise ConfigError(f"{p}: inverse polynomial says {n_inv} coefficients, has {len(inv_line) - 1}")
+    if len(centre) != 2 or len(affine) != 3 or len(size) != 2:
+        raise ConfigError(f"{p}: centre needs 2 numbers, affine 3, image size 2")
+    height, width = int(size[0]), int(size[1])
+    if width <= 0 or height <= 0:
+        raise ConfigError(f"{p}: image size {height}x{width} must be positive (height width)")
+    return OCamCalibModel(
+        width_px=width,
+        height_px=height,
+        ss=tuple(ss_line[1:]),
+        invpol=tuple(inv_line[1:]),
+        center_row_px=centre[0],
+        center_col_px=centre[1],
+        c=affine[0],
+        d=affine[1],
+        e=affine[2],
+    )
+
+
+def fit_invpol(model: OCamCalibModel, degree: int = 12) -> tuple[float, ...]:
+    """Fit OCamCalib's inverse polynomial rho(theta) over the image, as the toolbox exports it."""
+    corners = np.array(
+        [[0, 0], [model.width_px - 1, 0], [0, model.height_px - 1],
+         [model.width_px - 1, model.height_px - 1]], dtype=np.float64)  # fmt: skip
+    rho_max = float(np.max(np.hypot(corners[:, 1] - model.center_row_px,
+                                    corners[:, 0] - model.center_col_px))) * 1.05  # fmt: skip
+    rho = np.linspace(0.0, rho_max, 400)
+    z = np.polynomial.polynomial.polyval(rho, np.asarray(model.ss))
+    theta = np.arctan2(z, rho)
+    coeffs = np.polynomial.polynomial.polyfit(theta, rho, degree)
+    return tuple(float(x) for x in coeffs)
+
+
+def save_ocamcalib(model: OCamCalibModel, path: str | Path) -> None:
+    """Write ``model`` as an OCamCalib ``calib_results.txt`` that the toolbox and we both read."""
+    invpol = model.invpol or fit_invpol(model)
+    ss = " ".join(f"{x:e}" for x in model.ss)
+    inv = " ".join(f"{x:f}" for x in invpol)
+    text = (
+        "#polynomial coefficients for the DIRECT mapping function (ocam_model.ss in MATLAB). "
+        "These are used by cam2world\n\n"
+        f"{len(model.ss)} {ss} \n\n"
+        "#polynomial coefficients for the inverse mapping function (ocam_model.invpol in MATLAB). "
+        "These are used by world2cam\n\n"
+        f"{len(invpol)} {inv} \n\n"
+        '#center: "row" and "column", starting from 0 (C convention)\n\n'
+        f"{model.center_row_px:f} {model.center_col_px:f}\n\n"
+        '#affine parameters "c", "d", "e"\n\n'
+        f"{model.c:f} {model.d:f} {model.e:f}\n\n"
+        '#image size: "height" and "width"\n\n'
+        f"{model.height_px} {model.width_px}\n\n"
+    )
+    Path(path).write_text(text, encoding="utf-8")
+
+
+def look_at_rotation(
+    position_mm: Sequence[float], target_mm: Sequence[float], up: Sequence[float] = (0, 0, 1)
+) -> FloatArray:
+    """``R_box_from_cam`` of a camera at ``position_mm`` looking at ``target_mm``.
+
+    The image's up direction (``-y`` of the camera) is as close to ``up`` as possible.
+    """
+    c = np.asarray(position_mm, dtype=np.float64)
+    z = np.asarray(target_mm, dtype=np.float64) - c
+    nz = np.linalg.norm(z)
+    if nz < 1e-9:
+        raise ConfigError("camera look_at_mm equals position_mm; the camera must look somewhere")
+    z /= nz
+    up_v = np.asarray(up, dtype=np.float64)
+    x = np.cross(z, up_v)  # image right = forward x up
+    if np.linalg.norm(x) < 1e-9:
+        raise ConfigError("camera looks straight along its 'up' vector; choose another up")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """Pose of a camera in the box frame: ``x_box = R_box_from_cam @ x_cam + position_mm``."""
+
+    R_box_from_cam: FloatArray
+    position_mm: FloatArray
+
+    def __post_init__(self) -> None:
+        R = np.asarray(self.R_box_from_cam, dtype=np.float64)
+        t = np.asarray(self.position_mm, dtype=np.float64).reshape(3)
+        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+            raise ConfigError("R_box_from_cam must be a 3x3 rotation matrix (orthonormal)")
+        if np.linalg.det(R) < 0:
+            raise ConfigError("R_box_from_cam has determinant -1 (a reflection); fix the axes")
+        object.__setattr__(self, "R_box_from_cam", R)
+        object.__setattr__(self, "position_mm", t)
+
+    def cam_from_box(self, p_box_mm: FloatArray) -> FloatArray:
+        """(N, 3) box points -> (N, 3) camera-frame points."""
+        return (np.asarray(p_box_mm, dtype=np.float64) - self.position_mm) @ self.R_box_from_cam
+
+    def box_from_cam(self, p_cam_mm: FloatArray) -> FloatArray:
+        return np.asarray(p_cam_mm, dtype=np.float64) @ self.R_box_from_cam.T + self.position_mm
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One camera of a box: id, intrinsic model, pose and frame rate."""
+
+    id: str
+    model: CameraModel
+    pose: CameraPose
+    fps: float = 30.0
+    extra: dict[str, object] = field(default_factory=dict, compare=False)
+
+    @property
+    def width_px(self) -> int:
+        return self.model.width_px
+
+    @property
+    def height_px(self) -> int:
+        return self.model.height_px
+
+    def rays_box(self, uv_px: FloatArray) -> FloatArray:
+        """(N, 2) pixels -> (N, 3) unit ray directions in the box frame (paper Eq. 5)."""
+        return self.model.pixel_to_ray(uv_px) @ self.pose.R_box_from_cam.T
+
+    def project_box(self, p_box_mm: FloatArray) -> FloatArray:
+        """(N, 3) box points in mm -> (N, 2) pixels; NaN behind the camera."""
+        return self.model.project(self.pose.cam_from_box(p_box_mm))
+
+    def in_image(self, uv_px: FloatArray, margin_px: float = 0.0) -> NDArray[np.bool_]:
+        uv = np.asarray(uv_px, dtype=np.float64)
+        return (
+            np.isfinite(uv).all(axis=1)
+            & (uv[:, 0] >= -0.5 + margin_px)
+            & (uv[:, 0] <= self.width_px - 0.5 - margin_px)
+            & (uv[:, 1] >= -0.5 + margin_px)
+            & (uv[:, 1] <= self.height_px - 0.5 - margin_px)
+        )

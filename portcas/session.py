@@ -1,0 +1,345 @@
+"""The one place where zenoh sessions are configured, opened and closed.
+
+``ZenohSettings`` is built once from the command line (``add_zenoh_arguments`` /
+``settings_from_args``) and turned into a ``zenoh.Config`` by ``build_config``. Defaults follow the
+deployment design: peer mode, connect to the router at ``tcp/127.0.0.1:7447``, multicast scouting
+off (turn it on only on a LAN or inside test namespaces), gossip on, fast reconnect.
+
+``Node`` is the life of a service: one ``ExitStack`` holding the session, then publishers,
+subscribers, queryables and the liveliness token, undeclared in reverse order before the session
+closes; SIGTERM raises ``SystemExit`` like Ctrl-C; counters and a rate-limited reject log feed the
+node's ``stats`` queryable, which ``portcas status`` reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from portcas import wire
+from portcas.errors import ConfigError, WireFormatError
+
+log = logging.getLogger("portcas")
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How a node joins the zenoh network."""
+
+    mode: str = "peer"
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    config_file: Path | None = None
+    require_router: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ConfigError(f"zenoh mode {self.mode!r}; expected peer, client or router")
+        for ep in (*self.connect, *self.listen):
+            if "/" not in ep:
+                raise ConfigError(f"zenoh endpoint {ep!r}; expected e.g. tcp/127.0.0.1:7447")
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, box_id: bool = True) -> None:
+    """The zenoh flags every networked command takes."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"router/peer endpoint to connect to (repeatable; default {DEFAULT_ROUTER})")  # fmt: skip
+    g.add_argument("--listen", action="append", metavar="ENDPOINT", default=[],
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7448 (repeatable)")  # fmt: skip
+    g.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh mode (default peer)")
+    g.add_argument("--scouting", action="store_true",
+                   help="enable multicast scouting (LANs and test namespaces only)")  # fmt: skip
+    g.add_argument("--zenoh-config", type=Path, metavar="JSON5",
+                   help="zenoh JSON5 config file; flags given here override it")  # fmt: skip
+    g.add_argument("--require-router", action="store_true",
+                   help="exit at start-up if no router answers (detects failed authentication)")  # fmt: skip
+    if box_id:
+        parser.add_argument("--box-id", default=None, metavar="ID",
+                            help="box id in key expressions (default: the box file's id)")  # fmt: skip
+
+
+def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
+    connect = tuple(args.connect) if args.connect else ()
+    if not connect and args.zenoh_config is None and not args.scouting:
+        connect = (DEFAULT_ROUTER,)
+    return ZenohSettings(
+        mode=args.mode,
+        connect=connect,
+        listen=tuple(args.listen or ()),
+        multicast_scouting=bool(args.scouting),
+        config_file=args.zenoh_config,
+        require_router=bool(getattr(args, "require_router", False)),
+    )
+
+
+def build_config(s: ZenohSettings) -> Any:
+    """A ``zenoh.Config`` for ``s``: the JSON5 file first, then the explicit settings."""
+    import zenoh
+
+    if s.config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(str(s.config_file))
+        except Exception as exc:  # zenoh raises its own ZError for any parse problem
+            raise ConfigError(f"{s.config_file}: not a valid zenoh JSON5 config: {exc}") from None
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(s.mode))
+    if s.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(s.connect)))
+    if s.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(s.listen)))
+    if s.config_file is None or s.multicast_scouting:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(s.multicast_scouting))
+    if s.config_file is None:
+        conf.insert_json5("scouting/gossip/enabled", "true")
+        # Rejoin a restarted router within a fraction of a second (default backoff is ~4 s).
+        retry = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
+        conf.insert_json5("connect/retry", json.dumps(retry))
+        if s.mode == "peer":
+            conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": 0}))
+            conf.insert_json5("connect/exit_on_failure",
+                              json.dumps({"router": False, "peer": False, "client": True}))  # fmt: skip
+    return conf
+
+
+def open_session(s: ZenohSettings) -> Any:
+    import zenoh
+
+    try:
+        session = zenoh.open(build_config(s))
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(
+            f"cannot open a zenoh session ({exc}); check --connect endpoints, credentials and "
+            "that the router is running"
+        ) from None
+    if s.require_router:
+        deadline = time.monotonic() + 3.0
+        while not list(session.info.routers_zid()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not list(session.info.routers_zid()):
+            session.close()
+            raise ConfigError(
+                f"no zenoh router reachable at {list(s.connect)} within 3 s: the router is down, "
+                "or it refused this node's credentials (check the certificate or user/password)"
+            )
+    return session
+
+
+class _SigTerm(SystemExit):
+    pass
+
+
+def _raise_on_sigterm(signum: int, frame: FrameType | None) -> None:
+    raise _SigTerm(0)
+
+
+def install_sigterm() -> None:
+    """Make SIGTERM end the process like Ctrl-C does (so ``finally`` blocks close zenoh)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_on_sigterm)
+
+
+@dataclass
+class RateMeter:
+    """Events per second over a sliding window."""
+
+    window_s: float = 2.0
+    _times: deque[float] = field(default_factory=deque)
+
+    def tick(self, now: float | None = None) -> None:
+        t = time.monotonic() if now is None else now
+        self._times.append(t)
+        while self._times and t - self._times[0] > self.window_s:
+            self._times.popleft()
+
+    def rate_hz(self, now: float | None = None) -> float:
+        t = time.monotonic() if now is None else now
+        while self._times and t - self._times[0] > self.window_s:
+            self._times.popleft()
+        return len(self._times) / self.window_s
+
+
+class Node:
+    """A service's zenoh life: session, declarations, liveliness, stats and counters.
+
+    Use as a context manager; everything declared through it is undeclared, in reverse order,
+    before the session closes::
+
+        with Node("filter", box_id, settings) as node:
+            pub = node.publisher(wire.key_pose(box_id, "left"))
+            sub = node.subscriber(wire.key_raw(box_id), channel=("fifo", 256))
+            for sample in sub: ...
+    """
+
+    def __init__(self, service: str, box_id: str, settings: ZenohSettings,
+                 node_id: str | None = None) -> None:  # fmt: skip
+        self.service = service
+        self.box_id = box_id
+        self.settings = settings
+        self.node_id = node_id or f"{socket.gethostname()[:16]}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
+        self.node_id = "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in self.node_id)[:32]
+        self.started_ns = time.time_ns()
+        self.counters: dict[str, int] = {"received": 0, "rejected": 0, "published": 0}
+        self.rates: dict[str, RateMeter] = {}
+        self.details: dict[str, str] = {}
+        self.last_error = ""
+        self._reject_log_t = 0.0
+        self._reject_suppressed = 0
+        self._lock = threading.Lock()
+        self._stack = contextlib.ExitStack()
+        self.session: Any = None
+
+    # -- lifecycle
+    def __enter__(self) -> Node:
+        install_sigterm()
+        self.session = open_session(self.settings)
+        self._stack.callback(self.session.close)
+        token = self.session.liveliness().declare_token(
+            wire.key_alive(self.box_id, self.service, self.node_id)
+        )
+        self._stack.callback(token.undeclare)
+        q = self.session.declare_queryable(
+            wire.key_stats(self.box_id, self.service, self.node_id), self._reply_stats
+        )
+        self._stack.callback(q.undeclare)
+        log.info("%s %s up (box %s, zid %s)", self.service, self.node_id, self.box_id, self.session.zid())
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+        log.info("%s %s stopped", self.service, self.node_id)
+
+    def _declared(self, obj: Any) -> Any:
+        self._stack.callback(obj.undeclare)
+        return obj
+
+    def publisher(self, key: str, express: bool = False) -> Any:
+        import zenoh
+
+        return self._declared(self.session.declare_publisher(
+            key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
+            congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA, express=express,
+        ))  # fmt: skip
+
+    def subscriber(self, key: str, handler: Any = None, ring: int | None = None,
+                   fifo: int | None = None) -> Any:  # fmt: skip
+        """Declare a subscriber: a callback, or a ``RingChannel(ring)`` / ``FifoChannel(fifo)``."""
+        import zenoh
+
+        if handler is None:
+            handler = zenoh.handlers.RingChannel(ring) if ring else zenoh.handlers.FifoChannel(fifo or 256)
+        return self._declared(self.session.declare_subscriber(key, handler))
+
+    def queryable(self, key: str, handler: Callable[[Any], None]) -> Any:
+        return self._declared(self.session.declare_queryable(key, handler))
+
+    # -- accounting
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[name] = self.counters.get(name, 0) + n
+            meter = self.rates.get(name)
+            if meter is None:
+                meter = self.rates[name] = RateMeter()
+            meter.tick()
+
+    def reject(self, reason: str | Exception, key: str = "") -> None:
+        """Count and log (at most once a second) a message we could not use."""
+        text = f"{key}: {reason}" if key else str(reason)
+        with self._lock:
+            self.counters["rejected"] = self.counters.get("rejected", 0) + 1
+            self.last_error = text[:wire.MAX_STR]
+            now = time.monotonic()
+            if now - self._reject_log_t >= 1.0:
+                extra = f" (+{self._reject_suppressed} more)" if self._reject_suppressed else ""
+                log.warning("rejected message%s: %s", extra, text)
+                self._reject_log_t = now
+                self._reject_suppressed = 0
+            else:
+                self._reject_suppressed += 1
+
+    def decode(self, sample: Any, cls: type[wire.M]) -> wire.M | None:
+        """Decode a sample as ``cls``; count it as received or rejected."""
+        self.count("received")
+        try:
+            return wire.decode(sample.payload.to_bytes(), cls)
+        except WireFormatError as exc:
+            self.reject(exc, str(sample.key_expr))
+            return None
+
+    def put(self, publisher: Any, msg: wire.Message) -> None:
+        publisher.put(wire.encode(msg))
+        self.count("published")
+
+    def stats(self) -> wire.Stats:
+        with self._lock:
+            return wire.Stats(
+                box=self.box_id, service=self.service, node_id=self.node_id,
+                host=socket.gethostname()[:64], pid=os.getpid(), started_ns=self.started_ns,
+                counters=dict(self.counters),
+                rates_hz={k: round(m.rate_hz(), 2) for k, m in self.rates.items()},
+                last_error=self.last_error, details=dict(self.details),
+            )  # fmt: skip
+
+    def _reply_stats(self, query: Any) -> None:
+        query.reply(wire.key_stats(self.box_id, self.service, self.node_id), wire.encode(self.stats()))
+
+
+def query_stats(session: Any, box_id: str = "*", timeout_s: float = 1.0) -> list[wire.Stats]:
+    """Ask every live node of ``box_id`` for its ``Stats``."""
+    out = []
+    for reply in session.get(wire.key_stats(box_id), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            out.append(wire.decode(reply.ok.payload.to_bytes(), wire.Stats))
+        except WireFormatError as exc:
+            log.warning("bad stats reply from %s: %s", reply.ok.key_expr, exc)
+    return out
+
+
+def alive_tokens(session: Any, box_id: str = "*", timeout_s: float = 1.0) -> list[dict[str, str]]:
+    """Live services of ``box_id`` from their liveliness tokens."""
+    out = []
+    for reply in session.liveliness().get(wire.key_alive(box_id), timeout=timeout_s):
+        if reply.ok is not None:
+            with contextlib.suppress(WireFormatError):
+                out.append(wire.parse_key(str(reply.ok.key_expr)))
+    return out
+
+
+@contextlib.contextmanager
+def session_scope(s: ZenohSettings) -> Iterator[Any]:
+    """A plain session (tools and tests) that is always closed."""
+    install_sigterm()
+    session = open_session(s)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def setup_logging(verbose: int = 0, json_logs: bool = False) -> None:
+    """Logs go to stderr; stdout is for results (``--json``)."""
+    level = logging.DEBUG if verbose > 1 else logging.INFO if verbose >= 0 else logging.WARNING
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("zenoh").setLevel(logging.WARNING)
