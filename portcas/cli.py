@@ -32,6 +32,9 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "bench": ("benchmarks.cli", "benchmarks that print JSON", "all"),
     "calibrate": ("services.calibration.cli", "intrinsic and extrinsic calibration", "calibration"),
     "deploy": ("deploy.cli", "install systemd units and configs on a device", ""),
+    "certs": ("portcas.commands.certs", "create a CA and per-device certificates", "security"),
+    "record": ("services.recorder.record_cli", "record every topic of a box to MCAP", "recorder"),
+    "replay": ("services.recorder.replay_cli", "replay an MCAP recording with its timing", "recorder"),
 }
 
 

@@ -343,3 +343,29 @@ def setup_logging(verbose: int = 0, json_logs: bool = False) -> None:
     level = logging.DEBUG if verbose > 1 else logging.INFO if verbose >= 0 else logging.WARNING
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("zenoh").setLevel(logging.WARNING)
+
+
+def fetch_box(session: Any, box_id: str, timeout_s: float = 5.0) -> Any:
+    """Get the box file from the ``config/box`` queryable (served by the triangulator).
+
+    Retries until ``timeout_s``; raises ``ConfigError`` saying what to do when nobody answers.
+    """
+    from portcas.box import loads_box
+
+    deadline = time.monotonic() + timeout_s
+    last = "no reply"
+    while time.monotonic() < deadline:
+        for reply in session.get(wire.key_config_box(box_id), timeout=1.0):
+            if reply.ok is None:
+                last = f"error reply: {reply.err.payload.to_string() if reply.err else '?'}"
+                continue
+            try:
+                cfg = wire.decode(reply.ok.payload.to_bytes(), wire.BoxConfig)
+                return loads_box(cfg.toml, f"config/box of {box_id}")
+            except (WireFormatError, ConfigError) as exc:
+                last = str(exc)
+        time.sleep(0.2)
+    raise ConfigError(
+        f"no box file for box {box_id!r} on {wire.key_config_box(box_id)} ({last}); start the "
+        "triangulator (it serves the box file) or pass --box FILE"
+    )
