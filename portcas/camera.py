@@ -380,7 +380,8 @@ def look_at_rotation(
     up_v = np.asarray(up, dtype=np.float64)
     x = np.cross(z, up_v)  # image right = forward x up
     if np.linalg.norm(x) < 1e-9:
-        raise ConfigError("camera looks straight along its 'up' vector; choose another up")
+        # Looking straight along 'up' (e.g. down from the lid): let +y of the box be image up.
+        x = np.cross(z, [0.0, 1.0, 0.0])
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.stack([x, y, z], axis=1)
