@@ -1,0 +1,247 @@
+"""``portcas demo``: the whole pipeline on the virtual box, each service its own process.
+
+Starts a router on a free loopback port, the virtual box's truth publisher, one segmenter per
+camera reading the virtual box, the triangulator, the filter and (unless ``--no-sim``) the
+simulator, then shows a live status: rate per stage, latency, and error against truth. Every
+process is started before this process opens its own zenoh session (never fork after zenoh).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from portcas import wire
+
+log = logging.getLogger("portcas.demo")
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=0.0, metavar="S",
+                   help="stop after S seconds (default: run until Ctrl-C)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
+    p.add_argument("--box", type=Path, default=None, help="box file (default: the built-in box)")
+    p.add_argument("--trajectory", default="reach", help="virtual-box trajectory: grid, reach, circle, file:CSV")
+    p.add_argument("--method", choices=("lsq", "paper"), default="lsq", help="triangulation method")
+    p.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--no-sim", action="store_true", help="tracking only, without the simulator")
+    p.add_argument("--gui", action="store_true", help="show the simulator in a pybullet window")
+    p.add_argument("--script", choices=("none", "expert", "careless"), default="expert",
+                   help="scripted tool/jaw/energy inputs the simulator plays (default expert)")  # fmt: skip
+    p.add_argument("--report", type=Path, default=None, help="directory for the simulator's session report")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Stage:
+    """Counts and timings for one stage of the pipeline, seen from the demo's subscriber."""
+
+    name: str
+    times: list[float] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+
+    def tick(self, now: float) -> None:
+        self.times.append(now)
+
+    def rate_hz(self, now: float, window_s: float = 2.0) -> float:
+        n = sum(1 for t in self.times[-400:] if now - t <= window_s)
+        return n / window_s
+
+
+@dataclass
+class DemoMonitor:
+    """What the demo shows: stage rates, latency and error against the virtual truth."""
+
+    box: Any
+    trajectory: Any
+    epoch_ns: int
+    stages: dict[str, Stage] = field(default_factory=dict)
+    error_mm: dict[str, list[float]] = field(default_factory=dict)
+    status: dict[str, str] = field(default_factory=dict)
+    sim: dict[str, Any] = field(default_factory=dict)
+    events: list[str] = field(default_factory=list)
+    rejected: int = 0
+
+    def stage(self, name: str) -> Stage:
+        return self.stages.setdefault(name, Stage(name))
+
+    def on_sample(self, sample: Any) -> None:
+        now = time.time()
+        key = str(sample.key_expr)
+        try:
+            parts = wire.parse_key(key)
+            kind = parts["kind"]
+            payload = sample.payload.to_bytes()
+            if kind == "markers":
+                wire.decode(payload, wire.Markers)
+                self.stage("markers").tick(now)
+            elif kind == "raw":
+                wire.decode(payload, wire.Raw)
+                self.stage("raw").tick(now)
+            elif kind == "pose":
+                pose = wire.decode(payload, wire.Pose)
+                st = self.stage("pose")
+                st.tick(now)
+                self.status[pose.inst] = pose.status
+                if pose.t_obs_pub_ns:
+                    st.latency_ms.append((time.time_ns() - pose.t_obs_pub_ns) / 1e6)
+                if pose.status == "tracking":
+                    t_s = (pose.t_ns - self.epoch_ns) / 1e9
+                    truth = self.trajectory.tips_at(t_s).get(pose.inst)
+                    if truth is not None:
+                        err = float(np.linalg.norm(pose.p_mm - truth))
+                        self.error_mm.setdefault(pose.inst, []).append(err)
+            elif kind == "truth":
+                wire.decode(payload, wire.Truth)
+                self.stage("truth").tick(now)
+            elif kind == "sim/state":
+                s = wire.decode(payload, wire.SimState)
+                self.stage("sim/state").tick(now)
+                self.sim = {"phase": s.phase, "criteria": s.criteria, "score": s.score,
+                            "errors": s.n_errors, "critical": s.n_critical}  # fmt: skip
+            elif kind == "sim/event":
+                e = wire.decode(payload, wire.SimEvent)
+                self.events.append(f"{e.sim_time_s:6.1f}s {e.kind}:{e.name} {e.message}")
+        except wire.WireFormatError:
+            # Alive/stats keys and malformed payloads are not part of the live view.
+            self.rejected += 1
+
+    def summary(self) -> dict[str, Any]:
+        now = time.time()
+        errs = {k: np.asarray(v[len(v) // 5:]) for k, v in self.error_mm.items() if v}
+        lat = np.asarray(self.stages["pose"].latency_ms) if "pose" in self.stages else np.zeros(0)
+        return {
+            "rates_hz": {k: round(s.rate_hz(now), 1) for k, s in self.stages.items()},
+            "latency_ms": {
+                "p50": round(float(np.percentile(lat, 50)), 2) if lat.size else None,
+                "p99": round(float(np.percentile(lat, 99)), 2) if lat.size else None,
+            },
+            "error_mm": {
+                k: {"median": round(float(np.median(v)), 3), "p95": round(float(np.percentile(v, 95)), 3),
+                    "n": int(v.size)} for k, v in errs.items()
+            },  # fmt: skip
+            "status": dict(self.status),
+            "sim": dict(self.sim),
+            "events": self.events[-10:],
+        }
+
+
+def _line(summary: dict[str, Any]) -> str:
+    r = summary["rates_hz"]
+    lat = summary["latency_ms"]
+    errs = "  ".join(f"{k} {v['median']:.2f} mm" for k, v in summary["error_mm"].items())
+    status = " ".join(f"{k}:{v}" for k, v in summary["status"].items())
+    sim = summary["sim"]
+    sim_txt = ""
+    if sim:
+        met = sum(bool(v) for v in sim.get("criteria", {}).values())
+        sim_txt = f" | sim {sim['phase']} CVS {met}/{len(sim.get('criteria', {}))} score {sim['score']:.0f}"
+    return (
+        f"markers {r.get('markers', 0):5.1f}/s  raw {r.get('raw', 0):5.1f}/s  pose {r.get('pose', 0):5.1f}/s"
+        f"  latency p50 {lat['p50'] or 0:.1f} ms p99 {lat['p99'] or 0:.1f} ms  error {errs or '-'}"
+        f"  [{status}]{sim_txt}"
+    )
+
+
+def _spawn(argv: list[str], name: str, procs: list[tuple[str, subprocess.Popen[bytes]]],
+           env: dict[str, str]) -> None:  # fmt: skip
+    log.info("starting %s: %s", name, " ".join(argv))
+    procs.append((name, subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL)))
+
+
+def run(args: argparse.Namespace) -> int:
+    from portcas.box import load_box
+    from portcas.session import ZenohSettings, install_sigterm, session_scope
+    from services.virtualbox.trajectory import parse_trajectory
+
+    install_sigterm()
+    box = load_box(args.box)
+    trajectory = parse_trajectory(args.trajectory, box)
+    port = args.port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    epoch_ns = time.time_ns()
+    exe = [sys.executable, "-m", "portcas.cli"]
+    box_args = ["--box", str(args.box)] if args.box else []
+    z = ["--connect", endpoint]
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    procs: list[tuple[str, subprocess.Popen[bytes]]] = []
+    quiet = ["-q"]
+    try:
+        _spawn([*exe, *quiet, "router", "--listen", endpoint], "router", procs, env)
+        time.sleep(0.5)
+        _spawn([*exe, *quiet, "triangulator", *box_args, "--method", args.method, *z], "triangulator", procs, env)
+        _spawn([*exe, *quiet, "filter", *box_args, *z], "filter", procs, env)
+        traj = ["--trajectory", args.trajectory, "--epoch-ns", str(epoch_ns)]
+        _spawn([*exe, *quiet, "virtualbox", *box_args, *traj, *z], "virtualbox", procs, env)
+        for cam in box.cameras:
+            _spawn([*exe, *quiet, "segmenter", "--camera", cam.id, "--source", "virtual", *box_args,
+                    *traj, *z], f"segmenter {cam.id}", procs, env)  # fmt: skip
+        if not args.no_sim:
+            sim = [*exe, *quiet, "simulator", *box_args, *z]
+            if args.gui:
+                sim.append("--gui")
+            if args.script != "none":
+                sim += ["--script", args.script]
+            if args.report:
+                sim += ["--report", str(args.report)]
+            if args.duration:
+                sim += ["--duration", str(args.duration + 5.0)]
+            _spawn(sim, "simulator", procs, env)
+
+        monitor = DemoMonitor(box, trajectory, epoch_ns)
+        with session_scope(ZenohSettings(connect=(endpoint,))) as session:
+            sub = session.declare_subscriber(wire.key_all(box.id), monitor.on_sample)
+            try:
+                t0 = time.monotonic()
+                last = 0.0
+                interactive = sys.stderr.isatty()
+                while not args.duration or time.monotonic() - t0 < args.duration:
+                    time.sleep(0.1)
+                    for name, p in procs:
+                        if p.poll() is not None:
+                            raise SystemExit(f"demo: {name} exited with code {p.returncode}")
+                    if time.monotonic() - last >= 1.0:
+                        last = time.monotonic()
+                        text = _line(monitor.summary())
+                        print(("\r" + text[:200]) if interactive else text, file=sys.stderr,
+                              end="" if interactive else "\n", flush=True)  # fmt: skip
+            finally:
+                sub.undeclare()
+        summary = monitor.summary()
+        summary["services"] = [name for name, _ in procs]
+        summary["endpoint"] = endpoint
+        if args.json:
+            print(json.dumps(summary, indent=2))
+        else:
+            print("", file=sys.stderr)
+            print(_line(summary), file=sys.stderr)
+        ok = summary["rates_hz"].get("pose", 0) > 0
+        return 0 if ok else 1
+    finally:
+        for _name, p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 5.0
+        for _name, p in procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()

@@ -1,0 +1,131 @@
+"""``portcas status``: live services of a box (or of every box) from liveliness tokens and stats.
+
+Per service: host, uptime, message rates, counters, last error, and which cameras see which marker.
+``--all`` is the instructor view: every box on the network with its trainee's progress (from
+``sim/state``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+from portcas import wire
+from portcas.session import add_zenoh_arguments, settings_from_args
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    add_zenoh_arguments(p)
+    p.add_argument("--all", action="store_true", help="every box on the network (instructor view)")
+    p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
+    p.add_argument("--watch", type=float, metavar="S", default=0.0,
+                   help="refresh every S seconds until Ctrl-C")  # fmt: skip
+    p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for replies")
+
+
+def _uptime(started_ns: int) -> str:
+    s = max(0, int((time.time_ns() - started_ns) / 1e9))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s"
+
+
+def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]:
+    """Snapshot of one box (``box_id``) or all boxes (``"*"``) as plain data."""
+    from portcas.session import alive_tokens, query_stats
+
+    alive = alive_tokens(session, box_id, timeout_s)
+    stats = {(s.box, s.service, s.node_id): s for s in query_stats(session, box_id, timeout_s)}
+    progress: dict[str, dict[str, Any]] = {}
+    sub = session.declare_subscriber(wire.key_sim_state(box_id) if box_id != "*" else
+                                     "portcas/*/sim/state", _collector(progress))  # fmt: skip
+    try:
+        time.sleep(min(timeout_s, 0.5))
+    finally:
+        sub.undeclare()
+    boxes: dict[str, dict[str, Any]] = {}
+    for tok in alive:
+        b = boxes.setdefault(tok["box"], {"services": [], "progress": None, "cameras": {}})
+        st = stats.get((tok["box"], tok["service"], tok["node_id"]))
+        entry: dict[str, Any] = {"service": tok["service"], "node_id": tok["node_id"]}
+        if st is not None:
+            entry.update(
+                host=st.host, pid=st.pid, uptime=_uptime(st.started_ns), counters=st.counters,
+                rates_hz=st.rates_hz, last_error=st.last_error, details=st.details,
+            )  # fmt: skip
+            if st.service == "triangulator":
+                # details: "cam:<id>" -> instruments it saw recently, "missing" -> absent cameras
+                for k, v in st.details.items():
+                    if k.startswith("cam:"):
+                        b["cameras"][k[4:]] = v
+        b["services"].append(entry)
+    for box, prog in progress.items():
+        boxes.setdefault(box, {"services": [], "progress": None, "cameras": {}})["progress"] = prog
+    for b in boxes.values():
+        b["services"].sort(key=lambda e: (e["service"], e["node_id"]))
+    return {"t_ns": time.time_ns(), "boxes": boxes}
+
+
+def _collector(into: dict[str, dict[str, Any]]) -> Any:
+    def on_sample(sample: Any) -> None:
+        try:
+            st = wire.decode(sample.payload.to_bytes(), wire.SimState)
+        except wire.WireFormatError:
+            return
+        into[st.box] = {
+            "phase": st.phase, "criteria": st.criteria, "score": st.score,
+            "errors": st.n_errors, "critical": st.n_critical, "sim_time_s": round(st.sim_time_s, 1),
+        }  # fmt: skip
+
+    return on_sample
+
+
+def render_text(snapshot: dict[str, Any]) -> str:
+    lines: list[str] = []
+    if not snapshot["boxes"]:
+        return "no PortCAS services found (is the router running and --connect right?)"
+    for box, b in sorted(snapshot["boxes"].items()):
+        lines.append(f"box {box}")
+        prog = b["progress"]
+        if prog:
+            met = sum(bool(v) for v in prog["criteria"].values())
+            lines.append(
+                f"  trainee: phase {prog['phase']}, CVS {met}/{len(prog['criteria'])}, score "
+                f"{prog['score']:.0f}, errors {prog['errors']} ({prog['critical']} critical), "
+                f"t {prog['sim_time_s']} s"
+            )
+        for e in b["services"]:
+            rates = ", ".join(f"{k} {v:.1f}/s" for k, v in sorted(e.get("rates_hz", {}).items()))
+            head = f"  {e['service']:<13} {e['node_id']:<28} host {e.get('host', '?'):<12} up {e.get('uptime', '?')}"
+            lines.append(head)
+            if rates:
+                lines.append(f"      rates: {rates}")
+            c = e.get("counters", {})
+            if c:
+                lines.append("      counts: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+            if e.get("last_error"):
+                lines.append(f"      last error: {e['last_error']}")
+        if b["cameras"]:
+            lines.append("  cameras: " + "; ".join(f"{cam} sees {v or 'nothing'}"
+                                                   for cam, v in sorted(b["cameras"].items())))  # fmt: skip
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from portcas.session import session_scope
+
+    box_id = "*" if args.all else (args.box_id or "box1")
+    with session_scope(settings_from_args(args)) as session:
+        time.sleep(0.3)  # let the router forward declarations before we ask
+        while True:
+            snap = collect(session, box_id, args.timeout)
+            if args.json:
+                print(json.dumps(snap), flush=True)
+            else:
+                print(render_text(snap), flush=True)
+            if args.watch <= 0:
+                return 0 if snap["boxes"] else 1
+            time.sleep(args.watch)
+            if not args.json:
+                print("", file=sys.stdout)
