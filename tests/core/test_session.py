@@ -1,0 +1,135 @@
+"""Zenoh session set-up and the Node life cycle on loopback."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from portcas import wire
+from portcas.errors import ConfigError
+from portcas.session import (
+    Node,
+    ZenohSettings,
+    alive_tokens,
+    build_config,
+    fetch_box,
+    query_stats,
+    session_scope,
+)
+
+pytestmark = pytest.mark.zenoh
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    """A zenoh router on a free loopback port, in-process."""
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf):
+        yield endpoint
+
+
+def test_default_config_has_multicast_off_and_router_endpoint() -> None:
+    conf = build_config(ZenohSettings())
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def test_bad_endpoint_and_bad_config_file_are_config_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="endpoint"):
+        ZenohSettings(connect=("localhost",))
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(ConfigError, match="zenoh.json5"):
+        build_config(ZenohSettings(config_file=bad))
+
+
+def test_require_router_fails_clearly_when_nobody_answers() -> None:
+    """A peer with no router opens silently in zenoh; require_router turns that into an error."""
+    s = ZenohSettings(connect=(f"tcp/127.0.0.1:{_free_port()}",), require_router=True)
+    with pytest.raises(ConfigError, match="no zenoh router"), session_scope(s):
+        pass
+
+
+def test_nodes_count_rejects_and_answer_status(router: str) -> None:
+    """Valid and malformed messages between two nodes; stats and liveliness show both nodes."""
+    s = ZenohSettings(connect=(router,))
+    with Node("filter", "box1", s) as a, Node("triangulator", "box1", s) as b:
+        sub = a.subscriber(wire.key_raw("box1"), fifo=16)
+        pub = b.publisher(wire.key_raw("box1", "left"))
+        time.sleep(0.3)
+        pub.put(b"\x00garbage")
+        b.put(pub, wire.Raw("box1", "left", 1, 1, np.ones(3), np.eye(3), 0.1, ("cam0", "cam1")))
+        got = [a.decode(sub.recv(), wire.Raw) for _ in range(2)]
+        assert got[0] is None and got[1] is not None and got[1].p_mm.tolist() == [1, 1, 1]
+        assert a.counters["rejected"] == 1 and a.counters["received"] == 2
+        with session_scope(s) as probe:
+            time.sleep(0.3)
+            services = sorted(t["service"] for t in alive_tokens(probe, "box1"))
+            stats = {st.service: st for st in query_stats(probe, "box1")}
+        assert services == ["filter", "triangulator"]
+        assert stats["filter"].counters["rejected"] == 1
+        assert "msgpack" in stats["filter"].last_error
+        assert stats["triangulator"].counters["published"] == 1
+
+
+def test_fetch_box_reads_the_config_queryable(router: str) -> None:
+    from portcas.box import dump_box, load_box
+
+    box = load_box()
+    s = ZenohSettings(connect=(router,))
+    with Node("triangulator", "box1", s) as node:
+        def serve(query: object) -> None:
+            query.reply(wire.key_config_box("box1"), wire.encode(wire.BoxConfig("box1", dump_box(box))))  # type: ignore[attr-defined]
+
+        node.queryable(wire.key_config_box("box1"), serve)
+        with session_scope(s) as probe:
+            time.sleep(0.3)
+            got = fetch_box(probe, "box1", timeout_s=3.0)
+            with pytest.raises(ConfigError, match="start the triangulator"):
+                fetch_box(probe, "nobox", timeout_s=0.5)
+    assert got.camera_ids == box.camera_ids
+
+
+def test_router_command_stops_cleanly_on_sigterm() -> None:
+    """`portcas router` exits 0 within 2 s of SIGTERM."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    p = subprocess.Popen([sys.executable, "-m", "portcas.cli", "router", "--listen", endpoint])
+    try:
+        time.sleep(1.0)
+        assert p.poll() is None
+        p.terminate()
+        assert p.wait(timeout=2.0) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+def test_every_command_has_help() -> None:
+    """`portcas <cmd> --help` exits 0 for every registered command whose extra is installed."""
+    from portcas.cli import COMMANDS
+
+    for name in COMMANDS:
+        r = subprocess.run([sys.executable, "-m", "portcas.cli", name, "--help"],
+                           capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert r.returncode == 0, f"portcas {name} --help: {r.stderr[-400:]}"
+        assert "usage: portcas" in r.stdout
