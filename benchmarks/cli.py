@@ -1,0 +1,63 @@
+"""``portcas bench NAME``: benchmarks that print JSON (and write it to ``--out``).
+
+Speed goals live here, never in timed tests. Each benchmark module has ``run(**options) -> dict``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+BENCHMARKS: dict[str, tuple[str, str]] = {
+    "accuracy": ("benchmarks.accuracy", "paper Fig. 9 grid test on the virtual box, both methods"),
+    "speed": ("benchmarks.speed", "segmenter frames/s, triangulations/s, filter updates/s"),
+    "latency": ("benchmarks.latency", "frame published -> pose published over zenoh"),
+    "filter": ("benchmarks.filter_quality", "filter jitter reduction and lag"),
+    "sim": ("benchmarks.sim", "simulator real-time factor and scripted-run outcomes"),
+    "calibration": ("benchmarks.calibration", "extrinsic / intrinsic calibration on the virtual box"),
+    "faults": ("benchmarks.faults", "recovery after kills, router restarts and link faults"),
+    "scale": ("benchmarks.scale", "many boxes through one router"),
+}
+
+log = logging.getLogger("portcas.bench")
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
+    p.add_argument("--json", action="store_true", help="print the JSON result on stdout")
+    p.add_argument("--out", type=Path, default=Path("bench-out"),
+                   help="directory for <name>.json and plots (default bench-out/)")  # fmt: skip
+    p.add_argument("--quick", action="store_true", help="shorter run (fewer samples), for smoke tests")
+
+
+def run(args: argparse.Namespace) -> int:
+    module, _ = BENCHMARKS[args.name]
+    mod = importlib.import_module(module)
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    log.info("benchmark %s: running (progress on stderr)", args.name)
+    kwargs = {}
+    import inspect
+
+    params = inspect.signature(mod.run).parameters
+    if "out_dir" in params:
+        kwargs["out_dir"] = args.out
+    if "quick" in params:
+        kwargs["quick"] = args.quick
+    result = mod.run(**kwargs)
+    result.setdefault("benchmark", args.name)
+    result.setdefault("elapsed_s", round(time.monotonic() - t0, 2))
+    path = args.out / f"{args.name}.json"
+    path.write_text(json.dumps(result, indent=2, default=float))
+    log.info("benchmark %s: wrote %s", args.name, path)
+    if args.json:
+        print(json.dumps(result, indent=2, default=float))
+    else:
+        for k, v in result.items():
+            print(f"{k}: {v}", file=sys.stdout)
+    return 0
