@@ -11,10 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import signal
-import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -41,12 +37,6 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--script", choices=("none", "expert", "careless"), default="expert",
                    help="scripted tool/jaw/energy inputs the simulator plays (default expert)")  # fmt: skip
     p.add_argument("--report", type=Path, default=None, help="directory for the simulator's session report")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -160,42 +150,20 @@ def _line(summary: dict[str, Any]) -> str:
     )
 
 
-def _spawn(argv: list[str], name: str, procs: list[tuple[str, subprocess.Popen[bytes]]],
-           env: dict[str, str]) -> None:  # fmt: skip
-    log.info("starting %s: %s", name, " ".join(argv))
-    procs.append((name, subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL)))
-
-
 def run(args: argparse.Namespace) -> int:
     from portcas.box import load_box
     from portcas.session import ZenohSettings, install_sigterm, session_scope
+    from portcas.commands.launch import start_tracking
     from services.virtualbox.trajectory import parse_trajectory
 
     install_sigterm()
     box = load_box(args.box)
     trajectory = parse_trajectory(args.trajectory, box)
-    port = args.port or free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    epoch_ns = time.time_ns()
-    exe = [sys.executable, "-m", "portcas.cli"]
-    box_args = ["--box", str(args.box)] if args.box else []
-    z = ["--connect", endpoint]
-    env = dict(os.environ)
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    procs: list[tuple[str, subprocess.Popen[bytes]]] = []
-    quiet = ["-q"]
+    pipe = start_tracking(box.camera_ids, args.box, args.trajectory, args.method, args.port)
+    endpoint = pipe.endpoint
     try:
-        _spawn([*exe, *quiet, "router", "--listen", endpoint], "router", procs, env)
-        time.sleep(0.5)
-        _spawn([*exe, *quiet, "triangulator", *box_args, "--method", args.method, *z], "triangulator", procs, env)
-        _spawn([*exe, *quiet, "filter", *box_args, *z], "filter", procs, env)
-        traj = ["--trajectory", args.trajectory, "--epoch-ns", str(epoch_ns)]
-        _spawn([*exe, *quiet, "virtualbox", *box_args, *traj, *z], "virtualbox", procs, env)
-        for cam in box.cameras:
-            _spawn([*exe, *quiet, "segmenter", "--camera", cam.id, "--source", "virtual", *box_args,
-                    *traj, *z], f"segmenter {cam.id}", procs, env)  # fmt: skip
         if not args.no_sim:
-            sim = [*exe, *quiet, "simulator", *box_args, *z]
+            sim = ["simulator", *(["--box", str(args.box)] if args.box else []), "--connect", endpoint]
             if args.gui:
                 sim.append("--gui")
             if args.script != "none":
@@ -204,9 +172,9 @@ def run(args: argparse.Namespace) -> int:
                 sim += ["--report", str(args.report)]
             if args.duration:
                 sim += ["--duration", str(args.duration + 5.0)]
-            _spawn(sim, "simulator", procs, env)
+            pipe.spawn("simulator", *sim)
 
-        monitor = DemoMonitor(box, trajectory, epoch_ns)
+        monitor = DemoMonitor(box, trajectory, pipe.epoch_ns)
         with session_scope(ZenohSettings(connect=(endpoint,))) as session:
             sub = session.declare_subscriber(wire.key_all(box.id), monitor.on_sample)
             try:
@@ -215,9 +183,7 @@ def run(args: argparse.Namespace) -> int:
                 interactive = sys.stderr.isatty()
                 while not args.duration or time.monotonic() - t0 < args.duration:
                     time.sleep(0.1)
-                    for name, p in procs:
-                        if p.poll() is not None:
-                            raise SystemExit(f"demo: {name} exited with code {p.returncode}")
+                    pipe.check()
                     if time.monotonic() - last >= 1.0:
                         last = time.monotonic()
                         text = _line(monitor.summary())
@@ -226,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
             finally:
                 sub.undeclare()
         summary = monitor.summary()
-        summary["services"] = [name for name, _ in procs]
+        summary["services"] = [name for name, _ in pipe.procs]
         summary["endpoint"] = endpoint
         if args.json:
             print(json.dumps(summary, indent=2))
@@ -236,12 +202,4 @@ def run(args: argparse.Namespace) -> int:
         ok = summary["rates_hz"].get("pose", 0) > 0
         return 0 if ok else 1
     finally:
-        for _name, p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 5.0
-        for _name, p in procs:
-            try:
-                p.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
+        pipe.stop()

@@ -1,0 +1,94 @@
+"""Start the pipeline's services as separate local processes (demo, benchmarks, tests).
+
+Each service runs ``python -m portcas.cli <service> ...`` exactly as a user or a systemd unit would.
+Start every process before opening a zenoh session in the caller: never fork after zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+log = logging.getLogger("portcas.launch")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Pipeline:
+    """A set of running service processes; stop() sends SIGTERM and waits, then kills."""
+
+    endpoint: str
+    epoch_ns: int
+    procs: list[tuple[str, subprocess.Popen[bytes]]] = field(default_factory=list)
+
+    def spawn(self, name: str, *argv: str, quiet: bool = True) -> subprocess.Popen[bytes]:
+        cmd = [sys.executable, "-m", "portcas.cli", *(["-q"] if quiet else []), *argv]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        log.info("starting %s: %s", name, " ".join(cmd))
+        p = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL)
+        self.procs.append((name, p))
+        return p
+
+    def check(self) -> None:
+        for name, p in self.procs:
+            if p.poll() is not None:
+                raise RuntimeError(f"{name} exited with code {p.returncode}")
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        for _name, p in reversed(self.procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for _name, p in self.procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def __enter__(self) -> Pipeline:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def start_tracking(
+    camera_ids: list[str] | tuple[str, ...],
+    box: Path | None = None,
+    trajectory: str = "reach",
+    method: str = "lsq",
+    port: int = 0,
+    extra_segmenter_args: tuple[str, ...] = (),
+) -> Pipeline:
+    """Router, triangulator, filter, virtual-box truth and one virtual segmenter per camera."""
+    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    pipe = Pipeline(endpoint, time.time_ns())
+    box_args = ["--box", str(box)] if box else []
+    z = ["--connect", endpoint]
+    traj = ["--trajectory", trajectory, "--epoch-ns", str(pipe.epoch_ns)]
+    try:
+        pipe.spawn("router", "router", "--listen", endpoint)
+        time.sleep(0.3)
+        pipe.spawn("triangulator", "triangulator", *box_args, "--method", method, *z)
+        pipe.spawn("filter", "filter", *box_args, *z)
+        pipe.spawn("virtualbox", "virtualbox", *box_args, *traj, *z)
+        for cam in camera_ids:
+            pipe.spawn(f"segmenter {cam}", "segmenter", "--camera", cam, "--source", "virtual",
+                       *box_args, *traj, *extra_segmenter_args, *z)  # fmt: skip
+    except BaseException:
+        pipe.stop()
+        raise
+    return pipe
