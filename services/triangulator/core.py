@@ -1,0 +1,434 @@
+"""Multi-camera triangulation and the camera-layout condition number (paper Sections 2.5-2.6).
+
+Pure functions on numpy arrays; no I/O, no zenoh. Shapes and units:
+
+- ``uv_px``: ``(C, N, 2)`` marker centroids, camera ``c`` of ``cameras`` in row ``c``; NaN where
+  camera ``c`` did not see point ``n``.
+- ``p_mm``: ``(N, 3)`` points in the box frame (mm); NaN where fewer than two cameras were usable.
+- ``cov_mm2``: ``(N, 3, 3)`` covariance of ``p_mm`` from ``sigma_px`` pixel noise.
+
+Methods:
+
+- ``"paper"``: the paper's Eq. 6-7. For every pair of cameras that see the point, the closest points
+  on the two rays (two estimates per pair); the result is the mean of all estimates (six for three
+  cameras, two for two). No outlier handling, exactly as published.
+- ``"lsq"`` (default): the least-squares intersection of all rays (minimises the summed squared
+  distance to the rays, ``sum_c (I - t_c t_c^T)``), refined by Gauss-Newton on the reprojection
+  error through ``Camera.project_box`` (so any camera model works). If a used camera then
+  reprojects worse than ``outlier_px``, every camera subset of size >= 2 is tried; the largest
+  subset whose worst camera is under the threshold wins (ties: lowest RMS error). If none passes,
+  the pair with the lowest RMS error is kept and the point is ``flagged``.
+
+Layout assessment: ``condition_number`` is the condition number of the paper's Eq. 9 matrix for
+three rays ``t_i = (sin(theta) cos(phi_i), sin(theta) sin(phi_i), cos(theta))``, ``phi_i`` in
+``{-phi, 0, +phi}``. Its optimum, 1, is at ``theta = atan(sqrt(2)) = 54.7356 deg``, ``phi = 120
+deg`` where the three rays are mutually orthogonal.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from portcas.camera import Camera
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+__all__ = [
+    "METHODS",
+    "OPTIMUM_PHI_DEG",
+    "OPTIMUM_THETA_DEG",
+    "Triangulation",
+    "condition_number",
+    "condition_number_grid",
+    "eq9_matrix",
+    "layout_rays",
+    "optimal_layout",
+    "triangulate",
+]
+
+METHODS = ("lsq", "paper")
+OPTIMUM_THETA_DEG = math.degrees(math.atan(math.sqrt(2.0)))  # 54.7356...
+OPTIMUM_PHI_DEG = 120.0
+
+# Central-difference step for the reprojection Jacobian (mm); the projection is smooth on the
+# scale of the camera distance (~100 mm), so truncation error is ~1e-10 of the derivative.
+_JAC_STEP_MM = 1e-3
+_GN_ITERATIONS = 6
+_GN_TOL_MM = 1e-9
+# Smallest eigenvalue of sum(I - t t^T) below which the rays are (nearly) parallel.
+_MIN_RAY_EIG = 1e-8
+
+
+@dataclass(frozen=True)
+class Triangulation:
+    """Result of ``triangulate`` for ``N`` points seen by up to ``C`` cameras.
+
+    ``p_mm`` (N, 3) box-frame mm, NaN where fewer than 2 cameras were usable; ``cov_mm2``
+    (N, 3, 3); ``residual_px`` (N,) RMS reprojection error over the used cameras; ``used`` (C, N)
+    which cameras the estimate rests on; ``n_used`` (N,); ``flagged`` (N,) True when no camera
+    subset reprojected within ``outlier_px`` (the estimate is then doubtful).
+    """
+
+    p_mm: FloatArray
+    cov_mm2: FloatArray
+    residual_px: FloatArray
+    used: BoolArray
+    n_used: NDArray[np.int64]
+    flagged: BoolArray
+    method: str
+
+    @property
+    def ok(self) -> BoolArray:
+        """(N,) True where a position was computed."""
+        return np.isfinite(self.p_mm).all(axis=1)
+
+
+# ---------------------------------------------------------------- geometry helpers
+
+
+def _rays_and_origins(
+    cameras: Sequence[Camera], uv_px: FloatArray, seen: BoolArray
+) -> tuple[FloatArray, FloatArray]:
+    """(C, N, 3) unit rays in the box frame (NaN where unseen) and (C, 3) camera centres."""
+    C, N = seen.shape
+    rays = np.full((C, N, 3), np.nan)
+    for c, cam in enumerate(cameras):
+        if seen[c].any():
+            rays[c, seen[c]] = cam.rays_box(uv_px[c, seen[c]])
+    origins = np.stack([cam.pose.position_mm for cam in cameras])
+    return rays, origins
+
+
+def _lsq_point(origins: FloatArray, rays: FloatArray, mask: BoolArray) -> FloatArray:
+    """Least-squares intersection of the masked rays: (N, 3), NaN if < 2 rays or parallel."""
+    t = np.where(mask[..., None], rays, 0.0)
+    w = mask.astype(np.float64)
+    # A = sum_c w (I - t t^T), b = sum_c w (I - t t^T) o_c
+    eye = np.eye(3)
+    P = w[..., None, None] * (eye - t[..., :, None] * t[..., None, :])  # (C, N, 3, 3)
+    A = P.sum(axis=0)
+    b = np.einsum("cnij,cj->ni", P, origins)
+    good = (mask.sum(axis=0) >= 2) & (np.linalg.eigvalsh(A)[:, 0] > _MIN_RAY_EIG)
+    A_safe = np.where(good[:, None, None], A, eye)
+    p = np.linalg.solve(A_safe, b[..., None])[..., 0]
+    p[~good] = np.nan
+    return p
+
+
+def _pair_mean(origins: FloatArray, rays: FloatArray, mask: BoolArray) -> FloatArray:
+    """Paper Eq. 6-7: mean of the closest points of every masked camera pair; (N, 3)."""
+    C, N = mask.shape
+    total = np.zeros((N, 3))
+    count = np.zeros(N)
+    for i, j in itertools.combinations(range(C), 2):
+        both = mask[i] & mask[j]
+        if not both.any():
+            continue
+        ti, tj = rays[i, both], rays[j, both]
+        w0 = origins[i] - origins[j]
+        b = np.einsum("nk,nk->n", ti, tj)
+        d = ti @ w0
+        e = tj @ w0
+        den = 1.0 - b * b
+        ok = den > 1e-12
+        den = np.where(ok, den, 1.0)
+        ci = (b * e - d) / den
+        cj = (e - b * d) / den
+        est = origins[i] + ci[:, None] * ti + origins[j] + cj[:, None] * tj
+        idx = np.flatnonzero(both)[ok]
+        total[idx] += est[ok]
+        count[idx] += 2.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p = total / count[:, None]
+    p[count == 0] = np.nan
+    return p
+
+
+def _project_with_jacobian(
+    cameras: Sequence[Camera], p_mm: FloatArray, need: BoolArray
+) -> tuple[FloatArray, FloatArray]:
+    """Projections (C, N, 2) and central-difference Jacobians (C, N, 2, 3) where ``need``."""
+    C, N = need.shape
+    uv = np.full((C, N, 2), np.nan)
+    J = np.full((C, N, 2, 3), np.nan)
+    h = _JAC_STEP_MM
+    offsets = np.concatenate([np.zeros((1, 3)), h * np.eye(3), -h * np.eye(3)])  # (7, 3)
+    for c, cam in enumerate(cameras):
+        sel = need[c]
+        if not sel.any():
+            continue
+        P = p_mm[sel]
+        pts = (P[None, :, :] + offsets[:, None, :]).reshape(-1, 3)
+        proj = cam.project_box(pts).reshape(7, -1, 2)
+        uv[c, sel] = proj[0]
+        J[c, sel] = np.transpose((proj[1:4] - proj[4:7]) / (2 * h), (1, 2, 0))
+    return uv, J
+
+
+def _project(cameras: Sequence[Camera], p_mm: FloatArray, need: BoolArray) -> FloatArray:
+    C, N = need.shape
+    uv = np.full((C, N, 2), np.nan)
+    for c, cam in enumerate(cameras):
+        if need[c].any():
+            uv[c, need[c]] = cam.project_box(p_mm[need[c]])
+    return uv
+
+
+def _gauss_newton(
+    cameras: Sequence[Camera], uv_px: FloatArray, mask: BoolArray, p0: FloatArray
+) -> FloatArray:
+    """Refine ``p0`` (N, 3) by Gauss-Newton on the reprojection error of the masked cameras."""
+    p = p0.copy()
+    active = np.isfinite(p).all(axis=1)
+    eye = np.eye(3)
+    for _ in range(_GN_ITERATIONS):
+        if not active.any():
+            break
+        m = mask & active[None, :]
+        proj, J = _project_with_jacobian(cameras, p, m)
+        r = proj - uv_px
+        valid = m & np.isfinite(r).all(axis=2) & np.isfinite(J).all(axis=(2, 3))
+        r = np.where(valid[..., None], r, 0.0)
+        Jm = np.where(valid[..., None, None], J, 0.0)
+        H = np.einsum("cnki,cnkj->nij", Jm, Jm)
+        g = np.einsum("cnki,cnk->ni", Jm, r)
+        solvable = active & (valid.sum(axis=0) >= 2) & (np.linalg.det(H) > 1e-12)
+        H = np.where(solvable[:, None, None], H, eye)
+        dp = -np.linalg.solve(H, g[..., None])[..., 0]
+        dp[~solvable] = 0.0
+        p += dp
+        active = solvable & (np.abs(dp).max(axis=1) > _GN_TOL_MM)
+    return p
+
+
+def _errors(
+    cameras: Sequence[Camera], uv_px: FloatArray, mask: BoolArray, p: FloatArray
+) -> FloatArray:
+    """(C, N) reprojection error norms (px) of the masked cameras; NaN where not masked, inf
+    where the point does not project (behind the camera)."""
+    need = mask & np.isfinite(p).all(axis=1)[None, :]
+    proj = _project(cameras, p, need)
+    e = np.linalg.norm(proj - uv_px, axis=2)
+    e = np.where(need & ~np.isfinite(e), np.inf, e)
+    return np.where(need, e, np.nan)
+
+
+def _solve(
+    cameras: Sequence[Camera], uv_px: FloatArray, origins: FloatArray, rays: FloatArray,
+    mask: BoolArray, method: str,
+) -> tuple[FloatArray, FloatArray]:  # fmt: skip
+    if method == "paper":
+        p = _pair_mean(origins, rays, mask)
+    else:
+        p = _gauss_newton(cameras, uv_px, mask, _lsq_point(origins, rays, mask))
+    return p, _errors(cameras, uv_px, mask, p)
+
+
+def _rms(err: FloatArray) -> FloatArray:
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(np.nanmean(err**2, axis=0)) if err.size else np.zeros(err.shape[1])
+
+
+def _max(err: FloatArray) -> FloatArray:
+    return np.where(np.isfinite(err) | np.isinf(err), err, -1.0).max(axis=0)
+
+
+def _select_subsets(
+    cameras: Sequence[Camera], uv_px: FloatArray, origins: FloatArray, rays: FloatArray,
+    seen: BoolArray, rows: NDArray[np.intp], outlier_px: float,
+) -> tuple[FloatArray, BoolArray, BoolArray]:  # fmt: skip
+    """Best camera subset for the points ``rows``: positions, used mask (C, n) and flag (n,)."""
+    C = seen.shape[0]
+    n = len(rows)
+    s_seen = seen[:, rows]
+    s_uv = uv_px[:, rows]
+    s_rays = rays[:, rows]
+    best_p = np.full((n, 3), np.nan)
+    best_used = np.zeros((C, n), dtype=bool)
+    best_rms = np.full(n, np.inf)
+    best_size = np.zeros(n, dtype=int)
+    pair_p = np.full((n, 3), np.nan)
+    pair_used = np.zeros((C, n), dtype=bool)
+    pair_rms = np.full(n, np.inf)
+    for size in range(C, 1, -1):
+        for subset in itertools.combinations(range(C), size):
+            sub = np.zeros(C, dtype=bool)
+            sub[list(subset)] = True
+            # Points that see all of this subset and have not found a larger passing subset.
+            cand = s_seen[sub].all(axis=0) & (best_size <= size)
+            if not cand.any():
+                continue
+            mask = np.where(cand[None, :], sub[:, None], False)
+            p, err = _solve(cameras, s_uv, origins, s_rays, mask, "lsq")
+            rms = _rms(np.where(mask, err, np.nan))
+            worst = _max(np.where(mask, err, np.nan))
+            finite = cand & np.isfinite(p).all(axis=1) & np.isfinite(rms)
+            passes = finite & (worst <= outlier_px) & (rms < best_rms)
+            best_p[passes] = p[passes]
+            best_used[:, passes] = mask[:, passes]
+            best_rms[passes] = rms[passes]
+            best_size[passes] = size
+            if size == 2:
+                better = finite & (rms < pair_rms)
+                pair_p[better] = p[better]
+                pair_used[:, better] = mask[:, better]
+                pair_rms[better] = rms[better]
+    flagged = best_size == 0
+    best_p[flagged] = pair_p[flagged]
+    best_used[:, flagged] = pair_used[:, flagged]
+    return best_p, best_used, flagged
+
+
+# ---------------------------------------------------------------- public API
+
+
+def triangulate(
+    cameras: Sequence[Camera],
+    uv_px: FloatArray,
+    method: str = "lsq",
+    outlier_px: float = 2.0,
+    sigma_px: float = 0.3,
+) -> Triangulation:
+    """Triangulate ``N`` markers from their centroids in ``C >= 2`` cameras.
+
+    ``uv_px`` is ``(C, N, 2)`` (or ``(C, 2)`` for one point) with NaN where a camera did not see
+    the point. ``method`` is ``"lsq"`` (default, with outlier rejection) or ``"paper"``
+    (pairwise closest points, Eq. 6-7). ``outlier_px`` is the reprojection error above which a
+    camera is considered wrong (lsq only); ``sigma_px`` the centroid noise used for ``cov_mm2``.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r}; expected one of {list(METHODS)}")
+    if not (outlier_px > 0 and math.isfinite(outlier_px)):
+        raise ValueError(f"outlier_px = {outlier_px}; expected a positive number of pixels")
+    if not (sigma_px > 0 and math.isfinite(sigma_px)):
+        raise ValueError(f"sigma_px = {sigma_px}; expected a positive number of pixels")
+    uv = np.asarray(uv_px, dtype=np.float64)
+    if uv.ndim == 2:
+        uv = uv[:, None, :]
+    C = len(cameras)
+    if uv.ndim != 3 or uv.shape[0] != C or uv.shape[2] != 2:
+        raise ValueError(f"uv_px must have shape (C={C}, N, 2); got {np.shape(uv_px)}")
+    if C < 2:
+        raise ValueError(f"triangulation needs at least 2 cameras; got {C}")
+    N = uv.shape[1]
+    seen = np.isfinite(uv).all(axis=2)
+    rays, origins = _rays_and_origins(cameras, uv, seen)
+    seen &= np.isfinite(rays).all(axis=2)
+    used = seen & (seen.sum(axis=0) >= 2)[None, :]
+
+    p, err = _solve(cameras, uv, origins, rays, used, method)
+    flagged = np.zeros(N, dtype=bool)
+    if method == "lsq":
+        worst = _max(np.where(used, err, np.nan))
+        bad = np.flatnonzero(
+            (worst > outlier_px) | (used.any(axis=0) & ~np.isfinite(p).all(axis=1))
+        )
+        # With exactly two cameras there is no subset to choose; the point is only flagged.
+        many = bad[used[:, bad].sum(axis=0) > 2]
+        flagged[bad[used[:, bad].sum(axis=0) <= 2]] = True
+        if len(many):
+            p_sub, used_sub, flag_sub = _select_subsets(
+                cameras, uv, origins, rays, used, many, outlier_px
+            )
+            p[many] = p_sub
+            used[:, many] = used_sub
+            flagged[many] = flag_sub
+    ok = np.isfinite(p).all(axis=1)
+    used &= ok[None, :]
+    p[~ok] = np.nan
+
+    # Covariance and residual at the final estimate, from the cameras actually used.
+    proj, J = _project_with_jacobian(cameras, p, used)
+    r = np.linalg.norm(proj - uv, axis=2)
+    residual = _rms(np.where(used, r, np.nan))
+    Jm = np.where(used[..., None, None] & np.isfinite(J), J, 0.0)
+    H = np.einsum("cnki,cnkj->nij", Jm, Jm)
+    invertible = ok & (np.abs(np.linalg.det(H)) > 1e-18)
+    cov = np.full((N, 3, 3), np.nan)
+    if invertible.any():
+        cov[invertible] = sigma_px**2 * np.linalg.inv(H[invertible])
+        cov[invertible] = 0.5 * (cov[invertible] + np.transpose(cov[invertible], (0, 2, 1)))
+    residual = np.where(ok, residual, np.nan)
+    return Triangulation(
+        p_mm=p, cov_mm2=cov, residual_px=residual, used=used,
+        n_used=used.sum(axis=0).astype(np.int64), flagged=flagged & ok, method=method,
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------- layout (paper Eq. 9)
+
+
+def layout_rays(theta_deg: float, phi_deg: float) -> FloatArray:
+    """(3, 3) unit rays ``t_i`` (rows) of the paper's layout at polar ``theta`` and spread ``phi``."""
+    th = math.radians(theta_deg)
+    phis = np.radians([-phi_deg, 0.0, phi_deg])
+    return np.stack(
+        [np.sin(th) * np.cos(phis), np.sin(th) * np.sin(phis), np.full(3, np.cos(th))], axis=1
+    )
+
+
+def eq9_matrix(rays: FloatArray) -> FloatArray:
+    """The paper's Eq. 9 matrix (9, 3) mapping distances ``(c0, c1, c2)`` to ``d_i - d_j``.
+
+    From Eq. 8, ``d_0 - d_1 = c_1 t_1 - c_0 t_0`` and cyclically, so block row ``k`` holds
+    ``-t_k`` in column ``k`` and ``t_(k+1)`` in column ``k+1``.
+    """
+    t = np.asarray(rays, dtype=np.float64)
+    if t.shape != (3, 3):
+        raise ValueError(f"rays must have shape (3, 3); got {t.shape}")
+    M = np.zeros((9, 3))
+    for k in range(3):
+        M[3 * k : 3 * k + 3, k] = -t[k]
+        M[3 * k : 3 * k + 3, (k + 1) % 3] = t[(k + 1) % 3]
+    return M
+
+
+def condition_number(theta_deg: float, phi_deg: float) -> float:
+    """2-norm condition number of the Eq. 9 matrix (SVD); ``inf`` for a degenerate layout."""
+    s = np.linalg.svd(eq9_matrix(layout_rays(theta_deg, phi_deg)), compute_uv=False)
+    return float(s[0] / s[-1]) if s[-1] > 1e-12 * s[0] else math.inf
+
+
+def condition_number_grid(theta_deg: FloatArray, phi_deg: FloatArray) -> FloatArray:
+    """Vectorised ``condition_number`` over broadcast arrays of ``theta_deg`` and ``phi_deg``.
+
+    Uses ``M^T M = 3 I - G`` with ``G`` the Gram matrix of the rays, whose eigenvalues have a
+    closed form: ``G`` is persymmetric with ``g01 = g12 = a``, ``g02 = b``, so ``(1, 0, -1)`` has
+    eigenvalue ``1 - b`` and the symmetric subspace gives ``1 + b/2 +- sqrt(b^2/4 + 2 a^2)``.
+    """
+    th = np.radians(np.asarray(theta_deg, dtype=np.float64))
+    ph = np.radians(np.asarray(phi_deg, dtype=np.float64))
+    s2, c2 = np.sin(th) ** 2, np.cos(th) ** 2
+    a = s2 * np.cos(ph) + c2
+    b = s2 * np.cos(2 * ph) + c2
+    root = np.sqrt(0.25 * b * b + 2 * a * a)
+    g = np.stack([1 - b, 1 + 0.5 * b + root, 1 + 0.5 * b - root])
+    ev = 3.0 - g  # eigenvalues of M^T M
+    lo, hi = ev.min(axis=0), ev.max(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = np.sqrt(hi / lo)
+    return np.where(lo > 1e-12 * hi, cond, np.inf)
+
+
+def optimal_layout(step_deg: float = 0.05) -> tuple[float, float, float]:
+    """Grid search over theta 0-90, phi 0-180 at ``step_deg``: (theta_deg, phi_deg, cond)."""
+    if not 1e-4 <= step_deg <= 10:
+        raise ValueError(f"step_deg = {step_deg}; expected 0.0001-10 degrees")
+    theta = np.arange(0.0, 90.0 + step_deg / 2, step_deg)
+    phi = np.arange(0.0, 180.0 + step_deg / 2, step_deg)
+    best = (math.nan, math.nan, math.inf)
+    # Row blocks keep memory bounded (the full 0.05 deg grid has 6.5 million cells).
+    for start in range(0, len(theta), 200):
+        th = theta[start : start + 200]
+        cond = condition_number_grid(th[:, None], phi[None, :])
+        i, j = np.unravel_index(np.argmin(cond), cond.shape)
+        if cond[i, j] < best[2]:
+            best = (float(th[i]), float(phi[j]), float(cond[i, j]))
+    return best

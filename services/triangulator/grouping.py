@@ -1,0 +1,208 @@
+"""Group each instrument's marker observations across cameras into one instant (pure, no I/O).
+
+Cameras capture on their own clocks and their messages arrive in any order. ``Grouper`` collects,
+per instrument, the observations whose capture times lie within ``window_ns`` of the first
+observation of a group (default: half a frame period, so two frames of one camera never share a
+group) and emits the group
+
+- as soon as every *live* camera has reported for that instant, either with a detection or with a
+  frame in which it did not see the instrument (``add_frame``), so a complete group costs no
+  waiting; or
+- when ``window_ns`` has passed (receiver clock, ``now_ns``) since its first observation arrived,
+  so a camera that missed the frame costs at most one window of latency.
+
+A camera that has sent nothing for ``camera_timeout_ns`` (default 1 s) is no longer waited for.
+Groups of one instrument are emitted in capture order; an observation older than an emitted group
+(it would have belonged to it, or is older still) is dropped as ``stale``, and one not newer than
+the previous observation of the same camera and instrument as ``out_of_order``. ``dropped`` counts
+both, plus ``unknown_camera``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Group", "Grouper"]
+
+DEFAULT_CAMERA_TIMEOUT_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class Group:
+    """One instrument at one instant, across the box's cameras (in ``Grouper.camera_ids`` order).
+
+    ``uv_px`` (C, 2) NaN where a camera did not see the marker; ``t_cam_ns`` / ``t_pub_cam_ns``
+    (C,) capture / publish times (0 where not seen); ``t_ns`` the mean capture time of the
+    detections; ``complete`` True when every live camera reported (False: the window expired).
+    """
+
+    inst: str
+    t_ns: int
+    uv_px: NDArray[np.float64]
+    t_cam_ns: NDArray[np.int64]
+    t_pub_cam_ns: NDArray[np.int64]
+    complete: bool
+
+    @property
+    def seen(self) -> NDArray[np.bool_]:
+        return np.isfinite(self.uv_px).all(axis=1)
+
+    @property
+    def n_seen(self) -> int:
+        return int(self.seen.sum())
+
+
+@dataclass
+class _Pending:
+    anchor_ns: int
+    first_rx_ns: int
+    uv_px: NDArray[np.float64]
+    t_cam_ns: NDArray[np.int64]
+    t_pub_cam_ns: NDArray[np.int64]
+    reported: NDArray[np.bool_]
+
+
+@dataclass
+class _InstState:
+    pending: list[_Pending] = field(default_factory=list)
+    last_emitted_anchor_ns: int | None = None
+    last_t_by_cam: dict[int, int] = field(default_factory=dict)
+
+
+class Grouper:
+    """Collects observations of instruments across ``camera_ids`` into ``Group``s (see module)."""
+
+    def __init__(
+        self,
+        camera_ids: Sequence[str],
+        window_ns: int,
+        camera_timeout_ns: int = DEFAULT_CAMERA_TIMEOUT_NS,
+    ) -> None:
+        if len(camera_ids) < 1 or len(set(camera_ids)) != len(camera_ids):
+            raise ValueError(f"camera_ids = {list(camera_ids)}: expected distinct camera ids")
+        if window_ns <= 0:
+            raise ValueError(f"window_ns = {window_ns}; expected a positive window")
+        if camera_timeout_ns <= 0:
+            raise ValueError(f"camera_timeout_ns = {camera_timeout_ns}; expected > 0")
+        self.camera_ids = tuple(camera_ids)
+        self.window_ns = int(window_ns)
+        self.camera_timeout_ns = int(camera_timeout_ns)
+        self._index = {c: i for i, c in enumerate(self.camera_ids)}
+        self._last_rx_ns: dict[int, int] = {}
+        self._insts: dict[str, _InstState] = {}
+        self.dropped: dict[str, int] = {"stale": 0, "out_of_order": 0, "unknown_camera": 0}
+
+    # -- state
+    def live_cameras(self, now_ns: int) -> NDArray[np.bool_]:
+        """(C,) cameras that reported within ``camera_timeout_ns`` of ``now_ns``."""
+        live = np.zeros(len(self.camera_ids), dtype=bool)
+        for i, t in self._last_rx_ns.items():
+            live[i] = now_ns - t <= self.camera_timeout_ns
+        return live
+
+    @property
+    def n_pending(self) -> int:
+        return sum(len(s.pending) for s in self._insts.values())
+
+    # -- input
+    def add(self, cam: str, inst: str, uv_px: Sequence[float] | NDArray[np.float64],
+            t_ns: int, t_pub_ns: int, now_ns: int) -> list[Group]:  # fmt: skip
+        """Add one detection of ``inst`` by ``cam``; returns the groups now ready."""
+        return self.add_frame(cam, t_ns, t_pub_ns, {inst: uv_px}, now_ns, others_unseen=False)
+
+    def add_frame(
+        self,
+        cam: str,
+        t_ns: int,
+        t_pub_ns: int,
+        uv_by_inst: Mapping[str, Sequence[float] | NDArray[np.float64]],
+        now_ns: int,
+        others_unseen: bool = True,
+    ) -> list[Group]:
+        """Add one camera frame: its detections, and (``others_unseen``) that every other known
+        instrument was not seen in it, so their groups need not wait for this camera."""
+        c = self._index.get(cam)
+        if c is None:
+            self.dropped["unknown_camera"] += 1
+            return []
+        self._last_rx_ns[c] = now_ns
+        out: list[Group] = []
+        for inst, uv in uv_by_inst.items():
+            st = self._insts.setdefault(inst, _InstState())
+            out += self._place(
+                st, inst, c, np.asarray(uv, dtype=np.float64), t_ns, t_pub_ns, now_ns
+            )
+        if others_unseen:
+            for inst, st in list(self._insts.items()):
+                if inst not in uv_by_inst:
+                    out += self._place(st, inst, c, None, t_ns, t_pub_ns, now_ns)
+        out += self.flush(now_ns)
+        return out
+
+    def _place(self, st: _InstState, inst: str, c: int, uv: NDArray[np.float64] | None,
+               t_ns: int, t_pub_ns: int, now_ns: int) -> list[Group]:  # fmt: skip
+        last = st.last_t_by_cam.get(c)
+        if last is not None and t_ns <= last:
+            if uv is not None:
+                self.dropped["out_of_order"] += 1
+            return []
+        if (
+            st.last_emitted_anchor_ns is not None
+            and t_ns <= st.last_emitted_anchor_ns + self.window_ns
+        ):
+            if uv is not None:
+                self.dropped["stale"] += 1
+            return []
+        st.last_t_by_cam[c] = t_ns
+        target = None
+        for g in st.pending:
+            if abs(t_ns - g.anchor_ns) <= self.window_ns and not g.reported[c]:
+                target = g
+                break
+        if target is None:
+            C = len(self.camera_ids)
+            target = _Pending(
+                anchor_ns=t_ns, first_rx_ns=now_ns, uv_px=np.full((C, 2), np.nan),
+                t_cam_ns=np.zeros(C, dtype=np.int64), t_pub_cam_ns=np.zeros(C, dtype=np.int64),
+                reported=np.zeros(C, dtype=bool),
+            )  # fmt: skip
+            st.pending.append(target)
+            st.pending.sort(key=lambda g: g.anchor_ns)
+        target.reported[c] = True
+        if uv is not None:
+            target.uv_px[c] = uv
+            target.t_cam_ns[c] = t_ns
+            target.t_pub_cam_ns[c] = t_pub_ns
+        return []
+
+    def flush(self, now_ns: int) -> list[Group]:
+        """Emit every group that is complete or whose window has expired (in capture order)."""
+        live = self.live_cameras(now_ns)
+        out: list[Group] = []
+        for inst, st in self._insts.items():
+            ready_upto = -1
+            for k, g in enumerate(st.pending):
+                complete = bool(np.all(g.reported | ~live))
+                if complete or now_ns - g.first_rx_ns >= self.window_ns:
+                    ready_upto = k
+            if ready_upto < 0:
+                continue
+            for g in st.pending[: ready_upto + 1]:
+                complete = bool(np.all(g.reported | ~live))
+                st.last_emitted_anchor_ns = max(
+                    st.last_emitted_anchor_ns or g.anchor_ns, g.anchor_ns
+                )
+                seen = np.isfinite(g.uv_px).all(axis=1)
+                if not seen.any():
+                    continue  # every camera reported the instrument unseen: nothing to emit
+                out.append(Group(
+                    inst=inst, t_ns=g.anchor_ns + round(float(np.mean(g.t_cam_ns[seen] - g.anchor_ns))),
+                    uv_px=g.uv_px,
+                    t_cam_ns=g.t_cam_ns, t_pub_cam_ns=g.t_pub_cam_ns, complete=complete,
+                ))  # fmt: skip
+            del st.pending[: ready_upto + 1]
+        return out
