@@ -232,8 +232,11 @@ def _solve(
 
 
 def _rms(err: FloatArray) -> FloatArray:
-    with np.errstate(invalid="ignore"):
-        return np.sqrt(np.nanmean(err**2, axis=0)) if err.size else np.zeros(err.shape[1])
+    """(N,) sqrt of the mean over cameras of the squared error norms (NaN: camera not used)."""
+    n = np.isfinite(err).sum(axis=0) + np.isinf(err).sum(axis=0)
+    total = np.where(np.isnan(err), 0.0, err**2).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, np.sqrt(total / np.maximum(n, 1)), np.nan)
 
 
 def _max(err: FloatArray) -> FloatArray:

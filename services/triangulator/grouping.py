@@ -11,7 +11,8 @@ group) and emits the group
 - when ``window_ns`` has passed (receiver clock, ``now_ns``) since its first observation arrived,
   so a camera that missed the frame costs at most one window of latency.
 
-A camera that has sent nothing for ``camera_timeout_ns`` (default 1 s) is no longer waited for.
+A camera that has sent nothing for ``camera_timeout_ns`` (default 1 s) is no longer waited for;
+every camera counts as live from the grouper's first call until that timeout has passed.
 Groups of one instrument are emitted in capture order; an observation older than an emitted group
 (it would have belonged to it, or is older still) is dropped as ``stale``, and one not newer than
 the previous observation of the same camera and instrument as ``out_of_order``. ``dropped`` counts
@@ -93,14 +94,18 @@ class Grouper:
         self.camera_timeout_ns = int(camera_timeout_ns)
         self._index = {c: i for i, c in enumerate(self.camera_ids)}
         self._last_rx_ns: dict[int, int] = {}
+        self._start_ns: int | None = None
         self._insts: dict[str, _InstState] = {}
         self.dropped: dict[str, int] = {"stale": 0, "out_of_order": 0, "unknown_camera": 0}
 
     # -- state
     def live_cameras(self, now_ns: int) -> NDArray[np.bool_]:
         """(C,) cameras that reported within ``camera_timeout_ns`` of ``now_ns``."""
+        if self._start_ns is None:
+            self._start_ns = now_ns
         live = np.zeros(len(self.camera_ids), dtype=bool)
-        for i, t in self._last_rx_ns.items():
+        for i in range(len(self.camera_ids)):
+            t = self._last_rx_ns.get(i, self._start_ns)
             live[i] = now_ns - t <= self.camera_timeout_ns
         return live
 
@@ -125,6 +130,8 @@ class Grouper:
     ) -> list[Group]:
         """Add one camera frame: its detections, and (``others_unseen``) that every other known
         instrument was not seen in it, so their groups need not wait for this camera."""
+        if self._start_ns is None:
+            self._start_ns = now_ns
         c = self._index.get(cam)
         if c is None:
             self.dropped["unknown_camera"] += 1

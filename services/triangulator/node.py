@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -136,6 +137,7 @@ class TriangulatorNode:
                 continue
             uv_by_inst[det.inst] = det.uv_px
             self._seen_rx_ns[msg.cam][det.inst] = now_ns
+        self._update_camera_details(msg.cam, now_ns)
         groups = self.grouper.add_frame(msg.cam, msg.t_ns, msg.t_pub_ns, uv_by_inst, now_ns)
         self._emit(groups)
         self._count_drops()
@@ -220,19 +222,26 @@ class TriangulatorNode:
                 self.node.count(f"dropped_{k}", v - self._dropped_seen[k])
                 self._dropped_seen[k] = v
 
+    def _update_camera_details(self, cam: str, now_ns: int) -> None:
+        seen = self._seen_rx_ns[cam]
+        recent = sorted(i for i, t in seen.items() if now_ns - t <= RECENT_S * 1e9)
+        self.node.details[cam] = ",".join(recent) if recent else "-"
+
     def _update_details(self, now_ns: int) -> None:
+        """Status details: per camera, the instruments it saw in the last second."""
         self._details_ns = now_ns
-        for cam, seen in self._seen_rx_ns.items():
-            recent = sorted(i for i, t in seen.items() if now_ns - t <= RECENT_S * 1e9)
-            self.node.details[cam] = ",".join(recent) if recent else "-"
+        for cam in self._seen_rx_ns:
+            self._update_camera_details(cam, now_ns)
 
     def reply_box(self, query: Any) -> None:
         """``config/box`` queryable: the box file as ``BoxConfig``."""
         query.reply(wire.key_config_box(self.box_id), self.box_payload)
 
 
-def run(config: TriangulatorConfig, settings: ZenohSettings) -> int:
-    """Run the node until SIGTERM / Ctrl-C."""
+def run(
+    config: TriangulatorConfig, settings: ZenohSettings, stop: threading.Event | None = None
+) -> int:
+    """Run the node until SIGTERM / Ctrl-C (or until ``stop`` is set, for in-process use)."""
     box = load_box(config.box_path)
     box_id = config.box_id or box.id
     with Node(SERVICE, box_id, settings) as node:
@@ -248,7 +257,7 @@ def run(config: TriangulatorConfig, settings: ZenohSettings) -> int:
                  ", ".join(box.instrument_names), ", ".join(box.camera_ids), config.method,
                  tri.grouper.window_ns / 1e6)  # fmt: skip
         next_flush = time.monotonic()
-        while True:
+        while stop is None or not stop.is_set():
             sample = sub.try_recv()
             if sample is not None:
                 tri.on_payload(str(sample.key_expr), sample.payload.to_bytes())
@@ -258,3 +267,4 @@ def run(config: TriangulatorConfig, settings: ZenohSettings) -> int:
                 next_flush = now + FLUSH_PERIOD_S
             if sample is None:
                 time.sleep(0.001)
+    return 0

@@ -1,0 +1,114 @@
+"""Grouping observations across cameras by capture time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.triangulator.grouping import Grouper
+
+MS = 1_000_000
+CAMS = ("cam0", "cam1", "cam2")
+
+
+def _uv(c: int) -> list[float]:
+    return [100.0 + c, 200.0 + c]
+
+
+def test_full_group_is_emitted_as_soon_as_every_camera_reported() -> None:
+    """The third camera's observation completes the group at once, with the mean time."""
+    g = Grouper(CAMS, 16 * MS)
+    t0 = 1_000 * MS
+    assert g.add("cam0", "left", _uv(0), t0, t0 + 1, now_ns=5 * MS) == []
+    assert g.add("cam1", "left", _uv(1), t0 + 3 * MS, t0 + 2, now_ns=6 * MS) == []
+    out = g.add("cam2", "left", _uv(2), t0 + 6 * MS, t0 + 3, now_ns=7 * MS)
+    assert len(out) == 1
+    grp = out[0]
+    assert grp.inst == "left" and grp.complete and grp.n_seen == 3
+    assert grp.t_ns == t0 + 3 * MS
+    np.testing.assert_array_equal(grp.uv_px, [_uv(0), _uv(1), _uv(2)])
+    np.testing.assert_array_equal(grp.t_pub_cam_ns, [t0 + 1, t0 + 2, t0 + 3])
+    assert g.n_pending == 0
+
+
+def test_partial_group_is_emitted_after_the_window() -> None:
+    """A silent camera costs one window: the group comes out of flush() once it expires."""
+    g = Grouper(CAMS, 16 * MS)
+    t0 = 2_000 * MS
+    # All three cameras are live (they reported an earlier frame of another instrument).
+    for c in CAMS:
+        g.add(c, "right", _uv(0), t0 - 33 * MS, 0, now_ns=0)
+    g.flush(1 * MS)
+    g.add("cam0", "left", _uv(0), t0, 0, now_ns=10 * MS)
+    g.add("cam1", "left", _uv(1), t0 + 2 * MS, 0, now_ns=11 * MS)
+    assert g.flush(20 * MS) == []  # 10 ms after the first observation: still waiting
+    out = g.flush(26 * MS)
+    assert len(out) == 1 and not out[0].complete
+    assert out[0].n_seen == 2 and np.isnan(out[0].uv_px[2]).all()
+    assert out[0].t_ns == t0 + 1 * MS
+
+
+def test_frame_without_the_instrument_completes_its_group() -> None:
+    """add_frame with no detection of 'left' tells the grouper not to wait for that camera."""
+    g = Grouper(CAMS, 16 * MS)
+    t0 = 3_000 * MS
+    g.add_frame("cam0", t0, 0, {"left": _uv(0), "right": _uv(0)}, now_ns=1 * MS)
+    g.add_frame("cam1", t0 + 1 * MS, 0, {"left": _uv(1), "right": _uv(1)}, now_ns=2 * MS)
+    out = g.add_frame("cam2", t0 + 2 * MS, 0, {"right": _uv(2)}, now_ns=3 * MS)
+    by_inst = {grp.inst: grp for grp in out}
+    assert set(by_inst) == {"left", "right"}
+    assert by_inst["left"].complete and by_inst["left"].n_seen == 2
+    assert by_inst["right"].n_seen == 3
+
+
+def test_out_of_order_and_stale_observations_are_dropped_and_counted() -> None:
+    """A camera going back in time, or data for an emitted instant, is dropped."""
+    g = Grouper(CAMS, 16 * MS)
+    t0 = 4_000 * MS
+    for c in range(3):
+        g.add(CAMS[c], "left", _uv(c), t0 + c * MS, 0, now_ns=c * MS)
+    # Late duplicate of the emitted instant (cam1 again, slightly different time): stale.
+    assert g.add("cam1", "left", _uv(1), t0 + 5 * MS, 0, now_ns=4 * MS) == []
+    assert g.dropped["stale"] == 1
+    # Next frame from cam0, then an older cam0 frame: out of order.
+    g.add("cam0", "left", _uv(0), t0 + 33 * MS, 0, now_ns=33 * MS)
+    g.add("cam0", "left", _uv(0), t0 + 30 * MS, 0, now_ns=34 * MS)
+    assert g.dropped["out_of_order"] == 1
+    g.add("cam9", "left", _uv(0), t0 + 40 * MS, 0, now_ns=35 * MS)
+    assert g.dropped["unknown_camera"] == 1
+
+
+def test_groups_of_one_instrument_come_out_in_capture_order() -> None:
+    """When a newer instant completes first, the older pending one is emitted before it."""
+    g = Grouper(CAMS, 16 * MS)
+    t0 = 5_000 * MS
+    for c in CAMS:
+        g.add(c, "right", _uv(0), t0 - 100 * MS, 0, now_ns=0)
+    g.add("cam0", "left", _uv(0), t0, 0, now_ns=1 * MS)  # instant 1: cam1, cam2 never come
+    out = []
+    for c in range(3):
+        out += g.add(CAMS[c], "left", _uv(c), t0 + 33 * MS + c * MS, 0, now_ns=2 * MS + c)
+    assert [grp.t_ns for grp in out] == [t0, t0 + 34 * MS]
+    assert not out[0].complete and out[1].complete
+
+
+def test_silent_camera_stops_being_waited_for() -> None:
+    """After camera_timeout_ns without a message, groups complete without that camera."""
+    g = Grouper(CAMS, 16 * MS, camera_timeout_ns=1000 * MS)
+    for c in CAMS:
+        g.add(c, "left", _uv(0), 0, 0, now_ns=0)
+    for c in CAMS[:2]:
+        g.add(c, "right", _uv(0), 1_000 * MS, 0, now_ns=1400 * MS)  # cam2 stays silent
+    t = 2_000 * MS
+    g.add("cam0", "left", _uv(0), t, 0, now_ns=1500 * MS)
+    out = g.add("cam1", "left", _uv(1), t + MS, 0, now_ns=1501 * MS)
+    assert len(out) == 1 and out[0].complete and out[0].n_seen == 2
+    assert list(g.live_cameras(1501 * MS)) == [True, True, False]
+
+
+def test_grouper_rejects_bad_arguments() -> None:
+    """Duplicate cameras or a non-positive window are refused."""
+    with pytest.raises(ValueError, match="distinct"):
+        Grouper(("a", "a"), MS)
+    with pytest.raises(ValueError, match="window"):
+        Grouper(CAMS, 0)
