@@ -1,0 +1,78 @@
+"""Router and node configs for an authenticated PortCAS network.
+
+Templates in this directory (``${NAME}`` placeholders, JSON5):
+
+- ``router-mtls-acl.json5``: TLS with mutual authentication; the ACL names devices by certificate
+  common name (``portcas certs`` issues the certificates).
+- ``router-usrpwd-acl.json5``: user/password; the ACL names devices by user name.
+- ``peer-mtls-{phone,pi,laptop}.json5`` / ``peer-usrpwd-{phone,pi,laptop}.json5``: the matching
+  node configs (peer mode, not listening, no gossip: every message passes the router's ACL).
+
+The access-control list is deny-by-default: a phone may only put its own camera's markers and
+query ``config/box``; only the Pi may put ``track/**``; only the laptop may put ``sim/**`` (and
+``input/**``). ``render`` fills a template; ``write_dictionary`` writes a usrpwd dictionary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import string
+from pathlib import Path
+
+from portcas.errors import ConfigError
+
+HERE = Path(__file__).resolve().parent
+TEMPLATES = (
+    "router-mtls-acl.json5", "router-usrpwd-acl.json5",
+    "peer-mtls-phone.json5", "peer-mtls-pi.json5", "peer-mtls-laptop.json5",
+    "peer-usrpwd-phone.json5", "peer-usrpwd-pi.json5", "peer-usrpwd-laptop.json5",
+)  # fmt: skip
+_PLACEHOLDER = re.compile(r"\$\{([A-Z0-9_]+)\}")
+
+
+def template_path(name: str) -> Path:
+    """Path of a template shipped in ``deploy/security``."""
+    if name not in TEMPLATES:
+        raise ConfigError(f"unknown security template {name!r}; expected one of {list(TEMPLATES)}")
+    return HERE / name
+
+
+def placeholders(name: str) -> set[str]:
+    """The ``${NAME}`` placeholders a template needs."""
+    return set(_PLACEHOLDER.findall(template_path(name).read_text()))
+
+
+def render(name: str, out: Path | None = None, **values: str) -> str:
+    """Fill template ``name`` with ``values`` (JSON-escaped); write to ``out`` if given.
+
+    Raises ``ConfigError`` naming every placeholder left without a value.
+    """
+    text = template_path(name).read_text()
+    missing = sorted(placeholders(name) - set(values))
+    if missing:
+        raise ConfigError(f"{name}: no value for {', '.join(missing)}")
+    escaped = {k: json.dumps(str(v))[1:-1] for k, v in values.items()}
+    result = string.Template(text).substitute(escaped)
+    if out is not None:
+        out.write_text(result)
+    return result
+
+
+def new_password(n_bytes: int = 18) -> str:
+    """A random URL-safe password."""
+    return secrets.token_urlsafe(n_bytes)
+
+
+def write_dictionary(path: Path, users: dict[str, str]) -> Path:
+    """Write a usrpwd dictionary (``user:password`` lines) readable only by its owner."""
+    for user, password in users.items():
+        if not user or ":" in user or "\n" in user + password or not password:
+            raise ConfigError(f"usrpwd user {user!r}: names and passwords must be non-empty, "
+                              "without ':' or newlines")  # fmt: skip
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.writelines(f"{u}:{p}\n" for u, p in users.items())
+    return path
