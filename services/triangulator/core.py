@@ -420,8 +420,12 @@ def condition_number_grid(theta_deg: FloatArray, phi_deg: FloatArray) -> FloatAr
     return np.where(lo > 1e-12 * hi, cond, np.inf)
 
 
-def optimal_layout(step_deg: float = 0.05) -> tuple[float, float, float]:
-    """Grid search over theta 0-90, phi 0-180 at ``step_deg``: (theta_deg, phi_deg, cond)."""
+def optimal_layout(step_deg: float = 0.05, refine: bool = False) -> tuple[float, float, float]:
+    """Grid search over theta 0-90, phi 0-180 at ``step_deg``: (theta_deg, phi_deg, cond).
+
+    With ``refine``, the grid minimum is then polished by successively finer local grids
+    (to ~1e-6 degrees), which finds the exact optimum 54.7356 deg / 120 deg.
+    """
     if not 1e-4 <= step_deg <= 10:
         raise ValueError(f"step_deg = {step_deg}; expected 0.0001-10 degrees")
     theta = np.arange(0.0, 90.0 + step_deg / 2, step_deg)
@@ -434,4 +438,14 @@ def optimal_layout(step_deg: float = 0.05) -> tuple[float, float, float]:
         i, j = np.unravel_index(np.argmin(cond), cond.shape)
         if cond[i, j] < best[2]:
             best = (float(th[i]), float(phi[j]), float(cond[i, j]))
+    if refine:
+        span = step_deg
+        while span > 1e-6:
+            th = np.clip(np.linspace(best[0] - span, best[0] + span, 41), 0.0, 90.0)
+            ph = np.clip(np.linspace(best[1] - span, best[1] + span, 41), 0.0, 180.0)
+            cond = condition_number_grid(th[:, None], ph[None, :])
+            i, j = np.unravel_index(np.argmin(cond), cond.shape)
+            if cond[i, j] <= best[2]:
+                best = (float(th[i]), float(ph[j]), float(cond[i, j]))
+            span /= 10.0
     return best
