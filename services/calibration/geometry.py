@@ -1,4 +1,4 @@
-"""Shared geometry of calibration: known point sets, ray intersection and the accuracy table.
+"""Shared geometry of calibration: known point sets, projection, triangulation, accuracy table.
 
 Shapes and units: points ``(N, 3)`` in mm in the box frame; observations ``(C, N, 2)`` pixels per
 camera of the box (NaN where a camera did not see a point).
@@ -19,7 +19,6 @@ __all__ = [
     "AccuracyTable",
     "accuracy_table",
     "grid_points",
-    "intersect_rays",
     "project_points",
     "triangulate_box",
 ]
@@ -53,44 +52,15 @@ def project_points(box: Box, points_mm: FloatArray) -> FloatArray:
     return out
 
 
-def intersect_rays(origins_mm: FloatArray, dirs: FloatArray) -> FloatArray:
-    """Least-squares intersection of rays, one per camera and point.
+def triangulate_box(box: Box, uv_px: FloatArray, method: str = "lsq") -> FloatArray:
+    """``(C, N, 2)`` observations -> ``(N, 3)`` mm through ``box``, as the triangulator does it."""
+    from services.triangulator.core import triangulate
 
-    ``origins_mm`` ``(C, 3)``, ``dirs`` ``(C, N, 3)`` unit vectors (NaN rows = not seen). Returns
-    ``(N, 3)``; NaN where fewer than two cameras see a point or the rays are parallel.
-    """
-    o = np.asarray(origins_mm, dtype=np.float64)
-    d = np.asarray(dirs, dtype=np.float64)
-    seen = np.isfinite(d).all(axis=2)  # (C, N)
-    d0 = np.where(seen[..., None], d, 0.0)
-    eye = np.eye(3)
-    # Sum over cameras of (I - d d^T) and (I - d d^T) o.
-    P = eye[None, None] * seen[..., None, None] - d0[..., :, None] * d0[..., None, :]
-    A = P.sum(axis=0)  # (N, 3, 3)
-    b = np.einsum("cnij,cj->ni", P, o)
-    out = np.full((d.shape[1], 3), np.nan)
-    ok = seen.sum(axis=0) >= 2
-    if np.any(ok):
-        det = np.linalg.det(A[ok])
-        good = np.abs(det) > 1e-12
-        idx = np.flatnonzero(ok)[good]
-        out[idx] = np.linalg.solve(A[idx], b[idx][..., None])[..., 0]
-    return out
-
-
-def triangulate_box(box: Box, uv_px: FloatArray) -> FloatArray:
-    """``(C, N, 2)`` observations -> ``(N, 3)`` mm by least-squares ray intersection in ``box``."""
     uv = np.asarray(uv_px, dtype=np.float64)
     if uv.ndim != 3 or uv.shape[0] != len(box.cameras) or uv.shape[2] != 2:
         raise CalibrationError(f"observations must have shape ({len(box.cameras)}, N, 2) for box "
                                f"{box.id!r}; got {uv.shape}")  # fmt: skip
-    dirs = np.full((*uv.shape[:2], 3), np.nan)
-    for i, cam in enumerate(box.cameras):
-        seen = np.isfinite(uv[i]).all(axis=1)
-        if np.any(seen):
-            dirs[i, seen] = cam.rays_box(uv[i, seen])
-    origins = np.stack([c.pose.position_mm for c in box.cameras])
-    return intersect_rays(origins, dirs)
+    return triangulate(box.cameras, uv, method=method).p_mm  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)

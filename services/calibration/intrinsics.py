@@ -1,0 +1,326 @@
+"""Intrinsic calibration from checkerboard views (pure core: images / corner arrays in, models out).
+
+Steps: ``detect_corners`` (``cv2.findChessboardCorners`` + ``cornerSubPix``) on each view;
+``calibrate_intrinsics`` runs ``cv2.calibrateCamera`` (pinhole + k1, k2, p1, p2, k3), computes each
+view's reprojection error, drops the worst view while it is above the threshold and re-solves, and
+refuses to answer with too few usable views or with views that do not constrain the focal length
+(all boards facing the camera squarely). ``fit_scaramuzza`` then expresses the calibrated camera as
+Scaramuzza's polynomial (a0, a2, a3, a4; a1 = 0) with the stretch c = fy/fx, so the result can be
+written as an OCamCalib ``calib_results.txt`` that MATLAB/OCamCalib users and PortCAS share.
+
+``Coverage`` counts detected corners in a 3 x 3 grid of the image and tells the user where the
+board has not been yet (distortion is only known where the board went).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from portcas.camera import FloatArray, OCamCalibModel, PinholeModel, fit_invpol
+from portcas.errors import CalibrationError
+
+__all__ = [
+    "BoardSpec",
+    "Coverage",
+    "IntrinsicsResult",
+    "ViewReport",
+    "calibrate_intrinsics",
+    "detect_corners",
+    "fit_scaramuzza",
+    "ocam_round_trip_px",
+    "view_is_new",
+]
+
+MIN_VIEWS = 6
+MIN_TILT_DEG = 10.0
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A checkerboard: ``cols`` x ``rows`` *inner* corners, squares of ``square_mm``."""
+
+    cols: int = 9
+    rows: int = 6
+    square_mm: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.cols < 3 or self.rows < 3 or self.cols == self.rows:
+            raise CalibrationError(
+                f"board {self.cols}x{self.rows} inner corners: need at least 3x3 and different "
+                "counts along the two sides (e.g. 9x6) so its orientation is unambiguous"
+            )
+        if not math.isfinite(self.square_mm) or self.square_mm <= 0:
+            raise CalibrationError(f"board square_mm = {self.square_mm}; expected a size in mm > 0")
+
+    def object_points(self) -> FloatArray:
+        """(cols*rows, 3) corner positions on the board plane (z = 0), row-major as OpenCV."""
+        j, i = np.mgrid[0 : self.rows, 0 : self.cols]
+        return np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], axis=1) * self.square_mm
+
+
+def detect_corners(image: np.ndarray, board: BoardSpec) -> FloatArray | None:
+    """Sub-pixel inner corners ``(cols*rows, 2)`` of ``board`` in ``image`` (grey or BGR), or None."""
+    import cv2
+
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, corners = cv2.findChessboardCorners(grey, (board.cols, board.rows), flags=flags)
+    if not found or corners is None:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-4)
+    # Search window: a third of the smallest corner spacing, at least 3 px.
+    c = corners.reshape(board.rows, board.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(),
+                  np.linalg.norm(np.diff(c, axis=1), axis=2).min())  # fmt: skip
+    win = int(max(3, min(11, spacing / 3)))
+    corners = cv2.cornerSubPix(grey, corners, (win, win), (-1, -1), crit)
+    return np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+
+
+_CELL_NAMES = (("top-left", "top", "top-right"), ("left", "centre", "right"),
+               ("bottom-left", "bottom", "bottom-right"))  # fmt: skip
+
+
+@dataclass
+class Coverage:
+    """Corner counts in a 3 x 3 grid over the image; guidance for where to move the board."""
+
+    width_px: int
+    height_px: int
+    counts: np.ndarray = field(default_factory=lambda: np.zeros((3, 3), dtype=int))
+
+    def add(self, corners_px: FloatArray) -> None:
+        uv = np.asarray(corners_px, dtype=np.float64).reshape(-1, 2)
+        col = np.clip((uv[:, 0] / self.width_px * 3).astype(int), 0, 2)
+        row = np.clip((uv[:, 1] / self.height_px * 3).astype(int), 0, 2)
+        np.add.at(self.counts, (row, col), 1)
+
+    def missing(self, min_corners: int = 20) -> list[str]:
+        return [_CELL_NAMES[r][c] for r in range(3) for c in range(3)
+                if self.counts[r, c] < min_corners]  # fmt: skip
+
+    def fraction(self, min_corners: int = 20) -> float:
+        return float((self.counts >= min_corners).mean())
+
+    def text(self) -> str:
+        rows = [" ".join(f"{n:5d}" for n in r) for r in self.counts]
+        miss = self.missing()
+        hint = f"; move the board to: {', '.join(miss)}" if miss else "; every region covered"
+        return "corners per image region:\n  " + "\n  ".join(rows) + hint
+
+    def to_dict(self) -> dict[str, object]:
+        return {"counts": self.counts.tolist(), "missing": self.missing(),
+                "fraction": self.fraction()}  # fmt: skip
+
+
+def view_is_new(
+    corners_px: FloatArray, accepted: Sequence[FloatArray], min_shift_px: float
+) -> bool:
+    """True if the board moved at least ``min_shift_px`` (mean corner shift) from every kept view."""
+    c = np.asarray(corners_px, dtype=np.float64)
+    return all(float(np.linalg.norm(c - a, axis=1).mean()) >= min_shift_px for a in accepted)
+
+
+@dataclass(frozen=True)
+class ViewReport:
+    name: str
+    found: bool
+    used: bool
+    error_px: float  # rms reprojection error in the final solve (NaN if not found)
+    reason: str = ""
+
+    def to_dict(self) -> dict[str, object]:
+        return {"name": self.name, "found": self.found, "used": self.used,
+                "error_px": None if math.isnan(self.error_px) else self.error_px,
+                "reason": self.reason}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class IntrinsicsResult:
+    model: PinholeModel
+    rms_px: float
+    views: tuple[ViewReport, ...]
+    coverage: Coverage
+    max_tilt_deg: float
+
+    @property
+    def n_used(self) -> int:
+        return sum(v.used for v in self.views)
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "model": self.model.to_dict(), "rms_px": self.rms_px, "n_used": self.n_used,
+            "n_views": len(self.views), "max_tilt_deg": self.max_tilt_deg,
+            "views": [v.to_dict() for v in self.views], "coverage": self.coverage.to_dict(),
+        }  # fmt: skip
+
+
+def _view_errors(obj: FloatArray, img: list[FloatArray], K: FloatArray, dist: FloatArray,
+                 rvecs: Sequence[np.ndarray], tvecs: Sequence[np.ndarray]) -> FloatArray:  # fmt: skip
+    import cv2
+
+    errs = []
+    for pts, r, t in zip(img, rvecs, tvecs, strict=True):
+        proj, _ = cv2.projectPoints(obj, r, t, K, dist)
+        errs.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - pts) ** 2, axis=1)))))
+    return np.asarray(errs)
+
+
+def calibrate_intrinsics(
+    corners: Sequence[FloatArray | None],
+    board: BoardSpec,
+    width_px: int,
+    height_px: int,
+    names: Sequence[str] | None = None,
+    max_view_error_px: float = 1.0,
+    min_views: int = MIN_VIEWS,
+    zero_tangent: bool = False,
+) -> IntrinsicsResult:
+    """Calibrate a pinhole + distortion camera from per-view corners (None = board not found).
+
+    Views whose rms reprojection error exceeds ``max_view_error_px`` (and 3x the median) are dropped
+    one at a time, worst first, re-solving each time. ``zero_tangent`` fixes p1 = p2 = 0 (the
+    OCamCalib polynomial cannot represent tangential distortion). Raises ``CalibrationError`` with advice when
+    fewer than ``min_views`` usable views remain or the views do not constrain the focal length.
+    """
+    import cv2
+
+    names = list(names) if names is not None else [f"view{i:03d}" for i in range(len(corners))]
+    if len(names) != len(corners):
+        raise CalibrationError(f"{len(names)} names for {len(corners)} views")
+    n_pts = board.cols * board.rows
+    obj = board.object_points().astype(np.float32)
+    coverage = Coverage(width_px, height_px)
+    reports: dict[int, ViewReport] = {}
+    usable: list[int] = []
+    for i, c in enumerate(corners):
+        if c is None:
+            reports[i] = ViewReport(names[i], False, False, math.nan, "board not found")
+        elif np.asarray(c).shape != (n_pts, 2) or not np.all(np.isfinite(c)):
+            reports[i] = ViewReport(names[i], False, False, math.nan,
+                                    f"expected {n_pts} corners, got {np.asarray(c).shape}")  # fmt: skip
+        else:
+            usable.append(i)
+            coverage.add(c)
+
+    def too_few(k: int, why: str) -> CalibrationError:
+        miss = coverage.missing()
+        where = f" Cover these image regions too: {', '.join(miss)}." if miss else ""
+        return CalibrationError(
+            f"only {k} usable checkerboard view(s) of {len(corners)} ({why}); intrinsic "
+            f"calibration needs at least {min_views}. Capture more views of the {board.cols}x"
+            f"{board.rows} board, tilted 20-45 degrees in different directions.{where}"
+        )
+
+    if len(usable) < min_views:
+        raise too_few(len(usable), "the board was not found in the others")
+    flags = cv2.CALIB_ZERO_TANGENT_DIST if zero_tangent else 0
+    while True:
+        img = [np.asarray(corners[i], dtype=np.float64) for i in usable]
+        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+            [obj] * len(usable), [p.astype(np.float32) for p in img], (width_px, height_px),
+            None, None, flags=flags,
+        )  # fmt: skip
+        errs = _view_errors(obj.astype(np.float64), img, K, dist, rvecs, tvecs)
+        worst = int(np.argmax(errs))
+        limit = max(max_view_error_px, 3.0 * float(np.median(errs)))
+        if errs[worst] <= limit:
+            break
+        if len(usable) - 1 < min_views:
+            raise too_few(len(usable) - 1, f"view {names[usable[worst]]} has "
+                          f"{errs[worst]:.2f} px error, above {limit:.2f} px")  # fmt: skip
+        i = usable.pop(worst)
+        reports[i] = ViewReport(names[i], True, False, float(errs[worst]),
+                                f"rejected: {errs[worst]:.2f} px > {limit:.2f} px")  # fmt: skip
+    tilts = []
+    for r in rvecs:
+        R, _ = cv2.Rodrigues(r)
+        tilts.append(math.degrees(math.acos(min(1.0, abs(float(R[2, 2]))))))
+    max_tilt = float(max(tilts))
+    if max_tilt < MIN_TILT_DEG:
+        raise CalibrationError(
+            f"every usable view shows the board almost square to the camera (largest tilt "
+            f"{max_tilt:.1f} deg); the focal length is then unknown. Tilt the board 20-45 degrees "
+            "in several directions"
+        )
+    for k, i in enumerate(usable):
+        reports[i] = ViewReport(names[i], True, True, float(errs[k]))
+    model = PinholeModel.from_matrix(width_px, height_px, K, np.ravel(dist)[:5])
+    return IntrinsicsResult(model, float(rms), tuple(reports[i] for i in range(len(corners))),
+                            coverage, max_tilt)  # fmt: skip
+
+
+def _image_grid(width_px: int, height_px: int, n: int = 41) -> FloatArray:
+    u = np.linspace(0, width_px - 1, n)
+    v = np.linspace(0, height_px - 1, max(3, int(n * height_px / width_px)))
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([uu.ravel(), vv.ravel()], axis=1)
+
+
+def fit_scaramuzza(model: PinholeModel, degree: int = 4) -> tuple[OCamCalibModel, float]:
+    """Scaramuzza polynomial model of ``model`` (a1 = 0) and its worst pixel error over the image.
+
+    The distortion centre is the principal point, the stretch ``c = fy/fx`` (d = e = 0), and
+    a0, a2..a_degree are least-squares fitted to the pinhole camera's rays on a grid of pixels, then
+    refined together with the centre and the stretch (c, d, e) on pixel error. Tangential
+    distortion has no exact counterpart in the polynomial model; what the centre and stretch cannot
+    absorb shows up in the returned error.
+    """
+    from scipy.optimize import least_squares
+
+    if degree < 2:
+        raise CalibrationError(f"Scaramuzza degree {degree}; use 2-8 (OCamCalib default 4)")
+    uv = _image_grid(model.width_px, model.height_px)
+    rays = model.pixel_to_ray(uv)
+    c = model.fy_px / model.fx_px
+    x = (uv[:, 1] - model.cy_px) / c  # OCamCalib x runs along the rows
+    y = uv[:, 0] - model.cx_px
+    rho = np.hypot(x, y)
+    # OCamCalib axes: X = our y, Y = our x, Z = -our z.
+    m = -rays[:, 2] / np.maximum(np.hypot(rays[:, 0], rays[:, 1]), 1e-12)
+    keep = rho > 1e-6
+    scale = float(rho.max())
+    r = rho[keep] / scale
+    powers = [0, *range(2, degree + 1)]
+    A = np.stack([r**k for k in powers], axis=1)
+    coef, *_ = np.linalg.lstsq(A, m[keep] * r, rcond=None)
+
+    n_c = len(powers)
+
+    def build(x: FloatArray) -> OCamCalibModel:
+        ss = np.zeros(degree + 1)
+        for k, a in zip(powers, x[:n_c], strict=True):
+            ss[k] = a * scale / scale**k
+        row0, col0, cc, dd, ee = x[n_c:]
+        return OCamCalibModel(model.width_px, model.height_px, tuple(float(s) for s in ss), (),
+                              model.cy_px + row0, model.cx_px + col0, c + cc, dd, ee)  # fmt: skip
+
+    def resid(x: FloatArray) -> FloatArray:
+        d = build(x).project(rays) - uv
+        return np.where(np.isfinite(d), d, 1e3).ravel()
+
+    # Coefficients first, then centre and stretch too (they absorb tangential distortion).
+    x0 = np.concatenate([coef, np.zeros(5)])
+    sol = least_squares(resid, x0, x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    ocam = build(sol.x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", np.exceptions.RankWarning)
+        invpol = fit_invpol(ocam)
+    ocam = dataclasses.replace(ocam, invpol=invpol)
+    err = np.linalg.norm(ocam.project(rays) - uv, axis=1)
+    return ocam, float(np.max(err))
+
+
+def ocam_round_trip_px(written: OCamCalibModel, loaded: OCamCalibModel) -> float:
+    """Worst pixel error of pixel -> ray (``written``) -> pixel (``loaded``) over the image, and of
+    ``loaded``'s own pixel -> ray -> pixel."""
+    uv = _image_grid(written.width_px, written.height_px)
+    a = np.linalg.norm(loaded.project(written.pixel_to_ray(uv)) - uv, axis=1)
+    b = np.linalg.norm(loaded.project(loaded.pixel_to_ray(uv)) - uv, axis=1)
+    return float(max(np.max(a), np.max(b)))

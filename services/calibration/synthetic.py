@@ -1,0 +1,145 @@
+"""Synthetic calibration input: rendered checkerboard views and noisy known-point observations.
+
+Used by tests, ``portcas bench calibration`` and the ``--virtual`` / ``--source virtual`` modes of
+``portcas calibrate``, so every calibration step runs without hardware. Views are rendered through
+a known ``PinholeModel`` *with* distortion (each image pixel is undistorted with OpenCV, intersected
+with the board plane and looks up a high-resolution board texture), then blurred and noised, so the
+corner detector sees real images, not projected corner lists.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from portcas.box import Box
+from portcas.camera import FloatArray, PinholeModel
+from services.calibration.extrinsics import PointObservations
+from services.calibration.geometry import project_points
+from services.calibration.intrinsics import BoardSpec
+
+__all__ = ["BoardPose", "observe_points", "random_board_poses", "render_view", "synthetic_views"]
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """Board -> camera: ``x_cam = R_cam_from_board @ x_board + t_cam_mm``."""
+
+    R_cam_from_board: FloatArray
+    t_cam_mm: FloatArray
+
+
+def _rot(axis: FloatArray, angle: float) -> FloatArray:
+    from services.virtualbox.build_errors import axis_angle_matrix
+
+    return axis_angle_matrix(axis, angle)
+
+
+def random_board_poses(model: PinholeModel, board: BoardSpec, n: int, seed: int = 0,
+                       max_tilt_deg: float = 45.0, distance_mm: tuple[float, float] = (280.0, 520.0),
+                       margin_px: float = 25.0) -> list[BoardPose]:  # fmt: skip
+    """``n`` board poses spread over the image, tilted up to ``max_tilt_deg``, fully in view."""
+    rng = np.random.default_rng(seed)
+    obj = board.object_points()
+    centre = obj.mean(axis=0)
+    out: list[BoardPose] = []
+    tries = 0
+    while len(out) < n:
+        tries += 1
+        if tries > 200 * n:
+            raise RuntimeError("cannot place the board in view; use a smaller board or longer lens")
+        u = rng.uniform(0.25, 0.75) * model.width_px
+        v = rng.uniform(0.25, 0.75) * model.height_px
+        ray = model.pixel_to_ray(np.array([[u, v]]))[0]
+        depth = rng.uniform(*distance_mm)
+        tilt_axis = np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), math.sin(a), 0.0])
+        tilt = math.radians(rng.uniform(0.35, 1.0) * max_tilt_deg)
+        roll = rng.uniform(-0.4, 0.4)
+        R = _rot(tilt_axis, tilt) @ _rot(np.array([0.0, 0.0, 1.0]), roll)
+        t = ray / ray[2] * depth - R @ centre
+        pts = obj @ R.T + t
+        uv = model.project(pts)
+        ok = (
+            np.all(np.isfinite(uv))
+            and uv[:, 0].min() > margin_px and uv[:, 0].max() < model.width_px - margin_px
+            and uv[:, 1].min() > margin_px and uv[:, 1].max() < model.height_px - margin_px
+        )  # fmt: skip
+        if ok:
+            out.append(BoardPose(R, t))
+    return out
+
+
+def _board_texture(board: BoardSpec, px_per_mm: float) -> tuple[np.ndarray, float]:
+    """White board with one square of quiet zone, black/white squares; returns (image, origin_px)."""
+    sq = board.square_mm * px_per_mm
+    nx, ny = board.cols + 1, board.rows + 1  # squares
+    border = sq
+    w = round(nx * sq + 2 * border)
+    h = round(ny * sq + 2 * border)
+    tex = np.full((h, w), 235, dtype=np.uint8)
+    for j in range(ny):
+        for i in range(nx):
+            if (i + j) % 2 == 0:
+                x0 = round(border + i * sq)
+                y0 = round(border + j * sq)
+                tex[y0 : round(y0 + sq), x0 : round(x0 + sq)] = 20
+    # Board coordinates: the first inner corner is the board origin, one square in from the
+    # pattern's edge.
+    return tex, border + sq
+
+
+def render_view(model: PinholeModel, board: BoardSpec, pose: BoardPose, noise_dn: float = 2.0,
+                blur_px: float = 0.6, seed: int = 0, px_per_mm: float = 8.0) -> np.ndarray:  # fmt: skip
+    """A grey ``uint8`` image of ``board`` at ``pose`` as ``model`` (with distortion) sees it."""
+    import cv2
+
+    tex, origin_px = _board_texture(board, px_per_mm)
+    w, h = model.width_px, model.height_px
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pix = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
+    dist = np.array(model._coeffs()[:5] if not any(model._coeffs()[5:]) else model._coeffs())
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+    norm = cv2.undistortPoints(pix, model.K, dist, None, None, None, crit).reshape(-1, 2)
+    R, t = pose.R_cam_from_board, pose.t_cam_mm
+    H = np.column_stack([R[:, 0], R[:, 1], t])  # normalised image <- board plane (X, Y, 1)
+    Hinv = np.linalg.inv(H)
+    q = np.column_stack([norm, np.ones(len(norm))]) @ Hinv.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bx = q[:, 0] / q[:, 2]
+        by = q[:, 1] / q[:, 2]
+    # Rays that hit the plane behind the camera see background.
+    depth = (np.column_stack([norm, np.ones(len(norm))]) * (1.0 / q[:, 2:3]))[:, 2]
+    mx = (bx * px_per_mm + origin_px).astype(np.float32)
+    my = (by * px_per_mm + origin_px).astype(np.float32)
+    bad = ~np.isfinite(mx) | ~np.isfinite(my) | (depth <= 0)
+    mx[bad] = -1e4
+    my[bad] = -1e4
+    img = cv2.remap(tex, mx.reshape(h, w), my.reshape(h, w), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=110)  # fmt: skip
+    out = img.astype(np.float64)
+    if blur_px > 0:
+        out = cv2.GaussianBlur(out, (0, 0), blur_px)
+    rng = np.random.default_rng(seed)
+    out += rng.normal(0.0, noise_dn, out.shape)
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def synthetic_views(model: PinholeModel, board: BoardSpec, n: int, seed: int = 0,
+                    **render: float) -> list[np.ndarray]:  # fmt: skip
+    """``n`` rendered views of ``board`` through ``model`` at random, well-spread poses."""
+    poses = random_board_poses(model, board, n, seed)
+    return [
+        render_view(model, board, p, seed=seed * 1000 + i, **render) for i, p in enumerate(poses)
+    ]
+
+
+def observe_points(truth: Box, points_mm: FloatArray, noise_px: float = 0.3, seed: int = 0,
+                   point_ids: tuple[str, ...] | None = None) -> PointObservations:  # fmt: skip
+    """Observations of known points through the as-built ``truth`` box with Gaussian pixel noise."""
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    uv = project_points(truth, pts) + rng.normal(0.0, noise_px, (len(truth.cameras), len(pts), 2))
+    ids = point_ids or tuple(f"p{i:02d}" for i in range(len(pts)))
+    return PointObservations(ids, pts, truth.camera_ids, uv)
