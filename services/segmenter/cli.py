@@ -1,0 +1,69 @@
+"""``portcas segmenter``: segment one camera's coloured markers and publish ``Markers``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from portcas.session import add_zenoh_arguments
+
+if TYPE_CHECKING:
+    from services.segmenter.node import SegmenterSettings
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--camera", required=True, metavar="ID", help="camera id in the box file")
+    p.add_argument("--source", default="virtual", metavar="URI",
+                   help="V4L2 index (0, /dev/video0, v4l2:0), http(s)/rtsp URL, video file, image "
+                        "folder, or 'virtual' (default) for the virtual box camera")  # fmt: skip
+    p.add_argument("--box", type=Path, metavar="FILE",
+                   help="box file; without it the box is fetched from config/box (triangulator)")  # fmt: skip
+    p.add_argument("--trajectory", default="grid", metavar="SPEC",
+                   help="virtual source: grid, reach[:seed=N], circle, static or file:PATH")  # fmt: skip
+    p.add_argument("--epoch-ns", type=int, default=0, metavar="N",
+                   help="trajectory time zero (ns since the Unix epoch); files: t_ns of frame 0")  # fmt: skip
+    p.add_argument("--max-fps", type=float, default=0.0, metavar="F",
+                   help="process at most F frames per second (0 = no limit)")  # fmt: skip
+    p.add_argument("--centroid", choices=("contour", "weighted"), default="contour",
+                   help="centroid from contour moments (default) or colour-weighted")  # fmt: skip
+    p.add_argument("--no-roi", action="store_true", help="search every frame in full")
+    p.add_argument("--min-area-px", type=float, default=20.0, help="smallest marker blob (px)")
+    p.add_argument("--max-area-px", type=float, default=60000.0, help="largest marker blob (px)")
+    p.add_argument("--min-circularity", type=float, default=0.55,
+                   help="reject blobs with 4*pi*area/perimeter^2 below this")  # fmt: skip
+    p.add_argument("--json-stats", action="store_true",
+                   help="print frame, rate and detection counts as JSON on stdout at exit")  # fmt: skip
+    add_zenoh_arguments(p)
+
+
+def settings_from(args: argparse.Namespace) -> SegmenterSettings:
+    from portcas.session import settings_from_args
+    from services.segmenter.core import SegmenterConfig
+    from services.segmenter.node import SegmenterSettings
+
+    return SegmenterSettings(
+        camera_id=args.camera,
+        source=args.source,
+        box_path=args.box,
+        box_id=args.box_id,
+        trajectory=args.trajectory,
+        epoch_ns=args.epoch_ns,
+        max_fps=args.max_fps,
+        json_stats=args.json_stats,
+        zenoh=settings_from_args(args),
+        segmenter=SegmenterConfig(
+            centroid=args.centroid,
+            use_roi=not args.no_roi,
+            min_area_px=args.min_area_px,
+            max_area_px=args.max_area_px,
+            min_circularity=args.min_circularity,
+        ),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.segmenter.node import SegmenterNode
+
+    SegmenterNode(settings_from(args)).run()
+    return 0

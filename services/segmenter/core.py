@@ -1,0 +1,335 @@
+"""Colour segmentation of instrument markers: one BGR frame in, one detection per instrument out.
+
+Pipeline per instrument (OpenCV HSV: hue 0-179):
+
+1. Search region: with ROI tracking, a square around the last position (moved by the last image
+   velocity) whose half-size grows with the marker's radius; if the marker is not found there, or
+   it was not seen in the previous frame, the whole frame is searched on a 2x-downsampled image and
+   each candidate is refined at full resolution in a small ROI.
+2. Mask: ``inRange`` of the instrument's HSV range; when ``marker_hsv_low[0] > marker_hsv_high[0]``
+   the hue range wraps through 0 (red) and two ranges are OR-ed. Then a morphological open
+   (removes speckle) and close (fills small gaps).
+3. Blobs: external contours only (holes from specular highlights do not bias the centroid). A blob
+   is rejected when its area is outside ``[min_area_px, max_area_px]``, its circularity
+   ``4 pi A / P^2`` is below ``min_circularity``, its roundness (minor / major axis of the second
+   moments) is below ``min_roundness``, or it touches the image border (a clipped disc's centroid is
+   biased). The largest surviving blob wins (in an ROI: the one nearest the prediction, on ties).
+4. Centroid: sub-pixel, from the contour's moments (``centroid="contour"``), or weighted by the
+   blob's soft colour membership inside the filled contour (``centroid="weighted"``).
+
+Everything here is pure: numpy / OpenCV on arrays, no capture, no zenoh.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from portcas.box import Instrument
+from portcas.errors import ConfigError
+
+__all__ = ["ColourRange", "Detection", "RoiState", "Segmenter", "SegmenterConfig", "hsv_mask"]
+
+U8Image = NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class ColourRange:
+    """An instrument's marker colour as an OpenCV HSV box (hue 0-179; low hue > high hue wraps)."""
+
+    inst: str
+    hsv_low: tuple[int, int, int]
+    hsv_high: tuple[int, int, int]
+
+    @property
+    def wraps(self) -> bool:
+        return self.hsv_low[0] > self.hsv_high[0]
+
+    @classmethod
+    def from_instrument(cls, inst: Instrument) -> ColourRange:
+        return cls(inst.name, tuple(inst.marker_hsv_low), tuple(inst.marker_hsv_high))  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class SegmenterConfig:
+    """Blob limits and tracking parameters (pixels refer to the full-resolution frame)."""
+
+    min_area_px: float = 20.0
+    max_area_px: float = 60000.0
+    min_circularity: float = 0.55
+    min_roundness: float = 0.5
+    open_px: int = 3
+    close_px: int = 3
+    centroid: str = "contour"
+    use_roi: bool = True
+    roi_min_half_px: int = 24
+    roi_radius_factor: float = 2.5
+    downsample: int = 2
+    candidates: int = 3
+
+    def __post_init__(self) -> None:
+        if self.centroid not in ("contour", "weighted"):
+            raise ConfigError(f"centroid = {self.centroid!r}; expected 'contour' or 'weighted'")
+        if not 0 < self.min_area_px < self.max_area_px:
+            raise ConfigError(
+                f"min_area_px = {self.min_area_px}, max_area_px = {self.max_area_px}; "
+                "expected 0 < min < max"
+            )
+        if not 0 <= self.min_circularity <= 1 or not 0 <= self.min_roundness <= 1:
+            raise ConfigError("min_circularity and min_roundness must be within 0-1")
+        if self.downsample not in (1, 2, 4):
+            raise ConfigError(f"downsample = {self.downsample}; expected 1, 2 or 4")
+        if self.open_px < 0 or self.close_px < 0 or self.roi_min_half_px < 4:
+            raise ConfigError("open_px and close_px must be >= 0, roi_min_half_px >= 4")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One marker in one frame: centroid (u = column, v = row), area, roundness, circularity."""
+
+    inst: str
+    uv_px: NDArray[np.float64]
+    area_px: float
+    roundness: float
+    circularity: float
+    from_roi: bool = False
+
+
+@dataclass
+class RoiState:
+    """Tracking state of one instrument: last centroid, image velocity and blob radius."""
+
+    uv_px: NDArray[np.float64] | None = None
+    velocity_px: NDArray[np.float64] = field(default_factory=lambda: np.zeros(2))
+    radius_px: float = 0.0
+    misses: int = 0
+
+    def predicted(self) -> NDArray[np.float64] | None:
+        return None if self.uv_px is None else self.uv_px + self.velocity_px
+
+
+def _kernel(size: int) -> U8Image | None:
+    if size <= 1:
+        return None
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+
+
+def hsv_mask(hsv: U8Image, colour: ColourRange) -> U8Image:
+    """Binary mask (0 / 255) of pixels inside ``colour``'s range, with red hue wrap-around."""
+    lo = np.array(colour.hsv_low, dtype=np.uint8)
+    hi = np.array(colour.hsv_high, dtype=np.uint8)
+    if not colour.wraps:
+        return cv2.inRange(hsv, lo, hi)  # type: ignore[no-any-return]
+    upper = cv2.inRange(hsv, lo, np.array([179, hi[1], hi[2]], dtype=np.uint8))
+    lower = cv2.inRange(hsv, np.array([0, lo[1], lo[2]], dtype=np.uint8), hi)
+    return cv2.bitwise_or(upper, lower)  # type: ignore[no-any-return]
+
+
+class Segmenter:
+    """Finds each instrument's marker in BGR frames; keeps ROI state between frames.
+
+    ``process(frame_bgr)`` returns the detections of this frame (instruments not found are left
+    out). ``reset()`` forgets the tracking state. Counters ``full_searches`` and ``roi_hits`` say
+    how often each path ran.
+    """
+
+    def __init__(
+        self, colours: Sequence[ColourRange], config: SegmenterConfig | None = None
+    ) -> None:
+        if not colours:
+            raise ConfigError("the segmenter needs at least one instrument colour range")
+        self.colours = tuple(colours)
+        self.config = config or SegmenterConfig()
+        self.state: dict[str, RoiState] = {c.inst: RoiState() for c in self.colours}
+        self._open = _kernel(self.config.open_px)
+        self._close = _kernel(self.config.close_px)
+        self.full_searches = 0
+        self.roi_hits = 0
+
+    @classmethod
+    def for_instruments(cls, instruments: Sequence[Instrument],
+                        config: SegmenterConfig | None = None) -> Segmenter:  # fmt: skip
+        return cls([ColourRange.from_instrument(i) for i in instruments], config)
+
+    def reset(self) -> None:
+        self.state = {c.inst: RoiState() for c in self.colours}
+
+    # ------------------------------------------------------------ public
+
+    def process(self, frame_bgr: U8Image) -> list[Detection]:
+        """Detections in ``frame_bgr`` (``(H, W, 3)`` uint8 BGR), at most one per instrument."""
+        if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 or frame_bgr.dtype != np.uint8:
+            raise ValueError(
+                f"frame must be (H, W, 3) uint8 BGR; got {frame_bgr.shape} {frame_bgr.dtype}"
+            )
+        cfg = self.config
+        found: dict[str, Detection] = {}
+        pending: list[ColourRange] = []
+        for colour in self.colours:
+            st = self.state[colour.inst]
+            pred = st.predicted() if cfg.use_roi else None
+            det = None
+            if pred is not None and st.misses == 0:
+                half = max(cfg.roi_min_half_px, int(cfg.roi_radius_factor * st.radius_px) + 4)
+                half += int(min(np.abs(st.velocity_px).max(), 4 * half))
+                det = self._search_roi(frame_bgr, colour, pred, half)
+                if det is not None:
+                    self.roi_hits += 1
+            if det is None:
+                pending.append(colour)
+            else:
+                found[colour.inst] = det
+        if pending:
+            self.full_searches += 1
+            found.update(self._search_full(frame_bgr, pending))
+        for colour in self.colours:
+            self._update_state(colour.inst, found.get(colour.inst))
+        return [found[c.inst] for c in self.colours if c.inst in found]
+
+    # ------------------------------------------------------------ internals
+
+    def _update_state(self, inst: str, det: Detection | None) -> None:
+        st = self.state[inst]
+        if det is None:
+            st.misses += 1
+            st.velocity_px = np.zeros(2)
+            if st.misses > 1:
+                st.uv_px = None
+            return
+        if st.uv_px is not None and st.misses == 0:
+            st.velocity_px = det.uv_px - st.uv_px
+        else:
+            st.velocity_px = np.zeros(2)
+        st.uv_px = det.uv_px.copy()
+        st.radius_px = math.sqrt(det.area_px / math.pi)
+        st.misses = 0
+
+    def _mask(self, bgr: U8Image, colour: ColourRange) -> tuple[U8Image, U8Image]:
+        hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+        mask = hsv_mask(hsv, colour)
+        if self._open is not None:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._open)
+        if self._close is not None:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self._close)
+        return mask, hsv
+
+    def _search_roi(self, frame: U8Image, colour: ColourRange, centre_px: NDArray[np.float64],
+                    half: int) -> Detection | None:  # fmt: skip
+        h, w = frame.shape[:2]
+        cu, cv_ = round(centre_px[0]), round(centre_px[1])
+        x0, y0 = max(0, cu - half), max(0, cv_ - half)
+        x1, y1 = min(w, cu + half + 1), min(h, cv_ + half + 1)
+        if x1 - x0 < 3 or y1 - y0 < 3:
+            return None
+        return self._best_blob(frame, colour, (x0, y0, x1, y1), centre_px, from_roi=True)
+
+    def _best_blob(self, frame: U8Image, colour: ColourRange, roi: tuple[int, int, int, int],
+                   near_px: NDArray[np.float64] | None, from_roi: bool) -> Detection | None:  # fmt: skip
+        """Best accepted blob in the full-resolution ``roi`` (x0, y0, x1, y1)."""
+        cfg = self.config
+        x0, y0, x1, y1 = roi
+        h, w = frame.shape[:2]
+        sub = frame[y0:y1, x0:x1]
+        mask, hsv = self._mask(sub, colour)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        best: Detection | None = None
+        best_score = -math.inf
+        for cnt in contours:
+            m = cv2.moments(cnt)
+            area = m["m00"]
+            if area < cfg.min_area_px or area > cfg.max_area_px:
+                continue
+            bx, by, bw, bh = cv2.boundingRect(cnt)
+            # A blob cut by the image border has a biased centroid; an ROI edge is not a border.
+            if bx + x0 <= 0 or by + y0 <= 0 or bx + x0 + bw >= w or by + y0 + bh >= h:
+                continue
+            if from_roi and (bx <= 0 or by <= 0 or bx + bw >= x1 - x0 or by + bh >= y1 - y0):
+                # The ROI clipped this blob; if it was the marker, the full-frame search finds it.
+                continue
+            perimeter = cv2.arcLength(cnt, True)
+            circularity = (
+                min(1.0, 4.0 * math.pi * area / (perimeter * perimeter)) if perimeter > 0 else 0.0
+            )
+            mu20, mu02, mu11 = m["mu20"] / area, m["mu02"] / area, m["mu11"] / area
+            common = math.sqrt(max(0.0, (mu20 - mu02) ** 2 + 4.0 * mu11 * mu11))
+            lam_major = (mu20 + mu02 + common) / 2.0
+            lam_minor = (mu20 + mu02 - common) / 2.0
+            roundness = math.sqrt(max(lam_minor, 0.0) / lam_major) if lam_major > 0 else 0.0
+            if circularity < cfg.min_circularity or roundness < cfg.min_roundness:
+                continue
+            uv = np.array([m["m10"] / area + x0, m["m01"] / area + y0])
+            score = area
+            if near_px is not None:
+                score -= 0.1 * float(np.hypot(*(uv - near_px))) ** 2
+            if score > best_score:
+                if cfg.centroid == "weighted":
+                    uv = self._weighted_centroid(hsv, mask, cnt, colour) + np.array([x0, y0])
+                best_score = score
+                best = Detection(colour.inst, uv, float(area), float(roundness), float(circularity),
+                                 from_roi)  # fmt: skip
+        return best
+
+    @staticmethod
+    def _weighted_centroid(hsv: U8Image, mask: U8Image, cnt: NDArray[np.int32],
+                           colour: ColourRange) -> NDArray[np.float64]:  # fmt: skip
+        """Centroid weighted by saturation above the range's floor inside the (dilated) blob."""
+        blob = np.zeros_like(mask)
+        cv2.drawContours(blob, [cnt], -1, 255, thickness=-1)
+        blob = cv2.dilate(blob, np.ones((3, 3), np.uint8))
+        sat = hsv[:, :, 1].astype(np.float32)
+        floor = float(colour.hsv_low[1])
+        weight = np.clip((sat - floor) / max(1.0, 255.0 - floor), 0.0, 1.0) * (blob > 0)
+        total = float(weight.sum())
+        if total <= 0:
+            m = cv2.moments(cnt)
+            return np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+        ys, xs = np.indices(weight.shape)
+        return np.array([(weight * xs).sum() / total, (weight * ys).sum() / total])
+
+    def _search_full(self, frame: U8Image, colours: Sequence[ColourRange]) -> dict[str, Detection]:
+        """Whole-frame search on a downsampled image; refine candidates at full resolution."""
+        cfg = self.config
+        k = cfg.downsample
+        h, w = frame.shape[:2]
+        small = (
+            frame
+            if k == 1
+            else cv2.resize(frame, (w // k, h // k), interpolation=cv2.INTER_NEAREST)
+        )
+        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+        out: dict[str, Detection] = {}
+        min_area_small = max(1.0, cfg.min_area_px / (k * k) * 0.5)
+        for colour in colours:
+            mask = hsv_mask(hsv, colour)
+            if self._open is not None and k == 1:
+                mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._open)
+            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            cands: list[tuple[float, int, int, int, int]] = []
+            for cnt in contours:
+                bx, by, bw, bh = cv2.boundingRect(cnt)
+                area = cv2.contourArea(cnt)
+                if max(bw, bh) < 2 and area < min_area_small:
+                    continue
+                if area * k * k > cfg.max_area_px * 1.5:
+                    continue
+                # Cheap shape pre-filter at low resolution: long thin blobs are not markers.
+                if min(bw, bh) > 0 and max(bw, bh) / min(bw, bh) > 4.0 and max(bw, bh) > 8:
+                    continue
+                cands.append((area, bx, by, bw, bh))
+            cands.sort(reverse=True)
+            best: Detection | None = None
+            for _area, bx, by, bw, bh in cands[: cfg.candidates]:
+                pad = 4 + max(bw, bh) * k // 2
+                roi = (max(0, bx * k - pad), max(0, by * k - pad),
+                       min(w, (bx + bw) * k + pad), min(h, (by + bh) * k + pad))  # fmt: skip
+                det = self._best_blob(frame, colour, roi, None, from_roi=False)
+                if det is not None and (best is None or det.area_px > best.area_px):
+                    best = det
+            if best is not None:
+                out[colour.inst] = best
+        return out

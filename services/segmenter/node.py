@@ -1,0 +1,157 @@
+"""Segmenter node: frames from one camera source -> ``Markers`` on ``cam/<cam>/markers``.
+
+The node has no subscriptions. At start it takes the box from ``--box`` or, without one, asks the
+``config/box`` queryable (``portcas.session.fetch_box``; the triangulator serves it), so a phone
+needs no local configuration. Each frame: segment (``services.segmenter.core``), build a
+``Markers`` with the capture ``t_ns``, a sequence number and the image size, stamp
+``t_pub_ns = time.time_ns()`` and put. ``node.details`` shows the source, the instruments seen in
+the last frame and the processing rate for ``portcas status``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from portcas import wire
+from portcas.box import Box, load_box
+from portcas.errors import ConfigError
+from portcas.session import Node, ZenohSettings, fetch_box
+from services.segmenter.core import Segmenter, SegmenterConfig
+from services.segmenter.sources import FileSource, FolderSource, FrameSource, open_source
+
+log = logging.getLogger("portcas.segmenter")
+
+__all__ = ["SegmenterNode", "SegmenterSettings"]
+
+
+@dataclass(frozen=True)
+class SegmenterSettings:
+    """Everything the segmenter node needs, validated once from the command line."""
+
+    camera_id: str
+    source: str = "virtual"
+    box_path: Path | None = None
+    box_id: str | None = None
+    trajectory: str = "grid"
+    epoch_ns: int = 0
+    max_fps: float = 0.0
+    json_stats: bool = False
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
+    box_timeout_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not self.camera_id:
+            raise ConfigError("--camera is required: the id of this camera in the box file")
+        if self.max_fps < 0:
+            raise ConfigError(f"--max-fps = {self.max_fps}; expected >= 0 (0 = no limit)")
+
+
+class SegmenterNode:
+    """One camera's segmenter over zenoh; ``run()`` blocks until the source ends or ``stop`` is set."""
+
+    def __init__(self, settings: SegmenterSettings, box: Box | None = None) -> None:
+        self.settings = settings
+        self.box = box
+        if self.box is None and settings.box_path is not None:
+            self.box = load_box(settings.box_path)
+        self.box_id = settings.box_id or (
+            self.box.id if self.box is not None else load_box(None).id
+        )
+        self.frames = 0
+        self.seen: dict[str, int] = {}
+        self.proc_s = 0.0
+        self.started = time.monotonic()
+
+    def _box(self, node: Node) -> Box:
+        if self.box is not None:
+            return self.box
+        log.info("asking %s for the box file", wire.key_config_box(self.box_id))
+        box: Box = fetch_box(node.session, self.box_id, timeout_s=self.settings.box_timeout_s)
+        return box
+
+    def stats(self) -> dict[str, Any]:
+        elapsed = max(1e-9, time.monotonic() - self.started)
+        return {
+            "camera": self.settings.camera_id,
+            "source": self.settings.source,
+            "frames": self.frames,
+            "fps": round(self.frames / elapsed, 2),
+            "mean_process_ms": round(1e3 * self.proc_s / max(1, self.frames), 3),
+            "seen": dict(self.seen),
+        }
+
+    def run(
+        self, stop: threading.Event | None = None, max_frames: int | None = None
+    ) -> dict[str, Any]:
+        s = self.settings
+        try:
+            with Node("segmenter", self.box_id, s.zenoh) as node:
+                box = self._box(node)
+                camera = box.camera(s.camera_id)
+                seg = Segmenter.for_instruments(box.instruments, s.segmenter)
+                source = open_source(s.source, box, s.camera_id, s.trajectory, s.epoch_ns,
+                                     fps=camera.fps, start_ns=s.epoch_ns)  # fmt: skip
+                node.details["source"] = source.description
+                pub = node.publisher(wire.key_markers(self.box_id, s.camera_id))
+                with source:
+                    self._loop(node, pub, seg, source, camera.width_px, camera.height_px, stop,
+                               max_frames)  # fmt: skip
+        finally:
+            if s.json_stats:
+                print(json.dumps(self.stats()), file=sys.stdout, flush=True)
+        return self.stats()
+
+    def _loop(self, node: Node, pub: Any, seg: Segmenter, source: FrameSource, width_px: int,
+              height_px: int, stop: threading.Event | None, max_frames: int | None) -> None:  # fmt: skip
+        s = self.settings
+        min_dt_s = 1.0 / s.max_fps if s.max_fps > 0 else 0.0
+        offline = isinstance(source, FileSource | FolderSource)
+        next_allowed = 0.0
+        last_details = 0.0
+        warned_size = False
+        self.started = time.monotonic()
+        for seq, (frame, t_ns) in enumerate(source):
+            if stop is not None and stop.is_set():
+                break
+            now = time.monotonic()
+            if min_dt_s:
+                if now < next_allowed:
+                    if not offline:
+                        continue  # live: drop frames beyond the rate limit
+                    time.sleep(next_allowed - now)
+                next_allowed = max(now, next_allowed) + min_dt_s
+            h, w = frame.shape[:2]
+            if (w, h) != (width_px, height_px) and not warned_size:
+                log.warning("source frames are %dx%d but camera %s is calibrated for %dx%d",
+                            w, h, s.camera_id, width_px, height_px)  # fmt: skip
+                warned_size = True
+            t0 = time.perf_counter()
+            dets = seg.process(frame)
+            self.proc_s += time.perf_counter() - t0
+            self.frames += 1
+            node.count("frames")
+            for d in dets:
+                self.seen[d.inst] = self.seen.get(d.inst, 0) + 1
+            msg = wire.Markers(
+                box=self.box_id, cam=s.camera_id, t_ns=int(t_ns), seq=seq, width_px=w, height_px=h,
+                detections=tuple(wire.MarkerDetection(d.inst, d.uv_px, d.area_px, d.roundness)
+                                 for d in dets),
+                t_pub_ns=time.time_ns(),
+            )  # fmt: skip
+            node.put(pub, msg)
+            if now - last_details >= 0.5:
+                last_details = now
+                node.details["seen"] = ",".join(d.inst for d in dets) or "-"
+                node.details["fps"] = f"{self.stats()['fps']:.1f}"
+                node.details["roi_hits"] = str(seg.roi_hits)
+                node.details["full_searches"] = str(seg.full_searches)
+            if max_frames is not None and self.frames >= max_frames:
+                break

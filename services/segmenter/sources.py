@@ -1,0 +1,267 @@
+"""Frame sources for the segmenter: each yields ``(frame_bgr, t_ns)``.
+
+``open_source(uri, ...)`` understands:
+
+- ``0``, ``/dev/video0``, ``v4l2:0``: a V4L2 camera (``t_ns`` = host clock when the frame arrived);
+- ``http://...`` / ``https://...`` (MJPEG, e.g. a phone IP-camera app) and ``rtsp://...``: a network
+  stream through ``cv2.VideoCapture``; if it drops, the source logs, reconnects with back-off and
+  keeps going;
+- a video file: ``t_ns = start_ns + index / fps`` (the file's fps, else ``fps``);
+- an image folder: its images in sorted order, ``t_ns = start_ns + index / fps``;
+- ``virtual``: the virtual box camera rendered from a trajectory (see ``VirtualSource``).
+
+Frames are ``(H, W, 3)`` uint8 BGR (grey and BGRA inputs are converted). A source that cannot be
+opened raises ``SourceError`` naming the source and what to check.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from portcas.box import Box
+from portcas.errors import ConfigError, SourceError
+
+__all__ = [
+    "FileSource",
+    "FolderSource",
+    "FrameSource",
+    "LiveSource",
+    "VirtualSource",
+    "open_source",
+]
+
+log = logging.getLogger("portcas.segmenter.source")
+
+U8Image = NDArray[np.uint8]
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+
+
+def _as_bgr(frame: NDArray[np.generic]) -> U8Image:
+    if frame.dtype != np.uint8:
+        frame = np.clip(frame, 0, 255).astype(np.uint8)
+    if frame.ndim == 2:
+        return cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)  # type: ignore[no-any-return]
+    if frame.ndim == 3 and frame.shape[2] == 4:
+        return cv2.cvtColor(frame, cv2.COLOR_BGRA2BGR)  # type: ignore[no-any-return]
+    if frame.ndim == 3 and frame.shape[2] == 3:
+        return frame  # type: ignore[return-value]
+    raise SourceError(
+        f"frame of shape {frame.shape} is not an image (expected HxW, HxWx3 or HxWx4)"
+    )
+
+
+class FrameSource:
+    """Iterable of ``(frame_bgr, t_ns)``; ``close()`` releases the device or file."""
+
+    description = "source"
+
+    def __iter__(self) -> Iterator[tuple[U8Image, int]]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        return None
+
+    def __enter__(self) -> FrameSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class FolderSource(FrameSource):
+    """Sorted images of a folder; ``t_ns = start_ns + round(index * 1e9 / fps)``."""
+
+    def __init__(self, folder: Path, fps: float = 30.0, start_ns: int = 0) -> None:
+        self.paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not self.paths:
+            raise SourceError(
+                f"source {str(folder)!r}: the folder has no images ({', '.join(IMAGE_SUFFIXES)})"
+            )
+        if not fps > 0:
+            raise SourceError(f"source {str(folder)!r}: fps = {fps}; expected > 0")
+        self.fps = float(fps)
+        self.start_ns = int(start_ns)
+        self.description = f"image folder {folder} ({len(self.paths)} images)"
+
+    def __iter__(self) -> Iterator[tuple[U8Image, int]]:
+        for i, path in enumerate(self.paths):
+            frame = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if frame is None:
+                raise SourceError(
+                    f"source image {str(path)!r} cannot be read (corrupt or not an image)"
+                )
+            yield _as_bgr(frame), self.start_ns + round(i * 1e9 / self.fps)
+
+
+class FileSource(FrameSource):
+    """A video file; ``t_ns = start_ns + round(index * 1e9 / fps)`` with the file's fps."""
+
+    def __init__(self, path: Path, fps: float = 30.0, start_ns: int = 0) -> None:
+        self.path = path
+        self.cap = cv2.VideoCapture(str(path))
+        if not self.cap.isOpened():
+            raise SourceError(
+                f"source {str(path)!r}: cannot open the video file (unknown format or codec)"
+            )
+        file_fps = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        self.fps = file_fps if math.isfinite(file_fps) and 1.0 <= file_fps <= 1000.0 else float(fps)
+        self.start_ns = int(start_ns)
+        self.description = f"video file {path} ({self.fps:g} fps)"
+
+    def __iter__(self) -> Iterator[tuple[U8Image, int]]:
+        i = 0
+        while True:
+            ok, frame = self.cap.read()
+            if not ok or frame is None:
+                if i == 0:
+                    raise SourceError(
+                        f"source {str(self.path)!r}: the video has no readable frames"
+                    )
+                return
+            yield _as_bgr(frame), self.start_ns + round(i * 1e9 / self.fps)
+            i += 1
+
+    def close(self) -> None:
+        self.cap.release()
+
+
+class LiveSource(FrameSource):
+    """A V4L2 camera or a network stream; reconnects (with back-off) when frames stop."""
+
+    def __init__(self, target: int | str, description: str, backend: int = cv2.CAP_ANY,
+                 reconnect: bool = True, max_backoff_s: float = 2.0) -> None:  # fmt: skip
+        self.target = target
+        self.backend = backend
+        self.reconnect = reconnect
+        self.max_backoff_s = max_backoff_s
+        self.description = description
+        self.reconnects = 0
+        self.cap = self._open()
+        if self.cap is None:
+            hint = (
+                "check the device exists (v4l2-ctl --list-devices) and no other program holds it"
+                if isinstance(target, int)
+                else "check the URL, that the phone's camera app is streaming and the network"
+            )
+            raise SourceError(f"source {description}: cannot be opened; {hint}")
+
+    def _open(self) -> cv2.VideoCapture | None:
+        cap = cv2.VideoCapture(self.target, self.backend)
+        if not cap.isOpened():
+            cap.release()
+            return None
+        return cap
+
+    def __iter__(self) -> Iterator[tuple[U8Image, int]]:
+        backoff = 0.1
+        while True:
+            if self.cap is not None:
+                ok, frame = self.cap.read()
+                if ok and frame is not None:
+                    backoff = 0.1
+                    yield _as_bgr(frame), time.time_ns()
+                    continue
+                log.warning("source %s stopped delivering frames; reconnecting", self.description)
+                self.cap.release()
+                self.cap = None
+            if not self.reconnect:
+                raise SourceError(f"source {self.description}: stream ended")
+            time.sleep(backoff)
+            backoff = min(self.max_backoff_s, backoff * 2.0)
+            self.cap = self._open()
+            if self.cap is not None:
+                self.reconnects += 1
+                log.info("source %s reconnected", self.description)
+
+    def close(self) -> None:
+        if self.cap is not None:
+            self.cap.release()
+            self.cap = None
+
+
+class VirtualSource(FrameSource):
+    """The virtual box camera ``camera_id``, rendering the trajectory in real time.
+
+    Frames come at the camera's fps. With ``box.sync_capture`` every virtual camera captures on a
+    common frame clock, ``t_ns = floor(now / period) * period``, so all cameras see one instant;
+    otherwise each free-runs from its own start. Tips are ``trajectory.tips_at((t_ns - epoch_ns)
+    / 1e9)``. ``realtime=False`` renders back-to-back frames without waiting (tests, benchmarks).
+    """
+
+    def __init__(self, box: Box, camera_id: str, trajectory_spec: str = "grid", epoch_ns: int = 0,
+                 realtime: bool = True, seed: int | None = None, **render_options: object) -> None:  # fmt: skip
+        from services.virtualbox.render import VirtualCamera
+        from services.virtualbox.trajectory import parse_trajectory
+
+        try:
+            self.camera = box.camera(camera_id)
+        except ConfigError as exc:
+            raise SourceError(f"source 'virtual': {exc}") from None
+        self.box = box
+        self.trajectory = parse_trajectory(trajectory_spec, box)
+        self.epoch_ns = int(epoch_ns)
+        self.realtime = realtime
+        self.period_ns = round(1e9 / self.camera.fps)
+        cam_seed = seed if seed is not None else sum(map(ord, camera_id))
+        self.renderer = VirtualCamera(self.camera, box, seed=cam_seed, **render_options)  # type: ignore[arg-type]
+        self.description = (
+            f"virtual camera {camera_id} ({trajectory_spec}, {self.camera.fps:g} fps)"
+        )
+
+    def __iter__(self) -> Iterator[tuple[U8Image, int]]:
+        period = self.period_ns
+        now = time.time_ns()
+        next_ns = (now // period + 1) * period if self.box.sync_capture else now
+        while True:
+            if self.realtime:
+                wait_s = (next_ns - time.time_ns()) / 1e9
+                if wait_s > 0:
+                    time.sleep(wait_s)
+                now = time.time_ns()
+                if now - next_ns > period:  # fell behind: skip to the current tick
+                    next_ns = (now // period) * period if self.box.sync_capture else now
+            t_ns = next_ns
+            tips = self.trajectory.tips_at((t_ns - self.epoch_ns) / 1e9)
+            yield self.renderer.render(tips), t_ns
+            next_ns += period
+
+
+_V4L2_RE = re.compile(r"^(?:v4l2:)?(\d+)$|^(?:v4l2:)?/dev/video(\d+)$")
+
+
+def open_source(uri: str, box: Box | None = None, camera_id: str = "", trajectory: str = "grid",
+                epoch_ns: int = 0, fps: float = 30.0, start_ns: int = 0) -> FrameSource:  # fmt: skip
+    """Open the frame source named by ``uri`` (see the module docstring)."""
+    text = str(uri).strip()
+    if not text:
+        raise SourceError(
+            "source '': give --source (a camera index, URL, video, folder or virtual)"
+        )
+    if text == "virtual":
+        if box is None or not camera_id:
+            raise SourceError("source 'virtual' needs the box and --camera to render")
+        return VirtualSource(box, camera_id, trajectory, epoch_ns)
+    m = _V4L2_RE.match(text)
+    if m:
+        index = int(m.group(1) or m.group(2))
+        return LiveSource(index, f"V4L2 camera {text!r} (index {index})", cv2.CAP_V4L2)
+    if re.match(r"^(https?|rtsp|rtmp|udp|tcp)://", text, re.IGNORECASE):
+        return LiveSource(text, f"stream {text!r}", cv2.CAP_FFMPEG)
+    path = Path(text).expanduser()
+    if path.is_dir():
+        return FolderSource(path, fps, start_ns)
+    if path.is_file():
+        return FileSource(path, fps, start_ns)
+    raise SourceError(
+        f"source {text!r}: no such file, folder or camera; expected a V4L2 index (0, /dev/video0, "
+        "v4l2:0), an http(s):// or rtsp:// URL, a video file, an image folder, or 'virtual'"
+    )

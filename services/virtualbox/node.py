@@ -1,0 +1,93 @@
+"""Virtual-box truth node: publishes each instrument's ground-truth tip as ``Truth``.
+
+It evaluates the same periodic trajectory as the virtual camera sources (``--trajectory``,
+``--epoch-ns``), on a frame clock of ``rate_hz`` (``t_ns = floor(now / period) * period``, the
+instants the synchronised virtual cameras capture when the rates match), and puts one ``Truth``
+per instrument on ``truth/<inst>``. ``visible`` is true when at least two cameras image the tip.
+The node has no subscriptions.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from portcas import wire
+from portcas.box import Box, load_box
+from portcas.errors import ConfigError
+from portcas.session import Node, ZenohSettings
+from services.virtualbox.trajectory import Trajectory, parse_trajectory
+
+log = logging.getLogger("portcas.virtualbox")
+
+__all__ = ["TruthSettings", "VirtualBoxNode", "truth_messages"]
+
+
+@dataclass(frozen=True)
+class TruthSettings:
+    box_path: Path | None = None
+    box_id: str | None = None
+    trajectory: str = "grid"
+    epoch_ns: int = 0
+    rate_hz: float = 30.0
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+
+    def __post_init__(self) -> None:
+        if not 0.1 <= self.rate_hz <= 1000.0:
+            raise ConfigError(f"--rate-hz = {self.rate_hz}; expected 0.1-1000")
+
+
+def truth_messages(box: Box, box_id: str, trajectory: Trajectory, t_ns: int,
+                   epoch_ns: int) -> list[wire.Truth]:  # fmt: skip
+    """``Truth`` of every instrument at capture time ``t_ns`` (pure; no zenoh)."""
+    tips = trajectory.tips_at((t_ns - epoch_ns) / 1e9)
+    out = []
+    for name, tip in tips.items():
+        p = np.asarray(tip, dtype=np.float64).reshape(1, 3)
+        seen = sum(bool(cam.in_image(cam.project_box(p))[0]) for cam in box.cameras)
+        out.append(wire.Truth(box=box_id, inst=name, t_ns=int(t_ns), p_mm=p[0], visible=seen >= 2))
+    return out
+
+
+class VirtualBoxNode:
+    """Publishes ground truth until ``stop`` is set (or for ``max_ticks`` ticks)."""
+
+    def __init__(self, settings: TruthSettings, box: Box | None = None) -> None:
+        self.settings = settings
+        self.box = box if box is not None else load_box(settings.box_path)
+        self.box_id = settings.box_id or self.box.id
+        self.trajectory = parse_trajectory(settings.trajectory, self.box)
+        self.ticks = 0
+
+    def run(
+        self, stop: threading.Event | None = None, max_ticks: int | None = None
+    ) -> dict[str, Any]:
+        s = self.settings
+        period_ns = round(1e9 / s.rate_hz)
+        with Node("virtualbox", self.box_id, s.zenoh) as node:
+            pubs = {i.name: node.publisher(wire.key_truth(self.box_id, i.name))
+                    for i in self.box.instruments}  # fmt: skip
+            node.details["trajectory"] = s.trajectory
+            next_ns = (time.time_ns() // period_ns + 1) * period_ns
+            while stop is None or not stop.is_set():
+                wait_s = (next_ns - time.time_ns()) / 1e9
+                if wait_s > 0:
+                    time.sleep(wait_s)
+                now = time.time_ns()
+                if now - next_ns > period_ns:
+                    next_ns = (now // period_ns) * period_ns
+                for msg in truth_messages(
+                    self.box, self.box_id, self.trajectory, next_ns, s.epoch_ns
+                ):
+                    node.put(pubs[msg.inst], msg)
+                self.ticks += 1
+                next_ns += period_ns
+                if max_ticks is not None and self.ticks >= max_ticks:
+                    break
+        return {"ticks": self.ticks}
