@@ -1,0 +1,169 @@
+"""Accuracy: the paper's Fig. 9 experiment on the virtual box.
+
+A 5 x 5 grid at 15 mm pitch on the ground board; the left instrument's marker is placed on each
+point, every camera renders a frame (noise, blur, shafts), the segmenter finds the marker and the
+triangulator estimates it, with both methods. Scenarios: nominal geometry; each camera hidden in
+turn; mounting errors the software does not know (1 deg rotation and 2 mm displacement per
+camera); and a distractor blob of the marker colour in one camera. Plots like Fig. 9 (xy, yz, xz,
+3-D) are written as PNG.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from portcas.box import Box
+from portcas.camera import FloatArray
+
+log = logging.getLogger("portcas.bench.accuracy")
+
+GRID_PITCH_MM = 15.0
+GRID_N = 5
+
+
+def grid_points_mm(z_mm: float = 0.0) -> FloatArray:
+    """(25, 3) the paper's 5 x 5 grid, 15 mm pitch, centred on the box origin."""
+    half = (GRID_N - 1) / 2 * GRID_PITCH_MM
+    xs = np.linspace(-half, half, GRID_N)
+    gx, gy = np.meshgrid(xs, xs)
+    return np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z_mm)], axis=1)
+
+
+def observe(truth_box: Box, points_mm: FloatArray, inst: str = "left", seed: int = 0,
+            distractor_cam: str | None = None) -> FloatArray:  # fmt: skip
+    """(C, N, 2) segmented centroids of ``inst`` at each point, rendered through ``truth_box``."""
+    from services.segmenter.core import Segmenter, SegmenterConfig
+    from services.virtualbox.render import VirtualCamera, parse_distractor
+
+    uv = np.full((len(truth_box.cameras), len(points_mm), 2), np.nan)
+    others = [i.name for i in truth_box.instruments if i.name != inst]
+    park = {name: truth_box.workspace.max_mm * [0.8, -0.8, 0.9] for name in others}
+    for c, cam in enumerate(truth_box.cameras):
+        dis = parse_distractor(inst, truth_box, cam) if cam.id == distractor_cam else None
+        vcam = VirtualCamera(cam, truth_box, seed=seed + c, distractor=dis)
+        seg = Segmenter.for_instruments(truth_box.instruments, SegmenterConfig(use_roi=False))
+        for n, p in enumerate(points_mm):
+            frame = vcam.render({inst: p, **park})
+            for det in seg.process(frame):
+                if det.inst == inst:
+                    uv[c, n] = det.uv_px
+    return uv
+
+
+def error_stats(est_mm: FloatArray, truth_mm: FloatArray) -> dict[str, Any]:
+    ok = np.isfinite(est_mm).all(axis=1)
+    d = est_mm[ok] - truth_mm[ok]
+    e = np.linalg.norm(d, axis=1)
+    if not len(e):
+        return {"mean_mm": None, "sd_mm": None, "n": 0, "n_missing": int((~ok).sum())}
+    return {
+        "mean_mm": round(float(e.mean()), 4),
+        "sd_mm": round(float(e.std()), 4),
+        "max_mm": round(float(e.max()), 4),
+        "axis_mean_mm": [round(float(x), 4) for x in np.abs(d).mean(axis=0)],
+        "axis_sd_mm": [round(float(x), 4) for x in np.abs(d).std(axis=0)],
+        "n": int(len(e)),
+        "n_missing": int((~ok).sum()),
+    }
+
+
+def plot_fig9(est_mm: FloatArray, truth_mm: FloatArray, title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(12, 3.4))
+    for k, (a, b, name) in enumerate(((0, 1, "xy"), (1, 2, "yz"), (0, 2, "xz"))):
+        ax = fig.add_subplot(1, 4, k + 1)
+        ax.scatter(truth_mm[:, a], truth_mm[:, b], marker="s", s=30, facecolors="none",
+                   edgecolors="red", label="target")  # fmt: skip
+        ax.scatter(est_mm[:, a], est_mm[:, b], s=8, color="blue", label="estimate")
+        ax.set_xlabel(f"{name[0]} (mm)")
+        ax.set_ylabel(f"{name[1]} (mm)")
+        ax.set_title(f"{name}-plane")
+        ax.set_aspect("equal", adjustable="datalim")
+    ax3 = fig.add_subplot(1, 4, 4, projection="3d")
+    ax3.scatter(*truth_mm.T, marker="s", color="red", s=10)
+    ax3.scatter(*est_mm.T, color="blue", s=6)
+    ax3.set_title("3-D")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any]:
+    from portcas.box import load_box
+    from services.triangulator.core import triangulate
+    from services.virtualbox.build_errors import perturb_box
+
+    box = load_box()
+    pts = grid_points_mm()
+    result: dict[str, Any] = {"grid": {"n": GRID_N, "pitch_mm": GRID_PITCH_MM, "z_mm": 0.0}}
+
+    def stage(msg: str) -> None:
+        print(f"accuracy: {msg}", file=sys.stderr, flush=True)
+
+    stage("nominal geometry")
+    uv = observe(box, pts)
+    for method in ("lsq", "paper"):
+        tri = triangulate(box.cameras, uv, method=method)
+        result[f"nominal_{method}"] = error_stats(tri.p_mm, pts)
+        plot_fig9(tri.p_mm, pts, f"nominal box, method {method}: "
+                  f"{result[f'nominal_{method}']['mean_mm']:.3f} mm mean",
+                  out_dir / f"accuracy_nominal_{method}.png")  # fmt: skip
+    # Headline keys, as the issue names them: the default method on the nominal box.
+    result.update({k: result["nominal_lsq"][k] for k in ("mean_mm", "sd_mm", "axis_mean_mm")})
+
+    stage("one camera hidden")
+    hidden: dict[str, Any] = {}
+    for c, cam in enumerate(box.cameras):
+        uv_h = uv.copy()
+        uv_h[c] = np.nan
+        hidden[cam.id] = {m: error_stats(triangulate(box.cameras, uv_h, method=m).p_mm, pts)
+                          for m in ("lsq", "paper")}  # fmt: skip
+    result["one_camera_hidden"] = hidden
+    result["one_camera_hidden_worst_mean_mm"] = max(v["lsq"]["mean_mm"] for v in hidden.values())
+
+    stage("mounting errors unknown to the software (1 deg, 2 mm per camera)")
+    seeds = (1,) if quick else (1, 2, 3)
+    mount = []
+    for seed in seeds:
+        as_built = perturb_box(box, rotation_deg=1.0, position_mm=2.0, seed=seed)
+        uv_m = observe(as_built, pts, seed=10 * seed)
+        mount.append({m: error_stats(triangulate(box.cameras, uv_m, method=m).p_mm, pts)
+                      for m in ("lsq", "paper")})  # fmt: skip
+        if seed == seeds[0]:
+            plot_fig9(triangulate(box.cameras, uv_m).p_mm, pts,
+                      "as-built box 1 deg / 2 mm off, nominal calibration, lsq",
+                      out_dir / "accuracy_mounting_errors.png")  # fmt: skip
+    result["mounting_errors"] = {
+        "rotation_deg": 1.0, "position_mm": 2.0, "trials": mount,
+        "mean_mm_lsq": round(float(np.mean([t["lsq"]["mean_mm"] for t in mount])), 4),
+        "mean_mm_paper": round(float(np.mean([t["paper"]["mean_mm"] for t in mount])), 4),
+    }  # fmt: skip
+
+    stage("distractor blob of the marker colour in cam0")
+    uv_d = observe(box, pts, distractor_cam=box.cameras[0].id)
+    shifts = {}
+    for method in ("lsq", "paper"):
+        clean = triangulate(box.cameras, uv, method=method).p_mm
+        dirty = triangulate(box.cameras, uv_d, method=method).p_mm
+        s = np.linalg.norm(dirty - clean, axis=1)
+        shifts[method] = {"max_shift_mm": round(float(np.nanmax(s)), 4),
+                          "mean_shift_mm": round(float(np.nanmean(s)), 4),
+                          "n_missing": int(np.isnan(s).sum())}  # fmt: skip
+    result["distractor"] = shifts
+    result["targets"] = {
+        "mean_mm": "<= 0.5 (paper 8.2 +- 3.9)",
+        "one_camera_hidden_worst_mean_mm": "<= 1.5",
+        "distractor.lsq.max_shift_mm": "<= 1.0",
+    }
+    result["plots"] = sorted(str(p) for p in out_dir.glob("accuracy_*.png"))
+    return result
