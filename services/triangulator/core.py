@@ -61,7 +61,7 @@ OPTIMUM_PHI_DEG = 120.0
 # scale of the camera distance (~100 mm), so truncation error is ~1e-10 of the derivative.
 _JAC_STEP_MM = 1e-3
 _GN_ITERATIONS = 6
-_GN_TOL_MM = 1e-9
+_GN_TOL_MM = 1e-7
 # Smallest eigenvalue of sum(I - t t^T) below which the rays are (nearly) parallel.
 _MIN_RAY_EIG = 1e-8
 
@@ -172,20 +172,19 @@ def _project_with_jacobian(
     return uv, J
 
 
-def _project(cameras: Sequence[Camera], p_mm: FloatArray, need: BoolArray) -> FloatArray:
-    C, N = need.shape
-    uv = np.full((C, N, 2), np.nan)
-    for c, cam in enumerate(cameras):
-        if need[c].any():
-            uv[c, need[c]] = cam.project_box(p_mm[need[c]])
-    return uv
-
-
 def _gauss_newton(
     cameras: Sequence[Camera], uv_px: FloatArray, mask: BoolArray, p0: FloatArray
-) -> FloatArray:
-    """Refine ``p0`` (N, 3) by Gauss-Newton on the reprojection error of the masked cameras."""
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Refine ``p0`` (N, 3) by Gauss-Newton on the reprojection error of the masked cameras.
+
+    Returns the point, its projections (C, N, 2) and Jacobians (C, N, 2, 3). The projections are
+    those of the last iterate moved by ``J dp`` (first order in a step below ``_GN_TOL_MM``),
+    which saves one projection pass per call.
+    """
     p = p0.copy()
+    C, N = mask.shape
+    out_uv = np.full((C, N, 2), np.nan)
+    out_J = np.full((C, N, 2, 3), np.nan)
     active = np.isfinite(p).all(axis=1)
     eye = np.eye(3)
     for _ in range(_GN_ITERATIONS):
@@ -204,17 +203,21 @@ def _gauss_newton(
         dp = -np.linalg.solve(H, g[..., None])[..., 0]
         dp[~solvable] = 0.0
         p += dp
+        moved = proj + np.einsum("cnki,ni->cnk", np.where(np.isfinite(J), J, 0.0), dp)
+        out_uv[:, active] = moved[:, active]
+        out_J[:, active] = J[:, active]
         active = solvable & (np.abs(dp).max(axis=1) > _GN_TOL_MM)
-    return p
+    if active.any():  # not converged in _GN_ITERATIONS: evaluate at the final iterate
+        proj, J = _project_with_jacobian(cameras, p, mask & active[None, :])
+        out_uv[:, active] = proj[:, active]
+        out_J[:, active] = J[:, active]
+    return p, out_uv, out_J
 
 
-def _errors(
-    cameras: Sequence[Camera], uv_px: FloatArray, mask: BoolArray, p: FloatArray
-) -> FloatArray:
+def _errors(uv_px: FloatArray, mask: BoolArray, p: FloatArray, proj: FloatArray) -> FloatArray:
     """(C, N) reprojection error norms (px) of the masked cameras; NaN where not masked, inf
     where the point does not project (behind the camera)."""
     need = mask & np.isfinite(p).all(axis=1)[None, :]
-    proj = _project(cameras, p, need)
     e = np.linalg.norm(proj - uv_px, axis=2)
     e = np.where(need & ~np.isfinite(e), np.inf, e)
     return np.where(need, e, np.nan)
@@ -223,12 +226,14 @@ def _errors(
 def _solve(
     cameras: Sequence[Camera], uv_px: FloatArray, origins: FloatArray, rays: FloatArray,
     mask: BoolArray, method: str,
-) -> tuple[FloatArray, FloatArray]:  # fmt: skip
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:  # fmt: skip
+    """Point (N, 3), per-camera errors (C, N), projections (C, N, 2), Jacobians (C, N, 2, 3)."""
     if method == "paper":
         p = _pair_mean(origins, rays, mask)
+        proj, J = _project_with_jacobian(cameras, p, mask & np.isfinite(p).all(axis=1)[None, :])
     else:
-        p = _gauss_newton(cameras, uv_px, mask, _lsq_point(origins, rays, mask))
-    return p, _errors(cameras, uv_px, mask, p)
+        p, proj, J = _gauss_newton(cameras, uv_px, mask, _lsq_point(origins, rays, mask))
+    return p, _errors(uv_px, mask, p, proj), proj, J
 
 
 def _rms(err: FloatArray) -> FloatArray:
@@ -269,7 +274,7 @@ def _select_subsets(
             if not cand.any():
                 continue
             mask = np.where(cand[None, :], sub[:, None], False)
-            p, err = _solve(cameras, s_uv, origins, s_rays, mask, "lsq")
+            p, err, _, _ = _solve(cameras, s_uv, origins, s_rays, mask, "lsq")
             rms = _rms(np.where(mask, err, np.nan))
             worst = _max(np.where(mask, err, np.nan))
             finite = cand & np.isfinite(p).all(axis=1) & np.isfinite(rms)
@@ -326,7 +331,7 @@ def triangulate(
     seen &= np.isfinite(rays).all(axis=2)
     used = seen & (seen.sum(axis=0) >= 2)[None, :]
 
-    p, err = _solve(cameras, uv, origins, rays, used, method)
+    p, err, proj, J = _solve(cameras, uv, origins, rays, used, method)
     flagged = np.zeros(N, dtype=bool)
     if method == "lsq":
         worst = _max(np.where(used, err, np.nan))
@@ -343,12 +348,14 @@ def triangulate(
             p[many] = p_sub
             used[:, many] = used_sub
             flagged[many] = flag_sub
+            proj_sub, J_sub = _project_with_jacobian(cameras, p_sub, used_sub)
+            proj[:, many] = proj_sub
+            J[:, many] = J_sub
     ok = np.isfinite(p).all(axis=1)
     used &= ok[None, :]
     p[~ok] = np.nan
 
     # Covariance and residual at the final estimate, from the cameras actually used.
-    proj, J = _project_with_jacobian(cameras, p, used)
     r = np.linalg.norm(proj - uv, axis=2)
     residual = _rms(np.where(used, r, np.nan))
     Jm = np.where(used[..., None, None] & np.isfinite(J), J, 0.0)
