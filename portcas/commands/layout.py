@@ -72,7 +72,7 @@ def write_map(
     lines = ax.contour(theta, phi, shown, levels=levels, colors="k", linewidths=0.4)
     ax.clabel(lines, fmt=lambda v: f"{10**v:.3g}", fontsize=7)
     bar = fig.colorbar(filled, ax=ax)
-    bar.set_ticks(levels)
+    bar.set_ticks(list(levels))
     bar.set_ticklabels([f"{10**v:.3g}" for v in levels])
     bar.set_label("condition number of Eq. 9 (clipped at 100)")
     for name, (th, ph) in SCENARIOS.items():

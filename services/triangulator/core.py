@@ -87,10 +87,15 @@ class Triangulation:
     @property
     def ok(self) -> BoolArray:
         """(N,) True where a position was computed."""
-        return np.isfinite(self.p_mm).all(axis=1)
+        return _rows_finite(self.p_mm)
 
 
 # ---------------------------------------------------------------- geometry helpers
+
+
+def _rows_finite(a: FloatArray, axis: int = 1) -> BoolArray:
+    """True where every value along ``axis`` is finite."""
+    return np.asarray(np.isfinite(a).all(axis=axis), dtype=np.bool_)
 
 
 def _rays_and_origins(
@@ -185,7 +190,7 @@ def _gauss_newton(
     C, N = mask.shape
     out_uv = np.full((C, N, 2), np.nan)
     out_J = np.full((C, N, 2, 3), np.nan)
-    active = np.isfinite(p).all(axis=1)
+    active = _rows_finite(p)
     eye = np.eye(3)
     for _ in range(_GN_ITERATIONS):
         if not active.any():
@@ -217,7 +222,7 @@ def _gauss_newton(
 def _errors(uv_px: FloatArray, mask: BoolArray, p: FloatArray, proj: FloatArray) -> FloatArray:
     """(C, N) reprojection error norms (px) of the masked cameras; NaN where not masked, inf
     where the point does not project (behind the camera)."""
-    need = mask & np.isfinite(p).all(axis=1)[None, :]
+    need = mask & _rows_finite(p)[None, :]
     e = np.linalg.norm(proj - uv_px, axis=2)
     e = np.where(need & ~np.isfinite(e), np.inf, e)
     return np.where(need, e, np.nan)
@@ -230,7 +235,7 @@ def _solve(
     """Point (N, 3), per-camera errors (C, N), projections (C, N, 2), Jacobians (C, N, 2, 3)."""
     if method == "paper":
         p = _pair_mean(origins, rays, mask)
-        proj, J = _project_with_jacobian(cameras, p, mask & np.isfinite(p).all(axis=1)[None, :])
+        proj, J = _project_with_jacobian(cameras, p, mask & _rows_finite(p)[None, :])
     else:
         p, proj, J = _gauss_newton(cameras, uv_px, mask, _lsq_point(origins, rays, mask))
     return p, _errors(uv_px, mask, p, proj), proj, J
@@ -245,7 +250,8 @@ def _rms(err: FloatArray) -> FloatArray:
 
 
 def _max(err: FloatArray) -> FloatArray:
-    return np.where(np.isfinite(err) | np.isinf(err), err, -1.0).max(axis=0)
+    out: FloatArray = np.where(np.isfinite(err) | np.isinf(err), err, -1.0).max(axis=0)
+    return out
 
 
 def _select_subsets(
@@ -277,7 +283,7 @@ def _select_subsets(
             p, err, _, _ = _solve(cameras, s_uv, origins, s_rays, mask, "lsq")
             rms = _rms(np.where(mask, err, np.nan))
             worst = _max(np.where(mask, err, np.nan))
-            finite = cand & np.isfinite(p).all(axis=1) & np.isfinite(rms)
+            finite = cand & _rows_finite(p) & np.isfinite(rms)
             passes = finite & (worst <= outlier_px) & (rms < best_rms)
             best_p[passes] = p[passes]
             best_used[:, passes] = mask[:, passes]
@@ -326,7 +332,7 @@ def triangulate(
     if C < 2:
         raise ValueError(f"triangulation needs at least 2 cameras; got {C}")
     N = uv.shape[1]
-    seen = np.isfinite(uv).all(axis=2)
+    seen = _rows_finite(uv, axis=2)
     rays, origins = _rays_and_origins(cameras, uv, seen)
     seen &= np.isfinite(rays).all(axis=2)
     used = seen & (seen.sum(axis=0) >= 2)[None, :]
@@ -335,9 +341,7 @@ def triangulate(
     flagged = np.zeros(N, dtype=bool)
     if method == "lsq":
         worst = _max(np.where(used, err, np.nan))
-        bad = np.flatnonzero(
-            (worst > outlier_px) | (used.any(axis=0) & ~np.isfinite(p).all(axis=1))
-        )
+        bad = np.flatnonzero((worst > outlier_px) | (used.any(axis=0) & ~_rows_finite(p)))
         # With exactly two cameras there is no subset to choose; the point is only flagged.
         many = bad[used[:, bad].sum(axis=0) > 2]
         flagged[bad[used[:, bad].sum(axis=0) <= 2]] = True
@@ -351,7 +355,7 @@ def triangulate(
             proj_sub, J_sub = _project_with_jacobian(cameras, p_sub, used_sub)
             proj[:, many] = proj_sub
             J[:, many] = J_sub
-    ok = np.isfinite(p).all(axis=1)
+    ok = _rows_finite(p)
     used &= ok[None, :]
     p[~ok] = np.nan
 

@@ -50,7 +50,7 @@ class Group:
 
     @property
     def seen(self) -> NDArray[np.bool_]:
-        return np.isfinite(self.uv_px).all(axis=1)
+        return np.asarray(np.isfinite(self.uv_px).all(axis=1), dtype=np.bool_)
 
     @property
     def n_seen(self) -> int:
