@@ -17,6 +17,9 @@ from portcas import wire
 from portcas.session import add_zenoh_arguments, settings_from_args
 
 
+TRIANGULATOR_SETTINGS = frozenset({"method", "window_ms", "outlier_px", "box_source"})
+
+
 def configure(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
     p.add_argument("--all", action="store_true", help="every box on the network (instructor view)")
@@ -55,10 +58,11 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
                 rates_hz=st.rates_hz, last_error=st.last_error, details=st.details,
             )  # fmt: skip
             if st.service == "triangulator":
-                # details: "cam:<id>" -> instruments it saw recently, "missing" -> absent cameras
+                # The triangulator's details map each camera id to the instruments it saw
+                # recently ("-" for none); its other details are settings.
                 for k, v in st.details.items():
-                    if k.startswith("cam:"):
-                        b["cameras"][k[4:]] = v
+                    if k not in TRIANGULATOR_SETTINGS:
+                        b["cameras"][k] = v
         b["services"].append(entry)
     for box, prog in progress.items():
         boxes.setdefault(box, {"services": [], "progress": None, "cameras": {}})["progress"] = prog
@@ -107,7 +111,7 @@ def render_text(snapshot: dict[str, Any]) -> str:
             if e.get("last_error"):
                 lines.append(f"      last error: {e['last_error']}")
         if b["cameras"]:
-            lines.append("  cameras: " + "; ".join(f"{cam} sees {v or 'nothing'}"
+            lines.append("  cameras: " + "; ".join(f"{cam} sees {v if v and v != '-' else 'nothing'}"
                                                    for cam, v in sorted(b["cameras"].items())))  # fmt: skip
     return "\n".join(lines)
 
