@@ -1,0 +1,1 @@
+"""Recording (MCAP) and replay of every PortCAS topic of a box."""

@@ -1,0 +1,277 @@
+"""The recorder's and the replayer's zenoh nodes.
+
+``RecorderNode`` subscribes ``portcas/<box>/**`` through one FIFO channel drained by the main loop
+(every sample matters: back-pressure rather than loss) and appends each sample to an
+``McapRecorder``; liveliness and stats keys are not data and are skipped. At start it asks once for
+the box file (``config/box``) and records the reply, so a recording can be re-tracked without the
+original box file. Rejected (counted, logged at most once a second): keys outside the box,
+payloads larger than ``MAX_RECORD_PAYLOAD_BYTES``. Payloads are stored byte for byte, not decoded:
+a recording keeps what was on the wire, hostile messages included.
+
+``replay`` republishes a recording with its original inter-message timing (``speed`` scales it).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from portcas import wire
+from portcas.errors import ConfigError, WireFormatError
+from portcas.session import Node, ZenohSettings
+from services.recorder.core import (
+    DEFAULT_CHUNK_BYTES,
+    DEFAULT_FLUSH_INTERVAL_S,
+    MAX_RECORD_PAYLOAD_BYTES,
+    McapRecorder,
+    RecordedMessage,
+    RecordingInfo,
+    is_recorded,
+    iter_recording,
+    rebox,
+    replay_offsets_s,
+)
+
+log = logging.getLogger("portcas.recorder")
+
+FIFO_DEPTH = 8192
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """Validated settings of one recording."""
+
+    box_id: str
+    out: Path
+    flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES
+    duration_s: float | None = None
+    compress: bool = True
+
+    def __post_init__(self) -> None:
+        try:
+            wire.key_config_box(self.box_id)
+        except WireFormatError as exc:
+            raise ConfigError(f"--box-id: {exc}") from None
+        if self.duration_s is not None and not self.duration_s > 0:
+            raise ConfigError(
+                f"--duration {self.duration_s}; expected a positive number of seconds"
+            )
+
+
+def _timestamp_ns(sample: Any) -> int | None:
+    ts = getattr(sample, "timestamp", None)
+    if ts is None:
+        return None
+    try:
+        return int(ts.get_time().timestamp() * 1e9)
+    except (AttributeError, ValueError, OverflowError):
+        return None
+
+
+class RecorderNode:
+    """Samples in, MCAP messages out. ``on_payload`` is the whole data path (no zenoh needed)."""
+
+    def __init__(self, box_id: str, recorder: McapRecorder, node: Node,
+                 clock_ns: Callable[[], int] = time.time_ns) -> None:  # fmt: skip
+        self.box_id = box_id
+        self.prefix = f"portcas/{box_id}/"
+        self.recorder = recorder
+        self.node = node
+        self.clock_ns = clock_ns
+
+    def on_payload(self, key: str, payload: bytes, publish_time_ns: int | None = None) -> None:
+        """Record one sample; never raises on bad input (counts and logs it)."""
+        self.node.count("received")
+        if not isinstance(key, str) or not key.startswith(self.prefix):
+            self.node.reject(f"key outside box {self.box_id!r}", str(key)[:80])
+            return
+        if not is_recorded(key):
+            self.node.count("skipped")
+            return
+        if not isinstance(payload, bytes | bytearray | memoryview):
+            self.node.reject(f"payload of type {type(payload).__name__}", key)
+            return
+        if len(payload) > MAX_RECORD_PAYLOAD_BYTES:
+            self.node.reject(
+                f"payload of {len(payload)} bytes exceeds {MAX_RECORD_PAYLOAD_BYTES}", key
+            )
+            return
+        self.recorder.add(key, bytes(payload), self.clock_ns(), publish_time_ns)
+        self.node.count("recorded")
+
+    def record_box_config(self, session: Any, timeout_s: float = 0.5) -> bool:
+        """Ask ``config/box`` once and record the first valid reply; True if one came."""
+        key = wire.key_config_box(self.box_id)
+        for reply in session.get(key, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            payload = reply.ok.payload.to_bytes()
+            try:
+                wire.decode(payload, wire.BoxConfig)
+            except WireFormatError as exc:
+                self.node.reject(exc, key)
+                continue
+            self.on_payload(key, payload)
+            return True
+        log.info("no config/box reply for box %s; recording without the box file", self.box_id)
+        return False
+
+
+def record(config: RecordConfig, settings: ZenohSettings, stop: threading.Event | None = None) -> dict[str, Any]:  # fmt: skip
+    """Record until SIGTERM / Ctrl-C, ``config.duration_s`` or ``stop``; returns a summary."""
+    recorder = McapRecorder(config.out, config.box_id, config.chunk_bytes, config.flush_interval_s,
+                            config.compress)  # fmt: skip
+    n_box = 0
+    counters: dict[str, int] = {}
+    try:
+        with Node("recorder", config.box_id, settings) as node:
+            rn = RecorderNode(config.box_id, recorder, node)
+            sub = node.subscriber(wire.key_all(config.box_id), fifo=FIFO_DEPTH)
+            n_box = int(rn.record_box_config(node.session))
+            node.details["file"] = str(config.out)[-wire.MAX_STR // 2 :]
+            log.info("recording portcas/%s/** to %s", config.box_id, config.out)
+            t_end = None if config.duration_s is None else time.monotonic() + config.duration_s
+            try:
+                while (stop is None or not stop.is_set()) and (
+                    t_end is None or time.monotonic() < t_end
+                ):
+                    sample = sub.try_recv()
+                    if sample is None:
+                        recorder.maybe_flush()
+                        time.sleep(0.001)
+                        continue
+                    rn.on_payload(
+                        str(sample.key_expr), sample.payload.to_bytes(), _timestamp_ns(sample)
+                    )
+            except (KeyboardInterrupt, SystemExit):
+                log.info("stop requested; finishing %s", config.out)  # the normal way to end
+            finally:
+                # keep what already arrived
+                while (sample := sub.try_recv()) is not None:
+                    rn.on_payload(
+                        str(sample.key_expr), sample.payload.to_bytes(), _timestamp_ns(sample)
+                    )
+            counters = dict(node.counters)
+    finally:
+        recorder.close()
+    summary = {"file": str(config.out), "box": config.box_id, "messages": recorder.n_messages,
+               "box_config_recorded": bool(n_box), "flushes": recorder.n_flushes,
+               "rejected": counters.get("rejected", 0)}  # fmt: skip
+    log.info("recorded %d messages to %s", recorder.n_messages, config.out)
+    return summary
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """Validated settings of one replay."""
+
+    path: Path
+    speed: float = 1.0
+    topics: tuple[str, ...] = ()
+    as_box: str | None = None
+    serve_config: bool = False
+    skip_config: bool = True
+
+    def __post_init__(self) -> None:
+        if self.speed < 0 or self.speed > 1000:
+            raise ConfigError(
+                f"--speed {self.speed}; expected 0 (no pacing) or a factor up to 1000"
+            )
+        if self.as_box is not None:
+            try:
+                wire.key_config_box(self.as_box)
+            except WireFormatError as exc:
+                raise ConfigError(f"--as-box: {exc}") from None
+        if not self.path.exists():
+            raise ConfigError(f"recording {self.path} does not exist")
+
+
+def load_for_replay(config: ReplayConfig) -> tuple[list[RecordedMessage], RecordingInfo, bytes | None]:  # fmt: skip
+    """The messages to republish (config/box set apart), the file info and the recorded box file."""
+    info = RecordingInfo()
+    messages: list[RecordedMessage] = []
+    box_payload = None
+    for m in iter_recording(config.path, config.topics or None, info):
+        key, payload = m.key, m.payload
+        if config.as_box is not None:
+            try:
+                key, payload = rebox(payload, key, config.as_box)
+            except WireFormatError as exc:
+                log.warning(
+                    "not replaying %s (cannot move it to box %s: %s)", key, config.as_box, exc
+                )
+                continue
+            m = RecordedMessage(
+                key, payload, m.log_time_ns, m.publish_time_ns, m.sequence, m.schema
+            )
+        if key.endswith("/config/box"):
+            box_payload = payload
+            if config.skip_config:
+                continue
+        messages.append(m)
+    if not info.complete:
+        log.warning("%s has no footer (recorder was killed?): replaying up to its last complete "
+                    "chunk (%s)", config.path, info.stopped_at or "end of file")  # fmt: skip
+    return messages, info, box_payload
+
+
+def replay(config: ReplayConfig, settings: ZenohSettings, stop: threading.Event | None = None,
+           sleep: Callable[[float], None] = time.sleep) -> dict[str, Any]:  # fmt: skip
+    """Republish a recording with its original timing; returns a summary."""
+    messages, info, box_payload = load_for_replay(config)
+    offsets = replay_offsets_s([m.log_time_ns for m in messages], config.speed)
+    box_id = config.as_box or info.metadata.get("box") or "replay"
+    published = 0
+    late_s = 0.0
+    with Node("replay", box_id, settings) as node:
+        if config.serve_config and box_payload is not None:
+            payload = box_payload
+
+            def reply(query: Any) -> None:
+                query.reply(wire.key_config_box(box_id), payload)
+
+            node.queryable(wire.key_config_box(box_id), reply)
+        import zenoh
+
+        # BLOCK, not DROP: a replay must deliver every recorded message, even unpaced.
+        pubs = {k: node.session.declare_publisher(
+                    k, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in dict.fromkeys(m.key for m in messages)}  # fmt: skip
+        try:
+            time.sleep(0.3)  # let subscribers' declarations arrive
+            t0 = time.monotonic()
+            for m, off in zip(messages, offsets, strict=True):
+                if stop is not None and stop.is_set():
+                    break
+                wait = t0 + off - time.monotonic()
+                if wait > 0:
+                    sleep(wait)
+                else:
+                    late_s = max(late_s, -wait)
+                pubs[m.key].put(m.payload)
+                node.count("published")
+                published += 1
+            elapsed = time.monotonic() - t0
+            time.sleep(0.1)  # let the last puts leave before the session closes
+        finally:
+            for pub in pubs.values():
+                pub.undeclare()
+    return {"file": str(config.path), "box": box_id, "published": published,
+            "recorded": len(messages), "complete_file": info.complete,
+            "duration_s": round(elapsed, 3), "max_late_ms": round(late_s * 1e3, 3),
+            "speed": config.speed}  # fmt: skip
+
+
+def topics_of(messages: Sequence[RecordedMessage]) -> dict[str, int]:
+    """Messages per key expression."""
+    out: dict[str, int] = {}
+    for m in messages:
+        out[m.key] = out.get(m.key, 0) + 1
+    return out

@@ -1,0 +1,38 @@
+"""``portcas replay``: republish an MCAP recording with its original timing."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from portcas.session import add_zenoh_arguments
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", type=Path, metavar="FILE.mcap", help="recording made by portcas record")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="time factor: 2 = twice as fast, 0 = as fast as possible (default 1)")  # fmt: skip
+    p.add_argument("--topics", action="append", default=[], metavar="GLOB",
+                   help="only keys matching this glob, e.g. 'portcas/*/cam/*/markers' (repeatable)")  # fmt: skip
+    p.add_argument("--as-box", default=None, metavar="ID",
+                   help="republish under another box id (keys and payloads), e.g. to re-track "
+                        "next to a live box")  # fmt: skip
+    p.add_argument("--serve-config", action="store_true",
+                   help="answer config/box with the recorded box file (when no triangulator does)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
+    add_zenoh_arguments(p, box_id=False)
+
+
+def run(args: argparse.Namespace) -> int:
+    from portcas.session import settings_from_args
+    from services.recorder.node import ReplayConfig, replay
+
+    config = ReplayConfig(path=args.file, speed=args.speed, topics=tuple(args.topics),
+                          as_box=args.as_box, serve_config=args.serve_config)  # fmt: skip
+    summary = replay(config, settings_from_args(args))
+    if args.json:
+        json.dump(summary, sys.stdout)
+        print()
+    return 0

@@ -1,0 +1,186 @@
+"""``portcas record`` / ``portcas replay`` over a loopback router: kill -9, SIGTERM, byte-exact replay."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from portcas import wire
+from portcas.session import ZenohSettings, open_session
+from services.recorder.core import read_recording
+from services.recorder.node import RecordConfig, ReplayConfig, record, replay
+
+pytestmark = pytest.mark.zenoh
+
+BOX = "rec2"
+PORTCAS = [sys.executable, "-m", "portcas.cli"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen([*PORTCAS, "-q", "router", "--listen", endpoint])
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
+            break
+        time.sleep(0.05)
+    try:
+        yield endpoint
+    finally:
+        proc.terminate()
+        proc.wait(5)
+
+
+@contextlib.contextmanager
+def _session(endpoint: str) -> Iterator[Any]:
+    s = open_session(ZenohSettings(connect=(endpoint,)))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def _markers(cam: str, seq: int) -> bytes:
+    det = wire.MarkerDetection("left", np.array([100.0 + 0.25 * seq, 200.0]), 40.0)
+    return wire.encode(wire.Markers(BOX, cam, time.time_ns(), seq, 1280, 720, (det,)))
+
+
+def _wait_for_subscriber(pub: Any, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert pub.matching_status.matching, "recorder never subscribed"
+
+
+def test_kill_9_loses_at_most_one_second(router: str, tmp_path: Path) -> None:
+    """A recorder killed with SIGKILL mid-stream keeps everything but (at most) the last second."""
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([*PORTCAS, "-q", "record", "--box-id", BOX, "--out", str(out),
+                             "--connect", router], stderr=subprocess.PIPE)  # fmt: skip
+    rate_hz, sent_t = 100.0, []
+    try:
+        with _session(router) as s:
+            pub = s.declare_publisher(wire.key_markers(BOX, "cam0"))
+            _wait_for_subscriber(pub)
+            time.sleep(0.3)
+            t0 = time.monotonic()
+            for seq in range(int(2.5 * rate_hz)):
+                while time.monotonic() < t0 + seq / rate_hz:
+                    time.sleep(0.0005)
+                pub.put(_markers("cam0", seq))
+                sent_t.append(time.monotonic())
+            proc.send_signal(signal.SIGKILL)
+            t_kill = time.monotonic()
+            proc.wait(5)
+            pub.undeclare()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    got, info = read_recording(out)
+    assert not info.complete  # no footer: it really died
+    seqs = [wire.decode(m.payload, wire.Markers).seq for m in got]
+    assert seqs == list(range(len(seqs)))  # an unbroken prefix
+    last_kept_t = sent_t[seqs[-1]]
+    lost_s = t_kill - last_kept_t
+    assert len(seqs) >= 100 and lost_s <= 1.0, (
+        f"kept {len(seqs)}/{len(sent_t)}, lost {lost_s:.2f} s"
+    )
+
+
+def test_sigterm_finishes_a_complete_indexed_file(router: str, tmp_path: Path) -> None:
+    """SIGTERM ends the recorder within 2 s with footer and summary written; --json reports it."""
+    out = tmp_path / "term.mcap"
+    proc = subprocess.Popen([*PORTCAS, "-q", "record", "--box-id", BOX, "--out", str(out),
+                             "--connect", router, "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        with _session(router) as s:
+            pub = s.declare_publisher(wire.key_markers(BOX, "cam1"))
+            _wait_for_subscriber(pub)
+            time.sleep(0.3)
+            for seq in range(20):
+                pub.put(_markers("cam1", seq))
+                time.sleep(0.005)
+            time.sleep(0.3)
+            pub.undeclare()
+        proc.send_signal(signal.SIGTERM)
+        stdout, _ = proc.communicate(timeout=2.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0
+    summary = json.loads(stdout)
+    got, info = read_recording(out)
+    assert info.complete
+    assert summary["messages"] == len(got) == 20
+
+
+def test_replay_republishes_the_same_bytes_in_order_with_the_timing(router: str, tmp_path: Path) -> None:  # fmt: skip
+    """Record three cameras, replay at 2x to a subscriber: identical payloads, order, and pacing."""
+    out = tmp_path / "session.mcap"
+    stop = threading.Event()
+    result: dict[str, Any] = {}
+    settings = ZenohSettings(connect=(router,))
+    th = threading.Thread(
+        target=lambda: result.update(record(RecordConfig(BOX, out), settings, stop))
+    )
+    th.start()
+    sent: list[tuple[str, bytes]] = []
+    try:
+        with _session(router) as s:
+            pubs = {
+                c: s.declare_publisher(wire.key_markers(BOX, c)) for c in ("cam0", "cam1", "cam2")
+            }
+            for p in pubs.values():
+                _wait_for_subscriber(p)
+            time.sleep(0.3)
+            for seq in range(60):
+                for cam, p in pubs.items():
+                    payload = _markers(cam, seq)
+                    p.put(payload)
+                    sent.append((wire.key_markers(BOX, cam), payload))
+                time.sleep(1 / 60)
+            time.sleep(0.3)
+            for p in pubs.values():
+                p.undeclare()
+    finally:
+        stop.set()
+        th.join(10)
+    recorded, info = read_recording(out)
+    assert info.complete and result["messages"] == len(sent) == 180
+    assert [(m.key, m.payload) for m in recorded] == sent
+    span_s = (recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9
+
+    heard: list[tuple[str, bytes]] = []
+    with _session(router) as s:
+        sub = s.declare_subscriber(wire.key_all(BOX), lambda smp: heard.append(
+            (str(smp.key_expr), smp.payload.to_bytes())))  # fmt: skip
+        time.sleep(0.3)
+        summary = replay(ReplayConfig(out, speed=2.0), settings)
+        time.sleep(0.3)
+        sub.undeclare()
+    assert heard == sent
+    assert summary["published"] == 180
+    assert summary["duration_s"] >= span_s / 2.0 - 0.01  # paced, not dumped
