@@ -13,9 +13,11 @@ group) and emits the group
 
 A camera that has sent nothing for ``camera_timeout_ns`` (default 1 s) is no longer waited for;
 every camera counts as live from the grouper's first call until that timeout has passed.
-Groups of one instrument are emitted in capture order; an observation older than an emitted group
-(it would have belonged to it, or is older still) is dropped as ``stale``, and one not newer than
-the previous observation of the same camera and instrument as ``out_of_order``. ``dropped`` counts
+Groups of one instrument are emitted in capture order. An observation that belongs to an instant
+already emitted (within ``window_ns`` after, or anywhere before, the newest emitted group's first
+observation, from a camera that had not reported for it) is dropped as ``stale``; one not newer
+than the previous observation of the same camera and instrument as ``out_of_order``. A camera
+that did report for the emitted instant is simply on its next frame and starts a new group. ``dropped`` counts
 both, plus ``unknown_camera``.
 """
 
@@ -71,6 +73,7 @@ class _Pending:
 class _InstState:
     pending: list[_Pending] = field(default_factory=list)
     last_emitted_anchor_ns: int | None = None
+    last_emitted_reported: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
     last_t_by_cam: dict[int, int] = field(default_factory=dict)
 
 
@@ -160,6 +163,7 @@ class Grouper:
         if (
             st.last_emitted_anchor_ns is not None
             and t_ns <= st.last_emitted_anchor_ns + self.window_ns
+            and not st.last_emitted_reported[c]
         ):
             if uv is not None:
                 self.dropped["stale"] += 1
@@ -200,9 +204,9 @@ class Grouper:
                 continue
             for g in st.pending[: ready_upto + 1]:
                 complete = bool(np.all(g.reported | ~live))
-                st.last_emitted_anchor_ns = max(
-                    st.last_emitted_anchor_ns or g.anchor_ns, g.anchor_ns
-                )
+                if st.last_emitted_anchor_ns is None or g.anchor_ns >= st.last_emitted_anchor_ns:
+                    st.last_emitted_anchor_ns = g.anchor_ns
+                    st.last_emitted_reported = g.reported
                 seen = np.isfinite(g.uv_px).all(axis=1)
                 if not seen.any():
                     continue  # every camera reported the instrument unseen: nothing to emit

@@ -62,19 +62,22 @@ def test_frame_without_the_instrument_completes_its_group() -> None:
 
 
 def test_out_of_order_and_stale_observations_are_dropped_and_counted() -> None:
-    """A camera going back in time, or data for an emitted instant, is dropped."""
+    """A camera going back in time, or a late camera for an emitted instant, is dropped."""
     g = Grouper(CAMS, 16 * MS)
     t0 = 4_000 * MS
-    for c in range(3):
-        g.add(CAMS[c], "left", _uv(c), t0 + c * MS, 0, now_ns=c * MS)
-    # Late duplicate of the emitted instant (cam1 again, slightly different time): stale.
-    assert g.add("cam1", "left", _uv(1), t0 + 5 * MS, 0, now_ns=4 * MS) == []
+    g.add("cam0", "left", _uv(0), t0, 0, now_ns=0)
+    g.add("cam1", "left", _uv(1), t0 + MS, 0, now_ns=MS)
+    assert len(g.flush(17 * MS)) == 1  # window expired without cam2
+    # cam2's observation of that instant arrives after it was published: stale.
+    assert g.add("cam2", "left", _uv(2), t0 + 5 * MS, 0, now_ns=18 * MS) == []
     assert g.dropped["stale"] == 1
-    # Next frame from cam0, then an older cam0 frame: out of order.
-    g.add("cam0", "left", _uv(0), t0 + 33 * MS, 0, now_ns=33 * MS)
-    g.add("cam0", "left", _uv(0), t0 + 30 * MS, 0, now_ns=34 * MS)
+    # cam0 reported for the emitted instant, so a frame 10 ms later is its next frame, not stale.
+    g.add("cam0", "left", _uv(0), t0 + 10 * MS, 0, now_ns=19 * MS)
+    assert g.dropped["stale"] == 1 and g.n_pending == 1
+    # An older cam0 frame than the last one: out of order.
+    g.add("cam0", "left", _uv(0), t0 + 8 * MS, 0, now_ns=20 * MS)
     assert g.dropped["out_of_order"] == 1
-    g.add("cam9", "left", _uv(0), t0 + 40 * MS, 0, now_ns=35 * MS)
+    g.add("cam9", "left", _uv(0), t0 + 40 * MS, 0, now_ns=21 * MS)
     assert g.dropped["unknown_camera"] == 1
 
 
