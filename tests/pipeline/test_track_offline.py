@@ -1,0 +1,52 @@
+"""`portcas track` over image folders rendered by the virtual box writes CSV close to truth."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from portcas.box import load_box
+from services.virtualbox.render import VirtualCamera
+from services.virtualbox.trajectory import parse_trajectory
+
+
+def test_track_image_folders_to_csv(tmp_path: Path) -> None:
+    """20 frames per camera of a slow move: CSV rows within 0.5 mm of the rendered truth."""
+    box = load_box()
+    traj = parse_trajectory("circle:speed_mm_s=30", box)
+    fps = 30.0
+    truth = {}
+    for cam in box.cameras:
+        folder = tmp_path / cam.id
+        folder.mkdir()
+        vcam = VirtualCamera(cam, box, seed=3)
+        for k in range(20):
+            tips = traj.tips_at(k / fps)
+            truth[k] = tips
+            cv2.imwrite(str(folder / f"{k:04d}.png"), vcam.render(tips))
+    out = tmp_path / "tracks.csv"
+    cmd = [sys.executable, "-m", "portcas.cli", "track", "--out", str(out), "--no-filter",
+           *(f"--source={c.id}={tmp_path / c.id}" for c in box.cameras)]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-1000:]
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) >= 30
+    errs = []
+    for row in rows:
+        k = round(float(row["t_s"]) * fps)
+        p = np.array([float(row["x_mm"]), float(row["y_mm"]), float(row["z_mm"])])
+        errs.append(np.linalg.norm(p - truth[k][row["instrument"]]))
+        assert len(row["cameras"].split(";")) >= 2
+    assert float(np.median(errs)) < 0.5
+
+
+def test_track_rejects_a_single_camera(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "portcas.cli", "track", "--out", str(tmp_path / "x.csv"),
+                        "--source", f"cam0={tmp_path}"], capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2
+    assert "at least 2 cameras" in r.stderr
