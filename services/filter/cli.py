@@ -62,7 +62,9 @@ def config_from_args(args: argparse.Namespace) -> FilterNodeConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from portcas.session import settings_from_args
+    from portcas.session import install_sigterm, settings_from_args
+
+    install_sigterm()  # before the heavy imports, so an early SIGTERM is a clean stop too
     from services.filter.node import run
 
     return run(config_from_args(args), settings_from_args(args))

@@ -10,6 +10,7 @@ poses on the transition and then once a second. Timer poses carry ``t_obs_pub_ns
 
 The shaft direction is the unit vector from the instrument's port (box file) to the filtered tip.
 
+Counters: ``init``, ``update``, ``reinit``, ``rejected_by_gate`` (outliers), ``stale``.
 Rejected (counted in ``rejected``, logged at most once a second, never fatal): payloads that are
 not a valid ``Raw`` (malformed msgpack, NaN, wrong types), keys that are not ``raw`` keys, a box
 or instrument that differs between key and message, an instrument not in the box.
@@ -33,7 +34,7 @@ import numpy as np
 from portcas import wire
 from portcas.box import Box, load_box
 from portcas.errors import ConfigError, WireFormatError
-from portcas.session import Node, ZenohSettings, fetch_box, session_scope
+from portcas.session import Node, ZenohSettings, fetch_box, install_sigterm, session_scope
 from services.filter.core import FilterBank, FilterConfig, FilterOutput
 
 log = logging.getLogger("portcas.filter")
@@ -118,7 +119,8 @@ class FilterNode:
         except (WireFormatError, ConfigError) as exc:
             self.node.reject(exc, key)
             return
-        self.node.count(out.event)
+        # "rejected" is the node's counter of bad messages; gate rejections are counted apart.
+        self.node.count("rejected_by_gate" if out.event == "rejected" else out.event)
         track = self.tracks[msg.inst]
         if out.event == "stale":
             return
@@ -201,6 +203,7 @@ def run(
     config: FilterNodeConfig, settings: ZenohSettings, stop: threading.Event | None = None
 ) -> int:
     """Run the node until SIGTERM / Ctrl-C (or until ``stop`` is set, for in-process use)."""
+    install_sigterm()
     box = resolve_box(config, settings)
     box_id = config.box_id or box.id
     if box.id != box_id:
