@@ -156,7 +156,7 @@ class FilterOutput:
 
 def _floor_cov(R_mm2: np.ndarray, floor_mm2: float) -> np.ndarray:
     """Symmetrise ``R_mm2`` and raise its eigenvalues to at least ``floor_mm2``."""
-    R = 0.5 * (R_mm2 + R_mm2.T)
+    R: np.ndarray = 0.5 * (R_mm2 + R_mm2.T)
     w, V = np.linalg.eigh(R)
     if np.all(w >= floor_mm2):
         return R
@@ -385,10 +385,14 @@ class TipFilter:
         x, P = self._damped(t_ns)
         return self._output(t_ns, x, P, False, d, event)
 
-    def _distance(self, x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> float:
+    def _innovation(self, x: np.ndarray, P: np.ndarray, z: np.ndarray,
+                    R: np.ndarray) -> tuple[float, float]:  # fmt: skip
+        """Mahalanobis distance of ``z`` from the prior (x, P) and its Gaussian log-likelihood."""
         y = z - (self._H @ x).ravel()
         S = self._H @ P @ self._H.T + R
-        return math.sqrt(max(float(y @ np.linalg.solve(S, y)), 0.0))
+        m2 = max(float(y @ np.linalg.solve(S, y)), 0.0)
+        _, logdet = np.linalg.slogdet(S)
+        return math.sqrt(m2), -0.5 * (m2 + float(logdet) + 3.0 * math.log(2.0 * math.pi))
 
     def _update(self, t_ns: int, z: np.ndarray, R: np.ndarray) -> FilterOutput:
         c = self.config
@@ -402,10 +406,12 @@ class TipFilter:
         Ps = [kf.P for kf in self._kfs]
         mixed = [_merge(xs, Ps, omega[:, j]) for j in range(len(self._kfs))]
         d = math.inf
-        for kind, kf, (x0, P0) in zip(self._kinds, self._kfs, mixed, strict=True):
+        loglik = np.empty(len(self._kfs))
+        for i, (kind, kf, (x0, P0)) in enumerate(zip(self._kinds, self._kfs, mixed, strict=True)):
             kf.x, kf.P = x0, P0
             kf.predict(F=self._F(kind, dt_s), Q=self._Q(kind, dt_s))
-            d = min(d, self._distance(kf.x, kf.P, z, R))
+            d_i, loglik[i] = self._innovation(kf.x, kf.P, z, R)
+            d = min(d, d_i)
         if d > c.gate_sigma:
             for kf, (x, P) in zip(self._kfs, saved, strict=True):
                 kf.x, kf.P = x, P
@@ -414,10 +420,8 @@ class TipFilter:
                 return self._initialise(t_ns, z, R, "reinit", d)
             return self._extrapolate(t_ns, d=d, event="rejected")
         zc = z.reshape(3, 1)
-        loglik = np.empty(len(self._kfs))
-        for i, kf in enumerate(self._kfs):
+        for kf in self._kfs:
             kf.update(zc, R=R)
-            loglik[i] = kf.log_likelihood
         w = cbar * np.exp(loglik - loglik.max())
         self._mu = w / w.sum() if np.isfinite(w.sum()) and w.sum() > 0 else cbar
         self._x, self._P = _merge([kf.x for kf in self._kfs], [kf.P for kf in self._kfs], self._mu)

@@ -191,7 +191,7 @@ def resolve_box(config: FilterNodeConfig, settings: ZenohSettings) -> Box:
     box_id = config.box_id or default.id
     try:
         with session_scope(settings) as session:
-            box = fetch_box(session, box_id, timeout_s=config.fetch_timeout_s)
+            box: Box = fetch_box(session, box_id, timeout_s=config.fetch_timeout_s)
         log.info("box %s fetched from %s", box_id, wire.key_config_box(box_id))
         return box
     except ConfigError as exc:
