@@ -1,0 +1,642 @@
+"""Procedural, seeded anatomy of the hepatocystic region (pure: numpy, tetgen, trimesh).
+
+Patient frame, millimetres: x to the patient's left as seen by the trainee (the trainee's right),
+y away from the trainee, z up -- the same axes as the box frame, so the default box-to-patient
+mapping is the identity. Nothing here talks to pybullet; ``services.simulator.physics`` loads what
+this module builds.
+
+Contents of an ``Anatomy``:
+
+* ``liver``: a static, slightly lumpy ellipsoid (surface mesh).
+* ``gallbladder``: a pear-shaped FEM tetrahedral mesh (``nodes_mm`` (N, 3), ``tets`` (M, 4), every
+  tet positively oriented) of ~200 simulation nodes, plus a finer render surface. Its local frame
+  (neck point, long axis ``u``, liver-bed direction ``b``) gives each node an axial coordinate
+  ``t`` (0 at the neck / Hartmann's pouch, 1 at the fundus).
+* ``attachments``: gallbladder surface nodes on the liver-bed side; these are the cystic plate.
+* ``structures``: tubular structures as polylines with a radius: cystic duct and cystic artery
+  (entering the gallbladder; their first point is the gallbladder end), common hepatic duct,
+  common bile duct, right hepatic artery.
+* ``strands``: connective tissue and fat of the hepatocystic triangle as segments; strands that lie
+  over a structure ``cover`` it (the structure is not seen until they are divided).
+
+Scenarios: ``normal``; ``short_duct`` (a short cystic duct: the common bile duct lies close to the
+gallbladder neck); ``crossing_artery`` (the right hepatic artery loops through the triangle close to
+the neck -- a "caterpillar hump" -- and gives a short cystic artery). ``random`` picks one from the
+seed. The seed also jitters every landmark by a few millimetres and draws the strands.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from portcas.errors import ConfigError
+
+SCENARIOS = ("normal", "short_duct", "crossing_artery")
+
+# Realistic colours (linear RGBA 0-1).
+COLOURS: dict[str, tuple[float, float, float, float]] = {
+    "liver": (0.45, 0.11, 0.09, 1.0),
+    "gallbladder": (0.36, 0.52, 0.30, 1.0),
+    "duct": (0.80, 0.76, 0.52, 1.0),
+    "artery": (0.78, 0.28, 0.26, 1.0),
+    "fat": (0.93, 0.80, 0.36, 1.0),
+    "attachment": (0.90, 0.82, 0.74, 1.0),
+    "wall": (0.66, 0.45, 0.40, 1.0),
+    "clip": (0.78, 0.78, 0.84, 1.0),
+    "burn": (0.20, 0.16, 0.12, 1.0),
+    "blood": (0.55, 0.02, 0.03, 1.0),
+}
+
+
+# ---------------------------------------------------------------- meshes
+
+
+@dataclass(frozen=True)
+class TetMesh:
+    """A tetrahedral mesh: ``nodes_mm`` (N, 3), ``tets`` (M, 4) int, positive orientation."""
+
+    nodes_mm: np.ndarray
+    tets: np.ndarray
+
+    @property
+    def n_nodes(self) -> int:
+        return int(len(self.nodes_mm))
+
+    def volumes_mm3(self) -> np.ndarray:
+        return tet_volumes_mm3(self.nodes_mm, self.tets)
+
+    def edges(self) -> np.ndarray:
+        """Unique undirected edges (E, 2) of all tets."""
+        t = self.tets
+        e = np.concatenate([t[:, [0, 1]], t[:, [0, 2]], t[:, [0, 3]], t[:, [1, 2]], t[:, [1, 3]],
+                            t[:, [2, 3]]])  # fmt: skip
+        e.sort(axis=1)
+        return np.unique(e, axis=0)
+
+
+@dataclass(frozen=True)
+class SurfaceMesh:
+    """A triangle surface: ``vertices_mm`` (V, 3), ``faces`` (F, 3) int, outward winding."""
+
+    vertices_mm: np.ndarray
+    faces: np.ndarray
+
+
+def tet_volumes_mm3(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volumes (M,) of tets (M, 4) over nodes (N, 3); positive = right-handed."""
+    a, b, c, d = (nodes_mm[tets[:, i]] for i in range(4))
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0  # type: ignore[no-any-return]
+
+
+def orient_tets(nodes_mm: np.ndarray, tets: np.ndarray, min_volume_mm3: float = 1e-3) -> np.ndarray:
+    """Tets with every negative one flipped and degenerate ones (|V| < min) dropped."""
+    tets = np.array(tets, dtype=np.int64)
+    vol = tet_volumes_mm3(nodes_mm, tets)
+    neg = vol < 0
+    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    return tets[np.abs(vol) >= min_volume_mm3]
+
+
+def write_vtk(path: str | Path, nodes: np.ndarray, tets: np.ndarray) -> Path:
+    """Legacy ASCII VTK unstructured grid of tets in the form pybullet's loader accepts.
+
+    One point per line and ``4 i j k l`` cells (meshio's output is rejected by pybullet). The
+    coordinates are written as given; the caller chooses the unit.
+    """
+    p = Path(path)
+    lines = ["# vtk DataFile Version 2.0", "portcas tetrahedral mesh", "ASCII",
+             "DATASET UNSTRUCTURED_GRID", f"POINTS {len(nodes)} double"]  # fmt: skip
+    lines += [f"{q[0]:.7f} {q[1]:.7f} {q[2]:.7f}" for q in np.asarray(nodes, dtype=np.float64)]
+    lines.append(f"CELLS {len(tets)} {5 * len(tets)}")
+    lines += [f"4 {t[0]} {t[1]} {t[2]} {t[3]}" for t in np.asarray(tets, dtype=np.int64)]
+    lines.append(f"CELL_TYPES {len(tets)}")
+    lines += ["10"] * len(tets)
+    p.write_text("\n".join(lines) + "\n", encoding="ascii")
+    return p
+
+
+def read_vtk(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read back what ``write_vtk`` wrote: nodes (N, 3) and tets (M, 4)."""
+    words = Path(path).read_text(encoding="ascii").split()
+    i = words.index("POINTS")
+    n = int(words[i + 1])
+    nodes = np.array(words[i + 3 : i + 3 + 3 * n], dtype=np.float64).reshape(n, 3)
+    j = words.index("CELLS")
+    m = int(words[j + 1])
+    cells = np.array(words[j + 3 : j + 3 + 5 * m], dtype=np.int64).reshape(m, 5)
+    return nodes, cells[:, 1:]
+
+
+def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> Path:
+    """Wavefront OBJ of a triangle mesh (coordinates as given)."""
+    p = Path(path)
+    lines = [f"v {q[0]:.7f} {q[1]:.7f} {q[2]:.7f}" for q in np.asarray(vertices, dtype=np.float64)]
+    lines += [f"f {f[0] + 1} {f[1] + 1} {f[2] + 1}" for f in np.asarray(faces, dtype=np.int64)]
+    p.write_text("\n".join(lines) + "\n", encoding="ascii")
+    return p
+
+
+# ---------------------------------------------------------------- gallbladder
+
+
+@dataclass(frozen=True)
+class GallbladderShape:
+    """Pear-shaped body of revolution about the axis from the neck to the fundus."""
+
+    neck_mm: np.ndarray
+    axis: np.ndarray  # u, unit, neck -> fundus
+    bed_dir: np.ndarray  # b, unit, perpendicular to u, towards the liver bed
+    length_mm: float = 72.0
+    r_neck_mm: float = 5.5
+    r_max_mm: float = 14.0
+
+    @property
+    def side_dir(self) -> np.ndarray:
+        return np.cross(self.axis, self.bed_dir)  # type: ignore[no-any-return]
+
+    def radius_mm(self, t: np.ndarray) -> np.ndarray:
+        """Radius (mm) at axial coordinates ``t`` (0 neck .. 1 fundus)."""
+        t = np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0)
+        body = self.r_neck_mm + (self.r_max_mm - self.r_neck_mm) * np.sin(
+            0.5 * np.pi * np.minimum(t / 0.62, 1.0)
+        )
+        r_top = self.r_max_mm
+        cap = r_top * np.sqrt(np.clip(1.0 - ((t - 0.8) / 0.2) ** 2, 0.0, 1.0))
+        return np.where(t <= 0.8, body, cap)  # type: ignore[no-any-return]
+
+    def point(
+        self, t: np.ndarray, angle_rad: np.ndarray, radial: np.ndarray | float = 1.0
+    ) -> np.ndarray:
+        """Points (N, 3) at axial ``t``, angle about the axis (0 = bed side) and radial fraction."""
+        t = np.asarray(t, dtype=np.float64)
+        a = np.asarray(angle_rad, dtype=np.float64)
+        r = self.radius_mm(t) * radial
+        return (
+            self.neck_mm
+            + (t * self.length_mm)[..., None] * self.axis
+            + (r * np.cos(a))[..., None] * self.bed_dir
+            + (r * np.sin(a))[..., None] * self.side_dir
+        )
+
+    def local(self, p_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Axial coordinate ``t`` and radial distance (mm) of points (N, 3)."""
+        d = np.atleast_2d(p_mm) - self.neck_mm
+        along = d @ self.axis
+        radial = np.linalg.norm(d - along[:, None] * self.axis, axis=1)
+        return along / self.length_mm, radial
+
+    def depth_inside_mm(self, p_mm: np.ndarray) -> np.ndarray:
+        """How far (mm) points (N, 3) lie inside the rest shape (negative = outside)."""
+        t, radial = self.local(p_mm)
+        inside_axis = (t >= 0) & (t <= 1)
+        return np.where(inside_axis, self.radius_mm(t) - radial, -np.inf)  # type: ignore[no-any-return]
+
+    def surface(self, n_around: int, n_along: int) -> SurfaceMesh:
+        """Closed triangle surface with a pole at each end; outward winding."""
+        ts = np.linspace(0.0, 1.0, n_along)[1:-1]
+        angles = 2 * np.pi * np.arange(n_around) / n_around
+        T, A = np.meshgrid(ts, angles, indexing="ij")
+        ring = self.point(T.ravel(), A.ravel())
+        verts = np.vstack(
+            [self.neck_mm[None], ring, (self.neck_mm + self.length_mm * self.axis)[None]]
+        )
+        n_rings = len(ts)
+        faces: list[list[int]] = []
+        k = np.arange(n_around)
+        for j in k:
+            faces.append([0, 1 + (j + 1) % n_around, 1 + j])
+        for i in range(n_rings - 1):
+            for j in k:
+                a = 1 + i * n_around + j
+                b = 1 + i * n_around + (j + 1) % n_around
+                faces += [[a, b, b + n_around], [a, b + n_around, a + n_around]]
+        last = len(verts) - 1
+        base = 1 + (n_rings - 1) * n_around
+        for j in k:
+            faces.append([last, base + j, base + (j + 1) % n_around])
+        f = np.asarray(faces, dtype=np.int64)
+        # Make the winding outward whatever the handedness of (u, b, side).
+        centre = verts.mean(axis=0)
+        tri = verts[f]
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        if np.sum(np.einsum("ij,ij->i", normal, tri.mean(axis=1) - centre)) < 0:
+            f = f[:, [0, 2, 1]]
+        return SurfaceMesh(verts, f)
+
+
+def tetrahedralize(surface: SurfaceMesh, minratio: float = 1.8) -> TetMesh:
+    """Quality tet mesh of a closed surface with tetgen; every tet positively oriented."""
+    import tetgen
+
+    tg = tetgen.TetGen(np.asarray(surface.vertices_mm, dtype=np.float64),
+                       np.asarray(surface.faces, dtype=np.int32))  # fmt: skip
+    nodes, tets = tg.tetrahedralize(quality=True, minratio=minratio)[:2]
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tets = orient_tets(nodes, np.asarray(tets))
+    used = np.unique(tets)
+    if len(used) != len(nodes):
+        remap = -np.ones(len(nodes), dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        nodes, tets = nodes[used], remap[tets]
+    return TetMesh(nodes, tets)
+
+
+@dataclass(frozen=True)
+class Gallbladder:
+    shape: GallbladderShape
+    mesh: TetMesh
+    render: SurfaceMesh
+    t_axial: np.ndarray  # (N,) axial coordinate of each node
+    surface_nodes: np.ndarray  # indices of nodes on the boundary
+
+
+def build_gallbladder(shape: GallbladderShape, n_around: int = 12, n_along: int = 15,
+                      render_around: int = 36, render_along: int = 48) -> Gallbladder:  # fmt: skip
+    coarse = shape.surface(n_around, n_along)
+    mesh = tetrahedralize(coarse)
+    t_axial, radial = shape.local(mesh.nodes_mm)
+    on_surface = np.abs(radial - shape.radius_mm(t_axial)) < 0.3
+    on_surface |= (t_axial < 1e-6) | (t_axial > 1 - 1e-6)
+    return Gallbladder(shape, mesh, shape.surface(render_around, render_along), t_axial,
+                       np.flatnonzero(on_surface))  # fmt: skip
+
+
+# ---------------------------------------------------------------- liver and tubes
+
+
+@dataclass(frozen=True)
+class Liver:
+    centre_mm: np.ndarray
+    radii_mm: np.ndarray
+    mesh: SurfaceMesh
+
+    def depth_inside_mm(self, p_mm: np.ndarray) -> np.ndarray:
+        """Approximate penetration depth (mm) of points (N, 3) into the ellipsoid (<0 outside)."""
+        q = (np.atleast_2d(p_mm) - self.centre_mm) / self.radii_mm
+        rho = np.linalg.norm(q, axis=1)
+        return (1.0 - rho) * float(np.min(self.radii_mm))  # type: ignore[no-any-return]
+
+
+def build_liver(centre_mm: np.ndarray, radii_mm: np.ndarray, rng: np.random.Generator) -> Liver:
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    v = np.asarray(sphere.vertices, dtype=np.float64)
+    # Low-frequency lumps (about 4 % of the radius) so the surface does not look machined.
+    k = rng.normal(size=(4, 3))
+    phase = rng.uniform(0, 2 * np.pi, 4)
+    bump = 1.0 + 0.04 * np.sum(np.sin(v @ k.T * 2.0 + phase), axis=1) / 2.0
+    verts = centre_mm + v * bump[:, None] * radii_mm
+    return Liver(np.asarray(centre_mm, float), np.asarray(radii_mm, float),
+                 SurfaceMesh(verts, np.asarray(sphere.faces, dtype=np.int64)))  # fmt: skip
+
+
+def smooth_polyline(control_mm: np.ndarray, n: int = 24) -> np.ndarray:
+    """Catmull-Rom spline through control points (K, 3), resampled to ``n`` points."""
+    c = np.asarray(control_mm, dtype=np.float64)
+    ext = np.vstack([2 * c[0] - c[1], c, 2 * c[-1] - c[-2]])
+    pts = []
+    seg = len(c) - 1
+    for s in np.linspace(0, seg, n):
+        i = min(int(s), seg - 1)
+        u = s - i
+        p0, p1, p2, p3 = ext[i], ext[i + 1], ext[i + 2], ext[i + 3]
+        pts.append(0.5 * ((2 * p1) + (-p0 + p2) * u + (2 * p0 - 5 * p1 + 4 * p2 - p3) * u**2
+                          + (-p0 + 3 * p1 - 3 * p2 + p3) * u**3))  # fmt: skip
+    return np.asarray(pts)
+
+
+@dataclass(frozen=True)
+class Structure:
+    """A tubular structure: polyline ``points_mm`` (K, 3) from its gallbladder (or proximal) end."""
+
+    name: str
+    kind: str  # "duct" or "artery"
+    points_mm: np.ndarray
+    radius_mm: float
+    enters_gallbladder: bool
+    critical: bool  # clipping / cutting / burning it is a major injury (the bile ducts)
+    label: str
+
+    @property
+    def colour(self) -> tuple[float, float, float, float]:
+        return COLOURS["duct"] if self.kind == "duct" else COLOURS["artery"]
+
+    def arc_lengths_mm(self) -> np.ndarray:
+        d = np.linalg.norm(np.diff(self.points_mm, axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(d)])  # type: ignore[no-any-return]
+
+    def point_at(self, s: float) -> np.ndarray:
+        """Point at fraction ``s`` (0 = first point) of the length."""
+        arc = self.arc_lengths_mm()
+        target = float(np.clip(s, 0.0, 1.0)) * arc[-1]
+        return np.array([np.interp(target, arc, self.points_mm[:, i]) for i in range(3)])
+
+    def tangent_at(self, s: float) -> np.ndarray:
+        a, b = self.point_at(max(0.0, s - 0.02)), self.point_at(min(1.0, s + 0.02))
+        return (b - a) / max(float(np.linalg.norm(b - a)), 1e-9)  # type: ignore[no-any-return]
+
+
+def tube_mesh(points_mm: np.ndarray, radius_mm: float, n_around: int = 10) -> SurfaceMesh:
+    """A tube surface along a polyline (K, 3), open ends capped by fans."""
+    p = np.asarray(points_mm, dtype=np.float64)
+    tang = np.gradient(p, axis=0)
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(tang[0, 2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    verts = []
+    n1 = np.cross(tang[0], ref)
+    n1 /= np.linalg.norm(n1)
+    ang = 2 * np.pi * np.arange(n_around) / n_around
+    for i in range(len(p)):
+        n1 = n1 - (n1 @ tang[i]) * tang[i]  # parallel transport keeps the rings untwisted
+        n1 /= np.linalg.norm(n1)
+        n2 = np.cross(tang[i], n1)
+        verts.append(p[i] + radius_mm * (np.cos(ang)[:, None] * n1 + np.sin(ang)[:, None] * n2))
+    v = np.vstack(verts + [p[:1], p[-1:]])
+    faces = []
+    K = len(p)
+    for i in range(K - 1):
+        for j in range(n_around):
+            a = i * n_around + j
+            b = i * n_around + (j + 1) % n_around
+            faces += [[a, b, b + n_around], [a, b + n_around, a + n_around]]
+    c0, c1 = K * n_around, K * n_around + 1
+    for j in range(n_around):
+        faces.append([c0, (j + 1) % n_around, j])
+        faces.append([c1, (K - 1) * n_around + j, (K - 1) * n_around + (j + 1) % n_around])
+    return SurfaceMesh(v, np.asarray(faces, dtype=np.int64))
+
+
+# ---------------------------------------------------------------- strands
+
+
+@dataclass(frozen=True)
+class Strands:
+    """Connective tissue / fat bands: segments ``p0_mm``, ``p1_mm`` (S, 3) with radii (S,).
+
+    ``covers`` (S,) is the index of the structure a strand lies over (-1 for none); ``region`` is
+    "triangle" for everything in the hepatocystic triangle.
+    """
+
+    p0_mm: np.ndarray
+    p1_mm: np.ndarray
+    radius_mm: np.ndarray
+    covers: np.ndarray
+
+    def __len__(self) -> int:
+        return int(len(self.p0_mm))
+
+    @property
+    def midpoints_mm(self) -> np.ndarray:
+        return (self.p0_mm + self.p1_mm) / 2.0  # type: ignore[no-any-return]
+
+
+def point_polyline_distance_mm(p_mm: np.ndarray, poly_mm: np.ndarray) -> np.ndarray:
+    """Distance (N,) of points (N, 3) to a polyline (K, 3)."""
+    p = np.atleast_2d(p_mm)
+    a, b = poly_mm[:-1], poly_mm[1:]
+    ab = b - a
+    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    t = np.clip(np.einsum("nkj,kj->nk", p[:, None, :] - a[None], ab) / denom, 0.0, 1.0)
+    closest = a[None] + t[..., None] * ab[None]
+    return np.min(np.linalg.norm(p[:, None, :] - closest, axis=2), axis=1)  # type: ignore[no-any-return]
+
+
+def segment_segment_distance_mm(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray,
+                                q1: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Closest distance between segments p0-p1 and q0-q1 (broadcast over leading axes, (..., 3))."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.einsum("...i,...i->...", d1, d1)
+    e = np.einsum("...i,...i->...", d2, d2)
+    f = np.einsum("...i,...i->...", d2, r)
+    c = np.einsum("...i,...i->...", d1, r)
+    b = np.einsum("...i,...i->...", d1, d2)
+    eps = 1e-12
+    denom = a * e - b * b
+    s = np.where(denom > eps, np.clip((b * f - c * e) / np.maximum(denom, eps), 0, 1), 0.0)
+    s = np.where(a > eps, s, 0.0)
+    t = np.where(e > eps, (b * s + f) / np.maximum(e, eps), 0.0)
+    # Clamp t and recompute s where t left [0, 1].
+    t_c = np.clip(t, 0, 1)
+    s = np.where(
+        t != t_c, np.where(a > eps, np.clip((t_c * b - c) / np.maximum(a, eps), 0, 1), 0.0), s
+    )
+    c1 = p0 + s[..., None] * d1
+    c2 = q0 + t_c[..., None] * d2
+    return np.linalg.norm(c1 - c2, axis=-1)  # type: ignore[no-any-return]
+
+
+# ---------------------------------------------------------------- the whole scene
+
+
+@dataclass(frozen=True)
+class Anatomy:
+    scenario: str
+    seed: int
+    liver: Liver
+    gallbladder: Gallbladder
+    attachments: np.ndarray  # node indices of the cystic-plate attachment
+    attachment_lower_third: np.ndarray  # (A,) bool
+    structures: tuple[Structure, ...]
+    strands: Strands
+    view_target_mm: np.ndarray
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def structure(self, name: str) -> Structure:
+        for s in self.structures:
+            if s.name == name:
+                return s
+        raise ConfigError(
+            f"anatomy has no structure {name!r}; it has {[s.name for s in self.structures]}"
+        )
+
+    def structure_index(self, name: str) -> int:
+        return [s.name for s in self.structures].index(self.structure(name).name)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)  # type: ignore[no-any-return]
+
+
+def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
+    """The hepatocystic region for ``scenario`` (one of ``SCENARIOS`` or ``random``), seeded."""
+    if scenario == "random":
+        scenario = SCENARIOS[int(np.random.default_rng(seed).integers(len(SCENARIOS)))]
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"scenario {scenario!r}; expected one of {[*SCENARIOS, 'random']}")
+    rng = np.random.default_rng(seed)
+
+    def jit(p: list[float] | np.ndarray, mm: float = 1.5) -> np.ndarray:
+        return np.asarray(p, dtype=np.float64) + rng.uniform(-mm, mm, 3)
+
+    # Gallbladder: neck low on the trainee's left, fundus up to the right under the liver.
+    neck = jit([-12.0, 6.0, 30.0])
+    fundus = jit([48.0, 24.0, 52.0], 2.5)
+    axis = _unit(fundus - neck)
+    up = np.array([0.0, 0.35, 1.0])
+    bed = _unit(up - (up @ axis) * axis)
+    shape = GallbladderShape(neck, axis, bed, length_mm=float(np.linalg.norm(fundus - neck)),
+                             r_neck_mm=5.5, r_max_mm=float(rng.uniform(13.0, 15.0)))  # fmt: skip
+    gb = build_gallbladder(shape)
+
+    # Liver: its underside runs along the gallbladder's bed side (the gallbladder sits in the bed).
+    radii = np.array([110.0, 70.0, 30.0])
+    mid = shape.point(np.array([0.55]), np.array([0.0]))[0]
+    centre = np.array([5.0, mid[1] + 48.0, 0.0])
+    q = (mid[:2] - centre[:2]) / radii[:2]
+    centre[2] = mid[2] + 1.5 + radii[2] * np.sqrt(max(1.0 - float(q @ q), 0.05))
+    liver = build_liver(centre, radii, rng)
+
+    # Cystic plate: bed-side surface nodes between the neck and the fundus.
+    d = gb.mesh.nodes_mm - shape.neck_mm
+    radial = d - np.outer(d @ shape.axis, shape.axis)
+    rn = np.linalg.norm(radial, axis=1)
+    cos_bed = np.where(rn > 1e-6, (radial @ shape.bed_dir) / np.maximum(rn, 1e-6), 0.0)
+    surf = np.zeros(len(d), dtype=bool)
+    surf[gb.surface_nodes] = True
+    att = np.flatnonzero(surf & (cos_bed > 0.55) & (gb.t_axial > 0.1) & (gb.t_axial < 0.93))
+    lower = gb.t_axial[att] < 1.0 / 3.0
+    # Lift the liver until no attachment lies inside it: the bed touches, never overlaps.
+    depth = float(np.max(liver.depth_inside_mm(gb.mesh.nodes_mm[att])))
+    if depth > -0.5:
+        liver = build_liver(
+            centre + np.array([0.0, 0.0, depth + 0.5]), radii, np.random.default_rng(seed)
+        )
+
+    # Tubular structures. Cystic duct leaves the neck and joins the hepatic duct at the junction.
+    neck_tip = shape.neck_mm
+    if scenario == "short_duct":
+        junction = jit([-27.0, 4.0, 22.0], 1.0)
+        cd_ctrl = [neck_tip, (neck_tip + junction) / 2 + np.array([0, -1.0, -1.0]), junction]
+        duct_x = junction[0]
+    else:
+        junction = jit([-48.0, 3.0, 17.0])
+        cd_ctrl = [neck_tip, neck_tip + np.array([-14.0, -2.0, -5.0]),
+                   neck_tip + np.array([-26.0, -3.0, -10.0]), junction]  # fmt: skip
+        duct_x = junction[0]
+    cystic_duct = Structure("cystic_duct", "duct", smooth_polyline(np.asarray(cd_ctrl), 20), 2.2,
+                            True, False, "cystic duct")  # fmt: skip
+    hilum = jit([duct_x - 3.0, 32.0, 58.0])
+    chd = Structure("common_hepatic_duct", "duct",
+                    smooth_polyline(np.array([junction, (junction + hilum) / 2 + [-2.0, 0, 0], hilum]), 16),
+                    3.2, False, True, "common hepatic duct")  # fmt: skip
+    cbd_end = junction + np.array([2.0, -10.0, -17.0])
+    cbd = Structure("common_bile_duct", "duct", smooth_polyline(np.array([junction, cbd_end]), 10),
+                    3.4, False, True, "common bile duct")  # fmt: skip
+
+    gb_artery_entry = shape.point(np.array([0.13]), np.array([0.75]))[0]  # upper side of the neck
+    if scenario == "crossing_artery":
+        # Right hepatic artery loops forward through the triangle close to the neck.
+        hump = jit([-24.0, 9.0, 38.0], 1.0)
+        rha_pts = smooth_polyline(np.array([[duct_x - 14, 36.0, 44.0], [duct_x + 4, 20.0, 40.0], hump,
+                                            [-16.0, 24.0, 46.0], [-6.0, 42.0, 56.0]]), 28)  # fmt: skip
+        branch = rha_pts[np.argmin(np.linalg.norm(rha_pts - hump, axis=1))]
+        ca_ctrl = [gb_artery_entry, (gb_artery_entry + branch) / 2 + [0, -1.0, 1.0], branch]
+        notes: tuple[str, ...] = ("right hepatic artery loops through the triangle near the neck",)
+    else:
+        rha_pts = smooth_polyline(np.array([[duct_x - 14, 38.0, 44.0], [duct_x + 6, 40.0, 47.0],
+                                            [-10.0, 46.0, 55.0]]), 16)  # fmt: skip
+        branch = rha_pts[5]
+        ca_ctrl = [gb_artery_entry, gb_artery_entry + np.array([-12.0, 6.0, 4.0]),
+                   (gb_artery_entry + branch) / 2 + np.array([-4.0, 6.0, 2.0]), branch]  # fmt: skip
+        notes = (
+            ("short cystic duct: the common bile duct is close to the neck",)
+            if scenario == "short_duct"
+            else ()
+        )
+    cystic_artery = Structure("cystic_artery", "artery", smooth_polyline(np.asarray(ca_ctrl), 18), 1.3,
+                              True, False, "cystic artery")  # fmt: skip
+    rha = Structure(
+        "right_hepatic_artery", "artery", rha_pts, 2.0, False, True, "right hepatic artery"
+    )
+    structures = (cystic_duct, cystic_artery, chd, cbd, rha)
+
+    strands = _build_strands(rng, gb, liver, structures)
+    target = (neck_tip + junction) / 2 + np.array([4.0, 4.0, 8.0])
+    return Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
+
+
+def _build_strands(rng: np.random.Generator, gb: Gallbladder, liver: Liver,
+                   structures: tuple[Structure, ...]) -> Strands:  # fmt: skip
+    """Fat and connective tissue of the hepatocystic triangle (covering strands + web)."""
+    p0s: list[np.ndarray] = []
+    p1s: list[np.ndarray] = []
+    radii: list[float] = []
+    covers: list[int] = []
+    toward_cam = np.array([0.0, -1.0, 0.25])
+    toward_cam /= np.linalg.norm(toward_cam)
+    # 1. Covering strands: short bands lying across the front of each structure in the triangle.
+    for si, s in enumerate(structures):
+        if s.name == "common_bile_duct":
+            continue
+        ss = (0.12, 0.32, 0.52, 0.72) if s.enters_gallbladder else (0.25, 0.5, 0.75)
+        if s.name == "common_hepatic_duct":
+            ss = (0.15, 0.4)
+        for s_frac in ss:
+            c = s.point_at(s_frac + rng.uniform(-0.04, 0.04))
+            tng = s.tangent_at(s_frac)
+            across = np.cross(tng, toward_cam)
+            across /= np.linalg.norm(across)
+            r = float(rng.uniform(1.8, 2.4))
+            centre = c + toward_cam * (s.radius_mm + r + 0.6)
+            half = s.radius_mm + 4.0
+            p0s.append(centre - half * across)
+            p1s.append(centre + half * across)
+            radii.append(r)
+            covers.append(si)
+    # 2. A web between the neck, the cystic duct, the artery and the liver edge.
+    cd, ca = structures[0], structures[1]
+    sources = []
+    for s_frac in np.linspace(0.15, 0.85, 5):
+        sources.append(cd.point_at(s_frac) + np.array([0.0, -0.5, cd.radius_mm + 0.8]))
+        sources.append(ca.point_at(s_frac) + np.array([0.0, -0.5, -ca.radius_mm - 0.8]))
+    neck_pts = gb.shape.point(np.linspace(0.08, 0.3, 4), np.full(4, 2.3), 1.08)
+    sources += list(neck_pts)
+    liver_pts = []
+    for x in np.linspace(cd.points_mm[-1, 0] + 4, gb.shape.neck_mm[0] + 6, 5):
+        probe = np.array([x, gb.shape.neck_mm[1] + 8.0, 0.0])
+        q = (probe[:2] - liver.centre_mm[:2]) / liver.radii_mm[:2]
+        probe[2] = (
+            liver.centre_mm[2] - liver.radii_mm[2] * np.sqrt(max(1 - float(q @ q), 0.05)) - 1.0
+        )
+        liver_pts.append(probe)
+    sources = np.asarray(sources)
+    targets = np.vstack([np.asarray(liver_pts), sources])
+    want, tries = 22, 0
+    while len(p0s) < len(covers) + want and tries < 4000:
+        tries += 1
+        a = sources[rng.integers(len(sources))]
+        b = targets[rng.integers(len(targets))]
+        length = float(np.linalg.norm(b - a))
+        if not 8.0 <= length <= 30.0:
+            continue
+        r = float(rng.uniform(1.2, 2.0))
+        ok = True
+        mid = (a + b) / 2
+        samples = a + np.linspace(0.2, 0.8, 7)[:, None] * (b - a)
+        for s in structures:
+            if np.min(point_polyline_distance_mm(samples, s.points_mm)) < s.radius_mm + r + 0.5:
+                ok = False
+                break
+            if point_polyline_distance_mm(mid[None], s.points_mm)[0] < s.radius_mm + r + 3.0:
+                ok = False
+                break
+        if not ok or np.max(gb.shape.depth_inside_mm(samples)) > -0.5:
+            continue
+        if np.max(liver.depth_inside_mm(samples)) > -0.5:
+            continue
+        if (
+            p0s
+            and np.min(np.linalg.norm(np.asarray(p0s) + np.asarray(p1s) - (a + b), axis=1)) < 4.0
+        ):
+            continue
+        p0s.append(a)
+        p1s.append(b)
+        radii.append(r)
+        covers.append(-1)
+    return Strands(
+        np.asarray(p0s), np.asarray(p1s), np.asarray(radii), np.asarray(covers, dtype=np.int64)
+    )

@@ -1,0 +1,409 @@
+"""The pybullet boundary: one client object per simulator, metres only inside this module.
+
+Everything outside speaks millimetres in the patient frame; ``to_m`` / ``to_mm`` are the one place
+where units change. The world is reset with ``RESET_USE_DEFORMABLE_WORLD`` and advanced with an
+explicit ``stepSimulation()`` at a fixed ``dt_s`` (1/240 s by default). DIRECT by default; GUI on
+request.
+
+What lives here, following the measured limits of pybullet's deformables:
+
+* the gallbladder, an FEM (Neo-Hookean) tet body loaded from our own VTK writer with a finer OBJ
+  render mesh; its bed-side nodes are anchored to the world (the cystic plate) and released one by
+  one as the hook divides them;
+* the liver, the tubes, the strands, clips and marks: static visual bodies without colliders (the
+  task layer handles contact with them, so they cost nothing in the solver);
+* per instrument and tool type a kinematic (mass 0) body with a small tip collider, moved with
+  ``resetBasePositionAndOrientation`` along the trocar -> tip line; inactive tools are parked away;
+* per instrument a collider-free "jaw" body that grasped nodes are anchored to, so grasped nodes
+  are never anchored to a body whose collider touches them.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from portcas.errors import ConfigError
+from services.simulator.anatomy import (
+    COLOURS,
+    Anatomy,
+    SurfaceMesh,
+    tube_mesh,
+    write_obj,
+    write_vtk,
+)
+
+M_PER_MM = 1e-3
+PARK_M = (0.0, 0.0, -5.0)
+TOOL_KINDS = ("grasper", "hook", "clipper", "scissors")
+
+
+def to_m(p_mm: Any) -> np.ndarray:
+    """Millimetres -> metres (the only conversion into pybullet)."""
+    return np.asarray(p_mm, dtype=np.float64) * M_PER_MM
+
+
+def to_mm(p_m: Any) -> np.ndarray:
+    """Metres -> millimetres (the only conversion out of pybullet)."""
+    return np.asarray(p_m, dtype=np.float64) / M_PER_MM
+
+
+@dataclass(frozen=True)
+class Materials:
+    """Material and contact parameters (units in the names)."""
+
+    gallbladder_mass_kg: float = 0.06
+    gallbladder_mu_pa: float = 6.0e3  # Neo-Hookean shear modulus
+    gallbladder_lambda_pa: float = 2.4e4  # Neo-Hookean first Lame parameter
+    gallbladder_damping: float = 0.02  # pybullet's Neo-Hookean damping coefficient (s)
+    gallbladder_friction: float = 0.6
+    collision_margin_mm: float = 1.2
+    tool_tip_radius_mm: float = 2.5
+    # Kinematic colliders pushed through FEM tissue make pybullet's deformable solver diverge
+    # (measured: node jumps of 30-70 mm, then blow-up); tools act through anchors by default.
+    tool_collision: bool = False
+    gravity_m_s2: float = 9.81
+
+    def __post_init__(self) -> None:
+        for name in ("gallbladder_mass_kg", "gallbladder_mu_pa", "gallbladder_lambda_pa",
+                     "collision_margin_mm", "tool_tip_radius_mm"):  # fmt: skip
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"Materials.{name} = {getattr(self, name)}; expected > 0")
+
+
+@dataclass
+class Laparoscope:
+    """The laparoscope view: orbit about ``target_mm`` (patient frame)."""
+
+    target_mm: np.ndarray
+    distance_mm: float = 150.0
+    yaw_deg: float = 0.0
+    pitch_deg: float = -24.0
+    fov_deg: float = 62.0
+
+    def move(self, yaw_deg: float, pitch_deg: float, zoom_mm: float) -> None:
+        self.yaw_deg = (self.yaw_deg + yaw_deg + 180.0) % 360.0 - 180.0
+        self.pitch_deg = float(np.clip(self.pitch_deg + pitch_deg, -89.0, 10.0))
+        self.distance_mm = float(np.clip(self.distance_mm - zoom_mm, 40.0, 400.0))
+
+
+def _quat_z_to(direction: np.ndarray) -> tuple[float, float, float, float]:
+    """Quaternion (x, y, z, w) turning +z onto ``direction``."""
+    d = direction / max(float(np.linalg.norm(direction)), 1e-12)
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(z @ d)
+    if c < -0.999999:
+        return (1.0, 0.0, 0.0, 0.0)
+    axis = np.cross(z, d)
+    w = 1.0 + c
+    q = np.array([axis[0], axis[1], axis[2], w])
+    q /= np.linalg.norm(q)
+    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+
+class Physics:
+    """The pybullet world of one simulator (owns its client; call ``close``)."""
+
+    def __init__(self, anatomy: Anatomy, instruments: tuple[str, ...], materials: Materials | None = None,
+                 gui: bool = False, dt_s: float = 1.0 / 240.0) -> None:  # fmt: skip
+        import pybullet
+        from pybullet_utils import bullet_client
+
+        if not 1e-4 <= dt_s <= 0.02:
+            raise ConfigError(f"physics dt_s = {dt_s}; expected 1e-4 to 0.02 s")
+        self.pb = pybullet
+        self.materials = materials or Materials()
+        self.dt_s = dt_s
+        self.gui = gui
+        self.anatomy = anatomy
+        self.instruments = instruments
+        self._dir = Path(tempfile.mkdtemp(prefix="portcas-sim-"))
+        self.c = bullet_client.BulletClient(
+            connection_mode=pybullet.GUI if gui else pybullet.DIRECT
+        )
+        c = self.c
+        if gui:
+            c.configureDebugVisualizer(pybullet.COV_ENABLE_GUI, 0)
+            c.configureDebugVisualizer(pybullet.COV_ENABLE_KEYBOARD_SHORTCUTS, 0)
+            c.configureDebugVisualizer(pybullet.COV_ENABLE_RENDERING, 0)
+        c.resetSimulation(pybullet.RESET_USE_DEFORMABLE_WORLD)
+        c.setTimeStep(dt_s)
+        c.setGravity(0.0, 0.0, -self.materials.gravity_m_s2)
+        self._build_static()
+        self._build_gallbladder()
+        self._build_tools()
+        if gui:
+            c.configureDebugVisualizer(pybullet.COV_ENABLE_RENDERING, 1)
+        self.n_steps = 0
+
+    # ---------------------------------------------------------------- building
+    def _mesh_body(self, mesh: SurfaceMesh, rgba: tuple[float, ...]) -> int:
+        vs = self.c.createVisualShape(
+            self.pb.GEOM_MESH, vertices=to_m(mesh.vertices_mm).tolist(),
+            indices=np.asarray(mesh.faces, dtype=np.int64).ravel().tolist(), rgbaColor=list(rgba),
+            specularColor=[0.25, 0.2, 0.2],
+        )  # fmt: skip
+        return int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs))
+
+    def _capsule_body(self, p0_mm: np.ndarray, p1_mm: np.ndarray, radius_mm: float,
+                      rgba: tuple[float, ...]) -> int:  # fmt: skip
+        d = np.asarray(p1_mm) - np.asarray(p0_mm)
+        length = float(np.linalg.norm(d))
+        vs = self.c.createVisualShape(self.pb.GEOM_CAPSULE, radius=float(to_m(radius_mm)),
+                                      length=float(to_m(length)), rgbaColor=list(rgba))  # fmt: skip
+        return int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs,
+                                          basePosition=to_m((np.asarray(p0_mm) + p1_mm) / 2).tolist(),
+                                          baseOrientation=_quat_z_to(d)))  # fmt: skip
+
+    def _sphere_body(self, p_mm: np.ndarray, radius_mm: float, rgba: tuple[float, ...]) -> int:
+        vs = self.c.createVisualShape(
+            self.pb.GEOM_SPHERE, radius=float(to_m(radius_mm)), rgbaColor=list(rgba)
+        )
+        return int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs,
+                                          basePosition=to_m(p_mm).tolist()))  # fmt: skip
+
+    def _build_static(self) -> None:
+        a = self.anatomy
+        self.liver_body = self._mesh_body(a.liver.mesh, COLOURS["liver"])
+        wall = self.c.createVisualShape(self.pb.GEOM_BOX, halfExtents=[0.25, 0.25, 0.002],
+                                        rgbaColor=list(COLOURS["wall"]))  # fmt: skip
+        self.wall_body = self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=wall,
+                                                basePosition=[0.0, 0.05, -0.004])  # fmt: skip
+        self.structure_bodies: list[list[int]] = []
+        for s in a.structures:
+            self.structure_bodies.append(
+                [self._mesh_body(tube_mesh(s.points_mm, s.radius_mm), s.colour)]
+            )
+        st = a.strands
+        self.strand_bodies = [
+            self._capsule_body(st.p0_mm[i], st.p1_mm[i], float(st.radius_mm[i]), COLOURS["fat"])
+            for i in range(len(st))
+        ]
+        self.marks: list[int] = []
+
+    def _build_gallbladder(self) -> None:
+        a = self.anatomy
+        m = self.materials
+        gb = a.gallbladder
+        vtk = write_vtk(self._dir / "gallbladder.vtk", to_m(gb.mesh.nodes_mm), gb.mesh.tets)
+        obj = write_obj(self._dir / "gallbladder.obj", to_m(gb.render.vertices_mm), gb.render.faces)
+        self.gb = int(self.c.loadSoftBody(
+            str(obj), simFileName=str(vtk), basePosition=[0, 0, 0], scale=1.0,
+            mass=m.gallbladder_mass_kg, useNeoHookean=1, NeoHookeanMu=m.gallbladder_mu_pa,
+            NeoHookeanLambda=m.gallbladder_lambda_pa, NeoHookeanDamping=m.gallbladder_damping,
+            collisionMargin=float(to_m(m.collision_margin_mm)), useSelfCollision=0,
+            frictionCoeff=m.gallbladder_friction, useFaceContact=0,
+        ))  # fmt: skip
+        if self.gb < 0:
+            raise ConfigError("pybullet rejected the gallbladder mesh (loadSoftBody returned -1)")
+        self.c.changeVisualShape(self.gb, -1, rgbaColor=list(COLOURS["gallbladder"]), flags=0)
+        n = self.node_positions_mm()
+        if len(n) != gb.mesh.n_nodes or np.max(np.abs(n - gb.mesh.nodes_mm)) > 1e-3:
+            raise ConfigError("pybullet reordered the gallbladder nodes; cannot map anchors")
+        self.attachment_anchor = [
+            int(self.c.createSoftBodyAnchor(self.gb, int(i), -1, -1)) for i in a.attachments
+        ]
+        bed = a.gallbladder.shape.bed_dir
+        self.attachment_bodies = [
+            self._capsule_body(gb.mesh.nodes_mm[i], gb.mesh.nodes_mm[i] + 4.0 * bed, 1.2,
+                               COLOURS["attachment"])
+            for i in a.attachments
+        ]  # fmt: skip
+
+    def _build_tools(self) -> None:
+        pb, c = self.pb, self.c
+        r_tip = float(to_m(self.materials.tool_tip_radius_mm))
+        shaft_len = 0.28
+        self.tool_body: dict[tuple[str, str], int] = {}
+        tip_rgba = {"grasper": [0.72, 0.72, 0.76, 1], "hook": [0.85, 0.85, 0.9, 1],
+                    "clipper": [0.6, 0.62, 0.7, 1], "scissors": [0.8, 0.78, 0.7, 1]}  # fmt: skip
+        for inst in self.instruments:
+            for kind in TOOL_KINDS:
+                col = (
+                    c.createCollisionShape(pb.GEOM_SPHERE, radius=r_tip)
+                    if self.materials.tool_collision
+                    else -1
+                )
+                shaft = c.createVisualShape(pb.GEOM_CYLINDER, radius=0.0026, length=shaft_len,
+                                            rgbaColor=[0.12, 0.12, 0.13, 1],
+                                            visualFramePosition=[0, 0, -shaft_len / 2 - 0.006])  # fmt: skip
+                if kind == "hook":
+                    tip = c.createVisualShape(pb.GEOM_CAPSULE, radius=0.0009, length=0.006,
+                                              rgbaColor=tip_rgba[kind], visualFramePosition=[0.002, 0, 0],
+                                              visualFrameOrientation=_quat_z_to(np.array([1.0, 0, 0])))  # fmt: skip
+                else:
+                    half = {"grasper": [0.0018, 0.0012, 0.006], "clipper": [0.0026, 0.0012, 0.006],
+                            "scissors": [0.0010, 0.0008, 0.007]}[kind]  # fmt: skip
+                    tip = c.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=tip_rgba[kind],
+                                              visualFramePosition=[0, 0, -0.002])  # fmt: skip
+                body = c.createMultiBody(
+                    baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=shaft,
+                    basePosition=PARK_M, linkMasses=[0], linkCollisionShapeIndices=[-1],
+                    linkVisualShapeIndices=[tip], linkPositions=[[0, 0, 0]],
+                    linkOrientations=[[0, 0, 0, 1]], linkInertialFramePositions=[[0, 0, 0]],
+                    linkInertialFrameOrientations=[[0, 0, 0, 1]], linkParentIndices=[0],
+                    linkJointTypes=[pb.JOINT_FIXED], linkJointAxis=[[0, 0, 1]],
+                )  # fmt: skip
+                self.tool_body[(inst, kind)] = int(body)
+        self.jaw_body = {
+            inst: int(c.createMultiBody(baseMass=0, basePosition=PARK_M))
+            for inst in self.instruments
+        }
+        self.active_kind: dict[str, str] = {}
+        self.grasp_anchor: dict[str, list[int]] = {inst: [] for inst in self.instruments}
+        self._tip_rgba = tip_rgba
+
+    # ---------------------------------------------------------------- per step
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.c.stepSimulation()
+        self.n_steps += n
+
+    def node_positions_mm(self) -> np.ndarray:
+        _, pts = self.c.getMeshData(self.gb, -1, flags=self.pb.MESH_DATA_SIMULATION_MESH)
+        return to_mm(np.asarray(pts, dtype=np.float64))
+
+    def set_tool(self, inst: str, kind: str, tip_mm: np.ndarray, trocar_mm: np.ndarray) -> None:
+        """Place ``inst``'s ``kind`` tool with its tip at ``tip_mm``, its shaft through the trocar."""
+        previous = self.active_kind.get(inst)
+        if previous is not None and previous != kind:
+            self.c.resetBasePositionAndOrientation(
+                self.tool_body[(inst, previous)], PARK_M, [0, 0, 0, 1]
+            )
+        self.active_kind[inst] = kind
+        direction = np.asarray(tip_mm, float) - np.asarray(trocar_mm, float)
+        if float(np.linalg.norm(direction)) < 1e-6:
+            direction = np.array([0.0, 0.0, -1.0])
+        pos = to_m(tip_mm).tolist()
+        self.c.resetBasePositionAndOrientation(
+            self.tool_body[(inst, kind)], pos, _quat_z_to(direction)
+        )
+        self.c.resetBasePositionAndOrientation(self.jaw_body[inst], pos, [0, 0, 0, 1])
+
+    def tool_tip_mm(self, inst: str) -> np.ndarray:
+        kind = self.active_kind.get(inst)
+        if kind is None:
+            return to_mm(PARK_M)
+        pos, _ = self.c.getBasePositionAndOrientation(self.tool_body[(inst, kind)])
+        return to_mm(pos)
+
+    def tint_tool(self, inst: str, jaw_closed: bool, energy: bool) -> None:
+        kind = self.active_kind.get(inst)
+        if kind is None:
+            return
+        rgba = list(self._tip_rgba[kind])
+        if jaw_closed:
+            rgba = [min(1.0, x * 1.2) for x in rgba[:3]] + [1.0]
+        if energy:
+            rgba = [1.0, 0.55, 0.1, 1.0]
+        self.c.changeVisualShape(self.tool_body[(inst, kind)], 0, rgbaColor=rgba)
+
+    def grasp(self, inst: str, nodes: np.ndarray) -> None:
+        self.release(inst)
+        self.grasp_anchor[inst] = [
+            int(self.c.createSoftBodyAnchor(self.gb, int(i), self.jaw_body[inst], -1))
+            for i in nodes
+        ]
+
+    def release(self, inst: str) -> None:
+        for anchor in self.grasp_anchor[inst]:
+            self.c.removeConstraint(anchor)
+        self.grasp_anchor[inst] = []
+
+    def release_attachment(self, k: int) -> None:
+        """Free attachment ``k`` (index into ``anatomy.attachments``) from the liver bed."""
+        if self.attachment_anchor[k] >= 0:
+            self.c.removeConstraint(self.attachment_anchor[k])
+            self.attachment_anchor[k] = -1
+            self.c.removeBody(self.attachment_bodies[k])
+            self.attachment_bodies[k] = -1
+
+    # ---------------------------------------------------------------- task-layer visuals
+    def remove_strand(self, i: int) -> None:
+        if self.strand_bodies[i] >= 0:
+            self.c.removeBody(self.strand_bodies[i])
+            self.strand_bodies[i] = -1
+
+    def add_clip(self, p_mm: np.ndarray, tangent: np.ndarray, radius_mm: float) -> None:
+        across = np.cross(tangent, [0.0, -1.0, 0.2])
+        if np.linalg.norm(across) < 1e-6:
+            across = np.cross(tangent, [1.0, 0.0, 0.0])
+        half = [float(to_m(1.0)), float(to_m(0.8)), float(to_m(radius_mm + 2.5))]
+        vs = self.c.createVisualShape(
+            self.pb.GEOM_BOX, halfExtents=half, rgbaColor=list(COLOURS["clip"])
+        )
+        body = self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, basePosition=to_m(p_mm).tolist(),
+                                      baseOrientation=_quat_z_to(across))  # fmt: skip
+        self.marks.append(int(body))
+
+    def cut_structure(self, index: int, cuts_s: list[float], gap_mm: float = 3.0) -> None:
+        """Redraw structure ``index`` as the pieces left between the cut fractions ``cuts_s``."""
+        s = self.anatomy.structures[index]
+        for b in self.structure_bodies[index]:
+            self.c.removeBody(b)
+        arc = s.arc_lengths_mm()
+        total = float(arc[-1])
+        bounds = [0.0] + sorted(float(x) * total for x in cuts_s) + [total]
+        bodies = []
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            lo_i, hi_i = (
+                lo + (gap_mm / 2 if lo > 0 else 0.0),
+                hi - (gap_mm / 2 if hi < total else 0.0),
+            )
+            if hi_i - lo_i < 1.0:
+                continue
+            pts = np.array([s.point_at(x / total) for x in np.linspace(lo_i, hi_i, 12)])
+            bodies.append(self._mesh_body(tube_mesh(pts, s.radius_mm), s.colour))
+        self.structure_bodies[index] = bodies
+
+    def mark(self, p_mm: np.ndarray, kind: str, radius_mm: float = 1.6) -> None:
+        """A burn or blood mark at ``p_mm`` (kind: 'burn' or 'blood')."""
+        self.marks.append(self._sphere_body(p_mm, radius_mm, COLOURS[kind]))
+
+    # ---------------------------------------------------------------- views
+    def _view(self, cam: Laparoscope) -> tuple[Any, Any]:
+        view = self.c.computeViewMatrixFromYawPitchRoll(
+            to_m(cam.target_mm).tolist(),
+            float(to_m(cam.distance_mm)),
+            cam.yaw_deg,
+            cam.pitch_deg,
+            0.0,
+            2,
+        )
+        return view, None
+
+    def render(self, cam: Laparoscope, width_px: int = 640, height_px: int = 400) -> np.ndarray:
+        """The laparoscope view as an (H, W, 3) uint8 RGB image (TinyRenderer, works headless)."""
+        view, _ = self._view(cam)
+        proj = self.c.computeProjectionMatrixFOV(cam.fov_deg, width_px / height_px, 0.005, 2.0)
+        _, _, rgba, _, _ = self.c.getCameraImage(
+            width_px, height_px, view, proj, renderer=self.pb.ER_TINY_RENDERER,
+            lightDirection=[0.2, -1.0, 1.4], lightAmbientCoeff=0.55, lightDiffuseCoeff=0.6,
+            lightSpecularCoeff=0.1, shadow=0,
+        )  # fmt: skip
+        img = np.reshape(np.asarray(rgba, dtype=np.uint8), (height_px, width_px, 4))
+        return img[:, :, :3].copy()
+
+    def show_camera(self, cam: Laparoscope) -> None:
+        """Point the GUI's main view along the laparoscope (no-op in DIRECT)."""
+        if self.gui:
+            self.c.resetDebugVisualizerCamera(float(to_m(cam.distance_mm)), cam.yaw_deg, cam.pitch_deg,
+                                              to_m(cam.target_mm).tolist())  # fmt: skip
+
+    def keyboard(self) -> dict[int, int]:
+        """GUI key events (key code -> state flags); empty in DIRECT."""
+        if not self.gui:
+            return {}
+        return dict(self.c.getKeyboardEvents())
+
+    def close(self) -> None:
+        try:
+            self.c.disconnect()
+        except self.pb.error:
+            pass
+        shutil.rmtree(self._dir, ignore_errors=True)
