@@ -20,6 +20,8 @@ from services.calibration.extrinsics import PointObservations
 from services.calibration.geometry import project_points
 from services.calibration.intrinsics import BoardSpec
 
+TEXTURE_BLUR_MM = 0.3
+
 __all__ = ["BoardPose", "observe_points", "random_board_poses", "render_view", "synthetic_views"]
 
 
@@ -50,8 +52,8 @@ def random_board_poses(model: PinholeModel, board: BoardSpec, n: int, seed: int 
         tries += 1
         if tries > 200 * n:
             raise RuntimeError("cannot place the board in view; use a smaller board or longer lens")
-        u = rng.uniform(0.25, 0.75) * model.width_px
-        v = rng.uniform(0.25, 0.75) * model.height_px
+        u = rng.uniform(0.15, 0.85) * model.width_px
+        v = rng.uniform(0.15, 0.85) * model.height_px
         ray = model.pixel_to_ray(np.array([[u, v]]))[0]
         depth = rng.uniform(*distance_mm)
         tilt_axis = np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), math.sin(a), 0.0])
@@ -96,6 +98,9 @@ def render_view(model: PinholeModel, board: BoardSpec, pose: BoardPose, noise_dn
     import cv2
 
     tex, origin_px = _board_texture(board, px_per_mm)
+    # Anti-aliasing: an image pixel spans ~2-6 texture pixels, so pre-filter the texture (area
+    # sampling), otherwise edges snap to pixel centres and corners wobble by ~0.1 px.
+    tex = cv2.GaussianBlur(tex.astype(np.float32), (0, 0), TEXTURE_BLUR_MM * px_per_mm)
     w, h = model.width_px, model.height_px
     uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pix = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)

@@ -1,0 +1,150 @@
+"""``portcas calibrate`` end to end on files: virtual extrinsics, offline CSV, check, intrinsics."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from portcas.box import load_box, write_box
+from portcas.camera import PinholeModel, load_ocamcalib
+from portcas.cli import main
+from services.calibration.geometry import grid_points
+from services.calibration.intrinsics import BoardSpec
+from services.calibration.observations import write_observations
+from services.calibration.synthetic import observe_points, synthetic_views
+from services.virtualbox.build_errors import perturb_box
+
+
+@pytest.fixture
+def box_file(tmp_path):
+    path = tmp_path / "box.toml"
+    write_box(load_box(), path)
+    return path
+
+
+def _json(capsys) -> dict:
+    return json.loads(capsys.readouterr().out)
+
+
+def test_virtual_extrinsics_writes_the_box_keeps_a_backup_and_reports_held_out_error(
+    box_file, tmp_path, capsys
+) -> None:
+    """--virtual: 2 deg / 5 mm as-built box; after <= 1 mm held out; the old file is kept."""
+    before = box_file.read_text()
+    rc = main(["calibrate", "extrinsics", "--box", str(box_file), "--virtual", "--seed", "2", "--json",
+               "--save-observations", str(tmp_path / "obs.csv")])  # fmt: skip
+    assert rc == 0
+    rep = _json(capsys)
+    assert rep["holdout_after"]["mean_mm"] <= 1.0 < rep["holdout_before"]["mean_mm"]
+    assert rep["backup"] and (tmp_path / "box.toml.bak-1").read_text() == before
+    for err in rep["virtual_pose_error"]:
+        assert err["rotation_deg"] < 0.3 and err["position_mm"] < 1.5
+    assert (tmp_path / "obs.csv").exists()
+    # The written box differs from the nominal one and still loads.
+    assert not np.allclose(load_box(box_file).cameras[0].pose.position_mm,
+                           load_box(None).cameras[0].pose.position_mm)  # fmt: skip
+
+
+def test_check_prints_before_and_after_tables_and_writes_the_fig9_plot(
+    box_file, tmp_path, capsys
+) -> None:
+    """check --before: both boxes on the same virtual grid; fig9.png written."""
+    truth = perturb_box(load_box(box_file), 2.0, 5.0, seed=4)
+    truth_file = tmp_path / "truth.toml"
+    write_box(truth, truth_file)
+    obs = observe_points(truth, grid_points((0.0, 20.0)), 0.3, seed=3)
+    write_observations(obs, tmp_path / "obs.csv")
+    assert main(["calibrate", "extrinsics", "--box", str(box_file), "--observations",
+                 str(tmp_path / "obs.csv"), "--json"]) == 0  # fmt: skip
+    capsys.readouterr()
+    rc = main(["calibrate", "check", "--box", str(box_file), "--before", str(tmp_path / "box.toml.bak-1"),
+               "--truth-box", str(truth_file), "--plots", str(tmp_path / "plots"), "--json"])  # fmt: skip
+    assert rc == 0
+    rep = _json(capsys)
+    assert rep["tables"]["after"]["mean_mm"] < 0.5
+    assert rep["tables"]["before"]["mean_mm"] > 2.0
+    assert rep["tables"]["after"]["n_points"] == 25
+    img = cv2.imread(str(tmp_path / "plots" / "fig9.png"))
+    assert img is not None and img.shape[0] > 400
+    rc = main(["calibrate", "check", "--box", str(box_file), "--truth-box", str(truth_file)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "3-D" in out and "±" in out
+
+
+def test_a_blind_camera_exits_with_an_error_and_leaves_the_box_file_alone(
+    box_file, tmp_path, capsys
+) -> None:
+    """Observations without cam2: exit 2, message names cam2, no file written or backed up."""
+    truth = perturb_box(load_box(box_file), 2.0, 5.0, seed=4)
+    obs = observe_points(truth, grid_points((0.0, 20.0)), 0.3)
+    obs.uv_px[2] = np.nan
+    write_observations(obs, tmp_path / "obs.csv")
+    before = box_file.read_text()
+    rc = main(
+        [
+            "calibrate",
+            "extrinsics",
+            "--box",
+            str(box_file),
+            "--observations",
+            str(tmp_path / "obs.csv"),
+        ]
+    )
+    assert rc == 2
+    assert "cam2" in capsys.readouterr().err
+    assert box_file.read_text() == before
+    assert not (tmp_path / "box.toml.bak-1").exists()
+
+
+def test_intrinsics_from_an_image_folder_writes_ocamcalib_and_updates_the_box(
+    box_file, tmp_path, capsys
+) -> None:
+    """A folder of rendered board images -> calib_results.txt that loads, and the box's camera."""
+    truth = PinholeModel(1280, 720, 900.0, 900.0, 645.0, 362.0, (-0.05, 0.02, 0.0, 0.0, 0.0))
+    folder = tmp_path / "views"
+    folder.mkdir()
+    for i, img in enumerate(synthetic_views(truth, BoardSpec(9, 6, 20.0), 10, seed=5)):
+        cv2.imwrite(str(folder / f"img{i:02d}.png"), img)
+    cv2.imwrite(str(folder / "img99.png"), np.full((720, 1280), 128, np.uint8))  # no board
+    rc = main(["calibrate", "intrinsics", "--camera", "cam1", "--source", str(folder), "--out",
+               str(tmp_path / "out"), "--box", str(box_file), "--zero-tangent", "--json"])  # fmt: skip
+    assert rc == 0
+    rep = _json(capsys)
+    assert rep["n_used"] == 10 and rep["n_views"] == 11
+    assert rep["ocam_round_trip_px"] <= 0.01
+    ocam = load_ocamcalib(tmp_path / "out" / "calib_results.txt")
+    assert ocam.width_px == 1280 and ocam.height_px == 720
+    cam = load_box(box_file).camera("cam1")
+    assert isinstance(cam.model, PinholeModel)
+    assert cam.model.fx_px == pytest.approx(900.0, rel=0.005)
+    assert cam.model.cx_px == pytest.approx(645.0, abs=2.0)
+    assert load_box(box_file).camera("cam0").model == load_box(None).camera("cam0").model
+
+
+def test_intrinsics_with_too_few_views_exits_with_a_clear_error(tmp_path, capsys) -> None:
+    """Two board images are not enough; exit 2 with the number needed."""
+    truth = PinholeModel(1280, 720, 900.0, 900.0, 645.0, 362.0)
+    folder = tmp_path / "views"
+    folder.mkdir()
+    for i, img in enumerate(synthetic_views(truth, BoardSpec(9, 6, 20.0), 2, seed=5)):
+        cv2.imwrite(str(folder / f"img{i:02d}.png"), img)
+    rc = main(["calibrate", "intrinsics", "--camera", "cam0", "--source", str(folder), "--out",
+               str(tmp_path / "out")])  # fmt: skip
+    assert rc == 2
+    assert "at least 6" in capsys.readouterr().err
+
+
+def test_as_built_writes_a_perturbed_box(box_file, tmp_path) -> None:
+    """as-built: every camera 2 deg / 5 mm off the nominal box."""
+    out = tmp_path / "truth.toml"
+    assert (
+        main(["calibrate", "as-built", "--box", str(box_file), "--out", str(out), "--seed", "9"])
+        == 0
+    )
+    nominal, truth = load_box(box_file), load_box(out)
+    for a, b in zip(nominal.cameras, truth.cameras, strict=True):
+        assert np.linalg.norm(a.pose.position_mm - b.pose.position_mm) == pytest.approx(5.0)
