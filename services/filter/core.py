@@ -14,9 +14,11 @@ Measurement: the triangulated tip ``z_mm`` (3,) with covariance ``R_mm2`` (3, 3)
 Why two models. A single constant-velocity filter cannot be both quiet at rest and quick on a
 reach. Reducing jitter 3x means averaging about 9 frames for a model that knows the tip is still,
 but about 36 frames for a CV model (the end point of a fitted line is 2x noisier than a mean), and
-a CV filter that slow trails a 40 mm reach by several millimetres (benchmarks/filter_quality.py:
-plain CV with q = 10 mm^2/s^4 reduces jitter 2.8x at sigma 0.3 mm but has 3.4 mm RMS error on
-reaches; q = 1e5 follows reaches but reduces jitter only 1.2x). So each ``TipFilter`` runs an
+a CV filter that slow trails a 40 mm reach by millimetres and its gate throws the reach away
+(benchmarks/filter_quality.py at 30 Hz, sigma 0.3 mm: plain CV with q = 10 mm^2/s^4 reduces jitter
+2.8x but has 3.4 mm RMS error on 40 mm minimum-jerk reaches, with q = 100 it re-initialised 16
+times over 8 reaches; q = 1e5 follows reaches but reduces jitter only 1.2x; the default below
+reduces jitter 5.0x with 0.46 mm RMS on reaches, raw 0.49 mm). So each ``TipFilter`` runs an
 interacting multiple model (IMM) estimator of two filterpy ``KalmanFilter`` s on the same state:
 
 * "rest": velocity (and acceleration) forced to zero, position a slow random walk of variance

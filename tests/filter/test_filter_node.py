@@ -7,6 +7,8 @@ import argparse
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from portcas import wire
 from portcas.box import load_box
@@ -167,3 +169,33 @@ def test_cli_flags_reach_the_config() -> None:
         config_from_args(p.parse_args(["--gate", "-1"]))
     with pytest.raises(ConfigError, match="box-id"):
         config_from_args(p.parse_args(["--box-id", "bad id!"]))
+
+
+_scalars = st.one_of(
+    st.none(), st.booleans(), st.integers(-(2**63), 2**63 - 1), st.floats(allow_nan=True),
+    st.text(max_size=8), st.binary(max_size=8),
+)  # fmt: skip
+
+
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    field_name=st.sampled_from(["v", "box", "inst", "t_ns", "seq", "p_mm", "cov_mm2", "residual_px",
+                                "cameras", "method", "t_obs_pub_ns"]),
+    value=st.one_of(_scalars, st.lists(_scalars, max_size=10)),
+    junk=st.binary(max_size=64),
+)  # fmt: skip
+def test_mutated_or_random_payloads_never_raise(
+    field_name: str, value: object, junk: bytes
+) -> None:
+    """Any mutation of one field, or random bytes, is either a valid Raw or a counted reject."""
+    flt, out, node, _ = _make()
+    key = wire.key_raw(BOX.id, "left")
+    good = _raw("left", np.array([1.0, 2.0, 30.0]), 10 * FRAME_NS).to_wire()
+    flt.on_payload(key, msgpack.packb(dict(good, **{field_name: value}), use_bin_type=True))
+    flt.on_payload(key, junk)
+    assert node.counters["received"] == 2
+    assert node.counters["rejected"] + len(out) == 2
+    for pose in out:
+        assert np.all(np.isfinite(pose.p_mm)) and abs(np.linalg.norm(pose.shaft_dir) - 1) < 1e-9
