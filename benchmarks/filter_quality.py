@@ -198,9 +198,13 @@ def throughput_steps_per_s(config: FilterConfig, n: int = 3000) -> float:
 
 
 def run(config: FilterConfig | None = None, sigmas_mm: Sequence[float] = (0.3, 1.0),
-        compare: bool = True) -> dict[str, Any]:  # fmt: skip
-    """Benchmark numbers. Top-level keys are the default filter at sigma = 0.3 mm."""
+        compare: bool = True, quick: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Benchmark numbers. Top-level keys are the default filter at sigma = 0.3 mm.
+
+    ``quick`` skips the plain-filter comparison (for smoke tests and ``benchmarks.speed``).
+    """
     cfg = config or FilterConfig()
+    compare = compare and not quick
     per_sigma = {f"sigma_{s:g}mm": evaluate(cfg, s) for s in sigmas_mm}
     out: dict[str, Any] = dict(per_sigma[f"sigma_{sigmas_mm[0]:g}mm"])
     out["filter_updates_per_s"] = throughput_steps_per_s(cfg)
