@@ -192,38 +192,41 @@ def _capture_stream(args: argparse.Namespace, board: Any) -> list[tuple[str, Any
     import cv2
 
     from portcas.errors import SourceError
-    from services.calibration.intrinsics import Coverage, detect_corners, view_is_new
+    from services.calibration.intrinsics import Coverage, ViewSelector, detect_corners
 
     src: Any = int(args.source) if args.source.isdigit() else args.source
+    is_file = isinstance(src, str) and Path(src).exists()
     cap = cv2.VideoCapture(src)
     if not cap.isOpened():
         raise SourceError(f"--source {args.source!r}: cannot open (V4L2 index, video file or URI)")
     kept: list[tuple[str, Any, Any]] = []
+    selector = ViewSelector(args.min_shift_px)
     coverage: Coverage | None = None
     t0 = time.monotonic()
-    last_keep = 0.0
+    failures = 0
     try:
-        print(f"show the {board.cols}x{board.rows} board, tilted 20-45 degrees, all over the image;"
-              f" {args.views} views needed", file=sys.stderr)  # fmt: skip
+        print(f"show the {board.cols}x{board.rows} board, tilted 20-45 degrees, all over the image, "
+              f"holding it still for a moment at each place; {args.views} views needed",
+              file=sys.stderr)  # fmt: skip
         while len(kept) < args.views and time.monotonic() - t0 < args.timeout_s:
             ok, frame = cap.read()
             if not ok:
-                if isinstance(src, str) and Path(src).exists():
+                if is_file:
                     break  # end of a video file
+                failures += 1
+                if failures > 100:
+                    raise SourceError(f"--source {args.source!r}: stopped delivering frames")
                 time.sleep(0.05)
                 continue
-            now = time.monotonic()
-            if now - last_keep < 0.5:
-                continue
+            failures = 0
             grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
             corners = detect_corners(grey, board)
-            if corners is None or not view_is_new(corners, [k[2] for k in kept], args.min_shift_px):
+            if not selector.offer(corners):
                 continue
             if coverage is None:
                 coverage = Coverage(grey.shape[1], grey.shape[0])
             coverage.add(corners)
             kept.append((f"frame{len(kept):03d}", grey, corners))
-            last_keep = now
             print(f"view {len(kept)}/{args.views} kept. {coverage.text()}", file=sys.stderr)
     finally:
         cap.release()

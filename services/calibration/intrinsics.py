@@ -30,6 +30,7 @@ __all__ = [
     "Coverage",
     "IntrinsicsResult",
     "ViewReport",
+    "ViewSelector",
     "calibrate_intrinsics",
     "detect_corners",
     "fit_scaramuzza",
@@ -125,6 +126,29 @@ def view_is_new(
     """True if the board moved at least ``min_shift_px`` (mean corner shift) from every kept view."""
     c = np.asarray(corners_px, dtype=np.float64)
     return all(float(np.linalg.norm(c - a, axis=1).mean()) >= min_shift_px for a in accepted)
+
+
+class ViewSelector:
+    """Chooses views from a stream: the board must be held still (two consecutive detections
+    within ``steady_px``) and have moved ``min_shift_px`` from every view kept so far."""
+
+    def __init__(self, min_shift_px: float = 40.0, steady_px: float = 1.5) -> None:
+        self.min_shift_px = min_shift_px
+        self.steady_px = steady_px
+        self.kept: list[FloatArray] = []
+        self._prev: FloatArray | None = None
+
+    def offer(self, corners_px: FloatArray | None) -> bool:
+        """Feed one frame's corners (None = not found); True if this view should be kept."""
+        prev, self._prev = self._prev, corners_px
+        if corners_px is None or prev is None or prev.shape != corners_px.shape:
+            return False
+        if float(np.linalg.norm(corners_px - prev, axis=1).mean()) > self.steady_px:
+            return False
+        if not view_is_new(corners_px, self.kept, self.min_shift_px):
+            return False
+        self.kept.append(np.asarray(corners_px, dtype=np.float64))
+        return True
 
 
 @dataclass(frozen=True)

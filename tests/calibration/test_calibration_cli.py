@@ -148,3 +148,23 @@ def test_as_built_writes_a_perturbed_box(box_file, tmp_path) -> None:
     nominal, truth = load_box(box_file), load_box(out)
     for a, b in zip(nominal.cameras, truth.cameras, strict=True):
         assert np.linalg.norm(a.pose.position_mm - b.pose.position_mm) == pytest.approx(5.0)
+
+
+def test_intrinsics_from_a_video_keeps_still_distinct_views(tmp_path, capsys) -> None:
+    """A video where the board rests at 8 places (3 frames each): 8 views kept, coverage shown."""
+    truth = PinholeModel(640, 480, 600.0, 600.0, 322.0, 236.0, (-0.03, 0.0, 0.0, 0.0, 0.0))
+    video = tmp_path / "board.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (640, 480), False)
+    assert w.isOpened()
+    for img in synthetic_views(truth, BoardSpec(9, 6, 10.0), 8, seed=3):
+        for _ in range(3):
+            w.write(img)
+    w.release()
+    rc = main(["calibrate", "intrinsics", "--camera", "cam0", "--source", str(video), "--views", "20",
+               "--board", "9x6", "--square-mm", "10", "--out", str(tmp_path / "out"), "--json"])  # fmt: skip
+    err = capsys.readouterr()
+    assert rc == 0, err.err
+    rep = json.loads(err.out)
+    assert rep["n_views"] == 8
+    assert "view 8/20 kept" in err.err and "corners per image region" in err.err
+    assert rep["model"]["fx_px"] == pytest.approx(600.0, rel=0.01)
