@@ -62,7 +62,9 @@ def run(seconds: float = 3.0) -> dict[str, Any]:
     return {
         "segmenter_fps_720p": round(full, 1),
         "segmenter_fps_roi": round(roi, 1),
-        "roi_hit_fraction": round(roi_seg.roi_hits / max(1, roi_seg.roi_hits + roi_seg.full_searches), 3),
+        "roi_hit_fraction": round(
+            roi_seg.roi_hits / max(1, roi_seg.roi_hits + roi_seg.full_searches), 3
+        ),
         "render_ms_per_frame": round(render_ms, 3),
         "centroid_err_px_mean": round(float(np.mean(errs)), 4) if errs else None,
         "centroid_err_px_max": round(float(np.max(errs)), 4) if errs else None,

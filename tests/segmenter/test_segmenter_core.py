@@ -30,7 +30,9 @@ def _errors(seg: Segmenter, vc: VirtualCamera, tips: dict[str, np.ndarray]) -> d
     return {k: float(np.hypot(*(found[k] - truth[k]))) for k in truth if k in found}
 
 
-def test_centroid_matches_projected_truth_on_the_grid_in_every_camera(box: Box, cam0: VirtualCamera) -> None:
+def test_centroid_matches_projected_truth_on_the_grid_in_every_camera(
+    box: Box, cam0: VirtualCamera
+) -> None:
     """Full-frame centroids of both markers over the 5x5 grid are within 0.4 px (mean < 0.25 px)."""
     traj = parse_trajectory("grid", box)
     errs = []
@@ -47,7 +49,9 @@ def test_centroid_matches_projected_truth_on_the_grid_in_every_camera(box: Box, 
 
 def test_red_marker_is_found_across_the_hue_wrap(box: Box) -> None:
     """A red marker (hue near 0/179) is segmented whole only when its range wraps through 0."""
-    red = Instrument("left", box.instrument("left").port_mm, 8.0, (215, 38, 42), (170, 90, 50), (10, 255, 255))
+    red = Instrument(
+        "left", box.instrument("left").port_mm, 8.0, (215, 38, 42), (170, 90, 50), (10, 255, 255)
+    )
     red_box = dataclasses.replace(box, instruments=(red,))
     vc = VirtualCamera(red_box.camera("cam0"), red_box, seed=1, shaft_diameter_mm=0.1)
     tips = {"left": np.array([0.0, 0.0, 20.0])}
@@ -71,7 +75,9 @@ def test_red_marker_is_found_across_the_hue_wrap(box: Box) -> None:
 def test_long_stripe_of_marker_colour_is_rejected(box: Box) -> None:
     """A stripe in the left marker's colour is never reported; the real marker still is."""
     cam = box.camera("cam0")
-    stripe = Distractor(box.instrument("left").marker_rgb, (300.0, 500.0), "stripe", 14.0, 300.0, 20.0)
+    stripe = Distractor(
+        box.instrument("left").marker_rgb, (300.0, 500.0), "stripe", 14.0, 300.0, 20.0
+    )
     vc = VirtualCamera(cam, box, seed=2, shaft_diameter_mm=0.1, distractor=stripe)
     seg = Segmenter.for_instruments(box.instruments, SegmenterConfig(use_roi=False))
     assert [d.inst for d in seg.process(vc.render({}))] == []
@@ -84,14 +90,18 @@ def test_blob_outside_the_area_limits_is_rejected(box: Box, cam0: VirtualCamera)
     """The same marker is dropped when max_area_px is below its area or min_area_px above it."""
     tips = {"left": np.array([0.0, 0.0, 20.0])}
     img = cam0.render(tips)
-    (det,) = Segmenter.for_instruments(box.instruments[:1], SegmenterConfig(use_roi=False)).process(img)
+    (det,) = Segmenter.for_instruments(box.instruments[:1], SegmenterConfig(use_roi=False)).process(
+        img
+    )
     small = SegmenterConfig(use_roi=False, max_area_px=det.area_px * 0.8)
     large = SegmenterConfig(use_roi=False, min_area_px=det.area_px * 1.2)
     assert Segmenter.for_instruments(box.instruments[:1], small).process(img) == []
     assert Segmenter.for_instruments(box.instruments[:1], large).process(img) == []
 
 
-def test_roi_tracking_follows_a_moving_marker_and_falls_back_when_lost(box: Box, cam0: VirtualCamera) -> None:
+def test_roi_tracking_follows_a_moving_marker_and_falls_back_when_lost(
+    box: Box, cam0: VirtualCamera
+) -> None:
     """On a 100 mm/s circle the ROI path finds the markers; a vanished marker triggers full search."""
     traj = parse_trajectory("circle", box)
     seg = Segmenter.for_instruments(box.instruments, SegmenterConfig(use_roi=True))

@@ -1,0 +1,154 @@
+"""Segmenter node over zenoh on loopback, and the command-line entry points."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from portcas import wire
+from portcas.box import load_box
+from portcas.session import ZenohSettings, open_session
+from services.segmenter.node import SegmenterNode, SegmenterSettings
+from services.virtualbox.trajectory import parse_trajectory
+
+PORTCAS = [sys.executable, "-m", "portcas.cli"]
+
+# Both tips move back and forth in their own half of the box: cam0 sees them unoccluded.
+TRAJECTORY_CSV = (
+    "t_s,inst,x_mm,y_mm,z_mm\n"
+    "0.0,left,-30,0,10\n0.5,left,-10,10,20\n"
+    "0.0,right,20,-10,30\n0.5,right,35,10,15\n"
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def _router() -> Iterator[str]:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    proc = subprocess.Popen([*PORTCAS, "router", "--listen", endpoint],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        time.sleep(0.8)
+        if proc.poll() is not None:
+            raise RuntimeError(
+                f"router did not start: {proc.stderr.read().decode() if proc.stderr else ''}"
+            )
+        yield endpoint
+    finally:
+        proc.terminate()
+        proc.wait(timeout=5)
+
+
+@pytest.mark.zenoh
+def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path) -> None:
+    """~1.5 s of virtual cam0 gives decodable Markers whose centroids are within 0.5 px of truth."""
+    csv = tmp_path / "traj.csv"
+    csv.write_text(TRAJECTORY_CSV)
+    spec = f"file:{csv}"
+    box = load_box()
+    cam = box.camera("cam0")
+    traj = parse_trajectory(spec, box)
+    epoch_ns = time.time_ns()
+    payloads: list[bytes] = []
+    with _router() as endpoint:
+        zs = ZenohSettings(connect=(endpoint,))
+        session = open_session(zs)
+        try:
+            sub = session.declare_subscriber(wire.key_markers(box.id, "cam0"),
+                                             lambda s: payloads.append(s.payload.to_bytes()))  # fmt: skip
+            settings = SegmenterSettings(camera_id="cam0", source="virtual", trajectory=spec,
+                                         epoch_ns=epoch_ns, zenoh=zs)  # fmt: skip
+            node = SegmenterNode(settings, box=box)
+            stop = threading.Event()
+            worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
+            worker.start()
+            time.sleep(2.5)
+            stop.set()
+            worker.join(timeout=5)
+            assert not worker.is_alive()
+            sub.undeclare()
+        finally:
+            session.close()
+    msgs = [wire.decode(p, wire.Markers) for p in payloads]
+    assert len(msgs) >= 10, f"only {len(msgs)} Markers in 2.5 s"
+    seqs = [m.seq for m in msgs]
+    assert seqs == sorted(seqs)
+    errors = []
+    for m in msgs:
+        assert (m.box, m.cam, m.width_px, m.height_px) == (box.id, "cam0", 1280, 720)
+        assert m.t_ns % round(1e9 / cam.fps) == 0
+        assert m.t_ns <= m.t_pub_ns
+        tips = traj.tips_at((m.t_ns - epoch_ns) / 1e9)
+        assert {d.inst for d in m.detections} == {"left", "right"}
+        for d in m.detections:
+            truth = cam.project_box(tips[d.inst][None, :])[0]
+            errors.append(float(np.hypot(*(d.uv_px - truth))))
+    assert max(errors) < 0.5
+    assert node.stats()["frames"] >= len(msgs)
+
+
+def test_help_of_both_commands_exits_zero() -> None:
+    """portcas segmenter --help and portcas virtualbox --help work."""
+    for cmd in ("segmenter", "virtualbox"):
+        out = subprocess.run([*PORTCAS, cmd, "--help"], capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, out.stderr
+        assert "--trajectory" in out.stdout
+
+
+@pytest.mark.zenoh
+def test_sigterm_ends_a_running_segmenter_cleanly(tmp_path: Path) -> None:
+    """A segmenter on the virtual source exits 0 within 2 s of SIGTERM and prints its JSON stats."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    box_file = Path(load_box().source)
+    proc = subprocess.Popen(
+        [*PORTCAS, "segmenter", "--camera", "cam1", "--source", "virtual", "--box", str(box_file),
+         "--connect", endpoint, "--json-stats"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        time.sleep(4.0)
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        t0 = time.monotonic()
+        os.kill(proc.pid, signal.SIGTERM)
+        out, err = proc.communicate(timeout=5)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert elapsed < 2.0
+    import json
+
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["camera"] == "cam1" and stats["frames"] > 0
+
+
+def test_missing_source_on_the_command_line_exits_2_naming_it(tmp_path: Path) -> None:
+    """A source that does not exist is a clear error, not a traceback."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    missing = tmp_path / "no_such_video.mp4"
+    out = subprocess.run(
+        [*PORTCAS, "segmenter", "--camera", "cam0", "--source", str(missing), "--box",
+         load_box().source, "--connect", endpoint],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert out.returncode == 2
+    assert "no_such_video.mp4" in out.stderr
+    assert "Traceback" not in out.stderr

@@ -1,0 +1,97 @@
+"""Frame sources: image folders, video files, the virtual camera and clear errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from portcas.box import load_box
+from portcas.errors import SourceError
+from services.segmenter.sources import FileSource, FolderSource, VirtualSource, open_source
+
+
+def _frames(n: int) -> list[np.ndarray]:
+    out = []
+    for i in range(n):
+        f = np.full((48, 64, 3), 40, np.uint8)
+        cv2.circle(f, (10 + 8 * i, 24), 5, (0, 200, 0), -1)
+        out.append(f)
+    return out
+
+
+def test_image_folder_yields_sorted_frames_with_times_from_index_and_fps(tmp_path: Path) -> None:
+    """Images come in name order; t_ns = start + index / fps."""
+    frames = _frames(4)
+    for i, f in reversed(list(enumerate(frames))):
+        cv2.imwrite(str(tmp_path / f"frame_{i:03d}.png"), f)
+    (tmp_path / "notes.txt").write_text("not an image")
+    src = open_source(str(tmp_path), fps=25.0, start_ns=1_000)
+    assert isinstance(src, FolderSource)
+    got = list(src)
+    assert [t for _, t in got] == [1_000 + i * 40_000_000 for i in range(4)]
+    for (img, _), want in zip(got, frames, strict=True):
+        assert img.shape == (48, 64, 3) and img.dtype == np.uint8
+        assert np.array_equal(img, want)
+
+
+def test_video_file_yields_every_frame_with_the_file_fps(tmp_path: Path) -> None:
+    """A video written with cv2 plays back all frames, timed by its own fps."""
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    assert writer.isOpened()
+    for f in _frames(5):
+        writer.write(f)
+    writer.release()
+    src = open_source(str(path))
+    assert isinstance(src, FileSource)
+    with src:
+        got = list(src)
+    assert len(got) == 5
+    assert [t for _, t in got] == [i * 100_000_000 for i in range(5)]
+    img = got[2][0]
+    assert img.shape == (48, 64, 3)
+    assert img[24, 26, 1] > 150  # the green dot of frame 2 at x = 26
+
+
+def test_missing_source_names_the_source(tmp_path: Path) -> None:
+    """A path that does not exist raises SourceError naming it."""
+    missing = str(tmp_path / "nope.mp4")
+    with pytest.raises(SourceError, match="nope.mp4"):
+        open_source(missing)
+
+
+def test_empty_folder_and_absent_camera_raise_source_error(tmp_path: Path) -> None:
+    """An image-less folder and a V4L2 index with no device give SourceError with the source."""
+    with pytest.raises(SourceError, match="no images"):
+        open_source(str(tmp_path))
+    with pytest.raises(SourceError, match="video63"):
+        open_source("/dev/video63")
+
+
+def test_unreadable_video_raises_source_error(tmp_path: Path) -> None:
+    """A file that is not a video gives SourceError naming the file."""
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"this is not a video")
+    with pytest.raises(SourceError, match="broken.mp4"):
+        list(open_source(str(bad)))
+
+
+def test_virtual_source_renders_the_trajectory_on_the_common_frame_clock() -> None:
+    """Virtual frames are 1280x720 BGR with t_ns on multiples of the frame period."""
+    box = load_box()
+    src = VirtualSource(box, "cam0", "circle", epoch_ns=0, realtime=False)
+    it = iter(src)
+    (f1, t1), (f2, t2) = next(it), next(it)
+    period = round(1e9 / 30.0)
+    assert f1.shape == (720, 1280, 3) and f1.dtype == np.uint8
+    assert t1 % period == 0 and t2 - t1 == period
+    assert not np.array_equal(f1, f2)
+
+
+def test_virtual_source_for_an_unknown_camera_is_a_source_error() -> None:
+    """--camera must name a camera of the box."""
+    with pytest.raises(SourceError, match="cam9"):
+        open_source("virtual", load_box(), "cam9")
