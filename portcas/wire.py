@@ -140,6 +140,13 @@ def _int(d: Mapping[str, Any], key: str, cls: str, lo: int = 0, hi: int = 2**63 
     return v
 
 
+def _opt_int(d: Mapping[str, Any], key: str, cls: str) -> int:
+    """An optional non-negative int64 field (absent or null -> 0)."""
+    if d.get(key) is None:
+        return 0
+    return _int(d, key, cls)
+
+
 def _float(d: Mapping[str, Any], key: str, cls: str, lo: float = -math.inf, hi: float = math.inf) -> float:
     v = _field(d, key, cls)
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not lo <= v <= hi:
@@ -286,11 +293,11 @@ class Markers(Message):
             dets.append(MarkerDetection(
                 _str(m, "inst", c, name=True), uv,
                 _float(m, "area_px", c, 0.0, float(w * h)),
-                float(m.get("roundness", 1.0)) if isinstance(m.get("roundness", 1.0), int | float) else 1.0,
+                _float(m, "roundness", f"{c}.markers[{i}]", 0.0, 1.0) if "roundness" in m else 1.0,
             ))  # fmt: skip
         return cls(
             _str(d, "box", c, name=True), _str(d, "cam", c, name=True), _int(d, "t_ns", c),
-            _int(d, "seq", c), w, h, tuple(dets), int(d.get("t_pub_ns", 0) or 0),
+            _int(d, "seq", c), w, h, tuple(dets), _opt_int(d, "t_pub_ns", c),
         )  # fmt: skip
 
 
@@ -334,7 +341,7 @@ class Raw(Message):
             _str(d, "box", c, name=True), _str(d, "inst", c, name=True), _int(d, "t_ns", c),
             _int(d, "seq", c), _vec(d, "p_mm", c, 3), _cov(d, c),
             _float(d, "residual_px", c, 0.0, 1e6), cams, _str(d, "method", c, ("lsq", "paper")),
-            int(d.get("t_obs_pub_ns", 0) or 0),
+            _opt_int(d, "t_obs_pub_ns", c),
         )  # fmt: skip
 
 
@@ -370,7 +377,7 @@ class Pose(Message):
         return cls(
             _str(d, "box", c, name=True), _str(d, "inst", c, name=True), _int(d, "t_ns", c),
             _int(d, "seq", c), _vec(d, "p_mm", c, 3), _vec(d, "v_mm_s", c, 3, 1e6), _cov(d, c),
-            shaft, _str(d, "status", c, STATUSES), int(d.get("t_obs_pub_ns", 0) or 0),
+            shaft, _str(d, "status", c, STATUSES), _opt_int(d, "t_obs_pub_ns", c),
         )  # fmt: skip
 
 
@@ -613,8 +620,10 @@ def unpack(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD
         raise WireFormatError(f"not a valid msgpack map: {type(exc).__name__}: {exc}") from None
     if not isinstance(d, dict):
         raise WireFormatError(f"expected a msgpack map, got {type(d).__name__}")
-    if d.get("v") != VERSION:
-        raise WireFormatError(f"schema version {d.get('v')!r:.20}; this node speaks v{VERSION}")
+    v = d.get("v")
+    if v != VERSION or isinstance(v, bool | float):
+        shown = repr(v)[:20] if isinstance(v, int | str | float | None) else type(v).__name__
+        raise WireFormatError(f"schema version {shown}; this node speaks v{VERSION}")
     return d
 
 
@@ -627,4 +636,7 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
         raise
     except (TypeError, ValueError, KeyError, AttributeError, OverflowError) as exc:
         raise WireFormatError(f"{cls.__name__}: {type(exc).__name__}: {exc}") from None
+    except RecursionError:
+        # msgpack allows ~1000 nesting levels; no PortCAS field nests more than 3
+        raise WireFormatError(f"{cls.__name__}: nesting too deep") from None
     return msg  # type: ignore[return-value]
