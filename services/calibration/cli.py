@@ -223,6 +223,8 @@ def _capture_stream(args: argparse.Namespace, board: Any) -> list[tuple[str, Any
             corners = detect_corners(grey, board)
             if not selector.offer(corners):
                 continue
+            if corners is None:
+                continue
             if coverage is None:
                 coverage = Coverage(grey.shape[1], grey.shape[0])
             coverage.add(corners)
@@ -237,7 +239,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
     import dataclasses
 
     from portcas.box import load_box, write_box
-    from portcas.camera import Camera, PinholeModel, load_ocamcalib, save_ocamcalib
+    from portcas.camera import Camera, CameraModel, PinholeModel, load_ocamcalib, save_ocamcalib
     from portcas.errors import CalibrationError, ConfigError
     from services.calibration.intrinsics import (
         BoardSpec,
@@ -290,7 +292,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
     if args.box is not None:
         box = load_box(args.box)
         old = box.camera(args.camera)
-        model = res.model if args.model == "pinhole" else ocam
+        model: CameraModel = res.model if args.model == "pinhole" else ocam
         if (model.width_px, model.height_px) != (old.width_px, old.height_px):
             log.warning("camera %s: box says %dx%d, the views are %dx%d; the box now uses %dx%d",
                         args.camera, old.width_px, old.height_px, w, h, w, h)  # fmt: skip

@@ -172,7 +172,7 @@ def _pose_from_rvec(rvec: FloatArray, tvec: FloatArray) -> CameraPose:
     import cv2
 
     R_cam_from_box, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
-    R = R_cam_from_box.T
+    R = np.asarray(R_cam_from_box, dtype=np.float64).T
     return CameraPose(R, -R @ np.asarray(tvec, dtype=np.float64).reshape(3))
 
 
@@ -180,7 +180,7 @@ def _residual_px(cam: Camera, pose: CameraPose, pts: FloatArray, uv: FloatArray)
     """(N,) pixel distances; a point the pose puts behind the camera counts as 1e4 px."""
     pred = cam.model.project(pose.cam_from_box(pts))
     r = np.linalg.norm(pred - uv, axis=1)
-    return np.where(np.isfinite(r), r, 1e4)  # type: ignore[no-any-return]
+    return np.where(np.isfinite(r), r, 1e4)
 
 
 def _robust_cost(r_px: FloatArray, f_scale_px: float) -> float:
@@ -205,10 +205,10 @@ def _initial_pose(cam: Camera, pts: FloatArray, uv: FloatArray, f_scale_px: floa
     ok, rvec, tvec = cv2.solvePnP(obj, xn, np.eye(3), None, rvec0.copy(), tvec0.copy(), True,
                                   cv2.SOLVEPNP_ITERATIVE)  # fmt: skip
     if ok:
-        candidates.append(_pose_from_rvec(rvec, tvec))
+        candidates.append(_pose_from_rvec(np.asarray(rvec, float), np.asarray(tvec, float)))
     ok, rvec, tvec = cv2.solvePnP(obj, xn, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
     if ok:
-        candidates.append(_pose_from_rvec(rvec, tvec))
+        candidates.append(_pose_from_rvec(np.asarray(rvec, float), np.asarray(tvec, float)))
     costs = [_robust_cost(_residual_px(cam, p, pts, uv), f_scale_px) for p in candidates]
     return candidates[int(np.argmin(costs))]
 
@@ -285,7 +285,7 @@ def calibrate_extrinsics(
     train = ~holdout
     pts = obs.points_mm[train]
     uv = obs.uv_px[:, train]
-    seen = np.isfinite(uv).all(axis=2)
+    seen: np.ndarray = np.isfinite(uv).all(axis=2)
     coplanar = check_point_set(pts[seen.any(axis=0)], "training points")
     warnings: list[str] = []
     if coplanar:

@@ -60,7 +60,7 @@ def triangulate_box(box: Box, uv_px: FloatArray, method: str = "lsq") -> FloatAr
     if uv.ndim != 3 or uv.shape[0] != len(box.cameras) or uv.shape[2] != 2:
         raise CalibrationError(f"observations must have shape ({len(box.cameras)}, N, 2) for box "
                                f"{box.id!r}; got {uv.shape}")  # fmt: skip
-    return triangulate(box.cameras, uv, method=method).p_mm  # type: ignore[no-any-return]
+    return triangulate(box.cameras, uv, method=method).p_mm
 
 
 @dataclass(frozen=True)

@@ -251,6 +251,8 @@ def calibrate_intrinsics(
             [obj] * len(usable), [p.astype(np.float32) for p in img], (width_px, height_px),
             None, None, flags=flags,
         )  # fmt: skip
+        K = np.asarray(K, dtype=np.float64)
+        dist = np.asarray(dist, dtype=np.float64)
         errs = _view_errors(obj.astype(np.float64), img, K, dist, rvecs, tvecs)
         worst = int(np.argmax(errs))
         limit = max(max_view_error_px, 3.0 * float(np.median(errs)))
@@ -275,7 +277,7 @@ def calibrate_intrinsics(
         )
     for k, i in enumerate(usable):
         reports[i] = ViewReport(names[i], True, True, float(errs[k]))
-    model = PinholeModel.from_matrix(width_px, height_px, K, np.ravel(dist)[:5])
+    model = PinholeModel.from_matrix(width_px, height_px, K.tolist(), np.ravel(dist)[:5].tolist())
     return IntrinsicsResult(model, float(rms), tuple(reports[i] for i in range(len(corners))),
                             coverage, max_tilt)  # fmt: skip
 

@@ -48,8 +48,8 @@ def load_points(
     if spec in ("grid", "grid2"):
         hs = tuple(heights_mm) if heights_mm else ((0.0,) if spec == "grid" else (0.0, 20.0))
         pts = grid_points(hs)
-        ids = tuple(f"h{round(p[2])}_x{round(p[0])}_y{round(p[1])}" for p in pts)
-        return ids, pts
+        grid_ids = tuple(f"h{round(p[2])}_x{round(p[0])}_y{round(p[1])}" for p in pts)
+        return grid_ids, pts
     path = Path(spec)
     if not path.exists():
         raise CalibrationError(f"--points {spec!r}: not 'grid', 'grid2' or an existing CSV file")

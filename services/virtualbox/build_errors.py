@@ -44,7 +44,7 @@ def shift_principal_point(model: CameraModel, du_px: float, dv_px: float) -> Cam
 
 def _unit(rng: np.random.Generator, n: int) -> FloatArray:
     v = rng.normal(size=n)
-    return v / np.linalg.norm(v)  # type: ignore[no-any-return]
+    return v / np.linalg.norm(v)
 
 
 def perturb_box(box: Box, rotation_deg: float = 2.0, position_mm: float = 5.0,
