@@ -63,7 +63,7 @@ class TetMesh:
 
     @property
     def n_nodes(self) -> int:
-        return int(len(self.nodes_mm))
+        return len(self.nodes_mm)
 
     def volumes_mm3(self) -> np.ndarray:
         return tet_volumes_mm3(self.nodes_mm, self.tets)
@@ -387,7 +387,7 @@ class Strands:
     covers: np.ndarray
 
     def __len__(self) -> int:
-        return int(len(self.p0_mm))
+        return len(self.p0_mm)
 
     @property
     def midpoints_mm(self) -> np.ndarray:
@@ -555,7 +555,7 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     structures = (cystic_duct, cystic_artery, chd, cbd, rha)
 
     strands = _build_strands(rng, gb, liver, structures)
-    target = (neck_tip + junction) / 2 + np.array([4.0, 4.0, 8.0])
+    target = (neck_tip + junction) / 2 + np.array([4.0, 4.0, 14.0])
     return Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
 
 

@@ -81,9 +81,9 @@ class Laparoscope:
     """The laparoscope view: orbit about ``target_mm`` (patient frame)."""
 
     target_mm: np.ndarray
-    distance_mm: float = 150.0
+    distance_mm: float = 110.0
     yaw_deg: float = 0.0
-    pitch_deg: float = -24.0
+    pitch_deg: float = -12.0
     fov_deg: float = 62.0
 
     def move(self, yaw_deg: float, pitch_deg: float, zoom_mm: float) -> None:
@@ -170,10 +170,15 @@ class Physics:
     def _build_static(self) -> None:
         a = self.anatomy
         self.liver_body = self._mesh_body(a.liver.mesh, COLOURS["liver"])
-        wall = self.c.createVisualShape(self.pb.GEOM_BOX, halfExtents=[0.25, 0.25, 0.002],
-                                        rgbaColor=list(COLOURS["wall"]))  # fmt: skip
-        self.wall_body = self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=wall,
+        # The abdominal cavity: a floor (bowel, omentum) and a back wall (diaphragm side).
+        floor = self.c.createVisualShape(self.pb.GEOM_BOX, halfExtents=[0.6, 0.6, 0.002],
+                                         rgbaColor=list(COLOURS["wall"]))  # fmt: skip
+        back = self.c.createVisualShape(self.pb.GEOM_BOX, halfExtents=[0.6, 0.002, 0.4],
+                                        rgbaColor=[0.5, 0.3, 0.28, 1.0])  # fmt: skip
+        self.wall_body = self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=floor,
                                                 basePosition=[0.0, 0.05, -0.004])  # fmt: skip
+        self.back_body = self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=back,
+                                                basePosition=[0.0, 0.16, 0.2])  # fmt: skip
         self.structure_bodies: list[list[int]] = []
         for s in a.structures:
             self.structure_bodies.append(

@@ -1,0 +1,158 @@
+"""``portcas simulator``: the soft-body cholecystectomy simulator service.
+
+Examples::
+
+    portcas simulator --connect tcp/127.0.0.1:7447                 # live: poses + inputs from zenoh
+    portcas simulator --gui --scenario crossing_artery               # on a laptop screen
+    portcas simulator --offline --script expert --report out/expert  # headless scripted run, no zenoh
+    portcas simulator --script careless --over-zenoh --duration 12   # script published like the pipeline
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from pathlib import Path
+
+from portcas.session import add_zenoh_arguments
+
+SCENARIO_CHOICES = ("normal", "short_duct", "crossing_artery", "random")
+SCRIPT_CHOICES = ("expert", "careless", "cbd_cut")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--box", type=Path, metavar="FILE", help="box file (default: the built-in default box)"
+    )
+    parser.add_argument("--scenario", choices=SCENARIO_CHOICES, default="normal",
+                        help="anatomical variant (random: chosen by --seed)")  # fmt: skip
+    parser.add_argument(
+        "--seed", type=int, default=0, help="anatomy seed (jitters landmarks, draws strands)"
+    )
+    view = parser.add_mutually_exclusive_group()
+    view.add_argument(
+        "--gui", action="store_true", help="show the pybullet GUI (laparoscope view, keys)"
+    )
+    view.add_argument(
+        "--headless", action="store_true", help="no window (DIRECT mode; the default)"
+    )
+    parser.add_argument(
+        "--duration", type=float, metavar="S", help="stop after S seconds of simulated time"
+    )
+    parser.add_argument(
+        "--report", type=Path, metavar="DIR", help="write the session report (JSON, HTML, PNG) here"
+    )
+    parser.add_argument("--script", choices=SCRIPT_CHOICES, help="play a scripted procedure")
+    parser.add_argument("--over-zenoh", action="store_true",
+                        help="publish the script as poses and inputs on zenoh (instead of in-process)")  # fmt: skip
+    parser.add_argument("--offline", action="store_true",
+                        help="no zenoh: play --script as fast as possible and exit (tests, reports)")  # fmt: skip
+    parser.add_argument(
+        "--json", action="store_true", help="print the session summary as JSON on stdout"
+    )
+    add_zenoh_arguments(parser)
+
+
+def _publish_script(script: object, box: object, settings: object, stop: threading.Event) -> None:
+    from portcas import wire
+    from portcas.session import session_scope
+    from services.simulator.scripts import script_messages
+
+    with session_scope(settings) as session:  # type: ignore[arg-type]
+        pubs: dict[str, object] = {}
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        for t_s, key, msg in script_messages(script, box):  # type: ignore[arg-type]
+            if stop.is_set():
+                break
+            wait = t0 + t_s - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            if key not in pubs:
+                pubs[key] = session.declare_publisher(key)
+            pubs[key].put(wire.encode(msg))  # type: ignore[attr-defined]
+        for p in pubs.values():
+            p.undeclare()  # type: ignore[attr-defined]
+
+
+def run(args: argparse.Namespace) -> int:
+    from portcas.box import load_box
+    from portcas.errors import ConfigError
+    from portcas.session import Node, settings_from_args
+    from services.simulator.node import GUI_HELP, SimulatorNode, gui_key_handler
+    from services.simulator.report import session_summary, write_report
+    from services.simulator.scripts import ScriptPlayer, build_script, run_script
+    from services.simulator.sim import SimConfig, Simulator
+
+    if args.duration is not None and not 0 < args.duration <= 86400:
+        raise ConfigError(f"--duration {args.duration}; expected 0-86400 seconds")
+    if args.offline and not args.script:
+        raise ConfigError(
+            "--offline needs --script expert|careless|cbd_cut (nothing else drives the tools)"
+        )
+    box = load_box(args.box)
+    box_id = args.box_id or box.id
+    sim = Simulator(box, SimConfig(scenario=args.scenario, seed=args.seed, gui=bool(args.gui)))
+    try:
+        script = build_script(args.script, sim.anatomy, box) if args.script else None
+        sim_node = SimulatorNode(sim, box_id)
+        sim_node.take_screenshots = args.report is not None
+        if args.offline:
+            assert script is not None
+            shots: dict[str, object] = {}
+
+            def on_frame(s: Simulator) -> None:
+                for e in s.task.events[-4:]:
+                    if (
+                        e.kind == "step"
+                        and e.name == "cvs_confirmed"
+                        and "cvs_confirmed" not in shots
+                    ):
+                        shots["cvs_confirmed"] = s.render()
+
+            if args.report is not None:
+                shots["start"] = sim.render()
+            run_script(sim, script, on_frame=on_frame if args.report is not None else None)
+            sim_node.screenshots.update(shots)  # type: ignore[arg-type]
+        else:
+            settings = settings_from_args(args)
+            duration = args.duration
+            if script is not None and duration is None:
+                duration = script.duration_s + 1.0
+            stop = threading.Event()
+            publisher = None
+            if script is not None and args.over_zenoh:
+                publisher = threading.Thread(
+                    target=_publish_script, args=(script, box, settings, stop), daemon=True
+                )
+            elif script is not None:
+                sim_node.player = ScriptPlayer(script)
+            keys = None
+            if args.gui:
+                names = box.instrument_names
+                keys = gui_key_handler(names[-1], names[0])
+                sim.physics.show_camera(sim.camera)
+                print(GUI_HELP)
+            with Node("simulator", box_id, settings) as node:
+                sim_node._reject_cb = lambda reason, key: node.reject(reason, key)
+                node.details["scenario"] = sim.anatomy.scenario
+                if publisher is not None:
+                    publisher.start()
+                try:
+                    sim_node.run(node, duration, gui_keys=keys)
+                finally:
+                    stop.set()
+                    if publisher is not None:
+                        publisher.join(timeout=2.0)
+        if args.report is not None:
+            summary = write_report(sim, args.report, sim_node.screenshots)  # type: ignore[arg-type]
+        else:
+            summary = session_summary(sim)
+        summary["counters"] = dict(sim_node.counters)
+        if args.json:
+            print(json.dumps(summary, indent=2))
+    finally:
+        sim.close()
+    return 0

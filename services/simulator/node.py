@@ -1,0 +1,253 @@
+"""The simulator's zenoh node: poses and inputs in, ``sim/state`` (every frame, 30 Hz) and
+``sim/event`` (every step, criterion and error) out.
+
+``SimulatorNode.on_payload(key, payload)`` takes every subscribed message (pose or input) as bytes:
+it validates key and payload with ``portcas.wire``, checks box and instrument, and queues it; a bad
+message is counted and logged (rate-limited) and never stops the simulation. ``tick()`` applies
+what was queued, advances one frame and returns the messages to publish, so tests drive the node
+without zenoh. ``run(node)`` is the real-time loop on a ``portcas.session.Node``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from portcas import wire
+from portcas.errors import ConfigError, WireFormatError
+from services.simulator.scripts import ScriptPlayer
+from services.simulator.sim import Simulator
+from services.simulator.task_model import Event
+
+log = logging.getLogger("portcas.simulator")
+
+# Tips farther than this from the box origin are not on the trainer.
+MAX_TIP_MM = 1000.0
+
+
+class SimulatorNode:
+    """Decodes inputs into the simulator and encodes its state and events."""
+
+    def __init__(
+        self, sim: Simulator, box_id: str, reject: Callable[[str, str], None] | None = None
+    ) -> None:
+        self.sim = sim
+        self.box_id = box_id
+        self.counters = {"received": 0, "rejected": 0, "poses": 0, "inputs": 0, "state": 0, "events": 0,
+                         "late_frames": 0}  # fmt: skip
+        self.last_error = ""
+        self._reject_cb = reject
+        self._lock = threading.Lock()
+        self._poses: dict[str, np.ndarray] = {}
+        self._inputs: deque[wire.Input] = deque(maxlen=1024)
+        self._seq_state = 0
+        self._seq_event = 0
+        self.player: ScriptPlayer | None = None
+        self.screenshots: dict[str, np.ndarray] = {}
+        self.take_screenshots = False
+
+    # ---------------------------------------------------------------- input side
+    def _reject(self, reason: str, key: str) -> None:
+        with self._lock:
+            self.counters["rejected"] += 1
+            self.last_error = f"{key}: {reason}"[: wire.MAX_STR]
+        if self._reject_cb is not None:
+            self._reject_cb(reason, key)
+        else:
+            log.debug("rejected %s: %s", key, reason)
+
+    def on_payload(self, key: str, payload: bytes) -> None:
+        """One subscribed sample (pose or input); never raises on bad input."""
+        with self._lock:
+            self.counters["received"] += 1
+        try:
+            parts = wire.parse_key(key)
+            if parts["box"] != self.box_id:
+                raise WireFormatError(
+                    f"box {parts['box']!r} is not this simulator's box {self.box_id!r}"
+                )
+            inst = parts.get("inst", "")
+            if inst not in self.sim.hands:
+                raise WireFormatError(
+                    f"unknown instrument {inst!r}; the box has {sorted(self.sim.hands)}"
+                )
+            if parts["kind"] == "pose":
+                pose = wire.decode(payload, wire.Pose)
+                if pose.box != self.box_id or pose.inst != inst:
+                    raise WireFormatError(f"Pose for {pose.box}/{pose.inst} arrived on {key}")
+                if float(np.max(np.abs(pose.p_mm))) > MAX_TIP_MM:
+                    raise WireFormatError(
+                        f"Pose.p_mm = {list(pose.p_mm)} is outside the trainer (±{MAX_TIP_MM} mm)"
+                    )
+                if pose.status == "lost":
+                    return
+                with self._lock:
+                    self._poses[inst] = pose.p_mm.copy()
+                    self.counters["poses"] += 1
+            elif parts["kind"] == "input":
+                msg = wire.decode(payload, wire.Input)
+                if msg.box != self.box_id or msg.inst != inst:
+                    raise WireFormatError(f"Input for {msg.box}/{msg.inst} arrived on {key}")
+                with self._lock:
+                    self._inputs.append(msg)
+                    self.counters["inputs"] += 1
+            else:
+                raise WireFormatError(f"the simulator does not take {parts['kind']} messages")
+        except WireFormatError as exc:
+            self._reject(str(exc), key)
+
+    # ---------------------------------------------------------------- one frame
+    def _state(self) -> wire.SimState:
+        sim = self.sim
+        tools = {
+            name: wire.ToolState(
+                h.inp.tool, h.tip_mm.copy(), h.inp.jaw_closed, h.inp.energy, bool(h.grasped.size)
+            )
+            for name, h in sim.hands.items()
+        }
+        self._seq_state += 1
+        return wire.SimState(
+            self.box_id, time.time_ns(), self._seq_state, float(sim.t_s), sim.task.phase, dict(sim.task.criteria),
+            float(sim.task.score), len(sim.task.errors), sim.task.n_critical, tools,
+            {k: float(v) for k, v in sim.live_metrics().items()},
+        )  # fmt: skip
+
+    def _event(self, e: Event) -> wire.SimEvent:
+        self._seq_event += 1
+        return wire.SimEvent(self.box_id, time.time_ns(), self._seq_event, float(e.t_s), e.kind, e.name[:64],
+                             e.severity, e.message[: wire.MAX_STR], e.inst)  # fmt: skip
+
+    def tick(self) -> tuple[wire.SimState, list[wire.SimEvent]]:
+        """Apply queued poses and inputs, advance one frame; the state and events to publish."""
+        sim = self.sim
+        frame_s = sim.config.steps_per_frame * sim.config.dt_s
+        if self.player is not None:
+            self.player.apply(sim, sim.t_s + frame_s)
+        with self._lock:
+            poses, self._poses = self._poses, {}
+            inputs = list(self._inputs)
+            self._inputs.clear()
+        for inst, p in poses.items():
+            sim.set_pose(inst, p)
+        for msg in inputs:
+            try:
+                sim.set_input(msg.inst, msg.tool, msg.jaw_closed, msg.energy)
+                if msg.command:
+                    sim.command(msg.inst, msg.command, msg.camera_delta)
+            except ConfigError as exc:
+                self._reject(str(exc), wire.key_input(self.box_id, msg.inst))
+        events = sim.frame()
+        if self.take_screenshots:
+            if sim.n_frames == 1:
+                self.screenshots["start"] = sim.render()
+            for e in events:
+                if e.kind == "step" and e.name in ("cvs_confirmed", "cystic_structures_divided"):
+                    self.screenshots[e.name] = sim.render()
+                if (
+                    e.kind == "error"
+                    and e.severity == "critical"
+                    and "critical" not in self.screenshots
+                ):
+                    self.screenshots["critical"] = sim.render()
+        out = [self._event(e) for e in events]
+        self.counters["events"] += len(out)
+        self.counters["state"] += 1
+        return self._state(), out
+
+    # ---------------------------------------------------------------- zenoh loop
+    def run(self, node: Any, duration_s: float | None = None, stop: Callable[[], bool] | None = None,
+            gui_keys: Callable[[Simulator], None] | None = None) -> None:  # fmt: skip
+        """Real-time loop: one frame per frame period of wall time, publishing as it goes."""
+
+        def handler(sample: Any) -> None:
+            self.on_payload(str(sample.key_expr), sample.payload.to_bytes())
+
+        node.subscriber(wire.key_pose(self.box_id), handler)
+        node.subscriber(wire.key_input(self.box_id), handler)
+        pub_state = node.publisher(wire.key_sim_state(self.box_id))
+        pub_event = node.publisher(wire.key_sim_event(self.box_id))
+        frame_s = self.sim.config.steps_per_frame * self.sim.config.dt_s
+        t0 = time.monotonic()
+        n = 0
+        while True:
+            now = time.monotonic() - t0
+            if duration_s is not None and now >= duration_s:
+                break
+            if stop is not None and stop():
+                break
+            if n > now / frame_s:
+                time.sleep(min(frame_s, n * frame_s - now))
+                continue
+            if now / frame_s - n > 3:
+                self.counters["late_frames"] += 1
+            if gui_keys is not None:
+                gui_keys(self.sim)
+            state, events = self.tick()
+            for ev in events:
+                node.put(pub_event, ev)
+            node.put(pub_state, state)
+            n += 1
+            if n % 30 == 0:
+                node.details["phase"] = state.phase
+                node.details["score"] = f"{state.score:.0f}"
+                node.details["sim_time_s"] = f"{state.sim_time_s:.1f}"
+                node.details["rtf_ok"] = str(self.counters["late_frames"] == 0)
+
+
+# ---------------------------------------------------------------- GUI keys
+
+GUI_HELP = (
+    "laparoscope: arrows yaw/pitch, +/- zoom | right hand: 1 grasper 2 hook 3 clipper 4 scissors, "
+    "j jaw, k energy (hold) | left hand: 5-8 tools, f jaw | c CVS time-out"
+)
+
+
+def gui_key_handler(right: str, left: str) -> Callable[[Simulator], None]:
+    """A per-frame GUI keyboard handler mapping keys onto the simulator (see ``GUI_HELP``)."""
+    import pybullet as pb
+
+    tools = ("grasper", "hook", "clipper", "scissors")
+
+    def handle(sim: Simulator) -> None:
+        keys = sim.physics.keyboard()
+        if not keys:
+            return
+        down = {k for k, v in keys.items() if v & pb.KEY_WAS_TRIGGERED}
+        held = {k for k, v in keys.items() if v & pb.KEY_IS_DOWN}
+        cam = [0.0, 0.0, 0.0]
+        if pb.B3G_LEFT_ARROW in held:
+            cam[0] -= 2.0
+        if pb.B3G_RIGHT_ARROW in held:
+            cam[0] += 2.0
+        if pb.B3G_UP_ARROW in held:
+            cam[1] -= 1.5
+        if pb.B3G_DOWN_ARROW in held:
+            cam[1] += 1.5
+        if ord("+") in held or ord("=") in held:
+            cam[2] += 3.0
+        if ord("-") in held:
+            cam[2] -= 3.0
+        if any(cam):
+            sim.command(right, "camera", (cam[0], cam[1], cam[2]))
+        for hand, base, jaw_key in ((right, ord("1"), ord("j")), (left, ord("5"), ord("f"))):
+            h = sim.hands[hand]
+            tool, jaw, energy = h.inp.tool, h.inp.jaw_closed, h.inp.energy
+            for i, t in enumerate(tools):
+                if base + i in down:
+                    tool = t
+            if jaw_key in down:
+                jaw = not jaw
+            if hand == right:
+                energy = ord("k") in held
+            if (tool, jaw, energy) != (h.inp.tool, h.inp.jaw_closed, h.inp.energy):
+                sim.set_input(hand, tool, jaw, energy)
+        if ord("c") in down:
+            sim.command(right, "cvs_timeout")
+
+    return handle

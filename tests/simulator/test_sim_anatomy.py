@@ -1,0 +1,110 @@
+"""Procedural anatomy: valid tet meshes, seeded variants, our VTK writer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from portcas.errors import ConfigError
+from services.simulator.anatomy import (
+    SCENARIOS,
+    build_anatomy,
+    orient_tets,
+    point_polyline_distance_mm,
+    read_vtk,
+    segment_segment_distance_mm,
+    tet_volumes_mm3,
+    write_vtk,
+)
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+@pytest.mark.parametrize("seed", [0, 7])
+def test_every_tet_of_every_generated_mesh_has_positive_volume(scenario: str, seed: int) -> None:
+    """All tets positively oriented, FEM body within the real-time node budget, finer render mesh."""
+    a = build_anatomy(scenario, seed)
+    m = a.gallbladder.mesh
+    vol = m.volumes_mm3()
+    assert np.all(vol > 1e-3)
+    assert 120 <= m.n_nodes <= 400
+    assert len(a.gallbladder.render.vertices_mm) > 4 * m.n_nodes
+    # The tets fill the gallbladder: total volume close to the body of revolution's.
+    t = np.linspace(0, 1, 2001)
+    r = a.gallbladder.shape.radius_mm(t)
+    exact = float(np.sum(np.pi * r**2) * (t[1] - t[0]) * a.gallbladder.shape.length_mm)
+    assert vol.sum() == pytest.approx(exact, rel=0.12)
+
+
+def test_orient_tets_flips_inverted_tets() -> None:
+    """A tet given in left-handed order comes back right-handed."""
+    nodes = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
+    bad = np.array([[0, 2, 1, 3]])
+    assert tet_volumes_mm3(nodes, bad)[0] < 0
+    assert tet_volumes_mm3(nodes, orient_tets(nodes, bad))[0] == pytest.approx(1 / 6)
+
+
+def test_vtk_writer_round_trips(tmp_path: Path) -> None:
+    """Our VTK file reads back to the same nodes and tets."""
+    m = build_anatomy("normal", 0).gallbladder.mesh
+    path = write_vtk(tmp_path / "gb.vtk", m.nodes_mm * 1e-3, m.tets)
+    nodes, tets = read_vtk(path)
+    np.testing.assert_allclose(nodes, m.nodes_mm * 1e-3, atol=1e-7)
+    np.testing.assert_array_equal(tets, m.tets)
+    assert "4 " in path.read_text().split("CELLS")[1].splitlines()[1][:2]
+
+
+def test_seed_makes_anatomy_reproducible_and_different() -> None:
+    """Same seed -> same scene; another seed moves the landmarks and redraws the strands."""
+    a, b, c = build_anatomy("normal", 3), build_anatomy("normal", 3), build_anatomy("normal", 4)
+    np.testing.assert_array_equal(a.strands.p0_mm, b.strands.p0_mm)
+    assert not np.allclose(a.gallbladder.shape.neck_mm, c.gallbladder.shape.neck_mm)
+
+
+def test_variants_change_what_the_trainee_must_see() -> None:
+    """Short duct brings the bile duct near the neck; the crossing artery runs through the triangle."""
+    normal, short, cross = (build_anatomy(s, 2) for s in SCENARIOS)
+
+    def length(a, name):  # type: ignore[no-untyped-def]
+        return float(a.structure(name).arc_lengths_mm()[-1])
+
+    assert length(short, "cystic_duct") < 0.6 * length(normal, "cystic_duct")
+
+    def rha_to_neck(a):  # type: ignore[no-untyped-def]
+        neck = a.gallbladder.shape.neck_mm
+        return float(
+            point_polyline_distance_mm(neck[None], a.structure("right_hepatic_artery").points_mm)[0]
+        )
+
+    assert rha_to_neck(cross) < 0.5 * rha_to_neck(normal)
+    for a in (normal, short, cross):
+        entering = [s.name for s in a.structures if s.enters_gallbladder]
+        assert entering == ["cystic_duct", "cystic_artery"]
+
+
+def test_random_scenario_is_chosen_by_seed_and_unknown_is_rejected() -> None:
+    picked = {build_anatomy("random", s).scenario for s in range(12)}
+    assert picked == set(SCENARIOS)
+    with pytest.raises(ConfigError, match="scenario"):
+        build_anatomy("situs_inversus", 0)
+
+
+def test_strands_cover_the_structures_entering_the_gallbladder() -> None:
+    """Each entering structure has covering strands; web strands keep clear of every structure."""
+    a = build_anatomy("normal", 1)
+    for name in ("cystic_duct", "cystic_artery"):
+        assert np.sum(a.strands.covers == a.structure_index(name)) >= 3
+    web = a.strands.covers < 0
+    assert web.sum() >= 8
+    mids = a.strands.midpoints_mm[web]
+    for s in a.structures:
+        assert np.all(point_polyline_distance_mm(mids, s.points_mm) > s.radius_mm + 2.0)
+
+
+def test_segment_distance_matches_known_cases() -> None:
+    p0, p1 = np.array([[0.0, 0, 0]]), np.array([[10.0, 0, 0]])
+    q0, q1 = np.array([[5.0, 3, -5]]), np.array([[5.0, 3, 5]])
+    assert segment_segment_distance_mm(p0, p1, q0, q1)[0] == pytest.approx(3.0)
+    q0, q1 = np.array([[13.0, 4, 0]]), np.array([[20.0, 4, 0]])
+    assert segment_segment_distance_mm(p0, p1, q0, q1)[0] == pytest.approx(5.0)

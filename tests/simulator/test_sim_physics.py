@@ -1,0 +1,150 @@
+"""Headless physics and task-layer rules, each triggered by a scripted tool motion."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.simulator.scripts import TOWARD_CAMERA, patient_to_box
+from services.simulator.sim import Simulator
+
+
+def _goto(sim: Simulator, inst: str, p_patient_mm: np.ndarray, frames: int = 6) -> None:
+    """Move ``inst`` in a straight line to a patient-frame point over ``frames`` frames."""
+    start = sim.hands[inst].tip_mm.copy()
+    for k in range(1, frames + 1):
+        sim.set_pose(
+            inst, patient_to_box(sim.box.patient, start + (p_patient_mm - start) * k / frames)
+        )
+        sim.frame()
+
+
+def _errors(sim: Simulator) -> list[str]:
+    return [e.name for e in sim.task.errors]
+
+
+def test_scene_is_stable_for_10_s_with_no_input(sim: Simulator) -> None:
+    """2400 steps at 240 Hz without input: no gallbladder node moves more than 2 mm."""
+    start = sim.physics.node_positions_mm()
+    for _ in range(300):
+        sim.frame()
+    assert sim.physics.n_steps >= 2400 + 120
+    moved = np.linalg.norm(sim.physics.node_positions_mm() - start, axis=1)
+    assert float(moved.max()) < 2.0
+
+
+def test_grasp_follows_the_jaw_and_releases_cleanly(sim: Simulator) -> None:
+    """Grasped nodes follow a 10 mm pull; after release they spring back towards rest."""
+    shape = sim.anatomy.gallbladder.shape
+    grip = shape.point(np.array([0.86]), np.array([np.pi]), 1.05)[0]
+    _goto(sim, "left", grip + 10 * TOWARD_CAMERA)
+    _goto(sim, "left", grip)
+    sim.set_input("left", "grasper", True, False)
+    sim.frame()
+    nodes = sim.hands["left"].grasped.copy()
+    assert nodes.size >= 2
+    before = sim.nodes_mm[nodes].copy()
+    pull = np.array([0.0, -6.0, -8.0])
+    _goto(sim, "left", grip + pull, frames=20)
+    for _ in range(10):
+        sim.frame()
+    moved = sim.nodes_mm[nodes] - before
+    np.testing.assert_allclose(moved.mean(axis=0), pull, atol=1.5)
+    sim.set_input("left", "grasper", False, False)
+    assert sim.physics.grasp_anchor["left"] == [] and sim.hands["left"].grasped.size == 0
+    for _ in range(60):
+        sim.frame()
+    back = np.linalg.norm(sim.nodes_mm[nodes] - before, axis=1)
+    assert float(back.max()) < 0.5 * float(np.linalg.norm(pull))
+    assert "gallbladder_perforation" not in _errors(sim)
+
+
+def test_excess_pull_on_grasped_tissue_perforates(sim: Simulator) -> None:
+    shape = sim.anatomy.gallbladder.shape
+    grip = shape.point(np.array([0.86]), np.array([np.pi]), 1.05)[0]
+    _goto(sim, "left", grip)
+    sim.set_input("left", "grasper", True, False)
+    _goto(sim, "left", grip + np.array([0.0, -25.0, -30.0]), frames=30)
+    assert "gallbladder_perforation" in _errors(sim)
+    assert sim.hands["left"].grasped.size == 0
+
+
+def test_hook_divides_a_strand_only_while_energised(sim: Simulator) -> None:
+    st = sim.anatomy.strands
+    i = int(np.flatnonzero(st.covers < 0)[0])
+    mid = st.midpoints_mm[i]
+    sim.set_input("right", "hook", False, False)
+    _goto(sim, "right", mid + 8 * TOWARD_CAMERA)
+    _goto(sim, "right", mid)
+    assert not sim.strands_divided[i]
+    _goto(sim, "right", mid + 8 * TOWARD_CAMERA)
+    sim.set_input("right", "hook", False, True)
+    _goto(sim, "right", mid)
+    assert sim.strands_divided[i]
+    assert sim.physics.strand_bodies[i] == -1
+    assert _errors(sim) == []
+
+
+def test_energy_on_the_liver_and_on_the_bile_duct(sim: Simulator) -> None:
+    """Energy inside the liver is off target (minor); on the common bile duct it is critical."""
+    liver = sim.anatomy.liver
+    inside = liver.centre_mm - np.array([0.0, 0.0, liver.radii_mm[2] - 6.0])
+    sim.set_input("right", "hook", False, True)
+    _goto(sim, "right", inside)
+    assert [e.severity for e in sim.task.errors] == ["minor"]
+    sim.set_input("right", "hook", False, False)
+    cbd = sim.anatomy.structure("common_bile_duct").point_at(0.5)
+    _goto(sim, "right", cbd + 8 * TOWARD_CAMERA)
+    sim.set_input("right", "hook", False, True)
+    _goto(sim, "right", cbd)
+    sim.frame()
+    assert sim.task.errors[-1].name == "bile_duct_injury" and sim.task.n_critical == 1
+
+
+def test_lower_third_attachments_are_released_by_the_hook(sim: Simulator) -> None:
+    from services.simulator.scripts import attachment_targets_mm
+
+    lower = np.flatnonzero(sim.anatomy.attachment_lower_third)
+    targets = attachment_targets_mm(sim.anatomy, lower)
+    sim.set_input("right", "hook", False, False)
+    for p in targets:
+        _goto(sim, "right", p + 8 * TOWARD_CAMERA, frames=3)
+        sim.set_input("right", "hook", False, True)
+        _goto(sim, "right", p, frames=3)
+        sim.set_input("right", "hook", False, False)
+    assert sim.attachments_released[lower].all()
+    assert sim.task.criteria["lower_third_off_plate"]
+    assert not sim.attachments_released[~sim.anatomy.attachment_lower_third].all()
+    assert all(a == -1 for a in np.asarray(sim.physics.attachment_anchor)[lower])
+
+
+def test_cutting_an_unclipped_cystic_artery_bleeds(sim: Simulator) -> None:
+    ca = sim.anatomy.structure("cystic_artery").point_at(0.4)
+    sim.set_input("right", "scissors", False, False)
+    _goto(sim, "right", ca)
+    sim.set_input("right", "scissors", True, False)
+    sim.frame()
+    names = _errors(sim)
+    assert "bleeding" in names and "cut_before_cvs" in names
+    assert len(sim.physics.structure_bodies[sim.anatomy.structure_index("cystic_artery")]) == 2
+
+
+def test_premature_cvs_timeout_from_a_command(sim: Simulator) -> None:
+    sim.command("right", "cvs_timeout")
+    sim.frame()
+    assert _errors(sim) == ["premature_cvs"] and not sim.task.cvs_confirmed
+
+
+def test_headless_screenshot_shows_the_organs(sim: Simulator) -> None:
+    """The laparoscope image contains liver-red, gallbladder-green and fat-yellow regions."""
+    img = sim.render(320, 200).astype(int)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    n = r.size
+    liver = (r > 70) & (r > 2.2 * g) & (r > 2.2 * b)
+    gallbladder = (g > r + 15) & (g > b + 15)
+    fat = (r > 150) & (g > 110) & (b < 0.6 * g) & (r > b + 80)
+    assert liver.sum() / n > 0.05
+    assert gallbladder.sum() / n > 0.02
+    assert fat.sum() / n > 0.01
+    # The camera moves: yawing it away changes the picture.
+    sim.command("right", "camera", (40.0, 0.0, 0.0))
+    assert np.mean(np.abs(sim.render(320, 200).astype(int) - img)) > 5
