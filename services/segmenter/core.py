@@ -68,7 +68,7 @@ class SegmenterConfig:
     centroid: str = "contour"
     use_roi: bool = True
     roi_min_half_px: int = 24
-    roi_radius_factor: float = 2.5
+    roi_radius_factor: float = 1.8
     downsample: int = 2
     candidates: int = 3
 
@@ -148,6 +148,7 @@ class Segmenter:
         self.state: dict[str, RoiState] = {c.inst: RoiState() for c in self.colours}
         self._open = _kernel(self.config.open_px)
         self._close = _kernel(self.config.close_px)
+        self.frames = 0
         self.full_searches = 0
         self.roi_hits = 0
 
@@ -168,6 +169,7 @@ class Segmenter:
                 f"frame must be (H, W, 3) uint8 BGR; got {frame_bgr.shape} {frame_bgr.dtype}"
             )
         cfg = self.config
+        self.frames += 1
         found: dict[str, Detection] = {}
         pending: list[ColourRange] = []
         for colour in self.colours:
@@ -176,7 +178,7 @@ class Segmenter:
             det = None
             if pred is not None and st.misses == 0:
                 half = max(cfg.roi_min_half_px, int(cfg.roi_radius_factor * st.radius_px) + 4)
-                half += int(min(np.abs(st.velocity_px).max(), 4 * half))
+                half += int(min(0.5 * np.abs(st.velocity_px).max(), 4 * half))
                 det = self._search_roi(frame_bgr, colour, pred, half)
                 if det is not None:
                     self.roi_hits += 1

@@ -324,7 +324,7 @@ class VirtualCamera:
             col = shade[:, None] * sp.bgr.astype(np.float32)[None, :]
             layers.append((math.sqrt(c2), alpha, t, col))
         for sh in shafts:
-            if sh.bbox is None or not _overlap(sh.bbox, bbox):
+            if sh.bbox is None or not _overlap(sh.bbox, bbox) or not _near_shaft(sh, bbox):
                 continue
             layers.append(self._trace_shaft(sh, d, footprint, light))
         if not layers:
@@ -411,3 +411,18 @@ class VirtualCamera:
 
 def _overlap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def _near_shaft(sh: _Shaft, bbox: tuple[int, int, int, int]) -> bool:
+    """Whether the shaft's image strip can reach the box (distance from box centre to its axis)."""
+    x0, y0, x1, y1 = bbox
+    centre = np.array([(x0 + x1) / 2.0, (y0 + y1) / 2.0])
+    reach = 0.5 * math.hypot(x1 - x0, y1 - y0)
+    mid = (sh.left_px + sh.right_px) / 2.0
+    half_width = float(np.max(np.linalg.norm(sh.left_px - sh.right_px, axis=1))) / 2.0
+    a, b = mid[:-1], mid[1:]
+    ab = b - a
+    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    s = np.clip(np.einsum("ij,ij->i", centre - a, ab) / denom, 0.0, 1.0)
+    dist = np.linalg.norm(a + s[:, None] * ab - centre, axis=1)
+    return float(dist.min()) <= reach + half_width + 2.0

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from portcas import wire
-from portcas.box import load_box
+from portcas.box import dump_box, load_box
 from portcas.session import ZenohSettings, open_session
 from services.segmenter.node import SegmenterNode, SegmenterSettings
 from services.virtualbox.trajectory import parse_trajectory
@@ -57,7 +57,7 @@ def _router() -> Iterator[str]:
 
 @pytest.mark.zenoh
 def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path) -> None:
-    """~1.5 s of virtual cam0 gives decodable Markers whose centroids are within 0.5 px of truth."""
+    """With the box from config/box, ~1.5 s of virtual cam0 gives Markers within 0.5 px of truth."""
     csv = tmp_path / "traj.csv"
     csv.write_text(TRAJECTORY_CSV)
     spec = f"file:{csv}"
@@ -70,11 +70,17 @@ def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path)
         zs = ZenohSettings(connect=(endpoint,))
         session = open_session(zs)
         try:
+            # Stand in for the triangulator's config/box queryable: the node has no --box.
+            def serve_box(query: object) -> None:
+                reply = wire.BoxConfig(box=box.id, toml=dump_box(box))
+                query.reply(wire.key_config_box(box.id), wire.encode(reply))  # type: ignore[attr-defined]
+
+            queryable = session.declare_queryable(wire.key_config_box(box.id), serve_box)
             sub = session.declare_subscriber(wire.key_markers(box.id, "cam0"),
                                              lambda s: payloads.append(s.payload.to_bytes()))  # fmt: skip
             settings = SegmenterSettings(camera_id="cam0", source="virtual", trajectory=spec,
                                          epoch_ns=epoch_ns, zenoh=zs)  # fmt: skip
-            node = SegmenterNode(settings, box=box)
+            node = SegmenterNode(settings)
             stop = threading.Event()
             worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
             worker.start()
@@ -83,6 +89,7 @@ def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path)
             worker.join(timeout=5)
             assert not worker.is_alive()
             sub.undeclare()
+            queryable.undeclare()
         finally:
             session.close()
     msgs = [wire.decode(p, wire.Markers) for p in payloads]
