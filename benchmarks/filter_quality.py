@@ -9,6 +9,8 @@ covariance). Frame times jitter by +-2 ms around the nominal period. Scenarios:
   ``lag`` = the time shift that best aligns the filtered track to the truth over the
   constant-speed segment (a CV Kalman filter has no steady-state lag on a ramp, so this measures
   the transient it carries out of the speed-up).
+* understated R: the filter is told sigma = 0.05 mm while the noise is 0.3 mm, with and without
+  the filter's own noise estimate (``FilterConfig.noise_estimate``).
 * reaches: minimum-jerk 40 mm reaches in 0.6 s (peak 125 mm/s) in varying directions with 1 s
   holds. ``rms_reach_mm`` = 3-D RMS error while moving; ``lag_reach_ms`` = best-aligning shift
   over the moving segments; ``jitter_hold_mm`` = per-axis RMS error in the holds, from 0.3 s after
@@ -111,7 +113,10 @@ def reach_trajectory(n_reaches: int = 8, distance_mm: float = 40.0, move_s: floa
 def run_filter(
     config: FilterConfig, t_s: np.ndarray, z_mm: np.ndarray, sigma_mm: float
 ) -> np.ndarray:
-    """Filtered positions (N, 3) for measurements ``z_mm`` (N, 3) at ``t_s`` (N,)."""
+    """Filtered positions (N, 3) for measurements ``z_mm`` (N, 3) at ``t_s`` (N,).
+
+    ``sigma_mm`` is the noise the filter is told (R = sigma_mm^2 I).
+    """
     f = TipFilter(config)
     R = np.eye(3) * sigma_mm**2
     out = np.empty_like(z_mm)
@@ -136,18 +141,21 @@ def best_shift_ms(t_s: np.ndarray, p_mm: np.ndarray, traj: Trajectory, mask: np.
     return float(shifts[i])
 
 
-def evaluate(
-    config: FilterConfig, sigma_mm: float, rate_hz: float = RATE_HZ, seed: int = 1
-) -> dict[str, float]:
-    """All quality numbers of one filter configuration at one noise level."""
+def evaluate(config: FilterConfig, sigma_mm: float, rate_hz: float = RATE_HZ, seed: int = 1,
+             declared_sigma_mm: float | None = None) -> dict[str, float]:  # fmt: skip
+    """All quality numbers of one filter configuration at one noise level.
+
+    ``declared_sigma_mm``: the noise the triangulator claims (default: the true ``sigma_mm``).
+    """
     rng = np.random.default_rng(seed)
+    told = sigma_mm if declared_sigma_mm is None else declared_sigma_mm
     res: dict[str, float] = {}
 
     # rest
     t = _times_s(8.0, rate_hz, rng)
     truth = rest_trajectory()(t)
     z = truth + rng.normal(scale=sigma_mm, size=truth.shape)
-    p = run_filter(config, t, z, sigma_mm)
+    p = run_filter(config, t, z, told)
     m = t >= 2.0
     res["jitter_raw_mm"] = float(np.sqrt(np.mean((z[m] - truth[m]) ** 2)))
     res["jitter_filtered_mm"] = float(np.sqrt(np.mean((p[m] - truth[m]) ** 2)))
@@ -158,7 +166,7 @@ def evaluate(
     traj = ramp_trajectory()
     truth = traj(t)
     z = truth + rng.normal(scale=sigma_mm, size=truth.shape)
-    p = run_filter(config, t, z, sigma_mm)
+    p = run_filter(config, t, z, told)
     m = (t >= 1.2) & (t <= 2.4)
     res["lag_ms_100mm_s"] = best_shift_ms(t, p, traj, m)
     res["rms_ramp_mm"] = float(np.sqrt(np.mean(np.sum((p[m] - truth[m]) ** 2, axis=1))))
@@ -168,7 +176,7 @@ def evaluate(
     t = _times_s(moving[-1][1] + 1.0, rate_hz, rng)
     truth = traj(t)
     z = truth + rng.normal(scale=sigma_mm, size=truth.shape)
-    p = run_filter(config, t, z, sigma_mm)
+    p = run_filter(config, t, z, told)
     mov = np.zeros(t.size, dtype=bool)
     hold = np.zeros(t.size, dtype=bool)
     for a, b in moving:
@@ -216,6 +224,16 @@ def run(config: FilterConfig | None = None, sigmas_mm: Sequence[float] = (0.3, 1
         targets[name] = {"jitter_reduction_ge_3": r["jitter_reduction"] >= 3.0,
                          "lag_le_33ms": r["lag_ms_100mm_s"] <= 1000.0 / RATE_HZ}  # fmt: skip
     out["targets_met"] = targets
+    # Robustness: the triangulator claims 0.05 mm while the noise is 0.3 mm (R 36x too small).
+    keys = ("jitter_reduction", "lag_ms_100mm_s", "rms_reach_mm")
+    variants = (
+        ("default", cfg),
+        ("no_noise_estimate", dataclasses.replace(cfg, noise_estimate=False)),
+    )
+    out["understated_R_0.05_of_0.3mm"] = {
+        name: {k: round(v, 4) for k, v in evaluate(c, 0.3, declared_sigma_mm=0.05).items() if k in keys}
+        for name, c in variants
+    }  # fmt: skip
     if compare:
         plain = {}
         for q in (1e1, 1e2, 1e3, 1e4, 1e5):

@@ -18,7 +18,7 @@ a CV filter that slow trails a 40 mm reach by millimetres and its gate throws th
 (benchmarks/filter_quality.py at 30 Hz, sigma 0.3 mm: plain CV with q = 10 mm^2/s^4 reduces jitter
 2.8x but has 3.4 mm RMS error on 40 mm minimum-jerk reaches, with q = 100 it re-initialised 16
 times over 8 reaches; q = 1e5 follows reaches but reduces jitter only 1.2x; the default below
-reduces jitter 5.0x with 0.46 mm RMS on reaches, raw 0.49 mm). So each ``TipFilter`` runs an
+reduces jitter 5.4x with 0.46 mm RMS on reaches, raw 0.49 mm). So each ``TipFilter`` runs an
 interacting multiple model (IMM) estimator of two filterpy ``KalmanFilter`` s on the same state:
 
 * "rest": velocity (and acceleration) forced to zero, position a slow random walk of variance
@@ -36,7 +36,8 @@ Each ``step(t_ns, z_mm, R_mm2)``:
 1. builds F, Q and the mode-switch matrix from the measured ``dt_s`` since the last state
    (variable frame timing);
 2. takes R from the triangulator's covariance, eigenvalues floored at ``R_floor_mm2``, or
-   ``R_default_mm2`` times I when none is given;
+   ``R_default_mm2`` times I when none is given; then raises each axis to at least the noise
+   measured from the data itself (``noise_var_mm2``; ``noise_estimate=False`` to trust R alone);
 3. gates on the prior, before updating: d = sqrt(y^T S^-1 y), S = H P^- H^T + R, taking the
    smallest d over the models (an outlier is what no model explains). A measurement with
    d > ``gate_sigma`` (default sqrt(chi2_3(0.99)) = 3.368) is rejected and treated like no
@@ -51,6 +52,7 @@ Each ``step(t_ns, z_mm, R_mm2)``:
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
@@ -78,6 +80,8 @@ STATUSES = ("tracking", "predicting", "lost")
 DEFAULT_SHAFT_DIR = np.array([0.0, 0.0, -1.0])
 # Variance kept on the zeroed derivatives of the rest model so its covariance stays positive.
 _REST_DERIV_VAR = 1e-9
+# Median of the chi-square distribution with 1 degree of freedom.
+_CHI2_1_MEDIAN = 0.454936423119572
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,9 @@ class FilterConfig:
     damping_tau_s: float = 0.150
     init_vel_var_mm2_s2: float = 100.0**2
     init_acc_var_mm2_s4: float = 1000.0**2
+    noise_estimate: bool = True
+    noise_window: int = 150
+    noise_min_samples: int = 15
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, value: object, expected: str) -> None:
@@ -126,6 +133,10 @@ class FilterConfig:
         need(0 < self.predict_timeout_s < self.lost_timeout_s, "predict_timeout_s",
              self.predict_timeout_s, f"0 < predict_timeout_s < lost_timeout_s ({self.lost_timeout_s})")  # fmt: skip
         need(self.lost_timeout_s <= 60, "lost_timeout_s", self.lost_timeout_s, "at most 60 s")
+        need(isinstance(self.noise_window, int) and 5 <= self.noise_window <= 10_000,
+             "noise_window", self.noise_window, "an integer 5..10000 (frames)")  # fmt: skip
+        need(isinstance(self.noise_min_samples, int) and 3 <= self.noise_min_samples <= self.noise_window,
+             "noise_min_samples", self.noise_min_samples, f"an integer 3..noise_window ({self.noise_window})")  # fmt: skip
 
     @property
     def order(self) -> int:
@@ -205,6 +216,10 @@ class TipFilter:
         self._x = np.zeros((self._n, 1))
         self._P = np.eye(self._n)
         self._hold_p_mm: np.ndarray | None = None
+        self._z_hist: deque[tuple[int, np.ndarray]] = deque(maxlen=2)
+        self._noise_d2 = np.zeros((self.config.noise_window, 3))  # ring buffer
+        self._noise_n = 0  # samples written so far
+        self._noise_var: np.ndarray | None = None  # cached median estimate
 
     # ------------------------------------------------------------------ properties
     @property
@@ -276,11 +291,58 @@ class TipFilter:
     def _R(self, R_mm2: np.ndarray | None) -> np.ndarray:
         c = self.config
         if R_mm2 is None:
-            return np.eye(3) * max(c.R_default_mm2, c.R_floor_mm2)
-        R = np.asarray(R_mm2, dtype=np.float64)
-        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
-            raise ConfigError(f"R_mm2 of shape {R.shape}: expected a finite 3x3 covariance")
-        return _floor_cov(R, c.R_floor_mm2)
+            R = np.eye(3) * max(c.R_default_mm2, c.R_floor_mm2)
+        else:
+            R = np.asarray(R_mm2, dtype=np.float64)
+            if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+                raise ConfigError(f"R_mm2 of shape {R.shape}: expected a finite 3x3 covariance")
+            R = _floor_cov(R, c.R_floor_mm2)
+        var = self.noise_var_mm2
+        if var is not None:
+            R = R + np.diag(np.maximum(var - np.diag(R), 0.0))
+        return R
+
+    @property
+    def noise_var_mm2(self) -> np.ndarray | None:
+        """Measured per-axis noise variance of the measurements (mm^2), ``None`` until known.
+
+        From second divided differences of consecutive measurements (variable dt): for white noise
+        of variance s^2, D = 2((z2 - z1)/h2 - (z1 - z0)/h1)/(h1 + h2) has variance s^2 * sum(c^2)
+        with c = (2/(h1(h1+h2)), -2/(h1 h2), 2/(h2(h1+h2))). The median of D^2 / sum(c^2) over the
+        last ``noise_window`` frames, divided by the chi2_1 median 0.455, estimates s^2 robustly
+        (outliers and short reaches barely move a median). R is raised to at least this on each
+        axis, so a triangulator that under-states its covariance cannot make the gate throw away
+        good measurements (measured: R declared 6x too small made jitter 2.5x *worse* than raw).
+        """
+        c = self.config
+        if not c.noise_estimate or self._noise_n < c.noise_min_samples:
+            return None
+        if self._noise_var is None:
+            n = min(self._noise_n, c.noise_window)
+            self._noise_var = np.median(self._noise_d2[:n], axis=0) / _CHI2_1_MEDIAN
+        return self._noise_var.copy()
+
+    def _observe_noise(self, t_ns: int, z: np.ndarray) -> None:
+        """Add ``z`` to the second-difference noise estimate (see ``noise_var_mm2``)."""
+        if not self.config.noise_estimate:
+            return
+        hist = self._z_hist
+        if hist and (
+            t_ns <= hist[-1][0] or t_ns - hist[-1][0] > self.config.predict_timeout_s * NS_PER_S
+        ):
+            hist.clear()
+        if len(hist) == 2:
+            (t0, z0), (t1, z1) = hist
+            h1, h2 = (t1 - t0) / NS_PER_S, (t_ns - t1) / NS_PER_S
+            c0, c2 = 2.0 / (h1 * (h1 + h2)), 2.0 / (h2 * (h1 + h2))
+            c1 = -(c0 + c2)
+            d = c0 * z0 + c1 * z1 + c2 * z
+            self._noise_d2[self._noise_n % self.config.noise_window] = (
+                d * d / (c0 * c0 + c1 * c1 + c2 * c2)
+            )
+            self._noise_n += 1
+            self._noise_var = None
+        hist.append((t_ns, z.copy()))
 
     # ------------------------------------------------------------------ outputs
     def _output(self, t_ns: int, x: np.ndarray, P: np.ndarray, accepted: bool, d: float,
@@ -323,9 +385,11 @@ class TipFilter:
             raise ConfigError(f"z_mm = {z_mm!r}: expected 3 finite numbers (mm)")
         R = self._R(R_mm2)
         if not self._initialised or self._status == "lost":
+            self._observe_noise(t_ns, z)
             return self._initialise(t_ns, z, R, "init")
         if t_ns <= self._t_accept_ns:
             return self._output(self._t_ns, self._x, self._P, False, math.nan, "stale")
+        self._observe_noise(t_ns, z)
         return self._update(t_ns, z, R)
 
     def _set_all(self, x: np.ndarray, P: np.ndarray) -> None:

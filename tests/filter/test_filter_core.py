@@ -308,3 +308,37 @@ def test_filter_bank_keeps_one_independent_filter_per_instrument() -> None:
     with pytest.raises(KeyError):
         bank.step("middle", 0, P0, R03)
     assert dataclasses.asdict(bank.config) == dataclasses.asdict(FilterConfig())
+
+
+def test_understated_covariance_is_raised_to_the_measured_noise() -> None:
+    """Told 0.05 mm while the noise is 0.3 mm: the filter measures ~0.3 mm, keeps >= 3x jitter
+    reduction and gates out < 3 % of frames; without the estimate it gates out a third."""
+    rng = np.random.default_rng(9)
+    n = 300
+    t = np.arange(n) * FRAME_NS + rng.integers(-2 * MS, 2 * MS, n)
+    t[0] = 0
+    z = P0 + rng.normal(scale=0.3, size=(n, 3))
+    told = np.eye(3) * 0.05**2
+    f = TipFilter()
+    outs = [f.step(int(ti), zi, told) for ti, zi in zip(t, z, strict=True)]
+    sigma = np.sqrt(f.noise_var_mm2)
+    np.testing.assert_allclose(sigma, 0.3, rtol=0.3)
+    p = np.array([o.p_mm for o in outs])
+    assert np.sqrt(np.mean((z[60:] - P0) ** 2)) / np.sqrt(np.mean((p[60:] - P0) ** 2)) >= 3.0
+    assert sum(not o.accepted for o in outs) < 0.03 * n
+    g = TipFilter(FilterConfig(noise_estimate=False))
+    rejected = sum(not g.step(int(ti), zi, told).accepted for ti, zi in zip(t, z, strict=True))
+    assert rejected > 0.2 * n
+    assert g.noise_var_mm2 is None
+
+
+def test_noise_estimate_ignores_smooth_motion_and_single_outliers() -> None:
+    """A 100 mm/s ramp with 0.2 mm noise and a 20 mm outlier every second still measures ~0.2 mm."""
+    rng = np.random.default_rng(10)
+    n = 240
+    t = np.arange(n) * FRAME_NS
+    z = P0 + (t / 1e9)[:, None] * np.array([100.0, 0.0, 0.0]) + rng.normal(scale=0.2, size=(n, 3))
+    z[::30, 1] += 20.0
+    f = TipFilter()
+    _run(f, t, z, np.eye(3) * 0.2**2)
+    np.testing.assert_allclose(np.sqrt(f.noise_var_mm2), 0.2, rtol=0.3)
