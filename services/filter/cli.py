@@ -23,6 +23,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="position random walk of the rest model, mm^2/s (default 0.003)")  # fmt: skip
     p.add_argument("--no-rest-model", action="store_true",
                    help="plain single Kalman filter (no rest model; noisier at rest)")  # fmt: skip
+    p.add_argument("--no-noise-estimate", action="store_true",
+                   help="trust the triangulator's covariance alone (default: raise it to the noise "
+                        "measured from the data)")  # fmt: skip
     p.add_argument("--gate", type=float, metavar="SIGMA", default=None,
                    help="Mahalanobis gate on the prior (default 3.37 = sqrt(chi2_3(0.99)))")  # fmt: skip
     p.add_argument("--max-rejections", type=int, metavar="N", default=None,
@@ -42,7 +45,11 @@ def config_from_args(args: argparse.Namespace) -> FilterNodeConfig:
     from services.filter.core import FilterConfig
     from services.filter.node import FilterNodeConfig
 
-    kw: dict[str, object] = {"model": args.model, "rest_model": not args.no_rest_model}
+    kw: dict[str, object] = {
+        "model": args.model,
+        "rest_model": not args.no_rest_model,
+        "noise_estimate": not args.no_noise_estimate,
+    }
     if args.accel_var is not None:
         kw["accel_var_mm2_s4"] = args.accel_var
     if args.rest_var is not None:

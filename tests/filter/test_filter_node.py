@@ -164,6 +164,8 @@ def test_cli_flags_reach_the_config() -> None:
     assert f.predict_timeout_s == pytest.approx(0.15) and f.lost_timeout_s == pytest.approx(0.8)
     assert f.rest_model
     assert not config_from_args(p.parse_args(["--no-rest-model"])).filter.rest_model
+    assert f.noise_estimate
+    assert not config_from_args(p.parse_args(["--no-noise-estimate"])).filter.noise_estimate
     assert config_from_args(p.parse_args([])).filter == FilterConfig()
     with pytest.raises(ConfigError, match="gate"):
         config_from_args(p.parse_args(["--gate", "-1"]))
