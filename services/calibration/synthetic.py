@@ -9,6 +9,7 @@ corner detector sees real images, not projected corner lists.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -92,42 +93,58 @@ def _board_texture(board: BoardSpec, px_per_mm: float) -> tuple[np.ndarray, floa
     return tex, border + sq
 
 
-def render_view(model: PinholeModel, board: BoardSpec, pose: BoardPose, noise_dn: float = 2.0,
-                blur_px: float = 0.6, seed: int = 0, px_per_mm: float = 8.0) -> np.ndarray:  # fmt: skip
-    """A grey ``uint8`` image of ``board`` at ``pose`` as ``model`` (with distortion) sees it."""
+@functools.lru_cache(maxsize=4)
+def _filtered_texture(board: BoardSpec, px_per_mm: float) -> tuple[np.ndarray, float]:
     import cv2
 
     tex, origin_px = _board_texture(board, px_per_mm)
     # Anti-aliasing: an image pixel spans ~2-6 texture pixels, so pre-filter the texture (area
     # sampling), otherwise edges snap to pixel centres and corners wobble by ~0.1 px.
-    tex = cv2.GaussianBlur(tex.astype(np.float32), (0, 0), TEXTURE_BLUR_MM * px_per_mm)
+    return cv2.GaussianBlur(tex.astype(np.float32), (0, 0), TEXTURE_BLUR_MM * px_per_mm), origin_px
+
+
+@functools.lru_cache(maxsize=4)
+def _normalised_pixels(model: PinholeModel) -> np.ndarray:
+    """(H*W, 2) undistorted normalised coordinates of every pixel centre of ``model``."""
+    import cv2
+
     w, h = model.width_px, model.height_px
     uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pix = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
     dist = np.array(model._coeffs()[:5] if not any(model._coeffs()[5:]) else model._coeffs())
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-    norm = cv2.undistortPoints(pix, model.K, dist, None, None, None, crit).reshape(-1, 2)
+    out = cv2.undistortPoints(pix, model.K, dist, None, None, None, crit).reshape(-1, 2)
+    return np.asarray(out, dtype=np.float64)
+
+
+def render_view(model: PinholeModel, board: BoardSpec, pose: BoardPose, noise_dn: float = 2.0,
+                blur_px: float = 0.6, seed: int = 0, px_per_mm: float = 8.0) -> np.ndarray:  # fmt: skip
+    """A grey ``uint8`` image of ``board`` at ``pose`` as ``model`` (with distortion) sees it."""
+    import cv2
+
+    tex, origin_px = _filtered_texture(board, px_per_mm)
+    w, h = model.width_px, model.height_px
+    norm = _normalised_pixels(model)
     R, t = pose.R_cam_from_board, pose.t_cam_mm
     H = np.column_stack([R[:, 0], R[:, 1], t])  # normalised image <- board plane (X, Y, 1)
     Hinv = np.linalg.inv(H)
-    q = np.column_stack([norm, np.ones(len(norm))]) @ Hinv.T
+    q = norm @ Hinv[:, :2].T + Hinv[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        bx = q[:, 0] / q[:, 2]
-        by = q[:, 1] / q[:, 2]
-    # Rays that hit the plane behind the camera see background.
-    depth = (np.column_stack([norm, np.ones(len(norm))]) * (1.0 / q[:, 2:3]))[:, 2]
-    mx = (bx * px_per_mm + origin_px).astype(np.float32)
-    my = (by * px_per_mm + origin_px).astype(np.float32)
+        inv_w = 1.0 / q[:, 2]
+    # The ray meets the plane at depth inv_w (z = 1 on the ray); behind the camera -> background.
+    mx = (q[:, 0] * inv_w * px_per_mm + origin_px).astype(np.float32)
+    my = (q[:, 1] * inv_w * px_per_mm + origin_px).astype(np.float32)
+    depth = inv_w
     bad = ~np.isfinite(mx) | ~np.isfinite(my) | (depth <= 0)
     mx[bad] = -1e4
     my[bad] = -1e4
     img = cv2.remap(tex, mx.reshape(h, w), my.reshape(h, w), cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_CONSTANT, borderValue=110)  # fmt: skip
-    out = img.astype(np.float64)
+    out = img.astype(np.float32)
     if blur_px > 0:
         out = cv2.GaussianBlur(out, (0, 0), blur_px)
     rng = np.random.default_rng(seed)
-    out += rng.normal(0.0, noise_dn, out.shape)
+    out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(noise_dn)
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
