@@ -39,6 +39,9 @@ def _add_points_args(p: argparse.ArgumentParser, default: str) -> None:
                    help=f"known points: 'grid' (5x5 at 15 mm), 'grid2' (at 0 and 20 mm) or a CSV "
                         f"point_id,x_mm,y_mm,z_mm (default {default})")  # fmt: skip
     p.add_argument("--heights", metavar="MM,MM", help="grid heights in mm, e.g. 0,20")
+    p.add_argument("--marker-offset-mm", type=float, default=0.0, metavar="DZ",
+                   help="height of the marker centre above the touched point (e.g. 4 for an "
+                        "8 mm marker resting on it); default 0")  # fmt: skip
 
 
 def _add_virtual_args(p: argparse.ArgumentParser) -> None:
@@ -113,6 +116,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--holdout-every", type=int, default=4,
                    help="keep every n-th point out of the fit to measure 3-D error (default 4; 0 = none)")  # fmt: skip
     p.add_argument("--f-scale-px", type=float, default=1.0, help="robust loss scale (px)")
+    p.add_argument("--refine-focal", action="store_true",
+                   help="also refine each camera's focal length (needs two or more heights)")  # fmt: skip
     p.add_argument("--out", type=Path, metavar="FILE", help="write the calibrated box here instead")
     p.add_argument("--dry-run", action="store_true", help="solve and report, write nothing")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
@@ -360,6 +365,8 @@ def _observe_live(args: argparse.Namespace, box: Any, ids: tuple[str, ...], pts:
 
 
 def _run_extrinsics(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from portcas.box import load_box, write_box
     from services.calibration.check import format_tables
     from services.calibration.extrinsics import calibrate_extrinsics
@@ -368,6 +375,7 @@ def _run_extrinsics(args: argparse.Namespace) -> int:
 
     box = load_box(args.box)
     ids, pts = load_points(args.points, parse_heights(args.heights))
+    pts = pts + np.array([0.0, 0.0, args.marker_offset_mm])
     truth = None
     if args.virtual:
         truth = perturb_box(box, args.rotation_deg, args.position_mm, args.principal_point_px,
@@ -398,10 +406,11 @@ def _run_extrinsics(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=2))
         return 0
     print(f"{'camera':<8} {'points':>6} {'outliers':>8} {'rms before':>11} {'rms after':>10} "
-          f"{'moved deg':>9} {'moved mm':>8}")  # fmt: skip
+          f"{'moved deg':>9} {'moved mm':>8} {'focal %':>7}")  # fmt: skip
     for c in res.cameras:
         print(f"{c.camera_id:<8} {c.n_points:>6} {c.n_outliers:>8} {c.rms_nominal_px:>8.2f} px "
-              f"{c.rms_px:>7.2f} px {c.rotation_change_deg:>9.2f} {c.position_change_mm:>8.2f}")  # fmt: skip
+              f"{c.rms_px:>7.2f} px {c.rotation_change_deg:>9.2f} {c.position_change_mm:>8.2f} "
+              f"{c.focal_change_pct:>+7.2f}")  # fmt: skip
     if res.holdout_before is not None and res.holdout_after is not None:
         print(f"\nheld-out points ({len(res.holdout_ids)}, not used in the fit):")
         print(format_tables({"before": res.holdout_before, "after": res.holdout_after}))
@@ -417,12 +426,15 @@ def _run_extrinsics(args: argparse.Namespace) -> int:
 
 
 def _run_check(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from portcas.box import load_box
     from services.calibration.check import format_tables, grid_check, plot_fig9
     from services.calibration.observations import load_points, parse_heights
 
     box = load_box(args.box)
     ids, pts = load_points(args.points, parse_heights(args.heights))
+    pts = pts + np.array([0.0, 0.0, args.marker_offset_mm])
     truth = load_box(args.truth_box) if args.truth_box is not None else None
     obs = _observe(args, box, ids, pts, truth)
     checks = {}

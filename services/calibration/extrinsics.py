@@ -18,6 +18,7 @@ points, a camera that sees too few points, a fit that does not explain the obser
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -25,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from portcas.box import Box
-from portcas.camera import Camera, CameraPose, FloatArray
+from portcas.camera import Camera, CameraModel, CameraPose, FloatArray, OCamCalibModel, PinholeModel
 from portcas.errors import CalibrationError
 from services.calibration.geometry import AccuracyTable, accuracy_table, triangulate_box
 
@@ -36,6 +37,7 @@ __all__ = [
     "calibrate_extrinsics",
     "check_point_set",
     "rotation_angle_deg",
+    "scale_focal",
 ]
 
 log = logging.getLogger("portcas.calibration")
@@ -103,6 +105,7 @@ class CameraFit:
     rms_px: float
     rotation_change_deg: float
     position_change_mm: float
+    focal_change_pct: float = 0.0
 
     def to_dict(self) -> dict[str, object]:
         return dict(self.__dict__)
@@ -176,6 +179,14 @@ def _pose_from_rvec(rvec: FloatArray, tvec: FloatArray) -> CameraPose:
     return CameraPose(R, -R @ np.asarray(tvec, dtype=np.float64).reshape(3))
 
 
+def _focal_px(model: CameraModel) -> float:
+    if isinstance(model, PinholeModel):
+        return model.fx_px
+    if isinstance(model, OCamCalibModel):
+        return -model.ss[0]
+    return math.nan
+
+
 def _residual_px(cam: Camera, pose: CameraPose, pts: FloatArray, uv: FloatArray) -> FloatArray:
     """(N,) pixel distances; a point the pose puts behind the camera counts as 1e4 px."""
     pred = cam.model.project(pose.cam_from_box(pts))
@@ -219,42 +230,58 @@ def _rotvec_matrix(w: FloatArray) -> FloatArray:
     return axis_angle_matrix(w, float(np.linalg.norm(w)))
 
 
+def scale_focal(model: CameraModel, k: float) -> CameraModel:
+    """The same camera with its focal length (image scale about the centre) multiplied by ``k``."""
+    if isinstance(model, PinholeModel):
+        return dataclasses.replace(model, fx_px=model.fx_px * k, fy_px=model.fy_px * k)
+    if isinstance(model, OCamCalibModel):
+        # rho' = k rho: P'(rho') = k P(rho' / k), so a_i' = a_i k^(1 - i); invpol scales by k.
+        ss = tuple(a * k ** (1 - i) for i, a in enumerate(model.ss))
+        return dataclasses.replace(model, ss=ss, invpol=tuple(a * k for a in model.invpol))
+    raise CalibrationError(f"cannot refine the focal length of a {type(model).__name__}")
+
+
 def _refine(cams: list[Camera], poses: list[CameraPose], pts: FloatArray, uv: FloatArray,
-            seen: np.ndarray, f_scale_px: float) -> list[CameraPose]:  # fmt: skip
-    """Joint robust refinement of all poses; parameters are corrections (rotvec, mm) per camera."""
+            seen: np.ndarray, f_scale_px: float,
+            refine_focal: bool) -> tuple[list[CameraPose], list[CameraModel]]:  # fmt: skip
+    """Joint robust refinement of all poses (and focal lengths); parameters are corrections
+    (rotation vector, mm[, log focal scale]) per camera."""
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
 
     C = len(cams)
+    P = 7 if refine_focal else 6
     counts = [int(seen[i].sum()) for i in range(C)]
     offsets = np.concatenate([[0], np.cumsum([2 * n for n in counts])])
 
-    def poses_of(x: FloatArray) -> list[CameraPose]:
-        out = []
+    def unpack(x: FloatArray) -> tuple[list[CameraPose], list[CameraModel]]:
+        out, models = [], []
         for i in range(C):
-            w, dp = x[6 * i : 6 * i + 3], x[6 * i + 3 : 6 * i + 6]
+            w, dp = x[P * i : P * i + 3], x[P * i + 3 : P * i + 6]
             out.append(CameraPose(_rotvec_matrix(w) @ poses[i].R_box_from_cam,
                                   poses[i].position_mm + dp))  # fmt: skip
-        return out
+            models.append(scale_focal(cams[i].model, math.exp(x[P * i + 6])) if refine_focal
+                          else cams[i].model)  # fmt: skip
+        return out, models
 
     def fun(x: FloatArray) -> FloatArray:
         res = np.empty(offsets[-1])
-        for i, pose in enumerate(poses_of(x)):
+        for i, (pose, model) in enumerate(zip(*unpack(x), strict=True)):
             m = seen[i]
-            pred = cams[i].model.project(pose.cam_from_box(pts[m]))
+            pred = model.project(pose.cam_from_box(pts[m]))
             d = pred - uv[i, m]
             res[offsets[i] : offsets[i + 1]] = np.where(np.isfinite(d), d, 1e4).ravel()
         return res
 
-    sparsity = lil_matrix((int(offsets[-1]), 6 * C), dtype=int)
+    sparsity = lil_matrix((int(offsets[-1]), P * C), dtype=int)
     for i in range(C):
-        sparsity[offsets[i] : offsets[i + 1], 6 * i : 6 * i + 6] = 1
+        sparsity[offsets[i] : offsets[i + 1], P * i : P * i + P] = 1
     # Scale: 1 mrad of rotation ~ 1 mm of translation at ~180 mm working distance.
-    x_scale = np.tile([1e-3, 1e-3, 1e-3, 0.2, 0.2, 0.2], C)
-    sol = least_squares(fun, np.zeros(6 * C), loss="soft_l1", f_scale=f_scale_px, method="trf",
+    x_scale = np.tile([1e-3, 1e-3, 1e-3, 0.2, 0.2, 0.2, 1e-3][:P], C)
+    sol = least_squares(fun, np.zeros(P * C), loss="soft_l1", f_scale=f_scale_px, method="trf",
                         jac_sparsity=sparsity, x_scale=x_scale, xtol=1e-12, ftol=1e-12,
                         gtol=1e-12, max_nfev=200)  # fmt: skip
-    return poses_of(sol.x)
+    return unpack(sol.x)
 
 
 def calibrate_extrinsics(
@@ -265,10 +292,13 @@ def calibrate_extrinsics(
     outlier_px: float = 5.0,
     max_rms_px: float = 2.0,
     min_inlier_fraction: float = 0.8,
+    refine_focal: bool = False,
 ) -> ExtrinsicsResult:
     """Solve every camera pose of ``nominal`` from ``obs``; see the module docstring.
 
-    Returns the calibrated box (intrinsics untouched) with per-camera fits and 3-D error tables.
+    ``refine_focal`` also refines each camera's focal length (for boxes whose intrinsics are only
+    nominal, e.g. ``fov_deg``); it needs points at two or more heights. Returns the calibrated box
+    (intrinsics untouched unless ``refine_focal``) with per-camera fits and 3-D error tables.
     Raises ``CalibrationError`` when the input is degenerate or the fit does not explain it.
     """
     obs = obs.for_box(nominal)
@@ -301,17 +331,19 @@ def calibrate_extrinsics(
                 f"camera {cam.id!r} sees none of the {len(pts)} training points; check that it "
                 "is connected, its segmenter runs and it is aimed at the grid"
             )
-        check_point_set(pts[seen[i]], f"camera {cam.id!r} (sees {k} training points)")
+        check_point_set(pts[seen[i]], f"camera {cam.id!r} (sees {k} training points)",
+                        need_3d=refine_focal)  # fmt: skip
 
     poses = [_initial_pose(cam, pts[seen[i]], uv[i, seen[i]], f_scale_px)
              for i, cam in enumerate(cams)]  # fmt: skip
-    poses = _refine(cams, poses, pts, uv, seen, f_scale_px)
+    poses, models = _refine(cams, poses, pts, uv, seen, f_scale_px, refine_focal)
 
     fits = []
     for i, cam in enumerate(cams):
         R_new = poses[i].R_box_from_cam
         r0 = _residual_px(cam, cam.pose, pts[seen[i]], uv[i, seen[i]])
-        r = _residual_px(cam, poses[i], pts[seen[i]], uv[i, seen[i]])
+        new_cam = Camera(cam.id, models[i], poses[i], cam.fps, dict(cam.extra))
+        r = _residual_px(new_cam, poses[i], pts[seen[i]], uv[i, seen[i]])
         inlier = r < outlier_px
         rms = float(np.sqrt(np.mean(r[inlier] ** 2))) if np.any(inlier) else math.inf
         frac = float(inlier.mean())
@@ -327,6 +359,7 @@ def calibrate_extrinsics(
             rms_nominal_px=float(np.sqrt(np.mean(np.minimum(r0, 1e4) ** 2))), rms_px=rms,
             rotation_change_deg=rotation_angle_deg(cam.pose.R_box_from_cam, R_new),
             position_change_mm=float(np.linalg.norm(poses[i].position_mm - cam.pose.position_mm)),
+            focal_change_pct=100.0 * (_focal_px(models[i]) / _focal_px(cam.model) - 1.0),
         ))  # fmt: skip
         if fits[-1].rotation_change_deg > 15 or fits[-1].position_change_mm > 50:
             warnings.append(
@@ -335,7 +368,10 @@ def calibrate_extrinsics(
                 "where the box file says"
             )
     calibrated = nominal.with_cameras(
-        [Camera(c.id, c.model, p, c.fps, dict(c.extra)) for c, p in zip(cams, poses, strict=True)]
+        [
+            Camera(c.id, m, p, c.fps, dict(c.extra))
+            for c, m, p in zip(cams, models, poses, strict=True)
+        ]  # fmt: skip
     )
     fit_before = accuracy_table(triangulate_box(nominal, uv), pts)
     fit_after = accuracy_table(triangulate_box(calibrated, uv), pts)

@@ -13,6 +13,7 @@ from services.calibration.extrinsics import (
     PointObservations,
     calibrate_extrinsics,
     rotation_angle_deg,
+    scale_focal,
 )
 from services.calibration.geometry import grid_points
 from services.calibration.intrinsics import fit_scaramuzza
@@ -93,6 +94,27 @@ def test_coplanar_points_are_solved_but_flagged() -> None:
     assert res.coplanar
     assert any("second height" in w for w in res.warnings)
     assert res.holdout_after is not None and res.holdout_after.mean_mm <= 1.0
+
+
+def test_focal_length_refinement_recovers_a_3_percent_focal_error() -> None:
+    """--refine-focal: cameras 3 % off their nominal focal length come back within 1 %."""
+    truth = perturb_box(NOMINAL, 2.0, 5.0, seed=11)
+    truth = truth.with_cameras(
+        [Camera(c.id, scale_focal(c.model, 1.03), c.pose) for c in truth.cameras]
+    )
+    res = calibrate_extrinsics(NOMINAL, observe_points(truth, grid_points((0.0, 20.0)), 0.3, seed=2),
+                               refine_focal=True)  # fmt: skip
+    for fit in res.cameras:
+        assert fit.focal_change_pct == pytest.approx(3.0, abs=1.0)
+    assert res.holdout_after is not None and res.holdout_after.mean_mm <= 1.0
+
+
+def test_focal_refinement_on_coplanar_points_asks_for_a_second_height() -> None:
+    """All points at one height cannot separate focal length from distance: a clear error."""
+    truth = perturb_box(NOMINAL, 2.0, 5.0, seed=11)
+    obs = observe_points(truth, grid_points((0.0,)), 0.3)
+    with pytest.raises(CalibrationError, match="second height"):
+        calibrate_extrinsics(NOMINAL, obs, refine_focal=True)
 
 
 def test_collinear_points_are_refused() -> None:
