@@ -32,7 +32,7 @@ def _rates(seg: Segmenter, frames: list[np.ndarray], seconds: float) -> tuple[fl
     On a shared machine other processes steal the core now and then; the fastest quarter of the
     passes measures what one core does, the mean what this run got.
     """
-    passes = []
+    passes: list[float] = []
     t_start = time.perf_counter()
     while time.perf_counter() - t_start < seconds or len(passes) < 4:
         t0 = time.perf_counter()

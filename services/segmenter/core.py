@@ -35,7 +35,8 @@ from portcas.errors import ConfigError
 
 __all__ = ["ColourRange", "Detection", "RoiState", "Segmenter", "SegmenterConfig", "hsv_mask"]
 
-U8Image = NDArray[np.uint8]
+# uint8 BGR images (H, W, 3) and masks (H, W); OpenCV returns untyped arrays, so no dtype here.
+U8Image = np.ndarray
 
 
 @dataclass(frozen=True)
@@ -124,10 +125,10 @@ def hsv_mask(hsv: U8Image, colour: ColourRange) -> U8Image:
     lo = np.array(colour.hsv_low, dtype=np.uint8)
     hi = np.array(colour.hsv_high, dtype=np.uint8)
     if not colour.wraps:
-        return cv2.inRange(hsv, lo, hi)  # type: ignore[no-any-return]
+        return cv2.inRange(hsv, lo, hi)
     upper = cv2.inRange(hsv, lo, np.array([179, hi[1], hi[2]], dtype=np.uint8))
     lower = cv2.inRange(hsv, np.array([0, lo[1], lo[2]], dtype=np.uint8), hi)
-    return cv2.bitwise_or(upper, lower)  # type: ignore[no-any-return]
+    return cv2.bitwise_or(upper, lower)
 
 
 class Segmenter:
@@ -277,7 +278,7 @@ class Segmenter:
         return best
 
     @staticmethod
-    def _weighted_centroid(hsv: U8Image, mask: U8Image, cnt: NDArray[np.int32],
+    def _weighted_centroid(hsv: U8Image, mask: U8Image, cnt: np.ndarray,
                            colour: ColourRange) -> NDArray[np.float64]:  # fmt: skip
         """Centroid weighted by saturation above the range's floor inside the (dilated) blob."""
         blob = np.zeros_like(mask)

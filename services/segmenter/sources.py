@@ -25,7 +25,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
 
 from portcas.box import Box
 from portcas.errors import ConfigError, SourceError
@@ -41,19 +40,20 @@ __all__ = [
 
 log = logging.getLogger("portcas.segmenter.source")
 
-U8Image = NDArray[np.uint8]
+# uint8 BGR images (H, W, 3) and masks (H, W); OpenCV returns untyped arrays, so no dtype here.
+U8Image = np.ndarray
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 
 
-def _as_bgr(frame: NDArray[np.generic]) -> U8Image:
+def _as_bgr(frame: np.ndarray) -> U8Image:
     if frame.dtype != np.uint8:
         frame = np.clip(frame, 0, 255).astype(np.uint8)
     if frame.ndim == 2:
-        return cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)  # type: ignore[no-any-return]
+        return cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
     if frame.ndim == 3 and frame.shape[2] == 4:
-        return cv2.cvtColor(frame, cv2.COLOR_BGRA2BGR)  # type: ignore[no-any-return]
+        return cv2.cvtColor(frame, cv2.COLOR_BGRA2BGR)
     if frame.ndim == 3 and frame.shape[2] == 3:
-        return frame  # type: ignore[return-value]
+        return frame
     raise SourceError(
         f"frame of shape {frame.shape} is not an image (expected HxW, HxWx3 or HxWx4)"
     )

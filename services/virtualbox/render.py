@@ -31,8 +31,9 @@ from portcas.errors import ConfigError
 
 __all__ = ["Distractor", "VirtualCamera", "parse_distractor"]
 
-U8Image = NDArray[np.uint8]
-F32 = NDArray[np.float32]
+# uint8 BGR images (H, W, 3) and masks (H, W); OpenCV returns untyped arrays, so no dtype here.
+U8Image = np.ndarray
+F32 = np.ndarray  # float32 arrays
 
 SHAFT_BGR = (72.0, 70.0, 68.0)  # dark metal grey
 SHAFT_HIGHLIGHT_BGR = (150.0, 148.0, 146.0)
@@ -131,7 +132,7 @@ class VirtualCamera:
         self.height_px = camera.height_px
         R = camera.pose.R_box_from_cam
         light = np.asarray(light_dir_box, dtype=np.float64)
-        self._light_cam = (light / np.linalg.norm(light)) @ R  # box -> camera frame
+        self._light_cam: FloatArray = np.asarray((light / np.linalg.norm(light)) @ R)  # box -> cam
         self._frame_index = 0
         rng = np.random.default_rng(seed)
 
@@ -148,7 +149,7 @@ class VirtualCamera:
         self._bg_blur: U8Image = bg_blur
         self._noisy: list[U8Image] = []
         for _ in range(noise_frames):
-            noise = rng.normal(0.0, self.noise_dn, size=bg_blur.shape).astype(np.float32)
+            noise = np.asarray(rng.normal(0.0, self.noise_dn, size=bg_blur.shape), np.float32)
             self._noisy.append(np.clip(bg_blur + noise + 0.5, 0, 255).astype(np.uint8))
         self._margin_px = math.ceil(3.0 * self.blur_px) + 2
         if self.blur_px > 0:
@@ -186,7 +187,7 @@ class VirtualCamera:
         )
         rgb = np.asarray(PLYWOOD_RGB) * (grain * shade)[:, None] * self.exposure
         bgr = rgb[:, ::-1].reshape(self.height_px, self.width_px, 3)
-        img = np.clip(bgr + 0.5, 0, 255).astype(np.uint8)
+        img: U8Image = np.clip(bgr + 0.5, 0, 255).astype(np.uint8)
         if self.distractor is not None:
             self._draw_distractor(img, self.distractor)
         return img
@@ -334,7 +335,7 @@ class VirtualCamera:
             a = np.where(t <= zbuf, alpha, 0.0).astype(np.float32)[:, None]
             colour = colour * (1.0 - a) + col * a
             zbuf = np.where(a[:, 0] >= 0.5, t, zbuf).astype(np.float32)
-        img = np.clip(colour, 0.0, 255.0).reshape(y1 - y0, x1 - x0, 3)
+        img: np.ndarray = np.clip(colour, 0.0, 255.0).reshape(y1 - y0, x1 - x0, 3)
         if self.blur_px > 0:
             img = cv2.GaussianBlur(
                 img, self._blur_ksize, self.blur_px, borderType=cv2.BORDER_REPLICATE

@@ -48,7 +48,8 @@ __all__ = [
 def minimum_jerk(s: FloatArray | float) -> FloatArray:
     """Minimum-jerk profile 10s^3 - 15s^4 + 6s^5 for s in [0, 1] (clipped outside)."""
     x = np.clip(np.asarray(s, dtype=np.float64), 0.0, 1.0)
-    return x**3 * (10.0 + x * (-15.0 + 6.0 * x))  # type: ignore[no-any-return]
+    out: FloatArray = x**3 * (10.0 + x * (-15.0 + 6.0 * x))
+    return out
 
 
 class Trajectory:
@@ -223,11 +224,11 @@ def _reach(spec: str, opts_text: str, box: Box) -> Trajectory:
         periods.append(t[-1])
     period = max(periods)
     out = {}
-    for name, (t, p) in tracks.items():
-        if t[-1] < period:  # pad with a final hold so every instrument loops on one period
-            t = np.append(t, period)
-            p = np.vstack([p, p[-1]])
-        out[name] = _Track(t, p, smooth=True)
+    for name, (t_arr, p_arr) in tracks.items():
+        if t_arr[-1] < period:  # pad with a final hold so every instrument loops on one period
+            t_arr = np.append(t_arr, period)
+            p_arr = np.vstack([p_arr, p_arr[-1]])
+        out[name] = _Track(t_arr, p_arr, smooth=True)
     return PiecewiseTrajectory(out, period, spec)
 
 
@@ -292,13 +293,13 @@ def _file(spec: str, path_text: str, box: Box) -> Trajectory:
     tracks = {}
     for inst, samples in data.items():
         arr = np.asarray(sorted(samples), dtype=np.float64)
-        t, p = arr[:, 0], arr[:, 1:]
-        if len(np.unique(t)) != len(t):
+        ts, ps = arr[:, 0], arr[:, 1:]
+        if len(np.unique(ts)) != len(ts):
             raise ConfigError(f"{path}: instrument {inst!r} has two samples at the same t_s")
         # Close the loop: before the first sample and after the last, blend towards the start.
-        t = np.concatenate([[t[-1] - period], t, [t[0] + period]])
-        p = np.vstack([p[-1], p, p[0]])
-        tracks[inst] = _Track(t, p, smooth=False)
+        ts = np.concatenate([[ts[-1] - period], ts, [ts[0] + period]])
+        ps = np.vstack([ps[-1], ps, ps[0]])
+        tracks[inst] = _Track(ts, ps, smooth=False)
     return PiecewiseTrajectory(tracks, period, spec)
 
 
