@@ -1,0 +1,251 @@
+"""Classroom scale: N virtual boxes (3 cameras x 30 Hz of ``Markers`` each) through one router.
+
+For each N a ``portcas router`` subprocess listens on a free loopback port; one publisher process
+declares ``3 N`` publishers (``portcas/box-<i>/cam/cam<j>/markers``, staggered phases, the services'
+own ``DROP`` congestion control) and one subscriber process declares one subscriber per box
+(``wire.key_markers(box)``) that decodes every sample with ``portcas.wire``. Both join as zenoh
+*clients*, so every message crosses the router. Latency = receive ``time.time_ns()`` minus the
+message's ``t_pub_ns`` (one host, one clock).
+
+Result (``portcas bench scale --json``)::
+
+    {"boxes": [1, 10, 30], "loss": [...], "p99_ms": [...],
+     "runs": [{"boxes", "cameras", "rate_hz", "seconds", "sent", "received", "loss",
+               "msgs_per_s", "p50_ms", "p99_ms", "max_ms", "rejected"}, ...]}
+
+``loss`` is the fraction of sent messages never received (per (box, camera) sequence numbers).
+Targets: 30 boxes with 0 loss and p99 <= 20 ms on loopback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("portcas.bench.scale")
+
+CAMERAS = 3
+RATE_HZ = 30.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _box_id(i: int) -> str:
+    return f"box-{i:03d}"
+
+
+def _session(endpoint: str) -> Any:
+    from portcas.session import ZenohSettings, open_session
+
+    return open_session(ZenohSettings(mode="client", connect=(endpoint,), require_router=True))
+
+
+# ---------------------------------------------------------------- worker processes
+
+
+def _publisher(endpoint: str, n_boxes: int, seconds: float, rate_hz: float) -> dict[str, Any]:
+    import zenoh
+
+    from portcas import wire
+
+    det = (wire.MarkerDetection("left", np.array([640.5, 360.25]), 52.0, 0.93),
+           wire.MarkerDetection("right", np.array([300.0, 200.0]), 48.0, 0.91))  # fmt: skip
+    session = _session(endpoint)
+    try:
+        pubs = []
+        for b in range(n_boxes):
+            for c in range(CAMERAS):
+                pubs.append((_box_id(b), f"cam{c}", session.declare_publisher(
+                    wire.key_markers(_box_id(b), f"cam{c}"),
+                    encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
+                    congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)))  # fmt: skip
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not all(
+            p.matching_status.matching for _, _, p in pubs
+        ):
+            time.sleep(0.02)
+        time.sleep(0.2)
+        period = 1.0 / rate_hz
+        n_frames = int(seconds * rate_hz)
+        # staggered phases: camera k of all boxes spread over one frame period
+        phase = np.arange(len(pubs)) * (period / len(pubs))
+        events = sorted(
+            (f * period + phase[i], i, f) for f in range(n_frames) for i in range(len(pubs))
+        )
+        sent = [0] * len(pubs)
+        t0 = time.monotonic()
+        late = 0.0
+        for t_due, i, f in events:
+            wait = t0 + t_due - time.monotonic()
+            if wait > 0.0005:
+                time.sleep(wait)
+            elif wait < 0:
+                late = max(late, -wait)
+            box, cam, pub = pubs[i]
+            now = time.time_ns()
+            pub.put(wire.encode(wire.Markers(box, cam, now, f, 1280, 720, det, now)))
+            sent[i] += 1
+        elapsed = time.monotonic() - t0
+        time.sleep(0.3)
+        for _, _, p in pubs:
+            p.undeclare()
+    finally:
+        session.close()
+    return {"sent": sum(sent), "per_stream": sent, "elapsed_s": elapsed, "max_late_ms": late * 1e3}
+
+
+def _subscriber(endpoint: str, n_boxes: int) -> dict[str, Any]:
+    from portcas import wire
+    from portcas.errors import WireFormatError
+
+    lock = threading.Lock()
+    seen: dict[tuple[str, str], set[int]] = {}
+    lat_ns: list[int] = []
+    rejected = [0]
+
+    def on_sample(sample: Any) -> None:
+        t_rx = time.time_ns()
+        try:
+            m = wire.decode(sample.payload.to_bytes(), wire.Markers)
+        except WireFormatError:
+            with lock:
+                rejected[0] += 1
+            return
+        with lock:
+            seen.setdefault((m.box, m.cam), set()).add(m.seq)
+            lat_ns.append(t_rx - m.t_pub_ns)
+
+    session = _session(endpoint)
+    try:
+        subs = [
+            session.declare_subscriber(wire.key_markers(_box_id(b)), on_sample)
+            for b in range(n_boxes)
+        ]
+        print("ready", flush=True)
+        sys.stdin.readline()  # the orchestrator says when the publisher is done
+        time.sleep(0.3)
+        for s in subs:
+            s.undeclare()
+    finally:
+        session.close()
+    with lock:
+        return {"received": sum(len(v) for v in seen.values()), "latency_ns": lat_ns,
+                "rejected": rejected[0], "streams": len(seen)}  # fmt: skip
+
+
+# ---------------------------------------------------------------- orchestration
+
+
+@contextlib.contextmanager
+def _router(endpoint: str) -> Any:
+    port = int(endpoint.rsplit(":", 1)[1])
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "portcas.cli", "-q", "router", "--listen", endpoint]
+    )
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
+                break
+            time.sleep(0.05)
+        yield proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ) -> dict[str, Any]:
+    """One router, one publisher process, one subscriber process, ``n_boxes`` boxes."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    me = [sys.executable, "-m", "benchmarks.scale", "--endpoint", endpoint, "--boxes", str(n_boxes)]
+    with _router(endpoint):
+        sub = subprocess.Popen(
+            [*me, "--worker", "sub"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+        try:
+            assert sub.stdout is not None and sub.stdin is not None
+            if sub.stdout.readline().strip() != "ready":
+                raise RuntimeError("scale subscriber did not start")
+            pub = subprocess.run([*me, "--worker", "pub", "--seconds", str(seconds), "--rate", str(rate_hz)],
+                                 capture_output=True, text=True, timeout=seconds + 60, check=True)  # fmt: skip
+            sent = json.loads(pub.stdout)
+            sub.stdin.write("stop\n")
+            sub.stdin.flush()
+            got = json.loads(sub.stdout.read())
+            sub.wait(10)
+        finally:
+            if sub.poll() is None:
+                sub.kill()
+                sub.wait()
+    lat_ms = np.asarray(got["latency_ns"], dtype=np.float64) / 1e6
+    n_sent = int(sent["sent"])
+    n_recv = int(got["received"])
+    out = {
+        "boxes": n_boxes, "cameras": n_boxes * CAMERAS, "rate_hz": rate_hz, "seconds": seconds,
+        "sent": n_sent, "received": n_recv, "loss": round(1.0 - n_recv / n_sent, 6) if n_sent else 1.0,
+        "msgs_per_s": round(n_recv / sent["elapsed_s"], 1),
+        "p50_ms": round(float(np.percentile(lat_ms, 50)), 3) if lat_ms.size else None,
+        "p99_ms": round(float(np.percentile(lat_ms, 99)), 3) if lat_ms.size else None,
+        "max_ms": round(float(lat_ms.max()), 3) if lat_ms.size else None,
+        "rejected": got["rejected"], "publisher_max_late_ms": round(sent["max_late_ms"], 3),
+    }  # fmt: skip
+    log.info("scale N=%d: %s", n_boxes, out)
+    return out
+
+
+def run(boxes: Sequence[int] = (1, 10, 30), seconds: float = 5.0, quick: bool = False,
+        out_dir: Path | None = None) -> dict[str, Any]:  # fmt: skip
+    """The scale table for each N in ``boxes`` (quick: 2 s per N)."""
+    runs = [run_one(int(n), 2.0 if quick else seconds) for n in boxes]
+    return {
+        "boxes": [r["boxes"] for r in runs],
+        "loss": [r["loss"] for r in runs],
+        "p99_ms": [r["p99_ms"] for r in runs],
+        "msgs_per_s": [r["msgs_per_s"] for r in runs],
+        "runs": runs,
+        "target": {"boxes": 30, "loss": 0.0, "p99_ms": 20.0},
+        "meets_target": any(r["boxes"] >= 30 and r["loss"] == 0 and (r["p99_ms"] or 1e9) <= 20.0
+                            for r in runs),
+    }  # fmt: skip
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="scale benchmark worker (used by portcas bench scale)")
+    p.add_argument("--worker", choices=("pub", "sub"))
+    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447")
+    p.add_argument("--boxes", type=int, default=1)
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--rate", type=float, default=RATE_HZ)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    if args.worker == "pub":
+        print(json.dumps(_publisher(args.endpoint, args.boxes, args.seconds, args.rate)))
+    elif args.worker == "sub":
+        print(json.dumps(_subscriber(args.endpoint, args.boxes)))
+    else:
+        print(json.dumps(run((args.boxes,), args.seconds), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
