@@ -7,7 +7,8 @@ moved 5 mm in a random direction; unknown to the software), the tip is "placed" 
 averaged over seeds; ``check_*`` replays the paper's grid test (z = 0, fresh noise) through the
 nominal and the calibrated box. Intrinsics: 16 rendered checkerboard views through a known camera
 with distortion; focal-length error (%), principal-point error (px), and the OCamCalib file's
-write -> read round trip (px).
+write -> read round trip (px). ``rendered_*``: the same extrinsic run with observations from
+rendered virtual-box frames and the real segmenter instead of projected points plus noise.
 """
 
 from __future__ import annotations
@@ -73,6 +74,62 @@ def _extrinsics(
     }
 
 
+def rendered_observations(truth: Any, points_mm: np.ndarray, seed: int = 0) -> Any:
+    """Observations of the marker at each point: every camera of the as-built ``truth`` box renders
+    a frame (noise, blur, shafts) and the segmenter finds the marker. The first instrument is placed
+    on each point; a camera whose view of it is blocked (its own shaft) sees the next instrument
+    placed on the same point, as a trainee would use the other grasper there."""
+    from services.calibration.extrinsics import PointObservations
+    from services.segmenter.core import Segmenter, SegmenterConfig
+    from services.virtualbox.render import VirtualCamera
+
+    park_mm = truth.workspace.max_mm * [0.8, -0.8, 0.9]
+    uv = np.full((len(truth.cameras), len(points_mm), 2), np.nan)
+    for c, cam in enumerate(truth.cameras):
+        vcam = VirtualCamera(cam, truth, seed=seed + c)
+        seg = Segmenter.for_instruments(truth.instruments, SegmenterConfig(use_roi=False))
+        for n, p in enumerate(points_mm):
+            for inst in truth.instruments:
+                tips = {i.name: park_mm for i in truth.instruments if i.name != inst.name}
+                dets = [d for d in seg.process(vcam.render({inst.name: p, **tips}))
+                        if d.inst == inst.name]  # fmt: skip
+                if dets:
+                    uv[c, n] = dets[0].uv_px
+                    break
+    ids = tuple(f"p{i:02d}" for i in range(len(points_mm)))
+    return PointObservations(ids, np.asarray(points_mm), truth.camera_ids, uv)
+
+
+def _rendered(seeds: list[int]) -> dict[str, Any]:
+    """The same as ``_extrinsics`` but observed through rendered frames and the real segmenter."""
+    from portcas.box import load_box
+    from services.calibration.check import grid_check
+    from services.calibration.extrinsics import calibrate_extrinsics
+    from services.calibration.geometry import grid_points
+    from services.virtualbox.build_errors import perturb_box
+
+    nominal = load_box()
+    before, after, check_b, check_a = [], [], [], []
+    for seed in seeds:
+        truth = perturb_box(nominal, 2.0, 5.0, seed=seed)
+        res = calibrate_extrinsics(
+            nominal, rendered_observations(truth, grid_points((0.0, 20.0)), seed)
+        )
+        assert res.holdout_before is not None and res.holdout_after is not None
+        before.append(res.holdout_before.mean_mm)
+        after.append(res.holdout_after.mean_mm)
+        grid = rendered_observations(truth, grid_points((0.0,)) + [2.0, 3.0, 5.0], seed + 100)
+        check_b.append(grid_check(nominal, grid).table.mean_mm)
+        check_a.append(grid_check(res.box, grid).table.mean_mm)
+    return {
+        "rendered_before_mean_mm": float(np.mean(before)),
+        "rendered_after_mean_mm": float(np.mean(after)),
+        "rendered_check_before_mean_mm": float(np.mean(check_b)),
+        "rendered_check_after_mean_mm": float(np.mean(check_a)),
+        "rendered_trials": len(seeds),
+    }
+
+
 def _intrinsics(n_views: int) -> dict[str, Any]:
     from portcas.camera import PinholeModel, load_ocamcalib, save_ocamcalib
     from services.calibration.intrinsics import (
@@ -126,6 +183,8 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     pp = _extrinsics(seeds[:3], None, principal_point_px=5.0)
     result["pp5_before_mean_mm"] = pp["before_mean_mm"]
     result["pp5_after_mean_mm"] = pp["after_mean_mm"]
+    log.info("calibration: extrinsics through rendered frames and the segmenter")
+    result.update(_rendered(seeds[:1] if quick else seeds[:3]))
     log.info("calibration: intrinsics from rendered views")
     result.update(_intrinsics(15 if quick else 16))
     return result

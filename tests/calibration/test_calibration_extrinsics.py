@@ -188,3 +188,17 @@ def test_observation_csv_round_trips(tmp_path) -> None:
     assert np.allclose(back.points_mm, obs.points_mm)
     assert np.allclose(back.uv_px, obs.uv_px, atol=1e-4, equal_nan=True)
     assert np.isnan(back.uv_px[2, 5]).all()
+
+
+def test_rendered_frames_through_the_segmenter_calibrate_the_as_built_box() -> None:
+    """Observations from rendered virtual-box frames and the real segmenter (not projected points):
+    held-out error after calibration <= 1 mm."""
+    from benchmarks.calibration import rendered_observations
+
+    truth = perturb_box(NOMINAL, 2.0, 5.0, seed=13)
+    pts = grid_points((0.0, 20.0))[::3]  # 17 points over both heights
+    obs = rendered_observations(truth, pts, seed=4)
+    assert np.isfinite(obs.uv_px).all(axis=2).sum(axis=1).min() >= 12
+    res = calibrate_extrinsics(NOMINAL, obs)
+    assert res.holdout_after is not None and res.holdout_before is not None
+    assert res.holdout_after.mean_mm <= 1.0 < res.holdout_before.mean_mm
