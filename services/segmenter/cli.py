@@ -34,6 +34,12 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="reject blobs with 4*pi*area/perimeter^2 below this")  # fmt: skip
     p.add_argument("--json-stats", action="store_true",
                    help="print frame, rate and detection counts as JSON on stdout at exit")  # fmt: skip
+    v = p.add_argument_group("virtual source (--source virtual)")
+    v.add_argument("--noise-dn", type=float, default=2.0, help="sensor noise sigma (default 2 DN)")
+    v.add_argument("--blur-px", type=float, default=0.7, help="optical blur sigma (default 0.7 px)")
+    v.add_argument("--exposure", type=float, default=1.0, help="brightness gain (default 1.0)")
+    v.add_argument("--distractor", default="", metavar="INST[:disc|stripe]",
+                   help="draw a static blob of instrument INST's colour (robustness tests)")  # fmt: skip
     add_zenoh_arguments(p)
 
 
@@ -41,6 +47,7 @@ def settings_from(args: argparse.Namespace) -> SegmenterSettings:
     from portcas.session import settings_from_args
     from services.segmenter.core import SegmenterConfig
     from services.segmenter.node import SegmenterSettings
+    from services.segmenter.sources import VirtualOptions
 
     return SegmenterSettings(
         camera_id=args.camera,
@@ -58,6 +65,12 @@ def settings_from(args: argparse.Namespace) -> SegmenterSettings:
             min_area_px=args.min_area_px,
             max_area_px=args.max_area_px,
             min_circularity=args.min_circularity,
+        ),
+        virtual=VirtualOptions(
+            noise_dn=args.noise_dn,
+            blur_px=args.blur_px,
+            exposure=args.exposure,
+            distractor=args.distractor,
         ),
     )
 

@@ -24,7 +24,13 @@ from portcas.box import Box, load_box
 from portcas.errors import ConfigError
 from portcas.session import Node, ZenohSettings, fetch_box
 from services.segmenter.core import Segmenter, SegmenterConfig
-from services.segmenter.sources import FileSource, FolderSource, FrameSource, open_source
+from services.segmenter.sources import (
+    FileSource,
+    FolderSource,
+    FrameSource,
+    VirtualOptions,
+    open_source,
+)
 
 log = logging.getLogger("portcas.segmenter")
 
@@ -45,6 +51,7 @@ class SegmenterSettings:
     json_stats: bool = False
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
+    virtual: VirtualOptions = field(default_factory=VirtualOptions)
     box_timeout_s: float = 10.0
 
     def __post_init__(self) -> None:
@@ -98,7 +105,7 @@ class SegmenterNode:
                 camera = box.camera(s.camera_id)
                 seg = Segmenter.for_instruments(box.instruments, s.segmenter)
                 source = open_source(s.source, box, s.camera_id, s.trajectory, s.epoch_ns,
-                                     fps=camera.fps, start_ns=s.epoch_ns)  # fmt: skip
+                                     fps=camera.fps, start_ns=s.epoch_ns, virtual=s.virtual)  # fmt: skip
                 node.details["source"] = source.description
                 pub = node.publisher(wire.key_markers(self.box_id, s.camera_id))
                 with source:

@@ -21,6 +21,7 @@ import math
 import re
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -34,6 +35,7 @@ __all__ = [
     "FolderSource",
     "FrameSource",
     "LiveSource",
+    "VirtualOptions",
     "VirtualSource",
     "open_source",
 ]
@@ -188,6 +190,20 @@ class LiveSource(FrameSource):
             self.cap = None
 
 
+@dataclass(frozen=True)
+class VirtualOptions:
+    """Rendering options of the virtual camera (see ``services.virtualbox.render``).
+
+    ``distractor`` is ``""`` or ``INST[:disc|stripe]``: a static blob of that instrument's colour.
+    """
+
+    noise_dn: float = 2.0
+    blur_px: float = 0.7
+    exposure: float = 1.0
+    distractor: str = ""
+    seed: int | None = None
+
+
 class VirtualSource(FrameSource):
     """The virtual box camera ``camera_id``, rendering the trajectory in real time.
 
@@ -198,9 +214,11 @@ class VirtualSource(FrameSource):
     """
 
     def __init__(self, box: Box, camera_id: str, trajectory_spec: str = "grid", epoch_ns: int = 0,
-                 realtime: bool = True, seed: int | None = None, **render_options: object) -> None:  # fmt: skip
-        from services.virtualbox.render import VirtualCamera
+                 realtime: bool = True, options: VirtualOptions | None = None) -> None:  # fmt: skip
+        from services.virtualbox.render import VirtualCamera, parse_distractor
         from services.virtualbox.trajectory import parse_trajectory
+
+        opts = options or VirtualOptions()
 
         try:
             self.camera = box.camera(camera_id)
@@ -211,8 +229,16 @@ class VirtualSource(FrameSource):
         self.epoch_ns = int(epoch_ns)
         self.realtime = realtime
         self.period_ns = round(1e9 / self.camera.fps)
-        cam_seed = seed if seed is not None else sum(map(ord, camera_id))
-        self.renderer = VirtualCamera(self.camera, box, seed=cam_seed, **render_options)  # type: ignore[arg-type]
+        cam_seed = opts.seed if opts.seed is not None else sum(map(ord, camera_id))
+        try:
+            distractor = (
+                parse_distractor(opts.distractor, box, self.camera) if opts.distractor else None
+            )
+        except ConfigError as exc:
+            raise SourceError(f"source 'virtual': distractor {opts.distractor!r}: {exc}") from None
+        self.renderer = VirtualCamera(self.camera, box, seed=cam_seed, noise_dn=opts.noise_dn,
+                                      blur_px=opts.blur_px, exposure=opts.exposure,
+                                      distractor=distractor)  # fmt: skip
         self.description = (
             f"virtual camera {camera_id} ({trajectory_spec}, {self.camera.fps:g} fps)"
         )
@@ -239,7 +265,8 @@ _V4L2_RE = re.compile(r"^(?:v4l2:)?(\d+)$|^(?:v4l2:)?/dev/video(\d+)$")
 
 
 def open_source(uri: str, box: Box | None = None, camera_id: str = "", trajectory: str = "grid",
-                epoch_ns: int = 0, fps: float = 30.0, start_ns: int = 0) -> FrameSource:  # fmt: skip
+                epoch_ns: int = 0, fps: float = 30.0, start_ns: int = 0,
+                virtual: VirtualOptions | None = None) -> FrameSource:  # fmt: skip
     """Open the frame source named by ``uri`` (see the module docstring)."""
     text = str(uri).strip()
     if not text:
@@ -249,7 +276,7 @@ def open_source(uri: str, box: Box | None = None, camera_id: str = "", trajector
     if text == "virtual":
         if box is None or not camera_id:
             raise SourceError("source 'virtual' needs the box and --camera to render")
-        return VirtualSource(box, camera_id, trajectory, epoch_ns)
+        return VirtualSource(box, camera_id, trajectory, epoch_ns, options=virtual)
     m = _V4L2_RE.match(text)
     if m:
         index = int(m.group(1) or m.group(2))
