@@ -114,3 +114,36 @@ def test_live_extrinsics_records_each_prompted_point_and_writes_the_box(
     for t, c in zip(truth.cameras, calibrated.cameras, strict=True):
         assert np.linalg.norm(t.pose.position_mm - c.pose.position_mm) < 2.0
     assert (tmp_path / "box.toml.bak-1").exists()
+
+
+def test_sigterm_while_waiting_for_a_point_exits_cleanly_without_writing(
+    router: str, tmp_path
+) -> None:
+    """SIGTERM during live recording: exit within 2 s, box file untouched, no backup."""
+    import signal
+
+    box_file = tmp_path / "box.toml"
+    write_box(load_box(), box_file)
+    before = box_file.read_text()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "portcas.cli", "calibrate", "extrinsics", "--box", str(box_file),
+         "--connect", router],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert proc.stderr is not None
+    deadline = time.monotonic() + 20.0
+    line = ""
+    while time.monotonic() < deadline and "put the tip on" not in line:
+        line = proc.stderr.readline()
+        if not line and proc.poll() is not None:
+            break
+    assert "put the tip on" in line
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=2.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0
+    assert box_file.read_text() == before
+    assert not (tmp_path / "box.toml.bak-1").exists()
