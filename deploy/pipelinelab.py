@@ -15,6 +15,7 @@ that saw it before, followed by a ``tracking`` pose, both received by the probe 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import logging
 import subprocess
@@ -296,7 +297,7 @@ class PipelineLab:
             return {"received": len(seqs), "lost": 0, "restarts": 0}
         lost = 0
         restarts = 0
-        for a, b in zip(seqs, seqs[1:], strict=False):
+        for a, b in itertools.pairwise(seqs):
             if b > a:
                 lost += b - a - 1
             else:
