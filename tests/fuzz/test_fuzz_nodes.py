@@ -277,3 +277,82 @@ def test_unconstrained_mutants_never_escape_on_payload(which: str) -> None:
             node_obj.on_payload(rng.choice(keys), fz.garbage())  # type: ignore[attr-defined]
     assert node.counters["received"] == 20_000
     assert 0 < node.counters["rejected"] <= 20_000
+
+
+# ---------------------------------------------------------------- simulator
+
+
+def _pose_payload(
+    inst: str, seq: int, p: np.ndarray, box: str = BOX_ID, status: str = "tracking"
+) -> bytes:
+    return wire.encode(wire.Pose(box, inst, 2_000_000_000 + seq * 33_333_333, seq, p, np.zeros(3),
+                                 np.eye(3), np.array([0.0, 0.0, -1.0]), status))  # fmt: skip
+
+
+def _input_payload(inst: str, seq: int, tool: str, box: str = BOX_ID) -> bytes:
+    return wire.encode(wire.Input(box, inst, 2_000_000_000 + seq, seq, tool, seq % 2 == 0, False))
+
+
+def test_simulator_survives_100k_hostile_poses_and_inputs() -> None:
+    """Garbage poses and inputs are rejected one for one; every valid one is taken; frames go on."""
+    from services.simulator.node import SimulatorNode
+    from services.simulator.sim import SimConfig, Simulator
+
+    sim = Simulator(BOX, SimConfig(scenario="normal", seed=1))
+    try:
+        node = SimulatorNode(sim, BOX_ID)
+        rng = random.Random(51)
+        fz_pose, fz_input = PayloadFuzzer(wire.Pose, seed=52), PayloadFuzzer(wire.Input, seed=53)
+        p0 = np.array([0.0, 0.0, 40.0])
+        node_invalid = [
+            lambda: (wire.key_pose("other", "left"), _pose_payload("left", 1, p0, box="other")),
+            lambda: (wire.key_pose(BOX_ID, "right"), _pose_payload("left", 1, p0)),  # key/msg inst
+            lambda: (wire.key_pose(BOX_ID, "third"), _pose_payload("third", 1, p0)),  # unknown inst
+            lambda: (
+                wire.key_pose(BOX_ID, "left"),
+                _pose_payload("left", 1, np.array([5000.0, 0, 0])),
+            ),
+            lambda: (
+                wire.key_sim_state(BOX_ID),
+                _pose_payload("left", 1, p0),
+            ),  # not an input topic
+            lambda: (wire.key_input(BOX_ID, "left"), _input_payload("right", 1, "hook")),
+        ]
+        hostile_pose = _hostile_stream(rng, fz_pose, wire.key_pose(BOX_ID, "left"), node_invalid)
+        hostile_input = _hostile_stream(
+            rng, fz_input, wire.key_input(BOX_ID, "right"), node_invalid
+        )
+        n_hostile = n_total = n_pose = n_input = frames = 0
+        last_p = p0
+        with watchdog(80.0):
+            while n_total < N_MESSAGES:
+                if n_total % VALID_BLOCK_EVERY == 0:
+                    last_p = _tip(n_pose) + np.array([0.0, 0.0, 20.0])
+                    node.on_payload(
+                        wire.key_pose(BOX_ID, "left"), _pose_payload("left", n_pose, last_p)
+                    )
+                    n_pose += 1
+                elif n_total % VALID_BLOCK_EVERY == 6:
+                    node.on_payload(
+                        wire.key_input(BOX_ID, "right"), _input_payload("right", n_input, "grasper")
+                    )
+                    n_input += 1
+                else:
+                    key, payload = (hostile_pose if rng.random() < 0.5 else hostile_input)()
+                    node.on_payload(key, payload)
+                    n_hostile += 1
+                n_total += 1
+                if n_total % 2000 == 0:  # the simulation keeps running on what was valid
+                    state, _ = node.tick()
+                    frames += 1
+                    expected = sim.box.patient.to_patient(last_p)
+                    np.testing.assert_allclose(sim.hands["left"].tip_mm, expected, atol=1e-9)
+        assert node.counters["received"] == n_total
+        assert node.counters["rejected"] == n_hostile
+        assert node.counters["poses"] == n_pose and node.counters["inputs"] == n_input
+        assert frames == N_MESSAGES // 2000 and state.seq == frames
+        print(
+            f"simulator: {n_total} messages, {n_hostile} rejected, {n_pose} poses + {n_input} inputs taken"
+        )
+    finally:
+        sim.close()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import random
 import tracemalloc
+import zlib
 
 import msgpack
 import numpy as np
@@ -38,7 +39,7 @@ def _same(a: wire.Message, b: wire.Message) -> bool:
 @pytest.mark.parametrize("cls", MESSAGE_CLASSES, ids=lambda c: c.__name__)
 def test_decode_survives_100k_hostile_payloads(cls: type[wire.Message]) -> None:
     """No crash, no hang; rejections counted; interleaved valid messages all decode exactly."""
-    fz = PayloadFuzzer(cls, seed=hash(cls.__name__) & 0xFFFF)
+    fz = PayloadFuzzer(cls, seed=zlib.crc32(cls.__name__.encode()))
     rng = random.Random(7)
     accepted = rejected = valid_ok = valid_sent = 0
     with watchdog(60.0):
