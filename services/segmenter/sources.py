@@ -140,8 +140,11 @@ class LiveSource(FrameSource):
     """A V4L2 camera or a network stream; reconnects (with back-off) when frames stop."""
 
     def __init__(self, target: int | str, description: str, backend: int = cv2.CAP_ANY,
-                 reconnect: bool = True, max_backoff_s: float = 2.0) -> None:  # fmt: skip
+                 reconnect: bool = True, max_backoff_s: float = 2.0,
+                 size_px: tuple[int, int] | None = None, fps: float | None = None) -> None:  # fmt: skip
         self.target = target
+        self.size_px = size_px
+        self.fps = fps
         self.backend = backend
         self.reconnect = reconnect
         self.max_backoff_s = max_backoff_s
@@ -161,6 +164,14 @@ class LiveSource(FrameSource):
         if not cap.isOpened():
             cap.release()
             return None
+        # Latest frame wins: a deep driver queue only adds latency.
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        if isinstance(self.target, int):  # ask a V4L2 camera for the calibrated mode
+            if self.size_px is not None:
+                cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size_px[0])
+                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size_px[1])
+            if self.fps:
+                cap.set(cv2.CAP_PROP_FPS, self.fps)
         return cap
 
     def __iter__(self) -> Iterator[tuple[U8Image, int]]:
@@ -280,7 +291,12 @@ def open_source(uri: str, box: Box | None = None, camera_id: str = "", trajector
     m = _V4L2_RE.match(text)
     if m:
         index = int(m.group(1) or m.group(2))
-        return LiveSource(index, f"V4L2 camera {text!r} (index {index})", cv2.CAP_V4L2)
+        size = None
+        if box is not None and camera_id:
+            cam = box.camera(camera_id)
+            size = (cam.width_px, cam.height_px)
+        return LiveSource(index, f"V4L2 camera {text!r} (index {index})", cv2.CAP_V4L2,
+                          size_px=size, fps=fps)  # fmt: skip
     if re.match(r"^(https?|rtsp|rtmp|udp|tcp)://", text, re.IGNORECASE):
         return LiveSource(text, f"stream {text!r}", cv2.CAP_FFMPEG)
     path = Path(text).expanduser()

@@ -147,10 +147,16 @@ class VirtualCamera:
         else:
             bg_blur = self._bg_clean.copy()
         self._bg_blur: U8Image = bg_blur
+        # One noise field, a few rows taller than the image; frame k uses the rows from 5 k on, so
+        # every pixel gets an independent value in each frame of the bank (and sampling is cheap).
+        shift = 5
+        field_ = rng.standard_normal((h + shift * noise_frames, w, 3), dtype=np.float32)
+        field_ *= np.float32(self.noise_dn)
+        base = bg_blur.astype(np.float32) + np.float32(0.5)
         self._noisy: list[U8Image] = []
-        for _ in range(noise_frames):
-            noise = np.asarray(rng.normal(0.0, self.noise_dn, size=bg_blur.shape), np.float32)
-            self._noisy.append(np.clip(bg_blur + noise + 0.5, 0, 255).astype(np.uint8))
+        for k in range(noise_frames):
+            noisy = base + field_[k * shift : k * shift + h]
+            self._noisy.append(np.clip(noisy, 0, 255, out=noisy).astype(np.uint8))
         self._margin_px = math.ceil(3.0 * self.blur_px) + 2
         if self.blur_px > 0:
             k = 2 * math.ceil(3.0 * self.blur_px) + 1
