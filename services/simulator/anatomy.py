@@ -253,7 +253,7 @@ class Gallbladder:
     surface_nodes: np.ndarray  # indices of nodes on the boundary
 
 
-def build_gallbladder(shape: GallbladderShape, n_around: int = 12, n_along: int = 15,
+def build_gallbladder(shape: GallbladderShape, n_around: int = 14, n_along: int = 17,
                       render_around: int = 36, render_along: int = 48) -> Gallbladder:  # fmt: skip
     coarse = shape.surface(n_around, n_along)
     mesh = tetrahedralize(coarse)

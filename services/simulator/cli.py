@@ -47,6 +47,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--script", choices=SCRIPT_CHOICES, help="play a scripted procedure")
     parser.add_argument("--over-zenoh", action="store_true",
                         help="publish the script as poses and inputs on zenoh (instead of in-process)")  # fmt: skip
+    parser.add_argument("--script-poses", choices=("script", "zenoh"), default="script",
+                        help="zenoh: the script gives only inputs, poses come from tracking (demo)")  # fmt: skip
+    parser.add_argument("--script-time-scale", type=float, default=1.0, metavar="F",
+                        help="play the script F times slower (e.g. 2 when tracked poses lag)")  # fmt: skip
+    parser.add_argument("--epoch-ns", type=int, default=None, metavar="NS",
+                        help="script time zero in ns since the Unix epoch (share it with the virtual box)")  # fmt: skip
+    parser.add_argument("--export-script", type=Path, metavar="DIR",
+                        help="write the script's trajectory CSV (virtual box file: format) and inputs CSV, exit")  # fmt: skip
     parser.add_argument("--offline", action="store_true",
                         help="no zenoh: play --script as fast as possible and exit (tests, reports)")  # fmt: skip
     parser.add_argument(
@@ -94,9 +102,24 @@ def run(args: argparse.Namespace) -> int:
         )
     box = load_box(args.box)
     box_id = args.box_id or box.id
+    if args.export_script is not None:
+        from services.simulator.anatomy import build_anatomy
+
+        if not args.script:
+            raise ConfigError("--export-script needs --script expert|careless|cbd_cut")
+        anatomy = build_anatomy(args.scenario, args.seed)
+        script = build_script(args.script, anatomy, box).scaled(args.script_time_scale)
+        traj, ins = script.write_csv(args.export_script)
+        out = {"trajectory": str(traj), "inputs": str(ins), "duration_s": script.duration_s}
+        print(json.dumps(out) if args.json else f"wrote {traj} and {ins}")
+        return 0
     sim = Simulator(box, SimConfig(scenario=args.scenario, seed=args.seed, gui=bool(args.gui)))
     try:
-        script = build_script(args.script, sim.anatomy, box) if args.script else None
+        script = (
+            build_script(args.script, sim.anatomy, box).scaled(args.script_time_scale)
+            if args.script
+            else None
+        )
         sim_node = SimulatorNode(sim, box_id)
         sim_node.take_screenshots = args.report is not None
         if args.offline:
@@ -128,7 +151,10 @@ def run(args: argparse.Namespace) -> int:
                     target=_publish_script, args=(script, box, settings, stop), daemon=True
                 )
             elif script is not None:
-                sim_node.player = ScriptPlayer(script)
+                sim_node.player = ScriptPlayer(script, poses=args.script_poses == "script")
+                if args.epoch_ns is not None:
+                    epoch = int(args.epoch_ns)
+                    sim_node.script_clock = lambda: (time.time_ns() - epoch) / 1e9
             keys = None
             if args.gui:
                 names = box.instrument_names

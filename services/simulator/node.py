@@ -49,6 +49,8 @@ class SimulatorNode:
         self._seq_state = 0
         self._seq_event = 0
         self.player: ScriptPlayer | None = None
+        # Script clock (s); default: simulated time. Tracked demos use wall time since an epoch.
+        self.script_clock: Callable[[], float] | None = None
         self.screenshots: dict[str, np.ndarray] = {}
         self.take_screenshots = False
 
@@ -128,7 +130,8 @@ class SimulatorNode:
         sim = self.sim
         frame_s = sim.config.steps_per_frame * sim.config.dt_s
         if self.player is not None:
-            self.player.apply(sim, sim.t_s + frame_s)
+            t_script = self.script_clock() if self.script_clock is not None else sim.t_s + frame_s
+            self.player.apply(sim, t_script)
         with self._lock:
             poses, self._poses = self._poses, {}
             inputs = list(self._inputs)

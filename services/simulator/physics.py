@@ -20,6 +20,8 @@ What lives here, following the measured limits of pybullet's deformables:
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -355,7 +357,7 @@ class Physics:
         total = float(arc[-1])
         bounds = [0.0] + sorted(float(x) * total for x in cuts_s) + [total]
         bodies = []
-        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        for lo, hi in itertools.pairwise(bounds):
             lo_i, hi_i = (
                 lo + (gap_mm / 2 if lo > 0 else 0.0),
                 hi - (gap_mm / 2 if hi < total else 0.0),
@@ -407,8 +409,7 @@ class Physics:
         return dict(self.c.getKeyboardEvents())
 
     def close(self) -> None:
-        try:
+        # Disconnecting twice (or after the GUI window was closed) raises pybullet.error.
+        with contextlib.suppress(self.pb.error):
             self.c.disconnect()
-        except self.pb.error:
-            pass
         shutil.rmtree(self._dir, ignore_errors=True)

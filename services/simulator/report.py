@@ -120,7 +120,7 @@ tr.step{{background:#d9f0d9}} tr.criterion{{background:#dde8f8}} figure{{display
 <p>Scenario <b>{e(summary["scenario"])}</b> (seed {summary["seed"]}) {e("; ".join(summary["notes"]))}<br>
 Time {summary["sim_time_s"]:.1f} s, phase <b>{e(summary["phase"])}</b>, score <b>{summary["score"]:.0f}</b>,
 errors {summary["n_errors"]} (critical {summary["n_critical"]}), CVS time-out
-{"confirmed at %.1f s" % summary["cvs_time_s"] if summary["cvs_confirmed"] else "not confirmed"}.</p>
+{f"confirmed at {summary['cvs_time_s']:.1f} s" if summary["cvs_confirmed"] else "not confirmed"}.</p>
 <h2>Critical View of Safety</h2><ul>{crit}</ul>
 <h2>Timeline</h2><table><tr><th>t (s)</th><th>kind</th><th>name</th><th>severity</th><th>message</th>
 <th>hand</th></tr>{"".join(rows)}</table>

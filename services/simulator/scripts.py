@@ -17,13 +17,14 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from portcas import wire
 from portcas.box import Box, PatientMapping
 from portcas.errors import ConfigError
-from services.simulator.anatomy import Anatomy
+from services.simulator.anatomy import Anatomy, point_polyline_distance_mm
 
 SCRIPTS = ("expert", "careless", "cbd_cut")
 TOWARD_CAMERA = np.array([0.0, -1.0, 0.45]) / np.linalg.norm([0.0, -1.0, 0.45])
@@ -59,6 +60,37 @@ class Script:
         ends = [float(t[-1]) for t in self.times_s.values() if len(t)]
         ends += [e.t_s for e in self.inputs]
         return max(ends, default=0.0)
+
+    def scaled(self, factor: float) -> Script:
+        """The same procedure ``factor`` times slower (``factor`` > 1) or faster."""
+        if not 0.05 <= factor <= 20:
+            raise ConfigError(f"script time scale {factor}; expected 0.05-20")
+        return Script(self.name, {k: v * factor for k, v in self.times_s.items()},
+                      {k: v.copy() for k, v in self.tips_box_mm.items()},
+                      [ScriptInput(e.t_s * factor, e.inst, e.tool, e.jaw_closed, e.energy, e.command)
+                       for e in self.inputs])  # fmt: skip
+
+    def write_csv(self, out_dir: str | Path, period_s: float = 1.0 / 30.0) -> tuple[Path, Path]:
+        """``<name>_trajectory.csv`` (the virtual box's ``file:`` format, box frame) and
+        ``<name>_inputs.csv`` (t_s, inst, tool, jaw_closed, energy, command)."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        traj = out / f"{self.name}_trajectory.csv"
+        lines = ["t_s,inst,x_mm,y_mm,z_mm"]
+        for i in range(int(np.ceil(self.duration_s / period_s)) + 1):
+            t = i * period_s
+            for inst in self.times_s:
+                p = self.pose_at(inst, t)
+                lines.append(f"{t:.4f},{inst},{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}")
+        traj.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        ins = out / f"{self.name}_inputs.csv"
+        rows = ["t_s,inst,tool,jaw_closed,energy,command"]
+        rows += [
+            f"{e.t_s:.4f},{e.inst},{e.tool},{int(e.jaw_closed)},{int(e.energy)},{e.command}"
+            for e in self.inputs
+        ]
+        ins.write_text("\n".join(rows) + "\n", encoding="utf-8")
+        return traj, ins
 
     def pose_at(self, inst: str, t_s: float) -> np.ndarray:
         """Tip (box frame, mm) at ``t_s``; smooth-step between keyframes (zero speed at each)."""
@@ -183,6 +215,27 @@ def _hook_points(pl: _Planner, hand: str, points: np.ndarray, standoff_mm: float
         pl.move(hand, p + standoff_mm * TOWARD_CAMERA, speed_mm_s=60.0, min_s=0.08)
 
 
+def clearance_mm(anatomy: Anatomy, p_mm: np.ndarray) -> np.ndarray:
+    """Distance (N,) from points (N, 3) to the surface of the nearest tubular structure."""
+    p = np.atleast_2d(p_mm)
+    return np.min(  # type: ignore[no-any-return]
+        [point_polyline_distance_mm(p, s.points_mm) - s.radius_mm for s in anatomy.structures],
+        axis=0,
+    )
+
+
+def strand_targets_mm(anatomy: Anatomy) -> np.ndarray:
+    """Where the hook touches each strand: the point along it farthest from structures and liver."""
+    st = anatomy.strands
+    u = np.linspace(0.1, 0.9, 17)
+    out = []
+    for a, b in zip(st.p0_mm, st.p1_mm, strict=True):
+        pts = a + u[:, None] * (b - a)
+        score = np.minimum(clearance_mm(anatomy, pts), -anatomy.liver.depth_inside_mm(pts))
+        out.append(pts[int(np.argmax(score))])
+    return np.asarray(out)
+
+
 def attachment_targets_mm(anatomy: Anatomy, which: np.ndarray) -> np.ndarray:
     """Where the hook touches attachments ``which`` (indices into ``anatomy.attachments``)."""
     gb = anatomy.gallbladder
@@ -192,17 +245,15 @@ def attachment_targets_mm(anatomy: Anatomy, which: np.ndarray) -> np.ndarray:
     normal = radial / np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
     out = []
     for n, nrm in zip(nodes, normal, strict=True):
-        best = n.copy()
         cands = [n + off * nrm for off in (2.0, 1.5, 1.0, 0.5, 0.0, -0.5, -1.0)]
         cands += [n + off * TOWARD_CAMERA - 1.0 * nrm for off in (1.0, 2.0, 3.0)]
-        for p in cands:
-            if (
-                anatomy.liver.depth_inside_mm(p[None])[0] < 1.0
-                and gb.shape.depth_inside_mm(p[None])[0] < 1.5
-            ):
-                best = p
-                break
-        out.append(best)
+        cands += [n + off * gb.shape.axis for off in (-2.5, 2.5)]
+        c = np.asarray(cands)
+        ok = (anatomy.liver.depth_inside_mm(c) < 1.0) & (gb.shape.depth_inside_mm(c) < 1.5)
+        clear = clearance_mm(anatomy, c)
+        # The first acceptable candidate well clear of every structure, else the clearest one.
+        good = np.flatnonzero(ok & (clear > 2.0))
+        out.append(c[good[0]] if good.size else c[int(np.argmax(np.where(ok, clear, -np.inf)))])
     return np.asarray(out)
 
 
@@ -222,7 +273,7 @@ def expert_script(anatomy: Anatomy, box: Box) -> Script:
     pl = _Planner("expert", box, _start(anatomy, box))
     _grasp_fundus(pl, anatomy, left)
     pl.set(right, tool="hook", jaw=False, energy=False)
-    _hook_points(pl, right, anatomy.strands.midpoints_mm)
+    _hook_points(pl, right, strand_targets_mm(anatomy))
     lower = np.flatnonzero(anatomy.attachment_lower_third)
     _hook_points(pl, right, attachment_targets_mm(anatomy, lower), standoff_mm=8.0)
     pl.move(right, pl.pos(right) + 15.0 * TOWARD_CAMERA)
@@ -246,7 +297,7 @@ def careless_script(anatomy: Anatomy, box: Box) -> Script:
     pl = _Planner("careless", box, _start(anatomy, box))
     _grasp_fundus(pl, anatomy, left)
     pl.set(right, tool="hook", jaw=False, energy=False)
-    mids = anatomy.strands.midpoints_mm
+    mids = strand_targets_mm(anatomy)
     _hook_points(pl, right, mids[: max(3, len(mids) // 5)])
     cd = anatomy.structure("cystic_duct")
     _clip_points(pl, right, [cd.point_at(0.6), cd.point_at(0.75)], "clipper")
@@ -277,8 +328,9 @@ def build_script(name: str, anatomy: Anatomy, box: Box) -> Script:
 class ScriptPlayer:
     """Feeds a script into a simulator frame by frame (in-process)."""
 
-    def __init__(self, script: Script) -> None:
+    def __init__(self, script: Script, poses: bool = True) -> None:
         self.script = script
+        self.poses = poses  # False: inputs only (poses come from tracking)
         self._next = 0
 
     def apply(self, sim: object, t_s: float) -> None:
@@ -290,6 +342,8 @@ class ScriptPlayer:
             if e.command:
                 sim.command(e.inst, e.command)  # type: ignore[attr-defined]
             self._next += 1
+        if not self.poses:
+            return
         for inst in self.script.times_s:
             sim.set_pose(inst, self.script.pose_at(inst, t_s))  # type: ignore[attr-defined]
 
@@ -321,7 +375,6 @@ def script_messages(
     period = 1.0 / rate_hz
     ins = list(script.inputs)
     k = 0
-    seq = 0
     prev: dict[str, np.ndarray] = {}
     n = int(np.ceil(script.duration_s / period)) + 1
     for i in range(n):
@@ -346,8 +399,5 @@ def script_messages(
             yield (
                 t,
                 wire.key_pose(box.id, inst),
-                wire.Pose(
-                    box.id, inst, int(t * 1e9), seq, p, v, np.eye(3) * 0.25, shaft, "tracking"
-                ),
+                wire.Pose(box.id, inst, int(t * 1e9), i, p, v, np.eye(3) * 0.25, shaft, "tracking"),
             )
-        seq += 1

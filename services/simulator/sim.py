@@ -119,7 +119,7 @@ class Simulator:
         self.frame_t_s: list[float] = []
         self.nodes_mm = self.physics.node_positions_mm()
         if cfg.settle_s > 0:
-            self.physics.step(int(round(cfg.settle_s / cfg.dt_s)))
+            self.physics.step(round(cfg.settle_s / cfg.dt_s))
         for h in self.hands.values():
             self.physics.set_tool(h.name, h.inp.tool, h.tip_mm, h.trocar_mm)
         self.nodes_mm = self.physics.node_positions_mm()
