@@ -72,6 +72,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--board", type=_board_arg, default=(9, 6), metavar="COLSxROWS",
                    help="inner corners of the checkerboard (default 9x6)")  # fmt: skip
     p.add_argument("--square-mm", type=float, default=20.0, help="checkerboard square size (mm)")
+    p.add_argument("--charuco", action="store_true",
+                   help="the board is an OpenCV ChArUco board (COLSxROWS inner corners)")  # fmt: skip
+    p.add_argument("--marker-mm", type=float, default=0.0,
+                   help="ChArUco marker size (mm; default 0.75 x the square)")  # fmt: skip
+    p.add_argument("--dictionary", default="DICT_5X5_100", help="ChArUco ArUco dictionary")
     p.add_argument(
         "--views", type=int, default=20, help="views to capture from a stream (default 20)"
     )
@@ -254,7 +259,12 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
         ocam_round_trip_px,
     )  # fmt: skip
 
-    board = BoardSpec(args.board[0], args.board[1], args.square_mm)
+    if args.charuco:
+        board = BoardSpec(args.board[0], args.board[1], args.square_mm, kind="charuco",
+                          marker_mm=args.marker_mm or 0.75 * args.square_mm,
+                          dictionary=args.dictionary)  # fmt: skip
+    else:
+        board = BoardSpec(args.board[0], args.board[1], args.square_mm)
     views: list[tuple[str, Any, Any]] = []
     src_path = Path(args.source)
     if args.source == "virtual":

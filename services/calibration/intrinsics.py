@@ -1,6 +1,7 @@
-"""Intrinsic calibration from checkerboard views (pure core: images / corner arrays in, models out).
+"""Intrinsic calibration from checkerboard or ChArUco views (pure core: arrays in, models out).
 
-Steps: ``detect_corners`` (``cv2.findChessboardCorners`` + ``cornerSubPix``) on each view;
+Steps: ``detect_corners`` (``cv2.findChessboardCorners`` + ``cornerSubPix``, or
+``cv2.aruco.CharucoDetector`` for ChArUco boards, which may be partly visible) on each view;
 ``calibrate_intrinsics`` runs ``cv2.calibrateCamera`` (pinhole + k1, k2, p1, p2, k3), computes each
 view's reprojection error, drops the worst view while it is above the threshold and re-solves, and
 refuses to answer with too few usable views or with views that do not constrain the focal length
@@ -19,6 +20,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -42,34 +44,95 @@ MIN_VIEWS = 6
 MIN_TILT_DEG = 10.0
 
 
+MIN_CORNERS_PER_VIEW = 8
+
+
 @dataclass(frozen=True)
 class BoardSpec:
-    """A checkerboard: ``cols`` x ``rows`` *inner* corners, squares of ``square_mm``."""
+    """A calibration board with ``cols`` x ``rows`` *inner* corners and squares of ``square_mm``.
+
+    ``kind = "checkerboard"``: a plain chessboard (every corner must be found). ``kind = "charuco"``:
+    an OpenCV ChArUco board of (cols + 1) x (rows + 1) squares with ArUco markers of ``marker_mm``
+    from ``dictionary`` in the white squares; partly visible boards still count, since every corner
+    is identified by its markers.
+    """
 
     cols: int = 9
     rows: int = 6
     square_mm: float = 20.0
+    kind: str = "checkerboard"
+    marker_mm: float = 0.0
+    dictionary: str = "DICT_5X5_100"
 
     def __post_init__(self) -> None:
-        if self.cols < 3 or self.rows < 3 or self.cols == self.rows:
+        if self.kind not in ("checkerboard", "charuco"):
+            raise CalibrationError(f"board kind {self.kind!r}; expected checkerboard or charuco")
+        if (
+            self.cols < 3
+            or self.rows < 3
+            or (self.kind == "checkerboard" and self.cols == self.rows)
+        ):
             raise CalibrationError(
                 f"board {self.cols}x{self.rows} inner corners: need at least 3x3 and different "
                 "counts along the two sides (e.g. 9x6) so its orientation is unambiguous"
             )
         if not math.isfinite(self.square_mm) or self.square_mm <= 0:
             raise CalibrationError(f"board square_mm = {self.square_mm}; expected a size in mm > 0")
+        if self.kind == "charuco":
+            if not 0 < self.marker_mm < self.square_mm:
+                raise CalibrationError(
+                    f"ChArUco marker_mm = {self.marker_mm}; expected 0 < marker < square "
+                    f"({self.square_mm} mm), typically 0.75 x the square"
+                )
+            import cv2
+
+            if not hasattr(cv2.aruco, self.dictionary):
+                raise CalibrationError(
+                    f"ArUco dictionary {self.dictionary!r} unknown; use e.g. DICT_4X4_50, "
+                    "DICT_5X5_100 or DICT_6X6_250"
+                )
+
+    @property
+    def n_corners(self) -> int:
+        return self.cols * self.rows
 
     def object_points(self) -> FloatArray:
-        """(cols*rows, 3) corner positions on the board plane (z = 0), row-major as OpenCV."""
+        """(cols*rows, 3) corner positions on the board plane (z = 0), row-major as OpenCV
+        (for ChArUco: indexed by the corner id)."""
         j, i = np.mgrid[0 : self.rows, 0 : self.cols]
         return np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], axis=1) * self.square_mm
 
+    def charuco_board(self) -> Any:
+        """The ``cv2.aruco.CharucoBoard`` (lengths in mm)."""
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard((self.cols + 1, self.rows + 1), self.square_mm,
+                                      self.marker_mm, d)  # fmt: skip
+
+
+def _detect_charuco(grey: np.ndarray, board: BoardSpec) -> FloatArray | None:
+    import cv2
+
+    detector = cv2.aruco.CharucoDetector(board.charuco_board())
+    corners, ids, _, _ = detector.detectBoard(grey)
+    if ids is None or len(ids) < MIN_CORNERS_PER_VIEW:
+        return None
+    out = np.full((board.n_corners, 2), np.nan)
+    out[np.asarray(ids).ravel()] = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    return out
+
 
 def detect_corners(image: np.ndarray, board: BoardSpec) -> FloatArray | None:
-    """Sub-pixel inner corners ``(cols*rows, 2)`` of ``board`` in ``image`` (grey or BGR), or None."""
+    """Sub-pixel inner corners ``(cols*rows, 2)`` of ``board`` in ``image`` (grey or BGR), or None.
+
+    ChArUco boards may be partly visible: corners not found are NaN rows (at least 8 are found).
+    """
     import cv2
 
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if board.kind == "charuco":
+        return _detect_charuco(grey, board)
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     found, corners = cv2.findChessboardCorners(grey, (board.cols, board.rows), flags=flags)
     if not found or corners is None:
@@ -98,6 +161,7 @@ class Coverage:
 
     def add(self, corners_px: FloatArray) -> None:
         uv = np.asarray(corners_px, dtype=np.float64).reshape(-1, 2)
+        uv = uv[np.isfinite(uv).all(axis=1)]
         col = np.clip((uv[:, 0] / self.width_px * 3).astype(int), 0, 2)
         row = np.clip((uv[:, 1] / self.height_px * 3).astype(int), 0, 2)
         np.add.at(self.counts, (row, col), 1)
@@ -120,12 +184,18 @@ class Coverage:
                 "fraction": self.fraction()}  # fmt: skip
 
 
+def mean_shift_px(a: FloatArray, b: FloatArray) -> float:
+    """Mean distance between the corners two views share (inf if they share none)."""
+    d = np.linalg.norm(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64), axis=1)
+    d = d[np.isfinite(d)]
+    return float(d.mean()) if len(d) else math.inf
+
+
 def view_is_new(
     corners_px: FloatArray, accepted: Sequence[FloatArray], min_shift_px: float
 ) -> bool:
     """True if the board moved at least ``min_shift_px`` (mean corner shift) from every kept view."""
-    c = np.asarray(corners_px, dtype=np.float64)
-    return all(float(np.linalg.norm(c - a, axis=1).mean()) >= min_shift_px for a in accepted)
+    return all(mean_shift_px(corners_px, a) >= min_shift_px for a in accepted)
 
 
 class ViewSelector:
@@ -143,7 +213,7 @@ class ViewSelector:
         prev, self._prev = self._prev, corners_px
         if corners_px is None or prev is None or prev.shape != corners_px.shape:
             return False
-        if float(np.linalg.norm(corners_px - prev, axis=1).mean()) > self.steady_px:
+        if mean_shift_px(corners_px, prev) > self.steady_px:
             return False
         if not view_is_new(corners_px, self.kept, self.min_shift_px):
             return False
@@ -185,12 +255,12 @@ class IntrinsicsResult:
         }  # fmt: skip
 
 
-def _view_errors(obj: FloatArray, img: list[FloatArray], K: FloatArray, dist: FloatArray,
+def _view_errors(objs: list[FloatArray], img: list[FloatArray], K: FloatArray, dist: FloatArray,
                  rvecs: Sequence[np.ndarray], tvecs: Sequence[np.ndarray]) -> FloatArray:  # fmt: skip
     import cv2
 
     errs = []
-    for pts, r, t in zip(img, rvecs, tvecs, strict=True):
+    for obj, pts, r, t in zip(objs, img, rvecs, tvecs, strict=True):
         proj, _ = cv2.projectPoints(obj, r, t, K, dist)
         errs.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - pts) ** 2, axis=1)))))
     return np.asarray(errs)
@@ -218,20 +288,36 @@ def calibrate_intrinsics(
     names = list(names) if names is not None else [f"view{i:03d}" for i in range(len(corners))]
     if len(names) != len(corners):
         raise CalibrationError(f"{len(names)} names for {len(corners)} views")
-    n_pts = board.cols * board.rows
-    obj = board.object_points().astype(np.float32)
+    n_pts = board.n_corners
+    obj_all = board.object_points()
     coverage = Coverage(width_px, height_px)
     reports: dict[int, ViewReport] = {}
     usable: list[int] = []
+    found: dict[int, np.ndarray] = {}  # view -> mask of the corners it saw
     for i, c in enumerate(corners):
         if c is None:
             reports[i] = ViewReport(names[i], False, False, math.nan, "board not found")
-        elif np.asarray(c).shape != (n_pts, 2) or not np.all(np.isfinite(c)):
+            continue
+        arr = np.asarray(c, dtype=np.float64)
+        if arr.shape != (n_pts, 2):
             reports[i] = ViewReport(names[i], False, False, math.nan,
-                                    f"expected {n_pts} corners, got {np.asarray(c).shape}")  # fmt: skip
-        else:
-            usable.append(i)
-            coverage.add(c)
+                                    f"expected {n_pts} corners, got {arr.shape}")  # fmt: skip
+            continue
+        mask = np.isfinite(arr).all(axis=1)
+        partial_ok = board.kind == "charuco" and mask.sum() >= MIN_CORNERS_PER_VIEW
+        if not (mask.all() or partial_ok):
+            reports[i] = ViewReport(names[i], False, False, math.nan,
+                                    f"only {int(mask.sum())} of {n_pts} corners found")  # fmt: skip
+            continue
+        s = np.linalg.svd(obj_all[mask, :2] - obj_all[mask, :2].mean(axis=0), compute_uv=False)
+        if s[1] < 1e-3 * s[0]:
+            reports[i] = ViewReport(
+                names[i], False, False, math.nan, "corners found lie on one line"
+            )
+            continue
+        usable.append(i)
+        found[i] = mask
+        coverage.add(arr)
 
     def too_few(k: int, why: str) -> CalibrationError:
         miss = coverage.missing()
@@ -246,14 +332,15 @@ def calibrate_intrinsics(
         raise too_few(len(usable), "the board was not found in the others")
     flags = cv2.CALIB_ZERO_TANGENT_DIST if zero_tangent else 0
     while True:
-        img = [np.asarray(corners[i], dtype=np.float64) for i in usable]
+        img = [np.asarray(corners[i], dtype=np.float64)[found[i]] for i in usable]
+        objs = [obj_all[found[i]] for i in usable]
         rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
-            [obj] * len(usable), [p.astype(np.float32) for p in img], (width_px, height_px),
-            None, None, flags=flags,
+            [o.astype(np.float32) for o in objs], [p.astype(np.float32) for p in img],
+            (width_px, height_px), None, None, flags=flags,
         )  # fmt: skip
         K = np.asarray(K, dtype=np.float64)
         dist = np.asarray(dist, dtype=np.float64)
-        errs = _view_errors(obj.astype(np.float64), img, K, dist, rvecs, tvecs)
+        errs = _view_errors(objs, img, K, dist, rvecs, tvecs)
         worst = int(np.argmax(errs))
         limit = max(max_view_error_px, 3.0 * float(np.median(errs)))
         if errs[worst] <= limit:

@@ -75,12 +75,17 @@ def random_board_poses(model: PinholeModel, board: BoardSpec, n: int, seed: int 
 
 
 def _board_texture(board: BoardSpec, px_per_mm: float) -> tuple[np.ndarray, float]:
-    """White board with one square of quiet zone, black/white squares; returns (image, origin_px)."""
+    """The board's image with a one-square white quiet zone; returns (image, origin_px), where
+    ``origin_px`` is the texture coordinate of board point (0, 0) (the first inner corner)."""
     sq = board.square_mm * px_per_mm
     nx, ny = board.cols + 1, board.rows + 1  # squares
     border = sq
     w = round(nx * sq + 2 * border)
     h = round(ny * sq + 2 * border)
+    if board.kind == "charuco":
+        img = board.charuco_board().generateImage((w, h), marginSize=round(border), borderBits=1)
+        tex = np.where(np.asarray(img) > 127, 235, 20).astype(np.uint8)
+        return tex, border - 0.5 + sq
     tex = np.full((h, w), 235, dtype=np.uint8)
     for j in range(ny):
         for i in range(nx):
@@ -88,8 +93,6 @@ def _board_texture(board: BoardSpec, px_per_mm: float) -> tuple[np.ndarray, floa
                 x0 = round(border + i * sq)
                 y0 = round(border + j * sq)
                 tex[y0 : round(y0 + sq), x0 : round(x0 + sq)] = 20
-    # Board coordinates: the first inner corner is the board origin, one square in from the
-    # pattern's edge.
     return tex, border + sq
 
 

@@ -111,3 +111,23 @@ def test_board_with_equal_sides_is_refused() -> None:
     """A square corner grid has an ambiguous orientation."""
     with pytest.raises(CalibrationError, match="different"):
         BoardSpec(7, 7, 20.0)
+
+
+def test_charuco_views_calibrate_even_when_the_board_is_partly_hidden() -> None:
+    """ChArUco: corners identified by markers; views with a third of the board covered still
+    count, and the camera is recovered within the same tolerances."""
+    board = BoardSpec(9, 6, 20.0, kind="charuco", marker_mm=15.0)
+    views = synthetic_views(TRUTH, board, 12, seed=4)
+    for v in views[::2]:
+        full = detect_corners(v, board)
+        assert full is not None
+        u_lo, u_hi = np.nanmin(full[:, 0]), np.nanmax(full[:, 0])
+        v[:, : int(u_lo + (u_hi - u_lo) / 3)] = 110  # cover the left third of the board
+    corners = [detect_corners(v, board) for v in views]
+    partial = [c for c in corners if c is not None and not np.isfinite(c).all()]
+    assert len(partial) >= 2
+    res = calibrate_intrinsics(corners, board, 1280, 720)
+    assert res.n_used >= 10
+    assert abs(res.model.fx_px / TRUTH.fx_px - 1) < 0.005
+    assert abs(res.model.cx_px - TRUTH.cx_px) < 2.0
+    assert abs(res.model.cy_px - TRUTH.cy_px) < 2.0
