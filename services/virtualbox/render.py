@@ -36,7 +36,6 @@ U8Image = np.ndarray
 F32 = np.ndarray  # float32 arrays
 
 SHAFT_BGR = (72.0, 70.0, 68.0)  # dark metal grey
-SHAFT_HIGHLIGHT_BGR = (150.0, 148.0, 146.0)
 PLYWOOD_RGB = (206.0, 172.0, 124.0)
 _POLY_SHIFT = 4  # sub-pixel bits for cv2 polygon vertices
 
@@ -86,9 +85,11 @@ class _Shaft:
     b_cam_mm: NDArray[np.float64]  # end (just behind the tip)
     r_mm: float
     depth_mm: float
-    left_px: NDArray[np.float64]  # (K, 2) silhouette edges for the polygon fill
+    left_px: NDArray[np.float64]  # (K, 2) silhouette edges
     right_px: NDArray[np.float64]
     bbox: tuple[int, int, int, int] | None
+    # Shaded strips for the polygon fill: ((K, 2) edge, (K, 2) next edge, BGR colour) each.
+    strips: tuple[tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float, float]], ...]
 
 
 def _plywood(u_mm: FloatArray, v_mm: FloatArray, rng: np.random.Generator) -> FloatArray:
@@ -258,7 +259,7 @@ class VirtualCamera:
         if length < 1e-6:
             return None
         u = axis / length
-        b = tip - u * (marker_r_mm + 0.3)  # ends just behind the marker
+        b = tip - u * marker_r_mm  # ends just behind the marker
         z_near = 5.0
         if a[2] < z_near and b[2] < z_near:
             return None
@@ -271,33 +272,52 @@ class VirtualCamera:
         view = pts / np.linalg.norm(pts, axis=1, keepdims=True)
         side = np.cross(u, view)
         side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
-        left = self.camera.model.project(pts + side * self.shaft_r_mm)
-        right = self.camera.model.project(pts - side * self.shaft_r_mm)
-        ok = np.isfinite(left).all(axis=1) & np.isfinite(right).all(axis=1)
+        toward = np.cross(side, u)  # surface normal facing the camera
+        toward *= np.sign(np.einsum("ij,ij->i", toward, -view))[:, None]
+        # Lateral positions across the visible half of the cylinder: -1 (left) .. +1 (right).
+        lateral = np.linspace(1.0, -1.0, 9)
+        edges = []
+        for f in lateral:
+            surf = pts + self.shaft_r_mm * (side * f + toward * math.sqrt(max(0.0, 1.0 - f * f)))
+            edges.append(self.camera.model.project(surf))
+        ok = np.all([np.isfinite(e).all(axis=1) for e in edges], axis=0)
         if ok.sum() < 2:
             return None
-        left, right = left[ok], right[ok]
-        both = np.vstack([left, right])
         lim = 4.0 * max(self.width_px, self.height_px)
-        both = np.clip(both, -lim, lim)
+        edges = [np.clip(e[ok], -lim, lim) for e in edges]
+        left, right = edges[0], edges[-1]
+        both = np.vstack([left, right])
         bbox = self._clip_bbox(
             both[:, 0].min(), both[:, 1].min(), both[:, 0].max(), both[:, 1].max()
         )
+        mid = len(pts) // 2
+        strips = []
+        for k in range(len(lateral) - 1):
+            f = 0.5 * (lateral[k] + lateral[k + 1])
+            nrm = side[mid] * f + toward[mid] * math.sqrt(max(0.0, 1.0 - f * f))
+            strips.append((edges[k], edges[k + 1], self._shaft_colour(nrm, view[mid])))
         depth = float(np.linalg.norm((a + b) / 2.0))
-        return _Shaft(a, b, self.shaft_r_mm, depth, np.clip(left, -lim, lim),
-                      np.clip(right, -lim, lim), bbox)  # fmt: skip
+        return _Shaft(a, b, self.shaft_r_mm, depth, left, right, bbox, tuple(strips))
+
+    def _shaft_colour(self, nrm: FloatArray, view: FloatArray) -> tuple[float, float, float]:
+        """BGR of the shaft surface with normal ``nrm`` seen along ``view`` (as ``_trace_shaft``)."""
+        light = self._light_cam
+        lam = max(0.0, min(1.0, float(nrm @ light)))
+        refl = 2.0 * float(nrm @ light) * nrm - light
+        spec = max(0.0, min(1.0, float(-(refl @ view)))) ** 16
+        base = np.asarray(SHAFT_BGR) * self.exposure
+        col = base * (0.55 + 0.6 * lam) + 110.0 * self.exposure * spec
+        return (float(min(255.0, col[0])), float(min(255.0, col[1])), float(min(255.0, col[2])))
 
     # ------------------------------------------------------------ drawing
 
     def _fill_shaft(self, frame: U8Image, sh: _Shaft) -> None:
         s = float(1 << _POLY_SHIFT)
-        bgr = tuple(min(255.0, c * self.exposure) for c in SHAFT_BGR)
-        poly = np.vstack([sh.left_px, sh.right_px[::-1]])
-        cv2.fillPoly(frame, [np.round(poly * s).astype(np.int32)], bgr, cv2.LINE_AA, _POLY_SHIFT)
-        mid = (sh.left_px + sh.right_px) / 2.0
-        hl = np.vstack([mid + 0.55 * (sh.left_px - mid), (mid + 0.2 * (sh.left_px - mid))[::-1]])
-        hbgr = tuple(min(255.0, c * self.exposure) for c in SHAFT_HIGHLIGHT_BGR)
-        cv2.fillPoly(frame, [np.round(hl * s).astype(np.int32)], hbgr, cv2.LINE_AA, _POLY_SHIFT)
+        for edge_a, edge_b, bgr in sh.strips:
+            poly = np.vstack([edge_a, edge_b[::-1]])
+            cv2.fillPoly(
+                frame, [np.round(poly * s).astype(np.int32)], bgr, cv2.LINE_AA, _POLY_SHIFT
+            )
 
     def _pixel_angle(self, x: int, y: int) -> float:
         x2 = x + 1 if x + 1 < self.width_px else x - 1
