@@ -97,6 +97,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="also write the intrinsics into this box file's camera (keeps a backup)")  # fmt: skip
     p.add_argument("--model", choices=("pinhole", "ocamcalib"), default="pinhole",
                    help="which model --box receives (default pinhole)")  # fmt: skip
+    p.add_argument("--virtual-principal-point-px", type=float, default=0.0, metavar="PX",
+                   help="--source virtual: the rendering camera's principal point is this far off "
+                        "the box file's (hidden truth)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="--source virtual: seed of poses and shift")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
 
     p = sub.add_parser("extrinsics", help="tip on known points -> camera poses in the box file",
@@ -118,6 +122,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--point-timeout-s", type=float, default=120.0, help="skip a point after this (live)"
     )
     p.add_argument("--save-observations", type=Path, metavar="CSV", help="write what was observed")
+    p.add_argument("--plots", type=Path, metavar="DIR",
+                   help="write fig9_extrinsics.png (all points, before and after) here")  # fmt: skip
     p.add_argument("--holdout-every", type=int, default=4,
                    help="keep every n-th point out of the fit to measure 3-D error (default 4; 0 = none)")  # fmt: skip
     p.add_argument("--f-scale-px", type=float, default=1.0, help="robust loss scale (px)")
@@ -248,6 +254,8 @@ def _capture_stream(args: argparse.Namespace, board: Any) -> list[tuple[str, Any
 def _run_intrinsics(args: argparse.Namespace) -> int:
     import dataclasses
 
+    import numpy as np
+
     from portcas.box import load_box, write_box
     from portcas.camera import Camera, CameraModel, PinholeModel, load_ocamcalib, save_ocamcalib
     from portcas.errors import CalibrationError, ConfigError
@@ -273,7 +281,19 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
         cam = load_box(args.box).camera(args.camera)
         if not isinstance(cam.model, PinholeModel):
             raise ConfigError(f"--source virtual renders pinhole cameras; {args.camera} is not one")
-        images = synthetic_views(cam.model, board, max(args.views, 6), seed=7)
+        model = cam.model
+        if args.virtual_principal_point_px > 0:
+            from services.virtualbox.build_errors import shift_principal_point
+
+            rng = np.random.default_rng(args.seed)
+            a = rng.uniform(0, 2 * np.pi)
+            shifted = shift_principal_point(model, args.virtual_principal_point_px * np.cos(a),
+                                            args.virtual_principal_point_px * np.sin(a))  # fmt: skip
+            assert isinstance(shifted, PinholeModel)  # shift_principal_point keeps the model type
+            model = shifted
+            print(f"virtual camera: principal point ({model.cx_px:.2f}, {model.cy_px:.2f}) px",
+                  file=sys.stderr)  # fmt: skip
+        images = synthetic_views(model, board, max(args.views, 6), seed=args.seed + 7)
         views = [(f"virtual{i:03d}", im, detect_corners(im, board)) for i, im in enumerate(images)]
     elif src_path.is_dir():
         frames = _frames_from_folder(src_path)
@@ -397,12 +417,19 @@ def _run_extrinsics(args: argparse.Namespace) -> int:
         box, obs, holdout_every=args.holdout_every, f_scale_px=args.f_scale_px
     )
     out_path = args.out or args.box
+    plot = None
+    if args.plots is not None:
+        from services.calibration.check import grid_check, plot_fig9
+
+        plot = plot_fig9({"before": grid_check(box, obs), "after": grid_check(res.box, obs)},
+                         args.plots / "fig9_extrinsics.png", title=f"extrinsics: {args.box.name}")  # fmt: skip
     backup = None
     if not args.dry_run:
         backup = write_box(res.box, out_path)
     report: dict[str, Any] = {"box": str(args.box), **res.to_dict(),
                               "written": None if args.dry_run else str(out_path),
-                              "backup": str(backup) if backup else None}  # fmt: skip
+                              "backup": str(backup) if backup else None,
+                              "plot": str(plot) if plot else None}  # fmt: skip
     if truth is not None:
         from services.calibration.extrinsics import rotation_angle_deg
 

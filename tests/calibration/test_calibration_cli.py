@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import cv2
 import numpy as np
@@ -168,3 +169,32 @@ def test_intrinsics_from_a_video_keeps_still_distinct_views(tmp_path, capsys) ->
     assert rep["n_views"] == 8
     assert "view 8/20 kept" in err.err and "corners per image region" in err.err
     assert rep["model"]["fx_px"] == pytest.approx(600.0, rel=0.01)
+
+
+def test_virtual_intrinsics_finds_a_hidden_principal_point_shift(tmp_path, capsys) -> None:
+    """--source virtual with a 15 px principal point error: recovered within 2 px, focal 0.5 %."""
+    rc = main(["calibrate", "intrinsics", "--camera", "cam0", "--source", "virtual", "--views", "15",
+               "--virtual-principal-point-px", "15", "--seed", "2", "--out", str(tmp_path), "--json"])  # fmt: skip
+    assert rc == 0
+    cap = capsys.readouterr()
+    m = re.search(r"principal point \(([-\d.]+), ([-\d.]+)\) px", cap.err)
+    assert m is not None
+    rep = json.loads(cap.out)
+    nominal = load_box(None).camera("cam0").model
+    assert rep["model"]["cx_px"] == pytest.approx(float(m.group(1)), abs=2.0)
+    assert rep["model"]["cy_px"] == pytest.approx(float(m.group(2)), abs=2.0)
+    assert np.hypot(
+        float(m.group(1)) - nominal.cx_px, float(m.group(2)) - nominal.cy_px
+    ) == pytest.approx(15.0, abs=0.01)
+    assert rep["model"]["fx_px"] == pytest.approx(nominal.fx_px, rel=0.005)
+
+
+def test_extrinsics_plots_before_and_after(box_file, tmp_path, capsys) -> None:
+    """--plots writes fig9_extrinsics.png; --dry-run leaves the box file alone."""
+    before = box_file.read_text()
+    rc = main(["calibrate", "extrinsics", "--box", str(box_file), "--virtual", "--dry-run",
+               "--plots", str(tmp_path / "p")])  # fmt: skip
+    assert rc == 0
+    assert "dry run" in capsys.readouterr().out
+    assert cv2.imread(str(tmp_path / "p" / "fig9_extrinsics.png")) is not None
+    assert box_file.read_text() == before
