@@ -8,12 +8,14 @@ heights, or the corners of a printed board at a known place). For every camera:
 2. ``cv2.solvePnP`` (iterative LM) from the nominal pose as the first guess, compared with a
    guess-free ``SOLVEPNP_SQPNP`` solution; the lower robust reprojection cost wins;
 3. all camera poses refined together by ``scipy.optimize.least_squares`` on pixel reprojection
-   error through ``Camera.project_box`` with a robust ``soft_l1`` loss (``f_scale`` ~ 1 px).
+   error through ``Camera.project_box`` with a robust ``soft_l1`` loss (``f_scale`` ~ 1 px),
+   optionally with each camera's focal length (``refine_focal``; needs two or more heights).
 
 Every ``holdout_every``-th point is kept out of the fit and triangulated with the nominal and the
 calibrated box, so the report shows 3-D error on points the fit never saw, not only reprojection.
 Inputs that cannot give a trustworthy box raise ``CalibrationError`` (fewer than 6 points, collinear
-points, a camera that sees too few points, a fit that does not explain the observations).
+points, coplanar points when the focal length is refined, a camera that sees too few points, a
+fit that does not explain the observations).
 """
 
 from __future__ import annotations
