@@ -22,8 +22,11 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import os
 import shutil
+import sys
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,6 +97,23 @@ class Laparoscope:
         self.distance_mm = float(np.clip(self.distance_mm - zoom_mm, 40.0, 400.0))
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """Send C-level stdout to stderr (pybullet prints mesh statistics on stdout; ours is --json)."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _quat_z_to(direction: np.ndarray) -> tuple[float, float, float, float]:
     """Quaternion (x, y, z, w) turning +z onto ``direction``."""
     d = direction / max(float(np.linalg.norm(direction)), 1e-12)
@@ -113,6 +133,11 @@ class Physics:
 
     def __init__(self, anatomy: Anatomy, instruments: tuple[str, ...], materials: Materials | None = None,
                  gui: bool = False, dt_s: float = 1.0 / 240.0) -> None:  # fmt: skip
+        with _stdout_to_stderr():
+            self._init(anatomy, instruments, materials, gui, dt_s)
+
+    def _init(self, anatomy: Anatomy, instruments: tuple[str, ...], materials: Materials | None,
+              gui: bool, dt_s: float) -> None:  # fmt: skip
         import pybullet
         from pybullet_utils import bullet_client
 
