@@ -221,6 +221,27 @@ def load_for_replay(config: ReplayConfig) -> tuple[list[RecordedMessage], Record
     return messages, info, box_payload
 
 
+def _wait_for_mesh(
+    session: Any, pubs: list[Any], timeout_s: float = 3.0, settle_s: float = 0.5
+) -> None:
+    """Wait until every publisher has a subscriber and the set of peers stopped changing.
+
+    Peers mesh directly (a router does not forward between peers), so "some subscriber matches"
+    can come before the links to the others: the first messages would miss them.
+    """
+    deadline = time.monotonic() + timeout_s
+    n_links, since = -1, time.monotonic()
+    while time.monotonic() < deadline:
+        n = len(list(session.info.peers_zid())) + len(list(session.info.routers_zid()))
+        if n != n_links:
+            n_links, since = n, time.monotonic()
+        matched = all(p.matching_status.matching for p in pubs)
+        if matched and time.monotonic() - since >= settle_s:
+            return
+        time.sleep(0.02)
+    log.info("replay: starting with %d zenoh links (some subscribers may join late)", n_links)
+
+
 def replay(config: ReplayConfig, settings: ZenohSettings, stop: threading.Event | None = None,
            sleep: Callable[[float], None] = time.sleep) -> dict[str, Any]:  # fmt: skip
     """Republish a recording with its original timing; returns a summary."""
@@ -245,7 +266,7 @@ def replay(config: ReplayConfig, settings: ZenohSettings, stop: threading.Event 
                     congestion_control=zenoh.CongestionControl.BLOCK)
                 for k in dict.fromkeys(m.key for m in messages)}  # fmt: skip
         try:
-            time.sleep(0.3)  # let subscribers' declarations arrive
+            _wait_for_mesh(node.session, list(pubs.values()))
             t0 = time.monotonic()
             for m, off in zip(messages, offsets, strict=True):
                 if stop is not None and stop.is_set():
