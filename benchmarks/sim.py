@@ -4,8 +4,10 @@
   tube and attachment) at 240 Hz physics sub-steps, with both tools in contact: the left grasper
   holding and pulling the fundus (anchored nodes), the right hook energised along the cystic-plate
   line (dividing attachments as it goes). One process, one core (pybullet is single-threaded).
-* ``real_time_factor_tool_colliders``: the same with kinematic tip colliders touching the tissue
-  (``Materials(tool_collision=True)``) for comparison; NaN if the solver diverges.
+* ``real_time_factor_tool_colliders`` and ``tool_colliders_max_node_jump_mm``: both tips with
+  kinematic colliders (``Materials(tool_collision=True)``) resting on the gallbladder, for
+  comparison -- pybullet's rigid-deformable contact is slow and jumpy, which is why tools act
+  through anchors and the task layer by default.
 * ``sim_state_hz``: ``sim/state`` messages per second received over zenoh from a
   ``portcas simulator`` process (loopback router).
 * ``pose_to_render_frames``: frames between a pose arriving at the node and the tool body being at
@@ -71,6 +73,41 @@ def _rtf(box: Any, frames: int, tool_collision: bool) -> float:
     except ConfigError as exc:
         log.warning("tool colliders: %s", exc)
         return float("nan")
+    finally:
+        sim.close()
+
+
+def _rtf_colliders(box: Any, frames: int) -> tuple[float, float]:
+    """Both tool tips (with colliders) resting on the gallbladder surface: RTF and max node jump (mm)."""
+    from portcas.errors import ConfigError
+    from services.simulator.physics import Materials
+    from services.simulator.scripts import patient_to_box
+    from services.simulator.sim import SimConfig, Simulator
+
+    sim = Simulator(box, SimConfig(seed=1, materials=Materials(tool_collision=True)))
+    try:
+        shape = sim.anatomy.gallbladder.shape
+        r_tip = sim.config.materials.tool_tip_radius_mm
+        spots = {"left": (0.8, np.pi), "right": (0.3, 0.6 * np.pi)}
+        for k in range(40):
+            for inst, (t, ang) in spots.items():
+                on = shape.point(np.array([t]), np.array([ang]), 1.0)[0]
+                normal = on - shape.point(np.array([t]), np.array([ang]), 0.0)[0]
+                normal /= np.linalg.norm(normal)
+                sim.set_pose(
+                    inst,
+                    patient_to_box(box.patient, on + normal * (r_tip + 5.0 * max(0.0, 1 - k / 30))),
+                )
+            sim.frame()
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            sim.frame()
+        wall = time.perf_counter() - t0
+        jump = float(np.max(np.linalg.norm(sim.nodes_mm - sim.initial_nodes_mm, axis=1)))
+        return frames * sim.config.steps_per_frame * sim.config.dt_s / wall, jump
+    except ConfigError as exc:
+        log.warning("tool colliders: %s", exc)
+        return float("nan"), float("nan")
     finally:
         sim.close()
 
@@ -188,7 +225,6 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
         "physics_hz": 240,
         "gallbladder_nodes": None,
         "real_time_factor": round(_rtf(box, frames, False), 2),
-        "real_time_factor_tool_colliders": round(_rtf(box, frames // 2, True), 2),
         "pose_to_render_frames": _pose_frames(box, 20 if quick else 100),
         "sim_state_hz": round(_state_hz(2.0 if quick else 5.0), 1),
         "cpu_count": os.cpu_count(),
@@ -196,6 +232,9 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     from services.simulator.anatomy import build_anatomy
 
     result["gallbladder_nodes"] = build_anatomy("normal", 1).gallbladder.mesh.n_nodes
+    rtf_c, jump = _rtf_colliders(box, frames // 4)
+    result["real_time_factor_tool_colliders"] = round(rtf_c, 2)
+    result["tool_colliders_max_node_jump_mm"] = round(jump, 1)
     result.update(_outcomes(box))
     return result
 

@@ -1,4 +1,4 @@
-"""The simulator's zenoh node: poses and inputs in, ``sim/state`` (every frame, 30 Hz) and
+"""The simulator's zenoh node: poses and inputs in, ``sim/state`` (every frame, 40 Hz) and
 ``sim/event`` (every step, criterion and error) out.
 
 ``SimulatorNode.on_payload(key, payload)`` takes every subscribed message (pose or input) as bytes:
@@ -136,8 +136,12 @@ class SimulatorNode:
             poses, self._poses = self._poses, {}
             inputs = list(self._inputs)
             self._inputs.clear()
-        for inst, p in poses.items():
-            sim.set_pose(inst, p)
+        if self.player is not None and self.player.poses:
+            # The script drives the tools; tracked poses are counted but do not move them.
+            self.counters["poses_ignored"] = self.counters.get("poses_ignored", 0) + len(poses)
+        else:
+            for inst, p in poses.items():
+                sim.set_pose(inst, p)
         for msg in inputs:
             try:
                 sim.set_input(msg.inst, msg.tool, msg.jaw_closed, msg.energy)

@@ -25,9 +25,10 @@ def _errors(sim: Simulator) -> list[str]:
 def test_scene_is_stable_for_10_s_with_no_input(sim: Simulator) -> None:
     """2400 steps at 240 Hz without input: no gallbladder node moves more than 2 mm."""
     start = sim.physics.node_positions_mm()
-    for _ in range(300):
+    steps0 = sim.physics.n_steps
+    for _ in range(-(-2400 // sim.config.steps_per_frame)):
         sim.frame()
-    assert sim.physics.n_steps >= 2400 + 120
+    assert sim.physics.n_steps - steps0 >= 2400
     moved = np.linalg.norm(sim.physics.node_positions_mm() - start, axis=1)
     assert float(moved.max()) < 2.0
 
