@@ -1,0 +1,168 @@
+"""The real services under mTLS + ACL: phones' markers become poses the laptop sees; a service
+with a certificate from another CA stops at start-up and says why."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from deploy.security import render
+from portcas import wire
+from portcas.box import load_box
+from portcas.commands.certs import DeviceSpec, make_certs
+from portcas.errors import WireFormatError
+from portcas.session import ZenohSettings, alive_tokens, fetch_box, open_session, query_stats
+
+pytestmark = pytest.mark.zenoh
+
+BOX = load_box(None)
+BOX_ID = BOX.id
+CMD = [sys.executable, "-m", "portcas.cli"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def _procs() -> Iterator[list[subprocess.Popen[bytes]]]:
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        yield procs
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def _configs(tmp: Path) -> tuple[str, dict[str, Path]]:
+    port = _free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    certs, rogue = tmp / "certs", tmp / "rogue"
+    phones = [f"phone-{c}" for c in BOX.camera_ids]
+    make_certs(certs, "Lab CA", [DeviceSpec("router", "router"), DeviceSpec("pi", "pi"),
+                                 DeviceSpec("laptop", "laptop"), *(DeviceSpec(p, "phone") for p in phones)], 2)  # fmt: skip
+    make_certs(rogue, "Rogue CA", [DeviceSpec("pi", "pi")], 2)
+    cams = dict(zip(("CAM0", "CAM1", "CAM2"), BOX.camera_ids, strict=True))
+    render("router-mtls-acl.json5", tmp / "router.json5", LISTEN=ep, CA=str(certs / "ca.pem"),
+           CERT=str(certs / "router.pem"), KEY=str(certs / "router.key"), BOX=BOX_ID, **cams,
+           PHONE0=phones[0], PHONE1=phones[1], PHONE2=phones[2], PI="pi", LAPTOP="laptop")  # fmt: skip
+    files = {"router": tmp / "router.json5"}
+    for who, d, name in [("pi", certs, "pi"), ("laptop", certs, "laptop"), ("rogue", rogue, "pi"),
+                         *((p, certs, p) for p in phones)]:  # fmt: skip
+        role = "phone" if who.startswith("phone") else ("pi" if who == "rogue" else who)
+        files[who] = tmp / f"{who}.json5"
+        render(f"peer-mtls-{role}.json5", files[who], CONNECT=ep, CA=str(certs / "ca.pem"),
+               CERT=str(d / f"{name}.pem"), KEY=str(d / f"{name}.key"))  # fmt: skip
+    return ep, files
+
+
+def _join(files: dict[str, Path], who: str) -> Any:
+    return open_session(
+        ZenohSettings(mode="client", connect=(), config_file=files[who], require_router=True)
+    )
+
+
+def _wait_port(ep: str) -> None:
+    port = int(ep.rsplit(":", 1)[1])
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
+            return
+        time.sleep(0.05)
+
+
+def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
+    """Triangulator and filter as the Pi, three phones, the laptop: poses arrive, status works."""
+    ep, files = _configs(tmp_path)
+    sec = ["--mode", "client", "--require-router"]
+    with _procs() as procs:
+        procs.append(
+            subprocess.Popen([*CMD, "-q", "router", "--zenoh-config", str(files["router"])])
+        )
+        _wait_port(ep)
+        procs.append(
+            subprocess.Popen([*CMD, "-q", "triangulator", *sec, "--zenoh-config", str(files["pi"])])
+        )
+        filt = subprocess.Popen([*CMD, "filter", *sec, "--zenoh-config", str(files["pi"]),
+                                 "--fetch-timeout-s", "10"], stderr=subprocess.PIPE)  # fmt: skip
+        procs.append(filt)
+        laptop = _join(files, "laptop")
+        phones = {c: _join(files, f"phone-{c}") for c in BOX.camera_ids}
+        try:
+            poses: list[wire.Pose] = []
+
+            def on_pose(sample: Any) -> None:
+                with contextlib.suppress(WireFormatError):
+                    poses.append(wire.decode(sample.payload.to_bytes(), wire.Pose))
+
+            sub = laptop.declare_subscriber(wire.key_pose(BOX_ID), on_pose)
+            deadline = time.monotonic() + 30
+            services: set[str | None] = set()
+            while time.monotonic() < deadline and not {"triangulator", "filter"} <= services:
+                services = {t.get("service") for t in alive_tokens(laptop, BOX_ID, 0.5)}
+            assert {"triangulator", "filter"} <= services  # liveliness passes the ACL
+            assert fetch_box(laptop, BOX_ID, 5.0).camera_ids == BOX.camera_ids  # config/box too
+            time.sleep(1.5)  # let the filter finish fetching its box
+            p_true = np.array([10.0, -5.0, 40.0])
+            pubs = {c: s.declare_publisher(wire.key_markers(BOX_ID, c)) for c, s in phones.items()}
+            time.sleep(0.5)
+            for k in range(60):
+                t_ns = time.time_ns()
+                for cam in BOX.cameras:
+                    uv = cam.project_box(p_true[None, :])[0]
+                    det = (wire.MarkerDetection("left", uv, 60.0, 0.9),)
+                    pubs[cam.id].put(wire.encode(wire.Markers(BOX_ID, cam.id, t_ns, k, cam.width_px,
+                                                              cam.height_px, det, t_ns)))  # fmt: skip
+                time.sleep(1 / 30)
+            time.sleep(0.5)
+            stats = {s.service: s for s in query_stats(laptop, BOX_ID, 1.0)}
+            sub.undeclare()
+            for p in pubs.values():
+                p.undeclare()
+        finally:
+            laptop.close()
+            for s in phones.values():
+                s.close()
+        filt.terminate()
+        _, err = filt.communicate(timeout=5)
+    tracked = [p for p in poses if p.inst == "left" and p.status == "tracking"]
+    assert len(tracked) >= 50
+    assert np.linalg.norm(tracked[-1].p_mm - p_true) < 0.1
+    assert {"triangulator", "filter"} <= set(stats)  # portcas status can read the Pi's counters
+    assert stats["triangulator"].counters["received"] >= 170
+    assert b"using the built-in default box" not in err  # the Pi's filter got config/box
+
+
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_service_with_a_foreign_certificate_stops_and_says_why(tmp_path: Path, mode: str) -> None:
+    """A triangulator whose certificate comes from another CA exits 2 at start-up with a reason."""
+    ep, files = _configs(tmp_path)
+    with _procs() as procs:
+        procs.append(
+            subprocess.Popen([*CMD, "-q", "router", "--zenoh-config", str(files["router"])])
+        )
+        _wait_port(ep)
+        rogue = subprocess.run([*CMD, "triangulator", "--mode", mode, "--require-router",
+                                "--zenoh-config", str(files["rogue"])],
+                               capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert rogue.returncode == 2
+    assert "error:" in rogue.stderr
+    assert ("credentials" in rogue.stderr) or ("certificate" in rogue.stderr)
