@@ -159,3 +159,38 @@ def test_bad_settings_are_refused() -> None:
         McapRecorder(Path("/nonexistent/x.mcap"), BOX, flush_interval_s=0.0)
     with pytest.raises(ConfigError, match="cannot write"):
         McapRecorder(Path("/nonexistent/x.mcap"), BOX)
+
+
+def test_record_and_replay_flags_reach_their_configs(tmp_path: Path) -> None:
+    """Every record / replay flag lands in RecordConfig / ReplayConfig; bad values are refused."""
+    from portcas.cli import build_parser
+    from services.recorder.record_cli import config_from_args
+
+    args = build_parser("record").parse_args(
+        ["record", "--box-id", "lab2", "--out", str(tmp_path / "r.mcap"), "--flush-s", "0.25",
+         "--chunk-kb", "16", "--duration", "3", "--no-compress"])  # fmt: skip
+    cfg = config_from_args(args)
+    assert (cfg.box_id, cfg.out, cfg.flush_interval_s, cfg.chunk_bytes, cfg.duration_s, cfg.compress) == (
+        "lab2", tmp_path / "r.mcap", 0.25, 16 * 1024, 3.0, False)  # fmt: skip
+    bad = build_parser("record").parse_args(["record", "--box-id", "bad id", "--out", "x.mcap"])
+    with pytest.raises(ConfigError, match="box-id"):
+        config_from_args(bad)
+    path = tmp_path / "p.mcap"
+    _write(path, 3)
+    args = build_parser("replay").parse_args(
+        ["replay", str(path), "--speed", "2.5", "--topics", "portcas/*/track/**", "--as-box", "copy",
+         "--serve-config"])  # fmt: skip
+    from services.recorder.node import ReplayConfig
+
+    rc = ReplayConfig(path=args.file, speed=args.speed, topics=tuple(args.topics), as_box=args.as_box,
+                      serve_config=args.serve_config)  # fmt: skip
+    assert (rc.speed, rc.topics, rc.as_box, rc.serve_config) == (
+        2.5,
+        ("portcas/*/track/**",),
+        "copy",
+        True,
+    )
+    with pytest.raises(ConfigError, match="speed"):
+        ReplayConfig(path=path, speed=-1)
+    with pytest.raises(ConfigError, match="does not exist"):
+        ReplayConfig(path=tmp_path / "missing.mcap")

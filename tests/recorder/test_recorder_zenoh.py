@@ -106,6 +106,7 @@ def test_kill_9_loses_at_most_one_second(router: str, tmp_path: Path) -> None:
     assert len(seqs) >= 100 and lost_s <= 1.0, (
         f"kept {len(seqs)}/{len(sent_t)}, lost {lost_s:.2f} s"
     )
+    print(f"kill -9: kept {len(seqs)} of {len(sent_t)} messages, lost the last {lost_s:.3f} s")
 
 
 def test_sigterm_finishes_a_complete_indexed_file(router: str, tmp_path: Path) -> None:
