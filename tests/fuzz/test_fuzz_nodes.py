@@ -356,3 +356,46 @@ def test_simulator_survives_100k_hostile_poses_and_inputs() -> None:
         )
     finally:
         sim.close()
+
+
+# ---------------------------------------------------------------- calibration listener
+
+
+def test_calibration_listener_survives_100k_hostile_markers() -> None:
+    """Garbage is rejected one for one; the valid frames of a held-still marker are still recorded."""
+    from services.calibration.live import MarkerListener, PointRecorder
+
+    t = [0.0]
+
+    def clock() -> float:
+        t[0] += 0.003
+        return t[0]
+
+    rec = PointRecorder(CAMS)
+    listener = MarkerListener(rec, BOX_ID, "left", clock)
+    rng = random.Random(61)
+    fz = PayloadFuzzer(wire.Markers, seed=62)
+    p = np.array([5.0, -10.0, 20.0])
+    uv_true = {c.id: c.project_box(p[None, :])[0] for c in BOX.cameras}
+    n_hostile = 0
+    with watchdog(60.0):
+        for i in range(N_MESSAGES):
+            if i % VALID_BLOCK_EVERY < 3:
+                cam = CAMS[i % VALID_BLOCK_EVERY]
+                listener.on_payload(wire.key_markers(BOX_ID, cam),
+                                    _markers_payload(cam, i, i, {"left": uv_true[cam]}))  # fmt: skip
+                continue
+            payload = fz.garbage()
+            while is_wire_valid(payload, wire.Markers):
+                payload = fz.garbage()
+            listener.on_payload(
+                random_key(rng) if rng.random() < 0.2 else wire.key_markers(BOX_ID, "cam0"), payload
+            )
+            n_hostile += 1
+    assert listener.received == N_MESSAGES and listener.rejected == n_hostile
+    steady = rec.poll(t[0])
+    assert steady is not None
+    np.testing.assert_allclose(steady, np.stack([uv_true[c] for c in CAMS]), atol=1e-9)
+    print(
+        f"calibration listener: {N_MESSAGES} messages, {n_hostile} rejected, point recorded in 3 cameras"
+    )
