@@ -9,13 +9,17 @@ Pipeline per instrument (OpenCV HSV: hue 0-179):
 2. Mask: ``inRange`` of the instrument's HSV range; when ``marker_hsv_low[0] > marker_hsv_high[0]``
    the hue range wraps through 0 (red) and two ranges are OR-ed. Then a morphological open
    (removes speckle) and close (fills small gaps).
-3. Blobs: external contours only (holes from specular highlights do not bias the centroid). A blob
-   is rejected when its area is outside ``[min_area_px, max_area_px]``, its circularity
-   ``4 pi A / P^2`` is below ``min_circularity``, its roundness (minor / major axis of the second
-   moments) is below ``min_roundness``, or it touches the image border (a clipped disc's centroid is
-   biased). The largest surviving blob wins (in an ROI: the one nearest the prediction, on ties).
-4. Centroid: sub-pixel, from the contour's moments (``centroid="contour"``), or weighted by the
-   blob's soft colour membership inside the filled contour (``centroid="weighted"``).
+3. Blobs: external contours only (holes from specular highlights do not bias the centroid). Blobs
+   outside ``[min_area_px, max_area_px]`` are dropped. A clean disc (roundness = minor / major axis
+   of the second moments >= ``clean_roundness``, circularity ``4 pi A / P^2`` >= ``min_circularity``,
+   clear of the image border) takes the centroid of step 4. Any other blob is fitted: RANSAC on its
+   outline finds the marker's circle (a cone of rays with the camera model, exact for a sphere
+   under any lens), which recovers markers that a shaft or the image border cuts (``occluded``)
+   and rejects stripes and other non-circular blobs; if no circle fits, the blob is dropped unless
+   it passes ``min_circularity`` and ``min_roundness``. The largest blob wins (in an ROI, the
+   distance to the prediction breaks ties).
+4. Centroid of a clean disc: sub-pixel, from the contour's moments (``centroid="contour"``), or
+   weighted by saturation inside the filled contour (``centroid="weighted"``).
 
 Everything here is pure: numpy / OpenCV on arrays, no capture, no zenoh.
 """
@@ -31,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from portcas.box import Instrument
+from portcas.camera import CameraModel
 from portcas.errors import ConfigError
 
 __all__ = ["ColourRange", "Detection", "RoiState", "Segmenter", "SegmenterConfig", "hsv_mask"]
@@ -63,7 +68,7 @@ class SegmenterConfig:
     min_area_px: float = 20.0
     max_area_px: float = 60000.0
     min_circularity: float = 0.55
-    min_roundness: float = 0.5
+    min_roundness: float = 0.75
     open_px: int = 3
     close_px: int = 3
     centroid: str = "contour"
@@ -72,6 +77,8 @@ class SegmenterConfig:
     roi_radius_factor: float = 1.8
     downsample: int = 2
     candidates: int = 3
+    fit_occluded: bool = True
+    clean_roundness: float = 0.95
 
     def __post_init__(self) -> None:
         if self.centroid not in ("contour", "weighted"):
@@ -91,7 +98,12 @@ class SegmenterConfig:
 
 @dataclass(frozen=True)
 class Detection:
-    """One marker in one frame: centroid (u = column, v = row), area, roundness, circularity."""
+    """One marker in one frame: centroid (u = column, v = row), area, roundness, circularity.
+
+    ``occluded`` marks a blob that failed the shape tests (a shaft or the image border cut it)
+    whose centre came from a circle fitted to the marker's remaining outline; ``radius_px`` is that
+    circle's radius (else the radius of a disc of the blob's area).
+    """
 
     inst: str
     uv_px: NDArray[np.float64]
@@ -99,6 +111,8 @@ class Detection:
     roundness: float
     circularity: float
     from_roi: bool = False
+    occluded: bool = False
+    radius_px: float = 0.0
 
 
 @dataclass
@@ -136,16 +150,22 @@ class Segmenter:
 
     ``process(frame_bgr)`` returns the detections of this frame (instruments not found are left
     out). ``reset()`` forgets the tracking state. Counters ``full_searches`` and ``roi_hits`` say
-    how often each path ran.
+    how often each path ran. With the camera's ``camera_model`` (``pixel_to_ray`` / ``project``),
+    partly hidden markers are fitted as a cone of rays (exact for a sphere under any lens, where a
+    pixel-space circle is stretched near the image edge); without it, as a circle in pixels.
     """
 
     def __init__(
-        self, colours: Sequence[ColourRange], config: SegmenterConfig | None = None
+        self,
+        colours: Sequence[ColourRange],
+        config: SegmenterConfig | None = None,
+        camera_model: CameraModel | None = None,
     ) -> None:
         if not colours:
             raise ConfigError("the segmenter needs at least one instrument colour range")
         self.colours = tuple(colours)
         self.config = config or SegmenterConfig()
+        self.camera_model = camera_model
         self.state: dict[str, RoiState] = {c.inst: RoiState() for c in self.colours}
         self._open = _kernel(self.config.open_px)
         self._close = _kernel(self.config.close_px)
@@ -155,8 +175,9 @@ class Segmenter:
 
     @classmethod
     def for_instruments(cls, instruments: Sequence[Instrument],
-                        config: SegmenterConfig | None = None) -> Segmenter:  # fmt: skip
-        return cls([ColourRange.from_instrument(i) for i in instruments], config)
+                        config: SegmenterConfig | None = None,
+                        camera_model: CameraModel | None = None) -> Segmenter:  # fmt: skip
+        return cls([ColourRange.from_instrument(i) for i in instruments], config, camera_model)
 
     def reset(self) -> None:
         self.state = {c.inst: RoiState() for c in self.colours}
@@ -209,7 +230,7 @@ class Segmenter:
         else:
             st.velocity_px = np.zeros(2)
         st.uv_px = det.uv_px.copy()
-        st.radius_px = math.sqrt(det.area_px / math.pi)
+        st.radius_px = det.radius_px or math.sqrt(det.area_px / math.pi)
         st.misses = 0
 
     def _mask(self, bgr: U8Image, colour: ColourRange) -> tuple[U8Image, U8Image]:
@@ -248,12 +269,11 @@ class Segmenter:
             if area < cfg.min_area_px or area > cfg.max_area_px:
                 continue
             bx, by, bw, bh = cv2.boundingRect(cnt)
-            # A blob cut by the image border has a biased centroid; an ROI edge is not a border.
-            if bx + x0 <= 0 or by + y0 <= 0 or bx + x0 + bw >= w or by + y0 + bh >= h:
-                continue
             if from_roi and (bx <= 0 or by <= 0 or bx + bw >= x1 - x0 or by + bh >= y1 - y0):
                 # The ROI clipped this blob; if it was the marker, the full-frame search finds it.
                 continue
+            # A blob cut by the image border has a biased centroid; an ROI edge is not a border.
+            on_border = bx + x0 <= 0 or by + y0 <= 0 or bx + x0 + bw >= w or by + y0 + bh >= h
             perimeter = cv2.arcLength(cnt, True)
             circularity = (
                 min(1.0, 4.0 * math.pi * area / (perimeter * perimeter)) if perimeter > 0 else 0.0
@@ -263,18 +283,35 @@ class Segmenter:
             lam_major = (mu20 + mu02 + common) / 2.0
             lam_minor = (mu20 + mu02 - common) / 2.0
             roundness = math.sqrt(max(lam_minor, 0.0) / lam_major) if lam_major > 0 else 0.0
-            if circularity < cfg.min_circularity or roundness < cfg.min_roundness:
-                continue
+            passes = circularity >= cfg.min_circularity and roundness >= cfg.min_roundness
+            radius = math.sqrt(area / math.pi)
+            occluded = fitted = False
             uv = np.array([m["m10"] / area + x0, m["m01"] / area + y0])
+            if on_border or not passes or roundness < cfg.clean_roundness:
+                # Not a clean disc: a shaft or the border may have cut it (its moments would be
+                # biased), or it is a stretched outline near the image edge. Fit the outline.
+                fit = None
+                if cfg.fit_occluded:
+                    outline = cnt[:, 0, :].astype(np.float64) + np.array([x0, y0])
+                    if self.camera_model is not None:
+                        fit = _fit_partial_cone(outline, area, self.camera_model)
+                    else:
+                        fit = _fit_partial_circle(outline, area)
+                if fit is not None and 0.0 <= fit[0][0] <= w - 1 and 0.0 <= fit[0][1] <= h - 1:
+                    uv, radius, on_circle = fit
+                    occluded = on_border or on_circle < 0.9
+                    fitted = True
+                elif on_border or not passes:
+                    continue
             score = area
             if near_px is not None:
                 score -= 0.1 * float(np.hypot(*(uv - near_px))) ** 2
             if score > best_score:
-                if cfg.centroid == "weighted":
+                if cfg.centroid == "weighted" and not fitted:
                     uv = self._weighted_centroid(hsv, mask, cnt, colour) + np.array([x0, y0])
                 best_score = score
                 best = Detection(colour.inst, uv, float(area), float(roundness), float(circularity),
-                                 from_roi)  # fmt: skip
+                                 from_roi, occluded, float(radius))  # fmt: skip
         return best
 
     @staticmethod
@@ -336,3 +373,119 @@ class Segmenter:
             if best is not None:
                 out[colour.inst] = best
         return out
+
+
+# Fixed hypothesis table for the circle fit: deterministic results, no random state.
+_TRIPLES = np.random.default_rng(12345).random((96, 3))
+
+
+def _fit_partial_circle(
+    pts: NDArray[np.float64], area_px: float
+) -> tuple[NDArray[np.float64], float, float] | None:
+    """(centre, radius, fraction of the outline on the circle) of a partly hidden marker, or None.
+
+    RANSAC over circles through three outline points (a fixed table of 96 triples), inliers within
+    1 px, refined by an algebraic least-squares fit to the inliers. Accepted only when the inliers
+    are >= 40 % of the outline and cover >= 210 degrees of arc, the radius is 0.9-2.2 times that of
+    a disc of the blob's area, at least 30 % of the circle is visible, and the blob lies inside it.
+    """
+    n = len(pts)
+    if n < 12:
+        return None
+    idx = np.minimum((_TRIPLES * n).astype(np.int64), n - 1)
+    a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1])
+               + c[:, 0] * (a[:, 1] - b[:, 1]))  # fmt: skip
+    valid = np.abs(d) > 1e-6
+    d = np.where(valid, d, 1.0)
+    a2, b2, c2 = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)
+    ux = (a2 * (b[:, 1] - c[:, 1]) + b2 * (c[:, 1] - a[:, 1]) + c2 * (a[:, 1] - b[:, 1])) / d
+    uy = (a2 * (c[:, 0] - b[:, 0]) + b2 * (a[:, 0] - c[:, 0]) + c2 * (b[:, 0] - a[:, 0])) / d
+    r = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
+    r_area = math.sqrt(area_px / math.pi)
+    valid &= (r > 0.9 * r_area) & (r < 2.2 * r_area)
+    if not valid.any():
+        return None
+    dist = np.hypot(pts[None, :, 0] - ux[:, None], pts[None, :, 1] - uy[:, None])
+    inliers = np.abs(dist - r[:, None]) < 1.0
+    counts = np.where(valid, inliers.sum(axis=1), 0)
+    h = int(np.argmax(counts))
+    if counts[h] < 0.4 * n:
+        return None
+    on_circle = float(counts[h]) / n
+    p = pts[inliers[h]]
+    A = np.column_stack([2.0 * p, np.ones(len(p))])
+    sol = np.linalg.lstsq(A, (p * p).sum(axis=1), rcond=None)[0]
+    centre = sol[:2]
+    radius = math.sqrt(max(0.0, float(sol[2] + centre @ centre)))
+    if not 0.9 * r_area < radius < 2.2 * r_area or area_px < 0.3 * math.pi * radius * radius:
+        return None
+    ang = np.arctan2(p[:, 1] - centre[1], p[:, 0] - centre[0])
+    arc_bins = len(np.unique(((ang + math.pi) / (2 * math.pi) * 12).astype(np.int64) % 12))
+    if arc_bins < 7:
+        return None
+    inside = np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1]) < radius + 1.5
+    if inside.mean() < 0.95:
+        return None
+    return centre, radius, on_circle
+
+
+def _fit_partial_cone(
+    pts_px: NDArray[np.float64], area_px: float, model: CameraModel
+) -> tuple[NDArray[np.float64], float, float] | None:
+    """``_fit_partial_circle`` in ray space: a sphere's outline is a cone of rays ``r . a = cos b``.
+
+    Returns the projected cone axis (the sphere centre's pixel), the radius in pixels and the
+    fraction of the outline on the cone.
+    """
+    n = len(pts_px)
+    if n < 12:
+        return None
+    rays = model.pixel_to_ray(pts_px)
+    mid = pts_px.mean(axis=0)
+    pair = model.pixel_to_ray(np.array([mid, mid + [1.0, 0.0]]))
+    px_rad = float(np.arccos(np.clip(pair[0] @ pair[1], -1.0, 1.0)))
+    if not np.all(np.isfinite(rays)) or px_rad <= 0:
+        return None
+    idx = np.minimum((_TRIPLES * n).astype(np.int64), n - 1)
+    M = rays[idx]  # (H, 3, 3): three rays per hypothesis
+    det = np.linalg.det(M)
+    valid = np.abs(det) > 1e-12
+    M = np.where(valid[:, None, None], M, np.eye(3))
+    x = np.linalg.solve(M, np.ones((len(M), 3, 1)))[:, :, 0]  # r_i . x = 1
+    norm = np.linalg.norm(x, axis=1)
+    axis = x / norm[:, None]
+    cos_b = 1.0 / norm
+    beta = np.arccos(np.clip(cos_b, -1.0, 1.0))
+    b_area = math.sqrt(area_px / math.pi) * px_rad
+    valid &= (beta > 0.9 * b_area) & (beta < 2.2 * b_area) & (axis @ rays.mean(axis=0) > 0)
+    if not valid.any():
+        return None
+    ang = np.arccos(np.clip(axis @ rays.T, -1.0, 1.0))  # (H, N)
+    inliers = np.abs(ang - beta[:, None]) < px_rad
+    counts = np.where(valid, inliers.sum(axis=1), 0)
+    h = int(np.argmax(counts))
+    if counts[h] < 0.4 * n:
+        return None
+    on_circle = float(counts[h]) / n
+    r_in = rays[inliers[h]]
+    sol = np.linalg.lstsq(r_in, np.ones(len(r_in)), rcond=None)[0]
+    a = sol / np.linalg.norm(sol)
+    b = float(np.arccos(np.clip(1.0 / np.linalg.norm(sol), -1.0, 1.0)))
+    radius_px = b / px_rad
+    if not 0.9 * b_area < b < 2.2 * b_area or area_px < 0.3 * math.pi * radius_px**2:
+        return None
+    e1 = np.cross(a, [0.0, 0.0, 1.0] if abs(a[2]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    phi = np.arctan2(r_in @ e2, r_in @ e1)
+    arc_bins = len(np.unique(((phi + math.pi) / (2 * math.pi) * 12).astype(np.int64) % 12))
+    if arc_bins < 7:
+        return None
+    inside = np.arccos(np.clip(rays @ a, -1.0, 1.0)) < b + 1.5 * px_rad
+    if inside.mean() < 0.95:
+        return None
+    uv = model.project(a[None, :])[0]
+    if not np.all(np.isfinite(uv)):
+        return None
+    return uv, radius_px, on_circle

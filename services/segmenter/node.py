@@ -103,7 +103,7 @@ class SegmenterNode:
             with Node("segmenter", self.box_id, s.zenoh) as node:
                 box = self._box(node)
                 camera = box.camera(s.camera_id)
-                seg = Segmenter.for_instruments(box.instruments, s.segmenter)
+                seg = Segmenter.for_instruments(box.instruments, s.segmenter, camera.model)
                 source = open_source(s.source, box, s.camera_id, s.trajectory, s.epoch_ns,
                                      fps=camera.fps, start_ns=s.epoch_ns, virtual=s.virtual)  # fmt: skip
                 node.details["source"] = source.description

@@ -125,23 +125,72 @@ def test_roi_tracking_follows_a_moving_marker_and_falls_back_when_lost(
 
 
 def test_shaft_in_front_of_a_marker_hides_it(box: Box) -> None:
-    """cam1 looks along the left shaft: the shaft hides much of the marker, which is then rejected."""
+    """cam1 looks along the left shaft: a 5 mm shaft hides a third of the marker, a 10 mm one all."""
     import cv2
 
     cam = box.camera("cam1")
     tips = {"left": np.array([-15.0, -15.0, 10.0])}
     colour = ColourRange.from_instrument(box.instrument("left"))
-    seg_cfg = SegmenterConfig(use_roi=False)
     areas = {}
     for shaft_mm in (0.1, 5.0, 10.0):
         vc = VirtualCamera(cam, box, seed=1, shaft_diameter_mm=shaft_mm)
         img = vc.render(tips)
         areas[shaft_mm] = int((hsv_mask(cv2.cvtColor(img, cv2.COLOR_BGR2HSV), colour) > 0).sum())
-        dets = Segmenter.for_instruments(box.instruments[:1], seg_cfg).process(img)
+        dets = Segmenter.for_instruments(
+            box.instruments[:1], SegmenterConfig(use_roi=False), cam.model
+        ).process(img)
+        strict = SegmenterConfig(use_roi=False, fit_occluded=False)
+        strict_dets = Segmenter.for_instruments(box.instruments[:1], strict).process(img)
+        truth = vc.project_tips(tips)["left"]
         if shaft_mm == 0.1:
-            assert len(dets) == 1
-            assert np.hypot(*(dets[0].uv_px - vc.project_tips(tips)["left"])) < 0.4
+            assert len(dets) == 1 and not dets[0].occluded
+            assert np.hypot(*(dets[0].uv_px - truth)) < 0.4
+        elif shaft_mm == 5.0:
+            # The crescent fails the shape test; its outer arc still gives the centre.
+            assert strict_dets == []
+            assert len(dets) == 1 and dets[0].occluded
+            assert np.hypot(*(dets[0].uv_px - truth)) < 0.6
         else:
-            assert dets == []
+            assert dets == [] and strict_dets == []
     assert areas[5.0] < 0.75 * areas[0.1]
     assert areas[10.0] < 0.2 * areas[0.1]
+
+
+def test_marker_cut_by_the_image_border_is_centred_from_its_arc(
+    box: Box, cam0: VirtualCamera
+) -> None:
+    """A marker cut by the image border is found at its true centre from its outline's arc."""
+    cam = box.camera("cam0")
+    # Slide a tip sideways until its projection sits 8 px inside the left image border.
+    tip = np.array([0.0, 0.0, 20.0])
+    ray = cam.rays_box(np.array([[8.0, 360.0]]))[0]
+    depth = float(np.linalg.norm(tip - cam.pose.position_mm))
+    tip = cam.pose.position_mm + ray * depth
+    tips = {"left": tip}
+    img = cam0.render(tips)
+    truth = cam0.project_tips(tips)["left"]
+    assert 7.0 < truth[0] < 9.0
+    cfg = SegmenterConfig(use_roi=False)
+    (det,) = Segmenter.for_instruments(box.instruments[:1], cfg, cam.model).process(img)
+    assert det.occluded
+    assert np.hypot(*(det.uv_px - truth)) < 0.6
+    # In pixels the outline near the edge is an ellipse, so a circle fit is off by pixels.
+    (flat,) = Segmenter.for_instruments(box.instruments[:1], cfg).process(img)
+    assert np.hypot(*(flat.uv_px - truth)) > 1.0
+
+
+def test_markers_behind_shafts_are_recovered_along_a_trajectory(box: Box) -> None:
+    """cam1 sees the left marker past its own shaft on every reach frame, within 0.6 px."""
+    cam = box.camera("cam1")
+    vc = VirtualCamera(cam, box, seed=4)
+    traj = parse_trajectory("reach", box)
+    seg = Segmenter.for_instruments(box.instruments, SegmenterConfig(), cam.model)
+    errs, occluded = [], 0
+    for t in np.linspace(0.0, traj.period_s, 16, endpoint=False):
+        tips = traj.tips_at(t)
+        dets = {d.inst: d for d in seg.process(vc.render(tips))}
+        assert "left" in dets, f"t = {t:.2f} s"
+        occluded += dets["left"].occluded
+        errs.append(float(np.hypot(*(dets["left"].uv_px - vc.project_tips(tips)["left"]))))
+    assert occluded >= 12  # the shaft really is in the way
+    assert max(errs) < 0.6
