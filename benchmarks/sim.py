@@ -35,7 +35,7 @@ log = logging.getLogger("portcas.bench.sim")
 
 
 def _rtf(box: Any, frames: int, tool_collision: bool) -> float:
-    from portcas.errors import ConfigError
+    from portcas.errors import PortcasError
     from services.simulator.physics import Materials
     from services.simulator.scripts import TOWARD_CAMERA, attachment_targets_mm, patient_to_box
     from services.simulator.sim import SimConfig, Simulator
@@ -70,7 +70,7 @@ def _rtf(box: Any, frames: int, tool_collision: bool) -> float:
             wall,
         )
         return sim_s / wall
-    except ConfigError as exc:
+    except PortcasError as exc:
         log.warning("tool colliders: %s", exc)
         return float("nan")
     finally:
@@ -79,7 +79,7 @@ def _rtf(box: Any, frames: int, tool_collision: bool) -> float:
 
 def _rtf_colliders(box: Any, frames: int) -> tuple[float, float]:
     """Both tool tips (with colliders) resting on the gallbladder surface: RTF and max node jump (mm)."""
-    from portcas.errors import ConfigError
+    from portcas.errors import PortcasError
     from services.simulator.physics import Materials
     from services.simulator.scripts import patient_to_box
     from services.simulator.sim import SimConfig, Simulator
@@ -105,7 +105,7 @@ def _rtf_colliders(box: Any, frames: int) -> tuple[float, float]:
         wall = time.perf_counter() - t0
         jump = float(np.max(np.linalg.norm(sim.nodes_mm - sim.initial_nodes_mm, axis=1)))
         return frames * sim.config.steps_per_frame * sim.config.dt_s / wall, jump
-    except ConfigError as exc:
+    except PortcasError as exc:
         log.warning("tool colliders: %s", exc)
         return float("nan"), float("nan")
     finally:

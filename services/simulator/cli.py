@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import threading
 import time
 from pathlib import Path
@@ -90,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
     from portcas.errors import ConfigError
     from portcas.session import Node, settings_from_args
     from services.simulator.node import GUI_HELP, SimulatorNode, gui_key_handler
+    from services.simulator.physics import SimulationError
     from services.simulator.report import session_summary, write_report
     from services.simulator.scripts import ScriptPlayer, build_script, run_script
     from services.simulator.sim import SimConfig, Simulator
@@ -108,9 +110,9 @@ def run(args: argparse.Namespace) -> int:
         if not args.script:
             raise ConfigError("--export-script needs --script expert|careless|cbd_cut")
         anatomy = build_anatomy(args.scenario, args.seed)
-        script = build_script(args.script, anatomy, box).scaled(args.script_time_scale)
-        traj, ins = script.write_csv(args.export_script)
-        out = {"trajectory": str(traj), "inputs": str(ins), "duration_s": script.duration_s}
+        exported = build_script(args.script, anatomy, box).scaled(args.script_time_scale)
+        traj, ins = exported.write_csv(args.export_script)
+        out = {"trajectory": str(traj), "inputs": str(ins), "duration_s": exported.duration_s}
         print(json.dumps(out) if args.json else f"wrote {traj} and {ins}")
         return 0
     sim = Simulator(box, SimConfig(scenario=args.scenario, seed=args.seed, gui=bool(args.gui)))
@@ -122,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
         )
         sim_node = SimulatorNode(sim, box_id)
         sim_node.take_screenshots = args.report is not None
+        stopped = ""
         if args.offline:
             assert script is not None
             shots: dict[str, object] = {}
@@ -168,17 +171,21 @@ def run(args: argparse.Namespace) -> int:
                     publisher.start()
                 try:
                     sim_node.run(node, duration, gui_keys=keys)
+                except SimulationError as exc:
+                    stopped = str(exc)
+                    logging.getLogger("portcas.simulator").error("%s", exc)
                 finally:
                     stop.set()
                     if publisher is not None:
                         publisher.join(timeout=2.0)
-        if args.report is not None:
+        if args.report is not None and not (args.gui and stopped):
             summary = write_report(sim, args.report, sim_node.screenshots)  # type: ignore[arg-type]
         else:
             summary = session_summary(sim)
         summary["counters"] = dict(sim_node.counters)
+        summary["stopped"] = stopped
         if args.json:
             print(json.dumps(summary, indent=2))
     finally:
         sim.close()
-    return 0
+    return 1 if stopped else 0

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from portcas.errors import ConfigError
+from portcas.errors import ConfigError, PortcasError
 from services.simulator.anatomy import (
     COLOURS,
     Anatomy,
@@ -56,6 +56,10 @@ def to_m(p_mm: Any) -> np.ndarray:
 def to_mm(p_m: Any) -> np.ndarray:
     """Metres -> millimetres (the only conversion out of pybullet)."""
     return np.asarray(p_m, dtype=np.float64) / M_PER_MM
+
+
+class SimulationError(PortcasError):
+    """The physics cannot go on (the GUI window was closed, or the solver diverged)."""
 
 
 @dataclass(frozen=True)
@@ -292,8 +296,11 @@ class Physics:
 
     # ---------------------------------------------------------------- per step
     def step(self, n: int = 1) -> None:
-        for _ in range(n):
-            self.c.stepSimulation()
+        try:
+            for _ in range(n):
+                self.c.stepSimulation()
+        except self.pb.error as exc:
+            raise SimulationError(f"pybullet stopped ({exc}); was the GUI window closed?") from None
         self.n_steps += n
 
     def node_positions_mm(self) -> np.ndarray:

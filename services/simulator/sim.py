@@ -28,7 +28,7 @@ from services.simulator.anatomy import (
     segment_segment_distance_mm,
 )
 from services.simulator.metrics import motion_metrics
-from services.simulator.physics import Laparoscope, Materials, Physics
+from services.simulator.physics import Laparoscope, Materials, Physics, SimulationError
 from services.simulator.task_model import Event, StructureInfo, TaskModel, scene_facts
 
 TOOLS = ("grasper", "hook", "clipper", "scissors")
@@ -293,7 +293,7 @@ class Simulator:
         self.n_frames += 1
         self.nodes_mm = self.physics.node_positions_mm()
         if not np.all(np.isfinite(self.nodes_mm)) or np.max(np.abs(self.nodes_mm)) > 1e4:
-            raise ConfigError(
+            raise SimulationError(
                 "the gallbladder mesh diverged (non-finite or > 10 m nodes); lower the stiffness"
             )
         for h in self.hands.values():
