@@ -62,13 +62,15 @@ def run(seconds: float = 3.0) -> dict[str, Any]:
         render_ms = 1e3 * float(np.median(render_s))
         render_mean_ms = 1e3 * float(np.mean(render_s))
         errs = []
-        seg = Segmenter.for_instruments(box.instruments, SegmenterConfig(use_roi=False))
+        seg = Segmenter.for_instruments(box.instruments, SegmenterConfig(use_roi=False), cam.model)
         for f, tp in zip(frames, tips, strict=True):
             truth = vc.project_tips(tp)
             for d in seg.process(f):
                 errs.append(float(np.hypot(*(d.uv_px - truth[d.inst]))))
         full, full_mean = _rates(seg, frames[:20], seconds / 2.0)
-        roi_seg = Segmenter.for_instruments(box.instruments, SegmenterConfig(use_roi=True))
+        roi_seg = Segmenter.for_instruments(
+            box.instruments, SegmenterConfig(use_roi=True), cam.model
+        )
         roi, roi_mean = _rates(roi_seg, frames, seconds / 2.0)
     finally:
         cv2.setNumThreads(threads)
