@@ -461,12 +461,18 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)  # type: ignore[no-any-return]
 
 
-def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
-    """The hepatocystic region for ``scenario`` (one of ``SCENARIOS`` or ``random``), seeded."""
+def pick_scenario(scenario: str, seed: int) -> str:
+    """``scenario`` itself, or for ``random`` the variant drawn from ``seed``."""
     if scenario == "random":
         scenario = SCENARIOS[int(np.random.default_rng(seed).integers(len(SCENARIOS)))]
     if scenario not in SCENARIOS:
         raise ConfigError(f"scenario {scenario!r}; expected one of {[*SCENARIOS, 'random']}")
+    return scenario
+
+
+def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
+    """The hepatocystic region for ``scenario`` (one of ``SCENARIOS`` or ``random``), seeded."""
+    scenario = pick_scenario(scenario, seed)
     rng = np.random.default_rng(seed)
 
     def jit(p: list[float] | np.ndarray, mm: float = 1.5) -> np.ndarray:

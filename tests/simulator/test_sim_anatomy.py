@@ -12,6 +12,7 @@ from services.simulator.anatomy import (
     SCENARIOS,
     build_anatomy,
     orient_tets,
+    pick_scenario,
     point_polyline_distance_mm,
     read_vtk,
     segment_segment_distance_mm,
@@ -84,8 +85,9 @@ def test_variants_change_what_the_trainee_must_see() -> None:
 
 
 def test_random_scenario_is_chosen_by_seed_and_unknown_is_rejected() -> None:
-    picked = {build_anatomy("random", s).scenario for s in range(12)}
+    picked = {pick_scenario("random", s) for s in range(30)}
     assert picked == set(SCENARIOS)
+    assert build_anatomy("random", 1).scenario == pick_scenario("random", 1)
     with pytest.raises(ConfigError, match="scenario"):
         build_anatomy("situs_inversus", 0)
 
