@@ -12,7 +12,8 @@ directions and preserve TCP's byte order (a chunk is never released before the o
 
 Control: one JSON object per line on stdin, e.g. ``{"delay_ms": 40, "jitter_ms": 20}`` or
 ``{"flap_period_s": 2, "flap_down_s": 0.4, "flap_mode": "cut"}``; ``{"stats": true}`` prints the
-counters as one JSON line on stdout (``{"ready": true, ...}`` is printed once listening).
+counters as one JSON line on stdout (``max_hold_ms``: the longest hold since the previous
+report); ``{"ready": true, ...}`` is printed once listening.
 
     python -m deploy.faultrelay --listen 10.77.0.254:7447 --upstream 10.77.0.2:7447
 """
@@ -185,6 +186,7 @@ async def _control(relay: Relay) -> None:
                 raise ValueError("expected a JSON object")
             if cmd.pop("stats", False):
                 print(json.dumps(relay.stats()), flush=True)
+                relay.counters.max_hold_ms = 0.0  # a maximum since the last report
             if cmd:
                 relay.faults.update(cmd)
                 print(json.dumps({"ok": True, "faults": asdict(relay.faults)}), flush=True)

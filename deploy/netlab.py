@@ -7,7 +7,8 @@ Each device ("host") is a container built from namespaces, with no container eng
   ``lo`` up;
 - for each service: its own PID, mount and UTS namespaces (``unshare --pid --mount --uts --fork
   --mount-proc``), the device's own ``/etc/portcas`` bind-mounted over ``/etc/portcas`` and its
-  hostname set, so ``portcas status`` shows which device a service runs on.
+  hostname set, so ``portcas status`` shows which device a service runs on; a small shell init
+  is PID 1 and the service its child (as under systemd, the service is not PID 1).
 
 A device's files come from the real installer (``portcas deploy install --prefix <root>``) and
 each service runs with exactly the argv and environment systemd would give it, read from the
@@ -45,6 +46,19 @@ ETC_PORTCAS = Path("/etc/portcas")
 SUBNET = "10.77.0"
 ROUTER_PORT = 7447
 RELAY_ADDR = f"{SUBNET}.254"
+# PID 1 of each service's PID namespace: a tiny init that mounts the device's /etc/portcas, sets
+# the hostname, runs the service as its child and passes SIGTERM on (a namespace's PID 1 ignores
+# signals it has no handler for, so the service itself must not be PID 1 or an early SIGTERM
+# would be lost), then exits with the service's status.
+_INIT_SCRIPT = """\
+mount --bind "$1" /etc/portcas && hostname "$2" && shift 2 || exit 1
+"$@" &
+child=$!
+trap 'kill -TERM $child 2>/dev/null' TERM INT
+rc=0
+while kill -0 $child 2>/dev/null; do wait $child; rc=$?; done
+exit $rc
+"""
 BASE_ENV = {
     "PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
     "LANG": "C.UTF-8",
@@ -92,6 +106,12 @@ def _kill_namespace_processes(ns: str) -> None:
     for pid in pids:
         with contextlib.suppress(ProcessLookupError, ValueError):
             os.kill(int(pid), signal.SIGKILL)
+
+
+def _children(pid: int) -> list[int]:
+    with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    return []
 
 
 @dataclass
@@ -174,16 +194,15 @@ class Service:
                     break
 
     def main_pid(self, timeout_s: float = 3.0) -> int:
-        """Host PID of the service process (PID 1 of its PID namespace)."""
+        """Host PID of the service process (the child of its PID namespace's init)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             proc = self.proc
             if proc is not None and proc.poll() is None:
-                children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
-                with contextlib.suppress(FileNotFoundError):
-                    pids = children.read_text().split()
-                    if pids:
-                        return int(pids[0])
+                init = _children(proc.pid)  # unshare -> the namespace's init (sh)
+                service = _children(init[0]) if init else []
+                if service:
+                    return service[0]
             time.sleep(0.02)
         raise ConfigError(f"{self.name}: no running process found")
 
@@ -327,7 +346,7 @@ class Lab:
         return out
 
     def _wrap(self, host: Host, hostname: str | None = None) -> list[str]:
-        script = 'mount --bind "$1" /etc/portcas && hostname "$2" && shift 2 && exec "$@"'
+        script = _INIT_SCRIPT
         return ["ip", "netns", "exec", host.ns, "unshare", "--pid", "--mount", "--uts", "--fork",
                 "--mount-proc", "--propagation", "private", "sh", "-c", script, "sh",
                 str(host.etc), hostname or host.name]  # fmt: skip
@@ -366,6 +385,19 @@ class Lab:
                                  stderr=subprocess.STDOUT, env=dict(os.environ), start_new_session=True)  # fmt: skip
         self.procs.append(p)
         return p
+
+    def stop_process(self, p: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:
+        """SIGTERM a process from ``spawn`` (its whole group: unshare ignores SIGTERM), then SIGKILL."""
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+            try:
+                p.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        return int(p.returncode)
 
     def run(
         self, host: str, argv: Sequence[str], timeout_s: float = 30.0

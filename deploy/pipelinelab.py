@@ -349,6 +349,7 @@ class PipelineLab:
     def relay_fault(self, faults: dict[str, Any], duration_s: float) -> dict[str, Any]:
         """Apply ``faults`` to phone3's cable for ``duration_s``; measure what got through."""
         cam = PHONES[RELAYED_PHONE]
+        baseline = self.camera_sets(1.0)
         before = self.relay_command({"stats": True})
         t0 = time.time()
         self.relay_command(faults)
@@ -356,8 +357,10 @@ class PipelineLab:
         t1 = time.time()
         self.relay_command({"delay_ms": 0, "jitter_ms": 0, "flap_period_s": 0, "flap_down_s": 0})
         after = self.relay_command({"stats": True})
-        time.sleep(0.5)
-        self.poll()
+        self.wait_for(
+            lambda: self.back_to(baseline, t1), 20.0, "baseline after the link faults ended"
+        )
+        t_back = self.first_back(baseline, t1)
         lat = [(m["rx_ns"] - m["t_ns"]) / 1e6 for m in self.probe.since("markers", t0)
                if m["cam"] == cam and m["rx_ns"] / 1e9 <= t1]  # fmt: skip
         lat_other = [(m["rx_ns"] - m["t_ns"]) / 1e6 for m in self.probe.since("markers", t0)
@@ -387,6 +390,7 @@ class PipelineLab:
                 if k in after
             },
             "relay_max_hold_ms": after.get("max_hold_ms"),
+            "back_after_clear_s": round(t_back - t1, 3),
             "triangulator_counters": tri.get("counters", {}),
         }
 
