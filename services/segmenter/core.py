@@ -376,7 +376,7 @@ class Segmenter:
 
 
 # Fixed hypothesis table for the circle fit: deterministic results, no random state.
-_TRIPLES = np.random.default_rng(12345).random((96, 3))
+_TRIPLES = np.random.default_rng(12345).random((64, 3))
 
 
 def _fit_partial_circle(
@@ -384,7 +384,7 @@ def _fit_partial_circle(
 ) -> tuple[NDArray[np.float64], float, float] | None:
     """(centre, radius, fraction of the outline on the circle) of a partly hidden marker, or None.
 
-    RANSAC over circles through three outline points (a fixed table of 96 triples), inliers within
+    RANSAC over circles through three outline points (a fixed table of 64 triples), inliers within
     1 px, refined by an algebraic least-squares fit to the inliers. Accepted only when the inliers
     are >= 40 % of the outline and cover >= 210 degrees of arc, the radius is 0.9-2.2 times that of
     a disc of the blob's area, at least 30 % of the circle is visible, and the blob lies inside it.
@@ -461,8 +461,11 @@ def _fit_partial_cone(
     valid &= (beta > 0.9 * b_area) & (beta < 2.2 * b_area) & (axis @ rays.mean(axis=0) > 0)
     if not valid.any():
         return None
-    ang = np.arccos(np.clip(axis @ rays.T, -1.0, 1.0))  # (H, N)
-    inliers = np.abs(ang - beta[:, None]) < px_rad
+    # |angle(ray, axis) - beta| < one pixel, compared as cosines (no arccos on (H, N)).
+    dots = axis @ rays.T
+    cos_hi = np.cos(np.maximum(beta - px_rad, 0.0))[:, None]
+    cos_lo = np.cos(beta + px_rad)[:, None]
+    inliers = (dots <= cos_hi) & (dots >= cos_lo)
     counts = np.where(valid, inliers.sum(axis=1), 0)
     h = int(np.argmax(counts))
     if counts[h] < 0.4 * n:
