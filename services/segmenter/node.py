@@ -157,6 +157,7 @@ class SegmenterNode:
             if now - last_details >= 0.5:
                 last_details = now
                 node.details["seen"] = ",".join(d.inst for d in dets) or "-"
+                node.details["occluded"] = ",".join(d.inst for d in dets if d.occluded) or "-"
                 node.details["fps"] = f"{self.stats()['fps']:.1f}"
                 node.details["roi_hits"] = str(seg.roi_hits)
                 node.details["full_searches"] = str(seg.full_searches)

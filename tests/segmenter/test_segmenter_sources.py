@@ -95,3 +95,15 @@ def test_virtual_source_for_an_unknown_camera_is_a_source_error() -> None:
     """--camera must name a camera of the box."""
     with pytest.raises(SourceError, match="cam9"):
         open_source("virtual", load_box(), "cam9")
+
+
+def test_free_running_virtual_source_when_capture_is_not_synchronised() -> None:
+    """Without sync_capture the frames are one period apart but not on the common clock."""
+    import dataclasses
+
+    box = dataclasses.replace(load_box(), sync_capture=False)
+    src = VirtualSource(box, "cam2", "static", realtime=False)
+    it = iter(src)
+    t1, t2, t3 = (next(it)[1] for _ in range(3))
+    period = round(1e9 / 30.0)
+    assert t2 - t1 == period and t3 - t2 == period
