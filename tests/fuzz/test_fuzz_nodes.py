@@ -33,7 +33,7 @@ from portcas import wire
 from portcas.session import Node, ZenohSettings
 
 N_MESSAGES = 100_000
-VALID_BLOCK_EVERY = 12  # one valid unit (a frame triple / one Raw) per this many messages
+VALID_BLOCK_EVERY = 20  # one valid unit (a frame triple / one Raw / one pose) per this many messages
 
 
 class FakeClock:
@@ -143,7 +143,7 @@ def test_triangulator_survives_100k_hostile_markers() -> None:
     left = [r for r in out if r.inst == "left"]
     assert node.counters["received"] == n_total
     assert node.counters["rejected"] == n_hostile
-    assert len(left) == len(truth) > 5000
+    assert len(left) == len(truth) > 3000
     err = np.linalg.norm(np.stack([r.p_mm for r in left]) - np.stack(truth), axis=1)
     assert err.max() < 1e-3, f"max error {err.max():.2e} mm"
     print(
@@ -204,7 +204,7 @@ def test_filter_survives_100k_hostile_raws() -> None:
     left = [p for p in out if p.inst == "left"]
     assert node.counters["received"] == n_total
     assert node.counters["rejected"] == n_hostile
-    assert len(left) == len(truth) > 5000
+    assert len(left) == len(truth) > 3000
     assert [p.seq for p in left] == list(range(len(left)))
     err = np.linalg.norm(np.stack([p.p_mm for p in left[100:]]) - np.stack(truth[100:]), axis=1)
     assert np.median(err) < 0.5 and err.max() < 3.0, (

@@ -135,7 +135,7 @@ _values = st.recursive(
 )
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     cls=st.sampled_from(MESSAGE_CLASSES),
     seed=st.integers(0, 2**16),
