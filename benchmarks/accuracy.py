@@ -46,7 +46,7 @@ def observe(truth_box: Box, points_mm: FloatArray, inst: str = "left", seed: int
     for c, cam in enumerate(truth_box.cameras):
         dis = parse_distractor(inst, truth_box, cam) if cam.id == distractor_cam else None
         vcam = VirtualCamera(cam, truth_box, seed=seed + c, distractor=dis)
-        seg = Segmenter.for_instruments(truth_box.instruments, SegmenterConfig(use_roi=False))
+        seg = Segmenter.for_instruments(truth_box.instruments, SegmenterConfig(use_roi=False), cam.model)
         for n, p in enumerate(points_mm):
             frame = vcam.render({inst: p, **park})
             for det in seg.process(frame):

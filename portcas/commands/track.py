@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     insts = box.instrument_names
     opened = [open_source(sources[c.id], box, c.id, fps=args.fps) for c in cams]
     iters = [iter(s) for s in opened]
-    segs = [Segmenter.for_instruments(box.instruments) for _ in cams]
+    segs = [Segmenter.for_instruments(box.instruments, None, c.model) for c in cams]
     bank = FilterBank(FilterConfig(), {i.name: i.port_mm for i in box.instruments})
     n_frames = 0
     n_rows = 0
