@@ -10,7 +10,9 @@ Templates in this directory (``${NAME}`` placeholders, JSON5):
 
 The access-control list is deny-by-default: a phone may only put its own camera's markers and
 query ``config/box``; only the Pi may put ``track/**``; only the laptop may put ``sim/**`` (and
-``input/**``). ``render`` fills a template; ``write_dictionary`` writes a usrpwd dictionary.
+``input/**``). ``render`` fills a template; ``render_classroom`` makes one router config for
+many boxes (each box's rules and identities, ids prefixed by the box id); ``write_dictionary``
+writes a usrpwd dictionary.
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ import os
 import re
 import secrets
 import string
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from portcas.errors import ConfigError
 
@@ -76,3 +80,53 @@ def write_dictionary(path: Path, users: dict[str, str]) -> Path:
     with os.fdopen(fd, "w") as f:
         f.writelines(f"{u}:{p}\n" for u, p in users.items())
     return path
+
+
+BOX_KEYS = ("BOX", "CAM0", "CAM1", "CAM2", "PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP")
+
+
+def render_classroom(name: str, boxes: Sequence[Mapping[str, str]], out: Path | None = None,
+                     **values: str) -> str:  # fmt: skip
+    """One router config (``name`` = a router template) for every box of a classroom.
+
+    ``boxes``: per box the ``BOX_KEYS`` values (box id, camera ids, device identities); ``values``:
+    the shared ones (``LISTEN``, certificate paths or ``DICTIONARY``). Each box contributes its
+    own rules, subjects and policies (ids prefixed with ``<box>:``), so a phone of one box can
+    never publish into another. Identities must differ between boxes.
+    """
+    import zenoh
+
+    if not name.startswith("router-") or not boxes:
+        raise ConfigError(f"{name}: render_classroom needs a router template and at least one box")
+    merged: dict[str, Any] = {"enabled": True, "default_permission": "deny", "rules": [],
+                              "subjects": [], "policies": []}  # fmt: skip
+    seen_ids: dict[str, str] = {}
+    text = ""
+    for b in boxes:
+        missing = sorted(set(BOX_KEYS) - set(b))
+        if missing:
+            raise ConfigError(
+                f"classroom box {dict(b).get('BOX', '?')!r}: no value for {', '.join(missing)}"
+            )
+        for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP"):
+            other = seen_ids.setdefault(b[k], b["BOX"])
+            if other != b["BOX"]:
+                raise ConfigError(f"identity {b[k]!r} is used by boxes {other!r} and {b['BOX']!r}; "
+                                  "give every device of every box its own certificate / user")  # fmt: skip
+        text = render(name, None, **values, **{k: b[k] for k in BOX_KEYS})
+        acl = json.loads(zenoh.Config.from_json5(text).get_json("access_control"))
+        prefix = f"{b['BOX']}:"
+        for r in acl["rules"]:
+            merged["rules"].append({**r, "id": prefix + r["id"]})
+        for sj in acl["subjects"]:
+            merged["subjects"].append({**sj, "id": prefix + sj["id"]})
+        for pol in acl["policies"]:
+            merged["policies"].append({**pol, "id": prefix + str(pol.get("id", "")),
+                                       "rules": [prefix + r for r in pol["rules"]],
+                                       "subjects": [prefix + sj for sj in pol["subjects"]]})  # fmt: skip
+    head = text[: text.index("  access_control: {")]
+    result = head + "  access_control: " + json.dumps(merged, indent=2) + ",\n}\n"
+    zenoh.Config.from_json5(result)  # must still be a valid config
+    if out is not None:
+        out.write_text(result)
+    return result
