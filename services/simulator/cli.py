@@ -15,6 +15,7 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from portcas.session import add_zenoh_arguments
@@ -40,7 +41,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--headless", action="store_true", help="no window (DIRECT mode; the default)"
     )
     parser.add_argument(
-        "--duration", type=float, metavar="S", help="stop after S seconds of simulated time"
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds (default: never, or when the script ends)",
     )
     parser.add_argument(
         "--report", type=Path, metavar="DIR", help="write the session report (JSON, HTML, PNG) here"
@@ -145,8 +149,19 @@ def run(args: argparse.Namespace) -> int:
         else:
             settings = settings_from_args(args)
             duration = args.duration
+            script_end: Callable[[], bool] | None = None
             if script is not None and duration is None:
                 duration = script.duration_s + 1.0
+                if args.script_poses == "zenoh":
+                    # Tracked poses arrive late and the pipeline may start late: stop on the
+                    # script's own clock instead (with a generous wall-clock bound).
+                    duration = 3.0 * script.duration_s + 30.0
+                    end_s = script.duration_s - 0.05  # before the loop wraps back to the start
+
+                    def script_end() -> bool:
+                        clock = sim_node.script_clock
+                        return clock is not None and clock() > end_s
+
             stop = threading.Event()
             publisher = None
             if script is not None and args.over_zenoh:
@@ -155,7 +170,13 @@ def run(args: argparse.Namespace) -> int:
                 )
             elif script is not None:
                 sim_node.player = ScriptPlayer(script, poses=args.script_poses == "script")
-                if args.epoch_ns is not None:
+                if args.script_poses == "zenoh":
+                    # Inputs follow the capture time of the tracked poses (latency-free alignment).
+                    epoch = int(args.epoch_ns) if args.epoch_ns is not None else time.time_ns()
+                    # The virtual box loops a file trajectory with period = last stamp + 1 sample.
+                    loop_s = script.export_period_s(1.0 / 30.0)
+                    sim_node.script_clock = lambda: sim_node.pose_clock(epoch, loop_s)
+                elif args.epoch_ns is not None:
                     epoch = int(args.epoch_ns)
                     sim_node.script_clock = lambda: (time.time_ns() - epoch) / 1e9
             keys = None
@@ -170,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
                 if publisher is not None:
                     publisher.start()
                 try:
-                    sim_node.run(node, duration, gui_keys=keys)
+                    sim_node.run(node, duration, stop=script_end, gui_keys=keys)
                 except SimulationError as exc:
                     stopped = str(exc)
                     logging.getLogger("portcas.simulator").error("%s", exc)

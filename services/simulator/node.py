@@ -45,6 +45,8 @@ class SimulatorNode:
         self._reject_cb = reject
         self._lock = threading.Lock()
         self._poses: dict[str, np.ndarray] = {}
+        self.pose_t_ns: dict[str, int] = {}  # capture time of the latest pose per instrument
+        self._loop_start_s: float | None = None
         self._inputs: deque[wire.Input] = deque(maxlen=1024)
         self._seq_state = 0
         self._seq_event = 0
@@ -91,6 +93,7 @@ class SimulatorNode:
                     return
                 with self._lock:
                     self._poses[inst] = pose.p_mm.copy()
+                    self.pose_t_ns[inst] = max(self.pose_t_ns.get(inst, 0), pose.t_ns)
                     self.counters["poses"] += 1
             elif parts["kind"] == "input":
                 msg = wire.decode(payload, wire.Input)
@@ -103,6 +106,26 @@ class SimulatorNode:
                 raise WireFormatError(f"the simulator does not take {parts['kind']} messages")
         except WireFormatError as exc:
             self._reject(str(exc), key)
+
+    def pose_clock(self, epoch_ns: int, loop_s: float | None = None) -> float:
+        """Script time (s) of the oldest of the latest tracked poses: inputs then fire when the
+        tracked tools are where the script put them, whatever the pipeline's latency.
+
+        With ``loop_s`` (the trajectory loops, as the virtual box plays it) a simulator that joins
+        mid-cycle waits for the next cycle to begin: the clock is negative until then.
+        """
+        with self._lock:
+            if len(self.pose_t_ns) < len(self.sim.hands):
+                return -1.0
+            raw = (min(self.pose_t_ns.values()) - epoch_ns) / 1e9
+        if loop_s is None:
+            return raw
+        if self._loop_start_s is None:
+            cycle = int(raw // loop_s)
+            self._loop_start_s = (
+                cycle * loop_s if raw - cycle * loop_s < 0.3 else (cycle + 1) * loop_s
+            )
+        return raw - self._loop_start_s
 
     # ---------------------------------------------------------------- one frame
     def _state(self) -> wire.SimState:

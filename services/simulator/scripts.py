@@ -27,6 +27,9 @@ from portcas.errors import ConfigError
 from services.simulator.anatomy import Anatomy, point_polyline_distance_mm
 
 SCRIPTS = ("expert", "careless", "cbd_cut")
+# Pauses before a jaw closes or the energy goes on, so tracked (filtered, lagging) tips arrive.
+SETTLE_S = 0.3
+HOOK_SETTLE_S = 0.1
 TOWARD_CAMERA = np.array([0.0, -1.0, 0.45]) / np.linalg.norm([0.0, -1.0, 0.45])
 
 
@@ -69,6 +72,10 @@ class Script:
                       {k: v.copy() for k, v in self.tips_box_mm.items()},
                       [ScriptInput(e.t_s * factor, e.inst, e.tool, e.jaw_closed, e.energy, e.command)
                        for e in self.inputs])  # fmt: skip
+
+    def export_period_s(self, period_s: float = 1.0 / 30.0) -> float:
+        """Loop period of the trajectory ``write_csv`` writes, as the virtual box plays it."""
+        return (int(np.ceil(self.duration_s / period_s)) + 1) * period_s
 
     def write_csv(self, out_dir: str | Path, period_s: float = 1.0 / 30.0) -> tuple[Path, Path]:
         """``<name>_trajectory.csv`` (the virtual box's ``file:`` format, box frame) and
@@ -187,6 +194,7 @@ def _grasp_fundus(pl: _Planner, anatomy: Anatomy, hand: str) -> None:
     pl.set(hand, tool="grasper", jaw=False)
     pl.move(hand, grip + 10.0 * TOWARD_CAMERA)
     pl.move(hand, grip, speed_mm_s=30.0)
+    pl.hold(hand, SETTLE_S)
     pl.set(hand, jaw=True)
     pl.hold(hand, 0.2)
     pl.move(hand, grip + np.array([2.0, 0.0, 2.5]), speed_mm_s=8.0)
@@ -209,6 +217,7 @@ def _hook_points(pl: _Planner, hand: str, points: np.ndarray, standoff_mm: float
         p = points[k]
         pl.move(hand, p + standoff_mm * TOWARD_CAMERA, speed_mm_s=80.0)
         pl.move(hand, p, speed_mm_s=40.0, min_s=0.1)
+        pl.hold(hand, HOOK_SETTLE_S)
         pl.set(hand, energy=True)
         pl.hold(hand, 0.07)
         pl.set(hand, energy=False)
@@ -262,6 +271,7 @@ def _clip_points(pl: _Planner, hand: str, points: list[np.ndarray], tool: str) -
     for p in points:
         pl.move(hand, p + 8.0 * TOWARD_CAMERA, speed_mm_s=60.0)
         pl.move(hand, p, speed_mm_s=30.0)
+        pl.hold(hand, SETTLE_S)
         pl.set(hand, jaw=True)
         pl.hold(hand, 0.1)
         pl.set(hand, jaw=False)
