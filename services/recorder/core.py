@@ -83,7 +83,10 @@ def schema_for(cls: type[wire.Message] | None) -> tuple[str, bytes]:
                "doc": "a key outside the PortCAS topic table; payload kept as received"}  # fmt: skip
         return "portcas.Unknown", json.dumps(doc, sort_keys=True).encode()
     hints = typing.get_type_hints(cls)
-    fields = {f.name: _type_name(hints.get(f.name, f.type)) for f in dataclasses.fields(cls)}
+    fields = {
+        f.name: _type_name(hints.get(f.name, f.type))
+        for f in dataclasses.fields(typing.cast(Any, cls))
+    }
     doc = {"message": cls.__name__, "kind": cls.KIND, "version": wire.VERSION, "fields": fields,
            "encoding": "msgpack map with 'v'; see portcas.wire", "doc": (cls.__doc__ or "").strip()}  # fmt: skip
     return f"portcas.{cls.__name__}", json.dumps(doc, sort_keys=True).encode()
@@ -105,7 +108,7 @@ class McapRecorder:
             self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         except OSError as exc:
             raise ConfigError(f"cannot write the recording {self.path}: {exc}") from None
-        self._writer = Writer(
+        self._writer: Any = Writer(
             self._file, chunk_size=chunk_bytes,
             compression=CompressionType.ZSTD if compress else CompressionType.NONE,
         )  # fmt: skip

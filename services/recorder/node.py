@@ -1,7 +1,7 @@
 """The recorder's and the replayer's zenoh nodes.
 
-``RecorderNode`` subscribes ``portcas/<box>/**`` through one FIFO channel drained by the main loop
-(every sample matters: back-pressure rather than loss) and appends each sample to an
+``RecorderNode`` subscribes ``portcas/<box>/**`` with a callback that only stamps the arrival time
+and queues the sample (unbounded: every sample matters); the main loop appends each to an
 ``McapRecorder``; liveliness and stats keys are not data and are skipped. At start it asks once for
 the box file (``config/box``) and records the reply, so a recording can be re-tracked without the
 original box file. Rejected (counted, logged at most once a second): keys outside the box,
@@ -14,6 +14,7 @@ a recording keeps what was on the wire, hostile messages included.
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -38,8 +39,6 @@ from services.recorder.core import (
 )
 
 log = logging.getLogger("portcas.recorder")
-
-FIFO_DEPTH = 8192
 
 
 @dataclass(frozen=True)
@@ -85,8 +84,10 @@ class RecorderNode:
         self.node = node
         self.clock_ns = clock_ns
 
-    def on_payload(self, key: str, payload: bytes, publish_time_ns: int | None = None) -> None:
-        """Record one sample; never raises on bad input (counts and logs it)."""
+    def on_payload(self, key: str, payload: bytes, publish_time_ns: int | None = None,
+                   log_time_ns: int | None = None) -> None:  # fmt: skip
+        """Record one sample (``log_time_ns``: when it arrived; default now); never raises on
+        bad input (counts and logs it)."""
         self.node.count("received")
         if not isinstance(key, str) or not key.startswith(self.prefix):
             self.node.reject(f"key outside box {self.box_id!r}", str(key)[:80])
@@ -102,23 +103,30 @@ class RecorderNode:
                 f"payload of {len(payload)} bytes exceeds {MAX_RECORD_PAYLOAD_BYTES}", key
             )
             return
-        self.recorder.add(key, bytes(payload), self.clock_ns(), publish_time_ns)
+        t_ns = self.clock_ns() if log_time_ns is None else log_time_ns
+        self.recorder.add(key, bytes(payload), t_ns, publish_time_ns)
         self.node.count("recorded")
 
-    def record_box_config(self, session: Any, timeout_s: float = 0.5) -> bool:
-        """Ask ``config/box`` once and record the first valid reply; True if one came."""
+    def record_box_config(self, session: Any, timeout_s: float = 2.0) -> bool:
+        """Ask ``config/box`` until a valid reply comes (at most ``timeout_s``) and record it.
+
+        Asks repeatedly: right after a session opens the queryable may not be known yet.
+        """
         key = wire.key_config_box(self.box_id)
-        for reply in session.get(key, timeout=timeout_s):
-            if reply.ok is None:
-                continue
-            payload = reply.ok.payload.to_bytes()
-            try:
-                wire.decode(payload, wire.BoxConfig)
-            except WireFormatError as exc:
-                self.node.reject(exc, key)
-                continue
-            self.on_payload(key, payload)
-            return True
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for reply in session.get(key, timeout=max(0.1, deadline - time.monotonic())):
+                if reply.ok is None:
+                    continue
+                payload = reply.ok.payload.to_bytes()
+                try:
+                    wire.decode(payload, wire.BoxConfig)
+                except WireFormatError as exc:
+                    self.node.reject(exc, key)
+                    continue
+                self.on_payload(key, payload)
+                return True
+            time.sleep(0.1)
         log.info("no config/box reply for box %s; recording without the box file", self.box_id)
         return False
 
@@ -132,31 +140,38 @@ def record(config: RecordConfig, settings: ZenohSettings, stop: threading.Event 
     try:
         with Node("recorder", config.box_id, settings) as node:
             rn = RecorderNode(config.box_id, recorder, node)
-            sub = node.subscriber(wire.key_all(config.box_id), fifo=FIFO_DEPTH)
-            n_box = int(rn.record_box_config(node.session))
+            # The callback only stamps the arrival time and queues (trivial, never blocks zenoh);
+            # the loop below writes. Arrival times stay exact even while the loop is busy.
+            inbox: queue.SimpleQueue[tuple[int, str, bytes, int | None]] = queue.SimpleQueue()
+
+            def on_sample(sample: Any) -> None:
+                inbox.put((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(),
+                           _timestamp_ns(sample)))  # fmt: skip
+
+            node.subscriber(wire.key_all(config.box_id), handler=on_sample)
             node.details["file"] = str(config.out)[-wire.MAX_STR // 2 :]
             log.info("recording portcas/%s/** to %s", config.box_id, config.out)
             t_end = None if config.duration_s is None else time.monotonic() + config.duration_s
+
+            def write(item: tuple[int, str, bytes, int | None]) -> None:
+                t_ns, key, payload, pub_ns = item
+                rn.on_payload(key, payload, pub_ns, t_ns)
+
             try:
+                n_box = int(rn.record_box_config(node.session))
                 while (stop is None or not stop.is_set()) and (
                     t_end is None or time.monotonic() < t_end
                 ):
-                    sample = sub.try_recv()
-                    if sample is None:
+                    try:
+                        write(inbox.get(timeout=0.05))
+                    except queue.Empty:
                         recorder.maybe_flush()
-                        time.sleep(0.001)
-                        continue
-                    rn.on_payload(
-                        str(sample.key_expr), sample.payload.to_bytes(), _timestamp_ns(sample)
-                    )
             except (KeyboardInterrupt, SystemExit):
                 log.info("stop requested; finishing %s", config.out)  # the normal way to end
             finally:
                 # keep what already arrived
-                while (sample := sub.try_recv()) is not None:
-                    rn.on_payload(
-                        str(sample.key_expr), sample.payload.to_bytes(), _timestamp_ns(sample)
-                    )
+                while not inbox.empty():
+                    write(inbox.get_nowait())
             counters = dict(node.counters)
     finally:
         recorder.close()

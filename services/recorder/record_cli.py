@@ -6,8 +6,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from portcas.session import add_zenoh_arguments
+
+if TYPE_CHECKING:
+    from services.recorder.node import RecordConfig
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -26,7 +30,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
 
 
-def config_from_args(args: argparse.Namespace) -> object:
+def config_from_args(args: argparse.Namespace) -> RecordConfig:
     from portcas.errors import ConfigError
     from services.recorder.node import RecordConfig
 
@@ -42,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from services.recorder.node import record
 
     config = config_from_args(args)
-    summary = record(config, settings_from_args(args))  # type: ignore[arg-type]
+    summary = record(config, settings_from_args(args))
     if args.json:
         json.dump(summary, sys.stdout)
         print()

@@ -7,6 +7,7 @@ import contextlib
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +22,8 @@ from portcas.box import load_box
 from portcas.commands.certs import DeviceSpec, make_certs
 from portcas.errors import WireFormatError
 from portcas.session import ZenohSettings, alive_tokens, fetch_box, open_session, query_stats
+from services.recorder.core import read_recording
+from services.recorder.node import RecordConfig, record
 
 pytestmark = pytest.mark.zenoh
 
@@ -114,6 +117,15 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
                     poses.append(wire.decode(sample.payload.to_bytes(), wire.Pose))
 
             sub = laptop.declare_subscriber(wire.key_pose(BOX_ID), on_pose)
+            # the laptop's recorder, under the laptop's identity
+            lap_settings = ZenohSettings(mode="client", connect=(), config_file=files["laptop"],
+                                         require_router=True)  # fmt: skip
+            stop = threading.Event()
+            recording = tmp_path / "secure.mcap"
+            rec = threading.Thread(
+                target=record, args=(RecordConfig(BOX_ID, recording), lap_settings, stop)
+            )
+            rec.start()
             deadline = time.monotonic() + 30
             services: set[str | None] = set()
             while time.monotonic() < deadline and not {"triangulator", "filter"} <= services:
@@ -138,6 +150,8 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
             for p in pubs.values():
                 p.undeclare()
         finally:
+            stop.set()
+            rec.join(10)
             laptop.close()
             for s in phones.values():
                 s.close()
@@ -149,6 +163,8 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
     assert {"triangulator", "filter"} <= set(stats)  # portcas status can read the Pi's counters
     assert stats["triangulator"].counters["received"] >= 170
     assert b"using the built-in default box" not in err  # the Pi's filter got config/box
+    kinds = {wire.parse_key(m.key)["kind"] for m in read_recording(recording)[0]}
+    assert {"markers", "raw", "pose", "config/box"} <= kinds  # the recorder reads the whole box
 
 
 @pytest.mark.parametrize("mode", ["client", "peer"])
