@@ -185,3 +185,26 @@ def test_replay_republishes_the_same_bytes_in_order_with_the_timing(router: str,
     assert heard == sent
     assert summary["published"] == 180
     assert summary["duration_s"] >= span_s / 2.0 - 0.01  # paced, not dumped
+
+
+def test_replay_serves_the_recorded_box_file(router: str, tmp_path: Path) -> None:
+    """--serve-config answers config/box with the box file kept in the recording."""
+    from portcas.box import dump_box, load_box
+    from portcas.session import fetch_box
+    from services.recorder.core import McapRecorder
+
+    box = load_box(None)
+    path = tmp_path / "with_box.mcap"
+    with McapRecorder(path, box.id) as rec:
+        rec.add(wire.key_config_box(box.id), wire.encode(wire.BoxConfig(box.id, dump_box(box))), 1)
+        for i in range(40):  # 2 s of markers keep the replay (and its queryable) alive
+            rec.add(wire.key_markers(box.id, "cam0"), _markers("cam0", i), 1 + i * 50_000_000)
+    settings = ZenohSettings(connect=(router,))
+    th = threading.Thread(target=replay, args=(ReplayConfig(path, serve_config=True), settings))
+    th.start()
+    try:
+        with _session(router) as s:
+            got = fetch_box(s, box.id, timeout_s=5.0)
+    finally:
+        th.join(10)
+    assert got.camera_ids == box.camera_ids and got.instrument_names == box.instrument_names
