@@ -50,23 +50,25 @@ def _box_id(i: int) -> str:
     return f"box-{i:03d}"
 
 
-def _session(endpoint: str) -> Any:
+def _session(endpoint: str, config: Path | None = None) -> Any:
     from portcas.session import ZenohSettings, open_session
 
-    return open_session(ZenohSettings(mode="client", connect=(endpoint,), require_router=True))
+    return open_session(ZenohSettings(mode="client", connect=(endpoint,), config_file=config,
+                                      require_router=True))  # fmt: skip
 
 
 # ---------------------------------------------------------------- worker processes
 
 
-def _publisher(endpoint: str, n_boxes: int, seconds: float, rate_hz: float) -> dict[str, Any]:
+def _publisher(endpoint: str, n_boxes: int, seconds: float, rate_hz: float,
+               config: Path | None = None) -> dict[str, Any]:  # fmt: skip
     import zenoh
 
     from portcas import wire
 
     det = (wire.MarkerDetection("left", np.array([640.5, 360.25]), 52.0, 0.93),
            wire.MarkerDetection("right", np.array([300.0, 200.0]), 48.0, 0.91))  # fmt: skip
-    session = _session(endpoint)
+    session = _session(endpoint, config)
     try:
         pubs = []
         for b in range(n_boxes):
@@ -110,7 +112,7 @@ def _publisher(endpoint: str, n_boxes: int, seconds: float, rate_hz: float) -> d
     return {"sent": sum(sent), "per_stream": sent, "elapsed_s": elapsed, "max_late_ms": late * 1e3}
 
 
-def _subscriber(endpoint: str, n_boxes: int) -> dict[str, Any]:
+def _subscriber(endpoint: str, n_boxes: int, config: Path | None = None) -> dict[str, Any]:
     from portcas import wire
     from portcas.errors import WireFormatError
 
@@ -131,7 +133,7 @@ def _subscriber(endpoint: str, n_boxes: int) -> dict[str, Any]:
             seen.setdefault((m.box, m.cam), set()).add(m.seq)
             lat_ns.append(t_rx - m.t_pub_ns)
 
-    session = _session(endpoint)
+    session = _session(endpoint, config)
     try:
         subs = [
             session.declare_subscriber(wire.key_markers(_box_id(b)), on_sample)
@@ -152,12 +154,32 @@ def _subscriber(endpoint: str, n_boxes: int) -> dict[str, Any]:
 # ---------------------------------------------------------------- orchestration
 
 
+def _tls_configs(tmp: Path, endpoint: str) -> tuple[Path, Path]:
+    """mTLS router config and client config (certificates from ``portcas certs``), no ACL."""
+    from deploy.security import render
+    from portcas.commands.certs import DeviceSpec, make_certs
+
+    d = tmp / "certs"
+    make_certs(d, "bench CA", [DeviceSpec("router", "router"), DeviceSpec("bench", "laptop")], 2)
+    router = tmp / "router.json5"
+    router.write_text(json.dumps({
+        "mode": "router", "listen": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tls": {
+            "root_ca_certificate": str(d / "ca.pem"), "listen_certificate": str(d / "router.pem"),
+            "listen_private_key": str(d / "router.key"), "enable_mtls": True}}},
+    }))  # fmt: skip
+    client = tmp / "client.json5"
+    render("peer-mtls-laptop.json5", client, CONNECT=endpoint, CA=str(d / "ca.pem"),
+           CERT=str(d / "bench.pem"), KEY=str(d / "bench.key"))  # fmt: skip
+    return router, client
+
+
 @contextlib.contextmanager
-def _router(endpoint: str) -> Any:
+def _router(endpoint: str, config: Path | None = None) -> Any:
     port = int(endpoint.rsplit(":", 1)[1])
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "portcas.cli", "-q", "router", "--listen", endpoint]
-    )
+    args = ["--listen", endpoint] if config is None else ["--zenoh-config", str(config)]
+    proc = subprocess.Popen([sys.executable, "-m", "portcas.cli", "-q", "router", *args])
     try:
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
@@ -174,34 +196,52 @@ def _router(endpoint: str) -> Any:
             proc.wait()
 
 
-def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ) -> dict[str, Any]:
-    """One router, one publisher process, one subscriber process, ``n_boxes`` boxes."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    me = [sys.executable, "-m", "benchmarks.scale", "--endpoint", endpoint, "--boxes", str(n_boxes)]
-    with _router(endpoint):
-        sub = subprocess.Popen(
-            [*me, "--worker", "sub"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
-        )
-        try:
-            assert sub.stdout is not None and sub.stdin is not None
-            if sub.stdout.readline().strip() != "ready":
-                raise RuntimeError("scale subscriber did not start")
-            pub = subprocess.run([*me, "--worker", "pub", "--seconds", str(seconds), "--rate", str(rate_hz)],
-                                 capture_output=True, text=True, timeout=seconds + 60, check=True)  # fmt: skip
-            sent = json.loads(pub.stdout)
-            sub.stdin.write("stop\n")
-            sub.stdin.flush()
-            got = json.loads(sub.stdout.read())
-            sub.wait(10)
-        finally:
-            if sub.poll() is None:
-                sub.kill()
-                sub.wait()
+def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: bool = False) -> dict[str, Any]:  # fmt: skip
+    """One router, one publisher process, one subscriber process, ``n_boxes`` boxes.
+
+    ``tls``: mutual TLS between the clients and the router (certificates made on the fly).
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="portcas-scale-") as tmp:
+        scheme = "tls" if tls else "tcp"
+        endpoint = f"{scheme}/127.0.0.1:{_free_port()}"
+        router_cfg, client_cfg = _tls_configs(Path(tmp), endpoint) if tls else (None, None)
+        me = [
+            sys.executable,
+            "-m",
+            "benchmarks.scale",
+            "--endpoint",
+            endpoint,
+            "--boxes",
+            str(n_boxes),
+        ]
+        if client_cfg is not None:
+            me += ["--zenoh-config", str(client_cfg)]
+        with _router(endpoint, router_cfg):
+            sub = subprocess.Popen(
+                [*me, "--worker", "sub"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+            )
+            try:
+                assert sub.stdout is not None and sub.stdin is not None
+                if sub.stdout.readline().strip() != "ready":
+                    raise RuntimeError("scale subscriber did not start")
+                pub = subprocess.run([*me, "--worker", "pub", "--seconds", str(seconds), "--rate", str(rate_hz)],
+                                     capture_output=True, text=True, timeout=seconds + 60, check=True)  # fmt: skip
+                sent = json.loads(pub.stdout)
+                sub.stdin.write("stop\n")
+                sub.stdin.flush()
+                got = json.loads(sub.stdout.read())
+                sub.wait(10)
+            finally:
+                if sub.poll() is None:
+                    sub.kill()
+                    sub.wait()
     lat_ms = np.asarray(got["latency_ns"], dtype=np.float64) / 1e6
     n_sent = int(sent["sent"])
     n_recv = int(got["received"])
     out = {
-        "boxes": n_boxes, "cameras": n_boxes * CAMERAS, "rate_hz": rate_hz, "seconds": seconds,
+        "boxes": n_boxes, "transport": "mtls" if tls else "tcp", "cameras": n_boxes * CAMERAS, "rate_hz": rate_hz, "seconds": seconds,
         "sent": n_sent, "received": n_recv, "loss": round(1.0 - n_recv / n_sent, 6) if n_sent else 1.0,
         "msgs_per_s": round(n_recv / sent["elapsed_s"], 1),
         "p50_ms": round(float(np.percentile(lat_ms, 50)), 3) if lat_ms.size else None,
@@ -214,15 +254,19 @@ def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ) -> dic
 
 
 def run(boxes: Sequence[int] = (1, 10, 30), seconds: float = 5.0, quick: bool = False,
-        out_dir: Path | None = None) -> dict[str, Any]:  # fmt: skip
-    """The scale table for each N in ``boxes`` (quick: 2 s per N)."""
-    runs = [run_one(int(n), 2.0 if quick else seconds) for n in boxes]
+        out_dir: Path | None = None, tls_too: bool = True) -> dict[str, Any]:  # fmt: skip
+    """The scale table for each N in ``boxes`` over plain TCP (quick: 2 s per N), plus (``tls_too``)
+    the largest N again over mutual TLS, as a shared-Wi-Fi deployment would run."""
+    dur = 2.0 if quick else seconds
+    runs = [run_one(int(n), dur) for n in boxes]
+    secure = run_one(int(max(boxes)), dur, tls=True) if tls_too else None
     return {
         "boxes": [r["boxes"] for r in runs],
         "loss": [r["loss"] for r in runs],
         "p99_ms": [r["p99_ms"] for r in runs],
         "msgs_per_s": [r["msgs_per_s"] for r in runs],
         "runs": runs,
+        "mtls": secure,
         "target": {"boxes": 30, "loss": 0.0, "p99_ms": 20.0},
         "meets_target": any(r["boxes"] >= 30 and r["loss"] == 0 and (r["p99_ms"] or 1e9) <= 20.0
                             for r in runs),
@@ -236,14 +280,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--boxes", type=int, default=1)
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--rate", type=float, default=RATE_HZ)
+    p.add_argument("--zenoh-config", type=Path, default=None)
+    p.add_argument("--tls", action="store_true", help="(orchestrator) run over mutual TLS")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     if args.worker == "pub":
-        print(json.dumps(_publisher(args.endpoint, args.boxes, args.seconds, args.rate)))
+        print(
+            json.dumps(
+                _publisher(args.endpoint, args.boxes, args.seconds, args.rate, args.zenoh_config)
+            )
+        )
     elif args.worker == "sub":
-        print(json.dumps(_subscriber(args.endpoint, args.boxes)))
+        print(json.dumps(_subscriber(args.endpoint, args.boxes, args.zenoh_config)))
     else:
-        print(json.dumps(run((args.boxes,), args.seconds), indent=2))
+        print(json.dumps(run_one(args.boxes, args.seconds, args.rate, args.tls), indent=2))
     return 0
 
 
