@@ -14,7 +14,9 @@ Result (``portcas bench scale --json``)::
                "msgs_per_s", "p50_ms", "p99_ms", "max_ms", "rejected"}, ...]}
 
 ``loss`` is the fraction of sent messages never received (per (box, camera) sequence numbers).
-Targets: 30 boxes with 0 loss and p99 <= 20 ms on loopback.
+``mtls`` repeats the largest N with mutual TLS between the clients and the router. Each run notes
+the host's load average: the p99 tail measures the host as much as zenoh when other work competes
+for the cores. Targets: 30 boxes with 0 loss and p99 <= 20 ms on loopback.
 """
 
 from __future__ import annotations
@@ -201,8 +203,10 @@ def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: b
 
     ``tls``: mutual TLS between the clients and the router (certificates made on the fly).
     """
+    import os
     import tempfile
 
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="portcas-scale-") as tmp:
         scheme = "tls" if tls else "tcp"
         endpoint = f"{scheme}/127.0.0.1:{_free_port()}"
@@ -248,6 +252,8 @@ def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: b
         "p99_ms": round(float(np.percentile(lat_ms, 99)), 3) if lat_ms.size else None,
         "max_ms": round(float(lat_ms.max()), 3) if lat_ms.size else None,
         "rejected": got["rejected"], "publisher_max_late_ms": round(sent["max_late_ms"], 3),
+        # other processes on the host inflate the tail: the 1-minute load average, before/after
+        "load_avg_1m": [round(load_before, 2), round(os.getloadavg()[0], 2)], "cpus": os.cpu_count(),
     }  # fmt: skip
     log.info("scale N=%d: %s", n_boxes, out)
     return out
