@@ -3,7 +3,8 @@
 For each N a ``portcas router`` subprocess listens on a free loopback port; one publisher process
 declares ``3 N`` publishers (``portcas/box-<i>/cam/cam<j>/markers``, staggered phases, the services'
 own ``DROP`` congestion control) and one subscriber process declares one subscriber per box
-(``wire.key_markers(box)``) that decodes every sample with ``portcas.wire``. Both join as zenoh
+(``wire.key_markers(box)``); its callback runs on zenoh's thread and only stamps the arrival, and
+every sample is decoded with ``portcas.wire`` afterwards (rejections counted). Both join as zenoh
 *clients*, so every message crosses the router. Latency = receive ``time.time_ns()`` minus the
 message's ``t_pub_ns`` (one host, one clock).
 
@@ -28,7 +29,6 @@ import logging
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -115,30 +115,36 @@ def _publisher(endpoint: str, n_boxes: int, seconds: float, rate_hz: float,
 
 
 def _subscriber(endpoint: str, n_boxes: int, config: Path | None = None) -> dict[str, Any]:
+    import zenoh
+
     from portcas import wire
     from portcas.errors import WireFormatError
 
-    lock = threading.Lock()
     seen: dict[tuple[str, str], set[int]] = {}
     lat_ns: list[int] = []
     rejected = [0]
+    arrived: list[tuple[int, bytes]] = []
 
     def on_sample(sample: Any) -> None:
-        t_rx = time.time_ns()
-        try:
-            m = wire.decode(sample.payload.to_bytes(), wire.Markers)
-        except WireFormatError:
-            with lock:
+        # runs on zenoh's own thread (indirect=False): stamp and keep, decode afterwards
+        arrived.append((time.time_ns(), sample.payload.to_bytes()))
+
+    def account() -> None:
+        for t_rx, payload in arrived:
+            try:
+                m = wire.decode(payload, wire.Markers)
+            except WireFormatError:
                 rejected[0] += 1
-            return
-        with lock:
+                continue
             seen.setdefault((m.box, m.cam), set()).add(m.seq)
             lat_ns.append(t_rx - m.t_pub_ns)
 
     session = _session(endpoint, config)
     try:
         subs = [
-            session.declare_subscriber(wire.key_markers(_box_id(b)), on_sample)
+            session.declare_subscriber(
+                wire.key_markers(_box_id(b)), zenoh.handlers.Callback(on_sample, indirect=False)
+            )
             for b in range(n_boxes)
         ]
         print("ready", flush=True)
@@ -148,9 +154,9 @@ def _subscriber(endpoint: str, n_boxes: int, config: Path | None = None) -> dict
             s.undeclare()
     finally:
         session.close()
-    with lock:
-        return {"received": sum(len(v) for v in seen.values()), "latency_ns": lat_ns,
-                "rejected": rejected[0], "streams": len(seen)}  # fmt: skip
+    account()  # list.append is atomic under the GIL; zenoh's threads are done after close()
+    return {"received": sum(len(v) for v in seen.values()), "latency_ns": lat_ns,
+            "rejected": rejected[0], "streams": len(seen)}  # fmt: skip
 
 
 # ---------------------------------------------------------------- orchestration
