@@ -123,7 +123,7 @@ def test_sigterm_finishes_a_complete_indexed_file(router: str, tmp_path: Path) -
             for seq in range(20):
                 pub.put(_markers("cam1", seq))
                 time.sleep(0.005)
-            time.sleep(0.3)
+            time.sleep(1.0)  # delivered and written before the signal
             pub.undeclare()
         proc.send_signal(signal.SIGTERM)
         stdout, _ = proc.communicate(timeout=2.0)
@@ -163,7 +163,7 @@ def test_replay_republishes_the_same_bytes_in_order_with_the_timing(router: str,
                     p.put(payload)
                     sent.append((wire.key_markers(BOX, cam), payload))
                 time.sleep(1 / 60)
-            time.sleep(0.3)
+            time.sleep(1.0)
             for p in pubs.values():
                 p.undeclare()
     finally:
@@ -180,7 +180,9 @@ def test_replay_republishes_the_same_bytes_in_order_with_the_timing(router: str,
             (str(smp.key_expr), smp.payload.to_bytes())))  # fmt: skip
         time.sleep(0.3)
         summary = replay(ReplayConfig(out, speed=2.0), settings)
-        time.sleep(0.3)
+        deadline = time.monotonic() + 10
+        while len(heard) < len(sent) and time.monotonic() < deadline:
+            time.sleep(0.02)
         sub.undeclare()
     assert heard == sent
     assert summary["published"] == 180

@@ -251,7 +251,7 @@ def test_replay_over_zenoh_retracks_to_the_same_poses(session: tuple[Path, list[
             summary = replay(
                 ReplayConfig(path, speed=1.0, topics=("portcas/*/cam/*/markers",)), settings
             )
-            time.sleep(0.5)
+            time.sleep(1.5)  # the last poses reach the recorder
         finally:
             stop.set()
             th.join(10)

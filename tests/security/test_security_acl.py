@@ -34,6 +34,16 @@ BOX = "lab1"
 CAMS = ("cam0", "cam1", "cam2")
 PHONES = ("phone-cam0", "phone-cam1", "phone-cam2")
 SETTLE_S = 0.5
+WAIT_S = 10.0
+
+
+def _wait(cond: Any, timeout_s: float = WAIT_S) -> None:
+    """Wait until ``cond()`` holds (deliveries on a loaded host can take a while), then a little
+    longer so that anything that should not arrive has had its chance."""
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.2)
 
 
 def _free_port() -> int:
@@ -205,7 +215,9 @@ def test_authorised_identities_deliver_their_own_topics(net: Net) -> None:
             phone.put(wire.key_markers(BOX, "cam0"), _markers("cam0", i))
             pi.put(wire.key_pose(BOX, "left"), _pose(i))
             laptop.put(wire.key_sim_state(BOX), _sim(i))
-        time.sleep(SETTLE_S)
+        _wait(
+            lambda: min(len(x.accepted) for x in (pi_markers, lap_markers, lap_poses, lap_sim)) >= 5
+        )
         assert len(pi_markers.accepted) == 5
         assert len(lap_markers.accepted) == 5
         assert len(lap_poses.accepted) == 5
@@ -226,7 +238,7 @@ def test_phone_cannot_publish_another_cameras_markers_or_tracks(net: Net) -> Non
             phone.put(wire.key_pose(BOX, "left"), _pose(i))
             phone.put(wire.key_sim_state(BOX), _sim(i))
         phone.put(wire.key_markers(BOX, "cam0"), _markers("cam0", 99))  # control: allowed
-        time.sleep(SETTLE_S)
+        _wait(lambda: len(pi_markers.accepted) >= 1 and len(lap_markers.accepted) >= 1)
         assert pi_markers.keys() == [wire.key_markers(BOX, "cam0")]
         assert lap_markers.keys() == [wire.key_markers(BOX, "cam0")]
         assert lap_poses.accepted == []
@@ -234,7 +246,7 @@ def test_phone_cannot_publish_another_cameras_markers_or_tracks(net: Net) -> Non
 
 
 def test_only_pi_publishes_track_and_only_laptop_publishes_sim(net: Net) -> None:
-    """The Pi's sim/markers puts and the laptop's track puts are dropped."""
+    """The Pi's sim/markers puts and the laptop's track puts are dropped (their allowed ones pass)."""
     with _sessions(net, "pi", "laptop", "laptop") as (pi, laptop, laptop2):
         lap_sim = Inbox(laptop2, wire.key_sim_state(BOX), wire.SimState)
         lap_poses = Inbox(laptop2, wire.key_pose(BOX), wire.Pose)
@@ -244,9 +256,11 @@ def test_only_pi_publishes_track_and_only_laptop_publishes_sim(net: Net) -> None
             pi.put(wire.key_sim_state(BOX), _sim(i))
             pi.put(wire.key_markers(BOX, "cam0"), _markers("cam0", i))
             laptop.put(wire.key_pose(BOX, "left"), _pose(i))
-        time.sleep(SETTLE_S)
-        assert lap_sim.accepted == []
-        assert lap_poses.accepted == []
+        pi.put(wire.key_pose(BOX, "right"), _pose(99))  # control: allowed, sent last
+        laptop.put(wire.key_sim_state(BOX), _sim(99))  # control: allowed, sent last
+        _wait(lambda: len(lap_poses.accepted) >= 1 and len(lap_sim.accepted) >= 1)
+        assert [m.seq for _, m in lap_sim.accepted] == [99]
+        assert [m.seq for _, m in lap_poses.accepted] == [99]
         assert lap_markers.accepted == []
 
 
@@ -259,7 +273,7 @@ def test_phone_identity_cannot_read_poses(net: Net) -> None:
         time.sleep(SETTLE_S)
         for i in range(5):
             pi.put(wire.key_pose(BOX, "left"), _pose(i))
-        time.sleep(SETTLE_S)
+        _wait(lambda: len(lap_poses.accepted) >= 5)
         assert len(lap_poses.accepted) == 5
         assert phone_poses.accepted == []
         assert phone_markers.accepted == []
@@ -288,7 +302,7 @@ def test_rogue_peer_can_neither_inject_nor_read(net: Net, rogue: str) -> None:
                 rogue_session.put(wire.key_pose(BOX, "left"), _pose(100 + i))
                 rogue_session.put(wire.key_markers(BOX, "cam0"), _markers("cam0", 100 + i))
                 pi.put(wire.key_pose(BOX, "right"), _pose(i))
-            time.sleep(SETTLE_S)
+            _wait(lambda: len(lap_poses.accepted) >= 5)
             assert [m.seq for _, m in lap_poses.accepted] == [0, 1, 2, 3, 4]  # only the Pi's
             assert lap_markers.accepted == []
             # the rogue hears only its own local puts, never the Pi's

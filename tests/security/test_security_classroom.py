@@ -100,7 +100,10 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
                 "tracking",
             )
             pi_b.put(wire.key_pose(box, "left"), wire.encode(pose))
-        time.sleep(0.5)
+        deadline = time.monotonic() + 10
+        while (len(got["a"]) < 1 or len(got["b"]) < 1) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)  # anything that should not arrive has had its chance
         for s in subs:
             s.undeclare()
     finally:
