@@ -256,6 +256,7 @@ class Physics:
         r_tip = float(to_m(self.materials.tool_tip_radius_mm))
         shaft_len = 0.28
         self.tool_body: dict[tuple[str, str], int] = {}
+        self.n_tip_links: dict[tuple[str, str], int] = {}
         tip_rgba = {"grasper": [0.72, 0.72, 0.76, 1], "hook": [0.85, 0.85, 0.9, 1],
                     "clipper": [0.6, 0.62, 0.7, 1], "scissors": [0.8, 0.78, 0.7, 1]}  # fmt: skip
         for inst in self.instruments:
@@ -268,23 +269,38 @@ class Physics:
                 shaft = c.createVisualShape(pb.GEOM_CYLINDER, radius=0.0026, length=shaft_len,
                                             rgbaColor=[0.12, 0.12, 0.13, 1],
                                             visualFramePosition=[0, 0, -shaft_len / 2 - 0.006])  # fmt: skip
+                links: dict[str, list[Any]] = {k: [] for k in ("vis", "pos", "type", "axis")}
                 if kind == "hook":
                     tip = c.createVisualShape(pb.GEOM_CAPSULE, radius=0.0009, length=0.006,
                                               rgbaColor=tip_rgba[kind], visualFramePosition=[0.002, 0, 0],
                                               visualFrameOrientation=_quat_z_to(np.array([1.0, 0, 0])))  # fmt: skip
+                    links["vis"].append(tip)
+                    links["pos"].append([0, 0, 0])
+                    links["type"].append(pb.JOINT_FIXED)
+                    links["axis"].append([0, 0, 1])
                 else:
-                    half = {"grasper": [0.0018, 0.0012, 0.006], "clipper": [0.0026, 0.0012, 0.006],
-                            "scissors": [0.0010, 0.0008, 0.007]}[kind]  # fmt: skip
-                    tip = c.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=tip_rgba[kind],
-                                              visualFramePosition=[0, 0, -0.002])  # fmt: skip
+                    # Two jaws hinged 10 mm behind the tip, opening about the x axis.
+                    half = {"grasper": [0.0018, 0.0007, 0.005], "clipper": [0.0026, 0.0008, 0.005],
+                            "scissors": [0.0009, 0.0005, 0.006]}[kind]  # fmt: skip
+                    for side in (1.0, -1.0):
+                        jaw = c.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=tip_rgba[kind],
+                                                  visualFramePosition=[0, side * half[1], half[2]])  # fmt: skip
+                        links["vis"].append(jaw)
+                        links["pos"].append([0, 0, -0.010])
+                        links["type"].append(pb.JOINT_REVOLUTE)
+                        links["axis"].append([1, 0, 0])
+                n = len(links["vis"])
                 body = c.createMultiBody(
                     baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=shaft,
-                    basePosition=PARK_M, linkMasses=[0], linkCollisionShapeIndices=[-1],
-                    linkVisualShapeIndices=[tip], linkPositions=[[0, 0, 0]],
-                    linkOrientations=[[0, 0, 0, 1]], linkInertialFramePositions=[[0, 0, 0]],
-                    linkInertialFrameOrientations=[[0, 0, 0, 1]], linkParentIndices=[0],
-                    linkJointTypes=[pb.JOINT_FIXED], linkJointAxis=[[0, 0, 1]],
+                    basePosition=PARK_M, linkMasses=[0] * n, linkCollisionShapeIndices=[-1] * n,
+                    linkVisualShapeIndices=links["vis"], linkPositions=links["pos"],
+                    linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
+                    linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
+                    linkJointTypes=links["type"], linkJointAxis=links["axis"],
                 )  # fmt: skip
+                self.n_tip_links[(inst, kind)] = n
+                if n == 2:
+                    self._set_jaw(int(body), False)
                 self.tool_body[(inst, kind)] = int(body)
         self.jaw_body = {
             inst: int(c.createMultiBody(baseMass=0, basePosition=PARK_M))
@@ -293,6 +309,7 @@ class Physics:
         self.active_kind: dict[str, str] = {}
         self.grasp_anchor: dict[str, list[int]] = {inst: [] for inst in self.instruments}
         self._tip_rgba = tip_rgba
+        self._tint: dict[tuple[str, str], list[float]] = {}
 
     # ---------------------------------------------------------------- per step
     def step(self, n: int = 1) -> None:
@@ -340,7 +357,18 @@ class Physics:
             rgba = [min(1.0, x * 1.2) for x in rgba[:3]] + [1.0]
         if energy:
             rgba = [1.0, 0.55, 0.1, 1.0]
-        self.c.changeVisualShape(self.tool_body[(inst, kind)], 0, rgbaColor=rgba)
+        key = (inst, kind)
+        if self._tint.get(key) != rgba + [float(jaw_closed)]:  # touch the renderer only on change
+            self._tint[key] = rgba + [float(jaw_closed)]
+            for link in range(self.n_tip_links[key]):
+                self.c.changeVisualShape(self.tool_body[key], link, rgbaColor=rgba)
+            if self.n_tip_links[key] == 2:
+                self._set_jaw(self.tool_body[key], jaw_closed)
+
+    def _set_jaw(self, body: int, closed: bool, open_deg: float = 22.0) -> None:
+        a = 0.0 if closed else float(np.radians(open_deg))
+        self.c.resetJointState(body, 0, -a)
+        self.c.resetJointState(body, 1, a)
 
     def grasp(self, inst: str, nodes: np.ndarray) -> None:
         self.release(inst)

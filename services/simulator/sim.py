@@ -83,6 +83,7 @@ class Hand:
     path_t_s: list[float] = field(default_factory=list)
     path_mm: list[np.ndarray] = field(default_factory=list)
     max_stretch: float = 0.0
+    path_length_mm: float = 0.0
 
 
 class Simulator:
@@ -303,6 +304,8 @@ class Simulator:
                 h.touching = set()
             self._check_grasp(h)
             if h.seen_pose:
+                if h.path_mm:
+                    h.path_length_mm += float(np.linalg.norm(h.tip_mm - h.path_mm[-1]))
                 h.path_t_s.append(self.t_s)
                 h.path_mm.append(h.tip_mm.copy())
             h.prev_tip_mm = h.tip_mm.copy()
@@ -335,9 +338,7 @@ class Simulator:
             "structures_seen_entering": float(len(f.seen_entering)),
         }
         for name, h in self.hands.items():
-            if len(h.path_mm) > 1:
-                p = np.asarray(h.path_mm)
-                out[f"{name}_path_mm"] = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+            out[f"{name}_path_mm"] = h.path_length_mm
         return out
 
     def render(self, width_px: int = 640, height_px: int = 400) -> np.ndarray:

@@ -200,3 +200,22 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
                     p.wait(timeout=5)
                 except subprocess.TimeoutExpired:
                     p.kill()
+
+
+def test_pose_clock_follows_capture_time_and_waits_for_the_next_loop(sim: Simulator) -> None:
+    """Inputs-only scripts run on the tracked poses' capture time; a late joiner waits a cycle."""
+    node = SimulatorNode(sim, "box1")
+    epoch = 1_000_000_000_000
+    assert node.pose_clock(epoch, 10.0) == -1.0  # no poses yet
+
+    def feed(t_s: float) -> None:
+        for inst in ("left", "right"):
+            msg = wire.Pose("box1", inst, epoch + int(t_s * 1e9), 1, np.zeros(3), np.zeros(3), np.eye(3),
+                            np.array([0.0, 0.0, -1.0]), "tracking")  # fmt: skip
+            node.on_payload(wire.key_pose("box1", inst), wire.encode(msg))
+
+    feed(25.0)
+    assert node.pose_clock(epoch, 10.0) == pytest.approx(-5.0)
+    feed(30.4)
+    assert node.pose_clock(epoch, 10.0) == pytest.approx(0.4)
+    assert node.pose_clock(epoch) == pytest.approx(30.4)
