@@ -271,3 +271,20 @@ def test_replay_over_zenoh_retracks_to_the_same_poses(session: tuple[Path, list[
     err = max(float(np.max(np.abs(old[k].p_mm - new[k].p_mm))) for k in old)
     assert err <= POSE_TOL_MM, f"max |dp| {err:.2e} mm"
     print(f"zenoh replay: {len(new)} poses re-tracked, max |dp| {err:.1e} mm")
+
+
+def test_portcas_replay_rescore_reproduces_the_recorded_score(session: tuple[Path, list[wire.Pose], list[wire.SimState]], capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """`portcas replay FILE --rescore --seed 1 --json`: every frame's score matches, exit 0."""
+    import json
+
+    from portcas.cli import main
+
+    path, _, states = session
+    rc = main(["replay", str(path), "--rescore", "--scenario", "normal", "--seed", "1", "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert result["mismatched_frames"] == 0 and result["frames"] == result[
+        "recorded_frames"
+    ] == len(states)
+    assert result["final_score"] == result["recorded_final_score"] == states[-1].score
+    assert any(e["severity"] == "critical" for e in result["events"])
