@@ -410,7 +410,7 @@ class Lab:
     def exec_in_switch(self, argv: Sequence[str], **popen: object) -> subprocess.Popen[bytes]:
         """A process in the switch namespace (the fault relay)."""
         p: subprocess.Popen[bytes] = subprocess.Popen(
-            ["ip", "netns", "exec", self.switch, *argv], **popen
+            ["ip", "netns", "exec", self.switch, *argv], start_new_session=True, **popen
         )  # type: ignore[call-overload]
         self.procs.append(p)
         return p
@@ -442,7 +442,11 @@ class Lab:
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+                p.kill()
+                p.wait(timeout=3.0)
+            for stream in (p.stdin, p.stdout, p.stderr):
+                if stream is not None:
+                    stream.close()
         for ns in reversed(self._namespaces):
             _kill_namespace_processes(ns)
             _run("ip", "netns", "del", ns, check=False)

@@ -336,6 +336,7 @@ class PipelineLab:
             "status_down": status_down,
             "status_up": status_up,
             "back_after_up_s": round(t_back - t_up, 3),
+            "markers": self.markers_lost(cam, t_down - 0.5, t_back),
         }
 
     def relay_command(self, cmd: dict[str, Any]) -> dict[str, Any]:
