@@ -33,7 +33,8 @@ from portcas import wire
 from portcas.session import Node, ZenohSettings
 
 N_MESSAGES = 100_000
-VALID_BLOCK_EVERY = 20  # one valid unit (a frame triple / one Raw / one pose) per this many messages
+# one valid unit (a frame triple / one Raw / one pose) per this many messages
+VALID_BLOCK_EVERY = 20
 
 
 class FakeClock:
