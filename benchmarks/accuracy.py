@@ -46,7 +46,9 @@ def observe(truth_box: Box, points_mm: FloatArray, inst: str = "left", seed: int
     for c, cam in enumerate(truth_box.cameras):
         dis = parse_distractor(inst, truth_box, cam) if cam.id == distractor_cam else None
         vcam = VirtualCamera(cam, truth_box, seed=seed + c, distractor=dis)
-        seg = Segmenter.for_instruments(truth_box.instruments, SegmenterConfig(use_roi=False), cam.model)
+        seg = Segmenter.for_instruments(
+            truth_box.instruments, SegmenterConfig(use_roi=False), cam.model
+        )
         for n, p in enumerate(points_mm):
             frame = vcam.render({inst: p, **park})
             for det in seg.process(frame):
@@ -67,7 +69,7 @@ def error_stats(est_mm: FloatArray, truth_mm: FloatArray) -> dict[str, Any]:
         "max_mm": round(float(e.max()), 4),
         "axis_mean_mm": [round(float(x), 4) for x in np.abs(d).mean(axis=0)],
         "axis_sd_mm": [round(float(x), 4) for x in np.abs(d).std(axis=0)],
-        "n": int(len(e)),
+        "n": len(e),
         "n_missing": int((~ok).sum()),
     }
 

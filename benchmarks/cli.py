@@ -19,7 +19,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "latency": ("benchmarks.latency", "frame published -> pose published over zenoh"),
     "filter": ("benchmarks.filter_quality", "filter jitter reduction and lag"),
     "sim": ("benchmarks.sim", "simulator real-time factor and scripted-run outcomes"),
-    "calibration": ("benchmarks.calibration", "extrinsic / intrinsic calibration on the virtual box"),
+    "calibration": (
+        "benchmarks.calibration",
+        "extrinsic / intrinsic calibration on the virtual box",
+    ),
     "faults": ("benchmarks.faults", "recovery after kills, router restarts and link faults"),
     "scale": ("benchmarks.scale", "many boxes through one router"),
 }
@@ -32,7 +35,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the JSON result on stdout")
     p.add_argument("--out", type=Path, default=Path("bench-out"),
                    help="directory for <name>.json and plots (default bench-out/)")  # fmt: skip
-    p.add_argument("--quick", action="store_true", help="shorter run (fewer samples), for smoke tests")
+    p.add_argument(
+        "--quick", action="store_true", help="shorter run (fewer samples), for smoke tests"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -67,7 +67,9 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
     with lock:
         pairs = [(t, v) for t, v in zip(t_rx, lat_ms, strict=True) if t >= t_start]
     if not pairs:
-        raise RuntimeError("no poses arrived: the pipeline did not track (see the service logs above)")
+        raise RuntimeError(
+            "no poses arrived: the pipeline did not track (see the service logs above)"
+        )
     lat = np.array([v for _, v in pairs])
     thirds = np.array_split(lat, 3)
     return {

@@ -115,7 +115,14 @@ class PatientMapping:
     @property
     def R_patient_from_box(self) -> FloatArray:
         rx, ry, rz = np.radians(self.rotation_deg)
-        cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+        cx, sx, cy, sy, cz, sz = (
+            np.cos(rx),
+            np.sin(rx),
+            np.cos(ry),
+            np.sin(ry),
+            np.cos(rz),
+            np.sin(rz),
+        )
         Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
         Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
         Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
@@ -123,7 +130,8 @@ class PatientMapping:
 
     def to_patient(self, p_box_mm: FloatArray) -> FloatArray:
         p = np.asarray(p_box_mm, dtype=np.float64)
-        return self.scale * p @ self.R_patient_from_box.T + self.offset_mm  # type: ignore[no-any-return]
+        out: FloatArray = self.scale * p @ self.R_patient_from_box.T + self.offset_mm
+        return out
 
 
 @dataclass(frozen=True)
@@ -192,7 +200,9 @@ class _Fields:
     def number(self, key: str, lo: float, hi: float, default: float | None = None) -> float:
         if key not in self.t:
             if default is None:
-                raise ConfigError(f"{self.source}: {self._name(key)} is missing; add a number in {lo}-{hi}")
+                raise ConfigError(
+                    f"{self.source}: {self._name(key)} is missing; add a number in {lo}-{hi}"
+                )
             return default
         v = self.t[key]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
@@ -209,7 +219,9 @@ class _Fields:
             raise self.fail(key, v, f"an integer in {lo}-{hi}")
         return int(v)
 
-    def text(self, key: str, default: str | None = None, pattern: re.Pattern[str] | None = None) -> str:
+    def text(
+        self, key: str, default: str | None = None, pattern: re.Pattern[str] | None = None
+    ) -> str:
         if key not in self.t and default is not None:
             return default
         v = self.t.get(key)
@@ -275,8 +287,10 @@ def _parse_intrinsics(f: _Fields, base_dir: Path | None) -> CameraModel:
         if f.has("fov_deg"):
             return PinholeModel.from_fov(w, h, f.number("fov_deg", 1.0, 179.0))
         dist = f.t.get("dist", [])
-        if not isinstance(dist, list) or len(dist) > 8 or not all(
-            isinstance(x, int | float) and math.isfinite(x) for x in dist
+        if (
+            not isinstance(dist, list)
+            or len(dist) > 8
+            or not all(isinstance(x, int | float) and math.isfinite(x) for x in dist)
         ):
             raise f.fail("dist", dist, "a list of up to 8 numbers (k1, k2, p1, p2, k3, ...)")
         return PinholeModel(
@@ -290,7 +304,9 @@ def _parse_intrinsics(f: _Fields, base_dir: Path | None) -> CameraModel:
             rel = Path(f.text("file"))
             path = rel if rel.is_absolute() or base_dir is None else base_dir / rel
             if not path.exists():
-                raise ConfigError(f"{f.source}: {f.where}.file = {str(rel)!r}: {path} does not exist")
+                raise ConfigError(
+                    f"{f.source}: {f.where}.file = {str(rel)!r}: {path} does not exist"
+                )
             return load_ocamcalib(path)
         f.unknown({"model", "width_px", "height_px", "ss", "invpol", "center_row_px",
                    "center_col_px", "affine_cde"})  # fmt: skip
@@ -344,7 +360,9 @@ def _hsv(f: _Fields, key: str) -> tuple[int, int, int]:
     return (int(v[0]), int(v[1]), int(v[2]))
 
 
-def parse_box(data: Mapping[str, Any], source: str = "<memory>", base_dir: Path | None = None) -> Box:
+def parse_box(
+    data: Mapping[str, Any], source: str = "<memory>", base_dir: Path | None = None
+) -> Box:
     """Validate a parsed box document and build a ``Box``."""
     top = _Fields(data, "", source)
     top.unknown({"box", "cameras", "instruments", "workspace", "patient"})
@@ -366,8 +384,12 @@ def parse_box(data: Mapping[str, Any], source: str = "<memory>", base_dir: Path 
         pose = cf.sub("pose")
         assert intr is not None and pose is not None
         cameras.append(
-            Camera(cam_id, _parse_intrinsics(intr, base_dir), _parse_pose(pose),
-                   cf.number("fps", 1.0, 1000.0, default=30.0))  # fmt: skip
+            Camera(
+                cam_id,
+                _parse_intrinsics(intr, base_dir),
+                _parse_pose(pose),
+                cf.number("fps", 1.0, 1000.0, default=30.0),
+            )  # fmt: skip
         )
     if len(cameras) < 2:
         raise ConfigError(f"{source}: only {len(cameras)} camera; triangulation needs at least 2")
@@ -398,7 +420,9 @@ def parse_box(data: Mapping[str, Any], source: str = "<memory>", base_dir: Path 
     ws.unknown({"min_mm", "max_mm"})
     ws_min, ws_max = ws.vector("min_mm", 3), ws.vector("max_mm", 3)
     if np.any(ws_min >= ws_max):
-        raise ConfigError(f"{source}: workspace.min_mm {list(ws_min)} must be below max_mm {list(ws_max)}")
+        raise ConfigError(
+            f"{source}: workspace.min_mm {list(ws_min)} must be below max_mm {list(ws_max)}"
+        )
     pat = top.sub("patient", optional=True)
     patient = PatientMapping()
     if pat is not None:
@@ -494,8 +518,9 @@ def write_box(box: Box, path: str | Path, backup: bool = True) -> Path | None:
     saved: Path | None = None
     if backup and p.exists():
         n = 1
-        while (saved := p.with_name(f"{p.name}.bak-{n}")).exists():
+        while p.with_name(f"{p.name}.bak-{n}").exists():
             n += 1
+        saved = p.with_name(f"{p.name}.bak-{n}")
         shutil.copy2(p, saved)
     tmp = p.with_name(p.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")

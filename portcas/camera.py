@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from portcas.errors import ConfigError
 
@@ -58,8 +58,11 @@ def _as_points(a: object, width: int, name: str) -> FloatArray:
 class CameraModel(Protocol):
     """Intrinsic model: pixels <-> unit rays in the camera frame."""
 
-    width_px: int
-    height_px: int
+    @property
+    def width_px(self) -> int: ...
+
+    @property
+    def height_px(self) -> int: ...
 
     def pixel_to_ray(self, uv_px: FloatArray) -> FloatArray:
         """(N, 2) pixels -> (N, 3) unit rays in the camera frame."""
@@ -162,7 +165,8 @@ class PinholeModel:
         )
         xy = self._undistort(xyd)
         rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        out: FloatArray = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        return out
 
     def project(self, xyz_cam: FloatArray) -> FloatArray:
         p = _as_points(xyz_cam, 3, "xyz_cam")
@@ -220,12 +224,14 @@ class OCamCalibModel:
         rho = np.hypot(xp, yp)
         zp = np.polynomial.polynomial.polyval(rho, np.asarray(self.ss))
         v = np.stack([xp, yp, zp], axis=1)
-        return v / np.linalg.norm(v, axis=1, keepdims=True)
+        out: FloatArray = v / np.linalg.norm(v, axis=1, keepdims=True)
+        return out
 
     def pixel_to_ray(self, uv_px: FloatArray) -> FloatArray:
         uv = _as_points(uv_px, 2, "uv_px")
         ocam = self._ocam_cam2world(uv[:, 1], uv[:, 0])
-        return ocam @ _OURS_FROM_OCAM.T
+        out: FloatArray = ocam @ _OURS_FROM_OCAM.T
+        return out
 
     def _rho_for_ratio(self, m: FloatArray) -> FloatArray:
         """Solve P(rho) = m * rho for rho > 0, where m = z_ocam / |xy|; vectorised Newton."""
@@ -244,7 +250,8 @@ class OCamCalibModel:
             rho = rho - step
             if np.nanmax(np.abs(step), initial=0.0) < 1e-10:
                 break
-        return rho
+        out: FloatArray = np.asarray(rho, dtype=np.float64)
+        return out
 
     def project(self, xyz_cam: FloatArray) -> FloatArray:
         p = _as_points(xyz_cam, 3, "xyz_cam")
@@ -294,7 +301,9 @@ def load_ocamcalib(path: str | Path) -> OCamCalibModel:
         text = p.read_text(encoding="utf-8", errors="replace")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read OCamCalib file: {exc.strerror}") from None
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    lines = [
+        ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")
+    ]
     if len(lines) < 5:
         raise ConfigError(
             f"{p}: expected 5 data lines (ss, invpol, centre, affine, size); found {len(lines)}. "
@@ -307,9 +316,13 @@ def load_ocamcalib(path: str | Path) -> OCamCalibModel:
     size = _numbers(lines[4], p, "the image size")
     n_ss, n_inv = int(ss_line[0]), int(inv_line[0])
     if len(ss_line) != n_ss + 1 or n_ss < 2:
-        raise ConfigError(f"{p}: direct polynomial says {n_ss} coefficients, has {len(ss_line) - 1}")
+        raise ConfigError(
+            f"{p}: direct polynomial says {n_ss} coefficients, has {len(ss_line) - 1}"
+        )
     if len(inv_line) != n_inv + 1:
-        raise ConfigError(f"{p}: inverse polynomial says {n_inv} coefficients, has {len(inv_line) - 1}")
+        raise ConfigError(
+            f"{p}: inverse polynomial says {n_inv} coefficients, has {len(inv_line) - 1}"
+        )
     if len(centre) != 2 or len(affine) != 3 or len(size) != 2:
         raise ConfigError(f"{p}: centre needs 2 numbers, affine 3, image size 2")
     height, width = int(size[0]), int(size[1])
@@ -365,7 +378,7 @@ def save_ocamcalib(model: OCamCalibModel, path: str | Path) -> None:
 
 
 def look_at_rotation(
-    position_mm: Sequence[float], target_mm: Sequence[float], up: Sequence[float] = (0, 0, 1)
+    position_mm: ArrayLike, target_mm: ArrayLike, up: ArrayLike = (0, 0, 1)
 ) -> FloatArray:
     """``R_box_from_cam`` of a camera at ``position_mm`` looking at ``target_mm``.
 

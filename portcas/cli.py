@@ -19,12 +19,28 @@ from portcas.errors import PortcasError
 # name -> (module, one-line help, extra that provides its dependencies)
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "router": ("portcas.commands.router", "run a zenoh router (the laptop's hub)", ""),
-    "segmenter": ("services.segmenter.cli", "segment coloured markers from one camera", "segmenter"),
-    "triangulator": ("services.triangulator.cli", "triangulate markers across cameras", "triangulator"),
+    "segmenter": (
+        "services.segmenter.cli",
+        "segment coloured markers from one camera",
+        "segmenter",
+    ),
+    "triangulator": (
+        "services.triangulator.cli",
+        "triangulate markers across cameras",
+        "triangulator",
+    ),
     "filter": ("services.filter.cli", "Kalman-filter raw tip positions into poses", "filter"),
-    "virtualbox": ("services.virtualbox.cli", "publish the virtual box's ground truth", "segmenter"),
+    "virtualbox": (
+        "services.virtualbox.cli",
+        "publish the virtual box's ground truth",
+        "segmenter",
+    ),
     "simulator": ("services.simulator.cli", "soft-body cholecystectomy simulator", "simulator"),
-    "input": ("services.simulator.input_cli", "keyboard / pedal input for tool, jaw and energy", ""),
+    "input": (
+        "services.simulator.input_cli",
+        "keyboard / pedal input for tool, jaw and energy",
+        "",
+    ),
     "demo": ("portcas.commands.demo", "run the whole pipeline on the virtual box", "all"),
     "status": ("portcas.commands.status", "list live services, rates and errors", ""),
     "layout": ("portcas.commands.layout", "camera-layout condition number (paper Fig. 7)", ""),
@@ -34,7 +50,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "deploy": ("deploy.cli", "install systemd units and configs on a device", ""),
     "certs": ("portcas.commands.certs", "create a CA and per-device certificates", "security"),
     "record": ("services.recorder.record_cli", "record every topic of a box to MCAP", "recorder"),
-    "replay": ("services.recorder.replay_cli", "replay an MCAP recording with its timing", "recorder"),
+    "replay": (
+        "services.recorder.replay_cli",
+        "replay an MCAP recording with its timing",
+        "recorder",
+    ),
 }
 
 
@@ -44,7 +64,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         description="PortCAS: camera-tracked laparoscopic trainer (zenoh services + simulator).",
     )
     parser.add_argument("--version", action="version", version=f"portcas {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (stderr)")
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more log output (stderr)"
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text, _extra) in COMMANDS.items():

@@ -64,7 +64,9 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, box_id: bool = True) ->
                    help=f"router/peer endpoint to connect to (repeatable; default {DEFAULT_ROUTER})")  # fmt: skip
     g.add_argument("--listen", action="append", metavar="ENDPOINT", default=[],
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7448 (repeatable)")  # fmt: skip
-    g.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh mode (default peer)")
+    g.add_argument(
+        "--mode", choices=("peer", "client"), default="peer", help="zenoh mode (default peer)"
+    )
     g.add_argument("--scouting", action="store_true",
                    help="enable multicast scouting (LANs and test namespaces only)")  # fmt: skip
     g.add_argument("--zenoh-config", type=Path, metavar="JSON5",
@@ -114,7 +116,9 @@ def build_config(s: ZenohSettings) -> Any:
         retry = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
         conf.insert_json5("connect/retry", json.dumps(retry))
         if s.mode == "peer":
-            conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": 0}))
+            conf.insert_json5(
+                "connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": 0})
+            )
             conf.insert_json5("connect/exit_on_failure",
                               json.dumps({"router": False, "peer": False, "client": True}))  # fmt: skip
     return conf
@@ -124,7 +128,7 @@ def open_session(s: ZenohSettings) -> Any:
     import zenoh
 
     try:
-        session = zenoh.open(build_config(s))
+        session: Any = zenoh.open(build_config(s))
     except ConfigError:
         raise
     except Exception as exc:
@@ -196,8 +200,12 @@ class Node:
         self.service = service
         self.box_id = box_id
         self.settings = settings
-        self.node_id = node_id or f"{socket.gethostname()[:16]}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
-        self.node_id = "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in self.node_id)[:32]
+        self.node_id = (
+            node_id or f"{socket.gethostname()[:16]}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
+        )
+        self.node_id = "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in self.node_id)[
+            :32
+        ]
         self.started_ns = time.time_ns()
         self.counters: dict[str, int] = {"received": 0, "rejected": 0, "published": 0}
         self.rates: dict[str, RateMeter] = {}
@@ -222,7 +230,9 @@ class Node:
             wire.key_stats(self.box_id, self.service, self.node_id), self._reply_stats
         )
         self._stack.callback(q.undeclare)
-        log.info("%s %s up (box %s, zid %s)", self.service, self.node_id, self.box_id, self.session.zid())
+        log.info(
+            "%s %s up (box %s, zid %s)", self.service, self.node_id, self.box_id, self.session.zid()
+        )
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -247,7 +257,11 @@ class Node:
         import zenoh
 
         if handler is None:
-            handler = zenoh.handlers.RingChannel(ring) if ring else zenoh.handlers.FifoChannel(fifo or 256)
+            handler = (
+                zenoh.handlers.RingChannel(ring)
+                if ring
+                else zenoh.handlers.FifoChannel(fifo or 256)
+            )
         return self._declared(self.session.declare_subscriber(key, handler))
 
     def queryable(self, key: str, handler: Callable[[Any], None]) -> Any:
@@ -267,7 +281,7 @@ class Node:
         text = f"{key}: {reason}" if key else str(reason)
         with self._lock:
             self.counters["rejected"] = self.counters.get("rejected", 0) + 1
-            self.last_error = text[:wire.MAX_STR]
+            self.last_error = text[: wire.MAX_STR]
             now = time.monotonic()
             if now - self._reject_log_t >= 1.0:
                 extra = f" (+{self._reject_suppressed} more)" if self._reject_suppressed else ""
@@ -301,7 +315,9 @@ class Node:
             )  # fmt: skip
 
     def _reply_stats(self, query: Any) -> None:
-        query.reply(wire.key_stats(self.box_id, self.service, self.node_id), wire.encode(self.stats()))
+        query.reply(
+            wire.key_stats(self.box_id, self.service, self.node_id), wire.encode(self.stats())
+        )
 
 
 def query_stats(session: Any, box_id: str = "*", timeout_s: float = 1.0) -> list[wire.Stats]:

@@ -147,9 +147,16 @@ def _opt_int(d: Mapping[str, Any], key: str, cls: str) -> int:
     return _int(d, key, cls)
 
 
-def _float(d: Mapping[str, Any], key: str, cls: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+def _float(
+    d: Mapping[str, Any], key: str, cls: str, lo: float = -math.inf, hi: float = math.inf
+) -> float:
     v = _field(d, key, cls)
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not lo <= v <= hi:
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, int | float)
+        or not math.isfinite(v)
+        or not lo <= v <= hi
+    ):
         raise WireFormatError(f"{cls}.{key} = {v!r:.60}: expected a finite number in {lo}..{hi}")
     return float(v)
 
@@ -189,8 +196,10 @@ def _vec(d: Mapping[str, Any], key: str, cls: str, n: int, lim: float = MAX_ABS_
 
 def _names(d: Mapping[str, Any], key: str, cls: str) -> tuple[str, ...]:
     v = _field(d, key, cls)
-    if not isinstance(v, list | tuple) or len(v) > MAX_ITEMS or not all(
-        isinstance(x, str) and _NAME_RE.match(x) for x in v
+    if (
+        not isinstance(v, list | tuple)
+        or len(v) > MAX_ITEMS
+        or not all(isinstance(x, str) and _NAME_RE.match(x) for x in v)
     ):
         raise WireFormatError(f"{cls}.{key}: expected a list of names")
     return tuple(v)
@@ -604,7 +613,9 @@ def encode(msg: Message) -> bytes:
     return data
 
 
-def unpack(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD_BYTES) -> dict[str, Any]:
+def unpack(
+    payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD_BYTES
+) -> dict[str, Any]:
     """Bounded msgpack decode of a PortCAS map (checks size, nesting and ``v`` before anything)."""
     n = len(payload)
     if n > max_bytes:

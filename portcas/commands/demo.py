@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from portcas import wire
+from portcas.errors import WireFormatError
 
 log = logging.getLogger("portcas.demo")
 
@@ -29,14 +30,22 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="stop after S seconds (default: run until Ctrl-C)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
     p.add_argument("--box", type=Path, default=None, help="box file (default: the built-in box)")
-    p.add_argument("--trajectory", default="reach", help="virtual-box trajectory: grid, reach, circle, file:CSV")
+    p.add_argument(
+        "--trajectory",
+        default="reach",
+        help="virtual-box trajectory: grid, reach, circle, file:CSV",
+    )
     p.add_argument("--method", choices=("lsq", "paper"), default="lsq", help="triangulation method")
-    p.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
+    p.add_argument(
+        "--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)"
+    )
     p.add_argument("--no-sim", action="store_true", help="tracking only, without the simulator")
     p.add_argument("--gui", action="store_true", help="show the simulator in a pybullet window")
     p.add_argument("--script", choices=("none", "expert", "careless"), default="expert",
                    help="scripted tool/jaw/energy inputs the simulator plays (default expert)")  # fmt: skip
-    p.add_argument("--report", type=Path, default=None, help="directory for the simulator's session report")
+    p.add_argument(
+        "--report", type=Path, default=None, help="directory for the simulator's session report"
+    )
 
 
 @dataclass
@@ -109,13 +118,13 @@ class DemoMonitor:
             elif kind == "sim/event":
                 e = wire.decode(payload, wire.SimEvent)
                 self.events.append(f"{e.sim_time_s:6.1f}s {e.kind}:{e.name} {e.message}")
-        except wire.WireFormatError:
+        except WireFormatError:
             # Alive/stats keys and malformed payloads are not part of the live view.
             self.rejected += 1
 
     def summary(self) -> dict[str, Any]:
         now = time.time()
-        errs = {k: np.asarray(v[len(v) // 5:]) for k, v in self.error_mm.items() if v}
+        errs = {k: np.asarray(v[len(v) // 5 :]) for k, v in self.error_mm.items() if v}
         lat = np.asarray(self.stages["pose"].latency_ms) if "pose" in self.stages else np.zeros(0)
         return {
             "rates_hz": {k: round(s.rate_hz(now), 1) for k, s in self.stages.items()},
@@ -124,8 +133,12 @@ class DemoMonitor:
                 "p99": round(float(np.percentile(lat, 99)), 2) if lat.size else None,
             },
             "error_mm": {
-                k: {"median": round(float(np.median(v)), 3), "p95": round(float(np.percentile(v, 95)), 3),
-                    "n": int(v.size)} for k, v in errs.items()
+                k: {
+                    "median": round(float(np.median(v)), 3),
+                    "p95": round(float(np.percentile(v, 95)), 3),
+                    "n": int(v.size),
+                }
+                for k, v in errs.items()
             },  # fmt: skip
             "status": dict(self.status),
             "sim": dict(self.sim),
@@ -152,8 +165,8 @@ def _line(summary: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from portcas.box import load_box
-    from portcas.session import ZenohSettings, install_sigterm, session_scope
     from portcas.commands.launch import start_tracking
+    from portcas.session import ZenohSettings, install_sigterm, session_scope
     from services.virtualbox.trajectory import parse_trajectory
 
     install_sigterm()
@@ -163,7 +176,12 @@ def run(args: argparse.Namespace) -> int:
     endpoint = pipe.endpoint
     try:
         if not args.no_sim:
-            sim = ["simulator", *(["--box", str(args.box)] if args.box else []), "--connect", endpoint]
+            sim = [
+                "simulator",
+                *(["--box", str(args.box)] if args.box else []),
+                "--connect",
+                endpoint,
+            ]
             if args.gui:
                 sim.append("--gui")
             if args.script != "none":

@@ -7,6 +7,7 @@ import json
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 from portcas.errors import ConfigError
 from portcas.session import install_sigterm
@@ -22,14 +23,16 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scouting", action="store_true", help="answer multicast scouting (LAN only)")
 
 
-def build_router_config(args: argparse.Namespace) -> object:
+def build_router_config(args: argparse.Namespace) -> Any:
     import zenoh
 
     if args.zenoh_config is not None:
         try:
             conf = zenoh.Config.from_file(str(args.zenoh_config))
         except Exception as exc:  # zenoh raises ZError for any config problem
-            raise ConfigError(f"{args.zenoh_config}: not a valid zenoh JSON5 config: {exc}") from None
+            raise ConfigError(
+                f"{args.zenoh_config}: not a valid zenoh JSON5 config: {exc}"
+            ) from None
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.scouting)))
@@ -48,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     install_sigterm()
     conf = build_router_config(args)
     try:
-        session = zenoh.open(conf)
+        session: Any = zenoh.open(conf)
     except Exception as exc:
         raise ConfigError(f"cannot start the router ({exc}); is the port already in use?") from None
     try:

@@ -14,8 +14,8 @@ import time
 from typing import Any
 
 from portcas import wire
+from portcas.errors import WireFormatError
 from portcas.session import add_zenoh_arguments, settings_from_args
-
 
 TRIANGULATOR_SETTINGS = frozenset({"method", "window_ms", "outlier_px", "box_source"})
 
@@ -75,7 +75,7 @@ def _collector(into: dict[str, dict[str, Any]]) -> Any:
     def on_sample(sample: Any) -> None:
         try:
             st = wire.decode(sample.payload.to_bytes(), wire.SimState)
-        except wire.WireFormatError:
+        except WireFormatError:
             return
         into[st.box] = {
             "phase": st.phase, "criteria": st.criteria, "score": st.score,

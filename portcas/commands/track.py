@@ -34,7 +34,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="a camera's video file or image folder (repeat for each camera, >= 2)")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="CSV file to write")
     p.add_argument("--method", choices=("lsq", "paper"), default="lsq", help="triangulation method")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate of image folders (default 30)")
+    p.add_argument(
+        "--fps", type=float, default=30.0, help="frame rate of image folders (default 30)"
+    )
     p.add_argument("--no-filter", action="store_true", help="write raw triangulations only")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
@@ -46,7 +48,9 @@ def parse_sources(items: list[str], camera_ids: tuple[str, ...]) -> dict[str, st
         if not sep or not path:
             raise ConfigError(f"--source {item!r}: expected CAM=PATH, e.g. cam0=videos/cam0.mp4")
         if cam not in camera_ids:
-            raise ConfigError(f"--source {item!r}: camera {cam!r} is not in the box ({', '.join(camera_ids)})")
+            raise ConfigError(
+                f"--source {item!r}: camera {cam!r} is not in the box ({', '.join(camera_ids)})"
+            )
         if cam in out:
             raise ConfigError(f"--source: camera {cam!r} given twice")
         out[cam] = path
@@ -104,7 +108,9 @@ def run(args: argparse.Namespace) -> int:
                             continue
                         p, status = raw, "raw"
                     else:
-                        out = bank.step(inst, t_ns, raw if ok else None, tri.cov_mm2[k] if ok else None)
+                        out = bank.step(
+                            inst, t_ns, raw if ok else None, tri.cov_mm2[k] if ok else None
+                        )
                         if not np.all(np.isfinite(out.p_mm)):
                             continue
                         p, status = out.p_mm, out.status
@@ -116,7 +122,12 @@ def run(args: argparse.Namespace) -> int:
                 n_frames += 1
                 if time.monotonic() - last_progress > 1.0:
                     last_progress = time.monotonic()
-                    print(f"\rtrack: {n_frames} frame sets, {n_rows} rows", end="", file=sys.stderr, flush=True)
+                    print(
+                        f"\rtrack: {n_frames} frame sets, {n_rows} rows",
+                        end="",
+                        file=sys.stderr,
+                        flush=True,
+                    )
     finally:
         for s in opened:
             s.close()

@@ -83,10 +83,14 @@ def test_ocamcalib_camera_from_file_relative_to_box(tmp_path: Path) -> None:
     shutil.copy(fixture / "calib_results_640x480.txt", tmp_path / "cam0.txt")
     from portcas.box import default_box_path
 
-    text = default_box_path().read_text().replace(
-        'model = "pinhole"\nwidth_px = 1280\nheight_px = 720\nfov_deg = 70.0',
-        'model = "ocamcalib"\nfile = "cam0.txt"',
-        1,
+    text = (
+        default_box_path()
+        .read_text()
+        .replace(
+            'model = "pinhole"\nwidth_px = 1280\nheight_px = 720\nfov_deg = 70.0',
+            'model = "ocamcalib"\nfile = "cam0.txt"',
+            1,
+        )
     )
     (tmp_path / "box.toml").write_text(text)
     box = load_box(tmp_path / "box.toml")

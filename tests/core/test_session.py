@@ -98,8 +98,11 @@ def test_fetch_box_reads_the_config_queryable(router: str) -> None:
     box = load_box()
     s = ZenohSettings(connect=(router,))
     with Node("triangulator", "box1", s) as node:
+
         def serve(query: object) -> None:
-            query.reply(wire.key_config_box("box1"), wire.encode(wire.BoxConfig("box1", dump_box(box))))  # type: ignore[attr-defined]
+            query.reply(
+                wire.key_config_box("box1"), wire.encode(wire.BoxConfig("box1", dump_box(box)))
+            )  # type: ignore[attr-defined]
 
         node.queryable(wire.key_config_box("box1"), serve)
         with session_scope(s) as probe:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import msgpack
@@ -29,17 +30,40 @@ def test_every_message_round_trips() -> None:
     """encode -> decode gives the same values for every message type."""
     cov = np.diag([0.01, 0.02, 0.03])
     msgs: list[wire.Message] = [
-        wire.Markers("box1", "cam0", 1, 2, 640, 480,
-                     (wire.MarkerDetection("left", np.array([1.0, 2.0]), 3.0, 0.9),), 5),  # fmt: skip
+        wire.Markers(
+            "box1",
+            "cam0",
+            1,
+            2,
+            640,
+            480,
+            (wire.MarkerDetection("left", np.array([1.0, 2.0]), 3.0, 0.9),),
+            5,
+        ),  # fmt: skip
         wire.Raw("box1", "left", 1, 2, np.array([1.0, 2, 3]), cov, 0.2, ("cam0", "cam2")),
-        wire.Pose("box1", "left", 1, 2, np.ones(3), np.zeros(3), cov, np.array([0, 0, 1.0]), "predicting"),
+        wire.Pose(
+            "box1", "left", 1, 2, np.ones(3), np.zeros(3), cov, np.array([0, 0, 1.0]), "predicting"
+        ),
         wire.Truth("box1", "right", 5, np.array([0.0, 1, 2])),
         wire.Input("box1", "left", 1, 1, "hook", False, True, "cvs_timeout"),
         wire.SimEvent("box1", 1, 1, 0.5, "error", "clip_before_cvs", "major", "clip before CVS"),
-        wire.SimState("box1", 1, 1, 0.5, "dissection", {"triangle_cleared": False}, 10.0, 1, 0,
-                      {"left": wire.ToolState("grasper", np.zeros(3), True, False, True)}, {"path_mm": 3.0}),  # fmt: skip
+        wire.SimState(
+            "box1",
+            1,
+            1,
+            0.5,
+            "dissection",
+            {"triangle_cleared": False},
+            10.0,
+            1,
+            0,
+            {"left": wire.ToolState("grasper", np.zeros(3), True, False, True)},
+            {"path_mm": 3.0},
+        ),  # fmt: skip
         wire.BoxConfig("box1", "[box]\nid='box1'\n"),
-        wire.Stats("box1", "filter", "n1", "pi", 10, 5, {"received": 1}, {"received": 30.0}, "", {"a": "b"}),
+        wire.Stats(
+            "box1", "filter", "n1", "pi", 10, 5, {"received": 1}, {"received": 30.0}, "", {"a": "b"}
+        ),
     ]
     for msg in msgs:
         back = wire.decode(wire.encode(msg), type(msg))
@@ -53,9 +77,18 @@ def test_every_message_round_trips() -> None:
         (_pack([1, 2, 3]), "map"),
         (_pack({"v": 2}), "version"),
         (_pack(_markers(t_ns="soon")), "t_ns"),
-        (_pack(_markers(markers=[{"inst": "left", "uv_px": [math.nan, 1.0], "area_px": 3.0}])), "finite"),
-        (_pack(_markers(markers=[{"inst": "left", "uv_px": [1300.0, 1.0], "area_px": 3.0}])), "outside"),
-        (_pack(_markers(markers=[{"inst": "left", "uv_px": ["a", 1.0], "area_px": 3.0}])), "numbers"),
+        (
+            _pack(_markers(markers=[{"inst": "left", "uv_px": [math.nan, 1.0], "area_px": 3.0}])),
+            "finite",
+        ),
+        (
+            _pack(_markers(markers=[{"inst": "left", "uv_px": [1300.0, 1.0], "area_px": 3.0}])),
+            "outside",
+        ),
+        (
+            _pack(_markers(markers=[{"inst": "left", "uv_px": ["a", 1.0], "area_px": 3.0}])),
+            "numbers",
+        ),
         (_pack(_markers(cam="../etc")), "cam"),
         (_pack(_markers(width_px=True)), "width_px"),
         (b"\x91" * 5000, "msgpack|map"),
@@ -98,7 +131,11 @@ def test_pose_rejects_unknown_status_and_non_unit_shaft() -> None:
 
 
 def test_keys_and_parse_key_agree() -> None:
-    assert wire.parse_key(wire.key_markers("box1", "cam2")) == {"box": "box1", "kind": "markers", "cam": "cam2"}
+    assert wire.parse_key(wire.key_markers("box1", "cam2")) == {
+        "box": "box1",
+        "kind": "markers",
+        "cam": "cam2",
+    }
     assert wire.parse_key(wire.key_pose("b", "left"))["inst"] == "left"
     assert wire.parse_key(wire.key_alive("b", "filter", "n1"))["service"] == "filter"
     with pytest.raises(WireFormatError):
@@ -112,7 +149,5 @@ def test_keys_and_parse_key_agree() -> None:
 def test_random_bytes_never_escape_as_other_errors(data: bytes) -> None:
     """Any byte string either decodes or raises WireFormatError, for every message type."""
     for cls in (wire.Markers, wire.Raw, wire.Pose, wire.Input, wire.SimState, wire.Stats):
-        try:
+        with contextlib.suppress(WireFormatError):
             wire.decode(data, cls)
-        except WireFormatError:
-            pass

@@ -64,7 +64,7 @@ def test_virtual_frames_to_pose_within_1_mm_of_truth() -> None:
                 s.undeclare()
     for inst, errs in errors.items():
         assert len(errs) >= 60, f"{inst}: only {len(errs)} poses arrived"
-        e = np.asarray(errs[len(errs) // 3:])
+        e = np.asarray(errs[len(errs) // 3 :])
         assert float(np.median(e)) < 1.0, f"{inst}: median error {np.median(e):.3f} mm"
         assert float(np.percentile(e, 95)) < 1.5
     assert {"segmenter", "triangulator", "filter", "virtualbox"} <= services
