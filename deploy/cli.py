@@ -39,6 +39,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="how services join: client = all through the router (default with a router), "
                         "peer = meshed peers + router, scouting = multicast, no endpoints (default "
                         "without a router)")  # fmt: skip
+    i.add_argument("--zenoh-file", type=Path, metavar="JSON5",
+                   help="install this zenoh client config (e.g. TLS / credentials from deploy/security) "
+                        "as /etc/portcas/zenoh-client.json5")  # fmt: skip
     i.add_argument("--add", action="append", default=[], metavar="SERVICE",
                    choices=("router", "triangulator", "filter", "simulator", "virtualbox"),
                    help="also install SERVICE on this device (repeatable), e.g. triangulator on the laptop")  # fmt: skip
@@ -89,6 +92,7 @@ def _options(args: argparse.Namespace) -> object:
         box_file=args.box,
         box_id=box_id,
         zenoh=args.zenoh,
+        zenoh_file=args.zenoh_file,
         extra_args=extra,
     )
 

@@ -62,6 +62,7 @@ class InstallOptions:
     box_file: Path | None = None
     box_id: str | None = None
     zenoh: str | None = None
+    zenoh_file: Path | None = None
     extra_args: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -96,6 +97,10 @@ class InstallOptions:
             raise ConfigError(
                 f"--zenoh {self.zenoh} needs --router ENDPOINT (no router on this device)"
             )
+        if self.zenoh_file is not None and not self.zenoh_file.is_file():
+            raise ConfigError(f"--zenoh-file {self.zenoh_file}: no such file")
+        if self.zenoh_file is not None and self.zenoh not in (None, "client"):
+            raise ConfigError("--zenoh-file replaces the client config; use it with --zenoh client")
         if not self.portcas_exec.is_absolute():
             raise ConfigError(f"--exec {self.portcas_exec}: systemd needs an absolute path")
         if not re.match(r"^[a-z_][a-z0-9_-]{0,31}$", self.user):
@@ -149,6 +154,8 @@ def zenoh_mode(opts: InstallOptions) -> str:
     """``--zenoh``, else client mode when a router is known, else multicast scouting."""
     if opts.zenoh is not None:
         return opts.zenoh
+    if opts.zenoh_file is not None:
+        return "client"
     return "client" if router_endpoint(opts) is not None else "scouting"
 
 
@@ -209,6 +216,10 @@ def plan(opts: InstallOptions) -> list[PlannedFile]:
     endpoint = router_endpoint(opts) or LOCAL_ROUTER
     for name in ("client", "peer"):
         text = _template(f"zenoh/{name}.json5").replace("@ROUTER@", endpoint)
+        if name == "client" and opts.zenoh_file is not None:
+            text = (
+                opts.zenoh_file.read_text()
+            )  # e.g. a TLS / credentials config from deploy/security
         files.append(PlannedFile(ETC / f"zenoh-{name}.json5", text, 0o640, False, True))
     files.append(
         PlannedFile(

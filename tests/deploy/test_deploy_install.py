@@ -269,3 +269,15 @@ def test_units_are_hardened(tmp_path: Path) -> None:
     for line in ("User=portcas", "NoNewPrivileges=yes", "ProtectSystem=strict", "Restart=always",
                  "EnvironmentFile=/etc/portcas/filter.env"):  # fmt: skip
         assert line in text
+
+
+def test_zenoh_file_installs_a_secured_client_config(tmp_path: Path) -> None:
+    """--zenoh-file puts the given JSON5 in place of the client config, the units use it."""
+    secured = tmp_path / "pi-mtls.json5"
+    secured.write_text('{ mode: "client", connect: { endpoints: ["tls/192.168.1.10:7447"] } }\n')
+    root = tmp_path / "root"
+    install(root, "--role", "pi", "--zenoh-file", str(secured))
+    etc = root / "etc/portcas"
+    assert (etc / "zenoh-client.json5").read_text() == secured.read_text()
+    env = parse_env_file((etc / "filter.env").read_text())
+    assert env["PORTCAS_ZENOH"] == "--mode client --zenoh-config /etc/portcas/zenoh-client.json5"
