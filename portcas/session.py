@@ -42,7 +42,9 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 class ZenohSettings:
     """How a node joins the zenoh network."""
 
-    mode: str = "peer"
+    # None: the config file's mode (or peer without a file). Secured deployments use client mode:
+    # a zenoh router does not forward between peers, and peer-to-peer links bypass its ACL.
+    mode: str | None = None
     connect: tuple[str, ...] = (DEFAULT_ROUTER,)
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
@@ -50,7 +52,7 @@ class ZenohSettings:
     require_router: bool = False
 
     def __post_init__(self) -> None:
-        if self.mode not in ("peer", "client", "router"):
+        if self.mode is not None and self.mode not in ("peer", "client", "router"):
             raise ConfigError(f"zenoh mode {self.mode!r}; expected peer, client or router")
         for ep in (*self.connect, *self.listen):
             if "/" not in ep:
@@ -65,7 +67,10 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, box_id: bool = True) ->
     g.add_argument("--listen", action="append", metavar="ENDPOINT", default=[],
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7448 (repeatable)")  # fmt: skip
     g.add_argument(
-        "--mode", choices=("peer", "client"), default="peer", help="zenoh mode (default peer)"
+        "--mode",
+        choices=("peer", "client"),
+        default=None,
+        help="zenoh mode (default: the --zenoh-config file's, else peer)",
     )
     g.add_argument("--scouting", action="store_true",
                    help="enable multicast scouting (LANs and test namespaces only)")  # fmt: skip
@@ -103,7 +108,9 @@ def build_config(s: ZenohSettings) -> Any:
             raise ConfigError(f"{s.config_file}: not a valid zenoh JSON5 config: {exc}") from None
     else:
         conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(s.mode))
+    mode = s.mode or ("peer" if s.config_file is None else None)
+    if mode is not None:
+        conf.insert_json5("mode", json.dumps(mode))
     if s.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(s.connect)))
     if s.listen:
@@ -115,7 +122,7 @@ def build_config(s: ZenohSettings) -> Any:
         # Rejoin a restarted router within a fraction of a second (default backoff is ~4 s).
         retry = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
         conf.insert_json5("connect/retry", json.dumps(retry))
-        if s.mode == "peer":
+        if mode == "peer":
             conf.insert_json5(
                 "connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": 0})
             )
