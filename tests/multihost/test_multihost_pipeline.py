@@ -116,10 +116,10 @@ def test_delay_and_jitter_on_a_phone_link_loses_nothing_in_transit(pipeline: Pip
     assert r["markers"]["lost"] == 0
     assert r["markers"]["received"] >= 90
     assert r["marker_latency_ms"]["median"] >= r["other_camera_latency_ms"]["median"] + 30.0
-    # Instruments that do not need cam2 carry on at frame rate.
+    # Instruments that two other cameras see carry on at frame rate without the late one.
     baseline = pipeline.camera_sets(1.0)
     for inst, cams in baseline.items():
-        if PHONES[RELAYED_PHONE] not in cams:
+        if len(set(cams) - {PHONES[RELAYED_PHONE]}) >= 2:
             assert r["pose_tracking_rate_hz"][inst] >= 20.0, r
     counters = r["triangulator_counters"]
     assert counters.get("dropped_stale", 0) > 0, counters
