@@ -83,9 +83,14 @@ def test_nodes_count_rejects_and_answer_status(router: str) -> None:
         assert got[0] is None and got[1] is not None and got[1].p_mm.tolist() == [1, 1, 1]
         assert a.counters["rejected"] == 1 and a.counters["received"] == 2
         with session_scope(s) as probe:
-            time.sleep(0.3)
-            services = sorted(t["service"] for t in alive_tokens(probe, "box1"))
-            stats = {st.service: st for st in query_stats(probe, "box1")}
+            # Declarations reach a new session within a moment; on a loaded host, ask again.
+            deadline = time.monotonic() + 10.0
+            while True:
+                time.sleep(0.3)
+                services = sorted(t["service"] for t in alive_tokens(probe, "box1"))
+                stats = {st.service: st for st in query_stats(probe, "box1")}
+                if len(stats) == 2 or time.monotonic() > deadline:
+                    break
         assert services == ["filter", "triangulator"]
         assert stats["filter"].counters["rejected"] == 1
         assert "msgpack" in stats["filter"].last_error
