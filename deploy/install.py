@@ -135,7 +135,7 @@ def _template(name: str) -> str:
 def _unit_text(service: str, opts: InstallOptions) -> str:
     name = "portcas-segmenter@.service" if service == "segmenter" else f"portcas-{service}.service"
     return (
-        _template(f"units/{name}")
+        _template(f"systemd/{name}")
         .replace("@PORTCAS@", str(opts.portcas_exec))
         .replace("@USER@", opts.user)
     )
