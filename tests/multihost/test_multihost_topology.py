@@ -121,7 +121,8 @@ def test_pipeline_discovers_itself_by_scouting_without_endpoints(tmp_path: Path)
 def test_triangulator_and_filter_move_from_pi_to_laptop_with_nothing_else_changed(
     tmp_path: Path,
 ) -> None:
-    """Stop them on the Pi, install and start them on the laptop: tracking resumes, phones untouched."""
+    """Stop them on the Pi, install and start them on the laptop: tracking resumes, phones untouched;
+    then the laptop's simulator unit runs and shows up in status."""
     pl = build(tmp_path, relay=False)
     try:
         pl.wait_tracking(timeout_s=60.0)
@@ -143,5 +144,19 @@ def test_triangulator_and_filter_move_from_pi_to_laptop_with_nothing_else_change
         assert {k: len(pl.services[k].starts) for k in phone_services} == phone_services
         acc = pl.accuracy(duration_s=2.0)
         assert all(a["median_mm"] < 1.0 and a["poses"] >= 30 for a in acc.values()), acc
+        # The laptop's simulator unit joins the same box and reports the trainee's progress.
+        pl.lab.start("laptop", "portcas-simulator.service")
+        deadline = time.monotonic() + 60.0
+        sim: dict[str, object] = {}
+        box: dict[str, object] = {}
+        while time.monotonic() < deadline and not sim:
+            time.sleep(1.0)
+            box = pl.status()["boxes"]["box1"]
+            running = [s for s in box["services"] if s["service"] == "simulator"]  # type: ignore[index,union-attr]
+            if running and box["progress"] and running[0]["counters"].get("published", 0) > 0:
+                sim = running[0]
+        assert sim, f"no simulator publishing in status: {box}"
+        assert sim["host"] == "laptop"
+        assert box["progress"]["phase"]  # type: ignore[index]
     finally:
         pl.close()
