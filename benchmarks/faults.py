@@ -83,8 +83,11 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
         finally:
             pl.close()
     kill_recovery = {k: max(r["recovery_s"] for r in v) for k, v in kills.items()}
-    startup = {
-        k: round(max(r["recovery_s"] - r["restart_delay_s"] for r in v), 3)
+    breakdown = {
+        k: {
+            part: max(r[part] for r in v)
+            for part in ("restart_delay_s", "start_to_alive_s", "alive_to_output_s")
+        }
         for k, v in kills.items()
     }
     lost = {
@@ -106,7 +109,7 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
         "meets_target": not slow and router_recovery <= TARGET_S,
         "slower_than_target": slow,
         "kill_recovery_by_service_s": kill_recovery,
-        "startup_after_restart_s": startup,
+        "recovery_breakdown_s": breakdown,
         "lost_by_scenario": lost,
         "kill": kills,
         "router": routers,
@@ -115,5 +118,7 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
         "accuracy_mm": {i: round(a["median_mm"], 3) for i, a in accuracy.items()},
         "repeats": repeats,
         "notes": "recovery = kill -9 until every instrument is again triangulated from its usual "
-        "cameras and a tracking pose reaches the laptop; RestartSec=250ms as in the units",
+        "cameras and a tracking pose reaches the laptop; RestartSec=250ms as in the units; "
+        "breakdown: kill -> respawn, respawn -> liveliness token (imports, session), token -> "
+        "output (service initialisation, first frames)",
     }

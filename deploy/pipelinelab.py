@@ -243,9 +243,7 @@ class PipelineLab:
         t_kill = svc.kill9()
         t_start = svc.restarted_after(t_kill)
         if key == "virtualbox":
-            t_back = self.wait_for(
-                lambda: self.probe.since("truth", t_start), 15.0, "truth after restart"
-            )
+            self.wait_for(lambda: self.probe.since("truth", t_start), 15.0, "truth after restart")
             t_back = self.probe.since("truth", t_start)[0]["rx_ns"] / 1e9
         else:
             self.wait_for(
@@ -254,11 +252,18 @@ class PipelineLab:
             t_back = self.first_back(baseline, t_start)
         time.sleep(0.3)
         gaps = self.pose_gaps(t_kill - 0.5, t_back + 0.2)
+        # The restarted node's liveliness token: process start + imports + session open.
+        service = key.split("@", 1)[0]
+        alive = [a["rx_ns"] / 1e9 for a in self.probe.since("alive", t_start)
+                 if a["up"] and a["service"] == service and a["node_id"].startswith(f"{svc.host.name}-")]  # fmt: skip
+        t_alive = alive[0] if alive else float("nan")
         return {
             "service": key,
             "host": svc.host.name,
             "recovery_s": round(t_back - t_kill, 3),
             "restart_delay_s": round(t_start - t_kill, 3),
+            "start_to_alive_s": round(t_alive - t_start, 3),
+            "alive_to_output_s": round(t_back - t_alive, 3),
             "pose_gap_s": gaps,
             "lost_poses": self.missed(gaps),
         }
