@@ -252,64 +252,69 @@ class Physics:
         ]  # fmt: skip
 
     def _build_tools(self) -> None:
+        """Per instrument, tool kind and jaw state one kinematic body (fixed links only).
+
+        Jaws are drawn as two fixed links, open or closed; a jaw change swaps the body. Movable
+        (revolute) jaw links would put degrees of freedom into pybullet's deformable solve and
+        were measured to make every step with a deforming gallbladder ~15 times slower.
+        """
         pb, c = self.pb, self.c
         r_tip = float(to_m(self.materials.tool_tip_radius_mm))
         shaft_len = 0.28
-        self.tool_body: dict[tuple[str, str], int] = {}
-        self.n_tip_links: dict[tuple[str, str], int] = {}
+        self.tool_body: dict[tuple[str, str, bool], int] = {}
+        self.n_tip_links: dict[tuple[str, str, bool], int] = {}
         tip_rgba = {"grasper": [0.72, 0.72, 0.76, 1], "hook": [0.85, 0.85, 0.9, 1],
                     "clipper": [0.6, 0.62, 0.7, 1], "scissors": [0.8, 0.78, 0.7, 1]}  # fmt: skip
+        open_rad = float(np.radians(22.0))
         for inst in self.instruments:
             for kind in TOOL_KINDS:
-                col = (
-                    c.createCollisionShape(pb.GEOM_SPHERE, radius=r_tip)
-                    if self.materials.tool_collision
-                    else -1
-                )
-                shaft = c.createVisualShape(pb.GEOM_CYLINDER, radius=0.0026, length=shaft_len,
-                                            rgbaColor=[0.12, 0.12, 0.13, 1],
-                                            visualFramePosition=[0, 0, -shaft_len / 2 - 0.006])  # fmt: skip
-                links: dict[str, list[Any]] = {k: [] for k in ("vis", "pos", "type", "axis")}
-                if kind == "hook":
-                    tip = c.createVisualShape(pb.GEOM_CAPSULE, radius=0.0009, length=0.006,
-                                              rgbaColor=tip_rgba[kind], visualFramePosition=[0.002, 0, 0],
-                                              visualFrameOrientation=_quat_z_to(np.array([1.0, 0, 0])))  # fmt: skip
-                    links["vis"].append(tip)
-                    links["pos"].append([0, 0, 0])
-                    links["type"].append(pb.JOINT_FIXED)
-                    links["axis"].append([0, 0, 1])
-                else:
-                    # Two jaws hinged 10 mm behind the tip, opening about the x axis.
-                    half = {"grasper": [0.0018, 0.0007, 0.005], "clipper": [0.0026, 0.0008, 0.005],
-                            "scissors": [0.0009, 0.0005, 0.006]}[kind]  # fmt: skip
-                    for side in (1.0, -1.0):
-                        jaw = c.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=tip_rgba[kind],
-                                                  visualFramePosition=[0, side * half[1], half[2]])  # fmt: skip
-                        links["vis"].append(jaw)
-                        links["pos"].append([0, 0, -0.010])
-                        links["type"].append(pb.JOINT_REVOLUTE)
-                        links["axis"].append([1, 0, 0])
-                n = len(links["vis"])
-                body = c.createMultiBody(
-                    baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=shaft,
-                    basePosition=PARK_M, linkMasses=[0] * n, linkCollisionShapeIndices=[-1] * n,
-                    linkVisualShapeIndices=links["vis"], linkPositions=links["pos"],
-                    linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
-                    linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
-                    linkJointTypes=links["type"], linkJointAxis=links["axis"],
-                )  # fmt: skip
-                self.n_tip_links[(inst, kind)] = n
-                if n == 2:
-                    self._set_jaw(int(body), False)
-                self.tool_body[(inst, kind)] = int(body)
+                for closed in (False, True):
+                    col = (
+                        c.createCollisionShape(pb.GEOM_SPHERE, radius=r_tip)
+                        if self.materials.tool_collision
+                        else -1
+                    )
+                    shaft = c.createVisualShape(pb.GEOM_CYLINDER, radius=0.0026, length=shaft_len,
+                                                rgbaColor=[0.12, 0.12, 0.13, 1],
+                                                visualFramePosition=[0, 0, -shaft_len / 2 - 0.006])  # fmt: skip
+                    vis, pos, orn = [], [], []
+                    if kind == "hook":
+                        vis.append(c.createVisualShape(
+                            pb.GEOM_CAPSULE, radius=0.0009, length=0.006, rgbaColor=tip_rgba[kind],
+                            visualFramePosition=[0.002, 0, 0],
+                            visualFrameOrientation=_quat_z_to(np.array([1.0, 0, 0]))))  # fmt: skip
+                        pos.append([0, 0, 0])
+                        orn.append([0, 0, 0, 1])
+                    else:
+                        # Two jaws hinged 10 mm behind the tip, opening about the x axis.
+                        half = {"grasper": [0.0018, 0.0007, 0.005], "clipper": [0.0026, 0.0008, 0.005],
+                                "scissors": [0.0009, 0.0005, 0.006]}[kind]  # fmt: skip
+                        for side in (1.0, -1.0):
+                            vis.append(c.createVisualShape(
+                                pb.GEOM_BOX, halfExtents=half, rgbaColor=tip_rgba[kind],
+                                visualFramePosition=[0, side * half[1], half[2]]))  # fmt: skip
+                            pos.append([0, 0, -0.010])
+                            ang = 0.0 if closed else -side * open_rad
+                            orn.append([float(np.sin(ang / 2)), 0.0, 0.0, float(np.cos(ang / 2))])
+                    n = len(vis)
+                    body = c.createMultiBody(
+                        baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=shaft,
+                        basePosition=PARK_M, linkMasses=[0] * n, linkCollisionShapeIndices=[-1] * n,
+                        linkVisualShapeIndices=vis, linkPositions=pos, linkOrientations=orn,
+                        linkInertialFramePositions=[[0, 0, 0]] * n,
+                        linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
+                        linkJointTypes=[pb.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n,
+                    )  # fmt: skip
+                    self.tool_body[(inst, kind, closed)] = int(body)
+                    self.n_tip_links[(inst, kind, closed)] = n
         self.jaw_body = {
             inst: int(c.createMultiBody(baseMass=0, basePosition=PARK_M))
             for inst in self.instruments
         }
-        self.active_kind: dict[str, str] = {}
+        self.active: dict[str, tuple[str, bool]] = {}
         self.grasp_anchor: dict[str, list[int]] = {inst: [] for inst in self.instruments}
         self._tip_rgba = tip_rgba
-        self._tint: dict[tuple[str, str], list[float]] = {}
+        self._tint: dict[tuple[str, str, bool], list[float]] = {}
 
     # ---------------------------------------------------------------- per step
     def step(self, n: int = 1) -> None:
@@ -324,51 +329,43 @@ class Physics:
         _, pts = self.c.getMeshData(self.gb, -1, flags=self.pb.MESH_DATA_SIMULATION_MESH)
         return to_mm(np.asarray(pts, dtype=np.float64))
 
-    def set_tool(self, inst: str, kind: str, tip_mm: np.ndarray, trocar_mm: np.ndarray) -> None:
+    def set_tool(self, inst: str, kind: str, tip_mm: np.ndarray, trocar_mm: np.ndarray,
+                 jaw_closed: bool = False) -> None:  # fmt: skip
         """Place ``inst``'s ``kind`` tool with its tip at ``tip_mm``, its shaft through the trocar."""
-        previous = self.active_kind.get(inst)
-        if previous is not None and previous != kind:
+        now = (kind, bool(jaw_closed))
+        previous = self.active.get(inst)
+        if previous is not None and previous != now:
             self.c.resetBasePositionAndOrientation(
-                self.tool_body[(inst, previous)], PARK_M, [0, 0, 0, 1]
+                self.tool_body[(inst, *previous)], PARK_M, [0, 0, 0, 1]
             )
-        self.active_kind[inst] = kind
+        self.active[inst] = now
         direction = np.asarray(tip_mm, float) - np.asarray(trocar_mm, float)
         if float(np.linalg.norm(direction)) < 1e-6:
             direction = np.array([0.0, 0.0, -1.0])
         pos = to_m(tip_mm).tolist()
         self.c.resetBasePositionAndOrientation(
-            self.tool_body[(inst, kind)], pos, _quat_z_to(direction)
+            self.tool_body[(inst, *now)], pos, _quat_z_to(direction)
         )
         self.c.resetBasePositionAndOrientation(self.jaw_body[inst], pos, [0, 0, 0, 1])
 
     def tool_tip_mm(self, inst: str) -> np.ndarray:
-        kind = self.active_kind.get(inst)
-        if kind is None:
+        now = self.active.get(inst)
+        if now is None:
             return to_mm(PARK_M)
-        pos, _ = self.c.getBasePositionAndOrientation(self.tool_body[(inst, kind)])
+        pos, _ = self.c.getBasePositionAndOrientation(self.tool_body[(inst, *now)])
         return to_mm(pos)
 
-    def tint_tool(self, inst: str, jaw_closed: bool, energy: bool) -> None:
-        kind = self.active_kind.get(inst)
-        if kind is None:
+    def tint_tool(self, inst: str, energy: bool) -> None:
+        """Colour the active tip: orange while energised."""
+        now = self.active.get(inst)
+        if now is None:
             return
-        rgba = list(self._tip_rgba[kind])
-        if jaw_closed:
-            rgba = [min(1.0, x * 1.2) for x in rgba[:3]] + [1.0]
-        if energy:
-            rgba = [1.0, 0.55, 0.1, 1.0]
-        key = (inst, kind)
-        if self._tint.get(key) != rgba + [float(jaw_closed)]:  # touch the renderer only on change
-            self._tint[key] = rgba + [float(jaw_closed)]
+        key = (inst, *now)
+        rgba = [1.0, 0.55, 0.1, 1.0] if energy else list(self._tip_rgba[now[0]])
+        if self._tint.get(key) != rgba:  # touch the renderer only when the look changes
+            self._tint[key] = rgba
             for link in range(self.n_tip_links[key]):
                 self.c.changeVisualShape(self.tool_body[key], link, rgbaColor=rgba)
-            if self.n_tip_links[key] == 2:
-                self._set_jaw(self.tool_body[key], jaw_closed)
-
-    def _set_jaw(self, body: int, closed: bool, open_deg: float = 22.0) -> None:
-        a = 0.0 if closed else float(np.radians(open_deg))
-        self.c.resetJointState(body, 0, -a)
-        self.c.resetJointState(body, 1, a)
 
     def grasp(self, inst: str, nodes: np.ndarray) -> None:
         self.release(inst)

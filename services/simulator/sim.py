@@ -287,8 +287,8 @@ class Simulator:
         """Advance one frame: apply poses, step physics, run the task layer; return new events."""
         cfg = self.config
         for h in self.hands.values():
-            self.physics.set_tool(h.name, h.inp.tool, h.tip_mm, h.trocar_mm)
-            self.physics.tint_tool(h.name, h.inp.jaw_closed, h.inp.energy and h.inp.tool == "hook")
+            self.physics.set_tool(h.name, h.inp.tool, h.tip_mm, h.trocar_mm, h.inp.jaw_closed)
+            self.physics.tint_tool(h.name, h.inp.energy and h.inp.tool == "hook")
         self.physics.step(cfg.steps_per_frame)
         self.t_s += cfg.steps_per_frame * cfg.dt_s
         self.n_frames += 1
