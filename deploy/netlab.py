@@ -8,7 +8,9 @@ Each device ("host") is a container built from namespaces, with no container eng
 - for each service: its own PID, mount and UTS namespaces (``unshare --pid --mount --uts --fork
   --mount-proc``), the device's own ``/etc/portcas`` bind-mounted over ``/etc/portcas`` and its
   hostname set, so ``portcas status`` shows which device a service runs on; a small shell init
-  is PID 1 and the service its child (as under systemd, the service is not PID 1).
+  is PID 1 and the service its child (as under systemd, the service is not PID 1), with the
+  unit's ``NoNewPrivileges=`` (``setpriv --no-new-privs``) and ``MemoryDenyWriteExecute=``
+  (``deploy/mdwe_exec.py``) applied.
 
 A device's files come from the real installer (``portcas deploy install --prefix <root>``) and
 each service runs with exactly the argv and environment systemd would give it, read from the
@@ -106,6 +108,16 @@ def _kill_namespace_processes(ns: str) -> None:
     for pid in pids:
         with contextlib.suppress(ProcessLookupError, ValueError):
             os.kill(int(pid), signal.SIGKILL)
+
+
+def _protections(cmd: ServiceCommand) -> list[str]:
+    """Command prefix applying the unit's ``NoNewPrivileges=`` and ``MemoryDenyWriteExecute=``."""
+    prefix: list[str] = []
+    if cmd.no_new_privileges:
+        prefix += ["setpriv", "--no-new-privs"]
+    if cmd.memory_deny_write_execute:
+        prefix += [sys.executable, "-S", str(Path(__file__).with_name("mdwe_exec.py"))]
+    return prefix
 
 
 def _children(pid: int) -> list[int]:
@@ -371,7 +383,7 @@ class Lab:
         cmd = self.command(host, unit)
         logs = self.workdir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        svc = Service(h, cmd, logs / f"{host}-{cmd.unit}.log", self._wrap(h))
+        svc = Service(h, cmd, logs / f"{host}-{cmd.unit}.log", [*self._wrap(h), *_protections(cmd)])
         self.services.append(svc)
         return svc.start()
 

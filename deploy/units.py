@@ -144,6 +144,8 @@ class ServiceCommand:
     restart: str
     restart_sec_s: float
     env_files: tuple[str, ...]
+    no_new_privileges: bool = False
+    memory_deny_write_execute: bool = False
 
 
 def service_command(unit_path: Path, root: Path, instance: str = "") -> ServiceCommand:
@@ -180,4 +182,10 @@ def service_command(unit_path: Path, root: Path, instance: str = "") -> ServiceC
         restart=unit.get("Service", "Restart", "no") or "no",
         restart_sec_s=parse_timespan_s(unit.get("Service", "RestartSec", "100ms") or "100ms"),
         env_files=tuple(env_files),
+        no_new_privileges=_yes(unit.get("Service", "NoNewPrivileges")),
+        memory_deny_write_execute=_yes(unit.get("Service", "MemoryDenyWriteExecute")),
     )
+
+
+def _yes(value: str | None) -> bool:
+    return (value or "").strip().lower() in ("yes", "true", "on", "1")

@@ -8,6 +8,8 @@ Recovery times are measured and checked for happening at all here; the 2 s goal 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from deploy.pipelinelab import PHONES, RELAYED_PHONE, PipelineLab
@@ -61,6 +63,16 @@ def test_status_shows_each_service_with_its_host_rates_and_cameras(pipeline: Pip
             assert inst in cameras[cam].split(","), (
                 f"status: {cam} sees {cameras[cam]}, expected {inst}"
             )
+
+
+def test_services_run_with_their_units_protections(pipeline: PipelineLab) -> None:
+    """Each service runs under its unit's NoNewPrivileges and MemoryDenyWriteExecute, and works."""
+    for key, svc in pipeline.services.items():
+        assert svc.command.no_new_privileges and svc.command.memory_deny_write_execute, key
+        status = Path(f"/proc/{svc.main_pid()}/status").read_text()
+        assert "NoNewPrivs:\t1" in status, key
+        assert any(part.endswith("mdwe_exec.py") for part in svc.wrap), key
+    assert min(pipeline.accuracy(duration_s=1.0)[i]["poses"] for i in pipeline.instruments()) >= 15
 
 
 @pytest.mark.parametrize("key", ["triangulator", "filter", "segmenter@cam0", "segmenter@cam1",
