@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     from portcas.box import load_box
     from portcas.errors import ConfigError
     from portcas.session import Node, settings_from_args
-    from services.simulator.node import GUI_HELP, SimulatorNode, gui_key_handler
+    from services.simulator.node import GUI_HELP, SimulatorNode, gui_key_handler, screenshot_events
     from services.simulator.physics import SimulationError
     from services.simulator.report import session_summary, write_report
     from services.simulator.scripts import ScriptPlayer, build_script, run_script
@@ -133,14 +133,11 @@ def run(args: argparse.Namespace) -> int:
             assert script is not None
             shots: dict[str, object] = {}
 
+            seen = [0]
+
             def on_frame(s: Simulator) -> None:
-                for e in s.task.events[-4:]:
-                    if (
-                        e.kind == "step"
-                        and e.name == "cvs_confirmed"
-                        and "cvs_confirmed" not in shots
-                    ):
-                        shots["cvs_confirmed"] = s.render()
+                screenshot_events(s, s.task.events[seen[0] :], shots)  # type: ignore[arg-type]
+                seen[0] = len(s.task.events)
 
             if args.report is not None:
                 shots["start"] = sim.render()

@@ -176,15 +176,7 @@ class SimulatorNode:
         if self.take_screenshots:
             if sim.n_frames == 1:
                 self.screenshots["start"] = sim.render()
-            for e in events:
-                if e.kind == "step" and e.name in ("cvs_confirmed", "cystic_structures_divided"):
-                    self.screenshots[e.name] = sim.render()
-                if (
-                    e.kind == "error"
-                    and e.severity == "critical"
-                    and "critical" not in self.screenshots
-                ):
-                    self.screenshots["critical"] = sim.render()
+            screenshot_events(sim, events, self.screenshots)
         out = [self._event(e) for e in events]
         self.counters["events"] += len(out)
         self.counters["state"] += 1
@@ -228,6 +220,15 @@ class SimulatorNode:
                 node.details["score"] = f"{state.score:.0f}"
                 node.details["sim_time_s"] = f"{state.sim_time_s:.1f}"
                 node.details["rtf_ok"] = str(self.counters["late_frames"] == 0)
+
+
+def screenshot_events(sim: Simulator, events: list[Event], shots: dict[str, np.ndarray]) -> None:
+    """Laparoscope screenshots for the report at the moments that matter."""
+    for e in events:
+        if e.kind == "step" and e.name in ("cvs_confirmed", "cystic_structures_divided"):
+            shots.setdefault(e.name, sim.render())
+        if e.kind == "error" and e.severity in ("critical", "major"):
+            shots.setdefault(f"error_{e.name}", sim.render())
 
 
 # ---------------------------------------------------------------- GUI keys
