@@ -21,9 +21,13 @@ def main() -> None:
         raise SystemExit("usage: mdwe_exec.py PROGRAM [ARGS...]")
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN, 0, 0, 0) != 0:
+        # Older kernels (< 6.3) lack the switch; systemd would then also run the unit without
+        # it, so run the program unprotected rather than fail the lab.
         err = ctypes.get_errno()
-        raise SystemExit(
-            f"prctl(PR_SET_MDWE) failed: {os.strerror(err)} (needs Linux 6.3 or later)"
+        print(
+            f"mdwe_exec: prctl(PR_SET_MDWE) failed: {os.strerror(err)} (needs Linux 6.3+); "
+            "running without memory-deny-write-execute",
+            file=sys.stderr,
         )
     os.execv(sys.argv[1], sys.argv[1:])
 

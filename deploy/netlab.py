@@ -77,6 +77,20 @@ def unavailable_reason() -> str | None:
     probe = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=False)
     if probe.returncode != 0:
         return f"ip netns unavailable: {probe.stderr.strip()}"
+    # Listing works in containers that may not create namespaces: try one for real.
+    name = f"{NS_PREFIX}probe{os.getpid()}"
+    made = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True, check=False)
+    if made.returncode != 0:
+        return f"cannot create a network namespace here: {made.stderr.strip()}"
+    try:
+        pid_ns = subprocess.run(
+            ["ip", "netns", "exec", name, "unshare", "--pid", "--mount", "--fork", "true"],
+            capture_output=True, text=True, check=False, timeout=20,
+        )  # fmt: skip
+        if pid_ns.returncode != 0:
+            return f"cannot create PID and mount namespaces here: {pid_ns.stderr.strip()}"
+    finally:
+        subprocess.run(["ip", "netns", "delete", name], capture_output=True, check=False)
     return None
 
 
