@@ -120,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(out) if args.json else f"wrote {traj} and {ins}")
         return 0
     sim = Simulator(box, SimConfig(scenario=args.scenario, seed=args.seed, gui=bool(args.gui)))
+    sim_node: SimulatorNode | None = None
     try:
         script = (
             build_script(args.script, sim.anatomy, box).scaled(args.script_time_scale)
@@ -196,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
                     stop.set()
                     if publisher is not None:
                         publisher.join(timeout=2.0)
+        sim = sim_node.sim  # a "reset" input replaces the simulator
         if args.report is not None and not (args.gui and stopped):
             summary = write_report(sim, args.report, sim_node.screenshots)  # type: ignore[arg-type]
         else:
@@ -205,5 +207,5 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(summary, indent=2))
     finally:
-        sim.close()
+        (sim_node.sim if sim_node is not None else sim).close()
     return 1 if stopped else 0

@@ -2,7 +2,7 @@
 
 On a terminal it reads single keys (``KEY_HELP``); otherwise (a pedal adapter, a pipe, a test) it
 reads lines such as ``left tool hook``, ``left jaw close``, ``right energy on``, ``cvs``,
-``camera 5 0 0`` or ``quit``. Each change publishes the instrument's full ``wire.Input`` on
+``camera 5 0 0``, ``reset`` or ``quit``. Each change publishes the instrument's full ``wire.Input`` on
 ``input/<inst>``. Pure helpers: ``InputState.apply_line`` / ``apply_key``.
 """
 
@@ -17,7 +17,7 @@ from portcas.session import add_zenoh_arguments
 
 TOOLS = ("grasper", "hook", "clipper", "scissors")
 KEY_HELP = ("keys: tab switch hand | 1 grasper 2 hook 3 clipper 4 scissors | space jaw | e energy | "
-            "c CVS time-out | a/d/w/s camera yaw/pitch, z/x zoom | q quit")  # fmt: skip
+            "c CVS time-out | a/d/w/s camera yaw/pitch, z/x zoom | r reset | q quit")  # fmt: skip
 
 
 @dataclass
@@ -64,12 +64,14 @@ class InputState:
         elif verb == "camera" and len(args) == 3:
             d = tuple(float(x) for x in args)
             return [(inst, "camera", (d[0], d[1], d[2]))]
+        elif verb == "reset":
+            return [(inst, "reset", (0.0, 0.0, 0.0))]
         elif verb == "quit":
             return [(inst, "quit", (0.0, 0.0, 0.0))]
         else:
             raise ValueError(
                 f"cannot read {line.strip()!r}; expected '[inst] tool grasper|hook|clipper|scissors', "
-                "'[inst] jaw close|open|toggle', '[inst] energy on|off|toggle', 'cvs', 'camera YAW PITCH ZOOM' or 'quit'"
+                "'[inst] jaw close|open|toggle', '[inst] energy on|off|toggle', 'cvs', 'camera YAW PITCH ZOOM', 'reset' or 'quit'"
             )
         return [(inst, "", (0.0, 0.0, 0.0))]
 
@@ -79,7 +81,7 @@ class InputState:
             self.current = self.instruments[(i + 1) % len(self.instruments)]
             return []
         lines = {"1": "tool grasper", "2": "tool hook", "3": "tool clipper", "4": "tool scissors",
-                 " ": "jaw toggle", "e": "energy toggle", "c": "cvs", "q": "quit",
+                 " ": "jaw toggle", "e": "energy toggle", "c": "cvs", "q": "quit", "r": "reset",
                  "a": "camera -5 0 0", "d": "camera 5 0 0", "w": "camera 0 -3 0", "s": "camera 0 3 0",
                  "z": "camera 0 0 10", "x": "camera 0 0 -10"}  # fmt: skip
         return self.apply_line(lines[ch]) if ch in lines else []

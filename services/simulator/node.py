@@ -107,6 +107,18 @@ class SimulatorNode:
         except WireFormatError as exc:
             self._reject(str(exc), key)
 
+    def reset(self) -> Simulator:
+        """Start the procedure again on a fresh scene (same box, scenario and seed)."""
+        old = self.sim
+        old.close()
+        self.sim = Simulator(old.box, old.config, old.anatomy)
+        self.screenshots.clear()
+        self.counters["resets"] = self.counters.get("resets", 0) + 1
+        if self.player is not None:
+            self.player = ScriptPlayer(self.player.script, self.player.poses)
+        log.info("scene reset (%s, seed %d)", old.anatomy.scenario, old.anatomy.seed)
+        return self.sim
+
     def pose_clock(self, epoch_ns: int, loop_s: float | None = None) -> float:
         """Script time (s) of the oldest of the latest tracked poses: inputs then fire when the
         tracked tools are where the script put them, whatever the pipeline's latency.
@@ -166,6 +178,9 @@ class SimulatorNode:
             for inst, p in poses.items():
                 sim.set_pose(inst, p)
         for msg in inputs:
+            if msg.command == "reset":
+                sim = self.reset()
+                continue
             try:
                 sim.set_input(msg.inst, msg.tool, msg.jaw_closed, msg.energy)
                 if msg.command:

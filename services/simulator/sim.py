@@ -170,7 +170,7 @@ class Simulator:
         elif command == "camera":
             self.camera.move(*camera_delta)
             self.physics.show_camera(self.camera)
-        elif command in ("", "reset", "quit"):
+        elif command in ("", "reset", "quit"):  # reset is the node's job (it rebuilds the scene)
             return
         else:
             raise ConfigError(f"command {command!r}; expected cvs_timeout, camera, reset or quit")

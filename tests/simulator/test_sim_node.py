@@ -135,6 +135,7 @@ def test_input_lines_map_to_tool_jaw_energy_and_commands() -> None:
     assert (st.hands["left"].tool, st.hands["left"].energy) == ("hook", True)
     assert st.hands["right"].jaw_closed
     assert st.apply_line("cvs") == [("right", "cvs_timeout", (0.0, 0.0, 0.0))]
+    assert st.apply_line("reset") == [("right", "reset", (0.0, 0.0, 0.0))]
     assert st.apply_line("camera 5 -2 10") == [("right", "camera", (5.0, -2.0, 10.0))]
     st.apply_key("\t")
     assert st.current == "left"
@@ -219,3 +220,23 @@ def test_pose_clock_follows_capture_time_and_waits_for_the_next_loop(sim: Simula
     feed(30.4)
     assert node.pose_clock(epoch, 10.0) == pytest.approx(0.4)
     assert node.pose_clock(epoch) == pytest.approx(30.4)
+
+
+def test_reset_input_starts_a_fresh_procedure(sim: Simulator) -> None:
+    """A 'reset' command rebuilds the same scene; errors and time start again."""
+    node = SimulatorNode(sim, "box1")
+    node.on_payload(
+        wire.key_input("box1", "right"), _input("box1", "right", "grasper", command="cvs_timeout")
+    )
+    node.tick()
+    assert node.sim.task.errors
+    node.on_payload(
+        wire.key_input("box1", "right"), _input("box1", "right", "grasper", command="reset")
+    )
+    state, _ = node.tick()
+    try:
+        assert node.sim is not sim and node.counters["resets"] == 1
+        assert state.n_errors == 0 and state.sim_time_s < 0.1
+        assert node.sim.anatomy is sim.anatomy
+    finally:
+        node.sim.close()
