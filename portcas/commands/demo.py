@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +46,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--script", choices=("none", "expert", "careless"), default="expert",
                    help="scripted tool/jaw/energy inputs the simulator plays (default expert)")  # fmt: skip
     p.add_argument(
-        "--report", type=Path, default=None, help="directory for the simulator's session report"
+        "--report",
+        type=Path,
+        default=Path("portcas-report"),
+        help="directory for the simulator's session report (default ./portcas-report)",
     )
 
 
@@ -146,6 +151,22 @@ class DemoMonitor:
         }
 
 
+# Scripted procedures play slower than written so tracked poses (a few frames behind) keep up.
+SCRIPT_TIME_SCALE = 1.5
+SIM_STARTUP_S = 12.0
+
+
+def _export_script(name: str, scale: float, out_dir: Path, box_args: list[str]) -> dict[str, Any]:
+    """Write the scripted procedure's box-frame trajectory CSV (before any zenoh session)."""
+    cmd = [sys.executable, "-m", "portcas.cli", "-q", "simulator", *box_args, "--script", name,
+           "--script-time-scale", str(scale), "--export-script", str(out_dir), "--json"]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    if r.returncode != 0:
+        raise RuntimeError(f"could not export the {name} script: {r.stderr.strip()[-500:]}")
+    out: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
+    return out
+
+
 def _line(summary: dict[str, Any]) -> str:
     r = summary["rates_hz"]
     lat = summary["latency_ms"]
@@ -171,25 +192,35 @@ def run(args: argparse.Namespace) -> int:
 
     install_sigterm()
     box = load_box(args.box)
-    trajectory = parse_trajectory(args.trajectory, box)
-    pipe = start_tracking(box.camera_ids, args.box, args.trajectory, args.method, args.port)
+    box_args = ["--box", str(args.box)] if args.box else []
+    traj_spec = args.trajectory
+    scripted = not args.no_sim and args.script != "none"
+    exported: dict[str, Any] = {}
+    if scripted:
+        # The virtual box plays the scripted procedure's tool paths; the simulator takes only the
+        # script's jaw/tool/energy inputs and follows the tracked poses (timed by capture time).
+        script_dir = Path(tempfile.mkdtemp(prefix="portcas-demo-"))
+        exported = _export_script(args.script, SCRIPT_TIME_SCALE, script_dir, box_args)
+        traj_spec = f"file:{exported['trajectory']}"
+        log.info("playing the %s procedure (%.0f s) through the virtual box", args.script,
+                 exported["duration_s"])  # fmt: skip
+    trajectory = parse_trajectory(traj_spec, box)
+    # A scripted procedure starts once the simulator is up (it takes a few seconds to build).
+    delay_s = SIM_STARTUP_S if scripted else 0.0
+    pipe = start_tracking(
+        box.camera_ids, args.box, traj_spec, args.method, args.port, epoch_delay_s=delay_s
+    )
     endpoint = pipe.endpoint
     try:
         if not args.no_sim:
-            sim = [
-                "simulator",
-                *(["--box", str(args.box)] if args.box else []),
-                "--connect",
-                endpoint,
-            ]
+            sim = ["simulator", *box_args, "--connect", endpoint]
             if args.gui:
                 sim.append("--gui")
-            if args.script != "none":
-                sim += ["--script", args.script]
+            if scripted:
+                sim += ["--script", args.script, "--script-poses", "zenoh",
+                        "--script-time-scale", str(SCRIPT_TIME_SCALE), "--epoch-ns", str(pipe.epoch_ns)]  # fmt: skip
             if args.report:
-                sim += ["--report", str(args.report)]
-            if args.duration:
-                sim += ["--duration", str(args.duration + 5.0)]
+                sim += ["--report", str(args.report.resolve())]
             pipe.spawn("simulator", *sim)
 
         monitor = DemoMonitor(box, trajectory, pipe.epoch_ns)
@@ -199,9 +230,16 @@ def run(args: argparse.Namespace) -> int:
                 t0 = time.monotonic()
                 last = 0.0
                 interactive = sys.stderr.isatty()
-                while not args.duration or time.monotonic() - t0 < args.duration:
+                # Without --duration a scripted procedure runs to its end; otherwise until Ctrl-C.
+                limit_s = args.duration or (
+                    exported["duration_s"] + SIM_STARTUP_S + 20.0 if scripted else 0.0
+                )
+                while not limit_s or time.monotonic() - t0 < limit_s:
                     time.sleep(0.1)
                     pipe.check()
+                    if scripted and not args.duration and monitor.sim.get("phase") == "complete":
+                        time.sleep(1.0)  # let the last events arrive
+                        break
                     if time.monotonic() - last >= 1.0:
                         last = time.monotonic()
                         text = _line(monitor.summary())
@@ -220,4 +258,5 @@ def run(args: argparse.Namespace) -> int:
         ok = summary["rates_hz"].get("pose", 0) > 0
         return 0 if ok else 1
     finally:
-        pipe.stop()
+        # The simulator writes its session report (plots, screenshots) when it is stopped.
+        pipe.stop(timeout_s=30.0)

@@ -72,10 +72,15 @@ def start_tracking(
     method: str = "lsq",
     port: int = 0,
     extra_segmenter_args: tuple[str, ...] = (),
+    epoch_delay_s: float = 0.0,
 ) -> Pipeline:
-    """Router, triangulator, filter, virtual-box truth and one virtual segmenter per camera."""
+    """Router, triangulator, filter, virtual-box truth and one virtual segmenter per camera.
+
+    The trajectory's time zero is ``epoch_delay_s`` from now, so services that take a while to
+    start (the simulator) can be ready when a scripted procedure begins.
+    """
     endpoint = f"tcp/127.0.0.1:{port or free_port()}"
-    pipe = Pipeline(endpoint, time.time_ns())
+    pipe = Pipeline(endpoint, time.time_ns() + int(epoch_delay_s * 1e9))
     box_args = ["--box", str(box)] if box else []
     z = ["--connect", endpoint]
     traj = ["--trajectory", trajectory, "--epoch-ns", str(pipe.epoch_ns)]
