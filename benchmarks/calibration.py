@@ -87,7 +87,9 @@ def rendered_observations(truth: Any, points_mm: np.ndarray, seed: int = 0) -> A
     uv = np.full((len(truth.cameras), len(points_mm), 2), np.nan)
     for c, cam in enumerate(truth.cameras):
         vcam = VirtualCamera(cam, truth, seed=seed + c)
-        seg = Segmenter.for_instruments(truth.instruments, SegmenterConfig(use_roi=False), cam.model)
+        seg = Segmenter.for_instruments(
+            truth.instruments, SegmenterConfig(use_roi=False), cam.model
+        )
         for n, p in enumerate(points_mm):
             for inst in truth.instruments:
                 tips = {i.name: park_mm for i in truth.instruments if i.name != inst.name}

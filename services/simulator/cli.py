@@ -196,7 +196,9 @@ def run(args: argparse.Namespace) -> int:
                 except (KeyboardInterrupt, SystemExit):
                     # Ctrl-C or SIGTERM (systemd, portcas demo): end the session and keep its
                     # report, as a trainee would expect of a session that was stopped.
-                    logging.getLogger("portcas.simulator").info("stopped; writing the session report")
+                    logging.getLogger("portcas.simulator").info(
+                        "stopped; writing the session report"
+                    )
                 finally:
                     stop.set()
                     if publisher is not None:
