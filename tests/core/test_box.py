@@ -79,7 +79,7 @@ def test_ocamcalib_camera_from_file_relative_to_box(tmp_path: Path) -> None:
     """A box may point at a calib_results.txt next to it."""
     import shutil
 
-    fixture = Path(__file__).resolve().parents[2].parent / "shared/fixtures/ocamcalib"
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "ocamcalib"
     shutil.copy(fixture / "calib_results_640x480.txt", tmp_path / "cam0.txt")
     from portcas.box import default_box_path
 

@@ -19,7 +19,8 @@ from portcas.camera import (
 )
 from portcas.errors import ConfigError
 
-FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "ocamcalib"
+# Real OCamCalib exports (C toolbox format), copied into the repo so a fresh clone has them.
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "ocamcalib"
 FILES = sorted(FIXTURES.glob("calib_results_*.txt"))
 
 
