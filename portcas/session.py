@@ -18,6 +18,7 @@ import contextlib
 import json
 import logging
 import os
+import queue
 import signal
 import socket
 import threading
@@ -190,6 +191,31 @@ class RateMeter:
         return len(self._times) / self.window_s
 
 
+class Inbox:
+    """Bounded queue of ``(key, payload)`` fed by a zenoh callback.
+
+    ``get(timeout_s)`` returns as soon as a sample arrives (no polling delay) or ``None`` after
+    ``timeout_s``. A full inbox drops the new sample and counts it in ``dropped``: a service that
+    cannot keep up loses the newest data instead of blocking zenoh's network thread.
+    """
+
+    def __init__(self, maxsize: int = 256) -> None:
+        self._q: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize)
+        self.dropped = 0
+
+    def __call__(self, sample: Any) -> None:
+        try:
+            self._q.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            self.dropped += 1
+
+    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        try:
+            return self._q.get(timeout=max(0.0, timeout_s))
+        except queue.Empty:
+            return None
+
+
 class Node:
     """A service's zenoh life: session, declarations, liveliness, stats and counters.
 
@@ -270,6 +296,12 @@ class Node:
                 else zenoh.handlers.FifoChannel(fifo or 256)
             )
         return self._declared(self.session.declare_subscriber(key, handler))
+
+    def inbox(self, key: str, maxsize: int = 256) -> Inbox:
+        """Subscribe ``key`` into an ``Inbox`` the service's main loop reads."""
+        box = Inbox(maxsize)
+        self._declared(self.session.declare_subscriber(key, box))
+        return box
 
     def queryable(self, key: str, handler: Callable[[Any], None]) -> Any:
         return self._declared(self.session.declare_queryable(key, handler))

@@ -215,18 +215,18 @@ def run(
             node.put(pubs[inst], pose)
 
         flt = FilterNode(box, config, node, publish)
-        sub = node.subscriber(wire.key_raw(box_id), fifo=FIFO_DEPTH)
+        inbox = node.inbox(wire.key_raw(box_id), FIFO_DEPTH)
         log.info("filtering %s of box %s (model %s)", ", ".join(box.instrument_names), box_id,
                  config.filter.model)  # fmt: skip
         next_tick = time.monotonic()
         while stop is None or not stop.is_set():
-            sample = sub.try_recv()
-            if sample is not None:
-                flt.on_payload(str(sample.key_expr), sample.payload.to_bytes())
+            # Wakes on each sample at once; otherwise at the next dropout tick.
+            item = inbox.get(next_tick - time.monotonic())
+            if item is not None:
+                flt.on_payload(*item)
             now = time.monotonic()
             if now >= next_tick:
                 flt.tick()
                 next_tick = now + config.tick_period_s
-            if sample is None:
-                time.sleep(0.001)
+                node.counters["inbox_dropped"] = inbox.dropped
     return 0

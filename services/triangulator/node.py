@@ -252,19 +252,19 @@ def run(
 
         tri = TriangulatorNode(box, config, node, publish)
         node.queryable(wire.key_config_box(box_id), tri.reply_box)
-        sub = node.subscriber(wire.key_markers(box_id), fifo=FIFO_DEPTH)
+        inbox = node.inbox(wire.key_markers(box_id), FIFO_DEPTH)
         log.info("triangulating %s for cameras %s (method %s, window %.1f ms)",
                  ", ".join(box.instrument_names), ", ".join(box.camera_ids), config.method,
                  tri.grouper.window_ns / 1e6)  # fmt: skip
         next_flush = time.monotonic()
         while stop is None or not stop.is_set():
-            sample = sub.try_recv()
-            if sample is not None:
-                tri.on_payload(str(sample.key_expr), sample.payload.to_bytes())
+            # Wakes on each sample at once; otherwise at the next flush of expired groups.
+            item = inbox.get(next_flush - time.monotonic())
+            if item is not None:
+                tri.on_payload(*item)
             now = time.monotonic()
             if now >= next_flush:
                 tri.flush()
                 next_flush = now + FLUSH_PERIOD_S
-            if sample is None:
-                time.sleep(0.001)
+                node.counters["inbox_dropped"] = inbox.dropped
     return 0
