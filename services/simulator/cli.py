@@ -13,10 +13,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from portcas.session import add_zenoh_arguments
 
@@ -61,7 +63,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--export-script", type=Path, metavar="DIR",
                         help="write the script's trajectory CSV (virtual box file: format) and inputs CSV, exit")  # fmt: skip
     parser.add_argument("--offline", action="store_true",
-                        help="no zenoh: play --script as fast as possible and exit (tests, reports)")  # fmt: skip
+                        help="no zenoh: play --script as fast as possible and exit (tests, reports); "
+                             "with --gui in real time, to watch")  # fmt: skip
     parser.add_argument(
         "--json", action="store_true", help="print the session summary as JSON on stdout"
     )
@@ -90,10 +93,42 @@ def _publish_script(script: object, box: object, settings: object, stop: threadi
             p.undeclare()  # type: ignore[attr-defined]
 
 
+def _play_in_real_time(sim: Any, script: Any, duration_s: float | None,
+                       gui_keys: Callable[[Any], None], on_frame: Callable[[Any], None] | None) -> None:  # fmt: skip
+    """Play ``script`` into ``sim`` (a ``Simulator``) one frame per frame period of wall time,
+    with the GUI keys and the laparoscope view, until the script ends or ``duration_s`` passes."""
+    from services.simulator.scripts import ScriptPlayer
+
+    player = ScriptPlayer(script)
+    frame_s = sim.config.steps_per_frame * sim.config.dt_s
+    end_s = script.duration_s + 0.5
+    wall_s = float("inf") if duration_s is None else duration_s
+    sim.physics.show_camera(sim.camera)
+    t0_sim = sim.t_s
+    t0 = time.monotonic()
+    behind = False
+    while sim.t_s - t0_sim < end_s and time.monotonic() - t0 < wall_s:
+        ahead_s = (sim.t_s - t0_sim) - (time.monotonic() - t0)
+        if ahead_s > 0:
+            time.sleep(ahead_s)
+        elif ahead_s < -1.0 and not behind:
+            behind = True
+            logging.getLogger("portcas.simulator").warning(
+                "the GUI runs slower than real time (%.1f s behind after %.1f s); the script "
+                "plays as fast as this machine draws", -ahead_s, sim.t_s - t0_sim,
+            )  # fmt: skip
+        gui_keys(sim)
+        player.apply(sim, sim.t_s - t0_sim + frame_s)
+        sim.physics.show_camera(sim.camera)
+        sim.frame()
+        if on_frame is not None:
+            on_frame(sim)
+
+
 def run(args: argparse.Namespace) -> int:
     from portcas.box import load_box
     from portcas.errors import ConfigError
-    from portcas.session import Node, settings_from_args
+    from portcas.session import Node, install_sigterm, settings_from_args
     from services.simulator.node import GUI_HELP, SimulatorNode, gui_key_handler, screenshot_events
     from services.simulator.physics import SimulationError
     from services.simulator.report import session_summary, write_report
@@ -142,7 +177,22 @@ def run(args: argparse.Namespace) -> int:
 
             if args.report is not None:
                 shots["start"] = sim.render()
-            run_script(sim, script, on_frame=on_frame if args.report is not None else None)
+            if args.gui:
+                names = box.instrument_names
+                print(GUI_HELP, file=sys.stderr)
+                install_sigterm()
+                try:
+                    _play_in_real_time(sim, script, args.duration, gui_key_handler(names[-1], names[0]),
+                                       on_frame if args.report is not None else None)  # fmt: skip
+                except SimulationError as exc:
+                    stopped = str(exc)
+                    logging.getLogger("portcas.simulator").error("%s", exc)
+                except (KeyboardInterrupt, SystemExit):
+                    logging.getLogger("portcas.simulator").info(
+                        "stopped; writing the session report"
+                    )
+            else:
+                run_script(sim, script, on_frame=on_frame if args.report is not None else None)
             sim_node.screenshots.update(shots)  # type: ignore[arg-type]
         else:
             settings = settings_from_args(args)
@@ -182,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
                 names = box.instrument_names
                 keys = gui_key_handler(names[-1], names[0])
                 sim.physics.show_camera(sim.camera)
-                print(GUI_HELP)
+                print(GUI_HELP, file=sys.stderr)
             with Node("simulator", box_id, settings) as node:
                 sim_node._reject_cb = lambda reason, key: node.reject(reason, key)
                 node.details["scenario"] = sim.anatomy.scenario

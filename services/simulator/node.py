@@ -187,6 +187,7 @@ class SimulatorNode:
                     sim.command(msg.inst, msg.command, msg.camera_delta)
             except ConfigError as exc:
                 self._reject(str(exc), wire.key_input(self.box_id, msg.inst))
+        sim.physics.show_camera(sim.camera)  # the GUI view follows the laparoscope (no-op headless)
         events = sim.frame()
         if self.take_screenshots:
             if sim.n_frames == 1:

@@ -48,6 +48,12 @@ PARK_M = (0.0, 0.0, -5.0)
 TOOL_KINDS = ("grasper", "hook", "clipper", "scissors")
 
 
+# GUI window size (the laparoscope view fills it).
+GUI_WIDTH_PX = 1280
+GUI_HEIGHT_PX = 800
+GUI_FOV_DEG = 90.0  # vertical field of view of pybullet's GUI camera (fixed)
+
+
 def to_m(p_mm: Any) -> np.ndarray:
     """Millimetres -> metres (the only conversion into pybullet)."""
     return np.asarray(p_mm, dtype=np.float64) * M_PER_MM
@@ -154,14 +160,23 @@ class Physics:
         self.anatomy = anatomy
         self.instruments = instruments
         self._dir = Path(tempfile.mkdtemp(prefix="portcas-sim-"))
-        self.c = bullet_client.BulletClient(
-            connection_mode=pybullet.GUI if gui else pybullet.DIRECT
-        )
+        self._shown: tuple[float, ...] | None = None  # last laparoscope pose put on the GUI view
+        if gui:
+            # Window size and a dark abdominal background instead of the default lavender.
+            options = (f"--width={GUI_WIDTH_PX} --height={GUI_HEIGHT_PX} --background_color_red=0.08 "
+                       "--background_color_green=0.03 --background_color_blue=0.03")  # fmt: skip
+            self.c = bullet_client.BulletClient(connection_mode=pybullet.GUI, options=options)
+        else:
+            self.c = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         c = self.c
         if gui:
-            c.configureDebugVisualizer(pybullet.COV_ENABLE_GUI, 0)
-            c.configureDebugVisualizer(pybullet.COV_ENABLE_KEYBOARD_SHORTCUTS, 0)
-            c.configureDebugVisualizer(pybullet.COV_ENABLE_RENDERING, 0)
+            # Only the 3D view: no side panels, no buffer previews, no pybullet shortcuts or
+            # mouse picking (the keys belong to the trainee, the view to the laparoscope).
+            for flag in (pybullet.COV_ENABLE_GUI, pybullet.COV_ENABLE_KEYBOARD_SHORTCUTS,
+                         pybullet.COV_ENABLE_MOUSE_PICKING, pybullet.COV_ENABLE_RGB_BUFFER_PREVIEW,
+                         pybullet.COV_ENABLE_DEPTH_BUFFER_PREVIEW,
+                         pybullet.COV_ENABLE_SEGMENTATION_MARK_PREVIEW, pybullet.COV_ENABLE_RENDERING):  # fmt: skip
+                c.configureDebugVisualizer(flag, 0)
         c.resetSimulation(pybullet.RESET_USE_DEFORMABLE_WORLD)
         c.setTimeStep(dt_s)
         c.setGravity(0.0, 0.0, -self.materials.gravity_m_s2)
@@ -169,6 +184,8 @@ class Physics:
         self._build_gallbladder()
         self._build_tools()
         if gui:
+            # Draw when the physics steps, not continuously (halves the cost of a frame).
+            c.configureDebugVisualizer(pybullet.COV_ENABLE_SINGLE_STEP_RENDERING, 1)
             c.configureDebugVisualizer(pybullet.COV_ENABLE_RENDERING, 1)
         self.n_steps = 0
 
@@ -454,10 +471,23 @@ class Physics:
         return img[:, :, :3].copy()
 
     def show_camera(self, cam: Laparoscope) -> None:
-        """Point the GUI's main view along the laparoscope (no-op in DIRECT)."""
-        if self.gui:
-            self.c.resetDebugVisualizerCamera(float(to_m(cam.distance_mm)), cam.yaw_deg, cam.pitch_deg,
-                                              to_m(cam.target_mm).tolist())  # fmt: skip
+        """Point the GUI's main view along the laparoscope (no-op in DIRECT, cheap when unmoved).
+
+        The GUI view orbits like ``render``'s view matrix (same target, yaw and pitch); its lens is
+        fixed at a 90° vertical field of view, so it moves closer to frame the target plane as the
+        laparoscope's ``fov_deg`` does.
+        """
+        if not self.gui:
+            return
+        pose = (float(cam.distance_mm), float(cam.yaw_deg), float(cam.pitch_deg),
+                *(float(x) for x in cam.target_mm))  # fmt: skip
+        if pose == self._shown:
+            return
+        with contextlib.suppress(self.pb.error):  # window closed: step() reports it
+            scale = np.tan(np.radians(cam.fov_deg) / 2.0) / np.tan(np.radians(GUI_FOV_DEG) / 2.0)
+            self.c.resetDebugVisualizerCamera(float(to_m(cam.distance_mm * scale)), cam.yaw_deg,
+                                              cam.pitch_deg, to_m(cam.target_mm).tolist())  # fmt: skip
+            self._shown = pose
 
     def keyboard(self) -> dict[int, int]:
         """GUI key events (key code -> state flags); empty in DIRECT."""
@@ -467,6 +497,7 @@ class Physics:
 
     def close(self) -> None:
         # Disconnecting twice (or after the GUI window was closed) raises pybullet.error.
-        with contextlib.suppress(self.pb.error):
+        # The GUI's shutdown messages go to stderr too: stdout is for --json.
+        with _stdout_to_stderr(), contextlib.suppress(self.pb.error):
             self.c.disconnect()
         shutil.rmtree(self._dir, ignore_errors=True)

@@ -1,0 +1,120 @@
+"""``portcas simulator --gui`` on a virtual screen: the window shows the laparoscope view.
+
+Starts Xvfb on a free display, plays the expert script in the GUI, grabs the screen with
+ImageMagick's ``import`` and checks that the organ colours of the headless screenshot test fill it
+(not pybullet's far-away default camera: a small scene on a lavender background).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.simulator.physics import GUI_HEIGHT_PX, GUI_WIDTH_PX
+
+pytestmark = pytest.mark.slow
+
+XVFB = shutil.which("Xvfb")
+IMPORT = shutil.which("import")
+PORTCAS = Path(sys.executable).with_name("portcas")
+
+
+def _free_display() -> int:
+    for n in range(140, 400):
+        if not Path(f"/tmp/.X11-unix/X{n}").exists() and not Path(f"/tmp/.X{n}-lock").exists():
+            return n
+    raise RuntimeError("no free X display number in :140-:399")
+
+
+@pytest.fixture
+def display() -> Iterator[str]:
+    if XVFB is None or shutil.which("xvfb-run") is None:
+        pytest.skip("Xvfb / xvfb-run not installed (apt-get install xvfb)")
+    if IMPORT is None:
+        pytest.skip("ImageMagick's import not installed (apt-get install imagemagick)")
+    n = _free_display()
+    screen = f"{GUI_WIDTH_PX}x{GUI_HEIGHT_PX}x24"
+    proc = subprocess.Popen([XVFB, f":{n}", "-screen", "0", screen, "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        for _ in range(100):
+            if Path(f"/tmp/.X11-unix/X{n}").exists():
+                break
+            if proc.poll() is not None:
+                pytest.skip(f"Xvfb :{n} exited with {proc.returncode}")
+            time.sleep(0.05)
+        yield f":{n}"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def _organ_fractions(img: np.ndarray) -> dict[str, float]:
+    """Pixel fractions with the colours ``test_headless_screenshot_shows_the_organs`` checks."""
+    px = img.astype(int)
+    r, g, b = px[..., 0], px[..., 1], px[..., 2]
+    n = r.size
+    return {
+        "liver": float(((r > 70) & (r > 2.2 * g) & (r > 2.2 * b)).sum() / n),
+        "gallbladder": float(((g > r + 15) & (g > b + 15)).sum() / n),
+        "fat": float(((r > 150) & (g > 110) & (b < 0.6 * g) & (r > b + 80)).sum() / n),
+        # pybullet's default GUI background (0.7, 0.7, 0.8)
+        "lavender": float(((abs(r - 179) < 25) & (abs(g - 179) < 25) & (b > 190)).sum() / n),
+    }
+
+
+def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> None:
+    from PIL import Image
+
+    env = dict(os.environ, DISPLAY=display)
+    env.pop("XAUTHORITY", None)
+    err_path = tmp_path / "stderr.txt"
+    with err_path.open("wb") as err:
+        proc = subprocess.Popen(
+            [str(PORTCAS), "simulator", "--gui", "--offline", "--script", "expert",
+             "--duration", "8", "--json"],
+            stdout=subprocess.PIPE, stderr=err, env=env,
+        )  # fmt: skip
+        try:
+            t_start = time.monotonic()
+            # The key help goes to stderr once the window is up; give the script a moment to run.
+            while "laparoscope:" not in err_path.read_text(errors="replace"):
+                if proc.poll() is not None or time.monotonic() - t_start > 20:
+                    pytest.fail("no GUI help on stderr:\n" + err_path.read_text(errors="replace"))
+                time.sleep(0.1)
+            time.sleep(3.0)
+            shot = tmp_path / "gui.png"
+            subprocess.run([IMPORT, "-display", display, "-window", "root", str(shot)],
+                           check=True, env=env, timeout=20)  # fmt: skip
+            proc.send_signal(signal.SIGTERM)
+            t_term = time.monotonic()
+            out, _ = proc.communicate(timeout=15)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    wall_s = t_term - t_start
+    img = np.asarray(Image.open(shot).convert("RGB"))
+    assert img.shape == (GUI_HEIGHT_PX, GUI_WIDTH_PX, 3)
+    f = _organ_fractions(img)
+    # The laparoscope view fills the window (the headless test asks 5 / 2 / 1 % of its image).
+    assert f["liver"] > 0.05, f
+    assert f["gallbladder"] > 0.02, f
+    assert f["fat"] > 0.01, f
+    assert f["lavender"] < 0.05, f
+    assert proc.returncode == 0, err_path.read_text(errors="replace")[-2000:]
+    # stdout carries only the JSON summary; stopped by SIGTERM before the script's end, after
+    # playing at wall-clock speed (the expert script lasts far longer than this test).
+    summary = json.loads(out)
+    assert 0.0 < summary["sim_time_s"] < wall_s + 1.0, (summary["sim_time_s"], wall_s)
+    assert not summary["complete"]
