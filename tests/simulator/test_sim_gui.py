@@ -2,11 +2,14 @@
 
 Starts Xvfb on a free display, plays the expert script in the GUI, grabs the screen with
 ImageMagick's ``import`` and checks that the organ colours of the headless screenshot test fill it
-(not pybullet's far-away default camera: a small scene on a lavender background).
+(not pybullet's far-away default camera: a small scene on a lavender background), then presses
+a GUI key through XTest and finds its effect in the session summary.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import os
 import shutil
@@ -59,6 +62,36 @@ def display() -> Iterator[str]:
         proc.wait(timeout=10)
 
 
+def _press_key(display: str, keysym: str, hold_s: float = 0.3) -> bool:
+    """Press and release a key on ``display`` through the XTest extension; False without libXtst."""
+    x11_name, xtst_name = ctypes.util.find_library("X11"), ctypes.util.find_library("Xtst")
+    if x11_name is None or xtst_name is None:
+        return False
+    x11, xtst = ctypes.CDLL(x11_name), ctypes.CDLL(xtst_name)
+    x11.XOpenDisplay.restype = ctypes.c_void_p
+    x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    x11.XStringToKeysym.restype = ctypes.c_ulong
+    x11.XStringToKeysym.argtypes = [ctypes.c_char_p]
+    x11.XKeysymToKeycode.restype = ctypes.c_ubyte
+    x11.XKeysymToKeycode.argtypes = [ctypes.c_void_p, ctypes.c_ulong]
+    x11.XFlush.argtypes = [ctypes.c_void_p]
+    x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    xtst.XTestFakeKeyEvent.argtypes = [ctypes.c_void_p, ctypes.c_uint, ctypes.c_int, ctypes.c_ulong]
+    d = x11.XOpenDisplay(display.encode())
+    if not d:
+        return False
+    try:
+        code = x11.XKeysymToKeycode(d, x11.XStringToKeysym(keysym.encode()))
+        xtst.XTestFakeKeyEvent(d, code, 1, 0)
+        x11.XFlush(d)
+        time.sleep(hold_s)
+        xtst.XTestFakeKeyEvent(d, code, 0, 0)
+        x11.XFlush(d)
+    finally:
+        x11.XCloseDisplay(d)
+    return True
+
+
 def _organ_fractions(img: np.ndarray) -> dict[str, float]:
     """Pixel fractions with the colours ``test_headless_screenshot_shows_the_organs`` checks."""
     px = img.astype(int)
@@ -96,6 +129,9 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
             shot = tmp_path / "gui.png"
             subprocess.run([IMPORT, "-display", display, "-window", "root", str(shot)],
                            check=True, env=env, timeout=20)  # fmt: skip
+            # "c" in the window declares the CVS time-out: this early it is premature.
+            pressed = _press_key(display, "c")
+            time.sleep(1.0)
             proc.send_signal(signal.SIGTERM)
             t_term = time.monotonic()
             out, _ = proc.communicate(timeout=15)
@@ -118,3 +154,5 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
     summary = json.loads(out)
     assert 0.0 < summary["sim_time_s"] < wall_s + 1.0, (summary["sim_time_s"], wall_s)
     assert not summary["complete"]
+    if pressed:
+        assert "premature_cvs" in summary["error_names"], summary["error_names"]
