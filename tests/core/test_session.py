@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from portcas import wire
+from portcas.commands.launch import free_port
 from portcas.errors import ConfigError
 from portcas.session import (
     Node,
@@ -26,26 +25,6 @@ from portcas.session import (
 )
 
 pytestmark = pytest.mark.zenoh
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    """A zenoh router on a free loopback port, in-process."""
-    import zenoh
-
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf):
-        yield endpoint
 
 
 def test_default_config_has_multicast_off_and_router_endpoint() -> None:
@@ -65,7 +44,7 @@ def test_bad_endpoint_and_bad_config_file_are_config_errors(tmp_path: Path) -> N
 
 def test_require_router_fails_clearly_when_nobody_answers() -> None:
     """A peer with no router opens silently in zenoh; require_router turns that into an error."""
-    s = ZenohSettings(connect=(f"tcp/127.0.0.1:{_free_port()}",), require_router=True)
+    s = ZenohSettings(connect=(f"tcp/127.0.0.1:{free_port()}",), require_router=True)
     with pytest.raises(ConfigError, match="no zenoh router"), session_scope(s):
         pass
 
@@ -120,7 +99,7 @@ def test_fetch_box_reads_the_config_queryable(router: str) -> None:
 
 def test_router_command_stops_cleanly_on_sigterm() -> None:
     """`portcas router` exits 0 within 2 s of SIGTERM."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     p = subprocess.Popen([sys.executable, "-m", "portcas.cli", "router", "--listen", endpoint])
     try:
         time.sleep(1.0)

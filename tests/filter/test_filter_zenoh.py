@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -24,26 +21,6 @@ from services.filter.node import FilterNodeConfig, resolve_box, run
 pytestmark = pytest.mark.zenoh
 
 BOX = load_box()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    """A zenoh router on a free loopback port, in-process, multicast off."""
-    import zenoh
-
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf):
-        yield endpoint
 
 
 def test_raw_in_pose_out_through_a_router(router: str) -> None:

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -22,26 +19,6 @@ from services.triangulator.node import TriangulatorConfig, run
 pytestmark = pytest.mark.zenoh
 
 BOX = load_box()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    """A zenoh router on a free loopback port, in-process, multicast off."""
-    import zenoh
-
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf):
-        yield endpoint
 
 
 def test_markers_from_three_cameras_come_back_as_raw_and_box_is_served(router: str) -> None:
