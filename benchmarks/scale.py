@@ -36,16 +36,12 @@ from typing import Any
 
 import numpy as np
 
+from portcas.commands.launch import free_port
+
 log = logging.getLogger("portcas.bench.scale")
 
 CAMERAS = 3
 RATE_HZ = 30.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _box_id(i: int) -> str:
@@ -215,7 +211,7 @@ def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: b
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="portcas-scale-") as tmp:
         scheme = "tls" if tls else "tcp"
-        endpoint = f"{scheme}/127.0.0.1:{_free_port()}"
+        endpoint = f"{scheme}/127.0.0.1:{free_port()}"
         router_cfg, client_cfg = _tls_configs(Path(tmp), endpoint) if tls else (None, None)
         me = [
             sys.executable,

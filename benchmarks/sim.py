@@ -22,7 +22,6 @@ import logging
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -30,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from portcas.commands.launch import free_port
 
 log = logging.getLogger("portcas.bench.sim")
 
@@ -141,18 +142,12 @@ def _pose_frames(box: Any, trials: int) -> int:
     return worst
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _state_hz(window_s: float) -> float:
     import zenoh
 
     from portcas import wire
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     conf = zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", f'["{endpoint}"]')

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from portcas import wire
+from portcas.commands.launch import free_port
 from portcas.session import ZenohSettings, open_session
 from services.recorder.core import read_recording
 from services.recorder.node import RecordConfig, ReplayConfig, record, replay
@@ -28,15 +29,9 @@ BOX = "rec2"
 PORTCAS = [sys.executable, "-m", "portcas.cli"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def router() -> Iterator[str]:
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen([*PORTCAS, "-q", "router", "--listen", endpoint])
     deadline = time.monotonic() + 10

@@ -30,6 +30,7 @@ import pytest
 
 from portcas import wire
 from portcas.box import load_box
+from portcas.commands.launch import free_port
 from portcas.session import Node, ZenohSettings
 from services.recorder.core import McapRecorder, read_recording
 from services.recorder.node import RecordConfig, ReplayConfig, record, replay
@@ -208,17 +209,11 @@ def test_offline_replay_gives_the_same_poses_and_the_same_score(session: tuple[P
     assert final.n_errors >= 1  # the session did something worth scoring (the CBD cut)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.zenoh
 def test_replay_over_zenoh_retracks_to_the_same_poses(session: tuple[Path, list[wire.Pose], list[wire.SimState]], tmp_path: Path) -> None:  # fmt: skip
     """portcas replay (markers only) into a fresh triangulator + filter: the same poses."""
     path, poses, _ = session
-    port = _free_port()
+    port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     cmd = [sys.executable, "-m", "portcas.cli", "-q"]
     procs = [subprocess.Popen([*cmd, "router", "--listen", ep])]

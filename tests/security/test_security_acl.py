@@ -25,6 +25,7 @@ import pytest
 from deploy.security import new_password, render, write_dictionary
 from portcas import wire
 from portcas.commands.certs import DeviceSpec, make_certs
+from portcas.commands.launch import free_port
 from portcas.errors import ConfigError, WireFormatError
 from portcas.session import ZenohSettings, open_session
 
@@ -44,12 +45,6 @@ def _wait(cond: Any, timeout_s: float = WAIT_S) -> None:
     while not cond() and time.monotonic() < deadline:
         time.sleep(0.02)
     time.sleep(0.2)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -100,7 +95,7 @@ def _role(who: str) -> str:
 def net(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Net]:
     scheme = request.param
     tmp = tmp_path_factory.mktemp(scheme)
-    port = _free_port()
+    port = free_port()
     identities = [*PHONES, "pi", "laptop"]
     if scheme == "mtls":
         endpoint = f"tls/127.0.0.1:{port}"

@@ -16,6 +16,7 @@ import pytest
 
 from deploy.security import new_password, render, render_classroom, write_dictionary
 from portcas import wire
+from portcas.commands.launch import free_port
 from portcas.errors import ConfigError, WireFormatError
 from portcas.session import ZenohSettings, open_session
 
@@ -27,12 +28,6 @@ def _box(b: str) -> dict[str, str]:
             "PHONE1": f"{b}-phone1", "PHONE2": f"{b}-phone2", "PI": f"{b}-pi", "LAPTOP": f"{b}-laptop"}  # fmt: skip
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
     """A phone or Pi of box A cannot inject into box B; a laptop of B cannot read box A."""
     boxes = [_box("lab-a"), _box("lab-b")]
@@ -40,7 +35,7 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
         b[k]: new_password() for b in boxes for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP")
     }
     write_dictionary(tmp_path / "users.txt", users)
-    port = _free_port()
+    port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     render_classroom("router-usrpwd-acl.json5", boxes, tmp_path / "router.json5", LISTEN=ep,
                      DICTIONARY=str(tmp_path / "users.txt"))  # fmt: skip

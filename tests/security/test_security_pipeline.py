@@ -20,6 +20,7 @@ from deploy.security import render
 from portcas import wire
 from portcas.box import load_box
 from portcas.commands.certs import DeviceSpec, make_certs
+from portcas.commands.launch import free_port
 from portcas.errors import WireFormatError
 from portcas.session import ZenohSettings, alive_tokens, fetch_box, open_session, query_stats
 from services.recorder.core import read_recording
@@ -30,12 +31,6 @@ pytestmark = pytest.mark.zenoh
 BOX = load_box(None)
 BOX_ID = BOX.id
 CMD = [sys.executable, "-m", "portcas.cli"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextlib.contextmanager
@@ -56,7 +51,7 @@ def _procs() -> Iterator[list[subprocess.Popen[bytes]]]:
 
 
 def _configs(tmp: Path) -> tuple[str, dict[str, Path]]:
-    port = _free_port()
+    port = free_port()
     ep = f"tls/127.0.0.1:{port}"
     certs, rogue = tmp / "certs", tmp / "rogue"
     phones = [f"phone-{c}" for c in BOX.camera_ids]

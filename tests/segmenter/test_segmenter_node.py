@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -18,6 +17,7 @@ import pytest
 
 from portcas import wire
 from portcas.box import dump_box, load_box
+from portcas.commands.launch import free_port
 from portcas.session import ZenohSettings, open_session
 from services.segmenter.node import SegmenterNode, SegmenterSettings
 from services.virtualbox.trajectory import parse_trajectory
@@ -32,15 +32,9 @@ TRAJECTORY_CSV = (
 )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @contextlib.contextmanager
 def _router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen([*PORTCAS, "router", "--listen", endpoint],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
     try:
@@ -121,7 +115,7 @@ def test_help_of_both_commands_exits_zero() -> None:
 @pytest.mark.zenoh
 def test_sigterm_ends_a_running_segmenter_cleanly(tmp_path: Path) -> None:
     """A segmenter on the virtual source exits 0 within 2 s of SIGTERM and prints its JSON stats."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     box_file = Path(load_box().source)
     proc = subprocess.Popen(
         [*PORTCAS, "segmenter", "--camera", "cam1", "--source", "virtual", "--box", str(box_file),
@@ -149,7 +143,7 @@ def test_sigterm_ends_a_running_segmenter_cleanly(tmp_path: Path) -> None:
 
 def test_missing_source_on_the_command_line_exits_2_naming_it(tmp_path: Path) -> None:
     """A source that does not exist is a clear error, not a traceback."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     missing = tmp_path / "no_such_video.mp4"
     out = subprocess.run(
         [*PORTCAS, "segmenter", "--camera", "cam0", "--source", str(missing), "--box",

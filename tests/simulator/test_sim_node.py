@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,6 +14,7 @@ import pytest
 
 from portcas import wire
 from portcas.box import Box
+from portcas.commands.launch import free_port
 from services.simulator.input_cli import InputState
 from services.simulator.node import SimulatorNode
 from services.simulator.scripts import patient_to_box
@@ -145,18 +145,12 @@ def test_input_lines_map_to_tool_jaw_energy_and_commands() -> None:
         st.apply_line("left tool laser")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.zenoh
 def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Box) -> None:
     """Router + simulator + `portcas input` as processes: state arrives, an input line reaches it."""
     import zenoh
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     router = subprocess.Popen(
         [sys.executable, "-m", "portcas.cli", "router", "--listen", endpoint], env=env

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,22 +13,17 @@ import pytest
 
 from portcas import wire
 from portcas.box import load_box
+from portcas.commands.launch import free_port
 from portcas.session import ZenohSettings, open_session
 from services.virtualbox.trajectory import parse_trajectory
 
 PORTCAS = [sys.executable, "-m", "portcas.cli"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.zenoh
 def test_virtualbox_publishes_truth_on_the_frame_clock() -> None:
     """Truth messages match circle.tips_at((t_ns - epoch) / 1e9) and arrive at ~30 Hz."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     epoch_ns = 1_000_000_000
     router = subprocess.Popen([*PORTCAS, "router", "--listen", endpoint],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
