@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import re
 import shutil
-import sys
+import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -50,10 +50,6 @@ from portcas.camera import (
 )
 from portcas.errors import ConfigError
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 __all__ = [
     "Box",

@@ -1,0 +1,31 @@
+"""Packaging: each device installs only what it needs."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"
+
+
+def test_segmenter_extra_does_not_pull_pybullet() -> None:
+    """A phone's `portcas[segmenter]` brings OpenCV, not pybullet or the simulator's meshing."""
+    extras = tomllib.loads(PYPROJECT.read_text())["project"]["optional-dependencies"]
+    base = tomllib.loads(PYPROJECT.read_text())["project"]["dependencies"]
+    for spec in [*extras["segmenter"], *base]:
+        assert not spec.lower().startswith(("pybullet", "tetgen", "trimesh")), spec
+    assert any(s.startswith("pybullet") for s in extras["simulator"])
+
+
+def test_segmenter_node_imports_without_the_simulator() -> None:
+    """Starting the segmenter never imports pybullet (the CLI imports lazily)."""
+    code = (
+        "import sys, services.segmenter.node, services.segmenter.cli, portcas.cli;"
+        "portcas.cli.build_parser('segmenter');"
+        "assert 'pybullet' not in sys.modules, 'pybullet imported';"
+        "assert 'filterpy' not in sys.modules, 'filterpy imported'"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
