@@ -28,7 +28,6 @@ from __future__ import annotations
 import math
 import re
 import shutil
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -37,6 +36,7 @@ from typing import Any
 
 import numpy as np
 import tomli_w
+import tomllib
 
 from portcas.camera import (
     Camera,
@@ -49,7 +49,6 @@ from portcas.camera import (
     look_at_rotation,
 )
 from portcas.errors import ConfigError
-
 
 __all__ = [
     "Box",
