@@ -108,6 +108,9 @@ def render_text(snapshot: dict[str, Any]) -> str:
             c = e.get("counters", {})
             if c:
                 lines.append("      counts: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+            det = e.get("details", {})
+            if det and e["service"] != "triangulator":
+                lines.append("      " + ", ".join(f"{k} {v}" for k, v in sorted(det.items())))
             if e.get("last_error"):
                 lines.append(f"      last error: {e['last_error']}")
         if b["cameras"]:
