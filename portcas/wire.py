@@ -651,3 +651,30 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
         # msgpack allows ~1000 nesting levels; no PortCAS field nests more than 3
         raise WireFormatError(f"{cls.__name__}: nesting too deep") from None
     return msg  # type: ignore[return-value]
+
+
+def decode_on_key(
+    key: str, payload: bytes | bytearray | memoryview, cls: type[M], box_id: str
+) -> M:
+    """Decode ``payload`` received on ``key`` and check the two agree.
+
+    The key must be a ``cls`` topic of box ``box_id``, and the message's box, camera or instrument
+    must be the one its key names: a message published on another camera's or instrument's key is
+    rejected, so access rules on keys also bind the payload.
+    """
+    parts = parse_key(key)
+    if parts["kind"] != cls.KIND:
+        raise WireFormatError(f"{key}: not a {cls.KIND} key (kind {parts['kind']!r})")
+    msg = decode(payload, cls)
+    msg_box = getattr(msg, "box", None)
+    if parts["box"] != box_id or msg_box != box_id:
+        raise WireFormatError(
+            f"box {msg_box!r} on key box {parts['box']!r}; this node serves box {box_id!r}"
+        )
+    for field_name, what in (("cam", "camera"), ("inst", "instrument")):
+        if field_name in parts and getattr(msg, field_name, None) != parts[field_name]:
+            raise WireFormatError(
+                f"message {what} {getattr(msg, field_name, None)!r} published on {what} "
+                f"{parts[field_name]!r}'s key"
+            )
+    return msg

@@ -129,16 +129,7 @@ class FilterNode:
         self._emit(msg.inst, out, msg.t_obs_pub_ns, now_ns)
 
     def _validate(self, key: str, payload: bytes) -> wire.Raw:
-        parts = wire.parse_key(key)
-        if parts.get("kind") != "raw":
-            raise WireFormatError(f"not a raw key (kind {parts.get('kind')!r})")
-        msg = wire.decode(payload, wire.Raw)
-        if parts["box"] != self.box_id or msg.box != self.box_id:
-            raise WireFormatError(f"box {msg.box!r} on key box {parts['box']!r}; this node "
-                                  f"serves box {self.box_id!r}")  # fmt: skip
-        if msg.inst != parts["inst"]:
-            raise WireFormatError(f"message instrument {msg.inst!r} published on instrument "
-                                  f"{parts['inst']!r}'s key")  # fmt: skip
+        msg = wire.decode_on_key(key, payload, wire.Raw, self.box_id)
         if msg.inst not in self.bank:
             raise WireFormatError(f"unknown instrument {msg.inst!r}; the box has "
                                   f"{', '.join(self.bank)}")  # fmt: skip

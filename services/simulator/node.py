@@ -82,9 +82,7 @@ class SimulatorNode:
                     f"unknown instrument {inst!r}; the box has {sorted(self.sim.hands)}"
                 )
             if parts["kind"] == "pose":
-                pose = wire.decode(payload, wire.Pose)
-                if pose.box != self.box_id or pose.inst != inst:
-                    raise WireFormatError(f"Pose for {pose.box}/{pose.inst} arrived on {key}")
+                pose = wire.decode_on_key(key, payload, wire.Pose, self.box_id)
                 if float(np.max(np.abs(pose.p_mm))) > MAX_TIP_MM:
                     raise WireFormatError(
                         f"Pose.p_mm = {list(pose.p_mm)} is outside the trainer (±{MAX_TIP_MM} mm)"
@@ -96,9 +94,7 @@ class SimulatorNode:
                     self.pose_t_ns[inst] = max(self.pose_t_ns.get(inst, 0), pose.t_ns)
                     self.counters["poses"] += 1
             elif parts["kind"] == "input":
-                msg = wire.decode(payload, wire.Input)
-                if msg.box != self.box_id or msg.inst != inst:
-                    raise WireFormatError(f"Input for {msg.box}/{msg.inst} arrived on {key}")
+                msg = wire.decode_on_key(key, payload, wire.Input, self.box_id)
                 with self._lock:
                     self._inputs.append(msg)
                     self.counters["inputs"] += 1

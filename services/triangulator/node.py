@@ -143,17 +143,7 @@ class TriangulatorNode:
         self._count_drops()
 
     def _validate(self, key: str, payload: bytes) -> wire.Markers:
-        parts = wire.parse_key(key)
-        if parts.get("kind") != "markers":
-            raise WireFormatError(f"not a markers key (kind {parts.get('kind')!r})")
-        msg = wire.decode(payload, wire.Markers)
-        if parts["box"] != self.box_id or msg.box != self.box_id:
-            raise WireFormatError(f"box {msg.box!r} on key box {parts['box']!r}; this node "
-                                  f"serves box {self.box_id!r}")  # fmt: skip
-        if msg.cam != parts["cam"]:
-            raise WireFormatError(
-                f"message camera {msg.cam!r} published on camera {parts['cam']!r}'s key"
-            )
+        msg = wire.decode_on_key(key, payload, wire.Markers, self.box_id)
         idx = self._cam_index.get(msg.cam)
         if idx is None:
             raise WireFormatError(f"unknown camera {msg.cam!r}; the box has "
