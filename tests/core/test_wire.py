@@ -157,7 +157,8 @@ def test_decode_on_key_binds_the_payload_to_its_key() -> None:
     """A message on another instrument's key, another box or another topic is rejected."""
     raw = wire.Raw("box1", "left", 1, 1, np.zeros(3), np.eye(3), 0.1, ("cam0", "cam1"))
     payload = wire.encode(raw)
-    assert wire.decode_on_key(wire.key_raw("box1", "left"), payload, wire.Raw, "box1") == raw
+    got = wire.decode_on_key(wire.key_raw("box1", "left"), payload, wire.Raw, "box1")
+    assert wire.encode(got) == payload
     with pytest.raises(WireFormatError, match="instrument 'left' published on instrument 'right'"):
         wire.decode_on_key(wire.key_raw("box1", "right"), payload, wire.Raw, "box1")
     with pytest.raises(WireFormatError, match="serves box 'box2'"):
