@@ -34,8 +34,13 @@ def grid_points_mm(z_mm: float = 0.0) -> FloatArray:
     return np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z_mm)], axis=1)
 
 
-def observe(truth_box: Box, points_mm: FloatArray, inst: str = "left", seed: int = 0,
-            distractor_cam: str | None = None) -> FloatArray:  # fmt: skip
+def observe(
+    truth_box: Box,
+    points_mm: FloatArray,
+    inst: str = "left",
+    seed: int = 0,
+    distractor_cam: str | None = None,
+) -> FloatArray:
     """(C, N, 2) segmented centroids of ``inst`` at each point, rendered through ``truth_box``."""
     from services.segmenter.core import Segmenter, SegmenterConfig
     from services.virtualbox.render import VirtualCamera, parse_distractor
@@ -83,8 +88,15 @@ def plot_fig9(est_mm: FloatArray, truth_mm: FloatArray, title: str, path: Path) 
     fig = plt.figure(figsize=(12, 3.4))
     for k, (a, b, name) in enumerate(((0, 1, "xy"), (1, 2, "yz"), (0, 2, "xz"))):
         ax = fig.add_subplot(1, 4, k + 1)
-        ax.scatter(truth_mm[:, a], truth_mm[:, b], marker="s", s=30, facecolors="none",
-                   edgecolors="red", label="target")  # fmt: skip
+        ax.scatter(
+            truth_mm[:, a],
+            truth_mm[:, b],
+            marker="s",
+            s=30,
+            facecolors="none",
+            edgecolors="red",
+            label="target",
+        )
         ax.scatter(est_mm[:, a], est_mm[:, b], s=8, color="blue", label="estimate")
         ax.set_xlabel(f"{name[0]} (mm)")
         ax.set_ylabel(f"{name[1]} (mm)")
@@ -117,9 +129,12 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
     for method in ("lsq", "paper"):
         tri = triangulate(box.cameras, uv, method=method)
         result[f"nominal_{method}"] = error_stats(tri.p_mm, pts)
-        plot_fig9(tri.p_mm, pts, f"nominal box, method {method}: "
-                  f"{result[f'nominal_{method}']['mean_mm']:.3f} mm mean",
-                  out_dir / f"accuracy_nominal_{method}.png")  # fmt: skip
+        plot_fig9(
+            tri.p_mm,
+            pts,
+            f"nominal box, method {method}: {result[f'nominal_{method}']['mean_mm']:.3f} mm mean",
+            out_dir / f"accuracy_nominal_{method}.png",
+        )
     # Headline keys, as the issue names them: the default method on the nominal box.
     result.update({k: result["nominal_lsq"][k] for k in ("mean_mm", "sd_mm", "axis_mean_mm")})
 
@@ -128,8 +143,10 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
     for c, cam in enumerate(box.cameras):
         uv_h = uv.copy()
         uv_h[c] = np.nan
-        hidden[cam.id] = {m: error_stats(triangulate(box.cameras, uv_h, method=m).p_mm, pts)
-                          for m in ("lsq", "paper")}  # fmt: skip
+        hidden[cam.id] = {
+            m: error_stats(triangulate(box.cameras, uv_h, method=m).p_mm, pts)
+            for m in ("lsq", "paper")
+        }
     result["one_camera_hidden"] = hidden
     result["one_camera_hidden_worst_mean_mm"] = max(v["lsq"]["mean_mm"] for v in hidden.values())
 
@@ -139,17 +156,26 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
     for seed in seeds:
         as_built = perturb_box(box, rotation_deg=1.0, position_mm=2.0, seed=seed)
         uv_m = observe(as_built, pts, seed=10 * seed)
-        mount.append({m: error_stats(triangulate(box.cameras, uv_m, method=m).p_mm, pts)
-                      for m in ("lsq", "paper")})  # fmt: skip
+        mount.append(
+            {
+                m: error_stats(triangulate(box.cameras, uv_m, method=m).p_mm, pts)
+                for m in ("lsq", "paper")
+            }
+        )
         if seed == seeds[0]:
-            plot_fig9(triangulate(box.cameras, uv_m).p_mm, pts,
-                      "as-built box 1 deg / 2 mm off, nominal calibration, lsq",
-                      out_dir / "accuracy_mounting_errors.png")  # fmt: skip
+            plot_fig9(
+                triangulate(box.cameras, uv_m).p_mm,
+                pts,
+                "as-built box 1 deg / 2 mm off, nominal calibration, lsq",
+                out_dir / "accuracy_mounting_errors.png",
+            )
     result["mounting_errors"] = {
-        "rotation_deg": 1.0, "position_mm": 2.0, "trials": mount,
+        "rotation_deg": 1.0,
+        "position_mm": 2.0,
+        "trials": mount,
         "mean_mm_lsq": round(float(np.mean([t["lsq"]["mean_mm"] for t in mount])), 4),
         "mean_mm_paper": round(float(np.mean([t["paper"]["mean_mm"] for t in mount])), 4),
-    }  # fmt: skip
+    }
 
     stage("distractor blob of the marker colour in cam0")
     uv_d = observe(box, pts, distractor_cam=box.cameras[0].id)
@@ -158,9 +184,11 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
         clean = triangulate(box.cameras, uv, method=method).p_mm
         dirty = triangulate(box.cameras, uv_d, method=method).p_mm
         s = np.linalg.norm(dirty - clean, axis=1)
-        shifts[method] = {"max_shift_mm": round(float(np.nanmax(s)), 4),
-                          "mean_shift_mm": round(float(np.nanmean(s)), 4),
-                          "n_missing": int(np.isnan(s).sum())}  # fmt: skip
+        shifts[method] = {
+            "max_shift_mm": round(float(np.nanmax(s)), 4),
+            "mean_shift_mm": round(float(np.nanmean(s)), 4),
+            "n_missing": int(np.isnan(s).sum()),
+        }
     result["distractor"] = shifts
     result["targets"] = {
         "mean_mm": "<= 0.5 (paper 8.2 +- 3.9)",

@@ -56,8 +56,11 @@ def _extrinsics(
             rot.append(rotation_angle_deg(t.pose.R_box_from_cam, c.pose.R_box_from_cam))
             pos.append(float(np.linalg.norm(t.pose.position_mm - c.pose.position_mm)))
         if out_dir is not None and seed == seeds[0] and principal_point_px == 0.0:
-            plot_fig9({"before": cb, "after": ca}, out_dir / "calibration_fig9.png",
-                      title="grid test, box built 2 deg / 5 mm off: before and after calibration")  # fmt: skip
+            plot_fig9(
+                {"before": cb, "after": ca},
+                out_dir / "calibration_fig9.png",
+                title="grid test, box built 2 deg / 5 mm off: before and after calibration",
+            )
     ab, aa = np.mean(axes_b, axis=0), np.mean(axes_a, axis=0)
     return {
         "before_mean_mm": float(np.mean(before)),
@@ -93,8 +96,11 @@ def rendered_observations(truth: Any, points_mm: np.ndarray, seed: int = 0) -> A
         for n, p in enumerate(points_mm):
             for inst in truth.instruments:
                 tips = {i.name: park_mm for i in truth.instruments if i.name != inst.name}
-                dets = [d for d in seg.process(vcam.render({inst.name: p, **tips}))
-                        if d.inst == inst.name]  # fmt: skip
+                dets = [
+                    d
+                    for d in seg.process(vcam.render({inst.name: p, **tips}))
+                    if d.inst == inst.name
+                ]
                 if dets:
                     uv[c, n] = dets[0].uv_px
                     break
@@ -140,7 +146,7 @@ def _intrinsics(n_views: int) -> dict[str, Any]:
         detect_corners,
         fit_scaramuzza,
         ocam_round_trip_px,
-    )  # fmt: skip
+    )
     from services.calibration.synthetic import synthetic_views
 
     truth = PinholeModel(1280, 720, 914.0, 912.5, 648.3, 353.2, (-0.06, 0.03, 0.0004, -0.0003, 0.0))
@@ -179,8 +185,12 @@ def _intrinsics(n_views: int) -> dict[str, Any]:
 def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     seeds = list(range(3 if quick else 10))
     log.info("calibration: extrinsics over %d as-built boxes", len(seeds))
-    result: dict[str, Any] = {"rotation_error_deg": 2.0, "position_error_mm": 5.0, "noise_px": 0.3,
-                              "points": "5x5 grid at 0 and 20 mm, every 4th held out"}  # fmt: skip
+    result: dict[str, Any] = {
+        "rotation_error_deg": 2.0,
+        "position_error_mm": 5.0,
+        "noise_px": 0.3,
+        "points": "5x5 grid at 0 and 20 mm, every 4th held out",
+    }
     result.update(_extrinsics(seeds, out_dir))
     pp = _extrinsics(seeds[:3], None, principal_point_px=5.0)
     result["pp5_before_mean_mm"] = pp["before_mean_mm"]

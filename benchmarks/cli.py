@@ -33,8 +33,12 @@ log = logging.getLogger("portcas.bench")
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
     p.add_argument("--json", action="store_true", help="print the JSON result on stdout")
-    p.add_argument("--out", type=Path, default=Path("bench-out"),
-                   help="directory for <name>.json and plots (default bench-out/)")  # fmt: skip
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("bench-out"),
+        help="directory for <name>.json and plots (default bench-out/)",
+    )
     p.add_argument(
         "--quick", action="store_true", help="shorter run (fewer samples), for smoke tests"
     )

@@ -55,8 +55,13 @@ def rest_trajectory(p0_mm: Sequence[float] = (10.0, -20.0, 40.0)) -> Trajectory:
     return lambda t: np.broadcast_to(p0, (np.size(t), 3)).copy()
 
 
-def ramp_speed_mm_s(t_s: np.ndarray, v_mm_s: float = 100.0, t0_s: float = 1.0, ramp_s: float = 0.2,
-                    hold_s: float = 1.2) -> np.ndarray:  # fmt: skip
+def ramp_speed_mm_s(
+    t_s: np.ndarray,
+    v_mm_s: float = 100.0,
+    t0_s: float = 1.0,
+    ramp_s: float = 0.2,
+    hold_s: float = 1.2,
+) -> np.ndarray:
     """Speed profile of the ramp scenario: raised-cosine up, constant, raised-cosine down."""
     t = np.asarray(t_s, dtype=np.float64)
     up = np.clip((t - t0_s) / ramp_s, 0.0, 1.0)
@@ -65,9 +70,14 @@ def ramp_speed_mm_s(t_s: np.ndarray, v_mm_s: float = 100.0, t0_s: float = 1.0, r
     return v_mm_s * (0.5 - 0.5 * np.cos(np.pi * up)) * (0.5 + 0.5 * np.cos(np.pi * down))
 
 
-def ramp_trajectory(v_mm_s: float = 100.0, t0_s: float = 1.0, ramp_s: float = 0.2, hold_s: float = 1.2,
-                    p0_mm: Sequence[float] = (-60.0, -20.0, 30.0),
-                    direction: Sequence[float] = (1.0, 0.3, -0.1)) -> Trajectory:  # fmt: skip
+def ramp_trajectory(
+    v_mm_s: float = 100.0,
+    t0_s: float = 1.0,
+    ramp_s: float = 0.2,
+    hold_s: float = 1.2,
+    p0_mm: Sequence[float] = (-60.0, -20.0, 30.0),
+    direction: Sequence[float] = (1.0, 0.3, -0.1),
+) -> Trajectory:
     """Position along ``direction`` from integrating ``ramp_speed_mm_s`` (closed form)."""
     u = np.asarray(direction, dtype=np.float64)
     u = u / np.linalg.norm(u)
@@ -86,8 +96,13 @@ def ramp_trajectory(v_mm_s: float = 100.0, t0_s: float = 1.0, ramp_s: float = 0.
     return lambda t: p0 + dist(t)[:, None] * u
 
 
-def reach_trajectory(n_reaches: int = 8, distance_mm: float = 40.0, move_s: float = 0.6,
-                     hold_s: float = 1.0, seed: int = 7) -> tuple[Trajectory, list[tuple[float, float]]]:  # fmt: skip
+def reach_trajectory(
+    n_reaches: int = 8,
+    distance_mm: float = 40.0,
+    move_s: float = 0.6,
+    hold_s: float = 1.0,
+    seed: int = 7,
+) -> tuple[Trajectory, list[tuple[float, float]]]:
     """Minimum-jerk point-to-point reaches; returns the trajectory and the moving intervals."""
     rng = np.random.default_rng(seed)
     starts = [np.array([0.0, 0.0, 30.0])]
@@ -141,8 +156,13 @@ def best_shift_ms(t_s: np.ndarray, p_mm: np.ndarray, traj: Trajectory, mask: np.
     return float(shifts[i])
 
 
-def evaluate(config: FilterConfig, sigma_mm: float, rate_hz: float = RATE_HZ, seed: int = 1,
-             declared_sigma_mm: float | None = None) -> dict[str, float]:  # fmt: skip
+def evaluate(
+    config: FilterConfig,
+    sigma_mm: float,
+    rate_hz: float = RATE_HZ,
+    seed: int = 1,
+    declared_sigma_mm: float | None = None,
+) -> dict[str, float]:
     """All quality numbers of one filter configuration at one noise level.
 
     ``declared_sigma_mm``: the noise the triangulator claims (default: the true ``sigma_mm``).
@@ -205,8 +225,12 @@ def throughput_steps_per_s(config: FilterConfig, n: int = 3000) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def run(config: FilterConfig | None = None, sigmas_mm: Sequence[float] = (0.3, 1.0),
-        compare: bool = True, quick: bool = False) -> dict[str, Any]:  # fmt: skip
+def run(
+    config: FilterConfig | None = None,
+    sigmas_mm: Sequence[float] = (0.3, 1.0),
+    compare: bool = True,
+    quick: bool = False,
+) -> dict[str, Any]:
     """Benchmark numbers. Top-level keys are the default filter at sigma = 0.3 mm.
 
     ``quick`` skips the plain-filter comparison (for smoke tests and ``benchmarks.speed``).
@@ -221,8 +245,10 @@ def run(config: FilterConfig | None = None, sigmas_mm: Sequence[float] = (0.3, 1
     out["per_sigma"] = per_sigma
     targets = {}
     for name, r in per_sigma.items():
-        targets[name] = {"jitter_reduction_ge_3": r["jitter_reduction"] >= 3.0,
-                         "lag_le_33ms": r["lag_ms_100mm_s"] <= 1000.0 / RATE_HZ}  # fmt: skip
+        targets[name] = {
+            "jitter_reduction_ge_3": r["jitter_reduction"] >= 3.0,
+            "lag_le_33ms": r["lag_ms_100mm_s"] <= 1000.0 / RATE_HZ,
+        }
     out["targets_met"] = targets
     # Robustness: the triangulator claims 0.05 mm while the noise is 0.3 mm (R 36x too small).
     keys = ("jitter_reduction", "lag_ms_100mm_s", "rms_reach_mm")
@@ -231,9 +257,11 @@ def run(config: FilterConfig | None = None, sigmas_mm: Sequence[float] = (0.3, 1
         ("no_noise_estimate", dataclasses.replace(cfg, noise_estimate=False)),
     )
     out["understated_R_0.05_of_0.3mm"] = {
-        name: {k: round(v, 4) for k, v in evaluate(c, 0.3, declared_sigma_mm=0.05).items() if k in keys}
+        name: {
+            k: round(v, 4) for k, v in evaluate(c, 0.3, declared_sigma_mm=0.05).items() if k in keys
+        }
         for name, c in variants
-    }  # fmt: skip
+    }
     if compare:
         plain = {}
         for q in (1e1, 1e2, 1e3, 1e4, 1e5):

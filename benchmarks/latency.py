@@ -48,17 +48,26 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
     def on_markers(sample: Any) -> None:
         n_markers[0] += 1
 
-    with start_tracking(box.camera_ids, trajectory="reach") as pipe, \
-            session_scope(ZenohSettings(connect=(pipe.endpoint,))) as session:  # fmt: skip
-        subs = [session.declare_subscriber(wire.key_pose(box.id), on_pose),
-                session.declare_subscriber(wire.key_markers(box.id), on_markers)]  # fmt: skip
+    with (
+        start_tracking(box.camera_ids, trajectory="reach") as pipe,
+        session_scope(ZenohSettings(connect=(pipe.endpoint,))) as session,
+    ):
+        subs = [
+            session.declare_subscriber(wire.key_pose(box.id), on_pose),
+            session.declare_subscriber(wire.key_markers(box.id), on_markers),
+        ]
         try:
             t0 = time.monotonic()
             while time.monotonic() - t0 < warmup_s + seconds:
                 time.sleep(1.0)
                 pipe.check()
-                print(f"\rlatency: {time.monotonic() - t0:4.0f}/{warmup_s + seconds:.0f} s, "
-                      f"{len(lat_ms)} poses", end="", file=sys.stderr, flush=True)  # fmt: skip
+                print(
+                    f"\rlatency: {time.monotonic() - t0:4.0f}/{warmup_s + seconds:.0f} s, "
+                    f"{len(lat_ms)} poses",
+                    end="",
+                    file=sys.stderr,
+                    flush=True,
+                )
             print("", file=sys.stderr)
         finally:
             for s in subs:

@@ -51,30 +51,42 @@ def _box_id(i: int) -> str:
 def _session(endpoint: str, config: Path | None = None) -> Any:
     from portcas.session import ZenohSettings, open_session
 
-    return open_session(ZenohSettings(mode="client", connect=(endpoint,), config_file=config,
-                                      require_router=True))  # fmt: skip
+    return open_session(
+        ZenohSettings(mode="client", connect=(endpoint,), config_file=config, require_router=True)
+    )
 
 
 # ---------------------------------------------------------------- worker processes
 
 
-def _publisher(endpoint: str, n_boxes: int, seconds: float, rate_hz: float,
-               config: Path | None = None) -> dict[str, Any]:  # fmt: skip
+def _publisher(
+    endpoint: str, n_boxes: int, seconds: float, rate_hz: float, config: Path | None = None
+) -> dict[str, Any]:
     import zenoh
 
     from portcas import wire
 
-    det = (wire.MarkerDetection("left", np.array([640.5, 360.25]), 52.0, 0.93),
-           wire.MarkerDetection("right", np.array([300.0, 200.0]), 48.0, 0.91))  # fmt: skip
+    det = (
+        wire.MarkerDetection("left", np.array([640.5, 360.25]), 52.0, 0.93),
+        wire.MarkerDetection("right", np.array([300.0, 200.0]), 48.0, 0.91),
+    )
     session = _session(endpoint, config)
     try:
         pubs = []
         for b in range(n_boxes):
             for c in range(CAMERAS):
-                pubs.append((_box_id(b), f"cam{c}", session.declare_publisher(
-                    wire.key_markers(_box_id(b), f"cam{c}"),
-                    encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
-                    congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)))  # fmt: skip
+                pubs.append(
+                    (
+                        _box_id(b),
+                        f"cam{c}",
+                        session.declare_publisher(
+                            wire.key_markers(_box_id(b), f"cam{c}"),
+                            encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
+                            congestion_control=zenoh.CongestionControl.DROP,
+                            priority=zenoh.Priority.DATA,
+                        ),
+                    )
+                )
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and not all(
             p.matching_status.matching for _, _, p in pubs
@@ -151,8 +163,12 @@ def _subscriber(endpoint: str, n_boxes: int, config: Path | None = None) -> dict
     finally:
         session.close()
     account()  # list.append is atomic under the GIL; zenoh's threads are done after close()
-    return {"received": sum(len(v) for v in seen.values()), "latency_ns": lat_ns,
-            "rejected": rejected[0], "streams": len(seen)}  # fmt: skip
+    return {
+        "received": sum(len(v) for v in seen.values()),
+        "latency_ns": lat_ns,
+        "rejected": rejected[0],
+        "streams": len(seen),
+    }
 
 
 # ---------------------------------------------------------------- orchestration
@@ -166,16 +182,34 @@ def _tls_configs(tmp: Path, endpoint: str) -> tuple[Path, Path]:
     d = tmp / "certs"
     make_certs(d, "bench CA", [DeviceSpec("router", "router"), DeviceSpec("bench", "laptop")], 2)
     router = tmp / "router.json5"
-    router.write_text(json.dumps({
-        "mode": "router", "listen": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tls": {
-            "root_ca_certificate": str(d / "ca.pem"), "listen_certificate": str(d / "router.pem"),
-            "listen_private_key": str(d / "router.key"), "enable_mtls": True}}},
-    }))  # fmt: skip
+    router.write_text(
+        json.dumps(
+            {
+                "mode": "router",
+                "listen": {"endpoints": [endpoint]},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                "transport": {
+                    "link": {
+                        "tls": {
+                            "root_ca_certificate": str(d / "ca.pem"),
+                            "listen_certificate": str(d / "router.pem"),
+                            "listen_private_key": str(d / "router.key"),
+                            "enable_mtls": True,
+                        }
+                    }
+                },
+            }
+        )
+    )
     client = tmp / "client.json5"
-    render("peer-mtls-laptop.json5", client, CONNECT=endpoint, CA=str(d / "ca.pem"),
-           CERT=str(d / "bench.pem"), KEY=str(d / "bench.key"))  # fmt: skip
+    render(
+        "peer-mtls-laptop.json5",
+        client,
+        CONNECT=endpoint,
+        CA=str(d / "ca.pem"),
+        CERT=str(d / "bench.pem"),
+        KEY=str(d / "bench.key"),
+    )
     return router, client
 
 
@@ -200,7 +234,9 @@ def _router(endpoint: str, config: Path | None = None) -> Any:
             proc.wait()
 
 
-def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: bool = False) -> dict[str, Any]:  # fmt: skip
+def run_one(
+    n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: bool = False
+) -> dict[str, Any]:
     """One router, one publisher process, one subscriber process, ``n_boxes`` boxes.
 
     ``tls``: mutual TLS between the clients and the router (certificates made on the fly).
@@ -232,8 +268,13 @@ def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: b
                 assert sub.stdout is not None and sub.stdin is not None
                 if sub.stdout.readline().strip() != "ready":
                     raise RuntimeError("scale subscriber did not start")
-                pub = subprocess.run([*me, "--worker", "pub", "--seconds", str(seconds), "--rate", str(rate_hz)],
-                                     capture_output=True, text=True, timeout=seconds + 60, check=True)  # fmt: skip
+                pub = subprocess.run(
+                    [*me, "--worker", "pub", "--seconds", str(seconds), "--rate", str(rate_hz)],
+                    capture_output=True,
+                    text=True,
+                    timeout=seconds + 60,
+                    check=True,
+                )
                 sent = json.loads(pub.stdout)
                 sub.stdin.write("stop\n")
                 sub.stdin.flush()
@@ -247,22 +288,35 @@ def run_one(n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: b
     n_sent = int(sent["sent"])
     n_recv = int(got["received"])
     out = {
-        "boxes": n_boxes, "transport": "mtls" if tls else "tcp", "cameras": n_boxes * CAMERAS, "rate_hz": rate_hz, "seconds": seconds,
-        "sent": n_sent, "received": n_recv, "loss": round(1.0 - n_recv / n_sent, 6) if n_sent else 1.0,
+        "boxes": n_boxes,
+        "transport": "mtls" if tls else "tcp",
+        "cameras": n_boxes * CAMERAS,
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "sent": n_sent,
+        "received": n_recv,
+        "loss": round(1.0 - n_recv / n_sent, 6) if n_sent else 1.0,
         "msgs_per_s": round(n_recv / sent["elapsed_s"], 1),
         "p50_ms": round(float(np.percentile(lat_ms, 50)), 3) if lat_ms.size else None,
         "p99_ms": round(float(np.percentile(lat_ms, 99)), 3) if lat_ms.size else None,
         "max_ms": round(float(lat_ms.max()), 3) if lat_ms.size else None,
-        "rejected": got["rejected"], "publisher_max_late_ms": round(sent["max_late_ms"], 3),
+        "rejected": got["rejected"],
+        "publisher_max_late_ms": round(sent["max_late_ms"], 3),
         # other processes on the host inflate the tail: the 1-minute load average, before/after
-        "load_avg_1m": [round(load_before, 2), round(os.getloadavg()[0], 2)], "cpus": os.cpu_count(),
-    }  # fmt: skip
+        "load_avg_1m": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+        "cpus": os.cpu_count(),
+    }
     log.info("scale N=%d: %s", n_boxes, out)
     return out
 
 
-def run(boxes: Sequence[int] = (1, 10, 30), seconds: float = 5.0, quick: bool = False,
-        out_dir: Path | None = None, tls_too: bool = True) -> dict[str, Any]:  # fmt: skip
+def run(
+    boxes: Sequence[int] = (1, 10, 30),
+    seconds: float = 5.0,
+    quick: bool = False,
+    out_dir: Path | None = None,
+    tls_too: bool = True,
+) -> dict[str, Any]:
     """The scale table for each N in ``boxes`` over plain TCP (quick: 2 s per N), plus (``tls_too``)
     the largest N again over mutual TLS, as a shared-Wi-Fi deployment would run."""
     dur = 2.0 if quick else seconds
@@ -276,9 +330,10 @@ def run(boxes: Sequence[int] = (1, 10, 30), seconds: float = 5.0, quick: bool = 
         "runs": runs,
         "mtls": secure,
         "target": {"boxes": 30, "loss": 0.0, "p99_ms": 20.0},
-        "meets_target": any(r["boxes"] >= 30 and r["loss"] == 0 and (r["p99_ms"] or 1e9) <= 20.0
-                            for r in runs),
-    }  # fmt: skip
+        "meets_target": any(
+            r["boxes"] >= 30 and r["loss"] == 0 and (r["p99_ms"] or 1e9) <= 20.0 for r in runs
+        ),
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:

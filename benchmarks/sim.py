@@ -126,8 +126,17 @@ def _pose_frames(box: Any, trials: int) -> int:
         for i in range(trials):
             inst = box.instrument_names[i % 2]
             p = box.workspace.centre_mm + rng.uniform(-40, 40, 3)
-            msg = wire.Pose(box.id, inst, time.time_ns(), i, p, np.zeros(3), np.eye(3), np.array([0, 0, -1.0]),
-                            "tracking")  # fmt: skip
+            msg = wire.Pose(
+                box.id,
+                inst,
+                time.time_ns(),
+                i,
+                p,
+                np.zeros(3),
+                np.eye(3),
+                np.array([0, 0, -1.0]),
+                "tracking",
+            )
             node.on_payload(wire.key_pose(box.id, inst), wire.encode(msg))
             want = box.patient.to_patient(p)
             for n in range(1, 5):
@@ -157,8 +166,20 @@ def _state_hz(window_s: float) -> float:
         sub = session.declare_subscriber(
             wire.key_sim_state("box1"), lambda s: times.append(time.monotonic())
         )
-        proc = subprocess.Popen([sys.executable, "-m", "portcas.cli", "-q", "simulator", "--connect", endpoint,
-                                 "--duration", str(window_s + 6.0)], stdout=subprocess.DEVNULL)  # fmt: skip
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "portcas.cli",
+                "-q",
+                "simulator",
+                "--connect",
+                endpoint,
+                "--duration",
+                str(window_s + 6.0),
+            ],
+            stdout=subprocess.DEVNULL,
+        )
         try:
             deadline = time.monotonic() + 20
             while not times and time.monotonic() < deadline:
@@ -204,8 +225,9 @@ def _outcomes(box: Any) -> dict[str, Any]:
             elif name == "careless":
                 out["careless_flags"] = sorted({e.name for e in task.errors})
             else:
-                out["cbd_cut_critical"] = any(e.name == "bile_duct_injury" and e.severity == "critical"
-                                              for e in task.errors)  # fmt: skip
+                out["cbd_cut_critical"] = any(
+                    e.name == "bile_duct_injury" and e.severity == "critical" for e in task.errors
+                )
         finally:
             sim.close()
     return out

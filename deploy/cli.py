@@ -19,46 +19,102 @@ from pathlib import Path
 
 def configure(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="deploy_command", metavar="ACTION")
-    i = sub.add_parser("install", help="write units to <prefix>/etc/systemd/system, configs to <prefix>/etc/portcas",
-                       description="Install PortCAS systemd units and configuration for a device role.")  # fmt: skip
-    i.add_argument("--role", required=True, choices=("pi", "laptop", "camera"),
-                   help="laptop: router + simulator; pi: triangulator + filter; camera: segmenters only")  # fmt: skip
-    i.add_argument("--prefix", type=Path, default=Path("/"),
-                   help="filesystem root to install under (default /; a directory for staging or tests)")  # fmt: skip
+    i = sub.add_parser(
+        "install",
+        help="write units to <prefix>/etc/systemd/system, configs to <prefix>/etc/portcas",
+        description="Install PortCAS systemd units and configuration for a device role.",
+    )
+    i.add_argument(
+        "--role",
+        required=True,
+        choices=("pi", "laptop", "camera"),
+        help="laptop: router + simulator; pi: triangulator + filter; camera: segmenters only",
+    )
+    i.add_argument(
+        "--prefix",
+        type=Path,
+        default=Path("/"),
+        help="filesystem root to install under (default /; a directory for staging or tests)",
+    )
     i.add_argument(
         "--dry-run", action="store_true", help="print what would be written, write nothing"
     )
-    i.add_argument("--camera", action="append", default=[], metavar="ID",
-                   help="add a segmenter for camera ID (repeatable; pair each with --source)")  # fmt: skip
-    i.add_argument("--source", action="append", default=[], metavar="URI",
-                   help="that camera's source: V4L2 index, http://phone:8080/video, rtsp://..., virtual")  # fmt: skip
-    i.add_argument("--router", metavar="ENDPOINT",
-                   help="router endpoint, e.g. tcp/192.168.1.10:7447 (default: the local router on the "
-                        "laptop, multicast scouting elsewhere)")  # fmt: skip
-    i.add_argument("--zenoh", choices=("client", "peer", "scouting"),
-                   help="how services join: client = all through the router (default with a router), "
-                        "peer = meshed peers + router, scouting = multicast, no endpoints (default "
-                        "without a router)")  # fmt: skip
-    i.add_argument("--zenoh-file", type=Path, metavar="JSON5",
-                   help="install this zenoh client config (e.g. TLS / credentials from deploy/security) "
-                        "as /etc/portcas/zenoh-client.json5")  # fmt: skip
-    i.add_argument("--add", action="append", default=[], metavar="SERVICE",
-                   choices=("router", "triangulator", "filter", "simulator", "virtualbox"),
-                   help="also install SERVICE on this device (repeatable), e.g. triangulator on the laptop")  # fmt: skip
-    i.add_argument("--box", type=Path, metavar="FILE",
-                   help="box file to install as /etc/portcas/box.toml (default: the default box, kept if present)")  # fmt: skip
-    i.add_argument("--box-id", metavar="ID",
-                   help="box id a camera-only device asks the network for (default: the default box's id)")  # fmt: skip
-    i.add_argument("--exec", dest="portcas_exec", type=Path, metavar="PATH",
-                   help="absolute path of the portcas script in the units (default: this installation's)")  # fmt: skip
+    i.add_argument(
+        "--camera",
+        action="append",
+        default=[],
+        metavar="ID",
+        help="add a segmenter for camera ID (repeatable; pair each with --source)",
+    )
+    i.add_argument(
+        "--source",
+        action="append",
+        default=[],
+        metavar="URI",
+        help="that camera's source: V4L2 index, http://phone:8080/video, rtsp://..., virtual",
+    )
+    i.add_argument(
+        "--router",
+        metavar="ENDPOINT",
+        help="router endpoint, e.g. tcp/192.168.1.10:7447 (default: the local router on the "
+        "laptop, multicast scouting elsewhere)",
+    )
+    i.add_argument(
+        "--zenoh",
+        choices=("client", "peer", "scouting"),
+        help="how services join: client = all through the router (default with a router), "
+        "peer = meshed peers + router, scouting = multicast, no endpoints (default "
+        "without a router)",
+    )
+    i.add_argument(
+        "--zenoh-file",
+        type=Path,
+        metavar="JSON5",
+        help="install this zenoh client config (e.g. TLS / credentials from deploy/security) "
+        "as /etc/portcas/zenoh-client.json5",
+    )
+    i.add_argument(
+        "--add",
+        action="append",
+        default=[],
+        metavar="SERVICE",
+        choices=("router", "triangulator", "filter", "simulator", "virtualbox"),
+        help="also install SERVICE on this device (repeatable), e.g. triangulator on the laptop",
+    )
+    i.add_argument(
+        "--box",
+        type=Path,
+        metavar="FILE",
+        help="box file to install as /etc/portcas/box.toml (default: the default box, kept if present)",
+    )
+    i.add_argument(
+        "--box-id",
+        metavar="ID",
+        help="box id a camera-only device asks the network for (default: the default box's id)",
+    )
+    i.add_argument(
+        "--exec",
+        dest="portcas_exec",
+        type=Path,
+        metavar="PATH",
+        help="absolute path of the portcas script in the units (default: this installation's)",
+    )
     i.add_argument(
         "--user", default="portcas", help="system user the services run as (default portcas)"
     )
-    i.add_argument("--args", action="append", default=[], metavar="SERVICE=ARGS",
-                   help="extra command-line arguments for one service's env file, e.g. "
-                        "'filter=--max-gap-s 0.5' or 'segmenter@cam0=--fps 15' (repeatable)")  # fmt: skip
-    i.add_argument("--enable", action="store_true",
-                   help="run systemctl daemon-reload and enable --now the units (real installs, as root)")  # fmt: skip
+    i.add_argument(
+        "--args",
+        action="append",
+        default=[],
+        metavar="SERVICE=ARGS",
+        help="extra command-line arguments for one service's env file, e.g. "
+        "'filter=--max-gap-s 0.5' or 'segmenter@cam0=--fps 15' (repeatable)",
+    )
+    i.add_argument(
+        "--enable",
+        action="store_true",
+        help="run systemctl daemon-reload and enable --now the units (real installs, as root)",
+    )
     i.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
 
 
@@ -121,8 +177,18 @@ def run(args: argparse.Namespace) -> int:
     else:
         next_steps = ["systemctl daemon-reload", f"systemctl enable --now {' '.join(units)}"]
     if args.json:
-        json.dump({"role": opts.role, "prefix": str(opts.prefix), "units": units, "actions": actions,
-                   "next": next_steps, "dry_run": bool(args.dry_run)}, sys.stdout, indent=2)  # fmt: skip
+        json.dump(
+            {
+                "role": opts.role,
+                "prefix": str(opts.prefix),
+                "units": units,
+                "actions": actions,
+                "next": next_steps,
+                "dry_run": bool(args.dry_run),
+            },
+            sys.stdout,
+            indent=2,
+        )
         print()
     else:
         for line in actions:

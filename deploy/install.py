@@ -235,8 +235,15 @@ def plan(opts: InstallOptions) -> list[PlannedFile]:
             values["PORTCAS_BOX"] = _box_args(opts, svc)
             values["PORTCAS_ZENOH"] = zenoh
         values["PORTCAS_ARGS"] = opts.extra_args.get(svc, "")
-        files.append(PlannedFile(ETC / f"{svc}.env", _env_text(f"PortCAS {svc} (portcas-{svc}.service)", values),
-                                 0o640, False, True))  # fmt: skip
+        files.append(
+            PlannedFile(
+                ETC / f"{svc}.env",
+                _env_text(f"PortCAS {svc} (portcas-{svc}.service)", values),
+                0o640,
+                False,
+                True,
+            )
+        )
     for cam, source in opts.cameras:
         values = {
             "PORTCAS_SOURCE": source,
@@ -273,8 +280,19 @@ def _ensure_user(user: str) -> str:
     except KeyError:
         pass
     useradd = shutil.which("useradd") or "/usr/sbin/useradd"
-    cmd = [useradd, "--system", "--user-group", "--no-create-home", "--home-dir", "/nonexistent",
-           "--shell", "/usr/sbin/nologin", "--comment", "PortCAS services", user]  # fmt: skip
+    cmd = [
+        useradd,
+        "--system",
+        "--user-group",
+        "--no-create-home",
+        "--home-dir",
+        "/nonexistent",
+        "--shell",
+        "/usr/sbin/nologin",
+        "--comment",
+        "PortCAS services",
+        user,
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if result.returncode != 0:
         raise ConfigError(

@@ -85,8 +85,11 @@ def unavailable_reason() -> str | None:
     try:
         pid_ns = subprocess.run(
             ["ip", "netns", "exec", name, "unshare", "--pid", "--mount", "--fork", "true"],
-            capture_output=True, text=True, check=False, timeout=20,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            check=False,
+            timeout=20,
+        )
         if pid_ns.returncode != 0:
             return f"cannot create PID and mount namespaces here: {pid_ns.stderr.strip()}"
     finally:
@@ -204,9 +207,13 @@ class Service:
                     )
                     logf.flush()
                     self.proc = subprocess.Popen(
-                        [*self.wrap, *self.command.argv], stdin=subprocess.DEVNULL, stdout=logf,
-                        stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                    )  # fmt: skip
+                        [*self.wrap, *self.command.argv],
+                        stdin=subprocess.DEVNULL,
+                        stdout=logf,
+                        stderr=subprocess.STDOUT,
+                        env=env,
+                        start_new_session=True,
+                    )
                     self.starts.append(time.time())
                 rc = self.proc.wait()
                 self.exits.append(Exit(time.time(), rc))
@@ -365,17 +372,46 @@ class Lab:
     def install(self, host: str, role: str, *args: str) -> dict[str, object]:
         """Run ``portcas deploy install --role ROLE --prefix <host root>`` for a device."""
         h = self.hosts[host]
-        cmd = [str(self.portcas_exec), "-q", "deploy", "install", "--role", role, "--prefix", str(h.root),
-               "--exec", str(self.portcas_exec), "--json", *args]  # fmt: skip
+        cmd = [
+            str(self.portcas_exec),
+            "-q",
+            "deploy",
+            "install",
+            "--role",
+            role,
+            "--prefix",
+            str(h.root),
+            "--exec",
+            str(self.portcas_exec),
+            "--json",
+            *args,
+        ]
         result = _run(*cmd)
         out: dict[str, object] = json.loads(result.stdout)
         return out
 
     def _wrap(self, host: Host, hostname: str | None = None) -> list[str]:
         script = _INIT_SCRIPT
-        return ["ip", "netns", "exec", host.ns, "unshare", "--pid", "--mount", "--uts", "--fork",
-                "--mount-proc", "--propagation", "private", "sh", "-c", script, "sh",
-                str(host.etc), hostname or host.name]  # fmt: skip
+        return [
+            "ip",
+            "netns",
+            "exec",
+            host.ns,
+            "unshare",
+            "--pid",
+            "--mount",
+            "--uts",
+            "--fork",
+            "--mount-proc",
+            "--propagation",
+            "private",
+            "sh",
+            "-c",
+            script,
+            "sh",
+            str(host.etc),
+            hostname or host.name,
+        ]
 
     def command(self, host: str, unit: str) -> ServiceCommand:
         """What systemd on ``host`` would run for ``unit`` (``portcas-segmenter@cam0.service``)."""
@@ -407,8 +443,14 @@ class Lab:
         logs = self.workdir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         with (logs / f"{host}-{log_name}.log").open("ab") as logf:
-            p = subprocess.Popen([*self._wrap(h), *argv], stdin=subprocess.DEVNULL, stdout=logf,
-                                 stderr=subprocess.STDOUT, env=dict(os.environ), start_new_session=True)  # fmt: skip
+            p = subprocess.Popen(
+                [*self._wrap(h), *argv],
+                stdin=subprocess.DEVNULL,
+                stdout=logf,
+                stderr=subprocess.STDOUT,
+                env=dict(os.environ),
+                start_new_session=True,
+            )
         self.procs.append(p)
         return p
 
@@ -430,8 +472,14 @@ class Lab:
     ) -> subprocess.CompletedProcess[str]:
         """Run a command on ``host`` to completion and capture its output."""
         h = self.hosts[host]
-        return subprocess.run([*self._wrap(h), *argv], capture_output=True, text=True, timeout=timeout_s,
-                              env=dict(os.environ), check=False)  # fmt: skip
+        return subprocess.run(
+            [*self._wrap(h), *argv],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            env=dict(os.environ),
+            check=False,
+        )
 
     def exec_in_switch(self, argv: Sequence[str], **popen: object) -> subprocess.Popen[bytes]:
         """A process in the switch namespace (the fault relay)."""

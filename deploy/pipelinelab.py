@@ -177,8 +177,11 @@ class PipelineLab:
         """Longest gap between tracking poses of each instrument within [t0, t1] (s)."""
         out = {}
         for inst in self.instruments():
-            ts = [p["rx_ns"] / 1e9 for p in self.probe.since("pose", t0_s)
-                  if p["inst"] == inst and p["status"] == "tracking" and p["rx_ns"] / 1e9 <= t1_s]  # fmt: skip
+            ts = [
+                p["rx_ns"] / 1e9
+                for p in self.probe.since("pose", t0_s)
+                if p["inst"] == inst and p["status"] == "tracking" and p["rx_ns"] / 1e9 <= t1_s
+            ]
             edges = [t0_s, *ts, t1_s]
             out[inst] = round(float(np.max(np.diff(edges))), 3)
         return out
@@ -207,11 +210,25 @@ class PipelineLab:
                 for p in self.probe.since("pose", t0)
                 if p["inst"] == inst and p["status"] == "tracking"
             ]
-            err = np.array([np.linalg.norm(np.asarray(p["p_mm"]) - traj.tips_at((p["t_ns"] - self.epoch_ns) / 1e9)[inst])
-                            for p in poses])  # fmt: skip
+            err = np.array(
+                [
+                    np.linalg.norm(
+                        np.asarray(p["p_mm"])
+                        - traj.tips_at((p["t_ns"] - self.epoch_ns) / 1e9)[inst]
+                    )
+                    for p in poses
+                ]
+            )
             tr = [t for t in truth if t["inst"] == inst]
-            tr_err = np.array([np.linalg.norm(np.asarray(t["p_mm"]) - traj.tips_at((t["t_ns"] - self.epoch_ns) / 1e9)[inst])
-                               for t in tr])  # fmt: skip
+            tr_err = np.array(
+                [
+                    np.linalg.norm(
+                        np.asarray(t["p_mm"])
+                        - traj.tips_at((t["t_ns"] - self.epoch_ns) / 1e9)[inst]
+                    )
+                    for t in tr
+                ]
+            )
             out[inst] = {
                 "poses": len(poses),
                 "median_mm": float(np.median(err)) if len(err) else float("nan"),
@@ -254,8 +271,11 @@ class PipelineLab:
         gaps = self.pose_gaps(t_kill - 0.5, t_back + 0.2)
         # The restarted node's liveliness token: process start + imports + session open.
         service = key.split("@", 1)[0]
-        alive = [a["rx_ns"] / 1e9 for a in self.probe.since("alive", t_start)
-                 if a["up"] and a["service"] == service and a["node_id"].startswith(f"{svc.host.name}-")]  # fmt: skip
+        alive = [
+            a["rx_ns"] / 1e9
+            for a in self.probe.since("alive", t_start)
+            if a["up"] and a["service"] == service and a["node_id"].startswith(f"{svc.host.name}-")
+        ]
         t_alive = alive[0] if alive else float("nan")
         return {
             "service": key,
@@ -274,8 +294,11 @@ class PipelineLab:
         baseline = self.camera_sets(1.0)
         t_kill = svc.kill9()
         t_start = svc.restarted_after(t_kill)
-        self.wait_for(lambda: self.back_to(baseline, t_start) and self.probe.since("truth", t_start),
-                      15.0, "pipeline back after router restart")  # fmt: skip
+        self.wait_for(
+            lambda: self.back_to(baseline, t_start) and self.probe.since("truth", t_start),
+            15.0,
+            "pipeline back after router restart",
+        )
         t_back = max(
             self.first_back(baseline, t_start), self.probe.since("truth", t_start)[0]["rx_ns"] / 1e9
         )
@@ -336,7 +359,7 @@ class PipelineLab:
             "raw_rate_during_hz": {
                 i: sum(n for (j, _c), n in during.items() if j == i) / max(down_s - 0.5, 0.1)
                 for i in baseline
-            },  # fmt: skip
+            },
             "with_camera_during": sum(n for (_i, c), n in during.items() if cam in c),
             "status_down": status_down,
             "status_up": status_up,
@@ -367,10 +390,16 @@ class PipelineLab:
             lambda: self.back_to(baseline, t1), 20.0, "baseline after the link faults ended"
         )
         t_back = self.first_back(baseline, t1)
-        lat = [(m["rx_ns"] - m["t_ns"]) / 1e6 for m in self.probe.since("markers", t0)
-               if m["cam"] == cam and m["rx_ns"] / 1e9 <= t1]  # fmt: skip
-        lat_other = [(m["rx_ns"] - m["t_ns"]) / 1e6 for m in self.probe.since("markers", t0)
-                     if m["cam"] != cam and m["rx_ns"] / 1e9 <= t1]  # fmt: skip
+        lat = [
+            (m["rx_ns"] - m["t_ns"]) / 1e6
+            for m in self.probe.since("markers", t0)
+            if m["cam"] == cam and m["rx_ns"] / 1e9 <= t1
+        ]
+        lat_other = [
+            (m["rx_ns"] - m["t_ns"]) / 1e6
+            for m in self.probe.since("markers", t0)
+            if m["cam"] != cam and m["rx_ns"] / 1e9 <= t1
+        ]
         raws = [r for r in self.probe.since("raw", t0) if r["rx_ns"] / 1e9 <= t1]
         poses = [p for p in self.probe.since("pose", t0) if p["rx_ns"] / 1e9 <= t1]
         tri = self._stats_of("triangulator")
@@ -464,8 +493,12 @@ def _summary(values: Iterable[float]) -> dict[str, float]:
     a = np.asarray(list(values), dtype=float)
     if a.size == 0:
         return {"n": 0}
-    return {"n": int(a.size), "median": round(float(np.median(a)), 2), "p95": round(float(np.percentile(a, 95)), 2),
-            "max": round(float(a.max()), 2)}  # fmt: skip
+    return {
+        "n": int(a.size),
+        "median": round(float(np.median(a)), 2),
+        "p95": round(float(np.percentile(a, 95)), 2),
+        "max": round(float(a.max()), 2),
+    }
 
 
 def zenoh_args_for(mode: str) -> tuple[str, ...]:
@@ -509,18 +542,44 @@ def build(
             phone_router = router
             if relay and host == RELAYED_PHONE and zenoh != "scouting":
                 phone_router = ["--router", relay_endpoint]
-            install_args[host] = ["camera", "--camera", cam, "--source", "virtual", *zen, *phone_router,
-                                  "--args", f"segmenter={traj}"]  # fmt: skip
+            install_args[host] = [
+                "camera",
+                "--camera",
+                cam,
+                "--source",
+                "virtual",
+                *zen,
+                *phone_router,
+                "--args",
+                f"segmenter={traj}",
+            ]
         for host, args in install_args.items():
             lab.install(host, *args)
-        pl = PipelineLab(lab, epoch_ns, trajectory, ProbeLog(workdir / "probe.jsonl"), {},
-                         zenoh_args=zenoh_args_for(zenoh), zenoh=zenoh, install_args=install_args)  # fmt: skip
+        pl = PipelineLab(
+            lab,
+            epoch_ns,
+            trajectory,
+            ProbeLog(workdir / "probe.jsonl"),
+            {},
+            zenoh_args=zenoh_args_for(zenoh),
+            zenoh=zenoh,
+            install_args=install_args,
+        )
         if relay and zenoh != "scouting":
             pl.relay = lab.exec_in_switch(
-                [sys.executable, "-m", "deploy.faultrelay", "--listen", f"{RELAY_ADDR}:{ROUTER_PORT}",
-                 "--upstream", f"{lab.hosts['laptop'].addr}:{ROUTER_PORT}"],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-            )  # fmt: skip
+                [
+                    sys.executable,
+                    "-m",
+                    "deploy.faultrelay",
+                    "--listen",
+                    f"{RELAY_ADDR}:{ROUTER_PORT}",
+                    "--upstream",
+                    f"{lab.hosts['laptop'].addr}:{ROUTER_PORT}",
+                ],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+            )
             assert_ready = json.loads(pl.relay.stdout.readline()) if pl.relay.stdout else {}
             if not assert_ready.get("ready"):
                 raise ConfigError(f"fault relay did not start: {assert_ready}")

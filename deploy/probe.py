@@ -31,17 +31,40 @@ from portcas.session import Node, add_zenoh_arguments, settings_from_args, setup
 
 def _record(msg: wire.Message) -> dict[str, Any]:
     if isinstance(msg, wire.Pose):
-        return {"kind": "pose", "inst": msg.inst, "t_ns": msg.t_ns, "seq": msg.seq,
-                "p_mm": [float(x) for x in msg.p_mm], "status": msg.status}  # fmt: skip
+        return {
+            "kind": "pose",
+            "inst": msg.inst,
+            "t_ns": msg.t_ns,
+            "seq": msg.seq,
+            "p_mm": [float(x) for x in msg.p_mm],
+            "status": msg.status,
+        }
     if isinstance(msg, wire.Raw):
-        return {"kind": "raw", "inst": msg.inst, "t_ns": msg.t_ns, "seq": msg.seq,
-                "p_mm": [float(x) for x in msg.p_mm], "cameras": list(msg.cameras)}  # fmt: skip
+        return {
+            "kind": "raw",
+            "inst": msg.inst,
+            "t_ns": msg.t_ns,
+            "seq": msg.seq,
+            "p_mm": [float(x) for x in msg.p_mm],
+            "cameras": list(msg.cameras),
+        }
     if isinstance(msg, wire.Truth):
-        return {"kind": "truth", "inst": msg.inst, "t_ns": msg.t_ns,
-                "p_mm": [float(x) for x in msg.p_mm], "visible": msg.visible}  # fmt: skip
+        return {
+            "kind": "truth",
+            "inst": msg.inst,
+            "t_ns": msg.t_ns,
+            "p_mm": [float(x) for x in msg.p_mm],
+            "visible": msg.visible,
+        }
     if isinstance(msg, wire.Markers):
-        return {"kind": "markers", "cam": msg.cam, "t_ns": msg.t_ns, "seq": msg.seq,
-                "t_pub_ns": msg.t_pub_ns, "insts": [d.inst for d in msg.detections]}  # fmt: skip
+        return {
+            "kind": "markers",
+            "cam": msg.cam,
+            "t_ns": msg.t_ns,
+            "seq": msg.seq,
+            "t_pub_ns": msg.t_pub_ns,
+            "insts": [d.inst for d in msg.detections],
+        }
     raise WireFormatError(f"probe cannot record {type(msg).__name__}")
 
 
@@ -69,8 +92,13 @@ class Probe:
 
         with contextlib.suppress(WireFormatError):
             k = wire.parse_key(str(sample.key_expr))
-            rec = {"rx_ns": time.time_ns(), "kind": "alive", "service": k.get("service", ""),
-                   "node_id": k.get("node_id", ""), "up": sample.kind == zenoh.SampleKind.PUT}  # fmt: skip
+            rec = {
+                "rx_ns": time.time_ns(),
+                "kind": "alive",
+                "service": k.get("service", ""),
+                "node_id": k.get("node_id", ""),
+                "up": sample.kind == zenoh.SampleKind.PUT,
+            }
             with self._lock:
                 self._lines.append(json.dumps(rec))
 

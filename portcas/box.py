@@ -165,8 +165,16 @@ class Box:
         return tuple(i.name for i in self.instruments)
 
     def with_cameras(self, cameras: Sequence[Camera]) -> Box:
-        return Box(self.id, self.name, tuple(cameras), self.instruments, self.workspace,
-                   self.patient, self.sync_capture, self.source)  # fmt: skip
+        return Box(
+            self.id,
+            self.name,
+            tuple(cameras),
+            self.instruments,
+            self.workspace,
+            self.patient,
+            self.sync_capture,
+            self.source,
+        )
 
 
 def default_box_path() -> Path:
@@ -232,8 +240,14 @@ class _Fields:
             raise self.fail(key, v, "true or false")
         return v
 
-    def vector(self, key: str, n: int, lo: float = -1e6, hi: float = 1e6,
-               default: Sequence[float] | None = None) -> FloatArray:  # fmt: skip
+    def vector(
+        self,
+        key: str,
+        n: int,
+        lo: float = -1e6,
+        hi: float = 1e6,
+        default: Sequence[float] | None = None,
+    ) -> FloatArray:
         if key not in self.t and default is not None:
             return np.asarray(default, dtype=np.float64)
         v = self.t.get(key)
@@ -275,8 +289,19 @@ class _Fields:
 def _parse_intrinsics(f: _Fields, base_dir: Path | None) -> CameraModel:
     model = f.text("model")
     if model == "pinhole":
-        f.unknown({"model", "width_px", "height_px", "fov_deg", "fx_px", "fy_px", "cx_px",
-                   "cy_px", "dist"})  # fmt: skip
+        f.unknown(
+            {
+                "model",
+                "width_px",
+                "height_px",
+                "fov_deg",
+                "fx_px",
+                "fy_px",
+                "cx_px",
+                "cy_px",
+                "dist",
+            }
+        )
         w = f.integer("width_px", 16, 16384)
         h = f.integer("height_px", 16, 16384)
         if f.has("fov_deg"):
@@ -289,11 +314,14 @@ def _parse_intrinsics(f: _Fields, base_dir: Path | None) -> CameraModel:
         ):
             raise f.fail("dist", dist, "a list of up to 8 numbers (k1, k2, p1, p2, k3, ...)")
         return PinholeModel(
-            w, h,
-            f.number("fx_px", 1.0, 1e6), f.number("fy_px", 1.0, 1e6),
-            f.number("cx_px", -w, 2 * w), f.number("cy_px", -h, 2 * h),
+            w,
+            h,
+            f.number("fx_px", 1.0, 1e6),
+            f.number("fy_px", 1.0, 1e6),
+            f.number("cx_px", -w, 2 * w),
+            f.number("cy_px", -h, 2 * h),
             tuple(float(x) for x in dist),
-        )  # fmt: skip
+        )
     if model == "ocamcalib":
         if f.has("file"):
             rel = Path(f.text("file"))
@@ -303,8 +331,18 @@ def _parse_intrinsics(f: _Fields, base_dir: Path | None) -> CameraModel:
                     f"{f.source}: {f.where}.file = {str(rel)!r}: {path} does not exist"
                 )
             return load_ocamcalib(path)
-        f.unknown({"model", "width_px", "height_px", "ss", "invpol", "center_row_px",
-                   "center_col_px", "affine_cde"})  # fmt: skip
+        f.unknown(
+            {
+                "model",
+                "width_px",
+                "height_px",
+                "ss",
+                "invpol",
+                "center_row_px",
+                "center_col_px",
+                "affine_cde",
+            }
+        )
         ss = f.t.get("ss")
         if not isinstance(ss, list) or len(ss) < 2:
             raise f.fail("ss", ss, "a list of polynomial coefficients a0, a1, a2, ...")
@@ -313,10 +351,16 @@ def _parse_intrinsics(f: _Fields, base_dir: Path | None) -> CameraModel:
         w = f.integer("width_px", 16, 16384)
         h = f.integer("height_px", 16, 16384)
         return OCamCalibModel(
-            w, h, tuple(float(x) for x in ss), tuple(float(x) for x in invpol),
-            f.number("center_row_px", -h, 2 * h), f.number("center_col_px", -w, 2 * w),
-            float(cde[0]), float(cde[1]), float(cde[2]),
-        )  # fmt: skip
+            w,
+            h,
+            tuple(float(x) for x in ss),
+            tuple(float(x) for x in invpol),
+            f.number("center_row_px", -h, 2 * h),
+            f.number("center_col_px", -w, 2 * w),
+            float(cde[0]),
+            float(cde[1]),
+            float(cde[2]),
+        )
     raise f.fail("model", model, '"pinhole" or "ocamcalib"')
 
 
@@ -384,7 +428,7 @@ def parse_box(
                 _parse_intrinsics(intr, base_dir),
                 _parse_pose(pose),
                 cf.number("fps", 1.0, 1000.0, default=30.0),
-            )  # fmt: skip
+            )
         )
     if len(cameras) < 2:
         raise ConfigError(f"{source}: only {len(cameras)} camera; triangulation needs at least 2")
@@ -394,8 +438,16 @@ def parse_box(
     instruments: list[Instrument] = []
     for i, raw in enumerate(insts_raw):
         inf = _Fields(raw, f"instruments[{i}]", source)
-        inf.unknown({"name", "port_mm", "marker_diameter_mm", "marker_rgb", "marker_hsv_low",
-                     "marker_hsv_high"})  # fmt: skip
+        inf.unknown(
+            {
+                "name",
+                "port_mm",
+                "marker_diameter_mm",
+                "marker_rgb",
+                "marker_hsv_low",
+                "marker_hsv_high",
+            }
+        )
         name = inf.text("name", pattern=_ID_RE)
         if any(x.name == name for x in instruments):
             raise inf.fail("name", name, "an instrument name used once only")

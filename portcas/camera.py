@@ -344,10 +344,22 @@ def load_ocamcalib(path: str | Path) -> OCamCalibModel:
 def fit_invpol(model: OCamCalibModel, degree: int = 12) -> tuple[float, ...]:
     """Fit OCamCalib's inverse polynomial rho(theta) over the image, as the toolbox exports it."""
     corners = np.array(
-        [[0, 0], [model.width_px - 1, 0], [0, model.height_px - 1],
-         [model.width_px - 1, model.height_px - 1]], dtype=np.float64)  # fmt: skip
-    rho_max = float(np.max(np.hypot(corners[:, 1] - model.center_row_px,
-                                    corners[:, 0] - model.center_col_px))) * 1.05  # fmt: skip
+        [
+            [0, 0],
+            [model.width_px - 1, 0],
+            [0, model.height_px - 1],
+            [model.width_px - 1, model.height_px - 1],
+        ],
+        dtype=np.float64,
+    )
+    rho_max = (
+        float(
+            np.max(
+                np.hypot(corners[:, 1] - model.center_row_px, corners[:, 0] - model.center_col_px)
+            )
+        )
+        * 1.05
+    )
     rho = np.linspace(0.0, rho_max, 400)
     z = np.polynomial.polynomial.polyval(rho, np.asarray(model.ss))
     theta = np.arctan2(z, rho)

@@ -111,8 +111,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except ModuleNotFoundError as exc:
         extra = COMMANDS[args.command][2]
-        print(f"portcas {args.command}: missing dependency {exc.name!r}; install it with: "
-              f"pip install 'portcas[{extra or 'all'}]'", file=sys.stderr)  # fmt: skip
+        print(
+            f"portcas {args.command}: missing dependency {exc.name!r}; install it with: "
+            f"pip install 'portcas[{extra or 'all'}]'",
+            file=sys.stderr,
+        )
         return 2
     except KeyboardInterrupt:
         return 130

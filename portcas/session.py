@@ -63,25 +63,48 @@ class ZenohSettings:
 def add_zenoh_arguments(parser: argparse.ArgumentParser, box_id: bool = True) -> None:
     """The zenoh flags every networked command takes."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"router/peer endpoint to connect to (repeatable; default {DEFAULT_ROUTER})")  # fmt: skip
-    g.add_argument("--listen", action="append", metavar="ENDPOINT", default=[],
-                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7448 (repeatable)")  # fmt: skip
+    g.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"router/peer endpoint to connect to (repeatable; default {DEFAULT_ROUTER})",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        default=[],
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7448 (repeatable)",
+    )
     g.add_argument(
         "--mode",
         choices=("peer", "client"),
         default=None,
         help="zenoh mode (default: the --zenoh-config file's, else peer)",
     )
-    g.add_argument("--scouting", action="store_true",
-                   help="enable multicast scouting (LANs and test namespaces only)")  # fmt: skip
-    g.add_argument("--zenoh-config", type=Path, metavar="JSON5",
-                   help="zenoh JSON5 config file; flags given here override it")  # fmt: skip
-    g.add_argument("--require-router", action="store_true",
-                   help="exit at start-up if no router answers (detects failed authentication)")  # fmt: skip
+    g.add_argument(
+        "--scouting",
+        action="store_true",
+        help="enable multicast scouting (LANs and test namespaces only)",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="JSON5",
+        help="zenoh JSON5 config file; flags given here override it",
+    )
+    g.add_argument(
+        "--require-router",
+        action="store_true",
+        help="exit at start-up if no router answers (detects failed authentication)",
+    )
     if box_id:
-        parser.add_argument("--box-id", default=None, metavar="ID",
-                            help="box id in key expressions (default: the box file's id)")  # fmt: skip
+        parser.add_argument(
+            "--box-id",
+            default=None,
+            metavar="ID",
+            help="box id in key expressions (default: the box file's id)",
+        )
 
 
 def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
@@ -127,8 +150,10 @@ def build_config(s: ZenohSettings) -> Any:
             conf.insert_json5(
                 "connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": 0})
             )
-            conf.insert_json5("connect/exit_on_failure",
-                              json.dumps({"router": False, "peer": False, "client": True}))  # fmt: skip
+            conf.insert_json5(
+                "connect/exit_on_failure",
+                json.dumps({"router": False, "peer": False, "client": True}),
+            )
     return conf
 
 
@@ -228,8 +253,9 @@ class Node:
             for sample in sub: ...
     """
 
-    def __init__(self, service: str, box_id: str, settings: ZenohSettings,
-                 node_id: str | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, service: str, box_id: str, settings: ZenohSettings, node_id: str | None = None
+    ) -> None:
         self.service = service
         self.box_id = box_id
         self.settings = settings
@@ -279,13 +305,19 @@ class Node:
     def publisher(self, key: str, express: bool = False) -> Any:
         import zenoh
 
-        return self._declared(self.session.declare_publisher(
-            key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
-            congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA, express=express,
-        ))  # fmt: skip
+        return self._declared(
+            self.session.declare_publisher(
+                key,
+                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA,
+                express=express,
+            )
+        )
 
-    def subscriber(self, key: str, handler: Any = None, ring: int | None = None,
-                   fifo: int | None = None) -> Any:  # fmt: skip
+    def subscriber(
+        self, key: str, handler: Any = None, ring: int | None = None, fifo: int | None = None
+    ) -> Any:
         """Declare a subscriber: a callback, or a ``RingChannel(ring)`` / ``FifoChannel(fifo)``."""
         import zenoh
 
@@ -346,12 +378,17 @@ class Node:
     def stats(self) -> wire.Stats:
         with self._lock:
             return wire.Stats(
-                box=self.box_id, service=self.service, node_id=self.node_id,
-                host=socket.gethostname()[:64], pid=os.getpid(), started_ns=self.started_ns,
+                box=self.box_id,
+                service=self.service,
+                node_id=self.node_id,
+                host=socket.gethostname()[:64],
+                pid=os.getpid(),
+                started_ns=self.started_ns,
                 counters=dict(self.counters),
                 rates_hz={k: round(m.rate_hz(), 2) for k, m in self.rates.items()},
-                last_error=self.last_error, details=dict(self.details),
-            )  # fmt: skip
+                last_error=self.last_error,
+                details=dict(self.details),
+            )
 
     def _reply_stats(self, query: Any) -> None:
         query.reply(

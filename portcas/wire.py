@@ -168,8 +168,14 @@ def _bool(d: Mapping[str, Any], key: str, cls: str) -> bool:
     return v
 
 
-def _str(d: Mapping[str, Any], key: str, cls: str, choices: Sequence[str] | None = None,
-         name: bool = False, optional: bool = False) -> str:  # fmt: skip
+def _str(
+    d: Mapping[str, Any],
+    key: str,
+    cls: str,
+    choices: Sequence[str] | None = None,
+    name: bool = False,
+    optional: bool = False,
+) -> str:
     v = d.get(key) if optional else _field(d, key, cls)
     if optional and v is None:
         return ""
@@ -273,14 +279,24 @@ class Markers(Message):
 
     def to_wire(self) -> dict[str, Any]:
         return {
-            "v": VERSION, "box": self.box, "cam": self.cam, "t_ns": self.t_ns, "seq": self.seq,
-            "width_px": self.width_px, "height_px": self.height_px, "t_pub_ns": self.t_pub_ns,
+            "v": VERSION,
+            "box": self.box,
+            "cam": self.cam,
+            "t_ns": self.t_ns,
+            "seq": self.seq,
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "t_pub_ns": self.t_pub_ns,
             "markers": [
-                {"inst": m.inst, "uv_px": _l(m.uv_px), "area_px": float(m.area_px),
-                 "roundness": float(m.roundness)}
+                {
+                    "inst": m.inst,
+                    "uv_px": _l(m.uv_px),
+                    "area_px": float(m.area_px),
+                    "roundness": float(m.roundness),
+                }
                 for m in self.detections
             ],
-        }  # fmt: skip
+        }
 
     @classmethod
     def from_wire(cls, d: Mapping[str, Any]) -> Markers:
@@ -299,15 +315,26 @@ class Markers(Message):
                 raise WireFormatError(
                     f"{c}.markers[{i}].uv_px = {list(uv)} lies outside the {w}x{h} image"
                 )
-            dets.append(MarkerDetection(
-                _str(m, "inst", c, name=True), uv,
-                _float(m, "area_px", c, 0.0, float(w * h)),
-                _float(m, "roundness", f"{c}.markers[{i}]", 0.0, 1.0) if "roundness" in m else 1.0,
-            ))  # fmt: skip
+            dets.append(
+                MarkerDetection(
+                    _str(m, "inst", c, name=True),
+                    uv,
+                    _float(m, "area_px", c, 0.0, float(w * h)),
+                    _float(m, "roundness", f"{c}.markers[{i}]", 0.0, 1.0)
+                    if "roundness" in m
+                    else 1.0,
+                )
+            )
         return cls(
-            _str(d, "box", c, name=True), _str(d, "cam", c, name=True), _int(d, "t_ns", c),
-            _int(d, "seq", c), w, h, tuple(dets), _opt_int(d, "t_pub_ns", c),
-        )  # fmt: skip
+            _str(d, "box", c, name=True),
+            _str(d, "cam", c, name=True),
+            _int(d, "t_ns", c),
+            _int(d, "seq", c),
+            w,
+            h,
+            tuple(dets),
+            _opt_int(d, "t_pub_ns", c),
+        )
 
 
 def _cov(d: Mapping[str, Any], cls: str) -> np.ndarray:
@@ -335,10 +362,18 @@ class Raw(Message):
 
     def to_wire(self) -> dict[str, Any]:
         return {
-            "v": VERSION, "box": self.box, "inst": self.inst, "t_ns": self.t_ns, "seq": self.seq,
-            "p_mm": _l(self.p_mm), "cov_mm2": _l(self.cov_mm2), "residual_px": float(self.residual_px),
-            "cameras": list(self.cameras), "method": self.method, "t_obs_pub_ns": self.t_obs_pub_ns,
-        }  # fmt: skip
+            "v": VERSION,
+            "box": self.box,
+            "inst": self.inst,
+            "t_ns": self.t_ns,
+            "seq": self.seq,
+            "p_mm": _l(self.p_mm),
+            "cov_mm2": _l(self.cov_mm2),
+            "residual_px": float(self.residual_px),
+            "cameras": list(self.cameras),
+            "method": self.method,
+            "t_obs_pub_ns": self.t_obs_pub_ns,
+        }
 
     @classmethod
     def from_wire(cls, d: Mapping[str, Any]) -> Raw:
@@ -347,11 +382,17 @@ class Raw(Message):
         if len(cams) < 2:
             raise WireFormatError(f"{c}.cameras = {list(cams)}: a triangulation needs >= 2 cameras")
         return cls(
-            _str(d, "box", c, name=True), _str(d, "inst", c, name=True), _int(d, "t_ns", c),
-            _int(d, "seq", c), _vec(d, "p_mm", c, 3), _cov(d, c),
-            _float(d, "residual_px", c, 0.0, 1e6), cams, _str(d, "method", c, ("lsq", "paper")),
+            _str(d, "box", c, name=True),
+            _str(d, "inst", c, name=True),
+            _int(d, "t_ns", c),
+            _int(d, "seq", c),
+            _vec(d, "p_mm", c, 3),
+            _cov(d, c),
+            _float(d, "residual_px", c, 0.0, 1e6),
+            cams,
+            _str(d, "method", c, ("lsq", "paper")),
             _opt_int(d, "t_obs_pub_ns", c),
-        )  # fmt: skip
+        )
 
 
 @dataclass(frozen=True)
@@ -372,10 +413,18 @@ class Pose(Message):
 
     def to_wire(self) -> dict[str, Any]:
         return {
-            "v": VERSION, "box": self.box, "inst": self.inst, "t_ns": self.t_ns, "seq": self.seq,
-            "p_mm": _l(self.p_mm), "v_mm_s": _l(self.v_mm_s), "cov_mm2": _l(self.cov_mm2),
-            "shaft_dir": _l(self.shaft_dir), "status": self.status, "t_obs_pub_ns": self.t_obs_pub_ns,
-        }  # fmt: skip
+            "v": VERSION,
+            "box": self.box,
+            "inst": self.inst,
+            "t_ns": self.t_ns,
+            "seq": self.seq,
+            "p_mm": _l(self.p_mm),
+            "v_mm_s": _l(self.v_mm_s),
+            "cov_mm2": _l(self.cov_mm2),
+            "shaft_dir": _l(self.shaft_dir),
+            "status": self.status,
+            "t_obs_pub_ns": self.t_obs_pub_ns,
+        }
 
     @classmethod
     def from_wire(cls, d: Mapping[str, Any]) -> Pose:
@@ -384,10 +433,17 @@ class Pose(Message):
         if abs(np.linalg.norm(shaft) - 1.0) > 1e-3:
             raise WireFormatError(f"{c}.shaft_dir = {list(shaft)}: expected a unit vector")
         return cls(
-            _str(d, "box", c, name=True), _str(d, "inst", c, name=True), _int(d, "t_ns", c),
-            _int(d, "seq", c), _vec(d, "p_mm", c, 3), _vec(d, "v_mm_s", c, 3, 1e6), _cov(d, c),
-            shaft, _str(d, "status", c, STATUSES), _opt_int(d, "t_obs_pub_ns", c),
-        )  # fmt: skip
+            _str(d, "box", c, name=True),
+            _str(d, "inst", c, name=True),
+            _int(d, "t_ns", c),
+            _int(d, "seq", c),
+            _vec(d, "p_mm", c, 3),
+            _vec(d, "v_mm_s", c, 3, 1e6),
+            _cov(d, c),
+            shaft,
+            _str(d, "status", c, STATUSES),
+            _opt_int(d, "t_obs_pub_ns", c),
+        )
 
 
 @dataclass(frozen=True)
@@ -402,14 +458,25 @@ class Truth(Message):
     visible: bool = True
 
     def to_wire(self) -> dict[str, Any]:
-        return {"v": VERSION, "box": self.box, "inst": self.inst, "t_ns": self.t_ns,
-                "p_mm": _l(self.p_mm), "visible": self.visible}  # fmt: skip
+        return {
+            "v": VERSION,
+            "box": self.box,
+            "inst": self.inst,
+            "t_ns": self.t_ns,
+            "p_mm": _l(self.p_mm),
+            "visible": self.visible,
+        }
 
     @classmethod
     def from_wire(cls, d: Mapping[str, Any]) -> Truth:
         c = "Truth"
-        return cls(_str(d, "box", c, name=True), _str(d, "inst", c, name=True),
-                   _int(d, "t_ns", c), _vec(d, "p_mm", c, 3), bool(d.get("visible", True)))  # fmt: skip
+        return cls(
+            _str(d, "box", c, name=True),
+            _str(d, "inst", c, name=True),
+            _int(d, "t_ns", c),
+            _vec(d, "p_mm", c, 3),
+            bool(d.get("visible", True)),
+        )
 
 
 COMMANDS = ("", "cvs_timeout", "camera", "reset", "quit")
@@ -436,21 +503,33 @@ class Input(Message):
 
     def to_wire(self) -> dict[str, Any]:
         return {
-            "v": VERSION, "box": self.box, "inst": self.inst, "t_ns": self.t_ns, "seq": self.seq,
-            "tool": self.tool, "jaw_closed": self.jaw_closed, "energy": self.energy,
-            "command": self.command, "camera_delta": list(self.camera_delta),
-        }  # fmt: skip
+            "v": VERSION,
+            "box": self.box,
+            "inst": self.inst,
+            "t_ns": self.t_ns,
+            "seq": self.seq,
+            "tool": self.tool,
+            "jaw_closed": self.jaw_closed,
+            "energy": self.energy,
+            "command": self.command,
+            "camera_delta": list(self.camera_delta),
+        }
 
     @classmethod
     def from_wire(cls, d: Mapping[str, Any]) -> Input:
         c = "Input"
         delta = _vec(d, "camera_delta", c, 3, 1e3) if "camera_delta" in d else np.zeros(3)
         return cls(
-            _str(d, "box", c, name=True), _str(d, "inst", c, name=True), _int(d, "t_ns", c),
-            _int(d, "seq", c), _str(d, "tool", c, TOOLS), _bool(d, "jaw_closed", c),
-            _bool(d, "energy", c), _str(d, "command", c, COMMANDS, optional=True),
+            _str(d, "box", c, name=True),
+            _str(d, "inst", c, name=True),
+            _int(d, "t_ns", c),
+            _int(d, "seq", c),
+            _str(d, "tool", c, TOOLS),
+            _bool(d, "jaw_closed", c),
+            _bool(d, "energy", c),
+            _str(d, "command", c, COMMANDS, optional=True),
             (float(delta[0]), float(delta[1]), float(delta[2])),
-        )  # fmt: skip
+        )
 
 
 SEVERITIES = ("info", "minor", "major", "critical")
@@ -474,20 +553,32 @@ class SimEvent(Message):
 
     def to_wire(self) -> dict[str, Any]:
         return {
-            "v": VERSION, "box": self.box, "t_ns": self.t_ns, "seq": self.seq,
-            "sim_time_s": self.sim_time_s, "kind": self.kind, "name": self.name,
-            "severity": self.severity, "message": self.message, "inst": self.inst,
-        }  # fmt: skip
+            "v": VERSION,
+            "box": self.box,
+            "t_ns": self.t_ns,
+            "seq": self.seq,
+            "sim_time_s": self.sim_time_s,
+            "kind": self.kind,
+            "name": self.name,
+            "severity": self.severity,
+            "message": self.message,
+            "inst": self.inst,
+        }
 
     @classmethod
     def from_wire(cls, d: Mapping[str, Any]) -> SimEvent:
         c = "SimEvent"
         return cls(
-            _str(d, "box", c, name=True), _int(d, "t_ns", c), _int(d, "seq", c),
-            _float(d, "sim_time_s", c, 0.0, 1e7), _str(d, "kind", c, EVENT_KINDS),
-            _str(d, "name", c), _str(d, "severity", c, SEVERITIES),
-            _str(d, "message", c, optional=True), _str(d, "inst", c, optional=True),
-        )  # fmt: skip
+            _str(d, "box", c, name=True),
+            _int(d, "t_ns", c),
+            _int(d, "seq", c),
+            _float(d, "sim_time_s", c, 0.0, 1e7),
+            _str(d, "kind", c, EVENT_KINDS),
+            _str(d, "name", c),
+            _str(d, "severity", c, SEVERITIES),
+            _str(d, "message", c, optional=True),
+            _str(d, "inst", c, optional=True),
+        )
 
 
 @dataclass(frozen=True)
@@ -518,14 +609,28 @@ class SimState(Message):
 
     def to_wire(self) -> dict[str, Any]:
         return {
-            "v": VERSION, "box": self.box, "t_ns": self.t_ns, "seq": self.seq,
-            "sim_time_s": self.sim_time_s, "phase": self.phase, "criteria": dict(self.criteria),
-            "score": self.score, "n_errors": self.n_errors, "n_critical": self.n_critical,
-            "tools": {k: {"tool": t.tool, "tip_mm": _l(t.tip_mm), "jaw_closed": t.jaw_closed,
-                          "energy": t.energy, "grasping": t.grasping}
-                      for k, t in self.tools.items()},
+            "v": VERSION,
+            "box": self.box,
+            "t_ns": self.t_ns,
+            "seq": self.seq,
+            "sim_time_s": self.sim_time_s,
+            "phase": self.phase,
+            "criteria": dict(self.criteria),
+            "score": self.score,
+            "n_errors": self.n_errors,
+            "n_critical": self.n_critical,
+            "tools": {
+                k: {
+                    "tool": t.tool,
+                    "tip_mm": _l(t.tip_mm),
+                    "jaw_closed": t.jaw_closed,
+                    "energy": t.energy,
+                    "grasping": t.grasping,
+                }
+                for k, t in self.tools.items()
+            },
             "metrics": dict(self.metrics),
-        }  # fmt: skip
+        }
 
     @classmethod
     def from_wire(cls, d: Mapping[str, Any]) -> SimState:
@@ -536,16 +641,25 @@ class SimState(Message):
                 raise WireFormatError(f"{c}.tools[{k!r:.40}]: expected a map")
             tc = f"{c}.tools[{k}]"
             tools[_check_name("instrument", k)] = ToolState(
-                _str(t, "tool", tc, TOOLS), _vec(t, "tip_mm", tc, 3), _bool(t, "jaw_closed", tc),
-                _bool(t, "energy", tc), _bool(t, "grasping", tc),
-            )  # fmt: skip
+                _str(t, "tool", tc, TOOLS),
+                _vec(t, "tip_mm", tc, 3),
+                _bool(t, "jaw_closed", tc),
+                _bool(t, "energy", tc),
+                _bool(t, "grasping", tc),
+            )
         return cls(
-            _str(d, "box", c, name=True), _int(d, "t_ns", c), _int(d, "seq", c),
-            _float(d, "sim_time_s", c, 0.0, 1e7), _str(d, "phase", c),
-            _scalar_map(d, "criteria", c, bool), _float(d, "score", c, -1e6, 1e6),
-            _int(d, "n_errors", c, 0, 10**6), _int(d, "n_critical", c, 0, 10**6), tools,
+            _str(d, "box", c, name=True),
+            _int(d, "t_ns", c),
+            _int(d, "seq", c),
+            _float(d, "sim_time_s", c, 0.0, 1e7),
+            _str(d, "phase", c),
+            _scalar_map(d, "criteria", c, bool),
+            _float(d, "score", c, -1e6, 1e6),
+            _int(d, "n_errors", c, 0, 10**6),
+            _int(d, "n_critical", c, 0, 10**6),
+            tools,
             _scalar_map(d, "metrics", c, float),
-        )  # fmt: skip
+        )
 
 
 @dataclass(frozen=True)
@@ -587,21 +701,34 @@ class Stats(Message):
 
     def to_wire(self) -> dict[str, Any]:
         return {
-            "v": VERSION, "box": self.box, "service": self.service, "node_id": self.node_id,
-            "host": self.host, "pid": self.pid, "started_ns": self.started_ns,
-            "counters": dict(self.counters), "rates_hz": dict(self.rates_hz),
-            "last_error": self.last_error[:MAX_STR], "details": dict(self.details),
-        }  # fmt: skip
+            "v": VERSION,
+            "box": self.box,
+            "service": self.service,
+            "node_id": self.node_id,
+            "host": self.host,
+            "pid": self.pid,
+            "started_ns": self.started_ns,
+            "counters": dict(self.counters),
+            "rates_hz": dict(self.rates_hz),
+            "last_error": self.last_error[:MAX_STR],
+            "details": dict(self.details),
+        }
 
     @classmethod
     def from_wire(cls, d: Mapping[str, Any]) -> Stats:
         c = "Stats"
         return cls(
-            _str(d, "box", c, name=True), _str(d, "service", c, name=True),
-            _str(d, "node_id", c), _str(d, "host", c), _int(d, "pid", c), _int(d, "started_ns", c),
-            _scalar_map(d, "counters", c, int), _scalar_map(d, "rates_hz", c, float),
-            _str(d, "last_error", c, optional=True), _scalar_map(d, "details", c, str),
-        )  # fmt: skip
+            _str(d, "box", c, name=True),
+            _str(d, "service", c, name=True),
+            _str(d, "node_id", c),
+            _str(d, "host", c),
+            _int(d, "pid", c),
+            _int(d, "started_ns", c),
+            _scalar_map(d, "counters", c, int),
+            _scalar_map(d, "rates_hz", c, float),
+            _str(d, "last_error", c, optional=True),
+            _scalar_map(d, "details", c, str),
+        )
 
 
 # ---------------------------------------------------------------- encode / decode
@@ -622,9 +749,15 @@ def unpack(
         raise WireFormatError(f"payload of {n} bytes exceeds the limit of {max_bytes}")
     try:
         d = msgpack.unpackb(
-            bytes(payload), raw=False, strict_map_key=True, max_str_len=max_bytes, max_bin_len=max_bytes, max_array_len=4 * MAX_ITEMS,
-            max_map_len=4 * MAX_ITEMS, max_ext_len=0,
-        )  # fmt: skip
+            bytes(payload),
+            raw=False,
+            strict_map_key=True,
+            max_str_len=max_bytes,
+            max_bin_len=max_bytes,
+            max_array_len=4 * MAX_ITEMS,
+            max_map_len=4 * MAX_ITEMS,
+            max_ext_len=0,
+        )
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
         raise WireFormatError(f"not a msgpack message: {type(exc).__name__}: {exc}") from None
     except (ValueError, TypeError, UnicodeDecodeError, RecursionError) as exc:

@@ -30,10 +30,15 @@ from portcas.errors import ConfigError
 
 HERE = Path(__file__).resolve().parent
 TEMPLATES = (
-    "router-mtls-acl.json5", "router-usrpwd-acl.json5",
-    "peer-mtls-phone.json5", "peer-mtls-pi.json5", "peer-mtls-laptop.json5",
-    "peer-usrpwd-phone.json5", "peer-usrpwd-pi.json5", "peer-usrpwd-laptop.json5",
-)  # fmt: skip
+    "router-mtls-acl.json5",
+    "router-usrpwd-acl.json5",
+    "peer-mtls-phone.json5",
+    "peer-mtls-pi.json5",
+    "peer-mtls-laptop.json5",
+    "peer-usrpwd-phone.json5",
+    "peer-usrpwd-pi.json5",
+    "peer-usrpwd-laptop.json5",
+)
 _PLACEHOLDER = re.compile(r"\$\{([A-Z0-9_]+)\}")
 
 
@@ -74,8 +79,10 @@ def write_dictionary(path: Path, users: dict[str, str]) -> Path:
     """Write a usrpwd dictionary (``user:password`` lines) readable only by its owner."""
     for user, password in users.items():
         if not user or ":" in user or "\n" in user + password or not password:
-            raise ConfigError(f"usrpwd user {user!r}: names and passwords must be non-empty, "
-                              "without ':' or newlines")  # fmt: skip
+            raise ConfigError(
+                f"usrpwd user {user!r}: names and passwords must be non-empty, "
+                "without ':' or newlines"
+            )
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.writelines(f"{u}:{p}\n" for u, p in users.items())
@@ -85,8 +92,9 @@ def write_dictionary(path: Path, users: dict[str, str]) -> Path:
 BOX_KEYS = ("BOX", "CAM0", "CAM1", "CAM2", "PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP")
 
 
-def render_classroom(name: str, boxes: Sequence[Mapping[str, str]], out: Path | None = None,
-                     **values: str) -> str:  # fmt: skip
+def render_classroom(
+    name: str, boxes: Sequence[Mapping[str, str]], out: Path | None = None, **values: str
+) -> str:
     """One router config (``name`` = a router template) for every box of a classroom.
 
     ``boxes``: per box the ``BOX_KEYS`` values (box id, camera ids, device identities); ``values``:
@@ -98,8 +106,13 @@ def render_classroom(name: str, boxes: Sequence[Mapping[str, str]], out: Path | 
 
     if not name.startswith("router-") or not boxes:
         raise ConfigError(f"{name}: render_classroom needs a router template and at least one box")
-    merged: dict[str, Any] = {"enabled": True, "default_permission": "deny", "rules": [],
-                              "subjects": [], "policies": []}  # fmt: skip
+    merged: dict[str, Any] = {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [],
+        "subjects": [],
+        "policies": [],
+    }
     seen_ids: dict[str, str] = {}
     text = ""
     for b in boxes:
@@ -111,8 +124,10 @@ def render_classroom(name: str, boxes: Sequence[Mapping[str, str]], out: Path | 
         for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP"):
             other = seen_ids.setdefault(b[k], b["BOX"])
             if other != b["BOX"]:
-                raise ConfigError(f"identity {b[k]!r} is used by boxes {other!r} and {b['BOX']!r}; "
-                                  "give every device of every box its own certificate / user")  # fmt: skip
+                raise ConfigError(
+                    f"identity {b[k]!r} is used by boxes {other!r} and {b['BOX']!r}; "
+                    "give every device of every box its own certificate / user"
+                )
         text = render(name, None, **values, **{k: b[k] for k in BOX_KEYS})
         acl = json.loads(zenoh.Config.from_json5(text).get_json("access_control"))
         prefix = f"{b['BOX']}:"
@@ -121,9 +136,14 @@ def render_classroom(name: str, boxes: Sequence[Mapping[str, str]], out: Path | 
         for sj in acl["subjects"]:
             merged["subjects"].append({**sj, "id": prefix + sj["id"]})
         for pol in acl["policies"]:
-            merged["policies"].append({**pol, "id": prefix + str(pol.get("id", "")),
-                                       "rules": [prefix + r for r in pol["rules"]],
-                                       "subjects": [prefix + sj for sj in pol["subjects"]]})  # fmt: skip
+            merged["policies"].append(
+                {
+                    **pol,
+                    "id": prefix + str(pol.get("id", "")),
+                    "rules": [prefix + r for r in pol["rules"]],
+                    "subjects": [prefix + sj for sj in pol["subjects"]],
+                }
+            )
     head = text[: text.index("  access_control: {")]
     result = head + "  access_control: " + json.dumps(merged, indent=2) + ",\n}\n"
     zenoh.Config.from_json5(result)  # must still be a valid config

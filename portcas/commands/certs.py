@@ -135,10 +135,12 @@ def create_ca(out: Path, ca_name: str, days: int) -> tuple[Any, Any]:
         log.info("reusing the CA in %s (%s)", out, existing[0].subject.rfc4514_string())
         return existing
     key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([
-        x509.NameAttribute(NameOID.ORGANIZATION_NAME, "PortCAS"),
-        x509.NameAttribute(NameOID.COMMON_NAME, ca_name),
-    ])  # fmt: skip
+    name = x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "PortCAS"),
+            x509.NameAttribute(NameOID.COMMON_NAME, ca_name),
+        ]
+    )
     now = dt.datetime.now(dt.timezone.utc)
     ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
     cert = (
@@ -163,7 +165,7 @@ def create_ca(out: Path, ca_name: str, days: int) -> tuple[Any, Any]:
                 decipher_only=False,
             ),
             critical=True,
-        )  # fmt: skip
+        )
         .add_extension(ski, critical=False)
         .sign(key, hashes.SHA256())
     )
@@ -195,7 +197,7 @@ def issue_device(out: Path, ca: tuple[Any, Any], spec: DeviceSpec, days: int) ->
                     x509.NameAttribute(NameOID.COMMON_NAME, spec.name),
                 ]
             )
-        )  # fmt: skip
+        )
         .issuer_name(ca_cert.subject)
         .public_key(key.public_key())
         .serial_number(x509.random_serial_number())
@@ -215,7 +217,7 @@ def issue_device(out: Path, ca: tuple[Any, Any], spec: DeviceSpec, days: int) ->
                 decipher_only=False,
             ),
             critical=True,
-        )  # fmt: skip
+        )
         .add_extension(
             x509.ExtendedKeyUsage(
                 [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
@@ -233,10 +235,13 @@ def issue_device(out: Path, ca: tuple[Any, Any], spec: DeviceSpec, days: int) ->
     _write_key(key_path, key)
     _write_cert(cert_path, cert)
     return {
-        "name": spec.name, "role": spec.role, "certificate": str(cert_path),
-        "private_key": str(key_path), "sans": list(dict.fromkeys(hosts)),
+        "name": spec.name,
+        "role": spec.role,
+        "certificate": str(cert_path),
+        "private_key": str(key_path),
+        "sans": list(dict.fromkeys(hosts)),
         "not_after": not_after.isoformat(),
-    }  # fmt: skip
+    }
 
 
 def make_certs(
@@ -270,10 +275,20 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--out", type=Path, required=True, metavar="DIR", help="directory for the PEM files"
     )
     p.add_argument("--ca-name", default="PortCAS CA", metavar="NAME", help="CA common name")
-    p.add_argument("--device", action="append", default=[], metavar="NAME[:ROLE]",
-                   help=f"device to issue a certificate for (repeatable); ROLE in {', '.join(ROLES)}")  # fmt: skip
-    p.add_argument("--san", action="append", default=[], metavar="NAME=HOST[,HOST]",
-                   help="extra DNS names / IPs for a device (e.g. the laptop's LAN address)")  # fmt: skip
+    p.add_argument(
+        "--device",
+        action="append",
+        default=[],
+        metavar="NAME[:ROLE]",
+        help=f"device to issue a certificate for (repeatable); ROLE in {', '.join(ROLES)}",
+    )
+    p.add_argument(
+        "--san",
+        action="append",
+        default=[],
+        metavar="NAME=HOST[,HOST]",
+        help="extra DNS names / IPs for a device (e.g. the laptop's LAN address)",
+    )
     p.add_argument("--days", type=int, default=825, help="validity in days (default 825)")
     p.add_argument("--json", action="store_true", help="print the manifest as JSON on stdout")
 

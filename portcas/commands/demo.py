@@ -28,8 +28,13 @@ log = logging.getLogger("portcas.demo")
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=0.0, metavar="S",
-                   help="stop after S seconds (default: run until Ctrl-C)")  # fmt: skip
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="stop after S seconds (default: run until Ctrl-C)",
+    )
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
     p.add_argument("--box", type=Path, default=None, help="box file (default: the built-in box)")
     p.add_argument(
@@ -43,8 +48,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-sim", action="store_true", help="tracking only, without the simulator")
     p.add_argument("--gui", action="store_true", help="show the simulator in a pybullet window")
-    p.add_argument("--script", choices=("none", "expert", "careless"), default="expert",
-                   help="scripted tool/jaw/energy inputs the simulator plays (default expert)")  # fmt: skip
+    p.add_argument(
+        "--script",
+        choices=("none", "expert", "careless"),
+        default="expert",
+        help="scripted tool/jaw/energy inputs the simulator plays (default expert)",
+    )
     p.add_argument(
         "--report",
         type=Path,
@@ -118,8 +127,13 @@ class DemoMonitor:
             elif kind == "sim/state":
                 s = wire.decode(payload, wire.SimState)
                 self.stage("sim/state").tick(now)
-                self.sim = {"phase": s.phase, "criteria": s.criteria, "score": s.score,
-                            "errors": s.n_errors, "critical": s.n_critical}  # fmt: skip
+                self.sim = {
+                    "phase": s.phase,
+                    "criteria": s.criteria,
+                    "score": s.score,
+                    "errors": s.n_errors,
+                    "critical": s.n_critical,
+                }
             elif kind == "sim/event":
                 e = wire.decode(payload, wire.SimEvent)
                 self.events.append(f"{e.sim_time_s:6.1f}s {e.kind}:{e.name} {e.message}")
@@ -144,7 +158,7 @@ class DemoMonitor:
                     "n": int(v.size),
                 }
                 for k, v in errs.items()
-            },  # fmt: skip
+            },
             "status": dict(self.status),
             "sim": dict(self.sim),
             "events": self.events[-10:],
@@ -158,8 +172,21 @@ SIM_STARTUP_S = 12.0
 
 def _export_script(name: str, scale: float, out_dir: Path, box_args: list[str]) -> dict[str, Any]:
     """Write the scripted procedure's box-frame trajectory CSV (before any zenoh session)."""
-    cmd = [sys.executable, "-m", "portcas.cli", "-q", "simulator", *box_args, "--script", name,
-           "--script-time-scale", str(scale), "--export-script", str(out_dir), "--json"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "portcas.cli",
+        "-q",
+        "simulator",
+        *box_args,
+        "--script",
+        name,
+        "--script-time-scale",
+        str(scale),
+        "--export-script",
+        str(out_dir),
+        "--json",
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
     if r.returncode != 0:
         raise RuntimeError(f"could not export the {name} script: {r.stderr.strip()[-500:]}")
@@ -202,8 +229,11 @@ def run(args: argparse.Namespace) -> int:
         script_dir = Path(tempfile.mkdtemp(prefix="portcas-demo-"))
         exported = _export_script(args.script, SCRIPT_TIME_SCALE, script_dir, box_args)
         traj_spec = f"file:{exported['trajectory']}"
-        log.info("playing the %s procedure (%.0f s) through the virtual box", args.script,
-                 exported["duration_s"])  # fmt: skip
+        log.info(
+            "playing the %s procedure (%.0f s) through the virtual box",
+            args.script,
+            exported["duration_s"],
+        )
     trajectory = parse_trajectory(traj_spec, box)
     # A scripted procedure starts once the simulator is up (it takes a few seconds to build).
     delay_s = SIM_STARTUP_S if scripted else 0.0
@@ -217,8 +247,16 @@ def run(args: argparse.Namespace) -> int:
             if args.gui:
                 sim.append("--gui")
             if scripted:
-                sim += ["--script", args.script, "--script-poses", "zenoh",
-                        "--script-time-scale", str(SCRIPT_TIME_SCALE), "--epoch-ns", str(pipe.epoch_ns)]  # fmt: skip
+                sim += [
+                    "--script",
+                    args.script,
+                    "--script-poses",
+                    "zenoh",
+                    "--script-time-scale",
+                    str(SCRIPT_TIME_SCALE),
+                    "--epoch-ns",
+                    str(pipe.epoch_ns),
+                ]
             if args.report:
                 sim += ["--report", str(args.report.resolve())]
             pipe.spawn("simulator", *sim)
@@ -243,8 +281,12 @@ def run(args: argparse.Namespace) -> int:
                     if time.monotonic() - last >= 1.0:
                         last = time.monotonic()
                         text = _line(monitor.summary())
-                        print(("\r" + text[:200]) if interactive else text, file=sys.stderr,
-                              end="" if interactive else "\n", flush=True)  # fmt: skip
+                        print(
+                            ("\r" + text[:200]) if interactive else text,
+                            file=sys.stderr,
+                            end="" if interactive else "\n",
+                            flush=True,
+                        )
             finally:
                 sub.undeclare()
         summary = monitor.summary()

@@ -91,8 +91,18 @@ def start_tracking(
         pipe.spawn("filter", "filter", *box_args, *z)
         pipe.spawn("virtualbox", "virtualbox", *box_args, *traj, *z)
         for cam in camera_ids:
-            pipe.spawn(f"segmenter {cam}", "segmenter", "--camera", cam, "--source", "virtual",
-                       *box_args, *traj, *extra_segmenter_args, *z)  # fmt: skip
+            pipe.spawn(
+                f"segmenter {cam}",
+                "segmenter",
+                "--camera",
+                cam,
+                "--source",
+                "virtual",
+                *box_args,
+                *traj,
+                *extra_segmenter_args,
+                *z,
+            )
     except BaseException:
         pipe.stop()
         raise

@@ -22,19 +22,40 @@ from pathlib import Path
 # Fig. 6 caption: (A,D,G) theta = 80; (B,E,H) theta = 54.8; (C,F,I) theta = 85;
 # (A-C) phi = 150; (D-F) phi = 120; (G-I) phi = 60.
 SCENARIOS: dict[str, tuple[float, float]] = {
-    "A": (80.0, 150.0), "B": (54.8, 150.0), "C": (85.0, 150.0),
-    "D": (80.0, 120.0), "E": (54.8, 120.0), "F": (85.0, 120.0),
-    "G": (80.0, 60.0), "H": (54.8, 60.0), "I": (85.0, 60.0),
-}  # fmt: skip
+    "A": (80.0, 150.0),
+    "B": (54.8, 150.0),
+    "C": (85.0, 150.0),
+    "D": (80.0, 120.0),
+    "E": (54.8, 120.0),
+    "F": (85.0, 120.0),
+    "G": (80.0, 60.0),
+    "H": (54.8, 60.0),
+    "I": (85.0, 60.0),
+}
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--theta", type=float, default=54.7356, metavar="DEG",
-                   help="polar angle of the cameras from the vertical, 0-90 (default 54.7356)")  # fmt: skip
-    p.add_argument("--phi", type=float, default=120.0, metavar="DEG",
-                   help="azimuth between the middle camera and the other two, 0-180 (default 120)")  # fmt: skip
-    p.add_argument("--step", type=float, default=0.05, metavar="DEG",
-                   help="grid step of the optimum search (default 0.05)")  # fmt: skip
+    p.add_argument(
+        "--theta",
+        type=float,
+        default=54.7356,
+        metavar="DEG",
+        help="polar angle of the cameras from the vertical, 0-90 (default 54.7356)",
+    )
+    p.add_argument(
+        "--phi",
+        type=float,
+        default=120.0,
+        metavar="DEG",
+        help="azimuth between the middle camera and the other two, 0-180 (default 120)",
+    )
+    p.add_argument(
+        "--step",
+        type=float,
+        default=0.05,
+        metavar="DEG",
+        help="grid step of the optimum search (default 0.05)",
+    )
     p.add_argument("--map", type=Path, metavar="PNG", help="write a Fig. 7-style contour map")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -77,19 +98,42 @@ def write_map(
     bar.set_label("condition number of Eq. 9 (clipped at 100)")
     for name, (th, ph) in SCENARIOS.items():
         ax.plot(th, ph, "o", color="red", ms=5)
-        ax.annotate(name, (th, ph), textcoords="offset points", xytext=(-10, 5), color="red",
-                    fontweight="bold")  # fmt: skip
-    ax.plot(optimum[0], optimum[1], "*", color="white", mec="k", ms=14,
-            label=f"optimum θ={optimum[0]:.2f}°, φ={optimum[1]:.2f}° (cond {optimum[2]:.4f})")  # fmt: skip
-    ax.plot(theta_deg, phi_deg, "x", color="orange", ms=10, mew=2,
-            label=f"given θ={theta_deg:g}°, φ={phi_deg:g}°")  # fmt: skip
+        ax.annotate(
+            name,
+            (th, ph),
+            textcoords="offset points",
+            xytext=(-10, 5),
+            color="red",
+            fontweight="bold",
+        )
+    ax.plot(
+        optimum[0],
+        optimum[1],
+        "*",
+        color="white",
+        mec="k",
+        ms=14,
+        label=f"optimum θ={optimum[0]:.2f}°, φ={optimum[1]:.2f}° (cond {optimum[2]:.4f})",
+    )
+    ax.plot(
+        theta_deg,
+        phi_deg,
+        "x",
+        color="orange",
+        ms=10,
+        mew=2,
+        label=f"given θ={theta_deg:g}°, φ={phi_deg:g}°",
+    )
     ax.set_xlabel("polar angle θ (deg)")
     ax.set_ylabel("azimuth spread φ (deg)")
     ax.set_xlim(0, 90)
     ax.set_ylim(0, 180)
-    ax.set_title("Camera layout condition number (Eq. 9); scenarios A-I of Fig. 6\n"
-                 "θ: A,D,G = 80°, B,E,H = 54.8°, C,F,I = 85°;  φ: A-C = 150°, D-F = 120°, "
-                 "G-I = 60°", fontsize=9)  # fmt: skip
+    ax.set_title(
+        "Camera layout condition number (Eq. 9); scenarios A-I of Fig. 6\n"
+        "θ: A,D,G = 80°, B,E,H = 54.8°, C,F,I = 85°;  φ: A-C = 150°, D-F = 120°, "
+        "G-I = 60°",
+        fontsize=9,
+    )
     ax.legend(loc="lower left", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -111,16 +155,20 @@ def run(args: argparse.Namespace) -> int:
             "phi_deg": args.phi,
             "condition_number": cond if math.isfinite(cond) else None,
             "optimum": {"theta_deg": opt[0], "phi_deg": opt[1], "condition_number": opt[2]},
-            "scenarios": {k: {"theta_deg": th, "phi_deg": ph, "condition_number": condition_number(th, ph)}
-                          for k, (th, ph) in SCENARIOS.items()},
-        }  # fmt: skip
+            "scenarios": {
+                k: {"theta_deg": th, "phi_deg": ph, "condition_number": condition_number(th, ph)}
+                for k, (th, ph) in SCENARIOS.items()
+            },
+        }
         if args.map is not None:
             result["map"] = str(args.map)
         print(json.dumps(result, indent=2))
         return 0
     print(f"condition number at theta = {args.theta:g} deg, phi = {args.phi:g} deg: {cond:.4f}")
-    print(f"optimum ({args.step:g} deg grid + local refinement): theta = {opt[0]:.4f} deg, "
-          f"phi = {opt[1]:.4f} deg, condition number {opt[2]:.6f}")  # fmt: skip
+    print(
+        f"optimum ({args.step:g} deg grid + local refinement): theta = {opt[0]:.4f} deg, "
+        f"phi = {opt[1]:.4f} deg, condition number {opt[2]:.6f}"
+    )
     print("(exact optimum: theta = atan(sqrt 2) = 54.7356 deg, phi = 120 deg, condition number 1)")
     print("paper scenarios (Fig. 6/7):")
     for name, (th, ph) in SCENARIOS.items():

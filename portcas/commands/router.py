@@ -16,10 +16,18 @@ log = logging.getLogger("portcas.router")
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")  # fmt: skip
-    p.add_argument("--zenoh-config", type=Path, metavar="JSON5",
-                   help="router JSON5 config (TLS, auth, ACL); --listen overrides its endpoints")  # fmt: skip
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="JSON5",
+        help="router JSON5 config (TLS, auth, ACL); --listen overrides its endpoints",
+    )
     p.add_argument("--scouting", action="store_true", help="answer multicast scouting (LAN only)")
 
 

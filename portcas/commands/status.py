@@ -24,8 +24,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
     p.add_argument("--all", action="store_true", help="every box on the network (instructor view)")
     p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
-    p.add_argument("--watch", type=float, metavar="S", default=0.0,
-                   help="refresh every S seconds until Ctrl-C")  # fmt: skip
+    p.add_argument(
+        "--watch", type=float, metavar="S", default=0.0, help="refresh every S seconds until Ctrl-C"
+    )
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for replies")
 
 
@@ -41,8 +42,9 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
     alive = alive_tokens(session, box_id, timeout_s)
     stats = {(s.box, s.service, s.node_id): s for s in query_stats(session, box_id, timeout_s)}
     progress: dict[str, dict[str, Any]] = {}
-    sub = session.declare_subscriber(wire.key_sim_state(box_id) if box_id != "*" else
-                                     "portcas/*/sim/state", _collector(progress))  # fmt: skip
+    sub = session.declare_subscriber(
+        wire.key_sim_state(box_id) if box_id != "*" else "portcas/*/sim/state", _collector(progress)
+    )
     try:
         time.sleep(min(timeout_s, 0.5))
     finally:
@@ -54,9 +56,14 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
         entry: dict[str, Any] = {"service": tok["service"], "node_id": tok["node_id"]}
         if st is not None:
             entry.update(
-                host=st.host, pid=st.pid, uptime=_uptime(st.started_ns), counters=st.counters,
-                rates_hz=st.rates_hz, last_error=st.last_error, details=st.details,
-            )  # fmt: skip
+                host=st.host,
+                pid=st.pid,
+                uptime=_uptime(st.started_ns),
+                counters=st.counters,
+                rates_hz=st.rates_hz,
+                last_error=st.last_error,
+                details=st.details,
+            )
             if st.service == "triangulator":
                 # The triangulator's details map each camera id to the instruments it saw
                 # recently ("-" for none); its other details are settings.
@@ -78,9 +85,13 @@ def _collector(into: dict[str, dict[str, Any]]) -> Any:
         except WireFormatError:
             return
         into[st.box] = {
-            "phase": st.phase, "criteria": st.criteria, "score": st.score,
-            "errors": st.n_errors, "critical": st.n_critical, "sim_time_s": round(st.sim_time_s, 1),
-        }  # fmt: skip
+            "phase": st.phase,
+            "criteria": st.criteria,
+            "score": st.score,
+            "errors": st.n_errors,
+            "critical": st.n_critical,
+            "sim_time_s": round(st.sim_time_s, 1),
+        }
 
     return on_sample
 
@@ -114,8 +125,13 @@ def render_text(snapshot: dict[str, Any]) -> str:
             if e.get("last_error"):
                 lines.append(f"      last error: {e['last_error']}")
         if b["cameras"]:
-            lines.append("  cameras: " + "; ".join(f"{cam} sees {v if v and v != '-' else 'nothing'}"
-                                                   for cam, v in sorted(b["cameras"].items())))  # fmt: skip
+            lines.append(
+                "  cameras: "
+                + "; ".join(
+                    f"{cam} sees {v if v and v != '-' else 'nothing'}"
+                    for cam, v in sorted(b["cameras"].items())
+                )
+            )
     return "\n".join(lines)
 
 

@@ -24,14 +24,30 @@ from portcas.errors import ConfigError
 
 log = logging.getLogger("portcas.track")
 
-CSV_FIELDS = ("t_s", "instrument", "x_mm", "y_mm", "z_mm", "cameras", "residual_px",
-              "raw_x_mm", "raw_y_mm", "raw_z_mm", "status")  # fmt: skip
+CSV_FIELDS = (
+    "t_s",
+    "instrument",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "cameras",
+    "residual_px",
+    "raw_x_mm",
+    "raw_y_mm",
+    "raw_z_mm",
+    "status",
+)
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--box", type=Path, default=None, help="box file (default: the built-in box)")
-    p.add_argument("--source", action="append", required=True, metavar="CAM=PATH",
-                   help="a camera's video file or image folder (repeat for each camera, >= 2)")  # fmt: skip
+    p.add_argument(
+        "--source",
+        action="append",
+        required=True,
+        metavar="CAM=PATH",
+        help="a camera's video file or image folder (repeat for each camera, >= 2)",
+    )
     p.add_argument("--out", type=Path, required=True, help="CSV file to write")
     p.add_argument("--method", choices=("lsq", "paper"), default="lsq", help="triangulation method")
     p.add_argument(
@@ -115,9 +131,17 @@ def run(args: argparse.Namespace) -> int:
                             continue
                         p, status = out.p_mm, out.status
                     used = ";".join(cams[c].id for c in range(len(cams)) if tri.used[c, k])
-                    writer.writerow([f"{t_ns / 1e9:.6f}", inst, *(f"{x:.4f}" for x in p), used,
-                                     f"{tri.residual_px[k]:.4f}" if ok else "",
-                                     *((f"{x:.4f}" for x in raw) if ok else ("", "", "")), status])  # fmt: skip
+                    writer.writerow(
+                        [
+                            f"{t_ns / 1e9:.6f}",
+                            inst,
+                            *(f"{x:.4f}" for x in p),
+                            used,
+                            f"{tri.residual_px[k]:.4f}" if ok else "",
+                            *((f"{x:.4f}" for x in raw) if ok else ("", "", "")),
+                            status,
+                        ]
+                    )
                     n_rows += 1
                 n_frames += 1
                 if time.monotonic() - last_progress > 1.0:
@@ -132,8 +156,13 @@ def run(args: argparse.Namespace) -> int:
         for s in opened:
             s.close()
     print(f"\rtrack: {n_frames} frame sets, {n_rows} rows -> {args.out}", file=sys.stderr)
-    summary: dict[str, Any] = {"frames": n_frames, "rows": n_rows, "out": str(args.out),
-                               "cameras": list(sources), "seconds": round(time.monotonic() - t0, 2)}  # fmt: skip
+    summary: dict[str, Any] = {
+        "frames": n_frames,
+        "rows": n_rows,
+        "out": str(args.out),
+        "cameras": list(sources),
+        "seconds": round(time.monotonic() - t0, 2),
+    }
     if args.json:
         print(json.dumps(summary))
     return 0 if n_frames else 1

@@ -54,8 +54,10 @@ def format_tables(tables: Mapping[str, AccuracyTable]) -> str:
             + "  "
             + "  ".join(rows[lab][n].ljust(w) for lab, w in zip(labels, widths, strict=True))
         )
-    counts = "  ".join(f"{t.n_points} pts" + (f" ({t.n_missing} missing)" if t.n_missing else "")
-                       for t in tables.values())  # fmt: skip
+    counts = "  ".join(
+        f"{t.n_points} pts" + (f" ({t.n_missing} missing)" if t.n_missing else "")
+        for t in tables.values()
+    )
     out.append("points".ljust(w0) + "  " + counts)
     return "\n".join(out)
 
@@ -79,8 +81,14 @@ def plot_fig9(checks: Mapping[str, GridCheck], path: str | Path, title: str = ""
         ax.scatter(truth[:, i], truth[:, j], marker="+", s=80, c="red", label="known points")
         for (label, chk), (colour, mark) in zip(checks.items(), _STYLES, strict=False):
             t = chk.table
-            ax.scatter(chk.estimated_mm[:, i], chk.estimated_mm[:, j], s=18, c=colour, marker=mark,
-                       label=f"{label}: {t.mean_mm:.2f} ± {t.sd_mm:.2f} mm")  # fmt: skip
+            ax.scatter(
+                chk.estimated_mm[:, i],
+                chk.estimated_mm[:, j],
+                s=18,
+                c=colour,
+                marker=mark,
+                label=f"{label}: {t.mean_mm:.2f} ± {t.sd_mm:.2f} mm",
+            )
         ax.set_xlabel(f"{a} (mm)")
         ax.set_ylabel(f"{b} (mm)")
         ax.set_title(f"({'ABC'[k]}) {a}{b}-plane")
@@ -94,8 +102,11 @@ def plot_fig9(checks: Mapping[str, GridCheck], path: str | Path, title: str = ""
         e = chk.estimated_mm
         ax3.scatter(e[:, 0], e[:, 1], e[:, 2], s=14, c=colour, marker=mark)
     L = 15.0
-    for vec, colour in ((np.array([L, 0, 0]), "red"), (np.array([0, L, 0]), "green"),
-                        (np.array([0, 0, L]), "blue")):  # fmt: skip
+    for vec, colour in (
+        (np.array([L, 0, 0]), "red"),
+        (np.array([0, L, 0]), "green"),
+        (np.array([0, 0, L]), "blue"),
+    ):
         ax3.quiver(0, 0, 0, *vec, color=colour)
     ax3.set_xlabel("x (mm)")
     ax3.set_ylabel("y (mm)")

@@ -215,8 +215,9 @@ def _initial_pose(cam: Camera, pts: FloatArray, uv: FloatArray, f_scale_px: floa
     rvec0, _ = cv2.Rodrigues(R0.T)
     tvec0 = (-R0.T @ cam.pose.position_mm).reshape(3, 1)
     candidates = [cam.pose]
-    ok, rvec, tvec = cv2.solvePnP(obj, xn, np.eye(3), None, rvec0.copy(), tvec0.copy(), True,
-                                  cv2.SOLVEPNP_ITERATIVE)  # fmt: skip
+    ok, rvec, tvec = cv2.solvePnP(
+        obj, xn, np.eye(3), None, rvec0.copy(), tvec0.copy(), True, cv2.SOLVEPNP_ITERATIVE
+    )
     if ok:
         candidates.append(_pose_from_rvec(np.asarray(rvec, float), np.asarray(tvec, float)))
     ok, rvec, tvec = cv2.solvePnP(obj, xn, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
@@ -243,9 +244,15 @@ def scale_focal(model: CameraModel, k: float) -> CameraModel:
     raise CalibrationError(f"cannot refine the focal length of a {type(model).__name__}")
 
 
-def _refine(cams: list[Camera], poses: list[CameraPose], pts: FloatArray, uv: FloatArray,
-            seen: np.ndarray, f_scale_px: float,
-            refine_focal: bool) -> tuple[list[CameraPose], list[CameraModel]]:  # fmt: skip
+def _refine(
+    cams: list[Camera],
+    poses: list[CameraPose],
+    pts: FloatArray,
+    uv: FloatArray,
+    seen: np.ndarray,
+    f_scale_px: float,
+    refine_focal: bool,
+) -> tuple[list[CameraPose], list[CameraModel]]:
     """Joint robust refinement of all poses (and focal lengths); parameters are corrections
     (rotation vector, mm[, log focal scale]) per camera."""
     from scipy.optimize import least_squares
@@ -260,10 +267,14 @@ def _refine(cams: list[Camera], poses: list[CameraPose], pts: FloatArray, uv: Fl
         out, models = [], []
         for i in range(C):
             w, dp = x[P * i : P * i + 3], x[P * i + 3 : P * i + 6]
-            out.append(CameraPose(_rotvec_matrix(w) @ poses[i].R_box_from_cam,
-                                  poses[i].position_mm + dp))  # fmt: skip
-            models.append(scale_focal(cams[i].model, math.exp(x[P * i + 6])) if refine_focal
-                          else cams[i].model)  # fmt: skip
+            out.append(
+                CameraPose(_rotvec_matrix(w) @ poses[i].R_box_from_cam, poses[i].position_mm + dp)
+            )
+            models.append(
+                scale_focal(cams[i].model, math.exp(x[P * i + 6]))
+                if refine_focal
+                else cams[i].model
+            )
         return out, models
 
     def fun(x: FloatArray) -> FloatArray:
@@ -280,9 +291,19 @@ def _refine(cams: list[Camera], poses: list[CameraPose], pts: FloatArray, uv: Fl
         sparsity[offsets[i] : offsets[i + 1], P * i : P * i + P] = 1
     # Scale: 1 mrad of rotation ~ 1 mm of translation at ~180 mm working distance.
     x_scale = np.tile([1e-3, 1e-3, 1e-3, 0.2, 0.2, 0.2, 1e-3][:P], C)
-    sol = least_squares(fun, np.zeros(P * C), loss="soft_l1", f_scale=f_scale_px, method="trf",
-                        jac_sparsity=sparsity, x_scale=x_scale, xtol=1e-12, ftol=1e-12,
-                        gtol=1e-12, max_nfev=200)  # fmt: skip
+    sol = least_squares(
+        fun,
+        np.zeros(P * C),
+        loss="soft_l1",
+        f_scale=f_scale_px,
+        method="trf",
+        jac_sparsity=sparsity,
+        x_scale=x_scale,
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-12,
+        max_nfev=200,
+    )
     return unpack(sol.x)
 
 
@@ -333,11 +354,13 @@ def calibrate_extrinsics(
                 f"camera {cam.id!r} sees none of the {len(pts)} training points; check that it "
                 "is connected, its segmenter runs and it is aimed at the grid"
             )
-        check_point_set(pts[seen[i]], f"camera {cam.id!r} (sees {k} training points)",
-                        need_3d=refine_focal)  # fmt: skip
+        check_point_set(
+            pts[seen[i]], f"camera {cam.id!r} (sees {k} training points)", need_3d=refine_focal
+        )
 
-    poses = [_initial_pose(cam, pts[seen[i]], uv[i, seen[i]], f_scale_px)
-             for i, cam in enumerate(cams)]  # fmt: skip
+    poses = [
+        _initial_pose(cam, pts[seen[i]], uv[i, seen[i]], f_scale_px) for i, cam in enumerate(cams)
+    ]
     poses, models = _refine(cams, poses, pts, uv, seen, f_scale_px, refine_focal)
 
     fits = []
@@ -356,13 +379,20 @@ def calibrate_extrinsics(
                 f"{max_rms_px} px). Check that the points were recorded in the listed order, the "
                 "tip was on each point, and the camera's intrinsics are calibrated"
             )
-        fits.append(CameraFit(
-            camera_id=cam.id, n_points=len(r), n_outliers=int((~inlier).sum()),
-            rms_nominal_px=float(np.sqrt(np.mean(np.minimum(r0, 1e4) ** 2))), rms_px=rms,
-            rotation_change_deg=rotation_angle_deg(cam.pose.R_box_from_cam, R_new),
-            position_change_mm=float(np.linalg.norm(poses[i].position_mm - cam.pose.position_mm)),
-            focal_change_pct=100.0 * (_focal_px(models[i]) / _focal_px(cam.model) - 1.0),
-        ))  # fmt: skip
+        fits.append(
+            CameraFit(
+                camera_id=cam.id,
+                n_points=len(r),
+                n_outliers=int((~inlier).sum()),
+                rms_nominal_px=float(np.sqrt(np.mean(np.minimum(r0, 1e4) ** 2))),
+                rms_px=rms,
+                rotation_change_deg=rotation_angle_deg(cam.pose.R_box_from_cam, R_new),
+                position_change_mm=float(
+                    np.linalg.norm(poses[i].position_mm - cam.pose.position_mm)
+                ),
+                focal_change_pct=100.0 * (_focal_px(models[i]) / _focal_px(cam.model) - 1.0),
+            )
+        )
         if fits[-1].rotation_change_deg > 15 or fits[-1].position_change_mm > 50:
             warnings.append(
                 f"camera {cam.id!r} moved {fits[-1].rotation_change_deg:.1f} deg / "
@@ -373,7 +403,7 @@ def calibrate_extrinsics(
         [
             Camera(c.id, m, p, c.fps, dict(c.extra))
             for c, m, p in zip(cams, models, poses, strict=True)
-        ]  # fmt: skip
+        ]
     )
     fit_before = accuracy_table(triangulate_box(nominal, uv), pts)
     fit_after = accuracy_table(triangulate_box(calibrated, uv), pts)
@@ -388,8 +418,13 @@ def calibrate_extrinsics(
     for w in warnings:
         log.warning("%s", w)
     return ExtrinsicsResult(
-        box=calibrated, cameras=tuple(fits), fit_before=fit_before, fit_after=fit_after,
-        holdout_before=hb, holdout_after=ha,
+        box=calibrated,
+        cameras=tuple(fits),
+        fit_before=fit_before,
+        fit_after=fit_after,
+        holdout_before=hb,
+        holdout_after=ha,
         holdout_ids=tuple(p for p, h in zip(obs.point_ids, holdout, strict=True) if h),
-        coplanar=coplanar, warnings=tuple(warnings),
-    )  # fmt: skip
+        coplanar=coplanar,
+        warnings=tuple(warnings),
+    )

@@ -27,13 +27,15 @@ GRID_N = 5
 GRID_PITCH_MM = 15.0
 
 
-def grid_points(heights_mm: Sequence[float] = (0.0,), n: int = GRID_N,
-                pitch_mm: float = GRID_PITCH_MM) -> FloatArray:  # fmt: skip
+def grid_points(
+    heights_mm: Sequence[float] = (0.0,), n: int = GRID_N, pitch_mm: float = GRID_PITCH_MM
+) -> FloatArray:
     """The paper's accuracy grid (``n`` x ``n`` at ``pitch_mm``, centred on the box origin), at
     each height in ``heights_mm``; ``(n*n*len(heights), 3)`` mm, row-major (y outer, x inner)."""
     if n < 1 or pitch_mm <= 0 or not len(heights_mm):
-        raise CalibrationError(f"grid needs n >= 1, pitch > 0 and a height; got {n}, {pitch_mm}, "
-                               f"{list(heights_mm)}")  # fmt: skip
+        raise CalibrationError(
+            f"grid needs n >= 1, pitch > 0 and a height; got {n}, {pitch_mm}, {list(heights_mm)}"
+        )
     c = (np.arange(n) - (n - 1) / 2.0) * pitch_mm
     gy, gx = np.meshgrid(c, c, indexing="ij")
     layer = np.stack([gx.ravel(), gy.ravel(), np.zeros(n * n)], axis=1)
@@ -58,8 +60,10 @@ def triangulate_box(box: Box, uv_px: FloatArray, method: str = "lsq") -> FloatAr
 
     uv = np.asarray(uv_px, dtype=np.float64)
     if uv.ndim != 3 or uv.shape[0] != len(box.cameras) or uv.shape[2] != 2:
-        raise CalibrationError(f"observations must have shape ({len(box.cameras)}, N, 2) for box "
-                               f"{box.id!r}; got {uv.shape}")  # fmt: skip
+        raise CalibrationError(
+            f"observations must have shape ({len(box.cameras)}, N, 2) for box "
+            f"{box.id!r}; got {uv.shape}"
+        )
     return triangulate(box.cameras, uv, method=method).p_mm
 
 
@@ -77,12 +81,18 @@ class AccuracyTable:
 
     def to_dict(self) -> dict[str, object]:
         return {
-            "n_points": self.n_points, "n_missing": self.n_missing,
-            "mean_mm": self.mean_mm, "sd_mm": self.sd_mm, "max_mm": self.max_mm,
-            "x_mean_mm": self.axis_mean_mm[0], "x_sd_mm": self.axis_sd_mm[0],
-            "y_mean_mm": self.axis_mean_mm[1], "y_sd_mm": self.axis_sd_mm[1],
-            "z_mean_mm": self.axis_mean_mm[2], "z_sd_mm": self.axis_sd_mm[2],
-        }  # fmt: skip
+            "n_points": self.n_points,
+            "n_missing": self.n_missing,
+            "mean_mm": self.mean_mm,
+            "sd_mm": self.sd_mm,
+            "max_mm": self.max_mm,
+            "x_mean_mm": self.axis_mean_mm[0],
+            "x_sd_mm": self.axis_sd_mm[0],
+            "y_mean_mm": self.axis_mean_mm[1],
+            "y_sd_mm": self.axis_sd_mm[1],
+            "z_mean_mm": self.axis_mean_mm[2],
+            "z_sd_mm": self.axis_sd_mm[2],
+        }
 
     def rows(self) -> list[tuple[str, str]]:
         def ms(m: float, s: float) -> str:

@@ -107,8 +107,9 @@ class BoardSpec:
         import cv2
 
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        return cv2.aruco.CharucoBoard((self.cols + 1, self.rows + 1), self.square_mm,
-                                      self.marker_mm, d)  # fmt: skip
+        return cv2.aruco.CharucoBoard(
+            (self.cols + 1, self.rows + 1), self.square_mm, self.marker_mm, d
+        )
 
 
 def _detect_charuco(grey: np.ndarray, board: BoardSpec) -> FloatArray | None:
@@ -140,15 +141,20 @@ def detect_corners(image: np.ndarray, board: BoardSpec) -> FloatArray | None:
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-4)
     # Search window: a third of the smallest corner spacing, at least 3 px.
     c = corners.reshape(board.rows, board.cols, 2)
-    spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(),
-                  np.linalg.norm(np.diff(c, axis=1), axis=2).min())  # fmt: skip
+    spacing = min(
+        np.linalg.norm(np.diff(c, axis=0), axis=2).min(),
+        np.linalg.norm(np.diff(c, axis=1), axis=2).min(),
+    )
     win = int(max(3, min(11, spacing / 3)))
     corners = cv2.cornerSubPix(grey, corners, (win, win), (-1, -1), crit)
     return np.asarray(corners, dtype=np.float64).reshape(-1, 2)
 
 
-_CELL_NAMES = (("top-left", "top", "top-right"), ("left", "centre", "right"),
-               ("bottom-left", "bottom", "bottom-right"))  # fmt: skip
+_CELL_NAMES = (
+    ("top-left", "top", "top-right"),
+    ("left", "centre", "right"),
+    ("bottom-left", "bottom", "bottom-right"),
+)
 
 
 @dataclass
@@ -167,8 +173,9 @@ class Coverage:
         np.add.at(self.counts, (row, col), 1)
 
     def missing(self, min_corners: int = 20) -> list[str]:
-        return [_CELL_NAMES[r][c] for r in range(3) for c in range(3)
-                if self.counts[r, c] < min_corners]  # fmt: skip
+        return [
+            _CELL_NAMES[r][c] for r in range(3) for c in range(3) if self.counts[r, c] < min_corners
+        ]
 
     def fraction(self, min_corners: int = 20) -> float:
         return float((self.counts >= min_corners).mean())
@@ -180,8 +187,11 @@ class Coverage:
         return "corners per image region:\n  " + "\n  ".join(rows) + hint
 
     def to_dict(self) -> dict[str, object]:
-        return {"counts": self.counts.tolist(), "missing": self.missing(),
-                "fraction": self.fraction()}  # fmt: skip
+        return {
+            "counts": self.counts.tolist(),
+            "missing": self.missing(),
+            "fraction": self.fraction(),
+        }
 
 
 def mean_shift_px(a: FloatArray, b: FloatArray) -> float:
@@ -230,9 +240,13 @@ class ViewReport:
     reason: str = ""
 
     def to_dict(self) -> dict[str, object]:
-        return {"name": self.name, "found": self.found, "used": self.used,
-                "error_px": None if math.isnan(self.error_px) else self.error_px,
-                "reason": self.reason}  # fmt: skip
+        return {
+            "name": self.name,
+            "found": self.found,
+            "used": self.used,
+            "error_px": None if math.isnan(self.error_px) else self.error_px,
+            "reason": self.reason,
+        }
 
 
 @dataclass(frozen=True)
@@ -249,14 +263,24 @@ class IntrinsicsResult:
 
     def to_dict(self) -> dict[str, object]:
         return {
-            "model": self.model.to_dict(), "rms_px": self.rms_px, "n_used": self.n_used,
-            "n_views": len(self.views), "max_tilt_deg": self.max_tilt_deg,
-            "views": [v.to_dict() for v in self.views], "coverage": self.coverage.to_dict(),
-        }  # fmt: skip
+            "model": self.model.to_dict(),
+            "rms_px": self.rms_px,
+            "n_used": self.n_used,
+            "n_views": len(self.views),
+            "max_tilt_deg": self.max_tilt_deg,
+            "views": [v.to_dict() for v in self.views],
+            "coverage": self.coverage.to_dict(),
+        }
 
 
-def _view_errors(objs: list[FloatArray], img: list[FloatArray], K: FloatArray, dist: FloatArray,
-                 rvecs: Sequence[np.ndarray], tvecs: Sequence[np.ndarray]) -> FloatArray:  # fmt: skip
+def _view_errors(
+    objs: list[FloatArray],
+    img: list[FloatArray],
+    K: FloatArray,
+    dist: FloatArray,
+    rvecs: Sequence[np.ndarray],
+    tvecs: Sequence[np.ndarray],
+) -> FloatArray:
     import cv2
 
     errs = []
@@ -300,14 +324,16 @@ def calibrate_intrinsics(
             continue
         arr = np.asarray(c, dtype=np.float64)
         if arr.shape != (n_pts, 2):
-            reports[i] = ViewReport(names[i], False, False, math.nan,
-                                    f"expected {n_pts} corners, got {arr.shape}")  # fmt: skip
+            reports[i] = ViewReport(
+                names[i], False, False, math.nan, f"expected {n_pts} corners, got {arr.shape}"
+            )
             continue
         mask = np.isfinite(arr).all(axis=1)
         partial_ok = board.kind == "charuco" and mask.sum() >= MIN_CORNERS_PER_VIEW
         if not (mask.all() or partial_ok):
-            reports[i] = ViewReport(names[i], False, False, math.nan,
-                                    f"only {int(mask.sum())} of {n_pts} corners found")  # fmt: skip
+            reports[i] = ViewReport(
+                names[i], False, False, math.nan, f"only {int(mask.sum())} of {n_pts} corners found"
+            )
             continue
         s = np.linalg.svd(obj_all[mask, :2] - obj_all[mask, :2].mean(axis=0), compute_uv=False)
         if s[1] < 1e-3 * s[0]:
@@ -335,9 +361,13 @@ def calibrate_intrinsics(
         img = [np.asarray(corners[i], dtype=np.float64)[found[i]] for i in usable]
         objs = [obj_all[found[i]] for i in usable]
         rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
-            [o.astype(np.float32) for o in objs], [p.astype(np.float32) for p in img],
-            (width_px, height_px), None, None, flags=flags,
-        )  # fmt: skip
+            [o.astype(np.float32) for o in objs],
+            [p.astype(np.float32) for p in img],
+            (width_px, height_px),
+            None,
+            None,
+            flags=flags,
+        )
         K = np.asarray(K, dtype=np.float64)
         dist = np.asarray(dist, dtype=np.float64)
         errs = _view_errors(objs, img, K, dist, rvecs, tvecs)
@@ -346,11 +376,18 @@ def calibrate_intrinsics(
         if errs[worst] <= limit:
             break
         if len(usable) - 1 < min_views:
-            raise too_few(len(usable) - 1, f"view {names[usable[worst]]} has "
-                          f"{errs[worst]:.2f} px error, above {limit:.2f} px")  # fmt: skip
+            raise too_few(
+                len(usable) - 1,
+                f"view {names[usable[worst]]} has {errs[worst]:.2f} px error, above {limit:.2f} px",
+            )
         i = usable.pop(worst)
-        reports[i] = ViewReport(names[i], True, False, float(errs[worst]),
-                                f"rejected: {errs[worst]:.2f} px > {limit:.2f} px")  # fmt: skip
+        reports[i] = ViewReport(
+            names[i],
+            True,
+            False,
+            float(errs[worst]),
+            f"rejected: {errs[worst]:.2f} px > {limit:.2f} px",
+        )
     tilts = []
     for r in rvecs:
         R, _ = cv2.Rodrigues(r)
@@ -365,8 +402,9 @@ def calibrate_intrinsics(
     for k, i in enumerate(usable):
         reports[i] = ViewReport(names[i], True, True, float(errs[k]))
     model = PinholeModel.from_matrix(width_px, height_px, K.tolist(), np.ravel(dist)[:5].tolist())
-    return IntrinsicsResult(model, float(rms), tuple(reports[i] for i in range(len(corners))),
-                            coverage, max_tilt)  # fmt: skip
+    return IntrinsicsResult(
+        model, float(rms), tuple(reports[i] for i in range(len(corners))), coverage, max_tilt
+    )
 
 
 def _image_grid(width_px: int, height_px: int, n: int = 41) -> FloatArray:
@@ -411,8 +449,17 @@ def fit_scaramuzza(model: PinholeModel, degree: int = 4) -> tuple[OCamCalibModel
         for k, a in zip(powers, x[:n_c], strict=True):
             ss[k] = a * scale / scale**k
         row0, col0, cc, dd, ee = x[n_c:]
-        return OCamCalibModel(model.width_px, model.height_px, tuple(float(s) for s in ss), (),
-                              model.cy_px + row0, model.cx_px + col0, c + cc, dd, ee)  # fmt: skip
+        return OCamCalibModel(
+            model.width_px,
+            model.height_px,
+            tuple(float(s) for s in ss),
+            (),
+            model.cy_px + row0,
+            model.cx_px + col0,
+            c + cc,
+            dd,
+            ee,
+        )
 
     def resid(x: FloatArray) -> FloatArray:
         d = build(x).project(rays) - uv

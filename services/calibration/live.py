@@ -35,8 +35,15 @@ log = logging.getLogger("portcas.calibration")
 class PointRecorder:
     """Decides when the marker is held still; thread-safe (zenoh feeds it from its own thread)."""
 
-    def __init__(self, camera_ids: Sequence[str], steady_s: float = 1.0, steady_px: float = 1.5,
-                 min_cameras: int = 2, move_px: float = 10.0, gone_s: float = 0.5) -> None:  # fmt: skip
+    def __init__(
+        self,
+        camera_ids: Sequence[str],
+        steady_s: float = 1.0,
+        steady_px: float = 1.5,
+        min_cameras: int = 2,
+        move_px: float = 10.0,
+        gone_s: float = 0.5,
+    ) -> None:
         if min_cameras < 2:
             raise CalibrationError(f"min_cameras = {min_cameras}; a point needs at least 2 cameras")
         self.camera_ids = tuple(camera_ids)
@@ -119,8 +126,13 @@ class PointRecorder:
 class MarkerListener:
     """Feeds one instrument's marker from ``Markers`` payloads into a ``PointRecorder``."""
 
-    def __init__(self, recorder: PointRecorder, box_id: str, instrument: str,
-                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+    def __init__(
+        self,
+        recorder: PointRecorder,
+        box_id: str,
+        instrument: str,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.recorder = recorder
         self.box_id = box_id
         self.instrument = instrument
@@ -144,17 +156,26 @@ class MarkerListener:
         self.recorder.feed(msg.cam, self.clock(), None if uv is None else np.asarray(uv))
 
 
-def collect_points(recorder: PointRecorder, point_ids: Sequence[str], points_mm: FloatArray,
-                   timeout_s: float = 120.0, out: TextIO = sys.stderr,
-                   clock: Callable[[], float] = time.monotonic,
-                   sleep: Callable[[float], None] = time.sleep) -> PointObservations:  # fmt: skip
+def collect_points(
+    recorder: PointRecorder,
+    point_ids: Sequence[str],
+    points_mm: FloatArray,
+    timeout_s: float = 120.0,
+    out: TextIO = sys.stderr,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> PointObservations:
     """Prompt for each point in turn and record it; a point not held within ``timeout_s`` is
     skipped (left unseen). Returns the observations in ``recorder.camera_ids`` order."""
     C = len(recorder.camera_ids)
     uv = np.full((C, len(point_ids), 2), np.nan)
     for j, (pid, p) in enumerate(zip(point_ids, points_mm, strict=True)):
-        print(f"[{j + 1}/{len(point_ids)}] put the tip on {pid} at x={p[0]:.1f} y={p[1]:.1f} "
-              f"z={p[2]:.1f} mm and hold it still", file=out, flush=True)  # fmt: skip
+        print(
+            f"[{j + 1}/{len(point_ids)}] put the tip on {pid} at x={p[0]:.1f} y={p[1]:.1f} "
+            f"z={p[2]:.1f} mm and hold it still",
+            file=out,
+            flush=True,
+        )
         t0 = clock()
         last_status = t0
         while True:

@@ -40,9 +40,15 @@ def _rot(axis: FloatArray, angle: float) -> FloatArray:
     return axis_angle_matrix(axis, angle)
 
 
-def random_board_poses(model: PinholeModel, board: BoardSpec, n: int, seed: int = 0,
-                       max_tilt_deg: float = 45.0, distance_mm: tuple[float, float] = (280.0, 520.0),
-                       margin_px: float = 25.0) -> list[BoardPose]:  # fmt: skip
+def random_board_poses(
+    model: PinholeModel,
+    board: BoardSpec,
+    n: int,
+    seed: int = 0,
+    max_tilt_deg: float = 45.0,
+    distance_mm: tuple[float, float] = (280.0, 520.0),
+    margin_px: float = 25.0,
+) -> list[BoardPose]:
     """``n`` board poses spread over the image, tilted up to ``max_tilt_deg``, fully in view."""
     rng = np.random.default_rng(seed)
     obj = board.object_points()
@@ -66,9 +72,11 @@ def random_board_poses(model: PinholeModel, board: BoardSpec, n: int, seed: int 
         uv = model.project(pts)
         ok = (
             np.all(np.isfinite(uv))
-            and uv[:, 0].min() > margin_px and uv[:, 0].max() < model.width_px - margin_px
-            and uv[:, 1].min() > margin_px and uv[:, 1].max() < model.height_px - margin_px
-        )  # fmt: skip
+            and uv[:, 0].min() > margin_px
+            and uv[:, 0].max() < model.width_px - margin_px
+            and uv[:, 1].min() > margin_px
+            and uv[:, 1].max() < model.height_px - margin_px
+        )
         if ok:
             out.append(BoardPose(R, t))
     return out
@@ -120,8 +128,15 @@ def _normalised_pixels(model: PinholeModel) -> np.ndarray:
     return np.asarray(out, dtype=np.float64)
 
 
-def render_view(model: PinholeModel, board: BoardSpec, pose: BoardPose, noise_dn: float = 2.0,
-                blur_px: float = 0.6, seed: int = 0, px_per_mm: float = 8.0) -> np.ndarray:  # fmt: skip
+def render_view(
+    model: PinholeModel,
+    board: BoardSpec,
+    pose: BoardPose,
+    noise_dn: float = 2.0,
+    blur_px: float = 0.6,
+    seed: int = 0,
+    px_per_mm: float = 8.0,
+) -> np.ndarray:
     """A grey ``uint8`` image of ``board`` at ``pose`` as ``model`` (with distortion) sees it."""
     import cv2
 
@@ -141,8 +156,14 @@ def render_view(model: PinholeModel, board: BoardSpec, pose: BoardPose, noise_dn
     bad = ~np.isfinite(mx) | ~np.isfinite(my) | (depth <= 0)
     mx[bad] = -1e4
     my[bad] = -1e4
-    img = cv2.remap(tex, mx.reshape(h, w), my.reshape(h, w), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=110)  # fmt: skip
+    img = cv2.remap(
+        tex,
+        mx.reshape(h, w),
+        my.reshape(h, w),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=110,
+    )
     out = img.astype(np.float32)
     if blur_px > 0:
         out = cv2.GaussianBlur(out, (0, 0), blur_px)
@@ -151,8 +172,9 @@ def render_view(model: PinholeModel, board: BoardSpec, pose: BoardPose, noise_dn
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
-def synthetic_views(model: PinholeModel, board: BoardSpec, n: int, seed: int = 0,
-                    **render: float) -> list[np.ndarray]:  # fmt: skip
+def synthetic_views(
+    model: PinholeModel, board: BoardSpec, n: int, seed: int = 0, **render: float
+) -> list[np.ndarray]:
     """``n`` rendered views of ``board`` through ``model`` at random, well-spread poses."""
     poses = random_board_poses(model, board, n, seed)
     return [
@@ -160,8 +182,13 @@ def synthetic_views(model: PinholeModel, board: BoardSpec, n: int, seed: int = 0
     ]
 
 
-def observe_points(truth: Box, points_mm: FloatArray, noise_px: float = 0.3, seed: int = 0,
-                   point_ids: tuple[str, ...] | None = None) -> PointObservations:  # fmt: skip
+def observe_points(
+    truth: Box,
+    points_mm: FloatArray,
+    noise_px: float = 0.3,
+    seed: int = 0,
+    point_ids: tuple[str, ...] | None = None,
+) -> PointObservations:
     """Observations of known points through the as-built ``truth`` box with Gaussian pixel noise."""
     pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
     rng = np.random.default_rng(seed)

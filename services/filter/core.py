@@ -116,9 +116,17 @@ class FilterConfig:
                 raise ConfigError(f"filter config: {name} = {value!r}; expected {expected}")
 
         need(self.model in ("cv", "ca"), "model", self.model, '"cv" or "ca"')
-        for name in ("accel_var_mm2_s4", "rest_var_mm2_s", "rest_tau_s", "move_tau_s",
-                     "R_floor_mm2", "R_default_mm2", "init_vel_var_mm2_s2", "init_acc_var_mm2_s4",
-                     "damping_tau_s"):  # fmt: skip
+        for name in (
+            "accel_var_mm2_s4",
+            "rest_var_mm2_s",
+            "rest_tau_s",
+            "move_tau_s",
+            "R_floor_mm2",
+            "R_default_mm2",
+            "init_vel_var_mm2_s2",
+            "init_acc_var_mm2_s4",
+            "damping_tau_s",
+        ):
             v = getattr(self, name)
             ok = (
                 isinstance(v, int | float)
@@ -128,15 +136,32 @@ class FilterConfig:
             )
             need(ok, name, v, "a finite number > 0")
         need(0 < self.gate_sigma < 1e3, "gate_sigma", self.gate_sigma, "0 < gate_sigma < 1000")
-        need(isinstance(self.max_rejections, int) and self.max_rejections >= 1, "max_rejections",
-             self.max_rejections, "an integer >= 1")  # fmt: skip
-        need(0 < self.predict_timeout_s < self.lost_timeout_s, "predict_timeout_s",
-             self.predict_timeout_s, f"0 < predict_timeout_s < lost_timeout_s ({self.lost_timeout_s})")  # fmt: skip
+        need(
+            isinstance(self.max_rejections, int) and self.max_rejections >= 1,
+            "max_rejections",
+            self.max_rejections,
+            "an integer >= 1",
+        )
+        need(
+            0 < self.predict_timeout_s < self.lost_timeout_s,
+            "predict_timeout_s",
+            self.predict_timeout_s,
+            f"0 < predict_timeout_s < lost_timeout_s ({self.lost_timeout_s})",
+        )
         need(self.lost_timeout_s <= 60, "lost_timeout_s", self.lost_timeout_s, "at most 60 s")
-        need(isinstance(self.noise_window, int) and 5 <= self.noise_window <= 10_000,
-             "noise_window", self.noise_window, "an integer 5..10000 (frames)")  # fmt: skip
-        need(isinstance(self.noise_min_samples, int) and 3 <= self.noise_min_samples <= self.noise_window,
-             "noise_min_samples", self.noise_min_samples, f"an integer 3..noise_window ({self.noise_window})")  # fmt: skip
+        need(
+            isinstance(self.noise_window, int) and 5 <= self.noise_window <= 10_000,
+            "noise_window",
+            self.noise_window,
+            "an integer 5..10000 (frames)",
+        )
+        need(
+            isinstance(self.noise_min_samples, int)
+            and 3 <= self.noise_min_samples <= self.noise_window,
+            "noise_min_samples",
+            self.noise_min_samples,
+            f"an integer 3..noise_window ({self.noise_window})",
+        )
 
     @property
     def order(self) -> int:
@@ -277,8 +302,12 @@ class TipFilter:
             q[0:3, 0:3] = np.eye(3) * c.rest_var_mm2_s * dt_s
             q[3:, 3:] = np.eye(self._n - 3) * _REST_DERIV_VAR
             return q
-        return np.asarray(Q_discrete_white_noise(c.order, dt=dt_s, var=c.accel_var_mm2_s4,
-                                                 block_size=3, order_by_dim=False), dtype=np.float64)  # fmt: skip
+        return np.asarray(
+            Q_discrete_white_noise(
+                c.order, dt=dt_s, var=c.accel_var_mm2_s4, block_size=3, order_by_dim=False
+            ),
+            dtype=np.float64,
+        )
 
     def _switch(self, dt_s: float) -> np.ndarray:
         """Mode transition matrix M[i, j] = P(model j now | model i before) over ``dt_s``."""
@@ -345,8 +374,9 @@ class TipFilter:
         hist.append((t_ns, z.copy()))
 
     # ------------------------------------------------------------------ outputs
-    def _output(self, t_ns: int, x: np.ndarray, P: np.ndarray, accepted: bool, d: float,
-                event: str) -> FilterOutput:  # fmt: skip
+    def _output(
+        self, t_ns: int, x: np.ndarray, P: np.ndarray, accepted: bool, d: float, event: str
+    ) -> FilterOutput:
         xv = np.asarray(x, dtype=np.float64).ravel()
         if self._status == "lost" and self._hold_p_mm is not None:
             p = self._hold_p_mm.copy()
@@ -362,12 +392,14 @@ class TipFilter:
 
     def _none(self, t_ns: int, event: str = "none") -> FilterOutput:
         nan3 = np.full(3, np.nan)
-        return FilterOutput(t_ns, nan3, nan3.copy(), np.full((3, 3), np.nan), "lost", False,
-                            math.nan, event)  # fmt: skip
+        return FilterOutput(
+            t_ns, nan3, nan3.copy(), np.full((3, 3), np.nan), "lost", False, math.nan, event
+        )
 
     # ------------------------------------------------------------------ steps
-    def step(self, t_ns: int, z_mm: np.ndarray | None = None,
-             R_mm2: np.ndarray | None = None) -> FilterOutput:  # fmt: skip
+    def step(
+        self, t_ns: int, z_mm: np.ndarray | None = None, R_mm2: np.ndarray | None = None
+    ) -> FilterOutput:
         """Advance to ``t_ns`` (capture time, ns) with measurement ``z_mm`` (3,) or ``None``.
 
         ``R_mm2`` (3, 3) is the measurement covariance (the triangulator's), ``None`` for the
@@ -398,8 +430,9 @@ class TipFilter:
             kf.P = P.copy()
         self._x, self._P = x.copy(), P.copy()
 
-    def _initialise(self, t_ns: int, z: np.ndarray, R: np.ndarray, event: str,
-                    d: float = math.nan) -> FilterOutput:  # fmt: skip
+    def _initialise(
+        self, t_ns: int, z: np.ndarray, R: np.ndarray, event: str, d: float = math.nan
+    ) -> FilterOutput:
         c = self.config
         x = np.zeros((self._n, 1))
         x[0:3, 0] = z
@@ -451,8 +484,9 @@ class TipFilter:
         x, P = self._damped(t_ns)
         return self._output(t_ns, x, P, False, d, event)
 
-    def _innovation(self, x: np.ndarray, P: np.ndarray, z: np.ndarray,
-                    R: np.ndarray) -> tuple[float, float]:  # fmt: skip
+    def _innovation(
+        self, x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray
+    ) -> tuple[float, float]:
         """Mahalanobis distance of ``z`` from the prior (x, P) and its Gaussian log-likelihood."""
         y = z - (self._H @ x).ravel()
         S = self._H @ P @ self._H.T + R
@@ -536,8 +570,9 @@ class FilterBank:
     def __iter__(self) -> Iterator[str]:
         return iter(self.filters)
 
-    def step(self, inst: str, t_ns: int, z_mm: np.ndarray | None = None,
-             R_mm2: np.ndarray | None = None) -> FilterOutput:  # fmt: skip
+    def step(
+        self, inst: str, t_ns: int, z_mm: np.ndarray | None = None, R_mm2: np.ndarray | None = None
+    ) -> FilterOutput:
         """Step instrument ``inst``'s filter; ``KeyError`` for an instrument not in the bank."""
         return self.filters[inst].step(t_ns, z_mm, R_mm2)
 

@@ -131,8 +131,9 @@ class FilterNode:
     def _validate(self, key: str, payload: bytes) -> wire.Raw:
         msg = wire.decode_on_key(key, payload, wire.Raw, self.box_id)
         if msg.inst not in self.bank:
-            raise WireFormatError(f"unknown instrument {msg.inst!r}; the box has "
-                                  f"{', '.join(self.bank)}")  # fmt: skip
+            raise WireFormatError(
+                f"unknown instrument {msg.inst!r}; the box has {', '.join(self.bank)}"
+            )
         return msg
 
     # -- time
@@ -165,10 +166,17 @@ class FilterNode:
         if not np.all(np.isfinite(out.p_mm)):
             return
         pose = wire.Pose(
-            box=self.box_id, inst=inst, t_ns=max(int(out.t_ns), 0), seq=track.seq, p_mm=out.p_mm,
-            v_mm_s=out.v_mm_s, cov_mm2=out.cov_mm2, shaft_dir=self.bank.shaft_dir(inst, out.p_mm),
-            status=out.status, t_obs_pub_ns=int(t_obs_pub_ns),
-        )  # fmt: skip
+            box=self.box_id,
+            inst=inst,
+            t_ns=max(int(out.t_ns), 0),
+            seq=track.seq,
+            p_mm=out.p_mm,
+            v_mm_s=out.v_mm_s,
+            cov_mm2=out.cov_mm2,
+            shaft_dir=self.bank.shaft_dir(inst, out.p_mm),
+            status=out.status,
+            t_obs_pub_ns=int(t_obs_pub_ns),
+        )
         track.seq += 1
         track.last_pub_ns = now_ns
         self.publish(inst, pose)
@@ -207,8 +215,12 @@ def run(
 
         flt = FilterNode(box, config, node, publish)
         inbox = node.inbox(wire.key_raw(box_id), FIFO_DEPTH)
-        log.info("filtering %s of box %s (model %s)", ", ".join(box.instrument_names), box_id,
-                 config.filter.model)  # fmt: skip
+        log.info(
+            "filtering %s of box %s (model %s)",
+            ", ".join(box.instrument_names),
+            box_id,
+            config.filter.model,
+        )
         next_tick = time.monotonic()
         while stop is None or not stop.is_set():
             # Wakes on each sample at once; otherwise at the next dropout tick.

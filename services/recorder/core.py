@@ -47,10 +47,16 @@ MAX_RECORD_PAYLOAD_BYTES = wire.MAX_BOX_PAYLOAD_BYTES
 
 # parse_key kind -> wire message class
 MESSAGE_TYPES: dict[str, type[wire.Message]] = {
-    "markers": wire.Markers, "raw": wire.Raw, "pose": wire.Pose, "truth": wire.Truth,
-    "input": wire.Input, "sim/state": wire.SimState, "sim/event": wire.SimEvent,
-    "config/box": wire.BoxConfig, "stats": wire.Stats,
-}  # fmt: skip
+    "markers": wire.Markers,
+    "raw": wire.Raw,
+    "pose": wire.Pose,
+    "truth": wire.Truth,
+    "input": wire.Input,
+    "sim/state": wire.SimState,
+    "sim/event": wire.SimEvent,
+    "config/box": wire.BoxConfig,
+    "stats": wire.Stats,
+}
 NOT_RECORDED = ("alive", "stats")
 
 
@@ -79,24 +85,40 @@ def _type_name(t: Any) -> str:
 def schema_for(cls: type[wire.Message] | None) -> tuple[str, bytes]:
     """(schema name, JSON field description) of a wire message class."""
     if cls is None:
-        doc = {"message": "unknown", "version": wire.VERSION, "fields": {},
-               "doc": "a key outside the PortCAS topic table; payload kept as received"}  # fmt: skip
+        doc = {
+            "message": "unknown",
+            "version": wire.VERSION,
+            "fields": {},
+            "doc": "a key outside the PortCAS topic table; payload kept as received",
+        }
         return "portcas.Unknown", json.dumps(doc, sort_keys=True).encode()
     hints = typing.get_type_hints(cls)
     fields = {
         f.name: _type_name(hints.get(f.name, f.type))
         for f in dataclasses.fields(typing.cast(Any, cls))
     }
-    doc = {"message": cls.__name__, "kind": cls.KIND, "version": wire.VERSION, "fields": fields,
-           "encoding": "msgpack map with 'v'; see portcas.wire", "doc": (cls.__doc__ or "").strip()}  # fmt: skip
+    doc = {
+        "message": cls.__name__,
+        "kind": cls.KIND,
+        "version": wire.VERSION,
+        "fields": fields,
+        "encoding": "msgpack map with 'v'; see portcas.wire",
+        "doc": (cls.__doc__ or "").strip(),
+    }
     return f"portcas.{cls.__name__}", json.dumps(doc, sort_keys=True).encode()
 
 
 class McapRecorder:
     """Write messages into an MCAP file, flushing and fsync-ing every ``flush_interval_s``."""
 
-    def __init__(self, path: Path, box_id: str, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-                 flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S, compress: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self,
+        path: Path,
+        box_id: str,
+        chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+        compress: bool = True,
+    ) -> None:
         from mcap.writer import CompressionType, Writer
 
         if not 0.01 <= flush_interval_s <= 5.0:
@@ -109,12 +131,15 @@ class McapRecorder:
         except OSError as exc:
             raise ConfigError(f"cannot write the recording {self.path}: {exc}") from None
         self._writer: Any = Writer(
-            self._file, chunk_size=chunk_bytes,
+            self._file,
+            chunk_size=chunk_bytes,
             compression=CompressionType.ZSTD if compress else CompressionType.NONE,
-        )  # fmt: skip
+        )
         self._writer.start(profile=PROFILE, library=f"portcas {wire.VERSION}")
-        self._writer.add_metadata("portcas", {"box": box_id, "wire_version": str(wire.VERSION),
-                                              "start_ns": str(time.time_ns())})  # fmt: skip
+        self._writer.add_metadata(
+            "portcas",
+            {"box": box_id, "wire_version": str(wire.VERSION), "start_ns": str(time.time_ns())},
+        )
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
@@ -145,8 +170,13 @@ class McapRecorder:
         cid = self._channel(key)
         seq = self._sequence[cid]
         self._sequence[cid] = seq + 1
-        self._writer.add_message(cid, log_time_ns, bytes(payload),
-                                 publish_time_ns if publish_time_ns else log_time_ns, seq)  # fmt: skip
+        self._writer.add_message(
+            cid,
+            log_time_ns,
+            bytes(payload),
+            publish_time_ns if publish_time_ns else log_time_ns,
+            seq,
+        )
         self.n_messages += 1
         self._dirty = True
         self.maybe_flush()
@@ -211,8 +241,9 @@ def _topic_ok(key: str, topics: Sequence[str] | None) -> bool:
     return not topics or any(fnmatch.fnmatchcase(key, pattern) for pattern in topics)
 
 
-def iter_recording(path: Path, topics: Sequence[str] | None = None,
-                   info: RecordingInfo | None = None) -> Iterator[RecordedMessage]:  # fmt: skip
+def iter_recording(
+    path: Path, topics: Sequence[str] | None = None, info: RecordingInfo | None = None
+) -> Iterator[RecordedMessage]:
     """Messages of an MCAP recording in file order; ``topics`` are fnmatch globs on the key.
 
     Reads chunk by chunk (CRC-checked) and stops at the first incomplete or corrupt record,
@@ -260,13 +291,16 @@ def iter_recording(path: Path, topics: Sequence[str] | None = None,
                 elif isinstance(r, Message):
                     topic, schema = channels.get(r.channel_id, ("", ""))
                     if topic and _topic_ok(topic, topics):
-                        yield RecordedMessage(topic, bytes(r.data), r.log_time, r.publish_time,
-                                              r.sequence, schema)  # fmt: skip
+                        yield RecordedMessage(
+                            topic, bytes(r.data), r.log_time, r.publish_time, r.sequence, schema
+                        )
                 elif isinstance(r, Footer):
                     info.complete = True
 
 
-def read_recording(path: Path, topics: Sequence[str] | None = None) -> tuple[list[RecordedMessage], RecordingInfo]:  # fmt: skip
+def read_recording(
+    path: Path, topics: Sequence[str] | None = None
+) -> tuple[list[RecordedMessage], RecordingInfo]:
     """All messages (file order) and what was found about the file."""
     info = RecordingInfo()
     return list(iter_recording(path, topics, info)), info

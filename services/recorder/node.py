@@ -76,16 +76,26 @@ def _timestamp_ns(sample: Any) -> int | None:
 class RecorderNode:
     """Samples in, MCAP messages out. ``on_payload`` is the whole data path (no zenoh needed)."""
 
-    def __init__(self, box_id: str, recorder: McapRecorder, node: Node,
-                 clock_ns: Callable[[], int] = time.time_ns) -> None:  # fmt: skip
+    def __init__(
+        self,
+        box_id: str,
+        recorder: McapRecorder,
+        node: Node,
+        clock_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
         self.box_id = box_id
         self.prefix = f"portcas/{box_id}/"
         self.recorder = recorder
         self.node = node
         self.clock_ns = clock_ns
 
-    def on_payload(self, key: str, payload: bytes, publish_time_ns: int | None = None,
-                   log_time_ns: int | None = None) -> None:  # fmt: skip
+    def on_payload(
+        self,
+        key: str,
+        payload: bytes,
+        publish_time_ns: int | None = None,
+        log_time_ns: int | None = None,
+    ) -> None:
         """Record one sample (``log_time_ns``: when it arrived; default now); never raises on
         bad input (counts and logs it)."""
         self.node.count("received")
@@ -131,10 +141,13 @@ class RecorderNode:
         return False
 
 
-def record(config: RecordConfig, settings: ZenohSettings, stop: threading.Event | None = None) -> dict[str, Any]:  # fmt: skip
+def record(
+    config: RecordConfig, settings: ZenohSettings, stop: threading.Event | None = None
+) -> dict[str, Any]:
     """Record until SIGTERM / Ctrl-C, ``config.duration_s`` or ``stop``; returns a summary."""
-    recorder = McapRecorder(config.out, config.box_id, config.chunk_bytes, config.flush_interval_s,
-                            config.compress)  # fmt: skip
+    recorder = McapRecorder(
+        config.out, config.box_id, config.chunk_bytes, config.flush_interval_s, config.compress
+    )
     n_box = 0
     counters: dict[str, int] = {}
     try:
@@ -145,8 +158,14 @@ def record(config: RecordConfig, settings: ZenohSettings, stop: threading.Event 
             inbox: queue.SimpleQueue[tuple[int, str, bytes, int | None]] = queue.SimpleQueue()
 
             def on_sample(sample: Any) -> None:
-                inbox.put((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(),
-                           _timestamp_ns(sample)))  # fmt: skip
+                inbox.put(
+                    (
+                        time.time_ns(),
+                        str(sample.key_expr),
+                        sample.payload.to_bytes(),
+                        _timestamp_ns(sample),
+                    )
+                )
 
             node.subscriber(wire.key_all(config.box_id), handler=on_sample)
             node.details["file"] = str(config.out)[-wire.MAX_STR // 2 :]
@@ -175,9 +194,14 @@ def record(config: RecordConfig, settings: ZenohSettings, stop: threading.Event 
             counters = dict(node.counters)
     finally:
         recorder.close()
-    summary = {"file": str(config.out), "box": config.box_id, "messages": recorder.n_messages,
-               "box_config_recorded": bool(n_box), "flushes": recorder.n_flushes,
-               "rejected": counters.get("rejected", 0)}  # fmt: skip
+    summary = {
+        "file": str(config.out),
+        "box": config.box_id,
+        "messages": recorder.n_messages,
+        "box_config_recorded": bool(n_box),
+        "flushes": recorder.n_flushes,
+        "rejected": counters.get("rejected", 0),
+    }
     log.info("recorded %d messages to %s", recorder.n_messages, config.out)
     return summary
 
@@ -207,7 +231,9 @@ class ReplayConfig:
             raise ConfigError(f"recording {self.path} does not exist")
 
 
-def load_for_replay(config: ReplayConfig) -> tuple[list[RecordedMessage], RecordingInfo, bytes | None]:  # fmt: skip
+def load_for_replay(
+    config: ReplayConfig,
+) -> tuple[list[RecordedMessage], RecordingInfo, bytes | None]:
     """The messages to republish (config/box set apart), the file info and the recorded box file."""
     info = RecordingInfo()
     messages: list[RecordedMessage] = []
@@ -231,8 +257,11 @@ def load_for_replay(config: ReplayConfig) -> tuple[list[RecordedMessage], Record
                 continue
         messages.append(m)
     if not info.complete:
-        log.warning("%s has no footer (recorder was killed?): replaying up to its last complete "
-                    "chunk (%s)", config.path, info.stopped_at or "end of file")  # fmt: skip
+        log.warning(
+            "%s has no footer (recorder was killed?): replaying up to its last complete chunk (%s)",
+            config.path,
+            info.stopped_at or "end of file",
+        )
     return messages, info, box_payload
 
 
@@ -257,8 +286,12 @@ def _wait_for_mesh(
     log.info("replay: starting with %d zenoh links (some subscribers may join late)", n_links)
 
 
-def replay(config: ReplayConfig, settings: ZenohSettings, stop: threading.Event | None = None,
-           sleep: Callable[[float], None] = time.sleep) -> dict[str, Any]:  # fmt: skip
+def replay(
+    config: ReplayConfig,
+    settings: ZenohSettings,
+    stop: threading.Event | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> dict[str, Any]:
     """Republish a recording with its original timing; returns a summary."""
     messages, info, box_payload = load_for_replay(config)
     offsets = replay_offsets_s([m.log_time_ns for m in messages], config.speed)
@@ -276,10 +309,14 @@ def replay(config: ReplayConfig, settings: ZenohSettings, stop: threading.Event 
         import zenoh
 
         # BLOCK, not DROP: a replay must deliver every recorded message, even unpaced.
-        pubs = {k: node.session.declare_publisher(
-                    k, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
-                for k in dict.fromkeys(m.key for m in messages)}  # fmt: skip
+        pubs = {
+            k: node.session.declare_publisher(
+                k,
+                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            for k in dict.fromkeys(m.key for m in messages)
+        }
         try:
             _wait_for_mesh(node.session, list(pubs.values()))
             t0 = time.monotonic()
@@ -299,10 +336,16 @@ def replay(config: ReplayConfig, settings: ZenohSettings, stop: threading.Event 
         finally:
             for pub in pubs.values():
                 pub.undeclare()
-    return {"file": str(config.path), "box": box_id, "published": published,
-            "recorded": len(messages), "complete_file": info.complete,
-            "duration_s": round(elapsed, 3), "max_late_ms": round(late_s * 1e3, 3),
-            "speed": config.speed}  # fmt: skip
+    return {
+        "file": str(config.path),
+        "box": box_id,
+        "published": published,
+        "recorded": len(messages),
+        "complete_file": info.complete,
+        "duration_s": round(elapsed, 3),
+        "max_late_ms": round(late_s * 1e3, 3),
+        "speed": config.speed,
+    }
 
 
 def topics_of(messages: Sequence[RecordedMessage]) -> dict[str, int]:

@@ -18,13 +18,28 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
     )
-    p.add_argument("--flush-s", type=float, default=0.5, metavar="S",
-                   help="close the chunk, flush and fsync at least this often (default 0.5): "
-                        "the most a kill -9 can lose")  # fmt: skip
-    p.add_argument("--chunk-kb", type=int, default=64, metavar="KB",
-                   help="chunk size in KiB before an early flush (default 64)")  # fmt: skip
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after S seconds (default: until SIGTERM / Ctrl-C)")  # fmt: skip
+    p.add_argument(
+        "--flush-s",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="close the chunk, flush and fsync at least this often (default 0.5): "
+        "the most a kill -9 can lose",
+    )
+    p.add_argument(
+        "--chunk-kb",
+        type=int,
+        default=64,
+        metavar="KB",
+        help="chunk size in KiB before an early flush (default 64)",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds (default: until SIGTERM / Ctrl-C)",
+    )
     p.add_argument("--no-compress", action="store_true", help="store chunks uncompressed")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
     add_zenoh_arguments(p)
@@ -36,9 +51,14 @@ def config_from_args(args: argparse.Namespace) -> RecordConfig:
 
     if not args.box_id:
         raise ConfigError("--box-id is required: which box to record (portcas/<box>/**)")
-    return RecordConfig(box_id=args.box_id, out=args.out, flush_interval_s=args.flush_s,
-                        chunk_bytes=args.chunk_kb * 1024, duration_s=args.duration,
-                        compress=not args.no_compress)  # fmt: skip
+    return RecordConfig(
+        box_id=args.box_id,
+        out=args.out,
+        flush_interval_s=args.flush_s,
+        chunk_bytes=args.chunk_kb * 1024,
+        duration_s=args.duration,
+        compress=not args.no_compress,
+    )
 
 
 def run(args: argparse.Namespace) -> int:

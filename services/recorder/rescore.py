@@ -25,10 +25,17 @@ FRAME_NS = 33_333_333
 
 def _same(a: wire.SimState, b: wire.SimState) -> bool:
     return (a.score, a.phase, a.criteria, a.n_errors, a.n_critical) == (
-        b.score, b.phase, b.criteria, b.n_errors, b.n_critical)  # fmt: skip
+        b.score,
+        b.phase,
+        b.criteria,
+        b.n_errors,
+        b.n_critical,
+    )
 
 
-def rescore(path: Path, scenario: str = "normal", seed: int = 0, box: Box | None = None) -> dict[str, Any]:  # fmt: skip
+def rescore(
+    path: Path, scenario: str = "normal", seed: int = 0, box: Box | None = None
+) -> dict[str, Any]:
     """Re-simulate ``path``; the box is ``box``, else the recorded ``config/box``, else the default.
 
     Returns frames, the recorded and the re-simulated final score, mismatching frames (0 means the
@@ -65,8 +72,10 @@ def rescore(path: Path, scenario: str = "normal", seed: int = 0, box: Box | None
         def frame() -> None:
             state, evs = node.tick()
             replayed.append(state)
-            events.extend({"t_s": e.sim_time_s, "kind": e.kind, "name": e.name,
-                           "severity": e.severity} for e in evs)  # fmt: skip
+            events.extend(
+                {"t_s": e.sim_time_s, "kind": e.kind, "name": e.name, "severity": e.severity}
+                for e in evs
+            )
 
         for m in messages:
             if not has_states:
@@ -85,14 +94,20 @@ def rescore(path: Path, scenario: str = "normal", seed: int = 0, box: Box | None
         mismatched = sum(not _same(a, b) for a, b in zip(recorded, replayed, strict=False))
         final = replayed[-1] if replayed else None
         return {
-            "file": str(path), "box": box_id, "scenario": scenario, "seed": seed,
-            "frames": len(replayed), "recorded_frames": len(recorded),
+            "file": str(path),
+            "box": box_id,
+            "scenario": scenario,
+            "seed": seed,
+            "frames": len(replayed),
+            "recorded_frames": len(recorded),
             "mismatched_frames": mismatched,
             "final_score": final.score if final else None,
             "recorded_final_score": recorded[-1].score if recorded else None,
-            "n_errors": final.n_errors if final else 0, "n_critical": final.n_critical if final else 0,
-            "criteria": dict(final.criteria) if final else {}, "events": events,
+            "n_errors": final.n_errors if final else 0,
+            "n_critical": final.n_critical if final else 0,
+            "criteria": dict(final.criteria) if final else {},
+            "events": events,
             "rejected": node.counters["rejected"],
-        }  # fmt: skip
+        }
     finally:
         sim.close()

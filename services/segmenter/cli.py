@@ -14,32 +14,69 @@ if TYPE_CHECKING:
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", required=True, metavar="ID", help="camera id in the box file")
-    p.add_argument("--source", default="virtual", metavar="URI",
-                   help="V4L2 index (0, /dev/video0, v4l2:0), http(s)/rtsp URL, video file, image "
-                        "folder, or 'virtual' (default) for the virtual box camera")  # fmt: skip
-    p.add_argument("--box", type=Path, metavar="FILE",
-                   help="box file; without it the box is fetched from config/box (triangulator)")  # fmt: skip
-    p.add_argument("--trajectory", default="grid", metavar="SPEC",
-                   help="virtual source: grid, reach[:seed=N], circle, static or file:PATH")  # fmt: skip
-    p.add_argument("--epoch-ns", type=int, default=0, metavar="N",
-                   help="trajectory time zero (ns since the Unix epoch); files: t_ns of frame 0")  # fmt: skip
-    p.add_argument("--max-fps", type=float, default=0.0, metavar="F",
-                   help="process at most F frames per second (0 = no limit)")  # fmt: skip
-    p.add_argument("--centroid", choices=("contour", "weighted"), default="contour",
-                   help="centroid from contour moments (default) or colour-weighted")  # fmt: skip
+    p.add_argument(
+        "--source",
+        default="virtual",
+        metavar="URI",
+        help="V4L2 index (0, /dev/video0, v4l2:0), http(s)/rtsp URL, video file, image "
+        "folder, or 'virtual' (default) for the virtual box camera",
+    )
+    p.add_argument(
+        "--box",
+        type=Path,
+        metavar="FILE",
+        help="box file; without it the box is fetched from config/box (triangulator)",
+    )
+    p.add_argument(
+        "--trajectory",
+        default="grid",
+        metavar="SPEC",
+        help="virtual source: grid, reach[:seed=N], circle, static or file:PATH",
+    )
+    p.add_argument(
+        "--epoch-ns",
+        type=int,
+        default=0,
+        metavar="N",
+        help="trajectory time zero (ns since the Unix epoch); files: t_ns of frame 0",
+    )
+    p.add_argument(
+        "--max-fps",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="process at most F frames per second (0 = no limit)",
+    )
+    p.add_argument(
+        "--centroid",
+        choices=("contour", "weighted"),
+        default="contour",
+        help="centroid from contour moments (default) or colour-weighted",
+    )
     p.add_argument("--no-roi", action="store_true", help="search every frame in full")
     p.add_argument("--min-area-px", type=float, default=20.0, help="smallest marker blob (px)")
     p.add_argument("--max-area-px", type=float, default=60000.0, help="largest marker blob (px)")
-    p.add_argument("--min-circularity", type=float, default=0.55,
-                   help="reject blobs with 4*pi*area/perimeter^2 below this")  # fmt: skip
-    p.add_argument("--json-stats", action="store_true",
-                   help="print frame, rate and detection counts as JSON on stdout at exit")  # fmt: skip
+    p.add_argument(
+        "--min-circularity",
+        type=float,
+        default=0.55,
+        help="reject blobs with 4*pi*area/perimeter^2 below this",
+    )
+    p.add_argument(
+        "--json-stats",
+        action="store_true",
+        help="print frame, rate and detection counts as JSON on stdout at exit",
+    )
     v = p.add_argument_group("virtual source (--source virtual)")
     v.add_argument("--noise-dn", type=float, default=2.0, help="sensor noise sigma (default 2 DN)")
     v.add_argument("--blur-px", type=float, default=0.7, help="optical blur sigma (default 0.7 px)")
     v.add_argument("--exposure", type=float, default=1.0, help="brightness gain (default 1.0)")
-    v.add_argument("--distractor", default="", metavar="INST[:disc|stripe]",
-                   help="draw a static blob of instrument INST's colour (robustness tests)")  # fmt: skip
+    v.add_argument(
+        "--distractor",
+        default="",
+        metavar="INST[:disc|stripe]",
+        help="draw a static blob of instrument INST's colour (robustness tests)",
+    )
     add_zenoh_arguments(p)
 
 

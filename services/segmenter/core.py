@@ -174,9 +174,12 @@ class Segmenter:
         self.roi_hits = 0
 
     @classmethod
-    def for_instruments(cls, instruments: Sequence[Instrument],
-                        config: SegmenterConfig | None = None,
-                        camera_model: CameraModel | None = None) -> Segmenter:  # fmt: skip
+    def for_instruments(
+        cls,
+        instruments: Sequence[Instrument],
+        config: SegmenterConfig | None = None,
+        camera_model: CameraModel | None = None,
+    ) -> Segmenter:
         return cls([ColourRange.from_instrument(i) for i in instruments], config, camera_model)
 
     def reset(self) -> None:
@@ -242,8 +245,9 @@ class Segmenter:
             mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self._close)
         return mask, hsv
 
-    def _search_roi(self, frame: U8Image, colour: ColourRange, centre_px: NDArray[np.float64],
-                    half: int) -> Detection | None:  # fmt: skip
+    def _search_roi(
+        self, frame: U8Image, colour: ColourRange, centre_px: NDArray[np.float64], half: int
+    ) -> Detection | None:
         h, w = frame.shape[:2]
         cu, cv_ = round(centre_px[0]), round(centre_px[1])
         x0, y0 = max(0, cu - half), max(0, cv_ - half)
@@ -252,8 +256,14 @@ class Segmenter:
             return None
         return self._best_blob(frame, colour, (x0, y0, x1, y1), centre_px, from_roi=True)
 
-    def _best_blob(self, frame: U8Image, colour: ColourRange, roi: tuple[int, int, int, int],
-                   near_px: NDArray[np.float64] | None, from_roi: bool) -> Detection | None:  # fmt: skip
+    def _best_blob(
+        self,
+        frame: U8Image,
+        colour: ColourRange,
+        roi: tuple[int, int, int, int],
+        near_px: NDArray[np.float64] | None,
+        from_roi: bool,
+    ) -> Detection | None:
         """Best accepted blob in the full-resolution ``roi`` (x0, y0, x1, y1)."""
         cfg = self.config
         x0, y0, x1, y1 = roi
@@ -310,13 +320,22 @@ class Segmenter:
                 if cfg.centroid == "weighted" and not fitted:
                     uv = self._weighted_centroid(hsv, mask, cnt, colour) + np.array([x0, y0])
                 best_score = score
-                best = Detection(colour.inst, uv, float(area), float(roundness), float(circularity),
-                                 from_roi, occluded, float(radius))  # fmt: skip
+                best = Detection(
+                    colour.inst,
+                    uv,
+                    float(area),
+                    float(roundness),
+                    float(circularity),
+                    from_roi,
+                    occluded,
+                    float(radius),
+                )
         return best
 
     @staticmethod
-    def _weighted_centroid(hsv: U8Image, mask: U8Image, cnt: np.ndarray,
-                           colour: ColourRange) -> NDArray[np.float64]:  # fmt: skip
+    def _weighted_centroid(
+        hsv: U8Image, mask: U8Image, cnt: np.ndarray, colour: ColourRange
+    ) -> NDArray[np.float64]:
         """Centroid weighted by saturation above the range's floor inside the (dilated) blob."""
         blob = np.zeros_like(mask)
         cv2.drawContours(blob, [cnt], -1, 255, thickness=-1)
@@ -365,8 +384,12 @@ class Segmenter:
             best: Detection | None = None
             for _area, bx, by, bw, bh in cands[: cfg.candidates]:
                 pad = 4 + max(bw, bh) * k // 2
-                roi = (max(0, bx * k - pad), max(0, by * k - pad),
-                       min(w, (bx + bw) * k + pad), min(h, (by + bh) * k + pad))  # fmt: skip
+                roi = (
+                    max(0, bx * k - pad),
+                    max(0, by * k - pad),
+                    min(w, (bx + bw) * k + pad),
+                    min(h, (by + bh) * k + pad),
+                )
                 det = self._best_blob(frame, colour, roi, None, from_roi=False)
                 if det is not None and (best is None or det.area_px > best.area_px):
                     best = det
@@ -394,8 +417,11 @@ def _fit_partial_circle(
         return None
     idx = np.minimum((_TRIPLES * n).astype(np.int64), n - 1)
     a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
-    d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1])
-               + c[:, 0] * (a[:, 1] - b[:, 1]))  # fmt: skip
+    d = 2.0 * (
+        a[:, 0] * (b[:, 1] - c[:, 1])
+        + b[:, 0] * (c[:, 1] - a[:, 1])
+        + c[:, 0] * (a[:, 1] - b[:, 1])
+    )
     valid = np.abs(d) > 1e-6
     d = np.where(valid, d, 1.0)
     a2, b2, c2 = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)

@@ -104,20 +104,38 @@ class SegmenterNode:
                 box = self._box(node)
                 camera = box.camera(s.camera_id)
                 seg = Segmenter.for_instruments(box.instruments, s.segmenter, camera.model)
-                source = open_source(s.source, box, s.camera_id, s.trajectory, s.epoch_ns,
-                                     fps=camera.fps, start_ns=s.epoch_ns, virtual=s.virtual)  # fmt: skip
+                source = open_source(
+                    s.source,
+                    box,
+                    s.camera_id,
+                    s.trajectory,
+                    s.epoch_ns,
+                    fps=camera.fps,
+                    start_ns=s.epoch_ns,
+                    virtual=s.virtual,
+                )
                 node.details["source"] = source.description
                 pub = node.publisher(wire.key_markers(self.box_id, s.camera_id))
                 with source:
-                    self._loop(node, pub, seg, source, camera.width_px, camera.height_px, stop,
-                               max_frames)  # fmt: skip
+                    self._loop(
+                        node, pub, seg, source, camera.width_px, camera.height_px, stop, max_frames
+                    )
         finally:
             if s.json_stats:
                 print(json.dumps(self.stats()), file=sys.stdout, flush=True)
         return self.stats()
 
-    def _loop(self, node: Node, pub: Any, seg: Segmenter, source: FrameSource, width_px: int,
-              height_px: int, stop: threading.Event | None, max_frames: int | None) -> None:  # fmt: skip
+    def _loop(
+        self,
+        node: Node,
+        pub: Any,
+        seg: Segmenter,
+        source: FrameSource,
+        width_px: int,
+        height_px: int,
+        stop: threading.Event | None,
+        max_frames: int | None,
+    ) -> None:
         s = self.settings
         min_dt_s = 1.0 / s.max_fps if s.max_fps > 0 else 0.0
         offline = isinstance(source, FileSource | FolderSource)
@@ -137,8 +155,14 @@ class SegmenterNode:
                 next_allowed = max(now, next_allowed) + min_dt_s
             h, w = frame.shape[:2]
             if (w, h) != (width_px, height_px) and not warned_size:
-                log.warning("source frames are %dx%d but camera %s is calibrated for %dx%d",
-                            w, h, s.camera_id, width_px, height_px)  # fmt: skip
+                log.warning(
+                    "source frames are %dx%d but camera %s is calibrated for %dx%d",
+                    w,
+                    h,
+                    s.camera_id,
+                    width_px,
+                    height_px,
+                )
                 warned_size = True
             t0 = time.perf_counter()
             dets = seg.process(frame)
@@ -148,11 +172,17 @@ class SegmenterNode:
             for d in dets:
                 self.seen[d.inst] = self.seen.get(d.inst, 0) + 1
             msg = wire.Markers(
-                box=self.box_id, cam=s.camera_id, t_ns=int(t_ns), seq=seq, width_px=w, height_px=h,
-                detections=tuple(wire.MarkerDetection(d.inst, d.uv_px, d.area_px, d.roundness)
-                                 for d in dets),
+                box=self.box_id,
+                cam=s.camera_id,
+                t_ns=int(t_ns),
+                seq=seq,
+                width_px=w,
+                height_px=h,
+                detections=tuple(
+                    wire.MarkerDetection(d.inst, d.uv_px, d.area_px, d.roundness) for d in dets
+                ),
                 t_pub_ns=time.time_ns(),
-            )  # fmt: skip
+            )
             node.put(pub, msg)
             if now - last_details >= 0.5:
                 last_details = now

@@ -139,9 +139,16 @@ class FileSource(FrameSource):
 class LiveSource(FrameSource):
     """A V4L2 camera or a network stream; reconnects (with back-off) when frames stop."""
 
-    def __init__(self, target: int | str, description: str, backend: int = cv2.CAP_ANY,
-                 reconnect: bool = True, max_backoff_s: float = 2.0,
-                 size_px: tuple[int, int] | None = None, fps: float | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        target: int | str,
+        description: str,
+        backend: int = cv2.CAP_ANY,
+        reconnect: bool = True,
+        max_backoff_s: float = 2.0,
+        size_px: tuple[int, int] | None = None,
+        fps: float | None = None,
+    ) -> None:
         self.target = target
         self.size_px = size_px
         self.fps = fps
@@ -224,8 +231,15 @@ class VirtualSource(FrameSource):
     / 1e9)``. ``realtime=False`` renders back-to-back frames without waiting (tests, benchmarks).
     """
 
-    def __init__(self, box: Box, camera_id: str, trajectory_spec: str = "grid", epoch_ns: int = 0,
-                 realtime: bool = True, options: VirtualOptions | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        box: Box,
+        camera_id: str,
+        trajectory_spec: str = "grid",
+        epoch_ns: int = 0,
+        realtime: bool = True,
+        options: VirtualOptions | None = None,
+    ) -> None:
         from services.virtualbox.render import VirtualCamera, parse_distractor
         from services.virtualbox.trajectory import parse_trajectory
 
@@ -247,9 +261,15 @@ class VirtualSource(FrameSource):
             )
         except ConfigError as exc:
             raise SourceError(f"source 'virtual': distractor {opts.distractor!r}: {exc}") from None
-        self.renderer = VirtualCamera(self.camera, box, seed=cam_seed, noise_dn=opts.noise_dn,
-                                      blur_px=opts.blur_px, exposure=opts.exposure,
-                                      distractor=distractor)  # fmt: skip
+        self.renderer = VirtualCamera(
+            self.camera,
+            box,
+            seed=cam_seed,
+            noise_dn=opts.noise_dn,
+            blur_px=opts.blur_px,
+            exposure=opts.exposure,
+            distractor=distractor,
+        )
         self.description = (
             f"virtual camera {camera_id} ({trajectory_spec}, {self.camera.fps:g} fps)"
         )
@@ -275,9 +295,16 @@ class VirtualSource(FrameSource):
 _V4L2_RE = re.compile(r"^(?:v4l2:)?(\d+)$|^(?:v4l2:)?/dev/video(\d+)$")
 
 
-def open_source(uri: str, box: Box | None = None, camera_id: str = "", trajectory: str = "grid",
-                epoch_ns: int = 0, fps: float = 30.0, start_ns: int = 0,
-                virtual: VirtualOptions | None = None) -> FrameSource:  # fmt: skip
+def open_source(
+    uri: str,
+    box: Box | None = None,
+    camera_id: str = "",
+    trajectory: str = "grid",
+    epoch_ns: int = 0,
+    fps: float = 30.0,
+    start_ns: int = 0,
+    virtual: VirtualOptions | None = None,
+) -> FrameSource:
     """Open the frame source named by ``uri`` (see the module docstring)."""
     text = str(uri).strip()
     if not text:
@@ -295,8 +322,9 @@ def open_source(uri: str, box: Box | None = None, camera_id: str = "", trajector
         if box is not None and camera_id:
             cam = box.camera(camera_id)
             size = (cam.width_px, cam.height_px)
-        return LiveSource(index, f"V4L2 camera {text!r} (index {index})", cv2.CAP_V4L2,
-                          size_px=size, fps=fps)  # fmt: skip
+        return LiveSource(
+            index, f"V4L2 camera {text!r} (index {index})", cv2.CAP_V4L2, size_px=size, fps=fps
+        )
     if re.match(r"^(https?|rtsp|rtmp|udp|tcp)://", text, re.IGNORECASE):
         return LiveSource(text, f"stream {text!r}", cv2.CAP_FFMPEG)
     path = Path(text).expanduser()

@@ -71,8 +71,9 @@ class TetMesh:
     def edges(self) -> np.ndarray:
         """Unique undirected edges (E, 2) of all tets."""
         t = self.tets
-        e = np.concatenate([t[:, [0, 1]], t[:, [0, 2]], t[:, [0, 3]], t[:, [1, 2]], t[:, [1, 3]],
-                            t[:, [2, 3]]])  # fmt: skip
+        e = np.concatenate(
+            [t[:, [0, 1]], t[:, [0, 2]], t[:, [0, 3]], t[:, [1, 2]], t[:, [1, 3]], t[:, [2, 3]]]
+        )
         e.sort(axis=1)
         return np.unique(e, axis=0)
 
@@ -107,8 +108,13 @@ def write_vtk(path: str | Path, nodes: np.ndarray, tets: np.ndarray) -> Path:
     coordinates are written as given; the caller chooses the unit.
     """
     p = Path(path)
-    lines = ["# vtk DataFile Version 2.0", "portcas tetrahedral mesh", "ASCII",
-             "DATASET UNSTRUCTURED_GRID", f"POINTS {len(nodes)} double"]  # fmt: skip
+    lines = [
+        "# vtk DataFile Version 2.0",
+        "portcas tetrahedral mesh",
+        "ASCII",
+        "DATASET UNSTRUCTURED_GRID",
+        f"POINTS {len(nodes)} double",
+    ]
     lines += [f"{q[0]:.7f} {q[1]:.7f} {q[2]:.7f}" for q in np.asarray(nodes, dtype=np.float64)]
     lines.append(f"CELLS {len(tets)} {5 * len(tets)}")
     lines += [f"4 {t[0]} {t[1]} {t[2]} {t[3]}" for t in np.asarray(tets, dtype=np.int64)]
@@ -231,8 +237,9 @@ def tetrahedralize(surface: SurfaceMesh, minratio: float = 1.8) -> TetMesh:
     """Quality tet mesh of a closed surface with tetgen; every tet positively oriented."""
     import tetgen
 
-    tg = tetgen.TetGen(np.asarray(surface.vertices_mm, dtype=np.float64),
-                       np.asarray(surface.faces, dtype=np.int32))  # fmt: skip
+    tg = tetgen.TetGen(
+        np.asarray(surface.vertices_mm, dtype=np.float64), np.asarray(surface.faces, dtype=np.int32)
+    )
     nodes, tets = tg.tetrahedralize(quality=True, minratio=minratio)[:2]
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = orient_tets(nodes, np.asarray(tets))
@@ -253,15 +260,21 @@ class Gallbladder:
     surface_nodes: np.ndarray  # indices of nodes on the boundary
 
 
-def build_gallbladder(shape: GallbladderShape, n_around: int = 14, n_along: int = 17,
-                      render_around: int = 36, render_along: int = 48) -> Gallbladder:  # fmt: skip
+def build_gallbladder(
+    shape: GallbladderShape,
+    n_around: int = 14,
+    n_along: int = 17,
+    render_around: int = 36,
+    render_along: int = 48,
+) -> Gallbladder:
     coarse = shape.surface(n_around, n_along)
     mesh = tetrahedralize(coarse)
     t_axial, radial = shape.local(mesh.nodes_mm)
     on_surface = np.abs(radial - shape.radius_mm(t_axial)) < 0.3
     on_surface |= (t_axial < 1e-6) | (t_axial > 1 - 1e-6)
-    return Gallbladder(shape, mesh, shape.surface(render_around, render_along), t_axial,
-                       np.flatnonzero(on_surface))  # fmt: skip
+    return Gallbladder(
+        shape, mesh, shape.surface(render_around, render_along), t_axial, np.flatnonzero(on_surface)
+    )
 
 
 # ---------------------------------------------------------------- liver and tubes
@@ -290,8 +303,11 @@ def build_liver(centre_mm: np.ndarray, radii_mm: np.ndarray, rng: np.random.Gene
     phase = rng.uniform(0, 2 * np.pi, 4)
     bump = 1.0 + 0.04 * np.sum(np.sin(v @ k.T * 2.0 + phase), axis=1) / 2.0
     verts = centre_mm + v * bump[:, None] * radii_mm
-    return Liver(np.asarray(centre_mm, float), np.asarray(radii_mm, float),
-                 SurfaceMesh(verts, np.asarray(sphere.faces, dtype=np.int64)))  # fmt: skip
+    return Liver(
+        np.asarray(centre_mm, float),
+        np.asarray(radii_mm, float),
+        SurfaceMesh(verts, np.asarray(sphere.faces, dtype=np.int64)),
+    )
 
 
 def smooth_polyline(control_mm: np.ndarray, n: int = 24) -> np.ndarray:
@@ -304,8 +320,15 @@ def smooth_polyline(control_mm: np.ndarray, n: int = 24) -> np.ndarray:
         i = min(int(s), seg - 1)
         u = s - i
         p0, p1, p2, p3 = ext[i], ext[i + 1], ext[i + 2], ext[i + 3]
-        pts.append(0.5 * ((2 * p1) + (-p0 + p2) * u + (2 * p0 - 5 * p1 + 4 * p2 - p3) * u**2
-                          + (-p0 + 3 * p1 - 3 * p2 + p3) * u**3))  # fmt: skip
+        pts.append(
+            0.5
+            * (
+                (2 * p1)
+                + (-p0 + p2) * u
+                + (2 * p0 - 5 * p1 + 4 * p2 - p3) * u**2
+                + (-p0 + 3 * p1 - 3 * p2 + p3) * u**3
+            )
+        )
     return np.asarray(pts)
 
 
@@ -405,8 +428,9 @@ def point_polyline_distance_mm(p_mm: np.ndarray, poly_mm: np.ndarray) -> np.ndar
     return np.min(np.linalg.norm(p[:, None, :] - closest, axis=2), axis=1)  # type: ignore[no-any-return]
 
 
-def segment_segment_distance_mm(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray,
-                                q1: np.ndarray) -> np.ndarray:  # fmt: skip
+def segment_segment_distance_mm(
+    p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray
+) -> np.ndarray:
     """Closest distance between segments p0-p1 and q0-q1 (broadcast over leading axes, (..., 3))."""
     d1, d2, r = p1 - p0, q1 - q0, p0 - q0
     a = np.einsum("...i,...i->...", d1, d1)
@@ -484,8 +508,14 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     axis = _unit(fundus - neck)
     up = np.array([0.0, 0.35, 1.0])
     bed = _unit(up - (up @ axis) * axis)
-    shape = GallbladderShape(neck, axis, bed, length_mm=float(np.linalg.norm(fundus - neck)),
-                             r_neck_mm=5.5, r_max_mm=float(rng.uniform(13.0, 15.0)))  # fmt: skip
+    shape = GallbladderShape(
+        neck,
+        axis,
+        bed,
+        length_mm=float(np.linalg.norm(fundus - neck)),
+        r_neck_mm=5.5,
+        r_max_mm=float(rng.uniform(13.0, 15.0)),
+    )
     gb = build_gallbladder(shape)
 
     # Liver: its underside runs along the gallbladder's bed side (the gallbladder sits in the bed).
@@ -520,41 +550,87 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
         duct_x = junction[0]
     else:
         junction = jit([-48.0, 3.0, 17.0])
-        cd_ctrl = [neck_tip, neck_tip + np.array([-14.0, -2.0, -5.0]),
-                   neck_tip + np.array([-26.0, -3.0, -10.0]), junction]  # fmt: skip
+        cd_ctrl = [
+            neck_tip,
+            neck_tip + np.array([-14.0, -2.0, -5.0]),
+            neck_tip + np.array([-26.0, -3.0, -10.0]),
+            junction,
+        ]
         duct_x = junction[0]
-    cystic_duct = Structure("cystic_duct", "duct", smooth_polyline(np.asarray(cd_ctrl), 20), 2.2,
-                            True, False, "cystic duct")  # fmt: skip
+    cystic_duct = Structure(
+        "cystic_duct",
+        "duct",
+        smooth_polyline(np.asarray(cd_ctrl), 20),
+        2.2,
+        True,
+        False,
+        "cystic duct",
+    )
     hilum = jit([duct_x - 3.0, 32.0, 58.0])
-    chd = Structure("common_hepatic_duct", "duct",
-                    smooth_polyline(np.array([junction, (junction + hilum) / 2 + [-2.0, 0, 0], hilum]), 16),
-                    3.2, False, True, "common hepatic duct")  # fmt: skip
+    chd = Structure(
+        "common_hepatic_duct",
+        "duct",
+        smooth_polyline(np.array([junction, (junction + hilum) / 2 + [-2.0, 0, 0], hilum]), 16),
+        3.2,
+        False,
+        True,
+        "common hepatic duct",
+    )
     cbd_end = junction + np.array([2.0, -10.0, -17.0])
-    cbd = Structure("common_bile_duct", "duct", smooth_polyline(np.array([junction, cbd_end]), 10),
-                    3.4, False, True, "common bile duct")  # fmt: skip
+    cbd = Structure(
+        "common_bile_duct",
+        "duct",
+        smooth_polyline(np.array([junction, cbd_end]), 10),
+        3.4,
+        False,
+        True,
+        "common bile duct",
+    )
 
     gb_artery_entry = shape.point(np.array([0.13]), np.array([0.75]))[0]  # upper side of the neck
     if scenario == "crossing_artery":
         # Right hepatic artery loops forward through the triangle close to the neck.
         hump = jit([-24.0, 9.0, 38.0], 1.0)
-        rha_pts = smooth_polyline(np.array([[duct_x - 14, 36.0, 44.0], [duct_x + 4, 20.0, 40.0], hump,
-                                            [-16.0, 24.0, 46.0], [-6.0, 42.0, 56.0]]), 28)  # fmt: skip
+        rha_pts = smooth_polyline(
+            np.array(
+                [
+                    [duct_x - 14, 36.0, 44.0],
+                    [duct_x + 4, 20.0, 40.0],
+                    hump,
+                    [-16.0, 24.0, 46.0],
+                    [-6.0, 42.0, 56.0],
+                ]
+            ),
+            28,
+        )
         branch = rha_pts[np.argmin(np.linalg.norm(rha_pts - hump, axis=1))]
         ca_ctrl = [gb_artery_entry, (gb_artery_entry + branch) / 2 + [0, -1.0, 1.0], branch]
         notes: tuple[str, ...] = ("right hepatic artery loops through the triangle near the neck",)
     else:
-        rha_pts = smooth_polyline(np.array([[duct_x - 14, 38.0, 44.0], [duct_x + 6, 40.0, 47.0],
-                                            [-10.0, 46.0, 55.0]]), 16)  # fmt: skip
+        rha_pts = smooth_polyline(
+            np.array([[duct_x - 14, 38.0, 44.0], [duct_x + 6, 40.0, 47.0], [-10.0, 46.0, 55.0]]), 16
+        )
         branch = rha_pts[5]
-        ca_ctrl = [gb_artery_entry, gb_artery_entry + np.array([-12.0, 6.0, 4.0]),
-                   (gb_artery_entry + branch) / 2 + np.array([-4.0, 6.0, 2.0]), branch]  # fmt: skip
+        ca_ctrl = [
+            gb_artery_entry,
+            gb_artery_entry + np.array([-12.0, 6.0, 4.0]),
+            (gb_artery_entry + branch) / 2 + np.array([-4.0, 6.0, 2.0]),
+            branch,
+        ]
         notes = (
             ("short cystic duct: the common bile duct is close to the neck",)
             if scenario == "short_duct"
             else ()
         )
-    cystic_artery = Structure("cystic_artery", "artery", smooth_polyline(np.asarray(ca_ctrl), 18), 1.3,
-                              True, False, "cystic artery")  # fmt: skip
+    cystic_artery = Structure(
+        "cystic_artery",
+        "artery",
+        smooth_polyline(np.asarray(ca_ctrl), 18),
+        1.3,
+        True,
+        False,
+        "cystic artery",
+    )
     rha = Structure(
         "right_hepatic_artery", "artery", rha_pts, 2.0, False, True, "right hepatic artery"
     )
@@ -565,8 +641,9 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     return Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
 
 
-def _build_strands(rng: np.random.Generator, gb: Gallbladder, liver: Liver,
-                   structures: tuple[Structure, ...]) -> Strands:  # fmt: skip
+def _build_strands(
+    rng: np.random.Generator, gb: Gallbladder, liver: Liver, structures: tuple[Structure, ...]
+) -> Strands:
     """Fat and connective tissue of the hepatocystic triangle (covering strands + web)."""
     p0s: list[np.ndarray] = []
     p1s: list[np.ndarray] = []

@@ -30,8 +30,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--box", type=Path, metavar="FILE", help="box file (default: the built-in default box)"
     )
-    parser.add_argument("--scenario", choices=SCENARIO_CHOICES, default="normal",
-                        help="anatomical variant (random: chosen by --seed)")  # fmt: skip
+    parser.add_argument(
+        "--scenario",
+        choices=SCENARIO_CHOICES,
+        default="normal",
+        help="anatomical variant (random: chosen by --seed)",
+    )
     parser.add_argument(
         "--seed", type=int, default=0, help="anatomy seed (jitters landmarks, draws strands)"
     )
@@ -52,19 +56,43 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--report", type=Path, metavar="DIR", help="write the session report (JSON, HTML, PNG) here"
     )
     parser.add_argument("--script", choices=SCRIPT_CHOICES, help="play a scripted procedure")
-    parser.add_argument("--over-zenoh", action="store_true",
-                        help="publish the script as poses and inputs on zenoh (instead of in-process)")  # fmt: skip
-    parser.add_argument("--script-poses", choices=("script", "zenoh"), default="script",
-                        help="zenoh: the script gives only inputs, poses come from tracking (demo)")  # fmt: skip
-    parser.add_argument("--script-time-scale", type=float, default=1.0, metavar="F",
-                        help="play the script F times slower (e.g. 2 when tracked poses lag)")  # fmt: skip
-    parser.add_argument("--epoch-ns", type=int, default=None, metavar="NS",
-                        help="script time zero in ns since the Unix epoch (share it with the virtual box)")  # fmt: skip
-    parser.add_argument("--export-script", type=Path, metavar="DIR",
-                        help="write the script's trajectory CSV (virtual box file: format) and inputs CSV, exit")  # fmt: skip
-    parser.add_argument("--offline", action="store_true",
-                        help="no zenoh: play --script as fast as possible and exit (tests, reports); "
-                             "with --gui in real time, to watch")  # fmt: skip
+    parser.add_argument(
+        "--over-zenoh",
+        action="store_true",
+        help="publish the script as poses and inputs on zenoh (instead of in-process)",
+    )
+    parser.add_argument(
+        "--script-poses",
+        choices=("script", "zenoh"),
+        default="script",
+        help="zenoh: the script gives only inputs, poses come from tracking (demo)",
+    )
+    parser.add_argument(
+        "--script-time-scale",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="play the script F times slower (e.g. 2 when tracked poses lag)",
+    )
+    parser.add_argument(
+        "--epoch-ns",
+        type=int,
+        default=None,
+        metavar="NS",
+        help="script time zero in ns since the Unix epoch (share it with the virtual box)",
+    )
+    parser.add_argument(
+        "--export-script",
+        type=Path,
+        metavar="DIR",
+        help="write the script's trajectory CSV (virtual box file: format) and inputs CSV, exit",
+    )
+    parser.add_argument(
+        "--offline",
+        action="store_true",
+        help="no zenoh: play --script as fast as possible and exit (tests, reports); "
+        "with --gui in real time, to watch",
+    )
     parser.add_argument(
         "--json", action="store_true", help="print the session summary as JSON on stdout"
     )
@@ -93,8 +121,13 @@ def _publish_script(script: object, box: object, settings: object, stop: threadi
             p.undeclare()  # type: ignore[attr-defined]
 
 
-def _play_in_real_time(sim: Any, script: Any, duration_s: float | None,
-                       gui_keys: Callable[[Any], None], on_frame: Callable[[Any], None] | None) -> None:  # fmt: skip
+def _play_in_real_time(
+    sim: Any,
+    script: Any,
+    duration_s: float | None,
+    gui_keys: Callable[[Any], None],
+    on_frame: Callable[[Any], None] | None,
+) -> None:
     """Play ``script`` into ``sim`` (a ``Simulator``) one frame per frame period of wall time,
     with the GUI keys and the laparoscope view, until the script ends or ``duration_s`` passes."""
     from services.simulator.scripts import ScriptPlayer
@@ -115,8 +148,10 @@ def _play_in_real_time(sim: Any, script: Any, duration_s: float | None,
             behind = True
             logging.getLogger("portcas.simulator").warning(
                 "the GUI runs slower than real time (%.1f s behind after %.1f s); the script "
-                "plays as fast as this machine draws", -ahead_s, sim.t_s - t0_sim,
-            )  # fmt: skip
+                "plays as fast as this machine draws",
+                -ahead_s,
+                sim.t_s - t0_sim,
+            )
         gui_keys(sim)
         player.apply(sim, sim.t_s - t0_sim + frame_s)
         sim.physics.show_camera(sim.camera)
@@ -182,8 +217,13 @@ def run(args: argparse.Namespace) -> int:
                 print(GUI_HELP, file=sys.stderr)
                 install_sigterm()
                 try:
-                    _play_in_real_time(sim, script, args.duration, gui_key_handler(names[-1], names[0]),
-                                       on_frame if args.report is not None else None)  # fmt: skip
+                    _play_in_real_time(
+                        sim,
+                        script,
+                        args.duration,
+                        gui_key_handler(names[-1], names[0]),
+                        on_frame if args.report is not None else None,
+                    )
                 except SimulationError as exc:
                     stopped = str(exc)
                     logging.getLogger("portcas.simulator").error("%s", exc)

@@ -16,8 +16,10 @@ from dataclasses import dataclass, field
 from portcas.session import add_zenoh_arguments
 
 TOOLS = ("grasper", "hook", "clipper", "scissors")
-KEY_HELP = ("keys: tab switch hand | 1 grasper 2 hook 3 clipper 4 scissors | space jaw | e energy | "
-            "c CVS time-out | a/d/w/s camera yaw/pitch, z/x zoom | r reset | q quit")  # fmt: skip
+KEY_HELP = (
+    "keys: tab switch hand | 1 grasper 2 hook 3 clipper 4 scissors | space jaw | e energy | "
+    "c CVS time-out | a/d/w/s camera yaw/pitch, z/x zoom | r reset | q quit"
+)
 
 
 @dataclass
@@ -80,10 +82,23 @@ class InputState:
             i = self.instruments.index(self.current)
             self.current = self.instruments[(i + 1) % len(self.instruments)]
             return []
-        lines = {"1": "tool grasper", "2": "tool hook", "3": "tool clipper", "4": "tool scissors",
-                 " ": "jaw toggle", "e": "energy toggle", "c": "cvs", "q": "quit", "r": "reset",
-                 "a": "camera -5 0 0", "d": "camera 5 0 0", "w": "camera 0 -3 0", "s": "camera 0 3 0",
-                 "z": "camera 0 0 10", "x": "camera 0 0 -10"}  # fmt: skip
+        lines = {
+            "1": "tool grasper",
+            "2": "tool hook",
+            "3": "tool clipper",
+            "4": "tool scissors",
+            " ": "jaw toggle",
+            "e": "energy toggle",
+            "c": "cvs",
+            "q": "quit",
+            "r": "reset",
+            "a": "camera -5 0 0",
+            "d": "camera 5 0 0",
+            "w": "camera 0 -3 0",
+            "s": "camera 0 3 0",
+            "z": "camera 0 0 10",
+            "x": "camera 0 0 -10",
+        }
         return self.apply_line(lines[ch]) if ch in lines else []
 
 
@@ -146,8 +161,17 @@ def run(args: argparse.Namespace) -> int:
             for inst, command, delta in todo:
                 h = state.hands[inst]
                 seq += 1
-                msg = wire.Input(box_id, inst, time.time_ns(), seq, h.tool, h.jaw_closed, h.energy,
-                                 "" if command == "quit" else command, delta)  # fmt: skip
+                msg = wire.Input(
+                    box_id,
+                    inst,
+                    time.time_ns(),
+                    seq,
+                    h.tool,
+                    h.jaw_closed,
+                    h.energy,
+                    "" if command == "quit" else command,
+                    delta,
+                )
                 node.put(pubs[inst], msg)
                 if command == "quit":
                     return 0

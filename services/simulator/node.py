@@ -39,8 +39,15 @@ class SimulatorNode:
     ) -> None:
         self.sim = sim
         self.box_id = box_id
-        self.counters = {"received": 0, "rejected": 0, "poses": 0, "inputs": 0, "state": 0, "events": 0,
-                         "late_frames": 0}  # fmt: skip
+        self.counters = {
+            "received": 0,
+            "rejected": 0,
+            "poses": 0,
+            "inputs": 0,
+            "state": 0,
+            "events": 0,
+            "late_frames": 0,
+        }
         self.last_error = ""
         self._reject_cb = reject
         self._lock = threading.Lock()
@@ -146,15 +153,32 @@ class SimulatorNode:
         }
         self._seq_state += 1
         return wire.SimState(
-            self.box_id, time.time_ns(), self._seq_state, float(sim.t_s), sim.task.phase, dict(sim.task.criteria),
-            float(sim.task.score), len(sim.task.errors), sim.task.n_critical, tools,
+            self.box_id,
+            time.time_ns(),
+            self._seq_state,
+            float(sim.t_s),
+            sim.task.phase,
+            dict(sim.task.criteria),
+            float(sim.task.score),
+            len(sim.task.errors),
+            sim.task.n_critical,
+            tools,
             {k: float(v) for k, v in sim.live_metrics().items()},
-        )  # fmt: skip
+        )
 
     def _event(self, e: Event) -> wire.SimEvent:
         self._seq_event += 1
-        return wire.SimEvent(self.box_id, time.time_ns(), self._seq_event, float(e.t_s), e.kind, e.name[:64],
-                             e.severity, e.message[: wire.MAX_STR], e.inst)  # fmt: skip
+        return wire.SimEvent(
+            self.box_id,
+            time.time_ns(),
+            self._seq_event,
+            float(e.t_s),
+            e.kind,
+            e.name[:64],
+            e.severity,
+            e.message[: wire.MAX_STR],
+            e.inst,
+        )
 
     def tick(self) -> tuple[wire.SimState, list[wire.SimEvent]]:
         """Apply queued poses and inputs, advance one frame; the state and events to publish."""
@@ -195,8 +219,13 @@ class SimulatorNode:
         return self._state(), out
 
     # ---------------------------------------------------------------- zenoh loop
-    def run(self, node: Any, duration_s: float | None = None, stop: Callable[[], bool] | None = None,
-            gui_keys: Callable[[Simulator], None] | None = None) -> None:  # fmt: skip
+    def run(
+        self,
+        node: Any,
+        duration_s: float | None = None,
+        stop: Callable[[], bool] | None = None,
+        gui_keys: Callable[[Simulator], None] | None = None,
+    ) -> None:
         """Real-time loop: one frame per frame period of wall time, publishing as it goes."""
 
         def handler(sample: Any) -> None:

@@ -85,8 +85,13 @@ class Materials:
     gravity_m_s2: float = 9.81
 
     def __post_init__(self) -> None:
-        for name in ("gallbladder_mass_kg", "gallbladder_mu_pa", "gallbladder_lambda_pa",
-                     "collision_margin_mm", "tool_tip_radius_mm"):  # fmt: skip
+        for name in (
+            "gallbladder_mass_kg",
+            "gallbladder_mu_pa",
+            "gallbladder_lambda_pa",
+            "collision_margin_mm",
+            "tool_tip_radius_mm",
+        ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"Materials.{name} = {getattr(self, name)}; expected > 0")
 
@@ -141,13 +146,25 @@ def _quat_z_to(direction: np.ndarray) -> tuple[float, float, float, float]:
 class Physics:
     """The pybullet world of one simulator (owns its client; call ``close``)."""
 
-    def __init__(self, anatomy: Anatomy, instruments: tuple[str, ...], materials: Materials | None = None,
-                 gui: bool = False, dt_s: float = 1.0 / 240.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        anatomy: Anatomy,
+        instruments: tuple[str, ...],
+        materials: Materials | None = None,
+        gui: bool = False,
+        dt_s: float = 1.0 / 240.0,
+    ) -> None:
         with _stdout_to_stderr():
             self._init(anatomy, instruments, materials, gui, dt_s)
 
-    def _init(self, anatomy: Anatomy, instruments: tuple[str, ...], materials: Materials | None,
-              gui: bool, dt_s: float) -> None:  # fmt: skip
+    def _init(
+        self,
+        anatomy: Anatomy,
+        instruments: tuple[str, ...],
+        materials: Materials | None,
+        gui: bool,
+        dt_s: float,
+    ) -> None:
         import pybullet
         from pybullet_utils import bullet_client
 
@@ -163,8 +180,10 @@ class Physics:
         self._shown: tuple[float, ...] | None = None  # last laparoscope pose put on the GUI view
         if gui:
             # Window size and a dark abdominal background instead of the default lavender.
-            options = (f"--width={GUI_WIDTH_PX} --height={GUI_HEIGHT_PX} --background_color_red=0.08 "
-                       "--background_color_green=0.03 --background_color_blue=0.03")  # fmt: skip
+            options = (
+                f"--width={GUI_WIDTH_PX} --height={GUI_HEIGHT_PX} --background_color_red=0.08 "
+                "--background_color_green=0.03 --background_color_blue=0.03"
+            )
             self.c = bullet_client.BulletClient(connection_mode=pybullet.GUI, options=options)
         else:
             self.c = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
@@ -172,10 +191,15 @@ class Physics:
         if gui:
             # Only the 3D view: no side panels, no buffer previews, no pybullet shortcuts or
             # mouse picking (the keys belong to the trainee, the view to the laparoscope).
-            for flag in (pybullet.COV_ENABLE_GUI, pybullet.COV_ENABLE_KEYBOARD_SHORTCUTS,
-                         pybullet.COV_ENABLE_MOUSE_PICKING, pybullet.COV_ENABLE_RGB_BUFFER_PREVIEW,
-                         pybullet.COV_ENABLE_DEPTH_BUFFER_PREVIEW,
-                         pybullet.COV_ENABLE_SEGMENTATION_MARK_PREVIEW, pybullet.COV_ENABLE_RENDERING):  # fmt: skip
+            for flag in (
+                pybullet.COV_ENABLE_GUI,
+                pybullet.COV_ENABLE_KEYBOARD_SHORTCUTS,
+                pybullet.COV_ENABLE_MOUSE_PICKING,
+                pybullet.COV_ENABLE_RGB_BUFFER_PREVIEW,
+                pybullet.COV_ENABLE_DEPTH_BUFFER_PREVIEW,
+                pybullet.COV_ENABLE_SEGMENTATION_MARK_PREVIEW,
+                pybullet.COV_ENABLE_RENDERING,
+            ):
                 c.configureDebugVisualizer(flag, 0)
         c.resetSimulation(pybullet.RESET_USE_DEFORMABLE_WORLD)
         c.setTimeStep(dt_s)
@@ -192,41 +216,60 @@ class Physics:
     # ---------------------------------------------------------------- building
     def _mesh_body(self, mesh: SurfaceMesh, rgba: tuple[float, ...]) -> int:
         vs = self.c.createVisualShape(
-            self.pb.GEOM_MESH, vertices=to_m(mesh.vertices_mm).tolist(),
-            indices=np.asarray(mesh.faces, dtype=np.int64).ravel().tolist(), rgbaColor=list(rgba),
+            self.pb.GEOM_MESH,
+            vertices=to_m(mesh.vertices_mm).tolist(),
+            indices=np.asarray(mesh.faces, dtype=np.int64).ravel().tolist(),
+            rgbaColor=list(rgba),
             specularColor=[0.25, 0.2, 0.2],
-        )  # fmt: skip
+        )
         return int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs))
 
-    def _capsule_body(self, p0_mm: np.ndarray, p1_mm: np.ndarray, radius_mm: float,
-                      rgba: tuple[float, ...]) -> int:  # fmt: skip
+    def _capsule_body(
+        self, p0_mm: np.ndarray, p1_mm: np.ndarray, radius_mm: float, rgba: tuple[float, ...]
+    ) -> int:
         d = np.asarray(p1_mm) - np.asarray(p0_mm)
         length = float(np.linalg.norm(d))
-        vs = self.c.createVisualShape(self.pb.GEOM_CAPSULE, radius=float(to_m(radius_mm)),
-                                      length=float(to_m(length)), rgbaColor=list(rgba))  # fmt: skip
-        return int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs,
-                                          basePosition=to_m((np.asarray(p0_mm) + p1_mm) / 2).tolist(),
-                                          baseOrientation=_quat_z_to(d)))  # fmt: skip
+        vs = self.c.createVisualShape(
+            self.pb.GEOM_CAPSULE,
+            radius=float(to_m(radius_mm)),
+            length=float(to_m(length)),
+            rgbaColor=list(rgba),
+        )
+        return int(
+            self.c.createMultiBody(
+                baseMass=0,
+                baseVisualShapeIndex=vs,
+                basePosition=to_m((np.asarray(p0_mm) + p1_mm) / 2).tolist(),
+                baseOrientation=_quat_z_to(d),
+            )
+        )
 
     def _sphere_body(self, p_mm: np.ndarray, radius_mm: float, rgba: tuple[float, ...]) -> int:
         vs = self.c.createVisualShape(
             self.pb.GEOM_SPHERE, radius=float(to_m(radius_mm)), rgbaColor=list(rgba)
         )
-        return int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs,
-                                          basePosition=to_m(p_mm).tolist()))  # fmt: skip
+        return int(
+            self.c.createMultiBody(
+                baseMass=0, baseVisualShapeIndex=vs, basePosition=to_m(p_mm).tolist()
+            )
+        )
 
     def _build_static(self) -> None:
         a = self.anatomy
         self.liver_body = self._mesh_body(a.liver.mesh, COLOURS["liver"])
         # The abdominal cavity: a floor (bowel, omentum) and a back wall (diaphragm side).
-        floor = self.c.createVisualShape(self.pb.GEOM_BOX, halfExtents=[0.6, 0.6, 0.002],
-                                         rgbaColor=list(COLOURS["wall"]))  # fmt: skip
-        back = self.c.createVisualShape(self.pb.GEOM_BOX, halfExtents=[0.6, 0.002, 0.4],
-                                        rgbaColor=[0.5, 0.3, 0.28, 1.0])  # fmt: skip
-        self.wall_body = self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=floor,
-                                                basePosition=[0.0, 0.05, -0.004])  # fmt: skip
-        self.back_body = self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=back,
-                                                basePosition=[0.0, 0.16, 0.2])  # fmt: skip
+        floor = self.c.createVisualShape(
+            self.pb.GEOM_BOX, halfExtents=[0.6, 0.6, 0.002], rgbaColor=list(COLOURS["wall"])
+        )
+        back = self.c.createVisualShape(
+            self.pb.GEOM_BOX, halfExtents=[0.6, 0.002, 0.4], rgbaColor=[0.5, 0.3, 0.28, 1.0]
+        )
+        self.wall_body = self.c.createMultiBody(
+            baseMass=0, baseVisualShapeIndex=floor, basePosition=[0.0, 0.05, -0.004]
+        )
+        self.back_body = self.c.createMultiBody(
+            baseMass=0, baseVisualShapeIndex=back, basePosition=[0.0, 0.16, 0.2]
+        )
         self.structure_bodies: list[list[int]] = []
         for s in a.structures:
             self.structure_bodies.append(
@@ -245,13 +288,23 @@ class Physics:
         gb = a.gallbladder
         vtk = write_vtk(self._dir / "gallbladder.vtk", to_m(gb.mesh.nodes_mm), gb.mesh.tets)
         obj = write_obj(self._dir / "gallbladder.obj", to_m(gb.render.vertices_mm), gb.render.faces)
-        self.gb = int(self.c.loadSoftBody(
-            str(obj), simFileName=str(vtk), basePosition=[0, 0, 0], scale=1.0,
-            mass=m.gallbladder_mass_kg, useNeoHookean=1, NeoHookeanMu=m.gallbladder_mu_pa,
-            NeoHookeanLambda=m.gallbladder_lambda_pa, NeoHookeanDamping=m.gallbladder_damping,
-            collisionMargin=float(to_m(m.collision_margin_mm)), useSelfCollision=0,
-            frictionCoeff=m.gallbladder_friction, useFaceContact=0,
-        ))  # fmt: skip
+        self.gb = int(
+            self.c.loadSoftBody(
+                str(obj),
+                simFileName=str(vtk),
+                basePosition=[0, 0, 0],
+                scale=1.0,
+                mass=m.gallbladder_mass_kg,
+                useNeoHookean=1,
+                NeoHookeanMu=m.gallbladder_mu_pa,
+                NeoHookeanLambda=m.gallbladder_lambda_pa,
+                NeoHookeanDamping=m.gallbladder_damping,
+                collisionMargin=float(to_m(m.collision_margin_mm)),
+                useSelfCollision=0,
+                frictionCoeff=m.gallbladder_friction,
+                useFaceContact=0,
+            )
+        )
         if self.gb < 0:
             raise ConfigError("pybullet rejected the gallbladder mesh (loadSoftBody returned -1)")
         self.c.changeVisualShape(self.gb, -1, rgbaColor=list(COLOURS["gallbladder"]), flags=0)
@@ -263,10 +316,11 @@ class Physics:
         ]
         bed = a.gallbladder.shape.bed_dir
         self.attachment_bodies = [
-            self._capsule_body(gb.mesh.nodes_mm[i], gb.mesh.nodes_mm[i] + 4.0 * bed, 1.2,
-                               COLOURS["attachment"])
+            self._capsule_body(
+                gb.mesh.nodes_mm[i], gb.mesh.nodes_mm[i] + 4.0 * bed, 1.2, COLOURS["attachment"]
+            )
             for i in a.attachments
-        ]  # fmt: skip
+        ]
 
     def _build_tools(self) -> None:
         """Per instrument, tool kind and jaw state one kinematic body (fixed links only).
@@ -280,8 +334,12 @@ class Physics:
         shaft_len = 0.28
         self.tool_body: dict[tuple[str, str, bool], int] = {}
         self.n_tip_links: dict[tuple[str, str, bool], int] = {}
-        tip_rgba = {"grasper": [0.72, 0.72, 0.76, 1], "hook": [0.85, 0.85, 0.9, 1],
-                    "clipper": [0.6, 0.62, 0.7, 1], "scissors": [0.8, 0.78, 0.7, 1]}  # fmt: skip
+        tip_rgba = {
+            "grasper": [0.72, 0.72, 0.76, 1],
+            "hook": [0.85, 0.85, 0.9, 1],
+            "clipper": [0.6, 0.62, 0.7, 1],
+            "scissors": [0.8, 0.78, 0.7, 1],
+        }
         open_rad = float(np.radians(22.0))
         for inst in self.instruments:
             for kind in TOOL_KINDS:
@@ -291,37 +349,63 @@ class Physics:
                         if self.materials.tool_collision
                         else -1
                     )
-                    shaft = c.createVisualShape(pb.GEOM_CYLINDER, radius=0.0026, length=shaft_len,
-                                                rgbaColor=[0.12, 0.12, 0.13, 1],
-                                                visualFramePosition=[0, 0, -shaft_len / 2 - 0.006])  # fmt: skip
+                    shaft = c.createVisualShape(
+                        pb.GEOM_CYLINDER,
+                        radius=0.0026,
+                        length=shaft_len,
+                        rgbaColor=[0.12, 0.12, 0.13, 1],
+                        visualFramePosition=[0, 0, -shaft_len / 2 - 0.006],
+                    )
                     vis, pos, orn = [], [], []
                     if kind == "hook":
-                        vis.append(c.createVisualShape(
-                            pb.GEOM_CAPSULE, radius=0.0009, length=0.006, rgbaColor=tip_rgba[kind],
-                            visualFramePosition=[0.002, 0, 0],
-                            visualFrameOrientation=_quat_z_to(np.array([1.0, 0, 0]))))  # fmt: skip
+                        vis.append(
+                            c.createVisualShape(
+                                pb.GEOM_CAPSULE,
+                                radius=0.0009,
+                                length=0.006,
+                                rgbaColor=tip_rgba[kind],
+                                visualFramePosition=[0.002, 0, 0],
+                                visualFrameOrientation=_quat_z_to(np.array([1.0, 0, 0])),
+                            )
+                        )
                         pos.append([0, 0, 0])
                         orn.append([0, 0, 0, 1])
                     else:
                         # Two jaws hinged 10 mm behind the tip, opening about the x axis.
-                        half = {"grasper": [0.0018, 0.0007, 0.005], "clipper": [0.0026, 0.0008, 0.005],
-                                "scissors": [0.0009, 0.0005, 0.006]}[kind]  # fmt: skip
+                        half = {
+                            "grasper": [0.0018, 0.0007, 0.005],
+                            "clipper": [0.0026, 0.0008, 0.005],
+                            "scissors": [0.0009, 0.0005, 0.006],
+                        }[kind]
                         for side in (1.0, -1.0):
-                            vis.append(c.createVisualShape(
-                                pb.GEOM_BOX, halfExtents=half, rgbaColor=tip_rgba[kind],
-                                visualFramePosition=[0, side * half[1], half[2]]))  # fmt: skip
+                            vis.append(
+                                c.createVisualShape(
+                                    pb.GEOM_BOX,
+                                    halfExtents=half,
+                                    rgbaColor=tip_rgba[kind],
+                                    visualFramePosition=[0, side * half[1], half[2]],
+                                )
+                            )
                             pos.append([0, 0, -0.010])
                             ang = 0.0 if closed else -side * open_rad
                             orn.append([float(np.sin(ang / 2)), 0.0, 0.0, float(np.cos(ang / 2))])
                     n = len(vis)
                     body = c.createMultiBody(
-                        baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=shaft,
-                        basePosition=PARK_M, linkMasses=[0] * n, linkCollisionShapeIndices=[-1] * n,
-                        linkVisualShapeIndices=vis, linkPositions=pos, linkOrientations=orn,
+                        baseMass=0,
+                        baseCollisionShapeIndex=col,
+                        baseVisualShapeIndex=shaft,
+                        basePosition=PARK_M,
+                        linkMasses=[0] * n,
+                        linkCollisionShapeIndices=[-1] * n,
+                        linkVisualShapeIndices=vis,
+                        linkPositions=pos,
+                        linkOrientations=orn,
                         linkInertialFramePositions=[[0, 0, 0]] * n,
-                        linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
-                        linkJointTypes=[pb.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n,
-                    )  # fmt: skip
+                        linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+                        linkParentIndices=[0] * n,
+                        linkJointTypes=[pb.JOINT_FIXED] * n,
+                        linkJointAxis=[[0, 0, 1]] * n,
+                    )
                     self.tool_body[(inst, kind, closed)] = int(body)
                     self.n_tip_links[(inst, kind, closed)] = n
         self.jaw_body = {
@@ -346,8 +430,14 @@ class Physics:
         _, pts = self.c.getMeshData(self.gb, -1, flags=self.pb.MESH_DATA_SIMULATION_MESH)
         return to_mm(np.asarray(pts, dtype=np.float64))
 
-    def set_tool(self, inst: str, kind: str, tip_mm: np.ndarray, trocar_mm: np.ndarray,
-                 jaw_closed: bool = False) -> None:  # fmt: skip
+    def set_tool(
+        self,
+        inst: str,
+        kind: str,
+        tip_mm: np.ndarray,
+        trocar_mm: np.ndarray,
+        jaw_closed: bool = False,
+    ) -> None:
         """Place ``inst``'s ``kind`` tool with its tip at ``tip_mm``, its shaft through the trocar."""
         now = (kind, bool(jaw_closed))
         previous = self.active.get(inst)
@@ -418,8 +508,12 @@ class Physics:
         vs = self.c.createVisualShape(
             self.pb.GEOM_BOX, halfExtents=half, rgbaColor=list(COLOURS["clip"])
         )
-        body = self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, basePosition=to_m(p_mm).tolist(),
-                                      baseOrientation=_quat_z_to(across))  # fmt: skip
+        body = self.c.createMultiBody(
+            baseMass=0,
+            baseVisualShapeIndex=vs,
+            basePosition=to_m(p_mm).tolist(),
+            baseOrientation=_quat_z_to(across),
+        )
         self.marks.append(int(body))
 
     def cut_structure(self, index: int, cuts_s: list[float], gap_mm: float = 3.0) -> None:
@@ -463,10 +557,17 @@ class Physics:
         view, _ = self._view(cam)
         proj = self.c.computeProjectionMatrixFOV(cam.fov_deg, width_px / height_px, 0.005, 2.0)
         _, _, rgba, _, _ = self.c.getCameraImage(
-            width_px, height_px, view, proj, renderer=self.pb.ER_TINY_RENDERER,
-            lightDirection=[0.2, -1.0, 1.4], lightAmbientCoeff=0.55, lightDiffuseCoeff=0.6,
-            lightSpecularCoeff=0.1, shadow=0,
-        )  # fmt: skip
+            width_px,
+            height_px,
+            view,
+            proj,
+            renderer=self.pb.ER_TINY_RENDERER,
+            lightDirection=[0.2, -1.0, 1.4],
+            lightAmbientCoeff=0.55,
+            lightDiffuseCoeff=0.6,
+            lightSpecularCoeff=0.1,
+            shadow=0,
+        )
         img = np.reshape(np.asarray(rgba, dtype=np.uint8), (height_px, width_px, 4))
         return img[:, :, :3].copy()
 
@@ -479,14 +580,22 @@ class Physics:
         """
         if not self.gui:
             return
-        pose = (float(cam.distance_mm), float(cam.yaw_deg), float(cam.pitch_deg),
-                *(float(x) for x in cam.target_mm))  # fmt: skip
+        pose = (
+            float(cam.distance_mm),
+            float(cam.yaw_deg),
+            float(cam.pitch_deg),
+            *(float(x) for x in cam.target_mm),
+        )
         if pose == self._shown:
             return
         with contextlib.suppress(self.pb.error):  # window closed: step() reports it
             scale = np.tan(np.radians(cam.fov_deg) / 2.0) / np.tan(np.radians(GUI_FOV_DEG) / 2.0)
-            self.c.resetDebugVisualizerCamera(float(to_m(cam.distance_mm * scale)), cam.yaw_deg,
-                                              cam.pitch_deg, to_m(cam.target_mm).tolist())  # fmt: skip
+            self.c.resetDebugVisualizerCamera(
+                float(to_m(cam.distance_mm * scale)),
+                cam.yaw_deg,
+                cam.pitch_deg,
+                to_m(cam.target_mm).tolist(),
+            )
             self._shown = pose
 
     def keyboard(self) -> dict[int, int]:

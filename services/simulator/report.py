@@ -49,7 +49,7 @@ def session_summary(sim: Simulator, screenshots: dict[str, str] | None = None) -
             }
             for e in task.events
             if not (e.kind == "info" and e.name == "grasp")
-        ],  # fmt: skip
+        ],
         "screenshots": dict(screenshots or {}),
     }
 
@@ -75,8 +75,13 @@ def _plot_paths(sim: Simulator, path: Path) -> Path:
         axes, [(0, 1, "top view (x-y)"), (0, 2, "front view (x-z)")], strict=True
     ):
         for s in a.structures:
-            ax.plot(s.points_mm[:, i], s.points_mm[:, j], color="goldenrod" if s.kind == "duct" else "firebrick",
-                    lw=2, alpha=0.5)  # fmt: skip
+            ax.plot(
+                s.points_mm[:, i],
+                s.points_mm[:, j],
+                color="goldenrod" if s.kind == "duct" else "firebrick",
+                lw=2,
+                alpha=0.5,
+            )
         for k, (name, h) in enumerate(sim.hands.items()):
             if h.path_mm:
                 p = np.asarray(h.path_mm)
@@ -101,8 +106,10 @@ def _html(summary: dict[str, Any]) -> str:
     rows = []
     for ev in summary["events"]:
         cls = ev["severity"] if ev["kind"] == "error" else ev["kind"]
-        rows.append(f"<tr class='{e(cls)}'><td>{ev['t_s']:.2f}</td><td>{e(ev['kind'])}</td><td>{e(ev['name'])}</td>"
-                    f"<td>{e(ev['severity'])}</td><td>{e(ev['message'])}</td><td>{e(ev['inst'])}</td></tr>")  # fmt: skip
+        rows.append(
+            f"<tr class='{e(cls)}'><td>{ev['t_s']:.2f}</td><td>{e(ev['kind'])}</td><td>{e(ev['name'])}</td>"
+            f"<td>{e(ev['severity'])}</td><td>{e(ev['message'])}</td><td>{e(ev['inst'])}</td></tr>"
+        )
     motion = "".join(
         f"<tr><td>{e(h)}</td>" + "".join(f"<td>{v:.2f}</td>" for v in m.values()) + "</tr>"
         for h, m in summary["motion"].items()

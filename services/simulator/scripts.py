@@ -68,10 +68,15 @@ class Script:
         """The same procedure ``factor`` times slower (``factor`` > 1) or faster."""
         if not 0.05 <= factor <= 20:
             raise ConfigError(f"script time scale {factor}; expected 0.05-20")
-        return Script(self.name, {k: v * factor for k, v in self.times_s.items()},
-                      {k: v.copy() for k, v in self.tips_box_mm.items()},
-                      [ScriptInput(e.t_s * factor, e.inst, e.tool, e.jaw_closed, e.energy, e.command)
-                       for e in self.inputs])  # fmt: skip
+        return Script(
+            self.name,
+            {k: v * factor for k, v in self.times_s.items()},
+            {k: v.copy() for k, v in self.tips_box_mm.items()},
+            [
+                ScriptInput(e.t_s * factor, e.inst, e.tool, e.jaw_closed, e.energy, e.command)
+                for e in self.inputs
+            ],
+        )
 
     def export_period_s(self, period_s: float = 1.0 / 30.0) -> float:
         """Loop period of the trajectory ``write_csv`` writes, as the virtual box plays it."""
@@ -140,8 +145,14 @@ class _Planner:
         self.t[inst] += dt_s
         self.keys[inst].append((self.t[inst], self.pos(inst).copy()))
 
-    def set(self, inst: str, tool: str | None = None, jaw: bool | None = None, energy: bool | None = None,
-            command: str = "") -> None:  # fmt: skip
+    def set(
+        self,
+        inst: str,
+        tool: str | None = None,
+        jaw: bool | None = None,
+        energy: bool | None = None,
+        command: str = "",
+    ) -> None:
         st = self.state[inst]
         if tool is not None:
             st[0] = tool
@@ -291,8 +302,19 @@ def expert_script(anatomy: Anatomy, box: Box) -> Script:
     pl.sync()
     pl.set(right, command="cvs_timeout")
     cd, ca = anatomy.structure("cystic_duct"), anatomy.structure("cystic_artery")
-    _clip_points(pl, right, [cd.point_at(0.62), cd.point_at(0.78), cd.point_at(0.22),
-                             ca.point_at(0.55), ca.point_at(0.72), ca.point_at(0.2)], "clipper")  # fmt: skip
+    _clip_points(
+        pl,
+        right,
+        [
+            cd.point_at(0.62),
+            cd.point_at(0.78),
+            cd.point_at(0.22),
+            ca.point_at(0.55),
+            ca.point_at(0.72),
+            ca.point_at(0.2),
+        ],
+        "clipper",
+    )
     _clip_points(pl, right, [cd.point_at(0.4), ca.point_at(0.37)], "scissors")
     pl.set(right, tool="hook", jaw=False, energy=False)
     upper = np.flatnonzero(~anatomy.attachment_lower_third)

@@ -98,8 +98,10 @@ class Simulator:
         self.anatomy = anatomy or build_anatomy(cfg.scenario, cfg.seed)
         self.physics = Physics(self.anatomy, box.instrument_names, cfg.materials, cfg.gui, cfg.dt_s)
         a = self.anatomy
-        self.structures = tuple(StructureInfo(s.name, s.kind, s.enters_gallbladder, s.critical, s.label)
-                                for s in a.structures)  # fmt: skip
+        self.structures = tuple(
+            StructureInfo(s.name, s.kind, s.enters_gallbladder, s.critical, s.label)
+            for s in a.structures
+        )
         self.task = TaskModel(self.structures)
         self.strands_divided = np.zeros(len(a.strands), dtype=bool)
         self.attachments_released = np.zeros(len(a.attachments), dtype=bool)
@@ -317,8 +319,13 @@ class Simulator:
     # ---------------------------------------------------------------- views of the state
     def facts(self):  # type: ignore[no-untyped-def]
         a = self.anatomy
-        return scene_facts(self.structures, a.strands.covers, self.strands_divided,
-                           a.attachment_lower_third, self.attachments_released)  # fmt: skip
+        return scene_facts(
+            self.structures,
+            a.strands.covers,
+            self.strands_divided,
+            a.attachment_lower_third,
+            self.attachments_released,
+        )
 
     def metrics(self) -> dict[str, dict[str, float]]:
         out = {}

@@ -69,9 +69,13 @@ class SceneFacts:
     hidden_entering: tuple[str, ...]
 
 
-def scene_facts(structures: tuple[StructureInfo, ...], strand_covers: np.ndarray,
-                strands_divided: np.ndarray, attachment_lower_third: np.ndarray,
-                attachments_released: np.ndarray) -> SceneFacts:  # fmt: skip
+def scene_facts(
+    structures: tuple[StructureInfo, ...],
+    strand_covers: np.ndarray,
+    strands_divided: np.ndarray,
+    attachment_lower_third: np.ndarray,
+    attachments_released: np.ndarray,
+) -> SceneFacts:
     """Facts from the task layer's arrays: strands (S,), attachments (A,)."""
     divided = np.asarray(strands_divided, dtype=bool)
     covers = np.asarray(strand_covers)
@@ -171,12 +175,30 @@ class TaskModel:
         self.criteria = now
         if not self.gallbladder_off_bed and facts.attached_fraction == 0.0:
             self.gallbladder_off_bed = True
-            out.append(self._emit(Event(t_s, "step", "gallbladder_off_bed", "info",
-                                        "gallbladder dissected off the liver bed")))  # fmt: skip
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "step",
+                        "gallbladder_off_bed",
+                        "info",
+                        "gallbladder dissected off the liver bed",
+                    )
+                )
+            )
         if not self.complete and self.gallbladder_off_bed and self.cystic_structures_divided:
             self.complete = True
-            out.append(self._emit(Event(t_s, "step", "procedure_complete", "info",
-                                        f"procedure complete, score {self.score:.0f}")))  # fmt: skip
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "step",
+                        "procedure_complete",
+                        "info",
+                        f"procedure complete, score {self.score:.0f}",
+                    )
+                )
+            )
         return out
 
     # ---------------------------------------------------------------- actions
@@ -187,19 +209,49 @@ class TaskModel:
             ]
         missing = [n for n in CRITERIA if not self.criteria[n]]
         if missing:
-            return [self._emit(Event(t_s, "error", "premature_cvs", "major",
-                                     "CVS time-out declared but not met: " + ", ".join(missing), inst))]  # fmt: skip
+            return [
+                self._emit(
+                    Event(
+                        t_s,
+                        "error",
+                        "premature_cvs",
+                        "major",
+                        "CVS time-out declared but not met: " + ", ".join(missing),
+                        inst,
+                    )
+                )
+            ]
         self.cvs_confirmed = True
         self.cvs_time_s = t_s
-        return [self._emit(Event(t_s, "step", "cvs_confirmed", "info",
-                                 "critical view of safety confirmed at time-out", inst))]  # fmt: skip
+        return [
+            self._emit(
+                Event(
+                    t_s,
+                    "step",
+                    "cvs_confirmed",
+                    "info",
+                    "critical view of safety confirmed at time-out",
+                    inst,
+                )
+            )
+        ]
 
     def _before_cvs(self, t_s: float, what: str, s: StructureInfo, inst: str) -> list[Event]:
         if self.cvs_confirmed:
             return []
         why = "criteria not met" if not all(self.criteria.values()) else "no CVS time-out declared"
-        return [self._emit(Event(t_s, "error", f"{what}_before_cvs", "major",
-                                 f"{what} of the {s.label} before CVS ({why})", inst))]  # fmt: skip
+        return [
+            self._emit(
+                Event(
+                    t_s,
+                    "error",
+                    f"{what}_before_cvs",
+                    "major",
+                    f"{what} of the {s.label} before CVS ({why})",
+                    inst,
+                )
+            )
+        ]
 
     def clip(self, t_s: float, name: str, s_frac: float, inst: str = "") -> list[Event]:
         s = self.by_name[name]
@@ -220,8 +272,18 @@ class TaskModel:
                     Event(t_s, "error", "vascular_injury", "major", f"clip on the {s.label}", inst)
                 )
             )
-        out.append(self._emit(Event(t_s, "step", "clip_applied", "info",
-                                    f"clip {len(rec.clips_s)} on the {s.label} at {100 * s_frac:.0f} %", inst)))  # fmt: skip
+        out.append(
+            self._emit(
+                Event(
+                    t_s,
+                    "step",
+                    "clip_applied",
+                    "info",
+                    f"clip {len(rec.clips_s)} on the {s.label} at {100 * s_frac:.0f} %",
+                    inst,
+                )
+            )
+        )
         return out
 
     def cut(self, t_s: float, name: str, s_frac: float, inst: str = "") -> list[Event]:
@@ -248,14 +310,34 @@ class TaskModel:
                 if s.kind == "artery"
                 else ("bile_leak", "bile leak")
             )
-            out.append(self._emit(Event(t_s, "error", name_err, "major",
-                                        f"{what}: {s.label} cut with {patient_side} clip(s) on the patient side", inst)))  # fmt: skip
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "error",
+                        name_err,
+                        "major",
+                        f"{what}: {s.label} cut with {patient_side} clip(s) on the patient side",
+                        inst,
+                    )
+                )
+            )
         out.append(
             self._emit(Event(t_s, "step", "structure_divided", "info", f"{s.label} divided", inst))
         )
         if s.enters_gallbladder and self.cystic_structures_divided:
-            out.append(self._emit(Event(t_s, "step", "cystic_structures_divided", "info",
-                                        "cystic duct and artery divided", inst)))  # fmt: skip
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "step",
+                        "cystic_structures_divided",
+                        "info",
+                        "cystic duct and artery divided",
+                        inst,
+                    )
+                )
+            )
         return out
 
     def burn(self, t_s: float, target: str, inst: str = "") -> list[Event]:
@@ -281,8 +363,18 @@ class TaskModel:
         ]
 
     def perforation(self, t_s: float, stretch: float, inst: str = "") -> list[Event]:
-        return [self._emit(Event(t_s, "error", "gallbladder_perforation", "major",
-                                 f"gallbladder torn by the grasper (stretch {100 * stretch:.0f} %)", inst))]  # fmt: skip
+        return [
+            self._emit(
+                Event(
+                    t_s,
+                    "error",
+                    "gallbladder_perforation",
+                    "major",
+                    f"gallbladder torn by the grasper (stretch {100 * stretch:.0f} %)",
+                    inst,
+                )
+            )
+        ]
 
     def note(self, t_s: float, name: str, message: str, inst: str = "") -> list[Event]:
         return [self._emit(Event(t_s, "info", name, "info", message, inst))]

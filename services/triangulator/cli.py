@@ -13,19 +13,44 @@ if TYPE_CHECKING:
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--box", type=Path, metavar="FILE",
-                   help="box file (default: the built-in default box)")  # fmt: skip
-    p.add_argument("--method", choices=("lsq", "paper"), default="lsq",
-                   help="lsq: least squares + reprojection refinement + outlier rejection "
-                        "(default); paper: mean of pairwise closest points (paper Eq. 6-7)")  # fmt: skip
-    p.add_argument("--window-ms", type=float, metavar="MS", default=None,
-                   help="grouping window across cameras (default: half the frame period)")  # fmt: skip
-    p.add_argument("--outlier-px", type=float, metavar="PX", default=2.0,
-                   help="reprojection error above which a camera is dropped (default 2)")  # fmt: skip
-    p.add_argument("--sigma-px", type=float, metavar="PX", default=0.3,
-                   help="centroid noise used for the published covariance (default 0.3)")  # fmt: skip
-    p.add_argument("--camera-timeout-s", type=float, metavar="S", default=1.0,
-                   help="stop waiting for a camera silent this long (default 1)")  # fmt: skip
+    p.add_argument(
+        "--box", type=Path, metavar="FILE", help="box file (default: the built-in default box)"
+    )
+    p.add_argument(
+        "--method",
+        choices=("lsq", "paper"),
+        default="lsq",
+        help="lsq: least squares + reprojection refinement + outlier rejection "
+        "(default); paper: mean of pairwise closest points (paper Eq. 6-7)",
+    )
+    p.add_argument(
+        "--window-ms",
+        type=float,
+        metavar="MS",
+        default=None,
+        help="grouping window across cameras (default: half the frame period)",
+    )
+    p.add_argument(
+        "--outlier-px",
+        type=float,
+        metavar="PX",
+        default=2.0,
+        help="reprojection error above which a camera is dropped (default 2)",
+    )
+    p.add_argument(
+        "--sigma-px",
+        type=float,
+        metavar="PX",
+        default=0.3,
+        help="centroid noise used for the published covariance (default 0.3)",
+    )
+    p.add_argument(
+        "--camera-timeout-s",
+        type=float,
+        metavar="S",
+        default=1.0,
+        help="stop waiting for a camera silent this long (default 1)",
+    )
     add_zenoh_arguments(p)
 
 
@@ -33,9 +58,14 @@ def config_from_args(args: argparse.Namespace) -> TriangulatorConfig:
     from services.triangulator.node import TriangulatorConfig
 
     return TriangulatorConfig(
-        box_path=args.box, box_id=args.box_id, method=args.method, window_ms=args.window_ms,
-        outlier_px=args.outlier_px, sigma_px=args.sigma_px, camera_timeout_s=args.camera_timeout_s,
-    )  # fmt: skip
+        box_path=args.box,
+        box_id=args.box_id,
+        method=args.method,
+        window_ms=args.window_ms,
+        outlier_px=args.outlier_px,
+        sigma_px=args.sigma_px,
+        camera_timeout_s=args.camera_timeout_s,
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -229,9 +229,13 @@ def _errors(uv_px: FloatArray, mask: BoolArray, p: FloatArray, proj: FloatArray)
 
 
 def _solve(
-    cameras: Sequence[Camera], uv_px: FloatArray, origins: FloatArray, rays: FloatArray,
-    mask: BoolArray, method: str,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:  # fmt: skip
+    cameras: Sequence[Camera],
+    uv_px: FloatArray,
+    origins: FloatArray,
+    rays: FloatArray,
+    mask: BoolArray,
+    method: str,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Point (N, 3), per-camera errors (C, N), projections (C, N, 2), Jacobians (C, N, 2, 3)."""
     if method == "paper":
         p = _pair_mean(origins, rays, mask)
@@ -255,9 +259,14 @@ def _max(err: FloatArray) -> FloatArray:
 
 
 def _select_subsets(
-    cameras: Sequence[Camera], uv_px: FloatArray, origins: FloatArray, rays: FloatArray,
-    seen: BoolArray, rows: NDArray[np.intp], outlier_px: float,
-) -> tuple[FloatArray, BoolArray, BoolArray]:  # fmt: skip
+    cameras: Sequence[Camera],
+    uv_px: FloatArray,
+    origins: FloatArray,
+    rays: FloatArray,
+    seen: BoolArray,
+    rows: NDArray[np.intp],
+    outlier_px: float,
+) -> tuple[FloatArray, BoolArray, BoolArray]:
     """Best camera subset for the points ``rows``: positions, used mask (C, n) and flag (n,)."""
     C = seen.shape[0]
     n = len(rows)
@@ -371,9 +380,14 @@ def triangulate(
         cov[invertible] = 0.5 * (cov[invertible] + np.transpose(cov[invertible], (0, 2, 1)))
     residual = np.where(ok, residual, np.nan)
     return Triangulation(
-        p_mm=p, cov_mm2=cov, residual_px=residual, used=used,
-        n_used=used.sum(axis=0).astype(np.int64), flagged=flagged & ok, method=method,
-    )  # fmt: skip
+        p_mm=p,
+        cov_mm2=cov,
+        residual_px=residual,
+        used=used,
+        n_used=used.sum(axis=0).astype(np.int64),
+        flagged=flagged & ok,
+        method=method,
+    )
 
 
 # ---------------------------------------------------------------- layout (paper Eq. 9)

@@ -117,8 +117,15 @@ class Grouper:
         return sum(len(s.pending) for s in self._insts.values())
 
     # -- input
-    def add(self, cam: str, inst: str, uv_px: Sequence[float] | NDArray[np.float64],
-            t_ns: int, t_pub_ns: int, now_ns: int) -> list[Group]:  # fmt: skip
+    def add(
+        self,
+        cam: str,
+        inst: str,
+        uv_px: Sequence[float] | NDArray[np.float64],
+        t_ns: int,
+        t_pub_ns: int,
+        now_ns: int,
+    ) -> list[Group]:
         """Add one detection of ``inst`` by ``cam``; returns the groups now ready."""
         return self.add_frame(cam, t_ns, t_pub_ns, {inst: uv_px}, now_ns, others_unseen=False)
 
@@ -153,8 +160,16 @@ class Grouper:
         out += self.flush(now_ns)
         return out
 
-    def _place(self, st: _InstState, inst: str, c: int, uv: NDArray[np.float64] | None,
-               t_ns: int, t_pub_ns: int, now_ns: int) -> list[Group]:  # fmt: skip
+    def _place(
+        self,
+        st: _InstState,
+        inst: str,
+        c: int,
+        uv: NDArray[np.float64] | None,
+        t_ns: int,
+        t_pub_ns: int,
+        now_ns: int,
+    ) -> list[Group]:
         last = st.last_t_by_cam.get(c)
         if last is not None and t_ns <= last:
             if uv is not None:
@@ -177,10 +192,13 @@ class Grouper:
         if target is None:
             C = len(self.camera_ids)
             target = _Pending(
-                anchor_ns=t_ns, first_rx_ns=now_ns, uv_px=np.full((C, 2), np.nan),
-                t_cam_ns=np.zeros(C, dtype=np.int64), t_pub_cam_ns=np.zeros(C, dtype=np.int64),
+                anchor_ns=t_ns,
+                first_rx_ns=now_ns,
+                uv_px=np.full((C, 2), np.nan),
+                t_cam_ns=np.zeros(C, dtype=np.int64),
+                t_pub_cam_ns=np.zeros(C, dtype=np.int64),
                 reported=np.zeros(C, dtype=bool),
-            )  # fmt: skip
+            )
             st.pending.append(target)
             st.pending.sort(key=lambda g: g.anchor_ns)
         target.reported[c] = True
@@ -210,10 +228,15 @@ class Grouper:
                 seen = np.isfinite(g.uv_px).all(axis=1)
                 if not seen.any():
                     continue  # every camera reported the instrument unseen: nothing to emit
-                out.append(Group(
-                    inst=inst, t_ns=g.anchor_ns + round(float(np.mean(g.t_cam_ns[seen] - g.anchor_ns))),
-                    uv_px=g.uv_px,
-                    t_cam_ns=g.t_cam_ns, t_pub_cam_ns=g.t_pub_cam_ns, complete=complete,
-                ))  # fmt: skip
+                out.append(
+                    Group(
+                        inst=inst,
+                        t_ns=g.anchor_ns + round(float(np.mean(g.t_cam_ns[seen] - g.anchor_ns))),
+                        uv_px=g.uv_px,
+                        t_cam_ns=g.t_cam_ns,
+                        t_pub_cam_ns=g.t_pub_cam_ns,
+                        complete=complete,
+                    )
+                )
             del st.pending[: ready_upto + 1]
         return out

@@ -96,8 +96,10 @@ class TriangulatorNode:
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         if len(box.cameras) < 2:
-            raise ConfigError(f"{box.source}: the box has {len(box.cameras)} camera(s); "
-                              "triangulation needs at least 2")  # fmt: skip
+            raise ConfigError(
+                f"{box.source}: the box has {len(box.cameras)} camera(s); "
+                "triangulation needs at least 2"
+            )
         self.box_id = config.box_id or box.id
         self.box = box if box.id == self.box_id else dataclasses.replace(box, id=self.box_id)
         self.config = config
@@ -132,8 +134,10 @@ class TriangulatorNode:
         uv_by_inst: dict[str, np.ndarray] = {}
         for det in msg.detections:
             if det.inst not in self._insts:
-                self.node.reject(f"unknown instrument {det.inst!r} (box has "
-                                 f"{', '.join(sorted(self._insts))})", key)  # fmt: skip
+                self.node.reject(
+                    f"unknown instrument {det.inst!r} (box has {', '.join(sorted(self._insts))})",
+                    key,
+                )
                 continue
             uv_by_inst[det.inst] = det.uv_px
             self._seen_rx_ns[msg.cam][det.inst] = now_ns
@@ -146,8 +150,9 @@ class TriangulatorNode:
         msg = wire.decode_on_key(key, payload, wire.Markers, self.box_id)
         idx = self._cam_index.get(msg.cam)
         if idx is None:
-            raise WireFormatError(f"unknown camera {msg.cam!r}; the box has "
-                                  f"{', '.join(self.box.camera_ids)}")  # fmt: skip
+            raise WireFormatError(
+                f"unknown camera {msg.cam!r}; the box has {', '.join(self.box.camera_ids)}"
+            )
         cam = self.cameras[idx]
         if (msg.width_px, msg.height_px) != (cam.width_px, cam.height_px):
             raise WireFormatError(
@@ -162,8 +167,10 @@ class TriangulatorNode:
             inside = cam.in_image(uv)
             if not inside.all():
                 bad = uv[~inside][0]
-                raise WireFormatError(f"uv_px {list(bad)} lies outside camera {msg.cam!r}'s "
-                                      f"{cam.width_px}x{cam.height_px} image")  # fmt: skip
+                raise WireFormatError(
+                    f"uv_px {list(bad)} lies outside camera {msg.cam!r}'s "
+                    f"{cam.width_px}x{cam.height_px} image"
+                )
         return msg
 
     # -- time
@@ -180,8 +187,13 @@ class TriangulatorNode:
             if g.n_seen < 2:
                 self.node.count("too_few_cameras")
                 continue
-            tri = triangulate(self.cameras, g.uv_px[:, None, :], method=self.config.method,
-                              outlier_px=self.config.outlier_px, sigma_px=self.config.sigma_px)  # fmt: skip
+            tri = triangulate(
+                self.cameras,
+                g.uv_px[:, None, :],
+                method=self.config.method,
+                outlier_px=self.config.outlier_px,
+                sigma_px=self.config.sigma_px,
+            )
             p, cov = tri.p_mm[0], tri.cov_mm2[0]
             if not (np.all(np.isfinite(p)) and np.all(np.isfinite(cov))) or np.any(
                 np.abs(cov) > 1e8
@@ -198,11 +210,17 @@ class TriangulatorNode:
             t_used = g.t_cam_ns[used]
             t_ns = int(t_used[0]) + round(float(np.mean(t_used - t_used[0])))
             raw = wire.Raw(
-                box=self.box_id, inst=g.inst, t_ns=t_ns, seq=seq, p_mm=p, cov_mm2=cov,
+                box=self.box_id,
+                inst=g.inst,
+                t_ns=t_ns,
+                seq=seq,
+                p_mm=p,
+                cov_mm2=cov,
                 residual_px=float(min(tri.residual_px[0], 1e6)),
                 cameras=tuple(c.id for c, u in zip(self.cameras, used, strict=True) if u),
-                method=self.config.method, t_obs_pub_ns=int(g.t_pub_cam_ns[used].max()),
-            )  # fmt: skip
+                method=self.config.method,
+                t_obs_pub_ns=int(g.t_pub_cam_ns[used].max()),
+            )
             self.publish(g.inst, raw)
             self.node.count("triangulated")
 
@@ -243,9 +261,13 @@ def run(
         tri = TriangulatorNode(box, config, node, publish)
         node.queryable(wire.key_config_box(box_id), tri.reply_box)
         inbox = node.inbox(wire.key_markers(box_id), FIFO_DEPTH)
-        log.info("triangulating %s for cameras %s (method %s, window %.1f ms)",
-                 ", ".join(box.instrument_names), ", ".join(box.camera_ids), config.method,
-                 tri.grouper.window_ns / 1e6)  # fmt: skip
+        log.info(
+            "triangulating %s for cameras %s (method %s, window %.1f ms)",
+            ", ".join(box.instrument_names),
+            ", ".join(box.camera_ids),
+            config.method,
+            tri.grouper.window_ns / 1e6,
+        )
         next_flush = time.monotonic()
         while stop is None or not stop.is_set():
             # Wakes on each sample at once; otherwise at the next flush of expired groups.

@@ -37,8 +37,11 @@ def shift_principal_point(model: CameraModel, du_px: float, dv_px: float) -> Cam
     if isinstance(model, PinholeModel):
         return dataclasses.replace(model, cx_px=model.cx_px + du_px, cy_px=model.cy_px + dv_px)
     if isinstance(model, OCamCalibModel):
-        return dataclasses.replace(model, center_col_px=model.center_col_px + du_px,
-                                   center_row_px=model.center_row_px + dv_px)  # fmt: skip
+        return dataclasses.replace(
+            model,
+            center_col_px=model.center_col_px + du_px,
+            center_row_px=model.center_row_px + dv_px,
+        )
     raise ConfigError(f"cannot shift the principal point of a {type(model).__name__}")
 
 
@@ -47,11 +50,19 @@ def _unit(rng: np.random.Generator, n: int) -> FloatArray:
     return v / np.linalg.norm(v)
 
 
-def perturb_box(box: Box, rotation_deg: float = 2.0, position_mm: float = 5.0,
-                principal_point_px: float = 0.0, seed: int = 0) -> Box:  # fmt: skip
+def perturb_box(
+    box: Box,
+    rotation_deg: float = 2.0,
+    position_mm: float = 5.0,
+    principal_point_px: float = 0.0,
+    seed: int = 0,
+) -> Box:
     """The as-built version of ``box`` (see the module docstring); deterministic for a ``seed``."""
-    for name, value in (("rotation_deg", rotation_deg), ("position_mm", position_mm),
-                        ("principal_point_px", principal_point_px)):  # fmt: skip
+    for name, value in (
+        ("rotation_deg", rotation_deg),
+        ("position_mm", position_mm),
+        ("principal_point_px", principal_point_px),
+    ):
         if not math.isfinite(value) or value < 0:
             raise ConfigError(f"perturb_box: {name} = {value}; expected a finite number >= 0")
     rng = np.random.default_rng(seed)

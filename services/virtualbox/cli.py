@@ -14,10 +14,19 @@ from portcas.session import add_zenoh_arguments
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--box", type=Path, metavar="FILE", help="box file (default: the default box)")
-    p.add_argument("--trajectory", default="grid", metavar="SPEC",
-                   help="grid (default), reach[:seed=N], circle, static or file:PATH")  # fmt: skip
-    p.add_argument("--epoch-ns", type=int, default=0, metavar="N",
-                   help="trajectory time zero in ns since the Unix epoch (default 0)")  # fmt: skip
+    p.add_argument(
+        "--trajectory",
+        default="grid",
+        metavar="SPEC",
+        help="grid (default), reach[:seed=N], circle, static or file:PATH",
+    )
+    p.add_argument(
+        "--epoch-ns",
+        type=int,
+        default=0,
+        metavar="N",
+        help="trajectory time zero in ns since the Unix epoch (default 0)",
+    )
     p.add_argument("--rate-hz", type=float, default=30.0, help="truth publish rate (default 30)")
     add_zenoh_arguments(p)
 

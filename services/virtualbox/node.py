@@ -43,8 +43,9 @@ class TruthSettings:
             raise ConfigError(f"--rate-hz = {self.rate_hz}; expected 0.1-1000")
 
 
-def truth_messages(box: Box, box_id: str, trajectory: Trajectory, t_ns: int,
-                   epoch_ns: int) -> list[wire.Truth]:  # fmt: skip
+def truth_messages(
+    box: Box, box_id: str, trajectory: Trajectory, t_ns: int, epoch_ns: int
+) -> list[wire.Truth]:
     """``Truth`` of every instrument at capture time ``t_ns`` (pure; no zenoh)."""
     tips = trajectory.tips_at((t_ns - epoch_ns) / 1e9)
     out = []
@@ -71,8 +72,10 @@ class VirtualBoxNode:
         s = self.settings
         period_ns = round(1e9 / s.rate_hz)
         with Node("virtualbox", self.box_id, s.zenoh) as node:
-            pubs = {i.name: node.publisher(wire.key_truth(self.box_id, i.name))
-                    for i in self.box.instruments}  # fmt: skip
+            pubs = {
+                i.name: node.publisher(wire.key_truth(self.box_id, i.name))
+                for i in self.box.instruments
+            }
             node.details["trajectory"] = s.trajectory
             next_ns = (time.time_ns() // period_ns + 1) * period_ns
             while stop is None or not stop.is_set():

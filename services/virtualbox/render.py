@@ -111,13 +111,25 @@ class VirtualCamera:
     surface's brightness (1.0 = nominal; saturates at 255).
     """
 
-    def __init__(self, camera: Camera, box: Box, seed: int = 0, noise_dn: float = 2.0,
-                 blur_px: float = 0.7, distractor: Distractor | None = None,
-                 exposure: float = 1.0, noise_frames: int = 6, shaft_diameter_mm: float = 5.0,
-                 light_dir_box: tuple[float, float, float] = (0.3, -0.4, 1.0)) -> None:  # fmt: skip
-        for name, value, lo, hi in (("noise_dn", noise_dn, 0.0, 64.0), ("blur_px", blur_px, 0.0, 10.0),
-                                    ("exposure", exposure, 0.01, 20.0),
-                                    ("shaft_diameter_mm", shaft_diameter_mm, 0.1, 30.0)):  # fmt: skip
+    def __init__(
+        self,
+        camera: Camera,
+        box: Box,
+        seed: int = 0,
+        noise_dn: float = 2.0,
+        blur_px: float = 0.7,
+        distractor: Distractor | None = None,
+        exposure: float = 1.0,
+        noise_frames: int = 6,
+        shaft_diameter_mm: float = 5.0,
+        light_dir_box: tuple[float, float, float] = (0.3, -0.4, 1.0),
+    ) -> None:
+        for name, value, lo, hi in (
+            ("noise_dn", noise_dn, 0.0, 64.0),
+            ("blur_px", blur_px, 0.0, 10.0),
+            ("exposure", exposure, 0.01, 20.0),
+            ("shaft_diameter_mm", shaft_diameter_mm, 0.1, 30.0),
+        ):
             if not (math.isfinite(value) and lo <= value <= hi):
                 raise ConfigError(f"VirtualCamera: {name} = {value}; expected {lo}-{hi}")
         if noise_frames < 1:
@@ -325,8 +337,14 @@ class VirtualCamera:
         r2 = self._rays_cam[y, x2].astype(np.float64)
         return float(np.arccos(np.clip(np.dot(r1, r2), -1.0, 1.0)))
 
-    def _patch(self, frame: U8Image, bbox: tuple[int, int, int, int], spheres: list[_Sphere],
-               shafts: list[_Shaft], noisy: U8Image) -> None:  # fmt: skip
+    def _patch(
+        self,
+        frame: U8Image,
+        bbox: tuple[int, int, int, int],
+        spheres: list[_Sphere],
+        shafts: list[_Shaft],
+        noisy: U8Image,
+    ) -> None:
         """Ray-trace every sphere and shaft inside ``bbox`` with a depth test; blur, noise, paste."""
         x0, y0, x1, y1 = bbox
         d = self._rays_cam[y0:y1, x0:x1].reshape(-1, 3)

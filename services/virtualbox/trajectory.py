@@ -105,8 +105,14 @@ class PiecewiseTrajectory(Trajectory):
 class CircleTrajectory(Trajectory):
     """Constant-speed horizontal circles; instrument k is half a turn apart and ``k * dz_mm`` up."""
 
-    def __init__(self, instruments: Sequence[str], centre_mm: FloatArray, radius_mm: float,
-                 speed_mm_s: float, dz_mm: float) -> None:  # fmt: skip
+    def __init__(
+        self,
+        instruments: Sequence[str],
+        centre_mm: FloatArray,
+        radius_mm: float,
+        speed_mm_s: float,
+        dz_mm: float,
+    ) -> None:
         if not radius_mm > 0 or not speed_mm_s > 0:
             raise ConfigError(
                 f"circle trajectory: radius_mm = {radius_mm}, speed_mm_s = {speed_mm_s}; both must "
@@ -169,8 +175,9 @@ def _hold_move_track(points: FloatArray, hold_s: float, move_s: float) -> tuple[
 
 
 def _grid(spec: str, opts_text: str, box: Box) -> Trajectory:
-    o = _options(spec, opts_text, {"n": 5, "pitch_mm": 15.0, "hold_s": 1.0, "move_s": 0.3,
-                                   "dz_mm": 20.0})  # fmt: skip
+    o = _options(
+        spec, opts_text, {"n": 5, "pitch_mm": 15.0, "hold_s": 1.0, "move_s": 0.3, "dz_mm": 20.0}
+    )
     n = int(o["n"])
     if n < 1 or n > 50 or not 0 <= o["move_s"] < o["hold_s"]:
         raise ConfigError(
@@ -203,8 +210,9 @@ def _reach(spec: str, opts_text: str, box: Box) -> Trajectory:
     half = (ws.max_mm - ws.min_mm) / 2.0
     # Inner part of the workspace that every camera of a sensible layout sees.
     lo = np.array([centre[0] - 0.5 * half[0], centre[1] - 0.5 * half[1], ws.min_mm[2] + 5.0])
-    hi = np.array([centre[0] + 0.5 * half[0], centre[1] + 0.5 * half[1],
-                   ws.min_mm[2] + 0.6 * 2 * half[2]])  # fmt: skip
+    hi = np.array(
+        [centre[0] + 0.5 * half[0], centre[1] + 0.5 * half[1], ws.min_mm[2] + 0.6 * 2 * half[2]]
+    )
     tracks = {}
     periods = []
     for k, inst in enumerate(box.instruments):
@@ -233,12 +241,17 @@ def _reach(spec: str, opts_text: str, box: Box) -> Trajectory:
 
 
 def _circle(spec: str, opts_text: str, box: Box) -> Trajectory:
-    o = _options(spec, opts_text, {"radius_mm": 30.0, "speed_mm_s": 100.0, "z_mm": 20.0,
-                                   "dz_mm": 25.0})  # fmt: skip
+    o = _options(
+        spec, opts_text, {"radius_mm": 30.0, "speed_mm_s": 100.0, "z_mm": 20.0, "dz_mm": 25.0}
+    )
     c = box.workspace.centre_mm
-    return CircleTrajectory([i.name for i in box.instruments],
-                            np.array([c[0], c[1], o["z_mm"]]), o["radius_mm"], o["speed_mm_s"],
-                            o["dz_mm"])  # fmt: skip
+    return CircleTrajectory(
+        [i.name for i in box.instruments],
+        np.array([c[0], c[1], o["z_mm"]]),
+        o["radius_mm"],
+        o["speed_mm_s"],
+        o["dz_mm"],
+    )
 
 
 def _static(spec: str, opts_text: str, box: Box) -> Trajectory:

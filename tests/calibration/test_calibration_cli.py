@@ -35,8 +35,20 @@ def test_virtual_extrinsics_writes_the_box_keeps_a_backup_and_reports_held_out_e
 ) -> None:
     """--virtual: 2 deg / 5 mm as-built box; after <= 1 mm held out; the old file is kept."""
     before = box_file.read_text()
-    rc = main(["calibrate", "extrinsics", "--box", str(box_file), "--virtual", "--seed", "2", "--json",
-               "--save-observations", str(tmp_path / "obs.csv")])  # fmt: skip
+    rc = main(
+        [
+            "calibrate",
+            "extrinsics",
+            "--box",
+            str(box_file),
+            "--virtual",
+            "--seed",
+            "2",
+            "--json",
+            "--save-observations",
+            str(tmp_path / "obs.csv"),
+        ]
+    )
     assert rc == 0
     rep = _json(capsys)
     assert rep["holdout_after"]["mean_mm"] <= 1.0 < rep["holdout_before"]["mean_mm"]
@@ -45,8 +57,9 @@ def test_virtual_extrinsics_writes_the_box_keeps_a_backup_and_reports_held_out_e
         assert err["rotation_deg"] < 0.3 and err["position_mm"] < 1.5
     assert (tmp_path / "obs.csv").exists()
     # The written box differs from the nominal one and still loads.
-    assert not np.allclose(load_box(box_file).cameras[0].pose.position_mm,
-                           load_box(None).cameras[0].pose.position_mm)  # fmt: skip
+    assert not np.allclose(
+        load_box(box_file).cameras[0].pose.position_mm, load_box(None).cameras[0].pose.position_mm
+    )
 
 
 def test_check_prints_before_and_after_tables_and_writes_the_fig9_plot(
@@ -58,11 +71,36 @@ def test_check_prints_before_and_after_tables_and_writes_the_fig9_plot(
     write_box(truth, truth_file)
     obs = observe_points(truth, grid_points((0.0, 20.0)), 0.3, seed=3)
     write_observations(obs, tmp_path / "obs.csv")
-    assert main(["calibrate", "extrinsics", "--box", str(box_file), "--observations",
-                 str(tmp_path / "obs.csv"), "--json"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "calibrate",
+                "extrinsics",
+                "--box",
+                str(box_file),
+                "--observations",
+                str(tmp_path / "obs.csv"),
+                "--json",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
-    rc = main(["calibrate", "check", "--box", str(box_file), "--before", str(tmp_path / "box.toml.bak-1"),
-               "--truth-box", str(truth_file), "--plots", str(tmp_path / "plots"), "--json"])  # fmt: skip
+    rc = main(
+        [
+            "calibrate",
+            "check",
+            "--box",
+            str(box_file),
+            "--before",
+            str(tmp_path / "box.toml.bak-1"),
+            "--truth-box",
+            str(truth_file),
+            "--plots",
+            str(tmp_path / "plots"),
+            "--json",
+        ]
+    )
     assert rc == 0
     rep = _json(capsys)
     assert rep["tables"]["after"]["mean_mm"] < 0.5
@@ -111,8 +149,22 @@ def test_intrinsics_from_an_image_folder_writes_ocamcalib_and_updates_the_box(
     for i, img in enumerate(synthetic_views(truth, BoardSpec(9, 6, 20.0), 10, seed=5)):
         cv2.imwrite(str(folder / f"img{i:02d}.png"), img)
     cv2.imwrite(str(folder / "img99.png"), np.full((720, 1280), 128, np.uint8))  # no board
-    rc = main(["calibrate", "intrinsics", "--camera", "cam1", "--source", str(folder), "--out",
-               str(tmp_path / "out"), "--box", str(box_file), "--zero-tangent", "--json"])  # fmt: skip
+    rc = main(
+        [
+            "calibrate",
+            "intrinsics",
+            "--camera",
+            "cam1",
+            "--source",
+            str(folder),
+            "--out",
+            str(tmp_path / "out"),
+            "--box",
+            str(box_file),
+            "--zero-tangent",
+            "--json",
+        ]
+    )
     assert rc == 0
     rep = _json(capsys)
     assert rep["n_used"] == 10 and rep["n_views"] == 11
@@ -133,8 +185,18 @@ def test_intrinsics_with_too_few_views_exits_with_a_clear_error(tmp_path, capsys
     folder.mkdir()
     for i, img in enumerate(synthetic_views(truth, BoardSpec(9, 6, 20.0), 2, seed=5)):
         cv2.imwrite(str(folder / f"img{i:02d}.png"), img)
-    rc = main(["calibrate", "intrinsics", "--camera", "cam0", "--source", str(folder), "--out",
-               str(tmp_path / "out")])  # fmt: skip
+    rc = main(
+        [
+            "calibrate",
+            "intrinsics",
+            "--camera",
+            "cam0",
+            "--source",
+            str(folder),
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     assert rc == 2
     assert "at least 6" in capsys.readouterr().err
 
@@ -161,8 +223,25 @@ def test_intrinsics_from_a_video_keeps_still_distinct_views(tmp_path, capsys) ->
         for _ in range(3):
             w.write(img)
     w.release()
-    rc = main(["calibrate", "intrinsics", "--camera", "cam0", "--source", str(video), "--views", "20",
-               "--board", "9x6", "--square-mm", "10", "--out", str(tmp_path / "out"), "--json"])  # fmt: skip
+    rc = main(
+        [
+            "calibrate",
+            "intrinsics",
+            "--camera",
+            "cam0",
+            "--source",
+            str(video),
+            "--views",
+            "20",
+            "--board",
+            "9x6",
+            "--square-mm",
+            "10",
+            "--out",
+            str(tmp_path / "out"),
+            "--json",
+        ]
+    )
     err = capsys.readouterr()
     assert rc == 0, err.err
     rep = json.loads(err.out)
@@ -173,8 +252,25 @@ def test_intrinsics_from_a_video_keeps_still_distinct_views(tmp_path, capsys) ->
 
 def test_virtual_intrinsics_finds_a_hidden_principal_point_shift(tmp_path, capsys) -> None:
     """--source virtual with a 15 px principal point error: recovered within 2 px, focal 0.5 %."""
-    rc = main(["calibrate", "intrinsics", "--camera", "cam0", "--source", "virtual", "--views", "15",
-               "--virtual-principal-point-px", "15", "--seed", "2", "--out", str(tmp_path), "--json"])  # fmt: skip
+    rc = main(
+        [
+            "calibrate",
+            "intrinsics",
+            "--camera",
+            "cam0",
+            "--source",
+            "virtual",
+            "--views",
+            "15",
+            "--virtual-principal-point-px",
+            "15",
+            "--seed",
+            "2",
+            "--out",
+            str(tmp_path),
+            "--json",
+        ]
+    )
     assert rc == 0
     cap = capsys.readouterr()
     m = re.search(r"principal point \(([-\d.]+), ([-\d.]+)\) px", cap.err)
@@ -192,8 +288,18 @@ def test_virtual_intrinsics_finds_a_hidden_principal_point_shift(tmp_path, capsy
 def test_extrinsics_plots_before_and_after(box_file, tmp_path, capsys) -> None:
     """--plots writes fig9_extrinsics.png; --dry-run leaves the box file alone."""
     before = box_file.read_text()
-    rc = main(["calibrate", "extrinsics", "--box", str(box_file), "--virtual", "--dry-run",
-               "--plots", str(tmp_path / "p")])  # fmt: skip
+    rc = main(
+        [
+            "calibrate",
+            "extrinsics",
+            "--box",
+            str(box_file),
+            "--virtual",
+            "--dry-run",
+            "--plots",
+            str(tmp_path / "p"),
+        ]
+    )
     assert rc == 0
     assert "dry run" in capsys.readouterr().out
     assert cv2.imread(str(tmp_path / "p" / "fig9_extrinsics.png")) is not None

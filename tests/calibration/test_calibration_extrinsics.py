@@ -26,10 +26,12 @@ NOMINAL = load_box()
 
 def _pose_errors(truth, calibrated) -> list[tuple[float, float]]:
     return [
-        (rotation_angle_deg(t.pose.R_box_from_cam, c.pose.R_box_from_cam),
-         float(np.linalg.norm(t.pose.position_mm - c.pose.position_mm)))
+        (
+            rotation_angle_deg(t.pose.R_box_from_cam, c.pose.R_box_from_cam),
+            float(np.linalg.norm(t.pose.position_mm - c.pose.position_mm)),
+        )
         for t, c in zip(truth.cameras, calibrated.cameras, strict=True)
-    ]  # fmt: skip
+    ]
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -102,8 +104,9 @@ def test_focal_length_refinement_recovers_a_3_percent_focal_error() -> None:
     truth = truth.with_cameras(
         [Camera(c.id, scale_focal(c.model, 1.03), c.pose) for c in truth.cameras]
     )
-    res = calibrate_extrinsics(NOMINAL, observe_points(truth, grid_points((0.0, 20.0)), 0.3, seed=2),
-                               refine_focal=True)  # fmt: skip
+    res = calibrate_extrinsics(
+        NOMINAL, observe_points(truth, grid_points((0.0, 20.0)), 0.3, seed=2), refine_focal=True
+    )
     for fit in res.cameras:
         assert fit.focal_change_pct == pytest.approx(3.0, abs=1.0)
     assert res.holdout_after is not None and res.holdout_after.mean_mm <= 1.0
@@ -166,7 +169,8 @@ def test_a_written_box_file_loads_and_tracks_the_grid(tmp_path) -> None:
     )
     backup = write_box(res.box, path)
     assert backup is not None and load_box(backup).cameras[0].pose.position_mm == pytest.approx(
-        NOMINAL.cameras[0].pose.position_mm)  # fmt: skip
+        NOMINAL.cameras[0].pose.position_mm
+    )
     loaded = load_box(path)
     ids, pts = load_points("grid")
     fresh = observe_points(truth, pts + [1.0, 2.0, 5.0], 0.3, seed=77, point_ids=ids)

@@ -102,8 +102,16 @@ def test_coverage_names_the_regions_the_board_has_not_visited() -> None:
     """Corners only in the top-left cell leave eight regions to visit."""
     cov = Coverage(1280, 720)
     cov.add(np.array([[10.0, 10.0]] * 30))
-    assert cov.missing() == ["top", "top-right", "left", "centre", "right", "bottom-left",
-                             "bottom", "bottom-right"]  # fmt: skip
+    assert cov.missing() == [
+        "top",
+        "top-right",
+        "left",
+        "centre",
+        "right",
+        "bottom-left",
+        "bottom",
+        "bottom-right",
+    ]
     assert cov.fraction() == pytest.approx(1 / 9)
 
 

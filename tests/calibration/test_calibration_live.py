@@ -67,9 +67,18 @@ def test_listener_decodes_markers_and_drops_garbage() -> None:
     for k in range(30):
         now[0] = k / 30
         for i, cid in enumerate(BOX.camera_ids):
-            msg = wire.Markers(box=BOX.id, cam=cid, t_ns=k, seq=k, width_px=1280, height_px=720,
-                               detections=(wire.MarkerDetection("right", uv[i] + 50, 30.0),
-                                           wire.MarkerDetection("left", uv[i], 30.0)))  # fmt: skip
+            msg = wire.Markers(
+                box=BOX.id,
+                cam=cid,
+                t_ns=k,
+                seq=k,
+                width_px=1280,
+                height_px=720,
+                detections=(
+                    wire.MarkerDetection("right", uv[i] + 50, 30.0),
+                    wire.MarkerDetection("left", uv[i], 30.0),
+                ),
+            )
             lis.on_payload(wire.key_markers(BOX.id, cid), wire.encode(msg))
     got = rec.poll(now[0])
     assert got is not None and np.allclose(got, uv, atol=1e-6)
@@ -99,7 +108,14 @@ def test_collect_points_prompts_point_by_point_and_records_each(capsys) -> None:
         for i, cid in enumerate(BOX.camera_ids):
             rec.feed(cid, clock[0], uv[i, state["j"]] + rng.normal(0, 0.2, 2))
 
-    obs = collect_points(rec, [f"p{i}" for i in range(5)], pts, timeout_s=10.0, out=Tee(),  # type: ignore[arg-type]
-                         clock=lambda: clock[0], sleep=sleep)  # fmt: skip
+    obs = collect_points(
+        rec,
+        [f"p{i}" for i in range(5)],
+        pts,
+        timeout_s=10.0,
+        out=Tee(),  # type: ignore[arg-type]
+        clock=lambda: clock[0],
+        sleep=sleep,
+    )
     assert np.allclose(obs.uv_px, uv, atol=0.3)
     assert sum("recorded in cam0, cam1, cam2" in s for s in out) == 5

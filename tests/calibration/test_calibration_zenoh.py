@@ -32,15 +32,36 @@ def test_live_extrinsics_records_each_prompted_point_and_writes_the_box(
     g = grid_points((0.0, 20.0))
     pts = g[[0, 4, 12, 20, 24, 25 + 2, 25 + 14, 25 + 22]]
     pts_file = tmp_path / "points.csv"
-    pts_file.write_text("point_id,x_mm,y_mm,z_mm\n" + "".join(
-        f"q{i},{p[0]},{p[1]},{p[2]}\n" for i, p in enumerate(pts)))  # fmt: skip
+    pts_file.write_text(
+        "point_id,x_mm,y_mm,z_mm\n"
+        + "".join(f"q{i},{p[0]},{p[1]},{p[2]}\n" for i, p in enumerate(pts))
+    )
     uv = project_points(truth, pts)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "portcas.cli", "calibrate", "extrinsics", "--box", str(box_file),
-         "--points", str(pts_file), "--holdout-every", "0", "--steady-s", "0.4",
-         "--point-timeout-s", "20", "--connect", router, "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "portcas.cli",
+            "calibrate",
+            "extrinsics",
+            "--box",
+            str(box_file),
+            "--points",
+            str(pts_file),
+            "--holdout-every",
+            "0",
+            "--steady-s",
+            "0.4",
+            "--point-timeout-s",
+            "20",
+            "--connect",
+            router,
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     current = {"j": -1}
     lines: list[str] = []
 
@@ -71,8 +92,15 @@ def test_live_extrinsics_records_each_prompted_point_and_writes_the_box(
                         dets = (
                             wire.MarkerDetection("left", uv[i, j] + rng.normal(0, 0.2, 2), 40.0),
                         )
-                    msg = wire.Markers(box=nominal.id, cam=cid, t_ns=time.time_ns(), seq=seq,
-                                       width_px=1280, height_px=720, detections=dets)  # fmt: skip
+                    msg = wire.Markers(
+                        box=nominal.id,
+                        cam=cid,
+                        t_ns=time.time_ns(),
+                        seq=seq,
+                        width_px=1280,
+                        height_px=720,
+                        detections=dets,
+                    )
                     pubs[i].put(wire.encode(msg))
                 pubs[0].put(b"not msgpack")  # a bad payload must not disturb anything
                 seq += 1
@@ -104,10 +132,21 @@ def test_sigterm_while_waiting_for_a_point_exits_cleanly_without_writing(
     write_box(load_box(), box_file)
     before = box_file.read_text()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "portcas.cli", "calibrate", "extrinsics", "--box", str(box_file),
-         "--connect", router],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "portcas.cli",
+            "calibrate",
+            "extrinsics",
+            "--box",
+            str(box_file),
+            "--connect",
+            router,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     assert proc.stderr is not None
     deadline = time.monotonic() + 20.0
     line = ""

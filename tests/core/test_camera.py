@@ -108,11 +108,16 @@ def test_pinhole_project_marks_points_behind_camera_nan() -> None:
 
 @settings(max_examples=50, deadline=None)
 @given(
-    st.floats(-100, 100), st.floats(-100, 100), st.floats(20, 400),
-    st.floats(-40, 40), st.floats(-40, 40), st.floats(-40, 40),
-)  # fmt: skip
-def test_pose_project_then_ray_points_back(x: float, y: float, z: float, tx: float, ty: float,
-                                           tz: float) -> None:  # fmt: skip
+    st.floats(-100, 100),
+    st.floats(-100, 100),
+    st.floats(20, 400),
+    st.floats(-40, 40),
+    st.floats(-40, 40),
+    st.floats(-40, 40),
+)
+def test_pose_project_then_ray_points_back(
+    x: float, y: float, z: float, tx: float, ty: float, tz: float
+) -> None:
     """A box point projected and back-projected lies on the camera ray through it."""
     from portcas.camera import Camera
 

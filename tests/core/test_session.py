@@ -116,7 +116,11 @@ def test_every_command_has_help() -> None:
     from portcas.cli import COMMANDS
 
     for name in COMMANDS:
-        r = subprocess.run([sys.executable, "-m", "portcas.cli", name, "--help"],
-                           capture_output=True, text=True, timeout=60)  # fmt: skip
+        r = subprocess.run(
+            [sys.executable, "-m", "portcas.cli", name, "--help"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert r.returncode == 0, f"portcas {name} --help: {r.stderr[-400:]}"
         assert "usage: portcas" in r.stdout

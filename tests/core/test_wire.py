@@ -16,8 +16,15 @@ from portcas.errors import WireFormatError
 
 
 def _markers(**over: object) -> dict[str, object]:
-    m = wire.Markers("box1", "cam0", 10, 1, 1280, 720,
-                     (wire.MarkerDetection("left", np.array([100.5, 200.25]), 50.0),)).to_wire()  # fmt: skip
+    m = wire.Markers(
+        "box1",
+        "cam0",
+        10,
+        1,
+        1280,
+        720,
+        (wire.MarkerDetection("left", np.array([100.5, 200.25]), 50.0),),
+    ).to_wire()
     m.update(over)
     return m
 
@@ -39,7 +46,7 @@ def test_every_message_round_trips() -> None:
             480,
             (wire.MarkerDetection("left", np.array([1.0, 2.0]), 3.0, 0.9),),
             5,
-        ),  # fmt: skip
+        ),
         wire.Raw("box1", "left", 1, 2, np.array([1.0, 2, 3]), cov, 0.2, ("cam0", "cam2")),
         wire.Pose(
             "box1", "left", 1, 2, np.ones(3), np.zeros(3), cov, np.array([0, 0, 1.0]), "predicting"
@@ -59,7 +66,7 @@ def test_every_message_round_trips() -> None:
             0,
             {"left": wire.ToolState("grasper", np.zeros(3), True, False, True)},
             {"path_mm": 3.0},
-        ),  # fmt: skip
+        ),
         wire.BoxConfig("box1", "[box]\nid='box1'\n"),
         wire.Stats(
             "box1", "filter", "n1", "pi", 10, 5, {"received": 1}, {"received": 30.0}, "", {"a": "b"}
@@ -122,8 +129,9 @@ def test_raw_needs_two_cameras_and_a_symmetric_covariance() -> None:
 
 
 def test_pose_rejects_unknown_status_and_non_unit_shaft() -> None:
-    ok = wire.Pose("box1", "left", 1, 1, np.zeros(3), np.zeros(3), np.eye(3), np.array([0, 0, 1.0]),
-                   "tracking").to_wire()  # fmt: skip
+    ok = wire.Pose(
+        "box1", "left", 1, 1, np.zeros(3), np.zeros(3), np.eye(3), np.array([0, 0, 1.0]), "tracking"
+    ).to_wire()
     with pytest.raises(WireFormatError, match="status"):
         wire.decode(_pack({**ok, "status": "dancing"}), wire.Pose)
     with pytest.raises(WireFormatError, match="unit|within"):

@@ -22,9 +22,22 @@ ALL_SERVICES = ("router", "triangulator", "filter", "simulator", "virtualbox")
 def install(tmp_path: Path, *args: str) -> dict[str, object]:
     """Run the real CLI into ``tmp_path`` and return its JSON report."""
     out = subprocess.run(
-        [str(PORTCAS), "-q", "deploy", "install", "--prefix", str(tmp_path), "--exec", str(PORTCAS), "--json", *args],
-        capture_output=True, text=True, check=False,
-    )  # fmt: skip
+        [
+            str(PORTCAS),
+            "-q",
+            "deploy",
+            "install",
+            "--prefix",
+            str(tmp_path),
+            "--exec",
+            str(PORTCAS),
+            "--json",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert out.returncode == 0, out.stderr
     report: dict[str, object] = json.loads(out.stdout)
     return report
@@ -38,8 +51,13 @@ def test_pi_role_installs_triangulator_filter_and_their_configs(tmp_path: Path) 
     assert units == ["portcas-filter.service", "portcas-triangulator.service"]
     etc = tmp_path / "etc/portcas"
     assert sorted(p.name for p in etc.iterdir()) == [
-        "box.toml", "filter.env", "triangulator.env", "zenoh-client.json5", "zenoh-peer.json5", "zenoh-scouting.json5",
-    ]  # fmt: skip
+        "box.toml",
+        "filter.env",
+        "triangulator.env",
+        "zenoh-client.json5",
+        "zenoh-peer.json5",
+        "zenoh-scouting.json5",
+    ]
     env = parse_env_file((etc / "triangulator.env").read_text())
     assert env == {
         "PORTCAS_BOX": "--box /etc/portcas/box.toml",
@@ -52,12 +70,33 @@ def test_pi_role_installs_triangulator_filter_and_their_configs(tmp_path: Path) 
 
 def test_installed_unit_runs_the_command_line_systemd_would(tmp_path: Path) -> None:
     """ExecStart + EnvironmentFile resolve to the portcas command with the /etc/portcas paths."""
-    install(tmp_path, "--role", "pi", "--router", "tcp/10.0.0.1:7447", "--args", "triangulator=--method paper",
-            "--camera", "cam0", "--source", "http://10.0.0.21:8080/video")  # fmt: skip
+    install(
+        tmp_path,
+        "--role",
+        "pi",
+        "--router",
+        "tcp/10.0.0.1:7447",
+        "--args",
+        "triangulator=--method paper",
+        "--camera",
+        "cam0",
+        "--source",
+        "http://10.0.0.21:8080/video",
+    )
     units = tmp_path / "etc/systemd/system"
     tri = service_command(units / "portcas-triangulator.service", tmp_path)
-    assert tri.argv == (str(PORTCAS), "triangulator", "--box", "/etc/portcas/box.toml", "--mode", "client",
-                        "--zenoh-config", "/etc/portcas/zenoh-client.json5", "--method", "paper")  # fmt: skip
+    assert tri.argv == (
+        str(PORTCAS),
+        "triangulator",
+        "--box",
+        "/etc/portcas/box.toml",
+        "--mode",
+        "client",
+        "--zenoh-config",
+        "/etc/portcas/zenoh-client.json5",
+        "--method",
+        "paper",
+    )
     assert tri.restart == "always"
     assert tri.restart_sec_s == pytest.approx(0.25)
     seg = service_command(units / "portcas-segmenter@.service", tmp_path, "cam0")
@@ -177,8 +216,22 @@ def test_camera_and_source_counts_must_match(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """Two --camera with one --source is an error, not a silent pairing."""
-    rc = portcas_main(["deploy", "install", "--role", "pi", "--prefix", str(tmp_path),
-                       "--camera", "cam0", "--camera", "cam1", "--source", "0"])  # fmt: skip
+    rc = portcas_main(
+        [
+            "deploy",
+            "install",
+            "--role",
+            "pi",
+            "--prefix",
+            str(tmp_path),
+            "--camera",
+            "cam0",
+            "--camera",
+            "cam1",
+            "--source",
+            "0",
+        ]
+    )
     assert rc == 2
     assert "one --source per --camera" in capsys.readouterr().err
 
@@ -186,8 +239,12 @@ def test_camera_and_source_counts_must_match(
 def test_add_moves_any_service_onto_a_device() -> None:
     """--add puts the triangulator and filter on the laptop next to the router."""
     opts = InstallOptions(role="laptop", add=("triangulator", "filter"))
-    assert unit_names(opts) == ["portcas-router.service", "portcas-simulator.service",
-                                "portcas-triangulator.service", "portcas-filter.service"]  # fmt: skip
+    assert unit_names(opts) == [
+        "portcas-router.service",
+        "portcas-simulator.service",
+        "portcas-triangulator.service",
+        "portcas-filter.service",
+    ]
     paths = {str(f.path) for f in plan(opts)}
     assert "/etc/portcas/triangulator.env" in paths
 
@@ -234,8 +291,13 @@ def test_systemd_analyze_verify_passes_on_every_unit(tmp_path: Path) -> None:
     assert isinstance(units, list)
     assert len(units) == 6
     unit_dir = tmp_path / "etc/systemd/system"
-    result = subprocess.run(["systemd-analyze", "verify", *units], cwd=unit_dir,
-                            capture_output=True, text=True, check=False)  # fmt: skip
+    result = subprocess.run(
+        ["systemd-analyze", "verify", *units],
+        cwd=unit_dir,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert result.returncode == 0, result.stderr
     assert result.stderr.strip() == ""
 
@@ -243,10 +305,29 @@ def test_systemd_analyze_verify_passes_on_every_unit(tmp_path: Path) -> None:
 @needs_systemd_analyze
 def test_systemd_analyze_verify_catches_a_missing_executable(tmp_path: Path) -> None:
     """The verify check is real: a unit pointing at a missing portcas fails it."""
-    subprocess.run([str(PORTCAS), "-q", "deploy", "install", "--role", "pi", "--prefix", str(tmp_path),
-                    "--exec", "/nonexistent/portcas"], check=True, capture_output=True)  # fmt: skip
-    result = subprocess.run(["systemd-analyze", "verify", "portcas-filter.service"],
-                            cwd=tmp_path / "etc/systemd/system", capture_output=True, text=True, check=False)  # fmt: skip
+    subprocess.run(
+        [
+            str(PORTCAS),
+            "-q",
+            "deploy",
+            "install",
+            "--role",
+            "pi",
+            "--prefix",
+            str(tmp_path),
+            "--exec",
+            "/nonexistent/portcas",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    result = subprocess.run(
+        ["systemd-analyze", "verify", "portcas-filter.service"],
+        cwd=tmp_path / "etc/systemd/system",
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert result.returncode != 0
     assert "/nonexistent/portcas" in result.stderr
 
@@ -262,12 +343,22 @@ def test_units_are_hardened(tmp_path: Path) -> None:
     assert isinstance(units, list)
     unit_dir = tmp_path / "etc/systemd/system"
     for unit in units:
-        result = subprocess.run(["systemd-analyze", "security", "--offline=yes", "--threshold=20", unit],
-                                cwd=unit_dir, capture_output=True, text=True, check=False)  # fmt: skip
+        result = subprocess.run(
+            ["systemd-analyze", "security", "--offline=yes", "--threshold=20", unit],
+            cwd=unit_dir,
+            capture_output=True,
+            text=True,
+            check=False,
+        )
         assert result.returncode == 0, f"{unit}: {result.stdout[-400:]}"
     text = (unit_dir / "portcas-filter.service").read_text()
-    for line in ("User=portcas", "NoNewPrivileges=yes", "ProtectSystem=strict", "Restart=always",
-                 "EnvironmentFile=/etc/portcas/filter.env"):  # fmt: skip
+    for line in (
+        "User=portcas",
+        "NoNewPrivileges=yes",
+        "ProtectSystem=strict",
+        "Restart=always",
+        "EnvironmentFile=/etc/portcas/filter.env",
+    ):
         assert line in text
 
 

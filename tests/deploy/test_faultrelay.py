@@ -50,10 +50,19 @@ class Relay:
     def __init__(self, upstream: int) -> None:
         self.port = free_port()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.faultrelay", "--listen", f"127.0.0.1:{self.port}",
-             "--upstream", f"127.0.0.1:{upstream}"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "deploy.faultrelay",
+                "--listen",
+                f"127.0.0.1:{self.port}",
+                "--upstream",
+                f"127.0.0.1:{upstream}",
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         assert self.proc.stdout is not None
         ready = json.loads(self.proc.stdout.readline())
         assert ready["ready"] is True

@@ -275,8 +275,9 @@ def test_state_layout_is_grouped_by_derivative() -> None:
 def test_shaft_direction_is_a_unit_vector_from_port_to_tip() -> None:
     """Vectorised over (N, 3); correct direction; tip on the port gives the default unit vector."""
     port = np.array([-70.0, -120.0, 160.0])
-    tips = np.array([[-70.0, -120.0, 60.0], [30.0, -120.0, 160.0], [-70.0, -120.0, 160.0],
-                     [np.nan, 0.0, 0.0]])  # fmt: skip
+    tips = np.array(
+        [[-70.0, -120.0, 60.0], [30.0, -120.0, 160.0], [-70.0, -120.0, 160.0], [np.nan, 0.0, 0.0]]
+    )
     d = shaft_direction(port, tips)
     assert d.shape == (4, 3)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)

@@ -37,15 +37,28 @@ def _make(
     out: list[wire.Pose] = []
     node = Node("filter", BOX.id, ZenohSettings())  # counts without opening a session
     clock = FakeClock()
-    flt = FilterNode(BOX, config or FilterNodeConfig(box="default"), node,
-                     lambda inst, pose: out.append(pose), clock)  # fmt: skip
+    flt = FilterNode(
+        BOX,
+        config or FilterNodeConfig(box="default"),
+        node,
+        lambda inst, pose: out.append(pose),
+        clock,
+    )
     return flt, out, node, clock
 
 
 def _raw(inst: str, p_mm: np.ndarray, t_ns: int, seq: int = 0, box: str = BOX.id) -> wire.Raw:
-    return wire.Raw(box=box, inst=inst, t_ns=t_ns, seq=seq, p_mm=np.asarray(p_mm, dtype=float),
-                    cov_mm2=np.eye(3) * 0.09, residual_px=0.2, cameras=("cam0", "cam1", "cam2"),
-                    t_obs_pub_ns=t_ns + 3 * MS)  # fmt: skip
+    return wire.Raw(
+        box=box,
+        inst=inst,
+        t_ns=t_ns,
+        seq=seq,
+        p_mm=np.asarray(p_mm, dtype=float),
+        cov_mm2=np.eye(3) * 0.09,
+        residual_px=0.2,
+        cameras=("cam0", "cam1", "cam2"),
+        t_obs_pub_ns=t_ns + 3 * MS,
+    )
 
 
 def test_bad_payloads_are_counted_and_a_valid_raw_still_gives_a_pose() -> None:
@@ -148,19 +161,45 @@ def test_cli_flags_reach_the_config() -> None:
     """Every portcas filter flag ends up in FilterNodeConfig / FilterConfig."""
     p = argparse.ArgumentParser()
     configure(p)
-    args = p.parse_args([
-        "--box", "my_box.toml", "--box-id", "trainer2", "--model", "ca", "--accel-var", "1e4",
-        "--rest-var", "0.01", "--gate", "4.0", "--max-rejections", "7", "--predict-timeout-ms",
-        "150", "--lost-timeout-ms", "800", "--tick-ms", "20", "--fetch-timeout-s", "1.5",
-        "--connect", "tcp/127.0.0.1:7999",
-    ])  # fmt: skip
+    args = p.parse_args(
+        [
+            "--box",
+            "my_box.toml",
+            "--box-id",
+            "trainer2",
+            "--model",
+            "ca",
+            "--accel-var",
+            "1e4",
+            "--rest-var",
+            "0.01",
+            "--gate",
+            "4.0",
+            "--max-rejections",
+            "7",
+            "--predict-timeout-ms",
+            "150",
+            "--lost-timeout-ms",
+            "800",
+            "--tick-ms",
+            "20",
+            "--fetch-timeout-s",
+            "1.5",
+            "--connect",
+            "tcp/127.0.0.1:7999",
+        ]
+    )
     c = config_from_args(args)
     assert c.box == "my_box.toml" and c.box_id == "trainer2"
     assert c.tick_period_s == pytest.approx(0.020) and c.fetch_timeout_s == 1.5
     f = c.filter
     assert (f.model, f.accel_var_mm2_s4, f.rest_var_mm2_s, f.gate_sigma, f.max_rejections) == (
-        "ca", 1e4, 0.01, 4.0, 7,
-    )  # fmt: skip
+        "ca",
+        1e4,
+        0.01,
+        4.0,
+        7,
+    )
     assert f.predict_timeout_s == pytest.approx(0.15) and f.lost_timeout_s == pytest.approx(0.8)
     assert f.rest_model
     assert not config_from_args(p.parse_args(["--no-rest-model"])).filter.rest_model
@@ -174,20 +213,37 @@ def test_cli_flags_reach_the_config() -> None:
 
 
 _scalars = st.one_of(
-    st.none(), st.booleans(), st.integers(-(2**63), 2**63 - 1), st.floats(allow_nan=True),
-    st.text(max_size=8), st.binary(max_size=8),
-)  # fmt: skip
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**63 - 1),
+    st.floats(allow_nan=True),
+    st.text(max_size=8),
+    st.binary(max_size=8),
+)
 
 
 @settings(
     max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(
-    field_name=st.sampled_from(["v", "box", "inst", "t_ns", "seq", "p_mm", "cov_mm2", "residual_px",
-                                "cameras", "method", "t_obs_pub_ns"]),
+    field_name=st.sampled_from(
+        [
+            "v",
+            "box",
+            "inst",
+            "t_ns",
+            "seq",
+            "p_mm",
+            "cov_mm2",
+            "residual_px",
+            "cameras",
+            "method",
+            "t_obs_pub_ns",
+        ]
+    ),
     value=st.one_of(_scalars, st.lists(_scalars, max_size=10)),
     junk=st.binary(max_size=64),
-)  # fmt: skip
+)
 def test_mutated_or_random_payloads_never_raise(
     field_name: str, value: object, junk: bytes
 ) -> None:

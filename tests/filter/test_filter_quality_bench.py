@@ -8,8 +8,14 @@ from benchmarks.filter_quality import run
 def test_benchmark_reports_all_keys_and_default_filter_meets_targets() -> None:
     """Seeded simulation: jitter >= 3x lower than raw, lag <= one 30 Hz frame, at 0.3 and 1 mm."""
     r = run(quick=True)
-    for key in ("jitter_raw_mm", "jitter_filtered_mm", "jitter_reduction", "lag_ms_100mm_s",
-                "rms_reach_mm", "filter_updates_per_s"):  # fmt: skip
+    for key in (
+        "jitter_raw_mm",
+        "jitter_filtered_mm",
+        "jitter_reduction",
+        "lag_ms_100mm_s",
+        "rms_reach_mm",
+        "filter_updates_per_s",
+    ):
         assert isinstance(r[key], float), key
     assert r["filter_updates_per_s"] > 0
     for name, q in r["per_sigma"].items():

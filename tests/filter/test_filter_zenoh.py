@@ -27,8 +27,9 @@ def test_raw_in_pose_out_through_a_router(router: str) -> None:
     """Publish Raw for 'left' through the router; Poses come back tracking the point."""
     settings = ZenohSettings(connect=(router,))
     stop = threading.Event()
-    worker = threading.Thread(target=run, args=(FilterNodeConfig(box="default"), settings, stop),
-                              daemon=True)  # fmt: skip
+    worker = threading.Thread(
+        target=run, args=(FilterNodeConfig(box="default"), settings, stop), daemon=True
+    )
     worker.start()
     received: list[wire.Pose] = []
     p_true = np.array([-12.0, 4.0, 33.0])
@@ -44,8 +45,17 @@ def test_raw_in_pose_out_through_a_router(router: str) -> None:
             seq = 0
             while len(received) < 3 and time.monotonic() < deadline:
                 t_ns = time.time_ns()
-                raw = wire.Raw(BOX.id, "left", t_ns, seq, p_true, np.eye(3) * 0.09, 0.1,
-                               ("cam0", "cam1"), t_obs_pub_ns=t_ns + 1000)  # fmt: skip
+                raw = wire.Raw(
+                    BOX.id,
+                    "left",
+                    t_ns,
+                    seq,
+                    p_true,
+                    np.eye(3) * 0.09,
+                    0.1,
+                    ("cam0", "cam1"),
+                    t_obs_pub_ns=t_ns + 1000,
+                )
                 pub.put(wire.encode(raw))
                 seq += 1
                 time.sleep(0.033)
@@ -71,8 +81,10 @@ def test_box_is_fetched_from_config_box_or_defaults_with_a_warning(
     served = dataclasses.replace(BOX, id="trainer7")
     payload = wire.encode(wire.BoxConfig("trainer7", dump_box(served)))
     with session_scope(settings) as session:
-        q = session.declare_queryable(wire.key_config_box("trainer7"),
-                                      lambda query: query.reply(wire.key_config_box("trainer7"), payload))  # fmt: skip
+        q = session.declare_queryable(
+            wire.key_config_box("trainer7"),
+            lambda query: query.reply(wire.key_config_box("trainer7"), payload),
+        )
         time.sleep(0.3)
         box = resolve_box(FilterNodeConfig(box_id="trainer7", fetch_timeout_s=5.0), settings)
         q.undeclare()
@@ -87,8 +99,9 @@ def test_filter_command_stops_cleanly_on_sigterm(router: str) -> None:
     """`portcas filter --box default` exits 0 within 2 s of SIGTERM."""
     p = subprocess.Popen(
         [sys.executable, "-m", "portcas.cli", "filter", "--box", "default", "--connect", router],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         with session_scope(ZenohSettings(connect=(router,))) as session:
             deadline = time.monotonic() + 15.0

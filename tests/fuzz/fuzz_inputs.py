@@ -28,13 +28,49 @@ CAMS = BOX.camera_ids
 INSTS = BOX.instrument_names
 
 MESSAGE_CLASSES: tuple[type[wire.Message], ...] = (
-    wire.Markers, wire.Raw, wire.Pose, wire.Truth, wire.Input, wire.SimEvent, wire.SimState,
-    wire.BoxConfig, wire.Stats,
-)  # fmt: skip
+    wire.Markers,
+    wire.Raw,
+    wire.Pose,
+    wire.Truth,
+    wire.Input,
+    wire.SimEvent,
+    wire.SimState,
+    wire.BoxConfig,
+    wire.Stats,
+)
 
-_INTERESTING_BYTES = bytes([0x00, 0x01, 0x7F, 0x80, 0xFF, 0xC0, 0xC1, 0xC2, 0xC3, 0xC4, 0xC6,
-                            0xC9, 0xCA, 0xCB, 0xCF, 0xD3, 0xDB, 0xDC, 0xDD, 0xDE, 0xDF, 0x90,
-                            0x9F, 0x80, 0x8F, 0xA0, 0xBF, 0xD9])  # fmt: skip
+_INTERESTING_BYTES = bytes(
+    [
+        0x00,
+        0x01,
+        0x7F,
+        0x80,
+        0xFF,
+        0xC0,
+        0xC1,
+        0xC2,
+        0xC3,
+        0xC4,
+        0xC6,
+        0xC9,
+        0xCA,
+        0xCB,
+        0xCF,
+        0xD3,
+        0xDB,
+        0xDC,
+        0xDD,
+        0xDE,
+        0xDF,
+        0x90,
+        0x9F,
+        0x80,
+        0x8F,
+        0xA0,
+        0xBF,
+        0xD9,
+    ]
+)
 _SIZE_BOMBS = [
     b"\xdd\xff\xff\xff\xff",  # array32 of 4 G items
     b"\xdf\xff\xff\xff\xff",  # map32 of 4 G pairs
@@ -55,11 +91,30 @@ def hostile_values(rng: random.Random) -> Any:
             deep = [deep]
         return deep
     return [
-        None, True, False, -1, 0, 2**64 - 1, -(2**63), 2**63, 1e308, -1e308, float("nan"),
-        float("inf"), float("-inf"), "", "x" * rng.randrange(200, 400), "\u00e9\u4e2d\U0001f600",
-        b"\x00\xff" * rng.randrange(1, 50), [], [0.0] * rng.randrange(1, 250), {},
-        {"a": {"b": {"c": [1, 2, {"d": None}]}}}, 3.5, [float("nan")] * 3,
-    ][choice - 1]  # fmt: skip
+        None,
+        True,
+        False,
+        -1,
+        0,
+        2**64 - 1,
+        -(2**63),
+        2**63,
+        1e308,
+        -1e308,
+        float("nan"),
+        float("inf"),
+        float("-inf"),
+        "",
+        "x" * rng.randrange(200, 400),
+        "\u00e9\u4e2d\U0001f600",
+        b"\x00\xff" * rng.randrange(1, 50),
+        [],
+        [0.0] * rng.randrange(1, 250),
+        {},
+        {"a": {"b": {"c": [1, 2, {"d": None}]}}},
+        3.5,
+        [float("nan")] * 3,
+    ][choice - 1]
 
 
 # ---------------------------------------------------------------- valid messages
@@ -88,38 +143,102 @@ def valid_message(cls: type[wire.Message], rng: random.Random, seq: int = 0) -> 
     inst = rng.choice(INSTS)
     if cls is wire.Markers:
         ci = rng.randrange(len(CAMS))
-        dets = tuple(wire.MarkerDetection(i, _uv_in(ci, rng), rng.uniform(1, 500), rng.uniform(0, 1))
-                     for i in rng.sample(INSTS, rng.randrange(len(INSTS) + 1)))  # fmt: skip
+        dets = tuple(
+            wire.MarkerDetection(i, _uv_in(ci, rng), rng.uniform(1, 500), rng.uniform(0, 1))
+            for i in rng.sample(INSTS, rng.randrange(len(INSTS) + 1))
+        )
         return wire.Markers(BOX_ID, CAMS[ci], t_ns, seq, 1280, 720, dets, t_ns + 1000)
     if cls is wire.Raw:
-        return wire.Raw(BOX_ID, inst, t_ns, seq, p, _cov(rng), rng.uniform(0, 3),
-                        tuple(rng.sample(CAMS, rng.randrange(2, len(CAMS) + 1))),
-                        rng.choice(["lsq", "paper"]), t_ns + 5)  # fmt: skip
+        return wire.Raw(
+            BOX_ID,
+            inst,
+            t_ns,
+            seq,
+            p,
+            _cov(rng),
+            rng.uniform(0, 3),
+            tuple(rng.sample(CAMS, rng.randrange(2, len(CAMS) + 1))),
+            rng.choice(["lsq", "paper"]),
+            t_ns + 5,
+        )
     if cls is wire.Pose:
-        return wire.Pose(BOX_ID, inst, t_ns, seq, p, p * 2, _cov(rng), _unit(rng),
-                         rng.choice(wire.STATUSES), t_ns)  # fmt: skip
+        return wire.Pose(
+            BOX_ID,
+            inst,
+            t_ns,
+            seq,
+            p,
+            p * 2,
+            _cov(rng),
+            _unit(rng),
+            rng.choice(wire.STATUSES),
+            t_ns,
+        )
     if cls is wire.Truth:
         return wire.Truth(BOX_ID, inst, t_ns, p, rng.random() < 0.5)
     if cls is wire.Input:
-        return wire.Input(BOX_ID, inst, t_ns, seq, rng.choice(wire.TOOLS), rng.random() < 0.5,
-                          rng.random() < 0.5, rng.choice(wire.COMMANDS),
-                          (rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-5, 5)))  # fmt: skip
+        return wire.Input(
+            BOX_ID,
+            inst,
+            t_ns,
+            seq,
+            rng.choice(wire.TOOLS),
+            rng.random() < 0.5,
+            rng.random() < 0.5,
+            rng.choice(wire.COMMANDS),
+            (rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-5, 5)),
+        )
     if cls is wire.SimEvent:
-        return wire.SimEvent(BOX_ID, t_ns, seq, rng.uniform(0, 600), rng.choice(wire.EVENT_KINDS),
-                             "clip_cystic_artery", rng.choice(wire.SEVERITIES), "ok", inst)  # fmt: skip
+        return wire.SimEvent(
+            BOX_ID,
+            t_ns,
+            seq,
+            rng.uniform(0, 600),
+            rng.choice(wire.EVENT_KINDS),
+            "clip_cystic_artery",
+            rng.choice(wire.SEVERITIES),
+            "ok",
+            inst,
+        )
     if cls is wire.SimState:
-        tools = {i: wire.ToolState(rng.choice(wire.TOOLS), p, rng.random() < 0.5,
-                                   rng.random() < 0.5, rng.random() < 0.5) for i in INSTS}  # fmt: skip
-        return wire.SimState(BOX_ID, t_ns, seq, rng.uniform(0, 600), "dissection",
-                             {"triangle": rng.random() < 0.5, "plate": False},
-                             rng.uniform(0, 100), rng.randrange(5), rng.randrange(2), tools,
-                             {"path_mm": rng.uniform(0, 1e4)})  # fmt: skip
+        tools = {
+            i: wire.ToolState(
+                rng.choice(wire.TOOLS),
+                p,
+                rng.random() < 0.5,
+                rng.random() < 0.5,
+                rng.random() < 0.5,
+            )
+            for i in INSTS
+        }
+        return wire.SimState(
+            BOX_ID,
+            t_ns,
+            seq,
+            rng.uniform(0, 600),
+            "dissection",
+            {"triangle": rng.random() < 0.5, "plate": False},
+            rng.uniform(0, 100),
+            rng.randrange(5),
+            rng.randrange(2),
+            tools,
+            {"path_mm": rng.uniform(0, 1e4)},
+        )
     if cls is wire.BoxConfig:
         return wire.BoxConfig(BOX_ID, _BOX_TOML)
     if cls is wire.Stats:
-        return wire.Stats(BOX_ID, "filter", f"node-{seq % 7}", "host", 1234, t_ns,
-                          {"received": seq, "rejected": 0}, {"received": 30.0}, "",
-                          {"left": "tracking"})  # fmt: skip
+        return wire.Stats(
+            BOX_ID,
+            "filter",
+            f"node-{seq % 7}",
+            "host",
+            1234,
+            t_ns,
+            {"received": seq, "rejected": 0},
+            {"received": 30.0},
+            "",
+            {"left": "tracking"},
+        )
     raise TypeError(cls)
 
 
@@ -298,8 +417,9 @@ def watchdog(seconds: float) -> Iterator[None]:
         signal.signal(signal.SIGALRM, old)
 
 
-def run_stream(n: int, make: Callable[[int], tuple[str, bytes, bool]],
-               feed: Callable[[str, bytes], None]) -> dict[str, int]:  # fmt: skip
+def run_stream(
+    n: int, make: Callable[[int], tuple[str, bytes, bool]], feed: Callable[[str, bytes], None]
+) -> dict[str, int]:
     """Feed ``n`` messages made by ``make(i) -> (key, payload, is_valid)``; counts by kind."""
     counts = {"total": 0, "valid": 0, "garbage": 0}
     for i in range(n):

@@ -79,10 +79,27 @@ def _hostile_stream(
 # ---------------------------------------------------------------- triangulator
 
 
-def _markers_payload(cam: str, t_ns: int, seq: int, dets: dict[str, np.ndarray], w: int = 1280,
-                     h: int = 720, box: str = BOX_ID) -> bytes:  # fmt: skip
-    return wire.encode(wire.Markers(box, cam, t_ns, seq, w, h, tuple(
-        wire.MarkerDetection(i, uv, 50.0, 0.9) for i, uv in dets.items()), t_ns + 1000))  # fmt: skip
+def _markers_payload(
+    cam: str,
+    t_ns: int,
+    seq: int,
+    dets: dict[str, np.ndarray],
+    w: int = 1280,
+    h: int = 720,
+    box: str = BOX_ID,
+) -> bytes:
+    return wire.encode(
+        wire.Markers(
+            box,
+            cam,
+            t_ns,
+            seq,
+            w,
+            h,
+            tuple(wire.MarkerDetection(i, uv, 50.0, 0.9) for i, uv in dets.items()),
+            t_ns + 1000,
+        )
+    )
 
 
 def _triangulator() -> tuple[object, Node, list[wire.Raw]]:
@@ -105,13 +122,22 @@ def test_triangulator_survives_100k_hostile_markers() -> None:
     det = wire.MarkerDetection("left", uv_ok["left"], 5.0)
     twice = wire.encode(wire.Markers(BOX_ID, "cam0", 5, 0, 1280, 720, (det, det)))
     node_invalid = [
-        lambda: (wire.key_markers("other", "cam0"), _markers_payload("cam0", 5, 0, uv_ok, box="other")),
-        lambda: (wire.key_markers(BOX_ID, "cam1"), _markers_payload("cam0", 5, 0, uv_ok)),  # key/msg cam
-        lambda: (wire.key_markers(BOX_ID, "cam9"), _markers_payload("cam9", 5, 0, uv_ok)),  # unknown cam
+        lambda: (
+            wire.key_markers("other", "cam0"),
+            _markers_payload("cam0", 5, 0, uv_ok, box="other"),
+        ),
+        lambda: (
+            wire.key_markers(BOX_ID, "cam1"),
+            _markers_payload("cam0", 5, 0, uv_ok),
+        ),  # key/msg cam
+        lambda: (
+            wire.key_markers(BOX_ID, "cam9"),
+            _markers_payload("cam9", 5, 0, uv_ok),
+        ),  # unknown cam
         lambda: (wire.key_markers(BOX_ID, "cam2"), _markers_payload("cam2", 5, 0, uv_ok, 640, 480)),
         lambda: (wire.key_raw(BOX_ID, "left"), _markers_payload("cam0", 5, 0, uv_ok)),  # wrong kind
         lambda: (wire.key_markers(BOX_ID, "cam0"), twice),  # an instrument reported twice
-    ]  # fmt: skip
+    ]
     hostile = _hostile_stream(rng, fz, wire.key_markers(BOX_ID, "cam0"), node_invalid)
     truth: list[np.ndarray] = []
     n_hostile = n_total = 0
@@ -271,8 +297,11 @@ def test_unconstrained_mutants_never_escape_on_payload(which: str) -> None:
     cls = wire.Markers if which == "triangulator" else wire.Raw
     fz = PayloadFuzzer(cls, seed=41)
     rng = random.Random(42)
-    keys = [wire.key_markers(BOX_ID, c) for c in CAMS] if which == "triangulator" else [
-        wire.key_raw(BOX_ID, i) for i in BOX.instrument_names]  # fmt: skip
+    keys = (
+        [wire.key_markers(BOX_ID, c) for c in CAMS]
+        if which == "triangulator"
+        else [wire.key_raw(BOX_ID, i) for i in BOX.instrument_names]
+    )
     with watchdog(60.0):
         for _ in range(20_000):
             node_obj.on_payload(rng.choice(keys), fz.garbage())  # type: ignore[attr-defined]
@@ -286,8 +315,19 @@ def test_unconstrained_mutants_never_escape_on_payload(which: str) -> None:
 def _pose_payload(
     inst: str, seq: int, p: np.ndarray, box: str = BOX_ID, status: str = "tracking"
 ) -> bytes:
-    return wire.encode(wire.Pose(box, inst, 2_000_000_000 + seq * 33_333_333, seq, p, np.zeros(3),
-                                 np.eye(3), np.array([0.0, 0.0, -1.0]), status))  # fmt: skip
+    return wire.encode(
+        wire.Pose(
+            box,
+            inst,
+            2_000_000_000 + seq * 33_333_333,
+            seq,
+            p,
+            np.zeros(3),
+            np.eye(3),
+            np.array([0.0, 0.0, -1.0]),
+            status,
+        )
+    )
 
 
 def _input_payload(inst: str, seq: int, tool: str, box: str = BOX_ID) -> bytes:
@@ -383,8 +423,10 @@ def test_calibration_listener_survives_100k_hostile_markers() -> None:
         for i in range(N_MESSAGES):
             if i % VALID_BLOCK_EVERY < 3:
                 cam = CAMS[i % VALID_BLOCK_EVERY]
-                listener.on_payload(wire.key_markers(BOX_ID, cam),
-                                    _markers_payload(cam, i, i, {"left": uv_true[cam]}))  # fmt: skip
+                listener.on_payload(
+                    wire.key_markers(BOX_ID, cam),
+                    _markers_payload(cam, i, i, {"left": uv_true[cam]}),
+                )
                 continue
             payload = fz.garbage()
             while is_wire_valid(payload, wire.Markers):

@@ -142,7 +142,9 @@ _values = st.recursive(
     field=st.text(max_size=12),
     value=_values,
 )
-def test_any_field_set_to_any_value_is_decoded_or_refused(cls: type[wire.Message], seed: int, field: str, value: object) -> None:  # fmt: skip
+def test_any_field_set_to_any_value_is_decoded_or_refused(
+    cls: type[wire.Message], seed: int, field: str, value: object
+) -> None:
     """Property: a valid map with any field replaced by any msgpack value never crashes decode."""
     d = valid_message(cls, random.Random(seed), 1).to_wire()
     key = field if field and seed % 2 else sorted(d)[seed % len(d)]

@@ -45,8 +45,14 @@ def test_status_shows_each_service_with_its_host_rates_and_cameras(pipeline: Pip
     snap = pipeline.status()
     services = _services(snap)
     where = {(s["service"], s.get("host")) for s in services}
-    expected = {("triangulator", "pi"), ("filter", "pi"), ("virtualbox", "laptop"),
-                ("segmenter", "phone1"), ("segmenter", "phone2"), ("segmenter", "phone3")}  # fmt: skip
+    expected = {
+        ("triangulator", "pi"),
+        ("filter", "pi"),
+        ("virtualbox", "laptop"),
+        ("segmenter", "phone1"),
+        ("segmenter", "phone2"),
+        ("segmenter", "phone3"),
+    }
     assert expected <= where
     for s in services:
         if s["service"] == "probe":
@@ -75,8 +81,10 @@ def test_services_run_with_their_units_protections(pipeline: PipelineLab) -> Non
     assert min(pipeline.accuracy(duration_s=1.0)[i]["poses"] for i in pipeline.instruments()) >= 15
 
 
-@pytest.mark.parametrize("key", ["triangulator", "filter", "segmenter@cam0", "segmenter@cam1",
-                                 "segmenter@cam2", "virtualbox"])  # fmt: skip
+@pytest.mark.parametrize(
+    "key",
+    ["triangulator", "filter", "segmenter@cam0", "segmenter@cam1", "segmenter@cam2", "virtualbox"],
+)
 def test_kill_9_of_a_service_is_restarted_and_the_pipeline_resumes(
     pipeline: PipelineLab, key: str
 ) -> None:

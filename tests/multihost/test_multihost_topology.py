@@ -72,15 +72,27 @@ def test_devices_find_each_other_through_the_router_and_by_scouting(tmp_path: Pa
         )
         lab.start("laptop", "portcas-router.service")
         seen: dict[str, set[str]] = {}
-        for how, zargs in (("router", ["--mode", "client", "--zenoh-config", "/etc/portcas/zenoh-client.json5"]),
-                           ("scouting", ["--scouting"])):  # fmt: skip
+        for how, zargs in (
+            ("router", ["--mode", "client", "--zenoh-config", "/etc/portcas/zenoh-client.json5"]),
+            ("scouting", ["--scouting"]),
+        ):
             outs = {h: tmp_path / f"{how}-{h}.jsonl" for h in ("pi", "phone1")}
-            procs = [lab.spawn(h, [PY, "-m", "deploy.probe", "--out", str(o), "--name", f"{how}-{h}", *zargs], f"probe-{how}")
-                     for h, o in outs.items()]  # fmt: skip
+            procs = [
+                lab.spawn(
+                    h,
+                    [PY, "-m", "deploy.probe", "--out", str(o), "--name", f"{how}-{h}", *zargs],
+                    f"probe-{how}",
+                )
+                for h, o in outs.items()
+            ]
             deadline = time.monotonic() + 20.0
             while time.monotonic() < deadline:
-                seen = {h: {json.loads(line).get("node_id", "") for line in o.read_text().splitlines()}
-                        if o.exists() else set() for h, o in outs.items()}  # fmt: skip
+                seen = {
+                    h: {json.loads(line).get("node_id", "") for line in o.read_text().splitlines()}
+                    if o.exists()
+                    else set()
+                    for h, o in outs.items()
+                }
                 if all({f"{how}-pi", f"{how}-phone1"} <= s for s in seen.values()):
                     break
                 time.sleep(0.1)
@@ -135,8 +147,12 @@ def test_triangulator_and_filter_move_from_pi_to_laptop_with_nothing_else_change
         changed = {h for h in before if before[h] != after[h]}
         assert changed == {"laptop"}
         added = set(after["laptop"]) - set(before["laptop"])
-        assert added == {"etc/systemd/system/portcas-triangulator.service", "etc/systemd/system/portcas-filter.service",
-                         "etc/portcas/triangulator.env", "etc/portcas/filter.env"}  # fmt: skip
+        assert added == {
+            "etc/systemd/system/portcas-triangulator.service",
+            "etc/systemd/system/portcas-filter.service",
+            "etc/portcas/triangulator.env",
+            "etc/portcas/filter.env",
+        }
         assert 0.0 < r["back_after_start_s"] < 30.0
         where = {(s["service"], s.get("host")) for s in pl.status()["boxes"]["box1"]["services"]}
         assert {("triangulator", "laptop"), ("filter", "laptop")} <= where

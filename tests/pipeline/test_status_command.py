@@ -18,8 +18,22 @@ pytestmark = pytest.mark.zenoh
 
 
 def _status(router: str, *extra: str) -> dict:  # type: ignore[type-arg]
-    r = subprocess.run([sys.executable, "-m", "portcas.cli", "-q", "status", "--json",
-                        "--connect", router, *extra], capture_output=True, text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "portcas.cli",
+            "-q",
+            "status",
+            "--json",
+            "--connect",
+            router,
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode in (0, 1), r.stderr
     return json.loads(r.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
 
@@ -32,10 +46,18 @@ def test_status_lists_services_cameras_and_trainee_progress(router: str) -> None
         tri.details.update({"cam0": "left,right", "cam1": "-", "method": "lsq"})
         tri.reject("Markers.uv_px: outside the image", "portcas/box1/cam/cam1/markers")
         pub = sim.publisher(wire.key_sim_state("box2"))
-        state = wire.SimState("box2", 1, 1, 12.5, "dissection",
-                              {"triangle_cleared": True, "lower_third_off_plate": False,
-                               "two_structures": False}, 95.0, 1, 0,
-                              {"left": wire.ToolState("grasper", np.zeros(3), False, False, False)})  # fmt: skip
+        state = wire.SimState(
+            "box2",
+            1,
+            1,
+            12.5,
+            "dissection",
+            {"triangle_cleared": True, "lower_third_off_plate": False, "two_structures": False},
+            95.0,
+            1,
+            0,
+            {"left": wire.ToolState("grasper", np.zeros(3), False, False, False)},
+        )
 
         def publish() -> None:
             while not stop.is_set():

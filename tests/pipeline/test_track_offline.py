@@ -30,8 +30,16 @@ def test_track_image_folders_to_csv(tmp_path: Path) -> None:
             truth[k] = tips
             cv2.imwrite(str(folder / f"{k:04d}.png"), vcam.render(tips))
     out = tmp_path / "tracks.csv"
-    cmd = [sys.executable, "-m", "portcas.cli", "track", "--out", str(out), "--no-filter",
-           *(f"--source={c.id}={tmp_path / c.id}" for c in box.cameras)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "portcas.cli",
+        "track",
+        "--out",
+        str(out),
+        "--no-filter",
+        *(f"--source={c.id}={tmp_path / c.id}" for c in box.cameras),
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-1000:]
     rows = list(csv.DictReader(out.open()))
@@ -46,7 +54,20 @@ def test_track_image_folders_to_csv(tmp_path: Path) -> None:
 
 
 def test_track_rejects_a_single_camera(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "portcas.cli", "track", "--out", str(tmp_path / "x.csv"),
-                        "--source", f"cam0={tmp_path}"], capture_output=True, text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "portcas.cli",
+            "track",
+            "--out",
+            str(tmp_path / "x.csv"),
+            "--source",
+            f"cam0={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2
     assert "at least 2 cameras" in r.stderr

@@ -31,16 +31,30 @@ def _markers(cam: str, seq: int) -> bytes:
 
 
 def _pose(seq: int) -> bytes:
-    return wire.encode(wire.Pose(BOX, "left", 1_000_000 * seq, seq, np.array([seq, 2.0, 3.0]),
-                                 np.zeros(3), np.eye(3), np.array([0.0, 0.0, 1.0]), "tracking"))  # fmt: skip
+    return wire.encode(
+        wire.Pose(
+            BOX,
+            "left",
+            1_000_000 * seq,
+            seq,
+            np.array([seq, 2.0, 3.0]),
+            np.zeros(3),
+            np.eye(3),
+            np.array([0.0, 0.0, 1.0]),
+            "tracking",
+        )
+    )
 
 
 def _write(path: Path, n: int, flush_every: int = 0) -> list[tuple[str, bytes, int]]:
     sent = []
     with McapRecorder(path, BOX, chunk_bytes=4096, flush_interval_s=5.0) as rec:
         for i in range(n):
-            key, payload = (wire.key_markers(BOX, f"cam{i % 3}"), _markers(f"cam{i % 3}", i)) if i % 4 else (
-                wire.key_pose(BOX, "left"), _pose(i))  # fmt: skip
+            key, payload = (
+                (wire.key_markers(BOX, f"cam{i % 3}"), _markers(f"cam{i % 3}", i))
+                if i % 4
+                else (wire.key_pose(BOX, "left"), _pose(i))
+            )
             t = 1_700_000_000_000_000_000 + i * 33_000_000
             rec.add(key, payload, t)
             sent.append((key, payload, t))
@@ -133,8 +147,16 @@ def test_schema_lists_every_wire_field() -> None:
     name, data = schema_for(wire.Markers)
     doc = json.loads(data)
     assert name == "portcas.Markers"
-    assert set(doc["fields"]) == {"box", "cam", "t_ns", "seq", "width_px", "height_px",
-                                  "detections", "t_pub_ns"}  # fmt: skip
+    assert set(doc["fields"]) == {
+        "box",
+        "cam",
+        "t_ns",
+        "seq",
+        "width_px",
+        "height_px",
+        "detections",
+        "t_pub_ns",
+    }
 
 
 def test_recorder_node_skips_liveliness_and_refuses_foreign_or_huge(tmp_path: Path) -> None:
@@ -167,23 +189,57 @@ def test_record_and_replay_flags_reach_their_configs(tmp_path: Path) -> None:
     from services.recorder.record_cli import config_from_args
 
     args = build_parser("record").parse_args(
-        ["record", "--box-id", "lab2", "--out", str(tmp_path / "r.mcap"), "--flush-s", "0.25",
-         "--chunk-kb", "16", "--duration", "3", "--no-compress"])  # fmt: skip
+        [
+            "record",
+            "--box-id",
+            "lab2",
+            "--out",
+            str(tmp_path / "r.mcap"),
+            "--flush-s",
+            "0.25",
+            "--chunk-kb",
+            "16",
+            "--duration",
+            "3",
+            "--no-compress",
+        ]
+    )
     cfg = config_from_args(args)
-    assert (cfg.box_id, cfg.out, cfg.flush_interval_s, cfg.chunk_bytes, cfg.duration_s, cfg.compress) == (
-        "lab2", tmp_path / "r.mcap", 0.25, 16 * 1024, 3.0, False)  # fmt: skip
+    assert (
+        cfg.box_id,
+        cfg.out,
+        cfg.flush_interval_s,
+        cfg.chunk_bytes,
+        cfg.duration_s,
+        cfg.compress,
+    ) == ("lab2", tmp_path / "r.mcap", 0.25, 16 * 1024, 3.0, False)
     bad = build_parser("record").parse_args(["record", "--box-id", "bad id", "--out", "x.mcap"])
     with pytest.raises(ConfigError, match="box-id"):
         config_from_args(bad)
     path = tmp_path / "p.mcap"
     _write(path, 3)
     args = build_parser("replay").parse_args(
-        ["replay", str(path), "--speed", "2.5", "--topics", "portcas/*/track/**", "--as-box", "copy",
-         "--serve-config"])  # fmt: skip
+        [
+            "replay",
+            str(path),
+            "--speed",
+            "2.5",
+            "--topics",
+            "portcas/*/track/**",
+            "--as-box",
+            "copy",
+            "--serve-config",
+        ]
+    )
     from services.recorder.node import ReplayConfig
 
-    rc = ReplayConfig(path=args.file, speed=args.speed, topics=tuple(args.topics), as_box=args.as_box,
-                      serve_config=args.serve_config)  # fmt: skip
+    rc = ReplayConfig(
+        path=args.file,
+        speed=args.speed,
+        topics=tuple(args.topics),
+        as_box=args.as_box,
+        serve_config=args.serve_config,
+    )
     assert (rc.speed, rc.topics, rc.as_box, rc.serve_config) == (
         2.5,
         ("portcas/*/track/**",),

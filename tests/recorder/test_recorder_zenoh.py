@@ -70,8 +70,10 @@ def _wait_for_subscriber(pub: Any, timeout_s: float = 10.0) -> None:
 def test_kill_9_loses_at_most_one_second(router: str, tmp_path: Path) -> None:
     """A recorder killed with SIGKILL mid-stream keeps everything but (at most) the last second."""
     out = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([*PORTCAS, "-q", "record", "--box-id", BOX, "--out", str(out),
-                             "--connect", router], stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        [*PORTCAS, "-q", "record", "--box-id", BOX, "--out", str(out), "--connect", router],
+        stderr=subprocess.PIPE,
+    )
     rate_hz, sent_t = 100.0, []
     try:
         with _session(router) as s:
@@ -107,9 +109,22 @@ def test_kill_9_loses_at_most_one_second(router: str, tmp_path: Path) -> None:
 def test_sigterm_finishes_a_complete_indexed_file(router: str, tmp_path: Path) -> None:
     """SIGTERM ends the recorder within 2 s with footer and summary written; --json reports it."""
     out = tmp_path / "term.mcap"
-    proc = subprocess.Popen([*PORTCAS, "-q", "record", "--box-id", BOX, "--out", str(out),
-                             "--connect", router, "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        [
+            *PORTCAS,
+            "-q",
+            "record",
+            "--box-id",
+            BOX,
+            "--out",
+            str(out),
+            "--connect",
+            router,
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         with _session(router) as s:
             pub = s.declare_publisher(wire.key_markers(BOX, "cam1"))
@@ -133,7 +148,9 @@ def test_sigterm_finishes_a_complete_indexed_file(router: str, tmp_path: Path) -
     assert summary["messages"] == len(got) == 20
 
 
-def test_replay_republishes_the_same_bytes_in_order_with_the_timing(router: str, tmp_path: Path) -> None:  # fmt: skip
+def test_replay_republishes_the_same_bytes_in_order_with_the_timing(
+    router: str, tmp_path: Path
+) -> None:
     """Record three cameras, replay at 2x to a subscriber: identical payloads, order, and pacing."""
     out = tmp_path / "session.mcap"
     stop = threading.Event()
@@ -171,8 +188,9 @@ def test_replay_republishes_the_same_bytes_in_order_with_the_timing(router: str,
 
     heard: list[tuple[str, bytes]] = []
     with _session(router) as s:
-        sub = s.declare_subscriber(wire.key_all(BOX), lambda smp: heard.append(
-            (str(smp.key_expr), smp.payload.to_bytes())))  # fmt: skip
+        sub = s.declare_subscriber(
+            wire.key_all(BOX), lambda smp: heard.append((str(smp.key_expr), smp.payload.to_bytes()))
+        )
         time.sleep(0.3)
         summary = replay(ReplayConfig(out, speed=2.0), settings)
         deadline = time.monotonic() + 10

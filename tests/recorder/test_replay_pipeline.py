@@ -86,8 +86,13 @@ def _pipeline(on_raw: object = None, on_pose: object = None) -> Iterator[Pipelin
                 on_pose(pose)
             sim_node.on_payload(wire.key_pose(BOX_ID, inst), wire.encode(pose))
 
-        flt = FilterNode(BOX, FilterNodeConfig(box="default"), Node("filter", BOX_ID, ZenohSettings()),
-                         pose_out, FakeClock())  # fmt: skip
+        flt = FilterNode(
+            BOX,
+            FilterNodeConfig(box="default"),
+            Node("filter", BOX_ID, ZenohSettings()),
+            pose_out,
+            FakeClock(),
+        )
 
         def raw_out(inst: str, raw: wire.Raw) -> None:
             pipe.raws.append(raw)
@@ -96,8 +101,9 @@ def _pipeline(on_raw: object = None, on_pose: object = None) -> Iterator[Pipelin
             flt.on_payload(wire.key_raw(BOX_ID, inst), wire.encode(raw))
 
         clock = FakeClock()
-        pipe.tri = TriangulatorNode(BOX, TriangulatorConfig(), Node("triangulator", BOX_ID, ZenohSettings()),
-                                    raw_out, clock)  # fmt: skip
+        pipe.tri = TriangulatorNode(
+            BOX, TriangulatorConfig(), Node("triangulator", BOX_ID, ZenohSettings()), raw_out, clock
+        )
         # A service waits idle before the first frame (its flush timer runs, no camera has spoken
         # for longer than the camera timeout): exactly what a freshly started triangulator sees.
         pipe.tri.flush()  # type: ignore[attr-defined]
@@ -142,8 +148,10 @@ def session(
             t_log[0] += 1000  # file order = production order
             rec.add(key, wire.encode(msg), t_log[0])
 
-        with _pipeline(lambda r: log(wire.key_raw(BOX_ID, r.inst), r),
-                       lambda p: log(wire.key_pose(BOX_ID, p.inst), p)) as pipe:  # fmt: skip
+        with _pipeline(
+            lambda r: log(wire.key_raw(BOX_ID, r.inst), r),
+            lambda p: log(wire.key_pose(BOX_ID, p.inst), p),
+        ) as pipe:
             script = build_script("cbd_cut", pipe.sim.anatomy, BOX)  # type: ignore[attr-defined]
             inputs = list(script.inputs)
             n_frames = int(np.ceil((script.duration_s + 0.5) * 30))
@@ -151,8 +159,16 @@ def session(
                 t_log[0] = T0_NS + f * FRAME_NS
                 while inputs and inputs[0].t_s <= f / 30.0 + 1e-9:
                     e = inputs.pop(0)
-                    msg = wire.Input(BOX_ID, e.inst, T0_NS + f * FRAME_NS, f, e.tool, e.jaw_closed,
-                                     e.energy, e.command)  # fmt: skip
+                    msg = wire.Input(
+                        BOX_ID,
+                        e.inst,
+                        T0_NS + f * FRAME_NS,
+                        f,
+                        e.tool,
+                        e.jaw_closed,
+                        e.energy,
+                        e.command,
+                    )
                     log(wire.key_input(BOX_ID, e.inst), msg)
                     pipe.sim_node.on_payload(wire.key_input(BOX_ID, e.inst), wire.encode(msg))  # type: ignore[attr-defined]
                 for key, payload in _markers(script, f):
@@ -175,7 +191,9 @@ def _by_key(poses: list[wire.Pose]) -> dict[tuple[str, int], wire.Pose]:
     return {(p.inst, p.t_ns): p for p in poses}
 
 
-def test_offline_replay_gives_the_same_poses_and_the_same_score(session: tuple[Path, list[wire.Pose], list[wire.SimState]]) -> None:  # fmt: skip
+def test_offline_replay_gives_the_same_poses_and_the_same_score(
+    session: tuple[Path, list[wire.Pose], list[wire.SimState]],
+) -> None:
     """Recorded markers + inputs into fresh nodes: poses within 1e-6 mm, identical states and score."""
     path, poses, states = session
     recorded, info = read_recording(path)
@@ -202,15 +220,24 @@ def test_offline_replay_gives_the_same_poses_and_the_same_score(session: tuple[P
     assert len(new_states) == len(rec_states)
     for a, b in zip(rec_states, new_states, strict=True):
         assert (a.score, a.phase, a.criteria, a.n_errors, a.n_critical) == (
-            b.score, b.phase, b.criteria, b.n_errors, b.n_critical)  # fmt: skip
+            b.score,
+            b.phase,
+            b.criteria,
+            b.n_errors,
+            b.n_critical,
+        )
     final = rec_states[-1]
-    print(f"replay: {len(new)} poses, max |dp| {err:.1e} mm, final score {final.score} "
-          f"({final.n_errors} errors, {final.n_critical} critical)")  # fmt: skip
+    print(
+        f"replay: {len(new)} poses, max |dp| {err:.1e} mm, final score {final.score} "
+        f"({final.n_errors} errors, {final.n_critical} critical)"
+    )
     assert final.n_errors >= 1  # the session did something worth scoring (the CBD cut)
 
 
 @pytest.mark.zenoh
-def test_replay_over_zenoh_retracks_to_the_same_poses(session: tuple[Path, list[wire.Pose], list[wire.SimState]], tmp_path: Path) -> None:  # fmt: skip
+def test_replay_over_zenoh_retracks_to_the_same_poses(
+    session: tuple[Path, list[wire.Pose], list[wire.SimState]], tmp_path: Path
+) -> None:
     """portcas replay (markers only) into a fresh triangulator + filter: the same poses."""
     path, poses, _ = session
     port = free_port()
@@ -268,7 +295,9 @@ def test_replay_over_zenoh_retracks_to_the_same_poses(session: tuple[Path, list[
     print(f"zenoh replay: {len(new)} poses re-tracked, max |dp| {err:.1e} mm")
 
 
-def test_portcas_replay_rescore_reproduces_the_recorded_score(session: tuple[Path, list[wire.Pose], list[wire.SimState]], capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+def test_portcas_replay_rescore_reproduces_the_recorded_score(
+    session: tuple[Path, list[wire.Pose], list[wire.SimState]], capsys: pytest.CaptureFixture[str]
+) -> None:
     """`portcas replay FILE --rescore --seed 1 --json`: every frame's score matches, exit 0."""
     import json
 

@@ -57,15 +57,22 @@ class Net:
     node_configs: dict[str, Path] = field(default_factory=dict)
 
     def join(self, who: str, mode: str = "client", require_router: bool = True) -> Any:
-        return open_session(ZenohSettings(mode=mode, connect=(), config_file=self.node_configs[who],
-                                          require_router=require_router))  # fmt: skip
+        return open_session(
+            ZenohSettings(
+                mode=mode,
+                connect=(),
+                config_file=self.node_configs[who],
+                require_router=require_router,
+            )
+        )
 
 
 def _router(config: Path, endpoint: str) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "portcas.cli", "-q", "router", "--zenoh-config", str(config)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     port = int(endpoint.rsplit(":", 1)[1])
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
@@ -81,8 +88,17 @@ def _router(config: Path, endpoint: str) -> subprocess.Popen[bytes]:
 
 
 def _ids(scheme: str) -> dict[str, str]:
-    return {"PHONE0": PHONES[0], "PHONE1": PHONES[1], "PHONE2": PHONES[2], "PI": "pi",
-            "LAPTOP": "laptop", "BOX": BOX, "CAM0": CAMS[0], "CAM1": CAMS[1], "CAM2": CAMS[2]}  # fmt: skip
+    return {
+        "PHONE0": PHONES[0],
+        "PHONE1": PHONES[1],
+        "PHONE2": PHONES[2],
+        "PI": "pi",
+        "LAPTOP": "laptop",
+        "BOX": BOX,
+        "CAM0": CAMS[0],
+        "CAM1": CAMS[1],
+        "CAM2": CAMS[2],
+    }
 
 
 def _role(who: str) -> str:
@@ -104,21 +120,38 @@ def net(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
         make_certs(certs, "PortCAS test CA", devices, days=2)
         rogue = tmp / "rogue"  # same names, different CA
         make_certs(rogue, "Rogue CA", [DeviceSpec("pi", "pi")], days=2)
-        render("router-mtls-acl.json5", tmp / "router.json5", LISTEN=endpoint,
-               CA=str(certs / "ca.pem"), CERT=str(certs / "router.pem"),
-               KEY=str(certs / "router.key"), **_ids(scheme))  # fmt: skip
+        render(
+            "router-mtls-acl.json5",
+            tmp / "router.json5",
+            LISTEN=endpoint,
+            CA=str(certs / "ca.pem"),
+            CERT=str(certs / "router.pem"),
+            KEY=str(certs / "router.key"),
+            **_ids(scheme),
+        )
         n = Net(scheme, endpoint, tmp)
         for who, cert_dir, name in [
             *((w, certs, w) for w in identities),
             ("rogue-pi", rogue, "pi"),
         ]:
             n.node_configs[who] = tmp / f"{who}.json5"
-            render(f"peer-mtls-{_role(who)}.json5", n.node_configs[who], CONNECT=endpoint,
-                   CA=str(certs / "ca.pem"), CERT=str(cert_dir / f"{name}.pem"),
-                   KEY=str(cert_dir / f"{name}.key"))  # fmt: skip
+            render(
+                f"peer-mtls-{_role(who)}.json5",
+                n.node_configs[who],
+                CONNECT=endpoint,
+                CA=str(certs / "ca.pem"),
+                CERT=str(cert_dir / f"{name}.pem"),
+                KEY=str(cert_dir / f"{name}.key"),
+            )
         # a rogue with no client certificate at all
-        no_cert = render("peer-mtls-phone.json5", None, CONNECT=endpoint, CA=str(certs / "ca.pem"),
-                         CERT="", KEY="")  # fmt: skip
+        no_cert = render(
+            "peer-mtls-phone.json5",
+            None,
+            CONNECT=endpoint,
+            CA=str(certs / "ca.pem"),
+            CERT="",
+            KEY="",
+        )
         no_cert = no_cert.replace('connect_certificate: "",', "").replace(
             'connect_private_key: "",', ""
         )
@@ -128,17 +161,34 @@ def net(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
         endpoint = f"tcp/127.0.0.1:{port}"
         passwords = {who: new_password() for who in identities}
         write_dictionary(tmp / "users.txt", passwords)
-        render("router-usrpwd-acl.json5", tmp / "router.json5", LISTEN=endpoint,
-               DICTIONARY=str(tmp / "users.txt"), **_ids(scheme))  # fmt: skip
+        render(
+            "router-usrpwd-acl.json5",
+            tmp / "router.json5",
+            LISTEN=endpoint,
+            DICTIONARY=str(tmp / "users.txt"),
+            **_ids(scheme),
+        )
         n = Net(scheme, endpoint, tmp)
         creds = {**{w: (w, p) for w, p in passwords.items()}, "rogue-pi": ("pi", "guessed")}
         for who, (user, password) in creds.items():
             n.node_configs[who] = tmp / f"{who}.json5"
-            render(f"peer-usrpwd-{_role(who)}.json5", n.node_configs[who], CONNECT=endpoint,
-                   USER=user, PASSWORD=password)  # fmt: skip
+            render(
+                f"peer-usrpwd-{_role(who)}.json5",
+                n.node_configs[who],
+                CONNECT=endpoint,
+                USER=user,
+                PASSWORD=password,
+            )
         plain = tmp / "rogue-none.json5"
-        plain.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
-                                     "scouting": {"multicast": {"enabled": False}}}))  # fmt: skip
+        plain.write_text(
+            json.dumps(
+                {
+                    "mode": "client",
+                    "connect": {"endpoints": [endpoint]},
+                    "scouting": {"multicast": {"enabled": False}},
+                }
+            )
+        )
         n.node_configs["rogue-none"] = plain
     proc = _router(tmp / "router.json5", endpoint)
     try:
@@ -176,8 +226,19 @@ def _markers(cam: str, seq: int) -> bytes:
 
 
 def _pose(seq: int) -> bytes:
-    return wire.encode(wire.Pose(BOX, "left", time.time_ns(), seq, np.array([1.0, 2.0, 3.0]),
-                                 np.zeros(3), np.eye(3), np.array([0.0, 0.0, 1.0]), "tracking"))  # fmt: skip
+    return wire.encode(
+        wire.Pose(
+            BOX,
+            "left",
+            time.time_ns(),
+            seq,
+            np.array([1.0, 2.0, 3.0]),
+            np.zeros(3),
+            np.eye(3),
+            np.array([0.0, 0.0, 1.0]),
+            "tracking",
+        )
+    )
 
 
 def _sim(seq: int) -> bytes:

@@ -20,11 +20,28 @@ def _cert(path: Path) -> x509.Certificate:
     return x509.load_pem_x509_certificate(path.read_bytes())
 
 
-def test_cli_issues_v3_device_certificates_for_client_and_server(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+def test_cli_issues_v3_device_certificates_for_client_and_server(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Every device certificate is v3, signed by the CA, with clientAuth + serverAuth and SANs."""
-    rc = main(["certs", "--out", str(tmp_path), "--ca-name", "Lab CA", "--device", "laptop:router",
-               "--device", "phone-cam0:phone", "--san", "laptop=192.168.1.10,lab.local",
-               "--days", "30", "--json"])  # fmt: skip
+    rc = main(
+        [
+            "certs",
+            "--out",
+            str(tmp_path),
+            "--ca-name",
+            "Lab CA",
+            "--device",
+            "laptop:router",
+            "--device",
+            "phone-cam0:phone",
+            "--san",
+            "laptop=192.168.1.10,lab.local",
+            "--days",
+            "30",
+            "--json",
+        ]
+    )
     assert rc == 0
     manifest = json.loads(capsys.readouterr().out)
     assert set(manifest["devices"]) == {"laptop", "phone-cam0"}

@@ -24,8 +24,17 @@ pytestmark = pytest.mark.zenoh
 
 
 def _box(b: str) -> dict[str, str]:
-    return {"BOX": b, "CAM0": "cam0", "CAM1": "cam1", "CAM2": "cam2", "PHONE0": f"{b}-phone0",
-            "PHONE1": f"{b}-phone1", "PHONE2": f"{b}-phone2", "PI": f"{b}-pi", "LAPTOP": f"{b}-laptop"}  # fmt: skip
+    return {
+        "BOX": b,
+        "CAM0": "cam0",
+        "CAM1": "cam1",
+        "CAM2": "cam2",
+        "PHONE0": f"{b}-phone0",
+        "PHONE1": f"{b}-phone1",
+        "PHONE2": f"{b}-phone2",
+        "PI": f"{b}-pi",
+        "LAPTOP": f"{b}-laptop",
+    }
 
 
 def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
@@ -37,8 +46,13 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
     write_dictionary(tmp_path / "users.txt", users)
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    render_classroom("router-usrpwd-acl.json5", boxes, tmp_path / "router.json5", LISTEN=ep,
-                     DICTIONARY=str(tmp_path / "users.txt"))  # fmt: skip
+    render_classroom(
+        "router-usrpwd-acl.json5",
+        boxes,
+        tmp_path / "router.json5",
+        LISTEN=ep,
+        DICTIONARY=str(tmp_path / "users.txt"),
+    )
 
     def join(user: str) -> Any:
         role = "phone" if "phone" in user else user.rsplit("-", 1)[1]
@@ -48,8 +62,17 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
             ZenohSettings(mode="client", connect=(), config_file=f, require_router=True)
         )
 
-    router = subprocess.Popen([sys.executable, "-m", "portcas.cli", "-q", "router", "--zenoh-config",
-                               str(tmp_path / "router.json5")])  # fmt: skip
+    router = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "portcas.cli",
+            "-q",
+            "router",
+            "--zenoh-config",
+            str(tmp_path / "router.json5"),
+        ]
+    )
     sessions: list[Any] = []
     try:
         deadline = time.monotonic() + 10
@@ -71,11 +94,13 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
 
             return on
 
-        subs = [lap_a.declare_subscriber(wire.key_markers("lab-a"), keep(got["a"], wire.Markers)),
-                lap_a.declare_subscriber(wire.key_pose("lab-a"), keep(got["a"], wire.Pose)),
-                lap_b.declare_subscriber(wire.key_markers("lab-b"), keep(got["b"], wire.Markers)),
-                lap_b.declare_subscriber(wire.key_pose("lab-b"), keep(got["b"], wire.Pose)),
-                lap_b.declare_subscriber(wire.key_all("lab-a"), keep(got["b_reads_a"], wire.Markers))]  # fmt: skip
+        subs = [
+            lap_a.declare_subscriber(wire.key_markers("lab-a"), keep(got["a"], wire.Markers)),
+            lap_a.declare_subscriber(wire.key_pose("lab-a"), keep(got["a"], wire.Pose)),
+            lap_b.declare_subscriber(wire.key_markers("lab-b"), keep(got["b"], wire.Markers)),
+            lap_b.declare_subscriber(wire.key_pose("lab-b"), keep(got["b"], wire.Pose)),
+            lap_b.declare_subscriber(wire.key_all("lab-a"), keep(got["b_reads_a"], wire.Markers)),
+        ]
         time.sleep(0.5)
         det = (wire.MarkerDetection("left", np.array([640.0, 360.0]), 50.0),)
         for box in ("lab-a", "lab-b"):
@@ -125,8 +150,14 @@ def test_classroom_config_prefixes_every_id() -> None:
     """Rules, subjects and policies of each box carry the box id, once per box."""
     import zenoh
 
-    text = render_classroom("router-mtls-acl.json5", [_box("b1"), _box("b2"), _box("b3")],
-                            LISTEN="tls/127.0.0.1:1", CA="c", CERT="c", KEY="k")  # fmt: skip
+    text = render_classroom(
+        "router-mtls-acl.json5",
+        [_box("b1"), _box("b2"), _box("b3")],
+        LISTEN="tls/127.0.0.1:1",
+        CA="c",
+        CERT="c",
+        KEY="k",
+    )
     acl = json.loads(zenoh.Config.from_json5(text).get_json("access_control"))
     assert len(acl["subjects"]) == 15 and len(acl["policies"]) == 15
     ids = [r["id"] for r in acl["rules"]]

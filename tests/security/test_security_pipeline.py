@@ -55,20 +55,51 @@ def _configs(tmp: Path) -> tuple[str, dict[str, Path]]:
     ep = f"tls/127.0.0.1:{port}"
     certs, rogue = tmp / "certs", tmp / "rogue"
     phones = [f"phone-{c}" for c in BOX.camera_ids]
-    make_certs(certs, "Lab CA", [DeviceSpec("router", "router"), DeviceSpec("pi", "pi"),
-                                 DeviceSpec("laptop", "laptop"), *(DeviceSpec(p, "phone") for p in phones)], 2)  # fmt: skip
+    make_certs(
+        certs,
+        "Lab CA",
+        [
+            DeviceSpec("router", "router"),
+            DeviceSpec("pi", "pi"),
+            DeviceSpec("laptop", "laptop"),
+            *(DeviceSpec(p, "phone") for p in phones),
+        ],
+        2,
+    )
     make_certs(rogue, "Rogue CA", [DeviceSpec("pi", "pi")], 2)
     cams = dict(zip(("CAM0", "CAM1", "CAM2"), BOX.camera_ids, strict=True))
-    render("router-mtls-acl.json5", tmp / "router.json5", LISTEN=ep, CA=str(certs / "ca.pem"),
-           CERT=str(certs / "router.pem"), KEY=str(certs / "router.key"), BOX=BOX_ID, **cams,
-           PHONE0=phones[0], PHONE1=phones[1], PHONE2=phones[2], PI="pi", LAPTOP="laptop")  # fmt: skip
+    render(
+        "router-mtls-acl.json5",
+        tmp / "router.json5",
+        LISTEN=ep,
+        CA=str(certs / "ca.pem"),
+        CERT=str(certs / "router.pem"),
+        KEY=str(certs / "router.key"),
+        BOX=BOX_ID,
+        **cams,
+        PHONE0=phones[0],
+        PHONE1=phones[1],
+        PHONE2=phones[2],
+        PI="pi",
+        LAPTOP="laptop",
+    )
     files = {"router": tmp / "router.json5"}
-    for who, d, name in [("pi", certs, "pi"), ("laptop", certs, "laptop"), ("rogue", rogue, "pi"),
-                         *((p, certs, p) for p in phones)]:  # fmt: skip
+    for who, d, name in [
+        ("pi", certs, "pi"),
+        ("laptop", certs, "laptop"),
+        ("rogue", rogue, "pi"),
+        *((p, certs, p) for p in phones),
+    ]:
         role = "phone" if who.startswith("phone") else ("pi" if who == "rogue" else who)
         files[who] = tmp / f"{who}.json5"
-        render(f"peer-mtls-{role}.json5", files[who], CONNECT=ep, CA=str(certs / "ca.pem"),
-               CERT=str(d / f"{name}.pem"), KEY=str(d / f"{name}.key"))  # fmt: skip
+        render(
+            f"peer-mtls-{role}.json5",
+            files[who],
+            CONNECT=ep,
+            CA=str(certs / "ca.pem"),
+            CERT=str(d / f"{name}.pem"),
+            KEY=str(d / f"{name}.key"),
+        )
     return ep, files
 
 
@@ -99,8 +130,10 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
         procs.append(
             subprocess.Popen([*CMD, "-q", "triangulator", *sec, "--zenoh-config", str(files["pi"])])
         )
-        filt = subprocess.Popen([*CMD, "filter", *sec, "--zenoh-config", str(files["pi"]),
-                                 "--fetch-timeout-s", "10"], stderr=subprocess.PIPE)  # fmt: skip
+        filt = subprocess.Popen(
+            [*CMD, "filter", *sec, "--zenoh-config", str(files["pi"]), "--fetch-timeout-s", "10"],
+            stderr=subprocess.PIPE,
+        )
         procs.append(filt)
         laptop = _join(files, "laptop")
         phones = {c: _join(files, f"phone-{c}") for c in BOX.camera_ids}
@@ -113,8 +146,9 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
 
             sub = laptop.declare_subscriber(wire.key_pose(BOX_ID), on_pose)
             # the laptop's recorder, under the laptop's identity
-            lap_settings = ZenohSettings(mode="client", connect=(), config_file=files["laptop"],
-                                         require_router=True)  # fmt: skip
+            lap_settings = ZenohSettings(
+                mode="client", connect=(), config_file=files["laptop"], require_router=True
+            )
             stop = threading.Event()
             recording = tmp_path / "secure.mcap"
             rec = threading.Thread(
@@ -136,8 +170,13 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
                 for cam in BOX.cameras:
                     uv = cam.project_box(p_true[None, :])[0]
                     det = (wire.MarkerDetection("left", uv, 60.0, 0.9),)
-                    pubs[cam.id].put(wire.encode(wire.Markers(BOX_ID, cam.id, t_ns, k, cam.width_px,
-                                                              cam.height_px, det, t_ns)))  # fmt: skip
+                    pubs[cam.id].put(
+                        wire.encode(
+                            wire.Markers(
+                                BOX_ID, cam.id, t_ns, k, cam.width_px, cam.height_px, det, t_ns
+                            )
+                        )
+                    )
                 time.sleep(1 / 30)
             time.sleep(0.5)
             stats = {s.service: s for s in query_stats(laptop, BOX_ID, 1.0)}
@@ -171,9 +210,20 @@ def test_service_with_a_foreign_certificate_stops_and_says_why(tmp_path: Path, m
             subprocess.Popen([*CMD, "-q", "router", "--zenoh-config", str(files["router"])])
         )
         _wait_port(ep)
-        rogue = subprocess.run([*CMD, "triangulator", "--mode", mode, "--require-router",
-                                "--zenoh-config", str(files["rogue"])],
-                               capture_output=True, text=True, timeout=30)  # fmt: skip
+        rogue = subprocess.run(
+            [
+                *CMD,
+                "triangulator",
+                "--mode",
+                mode,
+                "--require-router",
+                "--zenoh-config",
+                str(files["rogue"]),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
     assert rogue.returncode == 2
     assert "error:" in rogue.stderr
     assert ("credentials" in rogue.stderr) or ("certificate" in rogue.stderr)

@@ -16,21 +16,63 @@ from services.segmenter.sources import VirtualOptions, VirtualSource
 def test_segmenter_flags_reach_the_settings(tmp_path: Path) -> None:
     """Each flag ends up in SegmenterSettings, SegmenterConfig, VirtualOptions or ZenohSettings."""
     box_file = tmp_path / "box.toml"
-    args = build_parser("segmenter").parse_args([
-        "segmenter", "--camera", "cam2", "--source", "http://127.0.0.1:8080/video", "--box",
-        str(box_file), "--box-id", "trainer7", "--trajectory", "reach:seed=3", "--epoch-ns", "42",
-        "--max-fps", "12.5", "--json-stats", "--centroid", "weighted", "--no-roi",
-        "--min-area-px", "30", "--max-area-px", "9000", "--min-circularity", "0.7",
-        "--noise-dn", "4", "--blur-px", "1.5", "--exposure", "0.6", "--distractor", "left:stripe",
-        "--connect", "tcp/127.0.0.1:7999", "--mode", "client",
-    ])  # fmt: skip
+    args = build_parser("segmenter").parse_args(
+        [
+            "segmenter",
+            "--camera",
+            "cam2",
+            "--source",
+            "http://127.0.0.1:8080/video",
+            "--box",
+            str(box_file),
+            "--box-id",
+            "trainer7",
+            "--trajectory",
+            "reach:seed=3",
+            "--epoch-ns",
+            "42",
+            "--max-fps",
+            "12.5",
+            "--json-stats",
+            "--centroid",
+            "weighted",
+            "--no-roi",
+            "--min-area-px",
+            "30",
+            "--max-area-px",
+            "9000",
+            "--min-circularity",
+            "0.7",
+            "--noise-dn",
+            "4",
+            "--blur-px",
+            "1.5",
+            "--exposure",
+            "0.6",
+            "--distractor",
+            "left:stripe",
+            "--connect",
+            "tcp/127.0.0.1:7999",
+            "--mode",
+            "client",
+        ]
+    )
     s = settings_from(args)
     assert (s.camera_id, s.source, s.box_path, s.box_id) == (
-        "cam2", "http://127.0.0.1:8080/video", box_file, "trainer7")  # fmt: skip
+        "cam2",
+        "http://127.0.0.1:8080/video",
+        box_file,
+        "trainer7",
+    )
     assert (s.trajectory, s.epoch_ns, s.max_fps, s.json_stats) == ("reach:seed=3", 42, 12.5, True)
     c = s.segmenter
     assert (c.centroid, c.use_roi, c.min_area_px, c.max_area_px, c.min_circularity) == (
-        "weighted", False, 30.0, 9000.0, 0.7)  # fmt: skip
+        "weighted",
+        False,
+        30.0,
+        9000.0,
+        0.7,
+    )
     assert s.virtual == VirtualOptions(4.0, 1.5, 0.6, "left:stripe")
     assert s.zenoh.connect == ("tcp/127.0.0.1:7999",) and s.zenoh.mode == "client"
 
@@ -41,8 +83,11 @@ def test_bad_flag_values_are_config_errors() -> None:
     with pytest.raises(ConfigError, match="max-fps"):
         settings_from(p.parse_args(["segmenter", "--camera", "cam0", "--max-fps", "-1"]))
     with pytest.raises(ConfigError, match="min_area_px"):
-        settings_from(p.parse_args(["segmenter", "--camera", "cam0", "--min-area-px", "500",
-                                    "--max-area-px", "100"]))  # fmt: skip
+        settings_from(
+            p.parse_args(
+                ["segmenter", "--camera", "cam0", "--min-area-px", "500", "--max-area-px", "100"]
+            )
+        )
 
 
 def test_virtual_source_draws_the_requested_distractor() -> None:

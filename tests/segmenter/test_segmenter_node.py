@@ -35,8 +35,11 @@ TRAJECTORY_CSV = (
 @contextlib.contextmanager
 def _router() -> Iterator[str]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([*PORTCAS, "router", "--listen", endpoint],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        [*PORTCAS, "router", "--listen", endpoint],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         time.sleep(0.8)
         if proc.poll() is not None:
@@ -70,10 +73,12 @@ def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path)
                 query.reply(wire.key_config_box(box.id), wire.encode(reply))  # type: ignore[attr-defined]
 
             queryable = session.declare_queryable(wire.key_config_box(box.id), serve_box)
-            sub = session.declare_subscriber(wire.key_markers(box.id, "cam0"),
-                                             lambda s: payloads.append(s.payload.to_bytes()))  # fmt: skip
-            settings = SegmenterSettings(camera_id="cam0", source="virtual", trajectory=spec,
-                                         epoch_ns=epoch_ns, zenoh=zs)  # fmt: skip
+            sub = session.declare_subscriber(
+                wire.key_markers(box.id, "cam0"), lambda s: payloads.append(s.payload.to_bytes())
+            )
+            settings = SegmenterSettings(
+                camera_id="cam0", source="virtual", trajectory=spec, epoch_ns=epoch_ns, zenoh=zs
+            )
             node = SegmenterNode(settings)
             stop = threading.Event()
             worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
@@ -118,10 +123,23 @@ def test_sigterm_ends_a_running_segmenter_cleanly(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     box_file = Path(load_box().source)
     proc = subprocess.Popen(
-        [*PORTCAS, "segmenter", "--camera", "cam1", "--source", "virtual", "--box", str(box_file),
-         "--connect", endpoint, "--json-stats"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            *PORTCAS,
+            "segmenter",
+            "--camera",
+            "cam1",
+            "--source",
+            "virtual",
+            "--box",
+            str(box_file),
+            "--connect",
+            endpoint,
+            "--json-stats",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         time.sleep(4.0)
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
@@ -146,10 +164,22 @@ def test_missing_source_on_the_command_line_exits_2_naming_it(tmp_path: Path) ->
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     missing = tmp_path / "no_such_video.mp4"
     out = subprocess.run(
-        [*PORTCAS, "segmenter", "--camera", "cam0", "--source", str(missing), "--box",
-         load_box().source, "--connect", endpoint],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+        [
+            *PORTCAS,
+            "segmenter",
+            "--camera",
+            "cam0",
+            "--source",
+            str(missing),
+            "--box",
+            load_box().source,
+            "--connect",
+            endpoint,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert out.returncode == 2
     assert "no_such_video.mp4" in out.stderr
     assert "Traceback" not in out.stderr

@@ -15,13 +15,28 @@ from services.simulator.scripts import build_script
 
 
 def _portcas(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "portcas.cli", "-q", *args], capture_output=True, text=True,
-                          timeout=120)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "portcas.cli", "-q", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_offline_scripted_run_writes_report_and_prints_json(tmp_path: Path) -> None:
-    r = _portcas("simulator", "--offline", "--script", "cbd_cut", "--scenario", "short_duct", "--seed", "3",
-                 "--report", str(tmp_path / "rep"), "--json")  # fmt: skip
+    r = _portcas(
+        "simulator",
+        "--offline",
+        "--script",
+        "cbd_cut",
+        "--scenario",
+        "short_duct",
+        "--seed",
+        "3",
+        "--report",
+        str(tmp_path / "rep"),
+        "--json",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads(r.stdout)
     assert (summary["scenario"], summary["seed"]) == ("short_duct", 3)
@@ -34,8 +49,20 @@ def test_offline_scripted_run_writes_report_and_prints_json(tmp_path: Path) -> N
 
 
 def test_export_script_writes_the_virtual_box_trajectory(tmp_path: Path) -> None:
-    r = _portcas("simulator", "--export-script", str(tmp_path), "--script", "expert", "--scenario",
-                 "crossing_artery", "--seed", "2", "--script-time-scale", "2", "--json")  # fmt: skip
+    r = _portcas(
+        "simulator",
+        "--export-script",
+        str(tmp_path),
+        "--script",
+        "expert",
+        "--scenario",
+        "crossing_artery",
+        "--seed",
+        "2",
+        "--script-time-scale",
+        "2",
+        "--json",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)
     box = load_box(None)

@@ -47,8 +47,11 @@ def display() -> Iterator[str]:
         pytest.skip("ImageMagick's import not installed (apt-get install imagemagick)")
     n = _free_display()
     screen = f"{GUI_WIDTH_PX}x{GUI_HEIGHT_PX}x24"
-    proc = subprocess.Popen([XVFB, f":{n}", "-screen", "0", screen, "-nolisten", "tcp"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [XVFB, f":{n}", "-screen", "0", screen, "-nolisten", "tcp"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         for _ in range(100):
             if Path(f"/tmp/.X11-unix/X{n}").exists():
@@ -114,10 +117,21 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
     err_path = tmp_path / "stderr.txt"
     with err_path.open("wb") as err:
         proc = subprocess.Popen(
-            [str(PORTCAS), "simulator", "--gui", "--offline", "--script", "expert",
-             "--duration", "8", "--json"],
-            stdout=subprocess.PIPE, stderr=err, env=env,
-        )  # fmt: skip
+            [
+                str(PORTCAS),
+                "simulator",
+                "--gui",
+                "--offline",
+                "--script",
+                "expert",
+                "--duration",
+                "8",
+                "--json",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=err,
+            env=env,
+        )
         try:
             t_start = time.monotonic()
             # The key help goes to stderr once the window is up; give the script a moment to run.
@@ -127,8 +141,12 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
                 time.sleep(0.1)
             time.sleep(3.0)
             shot = tmp_path / "gui.png"
-            subprocess.run([IMPORT, "-display", display, "-window", "root", str(shot)],
-                           check=True, env=env, timeout=20)  # fmt: skip
+            subprocess.run(
+                [IMPORT, "-display", display, "-window", "root", str(shot)],
+                check=True,
+                env=env,
+                timeout=20,
+            )
             # "c" in the window declares the CVS time-out: this early it is premature.
             pressed = _press_key(display, "c")
             time.sleep(1.0)

@@ -33,7 +33,7 @@ def _pose(box_id: str, inst: str, p_mm: np.ndarray, seq: int = 1) -> bytes:
             np.eye(3),
             np.array([0.0, 0.0, -1.0]),
             "tracking",
-        )  # fmt: skip
+        )
     )
 
 
@@ -69,7 +69,7 @@ def test_bad_pose_and_input_messages_are_rejected_without_stopping(sim: Simulato
                     "p_mm": [float("nan"), 0, 0],
                 }
             ),
-        ),  # fmt: skip
+        ),
         (good_key, _pose("box1", "left", [5000.0, 0, 0])),
         (good_key, _pose("box1", "right", [0, 0, 0])),  # body says right, key says left
         (wire.key_pose("box2", "left"), _pose("box2", "left", [0, 0, 0])),
@@ -158,9 +158,22 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
     simp = None
     try:
         time.sleep(0.8)
-        simp = subprocess.Popen([sys.executable, "-m", "portcas.cli", "-q", "simulator", "--connect", endpoint,
-                                 "--duration", "30"], env=env, stderr=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL)  # fmt: skip
+        simp = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "portcas.cli",
+                "-q",
+                "simulator",
+                "--connect",
+                endpoint,
+                "--duration",
+                "30",
+            ],
+            env=env,
+            stderr=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+        )
         conf = zenoh.Config()
         conf.insert_json5("mode", '"peer"')
         conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
@@ -175,8 +188,13 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
             while len(states) < 20 and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert len(states) >= 20
-            r = subprocess.run([sys.executable, "-m", "portcas.cli", "-q", "input", "--connect", endpoint],
-                               input="right tool scissors\n", text=True, timeout=20, env=env)  # fmt: skip
+            r = subprocess.run(
+                [sys.executable, "-m", "portcas.cli", "-q", "input", "--connect", endpoint],
+                input="right tool scissors\n",
+                text=True,
+                timeout=20,
+                env=env,
+            )
             assert r.returncode == 0
             deadline = time.monotonic() + 5
             while states[-1].tools["right"].tool != "scissors" and time.monotonic() < deadline:
@@ -205,8 +223,17 @@ def test_pose_clock_follows_capture_time_and_waits_for_the_next_loop(sim: Simula
 
     def feed(t_s: float) -> None:
         for inst in ("left", "right"):
-            msg = wire.Pose("box1", inst, epoch + int(t_s * 1e9), 1, np.zeros(3), np.zeros(3), np.eye(3),
-                            np.array([0.0, 0.0, -1.0]), "tracking")  # fmt: skip
+            msg = wire.Pose(
+                "box1",
+                inst,
+                epoch + int(t_s * 1e9),
+                1,
+                np.zeros(3),
+                np.zeros(3),
+                np.eye(3),
+                np.array([0.0, 0.0, -1.0]),
+                "tracking",
+            )
             node.on_payload(wire.key_pose("box1", inst), wire.encode(msg))
 
     feed(25.0)

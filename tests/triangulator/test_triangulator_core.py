@@ -138,9 +138,11 @@ def test_five_cameras_with_two_outliers_keep_the_three_good_ones() -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(
-    x=st.floats(-60, 60), y=st.floats(-60, 60), z=st.floats(0, 80),
+    x=st.floats(-60, 60),
+    y=st.floats(-60, 60),
+    z=st.floats(0, 80),
     method=st.sampled_from(["lsq", "paper"]),
-)  # fmt: skip
+)
 def test_project_then_triangulate_round_trips(x: float, y: float, z: float, method: str) -> None:
     """Any workspace point projected into the three cameras triangulates back to itself."""
     P = np.array([[x, y, z]])
@@ -209,11 +211,17 @@ def test_condition_number_optimum_is_orthogonal_rays() -> None:
 @pytest.mark.parametrize(
     ("theta", "phi", "expected"),
     [
-        (54.8, 60, 1.667), (54.8, 120, 1.001), (54.8, 150, 1.500),
-        (80, 60, 1.429), (80, 120, 1.372), (80, 150, 2.265),
-        (85, 60, 1.418), (85, 120, 1.404), (85, 150, 2.400),
+        (54.8, 60, 1.667),
+        (54.8, 120, 1.001),
+        (54.8, 150, 1.500),
+        (80, 60, 1.429),
+        (80, 120, 1.372),
+        (80, 150, 2.265),
+        (85, 60, 1.418),
+        (85, 120, 1.404),
+        (85, 150, 2.400),
     ],
-)  # fmt: skip
+)
 def test_condition_number_matches_the_research_table(
     theta: float, phi: float, expected: float
 ) -> None:

@@ -31,18 +31,30 @@ def _make(method: str = "lsq") -> tuple[TriangulatorNode, list[wire.Raw], Node, 
     out: list[wire.Raw] = []
     node = Node("triangulator", BOX.id, ZenohSettings())  # counts without opening a session
     clock = FakeClock()
-    tri = TriangulatorNode(BOX, TriangulatorConfig(method=method), node,
-                           lambda inst, raw: out.append(raw), clock)  # fmt: skip
+    tri = TriangulatorNode(
+        BOX, TriangulatorConfig(method=method), node, lambda inst, raw: out.append(raw), clock
+    )
     return tri, out, node, clock
 
 
-def _markers(cam: str, dets: dict[str, np.ndarray], t_ns: int, seq: int = 0,
-             width: int = 1280, height: int = 720) -> bytes:  # fmt: skip
+def _markers(
+    cam: str,
+    dets: dict[str, np.ndarray],
+    t_ns: int,
+    seq: int = 0,
+    width: int = 1280,
+    height: int = 720,
+) -> bytes:
     msg = wire.Markers(
-        box=BOX.id, cam=cam, t_ns=t_ns, seq=seq, width_px=width, height_px=height,
+        box=BOX.id,
+        cam=cam,
+        t_ns=t_ns,
+        seq=seq,
+        width_px=width,
+        height_px=height,
         detections=tuple(wire.MarkerDetection(i, uv, 50.0) for i, uv in dets.items()),
         t_pub_ns=t_ns + 2 * MS,
-    )  # fmt: skip
+    )
     return wire.encode(msg)
 
 
@@ -166,9 +178,24 @@ def test_every_cli_flag_reaches_the_config() -> None:
     """portcas triangulator flags map onto TriangulatorConfig; bad values are ConfigErrors."""
     p = argparse.ArgumentParser()
     configure(p)
-    args = p.parse_args(["--box", "b.toml", "--box-id", "trainer2", "--method", "paper",
-                         "--window-ms", "12", "--outlier-px", "3.5", "--sigma-px", "0.5",
-                         "--camera-timeout-s", "2"])  # fmt: skip
+    args = p.parse_args(
+        [
+            "--box",
+            "b.toml",
+            "--box-id",
+            "trainer2",
+            "--method",
+            "paper",
+            "--window-ms",
+            "12",
+            "--outlier-px",
+            "3.5",
+            "--sigma-px",
+            "0.5",
+            "--camera-timeout-s",
+            "2",
+        ]
+    )
     cfg = config_from_args(args)
     assert str(cfg.box_path) == "b.toml" and cfg.box_id == "trainer2" and cfg.method == "paper"
     assert cfg.window_ms == 12 and cfg.outlier_px == 3.5 and cfg.sigma_px == 0.5

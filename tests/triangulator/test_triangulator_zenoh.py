@@ -55,8 +55,16 @@ def test_markers_from_three_cameras_come_back_as_raw_and_box_is_served(router: s
                 t_ns = time.time_ns()
                 for cam in BOX.cameras:
                     uv = cam.project_box(p_true[None, :])[0]
-                    msg = wire.Markers(BOX.id, cam.id, t_ns, seq, cam.width_px, cam.height_px,
-                                       (wire.MarkerDetection("left", uv, 40.0),), time.time_ns())  # fmt: skip
+                    msg = wire.Markers(
+                        BOX.id,
+                        cam.id,
+                        t_ns,
+                        seq,
+                        cam.width_px,
+                        cam.height_px,
+                        (wire.MarkerDetection("left", uv, 40.0),),
+                        time.time_ns(),
+                    )
                     pubs[cam.id].put(wire.encode(msg))
                 seq += 1
                 time.sleep(0.1)
@@ -77,8 +85,9 @@ def test_triangulator_command_stops_cleanly_on_sigterm(router: str) -> None:
     """`portcas triangulator` exits 0 within 2 s of SIGTERM."""
     p = subprocess.Popen(
         [sys.executable, "-m", "portcas.cli", "triangulator", "--connect", router],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         time.sleep(1.5)
         assert p.poll() is None, p.stderr.read().decode() if p.stderr else ""

@@ -25,21 +25,37 @@ def test_virtualbox_publishes_truth_on_the_frame_clock() -> None:
     """Truth messages match circle.tips_at((t_ns - epoch) / 1e9) and arrive at ~30 Hz."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     epoch_ns = 1_000_000_000
-    router = subprocess.Popen([*PORTCAS, "router", "--listen", endpoint],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    router = subprocess.Popen(
+        [*PORTCAS, "router", "--listen", endpoint],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     node = None
     got: list[bytes] = []
     try:
         time.sleep(0.8)
         node = subprocess.Popen(
-            [*PORTCAS, "virtualbox", "--connect", endpoint, "--trajectory", "circle",
-             "--epoch-ns", str(epoch_ns), "--rate-hz", "30"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
+            [
+                *PORTCAS,
+                "virtualbox",
+                "--connect",
+                endpoint,
+                "--trajectory",
+                "circle",
+                "--epoch-ns",
+                str(epoch_ns),
+                "--rate-hz",
+                "30",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         session = open_session(ZenohSettings(connect=(endpoint,)))
         try:
-            sub = session.declare_subscriber(wire.key_truth("box1"),
-                                             lambda s: got.append(s.payload.to_bytes()))  # fmt: skip
+            sub = session.declare_subscriber(
+                wire.key_truth("box1"), lambda s: got.append(s.payload.to_bytes())
+            )
             time.sleep(3.0)
             sub.undeclare()
         finally:
