@@ -42,8 +42,8 @@ def observe(
     distractor_cam: str | None = None,
 ) -> FloatArray:
     """(C, N, 2) segmented centroids of ``inst`` at each point, rendered through ``truth_box``."""
+    from libs.virtualscene.render import VirtualCamera, parse_distractor
     from services.segmenter.core import Segmenter, SegmenterConfig
-    from services.virtualbox.render import VirtualCamera, parse_distractor
 
     uv = np.full((len(truth_box.cameras), len(points_mm), 2), np.nan)
     others = [i.name for i in truth_box.instruments if i.name != inst]
@@ -113,9 +113,9 @@ def plot_fig9(est_mm: FloatArray, truth_mm: FloatArray, title: str, path: Path) 
 
 
 def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any]:
+    from libs.virtualscene.build_errors import perturb_box
     from portcas.box import load_box
-    from services.triangulator.core import triangulate
-    from services.virtualbox.build_errors import perturb_box
+    from portcas.triangulation import triangulate
 
     box = load_box()
     pts = grid_points_mm()

@@ -27,12 +27,12 @@ log = logging.getLogger("portcas.bench")
 def _extrinsics(
     seeds: list[int], out_dir: Path | None, principal_point_px: float = 0.0
 ) -> dict[str, Any]:
+    from libs.virtualscene.build_errors import perturb_box
     from portcas.box import load_box
     from services.calibration.check import grid_check, plot_fig9
     from services.calibration.extrinsics import calibrate_extrinsics, rotation_angle_deg
     from services.calibration.geometry import grid_points
     from services.calibration.synthetic import observe_points
-    from services.virtualbox.build_errors import perturb_box
 
     nominal = load_box()
     before, after, check_b, check_a, rot, pos, solve_s = [], [], [], [], [], [], []
@@ -82,9 +82,9 @@ def rendered_observations(truth: Any, points_mm: np.ndarray, seed: int = 0) -> A
     a frame (noise, blur, shafts) and the segmenter finds the marker. The first instrument is placed
     on each point; a camera whose view of it is blocked (its own shaft) sees the next instrument
     placed on the same point, as a trainee would use the other grasper there."""
+    from libs.virtualscene.render import VirtualCamera
     from services.calibration.extrinsics import PointObservations
     from services.segmenter.core import Segmenter, SegmenterConfig
-    from services.virtualbox.render import VirtualCamera
 
     park_mm = truth.workspace.max_mm * [0.8, -0.8, 0.9]
     uv = np.full((len(truth.cameras), len(points_mm), 2), np.nan)
@@ -110,11 +110,11 @@ def rendered_observations(truth: Any, points_mm: np.ndarray, seed: int = 0) -> A
 
 def _rendered(seeds: list[int]) -> dict[str, Any]:
     """The same as ``_extrinsics`` but observed through rendered frames and the real segmenter."""
+    from libs.virtualscene.build_errors import perturb_box
     from portcas.box import load_box
     from services.calibration.check import grid_check
     from services.calibration.extrinsics import calibrate_extrinsics
     from services.calibration.geometry import grid_points
-    from services.virtualbox.build_errors import perturb_box
 
     nominal = load_box()
     before, after, check_b, check_a = [], [], [], []

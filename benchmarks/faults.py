@@ -1,6 +1,6 @@
 """``portcas bench faults``: recovery times and losses of the five-device pipeline under faults.
 
-Builds the namespace lab of ``deploy.pipelinelab`` (laptop, Pi, three phones, each service run
+Builds the namespace lab of ``lab.pipelinelab`` (laptop, Pi, three phones, each service run
 with its installed unit's command line under a ``Restart=always`` supervisor) and measures:
 
 - ``kill``: ``kill -9`` of each service; recovery = kill until every instrument is again
@@ -49,8 +49,8 @@ LINK_FAULTS: dict[str, tuple[dict[str, Any], float]] = {
 
 
 def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
-    from deploy.netlab import unavailable_reason
-    from deploy.pipelinelab import build
+    from lab.netlab import unavailable_reason
+    from lab.pipelinelab import build
 
     reason = unavailable_reason()
     if reason is not None:

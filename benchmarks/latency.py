@@ -22,8 +22,8 @@ log = logging.getLogger("portcas.bench.latency")
 
 
 def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> dict[str, Any]:
+    from apps.launch import start_tracking
     from portcas.box import load_box
-    from portcas.commands.launch import start_tracking
     from portcas.session import ZenohSettings, session_scope
 
     if quick:

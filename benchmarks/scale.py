@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from portcas.commands.launch import free_port
+from portcas.session import free_port
 
 log = logging.getLogger("portcas.bench.scale")
 
@@ -217,7 +217,7 @@ def _tls_configs(tmp: Path, endpoint: str) -> tuple[Path, Path]:
 def _router(endpoint: str, config: Path | None = None) -> Any:
     port = int(endpoint.rsplit(":", 1)[1])
     args = ["--listen", endpoint] if config is None else ["--zenoh-config", str(config)]
-    proc = subprocess.Popen([sys.executable, "-m", "portcas.cli", "-q", "router", *args])
+    proc = subprocess.Popen([sys.executable, "-m", "apps.cli", "-q", "router", *args])
     try:
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from portcas.commands.launch import free_port
+from portcas.session import free_port
 
 log = logging.getLogger("portcas.bench.sim")
 
@@ -170,7 +170,7 @@ def _state_hz(window_s: float) -> float:
             [
                 sys.executable,
                 "-m",
-                "portcas.cli",
+                "apps.cli",
                 "-q",
                 "simulator",
                 "--connect",

@@ -30,7 +30,7 @@ def _rate(fn: Callable[[], object], seconds: float, per_call: int = 1) -> float:
 
 def run(seconds: float = 2.0) -> dict[str, Any]:
     from portcas.box import load_box
-    from services.triangulator.core import triangulate
+    from portcas.triangulation import triangulate
 
     cams = load_box().cameras
     rng = np.random.default_rng(0)

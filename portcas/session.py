@@ -461,3 +461,10 @@ def fetch_box(session: Any, box_id: str, timeout_s: float = 5.0) -> Any:
         f"no box file for box {box_id!r} on {wire.key_config_box(box_id)} ({last}); start the "
         "triangulator (it serves the box file) or pass --box FILE"
     )
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for local routers in tests and benchmarks)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from portcas.commands.launch import free_port
+from portcas.session import free_port
 
 
 @pytest.fixture

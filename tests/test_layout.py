@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from portcas.cli import main
+from apps.cli import main
 from portcas.commands.layout import SCENARIOS
 
 

@@ -81,7 +81,7 @@ def write_map(
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from services.triangulator.core import condition_number_grid
+    from portcas.triangulation import condition_number_grid
 
     theta = np.linspace(0.0, 90.0, 361)
     phi = np.linspace(0.0, 180.0, 721)
@@ -142,7 +142,7 @@ def write_map(
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.triangulator.core import condition_number, optimal_layout
+    from portcas.triangulation import condition_number, optimal_layout
 
     _check(args)
     cond = condition_number(args.theta, args.phi)

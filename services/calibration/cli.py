@@ -381,7 +381,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
             raise ConfigError(f"--source virtual renders pinhole cameras; {args.camera} is not one")
         model = cam.model
         if args.virtual_principal_point_px > 0:
-            from services.virtualbox.build_errors import shift_principal_point
+            from libs.virtualscene.build_errors import shift_principal_point
 
             rng = np.random.default_rng(args.seed)
             a = rng.uniform(0, 2 * np.pi)
@@ -532,11 +532,11 @@ def _observe_live(args: argparse.Namespace, box: Any, ids: tuple[str, ...], pts:
 def _run_extrinsics(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from libs.virtualscene.build_errors import perturb_box
     from portcas.box import load_box, write_box
     from services.calibration.check import format_tables
     from services.calibration.extrinsics import calibrate_extrinsics
     from services.calibration.observations import load_points, parse_heights, write_observations
-    from services.virtualbox.build_errors import perturb_box
 
     box = load_box(args.box)
     ids, pts = load_points(args.points, parse_heights(args.heights))
@@ -644,8 +644,8 @@ def _run_check(args: argparse.Namespace) -> int:
 
 
 def _run_as_built(args: argparse.Namespace) -> int:
+    from libs.virtualscene.build_errors import perturb_box
     from portcas.box import load_box, write_box
-    from services.virtualbox.build_errors import perturb_box
 
     box = perturb_box(
         load_box(args.box),

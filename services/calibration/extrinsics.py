@@ -228,7 +228,7 @@ def _initial_pose(cam: Camera, pts: FloatArray, uv: FloatArray, f_scale_px: floa
 
 
 def _rotvec_matrix(w: FloatArray) -> FloatArray:
-    from services.virtualbox.build_errors import axis_angle_matrix
+    from libs.virtualscene.build_errors import axis_angle_matrix
 
     return axis_angle_matrix(w, float(np.linalg.norm(w)))
 

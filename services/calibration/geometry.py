@@ -56,7 +56,7 @@ def project_points(box: Box, points_mm: FloatArray) -> FloatArray:
 
 def triangulate_box(box: Box, uv_px: FloatArray, method: str = "lsq") -> FloatArray:
     """``(C, N, 2)`` observations -> ``(N, 3)`` mm through ``box``, as the triangulator does it."""
-    from services.triangulator.core import triangulate
+    from portcas.triangulation import triangulate
 
     uv = np.asarray(uv_px, dtype=np.float64)
     if uv.ndim != 3 or uv.shape[0] != len(box.cameras) or uv.shape[2] != 2:

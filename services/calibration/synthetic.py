@@ -35,7 +35,7 @@ class BoardPose:
 
 
 def _rot(axis: FloatArray, angle: float) -> FloatArray:
-    from services.virtualbox.build_errors import axis_angle_matrix
+    from libs.virtualscene.build_errors import axis_angle_matrix
 
     return axis_angle_matrix(axis, angle)
 

@@ -210,7 +210,7 @@ class LiveSource(FrameSource):
 
 @dataclass(frozen=True)
 class VirtualOptions:
-    """Rendering options of the virtual camera (see ``services.virtualbox.render``).
+    """Rendering options of the virtual camera (see ``libs.virtualscene.render``).
 
     ``distractor`` is ``""`` or ``INST[:disc|stripe]``: a static blob of that instrument's colour.
     """
@@ -240,8 +240,8 @@ class VirtualSource(FrameSource):
         realtime: bool = True,
         options: VirtualOptions | None = None,
     ) -> None:
-        from services.virtualbox.render import VirtualCamera, parse_distractor
-        from services.virtualbox.trajectory import parse_trajectory
+        from libs.virtualscene.render import VirtualCamera, parse_distractor
+        from libs.virtualscene.trajectory import parse_trajectory
 
         opts = options or VirtualOptions()
 

@@ -32,7 +32,7 @@ from portcas import wire
 from portcas.box import Box, dump_box, load_box
 from portcas.errors import ConfigError, WireFormatError
 from portcas.session import Node, ZenohSettings
-from services.triangulator.core import METHODS, triangulate
+from portcas.triangulation import METHODS, triangulate
 from services.triangulator.grouping import Group, Grouper
 
 log = logging.getLogger("portcas.triangulator")

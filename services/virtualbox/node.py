@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
+from libs.virtualscene.trajectory import Trajectory, parse_trajectory
 from portcas import wire
 from portcas.box import Box, load_box
 from portcas.errors import ConfigError
 from portcas.session import Node, ZenohSettings
-from services.virtualbox.trajectory import Trajectory, parse_trajectory
 
 log = logging.getLogger("portcas.virtualbox")
 

@@ -9,14 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
+from apps.cli import main
+from libs.virtualscene.build_errors import perturb_box
 from portcas.box import load_box, write_box
 from portcas.camera import PinholeModel, load_ocamcalib
-from portcas.cli import main
 from services.calibration.geometry import grid_points
 from services.calibration.intrinsics import BoardSpec
 from services.calibration.observations import write_observations
 from services.calibration.synthetic import observe_points, synthetic_views
-from services.virtualbox.build_errors import perturb_box
 
 
 @pytest.fixture

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from libs.virtualscene.build_errors import perturb_box
 from portcas.box import load_box, write_box
 from portcas.camera import Camera
 from portcas.errors import CalibrationError
@@ -19,7 +20,6 @@ from services.calibration.geometry import grid_points
 from services.calibration.intrinsics import fit_scaramuzza
 from services.calibration.observations import load_points, read_observations, write_observations
 from services.calibration.synthetic import observe_points
-from services.virtualbox.build_errors import perturb_box
 
 NOMINAL = load_box()
 

@@ -12,11 +12,11 @@ import time
 import numpy as np
 import pytest
 
+from libs.virtualscene.build_errors import perturb_box
 from portcas import wire
 from portcas.box import load_box, write_box
 from portcas.session import ZenohSettings, session_scope
 from services.calibration.geometry import grid_points, project_points
-from services.virtualbox.build_errors import perturb_box
 
 pytestmark = pytest.mark.zenoh
 
@@ -41,7 +41,7 @@ def test_live_extrinsics_records_each_prompted_point_and_writes_the_box(
         [
             sys.executable,
             "-m",
-            "portcas.cli",
+            "apps.cli",
             "calibrate",
             "extrinsics",
             "--box",
@@ -135,7 +135,7 @@ def test_sigterm_while_waiting_for_a_point_exits_cleanly_without_writing(
         [
             sys.executable,
             "-m",
-            "portcas.cli",
+            "apps.cli",
             "calibrate",
             "extrinsics",
             "--box",

@@ -23,8 +23,8 @@ def test_segmenter_extra_does_not_pull_pybullet() -> None:
 def test_segmenter_node_imports_without_the_simulator() -> None:
     """Starting the segmenter never imports pybullet (the CLI imports lazily)."""
     code = (
-        "import sys, services.segmenter.node, services.segmenter.cli, portcas.cli;"
-        "portcas.cli.build_parser('segmenter');"
+        "import sys, services.segmenter.node, services.segmenter.cli, apps.cli;"
+        "apps.cli.build_parser('segmenter');"
         "assert 'pybullet' not in sys.modules, 'pybullet imported';"
         "assert 'filterpy' not in sys.modules, 'filterpy imported'"
     )

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from portcas import wire
-from portcas.commands.launch import free_port
 from portcas.errors import ConfigError
 from portcas.session import (
     Node,
@@ -20,6 +19,7 @@ from portcas.session import (
     alive_tokens,
     build_config,
     fetch_box,
+    free_port,
     query_stats,
     session_scope,
 )
@@ -100,7 +100,7 @@ def test_fetch_box_reads_the_config_queryable(router: str) -> None:
 def test_router_command_stops_cleanly_on_sigterm() -> None:
     """`portcas router` exits 0 within 2 s of SIGTERM."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    p = subprocess.Popen([sys.executable, "-m", "portcas.cli", "router", "--listen", endpoint])
+    p = subprocess.Popen([sys.executable, "-m", "apps.cli", "router", "--listen", endpoint])
     try:
         time.sleep(1.0)
         assert p.poll() is None
@@ -113,11 +113,11 @@ def test_router_command_stops_cleanly_on_sigterm() -> None:
 
 def test_every_command_has_help() -> None:
     """`portcas <cmd> --help` exits 0 for every registered command whose extra is installed."""
-    from portcas.cli import COMMANDS
+    from apps.cli import COMMANDS
 
     for name in COMMANDS:
         r = subprocess.run(
-            [sys.executable, "-m", "portcas.cli", name, "--help"],
+            [sys.executable, "-m", "apps.cli", name, "--help"],
             capture_output=True,
             text=True,
             timeout=60,

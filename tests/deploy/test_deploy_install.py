@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from apps.cli import main as portcas_main
 from deploy.install import InstallOptions, plan, unit_names
 from deploy.units import expand_exec, parse_env_file, parse_timespan_s, service_command
-from portcas.cli import main as portcas_main
 from portcas.errors import ConfigError
 
 PORTCAS = Path(sys.executable).parent / "portcas"

@@ -98,7 +98,7 @@ def test_box_is_fetched_from_config_box_or_defaults_with_a_warning(
 def test_filter_command_stops_cleanly_on_sigterm(router: str) -> None:
     """`portcas filter --box default` exits 0 within 2 s of SIGTERM."""
     p = subprocess.Popen(
-        [sys.executable, "-m", "portcas.cli", "filter", "--box", "default", "--connect", router],
+        [sys.executable, "-m", "apps.cli", "filter", "--box", "default", "--connect", router],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )

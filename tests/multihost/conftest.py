@@ -1,4 +1,4 @@
-"""Fixtures for the multi-host tests: PortCAS devices as Linux namespaces (see deploy/netlab.py)."""
+"""Fixtures for the multi-host tests: PortCAS devices as Linux namespaces (see lab/netlab.py)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy.netlab import unavailable_reason
-from deploy.pipelinelab import PipelineLab, build
+from lab.netlab import unavailable_reason
+from lab.pipelinelab import PipelineLab, build
 
 
 def require_lab() -> None:

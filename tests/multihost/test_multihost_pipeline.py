@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.pipelinelab import PHONES, RELAYED_PHONE, PipelineLab
+from lab.pipelinelab import PHONES, RELAYED_PHONE, PipelineLab
 
 pytestmark = [pytest.mark.multihost, pytest.mark.slow]
 

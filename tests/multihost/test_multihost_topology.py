@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from deploy import netlab
-from deploy.netlab import Lab
-from deploy.pipelinelab import build
+from lab.netlab import Lab
+from lab.pipelinelab import build
 
 pytestmark = [pytest.mark.multihost]
 
@@ -80,7 +80,7 @@ def test_devices_find_each_other_through_the_router_and_by_scouting(tmp_path: Pa
             procs = [
                 lab.spawn(
                     h,
-                    [PY, "-m", "deploy.probe", "--out", str(o), "--name", f"{how}-{h}", *zargs],
+                    [PY, "-m", "lab.probe", "--out", str(o), "--name", f"{how}-{h}", *zargs],
                     f"probe-{how}",
                 )
                 for h, o in outs.items()

@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from apps.launch import start_tracking
 from portcas import wire
 from portcas.box import load_box
-from portcas.commands.launch import start_tracking
 from portcas.session import ZenohSettings, alive_tokens, query_stats, session_scope
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]

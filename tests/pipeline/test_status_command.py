@@ -22,7 +22,7 @@ def _status(router: str, *extra: str) -> dict:  # type: ignore[type-arg]
         [
             sys.executable,
             "-m",
-            "portcas.cli",
+            "apps.cli",
             "-q",
             "status",
             "--json",

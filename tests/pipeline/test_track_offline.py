@@ -10,9 +10,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from libs.virtualscene.render import VirtualCamera
+from libs.virtualscene.trajectory import parse_trajectory
 from portcas.box import load_box
-from services.virtualbox.render import VirtualCamera
-from services.virtualbox.trajectory import parse_trajectory
 
 
 def test_track_image_folders_to_csv(tmp_path: Path) -> None:
@@ -33,7 +33,7 @@ def test_track_image_folders_to_csv(tmp_path: Path) -> None:
     cmd = [
         sys.executable,
         "-m",
-        "portcas.cli",
+        "apps.cli",
         "track",
         "--out",
         str(out),
@@ -58,7 +58,7 @@ def test_track_rejects_a_single_camera(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "portcas.cli",
+            "apps.cli",
             "track",
             "--out",
             str(tmp_path / "x.csv"),

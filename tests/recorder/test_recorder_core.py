@@ -185,7 +185,7 @@ def test_bad_settings_are_refused() -> None:
 
 def test_record_and_replay_flags_reach_their_configs(tmp_path: Path) -> None:
     """Every record / replay flag lands in RecordConfig / ReplayConfig; bad values are refused."""
-    from portcas.cli import build_parser
+    from apps.cli import build_parser
     from services.recorder.record_cli import config_from_args
 
     args = build_parser("record").parse_args(

@@ -18,15 +18,14 @@ import numpy as np
 import pytest
 
 from portcas import wire
-from portcas.commands.launch import free_port
-from portcas.session import ZenohSettings, open_session
+from portcas.session import ZenohSettings, free_port, open_session
 from services.recorder.core import read_recording
 from services.recorder.node import RecordConfig, ReplayConfig, record, replay
 
 pytestmark = pytest.mark.zenoh
 
 BOX = "rec2"
-PORTCAS = [sys.executable, "-m", "portcas.cli"]
+PORTCAS = [sys.executable, "-m", "apps.cli"]
 
 
 @pytest.fixture(scope="module")

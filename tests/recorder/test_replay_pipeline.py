@@ -30,8 +30,7 @@ import pytest
 
 from portcas import wire
 from portcas.box import load_box
-from portcas.commands.launch import free_port
-from portcas.session import Node, ZenohSettings
+from portcas.session import Node, ZenohSettings, free_port
 from services.recorder.core import McapRecorder, read_recording
 from services.recorder.node import RecordConfig, ReplayConfig, record, replay
 
@@ -242,7 +241,7 @@ def test_replay_over_zenoh_retracks_to_the_same_poses(
     path, poses, _ = session
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    cmd = [sys.executable, "-m", "portcas.cli", "-q"]
+    cmd = [sys.executable, "-m", "apps.cli", "-q"]
     procs = [subprocess.Popen([*cmd, "router", "--listen", ep])]
     try:
         deadline = time.monotonic() + 10
@@ -301,7 +300,7 @@ def test_portcas_replay_rescore_reproduces_the_recorded_score(
     """`portcas replay FILE --rescore --seed 1 --json`: every frame's score matches, exit 0."""
     import json
 
-    from portcas.cli import main
+    from apps.cli import main
 
     path, _, states = session
     rc = main(["replay", str(path), "--rescore", "--scenario", "normal", "--seed", "1", "--json"])

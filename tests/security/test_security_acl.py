@@ -25,9 +25,8 @@ import pytest
 from deploy.security import new_password, render, write_dictionary
 from portcas import wire
 from portcas.commands.certs import DeviceSpec, make_certs
-from portcas.commands.launch import free_port
 from portcas.errors import ConfigError, WireFormatError
-from portcas.session import ZenohSettings, open_session
+from portcas.session import ZenohSettings, free_port, open_session
 
 pytestmark = pytest.mark.zenoh
 
@@ -69,7 +68,7 @@ class Net:
 
 def _router(config: Path, endpoint: str) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "portcas.cli", "-q", "router", "--zenoh-config", str(config)],
+        [sys.executable, "-m", "apps.cli", "-q", "router", "--zenoh-config", str(config)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )

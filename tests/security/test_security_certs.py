@@ -10,8 +10,8 @@ import pytest
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from apps.cli import main
 from deploy.security import TEMPLATES, placeholders, render, write_dictionary
-from portcas.cli import main
 from portcas.commands.certs import DeviceSpec, make_certs, parse_device
 from portcas.errors import ConfigError
 

@@ -16,9 +16,8 @@ import pytest
 
 from deploy.security import new_password, render, render_classroom, write_dictionary
 from portcas import wire
-from portcas.commands.launch import free_port
 from portcas.errors import ConfigError, WireFormatError
-from portcas.session import ZenohSettings, open_session
+from portcas.session import ZenohSettings, free_port, open_session
 
 pytestmark = pytest.mark.zenoh
 
@@ -66,7 +65,7 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "portcas.cli",
+            "apps.cli",
             "-q",
             "router",
             "--zenoh-config",

@@ -20,9 +20,15 @@ from deploy.security import render
 from portcas import wire
 from portcas.box import load_box
 from portcas.commands.certs import DeviceSpec, make_certs
-from portcas.commands.launch import free_port
 from portcas.errors import WireFormatError
-from portcas.session import ZenohSettings, alive_tokens, fetch_box, open_session, query_stats
+from portcas.session import (
+    ZenohSettings,
+    alive_tokens,
+    fetch_box,
+    free_port,
+    open_session,
+    query_stats,
+)
 from services.recorder.core import read_recording
 from services.recorder.node import RecordConfig, record
 
@@ -30,7 +36,7 @@ pytestmark = pytest.mark.zenoh
 
 BOX = load_box(None)
 BOX_ID = BOX.id
-CMD = [sys.executable, "-m", "portcas.cli"]
+CMD = [sys.executable, "-m", "apps.cli"]
 
 
 @contextlib.contextmanager

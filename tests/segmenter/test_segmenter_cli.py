@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from apps.cli import build_parser
 from portcas.box import load_box
-from portcas.cli import build_parser
 from portcas.errors import ConfigError, SourceError
 from services.segmenter.cli import settings_from
 from services.segmenter.sources import VirtualOptions, VirtualSource

@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from libs.virtualscene.render import Distractor, VirtualCamera
+from libs.virtualscene.trajectory import parse_trajectory
 from portcas.box import Box, Instrument, load_box
 from services.segmenter.core import ColourRange, Segmenter, SegmenterConfig, hsv_mask
-from services.virtualbox.render import Distractor, VirtualCamera
-from services.virtualbox.trajectory import parse_trajectory
 
 
 @pytest.fixture(scope="module")

@@ -15,14 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from libs.virtualscene.trajectory import parse_trajectory
 from portcas import wire
 from portcas.box import dump_box, load_box
-from portcas.commands.launch import free_port
-from portcas.session import ZenohSettings, open_session
+from portcas.session import ZenohSettings, free_port, open_session
 from services.segmenter.node import SegmenterNode, SegmenterSettings
-from services.virtualbox.trajectory import parse_trajectory
 
-PORTCAS = [sys.executable, "-m", "portcas.cli"]
+PORTCAS = [sys.executable, "-m", "apps.cli"]
 
 # Both tips move back and forth in their own half of the box: cam0 sees them unoccluded.
 TRAJECTORY_CSV = (

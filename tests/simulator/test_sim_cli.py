@@ -16,7 +16,7 @@ from services.simulator.scripts import build_script
 
 def _portcas(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "portcas.cli", "-q", *args],
+        [sys.executable, "-m", "apps.cli", "-q", *args],
         capture_output=True,
         text=True,
         timeout=120,

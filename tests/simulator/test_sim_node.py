@@ -14,7 +14,7 @@ import pytest
 
 from portcas import wire
 from portcas.box import Box
-from portcas.commands.launch import free_port
+from portcas.session import free_port
 from services.simulator.input_cli import InputState
 from services.simulator.node import SimulatorNode
 from services.simulator.scripts import patient_to_box
@@ -153,7 +153,7 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     router = subprocess.Popen(
-        [sys.executable, "-m", "portcas.cli", "router", "--listen", endpoint], env=env
+        [sys.executable, "-m", "apps.cli", "router", "--listen", endpoint], env=env
     )
     simp = None
     try:
@@ -162,7 +162,7 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
             [
                 sys.executable,
                 "-m",
-                "portcas.cli",
+                "apps.cli",
                 "-q",
                 "simulator",
                 "--connect",
@@ -189,7 +189,7 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
                 time.sleep(0.05)
             assert len(states) >= 20
             r = subprocess.run(
-                [sys.executable, "-m", "portcas.cli", "-q", "input", "--connect", endpoint],
+                [sys.executable, "-m", "apps.cli", "-q", "input", "--connect", endpoint],
                 input="right tool scissors\n",
                 text=True,
                 timeout=20,

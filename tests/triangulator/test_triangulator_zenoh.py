@@ -84,7 +84,7 @@ def test_markers_from_three_cameras_come_back_as_raw_and_box_is_served(router: s
 def test_triangulator_command_stops_cleanly_on_sigterm(router: str) -> None:
     """`portcas triangulator` exits 0 within 2 s of SIGTERM."""
     p = subprocess.Popen(
-        [sys.executable, "-m", "portcas.cli", "triangulator", "--connect", router],
+        [sys.executable, "-m", "apps.cli", "triangulator", "--connect", router],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )

@@ -11,13 +11,12 @@ import time
 import numpy as np
 import pytest
 
+from libs.virtualscene.trajectory import parse_trajectory
 from portcas import wire
 from portcas.box import load_box
-from portcas.commands.launch import free_port
-from portcas.session import ZenohSettings, open_session
-from services.virtualbox.trajectory import parse_trajectory
+from portcas.session import ZenohSettings, free_port, open_session
 
-PORTCAS = [sys.executable, "-m", "portcas.cli"]
+PORTCAS = [sys.executable, "-m", "apps.cli"]
 
 
 @pytest.mark.zenoh

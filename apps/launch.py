@@ -1,6 +1,6 @@
 """Start the pipeline's services as separate local processes (demo, benchmarks, tests).
 
-Each service runs ``python -m portcas.cli <service> ...`` exactly as a user or a systemd unit would.
+Each service runs ``python -m apps.cli <service> ...`` exactly as a user or a systemd unit would.
 Start every process before opening a zenoh session in the caller: never fork after zenoh.
 """
 
@@ -9,20 +9,15 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from portcas.session import free_port
+
 log = logging.getLogger("portcas.launch")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -34,7 +29,7 @@ class Pipeline:
     procs: list[tuple[str, subprocess.Popen[bytes]]] = field(default_factory=list)
 
     def spawn(self, name: str, *argv: str, quiet: bool = True) -> subprocess.Popen[bytes]:
-        cmd = [sys.executable, "-m", "portcas.cli", *(["-q"] if quiet else []), *argv]
+        cmd = [sys.executable, "-m", "apps.cli", *(["-q"] if quiet else []), *argv]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         log.info("starting %s: %s", name, " ".join(cmd))
         p = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL)

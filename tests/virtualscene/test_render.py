@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
+from libs.virtualscene.render import Distractor, VirtualCamera
+from libs.virtualscene.trajectory import parse_trajectory
 from portcas import wire
 from portcas.box import Box, load_box
 from services.virtualbox.node import truth_messages
-from services.virtualbox.render import Distractor, VirtualCamera
-from services.virtualbox.trajectory import parse_trajectory
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,9 @@
 """The five-device PortCAS pipeline in network namespaces, and the fault measurements on it.
 
-Devices (``deploy.netlab``): ``laptop`` (router, virtual-box truth publisher, the measuring probe),
+Devices (``lab.netlab``): ``laptop`` (router, virtual-box truth publisher, the measuring probe),
 ``pi`` (triangulator, filter) and ``phone1..3`` (segmenters of cam0..cam2 rendering the virtual
 box). Every device is installed with ``portcas deploy install`` and every service runs with its
-unit's command line. ``phone3``'s cable runs through the fault relay (``deploy.faultrelay``),
+unit's command line. ``phone3``'s cable runs through the fault relay (``lab.faultrelay``),
 which forwards untouched until faults are switched on.
 
 Each measurement returns plain numbers; the multi-host tests assert on them and
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.netlab import RELAY_ADDR, ROUTER_PORT, Lab, Service
+from lab.netlab import RELAY_ADDR, ROUTER_PORT, Lab, Service
 from portcas.errors import ConfigError
 
 log = logging.getLogger("portcas.pipelinelab")
@@ -194,8 +194,8 @@ class PipelineLab:
     # ---------------------------------------------------------------- measurements
     def accuracy(self, duration_s: float = 4.0) -> dict[str, dict[str, float]]:
         """Pose error against the virtual box's trajectory at each pose's capture time (mm)."""
+        from libs.virtualscene.trajectory import parse_trajectory
         from portcas.box import load_box
-        from services.virtualbox.trajectory import parse_trajectory
 
         box = load_box(self.lab.hosts["pi"].etc / "box.toml")
         traj = parse_trajectory(self.trajectory, box)
@@ -570,7 +570,7 @@ def build(
                 [
                     sys.executable,
                     "-m",
-                    "deploy.faultrelay",
+                    "lab.faultrelay",
                     "--listen",
                     f"{RELAY_ADDR}:{ROUTER_PORT}",
                     "--upstream",
@@ -602,6 +602,6 @@ def start_all(pl: PipelineLab, tracking_host: str = "pi") -> None:
         pl.services[f"segmenter@{cam}"] = lab.start(host, f"portcas-segmenter@{cam}.service")
     lab.spawn(
         "laptop",
-        [sys.executable, "-m", "deploy.probe", "--out", str(pl.probe.path), *pl.zenoh_args],
+        [sys.executable, "-m", "lab.probe", "--out", str(pl.probe.path), *pl.zenoh_args],
         "probe",
     )

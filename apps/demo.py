@@ -175,7 +175,7 @@ def _export_script(name: str, scale: float, out_dir: Path, box_args: list[str]) 
     cmd = [
         sys.executable,
         "-m",
-        "portcas.cli",
+        "apps.cli",
         "-q",
         "simulator",
         *box_args,
@@ -212,10 +212,10 @@ def _line(summary: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from apps.launch import start_tracking
+    from libs.virtualscene.trajectory import parse_trajectory
     from portcas.box import load_box
-    from portcas.commands.launch import start_tracking
     from portcas.session import ZenohSettings, install_sigterm, session_scope
-    from services.virtualbox.trajectory import parse_trajectory
 
     install_sigterm()
     box = load_box(args.box)

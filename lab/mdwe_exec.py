@@ -1,6 +1,6 @@
 """Exec a command with memory-deny-write-execute on, like systemd's ``MemoryDenyWriteExecute=yes``.
 
-``python -S deploy/mdwe_exec.py PROGRAM ARGS...`` sets ``PR_SET_MDWE`` (Linux 6.3+; kept across
+``python -S lab/mdwe_exec.py PROGRAM ARGS...`` sets ``PR_SET_MDWE`` (Linux 6.3+; kept across
 ``execve``) and execs ``PROGRAM``: mappings that are both writable and executable are refused.
 The namespace lab runs every unit that asks for it this way, so the services are tested under
 the protection their units give them. Standard library only (runs with ``-S``).

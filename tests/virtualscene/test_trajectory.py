@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from libs.virtualscene.trajectory import parse_trajectory
 from portcas.box import Box, load_box
 from portcas.errors import ConfigError
-from services.virtualbox.trajectory import parse_trajectory
 
 
 @pytest.fixture(scope="module")

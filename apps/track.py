@@ -77,10 +77,10 @@ def parse_sources(items: list[str], camera_ids: tuple[str, ...]) -> dict[str, st
 
 def run(args: argparse.Namespace) -> int:
     from portcas.box import load_box
+    from portcas.triangulation import triangulate
     from services.filter.core import FilterBank, FilterConfig
     from services.segmenter.core import Segmenter
     from services.segmenter.sources import open_source
-    from services.triangulator.core import triangulate
 
     box = load_box(args.box)
     sources = parse_sources(args.source, box.camera_ids)

@@ -12,7 +12,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from portcas.commands.launch import free_port
+from portcas.session import free_port
 
 
 @pytest.fixture
@@ -53,7 +53,7 @@ class Relay:
             [
                 sys.executable,
                 "-m",
-                "deploy.faultrelay",
+                "lab.faultrelay",
                 "--listen",
                 f"127.0.0.1:{self.port}",
                 "--upstream",

@@ -15,7 +15,7 @@ Control: one JSON object per line on stdin, e.g. ``{"delay_ms": 40, "jitter_ms":
 counters as one JSON line on stdout (``max_hold_ms``: the longest hold since the previous
 report); ``{"ready": true, ...}`` is printed once listening.
 
-    python -m deploy.faultrelay --listen 10.77.0.254:7447 --upstream 10.77.0.2:7447
+    python -m lab.faultrelay --listen 10.77.0.254:7447 --upstream 10.77.0.2:7447
 """
 
 from __future__ import annotations
@@ -217,9 +217,7 @@ async def _main(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m deploy.faultrelay", description=__doc__.split("\n")[0]
-    )
+    p = argparse.ArgumentParser(prog="python -m lab.faultrelay", description=__doc__.split("\n")[0])
     p.add_argument("--listen", type=_hostport, required=True, metavar="HOST:PORT")
     p.add_argument("--upstream", type=_hostport, required=True, metavar="HOST:PORT")
     p.add_argument("--seed", type=int, default=0, help="jitter random seed")

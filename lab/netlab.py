@@ -10,7 +10,7 @@ Each device ("host") is a container built from namespaces, with no container eng
   hostname set, so ``portcas status`` shows which device a service runs on; a small shell init
   is PID 1 and the service its child (as under systemd, the service is not PID 1), with the
   unit's ``NoNewPrivileges=`` (``setpriv --no-new-privs``) and ``MemoryDenyWriteExecute=``
-  (``deploy/mdwe_exec.py``) applied.
+  (``lab/mdwe_exec.py``) applied.
 
 A device's files come from the real installer (``portcas deploy install --prefix <root>``) and
 each service runs with exactly the argv and environment systemd would give it, read from the

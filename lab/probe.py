@@ -1,6 +1,6 @@
 """A measuring probe: records what a box's services publish, as JSON lines, for tests and benchmarks.
 
-``python -m deploy.probe --box-id box1 --out FILE [zenoh flags]`` subscribes to pose, raw, truth
+``python -m lab.probe --box-id box1 --out FILE [zenoh flags]`` subscribes to pose, raw, truth
 and markers of the box and to its liveliness tokens, and appends one JSON object per sample::
 
     {"rx_ns": ..., "kind": "pose", "inst": "left", "t_ns": ..., "seq": ..., "p_mm": [...], "status": ...}
@@ -111,7 +111,7 @@ class Probe:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m deploy.probe", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m lab.probe", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True, help="JSON-lines file to append to")
     p.add_argument("--name", default="probe", help="node id of the probe's liveliness token")
     add_zenoh_arguments(p)

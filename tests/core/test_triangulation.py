@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from portcas.box import load_box
 from portcas.camera import Camera, CameraPose, PinholeModel, look_at_rotation
-from services.triangulator.core import (
+from portcas.triangulation import (
     OPTIMUM_PHI_DEG,
     OPTIMUM_THETA_DEG,
     condition_number,
