@@ -19,6 +19,7 @@ portcas/<box>/sim/event              ``SimEvent``    events  simulator          
 portcas/<box>/config/box             ``BoxConfig``   query   triangulator         segmenter
 portcas/<box>/alive/<service>/<id>   liveliness      token   every node           status
 portcas/<box>/stats/<service>/<id>   ``Stats``       query   every node           status
+portcas/<box>/clock                  ``ClockReply``  query   router host          segmenter, filter
 ===================================  ==============  ======  ===================  ====================
 """
 
@@ -96,6 +97,11 @@ def key_stats(box: str, service: str = "*", node_id: str = "*") -> str:
     return f"portcas/{box}/stats/{service}/{node_id}"
 
 
+def key_clock(box: str = "*") -> str:
+    """The router host's clock queryable (``*``: the server answers for every box)."""
+    return f"portcas/{box}/clock"
+
+
 def key_all(box: str = "*") -> str:
     return f"portcas/{box}/**"
 
@@ -117,6 +123,8 @@ def parse_key(key: str) -> dict[str, str]:
         out.update(kind=f"sim/{rest[1]}")
     elif rest[0] in ("alive", "stats") and len(rest) == 3:
         out.update(kind=rest[0], service=rest[1], node_id=rest[2])
+    elif rest[0] == "clock" and len(rest) == 1:
+        out.update(kind="clock")
     elif rest[0] == "config" and len(rest) == 2:
         out.update(kind=f"config/{rest[1]}")
     else:
@@ -729,6 +737,40 @@ class Stats(Message):
             _str(d, "last_error", c, optional=True),
             _scalar_map(d, "details", c, str),
         )
+
+
+@dataclass(frozen=True)
+class ClockQuery(Message):
+    """Payload of a ``clock`` query: the client's send time ``t1_ns`` (its own clock)."""
+
+    KIND: ClassVar[str] = "clock"
+    t1_ns: int
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"v": VERSION, "t1_ns": self.t1_ns}
+
+    @classmethod
+    def from_wire(cls, d: Mapping[str, Any]) -> ClockQuery:
+        return cls(_int(d, "t1_ns", "ClockQuery"))
+
+
+@dataclass(frozen=True)
+class ClockReply(Message):
+    """Reply of the ``clock`` queryable: ``t1_ns`` echoed, receive ``t2_ns`` and reply ``t3_ns``
+    on the router host's clock (``portcas.clock``)."""
+
+    KIND: ClassVar[str] = "clock"
+    t1_ns: int
+    t2_ns: int
+    t3_ns: int
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"v": VERSION, "t1_ns": self.t1_ns, "t2_ns": self.t2_ns, "t3_ns": self.t3_ns}
+
+    @classmethod
+    def from_wire(cls, d: Mapping[str, Any]) -> ClockReply:
+        c = "ClockReply"
+        return cls(_int(d, "t1_ns", c), _int(d, "t2_ns", c), _int(d, "t3_ns", c))
 
 
 # ---------------------------------------------------------------- encode / decode

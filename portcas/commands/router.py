@@ -1,4 +1,7 @@
-"""``portcas router``: a zenoh router run with zenoh-python (zenohd is not needed)."""
+"""``portcas router``: a zenoh router run with zenoh-python (zenohd is not needed).
+
+It also serves the box's shared clock (``portcas.clocksync.serve_clock``).
+"""
 
 from __future__ import annotations
 
@@ -63,9 +66,16 @@ def run(args: argparse.Namespace) -> int:
     except Exception as exc:
         raise ConfigError(f"cannot start the router ({exc}); is the port already in use?") from None
     try:
+        from portcas.clocksync import serve_clock
+
+        # This host's clock is the box's shared clock: camera hosts measure theirs against it.
+        clock_q = serve_clock(session)
         log.info("router %s listening on %s", session.zid(), args.listen or "config endpoints")
-        while True:
-            time.sleep(0.5)
+        try:
+            while True:
+                time.sleep(0.5)
+        finally:
+            clock_q.undeclare()
     finally:
         session.close()
         log.info("router stopped")

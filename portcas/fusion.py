@@ -1,0 +1,574 @@
+"""Fusion across time: one tip estimate from marker observations taken at different instants.
+
+Pure core (numpy in and out, no zenoh, no clock reads). Phones are free-running: each camera's
+frame is taken at its own instant, and under a rolling shutter each row at its own. So there is
+no "frame set" to triangulate; instead every observation (one camera, one marker, one instant) is
+a measurement of its own in an extended Kalman filter:
+
+- state ``[x, y, z, vx, vy, vz]`` (box frame, mm and mm/s), constant velocity with white
+  acceleration of variance ``accel_var_mm2_s4`` (``Q`` of the piecewise-white-noise model); the
+  velocity decays with ``velocity_tau_s`` so a direction no camera observes (along the ray of the
+  only camera that sees the marker) stays put instead of running away;
+- measurement: the marker's pixel ``uv_px`` (2,), predicted by the camera model's ``project_box``
+  (any model: pinhole with distortion, OCamCalib) with a numerical Jacobian, noise ``sigma_px``;
+- time of a measurement: the row time ``t_ns + (v / (H - 1) - 0.5) * readout_ms``
+  (``portcas.capture`` conventions: ``t_ns`` is the frame's mid-exposure time of its middle row,
+  every camera in the box's shared clock);
+- observations that arrive out of time order (within ``reorder_ms``) are fused in order: the
+  filter rolls back to the last state before the late one and re-applies the newer ones;
+- gating on the prior: ``d^2 = y^T S^-1 y`` with ``d > gate_sigma`` rejected;
+  ``max_rejections`` rejections in a row (the marker jumped) or no accepted observation for
+  ``lost_timeout_s`` start a new track;
+- a track starts from a triangulation: the least-squares intersection of the rays of the latest
+  observation of every camera within ``init_window_ms`` (at least two cameras);
+- a marker seen by one camera only still corrects the estimate (two of three directions).
+
+Cameras that keep disagreeing (``CameraHealth``): for every observation the innovation ``y`` is
+compared with the predicted image velocity ``g = J v``; a camera whose stamps are ``tau`` late
+shows ``y ~ -g tau``, so ``tau = -sum(g.y) / sum(g.g)`` (exponentially forgotten) is its apparent
+lag. A camera lagging the others' median by more than ``downweight_lag_ms`` gets its noise raised
+(``downweight_factor``), by more than ``exclude_lag_ms`` (or rejected by the gate more than
+``exclude_reject_frac`` of the time while the others are not) it is excluded: its observations
+are still evaluated, so it comes back once it agrees again. Never so many that fewer than two
+trusted cameras remain.
+
+Entry points: ``Fusion.add(obs)`` (live, one observation at a time), ``Fusion.predict`` (a pose at
+any instant), and ``fuse_offline(box, observations)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from portcas.box import Box
+from portcas.camera import Camera
+from portcas.errors import ConfigError
+
+FloatArray = NDArray[np.float64]
+
+__all__ = [
+    "CAMERA_STATES",
+    "CameraHealth",
+    "Fused",
+    "Fusion",
+    "FusionConfig",
+    "ObservationLike",
+    "fuse_offline",
+    "readout_ms",
+    "row_time_ns",
+]
+
+NS_PER_S = 1_000_000_000
+CAMERA_STATES = ("ok", "downweighted", "excluded")
+# sqrt of the 99.9 % quantile of chi-square with 2 degrees of freedom (13.82).
+GATE_CHI2_2_999 = math.sqrt(13.815510557964274)
+_JAC_STEP_MM = 1e-3
+_HUBER_PX = 3.0
+_OFFSETS = np.concatenate([np.zeros((1, 3)), _JAC_STEP_MM * np.eye(3), -_JAC_STEP_MM * np.eye(3)])
+
+
+class ObservationLike(Protocol):
+    """One camera saw one instrument's marker: ``portcas.observation.Observation`` or alike."""
+
+    @property
+    def cam(self) -> str: ...
+
+    @property
+    def inst(self) -> str: ...
+
+    @property
+    def t_ns(self) -> int: ...
+
+    @property
+    def uv_px(self) -> Any: ...
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Tuning of the fusion (validated; raises ``ConfigError``)."""
+
+    accel_var_mm2_s4: float = 2.0e6
+    velocity_tau_s: float = 0.2
+    sigma_px: float = 0.4
+    gate_sigma: float = GATE_CHI2_2_999
+    max_rejections: int = 6
+    init_window_ms: float = 40.0
+    init_max_residual_px: float = 8.0
+    init_pos_var_mm2: float = 1.0
+    init_vel_var_mm2_s2: float = 150.0**2
+    reorder_ms: float = 150.0
+    predict_timeout_s: float = 0.1
+    lost_timeout_s: float = 0.5
+    health_forget: float = 0.97
+    health_window: int = 60
+    downweight_lag_ms: float = 6.0
+    exclude_lag_ms: float = 15.0
+    lag_min_evidence_px_s: float = 300.0
+    downweight_factor: float = 9.0
+    exclude_reject_frac: float = 0.6
+
+    def __post_init__(self) -> None:
+        for name in (
+            "accel_var_mm2_s4",
+            "velocity_tau_s",
+            "sigma_px",
+            "gate_sigma",
+            "init_window_ms",
+            "init_max_residual_px",
+            "init_pos_var_mm2",
+            "init_vel_var_mm2_s2",
+            "reorder_ms",
+            "predict_timeout_s",
+            "lost_timeout_s",
+            "downweight_lag_ms",
+            "exclude_lag_ms",
+            "lag_min_evidence_px_s",
+            "downweight_factor",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v < 1e12):
+                raise ConfigError(f"fusion config: {name} = {v!r}; expected a number > 0")
+        if not (0.5 <= self.health_forget < 1.0):
+            raise ConfigError(f"fusion config: health_forget = {self.health_forget}; 0.5-1")
+        if not (0.0 < self.exclude_reject_frac <= 1.0):
+            raise ConfigError("fusion config: exclude_reject_frac must be in (0, 1]")
+        if self.max_rejections < 1 or self.health_window < 5:
+            raise ConfigError("fusion config: max_rejections >= 1, health_window >= 5")
+        if self.predict_timeout_s >= self.lost_timeout_s:
+            raise ConfigError("fusion config: predict_timeout_s must be < lost_timeout_s")
+
+
+@dataclass(frozen=True)
+class Fused:
+    """The tip of ``inst`` at ``t_ns`` after fusing the observation of ``cam`` taken then.
+
+    ``accepted``: the observation corrected the estimate; ``event``: ``init``, ``update``,
+    ``rejected`` (gate), ``excluded`` (camera not trusted), ``waiting`` (no track yet; ``p_mm``
+    NaN), ``late`` (older than the reorder window; not used), ``predict`` (from ``predict``).
+    """
+
+    inst: str
+    t_ns: int
+    p_mm: FloatArray
+    v_mm_s: FloatArray
+    cov_mm2: FloatArray
+    status: str
+    cam: str
+    accepted: bool
+    event: str
+    residual_px: float = math.nan
+
+    @property
+    def ok(self) -> bool:
+        return bool(np.all(np.isfinite(self.p_mm)))
+
+
+def readout_ms(cam: Camera) -> float:
+    """The camera's rolling-shutter readout (top to bottom row), 0 for a global shutter."""
+    capture = getattr(cam, "capture", None)
+    value = getattr(capture, "readout_ms", None)
+    if value is None:
+        value = getattr(cam, "readout_ms", 0.0)
+    return float(value or 0.0)
+
+
+def row_time_ns(t_ns: int, v_px: float, height_px: int, readout: float) -> int:
+    """Mid-exposure time of row ``v_px`` of a frame stamped ``t_ns`` (its middle row)."""
+    if readout <= 0.0 or height_px < 2:
+        return int(t_ns)
+    return int(t_ns) + round((v_px / (height_px - 1) - 0.5) * readout * 1e6)
+
+
+def _F(dt_s: float, tau_s: float) -> FloatArray:
+    """Constant velocity decaying with time constant ``tau_s`` (bounds unobserved directions)."""
+    F = np.eye(6)
+    e = math.exp(-abs(dt_s) / tau_s)
+    F[0:3, 3:6] = math.copysign(tau_s * (1.0 - e), dt_s) * np.eye(3)
+    F[3:6, 3:6] = e * np.eye(3)
+    return F
+
+
+def _Q(dt_s: float, var: float) -> FloatArray:
+    """Piecewise white acceleration (per axis [[dt^4/4, dt^3/2], [dt^3/2, dt^2]] * var)."""
+    q = np.zeros((6, 6))
+    i3 = np.eye(3)
+    q[0:3, 0:3] = 0.25 * dt_s**4 * var * i3
+    q[0:3, 3:6] = q[3:6, 0:3] = 0.5 * dt_s**3 * var * i3
+    q[3:6, 3:6] = dt_s**2 * var * i3
+    return q
+
+
+def _project_jacobian(cam: Camera, p_mm: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Projection (2,) of ``p_mm`` and its Jacobian (2, 3) by central differences."""
+    proj = cam.project_box(p_mm[None, :] + _OFFSETS)
+    J = ((proj[1:4] - proj[4:7]) / (2 * _JAC_STEP_MM)).T
+    return proj[0], J
+
+
+def intersect_rays(cams: Sequence[Camera], uv_px: FloatArray) -> tuple[FloatArray, float]:
+    """Least-squares intersection of the rays of ``uv_px`` (C, 2) in ``cams``; and its worst
+    reprojection error (px). NaN point when the rays are (nearly) parallel."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for cam, uv in zip(cams, uv_px, strict=True):
+        t = cam.rays_box(uv[None, :])[0]
+        P = np.eye(3) - np.outer(t, t)
+        A += P
+        b += P @ cam.pose.position_mm
+    if np.linalg.eigvalsh(A)[0] < 1e-8:
+        return np.full(3, np.nan), math.inf
+    p: FloatArray = np.asarray(np.linalg.solve(A, b), dtype=np.float64)
+    err = max(
+        float(np.linalg.norm(cam.project_box(p[None, :])[0] - uv))
+        for cam, uv in zip(cams, uv_px, strict=True)
+    )
+    return p, err if math.isfinite(err) else math.inf
+
+
+@dataclass
+class CameraHealth:
+    """How well one camera agrees with the fused estimate (see the module docstring)."""
+
+    cam: str
+    sum_gy: float = 0.0
+    sum_gg: float = 0.0
+    outcomes: deque[bool] = field(default_factory=lambda: deque(maxlen=60))
+    state: str = "ok"
+    n_rejected: int = 0
+    n_used: int = 0
+
+    @property
+    def lag_ms(self) -> float:
+        """Apparent lag of this camera's stamps (ms; positive: stamped later than seen)."""
+        if self.sum_gg <= 0:
+            return math.nan
+        return -1e3 * self.sum_gy / self.sum_gg
+
+    def evidence_px_s(self) -> float:
+        return math.sqrt(self.sum_gg)
+
+    @property
+    def reject_frac(self) -> float:
+        return sum(self.outcomes) / len(self.outcomes) if self.outcomes else 0.0
+
+
+@dataclass
+class _Snapshot:
+    t_ns: int
+    x: FloatArray
+    P: FloatArray
+    t_accept_ns: int
+    rejections: int
+    initialised: bool
+
+
+class _Track:
+    """One instrument's filter with its rollback history."""
+
+    def __init__(self, inst: str) -> None:
+        self.inst = inst
+        self.initialised = False
+        self.x = np.zeros(6)
+        self.P = np.eye(6)
+        self.t_ns = 0
+        self.t_accept_ns = 0
+        self.rejections = 0
+        # Time-ordered (t_row_ns, cam index, uv) of recent observations and the state after each.
+        self.history: deque[tuple[int, int, FloatArray, _Snapshot]] = deque()
+
+    def snapshot(self) -> _Snapshot:
+        return _Snapshot(
+            self.t_ns,
+            self.x.copy(),
+            self.P.copy(),
+            self.t_accept_ns,
+            self.rejections,
+            self.initialised,
+        )
+
+    def restore(self, s: _Snapshot) -> None:
+        self.t_ns, self.x, self.P = s.t_ns, s.x.copy(), s.P.copy()
+        self.t_accept_ns, self.rejections, self.initialised = (
+            s.t_accept_ns,
+            s.rejections,
+            s.initialised,
+        )
+
+
+class Fusion:
+    """Fuses the observations of every instrument of ``box`` (see the module docstring)."""
+
+    def __init__(self, box: Box, config: FusionConfig | None = None) -> None:
+        self.box = box
+        self.config = config or FusionConfig()
+        self.cameras = tuple(box.cameras)
+        self._cam_index = {c.id: i for i, c in enumerate(self.cameras)}
+        self._readout = [readout_ms(c) for c in self.cameras]
+        self.tracks = {name: _Track(name) for name in box.instrument_names}
+        self.health = {c.id: CameraHealth(c.id) for c in self.cameras}
+        for h in self.health.values():
+            h.outcomes = deque(maxlen=self.config.health_window)
+        self.counters: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ public
+    def row_time(self, obs: ObservationLike) -> int:
+        c = self._cam_index[obs.cam]
+        cam = self.cameras[c]
+        return row_time_ns(
+            obs.t_ns, float(np.asarray(obs.uv_px)[1]), cam.height_px, self._readout[c]
+        )
+
+    def add(self, obs: ObservationLike) -> Fused:
+        """Fuse one observation; the estimate at its row time. ``KeyError``/``ConfigError`` for
+        an unknown camera or instrument or a non-finite pixel."""
+        c = self._cam_index.get(obs.cam)
+        if c is None:
+            raise ConfigError(
+                f"camera {obs.cam!r} is not in the box ({', '.join(self._cam_index)})"
+            )
+        track = self.tracks.get(obs.inst)
+        if track is None:
+            raise ConfigError(f"instrument {obs.inst!r} is not in the box")
+        uv = np.asarray(obs.uv_px, dtype=np.float64).reshape(2)
+        if not np.all(np.isfinite(uv)):
+            raise ConfigError(f"uv_px = {obs.uv_px!r}: expected 2 finite pixels")
+        t = self.row_time(obs)
+        cfg = self.config
+        hist = track.history
+        if hist and t < hist[-1][0]:
+            # Late observation: roll back to the state before it and re-apply the newer ones.
+            if t < hist[0][0] or hist[-1][0] - t > cfg.reorder_ms * 1e6:
+                self._count("late")
+                return self._fused(track, t, obs.cam, False, "late")
+            k = len(hist)
+            while k > 0 and hist[k - 1][0] > t:
+                k -= 1
+            later = [hist.pop() for _ in range(len(hist) - k)][::-1]
+            track.restore(hist[-1][3] if hist else later[0][3])
+            if not hist:
+                track.initialised = False
+            out = self._step(track, t, c, uv, first=True)
+            for t_k, c_k, uv_k, _ in later:
+                self._step(track, t_k, c_k, uv_k, first=False)
+            self._count("reordered")
+            return out
+        return self._step(track, t, c, uv, first=True)
+
+    def predict(self, inst: str, t_ns: int) -> Fused:
+        """The estimate of ``inst`` at ``t_ns`` without committing it (ticks, any instant)."""
+        track = self.tracks[inst]
+        if not track.initialised:
+            return self._fused(track, t_ns, "", False, "waiting")
+        dt = (t_ns - track.t_ns) / NS_PER_S
+        F = _F(dt, self.config.velocity_tau_s)
+        x = F @ track.x
+        P = F @ track.P @ F.T + _Q(abs(dt), self.config.accel_var_mm2_s4)
+        status = self._status(track, t_ns)
+        return Fused(inst, int(t_ns), x[0:3], x[3:6], P[0:3, 0:3], status, "", False, "predict")
+
+    def camera_state(self, cam: str) -> str:
+        return self.health[cam].state
+
+    # ------------------------------------------------------------------ internals
+    def _count(self, name: str) -> None:
+        self.counters[name] = self.counters.get(name, 0) + 1
+
+    def _status(self, track: _Track, t_ns: int) -> str:
+        gap_s = (t_ns - track.t_accept_ns) / NS_PER_S
+        if gap_s > self.config.lost_timeout_s:
+            return "lost"
+        if gap_s > self.config.predict_timeout_s:
+            return "predicting"
+        return "tracking"
+
+    def _fused(
+        self, track: _Track, t: int, cam: str, accepted: bool, event: str, res: float = math.nan
+    ) -> Fused:
+        if not track.initialised:
+            nan3 = np.full(3, np.nan)
+            return Fused(
+                track.inst,
+                t,
+                nan3,
+                nan3.copy(),
+                np.full((3, 3), np.nan),
+                "lost",
+                cam,
+                False,
+                event,
+                res,
+            )
+        cov = 0.5 * (track.P[0:3, 0:3] + track.P[0:3, 0:3].T)
+        return Fused(
+            track.inst,
+            t,
+            track.x[0:3].copy(),
+            track.x[3:6].copy(),
+            cov,
+            self._status(track, t),
+            cam,
+            accepted,
+            event,
+            res,
+        )
+
+    def _remember(self, track: _Track, t: int, c: int, uv: FloatArray) -> None:
+        hist = track.history
+        hist.append((t, c, uv, track.snapshot()))
+        horizon = t - round(self.config.reorder_ms * 1e6)
+        while len(hist) > 1 and hist[1][0] < horizon:
+            hist.popleft()
+
+    def _try_init(self, track: _Track, t: int) -> bool:
+        """Start the track from the latest observation of each camera within the window."""
+        cfg = self.config
+        latest: dict[int, tuple[int, FloatArray]] = {}
+        for t_k, c_k, uv_k, _ in track.history:
+            if t - t_k <= cfg.init_window_ms * 1e6:
+                latest[c_k] = (t_k, uv_k)
+        if len(latest) < 2:
+            return False
+        cs = sorted(latest)
+        p, err = intersect_rays([self.cameras[c] for c in cs], np.stack([latest[c][1] for c in cs]))
+        if not np.all(np.isfinite(p)) or err > cfg.init_max_residual_px:
+            return False
+        track.x = np.concatenate([p, np.zeros(3)])
+        track.P = np.diag([cfg.init_pos_var_mm2] * 3 + [cfg.init_vel_var_mm2_s2] * 3)
+        track.t_ns = t
+        track.t_accept_ns = t
+        track.rejections = 0
+        track.initialised = True
+        return True
+
+    def _step(self, track: _Track, t: int, c: int, uv: FloatArray, first: bool) -> Fused:
+        cfg = self.config
+        cam = self.cameras[c]
+        cam_id = cam.id
+        if track.initialised and (t - track.t_accept_ns) / NS_PER_S > cfg.lost_timeout_s:
+            track.initialised = False
+        if not track.initialised:
+            self._remember(track, t, c, uv)
+            if self._try_init(track, t):
+                track.history[-1] = (t, c, uv, track.snapshot())
+                if first:
+                    self._count("init")
+                return self._fused(track, t, cam_id, True, "init")
+            return self._fused(track, t, cam_id, False, "waiting")
+        dt = (t - track.t_ns) / NS_PER_S
+        F = _F(dt, self.config.velocity_tau_s)
+        x = F @ track.x
+        P = F @ track.P @ F.T + _Q(dt, cfg.accel_var_mm2_s4)
+        h, J = _project_jacobian(cam, x[0:3])
+        health = self.health[cam_id]
+        if not (np.all(np.isfinite(h)) and np.all(np.isfinite(J))):
+            self._remember(track, t, c, uv)
+            return self._fused(track, t, cam_id, False, "rejected")
+        y = uv - h
+        H = np.zeros((2, 6))
+        H[:, 0:3] = J
+        weight = cfg.downweight_factor if health.state == "downweighted" else 1.0
+        R = np.eye(2) * (cfg.sigma_px**2 * weight)
+        S = H @ P @ H.T + R
+        d2 = float(y @ np.linalg.solve(S, y))
+        d = math.sqrt(max(d2, 0.0))
+        res = float(np.linalg.norm(y))
+        gated = d > cfg.gate_sigma
+        if first:
+            self._observe_health(health, J @ x[3:6], y, gated)
+        if health.state == "excluded":
+            # Not used, but the track advances in time so it stays causal.
+            track.x, track.P, track.t_ns = x, P, t
+            self._remember(track, t, c, uv)
+            if first:
+                self._count("excluded")
+            return self._fused(track, t, cam_id, False, "excluded", res)
+        if gated:
+            track.rejections += 1
+            if first:
+                health.n_rejected += 1
+                self._count("rejected_by_gate")
+            if track.rejections >= cfg.max_rejections:
+                track.initialised = False
+                self._remember(track, t, c, uv)
+                if self._try_init(track, t):
+                    track.history[-1] = (t, c, uv, track.snapshot())
+                    if first:
+                        self._count("reinit")
+                    return self._fused(track, t, cam_id, True, "init", res)
+                return self._fused(track, t, cam_id, False, "rejected", res)
+            track.x, track.P, track.t_ns = x, P, t
+            self._remember(track, t, c, uv)
+            return self._fused(track, t, cam_id, False, "rejected", res)
+        K = P @ H.T @ np.linalg.inv(S)
+        x = x + K @ y
+        IKH = np.eye(6) - K @ H
+        P = IKH @ P @ IKH.T + K @ R @ K.T
+        track.x, track.P, track.t_ns = x, 0.5 * (P + P.T), t
+        track.t_accept_ns = t
+        track.rejections = 0
+        if first:
+            health.n_used += 1
+            self._count("update")
+        self._remember(track, t, c, uv)
+        return self._fused(track, t, cam_id, True, "update", res)
+
+    def _observe_health(self, h: CameraHealth, g: FloatArray, y: FloatArray, gated: bool) -> None:
+        lam = self.config.health_forget
+        # Huber weight on the residual of the current lag model: a stray blob (large, in no
+        # particular direction) barely moves the lag, a consistent offset still pulls it over.
+        lag_s = h.lag_ms / 1e3 if math.isfinite(h.lag_ms) else 0.0
+        r = float(np.linalg.norm(y + g * lag_s))
+        w = 1.0 if r <= _HUBER_PX else _HUBER_PX / r
+        h.sum_gy = lam * h.sum_gy + w * float(g @ y)
+        h.sum_gg = lam * h.sum_gg + w * float(g @ g)
+        h.outcomes.append(gated)
+        self._update_states()
+
+    def _update_states(self) -> None:
+        cfg = self.config
+        hs = list(self.health.values())
+        lags = {h.cam: h.lag_ms for h in hs if h.evidence_px_s() >= cfg.lag_min_evidence_px_s}
+        finite = [v for v in lags.values() if math.isfinite(v)]
+        ref = float(np.median(finite)) if len(finite) >= 3 else (0.0 if finite else math.nan)
+        for h in hs:
+            rel = abs(lags[h.cam] - ref) if h.cam in lags and math.isfinite(ref) else 0.0
+            others = [o.reject_frac for o in hs if o is not h and o.outcomes]
+            rej_bad = (
+                len(h.outcomes) >= 10
+                and h.reject_frac > cfg.exclude_reject_frac
+                and bool(others)
+                and max(others) < 0.5 * cfg.exclude_reject_frac
+            )
+            if rel > cfg.exclude_lag_ms or rej_bad:
+                want = "excluded"
+            elif rel > cfg.downweight_lag_ms:
+                want = "downweighted"
+            elif h.state == "excluded" and rel > 0.5 * cfg.downweight_lag_ms:
+                want = "downweighted"  # hysteresis: come back through down-weighted
+            else:
+                want = "ok"
+            if want == "excluded":
+                trusted = sum(1 for o in hs if o is not h and o.state != "excluded")
+                if trusted < 2:
+                    want = "downweighted"
+            h.state = want
+
+
+def fuse_offline(
+    box: Box, observations: Iterable[ObservationLike], config: FusionConfig | None = None
+) -> list[Fused]:
+    """Fuse recorded observations (any order) into estimates, one per observation, in time order.
+
+    Each estimate is at its observation's row time; compare it with the truth at ``t_ns``.
+    """
+    fusion = Fusion(box, config)
+    obs = list(observations)
+    obs.sort(key=lambda o: (fusion.row_time(o), o.cam, o.inst))
+    return [fusion.add(o) for o in obs]
