@@ -49,6 +49,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "calibrate": ("services.calibration.cli", "intrinsic and extrinsic calibration", "calibration"),
     "deploy": ("deploy.cli", "install systemd units and configs on a device", ""),
     "certs": ("portcas.commands.certs", "create a CA and per-device certificates", "security"),
+    "web": ("services.web.cli", "HTTPS camera pages for phones and a live dashboard", "web"),
     "record": ("services.recorder.record_cli", "record every topic of a box to MCAP", "recorder"),
     "replay": (
         "apps.replay",

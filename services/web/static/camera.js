@@ -1,0 +1,261 @@
+// PortCAS camera page: the phone's rear camera -> in-page segmentation -> markers over a WebSocket.
+// The capture time of each frame comes from requestVideoFrameCallback metadata, moved onto the
+// gateway's clock by an offset this page measures itself (NTP-style pings over the WebSocket).
+// Fallback (no usable in-page segmenter, or ?mode=jpeg): JPEG frames go to the gateway, which
+// segments them with the Python segmenter.
+(function () {
+  "use strict";
+  const $ = (id) => document.getElementById(id);
+  const cam = decodeURIComponent(location.pathname.split("/").filter(Boolean).pop());
+  const params = new URLSearchParams(location.search);
+  const token = params.get("t") || "";
+  const forceJpeg = params.get("mode") === "jpeg";
+  const nowMs = () => performance.timeOrigin + performance.now();
+
+  const state = {
+    cam, link: "connecting", config: null, seg: null, mode: "starting", caps: {}, missing: [],
+    frames: 0, sent: 0, fps: 0, markersHz: 0, offsetMs: null, rttMs: null, last: [],
+    procMs: 0, timeSource: "", errors: [], reconnects: 0,
+  };
+  window.portcasCamera = state;
+  $("title").textContent = `PortCAS camera ${cam}`;
+
+  // ---------------------------------------------------------------- link
+  let ws = null, backoff = 500, pingId = 0;
+  const pings = new Map();
+  const offsets = []; // [rtt, offset] samples; the smallest round trip wins
+
+  function setLink(s) {
+    state.link = s;
+    const el = $("link");
+    el.textContent = s;
+    el.className = "link " + (s === "connected" ? "on" : "off");
+  }
+
+  function connect() {
+    const proto = location.protocol === "https:" ? "wss:" : "ws:";
+    ws = new WebSocket(`${proto}//${location.host}/ws/camera/${encodeURIComponent(cam)}?t=${encodeURIComponent(token)}`);
+    ws.binaryType = "arraybuffer";
+    setLink("connecting");
+    ws.onopen = () => { setLink("connected"); backoff = 500; for (let i = 0; i < 5; i++) setTimeout(ping, 100 * i); };
+    ws.onmessage = (ev) => onMessage(JSON.parse(ev.data));
+    ws.onclose = (ev) => {
+      setLink(ev.code === 4000 ? "replaced by another page" : `reconnecting (${ev.code || "closed"})`);
+      ws = null;
+      if (ev.code === 4000) return;
+      state.reconnects++;
+      setTimeout(connect, backoff);
+      backoff = Math.min(5000, backoff * 2);
+    };
+    ws.onerror = () => {};
+  }
+
+  function send(obj) {
+    if (ws && ws.readyState === 1) { ws.send(typeof obj === "string" || obj instanceof ArrayBuffer ? obj : JSON.stringify(obj)); return true; }
+    return false;
+  }
+
+  function ping() {
+    const id = ++pingId, t = nowMs();
+    pings.set(id, t);
+    send({ type: "ping", id, t_page_ms: t });
+  }
+  setInterval(ping, 2000);
+
+  function onMessage(d) {
+    if (d.type === "pong") {
+      const t0 = pings.get(d.id);
+      if (t0 === undefined) return;
+      pings.delete(d.id);
+      const t3 = nowMs(), rtt = t3 - t0;
+      offsets.push([rtt, d.t_gw_ns / 1e6 - (t0 + t3) / 2]);
+      if (offsets.length > 16) offsets.shift();
+      const best = offsets.reduce((a, b) => (b[0] < a[0] ? b : a));
+      state.rttMs = best[0]; state.offsetMs = best[1];
+      $("clock").textContent = `clock: offset ${best[1].toFixed(1)} ms, round trip ${best[0].toFixed(1)} ms`;
+    } else if (d.type === "config") {
+      state.config = d;
+      if (!state.seg && !forceJpeg) {
+        try {
+          state.seg = new PortcasSeg.Segmenter(d);
+          state.mode = "segmenting in page";
+        } catch (e) {
+          state.mode = "sending JPEG frames (in-page segmenter failed: " + e + ")";
+        }
+      } else if (forceJpeg) {
+        state.mode = "sending JPEG frames";
+      }
+      $("mode").textContent = state.mode;
+      if (!started) startCamera();
+    } else if (d.type === "detections") {
+      state.last = d.markers;
+    }
+  }
+
+  // ---------------------------------------------------------------- camera
+  const video = $("video");
+  let started = false, track = null;
+  const canvas = document.createElement("canvas");
+  let ctx = null;
+
+  async function startCamera() {
+    started = true;
+    const cfg = state.config;
+    const missing = [];
+    if (!navigator.mediaDevices || !navigator.mediaDevices.getUserMedia) {
+      note(["this browser has no camera API here (needs HTTPS and a current browser)"]);
+      return;
+    }
+    let stream;
+    try {
+      stream = await navigator.mediaDevices.getUserMedia({
+        audio: false,
+        video: { facingMode: { ideal: "environment" }, width: { ideal: cfg.width_px },
+          height: { ideal: cfg.height_px }, frameRate: { ideal: cfg.fps } },
+      });
+    } catch (e) {
+      started = false;
+      note([`camera refused: ${e.name}: ${e.message}`]);
+      $("start").hidden = false;
+      $("start").onclick = () => { $("start").hidden = true; startCamera(); };
+      return;
+    }
+    track = stream.getVideoTracks()[0];
+    video.srcObject = stream;
+    await video.play().catch(() => {});
+    const caps = track.getCapabilities ? track.getCapabilities() : {};
+    const st = track.getSettings ? track.getSettings() : {};
+    state.caps = { torch: !!caps.torch, focus_lock: false, exposure_lock: false,
+      white_balance_lock: false, frame_callback: "requestVideoFrameCallback" in HTMLVideoElement.prototype,
+      wake_lock: "wakeLock" in navigator, width: st.width || 0, height: st.height || 0, fps: st.frameRate || 0 };
+    if (caps.torch) {
+      try { await track.applyConstraints({ advanced: [{ torch: true }] }); } catch (e) { state.caps.torch = false; }
+    }
+    if (!state.caps.torch) missing.push("no torch control: light the box another way");
+    if (!state.caps.frame_callback) missing.push("no video frame callbacks: capture times are estimated (less accurate)");
+    if ((st.width && st.width !== cfg.width_px) || (st.height && st.height !== cfg.height_px))
+      missing.push(`camera gives ${st.width}x${st.height}, the box expects ${cfg.width_px}x${cfg.height_px}`);
+    // Lock focus, exposure and white balance once the camera has settled.
+    setTimeout(async () => {
+      const locks = [["focusMode", "focus_lock", "focus"], ["exposureMode", "exposure_lock", "exposure"],
+        ["whiteBalanceMode", "white_balance_lock", "white balance"]];
+      const lost = [];
+      for (const [key, flag, label] of locks) {
+        const modes = caps[key] || [];
+        if (modes.includes("manual")) {
+          try { await track.applyConstraints({ advanced: [{ [key]: "manual" }] }); state.caps[flag] = true; }
+          catch (e) { lost.push(label); }
+        } else lost.push(label);
+      }
+      if (lost.length) note([...missing, `cannot lock ${lost.join(", ")} in this browser`]);
+      send({ type: "caps", caps: state.caps });
+    }, 1500);
+    wakeLock();
+    note(missing);
+    send({ type: "caps", caps: state.caps });
+    loop();
+  }
+
+  async function wakeLock() {
+    if (!("wakeLock" in navigator)) { state.missing.push("no screen wake lock: keep the screen on by hand"); return; }
+    try { await navigator.wakeLock.request("screen"); } catch (e) { /* needs a visible page */ }
+  }
+  document.addEventListener("visibilitychange", () => { if (document.visibilityState === "visible") wakeLock(); });
+
+  function note(lines) {
+    state.missing = lines.slice();
+    $("missing").innerHTML = lines.map((l) => `<li>${l.replace(/[<&]/g, "")}</li>`).join("");
+    $("caps").textContent = "camera: " + Object.entries(state.caps).filter(([, v]) => v === true).map(([k]) => k.replace(/_/g, " ")).join(", ");
+  }
+
+  // ---------------------------------------------------------------- frames
+  let seq = 0, fpsCount = 0, mCount = 0, fpsT = performance.now();
+  let busy = false;
+
+  function loop() {
+    if ("requestVideoFrameCallback" in video) {
+      const cb = (now, meta) => { onFrame(meta.captureTime ?? meta.receiveTime ?? now, meta.captureTime !== undefined ? "capture" : meta.receiveTime !== undefined ? "receive" : "callback"); video.requestVideoFrameCallback(cb); };
+      video.requestVideoFrameCallback(cb);
+    } else {
+      const cb = (now) => { onFrame(now, "animation frame"); requestAnimationFrame(cb); };
+      requestAnimationFrame(cb);
+    }
+  }
+
+  function onFrame(tPerfMs, source) {
+    state.timeSource = source;
+    const w = video.videoWidth, h = video.videoHeight;
+    if (!w || !h || busy) return;
+    if (canvas.width !== w || canvas.height !== h) {
+      canvas.width = w; canvas.height = h;
+      ctx = canvas.getContext("2d", { willReadFrequently: true });
+    }
+    ctx.drawImage(video, 0, 0, w, h);
+    state.frames++; fpsCount++;
+    const tGwMs = performance.timeOrigin + tPerfMs + (state.offsetMs || 0);
+    const tNs = Math.round(tGwMs * 1e6);
+    const mySeq = seq++;
+    if (state.seg && state.offsetMs !== null) {
+      const t0 = performance.now();
+      const img = ctx.getImageData(0, 0, w, h);
+      const dets = state.seg.process(img.data, w, h);
+      state.procMs = 0.9 * state.procMs + 0.1 * (performance.now() - t0);
+      state.last = dets;
+      const ok = send({ type: "markers", seq: mySeq, t_ns: tNs, width_px: w, height_px: h,
+        markers: dets.map((d) => ({ inst: d.inst, uv_px: d.uv_px, area_px: d.area_px, roundness: d.roundness })),
+        proc_ms: state.procMs });
+      if (ok) { state.sent++; mCount++; }
+    } else if (state.config && state.offsetMs !== null && (forceJpeg || !state.seg)) {
+      busy = true;
+      canvas.toBlob((blob) => {
+        busy = false;
+        if (!blob) return;
+        blob.arrayBuffer().then((jpeg) => {
+          const buf = new ArrayBuffer(12 + jpeg.byteLength);
+          const dv = new DataView(buf);
+          dv.setBigUint64(0, BigInt(tNs), true);
+          dv.setUint32(8, mySeq, true);
+          new Uint8Array(buf, 12).set(new Uint8Array(jpeg));
+          if (send(buf)) { state.sent++; mCount++; }
+        });
+      }, "image/jpeg", 0.92);
+    }
+    drawPreview(w, h);
+    const t = performance.now();
+    if (t - fpsT >= 1000) {
+      state.fps = (1000 * fpsCount) / (t - fpsT);
+      state.markersHz = (1000 * mCount) / (t - fpsT);
+      fpsCount = 0; mCount = 0; fpsT = t;
+      $("fps").textContent = state.fps.toFixed(1);
+      $("mhz").textContent = state.markersHz.toFixed(1);
+      $("seen").textContent = state.last.length
+        ? "sees " + state.last.map((d) => `${d.inst} (${d.uv_px[0].toFixed(1)}, ${d.uv_px[1].toFixed(1)})`).join(", ")
+        : "no markers in view";
+    }
+  }
+
+  const pv = $("preview"), pctx = pv.getContext("2d");
+  let pvCount = 0;
+  function drawPreview(w, h) {
+    // Every other frame is enough for the eye and halves the cost.
+    if (pvCount++ % 2) return;
+    const sx = pv.width / w, sy = pv.height / h;
+    pctx.drawImage(canvas, 0, 0, pv.width, pv.height);
+    pctx.lineWidth = 3;
+    const colours = state.config ? state.config.colours : [];
+    for (const d of state.last) {
+      const c = colours.find((c) => c.inst === d.inst);
+      pctx.strokeStyle = c ? `rgb(${c.rgb.join(",")})` : "#ff0";
+      pctx.beginPath();
+      pctx.arc(d.uv_px[0] * sx, d.uv_px[1] * sy, 14, 0, 2 * Math.PI);
+      pctx.stroke();
+      pctx.strokeStyle = "#fff";
+      pctx.beginPath();
+      pctx.moveTo(d.uv_px[0] * sx - 20, d.uv_px[1] * sy); pctx.lineTo(d.uv_px[0] * sx + 20, d.uv_px[1] * sy);
+      pctx.moveTo(d.uv_px[0] * sx, d.uv_px[1] * sy - 20); pctx.lineTo(d.uv_px[0] * sx, d.uv_px[1] * sy + 20);
+      pctx.stroke();
+    }
+  }
+
+  connect();
+})();

@@ -1,0 +1,362 @@
+// PortCAS in-page marker segmenter: the Python segmenter's algorithm (services/segmenter/core.py)
+// on RGBA frames, so a phone's browser sends the same centroids the Python segmenter would.
+//
+// 1. HSV threshold: OpenCV's exact 8-bit BGR->HSV (fixed-point tables, hue 0-179) and inRange,
+//    with red hue wrap-around, precomputed for all 2^24 colours into a lookup table (one bit per
+//    instrument), so a pixel costs one lookup. WebGL can do the same per pixel (hsvShader below).
+// 2. Candidates on a 2x-downsampled mask (nearest pixel, as cv2.resize INTER_NEAREST), the same
+//    size and shape pre-filters, refined at full resolution in a padded ROI.
+// 3. In each ROI: morphological open then close with OpenCV's elliptic kernel (erode treats the
+//    outside as set, dilate as clear, as OpenCV's default border does), external contours by
+//    border following (8-connected), and the contour polygon's moments (Green's theorem, as
+//    cv2.moments on a contour): area, centroid, roundness, circularity (4 pi A / P^2).
+// A clean disc (not on the image border, roundness >= clean_roundness, passing the shape tests)
+// takes the moment centroid, exactly as in Python. A blob that is not clean would be circle-fitted
+// in Python; here it is kept with its moment centroid when it passes the shape tests (flagged
+// clean: false) and dropped otherwise.
+(function (global) {
+  "use strict";
+
+  const SHIFT = 12;
+  const SDIV = new Int32Array(256);
+  const HDIV = new Int32Array(256);
+  for (let i = 1; i < 256; i++) {
+    SDIV[i] = Math.round((255 << SHIFT) / i);
+    HDIV[i] = Math.round((180 << SHIFT) / (6 * i));
+  }
+  const HALF = 1 << (SHIFT - 1);
+
+  // OpenCV RGB2HSV_b (8 bit, hrange 180) for one pixel; returns [h, s, v].
+  function hsv(r, g, b) {
+    let v = b, vmin = b;
+    if (g > v) v = g;
+    if (r > v) v = r;
+    if (g < vmin) vmin = g;
+    if (r < vmin) vmin = r;
+    const diff = v - vmin;
+    const vr = v === r ? -1 : 0;
+    const vg = v === g ? -1 : 0;
+    const s = (diff * SDIV[v] + HALF) >> SHIFT;
+    let h = (vr & (g - b)) + (~vr & ((vg & (b - r + 2 * diff)) + (~vg & (r - g + 4 * diff))));
+    h = (h * HDIV[diff] + HALF) >> SHIFT;
+    if (h < 0) h += 180;
+    return [h, s, v];
+  }
+
+  function inRange(h, s, v, lo, hi) {
+    return h >= lo[0] && h <= hi[0] && s >= lo[1] && s <= hi[1] && v >= lo[2] && v <= hi[2];
+  }
+
+  function matches(h, s, v, c) {
+    const lo = c.hsv_low, hi = c.hsv_high;
+    if (lo[0] <= hi[0]) return inRange(h, s, v, lo, hi);
+    return inRange(h, s, v, lo, [179, hi[1], hi[2]]) || inRange(h, s, v, [0, lo[1], lo[2]], hi);
+  }
+
+  // 16 MB table: bit k of lut[(r << 16) | (g << 8) | b] is set when the colour matches colour k.
+  function buildLut(colours) {
+    const lut = new Uint8Array(1 << 24);
+    const n = Math.min(colours.length, 8);
+    for (let r = 0; r < 256; r++) {
+      for (let g = 0; g < 256; g++) {
+        const base = (r << 16) | (g << 8);
+        for (let b = 0; b < 256; b++) {
+          const p = hsv(r, g, b);
+          let bits = 0;
+          for (let k = 0; k < n; k++) if (matches(p[0], p[1], p[2], colours[k])) bits |= 1 << k;
+          lut[base | b] = bits;
+        }
+      }
+    }
+    return lut;
+  }
+
+  // OpenCV getStructuringElement(MORPH_ELLIPSE, (size, size)) as a list of [dx, dy] offsets.
+  function ellipseKernel(size) {
+    if (size <= 1) return null;
+    const r = Math.floor(size / 2), c = Math.floor(size / 2);
+    const inv = r ? 1 / (r * r) : 0;
+    const out = [];
+    for (let i = 0; i < size; i++) {
+      const dy = i - r;
+      let j1 = 0, j2 = 0;
+      if (Math.abs(dy) <= r) {
+        const dx = Math.round(c * Math.sqrt((r * r - dy * dy) * inv));
+        j1 = Math.max(c - dx, 0);
+        j2 = Math.min(c + dx + 1, size);
+      }
+      for (let j = j1; j < j2; j++) out.push([j - c, i - r]);
+    }
+    return out;
+  }
+
+  // erode (isErode) or dilate a 0/1 mask of w x h with kernel offsets; OpenCV default border.
+  function morph(src, w, h, kernel, isErode) {
+    const dst = new Uint8Array(w * h);
+    for (let y = 0; y < h; y++) {
+      for (let x = 0; x < w; x++) {
+        let val = isErode ? 1 : 0;
+        for (let k = 0; k < kernel.length; k++) {
+          const xx = x + kernel[k][0], yy = y + kernel[k][1];
+          if (xx < 0 || yy < 0 || xx >= w || yy >= h) continue; // border never decides
+          const p = src[yy * w + xx];
+          if (isErode) {
+            if (!p) { val = 0; break; }
+          } else if (p) { val = 1; break; }
+        }
+        dst[y * w + x] = val;
+      }
+    }
+    return dst;
+  }
+
+  // 8 neighbours, counter-clockwise on screen starting east (x right, y down): E NE N NW W SW S SE
+  const DX = [1, 1, 0, -1, -1, -1, 0, 1];
+  const DY = [0, -1, -1, -1, 0, 1, 1, 1];
+
+  // Outer borders of the 8-connected blobs of mask (w x h, 0/1): list of point lists [x0,y0,...].
+  function outerContours(mask, w, h) {
+    const label = new Int32Array(w * h);
+    const contours = [];
+    let next = 1;
+    const stack = [];
+    for (let y = 0; y < h; y++) {
+      for (let x = 0; x < w; x++) {
+        const i = y * w + x;
+        if (!mask[i] || label[i]) continue;
+        // flood-fill the blob so its other border pixels do not start new contours
+        const id = next++;
+        label[i] = id;
+        stack.push(i);
+        while (stack.length) {
+          const j = stack.pop();
+          const jx = j % w, jy = (j - jx) / w;
+          for (let d = 0; d < 8; d++) {
+            const nx = jx + DX[d], ny = jy + DY[d];
+            if (nx < 0 || ny < 0 || nx >= w || ny >= h) continue;
+            const n = ny * w + nx;
+            if (mask[n] && !label[n]) { label[n] = id; stack.push(n); }
+          }
+        }
+        contours.push(traceBorder(mask, w, h, x, y));
+      }
+    }
+    return contours;
+  }
+
+  function isSet(mask, w, h, x, y) {
+    return x >= 0 && y >= 0 && x < w && y < h && mask[y * w + x] !== 0;
+  }
+
+  // Suzuki-Abe border following from (x, y), the first pixel of its blob in raster order.
+  function traceBorder(mask, w, h, x, y) {
+    const pts = [x, y];
+    // 3.1: from the west neighbour, clockwise, find the first set neighbour
+    let d1 = -1;
+    for (let k = 0; k < 8; k++) {
+      const d = (4 - k + 8) % 8; // W, NW.. clockwise on screen = decreasing index
+      if (isSet(mask, w, h, x + DX[d], y + DY[d])) { d1 = d; break; }
+    }
+    if (d1 < 0) return pts; // single pixel
+    const x1 = x + DX[d1], y1 = y + DY[d1];
+    let x2 = x1, y2 = y1, x3 = x, y3 = y;
+    for (let guard = 0; guard < 4 * w * h + 8; guard++) {
+      // 3.4: from the element after (x2, y2), counter-clockwise around (x3, y3)
+      let dPrev = 0;
+      for (let d = 0; d < 8; d++) if (x3 + DX[d] === x2 && y3 + DY[d] === y2) { dPrev = d; break; }
+      let x4 = x3, y4 = y3;
+      for (let k = 1; k <= 8; k++) {
+        const d = (dPrev + k) % 8;
+        if (isSet(mask, w, h, x3 + DX[d], y3 + DY[d])) { x4 = x3 + DX[d]; y4 = y3 + DY[d]; break; }
+      }
+      if (x4 === x && y4 === y && x3 === x1 && y3 === y1) break;
+      x2 = x3; y2 = y3; x3 = x4; y3 = y4;
+      pts.push(x3, y3);
+    }
+    return pts;
+  }
+
+  // cv2.moments of a closed polygon (Green's theorem); returns null for a zero area.
+  function contourMoments(pts) {
+    const n = pts.length / 2;
+    let a00 = 0, a10 = 0, a01 = 0, a20 = 0, a11 = 0, a02 = 0;
+    let xp = pts[2 * n - 2], yp = pts[2 * n - 1];
+    for (let i = 0; i < n; i++) {
+      const xi = pts[2 * i], yi = pts[2 * i + 1];
+      const dxy = xp * yi - xi * yp;
+      const xs = xp + xi, ys = yp + yi;
+      a00 += dxy;
+      a10 += dxy * xs;
+      a01 += dxy * ys;
+      a20 += dxy * (xp * xs + xi * xi);
+      a11 += dxy * (xp * (ys + yp) + xi * (ys + yi));
+      a02 += dxy * (yp * ys + yi * yi);
+      xp = xi; yp = yi;
+    }
+    if (Math.abs(a00) <= 1.1920928955078125e-7) return null;
+    const s = a00 > 0 ? 1 : -1;
+    const m00 = s * a00 / 2, m10 = s * a10 / 6, m01 = s * a01 / 6;
+    const m20 = s * a20 / 12, m11 = s * a11 / 24, m02 = s * a02 / 12;
+    const cx = m10 / m00, cy = m01 / m00;
+    return { m00, cx, cy, mu20: m20 - cx * m10, mu11: m11 - cx * m01, mu02: m02 - cy * m01 };
+  }
+
+  function arcLength(pts) {
+    const n = pts.length / 2;
+    let p = 0;
+    let xp = pts[2 * n - 2], yp = pts[2 * n - 1];
+    for (let i = 0; i < n; i++) {
+      p += Math.hypot(pts[2 * i] - xp, pts[2 * i + 1] - yp);
+      xp = pts[2 * i]; yp = pts[2 * i + 1];
+    }
+    return p;
+  }
+
+  function bbox(pts) {
+    let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
+    for (let i = 0; i < pts.length; i += 2) {
+      if (pts[i] < x0) x0 = pts[i];
+      if (pts[i] > x1) x1 = pts[i];
+      if (pts[i + 1] < y0) y0 = pts[i + 1];
+      if (pts[i + 1] > y1) y1 = pts[i + 1];
+    }
+    return [x0, y0, x1 - x0 + 1, y1 - y0 + 1];
+  }
+
+  class Segmenter {
+    // config: the gateway's "config" message (colours, segmenter settings)
+    constructor(config, lut) {
+      this.colours = config.colours.slice(0, 8);
+      this.cfg = Object.assign(
+        { min_area_px: 20, max_area_px: 60000, min_circularity: 0.55, min_roundness: 0.75,
+          open_px: 3, close_px: 3, clean_roundness: 0.95, downsample: 2, candidates: 3 },
+        config.segmenter || {});
+      this.lut = lut || buildLut(this.colours);
+      this.openK = ellipseKernel(this.cfg.open_px);
+      this.closeK = ellipseKernel(this.cfg.close_px);
+      this.bits = null;
+    }
+
+    // rgba: Uint8ClampedArray / Uint8Array of w*h*4. Returns detections (one per instrument).
+    process(rgba, w, h) {
+      const n = w * h;
+      if (!this.bits || this.bits.length !== n) this.bits = new Uint8Array(n);
+      const bits = this.bits, lut = this.lut;
+      const u32 = new Uint32Array(rgba.buffer, rgba.byteOffset, n);
+      let any = 0;
+      for (let i = 0; i < n; i++) {
+        const px = u32[i]; // little-endian RGBA
+        const b = lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)];
+        bits[i] = b;
+        any |= b;
+      }
+      const out = [];
+      for (let k = 0; k < this.colours.length; k++) {
+        if (!(any & (1 << k))) continue;
+        const det = this._searchFull(w, h, k);
+        if (det) out.push(det);
+      }
+      return out;
+    }
+
+    _searchFull(w, h, k) {
+      const cfg = this.cfg, bit = 1 << k, bits = this.bits;
+      const ds = cfg.downsample, sw = Math.floor(w / ds), sh = Math.floor(h / ds);
+      const small = new Uint8Array(sw * sh);
+      for (let y = 0; y < sh; y++) {
+        const row = y * ds * w;
+        for (let x = 0; x < sw; x++) small[y * sw + x] = (bits[row + x * ds] & bit) ? 1 : 0;
+      }
+      const minAreaSmall = Math.max(1, cfg.min_area_px / (ds * ds) * 0.5);
+      const cands = [];
+      for (const pts of outerContours(small, sw, sh)) {
+        const [bx, by, bw, bh] = bbox(pts);
+        const m = pts.length >= 6 ? contourMoments(pts) : null;
+        const area = m ? m.m00 : 0;
+        if (Math.max(bw, bh) < 2 && area < minAreaSmall) continue;
+        if (area * ds * ds > cfg.max_area_px * 1.5) continue;
+        if (Math.min(bw, bh) > 0 && Math.max(bw, bh) / Math.min(bw, bh) > 4 && Math.max(bw, bh) > 8) continue;
+        cands.push([area, bx, by, bw, bh]);
+      }
+      cands.sort((a, b) => b[0] - a[0] || b[1] - a[1] || b[2] - a[2]);
+      let best = null;
+      for (const [, bx, by, bw, bh] of cands.slice(0, cfg.candidates)) {
+        const pad = 4 + Math.floor(Math.max(bw, bh) * ds / 2);
+        const roi = [Math.max(0, bx * ds - pad), Math.max(0, by * ds - pad),
+          Math.min(w, (bx + bw) * ds + pad), Math.min(h, (by + bh) * ds + pad)];
+        const det = this._bestBlob(w, h, k, roi);
+        if (det && (!best || det.area_px > best.area_px)) best = det;
+      }
+      return best;
+    }
+
+    _bestBlob(w, h, k, roi) {
+      const cfg = this.cfg, bit = 1 << k, bits = this.bits;
+      const [x0, y0, x1, y1] = roi, rw = x1 - x0, rh = y1 - y0;
+      let mask = new Uint8Array(rw * rh);
+      for (let y = 0; y < rh; y++) {
+        const row = (y + y0) * w + x0;
+        for (let x = 0; x < rw; x++) mask[y * rw + x] = (bits[row + x] & bit) ? 1 : 0;
+      }
+      if (this.openK) mask = morph(morph(mask, rw, rh, this.openK, true), rw, rh, this.openK, false);
+      if (this.closeK) mask = morph(morph(mask, rw, rh, this.closeK, false), rw, rh, this.closeK, true);
+      let best = null;
+      for (const pts of outerContours(mask, rw, rh)) {
+        if (pts.length < 6) continue;
+        const m = contourMoments(pts);
+        if (!m) continue;
+        const area = m.m00;
+        if (area < cfg.min_area_px || area > cfg.max_area_px) continue;
+        const [bx, by, bw, bh] = bbox(pts);
+        const onBorder = bx + x0 <= 0 || by + y0 <= 0 || bx + x0 + bw >= w || by + y0 + bh >= h;
+        const per = arcLength(pts);
+        const circ = per > 0 ? Math.min(1, 4 * Math.PI * area / (per * per)) : 0;
+        const mu20 = m.mu20 / area, mu02 = m.mu02 / area, mu11 = m.mu11 / area;
+        const common = Math.sqrt(Math.max(0, (mu20 - mu02) ** 2 + 4 * mu11 * mu11));
+        const major = (mu20 + mu02 + common) / 2, minor = (mu20 + mu02 - common) / 2;
+        const roundness = major > 0 ? Math.sqrt(Math.max(minor, 0) / major) : 0;
+        const passes = circ >= cfg.min_circularity && roundness >= cfg.min_roundness;
+        if (onBorder || !passes) continue;
+        if (!best || area > best.area_px) {
+          best = {
+            inst: this.colours[k].inst,
+            uv_px: [m.cx + x0, m.cy + y0],
+            area_px: area,
+            roundness: Math.min(1, roundness),
+            circularity: circ,
+            clean: roundness >= cfg.clean_roundness,
+          };
+        }
+      }
+      return best;
+    }
+  }
+
+  // WebGL2 fragment shader doing the same integer HSV threshold per pixel (bit k -> channel k/8).
+  const hsvShader = `#version 300 es
+precision highp float; precision highp int;
+uniform sampler2D frame; uniform ivec3 lo[4]; uniform ivec3 hi[4]; uniform int n;
+in vec2 uv; out vec4 outBits;
+int sdiv(int v) { return v == 0 ? 0 : int(round(float(255 << 12) / float(v))); }
+int hdiv(int d) { return d == 0 ? 0 : int(round(float(180 << 12) / float(6 * d))); }
+bool inr(ivec3 p, ivec3 a, ivec3 b) { return all(greaterThanEqual(p, a)) && all(lessThanEqual(p, b)); }
+void main() {
+  ivec3 c = ivec3(round(texture(frame, uv).rgb * 255.0));
+  int r = c.r, g = c.g, b = c.b;
+  int v = max(b, max(g, r)), vmin = min(b, min(g, r)), diff = v - vmin;
+  int vr = v == r ? -1 : 0, vg = v == g ? -1 : 0;
+  int s = (diff * sdiv(v) + 2048) >> 12;
+  int h = (vr & (g - b)) + (~vr & ((vg & (b - r + 2 * diff)) + (~vg & (r - g + 4 * diff))));
+  h = (h * hdiv(diff) + 2048) >> 12; if (h < 0) h += 180;
+  ivec3 p = ivec3(h, s, v); int bits = 0;
+  for (int k = 0; k < 4; k++) {
+    if (k >= n) break;
+    bool m = lo[k].x <= hi[k].x ? inr(p, lo[k], hi[k])
+      : (inr(p, lo[k], ivec3(179, hi[k].yz)) || inr(p, ivec3(0, lo[k].yz), hi[k]));
+    if (m) bits |= 1 << k;
+  }
+  outBits = vec4(float(bits) / 255.0, 0.0, 0.0, 1.0);
+}`;
+
+  global.PortcasSeg = { Segmenter, buildLut, hsv, ellipseKernel, outerContours, contourMoments, hsvShader };
+})(typeof self !== "undefined" ? self : this);
