@@ -76,10 +76,10 @@ def parse_sources(items: list[str], camera_ids: tuple[str, ...]) -> dict[str, st
 
 
 def run(args: argparse.Namespace) -> int:
+    from libs.segmentation.core import Segmenter
     from portcas.box import load_box
     from portcas.triangulation import triangulate
     from services.filter.core import FilterBank, FilterConfig
-    from services.segmenter.core import Segmenter
     from services.segmenter.sources import open_source
 
     box = load_box(args.box)

@@ -42,8 +42,8 @@ def observe(
     distractor_cam: str | None = None,
 ) -> FloatArray:
     """(C, N, 2) segmented centroids of ``inst`` at each point, rendered through ``truth_box``."""
+    from libs.segmentation.core import Segmenter, SegmenterConfig
     from libs.virtualscene.render import VirtualCamera, parse_distractor
-    from services.segmenter.core import Segmenter, SegmenterConfig
 
     uv = np.full((len(truth_box.cameras), len(points_mm), 2), np.nan)
     others = [i.name for i in truth_box.instruments if i.name != inst]

@@ -82,9 +82,9 @@ def rendered_observations(truth: Any, points_mm: np.ndarray, seed: int = 0) -> A
     a frame (noise, blur, shafts) and the segmenter finds the marker. The first instrument is placed
     on each point; a camera whose view of it is blocked (its own shaft) sees the next instrument
     placed on the same point, as a trainee would use the other grasper there."""
+    from libs.segmentation.core import Segmenter, SegmenterConfig
     from libs.virtualscene.render import VirtualCamera
     from services.calibration.extrinsics import PointObservations
-    from services.segmenter.core import Segmenter, SegmenterConfig
 
     park_mm = truth.workspace.max_mm * [0.8, -0.8, 0.9]
     uv = np.full((len(truth.cameras), len(points_mm), 2), np.nan)

@@ -20,10 +20,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from libs.segmentation.core import Segmenter, SegmenterConfig
 from libs.virtualscene.render import VirtualCamera
 from libs.virtualscene.trajectory import parse_trajectory
 from portcas.box import load_box
-from services.segmenter.core import Segmenter, SegmenterConfig
 
 
 def _rates(seg: Segmenter, frames: list[np.ndarray], seconds: float) -> tuple[float, float]:

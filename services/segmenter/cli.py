@@ -81,8 +81,8 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def settings_from(args: argparse.Namespace) -> SegmenterSettings:
+    from libs.segmentation.core import SegmenterConfig
     from portcas.session import settings_from_args
-    from services.segmenter.core import SegmenterConfig
     from services.segmenter.node import SegmenterSettings
     from services.segmenter.sources import VirtualOptions
 

@@ -2,7 +2,7 @@
 
 The node has no subscriptions. At start it takes the box from ``--box`` or, without one, asks the
 ``config/box`` queryable (``portcas.session.fetch_box``; the triangulator serves it), so a phone
-needs no local configuration. Each frame: segment (``services.segmenter.core``), build a
+needs no local configuration. Each frame: segment (``libs.segmentation.core``), build a
 ``Markers`` with the capture ``t_ns``, a sequence number and the image size, stamp
 ``t_pub_ns = time.time_ns()`` and put. ``node.details`` shows the source, the instruments seen in
 the last frame and the processing rate for ``portcas status``.
@@ -19,11 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from libs.segmentation.core import Segmenter, SegmenterConfig
 from portcas import wire
 from portcas.box import Box, load_box
 from portcas.errors import ConfigError
 from portcas.session import Node, ZenohSettings, fetch_box
-from services.segmenter.core import Segmenter, SegmenterConfig
 from services.segmenter.sources import (
     FileSource,
     FolderSource,

@@ -160,7 +160,10 @@ def parse_jpeg_frame(data: bytes) -> tuple[int, int, bytes]:
     """(t_ns, seq, jpeg) of a fallback frame; raises ``PageError``."""
     if len(data) > MAX_JPEG_BYTES + JPEG_HEADER.size:
         raise PageError("too_big", f"frame of {len(data)} bytes > {MAX_JPEG_BYTES}")
-    if len(data) < JPEG_HEADER.size + 4 or data[JPEG_HEADER.size : JPEG_HEADER.size + 2] != b"\xff\xd8":
+    if (
+        len(data) < JPEG_HEADER.size + 4
+        or data[JPEG_HEADER.size : JPEG_HEADER.size + 2] != b"\xff\xd8"
+    ):
         raise PageError("malformed", "binary message is not a header plus a JPEG")
     t_ns, seq = JPEG_HEADER.unpack_from(data)
     return int(t_ns), int(seq), data[JPEG_HEADER.size :]
@@ -374,7 +377,12 @@ class DashboardState:
         b = self._box(e.box)
         if b is not None and e.kind == "error":
             b.errors.append(
-                {"name": e.name, "severity": e.severity, "message": e.message[:120], "t_s": round(e.sim_time_s, 1)}
+                {
+                    "name": e.name,
+                    "severity": e.severity,
+                    "message": e.message[:120],
+                    "t_s": round(e.sim_time_s, 1),
+                }
             )
 
     def snapshot(self, now_ns: int | None = None) -> dict[str, Any]:
@@ -413,7 +421,9 @@ def stats_details(
     cams: Sequence[str], pages: Mapping[str, Mapping[str, Any]], rejects: RejectCounter
 ) -> dict[str, str]:
     """The gateway's ``Stats.details``: pages connected, their capabilities, rejects by reason."""
-    out = {f"page_{cam}": str(pages[cam].get("state", "-")) if cam in pages else "-" for cam in cams}
+    out = {
+        f"page_{cam}": str(pages[cam].get("state", "-")) if cam in pages else "-" for cam in cams
+    }
     for cam, p in pages.items():
         caps = p.get("caps")
         if caps:

@@ -99,7 +99,9 @@ class WebGateway:
 
     def __init__(self, settings: WebSettings, box: Box | None = None) -> None:
         self.s = settings
-        self.box = box if box is not None else (load_box(settings.box_path) if settings.box_path else None)
+        self.box = (
+            box if box is not None else (load_box(settings.box_path) if settings.box_path else None)
+        )
         self.box_id = settings.box_id or (self.box.id if self.box else load_box(None).id)
         self.secret = load_secret(settings.state_dir)
         self.dash = core.DashboardState()
@@ -122,7 +124,9 @@ class WebGateway:
 
     def camera_urls(self) -> dict[str, str]:
         assert self.box is not None
-        return {c.id: core.camera_url(self.base_url, c.id, self.token(c.id)) for c in self.box.cameras}
+        return {
+            c.id: core.camera_url(self.base_url, c.id, self.token(c.id)) for c in self.box.cameras
+        }
 
     def _cookie_value(self) -> str:
         return hmac.new(self.secret, f"dash/{self.s.password}".encode(), hashlib.sha256).hexdigest()
@@ -180,7 +184,9 @@ class WebGateway:
             return self._need_login()
         resp = web.FileResponse(STATIC / "dashboard.html")
         if self.s.password:
-            resp.set_cookie(COOKIE, self._cookie_value(), secure=True, httponly=True, samesite="Strict")
+            resp.set_cookie(
+                COOKIE, self._cookie_value(), secure=True, httponly=True, samesite="Strict"
+            )
         return resp
 
     async def h_snapshot(self, request: Any) -> Any:
@@ -242,7 +248,7 @@ class WebGateway:
         if old is not None:
             # A phone that reconnects replaces its old link; one page per camera.
             await old.ws.close(code=4000, message=b"replaced by a newer page for this camera")
-        from services.segmenter.core import SegmenterConfig
+        from libs.segmentation.core import SegmenterConfig
 
         await ws.send_json(
             core.page_config(self.box, cam, core.segmenter_settings(SegmenterConfig()))
@@ -288,7 +294,11 @@ class WebGateway:
                 caps = d.get("caps")
                 if not isinstance(caps, dict) or len(caps) > 32:
                     raise core.PageError("malformed", "caps must be a small map")
-                page.caps = {str(k)[:32]: v for k, v in caps.items() if isinstance(v, bool | str | int | float)}
+                page.caps = {
+                    str(k)[:32]: v
+                    for k, v in caps.items()
+                    if isinstance(v, bool | str | int | float)
+                }
             else:
                 raise core.PageError("malformed", f"unknown message type {kind!r:.40}")
         except core.PageError as err:
@@ -324,7 +334,7 @@ class WebGateway:
         import cv2
         import numpy as np
 
-        from services.segmenter.core import Segmenter
+        from libs.segmentation.core import Segmenter
 
         assert self.box is not None
         img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
@@ -440,7 +450,9 @@ class WebGateway:
                         self.dash_clients.discard(ws)
                 self.dash_sent += 1
             if self.node is not None:
-                self.node.details.update(core.stats_details(self._cams(), self._page_info(), self.rejects))
+                self.node.details.update(
+                    core.stats_details(self._cams(), self._page_info(), self.rejects)
+                )
                 self.node.details["dashboards"] = str(len(self.dash_clients))
             next_t += period
             delay = next_t - time.monotonic()
@@ -487,7 +499,10 @@ class WebGateway:
     def _announce(self) -> None:
         urls = self.camera_urls()
         if self.s.json_out:
-            print(json.dumps({"box": self.box_id, "dashboard": self.base_url + "/", "cameras": urls}), flush=True)
+            print(
+                json.dumps({"box": self.box_id, "dashboard": self.base_url + "/", "cameras": urls}),
+                flush=True,
+            )
             return
         print(f"PortCAS web gateway for box {self.box_id}: dashboard {self.base_url}/", flush=True)
         for cam, url in urls.items():

@@ -47,9 +47,13 @@ def self_signed(state_dir: Path, hosts: list[str]) -> tuple[Path, Path]:
     cert_path, key_path = state_dir / "web-selfsigned.pem", state_dir / "web-selfsigned.key"
     names_path = state_dir / "web-selfsigned.hosts"
     wanted = ",".join(sorted(set(hosts)))
-    if cert_path.exists() and key_path.exists() and names_path.exists():
-        if names_path.read_text().strip() == wanted:
-            return cert_path, key_path
+    if (
+        cert_path.exists()
+        and key_path.exists()
+        and names_path.exists()
+        and names_path.read_text().strip() == wanted
+    ):
+        return cert_path, key_path
     try:
         from cryptography import x509
         from cryptography.hazmat.primitives import hashes, serialization

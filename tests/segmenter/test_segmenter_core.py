@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from libs.segmentation.core import ColourRange, Segmenter, SegmenterConfig, hsv_mask
 from libs.virtualscene.render import Distractor, VirtualCamera
 from libs.virtualscene.trajectory import parse_trajectory
 from portcas.box import Box, Instrument, load_box
-from services.segmenter.core import ColourRange, Segmenter, SegmenterConfig, hsv_mask
 
 
 @pytest.fixture(scope="module")

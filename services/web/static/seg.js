@@ -1,4 +1,4 @@
-// PortCAS in-page marker segmenter: the Python segmenter's algorithm (services/segmenter/core.py)
+// PortCAS in-page marker segmenter: the Python segmenter's algorithm (libs/segmentation/core.py)
 // on RGBA frames, so a phone's browser sends the same centroids the Python segmenter would.
 //
 // 1. HSV threshold: OpenCV's exact 8-bit BGR->HSV (fixed-point tables, hue 0-179) and inRange,
