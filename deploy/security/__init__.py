@@ -1,18 +1,21 @@
 """Router and node configs for an authenticated PortCAS network.
 
-Templates in this directory (``${NAME}`` placeholders, JSON5):
+Templates in this directory (``${NAME}`` placeholders, JSON5; ``python -m deploy.security``
+fills them, see README.md):
 
 - ``router-mtls-acl.json5``: TLS with mutual authentication; the ACL names devices by certificate
   common name (``portcas certs`` issues the certificates).
 - ``router-usrpwd-acl.json5``: user/password; the ACL names devices by user name.
 - ``peer-mtls-{phone,pi,laptop}.json5`` / ``peer-usrpwd-{phone,pi,laptop}.json5``: the matching
-  node configs (peer mode, not listening, no gossip: every message passes the router's ACL).
+  node configs (client mode, not listening: every message passes the router's ACL). The
+  instructor uses the laptop template with its own certificate / user.
 
-The access-control list is deny-by-default: a phone may only put its own camera's markers and
-query ``config/box``; only the Pi may put ``track/**``; only the laptop may put ``sim/**`` (and
-``input/**``). ``render`` fills a template; ``render_classroom`` makes one router config for
-many boxes (each box's rules and identities, ids prefixed by the box id); ``write_dictionary``
-writes a usrpwd dictionary.
+The access-control list is deny-by-default: a phone may only put its own camera's markers, query
+``config/box`` and announce its own camera's segmenter; only the Pi may put ``track/**``; only the
+laptop may put ``sim/**`` (and ``input/**``); the instructor reads every box. The router also caps
+each camera's marker rate and every message's size. ``render`` fills a template;
+``render_classroom`` makes one router config for many boxes (each box's rules and identities, ids
+prefixed by the box id); ``write_dictionary`` writes a usrpwd dictionary.
 """
 
 from __future__ import annotations
@@ -90,6 +93,8 @@ def write_dictionary(path: Path, users: dict[str, str]) -> Path:
 
 
 BOX_KEYS = ("BOX", "CAM0", "CAM1", "CAM2", "PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP")
+# Rules, subjects and policies shared by every box of a classroom (the instructor's).
+SHARED_PREFIX = "instructor"
 
 
 def render_classroom(
@@ -98,9 +103,10 @@ def render_classroom(
     """One router config (``name`` = a router template) for every box of a classroom.
 
     ``boxes``: per box the ``BOX_KEYS`` values (box id, camera ids, device identities); ``values``:
-    the shared ones (``LISTEN``, certificate paths or ``DICTIONARY``). Each box contributes its
-    own rules, subjects and policies (ids prefixed with ``<box>:``), so a phone of one box can
-    never publish into another. Identities must differ between boxes.
+    the shared ones (``LISTEN``, certificate paths or ``DICTIONARY``, ``INSTRUCTOR``). Each box
+    contributes its own rules, subjects and policies (ids prefixed with ``<box>:``), so a phone of
+    one box can never publish into another; the instructor's come once and read every box.
+    Identities must differ between boxes.
     """
     import zenoh
 
@@ -131,11 +137,26 @@ def render_classroom(
         text = render(name, None, **values, **{k: b[k] for k in BOX_KEYS})
         acl = json.loads(zenoh.Config.from_json5(text).get_json("access_control"))
         prefix = f"{b['BOX']}:"
+        # The instructor reads every box with one identity: its rules (on portcas/**), subject and
+        # policy are the same in every box, so they are taken once, from the first box.
+        first = not merged["rules"]
         for r in acl["rules"]:
+            if r["id"].startswith(SHARED_PREFIX):
+                if first:
+                    merged["rules"].append(r)
+                continue
             merged["rules"].append({**r, "id": prefix + r["id"]})
         for sj in acl["subjects"]:
+            if sj["id"].startswith(SHARED_PREFIX):
+                if first:
+                    merged["subjects"].append(sj)
+                continue
             merged["subjects"].append({**sj, "id": prefix + sj["id"]})
         for pol in acl["policies"]:
+            if str(pol.get("id", "")).startswith(SHARED_PREFIX):
+                if first:
+                    merged["policies"].append(pol)
+                continue
             merged["policies"].append(
                 {
                     **pol,

@@ -1,6 +1,11 @@
 """``portcas router``: a zenoh router run with zenoh-python (zenohd is not needed).
 
 It also serves the box's shared clock (``portcas.clocksync.serve_clock``).
+
+With ``--zenoh-config`` (the secured templates) the router also keeps an audit trail: refused
+connections and ACL denials with the remote identity and the key, logged on stderr (rate-limited)
+and served as JSON on ``portcas/_router/audit`` (``portcas status --denials``; the instructor's ACL
+rule may read it). See ``portcas.audit``.
 """
 
 from __future__ import annotations
@@ -32,6 +37,13 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="router JSON5 config (TLS, auth, ACL); --listen overrides its endpoints",
     )
     p.add_argument("--scouting", action="store_true", help="answer multicast scouting (LAN only)")
+    p.add_argument(
+        "--audit",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="log refused connections and ACL denials and serve them on portcas/_router/audit "
+        "(auto: on with --zenoh-config)",
+    )
 
 
 def build_router_config(args: argparse.Namespace) -> Any:
@@ -57,10 +69,22 @@ def build_router_config(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    import zenoh
-
     install_sigterm()
     conf = build_router_config(args)
+    if args.audit == "on" or (args.audit == "auto" and args.zenoh_config is not None):
+        from portcas.audit import AuditLog, capture_stdout, init_zenoh_audit_logs
+
+        audit = AuditLog()
+        # zenoh's logs must be switched on before the first session, and go to fd 1
+        with capture_stdout(audit.feed):
+            init_zenoh_audit_logs()
+            return _serve(conf, args, audit)
+    return _serve(conf, args, None)
+
+
+def _serve(conf: Any, args: argparse.Namespace, audit: Any) -> int:
+    import zenoh
+
     try:
         session: Any = zenoh.open(conf)
     except Exception as exc:
@@ -70,12 +94,30 @@ def run(args: argparse.Namespace) -> int:
 
         # This host's clock is the box's shared clock: camera hosts measure theirs against it.
         clock_q = serve_clock(session)
-        log.info("router %s listening on %s", session.zid(), args.listen or "config endpoints")
+        if audit is not None:
+            from portcas.audit import KEY_AUDIT
+
+            def reply(query: Any) -> None:
+                query.reply(
+                    KEY_AUDIT,
+                    json.dumps(audit.snapshot()).encode(),
+                    encoding=zenoh.Encoding.APPLICATION_JSON,
+                )
+
+            queryable = session.declare_queryable(KEY_AUDIT, reply)
+        log.info(
+            "router %s listening on %s%s",
+            session.zid(),
+            args.listen or "config endpoints",
+            "; audit on" if audit is not None else "",
+        )
         try:
             while True:
                 time.sleep(0.5)
         finally:
             clock_q.undeclare()
     finally:
+        if audit is not None:
+            queryable.undeclare()
         session.close()
         log.info("router stopped")

@@ -2,7 +2,10 @@
 
 Per service: host, uptime, message rates, counters, last error, and which cameras see which marker.
 ``--all`` is the instructor view: every box on the network with its trainee's progress (from
-``sim/state``).
+``sim/state``). Each entry shows its identity: the camera a segmenter belongs to (its key is
+``alive/segmenter/<camera>``, which the secured router lets only that camera's phone declare) or
+the service. ``--denials`` adds the router's recent refused connections and ACL denials (secured
+routers only; the instructor's identity may read them).
 """
 
 from __future__ import annotations
@@ -28,6 +31,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--watch", type=float, metavar="S", default=0.0, help="refresh every S seconds until Ctrl-C"
     )
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for replies")
+    p.add_argument(
+        "--denials",
+        action="store_true",
+        help="also show the router's recent refused connections and ACL denials",
+    )
 
 
 def _uptime(started_ns: int) -> str:
@@ -40,7 +48,14 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
     from portcas.session import alive_tokens, query_stats
 
     alive = alive_tokens(session, box_id, timeout_s)
-    stats = {(s.box, s.service, s.node_id): s for s in query_stats(session, box_id, timeout_s)}
+    # One stats query per box: a secured router forwards a box's queries only to that box's
+    # devices (portcas/<box>/stats/**), so a query on portcas/*/stats would reach none of them.
+    box_ids = sorted({t["box"] for t in alive}) if box_id == "*" else [box_id]
+    stats = {
+        (s.box, s.service, s.node_id): s
+        for b in box_ids
+        for s in query_stats(session, b, timeout_s)
+    }
     progress: dict[str, dict[str, Any]] = {}
     sub = session.declare_subscriber(
         wire.key_sim_state(box_id) if box_id != "*" else "portcas/*/sim/state", _collector(progress)
@@ -53,7 +68,11 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
     for tok in alive:
         b = boxes.setdefault(tok["box"], {"services": [], "progress": None, "cameras": {}})
         st = stats.get((tok["box"], tok["service"], tok["node_id"]))
-        entry: dict[str, Any] = {"service": tok["service"], "node_id": tok["node_id"]}
+        entry: dict[str, Any] = {
+            "service": tok["service"],
+            "node_id": tok["node_id"],
+            "identity": identity_of(tok["service"], tok["node_id"]),
+        }
         if st is not None:
             entry.update(
                 host=st.host,
@@ -76,6 +95,39 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
     for b in boxes.values():
         b["services"].sort(key=lambda e: (e["service"], e["node_id"]))
     return {"t_ns": time.time_ns(), "boxes": boxes}
+
+
+def identity_of(service: str, node_id: str) -> str:
+    """What a live entry is, as its key names it (the secured ACL enforces the naming)."""
+    return f"camera {node_id}" if service == "segmenter" else service
+
+
+def collect_denials(session: Any, timeout_s: float = 1.0) -> dict[str, Any] | None:
+    """The router's audit trail (``portcas.audit``), or None when no router serves one to us."""
+    from portcas.audit import KEY_AUDIT
+
+    for reply in session.get(KEY_AUDIT, timeout=timeout_s):
+        if reply.ok is not None:
+            try:
+                data: dict[str, Any] = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            return data
+    return None
+
+
+def render_denials(audit: dict[str, Any] | None) -> str:
+    if audit is None:
+        return (
+            "router audit: not available (an insecure router, or this identity may not read it: "
+            "use the instructor's certificate / user)"
+        )
+    lines = [f"router audit: {len(audit['refused'])} refused, {len(audit['denials'])} denied"]
+    for r in audit["refused"][-20:]:
+        lines.append(f"  refused  {r['remote']}: {r['reason']} (x{r['count']})")
+    for d in audit["denials"][-20:]:
+        lines.append(f"  denied   {d['identity']}: {d['action']} on {d['key']} (x{d['count']})")
+    return "\n".join(lines)
 
 
 def _collector(into: dict[str, dict[str, Any]]) -> Any:
@@ -112,7 +164,10 @@ def render_text(snapshot: dict[str, Any]) -> str:
             )
         for e in b["services"]:
             rates = ", ".join(f"{k} {v:.1f}/s" for k, v in sorted(e.get("rates_hz", {}).items()))
-            head = f"  {e['service']:<13} {e['node_id']:<28} host {e.get('host', '?'):<12} up {e.get('uptime', '?')}"
+            head = (
+                f"  {e['service']:<13} {e['node_id']:<28} [{e.get('identity', '?')}] "
+                f"host {e.get('host', '?'):<12} up {e.get('uptime', '?')}"
+            )
             lines.append(head)
             if rates:
                 lines.append(f"      rates: {rates}")
@@ -143,10 +198,14 @@ def run(args: argparse.Namespace) -> int:
         time.sleep(0.3)  # let the router forward declarations before we ask
         while True:
             snap = collect(session, box_id, args.timeout)
+            if args.denials:
+                snap["audit"] = collect_denials(session, args.timeout)
             if args.json:
                 print(json.dumps(snap), flush=True)
             else:
                 print(render_text(snap), flush=True)
+                if args.denials:
+                    print(render_denials(snap["audit"]), flush=True)
             if args.watch <= 0:
                 return 0 if snap["boxes"] else 1
             time.sleep(args.watch)

@@ -100,7 +100,9 @@ class SegmenterNode:
     ) -> dict[str, Any]:
         s = self.settings
         try:
-            with Node("segmenter", self.box_id, s.zenoh) as node:
+            # Named by its camera (alive/segmenter/<cam>): the router's ACL lets each phone
+            # announce only its own camera, so status can trust which camera an entry is.
+            with Node("segmenter", self.box_id, s.zenoh, node_id=s.camera_id) as node:
                 box = self._box(node)
                 camera = box.camera(s.camera_id)
                 seg = Segmenter.for_instruments(box.instruments, s.segmenter, camera.model)

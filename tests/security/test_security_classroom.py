@@ -51,6 +51,7 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
         tmp_path / "router.json5",
         LISTEN=ep,
         DICTIONARY=str(tmp_path / "users.txt"),
+        INSTRUCTOR="teacher",
     )
 
     def join(user: str) -> Any:
@@ -141,7 +142,13 @@ def test_classroom_refuses_shared_identities() -> None:
     b["PI"] = a["PI"]
     with pytest.raises(ConfigError, match="lab-a-pi"):
         render_classroom(
-            "router-mtls-acl.json5", [a, b], LISTEN="tls/127.0.0.1:1", CA="c", CERT="c", KEY="k"
+            "router-mtls-acl.json5",
+            [a, b],
+            LISTEN="tls/127.0.0.1:1",
+            CA="c",
+            CERT="c",
+            KEY="k",
+            INSTRUCTOR="teacher",
         )
 
 
@@ -156,11 +163,13 @@ def test_classroom_config_prefixes_every_id() -> None:
         CA="c",
         CERT="c",
         KEY="k",
+        INSTRUCTOR="teacher",
     )
     acl = json.loads(zenoh.Config.from_json5(text).get_json("access_control"))
-    assert len(acl["subjects"]) == 15 and len(acl["policies"]) == 15
+    assert len(acl["subjects"]) == 16 and len(acl["policies"]) == 16  # + the instructor, once
     ids = [r["id"] for r in acl["rules"]]
-    assert len(ids) == len(set(ids)) and all(i.split(":")[0] in ("b1", "b2", "b3") for i in ids)
+    assert len(ids) == len(set(ids))
+    assert all(i.split(":")[0] in ("b1", "b2", "b3") or i.startswith("instructor") for i in ids)
     assert all(
         k.startswith("portcas/b2/")
         for r in acl["rules"]
