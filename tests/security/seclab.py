@@ -81,7 +81,7 @@ def start_router(config: Path, log_path: Path) -> subprocess.Popen[bytes]:
     it listens."""
     with log_path.open("wb") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "portcas.cli", "router", "--zenoh-config", str(config)],
+            [sys.executable, "-m", "apps.cli", "router", "--zenoh-config", str(config)],
             stdout=subprocess.DEVNULL,
             stderr=err,
         )
