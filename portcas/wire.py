@@ -4,6 +4,11 @@ Payloads are msgpack maps with ``"v": 1``. Decoders validate type, shape, finite
 raise ``WireFormatError`` on anything else; nodes count, log (rate-limited) and drop such messages.
 Sizes are bounded before unpacking so hostile payloads cannot cost memory.
 
+Each message is declared once, as a frozen dataclass whose fields are annotated with their wire
+spec (``Annotated[int, Int(lo=1)]``; shared header fields such as ``BoxId``, ``TimeNs``, ``Seq``
+are aliases declared once). Encoding (``to_wire``) and strict decoding (``from_wire``) are derived
+from those specs; ``check`` adds the few checks that span fields.
+
 Topic table (``<box>`` is the box id, so many trainers share one network):
 
 ===================================  ==============  ======  ===================  ====================
@@ -25,11 +30,12 @@ portcas/<box>/clock                  ``ClockReply``  query   router host        
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypeVar
+from typing import Annotated, Any, ClassVar, TypeVar, get_args, get_type_hints
 
 import msgpack
 import numpy as np
@@ -132,143 +138,321 @@ def parse_key(key: str) -> dict[str, str]:
     return out
 
 
-# ---------------------------------------------------------------- field validation
+# ---------------------------------------------------------------- field specs
+#
+# Each message is a frozen dataclass whose fields are annotated with a ``Spec``
+# (``Annotated[type, Spec]``): the one place that says what the field is on the wire and what a
+# valid value is. ``Record.to_map`` / ``Record.from_map`` derive the msgpack map from the specs.
 
 
-def _field(d: Mapping[str, Any], key: str, cls: str) -> Any:
-    if key not in d:
-        raise WireFormatError(f"{cls}: missing field {key!r}")
-    return d[key]
+@dataclass(frozen=True)
+class Spec:
+    """One field's wire form. ``key``: msgpack key (default: the field name). ``optional``: the
+    key may be absent or nil, giving the dataclass default."""
+
+    key: str = ""
+    optional: bool = False
+
+    def load(self, v: Any, where: str) -> Any:
+        """Validate a decoded msgpack value; return the field value or raise WireFormatError."""
+        return v
+
+    def dump(self, v: Any) -> Any:
+        """The msgpack value of a field value."""
+        return v
+
+    def empty(self) -> Any:
+        """The value of an optional field that is absent and has no dataclass default."""
+        raise TypeError(f"{type(self).__name__} field: optional needs a default")
 
 
-def _int(d: Mapping[str, Any], key: str, cls: str, lo: int = 0, hi: int = 2**63 - 1) -> int:
-    v = _field(d, key, cls)
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise WireFormatError(f"{cls}.{key} = {v!r:.60}: expected an integer in {lo}..{hi}")
-    return v
+@dataclass(frozen=True)
+class Int(Spec):
+    lo: int = 0
+    hi: int = 2**63 - 1
+
+    def load(self, v: Any, where: str) -> int:
+        if isinstance(v, bool) or not isinstance(v, int) or not self.lo <= v <= self.hi:
+            raise WireFormatError(
+                f"{where} = {v!r:.60}: expected an integer in {self.lo}..{self.hi}"
+            )
+        return v
 
 
-def _opt_int(d: Mapping[str, Any], key: str, cls: str) -> int:
-    """An optional non-negative int64 field (absent or null -> 0)."""
-    if d.get(key) is None:
-        return 0
-    return _int(d, key, cls)
+@dataclass(frozen=True)
+class Float(Spec):
+    lo: float = -math.inf
+    hi: float = math.inf
+
+    def load(self, v: Any, where: str) -> float:
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, int | float)
+            or not math.isfinite(v)
+            or not self.lo <= v <= self.hi
+        ):
+            raise WireFormatError(
+                f"{where} = {v!r:.60}: expected a finite number in {self.lo}..{self.hi}"
+            )
+        return float(v)
+
+    def dump(self, v: Any) -> float:
+        return float(v)
 
 
-def _float(
-    d: Mapping[str, Any], key: str, cls: str, lo: float = -math.inf, hi: float = math.inf
-) -> float:
-    v = _field(d, key, cls)
-    if (
-        isinstance(v, bool)
-        or not isinstance(v, int | float)
-        or not math.isfinite(v)
-        or not lo <= v <= hi
-    ):
-        raise WireFormatError(f"{cls}.{key} = {v!r:.60}: expected a finite number in {lo}..{hi}")
-    return float(v)
+@dataclass(frozen=True)
+class Bool(Spec):
+    def load(self, v: Any, where: str) -> bool:
+        if not isinstance(v, bool):
+            raise WireFormatError(f"{where} = {v!r:.60}: expected true or false")
+        return v
 
 
-def _bool(d: Mapping[str, Any], key: str, cls: str) -> bool:
-    v = _field(d, key, cls)
-    if not isinstance(v, bool):
-        raise WireFormatError(f"{cls}.{key} = {v!r:.60}: expected true or false")
-    return v
+@dataclass(frozen=True)
+class Str(Spec):
+    """A string; ``name``: 1-32 letters, digits, '-', '_'; ``choices``: one of these."""
+
+    name: bool = False
+    choices: tuple[str, ...] | None = None
+    max_len: int = MAX_STR
+
+    def load(self, v: Any, where: str) -> str:
+        if not isinstance(v, str) or len(v) > self.max_len:
+            raise WireFormatError(f"{where} = {v!r:.60}: expected a string")
+        if self.name and not _NAME_RE.match(v):
+            raise WireFormatError(f"{where} = {v!r:.60}: expected 1-32 letters, digits, '-', '_'")
+        if self.choices is not None and v not in self.choices:
+            raise WireFormatError(f"{where} = {v!r:.60}: expected one of {list(self.choices)}")
+        return v
+
+    def dump(self, v: Any) -> str:
+        return str(v)[: self.max_len]
 
 
-def _str(
-    d: Mapping[str, Any],
-    key: str,
-    cls: str,
-    choices: Sequence[str] | None = None,
-    name: bool = False,
-    optional: bool = False,
-) -> str:
-    v = d.get(key) if optional else _field(d, key, cls)
-    if optional and v is None:
-        return ""
-    if not isinstance(v, str) or len(v) > MAX_STR:
-        raise WireFormatError(f"{cls}.{key} = {v!r:.60}: expected a string")
-    if name and not _NAME_RE.match(v):
-        raise WireFormatError(f"{cls}.{key} = {v!r:.60}: expected 1-32 letters, digits, '-', '_'")
-    if choices is not None and v not in choices:
-        raise WireFormatError(f"{cls}.{key} = {v!r:.60}: expected one of {list(choices)}")
-    return v
+@dataclass(frozen=True)
+class Vec(Spec):
+    """``n`` finite numbers within ±``lim``; ``unit``: a unit vector; ``as_tuple``: a tuple."""
+
+    n: int = 3
+    lim: float = MAX_ABS_MM
+    unit: bool = False
+    as_tuple: bool = False
+
+    def load(self, v: Any, where: str) -> Any:
+        if not isinstance(v, list | tuple) or len(v) != self.n:
+            raise WireFormatError(f"{where}: expected a list of {self.n} numbers")
+        if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+            raise WireFormatError(f"{where}: expected numbers, got {[type(x).__name__ for x in v]}")
+        a = np.asarray(v, dtype=np.float64)
+        if not np.all(np.isfinite(a)) or np.any(np.abs(a) > self.lim):
+            raise WireFormatError(
+                f"{where} = {v!r:.80}: expected finite values within ±{self.lim:g}"
+            )
+        if self.unit and abs(np.linalg.norm(a) - 1.0) > 1e-3:
+            raise WireFormatError(f"{where} = {list(a)}: expected a unit vector")
+        return tuple(float(x) for x in a) if self.as_tuple else a
+
+    def dump(self, v: Any) -> list[float]:
+        return [float(x) for x in np.ravel(v)]
 
 
-def _vec(d: Mapping[str, Any], key: str, cls: str, n: int, lim: float = MAX_ABS_MM) -> np.ndarray:
-    v = _field(d, key, cls)
-    if not isinstance(v, list | tuple) or len(v) != n:
-        raise WireFormatError(f"{cls}.{key}: expected a list of {n} numbers")
-    if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
-        raise WireFormatError(f"{cls}.{key}: expected numbers, got {[type(x).__name__ for x in v]}")
-    a = np.asarray(v, dtype=np.float64)
-    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > lim):
-        raise WireFormatError(f"{cls}.{key} = {v!r:.80}: expected finite values within ±{lim:g}")
-    return a
+@dataclass(frozen=True)
+class Cov(Vec):
+    """A symmetric 3x3 covariance (mm^2), sent row-major as 9 numbers."""
+
+    n: int = 9
+    lim: float = 1e8
+
+    def load(self, v: Any, where: str) -> np.ndarray:
+        cov: np.ndarray = super().load(v, where).reshape(3, 3)
+        if not np.allclose(cov, cov.T, atol=1e-6 * (1 + np.abs(cov).max())) or np.any(
+            np.diag(cov) < 0
+        ):
+            raise WireFormatError(f"{where}: expected a symmetric 3x3 covariance")
+        return cov
 
 
-def _names(d: Mapping[str, Any], key: str, cls: str) -> tuple[str, ...]:
-    v = _field(d, key, cls)
-    if (
-        not isinstance(v, list | tuple)
-        or len(v) > MAX_ITEMS
-        or not all(isinstance(x, str) and _NAME_RE.match(x) for x in v)
-    ):
-        raise WireFormatError(f"{cls}.{key}: expected a list of names")
-    return tuple(v)
+@dataclass(frozen=True)
+class Names(Spec):
+    """A list of names (at most ``MAX_ITEMS``, at least ``min_len``, ``why`` says why)."""
+
+    min_len: int = 0
+    why: str = ""
+
+    def load(self, v: Any, where: str) -> tuple[str, ...]:
+        if (
+            not isinstance(v, list | tuple)
+            or len(v) > MAX_ITEMS
+            or not all(isinstance(x, str) and _NAME_RE.match(x) for x in v)
+        ):
+            raise WireFormatError(f"{where}: expected a list of names")
+        if len(v) < self.min_len:
+            raise WireFormatError(f"{where} = {list(v)}: {self.why}")
+        return tuple(v)
+
+    def dump(self, v: Any) -> list[str]:
+        return list(v)
 
 
-def _map(d: Mapping[str, Any], key: str, cls: str) -> dict[str, Any]:
-    v = d.get(key, {})
+def _string_map(v: Any, where: str) -> dict[str, Any]:
     if not isinstance(v, dict) or len(v) > MAX_ITEMS or not all(isinstance(k, str) for k in v):
-        raise WireFormatError(f"{cls}.{key}: expected a map with string keys")
+        raise WireFormatError(f"{where}: expected a map with string keys")
     return v
 
 
-def _scalar_map(d: Mapping[str, Any], key: str, cls: str, kind: type) -> dict[str, Any]:
-    v = _map(d, key, cls)
-    for k, x in v.items():
-        ok = isinstance(x, kind) and not (kind is not bool and isinstance(x, bool))
-        if kind is float:
-            ok = isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-        if not ok or len(k) > MAX_STR:
-            raise WireFormatError(f"{cls}.{key}[{k!r:.40}] = {x!r:.40}: expected {kind.__name__}")
-    return {k: (float(x) if kind is float else x) for k, x in v.items()}
+@dataclass(frozen=True)
+class ScalarMap(Spec):
+    """A map from strings to ``kind`` (bool, int, float or str); absent means empty."""
+
+    optional: bool = True
+    kind: type = str
+
+    def load(self, v: Any, where: str) -> dict[str, Any]:
+        kind = self.kind
+        for k, x in _string_map(v, where).items():
+            ok = isinstance(x, kind) and not (kind is not bool and isinstance(x, bool))
+            if kind is float:
+                ok = isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+            if not ok or len(k) > MAX_STR:
+                raise WireFormatError(f"{where}[{k!r:.40}] = {x!r:.40}: expected {kind.__name__}")
+        return {k: (float(x) if kind is float else x) for k, x in v.items()}
+
+    def empty(self) -> dict[str, Any]:
+        return {}
+
+    def dump(self, v: Any) -> dict[str, Any]:
+        return dict(v)
 
 
-def _l(a: np.ndarray) -> list[float]:
-    return [float(x) for x in np.ravel(a)]
+@dataclass(frozen=True)
+class Records(Spec):
+    """A list of at most ``MAX_ITEMS`` nested records of type ``of``."""
+
+    of: type[Record] | None = None
+
+    def load(self, v: Any, where: str) -> tuple[Record, ...]:
+        assert self.of is not None
+        if not isinstance(v, list) or len(v) > MAX_ITEMS:
+            raise WireFormatError(f"{where}: expected a list of at most {MAX_ITEMS} maps")
+        return tuple(self.of.from_map(m, f"{where}[{i}]") for i, m in enumerate(v))
+
+    def dump(self, v: Any) -> list[dict[str, Any]]:
+        return [r.to_map() for r in v]
+
+
+@dataclass(frozen=True)
+class RecordMap(Spec):
+    """A map from instrument names to nested records of type ``of``; absent means empty."""
+
+    optional: bool = True
+    of: type[Record] | None = None
+
+    def load(self, v: Any, where: str) -> dict[str, Record]:
+        assert self.of is not None
+        return {
+            _check_name("instrument", k): self.of.from_map(r, f"{where}[{k}]")
+            for k, r in _string_map(v, where).items()
+        }
+
+    def empty(self) -> dict[str, Any]:
+        return {}
+
+    def dump(self, v: Any) -> dict[str, dict[str, Any]]:
+        return {k: r.to_map() for k, r in v.items()}
+
+
+# Header fields, declared once and shared by every message that carries them.
+BoxId = Annotated[str, Str(name=True)]
+CamId = Annotated[str, Str(name=True)]
+InstId = Annotated[str, Str(name=True)]
+TimeNs = Annotated[int, Int()]
+Seq = Annotated[int, Int()]
+PubTimeNs = Annotated[int, Int(optional=True)]  # 0: not stamped (older publishers)
+SimTimeS = Annotated[float, Float(lo=0.0, hi=1e7)]
+Position = Annotated[np.ndarray, Vec()]
+Covariance = Annotated[np.ndarray, Cov()]
+Flag = Annotated[bool, Bool()]
+
+_SPECS: dict[type, tuple[tuple[str, str, Spec, Any], ...]] = {}
+
+
+def _specs(cls: type) -> tuple[tuple[str, str, Spec, Any], ...]:
+    """(field name, wire key, spec, default) of each field of ``cls``, from its annotations."""
+    got = _SPECS.get(cls)
+    if got is None:
+        hints = get_type_hints(cls, include_extras=True)
+        rows = []
+        for f in dataclasses.fields(cls):
+            spec = next(a for a in get_args(hints[f.name])[1:] if isinstance(a, Spec))
+            default = f.default
+            if f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory
+            elif default is dataclasses.MISSING and spec.optional:
+                default = spec.empty
+            rows.append((f.name, spec.key or f.name, spec, default))
+        got = _SPECS[cls] = tuple(rows)
+    return got
+
+
+R = TypeVar("R", bound="Record")
+
+
+class Record:
+    """A dataclass whose fields carry a ``Spec``: its msgpack map is derived from them."""
+
+    def to_map(self) -> dict[str, Any]:
+        return {key: spec.dump(getattr(self, name)) for name, key, spec, _ in _specs(type(self))}
+
+    @classmethod
+    def from_map(cls: type[R], d: Any, where: str = "") -> R:
+        where = where or cls.__name__
+        if not isinstance(d, dict):
+            raise WireFormatError(f"{where}: expected a map")
+        values: dict[str, Any] = {}
+        for name, key, spec, default in _specs(cls):
+            v = d.get(key)
+            if spec.optional and v is None:
+                values[name] = default() if callable(default) else default
+            elif key not in d:
+                raise WireFormatError(f"{where}: missing field {key!r}")
+            else:
+                values[name] = spec.load(v, f"{where}.{key}")
+        rec = cls(**values)
+        rec.check(where)
+        return rec
+
+    def check(self, where: str) -> None:
+        """Checks across fields (after each field's own); raise WireFormatError."""
 
 
 # ---------------------------------------------------------------- messages
 
 
-class Message:
-    """Base: ``to_wire`` gives the msgpack map, ``from_wire`` validates one."""
+class Message(Record):
+    """Base: ``to_wire`` gives the msgpack map (with ``"v"``), ``from_wire`` validates one."""
 
     KIND: ClassVar[str] = ""
     MAX_BYTES: ClassVar[int] = MAX_PAYLOAD_BYTES
 
     def to_wire(self) -> dict[str, Any]:
-        raise NotImplementedError
+        return {"v": VERSION, **self.to_map()}
 
     @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> Message:
-        raise NotImplementedError
+    def from_wire(cls: type[R], d: Mapping[str, Any]) -> R:
+        return cls.from_map(d)
 
 
 M = TypeVar("M", bound=Message)
 
 
 @dataclass(frozen=True)
-class MarkerDetection:
+class MarkerDetection(Record):
     """One instrument's marker in one image: sub-pixel centroid, blob area and roundness."""
 
-    inst: str
-    uv_px: np.ndarray
-    area_px: float
-    roundness: float = 1.0
+    inst: InstId
+    uv_px: Annotated[np.ndarray, Vec(n=2)]
+    area_px: Annotated[float, Float(lo=0.0)]
+    roundness: Annotated[float, Float(lo=0.0, hi=1.0, optional=True)] = 1.0
 
 
 @dataclass(frozen=True)
@@ -276,80 +460,27 @@ class Markers(Message):
     """Marker centroids seen by one camera in one frame (only the markers it found)."""
 
     KIND: ClassVar[str] = "markers"
-    box: str
-    cam: str
-    t_ns: int
-    seq: int
-    width_px: int
-    height_px: int
-    detections: tuple[MarkerDetection, ...]
-    t_pub_ns: int = 0
+    box: BoxId
+    cam: CamId
+    t_ns: TimeNs
+    seq: Seq
+    width_px: Annotated[int, Int(lo=1, hi=16384)]
+    height_px: Annotated[int, Int(lo=1, hi=16384)]
+    detections: Annotated[tuple[MarkerDetection, ...], Records(key="markers", of=MarkerDetection)]
+    t_pub_ns: PubTimeNs = 0
 
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "v": VERSION,
-            "box": self.box,
-            "cam": self.cam,
-            "t_ns": self.t_ns,
-            "seq": self.seq,
-            "width_px": self.width_px,
-            "height_px": self.height_px,
-            "t_pub_ns": self.t_pub_ns,
-            "markers": [
-                {
-                    "inst": m.inst,
-                    "uv_px": _l(m.uv_px),
-                    "area_px": float(m.area_px),
-                    "roundness": float(m.roundness),
-                }
-                for m in self.detections
-            ],
-        }
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> Markers:
-        c = "Markers"
-        w = _int(d, "width_px", c, 1, 16384)
-        h = _int(d, "height_px", c, 1, 16384)
-        raw = _field(d, "markers", c)
-        if not isinstance(raw, list) or len(raw) > MAX_ITEMS:
-            raise WireFormatError(f"{c}.markers: expected a list of at most {MAX_ITEMS} maps")
-        dets = []
-        for i, m in enumerate(raw):
-            if not isinstance(m, dict):
-                raise WireFormatError(f"{c}.markers[{i}]: expected a map")
-            uv = _vec(m, "uv_px", f"{c}.markers[{i}]", 2)
+    def check(self, where: str) -> None:
+        w, h = self.width_px, self.height_px
+        for i, m in enumerate(self.detections):
+            uv = m.uv_px
             if not (-0.5 <= uv[0] <= w - 0.5 and -0.5 <= uv[1] <= h - 0.5):
                 raise WireFormatError(
-                    f"{c}.markers[{i}].uv_px = {list(uv)} lies outside the {w}x{h} image"
+                    f"{where}.markers[{i}].uv_px = {list(uv)} lies outside the {w}x{h} image"
                 )
-            dets.append(
-                MarkerDetection(
-                    _str(m, "inst", c, name=True),
-                    uv,
-                    _float(m, "area_px", c, 0.0, float(w * h)),
-                    _float(m, "roundness", f"{c}.markers[{i}]", 0.0, 1.0)
-                    if "roundness" in m
-                    else 1.0,
+            if m.area_px > w * h:
+                raise WireFormatError(
+                    f"{where}.markers[{i}].area_px = {m.area_px}: larger than the {w}x{h} image"
                 )
-            )
-        return cls(
-            _str(d, "box", c, name=True),
-            _str(d, "cam", c, name=True),
-            _int(d, "t_ns", c),
-            _int(d, "seq", c),
-            w,
-            h,
-            tuple(dets),
-            _opt_int(d, "t_pub_ns", c),
-        )
-
-
-def _cov(d: Mapping[str, Any], cls: str) -> np.ndarray:
-    cov = _vec(d, "cov_mm2", cls, 9, 1e8).reshape(3, 3)
-    if not np.allclose(cov, cov.T, atol=1e-6 * (1 + np.abs(cov).max())) or np.any(np.diag(cov) < 0):
-        raise WireFormatError(f"{cls}.cov_mm2: expected a symmetric 3x3 covariance")
-    return cov
 
 
 @dataclass(frozen=True)
@@ -357,50 +488,16 @@ class Raw(Message):
     """Triangulated marker position (mm, box frame) with its covariance and evidence."""
 
     KIND: ClassVar[str] = "raw"
-    box: str
-    inst: str
-    t_ns: int
-    seq: int
-    p_mm: np.ndarray
-    cov_mm2: np.ndarray
-    residual_px: float
-    cameras: tuple[str, ...]
-    method: str = "lsq"
-    t_obs_pub_ns: int = 0
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "v": VERSION,
-            "box": self.box,
-            "inst": self.inst,
-            "t_ns": self.t_ns,
-            "seq": self.seq,
-            "p_mm": _l(self.p_mm),
-            "cov_mm2": _l(self.cov_mm2),
-            "residual_px": float(self.residual_px),
-            "cameras": list(self.cameras),
-            "method": self.method,
-            "t_obs_pub_ns": self.t_obs_pub_ns,
-        }
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> Raw:
-        c = "Raw"
-        cams = _names(d, "cameras", c)
-        if len(cams) < 2:
-            raise WireFormatError(f"{c}.cameras = {list(cams)}: a triangulation needs >= 2 cameras")
-        return cls(
-            _str(d, "box", c, name=True),
-            _str(d, "inst", c, name=True),
-            _int(d, "t_ns", c),
-            _int(d, "seq", c),
-            _vec(d, "p_mm", c, 3),
-            _cov(d, c),
-            _float(d, "residual_px", c, 0.0, 1e6),
-            cams,
-            _str(d, "method", c, ("lsq", "paper")),
-            _opt_int(d, "t_obs_pub_ns", c),
-        )
+    box: BoxId
+    inst: InstId
+    t_ns: TimeNs
+    seq: Seq
+    p_mm: Position
+    cov_mm2: Covariance
+    residual_px: Annotated[float, Float(lo=0.0, hi=1e6)]
+    cameras: Annotated[tuple[str, ...], Names(min_len=2, why="a triangulation needs >= 2 cameras")]
+    method: Annotated[str, Str(choices=("lsq", "paper"))] = "lsq"
+    t_obs_pub_ns: PubTimeNs = 0
 
 
 @dataclass(frozen=True)
@@ -408,50 +505,16 @@ class Pose(Message):
     """Filtered instrument pose: tip, velocity, shaft direction (port -> tip) and status."""
 
     KIND: ClassVar[str] = "pose"
-    box: str
-    inst: str
-    t_ns: int
-    seq: int
-    p_mm: np.ndarray
-    v_mm_s: np.ndarray
-    cov_mm2: np.ndarray
-    shaft_dir: np.ndarray
-    status: str
-    t_obs_pub_ns: int = 0
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "v": VERSION,
-            "box": self.box,
-            "inst": self.inst,
-            "t_ns": self.t_ns,
-            "seq": self.seq,
-            "p_mm": _l(self.p_mm),
-            "v_mm_s": _l(self.v_mm_s),
-            "cov_mm2": _l(self.cov_mm2),
-            "shaft_dir": _l(self.shaft_dir),
-            "status": self.status,
-            "t_obs_pub_ns": self.t_obs_pub_ns,
-        }
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> Pose:
-        c = "Pose"
-        shaft = _vec(d, "shaft_dir", c, 3, 1.0 + 1e-6)
-        if abs(np.linalg.norm(shaft) - 1.0) > 1e-3:
-            raise WireFormatError(f"{c}.shaft_dir = {list(shaft)}: expected a unit vector")
-        return cls(
-            _str(d, "box", c, name=True),
-            _str(d, "inst", c, name=True),
-            _int(d, "t_ns", c),
-            _int(d, "seq", c),
-            _vec(d, "p_mm", c, 3),
-            _vec(d, "v_mm_s", c, 3, 1e6),
-            _cov(d, c),
-            shaft,
-            _str(d, "status", c, STATUSES),
-            _opt_int(d, "t_obs_pub_ns", c),
-        )
+    box: BoxId
+    inst: InstId
+    t_ns: TimeNs
+    seq: Seq
+    p_mm: Position
+    v_mm_s: Annotated[np.ndarray, Vec(lim=1e6)]
+    cov_mm2: Covariance
+    shaft_dir: Annotated[np.ndarray, Vec(lim=1.0 + 1e-6, unit=True)]
+    status: Annotated[str, Str(choices=STATUSES)]
+    t_obs_pub_ns: PubTimeNs = 0
 
 
 @dataclass(frozen=True)
@@ -459,32 +522,11 @@ class Truth(Message):
     """Ground-truth tip position from the virtual box."""
 
     KIND: ClassVar[str] = "truth"
-    box: str
-    inst: str
-    t_ns: int
-    p_mm: np.ndarray
-    visible: bool = True
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "v": VERSION,
-            "box": self.box,
-            "inst": self.inst,
-            "t_ns": self.t_ns,
-            "p_mm": _l(self.p_mm),
-            "visible": self.visible,
-        }
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> Truth:
-        c = "Truth"
-        return cls(
-            _str(d, "box", c, name=True),
-            _str(d, "inst", c, name=True),
-            _int(d, "t_ns", c),
-            _vec(d, "p_mm", c, 3),
-            bool(d.get("visible", True)),
-        )
+    box: BoxId
+    inst: InstId
+    t_ns: TimeNs
+    p_mm: Position
+    visible: Annotated[bool, Bool(optional=True)] = True
 
 
 COMMANDS = ("", "cvs_timeout", "camera", "reset", "quit")
@@ -499,45 +541,17 @@ class Input(Message):
     """
 
     KIND: ClassVar[str] = "input"
-    box: str
-    inst: str
-    t_ns: int
-    seq: int
-    tool: str = "grasper"
-    jaw_closed: bool = False
-    energy: bool = False
-    command: str = ""
-    camera_delta: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "v": VERSION,
-            "box": self.box,
-            "inst": self.inst,
-            "t_ns": self.t_ns,
-            "seq": self.seq,
-            "tool": self.tool,
-            "jaw_closed": self.jaw_closed,
-            "energy": self.energy,
-            "command": self.command,
-            "camera_delta": list(self.camera_delta),
-        }
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> Input:
-        c = "Input"
-        delta = _vec(d, "camera_delta", c, 3, 1e3) if "camera_delta" in d else np.zeros(3)
-        return cls(
-            _str(d, "box", c, name=True),
-            _str(d, "inst", c, name=True),
-            _int(d, "t_ns", c),
-            _int(d, "seq", c),
-            _str(d, "tool", c, TOOLS),
-            _bool(d, "jaw_closed", c),
-            _bool(d, "energy", c),
-            _str(d, "command", c, COMMANDS, optional=True),
-            (float(delta[0]), float(delta[1]), float(delta[2])),
-        )
+    box: BoxId
+    inst: InstId
+    t_ns: TimeNs
+    seq: Seq
+    tool: Annotated[str, Str(choices=TOOLS)] = "grasper"
+    jaw_closed: Flag = False
+    energy: Flag = False
+    command: Annotated[str, Str(choices=COMMANDS, optional=True)] = ""
+    camera_delta: Annotated[
+        tuple[float, float, float], Vec(lim=1e3, as_tuple=True, optional=True)
+    ] = (0.0, 0.0, 0.0)
 
 
 SEVERITIES = ("info", "minor", "major", "critical")
@@ -549,53 +563,24 @@ class SimEvent(Message):
     """A task-model event: a step done, a CVS criterion met or lost, an error."""
 
     KIND: ClassVar[str] = "sim/event"
-    box: str
-    t_ns: int
-    seq: int
-    sim_time_s: float
-    kind: str
-    name: str
-    severity: str = "info"
-    message: str = ""
-    inst: str = ""
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "v": VERSION,
-            "box": self.box,
-            "t_ns": self.t_ns,
-            "seq": self.seq,
-            "sim_time_s": self.sim_time_s,
-            "kind": self.kind,
-            "name": self.name,
-            "severity": self.severity,
-            "message": self.message,
-            "inst": self.inst,
-        }
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> SimEvent:
-        c = "SimEvent"
-        return cls(
-            _str(d, "box", c, name=True),
-            _int(d, "t_ns", c),
-            _int(d, "seq", c),
-            _float(d, "sim_time_s", c, 0.0, 1e7),
-            _str(d, "kind", c, EVENT_KINDS),
-            _str(d, "name", c),
-            _str(d, "severity", c, SEVERITIES),
-            _str(d, "message", c, optional=True),
-            _str(d, "inst", c, optional=True),
-        )
+    box: BoxId
+    t_ns: TimeNs
+    seq: Seq
+    sim_time_s: SimTimeS
+    kind: Annotated[str, Str(choices=EVENT_KINDS)]
+    name: Annotated[str, Str()]
+    severity: Annotated[str, Str(choices=SEVERITIES)] = "info"
+    message: Annotated[str, Str(optional=True)] = ""
+    inst: Annotated[str, Str(optional=True)] = ""
 
 
 @dataclass(frozen=True)
-class ToolState:
-    tool: str
-    tip_mm: np.ndarray
-    jaw_closed: bool
-    energy: bool
-    grasping: bool
+class ToolState(Record):
+    tool: Annotated[str, Str(choices=TOOLS)]
+    tip_mm: Position
+    jaw_closed: Flag
+    energy: Flag
+    grasping: Flag
 
 
 @dataclass(frozen=True)
@@ -603,71 +588,17 @@ class SimState(Message):
     """Simulator snapshot: CVS criteria, progress, score and the tools (patient frame, mm)."""
 
     KIND: ClassVar[str] = "sim/state"
-    box: str
-    t_ns: int
-    seq: int
-    sim_time_s: float
-    phase: str
-    criteria: dict[str, bool]
-    score: float
-    n_errors: int
-    n_critical: int
-    tools: dict[str, ToolState] = field(default_factory=dict)
-    metrics: dict[str, float] = field(default_factory=dict)
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "v": VERSION,
-            "box": self.box,
-            "t_ns": self.t_ns,
-            "seq": self.seq,
-            "sim_time_s": self.sim_time_s,
-            "phase": self.phase,
-            "criteria": dict(self.criteria),
-            "score": self.score,
-            "n_errors": self.n_errors,
-            "n_critical": self.n_critical,
-            "tools": {
-                k: {
-                    "tool": t.tool,
-                    "tip_mm": _l(t.tip_mm),
-                    "jaw_closed": t.jaw_closed,
-                    "energy": t.energy,
-                    "grasping": t.grasping,
-                }
-                for k, t in self.tools.items()
-            },
-            "metrics": dict(self.metrics),
-        }
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> SimState:
-        c = "SimState"
-        tools = {}
-        for k, t in _map(d, "tools", c).items():
-            if not isinstance(t, dict):
-                raise WireFormatError(f"{c}.tools[{k!r:.40}]: expected a map")
-            tc = f"{c}.tools[{k}]"
-            tools[_check_name("instrument", k)] = ToolState(
-                _str(t, "tool", tc, TOOLS),
-                _vec(t, "tip_mm", tc, 3),
-                _bool(t, "jaw_closed", tc),
-                _bool(t, "energy", tc),
-                _bool(t, "grasping", tc),
-            )
-        return cls(
-            _str(d, "box", c, name=True),
-            _int(d, "t_ns", c),
-            _int(d, "seq", c),
-            _float(d, "sim_time_s", c, 0.0, 1e7),
-            _str(d, "phase", c),
-            _scalar_map(d, "criteria", c, bool),
-            _float(d, "score", c, -1e6, 1e6),
-            _int(d, "n_errors", c, 0, 10**6),
-            _int(d, "n_critical", c, 0, 10**6),
-            tools,
-            _scalar_map(d, "metrics", c, float),
-        )
+    box: BoxId
+    t_ns: TimeNs
+    seq: Seq
+    sim_time_s: SimTimeS
+    phase: Annotated[str, Str()]
+    criteria: Annotated[dict[str, bool], ScalarMap(kind=bool)]
+    score: Annotated[float, Float(lo=-1e6, hi=1e6)]
+    n_errors: Annotated[int, Int(hi=10**6)]
+    n_critical: Annotated[int, Int(hi=10**6)]
+    tools: Annotated[dict[str, ToolState], RecordMap(of=ToolState)] = field(default_factory=dict)
+    metrics: Annotated[dict[str, float], ScalarMap(kind=float)] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -676,19 +607,8 @@ class BoxConfig(Message):
 
     KIND: ClassVar[str] = "config/box"
     MAX_BYTES: ClassVar[int] = MAX_BOX_PAYLOAD_BYTES
-    box: str
-    toml: str
-
-    def to_wire(self) -> dict[str, Any]:
-        return {"v": VERSION, "box": self.box, "toml": self.toml}
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> BoxConfig:
-        c = "BoxConfig"
-        text = _field(d, "toml", c)
-        if not isinstance(text, str) or len(text) > MAX_BOX_PAYLOAD_BYTES:
-            raise WireFormatError(f"{c}.toml: expected the box file as a string")
-        return cls(_str(d, "box", c, name=True), text)
+    box: BoxId
+    toml: Annotated[str, Str(max_len=MAX_BOX_PAYLOAD_BYTES)]
 
 
 @dataclass(frozen=True)
@@ -696,47 +616,16 @@ class Stats(Message):
     """Reply of a node's ``stats`` queryable: who it is and how it is doing."""
 
     KIND: ClassVar[str] = "stats"
-    box: str
-    service: str
-    node_id: str
-    host: str
-    pid: int
-    started_ns: int
-    counters: dict[str, int]
-    rates_hz: dict[str, float]
-    last_error: str = ""
-    details: dict[str, str] = field(default_factory=dict)
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "v": VERSION,
-            "box": self.box,
-            "service": self.service,
-            "node_id": self.node_id,
-            "host": self.host,
-            "pid": self.pid,
-            "started_ns": self.started_ns,
-            "counters": dict(self.counters),
-            "rates_hz": dict(self.rates_hz),
-            "last_error": self.last_error[:MAX_STR],
-            "details": dict(self.details),
-        }
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> Stats:
-        c = "Stats"
-        return cls(
-            _str(d, "box", c, name=True),
-            _str(d, "service", c, name=True),
-            _str(d, "node_id", c),
-            _str(d, "host", c),
-            _int(d, "pid", c),
-            _int(d, "started_ns", c),
-            _scalar_map(d, "counters", c, int),
-            _scalar_map(d, "rates_hz", c, float),
-            _str(d, "last_error", c, optional=True),
-            _scalar_map(d, "details", c, str),
-        )
+    box: BoxId
+    service: Annotated[str, Str(name=True)]
+    node_id: Annotated[str, Str()]
+    host: Annotated[str, Str()]
+    pid: Annotated[int, Int()]
+    started_ns: TimeNs
+    counters: Annotated[dict[str, int], ScalarMap(kind=int)]
+    rates_hz: Annotated[dict[str, float], ScalarMap(kind=float)]
+    last_error: Annotated[str, Str(optional=True)] = ""
+    details: Annotated[dict[str, str], ScalarMap(kind=str)] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -825,7 +714,7 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
     except RecursionError:
         # msgpack allows ~1000 nesting levels; no PortCAS field nests more than 3
         raise WireFormatError(f"{cls.__name__}: nesting too deep") from None
-    return msg  # type: ignore[return-value]
+    return msg
 
 
 def decode_on_key(
