@@ -633,14 +633,7 @@ class ClockQuery(Message):
     """Payload of a ``clock`` query: the client's send time ``t1_ns`` (its own clock)."""
 
     KIND: ClassVar[str] = "clock"
-    t1_ns: int
-
-    def to_wire(self) -> dict[str, Any]:
-        return {"v": VERSION, "t1_ns": self.t1_ns}
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> ClockQuery:
-        return cls(_int(d, "t1_ns", "ClockQuery"))
+    t1_ns: TimeNs
 
 
 @dataclass(frozen=True)
@@ -649,17 +642,9 @@ class ClockReply(Message):
     on the router host's clock (``portcas.clock``)."""
 
     KIND: ClassVar[str] = "clock"
-    t1_ns: int
-    t2_ns: int
-    t3_ns: int
-
-    def to_wire(self) -> dict[str, Any]:
-        return {"v": VERSION, "t1_ns": self.t1_ns, "t2_ns": self.t2_ns, "t3_ns": self.t3_ns}
-
-    @classmethod
-    def from_wire(cls, d: Mapping[str, Any]) -> ClockReply:
-        c = "ClockReply"
-        return cls(_int(d, "t1_ns", c), _int(d, "t2_ns", c), _int(d, "t3_ns", c))
+    t1_ns: TimeNs
+    t2_ns: TimeNs
+    t3_ns: TimeNs
 
 
 # ---------------------------------------------------------------- encode / decode
