@@ -25,7 +25,7 @@ import threading
 import time
 import uuid
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -241,6 +241,66 @@ class Inbox:
             return None
 
 
+class FairInbox:
+    """Per-lane bounded queues (one lane per camera) read round-robin through one ``get``.
+
+    One flooding publisher fills only its own lane: when a lane is full its *oldest* sample is
+    dropped (counted in ``dropped[lane]``), and ``get`` takes one sample from each non-empty lane
+    in turn, so the other lanes are never starved. ``admit(lane)``, when given, runs in the
+    callback before the payload is copied (a cheap rate check); a False drops the sample.
+    """
+
+    def __init__(
+        self,
+        lanes: Sequence[str],
+        depth: int = 8,
+        admit: Callable[[str], bool] | None = None,
+    ) -> None:
+        self._lanes: dict[str, deque[tuple[str, bytes]]] = {
+            lane: deque(maxlen=depth) for lane in lanes
+        }
+        self._order = list(lanes)
+        self._next = 0
+        self._cond = threading.Condition()
+        self._admit = admit
+        self.dropped: dict[str, int] = dict.fromkeys(lanes, 0)
+
+    def lane(self, name: str) -> Callable[[Any], None]:
+        """The zenoh callback feeding lane ``name``."""
+        q = self._lanes[name]
+
+        def on_sample(sample: Any) -> None:
+            with self._cond:
+                if self._admit is not None and not self._admit(name):
+                    return
+                if len(q) == q.maxlen:
+                    self.dropped[name] += 1
+                q.append((str(sample.key_expr), sample.payload.to_bytes()))
+                self._cond.notify()
+
+        return on_sample
+
+    def _pop(self) -> tuple[str, bytes] | None:
+        n = len(self._order)
+        for k in range(n):
+            q = self._lanes[self._order[(self._next + k) % n]]
+            if q:
+                self._next = (self._next + k + 1) % n
+                return q.popleft()
+        return None
+
+    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        with self._cond:
+            while True:
+                item = self._pop()
+                if item is not None:
+                    return item
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._cond.wait(left):
+                    return self._pop()
+
+
 class Node:
     """A service's zenoh life: session, declarations, liveliness, stats and counters.
 
@@ -333,6 +393,18 @@ class Node:
         """Subscribe ``key`` into an ``Inbox`` the service's main loop reads."""
         box = Inbox(maxsize)
         self._declared(self.session.declare_subscriber(key, box))
+        return box
+
+    def fair_inbox(
+        self,
+        keys: Mapping[str, str],
+        depth: int = 8,
+        admit: Callable[[str], bool] | None = None,
+    ) -> FairInbox:
+        """Subscribe each ``keys[lane]`` into its own lane of a ``FairInbox``."""
+        box = FairInbox(list(keys), depth, admit)
+        for lane, key in keys.items():
+            self._declared(self.session.declare_subscriber(key, box.lane(lane)))
         return box
 
     def queryable(self, key: str, handler: Callable[[Any], None]) -> Any:

@@ -78,6 +78,13 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="no measurement this long: status lost, position held (default 500)",
     )
     p.add_argument(
+        "--fusion",
+        choices=("on", "off"),
+        default="on",
+        help="on (default): fuse every camera's markers at their own capture times (EKF on "
+        "pixels); off: smooth the triangulator's raw positions",
+    )
+    p.add_argument(
         "--tick-ms",
         type=float,
         metavar="MS",
@@ -121,6 +128,7 @@ def config_from_args(args: argparse.Namespace) -> FilterNodeConfig:
         filter=FilterConfig(**kw),  # type: ignore[arg-type]
         tick_period_s=args.tick_ms / 1e3,
         fetch_timeout_s=args.fetch_timeout_s,
+        fusion=args.fusion == "on",
     )
 
 

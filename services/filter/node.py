@@ -58,6 +58,8 @@ class FilterNodeConfig:
     filter: FilterConfig = field(default_factory=FilterConfig)
     tick_period_s: float = 1.0 / 30.0
     fetch_timeout_s: float = 3.0
+    # True: fuse every camera's markers at their own times (fusion_node); False: filter Raw.
+    fusion: bool = True
 
     def __post_init__(self) -> None:
         if not (0.001 <= self.tick_period_s <= 1.0):
@@ -213,6 +215,8 @@ def run(
         def publish(inst: str, pose: wire.Pose) -> None:
             node.put(pubs[inst], pose)
 
+        if config.fusion:
+            return _run_fusion(box, box_id, config, node, publish, stop)
         flt = FilterNode(box, config, node, publish)
         inbox = node.inbox(wire.key_raw(box_id), FIFO_DEPTH)
         log.info(
@@ -232,4 +236,56 @@ def run(
                 flt.tick()
                 next_tick = now + config.tick_period_s
                 node.counters["inbox_dropped"] = inbox.dropped
+    return 0
+
+
+def _run_fusion(
+    box: Box,
+    box_id: str,
+    config: FilterNodeConfig,
+    node: Node,
+    publish: Callable[[str, wire.Pose], None],
+    stop: threading.Event | None,
+) -> int:
+    from portcas.clocksync import ClockSync
+    from services.filter.fusion_node import FusionNode
+
+    clock = ClockSync(node.session, box_id).start()
+    try:
+        fus = FusionNode(
+            box,
+            box_id,
+            node,
+            publish,
+            shared_now_ns=lambda: clock.to_shared(time.time_ns()),
+            tick_period_s=config.tick_period_s,
+        )
+        inbox = node.fair_inbox(
+            {c.id: wire.key_markers(box_id, c.id) for c in box.cameras}, admit=fus.take_token
+        )
+        log.info(
+            "fusing %s of box %s from cameras %s at their own capture times",
+            ", ".join(box.instrument_names),
+            box_id,
+            ", ".join(box.camera_ids),
+        )
+        next_tick = time.monotonic()
+        while stop is None or not stop.is_set():
+            item = inbox.get(next_tick - time.monotonic())
+            if item is not None:
+                fus.on_payload(*item)
+            now = time.monotonic()
+            if now >= next_tick:
+                fus.tick()
+                next_tick = now + config.tick_period_s
+                for cam, n in inbox.dropped.items():
+                    node.counters[f"{cam}.inbox_dropped"] = n
+                est = clock.estimate()
+                node.details["clock"] = (
+                    f"{est.offset_ns / 1e6:+.3f} ms +- {est.uncertainty_ns / 1e6:.3f}"
+                    if est.known
+                    else "unknown"
+                )
+    finally:
+        clock.stop()
     return 0

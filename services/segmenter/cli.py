@@ -67,6 +67,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="print frame, rate and detection counts as JSON on stdout at exit",
     )
+    p.add_argument(
+        "--no-clock-sync",
+        action="store_true",
+        help="publish frame stamps in this host's clock, without measuring its offset to the "
+        "router host's clock (default: measure and correct)",
+    )
     v = p.add_argument_group("virtual source (--source virtual)")
     v.add_argument("--noise-dn", type=float, default=2.0, help="sensor noise sigma (default 2 DN)")
     v.add_argument("--blur-px", type=float, default=0.7, help="optical blur sigma (default 0.7 px)")
@@ -95,6 +101,7 @@ def settings_from(args: argparse.Namespace) -> SegmenterSettings:
         epoch_ns=args.epoch_ns,
         max_fps=args.max_fps,
         json_stats=args.json_stats,
+        clock_sync=not args.no_clock_sync,
         zenoh=settings_from_args(args),
         segmenter=SegmenterConfig(
             centroid=args.centroid,

@@ -4,7 +4,10 @@ The node has no subscriptions. At start it takes the box from ``--box`` or, with
 ``config/box`` queryable (``portcas.session.fetch_box``; the triangulator serves it), so a phone
 needs no local configuration. Each frame: segment (``libs.segmentation.core``), build a
 ``Markers`` with the capture ``t_ns``, a sequence number and the image size, stamp
-``t_pub_ns = time.time_ns()`` and put. ``node.details`` shows the source, the instruments seen in
+``t_pub_ns = time.time_ns()`` and put. Live frames' stamps are converted into the box's shared
+clock (the router host's, measured by ``portcas.clocksync.ClockSync``; ``--no-clock-sync`` leaves
+them as they are). ``node.details`` shows the clock offset, its uncertainty, drift and the
+frame-interval jitter, and the source, the instruments seen in
 the last frame and the processing rate for ``portcas status``.
 """
 
@@ -15,13 +18,19 @@ import logging
 import sys
 import threading
 import time
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from libs.segmentation.core import Segmenter, SegmenterConfig
 from portcas import wire
 from portcas.box import Box, load_box
+from portcas.clock import ClockEstimate
+from portcas.clocksync import ClockSync
 from portcas.errors import ConfigError
 from portcas.session import Node, ZenohSettings, fetch_box
 from services.segmenter.sources import (
@@ -53,12 +62,32 @@ class SegmenterSettings:
     segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
     virtual: VirtualOptions = field(default_factory=VirtualOptions)
     box_timeout_s: float = 10.0
+    # Measure this host's clock against the router host's and publish stamps in that clock.
+    clock_sync: bool = True
 
     def __post_init__(self) -> None:
         if not self.camera_id:
             raise ConfigError("--camera is required: the id of this camera in the box file")
         if self.max_fps < 0:
             raise ConfigError(f"--max-fps = {self.max_fps}; expected >= 0 (0 = no limit)")
+
+
+def clock_details(est: ClockEstimate | None, intervals_ns: Sequence[int]) -> dict[str, str]:
+    """Status details of a camera's clock: offset, uncertainty, drift, state, frame jitter."""
+    out: dict[str, str] = {}
+    if est is None:
+        out["clock"] = "unsynchronised"
+    elif not est.known:
+        out["clock"] = "unknown"
+    else:
+        out["clock"] = est.status
+        out["clock_offset_ms"] = f"{est.offset_ns / 1e6:.3f}"
+        out["clock_unc_ms"] = f"{est.uncertainty_ns / 1e6:.3f}"
+        out["clock_drift_ppm"] = f"{est.drift_ppm:.1f}"
+    if len(intervals_ns) >= 3:
+        out["jitter_ms"] = f"{float(np.std(np.asarray(intervals_ns)) / 1e6):.3f}"
+        out["interval_ms"] = f"{float(np.mean(np.asarray(intervals_ns)) / 1e6):.3f}"
+    return out
 
 
 class SegmenterNode:
@@ -76,6 +105,11 @@ class SegmenterNode:
         self.seen: dict[str, int] = {}
         self.proc_s = 0.0
         self.started = time.monotonic()
+        self.clock: ClockSync | None = None
+        # This host's clock (the one the source stamps frames with).
+        self.local_clock_ns: Callable[[], int] = time.time_ns
+        self._intervals_ns: deque[int] = deque(maxlen=120)
+        self._last_t_ns: int | None = None
 
     def _box(self, node: Node) -> Box:
         if self.box is not None:
@@ -83,6 +117,10 @@ class SegmenterNode:
         log.info("asking %s for the box file", wire.key_config_box(self.box_id))
         box: Box = fetch_box(node.session, self.box_id, timeout_s=self.settings.box_timeout_s)
         return box
+
+    def _clock_details(self, node: Node) -> None:
+        est = self.clock.estimate() if self.clock is not None else None
+        node.details.update(clock_details(est, list(self._intervals_ns)))
 
     def stats(self) -> dict[str, Any]:
         elapsed = max(1e-9, time.monotonic() - self.started)
@@ -117,11 +155,30 @@ class SegmenterNode:
                     virtual=s.virtual,
                 )
                 node.details["source"] = source.description
+                node.details["camera"] = s.camera_id
                 pub = node.publisher(wire.key_markers(self.box_id, s.camera_id))
-                with source:
-                    self._loop(
-                        node, pub, seg, source, camera.width_px, camera.height_px, stop, max_frames
-                    )
+                offline = isinstance(source, FileSource | FolderSource)
+                # Recorded files carry their own time base; live frames are stamped on this host.
+                self.clock = (
+                    ClockSync(node.session, self.box_id, clock_ns=self.local_clock_ns).start()
+                    if s.clock_sync and not offline
+                    else None
+                )
+                try:
+                    with source:
+                        self._loop(
+                            node,
+                            pub,
+                            seg,
+                            source,
+                            camera.width_px,
+                            camera.height_px,
+                            stop,
+                            max_frames,
+                        )
+                finally:
+                    if self.clock is not None:
+                        self.clock.stop()
         finally:
             if s.json_stats:
                 print(json.dumps(self.stats()), file=sys.stdout, flush=True)
@@ -173,10 +230,14 @@ class SegmenterNode:
             node.count("frames")
             for d in dets:
                 self.seen[d.inst] = self.seen.get(d.inst, 0) + 1
+            if self._last_t_ns is not None and t_ns > self._last_t_ns:
+                self._intervals_ns.append(int(t_ns) - self._last_t_ns)
+            self._last_t_ns = int(t_ns)
+            t_shared = self.clock.to_shared(int(t_ns)) if self.clock is not None else int(t_ns)
             msg = wire.Markers(
                 box=self.box_id,
                 cam=s.camera_id,
-                t_ns=int(t_ns),
+                t_ns=t_shared,
                 seq=seq,
                 width_px=w,
                 height_px=h,
@@ -193,5 +254,6 @@ class SegmenterNode:
                 node.details["fps"] = f"{self.stats()['fps']:.1f}"
                 node.details["roi_hits"] = str(seg.roi_hits)
                 node.details["full_searches"] = str(seg.full_searches)
+                self._clock_details(node)
             if max_frames is not None and self.frames >= max_frames:
                 break

@@ -1,0 +1,114 @@
+"""Admission of camera observations: each camera held to its declared rate and to sane stamps.
+
+Pure core (the caller passes ``now_ns``). A camera that floods, replays or lies about time must
+not cost the others their share nor corrupt the estimate, so before anything is fused:
+
+- ``rate``: a token bucket per camera refilled at ``rate_tolerance`` times the camera's declared
+  fps, holding at most ``burst`` frames: the excess is dropped (cheap: checked before decoding);
+- ``future``: a capture time more than ``max_future_ms`` ahead of the receiver's shared clock
+  (it cannot have been taken yet: the camera's clock is wrong);
+- ``too_old``: more than ``max_age_ms`` behind (arrived too late to be fused, or a wrong clock);
+- ``duplicate``: the same capture time or sequence number as the camera's previous frame;
+- ``out_of_order``: older than the camera's previous frame.
+
+Every rejection is counted per camera and reason (``counts``) for ``portcas status``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from portcas.errors import ConfigError
+
+__all__ = ["REASONS", "Admission", "AdmissionConfig"]
+
+REASONS = ("rate", "future", "too_old", "duplicate", "out_of_order")
+
+
+@dataclass(frozen=True)
+class AdmissionConfig:
+    rate_tolerance: float = 1.5
+    burst: float = 4.0
+    max_future_ms: float = 20.0
+    max_age_ms: float = 500.0
+
+    def __post_init__(self) -> None:
+        if not (1.0 <= self.rate_tolerance <= 100.0):
+            raise ConfigError(f"rate_tolerance = {self.rate_tolerance}; expected 1-100")
+        if not (1.0 <= self.burst <= 1000.0):
+            raise ConfigError(f"burst = {self.burst}; expected 1-1000 frames")
+        if not (0.0 < self.max_future_ms <= 1e4 and 0.0 < self.max_age_ms <= 6e4):
+            raise ConfigError("max_future_ms and max_age_ms must be positive (ms)")
+
+
+@dataclass
+class _Cam:
+    rate_hz: float
+    tokens: float
+    t_refill_ns: int = 0
+    last_t_ns: int | None = None
+    last_seq: int | None = None
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+class Admission:
+    """Per-camera admission (see the module docstring). ``fps_by_camera``: declared rates."""
+
+    def __init__(
+        self, fps_by_camera: Mapping[str, float], config: AdmissionConfig | None = None
+    ) -> None:
+        self.config = config or AdmissionConfig()
+        self._cams = {
+            cam: _Cam(rate_hz=float(fps) * self.config.rate_tolerance, tokens=self.config.burst)
+            for cam, fps in fps_by_camera.items()
+        }
+
+    @property
+    def counts(self) -> dict[str, dict[str, int]]:
+        """Rejections so far: camera -> reason -> count (reasons that occurred only)."""
+        return {cam: dict(c.counts) for cam, c in self._cams.items()}
+
+    def _reject(self, c: _Cam, reason: str) -> str:
+        c.counts[reason] = c.counts.get(reason, 0) + 1
+        return reason
+
+    def take_token(self, cam: str, now_ns: int) -> bool:
+        """Rate check alone (before decoding); False (and counted) when over the rate."""
+        c = self._cams.get(cam)
+        if c is None:
+            return False
+        if c.t_refill_ns:
+            c.tokens = min(
+                self.config.burst, c.tokens + (now_ns - c.t_refill_ns) * 1e-9 * c.rate_hz
+            )
+        c.t_refill_ns = now_ns
+        if c.tokens < 1.0:
+            self._reject(c, "rate")
+            return False
+        c.tokens -= 1.0
+        return True
+
+    def check_time(self, cam: str, t_ns: int, seq: int, now_ns: int) -> str | None:
+        """Stamp checks of a decoded frame; the rejection reason, or None when admitted."""
+        c = self._cams.get(cam)
+        if c is None:
+            return "unknown_camera"
+        cfg = self.config
+        if t_ns - now_ns > cfg.max_future_ms * 1e6:
+            return self._reject(c, "future")
+        if now_ns - t_ns > cfg.max_age_ms * 1e6:
+            return self._reject(c, "too_old")
+        if c.last_t_ns is not None:
+            if t_ns == c.last_t_ns or seq == c.last_seq:
+                return self._reject(c, "duplicate")
+            if t_ns < c.last_t_ns:
+                return self._reject(c, "out_of_order")
+        c.last_t_ns, c.last_seq = t_ns, seq
+        return None
+
+    def admit(self, cam: str, t_ns: int, seq: int, now_ns: int) -> str | None:
+        """Rate and stamp checks together (offline use and tests)."""
+        if not self.take_token(cam, now_ns):
+            return "rate" if cam in self._cams else "unknown_camera"
+        return self.check_time(cam, t_ns, seq, now_ns)
