@@ -166,9 +166,10 @@ class ClockEstimator:
         return ClockEstimate(t, offset, unc, drift_ppm, n, age_s, status)
 
     def to_shared(self, t_local_ns: int) -> int:
-        """``t_local_ns`` in the shared clock (unchanged while the offset is unknown)."""
+        """``t_local_ns`` in the shared clock (unchanged while the offset is unknown, or smaller
+        than its uncertainty: on the router host itself the measured offset is noise)."""
         est = self.estimate(t_local_ns)
-        if not math.isfinite(est.offset_ns):
+        if not math.isfinite(est.offset_ns) or abs(est.offset_ns) <= est.uncertainty_ns:
             return int(t_local_ns)
         return int(t_local_ns) + round(est.offset_ns)
 

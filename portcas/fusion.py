@@ -305,7 +305,9 @@ class _Track:
 class Fusion:
     """Fuses the observations of every instrument of ``box`` (see the module docstring)."""
 
-    def __init__(self, box: Box, config: FusionConfig | None = None) -> None:
+    def __init__(
+        self, box: Box, config: FusionConfig | None = None, skip: str | None = None
+    ) -> None:
         self.box = box
         self.config = config or FusionConfig()
         self.cameras = tuple(box.cameras)
@@ -316,6 +318,16 @@ class Fusion:
         for h in self.health.values():
             h.outcomes = deque(maxlen=self.config.health_window)
         self.counters: dict[str, int] = {}
+        # Leave-one-out judges: camera c's innovations are measured against a filter that never
+        # saw camera c, so a camera that is off cannot hide its error by pulling the estimate
+        # (nor make the honest cameras look off). Three cameras or more; judges do not judge.
+        self._skip = skip
+        self._judges = (
+            {c.id: Fusion(box, self.config, skip=c.id) for c in self.cameras}
+            if skip is None and len(self.cameras) >= 3
+            else {}
+        )
+        self._judged: tuple[FloatArray, FloatArray] | None = None
 
     # ------------------------------------------------------------------ public
     def row_time(self, obs: ObservationLike) -> int:
@@ -341,6 +353,13 @@ class Fusion:
             raise ConfigError(f"uv_px = {obs.uv_px!r}: expected 2 finite pixels")
         t = self.row_time(obs)
         cfg = self.config
+        self._judged = None
+        if self._judges:
+            self._judged = self._judges[obs.cam].innovation(obs)
+            if self.health[obs.cam].state != "excluded":
+                for cam, judge in self._judges.items():
+                    if cam != obs.cam:
+                        judge.add(obs)
         hist = track.history
         if hist and t < hist[-1][0]:
             # Late observation: roll back to the state before it and re-apply the newer ones.
@@ -360,6 +379,21 @@ class Fusion:
             self._count("reordered")
             return out
         return self._step(track, t, c, uv, first=True)
+
+    def innovation(self, obs: ObservationLike) -> tuple[FloatArray, FloatArray] | None:
+        """(g, y) of ``obs`` against this filter's prediction, without fusing it: the predicted
+        image velocity ``J v`` (px/s) and the innovation (px). None before a track exists."""
+        track = self.tracks.get(obs.inst)
+        c = self._cam_index.get(obs.cam)
+        if track is None or c is None or not track.initialised:
+            return None
+        t = self.row_time(obs)
+        x = _F((t - track.t_ns) / NS_PER_S, self.config.velocity_tau_s) @ track.x
+        h, J = _project_jacobian(self.cameras[c], x[0:3])
+        y = np.asarray(obs.uv_px, dtype=np.float64).reshape(2) - h
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(J))):
+            return None
+        return J @ x[3:6], y
 
     def predict(self, inst: str, t_ns: int) -> Fused:
         """The estimate of ``inst`` at ``t_ns`` without committing it (ticks, any instant)."""
@@ -480,8 +514,9 @@ class Fusion:
         d = math.sqrt(max(d2, 0.0))
         res = float(np.linalg.norm(y))
         gated = d > cfg.gate_sigma
-        if first:
-            self._observe_health(health, J @ x[3:6], y, gated)
+        if first and self._skip is None:
+            judged = (J @ x[3:6], y) if not self._judges else self._judged
+            self._observe_health(health, judged, gated)
         if health.state == "excluded":
             # Not used, but the track advances in time so it stays causal.
             track.x, track.P, track.t_ns = x, P, t
@@ -519,7 +554,14 @@ class Fusion:
         self._remember(track, t, c, uv)
         return self._fused(track, t, cam_id, True, "update", res)
 
-    def _observe_health(self, h: CameraHealth, g: FloatArray, y: FloatArray, gated: bool) -> None:
+    def _observe_health(
+        self, h: CameraHealth, judged: tuple[FloatArray, FloatArray] | None, gated: bool
+    ) -> None:
+        h.outcomes.append(gated)
+        if judged is None:
+            self._update_states()
+            return
+        g, y = judged
         lam = self.config.health_forget
         # Huber weight on the residual of the current lag model: a stray blob (large, in no
         # particular direction) barely moves the lag, a consistent offset still pulls it over.
@@ -528,7 +570,6 @@ class Fusion:
         w = 1.0 if r <= _HUBER_PX else _HUBER_PX / r
         h.sum_gy = lam * h.sum_gy + w * float(g @ y)
         h.sum_gg = lam * h.sum_gg + w * float(g @ g)
-        h.outcomes.append(gated)
         self._update_states()
 
     def _update_states(self) -> None:

@@ -94,6 +94,7 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
         boxes.setdefault(box, {"services": [], "progress": None, "cameras": {}})["progress"] = prog
     for b in boxes.values():
         b["services"].sort(key=lambda e: (e["service"], e["node_id"]))
+        b["camera_health"], b["warnings"] = camera_health(b["services"])
     return {"t_ns": time.time_ns(), "boxes": boxes}
 
 
@@ -128,6 +129,46 @@ def render_denials(audit: dict[str, Any] | None) -> str:
     for d in audit["denials"][-20:]:
         lines.append(f"  denied   {d['identity']}: {d['action']} on {d['key']} (x{d['count']})")
     return "\n".join(lines)
+
+
+def camera_health(services: list[dict[str, Any]]) -> tuple[dict[str, Any], list[str]]:
+    """Per camera: clock (from its segmenter), fusion state and admission rejections (from the
+    filter); and the warnings they call for (offset unknown, drifting, camera excluded)."""
+    cams: dict[str, dict[str, Any]] = {}
+    for e in services:
+        det = e.get("details", {}) or {}
+        if e["service"] == "segmenter" and det.get("camera"):
+            c = cams.setdefault(det["camera"], {})
+            c["clock"] = det.get("clock", "unknown")
+            for k in ("clock_offset_ms", "clock_unc_ms", "clock_drift_ppm", "jitter_ms"):
+                if k in det:
+                    c[k] = float(det[k])
+        if e["service"] == "filter":
+            for k, v in det.items():
+                if k.startswith("fusion."):
+                    cams.setdefault(k[len("fusion.") :], {})["fusion"] = v
+            for k, n in (e.get("counters", {}) or {}).items():
+                cam, dot, what = k.partition(".")
+                if dot and what.startswith("rejected_") and n:
+                    rej = cams.setdefault(cam, {}).setdefault("rejected", {})
+                    rej[what[len("rejected_") :]] = n
+    warnings = []
+    for cam, c in sorted(cams.items()):
+        clock = c.get("clock")
+        if clock in ("unknown", "unsynchronised"):
+            warnings.append(
+                f"{cam}: clock offset {clock} (no reply from the router's clock, or "
+                "--no-clock-sync): its stamps are not in the box's clock"
+            )
+        elif clock == "drifting":
+            warnings.append(f"{cam}: clock drifting ({c.get('clock_drift_ppm', 0):.0f} ppm)")
+        state = str(c.get("fusion", "")).split(",")[0]
+        if state in ("excluded", "downweighted"):
+            warnings.append(
+                f"{cam}: {state} by the fusion, its observations disagree with the other "
+                f"cameras ({c['fusion']}); check its clock and calibration"
+            )
+    return cams, warnings
 
 
 def _collector(into: dict[str, dict[str, Any]]) -> Any:
@@ -179,6 +220,26 @@ def render_text(snapshot: dict[str, Any]) -> str:
                 lines.append("      " + ", ".join(f"{k} {v}" for k, v in sorted(det.items())))
             if e.get("last_error"):
                 lines.append(f"      last error: {e['last_error']}")
+        for cam, c in sorted(b.get("camera_health", {}).items()):
+            parts = []
+            if "clock_offset_ms" in c:
+                parts.append(
+                    f"clock {c['clock_offset_ms']:+.3f} ms +- {c.get('clock_unc_ms', 0):.3f} "
+                    f"({c.get('clock')}, drift {c.get('clock_drift_ppm', 0):.1f} ppm)"
+                )
+            elif "clock" in c:
+                parts.append(f"clock {c['clock']}")
+            if "jitter_ms" in c:
+                parts.append(f"frame jitter {c['jitter_ms']:.2f} ms")
+            if "fusion" in c:
+                parts.append(f"fusion {c['fusion']}")
+            if c.get("rejected"):
+                parts.append(
+                    "rejected " + ", ".join(f"{k} {v}" for k, v in sorted(c["rejected"].items()))
+                )
+            lines.append(f"  camera {cam}: " + "; ".join(parts))
+        for w in b.get("warnings", []):
+            lines.append(f"  WARNING {w}")
         if b["cameras"]:
             lines.append(
                 "  cameras: "

@@ -118,7 +118,7 @@ class FusionNode:
                 self.node.reject(exc, key)
                 continue
             self.node.count(fused.event)
-            if fused.event in ("waiting", "late"):
+            if fused.event in ("waiting", "late", "excluded"):
                 continue
             o = self.out[det.inst]
             o.last_rx_ns = rx_ns
@@ -160,9 +160,16 @@ class FusionNode:
             if fused.status == "lost" and fused.ok:
                 # Hold the last position once lost (as the Kalman filter mode does).
                 fused = Fused(
-                    inst, fused.t_ns, self.fusion.tracks[inst].x[0:3].copy(), np.zeros(3),
-                    fused.cov_mm2, "lost", "", False, "hold",
-                )  # fmt: skip
+                    inst,
+                    fused.t_ns,
+                    self.fusion.tracks[inst].x[0:3].copy(),
+                    np.zeros(3),
+                    fused.cov_mm2,
+                    "lost",
+                    "",
+                    False,
+                    "hold",
+                )
             self._emit(fused, 0, now_ns)
         if now_ns - self._details_ns >= DETAILS_PERIOD_S * 1e9:
             self._update_details(now_ns)

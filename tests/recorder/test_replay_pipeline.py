@@ -250,7 +250,11 @@ def test_replay_over_zenoh_retracks_to_the_same_poses(
                 break
             time.sleep(0.05)
         procs.append(subprocess.Popen([*cmd, "triangulator", "--connect", ep]))
-        procs.append(subprocess.Popen([*cmd, "filter", "--box", "default", "--connect", ep]))
+        procs.append(
+            subprocess.Popen(
+                [*cmd, "filter", "--box", "default", "--fusion", "off", "--connect", ep]
+            )
+        )
         settings = ZenohSettings(connect=(ep,))
         # wait until both services are up (their liveliness tokens)
         from portcas.session import alive_tokens, session_scope

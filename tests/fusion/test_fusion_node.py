@@ -1,0 +1,147 @@
+"""The filter's fusion mode without zenoh: admission with counted reasons, a 50 ms camera, status."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from portcas import wire
+from portcas.box import Box, load_box
+from portcas.commands.status import camera_health, render_text
+from portcas.session import Node, ZenohSettings
+from services.filter.fusion_node import FusionNode
+from services.segmenter.node import clock_details
+from tests.fusion.synthetic import observe
+
+
+@pytest.fixture(scope="module")
+def box() -> Box:
+    return load_box()
+
+
+class Rig:
+    """A FusionNode fed encoded ``Markers`` on a simulated clock (``now`` in ns)."""
+
+    def __init__(self, box: Box) -> None:
+        self.box = box
+        self.now = 10**12
+        self.node = Node("filter", box.id, ZenohSettings())
+        self.poses: list[wire.Pose] = []
+        self.fus = FusionNode(
+            box,
+            box.id,
+            self.node,
+            lambda inst, pose: self.poses.append(pose),
+            shared_now_ns=lambda: self.now,
+            clock_ns=lambda: self.now,
+        )
+        self.seq: dict[str, int] = {}
+
+    def send(self, cam: str, t_ns: int, uv: np.ndarray | None, seq: int | None = None) -> None:
+        c = self.box.camera(cam)
+        k = self.seq.get(cam, 0) if seq is None else seq
+        self.seq[cam] = k + 1
+        dets = () if uv is None else (wire.MarkerDetection("left", np.asarray(uv), 50.0),)
+        msg = wire.Markers(self.box.id, cam, int(t_ns), k, c.width_px, c.height_px, dets, self.now)
+        key = wire.key_markers(self.box.id, cam)
+        if self.fus.take_token(cam):
+            self.fus.on_payload(key, wire.encode(msg))
+
+
+def test_out_of_order_duplicate_and_future_frames_are_rejected_with_a_reason(box: Box) -> None:
+    rig = Rig(box)
+    uv = box.camera("cam0").project_box(np.array([[0.0, 0.0, 30.0]]))[0]
+    period = round(1e9 / 30)
+    t = rig.now
+    for _ in range(5):
+        rig.now = t + 3_000_000
+        rig.send("cam0", t, uv)
+        t += period
+    last = t - period
+    bad = (
+        (last, None),  # same stamp again
+        (last - 5 * period, None),  # older than the previous frame
+        (t + 200_000_000, None),  # 200 ms in the future
+        (t - 2_000_000_000, None),  # 2 s old
+        (last + period // 2, rig.seq["cam0"] - 1),  # a repeated sequence number
+    )
+    for k, (t_bad, seq) in enumerate(bad):
+        rig.now = t + k * period  # at the camera's rate: none of these is a rate rejection
+        rig.send("cam0", t_bad, uv, seq=seq)
+    c = rig.node.counters
+    assert c["cam0.rejected_duplicate"] == 2
+    assert c["cam0.rejected_out_of_order"] == 1
+    assert c["cam0.rejected_future"] == 1
+    assert c["cam0.rejected_too_old"] == 1
+    assert c["rejected"] == 5
+    assert "cam0" in rig.node.last_error
+    # The reasons reach `portcas status`.
+    cams, _ = camera_health([{"service": "filter", "counters": c, "details": rig.node.details}])
+    assert cams["cam0"]["rejected"] == {
+        "duplicate": 2,
+        "out_of_order": 1,
+        "future": 1,
+        "too_old": 1,
+    }
+
+
+def test_a_flooding_camera_is_held_to_its_rate(box: Box) -> None:
+    rig = Rig(box)
+    uv = box.camera("cam1").project_box(np.array([[0.0, 0.0, 30.0]]))[0]
+    t0 = rig.now
+    for k in range(300):  # 300 distinct frames in 30 ms: 10,000 frames/s
+        rig.now = t0 + k * 100_000
+        rig.send("cam1", rig.now - 1_000_000, uv)
+    admitted = rig.node.counters.get("update", 0) + rig.node.counters.get("waiting", 0)
+    assert rig.node.counters["cam1.rejected_rate"] >= 290
+    assert admitted <= 10
+    # cam0 still gets its share at once.
+    rig.send("cam0", rig.now - 1_000_000, box.camera("cam0").project_box(np.zeros((1, 3)))[0])
+    assert rig.node.counters.get("cam0.rejected_rate", 0) == 0
+
+
+def test_camera_50ms_off_uncorrected_shows_in_status_and_does_not_corrupt(box: Box) -> None:
+    obs, truth = observe(box, duration_s=5.0, clock_offset_ms=(0.0, 0.0, -50.0), seed=12)
+    rig = Rig(box)
+
+    def true_t(o: object) -> int:
+        return o.t_ns + (50_000_000 if o.cam == "cam2" else 0)  # type: ignore[attr-defined]
+
+    for o in sorted(obs, key=true_t):  # in the order they arrive
+        rig.now = true_t(o) + 4_000_000  # segmentation and network
+        rig.send(o.cam, o.t_ns, o.uv_px)
+    assert rig.node.details["fusion.cam2"].startswith("excluded")
+    assert rig.node.details["fusion.cam0"].startswith("ok")
+    tracked = [p for p in rig.poses if p.status == "tracking" and p.t_ns > 10**12 + 5e8]
+    assert len(tracked) > 250  # cam2 excluded: two cameras, 5 s at 30 fps
+    err = np.array([np.linalg.norm(p.p_mm - truth(p.t_ns)[0]) for p in tracked])
+    assert err.mean() < 0.25
+    assert np.percentile(err, 99) < 1.0
+    # What `portcas status` shows: the filter's view and the segmenter's clock.
+    services = [
+        {"service": "filter", "node_id": "f", "details": dict(rig.node.details), "counters": {}},
+        {
+            "service": "segmenter",
+            "node_id": "s2",
+            "details": {"camera": "cam2", **clock_details(None, [33_300_000] * 10)},
+        },
+    ]
+    cams, warnings = camera_health(services)
+    assert cams["cam2"]["clock"] == "unsynchronised"
+    assert any(w.startswith("cam2: excluded") for w in warnings)
+    assert any(w.startswith("cam2: clock offset unsynchronised") for w in warnings)
+    text = render_text(
+        {
+            "boxes": {
+                box.id: {
+                    "services": services,
+                    "progress": None,
+                    "cameras": {},
+                    "camera_health": cams,
+                    "warnings": warnings,
+                }
+            }
+        }
+    )
+    assert "WARNING cam2: excluded" in text
+    assert "camera cam2:" in text and "frame jitter 0.00 ms" in text
