@@ -28,7 +28,9 @@ def test_raw_in_pose_out_through_a_router(router: str) -> None:
     settings = ZenohSettings(connect=(router,))
     stop = threading.Event()
     worker = threading.Thread(
-        target=run, args=(FilterNodeConfig(box="default", fusion=False), settings, stop), daemon=True
+        target=run,
+        args=(FilterNodeConfig(box="default", fusion=False), settings, stop),
+        daemon=True,
     )
     worker.start()
     received: list[wire.Pose] = []
