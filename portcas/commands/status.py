@@ -57,13 +57,16 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
         for s in query_stats(session, b, timeout_s)
     }
     progress: dict[str, dict[str, Any]] = {}
-    sub = session.declare_subscriber(
-        wire.key_sim_state(box_id) if box_id != "*" else "portcas/*/sim/state", _collector(progress)
-    )
+    # Per box too: a box's laptop learns only of subscriptions inside its box, and its publisher
+    # sends nothing nobody it knows of wants.
+    subs = [
+        session.declare_subscriber(wire.key_sim_state(b), _collector(progress)) for b in box_ids
+    ]
     try:
         time.sleep(min(timeout_s, 0.5))
     finally:
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
     boxes: dict[str, dict[str, Any]] = {}
     for tok in alive:
         b = boxes.setdefault(tok["box"], {"services": [], "progress": None, "cameras": {}})

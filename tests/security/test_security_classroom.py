@@ -170,8 +170,9 @@ def test_classroom_config_prefixes_every_id() -> None:
     ids = [r["id"] for r in acl["rules"]]
     assert len(ids) == len(set(ids))
     assert all(i.split(":")[0] in ("b1", "b2", "b3") or i.startswith("instructor") for i in ids)
+    # every rule of box b2 is about b2's keys, except learning of subscriptions (no data)
     assert all(
-        k.startswith("portcas/b2/")
+        k.startswith("portcas/b2/") or (r["id"] == "b2:any-matching" and r["flows"] == ["egress"])
         for r in acl["rules"]
         if r["id"].startswith("b2:")
         for k in r["key_exprs"]
