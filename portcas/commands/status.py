@@ -59,9 +59,11 @@ def collect(session: Any, box_id: str, timeout_s: float = 1.0) -> dict[str, Any]
     progress: dict[str, dict[str, Any]] = {}
     # Per box too: a box's laptop learns only of subscriptions inside its box, and its publisher
     # sends nothing nobody it knows of wants.
-    subs = [
-        session.declare_subscriber(wire.key_sim_state(b), _collector(progress)) for b in box_ids
-    ]
+    # (The wildcard also finds boxes without live tokens where the router allows it.)
+    keys = [wire.key_sim_state(b) for b in box_ids]
+    if box_id == "*":
+        keys.append("portcas/*/sim/state")
+    subs = [session.declare_subscriber(k, _collector(progress)) for k in keys]
     try:
         time.sleep(min(timeout_s, 0.5))
     finally:

@@ -233,7 +233,7 @@ class Inbox:
                 (str(sample.key_expr), wire.decode(sample.payload.to_bytes(), self.cls))
             )
 
-    def keys(self) -> list[str]:
+    def received_keys(self) -> list[str]:
         return [k for k, _ in self.accepted]
 
 

@@ -65,8 +65,8 @@ def test_phone_cannot_publish_another_cameras_markers_or_tracks(net: Net) -> Non
         time.sleep(RATE_S)
         phone.put(wire.key_markers(BOX, "cam0"), markers("cam0", 99))  # control: allowed
         wait(lambda: len(pi_markers.accepted) >= 1 and len(lap_markers.accepted) >= 1)
-        assert pi_markers.keys() == [wire.key_markers(BOX, "cam0")]
-        assert lap_markers.keys() == [wire.key_markers(BOX, "cam0")]
+        assert pi_markers.received_keys() == [wire.key_markers(BOX, "cam0")]
+        assert lap_markers.received_keys() == [wire.key_markers(BOX, "cam0")]
         assert lap_poses.accepted == []
         assert lap_sim.accepted == []
 

@@ -77,10 +77,10 @@ def test_flood_from_an_authorised_phone_is_capped_at_the_router(net: Net) -> Non
                 honest_pub.put(markers("cam1", n_honest))
                 n_honest += 1
                 next_honest = now + 1 / 30
-        wait(lambda: sum(k.endswith("cam1/markers") for k in got.keys()) >= n_honest)
+        wait(lambda: sum(k.endswith("cam1/markers") for k in got.received_keys()) >= n_honest)
         pub.undeclare()
         honest_pub.undeclare()
-    keys = got.keys()
+    keys = got.received_keys()
     n_flood = sum(k.endswith("cam0/markers") for k in keys)
     assert sent >= 2000  # it really was a flood
     assert 30 <= n_flood <= 120  # ~100 in 1 s pass; the rest never leave the router
@@ -239,10 +239,13 @@ def _tls_without_certificate(net: Net) -> None:
     host, port = net.endpoint.split("/", 1)[1].rsplit(":", 1)
     ctx = ssl.create_default_context(cafile=str(net.tmp / "certs" / "ca.pem"))
     ctx.check_hostname = False
-    with contextlib.suppress(OSError), socket.create_connection((host, int(port)), 2) as raw:
-        with ctx.wrap_socket(raw, server_hostname=host) as tls:
-            tls.settimeout(1.0)
-            tls.recv(1)  # the server's verdict on our empty certificate arrives here
+    with (
+        contextlib.suppress(OSError),
+        socket.create_connection((host, int(port)), 2) as raw,
+        ctx.wrap_socket(raw, server_hostname=host) as tls,
+    ):
+        tls.settimeout(1.0)
+        tls.recv(1)  # the server's verdict on our empty certificate arrives here
 
 
 def _plain_tcp(net: Net) -> None:
