@@ -38,7 +38,15 @@ from portcas.box import Instrument
 from portcas.camera import CameraModel
 from portcas.errors import ConfigError
 
-__all__ = ["ColourRange", "Detection", "RoiState", "Segmenter", "SegmenterConfig", "hsv_mask"]
+__all__ = [
+    "ColourRange",
+    "Detection",
+    "RoiState",
+    "Segmenter",
+    "SegmenterConfig",
+    "fit_partial_marker",
+    "hsv_mask",
+]
 
 # uint8 BGR images (H, W, 3) and masks (H, W); OpenCV returns untyped arrays, so no dtype here.
 U8Image = np.ndarray
@@ -396,6 +404,20 @@ class Segmenter:
             if best is not None:
                 out[colour.inst] = best
         return out
+
+
+def fit_partial_marker(
+    outline_px: NDArray[np.float64], area_px: float, camera_model: CameraModel | None
+) -> tuple[NDArray[np.float64], float, float] | None:
+    """(centre, radius, fraction on the circle) of a blob that is not a clean disc, or None.
+
+    The fit ``Segmenter`` uses for such blobs: a cone of rays with the camera model, else a circle
+    in pixels. ``outline_px`` is the blob's external contour, point for point as
+    ``cv2.findContours`` (``CHAIN_APPROX_NONE``) gives it, in full-frame pixels.
+    """
+    if camera_model is not None:
+        return _fit_partial_cone(outline_px, area_px, camera_model)
+    return _fit_partial_circle(outline_px, area_px)
 
 
 # Fixed hypothesis table for the circle fit: deterministic results, no random state.

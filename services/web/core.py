@@ -20,6 +20,7 @@ Camera pages speak JSON over their WebSocket (``PAGE_PROTOCOL``):
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import hmac
 import io
@@ -39,7 +40,9 @@ from portcas.box import Box
 from portcas.errors import WireFormatError
 
 PAGE_PROTOCOL = 1
-MAX_TEXT_BYTES = 16 * 1024
+MAX_TEXT_BYTES = 64 * 1024
+MAX_BLOBS = 16
+MAX_OUTLINE_POINTS = 4000
 MAX_JPEG_BYTES = 1024 * 1024
 JPEG_HEADER = struct.Struct("<QI")
 # A capture time farther than this from the gateway's clock is a broken clock offset, not a frame.
@@ -128,7 +131,13 @@ def parse_page_text(text: str | bytes) -> dict[str, Any]:
 
 
 def markers_from_page(
-    d: Mapping[str, Any], box_id: str, cam: str, now_ns: int, t_pub_ns: int | None = None
+    d: Mapping[str, Any],
+    box_id: str,
+    cam: str,
+    now_ns: int,
+    t_pub_ns: int | None = None,
+    insts: Sequence[str] = (),
+    fit: Any = None,
 ) -> wire.Markers:
     """Validate a page's ``markers`` message as camera ``cam``'s ``wire.Markers``.
 
@@ -153,7 +162,120 @@ def markers_from_page(
             f"capture time {(msg.t_ns - now_ns) / 1e9:+.1f} s from the gateway's clock; "
             "the page re-measures its clock offset",
         )
+    blobs = parse_blobs(d.get("blobs"), insts, msg.width_px, msg.height_px)
+    if blobs:
+        if fit is None:
+            raise PageError("malformed", "blobs sent but this gateway has no fit for them")
+        have = {m.inst for m in msg.detections}
+        extra = [m for m in resolve_blobs(blobs, fit, msg.width_px, msg.height_px) if m.inst not in have]
+        if extra:
+            msg = dataclasses.replace(msg, detections=(*msg.detections, *extra))
     return msg
+
+
+@dataclass(frozen=True)
+class PageBlob:
+    """A candidate blob the page could not resolve alone (see ``resolve_blobs``)."""
+
+    inst: str
+    roi: int
+    uv_px: np.ndarray
+    area_px: float
+    roundness: float
+    passes: bool
+    on_border: bool
+    clean: bool
+    outline_px: np.ndarray | None
+
+
+def _blob_bool(b: Mapping[str, Any], key: str) -> bool:
+    v = b.get(key)
+    if not isinstance(v, bool):
+        raise PageError("malformed", f"blob.{key} must be true or false")
+    return v
+
+
+def parse_blobs(raw: Any, insts: Sequence[str], w: int, h: int) -> list[PageBlob]:
+    """Validate a page's ``blobs`` list (bounded count and outline sizes, inside the image)."""
+    if raw is None:
+        return []
+    if not isinstance(raw, list) or len(raw) > MAX_BLOBS:
+        raise PageError("malformed", f"blobs: expected a list of at most {MAX_BLOBS}")
+    out = []
+    for b in raw:
+        if not isinstance(b, dict) or b.get("inst") not in insts:
+            raise PageError("malformed", f"blob of an unknown instrument {str(b)[:40]}")
+        roi = b.get("roi")
+        if not isinstance(roi, int) or isinstance(roi, bool) or not 0 <= roi < MAX_BLOBS:
+            raise PageError("malformed", "blob.roi must be a small integer")
+        try:
+            uv = wire._vec(b, "uv_px", "blob", 2)
+            area = wire._float(b, "area_px", "blob", 0.0, float(w * h))
+            roundness = wire._float(b, "roundness", "blob", 0.0, 1.0)
+        except WireFormatError as exc:
+            raise PageError("malformed", str(exc)) from None
+        clean = _blob_bool(b, "clean")
+        outline = None
+        if not clean:
+            o = b.get("outline")
+            if (
+                not isinstance(o, list)
+                or len(o) % 2
+                or not 2 <= len(o) <= 2 * MAX_OUTLINE_POINTS
+                or not all(isinstance(x, int) and not isinstance(x, bool) for x in o)
+            ):
+                raise PageError("malformed", "blob.outline: expected an even list of integers")
+            outline = np.asarray(o, dtype=np.float64).reshape(-1, 2)
+            if outline.min() < 0 or outline[:, 0].max() >= w or outline[:, 1].max() >= h:
+                raise PageError("malformed", "blob.outline lies outside the image")
+        out.append(
+            PageBlob(
+                str(b["inst"]),
+                roi,
+                uv,
+                area,
+                roundness,
+                _blob_bool(b, "passes"),
+                _blob_bool(b, "on_border"),
+                clean,
+                outline,
+            )
+        )
+    return out
+
+
+def resolve_blobs(
+    blobs: Sequence[PageBlob], fit: Any, w: int, h: int
+) -> list[wire.MarkerDetection]:
+    """One detection per instrument from the page's candidate blobs, as the Python segmenter picks.
+
+    ``fit(outline_px, area_px)`` is the segmenter's partial-marker fit (centre, radius, fraction)
+    or None. Per ROI the largest blob that survives wins (first on ties), then the largest ROI
+    winner. A blob that is not clean takes the fitted centre; if no fit, it is kept with its moment
+    centroid only when it passes the shape tests and is clear of the border.
+    """
+    per_inst: dict[str, dict[int, tuple[float, wire.MarkerDetection]]] = {}
+    for b in blobs:
+        uv = b.uv_px
+        if not b.clean:
+            res = fit(b.outline_px, b.area_px) if b.outline_px is not None else None
+            if res is not None and 0.0 <= res[0][0] <= w - 1 and 0.0 <= res[0][1] <= h - 1:
+                uv = np.asarray(res[0], dtype=np.float64)
+            elif b.on_border or not b.passes:
+                continue
+        rois = per_inst.setdefault(b.inst, {})
+        cur = rois.get(b.roi)
+        if cur is None or b.area_px > cur[0]:
+            rois[b.roi] = (b.area_px, wire.MarkerDetection(b.inst, uv, b.area_px, b.roundness))
+    out = []
+    for _inst, rois in per_inst.items():
+        best: tuple[float, wire.MarkerDetection] | None = None
+        for roi in sorted(rois):
+            if best is None or rois[roi][0] > best[0]:
+                best = rois[roi]
+        if best is not None:
+            out.append(best[1])
+    return out
 
 
 def parse_jpeg_frame(data: bytes) -> tuple[int, int, bytes]:

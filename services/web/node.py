@@ -282,7 +282,9 @@ class WebGateway:
             if kind == "markers":
                 if not page.markers.allow(now_ns / 1e9):
                     raise core.PageError("rate", f"markers faster than {self.s.markers_rate_hz} Hz")
-                msg = core.markers_from_page(d, self.box_id, page.cam, now_ns)
+                msg = core.markers_from_page(
+                    d, self.box_id, page.cam, now_ns, insts=self._insts(), fit=self._fitter(page.cam)
+                )
                 self._publish(msg)
                 page.state = "segmenting in page"
                 return
@@ -460,6 +462,16 @@ class WebGateway:
                 next_t = time.monotonic()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), max(0.0, delay))
+
+    def _insts(self) -> tuple[str, ...]:
+        return tuple(i.name for i in self.box.instruments) if self.box else ()
+
+    def _fitter(self, cam: str) -> Any:
+        from libs.segmentation.core import fit_partial_marker
+
+        assert self.box is not None
+        model = self.box.camera(cam).model
+        return lambda outline, area: fit_partial_marker(outline, area, model)
 
     def _page_info(self) -> dict[str, dict[str, Any]]:
         return {cam: {"state": p.state, "caps": p.caps} for cam, p in self.pages.items()}

@@ -198,12 +198,15 @@
     if (state.seg && state.offsetMs !== null) {
       const t0 = performance.now();
       const img = ctx.getImageData(0, 0, w, h);
-      const dets = state.seg.process(img.data, w, h);
+      const res = state.seg.process(img.data, w, h);
       state.procMs = 0.9 * state.procMs + 0.1 * (performance.now() - t0);
-      state.last = dets;
+      // Shown: clean discs, and the largest candidate of instruments the gateway will fit.
+      const shown = res.markers.slice();
+      for (const b of res.blobs) if (!shown.some((d) => d.inst === b.inst)) shown.push(b);
+      state.last = shown;
       const ok = send({ type: "markers", seq: mySeq, t_ns: tNs, width_px: w, height_px: h,
-        markers: dets.map((d) => ({ inst: d.inst, uv_px: d.uv_px, area_px: d.area_px, roundness: d.roundness })),
-        proc_ms: state.procMs });
+        markers: res.markers.map((d) => ({ inst: d.inst, uv_px: d.uv_px, area_px: d.area_px, roundness: d.roundness })),
+        blobs: res.blobs, proc_ms: state.procMs });
       if (ok) { state.sent++; mCount++; }
     } else if (state.config && state.offsetMs !== null && (forceJpeg || !state.seg)) {
       busy = true;

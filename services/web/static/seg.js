@@ -11,9 +11,10 @@
 //    border following (8-connected), and the contour polygon's moments (Green's theorem, as
 //    cv2.moments on a contour): area, centroid, roundness, circularity (4 pi A / P^2).
 // A clean disc (not on the image border, roundness >= clean_roundness, passing the shape tests)
-// takes the moment centroid, exactly as in Python. A blob that is not clean would be circle-fitted
-// in Python; here it is kept with its moment centroid when it passes the shape tests (flagged
-// clean: false) and dropped otherwise.
+// takes the moment centroid, exactly as in Python. A blob that is not clean (a shaft or the image
+// border cut the marker) needs the Python segmenter's cone fit, which needs the camera model:
+// process() then returns that instrument's candidate blobs with their outlines (point for point
+// what cv2.findContours gives) in `blobs`, and the gateway fits them (fit_partial_marker).
 (function (global) {
   "use strict";
 
@@ -234,39 +235,46 @@
       this.lut = lut || buildLut(this.colours);
       this.openK = ellipseKernel(this.cfg.open_px);
       this.closeK = ellipseKernel(this.cfg.close_px);
-      this.bits = null;
+      this.small = null;
+      this.u32 = null;
     }
 
-    // rgba: Uint8ClampedArray / Uint8Array of w*h*4. Returns detections (one per instrument).
+    // rgba: Uint8ClampedArray / Uint8Array of w*h*4. Returns {markers, blobs}: markers are final
+    // (one per instrument, clean discs); blobs are the candidates of instruments whose best blob
+    // is not clean, for the gateway to fit, in the order the Python segmenter considers them.
     process(rgba, w, h) {
-      const n = w * h;
-      if (!this.bits || this.bits.length !== n) this.bits = new Uint8Array(n);
-      const bits = this.bits, lut = this.lut;
-      const u32 = new Uint32Array(rgba.buffer, rgba.byteOffset, n);
+      const lut = this.lut, ds = this.cfg.downsample;
+      const sw = Math.floor(w / ds), sh = Math.floor(h / ds);
+      // Only the downsampled grid is thresholded for the whole frame (nearest pixel, as the
+      // Python full search's INTER_NEAREST resize); full resolution only inside candidate ROIs.
+      this.u32 = new Uint32Array(rgba.buffer, rgba.byteOffset, w * h);
+      if (!this.small || this.small.length !== sw * sh) this.small = new Uint8Array(sw * sh);
+      const small = this.small, u32 = this.u32;
       let any = 0;
-      for (let i = 0; i < n; i++) {
-        const px = u32[i]; // little-endian RGBA
-        const b = lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)];
-        bits[i] = b;
-        any |= b;
+      for (let y = 0; y < sh; y++) {
+        const row = y * ds * w, out = y * sw;
+        for (let x = 0; x < sw; x++) {
+          const px = u32[row + x * ds]; // little-endian RGBA
+          const b = lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)];
+          small[out + x] = b;
+          any |= b;
+        }
       }
-      const out = [];
+      const markers = [], blobs = [];
       for (let k = 0; k < this.colours.length; k++) {
         if (!(any & (1 << k))) continue;
-        const det = this._searchFull(w, h, k);
-        if (det) out.push(det);
+        const r = this._searchFull(w, h, k);
+        if (r.marker) markers.push(r.marker);
+        else for (const b of r.blobs) blobs.push(b);
       }
-      return out;
+      return { markers, blobs };
     }
 
     _searchFull(w, h, k) {
-      const cfg = this.cfg, bit = 1 << k, bits = this.bits;
+      const cfg = this.cfg, bit = 1 << k;
       const ds = cfg.downsample, sw = Math.floor(w / ds), sh = Math.floor(h / ds);
-      const small = new Uint8Array(sw * sh);
-      for (let y = 0; y < sh; y++) {
-        const row = y * ds * w;
-        for (let x = 0; x < sw; x++) small[y * sw + x] = (bits[row + x * ds] & bit) ? 1 : 0;
-      }
+      const small = new Uint8Array(sw * sh), grid = this.small;
+      for (let i = 0; i < small.length; i++) small[i] = (grid[i] & bit) ? 1 : 0;
       const minAreaSmall = Math.max(1, cfg.min_area_px / (ds * ds) * 0.5);
       const cands = [];
       for (const pts of outerContours(small, sw, sh)) {
@@ -278,32 +286,44 @@
         if (Math.min(bw, bh) > 0 && Math.max(bw, bh) / Math.min(bw, bh) > 4 && Math.max(bw, bh) > 8) continue;
         cands.push([area, bx, by, bw, bh]);
       }
-      cands.sort((a, b) => b[0] - a[0] || b[1] - a[1] || b[2] - a[2]);
-      let best = null;
-      for (const [, bx, by, bw, bh] of cands.slice(0, cfg.candidates)) {
+      cands.sort((a, b) => b[0] - a[0] || b[1] - a[1] || b[2] - a[2] || b[3] - a[3] || b[4] - a[4]);
+      let best = null, needFit = false;
+      const all = [];
+      cands.slice(0, cfg.candidates).forEach(([, bx, by, bw, bh], roiIndex) => {
         const pad = 4 + Math.floor(Math.max(bw, bh) * ds / 2);
         const roi = [Math.max(0, bx * ds - pad), Math.max(0, by * ds - pad),
           Math.min(w, (bx + bw) * ds + pad), Math.min(h, (by + bh) * ds + pad)];
-        const det = this._bestBlob(w, h, k, roi);
-        if (det && (!best || det.area_px > best.area_px)) best = det;
-      }
-      return best;
+        for (const b of this._blobs(w, h, k, roi)) {
+          b.roi = roiIndex;
+          all.push(b);
+          if (!b.clean) needFit = true;
+        }
+      });
+      if (needFit) return { marker: null, blobs: all };
+      // all clean: per ROI the largest (first on ties), then across ROIs the largest
+      for (const b of all) if (!best || b.area_px > best.area_px) best = b;
+      if (!best) return { marker: null, blobs: [] };
+      return { marker: { inst: best.inst, uv_px: best.uv_px, area_px: best.area_px,
+        roundness: best.roundness, circularity: best.circularity }, blobs: [] };
     }
 
-    _bestBlob(w, h, k, roi) {
-      const cfg = this.cfg, bit = 1 << k, bits = this.bits;
+    // Blobs of colour k in roi that pass the area limits, in contour order.
+    _blobs(w, h, k, roi) {
+      const cfg = this.cfg, bit = 1 << k, u32 = this.u32, lut = this.lut;
       const [x0, y0, x1, y1] = roi, rw = x1 - x0, rh = y1 - y0;
       let mask = new Uint8Array(rw * rh);
       for (let y = 0; y < rh; y++) {
         const row = (y + y0) * w + x0;
-        for (let x = 0; x < rw; x++) mask[y * rw + x] = (bits[row + x] & bit) ? 1 : 0;
+        for (let x = 0; x < rw; x++) {
+          const px = u32[row + x];
+          mask[y * rw + x] = (lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)] & bit) ? 1 : 0;
+        }
       }
       if (this.openK) mask = morph(morph(mask, rw, rh, this.openK, true), rw, rh, this.openK, false);
       if (this.closeK) mask = morph(morph(mask, rw, rh, this.closeK, false), rw, rh, this.closeK, true);
-      let best = null;
+      const out = [];
       for (const pts of outerContours(mask, rw, rh)) {
-        if (pts.length < 6) continue;
-        const m = contourMoments(pts);
+        const m = pts.length >= 6 ? contourMoments(pts) : null;
         if (!m) continue;
         const area = m.m00;
         if (area < cfg.min_area_px || area > cfg.max_area_px) continue;
@@ -316,19 +336,17 @@
         const major = (mu20 + mu02 + common) / 2, minor = (mu20 + mu02 - common) / 2;
         const roundness = major > 0 ? Math.sqrt(Math.max(minor, 0) / major) : 0;
         const passes = circ >= cfg.min_circularity && roundness >= cfg.min_roundness;
-        if (onBorder || !passes) continue;
-        if (!best || area > best.area_px) {
-          best = {
-            inst: this.colours[k].inst,
-            uv_px: [m.cx + x0, m.cy + y0],
-            area_px: area,
-            roundness: Math.min(1, roundness),
-            circularity: circ,
-            clean: roundness >= cfg.clean_roundness,
-          };
+        const clean = !onBorder && passes && roundness >= cfg.clean_roundness;
+        const b = { inst: this.colours[k].inst, uv_px: [m.cx + x0, m.cy + y0], area_px: area,
+          roundness: Math.min(1, roundness), circularity: circ, passes, on_border: onBorder, clean };
+        if (!clean) {
+          const o = new Array(pts.length);
+          for (let i = 0; i < pts.length; i += 2) { o[i] = pts[i] + x0; o[i + 1] = pts[i + 1] + y0; }
+          b.outline = o;
         }
+        out.push(b);
       }
-      return best;
+      return out;
     }
   }
 

@@ -1,0 +1,136 @@
+// PortCAS dashboard: every box on the network, live over one WebSocket (snapshots at ~10 Hz).
+// Each box card: services alive, which camera sees which marker (rate, latency), the filtered
+// tips (status, rate, latency) in a top-down and a side view, simulator phase, CVS progress
+// (training mode only), errors and score. Cards are built once and updated in place.
+(function () {
+  "use strict";
+  const $ = (id) => document.getElementById(id);
+  const COLOURS = { left: "#28c83c", right: "#285adc" };
+  const PALETTE = ["#e8a317", "#d13fd1", "#17c3e8", "#e84a17"];
+  const colour = (inst, i) => COLOURS[inst] || PALETTE[i % PALETTE.length];
+  const nowMs = () => performance.timeOrigin + performance.now();
+  const stats = { updates: 0, ages_ms: [], offsetMs: 0, rttMs: null, boxes: 0 };
+  window.portcasDash = stats;
+  const cards = new Map();
+  const esc = (s) => String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
+
+  let ws = null, backoff = 500, pingId = 0;
+  const pings = new Map();
+  function connect() {
+    const proto = location.protocol === "https:" ? "wss:" : "ws:";
+    ws = new WebSocket(`${proto}//${location.host}/ws/dashboard`);
+    ws.onopen = () => { $("link").textContent = "live"; $("link").className = "link on"; backoff = 500; ping(); };
+    ws.onclose = () => {
+      $("link").textContent = "reconnecting"; $("link").className = "link off";
+      setTimeout(connect, backoff); backoff = Math.min(5000, backoff * 2);
+    };
+    ws.onmessage = (ev) => {
+      const d = JSON.parse(ev.data);
+      if (d.type === "snapshot") render(d);
+      else if (d.type === "pong") {
+        const t0 = pings.get(d.id); pings.delete(d.id);
+        const t3 = nowMs(), rtt = t3 - t0;
+        if (stats.rttMs === null || rtt < stats.rttMs) { stats.rttMs = rtt; stats.offsetMs = d.t_gw_ns / 1e6 - (t0 + t3) / 2; }
+      }
+    };
+  }
+  function ping() {
+    if (!ws || ws.readyState !== 1) return;
+    const id = ++pingId; pings.set(id, nowMs());
+    ws.send(JSON.stringify({ type: "ping", id, t_page_ms: nowMs() }));
+  }
+  setInterval(ping, 3000);
+
+  function card(name) {
+    let c = cards.get(name);
+    if (c) return c;
+    const el = document.createElement("section");
+    el.className = "box";
+    el.dataset.box = name;
+    el.innerHTML = `<h2><span>${esc(name)}</span><span class="score"></span></h2>
+      <div class="svc"></div><div class="views">
+      <canvas class="top" width="120" height="120" title="top-down (x right, y away)"></canvas>
+      <canvas class="side" width="120" height="120" title="side (x right, z up)"></canvas>
+      <div class="tips"></div></div><table class="cams"></table>
+      <div class="sim"></div><div class="errs"></div>`;
+    $("grid").appendChild(el);
+    c = { el, parts: {} };
+    for (const k of ["score", "svc", "tips", "cams", "sim", "errs"]) c.parts[k] = el.querySelector("." + k);
+    c.top = el.querySelector(".top").getContext("2d");
+    c.side = el.querySelector(".side").getContext("2d");
+    c.last = {};
+    cards.set(name, c);
+    return c;
+  }
+
+  function set(c, key, html) {
+    if (c.last[key] !== html) { c.parts[key].innerHTML = html; c.last[key] = html; }
+  }
+
+  function view(ctx, tips, truth, ax, range) {
+    const W = ctx.canvas.width, H = ctx.canvas.height;
+    ctx.fillStyle = "#0b0e11"; ctx.fillRect(0, 0, W, H);
+    ctx.strokeStyle = "#2d333b"; ctx.lineWidth = 1;
+    ctx.strokeRect(0.5, 0.5, W - 1, H - 1);
+    ctx.beginPath(); ctx.moveTo(W / 2, 0); ctx.lineTo(W / 2, H); ctx.stroke();
+    const px = (p) => [(p[ax[0]] - range[0][0]) / (range[0][1] - range[0][0]) * W,
+      H - (p[ax[1]] - range[1][0]) / (range[1][1] - range[1][0]) * H];
+    let i = 0;
+    for (const [inst, p] of Object.entries(truth || {})) {
+      const [x, y] = px(p); ctx.strokeStyle = "#888"; ctx.beginPath(); ctx.arc(x, y, 6, 0, 7); ctx.stroke();
+    }
+    for (const [inst, p] of Object.entries(tips)) {
+      const [x, y] = px(p.p_mm);
+      ctx.fillStyle = p.stale || p.status === "lost" ? "#555" : colour(inst, i);
+      ctx.beginPath(); ctx.arc(x, y, 5, 0, 7); ctx.fill(); i++;
+    }
+  }
+
+  function render(snap) {
+    const names = Object.keys(snap.boxes);
+    stats.boxes = names.length;
+    $("summary").textContent = `${names.length} box${names.length === 1 ? "" : "es"}`;
+    let newest = 0;
+    for (const name of names) {
+      const b = snap.boxes[name], c = card(name);
+      set(c, "svc", b.services.map((s) => {
+        const err = s.last_error ? ` title="${esc(s.last_error)}"` : "";
+        return `<span class="chip up${s.last_error ? " bad" : ""}"${err}>${esc(s.service)}</span>`;
+      }).join(""));
+      const sim = b.sim;
+      set(c, "score", sim ? `score ${sim.score}` : "");
+      const insts = Object.keys(b.poses);
+      set(c, "tips", insts.map((inst, i) => {
+        const p = b.poses[inst];
+        return `<div><b style="color:${colour(inst, i)}">${esc(inst)}</b> <span class="${p.status === "tracking" ? "ok" : "bad"}">${esc(p.status)}</span><br>
+          ${p.p_mm.map((x) => x.toFixed(1)).join(", ")} mm<br><span class="dim">${p.hz} Hz · ${p.latency_ms} ms · σ ${p.sd_mm} mm</span></div>`;
+      }).join("") || `<span class="dim">no poses</span>`);
+      set(c, "cams", Object.entries(b.cams).map(([cam, v]) =>
+        `<tr><td>${esc(cam)}</td><td class="${v.stale ? "bad" : ""}">${v.sees.length ? "sees " + v.sees.map(esc).join(", ") : "sees nothing"}</td><td class="dim">${v.hz} Hz</td><td class="dim">${v.latency_ms} ms</td></tr>`).join(""));
+      let simHtml = "";
+      if (sim) {
+        simHtml = `phase <b>${esc(sim.phase)}</b> · ${esc(sim.mode)} · t ${sim.sim_time_s} s · errors ${sim.n_errors} (${sim.n_critical} critical)`;
+        if (sim.criteria) {
+          const crit = Object.entries(sim.criteria);
+          simHtml += `<div class="cvs">CVS ${crit.filter(([, v]) => v).length}/${crit.length}: ` +
+            crit.map(([k, v]) => `<span title="${esc(k)}" class="${v ? "ok" : "dim"}">${v ? "✔" : "○"}</span>`).join("") + "</div>";
+        }
+      }
+      set(c, "sim", simHtml);
+      set(c, "errs", b.errors.slice(-3).map((e) => `<div class="bad">${esc(e.severity)}: ${esc(e.name)} ${esc(e.message)}</div>`).join(""));
+      view(c.top, b.poses, b.truth, [0, 1], [[-100, 100], [-100, 100]]);
+      view(c.side, b.poses, b.truth, [0, 2], [[-100, 100], [-20, 180]]);
+      for (const p of Object.values(b.poses)) if (!p.stale && p.t_ns / 1e6 > newest) newest = p.t_ns / 1e6;
+    }
+    for (const [name, c] of cards) if (!(name in snap.boxes)) { c.el.remove(); cards.delete(name); }
+    stats.updates++;
+    if (newest) {
+      // age of the newest pose when this update is on screen (after the browser paints)
+      requestAnimationFrame(() => {
+        stats.ages_ms.push(nowMs() + stats.offsetMs - newest);
+        if (stats.ages_ms.length > 5000) stats.ages_ms.shift();
+      });
+    }
+  }
+  connect();
+})();

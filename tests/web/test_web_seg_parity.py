@@ -1,0 +1,79 @@
+"""The in-page segmenter (static/seg.js) in a real browser against the Python segmenter.
+
+Same frames (rendered by the virtual box, passed to the page pixel for pixel), same box file:
+both find the same markers, with centroids within 0.1 px: clean discs resolved in the page,
+markers cut by a shaft resolved by the gateway's fit of the outlines the page sends (most markers
+in cam1 and cam2 of the default box are cut by a shaft on the reach trajectory).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from libs.segmentation.core import Segmenter, fit_partial_marker
+from libs.virtualscene.render import VirtualCamera
+from libs.virtualscene.trajectory import parse_trajectory
+from portcas.box import load_box
+from services.web import core
+from tests.web.browser import chromium
+
+STATIC = Path(__file__).parents[2] / "services" / "web" / "static"
+pytestmark = pytest.mark.slow
+
+
+def _frames() -> list[tuple[str, np.ndarray]]:
+    box = load_box(None)
+    traj = parse_trajectory("reach", box)
+    out = []
+    for cam_id in ("cam0", "cam1", "cam2"):
+        cam = box.camera(cam_id)
+        vc = VirtualCamera(cam, box, seed=3)
+        for t_s in (0.4, 1.3, 2.9, 4.6):
+            out.append((cam_id, vc.render(traj.tips_at(t_s))))
+    return out
+
+
+def test_page_centroids_match_the_python_segmenter_within_0_1_px() -> None:
+    box = load_box(None)
+    frames = _frames()
+    cfg = core.page_config(box, "cam0", {})
+    with chromium() as browser:
+        page = browser.new_page()
+        page.set_content("<html><body></body></html>")
+        page.add_script_tag(path=str(STATIC / "seg.js"))
+        page.evaluate(f"window.seg = new PortcasSeg.Segmenter({json.dumps(cfg)})")
+        compared = occluded = 0
+        for cam_id, bgr in frames:
+            rgba = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGBA)
+            h, w = rgba.shape[:2]
+            b64 = base64.b64encode(rgba.tobytes()).decode()
+            js = page.evaluate(
+                """([b64, w, h]) => {
+                    const bin = atob(b64); const a = new Uint8Array(bin.length);
+                    for (let i = 0; i < bin.length; i++) a[i] = bin.charCodeAt(i);
+                    return seg.process(a, w, h);
+                }""",
+                [b64, w, h],
+            )
+            model = box.camera(cam_id).model
+            py = Segmenter.for_instruments(box.instruments, camera_model=model)
+            ref = {d.inst: d for d in py.process(bgr)}
+            blobs = core.parse_blobs(js["blobs"], ("left", "right"), w, h)
+            fitted = core.resolve_blobs(
+                blobs, lambda o, a, m=model: fit_partial_marker(o, a, m), w, h
+            )
+            got = {d["inst"]: np.array(d["uv_px"]) for d in js["markers"]}
+            got.update({d.inst: d.uv_px for d in fitted if d.inst not in got})
+            assert set(got) == set(ref), f"{cam_id}: page {sorted(got)} vs python {sorted(ref)}"
+            for inst, d in ref.items():
+                err = float(np.hypot(*(got[inst] - d.uv_px)))
+                assert err <= 0.1, f"{cam_id} {inst}: page {got[inst]} vs python {d.uv_px}"
+                compared += 1
+                occluded += d.occluded
+        assert compared == 24 and occluded >= 12
