@@ -31,7 +31,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
@@ -48,6 +48,26 @@ JPEG_HEADER = struct.Struct("<QI")
 # A capture time farther than this from the gateway's clock is a broken clock offset, not a frame.
 MAX_CLOCK_SKEW_S = 5.0
 TOKEN_HEX = 32
+
+
+@dataclass(frozen=True)
+class _Outline(wire.Spec):
+    """A flat list of an even number (2..2 * MAX_OUTLINE_POINTS) of integer pixel coordinates."""
+
+    def load(self, v: Any, where: str) -> tuple[int, ...]:
+        if (
+            not isinstance(v, list)
+            or len(v) % 2
+            or not 2 <= len(v) <= 2 * MAX_OUTLINE_POINTS
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+        ):
+            raise WireFormatError(
+                f"{where}: expected an even list of at most {2 * MAX_OUTLINE_POINTS} integers"
+            )
+        return tuple(v)
+
+    def dump(self, v: Any) -> list[int]:
+        return [int(x) for x in v]
 
 
 # ---------------------------------------------------------------- tokens
@@ -167,32 +187,37 @@ def markers_from_page(
         if fit is None:
             raise PageError("malformed", "blobs sent but this gateway has no fit for them")
         have = {m.inst for m in msg.detections}
-        extra = [m for m in resolve_blobs(blobs, fit, msg.width_px, msg.height_px) if m.inst not in have]
+        extra = [
+            m for m in resolve_blobs(blobs, fit, msg.width_px, msg.height_px) if m.inst not in have
+        ]
         if extra:
             msg = dataclasses.replace(msg, detections=(*msg.detections, *extra))
     return msg
 
 
 @dataclass(frozen=True)
-class PageBlob:
-    """A candidate blob the page could not resolve alone (see ``resolve_blobs``)."""
+class PageBlob(wire.Record):
+    """A candidate blob the page could not resolve alone (see ``resolve_blobs``).
 
-    inst: str
-    roi: int
-    uv_px: np.ndarray
-    area_px: float
-    roundness: float
-    passes: bool
-    on_border: bool
-    clean: bool
-    outline_px: np.ndarray | None
+    Validated by the wire schema's field specs; ``outline`` is the blob's external contour as
+    flat ``[x0, y0, x1, y1, ...]`` integers (required unless ``clean``).
+    """
 
+    inst: Annotated[str, wire.Str(name=True)]
+    roi: Annotated[int, wire.Int(lo=0, hi=MAX_BLOBS - 1)]
+    uv_px: Annotated[np.ndarray, wire.Vec(n=2)]
+    area_px: Annotated[float, wire.Float(lo=0.0)]
+    roundness: Annotated[float, wire.Float(lo=0.0, hi=1.0)]
+    passes: Annotated[bool, wire.Bool()]
+    on_border: Annotated[bool, wire.Bool()]
+    clean: Annotated[bool, wire.Bool()]
+    outline: Annotated[tuple[int, ...], _Outline(optional=True)] = ()
 
-def _blob_bool(b: Mapping[str, Any], key: str) -> bool:
-    v = b.get(key)
-    if not isinstance(v, bool):
-        raise PageError("malformed", f"blob.{key} must be true or false")
-    return v
+    @property
+    def outline_px(self) -> np.ndarray | None:
+        if not self.outline:
+            return None
+        return np.asarray(self.outline, dtype=np.float64).reshape(-1, 2)
 
 
 def parse_blobs(raw: Any, insts: Sequence[str], w: int, h: int) -> list[PageBlob]:
@@ -202,45 +227,21 @@ def parse_blobs(raw: Any, insts: Sequence[str], w: int, h: int) -> list[PageBlob
     if not isinstance(raw, list) or len(raw) > MAX_BLOBS:
         raise PageError("malformed", f"blobs: expected a list of at most {MAX_BLOBS}")
     out = []
-    for b in raw:
-        if not isinstance(b, dict) or b.get("inst") not in insts:
-            raise PageError("malformed", f"blob of an unknown instrument {str(b)[:40]}")
-        roi = b.get("roi")
-        if not isinstance(roi, int) or isinstance(roi, bool) or not 0 <= roi < MAX_BLOBS:
-            raise PageError("malformed", "blob.roi must be a small integer")
+    for i, b in enumerate(raw):
         try:
-            uv = wire._vec(b, "uv_px", "blob", 2)
-            area = wire._float(b, "area_px", "blob", 0.0, float(w * h))
-            roundness = wire._float(b, "roundness", "blob", 0.0, 1.0)
+            blob = PageBlob.from_map(b, f"blobs[{i}]")
         except WireFormatError as exc:
             raise PageError("malformed", str(exc)) from None
-        clean = _blob_bool(b, "clean")
-        outline = None
-        if not clean:
-            o = b.get("outline")
-            if (
-                not isinstance(o, list)
-                or len(o) % 2
-                or not 2 <= len(o) <= 2 * MAX_OUTLINE_POINTS
-                or not all(isinstance(x, int) and not isinstance(x, bool) for x in o)
-            ):
-                raise PageError("malformed", "blob.outline: expected an even list of integers")
-            outline = np.asarray(o, dtype=np.float64).reshape(-1, 2)
-            if outline.min() < 0 or outline[:, 0].max() >= w or outline[:, 1].max() >= h:
-                raise PageError("malformed", "blob.outline lies outside the image")
-        out.append(
-            PageBlob(
-                str(b["inst"]),
-                roi,
-                uv,
-                area,
-                roundness,
-                _blob_bool(b, "passes"),
-                _blob_bool(b, "on_border"),
-                clean,
-                outline,
-            )
-        )
+        if blob.inst not in insts:
+            raise PageError("malformed", f"blobs[{i}]: unknown instrument {blob.inst!r}")
+        if blob.area_px > w * h:
+            raise PageError("malformed", f"blobs[{i}].area_px larger than the image")
+        o = blob.outline_px
+        if not blob.clean and o is None:
+            raise PageError("malformed", f"blobs[{i}]: a blob that is not clean needs its outline")
+        if o is not None and (o.min() < 0 or o[:, 0].max() >= w or o[:, 1].max() >= h):
+            raise PageError("malformed", f"blobs[{i}].outline lies outside the {w}x{h} image")
+        out.append(blob)
     return out
 
 

@@ -283,7 +283,12 @@ class WebGateway:
                 if not page.markers.allow(now_ns / 1e9):
                     raise core.PageError("rate", f"markers faster than {self.s.markers_rate_hz} Hz")
                 msg = core.markers_from_page(
-                    d, self.box_id, page.cam, now_ns, insts=self._insts(), fit=self._fitter(page.cam)
+                    d,
+                    self.box_id,
+                    page.cam,
+                    now_ns,
+                    insts=self._insts(),
+                    fit=self._fitter(page.cam),
                 )
                 self._publish(msg)
                 page.state = "segmenting in page"
