@@ -12,7 +12,8 @@ fills them, see README.md):
 
 The access-control list is deny-by-default: a phone may only put its own camera's markers, query
 ``config/box`` and announce its own camera's segmenter; only the Pi may put ``track/**``; only the
-laptop may put ``sim/**`` (and ``input/**``); the instructor reads every box. The router also caps
+laptop may put ``sim/**`` (and ``input/**``); the web gateway may put its box's markers and reads
+its box; the instructor reads every box. The router also caps
 each camera's marker rate and every message's size. ``render`` fills a template;
 ``render_classroom`` makes one router config for many boxes (each box's rules and identities, ids
 prefixed by the box id); ``write_dictionary`` writes a usrpwd dictionary.
@@ -92,7 +93,7 @@ def write_dictionary(path: Path, users: dict[str, str]) -> Path:
     return path
 
 
-BOX_KEYS = ("BOX", "CAM0", "CAM1", "CAM2", "PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP")
+BOX_KEYS = ("BOX", "CAM0", "CAM1", "CAM2", "PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP", "WEB")
 # Rules, subjects and policies shared by every box of a classroom (the instructor's).
 SHARED_PREFIX = "instructor"
 
@@ -127,7 +128,7 @@ def render_classroom(
             raise ConfigError(
                 f"classroom box {dict(b).get('BOX', '?')!r}: no value for {', '.join(missing)}"
             )
-        for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP"):
+        for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP", "WEB"):
             other = seen_ids.setdefault(b[k], b["BOX"])
             if other != b["BOX"]:
                 raise ConfigError(

@@ -34,6 +34,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         default="",
         help="dashboard password (also env PORTCAS_WEB_PASSWORD); none: open dashboard",
     )
+    p.add_argument(
+        "--own-box-only",
+        action="store_true",
+        help="dashboard of this box only (what the web identity of a secured box may read; "
+        "run under the instructor's identity for every box)",
+    )
     p.add_argument("--dashboard-hz", type=float, default=10.0, help="dashboard update rate")
     p.add_argument("--no-qr", action="store_true", help="do not print the QR codes")
     p.add_argument("--json", action="store_true", help="print the camera URLs as JSON on stdout")
@@ -56,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         key=args.key,
         state_dir=args.state_dir or default_state_dir(),
         password=args.password or os.environ.get("PORTCAS_WEB_PASSWORD", ""),
+        all_boxes=not args.own_box_only,
         dashboard_hz=args.dashboard_hz,
         print_qr=not args.no_qr,
         json_out=args.json,

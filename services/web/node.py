@@ -56,6 +56,8 @@ class WebSettings:
     key: Path | None = None
     state_dir: Path = field(default_factory=default_state_dir)
     password: str = ""
+    # False: the dashboard watches only this box (what the per-box web identity may read)
+    all_boxes: bool = True
     dashboard_hz: float = 10.0
     markers_rate_hz: float = 90.0
     frames_rate_hz: float = 35.0
@@ -468,6 +470,9 @@ class WebGateway:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), max(0.0, delay))
 
+    def _scope(self) -> str:
+        return "*" if self.s.all_boxes else self.box_id
+
     def _insts(self) -> tuple[str, ...]:
         return tuple(i.name for i in self.box.instruments) if self.box else ()
 
@@ -490,7 +495,7 @@ class WebGateway:
         session = self.node.session
         while not stop.is_set():
             try:
-                stats = await loop.run_in_executor(None, query_stats, session, "*", 1.0)
+                stats = await loop.run_in_executor(None, query_stats, session, self._scope(), 1.0)
                 for st in stats:
                     self.dash.on_stats(st)
             except Exception as exc:  # a failed query must not stop the dashboard
@@ -549,20 +554,21 @@ class WebGateway:
                 )
             for c in self.box.cameras:
                 self.pubs[c.id] = node.publisher(wire.key_markers(self.box_id, c.id))
+            b = self._scope()
             for key in (
-                "portcas/*/cam/*/markers",
-                "portcas/*/track/*/pose",
-                "portcas/*/truth/*",
-                "portcas/*/sim/state",
-                "portcas/*/sim/event",
+                f"portcas/{b}/cam/*/markers",
+                f"portcas/{b}/track/*/pose",
+                f"portcas/{b}/truth/*",
+                f"portcas/{b}/sim/state",
+                f"portcas/{b}/sim/event",
             ):
                 node.subscriber(key, self._on_sample)
             node._declared(
                 node.session.liveliness().declare_subscriber(
-                    "portcas/*/alive/**", self._on_alive, history=True
+                    f"portcas/{b}/alive/**", self._on_alive, history=True
                 )
             )
-            for tok in alive_tokens(node.session, "*", 0.5):
+            for tok in alive_tokens(node.session, b, 0.5):
                 self.dash.on_alive(tok["box"], tok["service"], tok["node_id"], True)
             runner = web.AppRunner(self._app(), access_log=None)
             await runner.setup()

@@ -113,6 +113,7 @@ def ids(scheme: str) -> dict[str, str]:
         "PHONE2": PHONES[2],
         "PI": "pi",
         "LAPTOP": "laptop",
+        "WEB": "web",
         "INSTRUCTOR": "instructor",
         "BOX": BOX,
         "CAM0": CAMS[0],
@@ -126,14 +127,14 @@ def role(who: str) -> str:
     name = who.removeprefix("rogue-")
     if name.startswith("phone") or name == "none":
         return "phone"
-    return "laptop" if name == "instructor" else name
+    return "laptop" if name in ("instructor", "web") else name
 
 
 @contextlib.contextmanager
 def lab(scheme: str, tmp: Path) -> Iterator[Net]:
     """A running secured router for ``scheme`` ("mtls" or "usrpwd") and every identity's config."""
     port = free_port()
-    identities = [*PHONES, "pi", "laptop", "instructor"]
+    identities = [*PHONES, "pi", "laptop", "web", "instructor"]
     if scheme == "mtls":
         endpoint = f"tls/127.0.0.1:{port}"
         certs = tmp / "certs"

@@ -33,6 +33,7 @@ def _box(b: str) -> dict[str, str]:
         "PHONE2": f"{b}-phone2",
         "PI": f"{b}-pi",
         "LAPTOP": f"{b}-laptop",
+        "WEB": f"{b}-web",
     }
 
 
@@ -40,7 +41,7 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
     """A phone or Pi of box A cannot inject into box B; a laptop of B cannot read box A."""
     boxes = [_box("lab-a"), _box("lab-b")]
     users = {
-        b[k]: new_password() for b in boxes for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP")
+        b[k]: new_password() for b in boxes for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP", "WEB")
     }
     write_dictionary(tmp_path / "users.txt", users)
     port = free_port()
@@ -166,7 +167,7 @@ def test_classroom_config_prefixes_every_id() -> None:
         INSTRUCTOR="teacher",
     )
     acl = json.loads(zenoh.Config.from_json5(text).get_json("access_control"))
-    assert len(acl["subjects"]) == 16 and len(acl["policies"]) == 16  # + the instructor, once
+    assert len(acl["subjects"]) == 19 and len(acl["policies"]) == 19  # + the instructor, once
     ids = [r["id"] for r in acl["rules"]]
     assert len(ids) == len(set(ids))
     assert all(i.split(":")[0] in ("b1", "b2", "b3") or i.startswith("instructor") for i in ids)

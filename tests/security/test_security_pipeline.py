@@ -88,6 +88,7 @@ def _configs(tmp: Path) -> tuple[str, dict[str, Path]]:
         PHONE2=phones[2],
         PI="pi",
         LAPTOP="laptop",
+        WEB="web",
         INSTRUCTOR="instructor",
     )
     files = {"router": tmp / "router.json5"}
