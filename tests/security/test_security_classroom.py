@@ -41,7 +41,9 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
     """A phone or Pi of box A cannot inject into box B; a laptop of B cannot read box A."""
     boxes = [_box("lab-a"), _box("lab-b")]
     users = {
-        b[k]: new_password() for b in boxes for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP", "WEB")
+        b[k]: new_password()
+        for b in boxes
+        for k in ("PHONE0", "PHONE1", "PHONE2", "PI", "LAPTOP", "WEB")
     }
     write_dictionary(tmp_path / "users.txt", users)
     port = free_port()
