@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy import netlab
+from lab import netlab
 from lab.netlab import Lab
 from lab.pipelinelab import build
 
