@@ -70,7 +70,12 @@ def render(name: str, out: Path | None = None, **values: str) -> str:
     escaped = {k: json.dumps(str(v))[1:-1] for k, v in values.items()}
     result = string.Template(text).substitute(escaped)
     if out is not None:
-        out.write_text(result)
+        # a config holding a password is as secret as the password
+        mode = 0o600 if "PASSWORD" in values else 0o644
+        fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+        with os.fdopen(fd, "w") as f:
+            f.write(result)
+        os.chmod(out, mode)
     return result
 
 

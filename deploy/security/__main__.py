@@ -60,10 +60,13 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("names", nargs="+", metavar="USER")
     ph = sub.add_parser("placeholders", help="list the placeholders a template needs")
     ph.add_argument("template", choices=TEMPLATES)
-    args = p.parse_args(argv)
+    # NAME=VALUE pairs may come after the options too (argparse leaves those over)
+    args, extra = p.parse_known_args(argv)
+    if extra and args.cmd != "render":
+        p.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         if args.cmd == "render":
-            values = _values(args.values)
+            values = _values([*args.values, *extra])
             if args.dictionary is not None:
                 users = read_dictionary(args.dictionary)
                 user = values.get("USER", "")

@@ -31,7 +31,7 @@ from portcas.errors import ConfigError
 
 log = logging.getLogger("portcas.certs")
 
-ROLES = ("phone", "pi", "laptop", "router", "device")
+ROLES = ("phone", "pi", "laptop", "instructor", "router", "device")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")
 
 
