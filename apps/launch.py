@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from portcas.session import free_port
+from portcas.session import free_port, wait_accepting
 
 log = logging.getLogger("portcas.launch")
 
@@ -81,7 +81,8 @@ def start_tracking(
     traj = ["--trajectory", trajectory, "--epoch-ns", str(pipe.epoch_ns)]
     try:
         pipe.spawn("router", "router", "--listen", endpoint)
-        time.sleep(0.3)
+        if not wait_accepting(endpoint):
+            raise RuntimeError(f"the router on {endpoint} did not start (see its log above)")
         pipe.spawn("triangulator", "triangulator", *box_args, "--method", method, *z)
         pipe.spawn("filter", "filter", *box_args, *z)
         pipe.spawn("virtualbox", "virtualbox", *box_args, *traj, *z)

@@ -23,10 +23,8 @@ for the cores. Targets: 30 boxes with 0 loss and p99 <= 20 ms on loopback.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
-import socket
 import subprocess
 import sys
 import time
@@ -36,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from lab.router import start_router
 from portcas.session import free_port
 
 log = logging.getLogger("portcas.bench.scale")
@@ -213,27 +212,6 @@ def _tls_configs(tmp: Path, endpoint: str) -> tuple[Path, Path]:
     return router, client
 
 
-@contextlib.contextmanager
-def _router(endpoint: str, config: Path | None = None) -> Any:
-    port = int(endpoint.rsplit(":", 1)[1])
-    args = ["--listen", endpoint] if config is None else ["--zenoh-config", str(config)]
-    proc = subprocess.Popen([sys.executable, "-m", "apps.cli", "-q", "router", *args])
-    try:
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
-                break
-            time.sleep(0.05)
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def run_one(
     n_boxes: int, seconds: float = 5.0, rate_hz: float = RATE_HZ, tls: bool = False
 ) -> dict[str, Any]:
@@ -260,7 +238,7 @@ def run_one(
         ]
         if client_cfg is not None:
             me += ["--zenoh-config", str(client_cfg)]
-        with _router(endpoint, router_cfg):
+        with start_router(endpoint, router_cfg):
             sub = subprocess.Popen(
                 [*me, "--worker", "sub"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
             )

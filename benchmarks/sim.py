@@ -30,8 +30,6 @@ from typing import Any
 
 import numpy as np
 
-from portcas.session import free_port
-
 log = logging.getLogger("portcas.bench.sim")
 
 
@@ -152,17 +150,11 @@ def _pose_frames(box: Any, trials: int) -> int:
 
 
 def _state_hz(window_s: float) -> float:
-    import zenoh
-
+    from lab.router import router_in_process
     from portcas import wire
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
     times: list[float] = []
-    with zenoh.open(conf) as session:
+    with router_in_process() as (endpoint, session):
         sub = session.declare_subscriber(
             wire.key_sim_state("box1"), lambda s: times.append(time.monotonic())
         )

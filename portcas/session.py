@@ -34,6 +34,9 @@ from typing import Any
 from portcas import wire
 from portcas.errors import ConfigError, WireFormatError
 
+CONGESTION = ("drop", "block")
+DRAIN_MAX = 256  # items handled in one go before the serve loop looks at its tick again
+
 log = logging.getLogger("portcas")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
@@ -216,29 +219,64 @@ class RateMeter:
         return len(self._times) / self.window_s
 
 
+def sample_timestamp_ns(sample: Any) -> int | None:
+    """The publisher's zenoh timestamp of ``sample`` (ns since the epoch), if it has one."""
+    ts = getattr(sample, "timestamp", None)
+    if ts is None:
+        return None
+    try:
+        return int(ts.get_time().timestamp() * 1e9)
+    except (AttributeError, ValueError, OverflowError):
+        return None
+
+
 class Inbox:
-    """Bounded queue of ``(key, payload)`` fed by a zenoh callback.
+    """Queue of ``(key, payload)`` fed by a zenoh callback (``maxsize`` 0: unbounded).
 
     ``get(timeout_s)`` returns as soon as a sample arrives (no polling delay) or ``None`` after
     ``timeout_s``. A full inbox drops the new sample and counts it in ``dropped``: a service that
-    cannot keep up loses the newest data instead of blocking zenoh's network thread.
+    cannot keep up loses the newest data instead of blocking zenoh's network thread. ``stamped``
+    items are ``(key, payload, t_pub_ns, t_rx_ns)``: the publisher's timestamp (or None) and the
+    arrival time, taken in the callback so they stay exact while the service is busy.
     """
 
-    def __init__(self, maxsize: int = 256) -> None:
-        self._q: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize)
+    def __init__(self, maxsize: int = 256, stamped: bool = False) -> None:
+        self._q: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize)
+        self.stamped = stamped
         self.dropped = 0
 
     def __call__(self, sample: Any) -> None:
+        item: tuple[Any, ...] = (str(sample.key_expr), sample.payload.to_bytes())
+        if self.stamped:
+            item += (sample_timestamp_ns(sample), time.time_ns())
         try:
-            self._q.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+            self._q.put_nowait(item)
         except queue.Full:
             self.dropped += 1
 
-    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+    def get(self, timeout_s: float) -> tuple[Any, ...] | None:
         try:
-            return self._q.get(timeout=max(0.0, timeout_s))
+            if timeout_s <= 0:
+                return self._q.get_nowait()
+            return self._q.get(timeout=timeout_s)
         except queue.Empty:
             return None
+
+    def drain(self, limit: int | None = None) -> Iterator[tuple[Any, ...]]:
+        """What is queued now (at most ``limit`` items), without waiting."""
+        n = 0
+        while (limit is None or n < limit) and (item := self.get(0.0)) is not None:
+            n += 1
+            yield item
+
+
+Stop = threading.Event | Callable[[], bool] | None
+
+
+def _stopped(stop: Stop) -> bool:
+    if stop is None:
+        return False
+    return stop.is_set() if isinstance(stop, threading.Event) else bool(stop())
 
 
 class FairInbox:
@@ -309,8 +347,11 @@ class Node:
 
         with Node("filter", box_id, settings) as node:
             pub = node.publisher(wire.key_pose(box_id, "left"))
-            sub = node.subscriber(wire.key_raw(box_id), channel=("fifo", 256))
-            for sample in sub: ...
+            inbox = node.inbox(wire.key_raw(box_id))
+            node.serve(inbox, adapter.on_payload, tick=adapter.tick, period_s=0.02)
+
+    A service's node is a payload adapter (``on_payload(key, payload)``, usable without zenoh)
+    plus a short ``run()`` that declares what it needs and calls ``serve``.
     """
 
     def __init__(
@@ -362,14 +403,18 @@ class Node:
         self._stack.callback(obj.undeclare)
         return obj
 
-    def publisher(self, key: str, express: bool = False) -> Any:
+    def publisher(self, key: str, express: bool = False, congestion: str = "drop") -> Any:
+        """Declare a msgpack publisher. ``congestion``: ``"drop"`` (live data: a slow link loses
+        samples, never stalls the service) or ``"block"`` (every sample must arrive: replay)."""
         import zenoh
 
+        if congestion not in CONGESTION:
+            raise ValueError(f"congestion {congestion!r}; expected one of {', '.join(CONGESTION)}")
         return self._declared(
             self.session.declare_publisher(
                 key,
                 encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
-                congestion_control=zenoh.CongestionControl.DROP,
+                congestion_control=getattr(zenoh.CongestionControl, congestion.upper()),
                 priority=zenoh.Priority.DATA,
                 express=express,
             )
@@ -389,9 +434,9 @@ class Node:
             )
         return self._declared(self.session.declare_subscriber(key, handler))
 
-    def inbox(self, key: str, maxsize: int = 256) -> Inbox:
-        """Subscribe ``key`` into an ``Inbox`` the service's main loop reads."""
-        box = Inbox(maxsize)
+    def inbox(self, key: str, maxsize: int = 256, stamped: bool = False) -> Inbox:
+        """Subscribe ``key`` into an ``Inbox`` the service's main loop reads (see ``serve``)."""
+        box = Inbox(maxsize, stamped)
         self._declared(self.session.declare_subscriber(key, box))
         return box
 
@@ -409,6 +454,56 @@ class Node:
 
     def queryable(self, key: str, handler: Callable[[Any], None]) -> Any:
         return self._declared(self.session.declare_queryable(key, handler))
+
+    # -- the serve loop
+    def serve(
+        self,
+        inbox: Inbox | None = None,
+        on_payload: Callable[..., object] | None = None,
+        tick: Callable[[int], object] | None = None,
+        period_s: float = 0.1,
+        stop: Stop = None,
+        aligned: bool = False,
+        catch_up: bool = False,
+    ) -> None:
+        """Hand each inbox item to ``on_payload`` the moment it arrives and call ``tick(t_ns)``
+        every ``period_s``, until ``stop`` (an ``Event`` or a callable) says so.
+
+        ``t_ns`` is the tick's scheduled wall time. ``aligned``: ticks fall on multiples of the
+        period (every node of a box then samples the same instants). A tick more than a period
+        late is counted in ``late_ticks``; the schedule then restarts from now, or with
+        ``catch_up`` ticks run back to back until it is met (simulated time must not skip).
+        """
+        period_ns = max(1, round(period_s * 1e9))
+
+        def anchor(t_ns: int) -> int:
+            return (t_ns // period_ns) * period_ns if aligned else t_ns
+
+        next_ns = anchor(time.time_ns()) + (period_ns if aligned else 0)
+        while not _stopped(stop):
+            wait_s = (next_ns - time.time_ns()) / 1e9
+            if inbox is not None:
+                item = inbox.get(wait_s)
+                if item is not None:
+                    assert on_payload is not None
+                    on_payload(*item)
+                    for more in inbox.drain(DRAIN_MAX):  # a burst, before the next tick
+                        on_payload(*more)
+                    self.counters["inbox_dropped"] = inbox.dropped
+            elif wait_s > 0:
+                time.sleep(wait_s)
+            now_ns = time.time_ns()
+            if next_ns - now_ns > 2 * period_ns:  # the wall clock stepped back
+                next_ns = anchor(now_ns) + (period_ns if aligned else 0)
+            if now_ns < next_ns:
+                continue
+            if now_ns - next_ns > period_ns:
+                self.count("late_ticks")
+                if not catch_up:
+                    next_ns = anchor(now_ns)
+            if tick is not None:
+                tick(next_ns)
+            next_ns += period_ns
 
     # -- accounting
     def count(self, name: str, n: int = 1) -> None:
@@ -540,3 +635,14 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def wait_accepting(endpoint: str, timeout_s: float = 10.0) -> bool:
+    """Wait until ``tcp/HOST:PORT`` (or ``tls/...``) accepts TCP connections; False on timeout."""
+    host, _, port = endpoint.split("/", 1)[-1].rpartition(":")
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection((host, int(port)), 0.2):
+            return True
+        time.sleep(0.05)
+    return False

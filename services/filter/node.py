@@ -225,17 +225,8 @@ def run(
             box_id,
             config.filter.model,
         )
-        next_tick = time.monotonic()
-        while stop is None or not stop.is_set():
-            # Wakes on each sample at once; otherwise at the next dropout tick.
-            item = inbox.get(next_tick - time.monotonic())
-            if item is not None:
-                flt.on_payload(*item)
-            now = time.monotonic()
-            if now >= next_tick:
-                flt.tick()
-                next_tick = now + config.tick_period_s
-                node.counters["inbox_dropped"] = inbox.dropped
+        # Wakes on each sample at once; otherwise at the next dropout tick.
+        node.serve(inbox, flt.on_payload, lambda _t_ns: flt.tick(), config.tick_period_s, stop)
     return 0
 
 

@@ -14,7 +14,6 @@ a recording keeps what was on the wire, hostile messages included.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -61,16 +60,6 @@ class RecordConfig:
             raise ConfigError(
                 f"--duration {self.duration_s}; expected a positive number of seconds"
             )
-
-
-def _timestamp_ns(sample: Any) -> int | None:
-    ts = getattr(sample, "timestamp", None)
-    if ts is None:
-        return None
-    try:
-        return int(ts.get_time().timestamp() * 1e9)
-    except (AttributeError, ValueError, OverflowError):
-        return None
 
 
 class RecorderNode:
@@ -153,44 +142,26 @@ def record(
     try:
         with Node("recorder", config.box_id, settings) as node:
             rn = RecorderNode(config.box_id, recorder, node)
-            # The callback only stamps the arrival time and queues (trivial, never blocks zenoh);
-            # the loop below writes. Arrival times stay exact even while the loop is busy.
-            inbox: queue.SimpleQueue[tuple[int, str, bytes, int | None]] = queue.SimpleQueue()
-
-            def on_sample(sample: Any) -> None:
-                inbox.put(
-                    (
-                        time.time_ns(),
-                        str(sample.key_expr),
-                        sample.payload.to_bytes(),
-                        _timestamp_ns(sample),
-                    )
-                )
-
-            node.subscriber(wire.key_all(config.box_id), handler=on_sample)
+            # Unbounded and stamped: the callback only stamps the arrival time and queues (never
+            # blocks zenoh, never drops); arrival times stay exact while the loop writes.
+            inbox = node.inbox(wire.key_all(config.box_id), maxsize=0, stamped=True)
             node.details["file"] = str(config.out)[-wire.MAX_STR // 2 :]
             log.info("recording portcas/%s/** to %s", config.box_id, config.out)
             t_end = None if config.duration_s is None else time.monotonic() + config.duration_s
 
-            def write(item: tuple[int, str, bytes, int | None]) -> None:
-                t_ns, key, payload, pub_ns = item
-                rn.on_payload(key, payload, pub_ns, t_ns)
+            def done() -> bool:
+                return (stop is not None and stop.is_set()) or (
+                    t_end is not None and time.monotonic() >= t_end
+                )
 
             try:
                 n_box = int(rn.record_box_config(node.session))
-                while (stop is None or not stop.is_set()) and (
-                    t_end is None or time.monotonic() < t_end
-                ):
-                    try:
-                        write(inbox.get(timeout=0.05))
-                    except queue.Empty:
-                        recorder.maybe_flush()
+                node.serve(inbox, rn.on_payload, lambda _t_ns: recorder.maybe_flush(), 0.05, done)
             except (KeyboardInterrupt, SystemExit):
                 log.info("stop requested; finishing %s", config.out)  # the normal way to end
             finally:
-                # keep what already arrived
-                while not inbox.empty():
-                    write(inbox.get_nowait())
+                for item in inbox.drain():  # keep what already arrived
+                    rn.on_payload(*item)
             counters = dict(node.counters)
     finally:
         recorder.close()
@@ -306,36 +277,25 @@ def replay(
                 query.reply(wire.key_config_box(box_id), payload)
 
             node.queryable(wire.key_config_box(box_id), reply)
-        import zenoh
-
-        # BLOCK, not DROP: a replay must deliver every recorded message, even unpaced.
+        # block, not drop: a replay must deliver every recorded message, even unpaced.
         pubs = {
-            k: node.session.declare_publisher(
-                k,
-                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("msgpack"),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-            )
-            for k in dict.fromkeys(m.key for m in messages)
+            k: node.publisher(k, congestion="block") for k in dict.fromkeys(m.key for m in messages)
         }
-        try:
-            _wait_for_mesh(node.session, list(pubs.values()))
-            t0 = time.monotonic()
-            for m, off in zip(messages, offsets, strict=True):
-                if stop is not None and stop.is_set():
-                    break
-                wait = t0 + off - time.monotonic()
-                if wait > 0:
-                    sleep(wait)
-                else:
-                    late_s = max(late_s, -wait)
-                pubs[m.key].put(m.payload)
-                node.count("published")
-                published += 1
-            elapsed = time.monotonic() - t0
-            time.sleep(0.1)  # let the last puts leave before the session closes
-        finally:
-            for pub in pubs.values():
-                pub.undeclare()
+        _wait_for_mesh(node.session, list(pubs.values()))
+        t0 = time.monotonic()
+        for m, off in zip(messages, offsets, strict=True):
+            if stop is not None and stop.is_set():
+                break
+            wait = t0 + off - time.monotonic()
+            if wait > 0:
+                sleep(wait)
+            else:
+                late_s = max(late_s, -wait)
+            pubs[m.key].put(m.payload)
+            node.count("published")
+            published += 1
+        elapsed = time.monotonic() - t0
+        time.sleep(0.1)  # let the last puts leave before the session closes
     return {
         "file": str(config.path),
         "box": box_id,

@@ -99,26 +99,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
 
 
-def _publish_script(script: object, box: object, settings: object, stop: threading.Event) -> None:
-    from portcas import wire
-    from portcas.session import session_scope
+def _publish_script(script: Any, box: Any, node: Any, stop: threading.Event) -> None:
+    """Publish the script's poses and inputs on time through the simulator's own ``Node`` (its
+    publishers, congestion control and counters), as a tracked pipeline would."""
     from services.simulator.scripts import script_messages
 
-    with session_scope(settings) as session:  # type: ignore[arg-type]
-        pubs: dict[str, object] = {}
-        time.sleep(0.3)
-        t0 = time.monotonic()
-        for t_s, key, msg in script_messages(script, box):  # type: ignore[arg-type]
-            if stop.is_set():
-                break
-            wait = t0 + t_s - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            if key not in pubs:
-                pubs[key] = session.declare_publisher(key)
-            pubs[key].put(wire.encode(msg))  # type: ignore[attr-defined]
-        for p in pubs.values():
-            p.undeclare()  # type: ignore[attr-defined]
+    pubs: dict[str, Any] = {}
+    time.sleep(0.3)  # let the node's subscribers reach the router first
+    t0 = time.monotonic()
+    for t_s, key, msg in script_messages(script, box):
+        if stop.is_set():
+            break
+        wait = t0 + t_s - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        if key not in pubs:
+            pubs[key] = node.publisher(key)
+        node.put(pubs[key], msg)
 
 
 def _play_in_real_time(
@@ -251,12 +248,8 @@ def run(args: argparse.Namespace) -> int:
                         return clock is not None and clock() > end_s
 
             stop = threading.Event()
-            publisher = None
-            if script is not None and args.over_zenoh:
-                publisher = threading.Thread(
-                    target=_publish_script, args=(script, box, settings, stop), daemon=True
-                )
-            elif script is not None:
+            publisher: threading.Thread | None = None  # --over-zenoh: started with the node
+            if script is not None and not args.over_zenoh:
                 sim_node.player = ScriptPlayer(script, poses=args.script_poses == "script")
                 if args.script_poses == "zenoh":
                     # Inputs follow the capture time of the tracked poses (latency-free alignment).
@@ -276,7 +269,10 @@ def run(args: argparse.Namespace) -> int:
             with Node("simulator", box_id, settings) as node:
                 sim_node._reject_cb = lambda reason, key: node.reject(reason, key)
                 node.details["scenario"] = sim.anatomy.scenario
-                if publisher is not None:
+                if script is not None and args.over_zenoh:
+                    publisher = threading.Thread(
+                        target=_publish_script, args=(script, box, node, stop), daemon=True
+                    )
                     publisher.start()
                 try:
                     sim_node.run(node, duration, stop=script_end, gui_keys=keys)

@@ -226,28 +226,25 @@ class SimulatorNode:
         stop: Callable[[], bool] | None = None,
         gui_keys: Callable[[Simulator], None] | None = None,
     ) -> None:
-        """Real-time loop: one frame per frame period of wall time, publishing as it goes."""
-
-        def handler(sample: Any) -> None:
-            self.on_payload(str(sample.key_expr), sample.payload.to_bytes())
-
-        node.subscriber(wire.key_pose(self.box_id), handler)
-        node.subscriber(wire.key_input(self.box_id), handler)
+        """Real-time loop: one frame per frame period of wall time, publishing as it goes; poses
+        and inputs are taken between frames. Frames run back to back after a stall (simulated
+        time never skips); more than 3 frames behind counts a late frame."""
+        inbox = node.inbox(wire.key_pose(self.box_id))
+        node.subscriber(wire.key_input(self.box_id), inbox)
         pub_state = node.publisher(wire.key_sim_state(self.box_id))
         pub_event = node.publisher(wire.key_sim_event(self.box_id))
         frame_s = self.sim.config.steps_per_frame * self.sim.config.dt_s
         t0 = time.monotonic()
         n = 0
-        while True:
-            now = time.monotonic() - t0
-            if duration_s is not None and now >= duration_s:
-                break
-            if stop is not None and stop():
-                break
-            if n > now / frame_s:
-                time.sleep(min(frame_s, n * frame_s - now))
-                continue
-            if now / frame_s - n > 3:
+
+        def done() -> bool:
+            return (duration_s is not None and time.monotonic() - t0 >= duration_s) or (
+                stop is not None and stop()
+            )
+
+        def frame(t_ns: int) -> None:
+            nonlocal n
+            if time.time_ns() - t_ns > 3 * frame_s * 1e9:
                 self.counters["late_frames"] += 1
             if gui_keys is not None:
                 gui_keys(self.sim)
@@ -261,6 +258,8 @@ class SimulatorNode:
                 node.details["score"] = f"{state.score:.0f}"
                 node.details["sim_time_s"] = f"{state.sim_time_s:.1f}"
                 node.details["rtf_ok"] = str(self.counters["late_frames"] == 0)
+
+        node.serve(inbox, self.on_payload, frame, frame_s, done, catch_up=True)
 
 
 def screenshot_events(sim: Simulator, events: list[Event], shots: dict[str, np.ndarray]) -> None:

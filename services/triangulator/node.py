@@ -268,15 +268,6 @@ def run(
             config.method,
             tri.grouper.window_ns / 1e6,
         )
-        next_flush = time.monotonic()
-        while stop is None or not stop.is_set():
-            # Wakes on each sample at once; otherwise at the next flush of expired groups.
-            item = inbox.get(next_flush - time.monotonic())
-            if item is not None:
-                tri.on_payload(*item)
-            now = time.monotonic()
-            if now >= next_flush:
-                tri.flush()
-                next_flush = now + FLUSH_PERIOD_S
-                node.counters["inbox_dropped"] = inbox.dropped
+        # Wakes on each sample at once; otherwise at the next flush of expired groups.
+        node.serve(inbox, tri.on_payload, lambda _t_ns: tri.flush(), FLUSH_PERIOD_S, stop)
     return 0

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,27 +69,26 @@ class VirtualBoxNode:
         self, stop: threading.Event | None = None, max_ticks: int | None = None
     ) -> dict[str, Any]:
         s = self.settings
-        period_ns = round(1e9 / s.rate_hz)
+        done = threading.Event()
         with Node("virtualbox", self.box_id, s.zenoh) as node:
             pubs = {
                 i.name: node.publisher(wire.key_truth(self.box_id, i.name))
                 for i in self.box.instruments
             }
             node.details["trajectory"] = s.trajectory
-            next_ns = (time.time_ns() // period_ns + 1) * period_ns
-            while stop is None or not stop.is_set():
-                wait_s = (next_ns - time.time_ns()) / 1e9
-                if wait_s > 0:
-                    time.sleep(wait_s)
-                now = time.time_ns()
-                if now - next_ns > period_ns:
-                    next_ns = (now // period_ns) * period_ns
-                for msg in truth_messages(
-                    self.box, self.box_id, self.trajectory, next_ns, s.epoch_ns
-                ):
+
+            def tick(t_ns: int) -> None:
+                for msg in truth_messages(self.box, self.box_id, self.trajectory, t_ns, s.epoch_ns):
                     node.put(pubs[msg.inst], msg)
                 self.ticks += 1
-                next_ns += period_ns
                 if max_ticks is not None and self.ticks >= max_ticks:
-                    break
+                    done.set()
+
+            # Aligned: truth falls on the frame instants the virtual cameras render.
+            node.serve(
+                tick=tick,
+                period_s=1.0 / s.rate_hz,
+                stop=lambda: done.is_set() or (stop is not None and stop.is_set()),
+                aligned=True,
+            )
         return {"ticks": self.ticks}

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -17,8 +16,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from lab.router import start_router
 from portcas import wire
-from portcas.session import ZenohSettings, free_port, open_session
+from portcas.session import ZenohSettings, open_session
 from services.recorder.core import read_recording
 from services.recorder.node import RecordConfig, ReplayConfig, record, replay
 
@@ -30,19 +30,8 @@ PORTCAS = [sys.executable, "-m", "apps.cli"]
 
 @pytest.fixture(scope="module")
 def router() -> Iterator[str]:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen([*PORTCAS, "-q", "router", "--listen", endpoint])
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
-            break
-        time.sleep(0.05)
-    try:
-        yield endpoint
-    finally:
-        proc.terminate()
-        proc.wait(5)
+    with start_router() as r:
+        yield r.endpoint
 
 
 @contextlib.contextmanager

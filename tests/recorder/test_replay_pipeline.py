@@ -16,7 +16,6 @@ as it is produced. Then
 from __future__ import annotations
 
 import contextlib
-import socket
 import subprocess
 import sys
 import threading
@@ -28,9 +27,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lab.router import start_router
 from portcas import wire
 from portcas.box import load_box
-from portcas.session import Node, ZenohSettings, free_port
+from portcas.session import Node, ZenohSettings
 from services.recorder.core import McapRecorder, read_recording
 from services.recorder.node import RecordConfig, ReplayConfig, record, replay
 
@@ -239,55 +239,50 @@ def test_replay_over_zenoh_retracks_to_the_same_poses(
 ) -> None:
     """portcas replay (markers only) into a fresh triangulator + filter: the same poses."""
     path, poses, _ = session
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
     cmd = [sys.executable, "-m", "apps.cli", "-q"]
-    procs = [subprocess.Popen([*cmd, "router", "--listen", ep])]
-    try:
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
-                break
-            time.sleep(0.05)
-        procs.append(subprocess.Popen([*cmd, "triangulator", "--connect", ep]))
-        procs.append(
-            subprocess.Popen(
-                [*cmd, "filter", "--box", "default", "--fusion", "off", "--connect", ep]
-            )
-        )
-        settings = ZenohSettings(connect=(ep,))
-        # wait until both services are up (their liveliness tokens)
-        from portcas.session import alive_tokens, session_scope
-
-        with session_scope(settings) as s:
-            deadline = time.monotonic() + 30
-            while time.monotonic() < deadline:
-                services = {t.get("service") for t in alive_tokens(s, BOX_ID, 0.5)}
-                if {"triangulator", "filter"} <= services:
-                    break
-                time.sleep(0.2)
-            assert {"triangulator", "filter"} <= services
-        out = tmp_path / "retracked.mcap"
-        stop = threading.Event()
-        th = threading.Thread(target=record, args=(RecordConfig(BOX_ID, out), settings, stop))
-        th.start()
+    procs: list[subprocess.Popen[bytes]] = []
+    with start_router() as router:
+        ep = router.endpoint
         try:
-            time.sleep(1.0)
-            summary = replay(
-                ReplayConfig(path, speed=1.0, topics=("portcas/*/cam/*/markers",)), settings
+            procs.append(subprocess.Popen([*cmd, "triangulator", "--connect", ep]))
+            procs.append(
+                subprocess.Popen(
+                    [*cmd, "filter", "--box", "default", "--fusion", "off", "--connect", ep]
+                )
             )
-            time.sleep(1.5)  # the last poses reach the recorder
-        finally:
-            stop.set()
-            th.join(10)
-    finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
+            settings = ZenohSettings(connect=(ep,))
+            # wait until both services are up (their liveliness tokens)
+            from portcas.session import alive_tokens, session_scope
+
+            with session_scope(settings) as s:
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    services = {t.get("service") for t in alive_tokens(s, BOX_ID, 0.5)}
+                    if {"triangulator", "filter"} <= services:
+                        break
+                    time.sleep(0.2)
+                assert {"triangulator", "filter"} <= services
+            out = tmp_path / "retracked.mcap"
+            stop = threading.Event()
+            th = threading.Thread(target=record, args=(RecordConfig(BOX_ID, out), settings, stop))
+            th.start()
             try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+                time.sleep(1.0)
+                summary = replay(
+                    ReplayConfig(path, speed=1.0, topics=("portcas/*/cam/*/markers",)), settings
+                )
+                time.sleep(1.5)  # the last poses reach the recorder
+            finally:
+                stop.set()
+                th.join(10)
+        finally:
+            for p in reversed(procs):
+                p.terminate()
+            for p in procs:
+                try:
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
     assert summary["published"] == 3 * (len(poses) // 2 + 1)
     got, _ = read_recording(out, ["portcas/*/track/*/pose"])
     measured = [p for p in (wire.decode(m.payload, wire.Pose) for m in got) if p.t_obs_pub_ns != 0]

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lab.router import start_router
 from libs.virtualscene.trajectory import parse_trajectory
 from portcas import wire
 from portcas.box import dump_box, load_box
@@ -33,22 +34,8 @@ TRAJECTORY_CSV = (
 
 @contextlib.contextmanager
 def _router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(
-        [*PORTCAS, "router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    try:
-        time.sleep(0.8)
-        if proc.poll() is not None:
-            raise RuntimeError(
-                f"router did not start: {proc.stderr.read().decode() if proc.stderr else ''}"
-            )
-        yield endpoint
-    finally:
-        proc.terminate()
-        proc.wait(timeout=5)
+    with start_router() as router:
+        yield router.endpoint
 
 
 @pytest.mark.zenoh

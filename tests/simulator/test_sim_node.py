@@ -12,9 +12,9 @@ import msgpack
 import numpy as np
 import pytest
 
+from lab.router import start_router
 from portcas import wire
 from portcas.box import Box
-from portcas.session import free_port
 from services.simulator.input_cli import InputState
 from services.simulator.node import SimulatorNode
 from services.simulator.scripts import patient_to_box
@@ -150,69 +150,66 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
     """Router + simulator + `portcas input` as processes: state arrives, an input line reaches it."""
     import zenoh
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    router = subprocess.Popen(
-        [sys.executable, "-m", "apps.cli", "router", "--listen", endpoint], env=env
-    )
-    simp = None
-    try:
-        time.sleep(0.8)
-        simp = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "apps.cli",
-                "-q",
-                "simulator",
-                "--connect",
-                endpoint,
-                "--duration",
-                "30",
-            ],
-            env=env,
-            stderr=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-        )
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        states: list[wire.SimState] = []
-        with zenoh.open(conf) as session:
-            sub = session.declare_subscriber(
-                wire.key_sim_state("box1"),
-                lambda s: states.append(wire.decode(s.payload.to_bytes(), wire.SimState)),
-            )
-            deadline = time.monotonic() + 20
-            while len(states) < 20 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert len(states) >= 20
-            r = subprocess.run(
-                [sys.executable, "-m", "apps.cli", "-q", "input", "--connect", endpoint],
-                input="right tool scissors\n",
-                text=True,
-                timeout=20,
+    with start_router(env=env) as router:
+        endpoint = router.endpoint
+        simp = None
+        try:
+            simp = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "apps.cli",
+                    "-q",
+                    "simulator",
+                    "--connect",
+                    endpoint,
+                    "--duration",
+                    "30",
+                ],
                 env=env,
+                stderr=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
             )
-            assert r.returncode == 0
-            deadline = time.monotonic() + 5
-            while states[-1].tools["right"].tool != "scissors" and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert states[-1].tools["right"].tool == "scissors"
-            seqs = [s.seq for s in states]
-            assert seqs == sorted(seqs)
-            sub.undeclare()
-        simp.send_signal(signal.SIGTERM)
-        assert simp.wait(timeout=5) == 0
-    finally:
-        for p in (simp, router):
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            conf = zenoh.Config()
+            conf.insert_json5("mode", '"peer"')
+            conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            states: list[wire.SimState] = []
+            with zenoh.open(conf) as session:
+                sub = session.declare_subscriber(
+                    wire.key_sim_state("box1"),
+                    lambda s: states.append(wire.decode(s.payload.to_bytes(), wire.SimState)),
+                )
+                deadline = time.monotonic() + 20
+                while len(states) < 20 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert len(states) >= 20
+                r = subprocess.run(
+                    [sys.executable, "-m", "apps.cli", "-q", "input", "--connect", endpoint],
+                    input="right tool scissors\n",
+                    text=True,
+                    timeout=20,
+                    env=env,
+                )
+                assert r.returncode == 0
+                deadline = time.monotonic() + 5
+                while states[-1].tools["right"].tool != "scissors" and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert states[-1].tools["right"].tool == "scissors"
+                seqs = [s.seq for s in states]
+                assert seqs == sorted(seqs)
+                sub.undeclare()
+            simp.send_signal(signal.SIGTERM)
+            assert simp.wait(timeout=5) == 0
+        finally:
+            for p in (simp,):
+                if p is not None and p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+                    try:
+                        p.wait(timeout=5)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
 
 
 def test_pose_clock_follows_capture_time_and_waits_for_the_next_loop(sim: Simulator) -> None:

@@ -11,10 +11,11 @@ import time
 import numpy as np
 import pytest
 
+from lab.router import start_router
 from libs.virtualscene.trajectory import parse_trajectory
 from portcas import wire
 from portcas.box import load_box
-from portcas.session import ZenohSettings, free_port, open_session
+from portcas.session import ZenohSettings, open_session
 
 PORTCAS = [sys.executable, "-m", "apps.cli"]
 
@@ -22,53 +23,47 @@ PORTCAS = [sys.executable, "-m", "apps.cli"]
 @pytest.mark.zenoh
 def test_virtualbox_publishes_truth_on_the_frame_clock() -> None:
     """Truth messages match circle.tips_at((t_ns - epoch) / 1e9) and arrive at ~30 Hz."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     epoch_ns = 1_000_000_000
-    router = subprocess.Popen(
-        [*PORTCAS, "router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    node = None
-    got: list[bytes] = []
-    try:
-        time.sleep(0.8)
-        node = subprocess.Popen(
-            [
-                *PORTCAS,
-                "virtualbox",
-                "--connect",
-                endpoint,
-                "--trajectory",
-                "circle",
-                "--epoch-ns",
-                str(epoch_ns),
-                "--rate-hz",
-                "30",
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        session = open_session(ZenohSettings(connect=(endpoint,)))
+    with start_router() as router:
+        endpoint = router.endpoint
+        node = None
+        got: list[bytes] = []
         try:
-            sub = session.declare_subscriber(
-                wire.key_truth("box1"), lambda s: got.append(s.payload.to_bytes())
+            node = subprocess.Popen(
+                [
+                    *PORTCAS,
+                    "virtualbox",
+                    "--connect",
+                    endpoint,
+                    "--trajectory",
+                    "circle",
+                    "--epoch-ns",
+                    str(epoch_ns),
+                    "--rate-hz",
+                    "30",
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
             )
-            time.sleep(3.0)
-            sub.undeclare()
+            session = open_session(ZenohSettings(connect=(endpoint,)))
+            try:
+                sub = session.declare_subscriber(
+                    wire.key_truth("box1"), lambda s: got.append(s.payload.to_bytes())
+                )
+                time.sleep(3.0)
+                sub.undeclare()
+            finally:
+                session.close()
+            t0 = time.monotonic()
+            os.kill(node.pid, signal.SIGTERM)
+            node.wait(timeout=5)
+            assert time.monotonic() - t0 < 2.0
+            assert node.returncode == 0, node.stderr.read() if node.stderr else ""
         finally:
-            session.close()
-        t0 = time.monotonic()
-        os.kill(node.pid, signal.SIGTERM)
-        node.wait(timeout=5)
-        assert time.monotonic() - t0 < 2.0
-        assert node.returncode == 0, node.stderr.read() if node.stderr else ""
-    finally:
-        for proc in (node, router):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                proc.wait(timeout=5)
+            if node is not None and node.poll() is None:
+                node.terminate()
+                node.wait(timeout=5)
     box = load_box()
     traj = parse_trajectory("circle", box)
     msgs = [wire.decode(p, wire.Truth) for p in got]
