@@ -269,6 +269,9 @@ class Inbox:
             n += 1
             yield item
 
+    def drop_counters(self) -> dict[str, int]:
+        return {"inbox_dropped": self.dropped}
+
 
 Stop = threading.Event | Callable[[], bool] | None
 
@@ -337,6 +340,20 @@ class FairInbox:
                 left = deadline - time.monotonic()
                 if left <= 0 or not self._cond.wait(left):
                     return self._pop()
+
+    def drain(self, limit: int | None = None) -> Iterator[tuple[str, bytes]]:
+        """What is queued now, round-robin (at most ``limit`` items), without waiting."""
+        n = 0
+        while limit is None or n < limit:
+            with self._cond:
+                item = self._pop()
+            if item is None:
+                return
+            n += 1
+            yield item
+
+    def drop_counters(self) -> dict[str, int]:
+        return {f"{lane}.inbox_dropped": n for lane, n in self.dropped.items()}
 
 
 class Node:
@@ -458,7 +475,7 @@ class Node:
     # -- the serve loop
     def serve(
         self,
-        inbox: Inbox | None = None,
+        inbox: Inbox | FairInbox | None = None,
         on_payload: Callable[..., object] | None = None,
         tick: Callable[[int], object] | None = None,
         period_s: float = 0.1,
@@ -489,7 +506,7 @@ class Node:
                     on_payload(*item)
                     for more in inbox.drain(DRAIN_MAX):  # a burst, before the next tick
                         on_payload(*more)
-                    self.counters["inbox_dropped"] = inbox.dropped
+                    self.counters.update(inbox.drop_counters())
             elif wait_s > 0:
                 time.sleep(wait_s)
             now_ns = time.time_ns()

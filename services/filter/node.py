@@ -260,23 +260,17 @@ def _run_fusion(
             box_id,
             ", ".join(box.camera_ids),
         )
-        next_tick = time.monotonic()
-        while stop is None or not stop.is_set():
-            item = inbox.get(next_tick - time.monotonic())
-            if item is not None:
-                fus.on_payload(*item)
-            now = time.monotonic()
-            if now >= next_tick:
-                fus.tick()
-                next_tick = now + config.tick_period_s
-                for cam, n in inbox.dropped.items():
-                    node.counters[f"{cam}.inbox_dropped"] = n
-                est = clock.estimate()
-                node.details["clock"] = (
-                    f"{est.offset_ns / 1e6:+.3f} ms +- {est.uncertainty_ns / 1e6:.3f}"
-                    if est.known
-                    else "unknown"
-                )
+
+        def tick(_t_ns: int) -> None:
+            fus.tick()
+            est = clock.estimate()
+            node.details["clock"] = (
+                f"{est.offset_ns / 1e6:+.3f} ms +- {est.uncertainty_ns / 1e6:.3f}"
+                if est.known
+                else "unknown"
+            )
+
+        node.serve(inbox, fus.on_payload, tick, config.tick_period_s, stop)
     finally:
         clock.stop()
     return 0
