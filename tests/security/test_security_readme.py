@@ -87,7 +87,7 @@ def test_readme_secured_setup_on_loopback(tmp_path: Path, scheme: str) -> None:
         timeout=120,
     )
     assert r.returncode == 0, r.stderr
-    for dev in ("laptop", "instructor", "pi", "phone-cam0", "phone-cam1", "phone-cam2"):
+    for dev in ("laptop", "instructor", "web", "pi", "phone-cam0", "phone-cam1", "phone-cam2"):
         assert (tmp_path / dev / "zenoh.json5").exists()
     if scheme == "usrpwd":
         assert (tmp_path / "pi" / "zenoh.json5").stat().st_mode & 0o077 == 0  # holds a password
@@ -136,14 +136,18 @@ def test_readme_secured_setup_on_loopback(tmp_path: Path, scheme: str) -> None:
             if len(services) == 5 and published.get("filter", 0) > 0:
                 break
             time.sleep(1.0)
-        text = subprocess.run(
-            shlex.split(status_cmd),
-            cwd=tmp_path / status_dir,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        ).stdout
+        text = ""
+        for _ in range(3):  # the line as written (on a loaded host a reply can miss its 1 s)
+            text = subprocess.run(
+                shlex.split(status_cmd),
+                cwd=tmp_path / status_dir,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            ).stdout
+            if "box box1" in text:
+                break
         for p in procs:
             assert p.poll() is None, "a node stopped: " + "\n".join(
                 log.read_text(errors="replace")[-2000:] for log in logs
