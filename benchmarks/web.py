@@ -1,0 +1,327 @@
+"""``portcas bench web``: camera pages in a real browser and the dashboard under 30 boxes.
+
+Every phase runs the real pieces as processes (router, triangulator, filter, ``portcas web``) and
+Debian's Chromium, headless, with a fake camera playing what the virtual box's cameras see
+(``services.web.fakecam``, 1280x720 at 30 fps, Y4M 4:2:0):
+
+1. One camera page: ``browser_markers_hz``, the rate at which the gateway publishes that page's
+   markers (frames the page segmented), over ``seconds``.
+2. Three camera pages at once: ``browser_pose_error_mm`` (mean distance of the filter's tracking
+   poses to the truth; a static pose: the fake camera loops its file, so its frames carry no
+   trajectory time; labelled ``pose_case``), ``browser_capture_to_pose_ms`` (pose received here
+   minus its capture time, which the page put on the gateway's clock; same machine), and the
+   markers rate of each page (``three_pages_markers_hz``: all keep tracking).
+3. Dashboard: ``n_boxes`` synthetic boxes (one process publishing real wire messages: markers of
+   3 cameras and poses of 2 instruments at 30 Hz, sim state at 10 Hz, a liveliness token and a
+   stats queryable per box) and one dashboard page; ``dashboard_update_ms`` is the age of the
+   newest pose when the page has painted an update (p50 / p95), ``dashboard_boxes_shown`` how
+   many box cards it drew.
+
+The machine's load matters (the browser segments on the CPU): the JSON carries ``load_avg``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from portcas import wire
+
+log = logging.getLogger("portcas.bench.web")
+CAMS = ("cam0", "cam1", "cam2")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _pct(a: list[float], q: float) -> float | None:
+    return round(float(np.percentile(a, q)), 2) if a else None
+
+
+def _start_web(pipe: Any, state_dir: Path, *extra: str) -> dict[str, Any]:
+    from portcas.session import free_port
+
+    cmd = [
+        sys.executable, "-m", "apps.cli", "-q", "web", "--host", "127.0.0.1",
+        "--port", str(free_port()), "--public-host", "127.0.0.1", "--state-dir", str(state_dir),
+        "--json", "--connect", pipe.endpoint, *extra,
+    ]  # fmt: skip
+    p = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1")
+    )
+    pipe.procs.append(("web", p))
+    line = p.stdout.readline() if p.stdout else ""
+    if not line:
+        raise RuntimeError(f"portcas web exited ({p.poll()}) before printing its URLs")
+    info: dict[str, Any] = json.loads(line)
+    return info
+
+
+def _pipeline(with_tracking: bool, window_ms: float | None = None) -> Any:
+    from apps.launch import Pipeline
+    from portcas.session import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    pipe = Pipeline(endpoint, time.time_ns())
+    pipe.spawn("router", "router", "--listen", endpoint)
+    time.sleep(0.3)
+    if with_tracking:
+        w = ["--window-ms", str(window_ms)] if window_ms else []
+        pipe.spawn("triangulator", "triangulator", *w, "--connect", endpoint)
+        pipe.spawn("filter", "filter", "--connect", endpoint)
+    return pipe
+
+
+def _box_arg() -> list[str]:
+    return ["--box", str(ROOT / "portcas" / "data" / "default_box.toml")]
+
+
+def _camera_phase(
+    videos: dict[str, Path], cams: tuple[str, ...], seconds: float, warmup_s: float, tmp: Path,
+    truth: dict[str, list[float]] | None, shots: Path | None,
+) -> dict[str, Any]:  # fmt: skip
+    """Pages for ``cams``; counts markers per camera and, with ``truth``, poses and latency."""
+    from lab.browser import browsers, camera_flags
+    from portcas.session import ZenohSettings, session_scope
+
+    with _pipeline(truth is not None, window_ms=17.0) as pipe:
+        info = _start_web(pipe, tmp / "state", *_box_arg(), "--no-qr")
+        with browsers(*(camera_flags(videos[c]) for c in cams)) as launched:
+            pages = []
+            for cam, b in zip(cams, launched, strict=True):
+                pg = b.new_page(viewport={"width": 800, "height": 700})
+                pg.goto(info["cameras"][cam])
+                pages.append(pg)
+            counts = dict.fromkeys(cams, 0)
+            errs: dict[str, list[float]] = {"left": [], "right": []}
+            lat_ms: list[float] = []
+            statuses: list[str] = []
+            measuring = [False]
+
+            def on_markers(s: Any) -> None:
+                if measuring[0]:
+                    cam = str(s.key_expr).split("/")[3]
+                    counts[cam] = counts.get(cam, 0) + 1
+
+            def on_pose(s: Any) -> None:
+                now = time.time_ns()
+                if not measuring[0] or truth is None:
+                    return
+                p = wire.decode(s.payload.to_bytes(), wire.Pose)
+                statuses.append(p.status)
+                if p.status == "tracking":
+                    errs[p.inst].append(float(np.linalg.norm(p.p_mm - np.array(truth[p.inst]))))
+                    lat_ms.append((now - p.t_ns) / 1e6)
+
+            with session_scope(ZenohSettings(connect=(pipe.endpoint,))) as session:
+                subs = [
+                    session.declare_subscriber(wire.key_markers("box1"), on_markers),
+                    session.declare_subscriber(wire.key_pose("box1"), on_pose),
+                ]
+                log.info("pages %s: warming up %.0f s", ",".join(cams), warmup_s)
+                time.sleep(warmup_s)
+                measuring[0] = True
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < seconds:
+                    time.sleep(1.0)
+                    pipe.check()
+                    log.info("  %.0f/%.0f s: markers %s", time.monotonic() - t0, seconds, counts)
+                measuring[0] = False
+                elapsed = time.monotonic() - t0
+                page_states = [
+                    pg.evaluate(
+                        "({fps: portcasCamera.fps, proc_ms: portcasCamera.procMs,"
+                        " link: portcasCamera.link, mode: portcasCamera.mode,"
+                        " time_source: portcasCamera.timeSource, missing: portcasCamera.missing})"
+                    )
+                    for pg in pages
+                ]
+                if shots is not None:
+                    pages[0].screenshot(path=str(shots / f"bench_camera_{cams[0]}.png"))
+                for s in subs:
+                    s.undeclare()
+    out: dict[str, Any] = {
+        "markers_hz": {c: round(counts[c] / elapsed, 2) for c in cams},
+        "pages": dict(zip(cams, page_states, strict=True)),
+    }
+    if truth is not None:
+        allerr = errs["left"] + errs["right"]
+        out.update(
+            pose_error_mm={k: round(float(np.mean(v)), 3) if v else None for k, v in errs.items()},
+            pose_error_mean_mm=round(float(np.mean(allerr)), 3) if allerr else None,
+            capture_to_pose_ms={"p50": _pct(lat_ms, 50), "p95": _pct(lat_ms, 95), "n": len(lat_ms)},
+            tracking_fraction=round(statuses.count("tracking") / max(1, len(statuses)), 3),
+        )
+    return out
+
+
+def _publish_boxes(endpoint: str, n_boxes: int, seconds: float) -> None:
+    """Child process: ``n_boxes`` synthetic boxes publishing real wire messages."""
+    import zenoh
+
+    from portcas.session import ZenohSettings, session_scope
+
+    rng = np.random.default_rng(1)
+    with session_scope(ZenohSettings(connect=(endpoint,))) as s:
+        boxes = [f"bench{k:02d}" for k in range(n_boxes)]
+        pubs: dict[str, Any] = {}
+        keep = []
+        for b in boxes:
+            keep.append(s.liveliness().declare_token(wire.key_alive(b, "filter", "synthetic")))
+            st = wire.Stats(b, "filter", "synthetic", "bench", os.getpid(), time.time_ns(), {}, {})
+            payload = wire.encode(st)
+            keep.append(
+                s.declare_queryable(
+                    wire.key_stats(b, "filter", "synthetic"),
+                    lambda q, b=b, p=payload: q.reply(wire.key_stats(b, "filter", "synthetic"), p),
+                )
+            )
+            for cam in CAMS:
+                pubs[f"{b}/{cam}"] = s.declare_publisher(wire.key_markers(b, cam))
+            for inst in ("left", "right"):
+                pubs[f"{b}/{inst}"] = s.declare_publisher(wire.key_pose(b, inst))
+            pubs[f"{b}/sim"] = s.declare_publisher(wire.key_sim_state(b))
+        del zenoh
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < seconds:
+            now = time.time_ns()
+            for i, b in enumerate(boxes):
+                phase = 2 * np.pi * (k / 90.0 + i / n_boxes)
+                tips = {
+                    "left": np.array([-20 + 15 * np.cos(phase), 15 * np.sin(phase), 30.0]),
+                    "right": np.array([20 + 15 * np.sin(phase), 15 * np.cos(phase), 40.0]),
+                }
+                for cam in CAMS:
+                    dets = tuple(
+                        wire.MarkerDetection(inst, rng.uniform(100, 600, 2), 300.0) for inst in tips
+                    )
+                    m = wire.Markers(b, cam, now, k, 1280, 720, dets, now)
+                    pubs[f"{b}/{cam}"].put(wire.encode(m))
+                for inst, p in tips.items():
+                    pose = wire.Pose(
+                        b, inst, now, k, p, np.zeros(3), np.eye(3) * 0.01,
+                        np.array([0.0, 0.0, 1.0]), "tracking", now,
+                    )  # fmt: skip
+                    pubs[f"{b}/{inst}"].put(wire.encode(pose))
+                if k % 3 == 0:
+                    crit = {"c1": k % 200 > 50, "c2": k % 300 > 120, "c3": False}
+                    sim = wire.SimState(b, now, k, k / 30.0, "dissection", crit, 95.0, 1, 0)
+                    pubs[f"{b}/sim"].put(wire.encode(sim))
+            k += 1
+            time.sleep(max(0.0, t0 + k / 30.0 - time.monotonic()))
+        for p in pubs.values():
+            p.undeclare()
+        for x in keep:
+            x.undeclare()
+
+
+def _dashboard_phase(
+    n_boxes: int, seconds: float, warmup_s: float, tmp: Path, shots: Path | None
+) -> dict[str, Any]:
+    from lab.browser import browsers
+
+    with _pipeline(False) as pipe:
+        pipe.procs.append(
+            (
+                "publisher",
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "benchmarks.web",
+                        "--publish",
+                        pipe.endpoint,
+                        "--boxes",
+                        str(n_boxes),
+                        "--seconds",
+                        str(seconds + warmup_s + 15),
+                    ],
+                ),  # fmt: skip
+            )
+        )
+        info = _start_web(pipe, tmp / "state2", *_box_arg(), "--no-qr")
+        with browsers([]) as (browser,):
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.goto(info["dashboard"])
+            page.wait_for_function(
+                f"() => window.portcasDash && portcasDash.boxes >= {n_boxes}", timeout=30000
+            )
+            time.sleep(warmup_s)
+            page.evaluate("portcasDash.ages_ms.length = 0")
+            n0 = page.evaluate("portcasDash.updates")
+            time.sleep(seconds)
+            ages = page.evaluate("portcasDash.ages_ms.slice()")
+            n1 = page.evaluate("portcasDash.updates")
+            shown = page.evaluate("document.querySelectorAll('#grid .box').length")
+            if shots is not None:
+                page.screenshot(path=str(shots / "bench_dashboard_30_boxes.png"))
+            pipe.check()
+    return {
+        "dashboard_update_ms": {"p50": _pct(ages, 50), "p95": _pct(ages, 95), "n": len(ages)},
+        "dashboard_updates_hz": round((n1 - n0) / seconds, 2),
+        "dashboard_boxes_shown": shown,
+    }
+
+
+def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
+    import tempfile
+
+    from portcas.box import load_box
+    from services.web.fakecam import render_camera_video
+
+    seconds, warmup_s, n_boxes = (5.0, 4.0, 30) if quick else (15.0, 6.0, 30)
+    box = load_box(None)
+    shots = Path(out_dir) if out_dir is not None else None
+    with tempfile.TemporaryDirectory(prefix="portcas-bench-web-") as tmp_s:
+        tmp = Path(tmp_s)
+        log.info("rendering the fake camera videos (1280x720, 30 fps)")
+        videos, truth = {}, {}
+        for cam in CAMS:
+            videos[cam], truth = render_camera_video(
+                box, cam, "static", tmp / f"{cam}.y4m", n_frames=6, fps=30
+            )
+        log.info("phase 1: one camera page")
+        one = _camera_phase(videos, ("cam0",), seconds, warmup_s, tmp, None, shots)
+        log.info("phase 2: three camera pages -> triangulator -> filter")
+        three = _camera_phase(videos, CAMS, seconds, warmup_s, tmp, truth, shots)
+        log.info("phase 3: dashboard with %d boxes publishing", n_boxes)
+        dash = _dashboard_phase(n_boxes, seconds, warmup_s, tmp, shots)
+    return {
+        "browser_markers_hz": one["markers_hz"]["cam0"],
+        "browser_pose_error_mm": three["pose_error_mean_mm"],
+        "browser_capture_to_pose_ms": three["capture_to_pose_ms"],
+        "dashboard_update_ms": dash["dashboard_update_ms"],
+        "pose_case": "static pose (fake cameras loop a file: no trajectory time in their frames)",
+        "three_pages_markers_hz": three["markers_hz"],
+        "three_pages_pose_error_mm": three["pose_error_mm"],
+        "three_pages_tracking_fraction": three["tracking_fraction"],
+        "one_page": one["pages"]["cam0"],
+        "three_pages": three["pages"],
+        "dashboard_boxes": n_boxes,
+        "dashboard_boxes_shown": dash["dashboard_boxes_shown"],
+        "dashboard_updates_hz": dash["dashboard_updates_hz"],
+        "video": "1280x720 at 30 fps, Y4M 4:2:0, virtual box render",
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
+        "cpu_count": os.cpu_count(),
+    }
+
+
+def _main() -> None:
+    p = argparse.ArgumentParser(description="synthetic boxes for the dashboard benchmark")
+    p.add_argument("--publish", metavar="ENDPOINT", required=True)
+    p.add_argument("--boxes", type=int, default=30)
+    p.add_argument("--seconds", type=float, default=30.0)
+    a = p.parse_args()
+    _publish_boxes(a.publish, a.boxes, a.seconds)
+
+
+if __name__ == "__main__":
+    _main()
