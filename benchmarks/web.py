@@ -10,7 +10,8 @@ Debian's Chromium, headless, with a fake camera playing what the virtual box's c
    poses to the truth; a static pose: the fake camera loops its file, so its frames carry no
    trajectory time; labelled ``pose_case``), ``browser_capture_to_pose_ms`` (pose received here
    minus its capture time, which the page put on the gateway's clock; same machine), and the
-   markers rate of each page (``three_pages_markers_hz``: all keep tracking).
+   markers rate of each page (``three_pages_markers_hz``: all keep tracking), and the
+   triangulator's error before the filter (``three_pages_raw_error_mm``).
 3. Dashboard: ``n_boxes`` synthetic boxes (one process publishing real wire messages: markers of
    3 cameras and poses of 2 instruments at 30 Hz, sim state at 10 Hz, a liveliness token and a
    stats queryable per box) and one dashboard page; ``dashboard_update_ms`` is the age of the
@@ -101,6 +102,8 @@ def _camera_phase(
                 pages.append(pg)
             counts = dict.fromkeys(cams, 0)
             errs: dict[str, list[float]] = {"left": [], "right": []}
+            raw_errs: list[float] = []
+            n_cams: list[int] = []
             lat_ms: list[float] = []
             statuses: list[str] = []
             measuring = [False]
@@ -109,6 +112,12 @@ def _camera_phase(
                 if measuring[0]:
                     cam = str(s.key_expr).split("/")[3]
                     counts[cam] = counts.get(cam, 0) + 1
+
+            def on_raw(s: Any) -> None:
+                if measuring[0] and truth is not None:
+                    r = wire.decode(s.payload.to_bytes(), wire.Raw)
+                    raw_errs.append(float(np.linalg.norm(r.p_mm - np.array(truth[r.inst]))))
+                    n_cams.append(len(r.cameras))
 
             def on_pose(s: Any) -> None:
                 now = time.time_ns()
@@ -124,6 +133,7 @@ def _camera_phase(
                 subs = [
                     session.declare_subscriber(wire.key_markers("box1"), on_markers),
                     session.declare_subscriber(wire.key_pose("box1"), on_pose),
+                    session.declare_subscriber(wire.key_raw("box1"), on_raw),
                 ]
                 log.info("pages %s: warming up %.0f s", ",".join(cams), warmup_s)
                 time.sleep(warmup_s)
@@ -158,6 +168,8 @@ def _camera_phase(
             pose_error_mean_mm=round(float(np.mean(allerr)), 3) if allerr else None,
             capture_to_pose_ms={"p50": _pct(lat_ms, 50), "p95": _pct(lat_ms, 95), "n": len(lat_ms)},
             tracking_fraction=round(statuses.count("tracking") / max(1, len(statuses)), 3),
+            raw_error_mm=round(float(np.mean(raw_errs)), 3) if raw_errs else None,
+            raw_three_camera_fraction=round(n_cams.count(3) / max(1, len(n_cams)), 3),
         )
     return out
 
@@ -303,6 +315,8 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
         "three_pages_markers_hz": three["markers_hz"],
         "three_pages_pose_error_mm": three["pose_error_mm"],
         "three_pages_tracking_fraction": three["tracking_fraction"],
+        "three_pages_raw_error_mm": three["raw_error_mm"],
+        "three_pages_raw_three_camera_fraction": three["raw_three_camera_fraction"],
         "one_page": one["pages"]["cam0"],
         "three_pages": three["pages"],
         "dashboard_boxes": n_boxes,

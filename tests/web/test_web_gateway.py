@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 import json
 import ssl
 import time
@@ -104,3 +105,85 @@ def test_markers_over_the_websocket_reach_zenoh_and_bad_ones_are_counted(gateway
             return exc.status
 
     assert asyncio.run(no_token()) == 403
+
+
+def test_jpeg_fallback_is_segmented_by_the_python_segmenter(gateway: Any) -> None:
+    """A page without an in-page segmenter sends JPEG frames; the gateway's markers match the
+    Python segmenter on the same decoded frame."""
+    import aiohttp
+    import cv2
+    import numpy as np
+
+    from libs.segmentation.core import Segmenter
+    from libs.virtualscene.render import VirtualCamera
+    from portcas.box import load_box
+
+    box = load_box(None)
+    cam = box.camera("cam0")
+    frame = VirtualCamera(cam, box, seed=1).render(
+        {"left": np.array([-15.0, 0.0, 20.0]), "right": np.array([15.0, 0.0, 20.0])}
+    )
+    ok, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    assert ok
+    decoded = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
+    ref = {
+        d.inst: d.uv_px
+        for d in Segmenter.for_instruments(box.instruments, camera_model=cam.model).process(decoded)
+    }
+    gw = gateway.gw
+    got: list[wire.Markers] = []
+    with session_scope(ZenohSettings(connect=(gateway.endpoint,))) as session:
+        sub = session.declare_subscriber(
+            wire.key_markers("box1", "cam0"),
+            lambda s: got.append(wire.decode(s.payload.to_bytes(), wire.Markers)),
+        )
+        time.sleep(0.5)
+
+        async def talk() -> dict[str, Any]:
+            url = f"{gateway.url}/ws/camera/cam0?t={gw.token('cam0')}".replace("https", "wss")
+            async with aiohttp.ClientSession() as s, s.ws_connect(url, ssl=_ssl()) as ws:
+                await ws.receive()  # config
+                t_ns = time.time_ns()
+                await ws.send_bytes(core.JPEG_HEADER.pack(t_ns, 5) + jpeg.tobytes())
+                reply: dict[str, Any] = json.loads((await ws.receive(timeout=10)).data)
+                return reply
+
+        reply = asyncio.run(talk())
+        deadline = time.monotonic() + 3
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sub.undeclare()
+    assert reply["type"] == "detections" and reply["seq"] == 5
+    assert len(got) == 1 and {d.inst for d in got[0].detections} == set(ref) == {"left", "right"}
+    for d in got[0].detections:
+        assert np.allclose(d.uv_px, ref[d.inst], atol=1e-9)
+
+
+def test_dashboard_password(router: str, tmp_path: Any) -> None:
+    import aiohttp
+
+    from tests.web.conftest import start_gateway
+
+    g, stop, t = start_gateway(router, tmp_path / "s", password="s3cret")
+    try:
+
+        async def go() -> tuple[int, int, int, int]:
+            async with aiohttp.ClientSession() as s:
+                async with s.get(f"{g.url}/", ssl=_ssl()) as r:
+                    no_pw = r.status
+                async with s.get(f"{g.url}/api/snapshot", ssl=_ssl()) as r:
+                    no_pw_api = r.status
+                bad = {"Authorization": "Basic " + base64.b64encode(b"instructor:wrong").decode()}
+                async with s.get(f"{g.url}/", ssl=_ssl(), headers=bad) as r:
+                    wrong = r.status
+                good = {"Authorization": "Basic " + base64.b64encode(b"instructor:s3cret").decode()}
+                async with s.get(f"{g.url}/api/snapshot", ssl=_ssl(), headers=good) as r:
+                    right = r.status
+                return no_pw, no_pw_api, wrong, right
+
+        assert asyncio.run(go()) == (401, 401, 401, 200)
+        # with a password, the QR codes (they carry the tokens) need it too
+        assert asyncio.run(_get(f"{g.url}/qr/cam0.png"))[0] == 401
+    finally:
+        stop.set()
+        t.join(10)
