@@ -190,6 +190,53 @@ def _state_hz(window_s: float) -> float:
     return rate
 
 
+def _render_fps(box: Any, frames: int) -> dict[str, float]:
+    """The trainee's laparoscope image at 960x540, headless (EGL), full scene, tools in view.
+
+    Physics frames run between the renders (untimed); the timed part is ``Simulator.render``
+    (pybullet's OpenGL pass + our shading) on a moving scene with smoke from an energised hook.
+    ``render_seg_ms``: the same with the segmentation pass the visual CVS uses (time-outs only).
+    """
+    from services.simulator.scripts import patient_to_box
+    from services.simulator.sim import SimConfig, Simulator
+
+    sim = Simulator(box, SimConfig(seed=1))
+    try:
+        a = sim.anatomy
+        neck = a.gallbladder.shape.neck_mm
+        target = a.view_target_mm
+        sim.render(960, 540)  # warm-up: textures, GL buffers
+        times = []
+        for k in range(frames):
+            u = 2 * np.pi * k / max(frames, 1)
+            sim.set_pose(
+                "right",
+                patient_to_box(box.patient, neck + 8 * np.array([np.cos(u), -1.0, np.sin(u)])),
+            )
+            sim.set_pose("left", patient_to_box(box.patient, target + np.array([30.0, 0.0, 5.0])))
+            sim.set_input("right", "hook", False, k % 20 < 10)
+            sim.frame()
+            if k % 20 < 10:
+                sim.renderer.effects.energy_at(sim.hands["right"].tip_mm, sim.t_s)
+            t0 = time.perf_counter()
+            sim.render(960, 540)
+            times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for _ in range(max(3, frames // 10)):
+            sim.render_frame(960, 540, segmentation=True)
+        seg_ms = 1e3 * (time.perf_counter() - t0) / max(3, frames // 10)
+        ms = 1e3 * np.asarray(times)
+        return {
+            "render_fps": round(1e3 / float(np.mean(ms)), 1),
+            "render_ms_mean": round(float(np.mean(ms)), 1),
+            "render_ms_p95": round(float(np.percentile(ms, 95)), 1),
+            "render_seg_ms": round(seg_ms, 1),
+            "render_egl": bool(sim.physics.egl),
+        }
+    finally:
+        sim.close()
+
+
 def _outcomes(box: Any) -> dict[str, Any]:
     from services.simulator.scripts import build_script, run_script
     from services.simulator.sim import SimConfig, Simulator
@@ -244,6 +291,7 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     rtf_c, jump = _rtf_colliders(box, frames // 4)
     result["real_time_factor_tool_colliders"] = round(rtf_c, 2)
     result["tool_colliders_max_node_jump_mm"] = round(jump, 1)
+    result.update(_render_fps(box, 40 if quick else 150))
     result.update(_outcomes(box))
     return result
 

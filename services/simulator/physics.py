@@ -39,9 +39,9 @@ from services.simulator.anatomy import (
     Anatomy,
     SurfaceMesh,
     tube_mesh,
-    write_obj,
     write_vtk,
 )
+from services.simulator.render import write_textured_obj
 
 M_PER_MM = 1e-3
 PARK_M = (0.0, 0.0, -5.0)
@@ -202,6 +202,13 @@ class Physics:
             ):
                 c.configureDebugVisualizer(flag, 0)
         c.resetSimulation(pybullet.RESET_USE_DEFORMABLE_WORLD)
+        # Headless: pybullet's OpenGL renderer through EGL (before any body: it draws only bodies
+        # made after it loads). The laparoscope image is ``services.simulator.render``'s.
+        from services.simulator.render import load_egl
+
+        self.egl = False if gui else load_egl(c)
+        self.mark_kinds: dict[int, str] = {}
+        self._n_obj = 0
         c.setTimeStep(dt_s)
         c.setGravity(0.0, 0.0, -self.materials.gravity_m_s2)
         self._build_static()
@@ -215,10 +222,17 @@ class Physics:
 
     # ---------------------------------------------------------------- building
     def _mesh_body(self, mesh: SurfaceMesh, rgba: tuple[float, ...]) -> int:
+        # From an OBJ file: pybullet's EGL renderer crashes on meshes given as vertex lists.
+        self._n_obj += 1
+        obj = write_textured_obj(
+            self._dir / f"mesh{self._n_obj}.obj",
+            to_m(mesh.vertices_mm),
+            mesh.faces,
+            mesh.vertices_mm,
+        )
         vs = self.c.createVisualShape(
             self.pb.GEOM_MESH,
-            vertices=to_m(mesh.vertices_mm).tolist(),
-            indices=np.asarray(mesh.faces, dtype=np.int64).ravel().tolist(),
+            fileName=str(obj),
             rgbaColor=list(rgba),
             specularColor=[0.25, 0.2, 0.2],
         )
@@ -287,7 +301,13 @@ class Physics:
         m = self.materials
         gb = a.gallbladder
         vtk = write_vtk(self._dir / "gallbladder.vtk", to_m(gb.mesh.nodes_mm), gb.mesh.tets)
-        obj = write_obj(self._dir / "gallbladder.obj", to_m(gb.render.vertices_mm), gb.render.faces)
+        obj = write_textured_obj(
+            self._dir / "gallbladder.obj",
+            to_m(gb.render.vertices_mm),
+            gb.render.faces,
+            gb.render.vertices_mm,
+            texture="gallbladder",
+        )
         self.gb = int(
             self.c.loadSoftBody(
                 str(obj),
@@ -515,6 +535,7 @@ class Physics:
             baseOrientation=_quat_z_to(across),
         )
         self.marks.append(int(body))
+        self.mark_kinds[int(body)] = "clip"
 
     def cut_structure(self, index: int, cuts_s: list[float], gap_mm: float = 3.0) -> None:
         """Redraw structure ``index`` as the pieces left between the cut fractions ``cuts_s``."""
@@ -538,7 +559,9 @@ class Physics:
 
     def mark(self, p_mm: np.ndarray, kind: str, radius_mm: float = 1.6) -> None:
         """A burn or blood mark at ``p_mm`` (kind: 'burn' or 'blood')."""
-        self.marks.append(self._sphere_body(p_mm, radius_mm, COLOURS[kind]))
+        body = self._sphere_body(p_mm, radius_mm, COLOURS[kind])
+        self.marks.append(body)
+        self.mark_kinds[body] = kind
 
     # ---------------------------------------------------------------- views
     def _view(self, cam: Laparoscope) -> tuple[Any, Any]:
@@ -571,30 +594,32 @@ class Physics:
         img = np.reshape(np.asarray(rgba, dtype=np.uint8), (height_px, width_px, 4))
         return img[:, :, :3].copy()
 
-    def show_camera(self, cam: Laparoscope) -> None:
+    def show_camera(self, cam: Any) -> None:
         """Point the GUI's main view along the laparoscope (no-op in DIRECT, cheap when unmoved).
 
-        The GUI view orbits like ``render``'s view matrix (same target, yaw and pitch); its lens is
-        fixed at a 90° vertical field of view, so it moves closer to frame the target plane as the
-        laparoscope's ``fov_deg`` does.
+        ``cam`` is a ``scope.Laparoscope`` (its ``gui_pose``: the view axis, no roll in pybullet's
+        GUI) or an orbit ``Laparoscope``. The GUI lens is fixed at a 90° vertical field of view,
+        so it moves closer to frame the target plane as the scope's ``fov_deg`` does.
         """
         if not self.gui:
             return
+        if hasattr(cam, "gui_pose"):
+            distance_mm, yaw_deg, pitch_deg, target_mm = cam.gui_pose()
+        else:
+            distance_mm, yaw_deg, pitch_deg = cam.distance_mm, cam.yaw_deg, cam.pitch_deg
+            target_mm = cam.target_mm
         pose = (
-            float(cam.distance_mm),
-            float(cam.yaw_deg),
-            float(cam.pitch_deg),
-            *(float(x) for x in cam.target_mm),
+            float(distance_mm),
+            float(yaw_deg),
+            float(pitch_deg),
+            *(float(x) for x in target_mm),
         )
         if pose == self._shown:
             return
         with contextlib.suppress(self.pb.error):  # window closed: step() reports it
             scale = np.tan(np.radians(cam.fov_deg) / 2.0) / np.tan(np.radians(GUI_FOV_DEG) / 2.0)
             self.c.resetDebugVisualizerCamera(
-                float(to_m(cam.distance_mm * scale)),
-                cam.yaw_deg,
-                cam.pitch_deg,
-                to_m(cam.target_mm).tolist(),
+                float(to_m(distance_mm * scale)), yaw_deg, pitch_deg, to_m(target_mm).tolist()
             )
             self._shown = pose
 

@@ -28,7 +28,9 @@ from services.simulator.anatomy import (
     segment_segment_distance_mm,
 )
 from services.simulator.metrics import motion_metrics
-from services.simulator.physics import Laparoscope, Materials, Physics, SimulationError
+from services.simulator.physics import Materials, Physics, SimulationError
+from services.simulator.render import Frame, Renderer
+from services.simulator.scope import Laparoscope
 from services.simulator.task_model import Event, StructureInfo, TaskModel, scene_facts
 
 TOOLS = ("grasper", "hook", "clipper", "scissors")
@@ -110,7 +112,8 @@ class Simulator:
         self.rest_edge_mm = np.linalg.norm(
             self.rest_nodes_mm[self.edges[:, 0]] - self.rest_nodes_mm[self.edges[:, 1]], axis=1
         )
-        self.camera = Laparoscope(a.view_target_mm.copy())
+        self.camera = Laparoscope.aimed_at(a.view_target_mm, getattr(a, "scope_port_mm", None))
+        self._renderer: Renderer | None = None
         self.hands: dict[str, Hand] = {}
         for inst in box.instruments:
             trocar = box.patient.to_patient(inst.port_mm)
@@ -348,8 +351,22 @@ class Simulator:
             out[f"{name}_path_mm"] = h.path_length_mm
         return out
 
-    def render(self, width_px: int = 640, height_px: int = 400) -> np.ndarray:
-        return self.physics.render(self.camera, width_px, height_px)
+    @property
+    def renderer(self) -> Renderer:
+        """The one laparoscope renderer (GUI screenshots, reports, tests, visual CVS)."""
+        if self._renderer is None:
+            self._renderer = Renderer(self.physics)
+        return self._renderer
+
+    def render_frame(
+        self, width_px: int = 960, height_px: int = 540, segmentation: bool = False
+    ) -> Frame:
+        self.renderer.effects.advance(self.t_s)
+        return self.renderer.render(self.camera, width_px, height_px, segmentation)
+
+    def render(self, width_px: int = 960, height_px: int = 540) -> np.ndarray:
+        """The laparoscope image (H, W, 3) uint8 RGB."""
+        return self.render_frame(width_px, height_px).rgb
 
     def close(self) -> None:
         self.physics.close()

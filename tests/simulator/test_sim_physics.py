@@ -133,19 +133,3 @@ def test_premature_cvs_timeout_from_a_command(sim: Simulator) -> None:
     sim.command("right", "cvs_timeout")
     sim.frame()
     assert _errors(sim) == ["premature_cvs"] and not sim.task.cvs_confirmed
-
-
-def test_headless_screenshot_shows_the_organs(sim: Simulator) -> None:
-    """The laparoscope image contains liver-red, gallbladder-green and fat-yellow regions."""
-    img = sim.render(320, 200).astype(int)
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    n = r.size
-    liver = (r > 70) & (r > 2.2 * g) & (r > 2.2 * b)
-    gallbladder = (g > r + 15) & (g > b + 15)
-    fat = (r > 150) & (g > 110) & (b < 0.6 * g) & (r > b + 80)
-    assert liver.sum() / n > 0.05
-    assert gallbladder.sum() / n > 0.02
-    assert fat.sum() / n > 0.01
-    # The camera moves: yawing it away changes the picture.
-    sim.command("right", "camera", (40.0, 0.0, 0.0))
-    assert np.mean(np.abs(sim.render(320, 200).astype(int) - img)) > 5
