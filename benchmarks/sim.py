@@ -237,6 +237,127 @@ def _render_fps(box: Any, frames: int) -> dict[str, float]:
         sim.close()
 
 
+# Labelled CVS states per variant: (name, fraction of strands divided, fraction of lower-third
+# attachments released, covering strands of this structure kept). Near misses sit just on the
+# wrong side of a criterion.
+CVS_STATES = (
+    ("untouched", 0.0, 0.0, ""),
+    ("half_dissected", 0.5, 0.0, ""),
+    ("near_miss_fat_left", 0.85, 1.0, ""),
+    ("near_miss_artery_covered", 1.0, 1.0, "cystic_artery"),
+    ("near_miss_plate_attached", 1.0, 0.7, ""),
+    ("plate_untouched", 1.0, 0.0, ""),
+    ("cvs_just_met", 0.95, 0.9, ""),
+    ("cvs", 1.0, 1.0, ""),
+)
+CVS_VARIANTS = (("normal", 1), ("short_duct", 3), ("crossing_artery", 2))
+
+
+def set_cvs_state(
+    sim: Any, strand_fraction: float, attached_released: float, keep_covering: str, seed: int
+) -> None:
+    """Put ``sim``'s scene into a dissection state (strands divided, lower third released)."""
+    rng = np.random.default_rng(seed)
+    a = sim.anatomy
+    n = len(a.strands)
+    keep = np.zeros(n, dtype=bool)
+    if keep_covering:
+        keep = a.strands.covers == a.structure_index(keep_covering)
+    order = rng.permutation(np.flatnonzero(~keep))
+    for i in order[: round(strand_fraction * n)]:
+        sim.strands_divided[i] = True
+        sim.physics.remove_strand(int(i))
+    lower = rng.permutation(np.flatnonzero(a.attachment_lower_third))
+    for k in lower[: int(np.ceil(attached_released * len(lower) - 1e-9))]:
+        sim.attachments_released[k] = True
+        sim.physics.release_attachment(int(k))
+    for _ in range(10):  # let the freed neck settle
+        sim.frame()
+    sim.task.update(sim.t_s, sim.facts())
+
+
+def _in_triangle(anatomy: Any, p_mm: np.ndarray, slab_mm: float = 12.0) -> np.ndarray:
+    """Points (N, 3) inside the hepatocystic triangle (the duct-artery polygon, as a slab)."""
+    from matplotlib.path import Path as Polygon
+
+    from services.simulator.visual_cvs import _triangle_polygon_mm
+
+    poly = _triangle_polygon_mm(anatomy)
+    c = poly.mean(axis=0)
+    _, _, vt = np.linalg.svd(poly - c)
+    e1, e2, normal = vt
+    inside = Polygon(np.stack([(poly - c) @ e1, (poly - c) @ e2], axis=1)).contains_points(
+        np.stack([(p_mm - c) @ e1, (p_mm - c) @ e2], axis=1)
+    )
+    return inside & (np.abs((p_mm - c) @ normal) < slab_mm)  # type: ignore[no-any-return]
+
+
+def scene_labels(sim: Any) -> dict[str, bool]:
+    """What the scene *is*, as a surgeon labelling it would say (from geometry, not pixels).
+
+    * triangle cleared: no fat or connective-tissue strand left inside the hepatocystic
+      triangle (any of five points along a remaining strand inside the duct-artery slab);
+    * lower third off the plate and two structures: the task model's criteria (fraction of the
+      lower-third attachments still attached; every strand over the entering structures divided).
+    """
+    a = sim.anatomy
+    st = a.strands
+    left = np.flatnonzero(~sim.strands_divided)
+    fat_inside = False
+    for i in left:
+        pts = st.p0_mm[i] + np.linspace(0.1, 0.9, 5)[:, None] * (st.p1_mm[i] - st.p0_mm[i])
+        fat_inside |= bool(_in_triangle(a, pts).any())
+    crit = dict(sim.task.criteria)
+    return {
+        "triangle_cleared": not fat_inside,
+        "lower_third_off_plate": crit["lower_third_off_plate"],
+        "two_structures": crit["two_structures"],
+    }
+
+
+def _cvs_agreement(box: Any, out_dir: Path | None) -> dict[str, Any]:
+    """Visual CVS judgement (segmentation images of the doublet) against the labelled states.
+
+    Labels (``scene_labels``) say what the scene *is* (geometry of the strands left, attachments
+    released, covering strands); the judgement is what the two photographs *show*. Agreement
+    counts each (state, criterion) pair; ``..._states``: all three criteria agree.
+    """
+    from services.simulator import visual_cvs
+    from services.simulator.sim import SimConfig, Simulator
+
+    pairs = agree = states_ok = 0
+    rows = []
+    for scenario, seed in CVS_VARIANTS:
+        for k, (name, fs, fa, keep) in enumerate(CVS_STATES):
+            sim = Simulator(box, SimConfig(scenario=scenario, seed=seed, settle_s=0.3))
+            try:
+                set_cvs_state(sim, fs, fa, keep, seed * 100 + k)
+                label = scene_labels(sim)
+                judged = visual_cvs.judge(sim).criteria
+                same = [label[c] == judged[c] for c in label]
+                pairs += len(same)
+                agree += sum(same)
+                states_ok += all(same)
+                rows.append({"variant": scenario, "state": name, "label": label, "visual": judged})
+                if not all(same):
+                    log.info(
+                        "cvs disagreement %s/%s: label %s visual %s", scenario, name, label, judged
+                    )
+            finally:
+                sim.close()
+    out: dict[str, Any] = {
+        "cvs_visual_agreement": round(agree / max(pairs, 1), 3),
+        "cvs_visual_agreement_states": round(states_ok / max(len(rows), 1), 3),
+        "cvs_visual_states": len(rows),
+    }
+    if out_dir is not None:
+        import json
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "cvs_states.json").write_text(json.dumps(rows, indent=2), encoding="utf-8")
+    return out
+
+
 def _outcomes(box: Any) -> dict[str, Any]:
     from services.simulator.scripts import build_script, run_script
     from services.simulator.sim import SimConfig, Simulator
@@ -292,6 +413,7 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     result["real_time_factor_tool_colliders"] = round(rtf_c, 2)
     result["tool_colliders_max_node_jump_mm"] = round(jump, 1)
     result.update(_render_fps(box, 40 if quick else 150))
+    result.update(_cvs_agreement(box, out_dir))
     result.update(_outcomes(box))
     return result
 

@@ -520,6 +520,14 @@ class Physics:
             self.c.removeBody(self.strand_bodies[i])
             self.strand_bodies[i] = -1
 
+    def restore_strand(self, i: int) -> None:
+        """Put strand ``i`` back (a scene state for the visual CVS checks: fat restored)."""
+        if self.strand_bodies[i] < 0:
+            st = self.anatomy.strands
+            self.strand_bodies[i] = self._capsule_body(
+                st.p0_mm[i], st.p1_mm[i], float(st.radius_mm[i]), COLOURS["fat"]
+            )
+
     def add_clip(self, p_mm: np.ndarray, tangent: np.ndarray, radius_mm: float) -> None:
         across = np.cross(tangent, [0.0, -1.0, 0.2])
         if np.linalg.norm(across) < 1e-6:

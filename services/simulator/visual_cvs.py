@@ -1,0 +1,342 @@
+"""The Critical View of Safety judged from what the scope shows (segmentation images).
+
+At the CVS time-out the simulator renders two views, as SAGES asks surgeons to record them (the
+CVS "doublet"): the **anterior** view (the trainee's laparoscope as it is) and the **posterior**
+view (the hepatocystic triangle seen from behind, as when the gallbladder's neck is flipped; here a
+virtual camera below and behind the triangle, with the cavity floor hidden). Each Strasberg
+criterion is judged from the class-id images of those views (Endoscapes2023 definitions):
+
+* ``triangle_cleared`` -- "only liver seen through the window between duct, artery and
+  gallbladder": the window is the image polygon bounded by the cystic duct, the cystic artery and
+  the neck; in each view it must be open (at least ``MIN_WINDOW_PX`` visible pixels) and fat or
+  peritoneum may cover at most ``MAX_WINDOW_FAT`` of it;
+* ``lower_third_off_plate`` -- "the cystic plate visible behind the lower third": where each
+  areolar attachment of the lower third runs from the gallbladder to its bed, the images show
+  either the attachment (still attached), or the plate / liver through the gap (freed), or the
+  gallbladder in front (not judged); at most ``MAX_PLATE_ATTACHED`` of the judged ones may be
+  attached, and at least ``MIN_PLATE_SEEN`` must be judged;
+* ``two_structures`` -- "exactly two tubular structures seen entering the gallbladder": a tubular
+  structure is *seen entering* when its image touches the gallbladder's and at least
+  ``MIN_SEEN_FRACTION`` of its length near the gallbladder is visible (a sample on its centre line
+  counts when the pixel it projects to shows that structure at that depth) in either view; the
+  criterion needs exactly two such structures and no fat left on the neck (where a third could
+  hide).
+
+Pure apart from the renders (``judge(sim)`` renders; ``judge_frames`` is numpy on two ``Frame``s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.simulator.render import CLASS_ID, CLASSES, TUBULAR, Frame
+from services.simulator.scope import FOV_DEG, _unit
+
+WIDTH_PX = 960
+HEIGHT_PX = 540
+MIN_WINDOW_PX = 150  # at 960x540: below this the window is not shown (nothing to judge)
+MAX_WINDOW_FAT = 0.04
+MAX_PLATE_ATTACHED = 0.2  # Strasberg: the lower third off the plate (task model's threshold)
+MIN_PLATE_SEEN = 3  # attachments of the lower third that must be judged (attached or freed)
+MIN_SEEN_FRACTION = 0.9
+NECK_FAT_MAX = 0.05
+POSTERIOR_DISTANCE_MM = 80.0
+
+
+@dataclass
+class FreeCamera:
+    """A camera pose without a port (the posterior view): same interface as ``Laparoscope``."""
+
+    tip_mm: np.ndarray
+    view_dir: np.ndarray
+    up_dir: np.ndarray
+    fov_deg: float = FOV_DEG
+
+    @property
+    def right_dir(self) -> np.ndarray:
+        return _unit(np.cross(self.view_dir, self.up_dir))
+
+    def look_at_mm(self, distance_mm: float = 80.0) -> np.ndarray:
+        return self.tip_mm + distance_mm * self.view_dir  # type: ignore[no-any-return]
+
+    def project(
+        self, p_mm: np.ndarray, width_px: int, height_px: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        p = np.atleast_2d(np.asarray(p_mm, dtype=np.float64)) - self.tip_mm
+        z = p @ self.view_dir
+        f = 0.5 * height_px / np.tan(np.radians(self.fov_deg) / 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px = np.stack(
+                [
+                    width_px / 2 + f * (p @ self.right_dir) / z,
+                    height_px / 2 - f * (p @ self.up_dir) / z,
+                ],
+                axis=1,
+            )
+        return px, z
+
+
+@dataclass
+class ViewJudgement:
+    window_px: int
+    window_fat: float
+    plate_seen: int  # lower-third attachments judged in this view
+    plate_attached: int  # of those, seen still attached
+    seen: dict[str, float]  # tubular structure -> visible fraction of its length near the GB
+    touching: list[str]  # tubular structures whose image touches the gallbladder's
+    neck_fat: float
+
+
+@dataclass
+class VisualCVS:
+    """The visual judgement: per-criterion verdicts, the evidence, and the two photographs."""
+
+    criteria: dict[str, bool]
+    anterior: ViewJudgement
+    posterior: ViewJudgement
+    seen_entering: list[str]
+    frames: dict[str, Frame] = field(default_factory=dict, repr=False)
+
+    def summary(self) -> dict[str, Any]:
+        def view(v: ViewJudgement) -> dict[str, Any]:
+            return {
+                "window_px": v.window_px,
+                "window_fat": round(v.window_fat, 3),
+                "plate_seen": v.plate_seen,
+                "plate_attached": v.plate_attached,
+                "seen": {k: round(x, 2) for k, x in v.seen.items()},
+                "touching": v.touching,
+                "neck_fat": round(v.neck_fat, 3),
+            }
+
+        return {
+            "criteria": dict(self.criteria),
+            "seen_entering": list(self.seen_entering),
+            "anterior": view(self.anterior),
+            "posterior": view(self.posterior),
+        }
+
+
+# ---------------------------------------------------------------- geometry of the judgement
+def _triangle_polygon_mm(anatomy: Any) -> np.ndarray:
+    """The hepatocystic window's outline: up the cystic duct, back down the cystic artery."""
+    cd = anatomy.structure("cystic_duct")
+    ca = anatomy.structure("cystic_artery")
+    duct = np.array([cd.point_at(s) for s in np.linspace(0.0, 0.7, 12)])
+    artery = np.array([ca.point_at(s) for s in np.linspace(0.7, 0.0, 12)])
+    return np.vstack([duct, artery])
+
+
+def triangle_centre_mm(anatomy: Any) -> np.ndarray:
+    return _triangle_polygon_mm(anatomy).mean(axis=0)  # type: ignore[no-any-return]
+
+
+def posterior_camera(anatomy: Any, fov_deg: float = FOV_DEG) -> FreeCamera:
+    """The virtual 'gallbladder flipped' view: below and behind the triangle, looking up at it."""
+    centre = triangle_centre_mm(anatomy)
+    view = _unit(np.array([0.0, -0.25, 1.0]))  # from posterior-caudal towards anterior-cephalad
+    tip = centre - POSTERIOR_DISTANCE_MM * view
+    up = np.array([0.0, 1.0, 0.0]) - view[1] * view
+    return FreeCamera(tip, view, _unit(up), fov_deg)
+
+
+def _attachment_segments_mm(anatomy: Any, nodes_mm: np.ndarray) -> np.ndarray:
+    """(A, 2, 3): where each lower-third attachment runs, from its node towards the bed."""
+    idx = anatomy.attachments[anatomy.attachment_lower_third]
+    p0 = nodes_mm[idx]
+    return np.stack(
+        [
+            p0 + 0.8 * anatomy.gallbladder.shape.bed_dir,
+            p0 + 3.5 * anatomy.gallbladder.shape.bed_dir,
+        ],
+        axis=1,
+    )  # type: ignore[no-any-return]
+
+
+def _fill(px: np.ndarray, shape: tuple[int, int], poly: bool) -> np.ndarray:
+    import cv2
+
+    mask = np.zeros(shape, np.uint8)
+    ok = np.all(np.isfinite(px), axis=1)
+    if ok.sum() < 3:
+        return mask.astype(bool)
+    pts = np.round(px[ok]).astype(np.int32)
+    if poly:
+        cv2.fillPoly(mask, [pts], 1)
+    else:
+        hull = cv2.convexHull(pts)
+        cv2.fillConvexPoly(mask, hull, 1)
+    return mask.astype(bool)
+
+
+def _visible_fraction(
+    frame: Frame, cam: Any, pts_mm: np.ndarray, radius_mm: float, class_id: int
+) -> tuple[float, int]:
+    """Fraction of the centre-line samples that the image shows as this structure (and how many
+    samples were not hidden by an instrument)."""
+    assert frame.classes is not None and frame.depth_mm is not None
+    h, w = frame.classes.shape
+    px, z = cam.project(pts_mm, w, h)
+    ok = (z > 5) & np.all(np.isfinite(px), axis=1)
+    ij = np.round(px).astype(np.int64)
+    ok &= (ij[:, 0] >= 1) & (ij[:, 0] < w - 1) & (ij[:, 1] >= 1) & (ij[:, 1] < h - 1)
+    seen = 0
+    counted = 0
+    for k in np.flatnonzero(ok):
+        x, y = ij[k]
+        patch = frame.classes[y - 1 : y + 2, x - 1 : x + 2]
+        if np.all(patch == CLASS_ID["tool"]):
+            continue  # an instrument in front: neither seen nor hidden by tissue
+        counted += 1
+        dpatch = frame.depth_mm[y - 1 : y + 2, x - 1 : x + 2]
+        hit = (patch == class_id) & (np.abs(dpatch - z[k]) < radius_mm + 3.0)
+        if hit.any() and bool(frame.field[y, x]):
+            seen += 1
+    return (seen / counted if counted else 0.0), counted
+
+
+def judge_view(frame: Frame, cam: Any, anatomy: Any, nodes_mm: np.ndarray) -> ViewJudgement:
+    import cv2
+
+    assert frame.classes is not None
+    cls = frame.classes
+    h, w = cls.shape
+    scale = (w * h) / (WIDTH_PX * HEIGHT_PX)
+    tool = cls == CLASS_ID["tool"]
+    fatlike = (cls == CLASS_ID["fat"]) | (cls == CLASS_ID["peritoneum"])
+    gbm = cls == CLASS_ID["gallbladder"]
+    tube = np.isin(cls, [CLASS_ID[n] for n in TUBULAR])
+    # 1. The window between duct, artery and gallbladder.
+    px, z = cam.project(_triangle_polygon_mm(anatomy), w, h)
+    window = _fill(px, (h, w), poly=True) & frame.field if np.all(z > 5) else np.zeros_like(gbm)
+    open_px = window & ~tube & ~gbm & ~tool
+    window_px = int(open_px.sum())
+    window_fat = float((open_px & fatlike).sum() / max(window_px, 1))
+    # 2. The cystic plate behind the lower third: per attachment, what its line shows.
+    plate_seen = plate_attached = 0
+    for seg in _attachment_segments_mm(anatomy, nodes_mm):
+        pts = seg[0] + np.linspace(0, 1, 5)[:, None] * (seg[1] - seg[0])
+        px, z = cam.project(pts, w, h)
+        ok = (z > 5) & np.all(np.isfinite(px), axis=1)
+        if not ok.any():
+            continue
+        ij = np.round(px[ok]).astype(np.int64)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+        if not inside.any():
+            continue
+        c = cls[ij[inside, 1], ij[inside, 0]]
+        if not frame.field[ij[inside, 1], ij[inside, 0]].any():
+            continue
+        n_att = int(np.sum(c == CLASS_ID["cystic_plate"]))
+        n_gap = int(
+            np.sum(
+                (c == CLASS_ID["liver"]) | (c == CLASS_ID["wall"]) | (c == CLASS_ID["background"])
+            )
+        )
+        if n_att >= 2:
+            plate_seen += 1
+            plate_attached += 1
+        elif n_gap >= 3:
+            plate_seen += 1
+    # 3. Tubular structures seen entering the gallbladder.
+    near_gb = cv2.dilate(gbm.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    seen: dict[str, float] = {}
+    touching: list[str] = []
+    for s in anatomy.structures:
+        name = (
+            s.name if s.name in CLASS_ID else ("other_duct" if s.kind == "duct" else "other_artery")
+        )
+        cid = CLASS_ID[name]
+        if (near_gb & (cls == cid)).sum() >= 6 * scale:
+            touching.append(s.name)
+        pts = np.array([s.point_at(t) for t in np.linspace(0.02, 0.8, 20)])
+        seen[s.name], _ = _visible_fraction(frame, cam, pts, s.radius_mm, cid)
+    # Fat on the neck: the ring round the gallbladder's neck third in the image.
+    shape = anatomy.gallbladder.shape
+    neck_pts = shape.point(
+        np.repeat(np.linspace(0.0, 0.3, 6), 12), np.tile(np.linspace(0, 2 * np.pi, 12), 6), 1.25
+    )
+    px, z = cam.project(neck_pts, w, h)
+    ring = _fill(px[z > 5], (h, w), poly=False) & frame.field & ~gbm & ~tool & ~tube
+    neck_fat = float((ring & fatlike).sum() / max(int(ring.sum()), 1))
+    return ViewJudgement(
+        window_px, window_fat, plate_seen, plate_attached, seen, touching, neck_fat
+    )
+
+
+def judge_frames(
+    anterior: Frame,
+    posterior: Frame,
+    cams: tuple[Any, Any],
+    anatomy: Any,
+    nodes_mm: np.ndarray | None = None,
+) -> VisualCVS:
+    nodes = anatomy.gallbladder.mesh.nodes_mm if nodes_mm is None else nodes_mm
+    a = judge_view(anterior, cams[0], anatomy, nodes)
+    p = judge_view(posterior, cams[1], anatomy, nodes)
+    scale = anterior.rgb.shape[0] * anterior.rgb.shape[1] / (WIDTH_PX * HEIGHT_PX)
+    # The window must be shown in the trainee's (anterior) view; where a view shows it, no fat.
+    shown = [v for v in (a, p) if v.window_px >= MIN_WINDOW_PX * scale]
+    cleared = a in shown and all(v.window_fat <= MAX_WINDOW_FAT for v in shown)
+    # Each attachment judged in the view that shows it best (the posterior one first).
+    best = p if p.plate_seen >= a.plate_seen else a
+    plate_ok = (
+        best.plate_seen >= MIN_PLATE_SEEN
+        and best.plate_attached <= MAX_PLATE_ATTACHED * best.plate_seen
+    )
+    seen_entering = [
+        s.name
+        for s in anatomy.structures
+        if (s.name in a.touching or s.name in p.touching)
+        and max(a.seen[s.name], p.seen[s.name]) >= MIN_SEEN_FRACTION
+    ]
+    two = len(seen_entering) == 2 and max(a.neck_fat, p.neck_fat) <= NECK_FAT_MAX
+    crit = {"triangle_cleared": cleared, "lower_third_off_plate": plate_ok, "two_structures": two}
+    return VisualCVS(crit, a, p, seen_entering, {"anterior": anterior, "posterior": posterior})
+
+
+def judge(sim: Any, width_px: int = WIDTH_PX, height_px: int = HEIGHT_PX) -> VisualCVS:
+    """Render the CVS doublet of ``sim`` (a ``Simulator``) and judge each criterion from it."""
+    r = sim.renderer
+    r.effects.advance(sim.t_s)
+    front = r.render(sim.camera, width_px, height_px, segmentation=True)
+    back_cam = posterior_camera(sim.anatomy, sim.camera.fov_deg)
+    physics = sim.physics
+    # The cavity floor would block the view from behind: hide it for this photograph.
+    hidden = [
+        b for b in (getattr(physics, "wall_body", -1), getattr(physics, "back_body", -1)) if b >= 0
+    ]
+    saved = [physics.c.getBasePositionAndOrientation(b) for b in hidden]
+    for b in hidden:
+        physics.c.resetBasePositionAndOrientation(b, [0.0, 0.0, -5.0], [0, 0, 0, 1])
+    try:
+        back = r.render(back_cam, width_px, height_px, segmentation=True)
+    finally:
+        for b, (pos, orn) in zip(hidden, saved, strict=True):
+            physics.c.resetBasePositionAndOrientation(b, pos, orn)
+    return judge_frames(front, back, (sim.camera, back_cam), sim.anatomy, sim.nodes_mm)
+
+
+def class_colours(classes: np.ndarray) -> np.ndarray:
+    """A false-colour RGB image of a class-id image (for the report's evidence panel)."""
+    rng = np.random.default_rng(7)
+    pal = rng.integers(40, 255, (len(CLASSES), 3)).astype(np.uint8)
+    pal[CLASS_ID["background"]] = 0
+    fixed = {
+        "liver": (150, 40, 30),
+        "gallbladder": (60, 140, 70),
+        "fat": (240, 200, 60),
+        "cystic_duct": (80, 200, 230),
+        "cystic_artery": (230, 60, 90),
+        "common_bile_duct": (40, 80, 230),
+        "common_hepatic_duct": (40, 120, 200),
+        "right_hepatic_artery": (200, 30, 200),
+        "cystic_plate": (240, 240, 240),
+        "tool": (120, 120, 120),
+    }
+    for k, v in fixed.items():
+        pal[CLASS_ID[k]] = v
+    return pal[classes]  # type: ignore[no-any-return]
