@@ -1,5 +1,9 @@
 """Latency: markers published by a segmenter -> pose received, through zenoh on loopback.
 
+``capture_to_pose_ms`` is the honest figure: from the frame's capture time (the pose's ``t_ns``,
+its observation's mid-exposure time in the box's shared clock) to the pose received, so it
+includes rendering/readout, segmentation, the network and the fusion.
+
 Runs the real services as processes (router, 3 virtual-camera segmenters at 30 fps, triangulator,
 filter, 2 instruments) and measures, for every pose, ``receive time - t_obs_pub_ns`` (the latest
 publish time of the markers the pose was made from). A growing backlog shows as a rising latency:
@@ -30,6 +34,7 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         seconds, warmup_s = 6.0, 4.0
     box = load_box()
     lat_ms: list[float] = []
+    cap_ms: list[float] = []
     t_rx: list[float] = []
     n_markers = [0]
     lock = threading.Lock()
@@ -43,6 +48,9 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         if pose.status == "tracking" and pose.t_obs_pub_ns:
             with lock:
                 lat_ms.append((now_ns - pose.t_obs_pub_ns) / 1e6)
+                # The pose's t_ns is its observation's capture (row) time in the box's clock,
+                # which on this single host is time.time_ns: segmentation and fusion included.
+                cap_ms.append((now_ns - pose.t_ns) / 1e6)
                 t_rx.append(time.monotonic())
 
     def on_markers(sample: Any) -> None:
@@ -75,6 +83,7 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
     t_start = t0 + warmup_s
     with lock:
         pairs = [(t, v) for t, v in zip(t_rx, lat_ms, strict=True) if t >= t_start]
+        caps = np.array([v for t, v in zip(t_rx, cap_ms, strict=True) if t >= t_start])
     if not pairs:
         raise RuntimeError(
             "no poses arrived: the pipeline did not track (see the service logs above)"
@@ -86,6 +95,12 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         "p90_ms": round(float(np.percentile(lat, 90)), 3),
         "p99_ms": round(float(np.percentile(lat, 99)), 3),
         "max_ms": round(float(lat.max()), 3),
+        "capture_to_pose_ms": {
+            "p50": round(float(np.percentile(caps, 50)), 3),
+            "p90": round(float(np.percentile(caps, 90)), 3),
+            "p99": round(float(np.percentile(caps, 99)), 3),
+            "max": round(float(caps.max()), 3),
+        },
         "poses_per_s": round(len(lat) / seconds, 1),
         "markers_per_s": round(n_markers[0] / (warmup_s + seconds), 1),
         "backlog_growth_ms": round(float(np.median(thirds[-1]) - np.median(thirds[0])), 3),

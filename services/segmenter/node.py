@@ -158,6 +158,14 @@ class SegmenterNode:
                 node.details["camera"] = s.camera_id
                 pub = node.publisher(wire.key_markers(self.box_id, s.camera_id))
                 offline = isinstance(source, FileSource | FolderSource)
+                cap = getattr(camera, "capture", None)
+                if s.source == "virtual" and cap is not None:
+                    # The virtual camera's host clock (``portcas.capture``): the one it stamps
+                    # frames with, so the clock exchange measures the offset it simulates.
+                    def host_clock_ns(cap: Any = cap, epoch_ns: int = s.epoch_ns) -> int:
+                        return int(cap.host_time_ns(time.time_ns(), epoch_ns))
+
+                    self.local_clock_ns = host_clock_ns
                 # Recorded files carry their own time base; live frames are stamped on this host.
                 self.clock = (
                     ClockSync(node.session, self.box_id, clock_ns=self.local_clock_ns).start()

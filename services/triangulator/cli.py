@@ -51,6 +51,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         default=1.0,
         help="stop waiting for a camera silent this long (default 1)",
     )
+    p.add_argument(
+        "--no-stamp-checks",
+        action="store_true",
+        help="accept capture times far from the box clock (replaying recordings with their "
+        "original stamps); rate, duplicate and out-of-order checks still apply",
+    )
     add_zenoh_arguments(p)
 
 
@@ -65,6 +71,7 @@ def config_from_args(args: argparse.Namespace) -> TriangulatorConfig:
         outlier_px=args.outlier_px,
         sigma_px=args.sigma_px,
         camera_timeout_s=args.camera_timeout_s,
+        check_stamps=not args.no_stamp_checks,
     )
 
 

@@ -29,7 +29,9 @@ from typing import Any
 import numpy as np
 
 from portcas import wire
+from portcas.admission import Admission, AdmissionConfig
 from portcas.box import Box, dump_box, load_box
+from portcas.clocksync import ClockSync
 from portcas.errors import ConfigError, WireFormatError
 from portcas.session import Node, ZenohSettings
 from portcas.triangulation import METHODS, triangulate
@@ -55,6 +57,9 @@ class TriangulatorConfig:
     outlier_px: float = 2.0
     sigma_px: float = 0.3
     camera_timeout_s: float = 1.0
+    # Hold every camera's stamps to the box clock (future / too old); off to replay recordings
+    # with their original stamps. Rate, duplicate and out-of-order checks always apply.
+    check_stamps: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -94,6 +99,7 @@ class TriangulatorNode:
         node: Node,
         publish: Callable[[str, wire.Raw], None],
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        shared_now_ns: Callable[[], int] | None = None,
     ) -> None:
         if len(box.cameras) < 2:
             raise ConfigError(
@@ -116,6 +122,15 @@ class TriangulatorNode:
         self._seq: dict[str, int] = {}
         self._seen_rx_ns: dict[str, dict[str, int]] = {c: {} for c in self.box.camera_ids}
         self._details_ns = 0
+        # None: no stamp checks against the box clock (in-process use with synthetic clocks).
+        self.shared_now_ns = shared_now_ns
+        self.admission = Admission(
+            {c.id: c.fps for c in self.cameras},
+            AdmissionConfig(max_future_ms=1e4, max_age_ms=6e4)
+            if shared_now_ns is None
+            else AdmissionConfig(),
+        )
+        self._admission_lock = threading.Lock()
         self.box_payload = wire.encode(wire.BoxConfig(self.box_id, dump_box(self.box)))
         self.node.details["method"] = config.method
         self.node.details["window_ms"] = f"{self.grouper.window_ns / 1e6:.1f}"
@@ -131,6 +146,15 @@ class TriangulatorNode:
         except WireFormatError as exc:
             self.node.reject(exc, key)
             return
+        if self.shared_now_ns is not None:
+            with self._admission_lock:
+                reason = self.admission.check_time(msg.cam, msg.t_ns, msg.seq, self.shared_now_ns())
+            if reason is not None:
+                self.node.count(f"{msg.cam}.rejected_{reason}")
+                self.node.reject(
+                    f"camera {msg.cam}: frame {msg.seq} {reason.replace('_', ' ')}", key
+                )
+                return
         uv_by_inst: dict[str, np.ndarray] = {}
         for det in msg.detections:
             if det.inst not in self._insts:
@@ -145,6 +169,14 @@ class TriangulatorNode:
         groups = self.grouper.add_frame(msg.cam, msg.t_ns, msg.t_pub_ns, uv_by_inst, now_ns)
         self._emit(groups)
         self._count_drops()
+
+    def take_token(self, cam: str) -> bool:
+        """Per-camera rate check in the subscriber callback, before anything is decoded."""
+        with self._admission_lock:
+            ok = self.admission.take_token(cam, self.clock_ns())
+        if not ok:
+            self.node.count(f"{cam}.rejected_rate")
+        return ok
 
     def _validate(self, key: str, payload: bytes) -> wire.Markers:
         msg = wire.decode_on_key(key, payload, wire.Markers, self.box_id)
@@ -258,9 +290,19 @@ def run(
         def publish(inst: str, raw: wire.Raw) -> None:
             node.put(pubs[inst], raw)
 
-        tri = TriangulatorNode(box, config, node, publish)
+        clock = ClockSync(node.session, box_id).start() if config.check_stamps else None
+        tri = TriangulatorNode(
+            box,
+            config,
+            node,
+            publish,
+            shared_now_ns=(lambda: clock.to_shared(time.time_ns())) if clock else None,
+        )
         node.queryable(wire.key_config_box(box_id), tri.reply_box)
-        inbox = node.inbox(wire.key_markers(box_id), FIFO_DEPTH)
+        # One bounded lane per camera: a flooding camera fills only its own.
+        inbox = node.fair_inbox(
+            {c.id: wire.key_markers(box_id, c.id) for c in box.cameras}, admit=tri.take_token
+        )
         log.info(
             "triangulating %s for cameras %s (method %s, window %.1f ms)",
             ", ".join(box.instrument_names),
@@ -269,5 +311,9 @@ def run(
             tri.grouper.window_ns / 1e6,
         )
         # Wakes on each sample at once; otherwise at the next flush of expired groups.
-        node.serve(inbox, tri.on_payload, lambda _t_ns: tri.flush(), FLUSH_PERIOD_S, stop)
+        try:
+            node.serve(inbox, tri.on_payload, lambda _t_ns: tri.flush(), FLUSH_PERIOD_S, stop)
+        finally:
+            if clock is not None:
+                clock.stop()
     return 0

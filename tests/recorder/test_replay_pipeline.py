@@ -244,7 +244,10 @@ def test_replay_over_zenoh_retracks_to_the_same_poses(
     with start_router() as router:
         ep = router.endpoint
         try:
-            procs.append(subprocess.Popen([*cmd, "triangulator", "--connect", ep]))
+            # Recorded stamps are not in today's box clock: replay them as they are.
+            procs.append(
+                subprocess.Popen([*cmd, "triangulator", "--no-stamp-checks", "--connect", ep])
+            )
             procs.append(
                 subprocess.Popen(
                     [*cmd, "filter", "--box", "default", "--fusion", "off", "--connect", ep]
