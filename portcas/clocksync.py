@@ -101,7 +101,14 @@ class ClockSync:
         return sample
 
     def sync_once(self, burst: int | None = None) -> ClockSample | None:
-        samples = [s for s in (self.exchange() for _ in range(burst or self.burst)) if s]
+        samples = []
+        for _ in range(burst or self.burst):
+            if self._stop.is_set():
+                break
+            sample = self.exchange()
+            if sample is None:
+                break  # nobody answers: do not spend the whole burst waiting
+            samples.append(sample)
         with self._lock:
             best = self.estimator.add_burst(samples) if samples else None
             if best is None:
