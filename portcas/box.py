@@ -6,8 +6,13 @@ the fix, e.g. ``box.toml: cameras[2].intrinsics.fov_deg = 0; expected 1-179 degr
 
 Schema (units in the names)::
 
-    [box]        id, name, sync_capture
+    [box]        id, name, sync_capture (true: every virtual camera ticks on one shared frame
+                 clock, the ideal scenario; real phones are free-running: false)
     [[cameras]]  id, fps
+      [cameras.capture]     phase_ms, exposure_ms, readout_ms (rolling shutter, top row to
+                            bottom), clock_offset_ms, clock_drift_ppm, jpeg_quality (0 = none),
+                            exposure_drift, white_balance_drift, flashlight, flashlight_offset_mm,
+                            flashlight_power; all optional (see ``portcas.capture``)
       [cameras.intrinsics]  model = "pinhole": width_px, height_px, and fov_deg or
                                    fx_px, fy_px, cx_px, cy_px, dist = [k1, k2, p1, p2, k3]
                             model = "ocamcalib": file = "calib_results.txt" (relative to the
@@ -38,6 +43,7 @@ import numpy as np
 import tomli_w
 import tomllib
 
+from portcas.capture import CaptureSettings
 from portcas.camera import (
     Camera,
     CameraModel,
@@ -57,6 +63,7 @@ __all__ = [
     "Workspace",
     "box_to_dict",
     "default_box_path",
+    "ideal_box_path",
     "dump_box",
     "load_box",
     "loads_box",
@@ -179,6 +186,71 @@ class Box:
 
 def default_box_path() -> Path:
     return Path(str(resources.files("portcas") / "data" / "default_box.toml"))
+
+
+def ideal_box_path() -> Path:
+    """The ``ideal`` scenario: the default box with synchronised, instantaneous, perfect cameras."""
+    return Path(str(resources.files("portcas") / "data" / "ideal_box.toml"))
+
+
+_CAPTURE_FIELDS = {
+    "phase_ms",
+    "exposure_ms",
+    "readout_ms",
+    "clock_offset_ms",
+    "clock_drift_ppm",
+    "jpeg_quality",
+    "exposure_drift",
+    "white_balance_drift",
+    "flashlight",
+    "flashlight_offset_mm",
+    "flashlight_power",
+}
+
+
+def _parse_capture(f: _Fields | None, fps: float) -> CaptureSettings:
+    if f is None:
+        return CaptureSettings()
+    f.unknown(_CAPTURE_FIELDS)
+    period_ms = 1e3 / fps
+    exposure = f.number("exposure_ms", 0.0, 1000.0, default=0.0)
+    if exposure > period_ms:
+        raise f.fail("exposure_ms", exposure, f"at most one frame period ({period_ms:.2f} ms)")
+    readout = f.number("readout_ms", 0.0, 1000.0, default=0.0)
+    if readout > period_ms:
+        raise f.fail(
+            "readout_ms", readout, f"at most one frame period ({period_ms:.2f} ms at {fps:g} fps)"
+        )
+    off = f.vector("flashlight_offset_mm", 3, -500.0, 500.0, default=(15.0, 0.0, 0.0))
+    return CaptureSettings(
+        phase_ms=f.number("phase_ms", -1e4, 1e4, default=0.0),
+        exposure_ms=exposure,
+        readout_ms=readout,
+        clock_offset_ms=f.number("clock_offset_ms", -1e7, 1e7, default=0.0),
+        clock_drift_ppm=f.number("clock_drift_ppm", -1e4, 1e4, default=0.0),
+        jpeg_quality=f.integer("jpeg_quality", 0, 100, default=0),
+        exposure_drift=f.number("exposure_drift", 0.0, 0.9, default=0.0),
+        white_balance_drift=f.number("white_balance_drift", 0.0, 0.9, default=0.0),
+        flashlight=f.boolean("flashlight", False),
+        flashlight_offset_mm=(float(off[0]), float(off[1]), float(off[2])),
+        flashlight_power=f.number("flashlight_power", 0.0, 100.0, default=1.0),
+    )
+
+
+def capture_to_dict(c: CaptureSettings) -> dict[str, Any]:
+    return {
+        "phase_ms": c.phase_ms,
+        "exposure_ms": c.exposure_ms,
+        "readout_ms": c.readout_ms,
+        "clock_offset_ms": c.clock_offset_ms,
+        "clock_drift_ppm": c.clock_drift_ppm,
+        "jpeg_quality": c.jpeg_quality,
+        "exposure_drift": c.exposure_drift,
+        "white_balance_drift": c.white_balance_drift,
+        "flashlight": c.flashlight,
+        "flashlight_offset_mm": list(c.flashlight_offset_mm),
+        "flashlight_power": c.flashlight_power,
+    }
 
 
 class _Fields:
@@ -415,19 +487,21 @@ def parse_box(
     cameras: list[Camera] = []
     for i, raw in enumerate(cams_raw):
         cf = _Fields(raw, f"cameras[{i}]", source)
-        cf.unknown({"id", "fps", "intrinsics", "pose"})
+        cf.unknown({"id", "fps", "intrinsics", "pose", "capture"})
         cam_id = cf.text("id", pattern=_ID_RE)
         if any(c.id == cam_id for c in cameras):
             raise cf.fail("id", cam_id, "a camera id used once only")
         intr = cf.sub("intrinsics")
         pose = cf.sub("pose")
         assert intr is not None and pose is not None
+        fps = cf.number("fps", 1.0, 1000.0, default=30.0)
         cameras.append(
             Camera(
                 cam_id,
                 _parse_intrinsics(intr, base_dir),
                 _parse_pose(pose),
-                cf.number("fps", 1.0, 1000.0, default=30.0),
+                fps,
+                capture=_parse_capture(cf.sub("capture", optional=True), fps),
             )
         )
     if len(cameras) < 2:
@@ -521,6 +595,7 @@ def box_to_dict(box: Box) -> dict[str, Any]:
             {
                 "id": c.id,
                 "fps": c.fps,
+                "capture": capture_to_dict(c.capture),
                 "intrinsics": c.model.to_dict(),
                 "pose": {
                     "position_mm": [float(x) for x in c.pose.position_mm],

@@ -29,6 +29,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from portcas.capture import CaptureSettings
 from portcas.errors import ConfigError
 
 FloatArray = NDArray[np.float64]
@@ -439,13 +440,14 @@ class CameraPose:
 
 @dataclass(frozen=True)
 class Camera:
-    """One camera of a box: id, intrinsic model, pose and frame rate."""
+    """One camera of a box: id, intrinsic model, pose, frame rate and how it captures."""
 
     id: str
     model: CameraModel
     pose: CameraPose
     fps: float = 30.0
     extra: dict[str, object] = field(default_factory=dict, compare=False)
+    capture: CaptureSettings = field(default_factory=CaptureSettings)
 
     @property
     def width_px(self) -> int:

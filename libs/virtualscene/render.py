@@ -152,7 +152,7 @@ class VirtualCamera:
         h, w = self.height_px, self.width_px
         uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         uv = np.stack([uu.ravel(), vv.ravel()], axis=1)
-        rays = camera.model.pixel_to_ray(uv)
+        rays = self._pixel_rays(uv)
         self._rays_cam: F32 = rays.reshape(h, w, 3).astype(np.float32)
         self._bg_clean: U8Image = self._background(rays @ R.T, rng)
         if self.blur_px > 0:
@@ -174,6 +174,10 @@ class VirtualCamera:
         if self.blur_px > 0:
             k = 2 * math.ceil(3.0 * self.blur_px) + 1
             self._blur_ksize: tuple[int, int] = (k, k)
+
+    def _pixel_rays(self, uv_px: FloatArray) -> FloatArray:
+        """(N, 3) unit rays of pixel centres, through the tracker's camera model."""
+        return self.camera.model.pixel_to_ray(uv_px)
 
     # ------------------------------------------------------------ background
 
@@ -200,16 +204,21 @@ class VirtualCamera:
         u_mm = np.where(surface == 0, p[:, 0], np.where(surface == 1, p[:, 1], p[:, 0]))
         v_mm = np.where(surface == 0, p[:, 1], p[:, 2])
         grain = _plywood(u_mm, v_mm, rng)
-        # Walls get less light than the board; a soft falloff towards the corners.
-        shade = np.where(surface == 0, 1.0, 0.78) * (
-            1.0 - 0.12 * (np.hypot(p[:, 0], p[:, 1]) / half)
-        )
+        shade = self._surface_light(p, surface, half)
         rgb = np.asarray(PLYWOOD_RGB) * (grain * shade)[:, None] * self.exposure
         bgr = rgb[:, ::-1].reshape(self.height_px, self.width_px, 3)
         img: U8Image = np.clip(bgr + 0.5, 0, 255).astype(np.uint8)
         if self.distractor is not None:
             self._draw_distractor(img, self.distractor)
         return img
+
+    def _surface_light(self, p_box_mm: FloatArray, surface: NDArray[np.int8], half_mm: float) -> FloatArray:
+        """Brightness factor of the board (surface 0) and walls (1: x walls, 2: y walls) at ``p``."""
+        # Walls get less light than the board; a soft falloff towards the corners.
+        out: FloatArray = np.where(surface == 0, 1.0, 0.78) * (
+            1.0 - 0.12 * (np.hypot(p_box_mm[:, 0], p_box_mm[:, 1]) / half_mm)
+        )
+        return out
 
     def _draw_distractor(self, img: U8Image, dis: Distractor) -> None:
         bgr = tuple(float(min(255.0, c * self.exposure)) for c in dis.rgb[::-1])

@@ -367,7 +367,7 @@ def calibrate_extrinsics(
     for i, cam in enumerate(cams):
         R_new = poses[i].R_box_from_cam
         r0 = _residual_px(cam, cam.pose, pts[seen[i]], uv[i, seen[i]])
-        new_cam = Camera(cam.id, models[i], poses[i], cam.fps, dict(cam.extra))
+        new_cam = Camera(cam.id, models[i], poses[i], cam.fps, dict(cam.extra), cam.capture)
         r = _residual_px(new_cam, poses[i], pts[seen[i]], uv[i, seen[i]])
         inlier = r < outlier_px
         rms = float(np.sqrt(np.mean(r[inlier] ** 2))) if np.any(inlier) else math.inf
@@ -401,7 +401,7 @@ def calibrate_extrinsics(
             )
     calibrated = nominal.with_cameras(
         [
-            Camera(c.id, m, p, c.fps, dict(c.extra))
+            Camera(c.id, m, p, c.fps, dict(c.extra), c.capture)
             for c, m, p in zip(cams, models, poses, strict=True)
         ]
     )

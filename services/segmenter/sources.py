@@ -37,6 +37,7 @@ __all__ = [
     "LiveSource",
     "VirtualOptions",
     "VirtualSource",
+    "is_ideal",
     "open_source",
 ]
 
@@ -213,6 +214,7 @@ class VirtualOptions:
     """Rendering options of the virtual camera (see ``libs.virtualscene.render``).
 
     ``distractor`` is ``""`` or ``INST[:disc|stripe]``: a static blob of that instrument's colour.
+    ``supersample`` is the phone renderer's samples per pixel along each axis.
     """
 
     noise_dn: float = 2.0
@@ -220,15 +222,26 @@ class VirtualOptions:
     exposure: float = 1.0
     distractor: str = ""
     seed: int | None = None
+    supersample: int = 3
+
+
+def is_ideal(box: Box) -> bool:
+    """The ``ideal`` scenario: synchronised capture and ideal cameras (``CaptureSettings.ideal``)."""
+    return box.sync_capture and all(c.capture.ideal for c in box.cameras)
 
 
 class VirtualSource(FrameSource):
     """The virtual box camera ``camera_id``, rendering the trajectory in real time.
 
-    Frames come at the camera's fps. With ``box.sync_capture`` every virtual camera captures on a
-    common frame clock, ``t_ns = floor(now / period) * period``, so all cameras see one instant;
-    otherwise each free-runs from its own start. Tips are ``trajectory.tips_at((t_ns - epoch_ns)
-    / 1e9)``. ``realtime=False`` renders back-to-back frames without waiting (tests, benchmarks).
+    Ideal scenario (``box.sync_capture`` and ideal cameras): every virtual camera captures on a
+    common frame clock, ``t_ns = floor(now / period) * period``, instantaneous frames rendered by
+    ``VirtualCamera``. Otherwise the camera is a free-running phone (``RealisticCamera``): frame
+    ``k`` is captured (middle row, mid-exposure) at true time ``epoch + phase_ms + k / fps``, is
+    delivered once its last row is exposed, and carries the camera host's stamp of that time
+    (``clock_offset_ms``, ``clock_drift_ppm``; see ``portcas.capture``). Tips are
+    ``trajectory.tips_at((t_true_ns - epoch_ns) / 1e9)`` at each sample's own instant.
+    ``realtime=False`` renders back-to-back frames without waiting (tests, benchmarks), starting
+    at frame 0 after ``epoch_ns``.
     """
 
     def __init__(
@@ -240,6 +253,7 @@ class VirtualSource(FrameSource):
         realtime: bool = True,
         options: VirtualOptions | None = None,
     ) -> None:
+        from libs.virtualscene.realistic import RealisticCamera
         from libs.virtualscene.render import VirtualCamera, parse_distractor
         from libs.virtualscene.trajectory import parse_trajectory
 
@@ -254,6 +268,7 @@ class VirtualSource(FrameSource):
         self.epoch_ns = int(epoch_ns)
         self.realtime = realtime
         self.period_ns = round(1e9 / self.camera.fps)
+        self.ideal = is_ideal(box)
         cam_seed = opts.seed if opts.seed is not None else sum(map(ord, camera_id))
         try:
             distractor = (
@@ -261,20 +276,41 @@ class VirtualSource(FrameSource):
             )
         except ConfigError as exc:
             raise SourceError(f"source 'virtual': distractor {opts.distractor!r}: {exc}") from None
-        self.renderer = VirtualCamera(
-            self.camera,
-            box,
-            seed=cam_seed,
-            noise_dn=opts.noise_dn,
-            blur_px=opts.blur_px,
-            exposure=opts.exposure,
-            distractor=distractor,
-        )
+        self.phone: RealisticCamera | None = None
+        if self.ideal:
+            self.renderer = VirtualCamera(
+                self.camera,
+                box,
+                seed=cam_seed,
+                noise_dn=opts.noise_dn,
+                blur_px=opts.blur_px,
+                exposure=opts.exposure,
+                distractor=distractor,
+            )
+        else:
+            self.phone = RealisticCamera(
+                self.camera,
+                box,
+                seed=cam_seed,
+                noise_dn=opts.noise_dn,
+                blur_px=opts.blur_px,
+                exposure=opts.exposure,
+                distractor=distractor,
+                supersample=opts.supersample,
+            )
+            self.renderer = self.phone
+        kind = "ideal" if self.ideal else "phone"
         self.description = (
-            f"virtual camera {camera_id} ({trajectory_spec}, {self.camera.fps:g} fps)"
+            f"virtual camera {camera_id} ({kind}, {trajectory_spec}, {self.camera.fps:g} fps)"
         )
 
+    def _tips_at(self, t_s: float) -> dict[str, np.ndarray]:
+        return self.trajectory.tips_at(t_s)
+
     def __iter__(self) -> Iterator[tuple[U8Image, int]]:
+        if self.phone is not None:
+            yield from self._free_running(self.phone)
+            return
         period = self.period_ns
         now = time.time_ns()
         next_ns = (now // period + 1) * period if self.box.sync_capture else now
@@ -290,6 +326,33 @@ class VirtualSource(FrameSource):
             tips = self.trajectory.tips_at((t_ns - self.epoch_ns) / 1e9)
             yield self.renderer.render(tips), t_ns
             next_ns += period
+
+    def _free_running(self, phone: object) -> Iterator[tuple[U8Image, int]]:
+        from libs.virtualscene.realistic import RealisticCamera
+
+        assert isinstance(phone, RealisticCamera)
+        cam = self.camera
+        cap = cam.capture
+        # A frame is delivered once its bottom row has been exposed.
+        done_ns = round((cap.exposure_ms + cap.readout_ms) / 2.0 * 1e6)
+        first = 0
+        if self.realtime:
+            since = time.time_ns() - self.epoch_ns - cap.phase_ms * 1e6
+            first = max(0, int(since * cam.fps / 1e9) + 1)
+        k = first
+        while True:
+            t_true = int(cap.frame_time_ns(k, cam.fps, self.epoch_ns))
+            if self.realtime:
+                wait_s = (t_true + done_ns - time.time_ns()) / 1e9
+                if wait_s > 0:
+                    time.sleep(wait_s)
+                elif -wait_s * 1e9 > self.period_ns:  # fell behind: skip to the newest frame
+                    since = time.time_ns() - done_ns - self.epoch_ns - cap.phase_ms * 1e6
+                    k = max(k + 1, int(since * cam.fps / 1e9))
+                    continue
+            frame = phone.render_at(self._tips_at, (t_true - self.epoch_ns) / 1e9)
+            yield frame, int(cap.host_time_ns(t_true, self.epoch_ns))
+            k += 1
 
 
 _V4L2_RE = re.compile(r"^(?:v4l2:)?(\d+)$|^(?:v4l2:)?/dev/video(\d+)$")

@@ -1,0 +1,477 @@
+"""A phone camera of the virtual box: what the tracker really gets from a free-running phone.
+
+``RealisticCamera.render(tips_at, t_s)`` renders the frame whose middle row was exposed (mid-
+exposure) at trajectory time ``t_s``, with everything ``CaptureSettings`` describes:
+
+- **Motion blur and rolling shutter.** Each sample of the image is taken at its own instant: its
+  row's time (``readout_ms``, top row to bottom, the middle row at ``t_s``) plus a stratified
+  offset within the exposure (``exposure_ms``). The moving markers and shafts are ray-traced at
+  that instant, so a frame integrates the moving scene over the exposure and a tall marker is
+  skewed by the readout.
+- **An independent lens path.** The tracker maps pixels to rays by inverting the lens distortion
+  (Newton). Here nothing is inverted: samples are laid on a fine grid in the ideal pinhole image
+  plane (their rays are exact), pushed forward through the distortion polynomial (our own forward
+  formula; other models use ``project``) to where they land on the sensor, and averaged into
+  the pixels they land in (``supersample`` x ``supersample`` samples per pixel). So a rendered
+  centroid carries the supersampling, forward-warp and coverage of a real sensor, not the
+  triangulator's model of it.
+- **Lighting.** The box's light from above plus each phone's flashlight (a point light with a
+  spot fall-off beside each lens, ``flashlight_offset_mm``), with inverse-square fall-off and a
+  weak specular sheen: markers show highlights (off-centre for the other phones' torches).
+- **Auto-exposure and white-balance drift** (slow per-channel gain changes), sensor noise, optical
+  blur, then **JPEG** at ``jpeg_quality``.
+
+The background (board, walls, torch pools) is rendered once per camera through OpenCV's
+``undistortPoints`` (its geometry does not affect any centroid). Timing and clocks (free-running
+``fps``/``phase_ms``, host ``clock_offset_ms``/``clock_drift_ppm``) are the caller's business:
+``services/segmenter/sources.py`` and ``frame_plan`` below.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from portcas.box import Box
+from portcas.camera import Camera, FloatArray, PinholeModel
+from portcas.errors import ConfigError
+from libs.virtualscene.render import (
+    SHAFT_BGR,
+    Distractor,
+    U8Image,
+    VirtualCamera,
+)
+
+__all__ = ["Light", "RealisticCamera", "box_lights"]
+
+TipsAt = Callable[[float], Mapping[str, FloatArray]]
+
+# Lighting (relative radiance; 1.0 = the marker's nominal colour).
+AMBIENT = 0.34  # light the torches throw back off the plywood walls
+ROOM_LIGHT = 0.3  # the directional light from above (``light_dir_box``)
+FLASH_REF_MM = 150.0  # a torch at this distance gives ``FLASH_GAIN`` x power
+FLASH_GAIN = 0.33
+FLASH_DIFFUSE = 0.5  # on a marker (its paint is brighter than plywood)
+FLASH_SPOT_POWER = 2.0  # cos^n fall-off around the phone's axis
+SPECULAR = 0.32  # matte paint: a weak, broad sheen
+SHININESS = 18.0
+TIME_BIN_S = 0.2e-3  # motion is evaluated on this grid (0.03 mm at 150 mm/s)
+DRIFT_PERIODS_S = (7.3, 11.9, 5.1)  # exposure, red/blue balance, ... (incommensurate)
+
+
+@dataclass(frozen=True)
+class Light:
+    """A phone flashlight in the box frame: position, the direction it points, power."""
+
+    pos_box_mm: FloatArray
+    axis_box: FloatArray
+    power: float
+
+
+def box_lights(box: Box) -> list[Light]:
+    """Every camera's flashlight that is on (``capture.flashlight``)."""
+    out = []
+    for cam in box.cameras:
+        cap = cam.capture
+        if not cap.flashlight or cap.flashlight_power <= 0:
+            continue
+        pos = cam.pose.box_from_cam(np.asarray(cap.flashlight_offset_mm).reshape(1, 3))[0]
+        out.append(Light(pos, cam.pose.R_box_from_cam[:, 2].copy(), cap.flashlight_power))
+    return out
+
+
+def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Union overlapping rectangles until none overlap."""
+    out = list(boxes)
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return out
+
+
+class RealisticCamera(VirtualCamera):
+    """A free-running phone camera (see the module docstring). ``render(tips_at, t_s)``."""
+
+    def __init__(
+        self,
+        camera: Camera,
+        box: Box,
+        seed: int = 0,
+        noise_dn: float = 2.0,
+        blur_px: float = 0.6,
+        distractor: Distractor | None = None,
+        exposure: float = 1.0,
+        supersample: int = 3,
+        noise_frames: int = 6,
+        shaft_diameter_mm: float = 5.0,
+        light_dir_box: tuple[float, float, float] = (0.3, -0.4, 1.0),
+    ) -> None:
+        if not 1 <= supersample <= 8:
+            raise ConfigError(f"RealisticCamera: supersample = {supersample}; expected 1-8")
+        self.capture = camera.capture
+        self.supersample = int(supersample)
+        self.lights = box_lights(box)
+        R = camera.pose.R_box_from_cam
+        # Lights in this camera's frame, for the per-sample shading of markers.
+        self._lights_cam = [
+            (camera.pose.cam_from_box(li.pos_box_mm.reshape(1, 3))[0], li.axis_box @ R, li.power)
+            for li in self.lights
+        ]
+        super().__init__(
+            camera,
+            box,
+            seed=seed,
+            noise_dn=noise_dn,
+            blur_px=blur_px,
+            distractor=distractor,
+            exposure=exposure,
+            noise_frames=noise_frames,
+            shaft_diameter_mm=shaft_diameter_mm,
+            light_dir_box=light_dir_box,
+        )
+        rng = np.random.default_rng(seed + 7919)
+        self._drift_phase = rng.uniform(0.0, 2.0 * math.pi, size=3)
+        s = self.supersample
+        self._strata = rng.permutation(s * s)
+        self._model = camera.model
+        self._pinhole = isinstance(camera.model, PinholeModel)
+
+    # ------------------------------------------------------------ static parts
+
+    def _pixel_rays(self, uv_px: FloatArray) -> FloatArray:
+        """Background rays through OpenCV's own undistortion (pinhole), else the model."""
+        model = self.camera.model
+        if not isinstance(model, PinholeModel):
+            return model.pixel_to_ray(uv_px)
+        xy = cv2.undistortPoints(
+            np.ascontiguousarray(uv_px, dtype=np.float64).reshape(-1, 1, 2),
+            model.K,
+            np.asarray(model.dist, dtype=np.float64),
+            R=np.eye(3),
+            P=np.eye(3),
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12),
+        ).reshape(-1, 2)
+        rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        out: FloatArray = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        return out
+
+    def _surface_light(
+        self, p_box_mm: FloatArray, surface: NDArray[np.int8], half_mm: float
+    ) -> FloatArray:
+        base = super()._surface_light(p_box_mm, surface, half_mm)
+        normals = np.zeros_like(p_box_mm)
+        normals[surface == 0] = (0.0, 0.0, 1.0)
+        # Walls face the box centre.
+        wx = surface == 1
+        wy = surface == 2
+        normals[wx, 0] = -np.sign(p_box_mm[wx, 0])
+        normals[wy, 1] = -np.sign(p_box_mm[wy, 1])
+        flash = np.zeros(len(p_box_mm))
+        for li in self.lights:
+            to_l = li.pos_box_mm - p_box_mm
+            dist = np.linalg.norm(to_l, axis=1)
+            l_hat = to_l / dist[:, None]
+            lam = np.clip(np.einsum("ij,ij->i", normals, l_hat), 0.0, 1.0)
+            spot = np.clip(-l_hat @ li.axis_box, 0.0, 1.0) ** FLASH_SPOT_POWER
+            flash += li.power * FLASH_GAIN * lam * spot * (FLASH_REF_MM / dist) ** 2
+        out: FloatArray = 0.75 * base + flash
+        return out
+
+    # ------------------------------------------------------------ per frame
+
+    def gains(self, t_s: float) -> FloatArray:
+        """BGR gains of auto-exposure and white-balance drift at time ``t_s``."""
+        cap = self.capture
+        ph = self._drift_phase
+        g = 1.0 + cap.exposure_drift * math.sin(2 * math.pi * t_s / DRIFT_PERIODS_S[0] + ph[0])
+        wb = cap.white_balance_drift * math.sin(2 * math.pi * t_s / DRIFT_PERIODS_S[1] + ph[1])
+        return np.array([g * (1.0 - wb), g, g * (1.0 + wb)])
+
+    def _row_span_s(self, v0: float, v1: float, t_s: float) -> tuple[float, float]:
+        """Earliest and latest exposure instant of rows ``v0..v1`` of the frame at ``t_s``."""
+        cap = self.capture
+        h = self.height_px
+        ro = cap.readout_ms * 1e-3
+        ex = cap.exposure_ms * 1e-3
+        a = t_s + (v0 / (h - 1) - 0.5) * ro - ex / 2.0
+        b = t_s + (v1 / (h - 1) - 0.5) * ro + ex / 2.0
+        return a, b
+
+    def _marker_boxes(self, tips_at: TipsAt, t_s: float) -> list[tuple[int, int, int, int]]:
+        a, b = self._row_span_s(0.0, self.height_px - 1.0, t_s)
+        boxes: list[tuple[int, int, int, int]] = []
+        for inst in self.box.instruments:
+            x0 = y0 = math.inf
+            x1 = y1 = -math.inf
+            for t in np.linspace(a, b, 5):
+                tip = tips_at(float(t)).get(inst.name)
+                if tip is None or not np.all(np.isfinite(tip)):
+                    continue
+                sp = self._sphere(np.asarray(tip), inst.marker_diameter_mm / 2.0, inst.marker_rgb)
+                if sp is None or sp.bbox is None:
+                    continue
+                x0, y0 = min(x0, sp.bbox[0]), min(y0, sp.bbox[1])
+                x1, y1 = max(x1, sp.bbox[2]), max(y1, sp.bbox[3])
+            if x1 > x0:
+                boxes.append((int(x0), int(y0), int(x1), int(y1)))
+        return _merge_boxes(boxes)
+
+    def _forward(self, xy: FloatArray) -> FloatArray:
+        """Ideal image-plane points ``(M, 2)`` (x/z, y/z) -> sensor pixels ``(M, 2)``."""
+        m = self._model
+        if not isinstance(m, PinholeModel):
+            return m.project(np.concatenate([xy, np.ones((len(xy), 1))], axis=1))
+        d = tuple(m.dist) + (0.0,) * (8 - len(m.dist))
+        k1, k2, p1, p2, k3, k4, k5, k6 = d[:8]
+        x, y = xy[:, 0], xy[:, 1]
+        x2, y2, xy2 = x * x, y * y, 2.0 * x * y
+        r2 = x2 + y2
+        num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        g = num / den
+        u = m.fx_px * (x * g + p1 * xy2 + p2 * (r2 + 2.0 * x2)) + m.cx_px
+        v = m.fy_px * (y * g + p1 * (r2 + 2.0 * y2) + p2 * xy2) + m.cy_px
+        return np.stack([u, v], axis=1)
+
+    def _plane_region(self, bbox: tuple[int, int, int, int]) -> tuple[float, float, float, float]:
+        """Ideal image-plane rectangle that covers pixel box ``bbox`` (with a margin)."""
+        x0, y0, x1, y1 = bbox
+        us = np.arange(x0 - 1.0, x1 + 1.0, 3.0)
+        vs = np.arange(y0 - 1.0, y1 + 1.0, 3.0)
+        border = np.concatenate(
+            [
+                np.stack([us, np.full_like(us, y0 - 1.0)], 1),
+                np.stack([us, np.full_like(us, y1 + 0.0)], 1),
+                np.stack([np.full_like(vs, x0 - 1.0), vs], 1),
+                np.stack([np.full_like(vs, x1 + 0.0), vs], 1),
+            ]
+        )
+        rays = self._pixel_rays(border)
+        xy = rays[:, :2] / rays[:, 2:3]
+        pad = 2.0 / float(getattr(self._model, "fx_px", 500.0))
+        return (
+            float(xy[:, 0].min()) - pad,
+            float(xy[:, 1].min()) - pad,
+            float(xy[:, 0].max()) + pad,
+            float(xy[:, 1].max()) + pad,
+        )
+
+    def _shade(
+        self,
+        d: tuple[FloatArray, FloatArray, FloatArray],
+        t: FloatArray,
+        c: tuple[FloatArray, FloatArray, FloatArray],
+        r_mm: float,
+        albedo: FloatArray,
+    ) -> FloatArray:
+        """Colour (M, 3) of sphere points hit along rays ``d`` at ``t`` (centres ``c``).
+
+        Component arrays (x, y, z) throughout: numpy reduces (M, 3) rows slowly.
+        """
+        px, py, pz = d[0] * t, d[1] * t, d[2] * t
+        nx, ny, nz = (px - c[0]) / r_mm, (py - c[1]) / r_mm, (pz - c[2]) / r_mm
+        room = self._light_cam
+        lam_room = np.clip(nx * room[0] + ny * room[1] + nz * room[2], 0.0, 1.0)
+        diffuse = AMBIENT + ROOM_LIGHT * lam_room
+        spec = np.zeros(len(t))
+        for pos, axis, power in self._lights_cam:
+            lx, ly, lz = pos[0] - px, pos[1] - py, pos[2] - pz
+            dist = np.sqrt(lx * lx + ly * ly + lz * lz)
+            lx, ly, lz = lx / dist, ly / dist, lz / dist
+            spot = np.clip(-(lx * axis[0] + ly * axis[1] + lz * axis[2]), 0.0, 1.0)
+            fall = power * (FLASH_REF_MM / dist) ** 2 * spot**FLASH_SPOT_POWER
+            lam = np.clip(nx * lx + ny * ly + nz * lz, 0.0, 1.0)
+            diffuse += FLASH_DIFFUSE * fall * lam
+            hx, hy, hz = lx - d[0], ly - d[1], lz - d[2]
+            hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+            nh = np.clip((nx * hx + ny * hy + nz * hz) / hn, 0.0, 1.0)
+            spec += fall * nh**SHININESS
+        out: FloatArray = diffuse[:, None] * albedo[None, :] + (SPECULAR * 255.0) * spec[:, None]
+        return out
+
+    def _patch_samples(  # noqa: C901
+        self,
+        frame: U8Image,
+        bbox: tuple[int, int, int, int],
+        tips_at: TipsAt,
+        t_s: float,
+        noisy: U8Image,
+    ) -> None:
+        x0, y0, x1, y1 = bbox
+        s = self.supersample
+        fx = float(getattr(self._model, "fx_px", 500.0))
+        fy = float(getattr(self._model, "fy_px", fx))
+        ax0, ay0, ax1, ay1 = self._plane_region(bbox)
+        xs = np.arange(ax0, ax1, 1.0 / (s * fx))
+        ys = np.arange(ay0, ay1, 1.0 / (s * fy))
+        gx, gy = np.meshgrid(xs, ys)
+        ix, iy = np.meshgrid(np.arange(len(xs)), np.arange(len(ys)))
+        xy = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        uv = self._forward(xy)
+        pu = np.floor(uv[:, 0] + 0.5)
+        pv = np.floor(uv[:, 1] + 0.5)
+        keep = (pu >= x0) & (pu < x1) & (pv >= y0) & (pv < y1)
+        gxk, gyk, v_s = xy[keep, 0], xy[keep, 1], uv[keep, 1]
+        pu_i, pv_i = pu[keep].astype(np.int64), pv[keep].astype(np.int64)
+        stratum = self._strata[((ix.ravel() % s) + s * (iy.ravel() % s))[keep]]
+        inv = 1.0 / np.sqrt(gxk * gxk + gyk * gyk + 1.0)
+        d = (gxk * inv, gyk * inv, inv)
+        m = len(inv)
+        # Each sample's instant: its row's time under the rolling shutter, plus its stratum's
+        # offset within the exposure (stratified, so S*S samples of a pixel span the exposure).
+        cap = self.capture
+        t_row = t_s + (v_s / (self.height_px - 1) - 0.5) * cap.readout_ms * 1e-3
+        t_smp = t_row + ((stratum + 0.5) / (s * s) - 0.5) * cap.exposure_ms * 1e-3
+        t_lo = float(t_smp.min())
+        bins = np.round((t_smp - t_lo) / TIME_BIN_S).astype(np.int64)
+        n_bins = int(bins.max()) + 1
+        bin_t = t_lo + np.arange(n_bins) * TIME_BIN_S
+        used_bins = np.unique(bins)
+        tips_bins = {int(k): tips_at(float(bin_t[k])) for k in used_bins}
+
+        colour = self._bg_clean[pv_i, pu_i].astype(np.float64)
+        zbuf = np.full(m, np.inf)
+        pose = self.camera.pose
+        for inst in self.box.instruments:
+            centres = np.zeros((n_bins, 3))
+            ok_bins = np.zeros(n_bins, dtype=bool)
+            for k, tips in tips_bins.items():
+                tip = tips.get(inst.name)
+                if tip is not None and np.all(np.isfinite(tip)):
+                    centres[k] = tip
+                    ok_bins[k] = True
+            if not ok_bins.any():
+                continue
+            c_cam = pose.cam_from_box(centres)
+            valid = ok_bins[bins]
+            c = (c_cam[bins, 0], c_cam[bins, 1], c_cam[bins, 2])
+            r = inst.marker_diameter_mm / 2.0
+            # Shaft first (it may be in front of the marker: depth test below).
+            port = pose.cam_from_box(inst.port_mm.reshape(1, 3))[0]
+            self._trace_moving_shaft(d, c, valid, port, r, colour, zbuf)
+            b = d[0] * c[0] + d[1] * c[1] + d[2] * c[2]
+            c2 = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+            perp2 = c2 - b * b
+            hit = valid & (perp2 < r * r) & (b > 0)
+            t_hit = b - np.sqrt(np.maximum(r * r - perp2, 0.0))
+            front = np.flatnonzero(hit & (t_hit < zbuf))
+            if len(front):
+                albedo = np.asarray(inst.marker_rgb[::-1], dtype=np.float64) * self.exposure
+                colour[front] = self._shade(
+                    (d[0][front], d[1][front], d[2][front]),
+                    t_hit[front],
+                    (c[0][front], c[1][front], c[2][front]),
+                    r,
+                    albedo,
+                )
+                zbuf[front] = t_hit[front]
+        # Average the samples into the pixels they landed in.
+        w, h = x1 - x0, y1 - y0
+        idx = (pv_i - y0) * w + (pu_i - x0)
+        count = np.bincount(idx, minlength=w * h).astype(np.float64)
+        img = np.empty((h * w, 3), dtype=np.float64)
+        for ch in range(3):
+            img[:, ch] = np.bincount(idx, weights=colour[:, ch], minlength=w * h)
+        empty = count == 0
+        img[~empty] /= count[~empty, None]
+        img[empty] = self._bg_clean[y0:y1, x0:x1].reshape(-1, 3)[empty]
+        patch = np.clip(img, 0.0, 255.0).reshape(h, w, 3).astype(np.float32)
+        if self.blur_px > 0:
+            patch = cv2.GaussianBlur(
+                patch, self._blur_ksize, self.blur_px, borderType=cv2.BORDER_REPLICATE
+            )
+        noise = noisy[y0:y1, x0:x1].astype(np.float32) - self._bg_blur[y0:y1, x0:x1]
+        frame[y0:y1, x0:x1] = np.clip(patch + noise + 0.5, 0, 255).astype(np.uint8)
+
+    def _trace_moving_shaft(
+        self,
+        d: tuple[FloatArray, FloatArray, FloatArray],
+        tip_c: tuple[FloatArray, FloatArray, FloatArray],
+        valid: NDArray[np.bool_],
+        port_cam: FloatArray,
+        marker_r_mm: float,
+        colour: FloatArray,
+        zbuf: FloatArray,
+    ) -> None:
+        """Ray-trace the shaft from ``port_cam`` to just behind each sample's tip ``tip_c``."""
+        a0, a1, a2 = float(port_cam[0]), float(port_cam[1]), float(port_cam[2])
+        ux, uy, uz = tip_c[0] - a0, tip_c[1] - a1, tip_c[2] - a2
+        length_full = np.maximum(np.sqrt(ux * ux + uy * uy + uz * uz), 1e-9)
+        ux, uy, uz = ux / length_full, uy / length_full, uz / length_full
+        length = length_full - marker_r_mm
+        du = d[0] * ux + d[1] * uy + d[2] * uz
+        px, py, pz = d[0] - du * ux, d[1] - du * uy, d[2] - du * uz  # ray part across the axis
+        au = a0 * ux + a1 * uy + a2 * uz
+        wx, wy, wz = -a0 + au * ux, -a1 + au * uy, -a2 + au * uz  # (0 - a) across the axis
+        qa = np.maximum(px * px + py * py + pz * pz, 1e-12)
+        qb = px * wx + py * wy + pz * wz
+        qc = wx * wx + wy * wy + wz * wz
+        disc = qb * qb - qa * (qc - self.shaft_r_mm**2)
+        t = (-qb - np.sqrt(np.maximum(disc, 0.0))) / qa
+        s_axis = t * du - au
+        hit = valid & (disc > 0) & (t > 0) & (s_axis >= 0) & (s_axis <= length) & (t < zbuf)
+        idx = np.flatnonzero(hit)
+        if not len(idx):
+            return
+        th = t[idx]
+        dh = np.stack([d[0][idx], d[1][idx], d[2][idx]], axis=1)
+        uh = np.stack([ux[idx], uy[idx], uz[idx]], axis=1)
+        p = dh * th[:, None]
+        nrm = (p - port_cam - s_axis[idx][:, None] * uh) / self.shaft_r_mm
+        light = self._light_cam
+        lam = np.clip(nrm @ light, 0.0, 1.0)
+        refl = 2.0 * (nrm @ light)[:, None] * nrm - light
+        spec = np.clip(-np.einsum("ij,ij->i", refl, dh), 0.0, 1.0) ** 16
+        base = np.asarray(SHAFT_BGR) * self.exposure
+        colour[idx] = base[None, :] * (0.55 + 0.6 * lam)[:, None] + (110.0 * spec)[:, None]
+        zbuf[idx] = th
+
+    def render_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
+        """The frame whose middle row was exposed (mid-exposure) at trajectory time ``t_s``."""
+        noisy = self._noisy[self._frame_index % len(self._noisy)]
+        self._frame_index += 1
+        frame = noisy.copy()
+        tips_mid = tips_at(t_s)
+        shafts = []
+        for inst in self.box.instruments:
+            tip = tips_mid.get(inst.name)
+            if tip is None or not np.all(np.isfinite(tip)):
+                continue
+            sh = self._shaft(inst.port_mm, np.asarray(tip), inst.marker_diameter_mm / 2.0)
+            if sh is not None:
+                shafts.append(sh)
+        for sh in sorted(shafts, key=lambda x: -x.depth_mm):
+            if sh.bbox is not None:
+                self._fill_shaft(frame, sh)
+        for bbox in self._marker_boxes(tips_at, t_s):
+            self._patch_samples(frame, bbox, tips_at, t_s, noisy)
+        gains = self.gains(t_s)
+        if np.any(np.abs(gains - 1.0) > 1e-4):
+            frame = cv2.multiply(frame, (float(gains[0]), float(gains[1]), float(gains[2]), 0.0))
+        q = self.capture.jpeg_quality
+        if q > 0:
+            ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, int(q)])
+            if not ok:
+                raise RuntimeError("JPEG encoding of a virtual frame failed")
+            frame = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return frame
+
+    def render(self, tips_box_mm: Mapping[str, FloatArray]) -> U8Image:
+        """A still scene (no motion): the same path with a constant trajectory."""
+        tips = {k: np.asarray(v, dtype=np.float64) for k, v in tips_box_mm.items()}
+        return self.render_at(lambda _t: tips, 0.0)

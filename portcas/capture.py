@@ -1,0 +1,116 @@
+"""How a camera captures: frame timing, its host clock, exposure, rolling shutter, compression.
+
+One ``CaptureSettings`` per camera (the box file's ``[cameras.capture]`` table; see
+``portcas.box``). Defaults describe an ideal camera: instantaneous global-shutter exposure, a
+perfect clock, no compression, no lighting of its own. Real phones differ in every one of these,
+and the virtual box renders each of them (``libs/virtualscene``).
+
+Time conventions (binding for every service):
+
+- A frame's ``t_ns`` is the **mid-exposure time of its middle row**.
+- Rolling shutter: ``readout_ms`` runs from the top row to the bottom row, so row ``v`` (pixels,
+  0 = top) was exposed at ``row_time_ns(t_ns, v, height_px, readout_ms)`` =
+  ``t_ns + (v / (height_px - 1) - 0.5) * readout_ms``.
+- Free-running capture: frame ``k`` is captured at true time
+  ``epoch + phase_ms + k * 1e9 / fps`` ns (``fps`` is the camera's true rate).
+- The camera host stamps it in its own clock: ``host_time_ns(t_true_ns)`` =
+  ``t_true + clock_offset_ms + clock_drift_ppm * 1e-6 * (t_true - epoch)``;
+  ``true_time_ns`` inverts that. ``clock_*`` only describe what the virtual box simulates; a real
+  box leaves them 0 and measures its offsets (``portcas status``) or aligns recordings offline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from portcas.errors import ConfigError
+
+__all__ = ["CaptureSettings", "row_time_ns"]
+
+NS_PER_MS = 1_000_000
+
+
+@dataclass(frozen=True)
+class CaptureSettings:
+    """Capture behaviour of one camera (units in the names; see the module docstring).
+
+    ``exposure_drift`` / ``white_balance_drift`` are relative amplitudes of the slow changes of
+    overall gain and of the red/blue gains (auto-exposure and auto white balance that a phone did
+    not lock); ``flashlight`` lights the scene from ``flashlight_offset_mm`` (camera frame) beside
+    the lens with ``flashlight_power`` (1 = a phone torch 150 mm away gives full brightness).
+    ``jpeg_quality`` 0 means frames are not compressed.
+    """
+
+    phase_ms: float = 0.0
+    exposure_ms: float = 0.0
+    readout_ms: float = 0.0
+    clock_offset_ms: float = 0.0
+    clock_drift_ppm: float = 0.0
+    jpeg_quality: int = 0
+    exposure_drift: float = 0.0
+    white_balance_drift: float = 0.0
+    flashlight: bool = False
+    flashlight_offset_mm: tuple[float, float, float] = (15.0, 0.0, 0.0)
+    flashlight_power: float = 1.0
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("phase_ms", self.phase_ms, -1e4, 1e4),
+            ("exposure_ms", self.exposure_ms, 0.0, 1000.0),
+            ("readout_ms", self.readout_ms, 0.0, 1000.0),
+            ("clock_offset_ms", self.clock_offset_ms, -1e7, 1e7),
+            ("clock_drift_ppm", self.clock_drift_ppm, -1e4, 1e4),
+            ("jpeg_quality", self.jpeg_quality, 0, 100),
+            ("exposure_drift", self.exposure_drift, 0.0, 0.9),
+            ("white_balance_drift", self.white_balance_drift, 0.0, 0.9),
+            ("flashlight_power", self.flashlight_power, 0.0, 100.0),
+        )
+        for name, value, lo, hi in checks:
+            if not (np.isfinite(value) and lo <= value <= hi):
+                raise ConfigError(f"capture.{name} = {value!r}; expected {lo:g}-{hi:g}")
+
+    @property
+    def ideal(self) -> bool:
+        """True when frames are instantaneous, global-shutter and uncompressed."""
+        return self == CaptureSettings(
+            phase_ms=self.phase_ms,
+            clock_offset_ms=self.clock_offset_ms,
+            clock_drift_ppm=self.clock_drift_ppm,
+        )
+
+    def frame_time_ns(self, k: int | ArrayLike, fps: float, epoch_ns: int = 0) -> NDArray[np.int64]:
+        """True capture time(s) of frame(s) ``k`` (middle row, mid-exposure), in ns."""
+        kk = np.asarray(k, dtype=np.float64)
+        t = epoch_ns + self.phase_ms * NS_PER_MS + kk * (1e9 / fps)
+        return np.asarray(np.round(t), dtype=np.int64)
+
+    def host_time_ns(self, t_true_ns: int | ArrayLike, epoch_ns: int = 0) -> NDArray[np.int64]:
+        """Stamp the camera host gives to true time(s) ``t_true_ns``."""
+        t = np.asarray(t_true_ns, dtype=np.int64)
+        drift = np.round((t - epoch_ns).astype(np.float64) * (self.clock_drift_ppm * 1e-6))
+        out = t + np.int64(round(self.clock_offset_ms * NS_PER_MS)) + drift.astype(np.int64)
+        return np.asarray(out, dtype=np.int64)
+
+    def true_time_ns(self, t_host_ns: int | ArrayLike, epoch_ns: int = 0) -> NDArray[np.int64]:
+        """Inverse of ``host_time_ns`` (exact to a nanosecond for drifts below 1e4 ppm)."""
+        t = np.asarray(t_host_ns, dtype=np.int64) - np.int64(round(self.clock_offset_ms * NS_PER_MS))
+        rel = (t - epoch_ns).astype(np.float64) / (1.0 + self.clock_drift_ppm * 1e-6)
+        return np.asarray(np.round(rel).astype(np.int64) + epoch_ns, dtype=np.int64)
+
+
+def row_time_ns(
+    t_ns: int | ArrayLike, v_px: float | ArrayLike, height_px: int, readout_ms: float
+) -> NDArray[np.int64]:
+    """Mid-exposure time of image row ``v_px`` of a frame stamped ``t_ns`` (its middle row).
+
+    Vectorised over ``t_ns`` and ``v_px`` (broadcast). ``readout_ms`` = 0 (global shutter) gives
+    ``t_ns`` back.
+    """
+    if height_px < 2:
+        raise ValueError(f"height_px = {height_px}; a frame has at least 2 rows")
+    v = np.asarray(v_px, dtype=np.float64)
+    dt = (v / (height_px - 1) - 0.5) * (readout_ms * NS_PER_MS)
+    return np.asarray(np.asarray(t_ns, dtype=np.int64) + np.round(dt).astype(np.int64))
