@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from portcas import wire
+from portcas.box import Box, add_scenario_arguments
 from portcas.errors import WireFormatError
 
 log = logging.getLogger("portcas.demo")
@@ -37,6 +38,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
     p.add_argument("--box", type=Path, default=None, help="box file (default: the built-in box)")
+    add_scenario_arguments(p)
     p.add_argument(
         "--trajectory",
         default="reach",
@@ -211,15 +213,30 @@ def _line(summary: dict[str, Any]) -> str:
     )
 
 
+def demo_box(args: argparse.Namespace) -> tuple[Box, Path | None]:
+    """The box every demo process runs (``--box``/``--scenario``/``--capture``) and its file.
+
+    The built-in realistic box needs no file; any other choice is written to a temporary box file
+    that every service is started with, so they all see the same cameras.
+    """
+    from portcas.box import box_from_args, write_box
+
+    box = box_from_args(args)
+    if args.scenario == "realistic" and not args.capture:
+        return box, args.box
+    path = Path(tempfile.mkdtemp(prefix="portcas-demo-box-")) / "box.toml"
+    write_box(box, path, backup=False)
+    return box, path
+
+
 def run(args: argparse.Namespace) -> int:
     from apps.launch import start_tracking
     from libs.virtualscene.trajectory import parse_trajectory
-    from portcas.box import load_box
     from portcas.session import ZenohSettings, install_sigterm, session_scope
 
     install_sigterm()
-    box = load_box(args.box)
-    box_args = ["--box", str(args.box)] if args.box else []
+    box, box_path = demo_box(args)
+    box_args = ["--box", str(box_path)] if box_path else []
     traj_spec = args.trajectory
     scripted = not args.no_sim and args.script != "none"
     exported: dict[str, Any] = {}
@@ -238,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
     # A scripted procedure starts once the simulator is up (it takes a few seconds to build).
     delay_s = SIM_STARTUP_S if scripted else 0.0
     pipe = start_tracking(
-        box.camera_ids, args.box, traj_spec, args.method, args.port, epoch_delay_s=delay_s
+        box.camera_ids, box_path, traj_spec, args.method, args.port, epoch_delay_s=delay_s
     )
     endpoint = pipe.endpoint
     try:

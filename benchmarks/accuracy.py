@@ -1,6 +1,16 @@
-"""Accuracy: the paper's Fig. 9 experiment on the virtual box.
+"""Accuracy of the tracking on the virtual box: the realistic headline, then the ideal grid.
 
-A 5 x 5 grid at 15 mm pitch on the ground board; the left instrument's marker is placed on each
+Headline (``realistic_mean_mm``, ``realistic_p95_mm``): what a user with three phones gets. The
+default box's free-running phones (30.00 / 29.97 / 30.03 fps, own phases, host clocks off by
+tens of ms and drifting, 8 ms exposure with motion blur, 10 ms rolling shutter, JPEG, torches,
+lens distortion) record ``reach`` moves (tips up to 150 mm/s) as image folders with
+``timestamps.csv``; ``portcas track``'s path then segments them (the real segmenter), aligns the
+clocks from the markers, fuses across time (the real fusion), and every filtered estimate is
+compared with the truth at its own time. ``realistic_rolling16_*``: the same with a 16 ms
+readout. ``ideal``: the static grid below, with synchronised, instantaneous, distortion-free
+cameras (an easy case, never the headline).
+
+Ideal grid, the paper's Fig. 9 experiment: a 5 x 5 grid at 15 mm pitch on the ground board; the left instrument's marker is placed on each
 point, every camera renders a frame (noise, blur, shafts), the segmenter finds the marker and the
 triangulator estimates it, with both methods. Scenarios: nominal geometry; each camera hidden in
 turn; mounting errors the software does not know (1 deg rotation and 2 mm displacement per
@@ -112,19 +122,133 @@ def plot_fig9(est_mm: FloatArray, truth_mm: FloatArray, title: str, path: Path) 
     plt.close(fig)
 
 
-def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any]:
-    from libs.virtualscene.build_errors import perturb_box
-    from portcas.box import load_box
-    from portcas.triangulation import triangulate
+# Host clocks of the benchmark's phones (the default box ships them at 0 for the live pipeline).
+BENCH_CLOCKS = (
+    "cam1.clock_offset_ms=-41",
+    "cam1.clock_drift_ppm=-22",
+    "cam2.clock_offset_ms=63",
+    "cam2.clock_drift_ppm=35",
+)
+REALISTIC_TRAJECTORY = "reach"  # minimum-jerk reaches, peak 150 mm/s
+SETTLE_S = 0.5  # the first estimates of a recording are the filter starting
 
-    box = load_box()
-    pts = grid_points_mm()
-    result: dict[str, Any] = {"grid": {"n": GRID_N, "pitch_mm": GRID_PITCH_MM, "z_mm": 0.0}}
+
+def realistic(
+    box: Box, duration_s: float, label: str, work_dir: Path, stage: Any
+) -> dict[str, Any]:
+    """Record ``box``'s phones, track the recording as ``portcas track`` does, score it."""
+    from apps.track import raw_points, segment_recordings, track
+    from libs.virtualscene.recording import write_recording
+    from libs.virtualscene.trajectory import parse_trajectory
+
+    rec = work_dir / label
+    stage(f"{label}: rendering {duration_s:g} s of {len(box.cameras)} phones")
+    info = write_recording(box, rec, REALISTIC_TRAJECTORY, duration_s, supersample=3)
+    stage(f"{label}: segmenting, aligning, fusing")
+    sources = {c.id: str(rec / c.id) for c in box.cameras}
+    seg = segment_recordings(box, sources, None, progress=False)
+    fused, summary = track(box, seg.observations, box.camera_ids)
+    traj = parse_trajectory(REALISTIC_TRAJECTORY, box)
+    epoch = int(info["epoch_ns"])
+    ref = box.camera(summary["reference"])
+
+    def truth_at(t_ref_ns: int, inst: str) -> tuple[FloatArray, float]:
+        t_s = (int(ref.capture.true_time_ns(t_ref_ns, epoch)) - epoch) / 1e9
+        p = traj.tips_at(t_s)[inst]
+        v = (traj.tips_at(t_s + 1e-3)[inst] - traj.tips_at(t_s - 1e-3)[inst]) / 2e-3
+        return p, float(np.linalg.norm(v))
+
+    errs: list[float] = []
+    speeds: list[float] = []
+    statuses: dict[str, int] = {}
+    for f in fused:
+        statuses[f.status] = statuses.get(f.status, 0) + 1
+        if not f.ok:
+            continue
+        p, v = truth_at(f.t_ns, f.inst)
+        if (int(ref.capture.true_time_ns(f.t_ns, epoch)) - epoch) / 1e9 < SETTLE_S:
+            continue
+        errs.append(float(np.linalg.norm(f.p_mm - p)))
+        speeds.append(v)
+    raw_errs = []
+    for inst, t_ns, p_raw, _used, _res in raw_points(box, summary["shifted"], ref.id):
+        p, _v = truth_at(t_ns, inst)
+        raw_errs.append(float(np.linalg.norm(p_raw - p)))
+    e = np.asarray(errs)
+    true_offsets = {
+        c.id: -c.capture.clock_offset_ms / 1e3 + ref.capture.clock_offset_ms / 1e3
+        for c in box.cameras
+    }
+    align_err_ms = {
+        c: round(abs(summary["offsets_s"][c] - true_offsets[c]) * 1e3, 3) for c in true_offsets
+    }
+    fps = {c.id: c.fps for c in box.cameras}
+    return {
+        "mean_mm": round(float(e.mean()), 4) if e.size else None,
+        "p95_mm": round(float(np.percentile(e, 95)), 4) if e.size else None,
+        "max_mm": round(float(e.max()), 4) if e.size else None,
+        "n": int(e.size),
+        "estimates_per_s": round(len(fused) / duration_s, 1),
+        "statuses": statuses,
+        "raw_interpolated_mean_mm": round(float(np.mean(raw_errs)), 4) if raw_errs else None,
+        "max_tip_speed_mm_s": round(float(max(speeds)), 1) if speeds else None,
+        "duration_s": duration_s,
+        "trajectory": REALISTIC_TRAJECTORY,
+        "fps": fps,
+        "readout_ms": {c.id: c.capture.readout_ms for c in box.cameras},
+        "exposure_ms": {c.id: c.capture.exposure_ms for c in box.cameras},
+        "jpeg_quality": {c.id: c.capture.jpeg_quality for c in box.cameras},
+        "offsets_found_s": summary["offsets_s"],
+        "offsets_true_s": {c: round(v, 6) for c, v in true_offsets.items()},
+        "align_error_ms": align_err_ms,
+        "frames": seg.frames,
+    }
+
+
+def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any]:
+    import tempfile
+
+    from portcas.box import scenario_box
 
     def stage(msg: str) -> None:
         print(f"accuracy: {msg}", file=sys.stderr, flush=True)
 
-    stage("nominal geometry")
+    duration_s = 4.0 if quick else 13.0
+    result: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="portcas-bench-accuracy-") as tmp:
+        for label, extra in (("realistic", ()), ("realistic_rolling16", ("readout_ms=16",))):
+            box = scenario_box("realistic", capture=(*BENCH_CLOCKS, *extra))
+            r = realistic(box, duration_s, label, Path(tmp), stage)
+            result[f"{label}_mean_mm"] = r["mean_mm"]
+            result[f"{label}_p95_mm"] = r["p95_mm"]
+            result[label] = r
+    result["ideal"] = ideal_grid(out_dir, quick, stage)
+    result["targets"] = {
+        "realistic_mean_mm": "<= 0.3",
+        "realistic_p95_mm": "<= 0.6",
+        "realistic_rolling16_mean_mm": "<= 0.4",
+        "realistic.align_error_ms": "<= 2 per camera",
+        "ideal.mean_mm": "<= 0.5 (paper 8.2 +- 3.9)",
+        "ideal.one_camera_hidden_worst_mean_mm": "<= 1.5",
+        "ideal.distractor.lsq.max_shift_mm": "<= 1.0",
+    }
+    return result
+
+
+def ideal_grid(out_dir: Path, quick: bool, stage: Any) -> dict[str, Any]:
+    """The paper's still grid with ideal cameras (synchronised, instantaneous, no distortion)."""
+    from libs.virtualscene.build_errors import perturb_box
+    from portcas.box import ideal_box_path, load_box
+    from portcas.triangulation import triangulate
+
+    box = load_box(ideal_box_path())
+    pts = grid_points_mm()
+    result: dict[str, Any] = {
+        "scenario": "ideal: still markers, synchronised instantaneous distortion-free cameras",
+        "grid": {"n": GRID_N, "pitch_mm": GRID_PITCH_MM, "z_mm": 0.0},
+    }
+
+    stage("ideal grid: nominal geometry")
     uv = observe(box, pts)
     for method in ("lsq", "paper"):
         tri = triangulate(box.cameras, uv, method=method)
@@ -135,7 +259,7 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
             f"nominal box, method {method}: {result[f'nominal_{method}']['mean_mm']:.3f} mm mean",
             out_dir / f"accuracy_nominal_{method}.png",
         )
-    # Headline keys, as the issue names them: the default method on the nominal box.
+    # The ideal case's summary keys: the default method on the nominal box.
     result.update({k: result["nominal_lsq"][k] for k in ("mean_mm", "sd_mm", "axis_mean_mm")})
 
     stage("one camera hidden")
@@ -190,10 +314,5 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
             "n_missing": int(np.isnan(s).sum()),
         }
     result["distractor"] = shifts
-    result["targets"] = {
-        "mean_mm": "<= 0.5 (paper 8.2 +- 3.9)",
-        "one_camera_hidden_worst_mean_mm": "<= 1.5",
-        "distractor.lsq.max_shift_mm": "<= 1.0",
-    }
     result["plots"] = sorted(str(p) for p in out_dir.glob("accuracy_*.png"))
     return result

@@ -43,7 +43,6 @@ import numpy as np
 import tomli_w
 import tomllib
 
-from portcas.capture import CaptureSettings
 from portcas.camera import (
     Camera,
     CameraModel,
@@ -54,20 +53,26 @@ from portcas.camera import (
     load_ocamcalib,
     look_at_rotation,
 )
+from portcas.capture import CaptureSettings
 from portcas.errors import ConfigError
 
 __all__ = [
+    "SCENARIOS",
     "Box",
     "Instrument",
     "PatientMapping",
     "Workspace",
+    "add_scenario_arguments",
+    "box_from_args",
     "box_to_dict",
     "default_box_path",
-    "ideal_box_path",
     "dump_box",
+    "ideal_box_path",
     "load_box",
     "loads_box",
+    "override_capture",
     "parse_box",
+    "scenario_box",
     "write_box",
 ]
 
@@ -585,6 +590,100 @@ def loads_box(text: str, source: str = "<memory>", base_dir: Path | None = None)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
     return parse_box(data, source, base_dir)
+
+
+SCENARIOS = ("realistic", "ideal")
+
+
+def scenario_box(
+    scenario: str = "realistic", path: str | Path | None = None, capture: Sequence[str] = ()
+) -> Box:
+    """The box a command runs: ``path`` if given, else the scenario's built-in box, then the
+    ``--capture`` overrides (see ``override_capture``).
+
+    ``realistic`` (default) is the default box (free-running phones); ``ideal`` the same layout
+    with synchronised, instantaneous, distortion-free cameras.
+    """
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"--scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+    if path is not None:
+        box = load_box(path)
+    else:
+        box = load_box(default_box_path() if scenario == "realistic" else ideal_box_path())
+    return override_capture(box, capture)
+
+
+def add_scenario_arguments(p: Any) -> None:
+    """``--scenario`` and ``--capture`` (an ``argparse`` parser that already has ``--box``)."""
+    p.add_argument(
+        "--scenario",
+        choices=SCENARIOS,
+        default="realistic",
+        help="built-in box when --box is not given: realistic phones (default) or ideal cameras",
+    )
+    p.add_argument(
+        "--capture",
+        action="append",
+        default=[],
+        metavar="[CAM.]FIELD=VALUE",
+        help="override a [cameras.capture] setting (or fps), e.g. readout_ms=16 or "
+        "cam1.clock_offset_ms=40; repeatable",
+    )
+
+
+def box_from_args(args: Any) -> Box:
+    """The box of ``--box`` / ``--scenario`` / ``--capture`` (see ``scenario_box``)."""
+    return scenario_box(
+        getattr(args, "scenario", "realistic"),
+        getattr(args, "box", None),
+        getattr(args, "capture", None) or (),
+    )
+
+
+def override_capture(box: Box, items: Sequence[str]) -> Box:
+    """Apply ``[CAM.]FIELD=VALUE`` capture overrides (``--capture``) to ``box``.
+
+    ``FIELD`` is a ``[cameras.capture]`` field (or ``fps``); without ``CAM.`` it applies to every
+    camera. ``VALUE`` is a TOML value (``16``, ``true``, ``[15, 0, 0]``). Validated exactly like
+    the box file; errors name the option.
+    """
+    if not items:
+        return box
+    per_cam: dict[str, dict[str, Any]] = {c.id: {} for c in box.cameras}
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        key = key.strip()
+        cam_id, dot, fname = key.rpartition(".")
+        where = f"--capture {item!r}"
+        if not sep or not fname:
+            raise ConfigError(f"{where}: expected [CAM.]FIELD=VALUE, e.g. readout_ms=16")
+        if fname not in _CAPTURE_FIELDS | {"fps"}:
+            raise ConfigError(
+                f"{where}: unknown field {fname!r}; allowed: {sorted(_CAPTURE_FIELDS | {'fps'})}"
+            )
+        if dot and cam_id not in per_cam:
+            raise ConfigError(f"{where}: no camera {cam_id!r}; the box has {', '.join(per_cam)}")
+        try:
+            parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise ConfigError(f"{where}: {value!r} is not a number, true/false or list") from None
+        for cid in [cam_id] if dot else list(per_cam):
+            per_cam[cid][fname] = parsed
+    cams = []
+    for cam in box.cameras:
+        changes = per_cam[cam.id]
+        if not changes:
+            cams.append(cam)
+            continue
+        table = capture_to_dict(cam.capture)
+        fps = changes.pop("fps", cam.fps)
+        table.update(changes)
+        fps_f = _Fields({"fps": fps}, f"--capture {cam.id}", "command line")
+        fps_v = fps_f.number("fps", 1.0, 1000.0)
+        f = _Fields(table, f"--capture {cam.id}", "command line")
+        capture = _parse_capture(f, fps_v)
+        cams.append(Camera(cam.id, cam.model, cam.pose, fps_v, dict(cam.extra), capture))
+    return box.with_cameras(cams)
 
 
 def box_to_dict(box: Box) -> dict[str, Any]:

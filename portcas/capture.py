@@ -9,7 +9,7 @@ Time conventions (binding for every service):
 
 - A frame's ``t_ns`` is the **mid-exposure time of its middle row**.
 - Rolling shutter: ``readout_ms`` runs from the top row to the bottom row, so row ``v`` (pixels,
-  0 = top) was exposed at ``row_time_ns(t_ns, v, height_px, readout_ms)`` =
+  0 = top) was exposed at ``portcas.fusion.row_time_ns(t_ns, v, height_px, readout_ms)`` =
   ``t_ns + (v / (height_px - 1) - 0.5) * readout_ms``.
 - Free-running capture: frame ``k`` is captured at true time
   ``epoch + phase_ms + k * 1e9 / fps`` ns (``fps`` is the camera's true rate).
@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from portcas.errors import ConfigError
 
-__all__ = ["CaptureSettings", "row_time_ns"]
+__all__ = ["CaptureSettings"]
 
 NS_PER_MS = 1_000_000
 
@@ -84,8 +84,10 @@ class CaptureSettings:
     def frame_time_ns(self, k: int | ArrayLike, fps: float, epoch_ns: int = 0) -> NDArray[np.int64]:
         """True capture time(s) of frame(s) ``k`` (middle row, mid-exposure), in ns."""
         kk = np.asarray(k, dtype=np.float64)
-        t = epoch_ns + self.phase_ms * NS_PER_MS + kk * (1e9 / fps)
-        return np.asarray(np.round(t), dtype=np.int64)
+        # Relative to the epoch in float (ns resolution), then the integer epoch: a Unix epoch
+        # in float64 would round to 256 ns.
+        rel = np.round(self.phase_ms * NS_PER_MS + kk * (1e9 / fps)).astype(np.int64)
+        return np.asarray(rel + np.int64(epoch_ns), dtype=np.int64)
 
     def host_time_ns(self, t_true_ns: int | ArrayLike, epoch_ns: int = 0) -> NDArray[np.int64]:
         """Stamp the camera host gives to true time(s) ``t_true_ns``."""
@@ -96,21 +98,8 @@ class CaptureSettings:
 
     def true_time_ns(self, t_host_ns: int | ArrayLike, epoch_ns: int = 0) -> NDArray[np.int64]:
         """Inverse of ``host_time_ns`` (exact to a nanosecond for drifts below 1e4 ppm)."""
-        t = np.asarray(t_host_ns, dtype=np.int64) - np.int64(round(self.clock_offset_ms * NS_PER_MS))
+        t = np.asarray(t_host_ns, dtype=np.int64) - np.int64(
+            round(self.clock_offset_ms * NS_PER_MS)
+        )
         rel = (t - epoch_ns).astype(np.float64) / (1.0 + self.clock_drift_ppm * 1e-6)
         return np.asarray(np.round(rel).astype(np.int64) + epoch_ns, dtype=np.int64)
-
-
-def row_time_ns(
-    t_ns: int | ArrayLike, v_px: float | ArrayLike, height_px: int, readout_ms: float
-) -> NDArray[np.int64]:
-    """Mid-exposure time of image row ``v_px`` of a frame stamped ``t_ns`` (its middle row).
-
-    Vectorised over ``t_ns`` and ``v_px`` (broadcast). ``readout_ms`` = 0 (global shutter) gives
-    ``t_ns`` back.
-    """
-    if height_px < 2:
-        raise ValueError(f"height_px = {height_px}; a frame has at least 2 rows")
-    v = np.asarray(v_px, dtype=np.float64)
-    dt = (v / (height_px - 1) - 0.5) * (readout_ms * NS_PER_MS)
-    return np.asarray(np.asarray(t_ns, dtype=np.int64) + np.round(dt).astype(np.int64))

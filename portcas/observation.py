@@ -2,7 +2,7 @@
 
 ``Observation``: one camera saw one instrument's marker at ``uv_px`` in the frame stamped
 ``t_ns`` (mid-exposure of the middle row, every observation in one clock). The marker's own
-instant under a rolling shutter is ``portcas.capture.row_time_ns(t_ns, uv_px[1], height_px,
+instant under a rolling shutter is ``portcas.fusion.row_time_ns(t_ns, uv_px[1], height_px,
 readout_ms)`` with the camera's ``capture.readout_ms`` from the box.
 
 ``Estimate``: the fused tip of one instrument at ``t_ns`` (filtered ``p_mm``; ``raw_p_mm`` the

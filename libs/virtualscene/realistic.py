@@ -37,15 +37,18 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from portcas.box import Box
-from portcas.camera import Camera, FloatArray, PinholeModel
-from portcas.errors import ConfigError
 from libs.virtualscene.render import (
     SHAFT_BGR,
     Distractor,
     U8Image,
     VirtualCamera,
+    _near_shaft,
+    _overlap,
+    _Shaft,
 )
+from portcas.box import Box
+from portcas.camera import Camera, FloatArray, PinholeModel
+from portcas.errors import ConfigError
 
 __all__ = ["Light", "RealisticCamera", "box_lights"]
 
@@ -212,9 +215,12 @@ class RealisticCamera(VirtualCamera):
         b = t_s + (v1 / (h - 1) - 0.5) * ro + ex / 2.0
         return a, b
 
-    def _marker_boxes(self, tips_at: TipsAt, t_s: float) -> list[tuple[int, int, int, int]]:
+    def _marker_boxes(
+        self, tips_at: TipsAt, t_s: float
+    ) -> tuple[list[tuple[int, int, int, int]], dict[str, tuple[int, int, int, int]]]:
+        """Patches to ray-trace (merged) and each marker's box over the frame's exposure."""
         a, b = self._row_span_s(0.0, self.height_px - 1.0, t_s)
-        boxes: list[tuple[int, int, int, int]] = []
+        per_inst: dict[str, tuple[int, int, int, int]] = {}
         for inst in self.box.instruments:
             x0 = y0 = math.inf
             x1 = y1 = -math.inf
@@ -228,8 +234,8 @@ class RealisticCamera(VirtualCamera):
                 x0, y0 = min(x0, sp.bbox[0]), min(y0, sp.bbox[1])
                 x1, y1 = max(x1, sp.bbox[2]), max(y1, sp.bbox[3])
             if x1 > x0:
-                boxes.append((int(x0), int(y0), int(x1), int(y1)))
-        return _merge_boxes(boxes)
+                per_inst[inst.name] = (int(x0), int(y0), int(x1), int(y1))
+        return _merge_boxes(list(per_inst.values())), per_inst
 
     def _forward(self, xy: FloatArray) -> FloatArray:
         """Ideal image-plane points ``(M, 2)`` (x/z, y/z) -> sensor pixels ``(M, 2)``."""
@@ -304,15 +310,25 @@ class RealisticCamera(VirtualCamera):
         out: FloatArray = diffuse[:, None] * albedo[None, :] + (SPECULAR * 255.0) * spec[:, None]
         return out
 
-    def _patch_samples(  # noqa: C901
+    def _patch_samples(
         self,
         frame: U8Image,
         bbox: tuple[int, int, int, int],
         tips_at: TipsAt,
         t_s: float,
         noisy: U8Image,
+        spheres: dict[str, tuple[int, int, int, int]],
+        shafts: dict[str, _Shaft],
     ) -> None:
         x0, y0, x1, y1 = bbox
+        # Only what can reach this patch is traced (a shaft moves a few px during a frame).
+        wide = (x0 - 24, y0 - 24, x1 + 24, y1 + 24)
+        traced = [
+            inst
+            for inst in self.box.instruments
+            if (inst.name in spheres and _overlap(spheres[inst.name], bbox))
+            or (inst.name in shafts and _near_shaft(shafts[inst.name], wide))
+        ]
         s = self.supersample
         fx = float(getattr(self._model, "fx_px", 500.0))
         fy = float(getattr(self._model, "fy_px", fx))
@@ -341,13 +357,13 @@ class RealisticCamera(VirtualCamera):
         bins = np.round((t_smp - t_lo) / TIME_BIN_S).astype(np.int64)
         n_bins = int(bins.max()) + 1
         bin_t = t_lo + np.arange(n_bins) * TIME_BIN_S
-        used_bins = np.unique(bins)
+        used_bins = np.flatnonzero(np.bincount(bins, minlength=n_bins))
         tips_bins = {int(k): tips_at(float(bin_t[k])) for k in used_bins}
 
         colour = self._bg_clean[pv_i, pu_i].astype(np.float64)
         zbuf = np.full(m, np.inf)
         pose = self.camera.pose
-        for inst in self.box.instruments:
+        for inst in traced:
             centres = np.zeros((n_bins, 3))
             ok_bins = np.zeros(n_bins, dtype=bool)
             for k, tips in tips_bins.items():
@@ -362,8 +378,9 @@ class RealisticCamera(VirtualCamera):
             c = (c_cam[bins, 0], c_cam[bins, 1], c_cam[bins, 2])
             r = inst.marker_diameter_mm / 2.0
             # Shaft first (it may be in front of the marker: depth test below).
-            port = pose.cam_from_box(inst.port_mm.reshape(1, 3))[0]
-            self._trace_moving_shaft(d, c, valid, port, r, colour, zbuf)
+            if inst.name in shafts:
+                port = pose.cam_from_box(inst.port_mm.reshape(1, 3))[0]
+                self._trace_moving_shaft(d, c, valid, port, r, colour, zbuf)
             b = d[0] * c[0] + d[1] * c[1] + d[2] * c[2]
             c2 = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
             perp2 = c2 - b * b
@@ -390,7 +407,7 @@ class RealisticCamera(VirtualCamera):
         empty = count == 0
         img[~empty] /= count[~empty, None]
         img[empty] = self._bg_clean[y0:y1, x0:x1].reshape(-1, 3)[empty]
-        patch = np.clip(img, 0.0, 255.0).reshape(h, w, 3).astype(np.float32)
+        patch: np.ndarray = np.clip(img, 0.0, 255.0).reshape(h, w, 3).astype(np.float32)
         if self.blur_px > 0:
             patch = cv2.GaussianBlur(
                 patch, self._blur_ksize, self.blur_px, borderType=cv2.BORDER_REPLICATE
@@ -441,34 +458,51 @@ class RealisticCamera(VirtualCamera):
         colour[idx] = base[None, :] * (0.55 + 0.6 * lam)[:, None] + (110.0 * spec)[:, None]
         zbuf[idx] = th
 
-    def render_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
-        """The frame whose middle row was exposed (mid-exposure) at trajectory time ``t_s``."""
+    def render_raw_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
+        """The frame at trajectory time ``t_s`` (middle row, mid-exposure) before compression."""
         noisy = self._noisy[self._frame_index % len(self._noisy)]
         self._frame_index += 1
         frame = noisy.copy()
         tips_mid = tips_at(t_s)
-        shafts = []
+        shafts: dict[str, _Shaft] = {}
         for inst in self.box.instruments:
             tip = tips_mid.get(inst.name)
             if tip is None or not np.all(np.isfinite(tip)):
                 continue
             sh = self._shaft(inst.port_mm, np.asarray(tip), inst.marker_diameter_mm / 2.0)
             if sh is not None:
-                shafts.append(sh)
-        for sh in sorted(shafts, key=lambda x: -x.depth_mm):
+                shafts[inst.name] = sh
+        for sh in sorted(shafts.values(), key=lambda x: -x.depth_mm):
             if sh.bbox is not None:
                 self._fill_shaft(frame, sh)
-        for bbox in self._marker_boxes(tips_at, t_s):
-            self._patch_samples(frame, bbox, tips_at, t_s, noisy)
+        patches, spheres = self._marker_boxes(tips_at, t_s)
+        for bbox in patches:
+            self._patch_samples(frame, bbox, tips_at, t_s, noisy, spheres, shafts)
         gains = self.gains(t_s)
         if np.any(np.abs(gains - 1.0) > 1e-4):
             frame = cv2.multiply(frame, (float(gains[0]), float(gains[1]), float(gains[2]), 0.0))
+        return frame
+
+    def encode(self, frame: U8Image) -> bytes:
+        """The phone's JPEG of ``frame`` at ``jpeg_quality`` (PNG, lossless, when it is 0)."""
         q = self.capture.jpeg_quality
         if q > 0:
             ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, int(q)])
-            if not ok:
-                raise RuntimeError("JPEG encoding of a virtual frame failed")
-            frame = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        else:
+            ok, buf = cv2.imencode(".png", frame, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise RuntimeError("encoding a virtual frame failed")
+        return bytes(buf.tobytes())
+
+    def render_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
+        """What the tracker receives: the frame at ``t_s``, JPEG-compressed if the phone does."""
+        frame = self.render_raw_at(tips_at, t_s)
+        if self.capture.jpeg_quality > 0:
+            buf = np.frombuffer(self.encode(frame), dtype=np.uint8)
+            decoded: U8Image | None = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            if decoded is None:
+                raise RuntimeError("decoding a virtual JPEG frame failed")
+            frame = decoded
         return frame
 
     def render(self, tips_box_mm: Mapping[str, FloatArray]) -> U8Image:

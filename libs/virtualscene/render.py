@@ -212,7 +212,9 @@ class VirtualCamera:
             self._draw_distractor(img, self.distractor)
         return img
 
-    def _surface_light(self, p_box_mm: FloatArray, surface: NDArray[np.int8], half_mm: float) -> FloatArray:
+    def _surface_light(
+        self, p_box_mm: FloatArray, surface: NDArray[np.int8], half_mm: float
+    ) -> FloatArray:
         """Brightness factor of the board (surface 0) and walls (1: x walls, 2: y walls) at ``p``."""
         # Walls get less light than the board; a soft falloff towards the corners.
         out: FloatArray = np.where(surface == 0, 1.0, 0.78) * (

@@ -460,7 +460,10 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
             dataclasses.replace(c, model=model) if c.id == args.camera else c for c in box.cameras
         ]
         backup = write_box(
-            box.with_cameras([Camera(c.id, c.model, c.pose, c.fps, capture=c.capture) for c in cams]), args.box
+            box.with_cameras(
+                [Camera(c.id, c.model, c.pose, c.fps, capture=c.capture) for c in cams]
+            ),
+            args.box,
         )
         report["box_written"] = str(args.box)
         report["box_backup"] = str(backup) if backup else None

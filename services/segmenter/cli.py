@@ -78,6 +78,14 @@ def configure(p: argparse.ArgumentParser) -> None:
     v.add_argument("--blur-px", type=float, default=0.7, help="optical blur sigma (default 0.7 px)")
     v.add_argument("--exposure", type=float, default=1.0, help="brightness gain (default 1.0)")
     v.add_argument(
+        "--supersample",
+        type=int,
+        default=2,
+        metavar="N",
+        help="phone renderer: N x N samples per pixel (default 2 in real time; the accuracy "
+        "benchmark and recordings use 3)",
+    )
+    v.add_argument(
         "--distractor",
         default="",
         metavar="INST[:disc|stripe]",
@@ -115,6 +123,7 @@ def settings_from(args: argparse.Namespace) -> SegmenterSettings:
             blur_px=args.blur_px,
             exposure=args.exposure,
             distractor=args.distractor,
+            supersample=args.supersample,
         ),
     )
 

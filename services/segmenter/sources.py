@@ -6,8 +6,9 @@
 - ``http://...`` / ``https://...`` (MJPEG, e.g. a phone IP-camera app) and ``rtsp://...``: a network
   stream through ``cv2.VideoCapture``; if it drops, the source logs, reconnects with back-off and
   keeps going;
-- a video file: ``t_ns = start_ns + index / fps`` (the file's fps, else ``fps``);
-- an image folder: its images in sorted order, ``t_ns = start_ns + index / fps``;
+- a video file: ``t_ns = start_ns +`` each frame's own timestamp in the file;
+- an image folder: the frames listed in its ``timestamps.csv`` (``file,t_ns``) at their times, or
+  without one its images in sorted order at ``t_ns = start_ns + index / fps``;
 - ``virtual``: the virtual box camera rendered from a trajectory (see ``VirtualSource``).
 
 Frames are ``(H, W, 3)`` uint8 BGR (grey and BGRA inputs are converted). A source that cannot be
@@ -16,6 +17,7 @@ opened raises ``SourceError`` naming the source and what to check.
 
 from __future__ import annotations
 
+import csv
 import logging
 import math
 import re
@@ -39,6 +41,7 @@ __all__ = [
     "VirtualSource",
     "is_ideal",
     "open_source",
+    "read_timestamps",
 ]
 
 log = logging.getLogger("portcas.segmenter.source")
@@ -80,11 +83,87 @@ class FrameSource:
         self.close()
 
 
-class FolderSource(FrameSource):
-    """Sorted images of a folder; ``t_ns = start_ns + round(index * 1e9 / fps)``."""
+TIMESTAMPS_CSV = "timestamps.csv"
 
-    def __init__(self, folder: Path, fps: float = 30.0, start_ns: int = 0) -> None:
-        self.paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+def read_timestamps(path: Path) -> list[tuple[str, int]]:
+    """Rows ``(file, t_ns)`` of a ``timestamps.csv`` (header ``file,t_ns``; one row per frame).
+
+    ``t_ns`` is the frame's capture time (middle row, mid-exposure) in integer nanoseconds,
+    strictly increasing; ``file`` names an image beside the CSV. Every problem raises
+    ``SourceError`` naming the file and line and saying how to fix it.
+    """
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise SourceError(
+            f"{path}: missing; a folder of frames needs {TIMESTAMPS_CSV} with the header "
+            "'file,t_ns' and one row per frame (its capture time in ns); or pass --fps to take "
+            "the folder's images as evenly spaced frames"
+        ) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SourceError(f"{path}: cannot read it ({exc})") from None
+    rows = list(csv.reader(text.splitlines()))
+    header = [h.strip() for h in rows[0]] if rows else []
+    if header != ["file", "t_ns"]:
+        raise SourceError(f"{path}:1: the header must be 'file,t_ns'; got {','.join(header)!r}")
+    out: list[tuple[str, int]] = []
+    seen: set[str] = set()
+    folder = path.parent
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        where = f"{path}:{lineno}"
+        if len(row) != 2:
+            raise SourceError(f"{where}: expected 2 columns 'file,t_ns'; got {len(row)}: {row}")
+        name, t_text = row[0].strip(), row[1].strip()
+        if not name:
+            raise SourceError(f"{where}: the file column is empty")
+        try:
+            t_ns = int(t_text)
+        except ValueError:
+            raise SourceError(
+                f"{where}: t_ns {t_text!r} is not an integer number of nanoseconds"
+            ) from None
+        if name in seen:
+            raise SourceError(f"{where}: {name!r} is listed twice")
+        if out and t_ns <= out[-1][1]:
+            raise SourceError(
+                f"{where}: t_ns {t_ns} is not after the previous row's {out[-1][1]}; rows must "
+                "be in capture order with increasing times"
+            )
+        if not (folder / name).is_file():
+            raise SourceError(f"{where}: {name!r} does not exist in {folder}")
+        seen.add(name)
+        out.append((name, t_ns))
+    if not out:
+        raise SourceError(f"{path}: no frames after the header; add one 'file,t_ns' row per frame")
+    return out
+
+
+class FolderSource(FrameSource):
+    """Images of a folder with their capture times.
+
+    With a ``timestamps.csv`` (``read_timestamps``) the frames are its rows, each at its own
+    ``t_ns`` (plus ``start_ns``); without one, the folder's images in sorted order at
+    ``t_ns = start_ns + round(index * 1e9 / fps)`` unless ``require_timestamps``.
+    """
+
+    def __init__(
+        self,
+        folder: Path,
+        fps: float = 30.0,
+        start_ns: int = 0,
+        require_timestamps: bool = False,
+    ) -> None:
+        self.times_ns: list[int] | None = None
+        stamps = folder / TIMESTAMPS_CSV
+        if stamps.exists() or require_timestamps:
+            rows = read_timestamps(stamps)
+            self.paths = [folder / name for name, _ in rows]
+            self.times_ns = [t for _, t in rows]
+        else:
+            self.paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not self.paths:
             raise SourceError(
                 f"source {str(folder)!r}: the folder has no images ({', '.join(IMAGE_SUFFIXES)})"
@@ -93,7 +172,8 @@ class FolderSource(FrameSource):
             raise SourceError(f"source {str(folder)!r}: fps = {fps}; expected > 0")
         self.fps = float(fps)
         self.start_ns = int(start_ns)
-        self.description = f"image folder {folder} ({len(self.paths)} images)"
+        timing = TIMESTAMPS_CSV if self.times_ns is not None else f"{self.fps:g} fps assumed"
+        self.description = f"image folder {folder} ({len(self.paths)} images, {timing})"
 
     def __iter__(self) -> Iterator[tuple[U8Image, int]]:
         for i, path in enumerate(self.paths):
@@ -102,11 +182,16 @@ class FolderSource(FrameSource):
                 raise SourceError(
                     f"source image {str(path)!r} cannot be read (corrupt or not an image)"
                 )
-            yield _as_bgr(frame), self.start_ns + round(i * 1e9 / self.fps)
+            if self.times_ns is not None:
+                t_ns = self.start_ns + self.times_ns[i]
+            else:
+                t_ns = self.start_ns + round(i * 1e9 / self.fps)
+            yield _as_bgr(frame), t_ns
 
 
 class FileSource(FrameSource):
-    """A video file; ``t_ns = start_ns + round(index * 1e9 / fps)`` with the file's fps."""
+    """A video file; each frame's ``t_ns = start_ns +`` its presentation time in the container
+    (so variable-rate phone videos keep their real timing); ``index / fps`` if it has none."""
 
     def __init__(self, path: Path, fps: float = 30.0, start_ns: int = 0) -> None:
         self.path = path
@@ -118,10 +203,11 @@ class FileSource(FrameSource):
         file_fps = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self.fps = file_fps if math.isfinite(file_fps) and 1.0 <= file_fps <= 1000.0 else float(fps)
         self.start_ns = int(start_ns)
-        self.description = f"video file {path} ({self.fps:g} fps)"
+        self.description = f"video file {path} ({self.fps:g} fps, frame timestamps)"
 
     def __iter__(self) -> Iterator[tuple[U8Image, int]]:
         i = 0
+        last_ns = -1
         while True:
             ok, frame = self.cap.read()
             if not ok or frame is None:
@@ -130,7 +216,13 @@ class FileSource(FrameSource):
                         f"source {str(self.path)!r}: the video has no readable frames"
                     )
                 return
-            yield _as_bgr(frame), self.start_ns + round(i * 1e9 / self.fps)
+            pos_ms = float(self.cap.get(cv2.CAP_PROP_POS_MSEC))
+            rel_ns = round(pos_ms * 1e6) if math.isfinite(pos_ms) and pos_ms >= 0 else -1
+            if rel_ns <= last_ns:  # no (or a broken) timestamp: fall back to the frame rate
+                rel_ns = round(i * 1e9 / self.fps)
+                rel_ns = max(rel_ns, last_ns + 1)
+            last_ns = rel_ns
+            yield _as_bgr(frame), self.start_ns + rel_ns
             i += 1
 
     def close(self) -> None:
@@ -223,6 +315,10 @@ class VirtualOptions:
     distractor: str = ""
     seed: int | None = None
     supersample: int = 3
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.supersample <= 8:
+            raise ConfigError(f"--supersample {self.supersample}; expected 1-8 samples per pixel")
 
 
 def is_ideal(box: Box) -> bool:

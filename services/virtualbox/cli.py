@@ -1,7 +1,11 @@
-"""``portcas virtualbox``: publish the virtual box's ground-truth tips (``Truth``).
+"""``portcas virtualbox``: publish the virtual box's ground-truth tips (``Truth``), or record it.
 
 The frames themselves come from ``portcas segmenter --source virtual --camera ID`` (one per camera),
 which renders the same trajectory; give every process the same ``--trajectory`` and ``--epoch-ns``.
+
+``--record DIR --duration S`` instead renders S seconds of every phone offline and writes them as
+recordings ``portcas track`` reads (per camera an image folder with ``timestamps.csv`` in that
+phone's own clock, plus ``box.toml``, ``truth.csv`` and ``recording.json``), then exits.
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from portcas.box import add_scenario_arguments
 from portcas.session import add_zenoh_arguments
 
 
@@ -28,13 +33,61 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="trajectory time zero in ns since the Unix epoch (default 0)",
     )
     p.add_argument("--rate-hz", type=float, default=30.0, help="truth publish rate (default 30)")
+    add_scenario_arguments(p)
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="render --duration seconds of every camera into DIR (for portcas track) and exit",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="length of a --record recording (default 10 s)",
+    )
+    p.add_argument(
+        "--supersample",
+        type=int,
+        default=3,
+        metavar="N",
+        help="phone renderer samples per pixel along each axis (default 3)",
+    )
+    p.add_argument("--json", action="store_true", help="--record: print the summary as JSON")
     add_zenoh_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
+    from portcas.box import box_from_args
+    from portcas.errors import ConfigError
     from portcas.session import settings_from_args
     from services.virtualbox.node import TruthSettings, VirtualBoxNode
 
+    box = box_from_args(args)
+    if args.record is not None:
+        import json
+        import sys
+
+        from libs.virtualscene.recording import stderr_progress, write_recording
+
+        if not 0 < args.duration <= 3600:
+            raise ConfigError(f"--duration {args.duration}; expected 0-3600 seconds")
+        if not 1 <= args.supersample <= 8:
+            raise ConfigError(f"--supersample {args.supersample}; expected 1-8")
+        summary = write_recording(
+            box,
+            args.record,
+            args.trajectory,
+            args.duration,
+            supersample=args.supersample,
+            progress=stderr_progress,
+        )
+        print(f"\nrecorded {summary['frames']} frames -> {args.record}", file=sys.stderr)
+        if args.json:
+            print(json.dumps(summary))
+        return 0
     settings = TruthSettings(
         box_path=args.box,
         box_id=args.box_id,
@@ -43,5 +96,5 @@ def run(args: argparse.Namespace) -> int:
         rate_hz=args.rate_hz,
         zenoh=settings_from_args(args),
     )
-    VirtualBoxNode(settings).run()
+    VirtualBoxNode(settings, box=box).run()
     return 0

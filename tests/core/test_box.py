@@ -21,8 +21,9 @@ def test_default_box_matches_the_paper_layout() -> None:
         assert np.linalg.norm(cam.pose.position_mm - centre) == pytest.approx(180.0)
         axis = cam.pose.R_box_from_cam[:, 2]
         axes.append(axis)
-        # The optical axis passes through the workspace centre.
-        assert cam.project_box(centre[None])[0] == pytest.approx([639.5, 359.5], abs=1e-6)
+        # The optical axis passes through the workspace centre (at the principal point).
+        pp = [cam.model.cx_px, cam.model.cy_px]  # type: ignore[attr-defined]
+        assert cam.project_box(centre[None])[0] == pytest.approx(pp, abs=1e-6)
     gram = np.array(axes) @ np.array(axes).T
     assert np.abs(gram - np.eye(3)).max() < 1e-4
     assert [i.name for i in box.instruments] == ["left", "right"]
@@ -36,6 +37,7 @@ def test_dump_then_load_gives_the_same_box() -> None:
         assert np.allclose(a.pose.R_box_from_cam, b.pose.R_box_from_cam)
         assert np.allclose(a.pose.position_mm, b.pose.position_mm)
         assert a.model == b.model
+        assert a.capture == b.capture and a.fps == b.fps
 
 
 def test_write_box_keeps_a_backup(tmp_path: Path) -> None:
@@ -58,9 +60,9 @@ def test_write_box_keeps_a_backup(tmp_path: Path) -> None:
 )
 def test_invalid_box_names_field_and_fix(edit: tuple[str, str, int], message: str) -> None:
     """Each broken field gives a ConfigError naming the field path."""
-    from portcas.box import default_box_path
+    from portcas.box import ideal_box_path
 
-    text = default_box_path().read_text().replace(*edit)
+    text = ideal_box_path().read_text().replace(*edit)
     with pytest.raises(ConfigError, match=message):
         loads_box(text, "box.toml")
 
@@ -81,10 +83,10 @@ def test_ocamcalib_camera_from_file_relative_to_box(tmp_path: Path) -> None:
 
     fixture = Path(__file__).resolve().parents[1] / "fixtures" / "ocamcalib"
     shutil.copy(fixture / "calib_results_640x480.txt", tmp_path / "cam0.txt")
-    from portcas.box import default_box_path
+    from portcas.box import ideal_box_path
 
     text = (
-        default_box_path()
+        ideal_box_path()
         .read_text()
         .replace(
             'model = "pinhole"\nwidth_px = 1280\nheight_px = 720\nfov_deg = 70.0',
@@ -96,3 +98,71 @@ def test_ocamcalib_camera_from_file_relative_to_box(tmp_path: Path) -> None:
     box = load_box(tmp_path / "box.toml")
     assert box.cameras[0].width_px == 640
     assert loads_box(dump_box(box)).cameras[0].model == box.cameras[0].model
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (
+            ("readout_ms = 10.0", "readout_ms = -3"),
+            r"cameras\[0\]\.capture\.readout_ms = -3; expected",
+        ),
+        (("readout_ms = 10.0", "readout_ms = 40"), r"readout_ms = 40.*one frame period"),
+        (("exposure_ms = 8.0", "exposure_ms = 50"), r"capture\.exposure_ms = 50.*frame period"),
+        (("jpeg_quality = 85", "jpeg_quality = 101"), r"capture\.jpeg_quality = 101; expected"),
+        (("jpeg_quality = 85", "jpeg_quality = 8.5"), r"capture\.jpeg_quality = 8.5; expected"),
+        (("flashlight = true", "flashlight = 1"), r"capture\.flashlight = 1; expected true or"),
+        (("phase_ms = 0.0", "phase_ms = 0.0\nshutter = 1"), r"capture has unknown field.*shutter"),
+        (("clock_drift_ppm = 0.0", 'clock_drift_ppm = "x"'), r"capture\.clock_drift_ppm = 'x'"),
+    ],
+)
+def test_invalid_capture_settings_name_the_field_and_the_range(
+    edit: tuple[str, str], message: str
+) -> None:
+    """A broken [cameras.capture] value is a ConfigError naming the field and what is allowed."""
+    from portcas.box import default_box_path
+
+    text = default_box_path().read_text().replace(*edit, 1)
+    with pytest.raises(ConfigError, match=message):
+        loads_box(text, "box.toml")
+
+
+def test_default_box_is_free_running_phones_and_ideal_is_a_scenario() -> None:
+    """Default: free-running phones with exposure, rolling shutter, JPEG, torch, distortion."""
+    from portcas.box import ideal_box_path, scenario_box
+
+    box = load_box()
+    assert not box.sync_capture
+    assert sorted(c.fps for c in box.cameras) == [29.97, 30.0, 30.03]
+    assert len({c.capture.phase_ms for c in box.cameras}) == 3
+    for cam in box.cameras:
+        cap = cam.capture
+        assert cap.exposure_ms == 8.0 and cap.readout_ms == 10.0 and cap.jpeg_quality == 85
+        assert cap.flashlight and cap.exposure_drift > 0 and cap.white_balance_drift > 0
+        assert any(abs(k) > 0.01 for k in cam.model.dist)  # type: ignore[attr-defined]
+    ideal = scenario_box("ideal")
+    assert ideal.sync_capture and all(c.capture.ideal for c in ideal.cameras)
+    assert load_box(ideal_box_path()).camera_ids == box.camera_ids
+
+
+def test_capture_overrides_reach_every_camera_or_one() -> None:
+    """--capture FIELD=V sets every camera, CAM.FIELD=V one; bad ones name the option."""
+    from portcas.box import scenario_box
+
+    box = scenario_box(
+        "realistic", capture=["readout_ms=16", "cam1.clock_offset_ms=-41.5", "cam2.fps=29.5"]
+    )
+    assert [c.capture.readout_ms for c in box.cameras] == [16.0, 16.0, 16.0]
+    assert [c.capture.clock_offset_ms for c in box.cameras] == [0.0, -41.5, 0.0]
+    assert box.camera("cam2").fps == 29.5
+    ideal = scenario_box("ideal", capture=["flashlight=true"])
+    assert all(c.capture.flashlight for c in ideal.cameras)
+    for bad, msg in (
+        ("cam9.readout_ms=1", "no camera 'cam9'"),
+        ("shutter_ms=1", "unknown field 'shutter_ms'"),
+        ("readout_ms", "expected \\[CAM.\\]FIELD=VALUE"),
+        ("readout_ms=fast", "'fast' is not a number"),
+        ("cam0.readout_ms=-2", "readout_ms = -2"),
+    ):
+        with pytest.raises(ConfigError, match=msg):
+            scenario_box("realistic", capture=[bad])

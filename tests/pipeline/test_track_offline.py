@@ -12,12 +12,12 @@ import numpy as np
 
 from libs.virtualscene.render import VirtualCamera
 from libs.virtualscene.trajectory import parse_trajectory
-from portcas.box import load_box
+from portcas.box import ideal_box_path, load_box
 
 
 def test_track_image_folders_to_csv(tmp_path: Path) -> None:
-    """20 frames per camera of a slow move: CSV rows within 0.5 mm of the rendered truth."""
-    box = load_box()
+    """Ideal synchronised folders (no timestamps.csv, --fps): rows within 0.5 mm of the truth."""
+    box = load_box(ideal_box_path())
     traj = parse_trajectory("circle:speed_mm_s=30", box)
     fps = 30.0
     truth = {}
@@ -35,9 +35,15 @@ def test_track_image_folders_to_csv(tmp_path: Path) -> None:
         "-m",
         "apps.cli",
         "track",
+        "--box",
+        str(ideal_box_path()),
         "--out",
         str(out),
         "--no-filter",
+        "--fps",
+        "30",
+        "--align",
+        "none",
         *(f"--source={c.id}={tmp_path / c.id}" for c in box.cameras),
     ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)

@@ -80,8 +80,10 @@ def test_unreadable_video_raises_source_error(tmp_path: Path) -> None:
 
 
 def test_virtual_source_renders_the_trajectory_on_the_common_frame_clock() -> None:
-    """Virtual frames are 1280x720 BGR with t_ns on multiples of the frame period."""
-    box = load_box()
+    """Ideal scenario: 1280x720 BGR frames with t_ns on multiples of the frame period."""
+    from portcas.box import ideal_box_path
+
+    box = load_box(ideal_box_path())
     src = VirtualSource(box, "cam0", "circle", epoch_ns=0, realtime=False)
     it = iter(src)
     (f1, t1), (f2, t2) = next(it), next(it)
@@ -98,12 +100,21 @@ def test_virtual_source_for_an_unknown_camera_is_a_source_error() -> None:
 
 
 def test_free_running_virtual_source_when_capture_is_not_synchronised() -> None:
-    """Without sync_capture the frames are one period apart but not on the common clock."""
-    import dataclasses
+    """A phone captures at its own rate and phase and stamps frames in its host's clock."""
+    from portcas.box import scenario_box
 
-    box = dataclasses.replace(load_box(), sync_capture=False)
-    src = VirtualSource(box, "cam2", "static", realtime=False)
+    box = scenario_box(
+        capture=["cam2.clock_offset_ms=63", "cam2.clock_drift_ppm=35", "cam2.phase_ms=24"]
+    )
+    epoch = 5_000_000_000
+    src = VirtualSource(box, "cam2", "static", epoch_ns=epoch, realtime=False)
+    assert not src.ideal
     it = iter(src)
-    t1, t2, t3 = (next(it)[1] for _ in range(3))
-    period = round(1e9 / 30.0)
-    assert t2 - t1 == period and t3 - t2 == period
+    frames = [next(it) for _ in range(3)]
+    cam = box.camera("cam2")
+    for k, (frame, t_ns) in enumerate(frames):
+        t_true = epoch + 24_000_000 + k * 1e9 / 30.03
+        drift_ns = 35e-6 * (t_true - epoch)
+        assert t_ns == pytest.approx(t_true + 63_000_000 + drift_ns, abs=2)
+        assert frame.shape == (cam.height_px, cam.width_px, 3)
+    assert frames[1][1] - frames[0][1] != round(1e9 / 30.0)
