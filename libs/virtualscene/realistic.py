@@ -21,8 +21,8 @@ exposure) at trajectory time ``t_s``, with everything ``CaptureSettings`` descri
 - **Auto-exposure and white-balance drift** (slow per-channel gain changes), sensor noise, optical
   blur, then **JPEG** at ``jpeg_quality``.
 
-The background (board, walls, torch pools) is rendered once per camera through OpenCV's
-``undistortPoints`` (its geometry does not affect any centroid). Timing and clocks (free-running
+The background (board, walls, torch pools) is rendered once per camera on a 2-pixel grid through
+OpenCV's ``undistortPoints`` and interpolated (its detail does not affect any centroid). Timing and clocks (free-running
 ``fps``/``phase_ms``, host ``clock_offset_ms``/``clock_drift_ppm``) are the caller's business:
 ``services/segmenter/sources.py`` and ``frame_plan`` below.
 """
@@ -63,7 +63,7 @@ FLASH_DIFFUSE = 0.5  # on a marker (its paint is brighter than plywood)
 FLASH_SPOT_POWER = 2.0  # cos^n fall-off around the phone's axis
 SPECULAR = 0.32  # matte paint: a weak, broad sheen
 SHININESS = 18.0
-TIME_BIN_S = 0.2e-3  # motion is evaluated on this grid (0.03 mm at 150 mm/s)
+TIME_BIN_S = 0.5e-3  # motion is evaluated on this grid (+-0.04 mm at 150 mm/s, unbiased)
 DRIFT_PERIODS_S = (7.3, 11.9, 5.1)  # exposure, red/blue balance, ... (incommensurate)
 
 
@@ -108,7 +108,9 @@ def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int,
 
 
 class RealisticCamera(VirtualCamera):
-    """A free-running phone camera (see the module docstring). ``render(tips_at, t_s)``."""
+    """A free-running phone camera (see the module docstring). ``render_at(tips_at, t_s)``."""
+
+    _bg_scale = 2
 
     def __init__(
         self,
@@ -147,6 +149,10 @@ class RealisticCamera(VirtualCamera):
             shaft_diameter_mm=shaft_diameter_mm,
             light_dir_box=light_dir_box,
         )
+        # What a phone sends of the static scene: the noisy background bank, JPEG-compressed once.
+        # A live frame only re-compresses the 16-pixel-aligned blocks around the markers (JPEG
+        # blocks are independent, so those come out as a whole-frame JPEG would give them).
+        self._sent_bank = [self._jpeg_roundtrip(n) for n in self._noisy]
         rng = np.random.default_rng(seed + 7919)
         self._drift_phase = rng.uniform(0.0, 2.0 * math.pi, size=3)
         s = self.supersample
@@ -155,23 +161,6 @@ class RealisticCamera(VirtualCamera):
         self._pinhole = isinstance(camera.model, PinholeModel)
 
     # ------------------------------------------------------------ static parts
-
-    def _pixel_rays(self, uv_px: FloatArray) -> FloatArray:
-        """Background rays through OpenCV's own undistortion (pinhole), else the model."""
-        model = self.camera.model
-        if not isinstance(model, PinholeModel):
-            return model.pixel_to_ray(uv_px)
-        xy = cv2.undistortPoints(
-            np.ascontiguousarray(uv_px, dtype=np.float64).reshape(-1, 1, 2),
-            model.K,
-            np.asarray(model.dist, dtype=np.float64),
-            R=np.eye(3),
-            P=np.eye(3),
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12),
-        ).reshape(-1, 2)
-        rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-        out: FloatArray = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-        return out
 
     def _surface_light(
         self, p_box_mm: FloatArray, surface: NDArray[np.int8], half_mm: float
@@ -224,7 +213,7 @@ class RealisticCamera(VirtualCamera):
         for inst in self.box.instruments:
             x0 = y0 = math.inf
             x1 = y1 = -math.inf
-            for t in np.linspace(a, b, 5):
+            for t in (a, 0.5 * (a + b), b):  # motion within a frame is nearly straight
                 tip = tips_at(float(t)).get(inst.name)
                 if tip is None or not np.all(np.isfinite(tip)):
                     continue
@@ -458,11 +447,10 @@ class RealisticCamera(VirtualCamera):
         colour[idx] = base[None, :] * (0.55 + 0.6 * lam)[:, None] + (110.0 * spec)[:, None]
         zbuf[idx] = th
 
-    def render_raw_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
-        """The frame at trajectory time ``t_s`` (middle row, mid-exposure) before compression."""
-        noisy = self._noisy[self._frame_index % len(self._noisy)]
-        self._frame_index += 1
-        frame = noisy.copy()
+    def _draw(
+        self, frame: U8Image, noisy: U8Image, tips_at: TipsAt, t_s: float
+    ) -> list[tuple[int, int, int, int]]:
+        """Shafts and ray-traced marker patches into ``frame``; returns the patches."""
         tips_mid = tips_at(t_s)
         shafts: dict[str, _Shaft] = {}
         for inst in self.box.instruments:
@@ -478,10 +466,33 @@ class RealisticCamera(VirtualCamera):
         patches, spheres = self._marker_boxes(tips_at, t_s)
         for bbox in patches:
             self._patch_samples(frame, bbox, tips_at, t_s, noisy, spheres, shafts)
+        return patches
+
+    def _apply_gains(self, frame: U8Image, t_s: float) -> U8Image:
         gains = self.gains(t_s)
-        if np.any(np.abs(gains - 1.0) > 1e-4):
-            frame = cv2.multiply(frame, (float(gains[0]), float(gains[1]), float(gains[2]), 0.0))
-        return frame
+        if np.all(np.abs(gains - 1.0) <= 1e-4):
+            return frame
+        lut = np.clip(np.arange(256.0)[:, None] * gains[None, :] + 0.5, 0, 255).astype(np.uint8)
+        out: U8Image = cv2.LUT(frame, lut.reshape(1, 256, 3))
+        return out
+
+    def _jpeg_roundtrip(self, img: U8Image) -> U8Image:
+        q = self.capture.jpeg_quality
+        if q <= 0:
+            return img
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(q)])
+        decoded: U8Image | None = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
+        if decoded is None:
+            raise RuntimeError("JPEG round trip of a virtual frame failed")
+        return decoded
+
+    def render_raw_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
+        """The frame at trajectory time ``t_s`` (middle row, mid-exposure) before compression."""
+        noisy = self._noisy[self._frame_index % len(self._noisy)]
+        self._frame_index += 1
+        frame = noisy.copy()
+        self._draw(frame, noisy, tips_at, t_s)
+        return self._apply_gains(frame, t_s)
 
     def encode(self, frame: U8Image) -> bytes:
         """The phone's JPEG of ``frame`` at ``jpeg_quality`` (PNG, lossless, when it is 0)."""
@@ -495,14 +506,28 @@ class RealisticCamera(VirtualCamera):
         return bytes(buf.tobytes())
 
     def render_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
-        """What the tracker receives: the frame at ``t_s``, JPEG-compressed if the phone does."""
-        frame = self.render_raw_at(tips_at, t_s)
-        if self.capture.jpeg_quality > 0:
-            buf = np.frombuffer(self.encode(frame), dtype=np.uint8)
-            decoded: U8Image | None = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-            if decoded is None:
-                raise RuntimeError("decoding a virtual JPEG frame failed")
-            frame = decoded
+        """What the tracker receives of the frame at ``t_s`` (JPEG-compressed if the phone does).
+
+        Fast path for live use: the static background comes pre-compressed and only the
+        16-pixel-aligned blocks around the markers are compressed per frame.
+        """
+        k = self._frame_index % len(self._noisy)
+        self._frame_index += 1
+        noisy = self._noisy[k]
+        if self.capture.jpeg_quality <= 0:
+            frame = noisy.copy()
+            self._draw(frame, noisy, tips_at, t_s)
+            return self._apply_gains(frame, t_s)
+        frame = self._sent_bank[k].copy()
+        patches = self._draw(frame, noisy, tips_at, t_s)
+        frame = self._apply_gains(frame, t_s)
+        h, w = self.height_px, self.width_px
+        blocks = [
+            (x0 // 16 * 16, y0 // 16 * 16, min(w, -(-x1 // 16) * 16), min(h, -(-y1 // 16) * 16))
+            for x0, y0, x1, y1 in patches
+        ]
+        for x0, y0, x1, y1 in _merge_boxes(blocks):
+            frame[y0:y1, x0:x1] = self._jpeg_roundtrip(np.ascontiguousarray(frame[y0:y1, x0:x1]))
         return frame
 
     def render(self, tips_box_mm: Mapping[str, FloatArray]) -> U8Image:

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from portcas.box import Box
-from portcas.camera import Camera, FloatArray
+from portcas.camera import Camera, FloatArray, PinholeModel
 from portcas.errors import ConfigError
 
 __all__ = ["Distractor", "VirtualCamera", "parse_distractor"]
@@ -111,6 +111,8 @@ class VirtualCamera:
     surface's brightness (1.0 = nominal; saturates at 255).
     """
 
+    _bg_scale = 1  # background grid step in pixels (subclasses may render it coarser)
+
     def __init__(
         self,
         camera: Camera,
@@ -150,11 +152,24 @@ class VirtualCamera:
         rng = np.random.default_rng(seed)
 
         h, w = self.height_px, self.width_px
-        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        # The background may be computed on a coarser grid and interpolated (its detail does not
+        # matter to any marker); the per-pixel rays are only kept at full resolution.
+        sc = self._bg_scale
+        hs, ws = -(-h // sc), -(-w // sc)
+        uu, vv = np.meshgrid(
+            np.arange(ws, dtype=np.float64) * sc + (sc - 1) / 2.0,
+            np.arange(hs, dtype=np.float64) * sc + (sc - 1) / 2.0,
+        )
         uv = np.stack([uu.ravel(), vv.ravel()], axis=1)
         rays = self._pixel_rays(uv)
-        self._rays_cam: F32 = rays.reshape(h, w, 3).astype(np.float32)
-        self._bg_clean: U8Image = self._background(rays @ R.T, rng)
+        if sc == 1:
+            self._rays_cam: F32 = rays.reshape(h, w, 3).astype(np.float32)
+        bg = self._background(rays @ R.T, rng, (hs, ws))
+        if sc > 1:
+            bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
+        if self.distractor is not None:
+            self._draw_distractor(bg, self.distractor)
+        self._bg_clean: U8Image = bg
         if self.blur_px > 0:
             bg_blur = cv2.GaussianBlur(self._bg_clean, (0, 0), self.blur_px)
         else:
@@ -176,12 +191,28 @@ class VirtualCamera:
             self._blur_ksize: tuple[int, int] = (k, k)
 
     def _pixel_rays(self, uv_px: FloatArray) -> FloatArray:
-        """(N, 3) unit rays of pixel centres, through the tracker's camera model."""
-        return self.camera.model.pixel_to_ray(uv_px)
+        """(N, 3) unit rays of pixel centres: OpenCV's undistortion for pinhole lenses (fast, and
+        independent of the tracker's own inverse), the camera model otherwise."""
+        model = self.camera.model
+        if not isinstance(model, PinholeModel) or not any(model.dist):
+            return model.pixel_to_ray(uv_px)
+        xy = cv2.undistortPoints(
+            np.ascontiguousarray(uv_px, dtype=np.float64).reshape(-1, 1, 2),
+            model.K,
+            np.asarray(model.dist, dtype=np.float64),
+            R=np.eye(3),
+            P=np.eye(3),
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12),
+        ).reshape(-1, 2)
+        rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        out: FloatArray = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        return out
 
     # ------------------------------------------------------------ background
 
-    def _background(self, rays_box: FloatArray, rng: np.random.Generator) -> U8Image:
+    def _background(
+        self, rays_box: FloatArray, rng: np.random.Generator, shape: tuple[int, int]
+    ) -> U8Image:
         """Plywood ground board and walls as seen from this camera (uint8 BGR, exposure applied)."""
         o = self.camera.pose.position_mm
         ws = self.box.workspace
@@ -206,10 +237,8 @@ class VirtualCamera:
         grain = _plywood(u_mm, v_mm, rng)
         shade = self._surface_light(p, surface, half)
         rgb = np.asarray(PLYWOOD_RGB) * (grain * shade)[:, None] * self.exposure
-        bgr = rgb[:, ::-1].reshape(self.height_px, self.width_px, 3)
+        bgr = rgb[:, ::-1].reshape(shape[0], shape[1], 3)
         img: U8Image = np.clip(bgr + 0.5, 0, 255).astype(np.uint8)
-        if self.distractor is not None:
-            self._draw_distractor(img, self.distractor)
         return img
 
     def _surface_light(

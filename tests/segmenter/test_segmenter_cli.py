@@ -51,6 +51,8 @@ def test_segmenter_flags_reach_the_settings(tmp_path: Path) -> None:
             "0.6",
             "--distractor",
             "left:stripe",
+            "--supersample",
+            "4",
             "--connect",
             "tcp/127.0.0.1:7999",
             "--mode",
@@ -73,7 +75,7 @@ def test_segmenter_flags_reach_the_settings(tmp_path: Path) -> None:
         9000.0,
         0.7,
     )
-    assert s.virtual == VirtualOptions(4.0, 1.5, 0.6, "left:stripe")
+    assert s.virtual == VirtualOptions(4.0, 1.5, 0.6, "left:stripe", supersample=4)
     assert s.zenoh.connect == ("tcp/127.0.0.1:7999",) and s.zenoh.mode == "client"
 
 

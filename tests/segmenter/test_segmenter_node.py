@@ -40,7 +40,8 @@ def _router() -> Iterator[str]:
 
 @pytest.mark.zenoh
 def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path) -> None:
-    """With the box from config/box, ~1.5 s of virtual cam0 gives Markers within 0.5 px of truth."""
+    """With the box from config/box, ~1.5 s of the virtual phone cam0 gives Markers at the
+    truth of each marker's row time (within 1 px, median 0.4 px)."""
     csv = tmp_path / "traj.csv"
     csv.write_text(TRAJECTORY_CSV)
     spec = f"file:{csv}"
@@ -69,7 +70,7 @@ def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path)
             stop = threading.Event()
             worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
             worker.start()
-            time.sleep(2.5)
+            time.sleep(3.0)
             stop.set()
             worker.join(timeout=5)
             assert not worker.is_alive()
@@ -78,20 +79,27 @@ def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path)
         finally:
             session.close()
     msgs = [wire.decode(p, wire.Markers) for p in payloads]
-    assert len(msgs) >= 10, f"only {len(msgs)} Markers in 2.5 s"
+    # The phone renderer costs ~20 ms a frame: on a loaded machine fewer than 30 fps arrive.
+    assert len(msgs) >= 5, f"only {len(msgs)} Markers in 3 s"
     seqs = [m.seq for m in msgs]
     assert seqs == sorted(seqs)
     errors = []
+    cap = cam.capture
     for m in msgs:
         assert (m.box, m.cam, m.width_px, m.height_px) == (box.id, "cam0", 1280, 720)
-        assert m.t_ns % round(1e9 / cam.fps) == 0
+        # A free-running phone: frame k at epoch + phase + k / fps (its host clock is exact here).
+        k = (m.t_ns - epoch_ns - cap.phase_ms * 1e6) * cam.fps / 1e9
+        assert abs(k - round(k)) < 1e-4
         assert m.t_ns <= m.t_pub_ns
-        tips = traj.tips_at((m.t_ns - epoch_ns) / 1e9)
         assert {d.inst for d in m.detections} == {"left", "right"}
         for d in m.detections:
+            # Rolling shutter: each marker at its own row's time.
+            t_row = m.t_ns + (d.uv_px[1] / (m.height_px - 1) - 0.5) * cap.readout_ms * 1e6
+            tips = traj.tips_at((t_row - epoch_ns) / 1e9)
             truth = cam.project_box(tips[d.inst][None, :])[0]
             errors.append(float(np.hypot(*(d.uv_px - truth))))
-    assert max(errors) < 0.5
+    # JPEG, blur and torch highlights: a few tenths of a pixel.
+    assert max(errors) < 1.0 and float(np.median(errors)) < 0.4
     assert node.stats()["frames"] >= len(msgs)
 
 
