@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from portcas.box import Box, load_box
+from portcas.box import Box, load_box, override_capture
 from portcas.fusion import Fusion, FusionConfig, fuse_offline, row_time_ns
 from tests.fusion.synthetic import observe
 
@@ -16,16 +16,12 @@ T0_NS = 10**12
 
 @pytest.fixture(scope="module")
 def box() -> Box:
-    return load_box()
+    # The default box's phones with a global shutter: the synthetic frames are taken that way.
+    return override_capture(load_box(), ["readout_ms=0"])
 
 
 def _with_readout(box: Box, readout: float) -> Box:
-    cams = []
-    for c in box.cameras:
-        c2 = dataclasses.replace(c)
-        object.__setattr__(c2, "readout_ms", readout)
-        cams.append(c2)
-    return dataclasses.replace(box, cameras=cams)
+    return override_capture(box, [f"readout_ms={readout}"])
 
 
 def _errors(est: list, truth) -> np.ndarray:  # type: ignore[type-arg]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from portcas import wire
-from portcas.box import Box, load_box
+from portcas.box import Box, load_box, override_capture
 from portcas.commands.status import camera_health, render_text
 from portcas.session import Node, ZenohSettings
 from services.filter.fusion_node import FusionNode
@@ -16,7 +16,8 @@ from tests.fusion.synthetic import observe
 
 @pytest.fixture(scope="module")
 def box() -> Box:
-    return load_box()
+    # The default box's phones with a global shutter: the synthetic frames are taken that way.
+    return override_capture(load_box(), ["readout_ms=0"])
 
 
 class Rig:
