@@ -43,6 +43,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     ),
     "demo": ("apps.demo", "run the whole pipeline on the virtual box", "all"),
     "status": ("portcas.commands.status", "list live services, rates and errors", ""),
+    "clock": ("portcas.commands.clock", "measure this host's clock against the router's", ""),
     "layout": ("portcas.commands.layout", "camera-layout condition number (paper Fig. 7)", ""),
     "track": ("apps.track", "track offline from videos or image folders to CSV", "all"),
     "bench": ("benchmarks.cli", "benchmarks that print JSON", "all"),
