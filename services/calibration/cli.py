@@ -15,9 +15,11 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +52,18 @@ def _add_points_args(p: argparse.ArgumentParser, default: str) -> None:
         metavar="DZ",
         help="height of the marker centre above the touched point (e.g. 4 for an "
         "8 mm marker resting on it); default 0",
+    )
+
+
+def _add_live_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("live (the tip held on each point, over zenoh)")
+    g.add_argument(
+        "--instrument", metavar="NAME", help="whose marker to follow live (default: first)"
+    )
+    g.add_argument("--steady-s", type=float, default=1.0, help="hold still this long (live)")
+    g.add_argument("--steady-px", type=float, default=1.5, help="allowed marker wobble (live)")
+    g.add_argument(
+        "--point-timeout-s", type=float, default=120.0, help="skip a point after this (live)"
     )
 
 
@@ -179,14 +193,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="observe the points through an as-built version of the box (no hardware)",
     )
-    p.add_argument(
-        "--instrument", metavar="NAME", help="whose marker to follow live (default: first)"
-    )
-    p.add_argument("--steady-s", type=float, default=1.0, help="hold still this long (live)")
-    p.add_argument("--steady-px", type=float, default=1.5, help="allowed marker wobble (live)")
-    p.add_argument(
-        "--point-timeout-s", type=float, default=120.0, help="skip a point after this (live)"
-    )
+    _add_live_args(p)
     p.add_argument("--save-observations", type=Path, metavar="CSV", help="write what was observed")
     p.add_argument(
         "--plots",
@@ -235,14 +242,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--method", choices=("lsq", "paper"), default="lsq", help="triangulation method")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write fig9.png here")
-    p.add_argument(
-        "--instrument", metavar="NAME", help="whose marker to follow live (default: first)"
-    )
-    p.add_argument("--steady-s", type=float, default=1.0, help="hold still this long (live)")
-    p.add_argument("--steady-px", type=float, default=1.5, help="allowed marker wobble (live)")
-    p.add_argument(
-        "--point-timeout-s", type=float, default=120.0, help="skip a point after this (live)"
-    )
+    _add_live_args(p)
     p.add_argument("--noise-px", type=float, default=0.3, help="virtual centroid noise (px)")
     p.add_argument("--seed", type=int, default=1, help="virtual noise seed")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
@@ -260,15 +260,159 @@ def configure(parser: argparse.ArgumentParser) -> None:
     _add_virtual_args(p)
 
 
-def run(args: argparse.Namespace) -> int:
+# ---------------------------------------------------------------- configs (built once)
+
+
+def _pick(cls: type[Any], args: argparse.Namespace, **given: Any) -> Any:
+    """``cls`` from the same-named arguments (``given`` fills the nested parts)."""
+    names = [f.name for f in dataclasses.fields(cls) if f.name not in given]
+    return cls(**{n: getattr(args, n) for n in names}, **given)
+
+
+@dataclass(frozen=True)
+class KnownPoints:
+    """Which known points the tip visits (``--points``, ``--heights``, ``--marker-offset-mm``)."""
+
+    points: str
+    heights: str | None
+    marker_offset_mm: float
+
+    def load(self) -> tuple[tuple[str, ...], Any]:
+        """(point ids, (N, 3) marker-centre positions in mm)."""
+        import numpy as np
+
+        from services.calibration.observations import load_points, parse_heights
+
+        ids, pts = load_points(self.points, parse_heights(self.heights))
+        return ids, pts + np.array([0.0, 0.0, self.marker_offset_mm])
+
+
+@dataclass(frozen=True)
+class AsBuilt:
+    """How badly the virtual box is built (``--rotation-deg`` ...) and the observation noise."""
+
+    rotation_deg: float
+    position_mm: float
+    principal_point_px: float
+    noise_px: float
+    seed: int
+
+    def truth(self, box: Any) -> Any:
+        from libs.virtualscene.build_errors import perturb_box
+
+        return perturb_box(
+            box, self.rotation_deg, self.position_mm, self.principal_point_px, seed=self.seed
+        )
+
+
+@dataclass(frozen=True)
+class LivePoints:
+    """Recording the points live: whose marker, how steady, how long, which zenoh."""
+
+    instrument: str | None
+    steady_s: float
+    steady_px: float
+    point_timeout_s: float
+    box_id: str | None
+    zenoh: Any  # portcas.session.ZenohSettings
+
+
+@dataclass(frozen=True)
+class IntrinsicsConfig:
+    camera: str
+    source: str
+    board: tuple[int, int]
+    square_mm: float
+    charuco: bool
+    marker_mm: float
+    dictionary: str
+    views: int
+    min_shift_px: float
+    timeout_s: float
+    max_view_error_px: float
+    zero_tangent: bool
+    ocam_degree: int
+    out: Path | None
+    box: Path | None
+    model: str
+    virtual_principal_point_px: float
+    seed: int
+    json: bool
+
+
+@dataclass(frozen=True)
+class ExtrinsicsConfig:
+    box: Path
+    known: KnownPoints
+    observations: Path | None
+    virtual: AsBuilt | None
+    live: LivePoints
+    save_observations: Path | None
+    plots: Path | None
+    holdout_every: int
+    f_scale_px: float
+    refine_focal: bool
+    out: Path | None
+    dry_run: bool
+    json: bool
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    box: Path
+    before: Path | None
+    known: KnownPoints
+    observations: Path | None
+    truth_box: Path | None
+    noise_px: float
+    seed: int
+    live: LivePoints
+    method: str
+    plots: Path | None
+    json: bool
+
+
+@dataclass(frozen=True)
+class AsBuiltConfig:
+    box: Path | None
+    out: Path
+    as_built: AsBuilt
+
+
+def config_from_args(
+    args: argparse.Namespace,
+) -> IntrinsicsConfig | ExtrinsicsConfig | CheckConfig | AsBuiltConfig:
+    """The step's frozen config, checked once; the step functions never see ``args``."""
+    from portcas.errors import ConfigError
+
     step = args.calib_command
     if step == "intrinsics":
-        return _run_intrinsics(args)
+        if args.views < 3 or args.square_mm <= 0:
+            raise ConfigError("--views needs at least 3 and --square-mm a positive size")
+        return _pick(IntrinsicsConfig, args)
+    if step == "as-built":
+        return AsBuiltConfig(args.box, args.out, _pick(AsBuilt, args))
+    from portcas.session import settings_from_args
+
+    live = _pick(LivePoints, args, zenoh=settings_from_args(args))
+    known = _pick(KnownPoints, args)
     if step == "extrinsics":
-        return _run_extrinsics(args)
-    if step == "check":
-        return _run_check(args)
-    return _run_as_built(args)
+        if args.holdout_every < 0:
+            raise ConfigError(f"--holdout-every {args.holdout_every}; expected 0 (none) or more")
+        virtual = _pick(AsBuilt, args) if args.virtual else None
+        return _pick(ExtrinsicsConfig, args, known=known, virtual=virtual, live=live)
+    return _pick(CheckConfig, args, known=known, live=live)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if isinstance(cfg, IntrinsicsConfig):
+        return run_intrinsics(cfg)
+    if isinstance(cfg, ExtrinsicsConfig):
+        return run_extrinsics(cfg)
+    if isinstance(cfg, CheckConfig):
+        return run_check(cfg)
+    return run_as_built(cfg)
 
 
 # ---------------------------------------------------------------- intrinsics
@@ -292,7 +436,7 @@ def _frames_from_folder(folder: Path) -> list[tuple[str, Any]]:
     return out
 
 
-def _capture_stream(args: argparse.Namespace, board: Any) -> list[tuple[str, Any, Any]]:
+def _capture_stream(cfg: IntrinsicsConfig, board: Any) -> list[tuple[str, Any, Any]]:
     """Views (name, image, corners) from a live stream, with progress and coverage guidance."""
     import time
 
@@ -301,30 +445,30 @@ def _capture_stream(args: argparse.Namespace, board: Any) -> list[tuple[str, Any
     from portcas.errors import SourceError
     from services.calibration.intrinsics import Coverage, ViewSelector, detect_corners
 
-    src: Any = int(args.source) if args.source.isdigit() else args.source
+    src: Any = int(cfg.source) if cfg.source.isdigit() else cfg.source
     is_file = isinstance(src, str) and Path(src).exists()
     cap = cv2.VideoCapture(src)
     if not cap.isOpened():
-        raise SourceError(f"--source {args.source!r}: cannot open (V4L2 index, video file or URI)")
+        raise SourceError(f"--source {cfg.source!r}: cannot open (V4L2 index, video file or URI)")
     kept: list[tuple[str, Any, Any]] = []
-    selector = ViewSelector(args.min_shift_px)
+    selector = ViewSelector(cfg.min_shift_px)
     coverage: Coverage | None = None
     t0 = time.monotonic()
     failures = 0
     try:
         print(
             f"show the {board.cols}x{board.rows} board, tilted 20-45 degrees, all over the image, "
-            f"holding it still for a moment at each place; {args.views} views needed",
+            f"holding it still for a moment at each place; {cfg.views} views needed",
             file=sys.stderr,
         )
-        while len(kept) < args.views and time.monotonic() - t0 < args.timeout_s:
+        while len(kept) < cfg.views and time.monotonic() - t0 < cfg.timeout_s:
             ok, frame = cap.read()
             if not ok:
                 if is_file:
                     break  # end of a video file
                 failures += 1
                 if failures > 100:
-                    raise SourceError(f"--source {args.source!r}: stopped delivering frames")
+                    raise SourceError(f"--source {cfg.source!r}: stopped delivering frames")
                 time.sleep(0.05)
                 continue
             failures = 0
@@ -338,13 +482,13 @@ def _capture_stream(args: argparse.Namespace, board: Any) -> list[tuple[str, Any
                 coverage = Coverage(grey.shape[1], grey.shape[0])
             coverage.add(corners)
             kept.append((f"frame{len(kept):03d}", grey, corners))
-            print(f"view {len(kept)}/{args.views} kept. {coverage.text()}", file=sys.stderr)
+            print(f"view {len(kept)}/{cfg.views} kept. {coverage.text()}", file=sys.stderr)
     finally:
         cap.release()
     return kept
 
 
-def _run_intrinsics(args: argparse.Namespace) -> int:
+def run_intrinsics(cfg: IntrinsicsConfig) -> int:
     import dataclasses
 
     import numpy as np
@@ -360,35 +504,35 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
         ocam_round_trip_px,
     )
 
-    if args.charuco:
+    if cfg.charuco:
         board = BoardSpec(
-            args.board[0],
-            args.board[1],
-            args.square_mm,
+            cfg.board[0],
+            cfg.board[1],
+            cfg.square_mm,
             kind="charuco",
-            marker_mm=args.marker_mm or 0.75 * args.square_mm,
-            dictionary=args.dictionary,
+            marker_mm=cfg.marker_mm or 0.75 * cfg.square_mm,
+            dictionary=cfg.dictionary,
         )
     else:
-        board = BoardSpec(args.board[0], args.board[1], args.square_mm)
+        board = BoardSpec(cfg.board[0], cfg.board[1], cfg.square_mm)
     views: list[tuple[str, Any, Any]] = []
-    src_path = Path(args.source)
-    if args.source == "virtual":
+    src_path = Path(cfg.source)
+    if cfg.source == "virtual":
         from services.calibration.synthetic import synthetic_views
 
-        cam = load_box(args.box).camera(args.camera)
+        cam = load_box(cfg.box).camera(cfg.camera)
         if not isinstance(cam.model, PinholeModel):
-            raise ConfigError(f"--source virtual renders pinhole cameras; {args.camera} is not one")
+            raise ConfigError(f"--source virtual renders pinhole cameras; {cfg.camera} is not one")
         model = cam.model
-        if args.virtual_principal_point_px > 0:
+        if cfg.virtual_principal_point_px > 0:
             from libs.virtualscene.build_errors import shift_principal_point
 
-            rng = np.random.default_rng(args.seed)
+            rng = np.random.default_rng(cfg.seed)
             a = rng.uniform(0, 2 * np.pi)
             shifted = shift_principal_point(
                 model,
-                args.virtual_principal_point_px * np.cos(a),
-                args.virtual_principal_point_px * np.sin(a),
+                cfg.virtual_principal_point_px * np.cos(a),
+                cfg.virtual_principal_point_px * np.sin(a),
             )
             assert isinstance(shifted, PinholeModel)  # shift_principal_point keeps the model type
             model = shifted
@@ -396,7 +540,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
                 f"virtual camera: principal point ({model.cx_px:.2f}, {model.cy_px:.2f}) px",
                 file=sys.stderr,
             )
-        images = synthetic_views(model, board, max(args.views, 6), seed=args.seed + 7)
+        images = synthetic_views(model, board, max(cfg.views, 6), seed=cfg.seed + 7)
         views = [(f"virtual{i:03d}", im, detect_corners(im, board)) for i, im in enumerate(images)]
     elif src_path.is_dir():
         frames = _frames_from_folder(src_path)
@@ -409,9 +553,9 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
             )
             views.append((name, img, corners))
     else:
-        views = _capture_stream(args, board)
+        views = _capture_stream(cfg, board)
     if not views:
-        raise CalibrationError(f"--source {args.source!r}: no frames")
+        raise CalibrationError(f"--source {cfg.source!r}: no frames")
     sizes = {im.shape[:2] for _, im, _ in views}
     if len(sizes) != 1:
         raise CalibrationError(
@@ -424,31 +568,31 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
         w,
         h,
         names=[n for n, _, _ in views],
-        max_view_error_px=args.max_view_error_px,
-        zero_tangent=args.zero_tangent,
+        max_view_error_px=cfg.max_view_error_px,
+        zero_tangent=cfg.zero_tangent,
     )
-    ocam, ocam_fit_px = fit_scaramuzza(res.model, args.ocam_degree)
-    out_dir = args.out or Path(f"calib-{args.camera}")
+    ocam, ocam_fit_px = fit_scaramuzza(res.model, cfg.ocam_degree)
+    out_dir = cfg.out or Path(f"calib-{cfg.camera}")
     out_dir.mkdir(parents=True, exist_ok=True)
     ocam_path = out_dir / "calib_results.txt"
     save_ocamcalib(ocam, ocam_path)
     round_trip = ocam_round_trip_px(ocam, load_ocamcalib(ocam_path))
     report = {
-        "camera": args.camera,
+        "camera": cfg.camera,
         **res.to_dict(),
         "ocamcalib_file": str(ocam_path),
         "ocam_fit_max_px": ocam_fit_px,
         "ocam_round_trip_px": round_trip,
     }
     (out_dir / "intrinsics.json").write_text(json.dumps(report, indent=2), encoding="utf-8")
-    if args.box is not None:
-        box = load_box(args.box)
-        old = box.camera(args.camera)
-        model: CameraModel = res.model if args.model == "pinhole" else ocam
+    if cfg.box is not None:
+        box = load_box(cfg.box)
+        old = box.camera(cfg.camera)
+        model: CameraModel = res.model if cfg.model == "pinhole" else ocam
         if (model.width_px, model.height_px) != (old.width_px, old.height_px):
             log.warning(
                 "camera %s: box says %dx%d, the views are %dx%d; the box now uses %dx%d",
-                args.camera,
+                cfg.camera,
                 old.width_px,
                 old.height_px,
                 w,
@@ -457,17 +601,17 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
                 h,
             )
         cams = [
-            dataclasses.replace(c, model=model) if c.id == args.camera else c for c in box.cameras
+            dataclasses.replace(c, model=model) if c.id == cfg.camera else c for c in box.cameras
         ]
         backup = write_box(
             box.with_cameras(
                 [Camera(c.id, c.model, c.pose, c.fps, capture=c.capture) for c in cams]
             ),
-            args.box,
+            cfg.box,
         )
-        report["box_written"] = str(args.box)
+        report["box_written"] = str(cfg.box)
         report["box_backup"] = str(backup) if backup else None
-    if args.json:
+    if cfg.json:
         print(json.dumps(report, indent=2))
     else:
         m = res.model
@@ -475,7 +619,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
             err = f"{v.error_px:.3f} px" if v.found else "-"
             print(f"  {v.name:<24} {'used' if v.used else 'not used':<9} {err:<10} {v.reason}")
         print(
-            f"camera {args.camera}: {res.n_used} of {len(res.views)} views, rms {res.rms_px:.3f} px"
+            f"camera {cfg.camera}: {res.n_used} of {len(res.views)} views, rms {res.rms_px:.3f} px"
         )
         print(f"  fx {m.fx_px:.2f}  fy {m.fy_px:.2f}  cx {m.cx_px:.2f}  cy {m.cy_px:.2f} px")
         print(f"  dist k1 k2 p1 p2 k3 = {', '.join(f'{d:.5f}' for d in m.dist)}")
@@ -484,8 +628,8 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
             f"  OCamCalib: {ocam_path} (polynomial fit max {ocam_fit_px:.3f} px, "
             f"file round trip {round_trip:.4f} px)"
         )
-        if args.box is not None:
-            print(f"  box file {args.box} updated ({args.model}); backup {report['box_backup']}")
+        if cfg.box is not None:
+            print(f"  box file {cfg.box} updated ({cfg.model}); backup {report['box_backup']}")
     return 0
 
 
@@ -493,36 +637,43 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
 
 
 def _observe(
-    args: argparse.Namespace, box: Any, ids: tuple[str, ...], pts: Any, truth: Any | None
+    observations: Path | None,
+    truth: Any | None,
+    noise_px: float,
+    seed: int,
+    live: LivePoints,
+    box: Any,
+    ids: tuple[str, ...],
+    pts: Any,
 ) -> Any:
-    """Observations from the CSV, the virtual as-built box, or live over zenoh."""
+    """Observations from the CSV, through the virtual as-built ``truth`` box, or live."""
     from services.calibration.observations import read_observations
     from services.calibration.synthetic import observe_points
 
-    if getattr(args, "observations", None) is not None:
-        return read_observations(args.observations).for_box(box)
+    if observations is not None:
+        return read_observations(observations).for_box(box)
     if truth is not None:
-        return observe_points(truth, pts, args.noise_px, seed=args.seed + 1000, point_ids=ids)
-    return _observe_live(args, box, ids, pts)
+        return observe_points(truth, pts, noise_px, seed=seed + 1000, point_ids=ids)
+    return _observe_live(live, box, ids, pts)
 
 
-def _observe_live(args: argparse.Namespace, box: Any, ids: tuple[str, ...], pts: Any) -> Any:
-    from portcas.session import Node, settings_from_args
+def _observe_live(live: LivePoints, box: Any, ids: tuple[str, ...], pts: Any) -> Any:
+    from portcas.session import Node
     from services.calibration.live import MarkerListener, PointRecorder, collect_points, subscribe
 
-    box_id = args.box_id or box.id
-    inst = args.instrument or box.instruments[0].name
+    box_id = live.box_id or box.id
+    inst = live.instrument or box.instruments[0].name
     box.instrument(inst)  # validates the name
-    recorder = PointRecorder(box.camera_ids, steady_s=args.steady_s, steady_px=args.steady_px)
+    recorder = PointRecorder(box.camera_ids, steady_s=live.steady_s, steady_px=live.steady_px)
     listener = MarkerListener(recorder, box_id, inst)
-    with Node("calibration", box_id, settings_from_args(args)) as node:
+    with Node("calibration", box_id, live.zenoh) as node:
         subscribe(node, listener)
         print(
             f"listening to the {inst} marker of box {box_id} in cameras "
             f"{', '.join(box.camera_ids)}; Ctrl-C aborts without writing",
             file=sys.stderr,
         )
-        obs = collect_points(recorder, ids, pts, timeout_s=args.point_timeout_s)
+        obs = collect_points(recorder, ids, pts, timeout_s=live.point_timeout_s)
     if listener.rejected:
         log.warning(
             "%d malformed marker messages dropped (last: %s)",
@@ -532,46 +683,53 @@ def _observe_live(args: argparse.Namespace, box: Any, ids: tuple[str, ...], pts:
     return obs
 
 
-def _run_extrinsics(args: argparse.Namespace) -> int:
-    import numpy as np
+def run_extrinsics(cfg: ExtrinsicsConfig) -> int:
 
-    from libs.virtualscene.build_errors import perturb_box
     from portcas.box import load_box, write_box
     from services.calibration.check import format_tables
     from services.calibration.extrinsics import calibrate_extrinsics
-    from services.calibration.observations import load_points, parse_heights, write_observations
+    from services.calibration.observations import write_observations
 
-    box = load_box(args.box)
-    ids, pts = load_points(args.points, parse_heights(args.heights))
-    pts = pts + np.array([0.0, 0.0, args.marker_offset_mm])
-    truth = None
-    if args.virtual:
-        truth = perturb_box(
-            box, args.rotation_deg, args.position_mm, args.principal_point_px, seed=args.seed
-        )
-    obs = _observe(args, box, ids, pts, truth)
-    if args.save_observations is not None:
-        write_observations(obs, args.save_observations)
-    res = calibrate_extrinsics(
-        box, obs, holdout_every=args.holdout_every, f_scale_px=args.f_scale_px
+    box = load_box(cfg.box)
+    ids, pts = cfg.known.load()
+    v = cfg.virtual
+    truth = v.truth(box) if v is not None else None
+    obs = _observe(
+        cfg.observations,
+        truth,
+        v.noise_px if v else 0.0,
+        v.seed if v else 0,
+        cfg.live,
+        box,
+        ids,
+        pts,
     )
-    out_path = args.out or args.box
+    if cfg.save_observations is not None:
+        write_observations(obs, cfg.save_observations)
+    res = calibrate_extrinsics(
+        box,
+        obs,
+        holdout_every=cfg.holdout_every,
+        f_scale_px=cfg.f_scale_px,
+        refine_focal=cfg.refine_focal,
+    )
+    out_path = cfg.out or cfg.box
     plot = None
-    if args.plots is not None:
+    if cfg.plots is not None:
         from services.calibration.check import grid_check, plot_fig9
 
         plot = plot_fig9(
             {"before": grid_check(box, obs), "after": grid_check(res.box, obs)},
-            args.plots / "fig9_extrinsics.png",
-            title=f"extrinsics: {args.box.name}",
+            cfg.plots / "fig9_extrinsics.png",
+            title=f"extrinsics: {cfg.box.name}",
         )
     backup = None
-    if not args.dry_run:
+    if not cfg.dry_run:
         backup = write_box(res.box, out_path)
     report: dict[str, Any] = {
-        "box": str(args.box),
+        "box": str(cfg.box),
         **res.to_dict(),
-        "written": None if args.dry_run else str(out_path),
+        "written": None if cfg.dry_run else str(out_path),
         "backup": str(backup) if backup else None,
         "plot": str(plot) if plot else None,
     }
@@ -586,7 +744,7 @@ def _run_extrinsics(args: argparse.Namespace) -> int:
             }
             for t, c in zip(truth.cameras, res.box.cameras, strict=True)
         ]
-    if args.json:
+    if cfg.json:
         print(json.dumps(report, indent=2))
         return 0
     print(
@@ -606,38 +764,35 @@ def _run_extrinsics(args: argparse.Namespace) -> int:
     print(format_tables({"before": res.fit_before, "after": res.fit_after}))
     for w in res.warnings:
         print(f"warning: {w}")
-    if args.dry_run:
+    if cfg.dry_run:
         print("\ndry run: nothing written")
     else:
         print(f"\nwrote {out_path}" + (f" (previous file kept as {backup})" if backup else ""))
     return 0
 
 
-def _run_check(args: argparse.Namespace) -> int:
-    import numpy as np
+def run_check(cfg: CheckConfig) -> int:
 
     from portcas.box import load_box
     from services.calibration.check import format_tables, grid_check, plot_fig9
-    from services.calibration.observations import load_points, parse_heights
 
-    box = load_box(args.box)
-    ids, pts = load_points(args.points, parse_heights(args.heights))
-    pts = pts + np.array([0.0, 0.0, args.marker_offset_mm])
-    truth = load_box(args.truth_box) if args.truth_box is not None else None
-    obs = _observe(args, box, ids, pts, truth)
+    box = load_box(cfg.box)
+    ids, pts = cfg.known.load()
+    truth = load_box(cfg.truth_box) if cfg.truth_box is not None else None
+    obs = _observe(cfg.observations, truth, cfg.noise_px, cfg.seed, cfg.live, box, ids, pts)
     checks = {}
-    if args.before is not None:
-        checks["before"] = grid_check(load_box(args.before), obs, args.method)
-    checks["after" if args.before is not None else "box"] = grid_check(box, obs, args.method)
+    if cfg.before is not None:
+        checks["before"] = grid_check(load_box(cfg.before), obs, cfg.method)
+    checks["after" if cfg.before is not None else "box"] = grid_check(box, obs, cfg.method)
     report: dict[str, Any] = {
-        "box": str(args.box),
-        "method": args.method,
+        "box": str(cfg.box),
+        "method": cfg.method,
         "tables": {k: c.table.to_dict() for k, c in checks.items()},
     }
-    if args.plots is not None:
-        path = plot_fig9(checks, args.plots / "fig9.png", title=f"grid test: {args.box.name}")
+    if cfg.plots is not None:
+        path = plot_fig9(checks, cfg.plots / "fig9.png", title=f"grid test: {cfg.box.name}")
         report["plot"] = str(path)
-    if args.json:
+    if cfg.json:
         print(json.dumps(report, indent=2))
     else:
         print(format_tables({k: c.table for k, c in checks.items()}))
@@ -646,21 +801,15 @@ def _run_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_as_built(args: argparse.Namespace) -> int:
-    from libs.virtualscene.build_errors import perturb_box
+def run_as_built(cfg: AsBuiltConfig) -> int:
     from portcas.box import load_box, write_box
 
-    box = perturb_box(
-        load_box(args.box),
-        args.rotation_deg,
-        args.position_mm,
-        args.principal_point_px,
-        seed=args.seed,
-    )
-    write_box(box, args.out)
+    a = cfg.as_built
+    box = a.truth(load_box(cfg.box))
+    write_box(box, cfg.out)
     print(
-        f"wrote as-built box {args.out} ({args.rotation_deg} deg, {args.position_mm} mm, "
-        f"{args.principal_point_px} px per camera, seed {args.seed})",
+        f"wrote as-built box {cfg.out} ({a.rotation_deg} deg, {a.position_mm} mm, "
+        f"{a.principal_point_px} px per camera, seed {a.seed})",
         file=sys.stderr,
     )
     return 0

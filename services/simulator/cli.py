@@ -17,10 +17,13 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from portcas.session import add_zenoh_arguments
+
+log = logging.getLogger("portcas.simulator")
 
 SCENARIO_CHOICES = ("normal", "short_duct", "crossing_artery", "random")
 SCRIPT_CHOICES = ("expert", "careless", "cbd_cut")
@@ -143,7 +146,7 @@ def _play_in_real_time(
             time.sleep(ahead_s)
         elif ahead_s < -1.0 and not behind:
             behind = True
-            logging.getLogger("portcas.simulator").warning(
+            log.warning(
                 "the GUI runs slower than real time (%.1f s behind after %.1f s); the script "
                 "plays as fast as this machine draws",
                 -ahead_s,
@@ -157,147 +160,220 @@ def _play_in_real_time(
             on_frame(sim)
 
 
+@dataclass(frozen=True)
+class SimCommand:
+    """One ``portcas simulator`` invocation, validated once from the arguments."""
+
+    box: Any  # portcas.box.Box
+    box_id: str
+    scenario: str
+    seed: int
+    gui: bool
+    duration_s: float | None
+    report: Path | None
+    script: str | None
+    over_zenoh: bool
+    script_poses: str
+    script_time_scale: float
+    epoch_ns: int | None
+    export_script: Path | None
+    offline: bool
+    json: bool
+    zenoh: Any  # portcas.session.ZenohSettings; None offline
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> SimCommand:
+        from portcas.box import load_box
+        from portcas.errors import ConfigError
+        from portcas.session import settings_from_args
+
+        if args.duration is not None and not 0 < args.duration <= 86400:
+            raise ConfigError(f"--duration {args.duration}; expected 0-86400 seconds")
+        if args.offline and not args.script:
+            raise ConfigError(
+                "--offline needs --script expert|careless|cbd_cut (nothing else drives the tools)"
+            )
+        if args.export_script is not None and not args.script:
+            raise ConfigError("--export-script needs --script expert|careless|cbd_cut")
+        if not 0 < args.script_time_scale <= 100:
+            raise ConfigError(f"--script-time-scale {args.script_time_scale}; expected 0-100")
+        box = load_box(args.box)
+        live = not args.offline and args.export_script is None
+        return cls(
+            box=box,
+            box_id=args.box_id or box.id,
+            scenario=args.scenario,
+            seed=args.seed,
+            gui=bool(args.gui),
+            duration_s=args.duration,
+            report=args.report,
+            script=args.script,
+            over_zenoh=args.over_zenoh,
+            script_poses=args.script_poses,
+            script_time_scale=args.script_time_scale,
+            epoch_ns=None if args.epoch_ns is None else int(args.epoch_ns),
+            export_script=args.export_script,
+            offline=args.offline,
+            json=args.json,
+            zenoh=settings_from_args(args) if live else None,
+        )
+
+
 def run(args: argparse.Namespace) -> int:
-    from portcas.box import load_box
-    from portcas.errors import ConfigError
-    from portcas.session import Node, install_sigterm, settings_from_args
-    from services.simulator.node import GUI_HELP, SimulatorNode, gui_key_handler, screenshot_events
-    from services.simulator.physics import SimulationError
     from services.simulator.report import session_summary, write_report
-    from services.simulator.scripts import ScriptPlayer, build_script, run_script
+    from services.simulator.scripts import build_script
+
+    cmd = SimCommand.from_args(args)
+    if cmd.export_script is not None:
+        return export_script(cmd)
+    from services.simulator.node import SimulatorNode
     from services.simulator.sim import SimConfig, Simulator
 
-    if args.duration is not None and not 0 < args.duration <= 86400:
-        raise ConfigError(f"--duration {args.duration}; expected 0-86400 seconds")
-    if args.offline and not args.script:
-        raise ConfigError(
-            "--offline needs --script expert|careless|cbd_cut (nothing else drives the tools)"
-        )
-    box = load_box(args.box)
-    box_id = args.box_id or box.id
-    if args.export_script is not None:
-        from services.simulator.anatomy import build_anatomy
-
-        if not args.script:
-            raise ConfigError("--export-script needs --script expert|careless|cbd_cut")
-        anatomy = build_anatomy(args.scenario, args.seed)
-        exported = build_script(args.script, anatomy, box).scaled(args.script_time_scale)
-        traj, ins = exported.write_csv(args.export_script)
-        out = {"trajectory": str(traj), "inputs": str(ins), "duration_s": exported.duration_s}
-        print(json.dumps(out) if args.json else f"wrote {traj} and {ins}")
-        return 0
-    sim = Simulator(box, SimConfig(scenario=args.scenario, seed=args.seed, gui=bool(args.gui)))
+    sim = Simulator(cmd.box, SimConfig(scenario=cmd.scenario, seed=cmd.seed, gui=cmd.gui))
     sim_node: SimulatorNode | None = None
     try:
         script = (
-            build_script(args.script, sim.anatomy, box).scaled(args.script_time_scale)
-            if args.script
+            build_script(cmd.script, sim.anatomy, cmd.box).scaled(cmd.script_time_scale)
+            if cmd.script
             else None
         )
-        sim_node = SimulatorNode(sim, box_id)
-        sim_node.take_screenshots = args.report is not None
-        stopped = ""
-        if args.offline:
-            assert script is not None
-            shots: dict[str, object] = {}
-
-            seen = [0]
-
-            def on_frame(s: Simulator) -> None:
-                screenshot_events(s, s.task.events[seen[0] :], shots)  # type: ignore[arg-type]
-                seen[0] = len(s.task.events)
-
-            if args.report is not None:
-                shots["start"] = sim.render()
-            if args.gui:
-                names = box.instrument_names
-                print(GUI_HELP, file=sys.stderr)
-                install_sigterm()
-                try:
-                    _play_in_real_time(
-                        sim,
-                        script,
-                        args.duration,
-                        gui_key_handler(names[-1], names[0]),
-                        on_frame if args.report is not None else None,
-                    )
-                except SimulationError as exc:
-                    stopped = str(exc)
-                    logging.getLogger("portcas.simulator").error("%s", exc)
-                except (KeyboardInterrupt, SystemExit):
-                    logging.getLogger("portcas.simulator").info(
-                        "stopped; writing the session report"
-                    )
-            else:
-                run_script(sim, script, on_frame=on_frame if args.report is not None else None)
-            sim_node.screenshots.update(shots)  # type: ignore[arg-type]
-        else:
-            settings = settings_from_args(args)
-            duration = args.duration
-            script_end: Callable[[], bool] | None = None
-            if script is not None and duration is None:
-                duration = script.duration_s + 1.0
-                if args.script_poses == "zenoh":
-                    # Tracked poses arrive late and the pipeline may start late: stop on the
-                    # script's own clock instead (with a generous wall-clock bound).
-                    duration = 3.0 * script.duration_s + 30.0
-                    end_s = script.duration_s - 0.05  # before the loop wraps back to the start
-
-                    def script_end() -> bool:
-                        clock = sim_node.script_clock
-                        return clock is not None and clock() > end_s
-
-            stop = threading.Event()
-            publisher: threading.Thread | None = None  # --over-zenoh: started with the node
-            if script is not None and not args.over_zenoh:
-                sim_node.player = ScriptPlayer(script, poses=args.script_poses == "script")
-                if args.script_poses == "zenoh":
-                    # Inputs follow the capture time of the tracked poses (latency-free alignment).
-                    epoch = int(args.epoch_ns) if args.epoch_ns is not None else time.time_ns()
-                    # The virtual box loops a file trajectory with period = last stamp + 1 sample.
-                    loop_s = script.export_period_s(1.0 / 30.0)
-                    sim_node.script_clock = lambda: sim_node.pose_clock(epoch, loop_s)
-                elif args.epoch_ns is not None:
-                    epoch = int(args.epoch_ns)
-                    sim_node.script_clock = lambda: (time.time_ns() - epoch) / 1e9
-            keys = None
-            if args.gui:
-                names = box.instrument_names
-                keys = gui_key_handler(names[-1], names[0])
-                sim.physics.show_camera(sim.camera)
-                print(GUI_HELP, file=sys.stderr)
-            with Node("simulator", box_id, settings) as node:
-                sim_node._reject_cb = lambda reason, key: node.reject(reason, key)
-                node.details["scenario"] = sim.anatomy.scenario
-                if script is not None and args.over_zenoh:
-                    publisher = threading.Thread(
-                        target=_publish_script, args=(script, box, node, stop), daemon=True
-                    )
-                    publisher.start()
-                try:
-                    sim_node.run(node, duration, stop=script_end, gui_keys=keys)
-                except SimulationError as exc:
-                    stopped = str(exc)
-                    logging.getLogger("portcas.simulator").error("%s", exc)
-                except (KeyboardInterrupt, SystemExit):
-                    # Ctrl-C or SIGTERM (systemd, portcas demo): end the session and keep its
-                    # report, as a trainee would expect of a session that was stopped.
-                    logging.getLogger("portcas.simulator").info(
-                        "stopped; writing the session report"
-                    )
-                finally:
-                    stop.set()
-                    if publisher is not None:
-                        publisher.join(timeout=2.0)
+        sim_node = SimulatorNode(sim, cmd.box_id)
+        sim_node.take_screenshots = cmd.report is not None
+        stopped = (
+            run_offline(cmd, sim_node, script) if cmd.offline else run_live(cmd, sim_node, script)
+        )
         sim = sim_node.sim  # a "reset" input replaces the simulator
-        if args.report is not None and not (args.gui and stopped):
-            summary = write_report(sim, args.report, sim_node.screenshots)  # type: ignore[arg-type]
+        if cmd.report is not None and not (cmd.gui and stopped):
+            summary = write_report(sim, cmd.report, sim_node.screenshots)  # type: ignore[arg-type]
         else:
             summary = session_summary(sim)
         summary["counters"] = dict(sim_node.counters)
         summary["stopped"] = stopped
-        if args.json:
+        if cmd.json:
             print(json.dumps(summary, indent=2))
     finally:
         (sim_node.sim if sim_node is not None else sim).close()
     return 1 if stopped else 0
+
+
+def export_script(cmd: SimCommand) -> int:
+    """``--export-script DIR``: the script's trajectory and inputs CSVs (for the virtual box)."""
+    from services.simulator.anatomy import build_anatomy
+    from services.simulator.scripts import build_script
+
+    assert cmd.script is not None and cmd.export_script is not None
+    anatomy = build_anatomy(cmd.scenario, cmd.seed)
+    exported = build_script(cmd.script, anatomy, cmd.box).scaled(cmd.script_time_scale)
+    traj, ins = exported.write_csv(cmd.export_script)
+    out = {"trajectory": str(traj), "inputs": str(ins), "duration_s": exported.duration_s}
+    print(json.dumps(out) if cmd.json else f"wrote {traj} and {ins}")
+    return 0
+
+
+def run_offline(cmd: SimCommand, sim_node: Any, script: Any) -> str:
+    """``--offline``: play the script without zenoh (as fast as possible, or in real time with
+    ``--gui``); returns why it stopped early ("" if it did not)."""
+    from portcas.session import install_sigterm
+    from services.simulator.node import GUI_HELP, gui_key_handler, screenshot_events
+    from services.simulator.physics import SimulationError
+    from services.simulator.scripts import run_script
+
+    sim = sim_node.sim
+    shots: dict[str, object] = {}
+    seen = [0]
+
+    def on_frame(s: Any) -> None:
+        screenshot_events(s, s.task.events[seen[0] :], shots)  # type: ignore[arg-type]
+        seen[0] = len(s.task.events)
+
+    if cmd.report is not None:
+        shots["start"] = sim.render()
+    stopped = ""
+    if cmd.gui:
+        names = cmd.box.instrument_names
+        print(GUI_HELP, file=sys.stderr)
+        install_sigterm()
+        try:
+            _play_in_real_time(
+                sim,
+                script,
+                cmd.duration_s,
+                gui_key_handler(names[-1], names[0]),
+                on_frame if cmd.report is not None else None,
+            )
+        except SimulationError as exc:
+            stopped = str(exc)
+            log.error("%s", exc)
+        except (KeyboardInterrupt, SystemExit):
+            log.info("stopped; writing the session report")
+    else:
+        run_script(sim, script, on_frame=on_frame if cmd.report is not None else None)
+    sim_node.screenshots.update(shots)
+    return stopped
+
+
+def run_live(cmd: SimCommand, sim_node: Any, script: Any) -> str:
+    """On zenoh: poses and inputs in, state and events out, until the duration, the script's
+    end, Ctrl-C or SIGTERM; returns why it stopped early ("" if it did not)."""
+    from portcas.session import Node
+    from services.simulator.node import GUI_HELP, gui_key_handler
+    from services.simulator.physics import SimulationError
+    from services.simulator.scripts import ScriptPlayer
+
+    sim = sim_node.sim
+    duration = cmd.duration_s
+    script_end: Callable[[], bool] | None = None
+    if script is not None and duration is None:
+        duration = script.duration_s + 1.0
+        if cmd.script_poses == "zenoh":
+            # Tracked poses arrive late and the pipeline may start late: stop on the
+            # script's own clock instead (with a generous wall-clock bound).
+            duration = 3.0 * script.duration_s + 30.0
+            end_s = script.duration_s - 0.05  # before the loop wraps back to the start
+
+            def script_end() -> bool:
+                clock = sim_node.script_clock
+                return clock is not None and clock() > end_s
+
+    if script is not None and not cmd.over_zenoh:
+        sim_node.player = ScriptPlayer(script, poses=cmd.script_poses == "script")
+        if cmd.script_poses == "zenoh":
+            # Inputs follow the capture time of the tracked poses (latency-free alignment).
+            epoch = cmd.epoch_ns if cmd.epoch_ns is not None else time.time_ns()
+            # The virtual box loops a file trajectory with period = last stamp + 1 sample.
+            loop_s = script.export_period_s(1.0 / 30.0)
+            sim_node.script_clock = lambda: sim_node.pose_clock(epoch, loop_s)
+        elif cmd.epoch_ns is not None:
+            epoch_ns = cmd.epoch_ns
+            sim_node.script_clock = lambda: (time.time_ns() - epoch_ns) / 1e9
+    keys = None
+    if cmd.gui:
+        names = cmd.box.instrument_names
+        keys = gui_key_handler(names[-1], names[0])
+        sim.physics.show_camera(sim.camera)
+        print(GUI_HELP, file=sys.stderr)
+    stop = threading.Event()
+    publisher: threading.Thread | None = None
+    stopped = ""
+    with Node("simulator", cmd.box_id, cmd.zenoh) as node:
+        sim_node._reject_cb = lambda reason, key: node.reject(reason, key)
+        node.details["scenario"] = sim.anatomy.scenario
+        if script is not None and cmd.over_zenoh:
+            publisher = threading.Thread(
+                target=_publish_script, args=(script, cmd.box, node, stop), daemon=True
+            )
+            publisher.start()
+        try:
+            sim_node.run(node, duration, stop=script_end, gui_keys=keys)
+        except SimulationError as exc:
+            stopped = str(exc)
+            log.error("%s", exc)
+        except (KeyboardInterrupt, SystemExit):
+            # Ctrl-C or SIGTERM (systemd, portcas demo): end the session and keep its
+            # report, as a trainee would expect of a session that was stopped.
+            log.info("stopped; writing the session report")
+        finally:
+            stop.set()
+            if publisher is not None:
+                publisher.join(timeout=2.0)
+    return stopped

@@ -304,3 +304,28 @@ def test_extrinsics_plots_before_and_after(box_file, tmp_path, capsys) -> None:
     assert "dry run" in capsys.readouterr().out
     assert cv2.imread(str(tmp_path / "p" / "fig9_extrinsics.png")) is not None
     assert box_file.read_text() == before
+
+
+def test_each_step_gets_one_frozen_config_carrying_every_flag(tmp_path) -> None:
+    """The arguments are read once; --refine-focal and the as-built errors reach the step."""
+    import dataclasses
+
+    from apps.cli import build_parser
+    from portcas.errors import ConfigError
+    from services.calibration.cli import AsBuiltConfig, ExtrinsicsConfig, config_from_args
+
+    parse = build_parser("calibrate").parse_args
+    box = str(tmp_path / "b.toml")
+    flags = ["--virtual", "--refine-focal", "--heights", "0,20", "--rotation-deg", "3"]
+    zenoh = ["--connect", "tcp/127.0.0.1:7999"]
+    cfg = config_from_args(parse(["calibrate", "extrinsics", "--box", box, *flags, *zenoh]))
+    assert isinstance(cfg, ExtrinsicsConfig)
+    assert cfg.refine_focal and cfg.known.heights == "0,20" and cfg.virtual is not None
+    assert cfg.virtual.rotation_deg == 3.0 and cfg.virtual.position_mm == 5.0
+    assert cfg.live.zenoh.connect == ("tcp/127.0.0.1:7999",)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.dry_run = True  # type: ignore[misc]
+    built = config_from_args(parse(["calibrate", "as-built", "--out", box, "--seed", "4"]))
+    assert isinstance(built, AsBuiltConfig) and built.as_built.seed == 4
+    with pytest.raises(ConfigError, match="holdout"):
+        config_from_args(parse(["calibrate", "extrinsics", "--box", box, "--holdout-every", "-1"]))
