@@ -5,6 +5,11 @@ It evaluates the same periodic trajectory as the virtual camera sources (``--tra
 instants the synchronised virtual cameras capture when the rates match), and puts one ``Truth``
 per instrument on ``truth/<inst>``. ``visible`` is true when at least two cameras image the tip.
 The node has no subscriptions.
+
+Truth at any instant: the phones are free-running and every estimate carries its own time, so
+the node also answers a query on ``truth/<inst>`` (or ``truth/*``) with the selector parameter
+``t_ns=N`` (ns, the shared clock) with the ``Truth`` of each instrument at exactly that time,
+e.g. ``session.get("portcas/box1/truth/left?t_ns=1765000000123456789")``.
 """
 
 from __future__ import annotations
@@ -55,6 +60,18 @@ def truth_messages(
     return out
 
 
+def query_t_ns(parameters: str) -> int | None:
+    """``t_ns`` from a selector's parameters (``t_ns=N``, pairs split by ``;`` or ``&``)."""
+    for pair in str(parameters).replace("&", ";").split(";"):
+        key, sep, value = pair.partition("=")
+        if sep and key.strip() == "t_ns":
+            try:
+                return int(value.strip())
+            except ValueError:
+                return None
+    return None
+
+
 class VirtualBoxNode:
     """Publishes ground truth until ``stop`` is set (or for ``max_ticks`` ticks)."""
 
@@ -76,6 +93,20 @@ class VirtualBoxNode:
                 for i in self.box.instruments
             }
             node.details["trajectory"] = s.trajectory
+            node.details["epoch_ns"] = str(s.epoch_ns)
+
+            def answer(query: Any) -> None:
+                # Truth at the asked instant (a trivial computation: fine on zenoh's thread).
+                t_ns = query_t_ns(str(query.parameters))
+                if t_ns is None:
+                    node.reject("truth query without t_ns=N (integer ns); e.g. truth/left?t_ns=123")
+                    return
+                want = str(query.key_expr).rsplit("/", 1)[-1]
+                for msg in truth_messages(self.box, self.box_id, self.trajectory, t_ns, s.epoch_ns):
+                    if want in ("*", "**", msg.inst):
+                        query.reply(wire.key_truth(self.box_id, msg.inst), wire.encode(msg))
+
+            node.queryable(wire.key_truth(self.box_id, "*"), answer)
 
             def tick(t_ns: int) -> None:
                 for msg in truth_messages(self.box, self.box_id, self.trajectory, t_ns, s.epoch_ns):

@@ -74,3 +74,48 @@ def test_virtualbox_publishes_truth_on_the_frame_clock() -> None:
         np.testing.assert_allclose(
             m.p_mm, traj.tips_at((m.t_ns - epoch_ns) / 1e9)[m.inst], atol=1e-9
         )
+
+
+@pytest.mark.zenoh
+def test_truth_is_answered_at_any_asked_time() -> None:
+    """A query truth/<inst>?t_ns=N replies with the trajectory at exactly N (free-running
+    phones' estimates each have their own time); without t_ns it is rejected, not answered."""
+    import threading
+
+    from services.virtualbox.node import TruthSettings, VirtualBoxNode, query_t_ns
+
+    assert query_t_ns("t_ns=12") == 12 and query_t_ns("a=1;t_ns=5") == 5
+    assert query_t_ns("t_ns=soon") is None and query_t_ns("") is None
+    epoch_ns = 3_000_000_000
+    box = load_box()
+    traj = parse_trajectory("circle", box)
+    with start_router() as router:
+        zs = ZenohSettings(connect=(router.endpoint,))
+        node = VirtualBoxNode(
+            TruthSettings(trajectory="circle", epoch_ns=epoch_ns, rate_hz=5.0, zenoh=zs), box=box
+        )
+        stop = threading.Event()
+        worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
+        worker.start()
+        session = open_session(zs)
+        try:
+            asked = [epoch_ns + 123_456_789, epoch_ns + 987_654_321]
+            got: dict[tuple[str, int], wire.Truth] = {}
+            deadline = time.monotonic() + 20.0
+            while len(got) < 3 and time.monotonic() < deadline:
+                for key, t_ns in (("left", asked[0]), ("*", asked[1])):
+                    for reply in session.get(f"{wire.key_truth('box1', key)}?t_ns={t_ns}"):
+                        if reply.ok is not None:
+                            msg = wire.decode(reply.ok.payload.to_bytes(), wire.Truth)
+                            got[(msg.inst, msg.t_ns)] = msg
+                time.sleep(0.2)
+            empty = list(session.get(wire.key_truth("box1", "left")))
+        finally:
+            session.close()
+            stop.set()
+            worker.join(timeout=5)
+    assert set(got) == {("left", asked[0]), ("left", asked[1]), ("right", asked[1])}
+    for (inst, t_ns), msg in got.items():
+        expected = traj.tips_at((t_ns - epoch_ns) / 1e9)[inst]
+        assert np.allclose(msg.p_mm, expected, atol=1e-9)
+    assert not [r for r in empty if r.ok is not None]
