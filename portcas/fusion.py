@@ -26,7 +26,8 @@ a measurement of its own in an extended Kalman filter:
 Cameras that keep disagreeing (``CameraHealth``): for every observation the innovation ``y`` is
 compared with the predicted image velocity ``g = J v``; a camera whose stamps are ``tau`` late
 shows ``y ~ -g tau``, so ``tau = -sum(g.y) / sum(g.g)`` (exponentially forgotten) is its apparent
-lag. A camera lagging the others' median by more than ``downweight_lag_ms`` gets its noise raised
+lag (only from predictions shorter than ``health_max_gap_ms``: over a longer gap the error is the
+motion model's, not the camera's). A camera lagging the others' median by more than ``downweight_lag_ms`` gets its noise raised
 (``downweight_factor``), by more than ``exclude_lag_ms`` (or rejected by the gate more than
 ``exclude_reject_frac`` of the time while the others are not) it is excluded: its observations
 are still evaluated, so it comes back once it agrees again. Never so many that fewer than two
@@ -108,6 +109,7 @@ class FusionConfig:
     lost_timeout_s: float = 0.5
     health_forget: float = 0.97
     health_window: int = 60
+    health_max_gap_ms: float = 50.0
     downweight_lag_ms: float = 6.0
     exclude_lag_ms: float = 15.0
     lag_min_evidence_px_s: float = 300.0
@@ -130,6 +132,7 @@ class FusionConfig:
             "downweight_lag_ms",
             "exclude_lag_ms",
             "lag_min_evidence_px_s",
+            "health_max_gap_ms",
             "downweight_factor",
         ):
             v = getattr(self, name)
@@ -388,6 +391,8 @@ class Fusion:
         if track is None or c is None or not track.initialised:
             return None
         t = self.row_time(obs)
+        if abs(t - track.t_ns) > self.config.health_max_gap_ms * 1e6:
+            return None  # a long prediction measures the motion model, not the camera
         x = _F((t - track.t_ns) / NS_PER_S, self.config.velocity_tau_s) @ track.x
         h, J = _project_jacobian(self.cameras[c], x[0:3])
         y = np.asarray(obs.uv_px, dtype=np.float64).reshape(2) - h
@@ -516,6 +521,8 @@ class Fusion:
         gated = d > cfg.gate_sigma
         if first and self._skip is None:
             judged = (J @ x[3:6], y) if not self._judges else self._judged
+            if not self._judges and abs(dt) > cfg.health_max_gap_ms * 1e-3:
+                judged = None
             self._observe_health(health, judged, gated)
         if health.state == "excluded":
             # Not used, but the track advances in time so it stays causal.
