@@ -14,9 +14,9 @@ Topic table (``<box>`` is the box id, so many trainers share one network):
 ===================================  ==============  ======  ===================  ====================
 key expression                       message         rate    published by         subscribed by
 ===================================  ==============  ======  ===================  ====================
-portcas/<box>/cam/<cam>/markers      ``Markers``     30 Hz   segmenter (1/cam)    triangulator
-portcas/<box>/track/<inst>/raw       ``Raw``         30 Hz   triangulator         filter
-portcas/<box>/track/<inst>/pose      ``Pose``        30 Hz   filter               simulator, status
+portcas/<box>/cam/<cam>/markers      ``Markers``     30 Hz   segmenter (1/cam)    triangulator, filter
+portcas/<box>/track/<inst>/raw       ``Raw``         30 Hz   triangulator         filter (fusion off)
+portcas/<box>/track/<inst>/pose      ``Pose``        90 Hz   filter               simulator, status
 portcas/<box>/truth/<inst>           ``Truth``       30 Hz   virtual box          demo, benchmarks
 portcas/<box>/input/<inst>           ``Input``       events  input node, GUI      simulator
 portcas/<box>/sim/state              ``SimState``    30 Hz   simulator            status, recorder
