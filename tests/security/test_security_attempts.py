@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import socket
-import ssl
 import subprocess
 import sys
 import threading
@@ -28,9 +26,11 @@ from seclab import (
     Net,
     lab,
     markers,
+    plain_tcp,
     pose,
     sessions,
     sim,
+    tls_without_certificate,
     wait,
 )
 
@@ -234,42 +234,6 @@ def test_status_all_shows_the_box_with_identities(net: Net) -> None:
     assert lap["audit"] is None  # the box's laptop may not read the router's audit
 
 
-def _tls_without_certificate(net: Net) -> None:
-    """A TLS client that trusts the CA but presents no certificate."""
-    host, port = net.endpoint.split("/", 1)[1].rsplit(":", 1)
-    ctx = ssl.create_default_context(cafile=str(net.tmp / "certs" / "ca.pem"))
-    ctx.check_hostname = False
-    with (
-        contextlib.suppress(OSError),
-        socket.create_connection((host, int(port)), 2) as raw,
-        ctx.wrap_socket(raw, server_hostname=host) as tls,
-    ):
-        tls.settimeout(1.0)
-        tls.recv(1)  # the server's verdict on our empty certificate arrives here
-
-
-def _plain_tcp(net: Net) -> None:
-    """A zenoh client speaking plain TCP to the router's port."""
-    port = net.endpoint.rsplit(":", 1)[1]
-    plain = net.tmp / "plain.json5"
-    plain.write_text(
-        json.dumps(
-            {
-                "mode": "client",
-                "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                "scouting": {"multicast": {"enabled": False}},
-            }
-        )
-    )
-    with contextlib.suppress(ConfigError):
-        ZenohSettings(mode="client", connect=(), config_file=plain)
-        from portcas.session import open_session
-
-        open_session(
-            ZenohSettings(mode="client", connect=(), config_file=plain, require_router=True)
-        ).close()
-
-
 def test_denials_and_refusals_are_logged_with_identity_and_key(net: Net) -> None:
     """Every denied attempt kind appears in the router's audit with the device identity and key,
     and its stderr log says so once per key however often it was tried."""
@@ -288,8 +252,8 @@ def test_denials_and_refusals_are_logged_with_identity_and_key(net: Net) -> None
         with pytest.raises(ConfigError):
             net.join(rogue).close()
     if net.scheme == "mtls":
-        _tls_without_certificate(net)
-        _plain_tcp(net)
+        tls_without_certificate(net)
+        plain_tcp(net)
     time.sleep(SETTLE_S)
     audit = net.audit("instructor")
     assert audit is not None
