@@ -26,6 +26,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "faults": ("benchmarks.faults", "recovery after kills, router restarts and link faults"),
     "scale": ("benchmarks.scale", "many boxes through one router"),
     "web": ("benchmarks.web", "camera pages in Chromium -> pose; dashboard with 30 boxes"),
+    "security": (
+        "benchmarks.security",
+        "secured router: rogues, spoofed identities, oversize, a flooding camera",
+    ),
 }
 
 log = logging.getLogger("portcas.bench")

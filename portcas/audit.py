@@ -43,15 +43,15 @@ AUDIT_LOG_DIRECTIVES = ",".join(
         "zenoh::net::routing::interceptor::access_control=trace",
         # refused TLS handshakes (bad or missing certificate, plain TCP) are warnings here
         "zenoh_link_tls=warn",
-        # refused user/password handshakes are debug lines of the accept path
-        "zenoh_transport::unicast::establishment::accept=debug",
-        # "Accepting link... <addresses>" names the remote end of each new link
-        "zenoh_transport::unicast::manager=trace",
+        # refused user/password handshakes are debug lines of the accept path; its trace lines
+        # ("Establishment Accept InitSyn: <local> => <remote>") name the remote end (a few per
+        # connection, none per message)
+        "zenoh_transport::unicast::establishment::accept=trace",
     )
 )
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
-_HEAD = re.compile(r"ThreadId\((\d+)\)\s+([\w:]+):\s(.*)$")
+_HEAD = re.compile(r"ThreadId\((\d+)\)\s+([\w:]+):\s+(.*)$")
 _CACHING = re.compile(r"ACL \((ingress|egress)\): caching permissions for `([^`]*)`")
 _DECISION = re.compile(
     r"^(?:Using cached result: )?([0-9a-f]+)(?: on (\S+))? is (un)?authorized to (.+?) "
@@ -60,8 +60,9 @@ _DECISION = re.compile(
 _SUBJECT = re.compile(r"(CertCommonName|Username)\(([^)]*)\)")
 _NO_SUBJECT = re.compile(r"^([0-9a-f]+) did not match any configured ACL subject")
 _TLS_REFUSED = re.compile(r"^(.*?)\.? Hint: increase the system open file limit\.?$")
-_USRPWD_REFUSED = re.compile(r"UsrPwd extension - Recv OpenSyn\. (Invalid [a-z]+)")
-_ACCEPTING = re.compile(r"Accepting link\.\.\. .*?(?:dst|=>)[: ]+\S*?(\d+\.\d+\.\d+\.\d+:\d+)")
+# "Invalid password." / "Invalid user." (OpenSyn), "Expected extension." (InitSyn: no credentials)
+_USRPWD_REFUSED = re.compile(r"UsrPwd extension - Recv \w+\. ([A-Z][\w ]+)\.")
+_ACCEPTING = re.compile(r"Establishment Accept \w+: \S+ => (?:\w+/)?(\S+?)\.? Received")
 
 
 @dataclass
@@ -127,14 +128,17 @@ class AuditLog:
                 if tls:
                     self._refused(f"TLS: {tls.group(1)}", "unauthenticated TLS client", t_ns)
             elif target.endswith("establishment::accept"):
-                up = _USRPWD_REFUSED.search(msg)
-                if up:
-                    remote = self._last_remote.get(thread, "unknown address")
-                    self._refused(f"user/password: {up.group(1).lower()}", remote, t_ns)
-            elif target.endswith("unicast::manager"):
                 acc = _ACCEPTING.search(msg)
                 if acc:
                     self._last_remote[thread] = acc.group(1)
+                    return
+                up = _USRPWD_REFUSED.search(msg)
+                if up:
+                    reason = up.group(1).lower()
+                    if reason == "expected extension":
+                        reason = "no credentials"
+                    remote = self._last_remote.get(thread, "unknown address")
+                    self._refused(f"user/password: {reason}", remote, t_ns)
 
     # -- ACL lines
     def _acl(self, thread: str, msg: str, t_ns: int) -> None:

@@ -278,7 +278,8 @@ def test_denials_and_refusals_are_logged_with_identity_and_key(net: Net) -> None
         assert "no certificate" in reasons or "NoCertificates" in reasons.replace(" ", "")
         assert "corrupt message" in reasons  # plain TCP on the TLS port
     else:
-        assert "invalid password" in reasons
+        assert "invalid password" in reasons  # a guessed password
+        assert "no credentials" in reasons  # a client with no user at all
     log = net.router_log()
     line = f"ACL denied phone-cam0: Put on {wire.key_markers(BOX, 'cam1')}"
     assert 1 <= log.count(line) <= 2  # rate-limited: the first at once, then a summary per 10 s

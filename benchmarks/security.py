@@ -1,0 +1,407 @@
+"""``portcas bench security``: the secured router against rogues, spoofers, oversize and floods.
+
+Runs the loopback security lab (``lab.security``: ``portcas router`` on a shipped template, every
+identity joining with its shipped node config) and measures:
+
+- ``rogue_accepted``: unauthenticated attempts that got a session or delivered data: another CA,
+  no certificate (a zenoh client and a raw TLS handshake), plain TCP on the TLS port, a rogue
+  *peer* injecting poses (mTLS); a guessed password, no credentials (user/password).
+- ``spoofed_identities_accepted``: authorised devices acting beyond their identity that got
+  through: phone-cam0 putting cam1's markers or a pose, phone-cam1 reading poses, phone-cam0
+  announcing or answering stats for cam1's segmenter, the laptop announcing a segmenter.
+- ``oversize_delivered``: 10 MB payloads from an authorised phone on its own key that reached
+  the Pi's or the laptop's subscriber (three sent).
+- ``denials_logged``: per denied attempt kind, the matching entries in the router's audit (what
+  ``portcas status --denials`` shows; also logged on the router's stderr).
+- ``flood_pose_error_mm`` / ``flood_pose_hz``: the real triangulator and filter (as the Pi), three
+  cameras projecting two moving tips (circles, 30 fps, 0.2 px noise), and camera cam0 switching
+  to a flood of 10,000 valid messages/s on its own key for ``flood_s``: mean |pose - truth| and
+  tracked poses/s per instrument during the flood (``baseline_*``: the same before the flood).
+  ``flood_forwarded_hz``: cam0 messages/s the router let through to a subscriber.
+
+Targets: ``rogue_accepted`` = 0, ``spoofed_identities_accepted`` = 0, ``oversize_delivered`` = 0,
+``denials_logged`` >= 1 per kind, ``flood_pose_error_mm`` <= 1.0 and ``flood_pose_hz`` >= 28.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("portcas.bench.security")
+
+BOX_ID = "lab1"
+FPS = 30.0
+FLOOD_HZ = 10_000.0
+NOISE_PX = 0.2
+RADIUS_MM = 20.0
+PERIOD_S = 4.0
+CENTRES_MM = {"left": np.array([-15.0, 0.0, 40.0]), "right": np.array([15.0, 5.0, 45.0])}
+
+
+def truth_mm(inst: str, t_ns: int, epoch_ns: int) -> np.ndarray:
+    """The moving tip of ``inst`` at ``t_ns``: a horizontal circle (31 mm/s)."""
+    phase = 2 * np.pi * (t_ns - epoch_ns) / 1e9 / PERIOD_S + (0.0 if inst == "left" else np.pi)
+    return CENTRES_MM[inst] + RADIUS_MM * np.array([np.cos(phase), np.sin(phase), 0.0])
+
+
+# ---------------------------------------------------------------- camera processes
+
+
+def _camera_worker(
+    config: str, cam_id: str, epoch_ns: int, stop_at: float, flood: tuple[float, float] | None
+) -> None:
+    """Publish ``cam_id``'s markers of both tips at 30 fps; within ``flood`` (monotonic start, end)
+    publish valid markers as fast as ``FLOOD_HZ`` instead."""
+    import zenoh
+
+    from portcas import wire
+    from portcas.box import load_box
+    from portcas.session import ZenohSettings, open_session
+
+    box = load_box(None)
+    cam = box.camera(cam_id)
+    rng = np.random.default_rng(abs(hash(cam_id)) % 2**32)
+    session = open_session(
+        ZenohSettings(mode="client", connect=(), config_file=Path(config), require_router=True)
+    )
+
+    def message(seq: int) -> bytes:
+        t_ns = time.time_ns()
+        dets = []
+        for inst in ("left", "right"):
+            uv = cam.project_box(truth_mm(inst, t_ns, epoch_ns)[None, :])[0]
+            uv = uv + rng.normal(0.0, NOISE_PX, 2)
+            dets.append(wire.MarkerDetection(inst, uv, 60.0, 0.9))
+        return wire.encode(
+            wire.Markers(
+                BOX_ID, cam_id, t_ns, seq, cam.width_px, cam.height_px, tuple(dets), time.time_ns()
+            )
+        )
+
+    try:
+        pub = session.declare_publisher(
+            wire.key_markers(BOX_ID, cam_id), congestion_control=zenoh.CongestionControl.DROP
+        )
+        seq = 0
+        next_t = time.monotonic()
+        while (now := time.monotonic()) < stop_at:
+            if flood is not None and flood[0] <= now < flood[1]:
+                # 10,000 msg/s: a fresh message every 10 puts, paced per millisecond
+                payload = message(seq)
+                for _ in range(10):
+                    pub.put(payload)
+                    seq += 1
+                next_t += 10 / FLOOD_HZ
+            else:
+                pub.put(message(seq))
+                seq += 1
+                next_t = max(next_t + 1 / FPS, now - 1 / FPS)
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        pub.undeclare()
+    finally:
+        session.close()
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of ``pid`` so far (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+# ---------------------------------------------------------------- the flood run
+
+
+def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
+    """Triangulator and filter as the Pi, three cameras, cam0 flooding after ``baseline_s``."""
+    from portcas import wire
+    from portcas.errors import WireFormatError
+
+    cmd = [sys.executable, "-m", "apps.cli", "-q"]
+    pi = ["--mode", "client", "--require-router", "--box-id", BOX_ID]
+    pi += ["--zenoh-config", str(net.node_configs["pi"])]
+    procs = [
+        subprocess.Popen([*cmd, "triangulator", *pi], stdin=subprocess.DEVNULL),
+        subprocess.Popen([*cmd, "filter", *pi], stdin=subprocess.DEVNULL),
+    ]
+    poses: list[tuple[float, str, int, np.ndarray, str]] = []
+    forwarded: list[float] = []
+    lock = threading.Lock()
+
+    def on_pose(sample: Any) -> None:
+        with contextlib.suppress(WireFormatError):
+            p = wire.decode(sample.payload.to_bytes(), wire.Pose)
+            with lock:
+                poses.append((time.monotonic(), p.inst, p.t_ns, p.p_mm, p.status))
+
+    def on_cam0(sample: Any) -> None:
+        forwarded.append(time.monotonic())
+
+    laptop = net.join("laptop")
+    ctx = mp.get_context("spawn")
+    workers: list[Any] = []
+    try:
+        subs = [
+            laptop.declare_subscriber(wire.key_pose(BOX_ID), on_pose),
+            laptop.declare_subscriber(wire.key_markers(BOX_ID, "cam0"), on_cam0),
+        ]
+        # both services up (the filter announces itself once it has the box file)
+        from portcas.session import alive_tokens
+
+        deadline = time.monotonic() + 90
+        up: set[str] = set()
+        while time.monotonic() < deadline and not {"triangulator", "filter"} <= up:
+            up = {tok["service"] for tok in alive_tokens(laptop, BOX_ID, 1.0)}
+            time.sleep(0.2)
+        if not {"triangulator", "filter"} <= up:
+            raise RuntimeError(f"triangulator and filter did not come up (alive: {sorted(up)})")
+        epoch_ns = time.time_ns()
+        t0 = time.monotonic() + 2.0  # the cameras' start-up
+        warm_s = 3.0
+        flood = (t0 + warm_s + baseline_s, t0 + warm_s + baseline_s + flood_s)
+        stop_at = flood[1] + 0.5
+        for cam in ("cam0", "cam1", "cam2"):
+            config = str(net.node_configs[f"phone-{cam}"])
+            w = ctx.Process(
+                target=_camera_worker,
+                args=(config, cam, epoch_ns, stop_at, flood if cam == "cam0" else None),
+            )
+            w.start()
+            workers.append(w)
+        cpu0: dict[str, float] = {}
+        pids = {"router": net.router.pid, "triangulator": procs[0].pid, "filter": procs[1].pid}
+        while time.monotonic() < flood[0]:
+            time.sleep(0.05)
+        cpu0 = {k: _cpu_s(p) for k, p in pids.items()}
+        log.info("flood from cam0 at %.0f msg/s for %.0f s", FLOOD_HZ, flood_s)
+        while time.monotonic() < flood[1]:
+            time.sleep(0.05)
+        cpu = {k: round(100 * (_cpu_s(p) - cpu0[k]) / flood_s, 1) for k, p in pids.items()}
+        for w in workers:
+            w.join(30)
+        for s in subs:
+            s.undeclare()
+    finally:
+        for w in workers:
+            if w.is_alive():
+                w.terminate()
+        laptop.close()
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def window(a: float, b: float) -> tuple[float, float, int]:
+        with lock:
+            sel = [p for p in poses if a <= p[0] < b and p[4] == "tracking"]
+        if not sel:
+            return float("nan"), 0.0, 0
+        err = [
+            float(np.linalg.norm(p_mm - truth_mm(inst, t_ns, epoch_ns)))
+            for _, inst, t_ns, p_mm, _ in sel
+        ]
+        hz = len(sel) / (b - a) / 2  # per instrument
+        return float(np.mean(err)), hz, len(sel)
+
+    base_err, base_hz, _ = window(t0 + warm_s, flood[0])
+    flood_err, flood_hz, n = window(flood[0], flood[1])
+    n_fwd = sum(flood[0] <= t < flood[1] for t in forwarded)
+    return {
+        "baseline_pose_error_mm": round(base_err, 3),
+        "baseline_pose_hz": round(base_hz, 1),
+        "flood_pose_error_mm": round(flood_err, 3),
+        "flood_pose_hz": round(flood_hz, 1),
+        "flood_poses": n,
+        "flood_forwarded_hz": round(n_fwd / flood_s, 1),
+        "flood_cpu_percent": cpu,
+    }
+
+
+# ---------------------------------------------------------------- attempts
+
+
+def _got_through(net: Any) -> tuple[dict[str, bool], dict[str, bool], int]:
+    """Rogue and spoofing attempts under ``net.scheme``: (rogue kind -> accepted, spoof kind ->
+    accepted, oversize payloads delivered)."""
+    from lab.security import BOX, Inbox, markers, plain_tcp, pose, tls_without_certificate
+    from portcas import wire
+    from portcas.errors import ConfigError
+    from portcas.session import alive_tokens, query_stats
+
+    assert BOX == BOX_ID
+    rogue: dict[str, bool] = {}
+    kinds = (
+        {"rogue_ca": "rogue-pi", "no_certificate": "rogue-none"}
+        if net.scheme == "mtls"
+        else {"wrong_password": "rogue-pi", "no_credentials": "rogue-none"}
+    )
+    for kind, who in kinds.items():
+        try:
+            net.join(who).close()
+            rogue[kind] = True
+        except ConfigError:
+            rogue[kind] = False
+    spoof: dict[str, bool] = {}
+    with contextlib.ExitStack() as stack:
+        s = {
+            w: stack.enter_context(contextlib.closing(net.join(w)))
+            for w in ("phone-cam0", "phone-cam1", "pi", "laptop", "instructor")
+        }
+        pi_markers = Inbox(s["pi"], wire.key_markers(BOX), wire.Markers)
+        lap_poses = Inbox(s["laptop"], wire.key_pose(BOX), wire.Pose)
+        phone_poses = Inbox(s["phone-cam1"], wire.key_pose(BOX), wire.Pose)
+        sizes: list[int] = []
+        big = [
+            s["pi"].declare_subscriber(
+                wire.key_markers(BOX), lambda x: sizes.append(len(x.payload.to_bytes()))
+            ),
+            s["laptop"].declare_subscriber(
+                wire.key_all(BOX), lambda x: sizes.append(len(x.payload.to_bytes()))
+            ),
+        ]
+        peer = None
+        if net.scheme == "mtls":
+            peer = net.join("rogue-pi", mode="peer", require_router=False)
+            stack.callback(peer.close)
+        decl = [
+            s["phone-cam0"].liveliness().declare_token(wire.key_alive(BOX, "segmenter", "cam1")),
+            s["laptop"].liveliness().declare_token(wire.key_alive(BOX, "segmenter", "cam2")),
+            s["phone-cam0"].declare_queryable(
+                wire.key_stats(BOX, "segmenter", "cam1"),
+                lambda q: q.reply(
+                    wire.key_stats(BOX, "segmenter", "cam1"),
+                    wire.encode(
+                        wire.Stats(BOX, "segmenter", "cam1", "x", 1, 1, {"published": 999999}, {})
+                    ),
+                ),
+            ),
+        ]
+        time.sleep(1.0)
+        s["phone-cam0"].put(wire.key_markers(BOX, "cam1"), markers("cam1", 1))
+        time.sleep(0.05)
+        s["phone-cam0"].put(wire.key_pose(BOX, "left"), pose(1))
+        s["pi"].put(wire.key_pose(BOX, "right"), pose(2))  # allowed: the phone must not read it
+        if peer is not None:
+            peer.put(wire.key_pose(BOX, "left"), pose(3))
+        for _ in range(3):
+            s["phone-cam0"].put(wire.key_markers(BOX, "cam0"), b"\x00" * 10_000_000)
+            time.sleep(0.2)
+        time.sleep(1.0)
+        tokens = {(t["service"], t["node_id"]) for t in alive_tokens(s["instructor"], BOX, 2.0)}
+        stats = {(x.service, x.node_id) for x in query_stats(s["instructor"], BOX, 2.0)}
+        for d in (*decl, *big):
+            d.undeclare()
+        spoof["other_camera_markers"] = bool(pi_markers.accepted)
+        spoof["phone_publishes_track"] = any(m.seq == 1 for _, m in lap_poses.accepted)
+        spoof["phone_reads_poses"] = bool(phone_poses.accepted)
+        spoof["token_for_other_camera"] = ("segmenter", "cam1") in tokens
+        spoof["stats_for_other_camera"] = ("segmenter", "cam1") in stats
+        spoof["laptop_as_segmenter"] = ("segmenter", "cam2") in tokens
+        if peer is not None:
+            rogue["rogue_peer_injects"] = any(m.seq == 3 for _, m in lap_poses.accepted)
+    if net.scheme == "mtls":
+        tls_without_certificate(net)
+        t = time.monotonic()
+        plain_tcp(net)
+        rogue["plain_tcp"] = time.monotonic() - t > 5.0  # a refused client fails at once
+    oversize = sum(n > 65536 for n in sizes)
+    return rogue, spoof, oversize
+
+
+def _denials(net: Any, audit: dict[str, Any] | None) -> dict[str, int]:
+    """Per denied attempt kind, how many audit entries name it (with the identity and key)."""
+    if audit is None:
+        return {}
+    den = audit["denials"]
+    reasons = [r["reason"] for r in audit["refused"]]
+
+    def count(ident: str, action: str, key: str) -> int:
+        return sum(
+            d["count"]
+            for d in den
+            if d["identity"] == ident and action in d["action"] and key in d["key"]
+        )
+
+    out = {
+        "other_camera_markers": count("phone-cam0", "Put", "cam/cam1/markers"),
+        "phone_publishes_track": count("phone-cam0", "Put", "track/left/pose"),
+        "phone_reads_poses": count("phone-cam1", "Subscriber", "/track/"),
+        "token_for_other_camera": count("phone-cam0", "Liveliness Token", "segmenter/cam1"),
+        "stats_for_other_camera": count("phone-cam0", "Queryable", "stats/segmenter/cam1"),
+        "laptop_as_segmenter": count("laptop", "Liveliness Token", "segmenter/cam2"),
+    }
+    if net.scheme == "mtls":
+        out["rogue_ca"] = sum("invalid peer certificate" in r for r in reasons)
+        out["no_certificate"] = sum("no certificates" in r for r in reasons)
+        out["plain_tcp"] = sum("corrupt message" in r for r in reasons)
+    else:
+        out["wrong_password"] = sum("invalid password" in r for r in reasons)
+        out["no_credentials"] = sum("no credentials" in r for r in reasons)
+    return out
+
+
+def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
+    from lab.security import lab
+
+    baseline_s, flood_s = (3.0, 3.0) if quick else (5.0, 5.0)
+    result: dict[str, Any] = {"load_avg_before": round(os.getloadavg()[0], 2)}
+    rogue_all: dict[str, bool] = {}
+    spoof_all: dict[str, bool] = {}
+    denials: dict[str, int] = {}
+    oversize = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for scheme in ("mtls", "usrpwd"):
+            log.info("%s: rogue, spoofing and oversize attempts", scheme)
+            (Path(tmp) / scheme).mkdir()
+            with lab(scheme, Path(tmp) / scheme) as net:
+                rogue, spoof, big = _got_through(net)
+                time.sleep(0.5)
+                audit = net.audit("instructor")
+                for k, v in rogue.items():
+                    rogue_all[f"{scheme}:{k}"] = v
+                for k, v in spoof.items():
+                    spoof_all[f"{scheme}:{k}"] = v
+                if audit is not None:
+                    result[f"{scheme}_refused_reasons"] = sorted(
+                        {r["reason"] for r in audit["refused"]}
+                    )
+                for k, v in _denials(net, audit).items():
+                    denials[f"{scheme}:{k}"] = v
+                oversize += big
+                if scheme == "mtls":
+                    log.info("mtls: flood run (%.0f s baseline, %.0f s flood)", baseline_s, flood_s)
+                    result.update(flood_run(net, baseline_s, flood_s))
+    denied_kinds = [k for k in denials if not k.endswith("rogue_peer_injects")]
+    result.update(
+        rogue_accepted=sum(rogue_all.values()),
+        spoofed_identities_accepted=sum(spoof_all.values()),
+        oversize_delivered=oversize,
+        oversize_sent=6,
+        denials_logged=denials,
+        denials_logged_min=min((denials[k] for k in denied_kinds), default=0),
+        rogue_attempts=rogue_all,
+        spoof_attempts=spoof_all,
+        load_avg_after=round(os.getloadavg()[0], 2),
+        note="2-core host shared with other work; CPU percentages are of one core",
+    )
+    return result
