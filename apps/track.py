@@ -18,8 +18,10 @@ frames' own timestamps). Phones are not synchronised, so:
    ``--no-filter`` instead writes raw triangulations at the reference camera's instants (the
    other cameras' rays interpolated to them), with raw_* equal to x/y/z.
 
-The JSON summary (``--json``) reports the offsets used (``offsets_s``), how each was obtained
-(``offset_source``: reference / given / auto / not found) and the alignment cost. No zenoh.
+The JSON summary (``--json``) reports the offsets used (``offsets_s``, at the middle of the
+recording when a drift was found), how each was obtained (``offset_source``: reference / given /
+auto / not found), each clock's drift against the reference (``drift_ppm``, fitted on recordings
+of 15 s or more) and the alignment cost. No zenoh.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import json
 import logging
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -197,10 +199,12 @@ def segment_recordings(
     return Segmented(obs, frames)
 
 
-def shift(observations: Sequence[Observation], offsets_ns: dict[str, int]) -> list[Observation]:
+def shift(
+    observations: Sequence[Observation], correct: Callable[[str, int], int]
+) -> list[Observation]:
+    """Observations with each stamp put on the reference clock by ``correct(cam, t_ns)``."""
     return [
-        Observation(o.cam, o.inst, o.t_ns + offsets_ns.get(o.cam, 0), o.uv_px, o.seq)
-        for o in observations
+        Observation(o.cam, o.inst, correct(o.cam, o.t_ns), o.uv_px, o.seq) for o in observations
     ]
 
 
@@ -263,11 +267,13 @@ def track(
     given = dict(given_ns or {})
     reference = camera_ids[0]
     sources = {c: "given" for c in given}
+    drift_ppm: dict[str, float] = {}
     if align:
         res = align_offsets(
             box, observations, reference=reference, fixed_ns=given, search_s=search_s
         )
         offsets = {c: int(res.offsets_ns.get(c, given.get(c, 0))) for c in camera_ids}
+        drift_ppm = dict(res.drift_ppm)
         for c in camera_ids:
             if c == reference:
                 sources.setdefault(c, "reference")
@@ -276,18 +282,27 @@ def track(
                 if not res.aligned.get(c):
                     log.warning("could not align %s: %s", c, res.messages.get(c, "?"))
         extra = {"cost_mm": res.cost_mm, "contrast_mm": res.contrast_mm, "pairs": res.pairs}
+
+        def correct(cam: str, t_ns: int) -> int:
+            return res.correct_ns(cam, t_ns) if cam in res.offsets_ns else t_ns
     else:
         offsets = {c: given.get(c, 0) for c in camera_ids}
         for c in camera_ids:
             sources.setdefault(c, "reference" if c == reference else "none")
         extra = {}
-    fused = fuse_offline(box, shift(observations, offsets))
+
+        def correct(cam: str, t_ns: int) -> int:
+            return t_ns + offsets.get(cam, 0)
+
+    shifted = shift(observations, correct)
+    fused = fuse_offline(box, shifted)
     summary = {
         "reference": reference,
         "offsets_s": {c: round(offsets[c] / 1e9, 6) for c in camera_ids},
         "offset_source": sources,
+        "drift_ppm": {c: drift_ppm.get(c, 0.0) for c in camera_ids},
         "align": extra,
-        "shifted": shift(observations, offsets),
+        "shifted": shifted,
     }
     return fused, summary
 

@@ -14,7 +14,10 @@ the reference camera is the one that minimises how far the rays miss:
 3. the cost is the mean of the rays' closest distance (mm, capped at ``cap_mm`` so a wrong blob
    does not dominate) over all reference instants that ``j`` covers;
 4. a coarse scan over ``+-search_s`` (step ``coarse_ms``), then finer scans around the best, then
-   a parabola through the three best points.
+   a parabola through the three best points;
+5. phones' clocks also run at slightly different rates (tens of ppm: 2 ms a minute), so a long
+   recording is cut into windows, the offset found in each, and a line through them gives the
+   drift; ``AlignResult.correct_ns`` applies offset and drift.
 
 Pure: numpy in, numbers out. The offsets are those to ADD to each camera's stamps to express them
 in the reference camera's clock. A recording whose markers barely move cannot be aligned: the
@@ -55,7 +58,9 @@ class AlignResult:
 
     ``cost_mm``: the mean ray miss distance at the chosen offset; ``contrast_mm``: how much worse
     the worst offset of the coarse scan was (a flat cost means the markers did not move enough);
-    ``pairs``: reference instants used; ``aligned``: whether the offset was found.
+    ``pairs``: reference instants used; ``aligned``: whether the offset was found;
+    ``drift_ppm``: how fast each clock runs against the reference's (when fitted), the offset
+    then being the one at ``drift_ref_ns``.
     """
 
     reference: str
@@ -65,6 +70,16 @@ class AlignResult:
     pairs: dict[str, int] = field(default_factory=dict)
     aligned: dict[str, bool] = field(default_factory=dict)
     messages: dict[str, str] = field(default_factory=dict)
+    drift_ppm: dict[str, float] = field(default_factory=dict)
+    drift_ref_ns: dict[str, int] = field(default_factory=dict)
+
+    def correct_ns(self, cam: str, t_ns: int) -> int:
+        """``t_ns`` of camera ``cam`` in the reference clock (offset, plus drift if fitted)."""
+        drift = self.drift_ppm.get(cam, 0.0)
+        off = self.offsets_ns.get(cam, 0)
+        if not drift:
+            return int(t_ns) + off
+        return int(t_ns) + off - round(drift * 1e-6 * (int(t_ns) - self.drift_ref_ns[cam]))
 
 
 def _ray_tracks(box: Box, observations: Sequence[Observation]) -> dict[tuple[str, str], _Rays]:
@@ -118,21 +133,110 @@ def _miss_mm(o1: FloatArray, r1: FloatArray, o2: FloatArray, r2: FloatArray) -> 
 
 
 def _cost(
-    ref: Mapping[str, _Rays], other: Mapping[str, _Rays], offset_ns: float, cap_mm: float
+    ref: Mapping[str, _Rays],
+    other: Mapping[str, _Rays],
+    offset_ns: float,
+    cap_mm: float,
+    window_ns: tuple[int, int] | None = None,
 ) -> tuple[float, int]:
+    """Mean capped ray miss (mm) with ``other``'s stamps shifted by ``offset_ns``; pairs used."""
     total = 0.0
     n = 0
     for inst, tr_ref in ref.items():
         tr = other.get(inst)
         if tr is None:
             continue
-        r2, ok = _interp_rays(tr, tr_ref.t_ns - round(offset_ns))
+        t_ref = tr_ref.t_ns
+        rays_ref = tr_ref.rays
+        if window_ns is not None:
+            sel = (t_ref >= window_ns[0]) & (t_ref < window_ns[1])
+            t_ref, rays_ref = t_ref[sel], rays_ref[sel]
+        r2, ok = _interp_rays(tr, t_ref - round(offset_ns))
         if not ok.any():
             continue
-        miss = _miss_mm(tr_ref.origin, tr_ref.rays[ok], tr.origin, r2[ok])
+        miss = _miss_mm(tr_ref.origin, rays_ref[ok], tr.origin, r2[ok])
         total += float(np.minimum(miss, cap_mm).sum())
         n += int(ok.sum())
     return (total / n if n else math.inf), n
+
+
+def _refine(
+    ref: Mapping[str, _Rays],
+    other: Mapping[str, _Rays],
+    best: float,
+    steps_ns: Sequence[float],
+    cap_mm: float,
+    window_ns: tuple[int, int] | None = None,
+) -> float:
+    """Finer scans around ``best`` (21 points per step size), then a parabola through the best."""
+    return _refine_curv(ref, other, best, steps_ns, cap_mm, window_ns)[0]
+
+
+def _refine_curv(
+    ref: Mapping[str, _Rays],
+    other: Mapping[str, _Rays],
+    best: float,
+    steps_ns: Sequence[float],
+    cap_mm: float,
+    window_ns: tuple[int, int] | None = None,
+) -> tuple[float, float]:
+    """``_refine`` and the cost's curvature there (mm / ms^2; how sharply the offset is known)."""
+    curv = 0.0
+    for step in steps_ns:
+        local = best + np.arange(-10, 11) * step
+        lc = np.array([_cost(ref, other, d, cap_mm, window_ns)[0] for d in local])
+        if not np.isfinite(lc).any():
+            return best, 0.0
+        k = int(np.nanargmin(np.where(np.isfinite(lc), lc, np.nan)))
+        best = float(local[k])
+    if 0 < k < len(local) - 1 and np.all(np.isfinite(lc[k - 1 : k + 2])):
+        c0, c1, c2 = lc[k - 1], lc[k], lc[k + 1]
+        den = c0 - 2 * c1 + c2
+        if den > 0:
+            best += 0.5 * (c0 - c2) / den * steps_ns[-1]
+            curv = float(den / (steps_ns[-1] / 1e6) ** 2)
+    # The curvature over the wider last scan is steadier than three neighbouring points.
+    wide = np.polyfit((local - best) / 1e6, lc, 2)[0] if np.isfinite(lc).all() else 0.0
+    return best, max(curv, 0.0) if wide <= 0 else float(wide)
+
+
+def _drift(
+    ref: Mapping[str, _Rays],
+    other: Mapping[str, _Rays],
+    best: float,
+    cap_mm: float,
+    window_s: float,
+) -> tuple[float, int, int, float]:
+    """Clock drift from the offset in successive windows: ``(ppm, t_mid_ns, windows, offset at
+    t_mid)``.
+
+    Returns 0 ppm unless at least 3 windows of ``window_s`` each found an offset.
+    """
+    t_all = np.concatenate([tr.t_ns for tr in ref.values()]) if ref else np.zeros(0, np.int64)
+    if t_all.size < 2:
+        return 0.0, 0, 0, best
+    t0, t1 = int(t_all.min()), int(t_all.max())
+    t_mid = (t0 + t1) // 2
+    w_ns = round(window_s * 1e9)
+    centres, offsets, weights = [], [], []
+    for lo in range(t0, t1, w_ns):
+        win = (lo, min(lo + w_ns, t1 + 1))
+        cost, n = _cost(ref, other, best, cap_mm, win)
+        if n < 20 or not math.isfinite(cost):
+            continue
+        local, curv = _refine_curv(ref, other, best, (0.5e6, 0.2e6), cap_mm, win)
+        if curv <= 0:
+            continue
+        centres.append(0.5 * (win[0] + win[1]) - t_mid)
+        offsets.append(local)
+        weights.append(curv)
+    if len(offsets) < 3:
+        return 0.0, t_mid, len(offsets), best
+    # Windows whose motion pins the offset sharply (high curvature) count more; a window where
+    # the markers moved along the epipolar lines hardly constrains time at all.
+    w = np.sqrt(np.asarray(weights))
+    slope, intercept = np.polyfit(np.asarray(centres), np.asarray(offsets), 1, w=w)
+    return float(slope) * 1e6, t_mid, len(offsets), float(intercept)
 
 
 def align_offsets(
@@ -144,11 +248,15 @@ def align_offsets(
     coarse_ms: float = 4.0,
     cap_mm: float = 3.0,
     min_contrast_mm: float = 0.05,
+    drift_window_s: float = 5.0,
+    min_drift_ppm: float = 5.0,
 ) -> AlignResult:
     """Clock offset of every camera to ``reference`` (default: the first camera observed).
 
     ``observations`` carry each camera's own stamps (``fixed_ns`` offsets already known are
-    applied first and those cameras are not searched). Returns ``AlignResult``.
+    applied first and those cameras are not searched). Recordings covering at least three
+    ``drift_window_s`` windows also get each clock's drift, from the offset found in each window
+    (a line fit; kept when at least ``min_drift_ppm``). Returns ``AlignResult``.
     """
     if not (0 < search_s <= 3600 and 0 < coarse_ms <= 1000):
         raise ConfigError(f"alignment: search_s = {search_s}, coarse_ms = {coarse_ms}; both > 0")
@@ -192,16 +300,14 @@ def align_offsets(
         best = float(grid[int(np.nanargmin(np.where(finite, costs, np.nan)))])
         contrast = float(np.nanmax(costs[finite]) - np.nanmin(costs[finite]))
         # Finer scans around the best offset, down to 0.1 ms, then a parabola.
-        for fine_step in (step / 8, step / 40):
-            local = best + np.arange(-10, 11) * fine_step
-            lc = np.array([_cost(ref, other, d, cap_mm)[0] for d in local])
-            k = int(np.argmin(lc))
-            best = float(local[k])
-        if 0 < k < len(local) - 1:
-            c0, c1, c2 = lc[k - 1], lc[k], lc[k + 1]
-            den = c0 - 2 * c1 + c2
-            if den > 0:
-                best += 0.5 * (c0 - c2) / den * fine_step
+        best = _refine(ref, other, best, (step / 8, step / 40), cap_mm)
+        if drift_window_s > 0:
+            ppm, t_mid, n_win, at_mid = _drift(ref, other, best, cap_mm, drift_window_s)
+            if n_win >= 3 and abs(ppm) >= min_drift_ppm:
+                # The correction's slope is minus the clock's drift against the reference.
+                result.drift_ppm[cam_id] = round(-ppm, 2)
+                result.drift_ref_ns[cam_id] = t_mid
+                best = at_mid
         cost, n = _cost(ref, other, best, cap_mm)
         result.offsets_ns[cam_id] = round(best)
         result.cost_mm[cam_id] = round(cost, 4)
