@@ -16,8 +16,12 @@ identity joining with its shipped node config) and measures:
 - ``flood_pose_error_mm`` / ``flood_pose_hz``: the real triangulator and filter (as the Pi), three
   cameras projecting two moving tips (circles, 30 fps, 0.2 px noise), and camera cam0 switching
   to a flood of 10,000 valid messages/s on its own key for ``flood_s``: mean |pose - truth| and
-  tracked poses/s per instrument during the flood (``baseline_*``: the same before the flood).
-  ``flood_forwarded_hz``: cam0 messages/s the router let through to a subscriber.
+  tracked poses/s per instrument during the flood (``baseline_*``: the same before the flood;
+  ``flood_raw_*``: the triangulator's raw positions). ``flood_sent_hz``: what cam0 put;
+  ``flood_forwarded_hz``: what the router let through to a subscriber; ``flood_cpu_percent``:
+  router, triangulator and filter during the flood (percent of one core).
+- ``unlimited_router``: the same flood run through a plain router (no ACL, no limits): what the
+  services alone make of the flood (their own per-camera admission), for comparison.
 
 Targets: ``rogue_accepted`` = 0, ``spoofed_identities_accepted`` = 0, ``oversize_delivered`` = 0,
 ``denials_logged`` >= 1 per kind, ``flood_pose_error_mm`` <= 1.0 and ``flood_pose_hz`` >= 28.
@@ -26,6 +30,7 @@ Targets: ``rogue_accepted`` = 0, ``spoofed_identities_accepted`` = 0, ``oversize
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import multiprocessing as mp
 import os
@@ -34,6 +39,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -60,10 +66,11 @@ def truth_mm(inst: str, t_ns: int, epoch_ns: int) -> np.ndarray:
 
 
 def _camera_worker(
-    config: str, cam_id: str, epoch_ns: int, stop_at: float, flood: tuple[float, float] | None
+    config: str, cam_id: str, epoch_ns: int, stop: Any, flood: Any, sent: Any
 ) -> None:
-    """Publish ``cam_id``'s markers of both tips at 30 fps; within ``flood`` (monotonic start, end)
-    publish valid markers as fast as ``FLOOD_HZ`` instead."""
+    """Publish ``cam_id``'s markers of both tips at 30 fps until ``stop`` is set; while ``flood``
+    (an event, or None) is set, publish distinct valid markers at up to ``FLOOD_HZ`` instead.
+    ``sent`` counts the messages put."""
     import zenoh
 
     from portcas import wire
@@ -77,18 +84,16 @@ def _camera_worker(
         ZenohSettings(mode="client", connect=(), config_file=Path(config), require_router=True)
     )
 
-    def message(seq: int) -> bytes:
-        t_ns = time.time_ns()
+    def detections(t_ns: int) -> tuple[Any, ...]:
         dets = []
         for inst in ("left", "right"):
             uv = cam.project_box(truth_mm(inst, t_ns, epoch_ns)[None, :])[0]
-            uv = uv + rng.normal(0.0, NOISE_PX, 2)
-            dets.append(wire.MarkerDetection(inst, uv, 60.0, 0.9))
-        return wire.encode(
-            wire.Markers(
-                BOX_ID, cam_id, t_ns, seq, cam.width_px, cam.height_px, tuple(dets), time.time_ns()
-            )
-        )
+            dets.append(wire.MarkerDetection(inst, uv + rng.normal(0.0, NOISE_PX, 2), 60.0, 0.9))
+        return tuple(dets)
+
+    def message(seq: int, t_ns: int, dets: tuple[Any, ...]) -> bytes:
+        m = wire.Markers(BOX_ID, cam_id, t_ns, seq, cam.width_px, cam.height_px, dets, t_ns)
+        return wire.encode(m)
 
     try:
         pub = session.declare_publisher(
@@ -96,18 +101,21 @@ def _camera_worker(
         )
         seq = 0
         next_t = time.monotonic()
-        while (now := time.monotonic()) < stop_at:
-            if flood is not None and flood[0] <= now < flood[1]:
-                # 10,000 msg/s: a fresh message every 10 puts, paced per millisecond
-                payload = message(seq)
+        while not stop.is_set():
+            now = time.monotonic()
+            if flood is not None and flood.is_set():
+                # 10 distinct messages (own seq and stamp) per millisecond: 10,000 msg/s
+                dets = detections(time.time_ns())
                 for _ in range(10):
-                    pub.put(payload)
+                    pub.put(message(seq, time.time_ns(), dets))
                     seq += 1
-                next_t += 10 / FLOOD_HZ
+                next_t = max(next_t + 10 / FLOOD_HZ, now - 0.01)
             else:
-                pub.put(message(seq))
+                t_ns = time.time_ns()
+                pub.put(message(seq, t_ns, detections(t_ns)))
                 seq += 1
                 next_t = max(next_t + 1 / FPS, now - 1 / FPS)
+            sent.value = seq
             delay = next_t - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
@@ -141,6 +149,7 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
         subprocess.Popen([*cmd, "filter", *pi], stdin=subprocess.DEVNULL),
     ]
     poses: list[tuple[float, str, int, np.ndarray, str]] = []
+    raws: list[tuple[float, str, int, np.ndarray, str]] = []
     forwarded: list[float] = []
     lock = threading.Lock()
 
@@ -149,6 +158,12 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
             p = wire.decode(sample.payload.to_bytes(), wire.Pose)
             with lock:
                 poses.append((time.monotonic(), p.inst, p.t_ns, p.p_mm, p.status))
+
+    def on_raw(sample: Any) -> None:
+        with contextlib.suppress(WireFormatError):
+            r = wire.decode(sample.payload.to_bytes(), wire.Raw)
+            with lock:
+                raws.append((time.monotonic(), r.inst, r.t_ns, r.p_mm, "tracking"))
 
     def on_cam0(sample: Any) -> None:
         forwarded.append(time.monotonic())
@@ -160,6 +175,7 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
         subs = [
             laptop.declare_subscriber(wire.key_pose(BOX_ID), on_pose),
             laptop.declare_subscriber(wire.key_markers(BOX_ID, "cam0"), on_cam0),
+            laptop.declare_subscriber(wire.key_raw(BOX_ID), on_raw),
         ]
         # both services up (the filter announces itself once it has the box file)
         from portcas.session import alive_tokens
@@ -172,27 +188,44 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
         if not {"triangulator", "filter"} <= up:
             raise RuntimeError(f"triangulator and filter did not come up (alive: {sorted(up)})")
         epoch_ns = time.time_ns()
-        t0 = time.monotonic() + 2.0  # the cameras' start-up
-        warm_s = 3.0
-        flood = (t0 + warm_s + baseline_s, t0 + warm_s + baseline_s + flood_s)
-        stop_at = flood[1] + 0.5
+        stop, flood_on = ctx.Event(), ctx.Event()
+        sent = {cam: ctx.Value("q", 0) for cam in ("cam0", "cam1", "cam2")}
         for cam in ("cam0", "cam1", "cam2"):
-            config = str(net.node_configs[f"phone-{cam}"])
             w = ctx.Process(
                 target=_camera_worker,
-                args=(config, cam, epoch_ns, stop_at, flood if cam == "cam0" else None),
+                args=(
+                    str(net.node_configs[f"phone-{cam}"]),
+                    cam,
+                    epoch_ns,
+                    stop,
+                    flood_on if cam == "cam0" else None,
+                    sent[cam],
+                ),
             )
             w.start()
             workers.append(w)
-        cpu0: dict[str, float] = {}
+        # the baseline starts once every camera publishes and poses flow
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (
+            min(v.value for v in sent.values()) < 30 or len(poses) < 30
+        ):
+            time.sleep(0.1)
+        time.sleep(1.0)  # the filter settles
+        t_base = time.monotonic()
+        time.sleep(baseline_s)
         pids = {"router": net.router.pid, "triangulator": procs[0].pid, "filter": procs[1].pid}
-        while time.monotonic() < flood[0]:
-            time.sleep(0.05)
         cpu0 = {k: _cpu_s(p) for k, p in pids.items()}
-        log.info("flood from cam0 at %.0f msg/s for %.0f s", FLOOD_HZ, flood_s)
-        while time.monotonic() < flood[1]:
-            time.sleep(0.05)
+        sent0 = sent["cam0"].value
+        log.info("flood from cam0 at up to %.0f msg/s for %.0f s", FLOOD_HZ, flood_s)
+        flood_on.set()
+        t_flood = time.monotonic()
+        time.sleep(flood_s)
+        flood_on.clear()
+        t_end = time.monotonic()
+        flood_sent_hz = (sent["cam0"].value - sent0) / (t_end - t_flood)
         cpu = {k: round(100 * (_cpu_s(p) - cpu0[k]) / flood_s, 1) for k, p in pids.items()}
+        time.sleep(0.5)
+        stop.set()
         for w in workers:
             w.join(30)
         for s in subs:
@@ -211,30 +244,75 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
                 p.kill()
                 p.wait()
 
-    def window(a: float, b: float) -> tuple[float, float, int]:
+    def window(
+        rows: list[tuple[float, str, int, np.ndarray, str]], a: float, b: float
+    ) -> tuple[float, float, float, int]:
+        """Mean and max |p - truth| (mm) and messages/s per instrument, arrivals in [a, b)."""
         with lock:
-            sel = [p for p in poses if a <= p[0] < b and p[4] == "tracking"]
+            sel = [r for r in rows if a <= r[0] < b and r[4] == "tracking"]
         if not sel:
-            return float("nan"), 0.0, 0
+            return float("nan"), float("nan"), 0.0, 0
         err = [
             float(np.linalg.norm(p_mm - truth_mm(inst, t_ns, epoch_ns)))
             for _, inst, t_ns, p_mm, _ in sel
         ]
-        hz = len(sel) / (b - a) / 2  # per instrument
-        return float(np.mean(err)), hz, len(sel)
+        return float(np.mean(err)), float(np.max(err)), len(sel) / (b - a) / 2, len(sel)
 
-    base_err, base_hz, _ = window(t0 + warm_s, flood[0])
-    flood_err, flood_hz, n = window(flood[0], flood[1])
-    n_fwd = sum(flood[0] <= t < flood[1] for t in forwarded)
+    base_err, _, base_hz, _ = window(poses, t_base, t_flood)
+    flood_err, flood_max, flood_hz, n = window(poses, t_flood, t_end)
+    raw_err, raw_max, raw_hz, _ = window(raws, t_flood, t_end)
+    n_fwd = sum(t_flood <= t < t_end for t in forwarded)
     return {
         "baseline_pose_error_mm": round(base_err, 3),
         "baseline_pose_hz": round(base_hz, 1),
         "flood_pose_error_mm": round(flood_err, 3),
         "flood_pose_hz": round(flood_hz, 1),
+        "flood_pose_max_error_mm": round(flood_max, 3),
         "flood_poses": n,
-        "flood_forwarded_hz": round(n_fwd / flood_s, 1),
+        "flood_raw_error_mm": round(raw_err, 3),
+        "flood_raw_max_error_mm": round(raw_max, 3),
+        "flood_raw_hz": round(raw_hz, 1),
+        "flood_sent_hz": round(flood_sent_hz, 1),
+        "flood_forwarded_hz": round(n_fwd / (t_end - t_flood), 1),
         "flood_cpu_percent": cpu,
     }
+
+
+@dataclass
+class _PlainNet:
+    """An unsecured router (no ACL, no limits) with the lab's interface, for comparison."""
+
+    router: Any
+    node_configs: dict[str, Path]
+
+    def join(self, who: str) -> Any:
+        from portcas.session import ZenohSettings, open_session
+
+        return open_session(
+            ZenohSettings(
+                mode="client", connect=(), config_file=self.node_configs[who], require_router=True
+            )
+        )
+
+
+def unlimited_flood_run(tmp: Path, baseline_s: float, flood_s: float) -> dict[str, Any]:
+    """The flood run through a plain router: what the services alone make of 10,000 msg/s."""
+    from lab.router import start_router
+
+    with start_router() as r:
+        config = tmp / "plain-client.json5"
+        config.write_text(
+            json.dumps(
+                {
+                    "mode": "client",
+                    "connect": {"endpoints": [r.endpoint]},
+                    "scouting": {"multicast": {"enabled": False}},
+                }
+            )
+        )
+        names = ("pi", "laptop", "phone-cam0", "phone-cam1", "phone-cam2")
+        net = _PlainNet(r.proc, dict.fromkeys(names, config))
+        return flood_run(net, baseline_s, flood_s)
 
 
 # ---------------------------------------------------------------- attempts
@@ -391,6 +469,9 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
                 if scheme == "mtls":
                     log.info("mtls: flood run (%.0f s baseline, %.0f s flood)", baseline_s, flood_s)
                     result.update(flood_run(net, baseline_s, flood_s))
+        log.info("the same flood through an unsecured router (no limits), for comparison")
+        unlimited = unlimited_flood_run(Path(tmp), baseline_s, flood_s)
+        result["unlimited_router"] = unlimited
     denied_kinds = [k for k in denials if not k.endswith("rogue_peer_injects")]
     result.update(
         rogue_accepted=sum(rogue_all.values()),
