@@ -149,6 +149,7 @@ def _camera_phase(
                     pg.evaluate(
                         "({fps: portcasCamera.fps, proc_ms: portcasCamera.procMs,"
                         " link: portcasCamera.link, mode: portcasCamera.mode,"
+                        " threshold: portcasCamera.threshold, gl_error: portcasCamera.glError,"
                         " time_source: portcasCamera.timeSource, missing: portcasCamera.missing})"
                     )
                     for pg in pages

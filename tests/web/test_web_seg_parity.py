@@ -1,6 +1,7 @@
 """The in-page segmenter (static/seg.js) in a real browser against the Python segmenter.
 
-Same frames (rendered by the virtual box, passed to the page pixel for pixel), same box file:
+Same frames (rendered by the virtual box, passed to the page pixel for pixel), same box file,
+both thresholds the page has (the WebGL2 shader and the JS lookup table give identical results):
 both find the same markers, with centroids within 0.1 px: clean discs resolved in the page,
 markers cut by a shaft resolved by the gateway's fit of the outlines the page sends (most markers
 in cam1 and cam2 of the default box are cut by a shaft on the reach trajectory).
@@ -47,20 +48,28 @@ def test_page_centroids_match_the_python_segmenter_within_0_1_px() -> None:
         page = browser.new_page()
         page.set_content("<html><body></body></html>")
         page.add_script_tag(path=str(STATIC / "seg.js"))
-        page.evaluate(f"window.seg = new PortcasSeg.Segmenter({json.dumps(cfg)})")
+        page.evaluate(
+            f"window.seg = new PortcasSeg.Segmenter({json.dumps(cfg)});"
+            f"window.gl = new PortcasSeg.GlThreshold({json.dumps(cfg['colours'])});"
+        )
+        assert page.evaluate(f"PortcasSeg.glSelfTest(gl, {json.dumps(cfg['colours'])})")
         compared = occluded = 0
         for cam_id, bgr in frames:
             rgba = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGBA)
             h, w = rgba.shape[:2]
             b64 = base64.b64encode(rgba.tobytes()).decode()
-            js = page.evaluate(
+            js, js_gl = page.evaluate(
                 """([b64, w, h]) => {
                     const bin = atob(b64); const a = new Uint8Array(bin.length);
                     for (let i = 0; i < bin.length; i++) a[i] = bin.charCodeAt(i);
-                    return seg.process(a, w, h);
+                    const lut = seg.process(a, w, h);
+                    const img = new ImageData(new Uint8ClampedArray(a.buffer), w, h);
+                    const viaGl = seg.processBits(gl.run(img, w, h), w, h);
+                    return [lut, viaGl];
                 }""",
                 [b64, w, h],
             )
+            assert js_gl == js, f"{cam_id}: the WebGL2 threshold and the lookup table disagree"
             model = box.camera(cam_id).model
             py = Segmenter.for_instruments(box.instruments, camera_model=model)
             ref = {d.inst: d for d in py.process(bgr)}

@@ -15,7 +15,7 @@
   const state = {
     cam, link: "connecting", config: null, seg: null, mode: "starting", caps: {}, missing: [],
     frames: 0, sent: 0, fps: 0, markersHz: 0, offsetMs: null, rttMs: null, last: [],
-    procMs: 0, timeSource: "", errors: [], reconnects: 0,
+    procMs: 0, timeSource: "", errors: [], reconnects: 0, gl: null, glError: "", threshold: "",
   };
   window.portcasCamera = state;
   $("title").textContent = `PortCAS camera ${cam}`;
@@ -76,8 +76,22 @@
     } else if (d.type === "config") {
       state.config = d;
       if (!state.seg && !forceJpeg) {
+        // The threshold on the GPU (WebGL2) when it agrees with the exact integer HSV; else a
+        // lookup table in JS. Components and centroids run in JS either way.
         try {
-          state.seg = new PortcasSeg.Segmenter(d);
+          if (params.get("gl") !== "0") {
+            const gl = new PortcasSeg.GlThreshold(d.colours);
+            if (!PortcasSeg.glSelfTest(gl, d.colours)) throw new Error("WebGL2 threshold failed its self-test");
+            // a software WebGL (no GPU) is slower than the lookup table; ?gl=1 forces it
+            if (gl.software && params.get("gl") !== "1") throw new Error(`software renderer ${gl.renderer()}`);
+            state.gl = gl;
+          }
+        } catch (e) {
+          state.glError = String(e);
+        }
+        try {
+          state.seg = new PortcasSeg.Segmenter(d, state.gl ? false : undefined);
+          state.threshold = state.gl ? "WebGL2" : "lookup table";
           state.mode = "segmenting in page";
         } catch (e) {
           state.mode = "sending JPEG frames (in-page segmenter failed: " + e + ")";
@@ -85,7 +99,7 @@
       } else if (forceJpeg) {
         state.mode = "sending JPEG frames";
       }
-      $("mode").textContent = state.mode;
+      $("mode").textContent = state.mode + (state.threshold ? ` (threshold: ${state.threshold})` : "");
       if (!started) startCamera();
     } else if (d.type === "detections") {
       state.last = d.markers;
@@ -132,6 +146,7 @@
       try { await track.applyConstraints({ advanced: [{ torch: true }] }); } catch (e) { state.caps.torch = false; }
     }
     if (!state.caps.torch) missing.push("no torch control: light the box another way");
+    if (state.glError) missing.push(`no usable WebGL2 (${state.glError}): the threshold runs in JavaScript`);
     if (!state.caps.frame_callback) missing.push("no video frame callbacks: capture times are estimated (less accurate)");
     if ((st.width && st.width !== cfg.width_px) || (st.height && st.height !== cfg.height_px))
       missing.push(`camera gives ${st.width}x${st.height}, the box expects ${cfg.width_px}x${cfg.height_px}`);
@@ -190,15 +205,17 @@
       canvas.width = w; canvas.height = h;
       ctx = canvas.getContext("2d", { willReadFrequently: true });
     }
-    ctx.drawImage(video, 0, 0, w, h);
+    const useGl = state.seg && state.gl;
+    if (!useGl || pvCount % 2 === 0) ctx.drawImage(video, 0, 0, w, h); // preview / JPEG / LUT
     state.frames++; fpsCount++;
     const tGwMs = performance.timeOrigin + tPerfMs + (state.offsetMs || 0);
     const tNs = Math.round(tGwMs * 1e6);
     const mySeq = seq++;
     if (state.seg && state.offsetMs !== null) {
       const t0 = performance.now();
-      const img = ctx.getImageData(0, 0, w, h);
-      const res = state.seg.process(img.data, w, h);
+      const res = useGl
+        ? state.seg.processBits(state.gl.run(video, w, h), w, h)
+        : state.seg.process(ctx.getImageData(0, 0, w, h).data, w, h);
       state.procMs = 0.9 * state.procMs + 0.1 * (performance.now() - t0);
       // Shown: clean discs, and the largest candidate of instruments the gateway will fit.
       const shown = res.markers.slice();

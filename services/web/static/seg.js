@@ -232,7 +232,7 @@
         { min_area_px: 20, max_area_px: 60000, min_circularity: 0.55, min_roundness: 0.75,
           open_px: 3, close_px: 3, clean_roundness: 0.95, downsample: 2, candidates: 3 },
         config.segmenter || {});
-      this.lut = lut || buildLut(this.colours);
+      this.lut = lut === false ? null : lut || buildLut(this.colours);
       this.openK = ellipseKernel(this.cfg.open_px);
       this.closeK = ellipseKernel(this.cfg.close_px);
       this.small = null;
@@ -242,17 +242,27 @@
     // rgba: Uint8ClampedArray / Uint8Array of w*h*4. Returns {markers, blobs}: markers are final
     // (one per instrument, clean discs); blobs are the candidates of instruments whose best blob
     // is not clean, for the gateway to fit, in the order the Python segmenter considers them.
+    // bits4: RGBA bytes whose red channel holds the colour bits (GlThreshold.run), row 0 = top.
+    processBits(bits4, w, h) {
+      this.gbits = bits4;
+      try { return this.process(null, w, h); } finally { this.gbits = null; }
+    }
+
     process(rgba, w, h) {
-      const lut = this.lut, ds = this.cfg.downsample;
+      const lut = this.lut, ds = this.cfg.downsample, gb = this.gbits;
       const sw = Math.floor(w / ds), sh = Math.floor(h / ds);
       // Only the downsampled grid is thresholded for the whole frame (nearest pixel, as the
       // Python full search's INTER_NEAREST resize); full resolution only inside candidate ROIs.
-      this.u32 = new Uint32Array(rgba.buffer, rgba.byteOffset, w * h);
+      this.u32 = gb ? null : new Uint32Array(rgba.buffer, rgba.byteOffset, w * h);
       if (!this.small || this.small.length !== sw * sh) this.small = new Uint8Array(sw * sh);
       const small = this.small, u32 = this.u32;
       let any = 0;
       for (let y = 0; y < sh; y++) {
         const row = y * ds * w, out = y * sw;
+        if (gb) {
+          for (let x = 0; x < sw; x++) { const b = gb[4 * (row + x * ds)]; small[out + x] = b; any |= b; }
+          continue;
+        }
         for (let x = 0; x < sw; x++) {
           const px = u32[row + x * ds]; // little-endian RGBA
           const b = lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)];
@@ -309,11 +319,15 @@
 
     // Blobs of colour k in roi that pass the area limits, in contour order.
     _blobs(w, h, k, roi) {
-      const cfg = this.cfg, bit = 1 << k, u32 = this.u32, lut = this.lut;
+      const cfg = this.cfg, bit = 1 << k, u32 = this.u32, lut = this.lut, gb = this.gbits;
       const [x0, y0, x1, y1] = roi, rw = x1 - x0, rh = y1 - y0;
       let mask = new Uint8Array(rw * rh);
       for (let y = 0; y < rh; y++) {
         const row = (y + y0) * w + x0;
+        if (gb) {
+          for (let x = 0; x < rw; x++) mask[y * rw + x] = (gb[4 * (row + x)] & bit) ? 1 : 0;
+          continue;
+        }
         for (let x = 0; x < rw; x++) {
           const px = u32[row + x];
           mask[y * rw + x] = (lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)] & bit) ? 1 : 0;
@@ -350,16 +364,21 @@
     }
   }
 
-  // WebGL2 fragment shader doing the same integer HSV threshold per pixel (bit k -> channel k/8).
+  // WebGL2: the same integer HSV threshold per pixel on the GPU (bit k of the red channel set when
+  // the pixel matches colour k). The fixed-point tables come in as uniforms so the arithmetic is
+  // OpenCV's, integer for integer; texelFetch reads each source pixel unfiltered.
+  const VERT = `#version 300 es
+in vec2 p; void main() { gl_Position = vec4(p, 0.0, 1.0); }`;
   const hsvShader = `#version 300 es
 precision highp float; precision highp int;
-uniform sampler2D frame; uniform ivec3 lo[4]; uniform ivec3 hi[4]; uniform int n;
-in vec2 uv; out vec4 outBits;
-int sdiv(int v) { return v == 0 ? 0 : int(round(float(255 << 12) / float(v))); }
-int hdiv(int d) { return d == 0 ? 0 : int(round(float(180 << 12) / float(6 * d))); }
+uniform highp sampler2D frame; uniform ivec4 SDIV4[64]; uniform ivec4 HDIV4[64];
+uniform ivec3 lo[8]; uniform ivec3 hi[8]; uniform int n;
+out vec4 outBits;
+int sdiv(int v) { return SDIV4[v >> 2][v & 3]; }
+int hdiv(int d) { return HDIV4[d >> 2][d & 3]; }
 bool inr(ivec3 p, ivec3 a, ivec3 b) { return all(greaterThanEqual(p, a)) && all(lessThanEqual(p, b)); }
 void main() {
-  ivec3 c = ivec3(round(texture(frame, uv).rgb * 255.0));
+  ivec3 c = ivec3(round(texelFetch(frame, ivec2(gl_FragCoord.xy), 0).rgb * 255.0));
   int r = c.r, g = c.g, b = c.b;
   int v = max(b, max(g, r)), vmin = min(b, min(g, r)), diff = v - vmin;
   int vr = v == r ? -1 : 0, vg = v == g ? -1 : 0;
@@ -367,7 +386,7 @@ void main() {
   int h = (vr & (g - b)) + (~vr & ((vg & (b - r + 2 * diff)) + (~vg & (r - g + 4 * diff))));
   h = (h * hdiv(diff) + 2048) >> 12; if (h < 0) h += 180;
   ivec3 p = ivec3(h, s, v); int bits = 0;
-  for (int k = 0; k < 4; k++) {
+  for (int k = 0; k < 8; k++) {
     if (k >= n) break;
     bool m = lo[k].x <= hi[k].x ? inr(p, lo[k], hi[k])
       : (inr(p, lo[k], ivec3(179, hi[k].yz)) || inr(p, ivec3(0, lo[k].yz), hi[k]));
@@ -376,5 +395,97 @@ void main() {
   outBits = vec4(float(bits) / 255.0, 0.0, 0.0, 1.0);
 }`;
 
-  global.PortcasSeg = { Segmenter, buildLut, hsv, ellipseKernel, outerContours, contourMoments, hsvShader };
+  class GlThreshold {
+    constructor(colours) {
+      const canvas = typeof OffscreenCanvas !== "undefined" ? new OffscreenCanvas(1, 1) : document.createElement("canvas");
+      const gl = canvas.getContext("webgl2", { antialias: false, premultipliedAlpha: false, depth: false });
+      if (!gl) throw new Error("no WebGL2 in this browser");
+      this.gl = gl; this.canvas = canvas; this.w = 0; this.h = 0; this.out = null;
+      const sh = (type, src) => {
+        const o = gl.createShader(type); gl.shaderSource(o, src); gl.compileShader(o);
+        if (!gl.getShaderParameter(o, gl.COMPILE_STATUS)) throw new Error("shader: " + gl.getShaderInfoLog(o));
+        return o;
+      };
+      const prog = gl.createProgram();
+      gl.attachShader(prog, sh(gl.VERTEX_SHADER, VERT));
+      gl.attachShader(prog, sh(gl.FRAGMENT_SHADER, hsvShader));
+      gl.linkProgram(prog);
+      if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new Error("link: " + gl.getProgramInfoLog(prog));
+      gl.useProgram(prog);
+      const buf = gl.createBuffer();
+      gl.bindBuffer(gl.ARRAY_BUFFER, buf);
+      gl.bufferData(gl.ARRAY_BUFFER, new Float32Array([-1, -1, 3, -1, -1, 3]), gl.STATIC_DRAW);
+      const loc = gl.getAttribLocation(prog, "p");
+      gl.enableVertexAttribArray(loc);
+      gl.vertexAttribPointer(loc, 2, gl.FLOAT, false, 0, 0);
+      const pack = (t) => { const a = new Int32Array(256); a.set(t); return a; };
+      gl.uniform4iv(gl.getUniformLocation(prog, "SDIV4"), pack(SDIV));
+      gl.uniform4iv(gl.getUniformLocation(prog, "HDIV4"), pack(HDIV));
+      const n = Math.min(colours.length, 8), lo = new Int32Array(24), hi = new Int32Array(24);
+      for (let k = 0; k < n; k++) { lo.set(colours[k].hsv_low, 3 * k); hi.set(colours[k].hsv_high, 3 * k); }
+      gl.uniform3iv(gl.getUniformLocation(prog, "lo"), lo);
+      gl.uniform3iv(gl.getUniformLocation(prog, "hi"), hi);
+      gl.uniform1i(gl.getUniformLocation(prog, "n"), n);
+      gl.uniform1i(gl.getUniformLocation(prog, "frame"), 0);
+      this.tex = gl.createTexture();
+      gl.activeTexture(gl.TEXTURE0);
+      gl.bindTexture(gl.TEXTURE_2D, this.tex);
+      for (const [k, v] of [[gl.TEXTURE_MIN_FILTER, gl.NEAREST], [gl.TEXTURE_MAG_FILTER, gl.NEAREST],
+        [gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE], [gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE]]) gl.texParameteri(gl.TEXTURE_2D, k, v);
+      gl.pixelStorei(gl.UNPACK_PREMULTIPLY_ALPHA_WEBGL, false);
+      gl.pixelStorei(gl.UNPACK_COLORSPACE_CONVERSION_WEBGL, gl.NONE);
+      gl.pixelStorei(gl.UNPACK_FLIP_Y_WEBGL, false);
+    }
+
+    // The GPU's name; software renderers (SwiftShader, llvmpipe) are slower than the lookup table.
+    renderer() {
+      const gl = this.gl, ext = gl.getExtension("WEBGL_debug_renderer_info");
+      return String(gl.getParameter(ext ? ext.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+    }
+
+    get software() {
+      return /swiftshader|llvmpipe|software|softpipe/i.test(this.renderer());
+    }
+
+    // source: a video element, ImageData or canvas of w x h; returns RGBA bytes, row 0 = top.
+    run(source, w, h) {
+      const gl = this.gl;
+      if (w !== this.w || h !== this.h) {
+        this.canvas.width = w; this.canvas.height = h; this.w = w; this.h = h;
+        this.out = new Uint8Array(w * h * 4);
+        gl.viewport(0, 0, w, h);
+      }
+      gl.bindTexture(gl.TEXTURE_2D, this.tex);
+      gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA, gl.RGBA, gl.UNSIGNED_BYTE, source);
+      gl.drawArrays(gl.TRIANGLES, 0, 3);
+      gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, this.out);
+      return this.out;
+    }
+  }
+
+  // True when the GPU threshold agrees with the exact integer HSV for every colour in a test
+  // image (a GPU with less than 32-bit integers, or a colour-managed upload, would not).
+  function glSelfTest(gl, colours) {
+    const w = 256, h = 64, data = new Uint8ClampedArray(w * h * 4);
+    let seed = 12345;
+    const rnd = () => ((seed = (seed * 1103515245 + 12345) & 0x7fffffff) >>> 7) & 255;
+    for (let i = 0; i < w * h; i++) {
+      const c = colours[i % colours.length].rgb || [rnd(), rnd(), rnd()];
+      const jitter = i % 3 === 0;
+      data[4 * i] = jitter ? rnd() : Math.max(0, Math.min(255, c[0] + (rnd() % 41) - 20));
+      data[4 * i + 1] = jitter ? rnd() : Math.max(0, Math.min(255, c[1] + (rnd() % 41) - 20));
+      data[4 * i + 2] = jitter ? rnd() : Math.max(0, Math.min(255, c[2] + (rnd() % 41) - 20));
+      data[4 * i + 3] = 255;
+    }
+    const out = gl.run(new ImageData(data, w, h), w, h);
+    for (let i = 0; i < w * h; i++) {
+      const p = hsv(data[4 * i], data[4 * i + 1], data[4 * i + 2]);
+      let bits = 0;
+      for (let k = 0; k < Math.min(colours.length, 8); k++) if (matches(p[0], p[1], p[2], colours[k])) bits |= 1 << k;
+      if (out[4 * i] !== bits) return false;
+    }
+    return true;
+  }
+
+  global.PortcasSeg = { Segmenter, GlThreshold, glSelfTest, buildLut, hsv, ellipseKernel, outerContours, contourMoments, hsvShader };
 })(typeof self !== "undefined" ? self : this);
