@@ -102,9 +102,15 @@ def test_three_camera_pages_track_within_1_mm_and_the_dashboard_shows_the_box(
                     session.declare_subscriber(wire.key_pose("box1"), on_pose),
                     session.declare_subscriber(wire.key_raw("box1"), on_raw),
                 ]
-                deadline = time.monotonic() + 60
-                while time.monotonic() < deadline and min(len(v) for v in poses.values()) < 60:
-                    time.sleep(0.2)
+                deadline = time.monotonic() + 90
+
+                def sent() -> int:
+                    return min(int(pg.evaluate("portcasCamera.sent")) for _b, pg in pages.values())
+
+                while time.monotonic() < deadline and (
+                    min(len(v) for v in poses.values()) < 60 or sent() <= 20
+                ):
+                    time.sleep(0.5)
                     pipe.check()
                 states = {
                     cam: pg.evaluate(
