@@ -39,6 +39,7 @@ any instant), and ``fuse_offline(box, observations)``.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from collections.abc import Iterable, Sequence
@@ -474,10 +475,23 @@ class Fusion:
                 latest[c_k] = (t_k, uv_k)
         if len(latest) < 2:
             return False
-        cs = sorted(latest)
-        p, err = intersect_rays([self.cameras[c] for c in cs], np.stack([latest[c][1] for c in cs]))
-        if not np.all(np.isfinite(p)) or err > cfg.init_max_residual_px:
+        # Every camera if they agree, else the largest subset that does (a lying camera must not
+        # keep the track from starting); excluded cameras are left out.
+        usable = sorted(c for c in latest if self.health[self.cameras[c].id].state != "excluded")
+        found = None
+        for size in range(len(usable), 1, -1):
+            for cs in itertools.combinations(usable, size):
+                p, err = intersect_rays(
+                    [self.cameras[c] for c in cs], np.stack([latest[c][1] for c in cs])
+                )
+                ok = bool(np.all(np.isfinite(p))) and err <= cfg.init_max_residual_px
+                if ok and (found is None or err < found[1]):
+                    found = (p, err)
+            if found is not None:
+                break
+        if found is None:
             return False
+        p = found[0]
         track.x = np.concatenate([p, np.zeros(3)])
         track.P = np.diag([cfg.init_pos_var_mm2] * 3 + [cfg.init_vel_var_mm2_s2] * 3)
         track.t_ns = t

@@ -146,3 +146,25 @@ def test_camera_50ms_off_uncorrected_shows_in_status_and_does_not_corrupt(box: B
     )
     assert "WARNING cam2: excluded" in text
     assert "camera cam2:" in text and "frame jitter 0.00 ms" in text
+
+
+def test_a_camera_flooding_wrong_markers_is_excluded_and_the_pose_holds(box: Box) -> None:
+    """cam0 floods markers 20-60 px off at 10x its rate; the honest cameras keep the pose right."""
+    obs, truth = observe(box, duration_s=4.0, seed=13)
+    rig = Rig(box)
+    rng = np.random.default_rng(2)
+    for o in sorted(obs, key=lambda o: o.t_ns):
+        if o.cam == "cam0":
+            for k in range(10):  # ten frames per real one, each a lie
+                rig.now = o.t_ns + 2_000_000 + k * 100_000
+                rig.send("cam0", o.t_ns + k * 1000, o.uv_px + rng.uniform(20, 60, size=2))
+        else:
+            rig.now = o.t_ns + 4_000_000
+            rig.send(o.cam, o.t_ns, o.uv_px)
+    assert rig.node.counters["cam0.rejected_rate"] > 0.8 * 10 * len(obs) / 3
+    assert rig.node.details["fusion.cam0"].startswith("excluded")
+    tracked = [p for p in rig.poses if p.status == "tracking" and p.t_ns > 10**12 + 5e8]
+    err = np.array([np.linalg.norm(p.p_mm - truth(p.t_ns)[0]) for p in tracked])
+    assert len(err) > 150
+    assert err.mean() < 0.3
+    assert err.max() < 1.5
