@@ -20,6 +20,9 @@ identity joining with its shipped node config) and measures:
   ``flood_raw_*``: the triangulator's raw positions). ``flood_sent_hz``: what cam0 put;
   ``flood_forwarded_hz``: what the router let through to a subscriber; ``flood_cpu_percent``:
   router, triangulator and filter during the flood (percent of one core).
+- ``lying_pose_error_mm`` / ``lying_pose_hz``: after the flood, cam0 publishes at its own rate
+  but draws every marker 14 px off (the router cannot know; the services' disagreement check
+  must): pose error from 1 s after the lie starts. Reported, no target here.
 - ``unlimited_router``: the same flood run through a plain router (no ACL, no limits): what the
   services alone make of the flood (their own per-camera admission), for comparison.
 
@@ -51,6 +54,7 @@ BOX_ID = "lab1"
 FPS = 30.0
 FLOOD_HZ = 10_000.0
 NOISE_PX = 0.2
+LIE_PX = np.array([12.0, -8.0])  # a consistent lie: the markers drawn 14 px off
 RADIUS_MM = 20.0
 PERIOD_S = 4.0
 CENTRES_MM = {"left": np.array([-15.0, 0.0, 40.0]), "right": np.array([15.0, 5.0, 45.0])}
@@ -66,10 +70,11 @@ def truth_mm(inst: str, t_ns: int, epoch_ns: int) -> np.ndarray:
 
 
 def _camera_worker(
-    config: str, cam_id: str, epoch_ns: int, stop: Any, flood: Any, sent: Any
+    config: str, cam_id: str, epoch_ns: int, stop: Any, flood: Any, lie: Any, sent: Any
 ) -> None:
     """Publish ``cam_id``'s markers of both tips at 30 fps until ``stop`` is set; while ``flood``
-    (an event, or None) is set, publish distinct valid markers at up to ``FLOOD_HZ`` instead.
+    (an event, or None) is set, publish distinct valid markers at up to ``FLOOD_HZ`` instead;
+    while ``lie`` is set, shift every marker by ``LIE_PX`` (a camera that lies, at its own rate).
     ``sent`` counts the messages put."""
     import zenoh
 
@@ -88,7 +93,12 @@ def _camera_worker(
         dets = []
         for inst in ("left", "right"):
             uv = cam.project_box(truth_mm(inst, t_ns, epoch_ns)[None, :])[0]
-            dets.append(wire.MarkerDetection(inst, uv + rng.normal(0.0, NOISE_PX, 2), 60.0, 0.9))
+            uv = (
+                uv
+                + rng.normal(0.0, NOISE_PX, 2)
+                + (LIE_PX if lie is not None and lie.is_set() else 0)
+            )
+            dets.append(wire.MarkerDetection(inst, uv, 60.0, 0.9))
         return tuple(dets)
 
     def message(seq: int, t_ns: int, dets: tuple[Any, ...]) -> bytes:
@@ -136,7 +146,7 @@ def _cpu_s(pid: int) -> float:
 # ---------------------------------------------------------------- the flood run
 
 
-def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
+def flood_run(net: Any, baseline_s: float, flood_s: float, lie_s: float = 0.0) -> dict[str, Any]:
     """Triangulator and filter as the Pi, three cameras, cam0 flooding after ``baseline_s``."""
     from portcas import wire
     from portcas.errors import WireFormatError
@@ -188,7 +198,7 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
         if not {"triangulator", "filter"} <= up:
             raise RuntimeError(f"triangulator and filter did not come up (alive: {sorted(up)})")
         epoch_ns = time.time_ns()
-        stop, flood_on = ctx.Event(), ctx.Event()
+        stop, flood_on, lie_on = ctx.Event(), ctx.Event(), ctx.Event()
         sent = {cam: ctx.Value("q", 0) for cam in ("cam0", "cam1", "cam2")}
         for cam in ("cam0", "cam1", "cam2"):
             w = ctx.Process(
@@ -199,6 +209,7 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
                     epoch_ns,
                     stop,
                     flood_on if cam == "cam0" else None,
+                    lie_on if cam == "cam0" else None,
                     sent[cam],
                 ),
             )
@@ -224,6 +235,15 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
         t_end = time.monotonic()
         flood_sent_hz = (sent["cam0"].value - sent0) / (t_end - t_flood)
         cpu = {k: round(100 * (_cpu_s(p) - cpu0[k]) / flood_s, 1) for k, p in pids.items()}
+        t_lie = t_lie_end = t_end
+        if lie_s > 0:
+            time.sleep(1.0)  # back to honest
+            log.info("cam0 lies (markers %s px off) for %.0f s", LIE_PX.tolist(), lie_s)
+            lie_on.set()
+            t_lie = time.monotonic()
+            time.sleep(lie_s)
+            lie_on.clear()
+            t_lie_end = time.monotonic()
         time.sleep(0.5)
         stop.set()
         for w in workers:
@@ -261,6 +281,14 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
     base_err, _, base_hz, _ = window(poses, t_base, t_flood)
     flood_err, flood_max, flood_hz, n = window(poses, t_flood, t_end)
     raw_err, raw_max, raw_hz, _ = window(raws, t_flood, t_end)
+    lie = {}
+    if lie_s > 0:
+        lie_err, lie_max, lie_hz, _ = window(poses, t_lie + 1.0, t_lie_end)  # after 1 s
+        lie = {
+            "lying_pose_error_mm": round(lie_err, 3),
+            "lying_pose_max_error_mm": round(lie_max, 3),
+            "lying_pose_hz": round(lie_hz, 1),
+        }
     n_fwd = sum(t_flood <= t < t_end for t in forwarded)
     return {
         "baseline_pose_error_mm": round(base_err, 3),
@@ -275,6 +303,7 @@ def flood_run(net: Any, baseline_s: float, flood_s: float) -> dict[str, Any]:
         "flood_sent_hz": round(flood_sent_hz, 1),
         "flood_forwarded_hz": round(n_fwd / (t_end - t_flood), 1),
         "flood_cpu_percent": cpu,
+        **lie,
     }
 
 
@@ -468,7 +497,7 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
                 oversize += big
                 if scheme == "mtls":
                     log.info("mtls: flood run (%.0f s baseline, %.0f s flood)", baseline_s, flood_s)
-                    result.update(flood_run(net, baseline_s, flood_s))
+                    result.update(flood_run(net, baseline_s, flood_s, lie_s=flood_s))
         log.info("the same flood through an unsecured router (no limits), for comparison")
         unlimited = unlimited_flood_run(Path(tmp), baseline_s, flood_s)
         result["unlimited_router"] = unlimited
