@@ -28,44 +28,24 @@ from portcas import wire
 from portcas.errors import WireFormatError
 from portcas.session import Node, add_zenoh_arguments, settings_from_args, setup_logging
 
+# what the probe keeps of each message, in its wire form
+_KEPT: dict[type[wire.Message], tuple[str, ...]] = {
+    wire.Pose: ("inst", "t_ns", "seq", "p_mm", "status"),
+    wire.Raw: ("inst", "t_ns", "seq", "p_mm", "cameras"),
+    wire.Truth: ("inst", "t_ns", "p_mm", "visible"),
+    wire.Markers: ("cam", "t_ns", "seq", "t_pub_ns"),
+}
+
 
 def _record(msg: wire.Message) -> dict[str, Any]:
-    if isinstance(msg, wire.Pose):
-        return {
-            "kind": "pose",
-            "inst": msg.inst,
-            "t_ns": msg.t_ns,
-            "seq": msg.seq,
-            "p_mm": [float(x) for x in msg.p_mm],
-            "status": msg.status,
-        }
-    if isinstance(msg, wire.Raw):
-        return {
-            "kind": "raw",
-            "inst": msg.inst,
-            "t_ns": msg.t_ns,
-            "seq": msg.seq,
-            "p_mm": [float(x) for x in msg.p_mm],
-            "cameras": list(msg.cameras),
-        }
-    if isinstance(msg, wire.Truth):
-        return {
-            "kind": "truth",
-            "inst": msg.inst,
-            "t_ns": msg.t_ns,
-            "p_mm": [float(x) for x in msg.p_mm],
-            "visible": msg.visible,
-        }
+    kept = _KEPT.get(type(msg))
+    if kept is None:
+        raise WireFormatError(f"probe cannot record {type(msg).__name__}")
+    m = msg.to_map()
+    out = {"kind": msg.KIND, **{k: m[k] for k in kept}}
     if isinstance(msg, wire.Markers):
-        return {
-            "kind": "markers",
-            "cam": msg.cam,
-            "t_ns": msg.t_ns,
-            "seq": msg.seq,
-            "t_pub_ns": msg.t_pub_ns,
-            "insts": [d.inst for d in msg.detections],
-        }
-    raise WireFormatError(f"probe cannot record {type(msg).__name__}")
+        out["insts"] = [d.inst for d in msg.detections]
+    return out
 
 
 class Probe:

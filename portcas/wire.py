@@ -446,6 +446,35 @@ M = TypeVar("M", bound=Message)
 
 
 @dataclass(frozen=True)
+class CamSample(Message):
+    """Header of a per-camera message: box, camera, capture time, sequence number."""
+
+    box: BoxId
+    cam: CamId
+    t_ns: TimeNs
+    seq: Seq
+
+
+@dataclass(frozen=True)
+class InstSample(Message):
+    """Header of a per-instrument message: box, instrument, time, sequence number."""
+
+    box: BoxId
+    inst: InstId
+    t_ns: TimeNs
+    seq: Seq
+
+
+@dataclass(frozen=True)
+class BoxSample(Message):
+    """Header of a per-box message: box, time, sequence number."""
+
+    box: BoxId
+    t_ns: TimeNs
+    seq: Seq
+
+
+@dataclass(frozen=True)
 class MarkerDetection(Record):
     """One instrument's marker in one image: sub-pixel centroid, blob area and roundness."""
 
@@ -456,14 +485,10 @@ class MarkerDetection(Record):
 
 
 @dataclass(frozen=True)
-class Markers(Message):
+class Markers(CamSample):
     """Marker centroids seen by one camera in one frame (only the markers it found)."""
 
     KIND: ClassVar[str] = "markers"
-    box: BoxId
-    cam: CamId
-    t_ns: TimeNs
-    seq: Seq
     width_px: Annotated[int, Int(lo=1, hi=16384)]
     height_px: Annotated[int, Int(lo=1, hi=16384)]
     detections: Annotated[tuple[MarkerDetection, ...], Records(key="markers", of=MarkerDetection)]
@@ -484,14 +509,10 @@ class Markers(Message):
 
 
 @dataclass(frozen=True)
-class Raw(Message):
+class Raw(InstSample):
     """Triangulated marker position (mm, box frame) with its covariance and evidence."""
 
     KIND: ClassVar[str] = "raw"
-    box: BoxId
-    inst: InstId
-    t_ns: TimeNs
-    seq: Seq
     p_mm: Position
     cov_mm2: Covariance
     residual_px: Annotated[float, Float(lo=0.0, hi=1e6)]
@@ -501,14 +522,10 @@ class Raw(Message):
 
 
 @dataclass(frozen=True)
-class Pose(Message):
+class Pose(InstSample):
     """Filtered instrument pose: tip, velocity, shaft direction (port -> tip) and status."""
 
     KIND: ClassVar[str] = "pose"
-    box: BoxId
-    inst: InstId
-    t_ns: TimeNs
-    seq: Seq
     p_mm: Position
     v_mm_s: Annotated[np.ndarray, Vec(lim=1e6)]
     cov_mm2: Covariance
@@ -533,7 +550,7 @@ COMMANDS = ("", "cvs_timeout", "camera", "reset", "quit")
 
 
 @dataclass(frozen=True)
-class Input(Message):
+class Input(InstSample):
     """Operator input for one instrument: tool choice, jaw, energy, and one-shot commands.
 
     ``command`` is one of ``COMMANDS``: ``cvs_timeout`` declares the Critical View of Safety,
@@ -541,10 +558,6 @@ class Input(Message):
     """
 
     KIND: ClassVar[str] = "input"
-    box: BoxId
-    inst: InstId
-    t_ns: TimeNs
-    seq: Seq
     tool: Annotated[str, Str(choices=TOOLS)] = "grasper"
     jaw_closed: Flag = False
     energy: Flag = False
@@ -559,13 +572,10 @@ EVENT_KINDS = ("step", "criterion", "error", "info", "report")
 
 
 @dataclass(frozen=True)
-class SimEvent(Message):
+class SimEvent(BoxSample):
     """A task-model event: a step done, a CVS criterion met or lost, an error."""
 
     KIND: ClassVar[str] = "sim/event"
-    box: BoxId
-    t_ns: TimeNs
-    seq: Seq
     sim_time_s: SimTimeS
     kind: Annotated[str, Str(choices=EVENT_KINDS)]
     name: Annotated[str, Str()]
@@ -584,13 +594,10 @@ class ToolState(Record):
 
 
 @dataclass(frozen=True)
-class SimState(Message):
+class SimState(BoxSample):
     """Simulator snapshot: CVS criteria, progress, score and the tools (patient frame, mm)."""
 
     KIND: ClassVar[str] = "sim/state"
-    box: BoxId
-    t_ns: TimeNs
-    seq: Seq
     sim_time_s: SimTimeS
     phase: Annotated[str, Str()]
     criteria: Annotated[dict[str, bool], ScalarMap(kind=bool)]

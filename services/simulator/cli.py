@@ -256,6 +256,23 @@ def run(args: argparse.Namespace) -> int:
     return 1 if stopped else 0
 
 
+def _until_stopped(session: Callable[[], None]) -> str:
+    """Run a session; return why it broke off ("" if it ended or was stopped).
+
+    Ctrl-C or SIGTERM (systemd, portcas demo) end the session normally and keep its report, as a
+    trainee would expect of a session that was stopped."""
+    from services.simulator.physics import SimulationError
+
+    try:
+        session()
+    except SimulationError as exc:
+        log.error("%s", exc)
+        return str(exc)
+    except (KeyboardInterrupt, SystemExit):
+        log.info("stopped; writing the session report")
+    return ""
+
+
 def export_script(cmd: SimCommand) -> int:
     """``--export-script DIR``: the script's trajectory and inputs CSVs (for the virtual box)."""
     from services.simulator.anatomy import build_anatomy
@@ -275,7 +292,6 @@ def run_offline(cmd: SimCommand, sim_node: Any, script: Any) -> str:
     ``--gui``); returns why it stopped early ("" if it did not)."""
     from portcas.session import install_sigterm
     from services.simulator.node import GUI_HELP, gui_key_handler, screenshot_events
-    from services.simulator.physics import SimulationError
     from services.simulator.scripts import run_script
 
     sim = sim_node.sim
@@ -293,19 +309,15 @@ def run_offline(cmd: SimCommand, sim_node: Any, script: Any) -> str:
         names = cmd.box.instrument_names
         print(GUI_HELP, file=sys.stderr)
         install_sigterm()
-        try:
-            _play_in_real_time(
+        stopped = _until_stopped(
+            lambda: _play_in_real_time(
                 sim,
                 script,
                 cmd.duration_s,
                 gui_key_handler(names[-1], names[0]),
                 on_frame if cmd.report is not None else None,
             )
-        except SimulationError as exc:
-            stopped = str(exc)
-            log.error("%s", exc)
-        except (KeyboardInterrupt, SystemExit):
-            log.info("stopped; writing the session report")
+        )
     else:
         run_script(sim, script, on_frame=on_frame if cmd.report is not None else None)
     sim_node.screenshots.update(shots)
@@ -317,7 +329,6 @@ def run_live(cmd: SimCommand, sim_node: Any, script: Any) -> str:
     end, Ctrl-C or SIGTERM; returns why it stopped early ("" if it did not)."""
     from portcas.session import Node
     from services.simulator.node import GUI_HELP, gui_key_handler
-    from services.simulator.physics import SimulationError
     from services.simulator.scripts import ScriptPlayer
 
     sim = sim_node.sim
@@ -364,14 +375,9 @@ def run_live(cmd: SimCommand, sim_node: Any, script: Any) -> str:
             )
             publisher.start()
         try:
-            sim_node.run(node, duration, stop=script_end, gui_keys=keys)
-        except SimulationError as exc:
-            stopped = str(exc)
-            log.error("%s", exc)
-        except (KeyboardInterrupt, SystemExit):
-            # Ctrl-C or SIGTERM (systemd, portcas demo): end the session and keep its
-            # report, as a trainee would expect of a session that was stopped.
-            log.info("stopped; writing the session report")
+            stopped = _until_stopped(
+                lambda: sim_node.run(node, duration, stop=script_end, gui_keys=keys)
+            )
         finally:
             stop.set()
             if publisher is not None:
