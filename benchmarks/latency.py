@@ -2,7 +2,9 @@
 
 ``capture_to_pose_ms`` is the honest figure: from the frame's capture time (the pose's ``t_ns``,
 its observation's mid-exposure time in the box's shared clock) to the pose received, so it
-includes rendering/readout, segmentation, the network and the fusion.
+includes rendering/readout, segmentation, the network and the fusion. ``capture_to_markers_ms``
+is the camera side of it (the virtual phone's rendering stands in for a phone's readout and
+processing; on a loaded machine it dominates).
 
 Runs the real services as processes (router, 3 virtual-camera segmenters at 30 fps, triangulator,
 filter, 2 instruments) and measures, for every pose, ``receive time - t_obs_pub_ns`` (the latest
@@ -53,8 +55,18 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
                 cap_ms.append((now_ns - pose.t_ns) / 1e6)
                 t_rx.append(time.monotonic())
 
+    cam_ms: list[float] = []
+
     def on_markers(sample: Any) -> None:
         n_markers[0] += 1
+        try:
+            m = wire.decode(sample.payload.to_bytes(), wire.Markers)
+        except wire.WireFormatError:
+            return
+        # Capture to publication on the camera host: (virtual) readout and rendering, and
+        # the segmentation.
+        with lock:
+            cam_ms.append((m.t_pub_ns - m.t_ns) / 1e6)
 
     with (
         start_tracking(box.camera_ids, trajectory="reach") as pipe,
@@ -100,6 +112,10 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
             "p90": round(float(np.percentile(caps, 90)), 3),
             "p99": round(float(np.percentile(caps, 99)), 3),
             "max": round(float(caps.max()), 3),
+        },
+        "capture_to_markers_ms": {
+            "p50": round(float(np.percentile(cam_ms, 50)), 3) if cam_ms else None,
+            "p99": round(float(np.percentile(cam_ms, 99)), 3) if cam_ms else None,
         },
         "poses_per_s": round(len(lat) / seconds, 1),
         "markers_per_s": round(n_markers[0] / (warmup_s + seconds), 1),
