@@ -133,7 +133,7 @@ def test_readme_secured_setup_on_loopback(tmp_path: Path, scheme: str) -> None:
                 e["service"]: e.get("counters", {}).get("published", 0)
                 for e in box.get("services", [])
             }
-            if len(services) == 5 and published.get("filter", 0) > 0:
+            if len(services) == 5 and min(published.values()) > 0:
                 break
             time.sleep(1.0)
         text = ""
