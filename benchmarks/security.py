@@ -23,6 +23,8 @@ identity joining with its shipped node config) and measures:
 - ``lying_pose_error_mm`` / ``lying_pose_hz``: after the flood, cam0 publishes at its own rate
   but draws every marker 14 px off (the router cannot know; the services' disagreement check
   must): pose error from 1 s after the lie starts. Reported, no target here.
+- ``denied_flood_*``: phone-cam0 putting a pose (denied) as fast as it can for 2 s: the
+  router's CPU while the ACL refuses and the audit counts every one (its log stays one line).
 - ``unlimited_router``: the same flood run through a plain router (no ACL, no limits): what the
   services alone make of the flood (their own per-camera admission), for comparison.
 
@@ -344,6 +346,42 @@ def unlimited_flood_run(tmp: Path, baseline_s: float, flood_s: float) -> dict[st
         return flood_run(net, baseline_s, flood_s)
 
 
+def denied_flood(net: Any, seconds: float) -> dict[str, Any]:
+    """phone-cam0 flooding a key it may not publish (a pose) while the laptop subscribes: the
+    router's CPU (ACL plus its audit of every denial) and the denials counted."""
+    from lab.security import pose
+    from portcas import wire
+
+    laptop, phone = net.join("laptop"), net.join("phone-cam0")
+    try:
+        sub = laptop.declare_subscriber(wire.key_pose(BOX_ID), lambda s: None)
+        pub = phone.declare_publisher(wire.key_pose(BOX_ID, "left"))
+        payload = pose(1)
+        time.sleep(0.5)
+        before = sum(d["count"] for d in (net.audit("instructor") or {"denials": []})["denials"])
+        c0, t0, n = _cpu_s(net.router.pid), time.monotonic(), 0
+        while time.monotonic() - t0 < seconds:
+            for _ in range(10):
+                pub.put(payload)
+                n += 1
+            time.sleep(0.001)
+        dt = time.monotonic() - t0
+        time.sleep(1.0)
+        cpu = 100 * (_cpu_s(net.router.pid) - c0) / dt
+        after = sum(d["count"] for d in (net.audit("instructor") or {"denials": []})["denials"])
+        pub.undeclare()
+        sub.undeclare()
+    finally:
+        phone.close()
+        laptop.close()
+    return {
+        "denied_flood_sent_hz": round(n / dt, 1),
+        "denied_flood_router_cpu_percent": round(cpu, 1),
+        "denied_flood_denials_counted": after - before,
+        "denied_flood_sent": n,
+    }
+
+
 # ---------------------------------------------------------------- attempts
 
 
@@ -419,13 +457,17 @@ def _got_through(net: Any) -> tuple[dict[str, bool], dict[str, bool], int]:
         for d in (*decl, *big):
             d.undeclare()
         spoof["other_camera_markers"] = bool(pi_markers.accepted)
-        spoof["phone_publishes_track"] = any(m.seq == 1 for _, m in lap_poses.accepted)
+        spoof["phone_publishes_track"] = any(
+            getattr(m, "seq", None) == 1 for _, m in lap_poses.accepted
+        )
         spoof["phone_reads_poses"] = bool(phone_poses.accepted)
         spoof["token_for_other_camera"] = ("segmenter", "cam1") in tokens
         spoof["stats_for_other_camera"] = ("segmenter", "cam1") in stats
         spoof["laptop_as_segmenter"] = ("segmenter", "cam2") in tokens
         if peer is not None:
-            rogue["rogue_peer_injects"] = any(m.seq == 3 for _, m in lap_poses.accepted)
+            rogue["rogue_peer_injects"] = any(
+                getattr(m, "seq", None) == 3 for _, m in lap_poses.accepted
+            )
     if net.scheme == "mtls":
         tls_without_certificate(net)
         t = time.monotonic()
@@ -492,10 +534,12 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
                     result[f"{scheme}_refused_reasons"] = sorted(
                         {r["reason"] for r in audit["refused"]}
                     )
-                for k, v in _denials(net, audit).items():
-                    denials[f"{scheme}:{k}"] = v
+                for k, count in _denials(net, audit).items():
+                    denials[f"{scheme}:{k}"] = count
                 oversize += big
                 if scheme == "mtls":
+                    log.info("mtls: a phone flooding a key it may not publish")
+                    result.update(denied_flood(net, 2.0))
                     log.info("mtls: flood run (%.0f s baseline, %.0f s flood)", baseline_s, flood_s)
                     result.update(flood_run(net, baseline_s, flood_s, lie_s=flood_s))
         log.info("the same flood through an unsecured router (no limits), for comparison")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -75,8 +76,9 @@ def run(args: argparse.Namespace) -> int:
         from portcas.audit import AuditLog, capture_stdout, init_zenoh_audit_logs
 
         audit = AuditLog()
-        # zenoh's logs must be switched on before the first session, and go to fd 1
-        with capture_stdout(audit.feed):
+        # zenoh's logs must be switched on before the first session, and go to fd 1; a user's own
+        # RUST_LOG still reaches the terminal
+        with capture_stdout(audit.feed, echo=bool(os.environ.get("RUST_LOG"))):
             init_zenoh_audit_logs()
             return _serve(conf, args, audit)
     return _serve(conf, args, None)
