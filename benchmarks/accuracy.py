@@ -122,13 +122,6 @@ def plot_fig9(est_mm: FloatArray, truth_mm: FloatArray, title: str, path: Path) 
     plt.close(fig)
 
 
-# Host clocks of the benchmark's phones (the default box ships them at 0 for the live pipeline).
-BENCH_CLOCKS = (
-    "cam1.clock_offset_ms=-41",
-    "cam1.clock_drift_ppm=-22",
-    "cam2.clock_offset_ms=63",
-    "cam2.clock_drift_ppm=35",
-)
 REALISTIC_TRAJECTORY = "reach"  # minimum-jerk reaches, peak 150 mm/s
 SETTLE_S = 0.5  # the first estimates of a recording are the filter starting
 
@@ -179,9 +172,14 @@ def realistic(
         c.id: -c.capture.clock_offset_ms / 1e3 + ref.capture.clock_offset_ms / 1e3
         for c in box.cameras
     }
-    align_err_ms = {
-        c: round(abs(summary["offsets_s"][c] - true_offsets[c]) * 1e3, 3) for c in true_offsets
-    }
+    # What the alignment is for: each corrected stamp against the reference clock's reading of
+    # the true capture instant (offset and drift together), over every observation.
+    stamp_err: dict[str, list[float]] = {c.id: [] for c in box.cameras}
+    for o in summary["shifted"]:
+        cam = box.camera(o.cam)
+        t_true = int(cam.capture.frame_time_ns(o.seq, cam.fps, epoch))
+        stamp_err[o.cam].append(abs(o.t_ns - int(ref.capture.host_time_ns(t_true, epoch))) / 1e6)
+    align_err_ms = {c: round(max(v), 3) for c, v in stamp_err.items() if v}
     fps = {c.id: c.fps for c in box.cameras}
     return {
         "mean_mm": round(float(e.mean()), 4) if e.size else None,
@@ -200,6 +198,10 @@ def realistic(
         "jpeg_quality": {c.id: c.capture.jpeg_quality for c in box.cameras},
         "offsets_found_s": summary["offsets_s"],
         "offsets_true_s": {c: round(v, 6) for c, v in true_offsets.items()},
+        "drift_found_ppm": summary["drift_ppm"],
+        "drift_true_ppm": {
+            c.id: c.capture.clock_drift_ppm - ref.capture.clock_drift_ppm for c in box.cameras
+        },
         "align_error_ms": align_err_ms,
         "frames": seg.frames,
     }
@@ -217,7 +219,7 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
     result: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="portcas-bench-accuracy-") as tmp:
         for label, extra in (("realistic", ()), ("realistic_rolling16", ("readout_ms=16",))):
-            box = scenario_box("realistic", capture=(*BENCH_CLOCKS, *extra))
+            box = scenario_box("realistic", capture=extra)
             r = realistic(box, duration_s, label, Path(tmp), stage)
             result[f"{label}_mean_mm"] = r["mean_mm"]
             result[f"{label}_p95_mm"] = r["p95_mm"]
@@ -227,7 +229,7 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
         "realistic_mean_mm": "<= 0.3",
         "realistic_p95_mm": "<= 0.6",
         "realistic_rolling16_mean_mm": "<= 0.4",
-        "realistic.align_error_ms": "<= 2 per camera",
+        "realistic.align_error_ms": "<= 2 per camera (worst corrected stamp)",
         "ideal.mean_mm": "<= 0.5 (paper 8.2 +- 3.9)",
         "ideal.one_camera_hidden_worst_mean_mm": "<= 1.5",
         "ideal.distractor.lsq.max_shift_mm": "<= 1.0",

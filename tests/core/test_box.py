@@ -135,6 +135,9 @@ def test_default_box_is_free_running_phones_and_ideal_is_a_scenario() -> None:
     assert not box.sync_capture
     assert sorted(c.fps for c in box.cameras) == [29.97, 30.0, 30.03]
     assert len({c.capture.phase_ms for c in box.cameras}) == 3
+    # Host clocks off the router's by tens of ms and drifting (the clock exchange corrects them).
+    assert sorted(abs(c.capture.clock_offset_ms) for c in box.cameras)[1:] == [41.0, 63.0]
+    assert all(abs(c.capture.clock_drift_ppm) < 100 for c in box.cameras)
     for cam in box.cameras:
         cap = cam.capture
         assert cap.exposure_ms == 8.0 and cap.readout_ms == 10.0 and cap.jpeg_quality == 85
@@ -153,7 +156,7 @@ def test_capture_overrides_reach_every_camera_or_one() -> None:
         "realistic", capture=["readout_ms=16", "cam1.clock_offset_ms=-41.5", "cam2.fps=29.5"]
     )
     assert [c.capture.readout_ms for c in box.cameras] == [16.0, 16.0, 16.0]
-    assert [c.capture.clock_offset_ms for c in box.cameras] == [0.0, -41.5, 0.0]
+    assert [c.capture.clock_offset_ms for c in box.cameras] == [0.0, -41.5, 63.0]
     assert box.camera("cam2").fps == 29.5
     ideal = scenario_box("ideal", capture=["flashlight=true"])
     assert all(c.capture.flashlight for c in ideal.cameras)
