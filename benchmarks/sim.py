@@ -150,7 +150,7 @@ def _pose_frames(box: Any, trials: int) -> int:
 
 
 def _state_hz(window_s: float) -> float:
-    from lab.router import router_in_process
+    from lab.router import PORTCAS, router_in_process
     from portcas import wire
 
     times: list[float] = []
@@ -159,17 +159,7 @@ def _state_hz(window_s: float) -> float:
             wire.key_sim_state("box1"), lambda s: times.append(time.monotonic())
         )
         proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "apps.cli",
-                "-q",
-                "simulator",
-                "--connect",
-                endpoint,
-                "--duration",
-                str(window_s + 6.0),
-            ],
+            [*PORTCAS, "-q", "simulator", "--connect", endpoint, "--duration", str(window_s + 6.0)],
             stdout=subprocess.DEVNULL,
         )
         try:

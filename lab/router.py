@@ -29,13 +29,21 @@ class Router:
     proc: subprocess.Popen[bytes]
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc, timeout_s)
+
+
+def stop_process(proc: subprocess.Popen[Any], timeout_s: float = 5.0) -> int | None:
+    """SIGTERM ``proc`` (as systemd stops a unit); its exit code if it ends within ``timeout_s``,
+    else it is killed and the result is None. Already ended: its exit code."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            return None
+    return proc.returncode
 
 
 @contextlib.contextmanager

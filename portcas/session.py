@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import os
@@ -663,3 +664,10 @@ def wait_accepting(endpoint: str, timeout_s: float = 10.0) -> bool:
             return True
         time.sleep(0.05)
     return False
+
+
+def config_from_namespace(cls: type[Any], args: argparse.Namespace, **given: Any) -> Any:
+    """A (frozen) config dataclass ``cls`` from the same-named command-line arguments; ``given``
+    supplies the fields that are computed or nested instead of read as they are."""
+    names = [f.name for f in dataclasses.fields(cls) if f.name not in given]
+    return cls(**{n: getattr(args, n) for n in names}, **given)

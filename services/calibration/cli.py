@@ -263,12 +263,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------- configs (built once)
 
 
-def _pick(cls: type[Any], args: argparse.Namespace, **given: Any) -> Any:
-    """``cls`` from the same-named arguments (``given`` fills the nested parts)."""
-    names = [f.name for f in dataclasses.fields(cls) if f.name not in given]
-    return cls(**{n: getattr(args, n) for n in names}, **given)
-
-
 @dataclass(frozen=True)
 class KnownPoints:
     """Which known points the tip visits (``--points``, ``--heights``, ``--marker-offset-mm``)."""
@@ -384,24 +378,27 @@ def config_from_args(
 ) -> IntrinsicsConfig | ExtrinsicsConfig | CheckConfig | AsBuiltConfig:
     """The step's frozen config, checked once; the step functions never see ``args``."""
     from portcas.errors import ConfigError
+    from portcas.session import config_from_namespace
 
     step = args.calib_command
     if step == "intrinsics":
         if args.views < 3 or args.square_mm <= 0:
             raise ConfigError("--views needs at least 3 and --square-mm a positive size")
-        return _pick(IntrinsicsConfig, args)
+        return config_from_namespace(IntrinsicsConfig, args)
     if step == "as-built":
-        return AsBuiltConfig(args.box, args.out, _pick(AsBuilt, args))
+        return AsBuiltConfig(args.box, args.out, config_from_namespace(AsBuilt, args))
     from portcas.session import settings_from_args
 
-    live = _pick(LivePoints, args, zenoh=settings_from_args(args))
-    known = _pick(KnownPoints, args)
+    live = config_from_namespace(LivePoints, args, zenoh=settings_from_args(args))
+    known = config_from_namespace(KnownPoints, args)
     if step == "extrinsics":
         if args.holdout_every < 0:
             raise ConfigError(f"--holdout-every {args.holdout_every}; expected 0 (none) or more")
-        virtual = _pick(AsBuilt, args) if args.virtual else None
-        return _pick(ExtrinsicsConfig, args, known=known, virtual=virtual, live=live)
-    return _pick(CheckConfig, args, known=known, live=live)
+        virtual = config_from_namespace(AsBuilt, args) if args.virtual else None
+        return config_from_namespace(
+            ExtrinsicsConfig, args, known=known, virtual=virtual, live=live
+        )
+    return config_from_namespace(CheckConfig, args, known=known, live=live)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -489,7 +486,6 @@ def _capture_stream(cfg: IntrinsicsConfig, board: Any) -> list[tuple[str, Any, A
 
 
 def run_intrinsics(cfg: IntrinsicsConfig) -> int:
-    import dataclasses
 
     import numpy as np
 

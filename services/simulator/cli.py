@@ -185,7 +185,7 @@ class SimCommand:
     def from_args(cls, args: argparse.Namespace) -> SimCommand:
         from portcas.box import load_box
         from portcas.errors import ConfigError
-        from portcas.session import settings_from_args
+        from portcas.session import config_from_namespace, settings_from_args
 
         if args.duration is not None and not 0 < args.duration <= 86400:
             raise ConfigError(f"--duration {args.duration}; expected 0-86400 seconds")
@@ -199,22 +199,13 @@ class SimCommand:
             raise ConfigError(f"--script-time-scale {args.script_time_scale}; expected 0-100")
         box = load_box(args.box)
         live = not args.offline and args.export_script is None
-        return cls(
+        return config_from_namespace(
+            cls,
+            args,
             box=box,
             box_id=args.box_id or box.id,
-            scenario=args.scenario,
-            seed=args.seed,
             gui=bool(args.gui),
             duration_s=args.duration,
-            report=args.report,
-            script=args.script,
-            over_zenoh=args.over_zenoh,
-            script_poses=args.script_poses,
-            script_time_scale=args.script_time_scale,
-            epoch_ns=None if args.epoch_ns is None else int(args.epoch_ns),
-            export_script=args.export_script,
-            offline=args.offline,
-            json=args.json,
             zenoh=settings_from_args(args) if live else None,
         )
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import json
 import re
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 
+from lab.router import PORTCAS
 from libs.virtualscene.build_errors import perturb_box
 from portcas import wire
 from portcas.box import load_box, write_box
@@ -39,9 +39,7 @@ def test_live_extrinsics_records_each_prompted_point_and_writes_the_box(
     uv = project_points(truth, pts)
     proc = subprocess.Popen(
         [
-            sys.executable,
-            "-m",
-            "apps.cli",
+            *PORTCAS,
             "calibrate",
             "extrinsics",
             "--box",
@@ -132,17 +130,7 @@ def test_sigterm_while_waiting_for_a_point_exits_cleanly_without_writing(
     write_box(load_box(), box_file)
     before = box_file.read_text()
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "apps.cli",
-            "calibrate",
-            "extrinsics",
-            "--box",
-            str(box_file),
-            "--connect",
-            router,
-        ],
+        [*PORTCAS, "calibrate", "extrinsics", "--box", str(box_file), "--connect", router],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import signal
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 
+from lab.router import PORTCAS, stop_process
 from portcas import wire
 from portcas.box import dump_box, load_box
 from portcas.session import ZenohSettings, alive_tokens, session_scope
@@ -100,7 +99,7 @@ def test_box_is_fetched_from_config_box_or_defaults_with_a_warning(
 def test_filter_command_stops_cleanly_on_sigterm(router: str) -> None:
     """`portcas filter --box default` exits 0 within 2 s of SIGTERM."""
     p = subprocess.Popen(
-        [sys.executable, "-m", "apps.cli", "filter", "--box", "default", "--connect", router],
+        [*PORTCAS, "filter", "--box", "default", "--connect", router],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
@@ -114,9 +113,6 @@ def test_filter_command_stops_cleanly_on_sigterm(router: str) -> None:
             else:
                 pytest.fail("the filter never declared its liveliness token")
         assert p.poll() is None, p.stderr.read().decode() if p.stderr else ""
-        p.send_signal(signal.SIGTERM)
-        assert p.wait(timeout=2.0) == 0
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
+        rc = stop_process(p, timeout_s=2.0)
+    assert rc == 0

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 
+from lab.router import PORTCAS
 from portcas import wire
 from portcas.session import Node, ZenohSettings
 
@@ -19,17 +19,7 @@ pytestmark = pytest.mark.zenoh
 
 def _status(router: str, *extra: str) -> dict:  # type: ignore[type-arg]
     r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "apps.cli",
-            "-q",
-            "status",
-            "--json",
-            "--connect",
-            router,
-            *extra,
-        ],
+        [*PORTCAS, "-q", "status", "--json", "--connect", router, *extra],
         capture_output=True,
         text=True,
         timeout=60,

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import csv
 import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from lab.router import PORTCAS
 from libs.virtualscene.render import VirtualCamera
 from libs.virtualscene.trajectory import parse_trajectory
 from portcas.box import ideal_box_path, load_box
@@ -31,9 +31,7 @@ def test_track_image_folders_to_csv(tmp_path: Path) -> None:
             cv2.imwrite(str(folder / f"{k:04d}.png"), vcam.render(tips))
     out = tmp_path / "tracks.csv"
     cmd = [
-        sys.executable,
-        "-m",
-        "apps.cli",
+        *PORTCAS,
         "track",
         "--box",
         str(ideal_box_path()),
@@ -61,16 +59,7 @@ def test_track_image_folders_to_csv(tmp_path: Path) -> None:
 
 def test_track_rejects_a_single_camera(tmp_path: Path) -> None:
     r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "apps.cli",
-            "track",
-            "--out",
-            str(tmp_path / "x.csv"),
-            "--source",
-            f"cam0={tmp_path}",
-        ],
+        [*PORTCAS, "track", "--out", str(tmp_path / "x.csv"), "--source", f"cam0={tmp_path}"],
         capture_output=True,
         text=True,
         timeout=60,

@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from lab.router import start_router
+from lab.router import PORTCAS, start_router
 from portcas import wire
 from portcas.box import Box
 from services.simulator.input_cli import InputState
@@ -156,17 +156,7 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
         simp = None
         try:
             simp = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "apps.cli",
-                    "-q",
-                    "simulator",
-                    "--connect",
-                    endpoint,
-                    "--duration",
-                    "30",
-                ],
+                [*PORTCAS, "-q", "simulator", "--connect", endpoint, "--duration", "30"],
                 env=env,
                 stderr=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import signal
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 
+from lab.router import PORTCAS, stop_process
 from portcas import wire
 from portcas.box import load_box, loads_box
 from portcas.session import ZenohSettings, session_scope
@@ -84,16 +83,13 @@ def test_markers_from_three_cameras_come_back_as_raw_and_box_is_served(router: s
 def test_triangulator_command_stops_cleanly_on_sigterm(router: str) -> None:
     """`portcas triangulator` exits 0 within 2 s of SIGTERM."""
     p = subprocess.Popen(
-        [sys.executable, "-m", "apps.cli", "triangulator", "--connect", router],
+        [*PORTCAS, "triangulator", "--connect", router],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
     try:
         time.sleep(1.5)
         assert p.poll() is None, p.stderr.read().decode() if p.stderr else ""
-        p.send_signal(signal.SIGTERM)
-        assert p.wait(timeout=2.0) == 0
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
+        rc = stop_process(p, timeout_s=2.0)
+    assert rc == 0
