@@ -255,7 +255,7 @@ def _dashboard_phase(
                         "--boxes",
                         str(n_boxes),
                         "--seconds",
-                        str(seconds + warmup_s + 15),
+                        str(seconds + warmup_s + 300),
                     ],
                 ),  # fmt: skip
             )

@@ -40,7 +40,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="dashboard of this box only (what the web identity of a secured box may read; "
         "run under the instructor's identity for every box)",
     )
-    p.add_argument("--dashboard-hz", type=float, default=10.0, help="dashboard update rate")
+    p.add_argument("--dashboard-hz", type=float, default=10.0, help="dashboard updates per second")
     p.add_argument("--no-qr", action="store_true", help="do not print the QR codes")
     p.add_argument("--json", action="store_true", help="print the camera URLs as JSON on stdout")
     add_zenoh_arguments(p)

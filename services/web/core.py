@@ -370,14 +370,21 @@ def qr_text(url: str) -> str:
 
 @dataclass
 class _Rate:
-    times: deque[float] = field(default_factory=lambda: deque(maxlen=256))
+    """Arrivals per second from a running count, sampled at most every 0.25 s (O(1) per update)."""
 
-    def tick(self, t_s: float) -> None:
-        self.times.append(t_s)
+    count: int = 0
+    samples: deque[tuple[float, int]] = field(default_factory=lambda: deque(maxlen=16))
+
+    def tick(self, t_s: float, n: int = 1) -> None:
+        self.count += n
+        if not self.samples or t_s - self.samples[-1][0] >= 0.25:
+            self.samples.append((t_s, self.count))
 
     def hz(self, now_s: float, window_s: float = 2.0) -> float:
-        n = sum(1 for t in self.times if now_s - t <= window_s)
-        return n / window_s
+        old = next(((t, c) for t, c in self.samples if now_s - t <= window_s), None)
+        if old is None or now_s - old[0] < 0.2:
+            return 0.0
+        return (self.count - old[1]) / (now_s - old[0])
 
 
 @dataclass
@@ -461,8 +468,8 @@ class DashboardState:
         }
         b.updated_ns = now_ns
 
-    def tick(self, key: str, now_ns: int) -> None:
-        """Count one arrival on a markers or pose key (rates count every sample, decoded or not)."""
+    def tick(self, key: str, now_ns: int, n: int = 1) -> None:
+        """Count ``n`` arrivals on a markers or pose key (rates count every sample, decoded or not)."""
         parts = key.split("/")
         if len(parts) != 5:
             return
@@ -470,9 +477,9 @@ class DashboardState:
         if b is None:
             return
         if parts[2] == "cam" and parts[4] == "markers":
-            b.cam_rates.setdefault(parts[3], _Rate()).tick(now_ns / 1e9)
+            b.cam_rates.setdefault(parts[3], _Rate()).tick(now_ns / 1e9, n)
         elif parts[2] == "track" and parts[4] == "pose":
-            b.pose_rates.setdefault(parts[3], _Rate()).tick(now_ns / 1e9)
+            b.pose_rates.setdefault(parts[3], _Rate()).tick(now_ns / 1e9, n)
 
     def on_truth(self, t: wire.Truth) -> None:
         b = self._box(t.box)

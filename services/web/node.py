@@ -112,8 +112,13 @@ class WebGateway:
         self.dash_clients: set[Any] = set()
         self.node: Node | None = None
         self.pubs: dict[str, Any] = {}
+        # zenoh threads write, the loop reads: the newest sample per key and a count per key (a
+        # dashboard needs no backlog), plus a queue for events and liveliness changes (few).
+        self._latest: dict[str, tuple[int, bytes]] = {}
+        self._counts: dict[str, int] = {}
+        self._counted: dict[str, int] = {}
         self._inq: collections.deque[tuple[str, int, bytes | None, int]] = collections.deque(
-            maxlen=200000
+            maxlen=10000
         )
         self._segmenters: dict[str, Any] = {}
         self._seg_lock = threading.Lock()
@@ -399,8 +404,13 @@ class WebGateway:
         return ws
 
     def _on_sample(self, sample: Any) -> None:
-        # zenoh thread: keep it trivial (append; deque.append is atomic)
-        self._inq.append((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes(), 0))
+        # zenoh thread: keep it trivial (dict stores and deque appends are atomic under the GIL)
+        key = str(sample.key_expr)
+        if key.endswith("/sim/event"):
+            self._inq.append((key, time.time_ns(), sample.payload.to_bytes(), 0))
+            return
+        self._latest[key] = (time.time_ns(), sample.payload.to_bytes())
+        self._counts[key] = self._counts.get(key, 0) + 1
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -409,22 +419,21 @@ class WebGateway:
         self._inq.append((str(sample.key_expr), time.time_ns(), None, alive))
 
     def _drain(self) -> None:
-        latest: dict[str, tuple[int, bytes]] = {}
-        n = len(self._inq)
-        for _ in range(n):
+        for _ in range(len(self._inq)):
             key, t_ns, payload, alive = self._inq.popleft()
             if payload is None:
                 with contextlib.suppress(WireFormatError):
                     p = wire.parse_key(key)
                     self.dash.on_alive(p["box"], p["service"], p["node_id"], alive > 0)
-                continue
-            if "/cam/" in key or "/track/" in key:
-                # rates from every arrival; decode only the newest of each key
-                self.dash.tick(key, t_ns)
-            if "/sim/event" in key:
-                self._decode_into(key, payload, t_ns)
             else:
-                latest[key] = (t_ns, payload)
+                self._decode_into(key, payload, t_ns)
+        now_ns = time.time_ns()
+        for key, n in list(self._counts.items()):
+            new = n - self._counted.get(key, 0)
+            if new:
+                self._counted[key] = n
+                self.dash.tick(key, now_ns, new)
+        latest, self._latest = self._latest, {}
         for key, (t_ns, payload) in latest.items():
             self._decode_into(key, payload, t_ns)
 

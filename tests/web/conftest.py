@@ -21,7 +21,12 @@ class Gateway:
 
 
 def start_gateway(
-    endpoint: str, state_dir: Path, password: str = "", box: Path | None = None
+    endpoint: str,
+    state_dir: Path,
+    password: str = "",
+    box: Path | None = None,
+    cert: Path | None = None,
+    key: Path | None = None,
 ) -> tuple[Gateway, threading.Event, threading.Thread]:
     from services.web.node import WebGateway, WebSettings
 
@@ -32,6 +37,8 @@ def start_gateway(
         box_path=box or Path(__file__).parents[2] / "portcas" / "data" / "default_box.toml",
         state_dir=state_dir,
         password=password,
+        cert=cert,
+        key=key,
         print_qr=False,
         zenoh=ZenohSettings(connect=(endpoint,)),
     )

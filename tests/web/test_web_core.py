@@ -122,8 +122,8 @@ def test_dashboard_state_from_wire_messages() -> None:
         720,
         (wire.MarkerDetection("left", np.array([10.0, 20.0]), 50.0),),
     )
-    for k in range(10):
-        dash.tick("portcas/b1/cam/cam0/markers", now - k * 33_000_000)
+    for k in range(90):  # 3 s at 30 Hz, up to now
+        dash.tick("portcas/b1/cam/cam0/markers", now - (89 - k) * 33_333_333)
     dash.on_markers(m, now)
     pose = wire.Pose(
         "b1",
@@ -145,7 +145,7 @@ def test_dashboard_state_from_wire_messages() -> None:
     assert [s["service"] for s in snap["services"]] == ["filter"]
     assert snap["cams"]["cam0"]["sees"] == ["left"]
     assert snap["cams"]["cam0"]["latency_ms"] == pytest.approx(20.0)
-    assert snap["cams"]["cam0"]["hz"] == pytest.approx(5.0)  # 10 arrivals in the 2 s window
+    assert snap["cams"]["cam0"]["hz"] == pytest.approx(30.0, abs=1.0)
     assert snap["poses"]["left"]["p_mm"] == [1.0, 2.0, 3.0]
     assert snap["poses"]["left"]["sd_mm"] == pytest.approx(0.2)
     assert snap["sim"]["criteria"] == {"a": True, "b": False}

@@ -187,3 +187,31 @@ def test_dashboard_password(router: str, tmp_path: Any) -> None:
     finally:
         stop.set()
         t.join(10)
+
+
+def test_gateway_serves_https_with_a_portcas_certs_certificate(router: str, tmp_path: Any) -> None:
+    """``--cert/--key`` from ``portcas certs`` instead of the self-signed one."""
+    from portcas.commands.certs import DeviceSpec, make_certs
+    from tests.web.conftest import start_gateway
+
+    make_certs(tmp_path / "certs", "PortCAS test CA", [DeviceSpec("web", "laptop")])
+    g, stop, t = start_gateway(
+        router,
+        tmp_path / "s",
+        cert=tmp_path / "certs" / "web.pem",
+        key=tmp_path / "certs" / "web.key",
+    )
+    try:
+        ctx = ssl.create_default_context(cafile=str(tmp_path / "certs" / "ca.pem"))
+
+        async def go() -> int:
+            import aiohttp
+
+            async with aiohttp.ClientSession() as s, s.get(f"{g.url}/qr/cam0.png", ssl=ctx) as r:
+                return r.status
+
+        assert asyncio.run(go()) == 200  # verified against the portcas CA (SAN IP:127.0.0.1)
+        assert not (tmp_path / "s" / "web-selfsigned.pem").exists()
+    finally:
+        stop.set()
+        t.join(10)

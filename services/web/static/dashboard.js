@@ -9,12 +9,12 @@
   const PALETTE = ["#e8a317", "#d13fd1", "#17c3e8", "#e84a17"];
   const colour = (inst, i) => COLOURS[inst] || PALETTE[i % PALETTE.length];
   const nowMs = () => performance.timeOrigin + performance.now();
-  const stats = { updates: 0, ages_ms: [], offsetMs: 0, rttMs: null, boxes: 0 };
+  const stats = { updates: 0, received: 0, ages_ms: [], offsetMs: 0, rttMs: null, boxes: 0 };
   window.portcasDash = stats;
   const cards = new Map();
   const esc = (s) => String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
 
-  let ws = null, backoff = 500, pingId = 0;
+  let ws = null, backoff = 500, pingId = 0, pending = null, scheduled = false;
   const pings = new Map();
   function connect() {
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
@@ -26,7 +26,16 @@
     };
     ws.onmessage = (ev) => {
       const d = JSON.parse(ev.data);
-      if (d.type === "snapshot") render(d);
+      stats.received++;
+      if (d.type === "snapshot") {
+        // Draw only the newest snapshot, once per display frame: a slow screen skips updates
+        // instead of falling behind.
+        pending = d;
+        if (!scheduled) {
+          scheduled = true;
+          requestAnimationFrame(() => { scheduled = false; const s = pending; pending = null; if (s) render(s); });
+        }
+      }
       else if (d.type === "pong") {
         const t0 = pings.get(d.id); pings.delete(d.id);
         const t3 = nowMs(), rtt = t3 - t0;
@@ -49,8 +58,8 @@
     el.dataset.box = name;
     el.innerHTML = `<h2><span>${esc(name)}</span><span class="score"></span></h2>
       <div class="svc"></div><div class="views">
-      <canvas class="top" width="120" height="120" title="top-down (x right, y away)"></canvas>
-      <canvas class="side" width="120" height="120" title="side (x right, z up)"></canvas>
+      <canvas class="top" width="72" height="72" title="top-down (x right, y away)"></canvas>
+      <canvas class="side" width="72" height="72" title="side (x right, z up)"></canvas>
       <div class="tips"></div></div><table class="cams"></table>
       <div class="sim"></div><div class="errs"></div>`;
     $("grid").appendChild(el);
@@ -77,16 +86,18 @@
       H - (p[ax[1]] - range[1][0]) / (range[1][1] - range[1][0]) * H];
     let i = 0;
     for (const [inst, p] of Object.entries(truth || {})) {
-      const [x, y] = px(p); ctx.strokeStyle = "#888"; ctx.beginPath(); ctx.arc(x, y, 6, 0, 7); ctx.stroke();
+      const [x, y] = px(p); ctx.strokeStyle = "#888"; ctx.beginPath(); ctx.arc(x, y, 5, 0, 7); ctx.stroke();
     }
     for (const [inst, p] of Object.entries(tips)) {
       const [x, y] = px(p.p_mm);
       ctx.fillStyle = p.stale || p.status === "lost" ? "#555" : colour(inst, i);
-      ctx.beginPath(); ctx.arc(x, y, 5, 0, 7); ctx.fill(); i++;
+      ctx.beginPath(); ctx.arc(x, y, 4, 0, 7); ctx.fill(); i++;
     }
   }
 
   function render(snap) {
+    const t0 = performance.now();
+    stats.lagMs = nowMs() + stats.offsetMs - snap.t_gw_ns / 1e6; // gateway push -> drawing starts
     const names = Object.keys(snap.boxes);
     stats.boxes = names.length;
     $("summary").textContent = `${names.length} box${names.length === 1 ? "" : "es"}`;
@@ -102,8 +113,8 @@
       const insts = Object.keys(b.poses);
       set(c, "tips", insts.map((inst, i) => {
         const p = b.poses[inst];
-        return `<div><b style="color:${colour(inst, i)}">${esc(inst)}</b> <span class="${p.status === "tracking" ? "ok" : "bad"}">${esc(p.status)}</span><br>
-          ${p.p_mm.map((x) => x.toFixed(1)).join(", ")} mm<br><span class="dim">${p.hz} Hz · ${p.latency_ms} ms · σ ${p.sd_mm} mm</span></div>`;
+        return `<div><b style="color:${colour(inst, i)}">${esc(inst)}</b> <span class="${p.status === "tracking" ? "ok" : "bad"}">${esc(p.status)}</span> <span class="dim">${p.hz} Hz · ${p.latency_ms} ms</span><br>
+          (${p.p_mm.map((x) => x.toFixed(1)).join(", ")}) mm <span class="dim">σ ${p.sd_mm}</span></div>`;
       }).join("") || `<span class="dim">no poses</span>`);
       set(c, "cams", Object.entries(b.cams).map(([cam, v]) =>
         `<tr><td>${esc(cam)}</td><td class="${v.stale ? "bad" : ""}">${v.sees.length ? "sees " + v.sees.map(esc).join(", ") : "sees nothing"}</td><td class="dim">${v.hz} Hz</td><td class="dim">${v.latency_ms} ms</td></tr>`).join(""));
@@ -124,6 +135,7 @@
     }
     for (const [name, c] of cards) if (!(name in snap.boxes)) { c.el.remove(); cards.delete(name); }
     stats.updates++;
+    stats.renderMs = performance.now() - t0;
     if (newest) {
       // age of the newest pose when this update is on screen (after the browser paints)
       requestAnimationFrame(() => {
