@@ -26,6 +26,11 @@ def box_file(tmp_path):
     return path
 
 
+def _calibrate(*args: object) -> int:
+    """``portcas calibrate ARGS...`` in-process (paths and numbers as they are)."""
+    return main(["calibrate", *map(str, args)])
+
+
 def _json(capsys) -> dict:
     return json.loads(capsys.readouterr().out)
 
@@ -35,19 +40,16 @@ def test_virtual_extrinsics_writes_the_box_keeps_a_backup_and_reports_held_out_e
 ) -> None:
     """--virtual: 2 deg / 5 mm as-built box; after <= 1 mm held out; the old file is kept."""
     before = box_file.read_text()
-    rc = main(
-        [
-            "calibrate",
-            "extrinsics",
-            "--box",
-            str(box_file),
-            "--virtual",
-            "--seed",
-            "2",
-            "--json",
-            "--save-observations",
-            str(tmp_path / "obs.csv"),
-        ]
+    rc = _calibrate(
+        "extrinsics",
+        "--box",
+        box_file,
+        "--virtual",
+        "--seed",
+        "2",
+        "--json",
+        "--save-observations",
+        tmp_path / "obs.csv",
     )
     assert rc == 0
     rep = _json(capsys)
@@ -72,34 +74,23 @@ def test_check_prints_before_and_after_tables_and_writes_the_fig9_plot(
     obs = observe_points(truth, grid_points((0.0, 20.0)), 0.3, seed=3)
     write_observations(obs, tmp_path / "obs.csv")
     assert (
-        main(
-            [
-                "calibrate",
-                "extrinsics",
-                "--box",
-                str(box_file),
-                "--observations",
-                str(tmp_path / "obs.csv"),
-                "--json",
-            ]
+        _calibrate(
+            "extrinsics", "--box", box_file, "--observations", tmp_path / "obs.csv", "--json"
         )
         == 0
     )
     capsys.readouterr()
-    rc = main(
-        [
-            "calibrate",
-            "check",
-            "--box",
-            str(box_file),
-            "--before",
-            str(tmp_path / "box.toml.bak-1"),
-            "--truth-box",
-            str(truth_file),
-            "--plots",
-            str(tmp_path / "plots"),
-            "--json",
-        ]
+    rc = _calibrate(
+        "check",
+        "--box",
+        box_file,
+        "--before",
+        tmp_path / "box.toml.bak-1",
+        "--truth-box",
+        truth_file,
+        "--plots",
+        tmp_path / "plots",
+        "--json",
     )
     assert rc == 0
     rep = _json(capsys)
@@ -108,7 +99,7 @@ def test_check_prints_before_and_after_tables_and_writes_the_fig9_plot(
     assert rep["tables"]["after"]["n_points"] == 25
     img = cv2.imread(str(tmp_path / "plots" / "fig9.png"))
     assert img is not None and img.shape[0] > 400
-    rc = main(["calibrate", "check", "--box", str(box_file), "--truth-box", str(truth_file)])
+    rc = _calibrate("check", "--box", box_file, "--truth-box", truth_file)
     assert rc == 0
     out = capsys.readouterr().out
     assert "3-D" in out and "±" in out
@@ -123,16 +114,7 @@ def test_a_blind_camera_exits_with_an_error_and_leaves_the_box_file_alone(
     obs.uv_px[2] = np.nan
     write_observations(obs, tmp_path / "obs.csv")
     before = box_file.read_text()
-    rc = main(
-        [
-            "calibrate",
-            "extrinsics",
-            "--box",
-            str(box_file),
-            "--observations",
-            str(tmp_path / "obs.csv"),
-        ]
-    )
+    rc = _calibrate("extrinsics", "--box", box_file, "--observations", tmp_path / "obs.csv")
     assert rc == 2
     assert "cam2" in capsys.readouterr().err
     assert box_file.read_text() == before
@@ -149,21 +131,18 @@ def test_intrinsics_from_an_image_folder_writes_ocamcalib_and_updates_the_box(
     for i, img in enumerate(synthetic_views(truth, BoardSpec(9, 6, 20.0), 10, seed=5)):
         cv2.imwrite(str(folder / f"img{i:02d}.png"), img)
     cv2.imwrite(str(folder / "img99.png"), np.full((720, 1280), 128, np.uint8))  # no board
-    rc = main(
-        [
-            "calibrate",
-            "intrinsics",
-            "--camera",
-            "cam1",
-            "--source",
-            str(folder),
-            "--out",
-            str(tmp_path / "out"),
-            "--box",
-            str(box_file),
-            "--zero-tangent",
-            "--json",
-        ]
+    rc = _calibrate(
+        "intrinsics",
+        "--camera",
+        "cam1",
+        "--source",
+        folder,
+        "--out",
+        tmp_path / "out",
+        "--box",
+        box_file,
+        "--zero-tangent",
+        "--json",
     )
     assert rc == 0
     rep = _json(capsys)
@@ -185,18 +164,7 @@ def test_intrinsics_with_too_few_views_exits_with_a_clear_error(tmp_path, capsys
     folder.mkdir()
     for i, img in enumerate(synthetic_views(truth, BoardSpec(9, 6, 20.0), 2, seed=5)):
         cv2.imwrite(str(folder / f"img{i:02d}.png"), img)
-    rc = main(
-        [
-            "calibrate",
-            "intrinsics",
-            "--camera",
-            "cam0",
-            "--source",
-            str(folder),
-            "--out",
-            str(tmp_path / "out"),
-        ]
-    )
+    rc = _calibrate("intrinsics", "--camera", "cam0", "--source", folder, "--out", tmp_path / "out")
     assert rc == 2
     assert "at least 6" in capsys.readouterr().err
 
@@ -204,10 +172,7 @@ def test_intrinsics_with_too_few_views_exits_with_a_clear_error(tmp_path, capsys
 def test_as_built_writes_a_perturbed_box(box_file, tmp_path) -> None:
     """as-built: every camera 2 deg / 5 mm off the nominal box."""
     out = tmp_path / "truth.toml"
-    assert (
-        main(["calibrate", "as-built", "--box", str(box_file), "--out", str(out), "--seed", "9"])
-        == 0
-    )
+    assert _calibrate("as-built", "--box", box_file, "--out", out, "--seed", "9") == 0
     nominal, truth = load_box(box_file), load_box(out)
     for a, b in zip(nominal.cameras, truth.cameras, strict=True):
         assert np.linalg.norm(a.pose.position_mm - b.pose.position_mm) == pytest.approx(5.0)
@@ -223,24 +188,21 @@ def test_intrinsics_from_a_video_keeps_still_distinct_views(tmp_path, capsys) ->
         for _ in range(3):
             w.write(img)
     w.release()
-    rc = main(
-        [
-            "calibrate",
-            "intrinsics",
-            "--camera",
-            "cam0",
-            "--source",
-            str(video),
-            "--views",
-            "20",
-            "--board",
-            "9x6",
-            "--square-mm",
-            "10",
-            "--out",
-            str(tmp_path / "out"),
-            "--json",
-        ]
+    rc = _calibrate(
+        "intrinsics",
+        "--camera",
+        "cam0",
+        "--source",
+        video,
+        "--views",
+        "20",
+        "--board",
+        "9x6",
+        "--square-mm",
+        "10",
+        "--out",
+        tmp_path / "out",
+        "--json",
     )
     err = capsys.readouterr()
     assert rc == 0, err.err
@@ -252,24 +214,21 @@ def test_intrinsics_from_a_video_keeps_still_distinct_views(tmp_path, capsys) ->
 
 def test_virtual_intrinsics_finds_a_hidden_principal_point_shift(tmp_path, capsys) -> None:
     """--source virtual with a 15 px principal point error: recovered within 2 px, focal 0.5 %."""
-    rc = main(
-        [
-            "calibrate",
-            "intrinsics",
-            "--camera",
-            "cam0",
-            "--source",
-            "virtual",
-            "--views",
-            "15",
-            "--virtual-principal-point-px",
-            "15",
-            "--seed",
-            "2",
-            "--out",
-            str(tmp_path),
-            "--json",
-        ]
+    rc = _calibrate(
+        "intrinsics",
+        "--camera",
+        "cam0",
+        "--source",
+        "virtual",
+        "--views",
+        "15",
+        "--virtual-principal-point-px",
+        "15",
+        "--seed",
+        "2",
+        "--out",
+        tmp_path,
+        "--json",
     )
     assert rc == 0
     cap = capsys.readouterr()
@@ -288,17 +247,8 @@ def test_virtual_intrinsics_finds_a_hidden_principal_point_shift(tmp_path, capsy
 def test_extrinsics_plots_before_and_after(box_file, tmp_path, capsys) -> None:
     """--plots writes fig9_extrinsics.png; --dry-run leaves the box file alone."""
     before = box_file.read_text()
-    rc = main(
-        [
-            "calibrate",
-            "extrinsics",
-            "--box",
-            str(box_file),
-            "--virtual",
-            "--dry-run",
-            "--plots",
-            str(tmp_path / "p"),
-        ]
+    rc = _calibrate(
+        "extrinsics", "--box", box_file, "--virtual", "--dry-run", "--plots", tmp_path / "p"
     )
     assert rc == 0
     assert "dry run" in capsys.readouterr().out
