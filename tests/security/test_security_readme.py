@@ -161,4 +161,6 @@ def test_readme_secured_setup_on_loopback(tmp_path: Path, scheme: str) -> None:
     }
     assert published["filter"] > 0 and published["triangulator"] > 0  # poses flow end to end
     assert snap["audit"] is not None  # the instructor may read the router's audit
+    # honest nodes doing their jobs (box file, clock exchange, tokens, stats) are never refused
+    assert snap["audit"]["denials"] == [] and snap["audit"]["refused"] == []  # type: ignore[index]
     assert "box box1" in text and "[camera cam0]" in text and "router audit:" in text
