@@ -201,7 +201,8 @@ def test_every_cli_flag_reaches_the_config() -> None:
     assert cfg.window_ms == 12 and cfg.outlier_px == 3.5 and cfg.sigma_px == 0.5
     assert cfg.camera_timeout_s == 2
     assert cfg.window_ns(BOX) == 12 * MS
-    assert TriangulatorConfig().window_ns(BOX) == int(0.5e9 / 30)
+    # Half the frame period of the fastest camera (the default phones run at 30.03 fps at most).
+    assert TriangulatorConfig().window_ns(BOX) == int(0.5e9 / max(c.fps for c in BOX.cameras))
     with pytest.raises(ConfigError, match="--outlier-px"):
         TriangulatorConfig(outlier_px=-1)
     with pytest.raises(ConfigError, match="--window-ms"):
