@@ -401,6 +401,11 @@ class Fusion:
             return None
         return J @ x[3:6], y
 
+    def latest(self, inst: str, cam: str = "") -> Fused:
+        """The estimate of ``inst`` at its newest fused time (after a late observation)."""
+        track = self.tracks[inst]
+        return self._fused(track, track.t_ns, cam, True, "reordered")
+
     def predict(self, inst: str, t_ns: int) -> Fused:
         """The estimate of ``inst`` at ``t_ns`` without committing it (ticks, any instant)."""
         track = self.tracks[inst]

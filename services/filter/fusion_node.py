@@ -122,7 +122,13 @@ class FusionNode:
                 continue
             o = self.out[det.inst]
             o.last_rx_ns = rx_ns
-            o.last_t_ns = max(o.last_t_ns, fused.t_ns)
+            if fused.t_ns <= o.last_t_ns:
+                # A late observation was fused in the past: publish the newest state it
+                # changed, so each instrument's poses stay in time order.
+                fused = self.fusion.latest(det.inst, msg.cam)
+                if fused.t_ns <= o.last_t_ns:
+                    continue
+            o.last_t_ns = fused.t_ns
             self._emit(fused, msg.t_pub_ns, rx_ns)
         if rx_ns - self._details_ns >= DETAILS_PERIOD_S * 1e9:
             self._update_details(rx_ns)

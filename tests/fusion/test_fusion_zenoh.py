@@ -78,6 +78,8 @@ def test_camera_50ms_off_shows_in_status_and_the_pose_holds(router: str) -> None
     assert b["camera_health"]["cam2"]["fusion"].startswith("excluded"), b["camera_health"]
     assert any(w.startswith("cam2: excluded") for w in b["warnings"])
     assert "WARNING cam2: excluded" in render_text(snap)
+    left = [p.t_ns for p in poses if p.inst == "left"]
+    assert left == sorted(left) and len(set(left)) == len(left)  # in time order, no repeats
     tracked = [p for p in poses if p.status == "tracking" and p.t_ns > t0 + 500_000_000]
     assert len(tracked) > 200
     err = np.array([np.linalg.norm(p.p_mm - truth(p.t_ns - shift)[0]) for p in tracked])
