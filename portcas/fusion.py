@@ -73,6 +73,7 @@ CAMERA_STATES = ("ok", "downweighted", "excluded")
 GATE_CHI2_2_999 = math.sqrt(13.815510557964274)
 _JAC_STEP_MM = 1e-3
 _HUBER_PX = 3.0
+_INIT_WINDOW_SCALES = (1.0, 3.0, 6.0)
 _OFFSETS = np.concatenate([np.zeros((1, 3)), _JAC_STEP_MM * np.eye(3), -_JAC_STEP_MM * np.eye(3)])
 
 
@@ -467,16 +468,26 @@ class Fusion:
     def _remember(self, track: _Track, t: int, c: int, uv: FloatArray) -> None:
         hist = track.history
         hist.append((t, c, uv, track.snapshot()))
-        horizon = t - round(self.config.reorder_ms * 1e6)
+        keep_ms = self.config.reorder_ms
+        if not track.initialised:
+            keep_ms = max(keep_ms, self.config.init_window_ms * _INIT_WINDOW_SCALES[-1])
+        horizon = t - round(keep_ms * 1e6)
         while len(hist) > 1 and hist[1][0] < horizon:
             hist.popleft()
 
     def _try_init(self, track: _Track, t: int) -> bool:
-        """Start the track from the latest observation of each camera within the window."""
+        """Start the track from the latest observation of each camera within the window; wider
+        windows (3x, 6x) when cameras are slow, the residual test keeping a moving marker out."""
+        for scale in _INIT_WINDOW_SCALES:
+            if self._init_within(track, t, self.config.init_window_ms * scale * 1e6):
+                return True
+        return False
+
+    def _init_within(self, track: _Track, t: int, window_ns: float) -> bool:
         cfg = self.config
         latest: dict[int, tuple[int, FloatArray]] = {}
         for t_k, c_k, uv_k, _ in track.history:
-            if t - t_k <= cfg.init_window_ms * 1e6:
+            if t - t_k <= window_ns:
                 latest[c_k] = (t_k, uv_k)
         if len(latest) < 2:
             return False
