@@ -34,7 +34,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -141,6 +141,21 @@ def _children(pid: int) -> list[int]:
     with contextlib.suppress(FileNotFoundError, ProcessLookupError):
         return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     return []
+
+
+def _term_then_kill(
+    proc: subprocess.Popen[bytes], term: Callable[[], None], timeout_s: float
+) -> None:
+    """``term()`` (SIGTERM to whom it concerns), then SIGKILL to the group after ``timeout_s``."""
+    with contextlib.suppress(ConfigError, ProcessLookupError):
+        term()
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.kill()
+        proc.wait()
 
 
 @dataclass
@@ -262,15 +277,7 @@ class Service:
             self._stopping.set()
         proc = self.proc
         if proc is not None and proc.poll() is None:
-            with contextlib.suppress(ConfigError, ProcessLookupError):
-                os.kill(self.main_pid(0.5), signal.SIGTERM)
-            try:
-                proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.kill()
-                proc.wait()
+            _term_then_kill(proc, lambda: os.kill(self.main_pid(0.5), signal.SIGTERM), timeout_s)
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
 
@@ -457,14 +464,7 @@ class Lab:
     def stop_process(self, p: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:
         """SIGTERM a process from ``spawn`` (its whole group: unshare ignores SIGTERM), then SIGKILL."""
         if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+            _term_then_kill(p, lambda: os.killpg(p.pid, signal.SIGTERM), timeout_s)
         return int(p.returncode)
 
     def run(

@@ -46,6 +46,19 @@ def stop_process(proc: subprocess.Popen[Any], timeout_s: float = 5.0) -> int | N
     return proc.returncode
 
 
+def stop_processes(procs: list[subprocess.Popen[Any]], timeout_s: float = 5.0) -> None:
+    """SIGTERM every process (the last started first), then wait for each; kill stragglers."""
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 @contextlib.contextmanager
 def start_router(
     endpoint: str | None = None,

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lab.router import start_router
+from lab.router import start_router, stop_processes
 from portcas import wire
 from portcas.box import load_box
 from portcas.session import Node, ZenohSettings
@@ -279,13 +279,7 @@ def test_replay_over_zenoh_retracks_to_the_same_poses(
                 stop.set()
                 th.join(10)
         finally:
-            for p in reversed(procs):
-                p.terminate()
-            for p in procs:
-                try:
-                    p.wait(5)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop_processes(procs)
     assert summary["published"] == 3 * (len(poses) // 2 + 1)
     got, _ = read_recording(out, ["portcas/*/track/*/pose"])
     measured = [p for p in (wire.decode(m.payload, wire.Pose) for m in got) if p.t_obs_pub_ns != 0]
