@@ -546,7 +546,7 @@ class Truth(Message):
     visible: Annotated[bool, Bool(optional=True)] = True
 
 
-COMMANDS = ("", "cvs_timeout", "camera", "reset", "quit")
+COMMANDS = ("", "cvs_timeout", "camera", "scope_roll", "assistant", "reset", "quit")
 
 
 @dataclass(frozen=True)
@@ -554,7 +554,9 @@ class Input(InstSample):
     """Operator input for one instrument: tool choice, jaw, energy, and one-shot commands.
 
     ``command`` is one of ``COMMANDS``: ``cvs_timeout`` declares the Critical View of Safety,
-    ``camera`` moves the laparoscope by ``camera_delta`` (yaw_deg, pitch_deg, zoom_mm).
+    ``camera`` moves the laparoscope by ``camera_delta`` (yaw_deg, pitch_deg, zoom_mm),
+    ``scope_roll`` turns its 30° optic by ``camera_delta[0]`` degrees, ``assistant`` asks the
+    assistant to hold the fundus cephalad (or to let go).
     """
 
     KIND: ClassVar[str] = "input"

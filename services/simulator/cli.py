@@ -42,6 +42,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=int, default=0, help="anatomy seed (jitters landmarks, draws strands)"
     )
+    parser.add_argument(
+        "--assessment",
+        action="store_true",
+        help="assessment mode: no live criteria, hints, errors or score (all in the report); "
+        "default: training (live criteria and hints)",
+    )
     view = parser.add_mutually_exclusive_group()
     view.add_argument(
         "--gui", action="store_true", help="show the pybullet GUI (laparoscope view, keys)"
@@ -168,6 +174,7 @@ class SimCommand:
     box_id: str
     scenario: str
     seed: int
+    mode: str
     gui: bool
     duration_s: float | None
     report: Path | None
@@ -204,6 +211,7 @@ class SimCommand:
             args,
             box=box,
             box_id=args.box_id or box.id,
+            mode="assessment" if args.assessment else "training",
             gui=bool(args.gui),
             duration_s=args.duration,
             zenoh=settings_from_args(args) if live else None,
@@ -220,7 +228,9 @@ def run(args: argparse.Namespace) -> int:
     from services.simulator.node import SimulatorNode
     from services.simulator.sim import SimConfig, Simulator
 
-    sim = Simulator(cmd.box, SimConfig(scenario=cmd.scenario, seed=cmd.seed, gui=cmd.gui))
+    sim = Simulator(
+        cmd.box, SimConfig(scenario=cmd.scenario, seed=cmd.seed, gui=cmd.gui, mode=cmd.mode)
+    )
     sim_node: SimulatorNode | None = None
     try:
         script = (

@@ -18,7 +18,8 @@ from portcas.session import add_zenoh_arguments
 TOOLS = ("grasper", "hook", "clipper", "scissors")
 KEY_HELP = (
     "keys: tab switch hand | 1 grasper 2 hook 3 clipper 4 scissors | space jaw | e energy | "
-    "c CVS time-out | a/d/w/s camera yaw/pitch, z/x zoom | r reset | q quit"
+    "c CVS time-out | a/d/w/s camera yaw/pitch, z/x zoom, ,/. roll the 30° optic | "
+    "f assistant holds the fundus | r reset | q quit"
 )
 
 
@@ -66,6 +67,10 @@ class InputState:
         elif verb == "camera" and len(args) == 3:
             d = tuple(float(x) for x in args)
             return [(inst, "camera", (d[0], d[1], d[2]))]
+        elif verb == "roll" and len(args) == 1:
+            return [(inst, "scope_roll", (float(args[0]), 0.0, 0.0))]
+        elif verb == "assistant":
+            return [(inst, "assistant", (0.0, 0.0, 0.0))]
         elif verb == "reset":
             return [(inst, "reset", (0.0, 0.0, 0.0))]
         elif verb == "quit":
@@ -73,7 +78,7 @@ class InputState:
         else:
             raise ValueError(
                 f"cannot read {line.strip()!r}; expected '[inst] tool grasper|hook|clipper|scissors', "
-                "'[inst] jaw close|open|toggle', '[inst] energy on|off|toggle', 'cvs', 'camera YAW PITCH ZOOM', 'reset' or 'quit'"
+                "'[inst] jaw close|open|toggle', '[inst] energy on|off|toggle', 'cvs', 'camera YAW PITCH ZOOM', 'roll DEG', 'assistant', 'reset' or 'quit'"
             )
         return [(inst, "", (0.0, 0.0, 0.0))]
 
@@ -98,6 +103,9 @@ class InputState:
             "s": "camera 0 3 0",
             "z": "camera 0 0 10",
             "x": "camera 0 0 -10",
+            ",": "roll -15",
+            ".": "roll 15",
+            "f": "assistant",
         }
         return self.apply_line(lines[ch]) if ch in lines else []
 

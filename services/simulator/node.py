@@ -152,18 +152,28 @@ class SimulatorNode:
             for name, h in sim.hands.items()
         }
         self._seq_state += 1
+        assessing = sim.config.mode == "assessment"
+        shown = not assessing or sim.task.complete
+        # Assessment: nothing live that gives the CVS away (no criteria, no dissection progress).
+        criteria = {} if assessing else dict(sim.task.criteria)
+        metrics = {
+            k: float(v)
+            for k, v in sim.live_metrics().items()
+            if not assessing or k.endswith("_path_mm")
+        }
         return wire.SimState(
             self.box_id,
             time.time_ns(),
             self._seq_state,
             float(sim.t_s),
             sim.task.phase,
-            dict(sim.task.criteria),
-            float(sim.task.score),
-            len(sim.task.errors),
-            sim.task.n_critical,
+            criteria,
+            # Assessment: the score and the error counts come at the end (the report).
+            float(sim.task.score) if shown else 100.0,
+            len(sim.task.errors) if shown else 0,
+            sim.task.n_critical if shown else 0,
             tools,
-            {k: float(v) for k, v in sim.live_metrics().items()},
+            metrics,
         )
 
     def _event(self, e: Event) -> wire.SimEvent:
@@ -213,6 +223,13 @@ class SimulatorNode:
             if sim.n_frames == 1:
                 self.screenshots["start"] = sim.render()
             screenshot_events(sim, events, self.screenshots)
+        if sim.config.mode == "assessment" and not sim.task.complete:
+            # Nothing live that gives the answer away: criteria, hints, the time-out's verdict.
+            events = [
+                e
+                for e in events
+                if e.kind not in ("criterion", "error") and e.name not in ("hint", "cvs_confirmed")
+            ]
         out = [self._event(e) for e in events]
         self.counters["events"] += len(out)
         self.counters["state"] += 1
@@ -274,7 +291,8 @@ def screenshot_events(sim: Simulator, events: list[Event], shots: dict[str, np.n
 # ---------------------------------------------------------------- GUI keys
 
 GUI_HELP = (
-    "laparoscope: arrows yaw/pitch, +/- zoom | right hand: 1 grasper 2 hook 3 clipper 4 scissors, "
+    "laparoscope: arrows pan/tilt, +/- zoom, ,/. roll the 30° optic | a assistant holds the "
+    "fundus | right hand: 1 grasper 2 hook 3 clipper 4 scissors, "
     "j jaw, k energy (hold) | left hand: 5-8 tools, f jaw | c CVS time-out"
 )
 
@@ -318,6 +336,10 @@ def gui_key_handler(right: str, left: str) -> Callable[[Simulator], None]:
                 energy = ord("k") in held
             if (tool, jaw, energy) != (h.inp.tool, h.inp.jaw_closed, h.inp.energy):
                 sim.set_input(hand, tool, jaw, energy)
+        if ord(",") in held or ord(".") in held:
+            sim.command(right, "scope_roll", (3.0 if ord(".") in held else -3.0, 0.0, 0.0))
+        if ord("a") in down:
+            sim.command(right, "assistant")
         if ord("c") in down:
             sim.command(right, "cvs_timeout")
 

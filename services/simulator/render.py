@@ -290,6 +290,9 @@ class Frame:
     classes: np.ndarray | None  # (H, W) uint8 class ids (CLASSES); with segmentation only
     depth_mm: np.ndarray | None  # (H, W) float32 mm along the view axis; with segmentation only
     field: np.ndarray  # (H, W) bool: inside the scope's round field
+    instances: np.ndarray | None = (
+        None  # (H, W) int32 pybullet body id (-1 none); with segmentation
+    )
 
 
 # ---------------------------------------------------------------- the renderer
@@ -382,9 +385,11 @@ def texture_image(name: str) -> np.ndarray:
 class Renderer:
     """Renders the laparoscope view of one ``Physics`` (see the module docstring)."""
 
-    def __init__(self, physics: Any, shading_scale: int = 2) -> None:
+    def __init__(
+        self, physics: Any, shading_scale: int = 2, effects: Effects | None = None
+    ) -> None:
         self.physics = physics
-        self.effects = Effects()
+        self.effects = effects if effects is not None else Effects()
         self.hardware = bool(getattr(physics, "egl", False) or getattr(physics, "gui", False))
         self.shading_scale = max(1, int(shading_scale))
         self.textures = textures()
@@ -562,7 +567,8 @@ class Renderer:
         inside, _ = self._field_mask(w, h)
         cls = self.classes_image(seg) if seg is not None else None
         z = (f * n / (f - (f - n) * d)).astype(np.float32) if segmentation else None
-        return Frame(out, cls, z, inside)
+        inst = None if seg is None else np.where(seg < 0, -1, seg & 0xFFFFFF).astype(np.int32)
+        return Frame(out, cls, z, inside, inst)
 
     @staticmethod
     def _rotation(scope: Laparoscope) -> np.ndarray:

@@ -90,6 +90,17 @@ class Laparoscope:
         scope.home = (scope.yaw_deg, scope.pitch_deg, scope.depth_mm, scope.roll_deg)
         return scope
 
+    @classmethod
+    def standard_view(cls, anatomy: object) -> Laparoscope:
+        """The start-of-case view: the hepatocystic triangle and the whole gallbladder bed in the
+        field (the hook's work stays in view), from the umbilical port."""
+        target = np.asarray(anatomy.view_target_mm, dtype=np.float64)  # type: ignore[attr-defined]
+        shape = anatomy.gallbladder.shape  # type: ignore[attr-defined]
+        body = shape.point(np.array([0.5]), np.array([0.0]))[0]
+        aim = 0.65 * target + 0.35 * body
+        port = getattr(anatomy, "scope_port_mm", None)
+        return cls.aimed_at(aim, None if port is None else port, view_distance_mm=105.0)
+
     # ---------------------------------------------------------------- geometry
     @property
     def shaft_dir(self) -> np.ndarray:

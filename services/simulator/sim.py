@@ -16,6 +16,7 @@ tears the gallbladder (perforation) when the tissue around them stretches too fa
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,11 +30,15 @@ from services.simulator.anatomy import (
 )
 from services.simulator.metrics import motion_metrics
 from services.simulator.physics import Materials, Physics, SimulationError
-from services.simulator.render import Frame, Renderer
-from services.simulator.scope import Laparoscope
+from services.simulator.render import Effects, Frame, Renderer
+from services.simulator.scope import Assistant, Laparoscope
 from services.simulator.task_model import Event, StructureInfo, TaskModel, scene_facts
 
+if TYPE_CHECKING:
+    from services.simulator.visual_cvs import VisualCVS
+
 TOOLS = ("grasper", "hook", "clipper", "scissors")
+MODES = ("training", "assessment")
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,7 @@ class SimConfig:
     gallbladder_burn_depth_mm: float = 2.5
     clip_reach_mm: float = 3.5  # beyond a structure's radius
     perforation_stretch: float = 0.35  # mean strain of the edges at the grasped nodes that tears
+    mode: str = "training"  # training: live criteria and hints; assessment: nothing that tells
     materials: Materials = field(default_factory=Materials)
 
     def __post_init__(self) -> None:
@@ -61,6 +67,8 @@ class SimConfig:
             raise ConfigError(f"steps_per_frame = {self.steps_per_frame}; expected >= 1")
         if self.settle_s < 0:
             raise ConfigError(f"settle_s = {self.settle_s}; expected >= 0")
+        if self.mode not in MODES:
+            raise ConfigError(f"mode {self.mode!r}; expected one of {MODES}")
 
 
 @dataclass
@@ -112,8 +120,13 @@ class Simulator:
         self.rest_edge_mm = np.linalg.norm(
             self.rest_nodes_mm[self.edges[:, 0]] - self.rest_nodes_mm[self.edges[:, 1]], axis=1
         )
-        self.camera = Laparoscope.aimed_at(a.view_target_mm, getattr(a, "scope_port_mm", None))
+        self.camera = Laparoscope.standard_view(a)
         self._renderer: Renderer | None = None
+        self.effects = Effects()  # smoke and blood, drawn by the renderer
+        self.cvs_doublets: list[tuple[float, VisualCVS]] = []  # each time-out's photographs
+        self._out_of_view: set[str] = set()
+        self.assistant = Assistant()
+        self._assist: tuple[int, list[int], np.ndarray, float] = (-1, [], np.zeros(3), 0.0)
         self.hands: dict[str, Hand] = {}
         for inst in box.instruments:
             trocar = box.patient.to_patient(inst.port_mm)
@@ -171,14 +184,73 @@ class Simulator:
         self, inst: str, command: str, camera_delta: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ) -> None:
         if command == "cvs_timeout":
-            self.pending += self.task.cvs_timeout(self.t_s, inst)
+            self.pending += self.cvs_timeout(inst)
         elif command == "camera":
             self.camera.move(*camera_delta)
             self.physics.show_camera(self.camera)
+        elif command == "scope_roll":
+            self.camera.move(roll_deg=float(camera_delta[0]))
+        elif command == "assistant":
+            self.assist(not self.assistant.holding)
         elif command in ("", "reset", "quit"):  # reset is the node's job (it rebuilds the scene)
             return
         else:
-            raise ConfigError(f"command {command!r}; expected cvs_timeout, camera, reset or quit")
+            raise ConfigError(
+                f"command {command!r}; expected cvs_timeout, camera, scope_roll, assistant, "
+                "reset or quit"
+            )
+
+    def assist(self, hold: bool) -> None:
+        """The assistant grasps the fundus and holds it cephalad over the liver (or lets go)."""
+        c = self.physics.c
+        if hold and not self.assistant.holding:
+            gb = self.anatomy.gallbladder
+            nodes = np.intersect1d(np.flatnonzero(gb.t_axial > 0.86), gb.surface_nodes)
+            centre = self.nodes_mm[nodes].mean(axis=0)
+            body = int(c.createMultiBody(baseMass=0, basePosition=(centre * 1e-3).tolist()))
+            anchors = [
+                int(c.createSoftBodyAnchor(self.physics.gb, int(i), body, -1)) for i in nodes
+            ]
+            self._assist = (body, anchors, centre, self.t_s)
+            self.assistant.holding = True
+            self.pending += self.task.note(self.t_s, "assistant", "assistant holds the fundus")
+        elif not hold and self.assistant.holding:
+            body, anchors, _, _ = self._assist
+            for a in anchors:
+                c.removeConstraint(a)
+            c.removeBody(body)
+            self.assistant.holding = False
+            self.pending += self.task.note(self.t_s, "assistant", "assistant lets go")
+
+    def _assist_step(self) -> None:
+        if not self.assistant.holding:
+            return
+        body, _, start, t0 = self._assist
+        u = min(1.0, (self.t_s - t0) / 1.0)  # lifted over one second
+        p = start + u * np.asarray(self.assistant.lift_mm)
+        self.physics.c.resetBasePositionAndOrientation(body, (p * 1e-3).tolist(), [0, 0, 0, 1])
+
+    def cvs_timeout(self, inst: str = "") -> list[Event]:
+        """The CVS time-out, judged by sight: the doublet is rendered and each criterion read
+        from its segmentation images (``visual_cvs``); those verdicts decide the time-out."""
+        from services.simulator.visual_cvs import judge
+
+        seen = judge(self)
+        self.cvs_doublets.append((self.t_s, seen))
+        scene = dict(self.task.criteria)
+        self.task.criteria = dict(seen.criteria)
+        try:
+            events = self.task.cvs_timeout(self.t_s, inst)
+        finally:
+            self.task.criteria = scene
+        if self.config.mode == "training" and not self.task.cvs_confirmed:
+            a, p = seen.anterior, seen.posterior
+            hint = (
+                f"the photographs show: fat {100 * max(a.window_fat, p.window_fat):.0f} % of the "
+                f"window, {len(seen.seen_entering)} structure(s) seen entering the gallbladder"
+            )
+            events += self.task.note(self.t_s, "hint", hint, inst)
+        return events
 
     # ---------------------------------------------------------------- jaw actions
     def _close_jaw(self, h: Hand) -> None:
@@ -210,6 +282,7 @@ class Simulator:
                         and self.task.errors[-1].name in ("bleeding", "vascular_injury")
                     ):
                         self.physics.mark(s.point_at(min(1.0, s_frac + 0.04)), "blood", 2.5)
+                        self.effects.bleed_at(s.point_at(min(1.0, s_frac + 0.04)), self.t_s)
             elif tool == "scissors":
                 self._divide_strands(h.tip_mm, h.tip_mm, h.name)
 
@@ -273,8 +346,39 @@ class Simulator:
             self.pending += self.task.burn(self.t_s, target, h.name)
             self.physics.mark(b, "burn", 1.2)
         h.touching = touching
+        if n_div or rel.size or touching:
+            self.effects.energy_at(b, self.t_s)  # tissue in contact: smoke
         if n_div or rel.size:
             self.pending += self.task.update(self.t_s, self.facts())
+
+    def in_view(self, p_mm: np.ndarray) -> bool:
+        """Whether a patient-frame point is inside the laparoscope's round field."""
+        px, z = self.camera.project(np.asarray(p_mm, float)[None], 960, 540)
+        if not z[0] > 10.0:
+            return False
+        r = np.hypot(px[0, 0] - 480.0, px[0, 1] - 270.0)
+        return bool(r < 0.56 * 540 and 0 <= px[0, 1] < 540)
+
+    def _energy_in_view(self, h: Hand) -> None:
+        """Energy with the hook out of the scope's view is an error (once per activation)."""
+        if self.in_view(h.tip_mm):
+            self._out_of_view.discard(h.name)
+            return
+        if h.name in self._out_of_view:
+            return
+        self._out_of_view.add(h.name)
+        self.pending.append(
+            self.task._emit(
+                Event(
+                    self.t_s,
+                    "error",
+                    "energy_out_of_view",
+                    "major",
+                    "energy applied with the hook out of the laparoscope's view",
+                    h.name,
+                )
+            )
+        )
 
     def _check_grasp(self, h: Hand) -> None:
         if not h.grasped.size:
@@ -294,6 +398,7 @@ class Simulator:
         for h in self.hands.values():
             self.physics.set_tool(h.name, h.inp.tool, h.tip_mm, h.trocar_mm, h.inp.jaw_closed)
             self.physics.tint_tool(h.name, h.inp.energy and h.inp.tool == "hook")
+        self._assist_step()
         self.physics.step(cfg.steps_per_frame)
         self.t_s += cfg.steps_per_frame * cfg.dt_s
         self.n_frames += 1
@@ -305,8 +410,10 @@ class Simulator:
         for h in self.hands.values():
             if h.inp.tool == "hook" and h.inp.energy:
                 self._energy(h)
+                self._energy_in_view(h)
             else:
                 h.touching = set()
+                self._out_of_view.discard(h.name)
             self._check_grasp(h)
             if h.seen_pose:
                 if h.path_mm:
@@ -355,7 +462,7 @@ class Simulator:
     def renderer(self) -> Renderer:
         """The one laparoscope renderer (GUI screenshots, reports, tests, visual CVS)."""
         if self._renderer is None:
-            self._renderer = Renderer(self.physics)
+            self._renderer = Renderer(self.physics, effects=self.effects)
         return self._renderer
 
     def render_frame(

@@ -17,10 +17,10 @@ criterion is judged from the class-id images of those views (Endoscapes2023 defi
   attached, and at least ``MIN_PLATE_SEEN`` must be judged;
 * ``two_structures`` -- "exactly two tubular structures seen entering the gallbladder": a tubular
   structure is *seen entering* when its image touches the gallbladder's and at least
-  ``MIN_SEEN_FRACTION`` of its length near the gallbladder is visible (a sample on its centre line
-  counts when the pixel it projects to shows that structure at that depth) in either view; the
-  criterion needs exactly two such structures and no fat left on the neck (where a third could
-  hide).
+  ``MIN_SEEN_FRACTION`` of its length near the gallbladder is visible in the anterior view (a
+  sample on its centre line counts when the pixel it projects to shows that structure at that
+  depth); the criterion needs exactly two such structures. ``neck_fat`` (fat round the neck in
+  the image) is reported as evidence.
 
 Pure apart from the renders (``judge(sim)`` renders; ``judge_frames`` is numpy on two ``Frame``s).
 """
@@ -41,8 +41,7 @@ MIN_WINDOW_PX = 150  # at 960x540: below this the window is not shown (nothing t
 MAX_WINDOW_FAT = 0.04
 MAX_PLATE_ATTACHED = 0.2  # Strasberg: the lower third off the plate (task model's threshold)
 MIN_PLATE_SEEN = 3  # attachments of the lower third that must be judged (attached or freed)
-MIN_SEEN_FRACTION = 0.9
-NECK_FAT_MAX = 0.05
+MIN_SEEN_FRACTION = 0.85
 POSTERIOR_DISTANCE_MM = 80.0
 
 
@@ -88,6 +87,7 @@ class ViewJudgement:
     seen: dict[str, float]  # tubular structure -> visible fraction of its length near the GB
     touching: list[str]  # tubular structures whose image touches the gallbladder's
     neck_fat: float
+    plate_status: dict[int, bool] = field(default_factory=dict)  # attachment -> attached
 
 
 @dataclass
@@ -198,7 +198,13 @@ def _visible_fraction(
     return (seen / counted if counted else 0.0), counted
 
 
-def judge_view(frame: Frame, cam: Any, anatomy: Any, nodes_mm: np.ndarray) -> ViewJudgement:
+def judge_view(
+    frame: Frame,
+    cam: Any,
+    anatomy: Any,
+    nodes_mm: np.ndarray,
+    attachment_ids: list[int] | None = None,
+) -> ViewJudgement:
     import cv2
 
     assert frame.classes is not None
@@ -215,40 +221,43 @@ def judge_view(frame: Frame, cam: Any, anatomy: Any, nodes_mm: np.ndarray) -> Vi
     open_px = window & ~tube & ~gbm & ~tool
     window_px = int(open_px.sum())
     window_fat = float((open_px & fatlike).sum() / max(window_px, 1))
-    # 2. The cystic plate behind the lower third: per attachment, what its line shows.
+    # 2. The cystic plate behind the lower third: per attachment, is it seen (its own pixels in
+    # the instance image), or is the plate seen through the gap where it ran?
     plate_seen = plate_attached = 0
-    for seg in _attachment_segments_mm(anatomy, nodes_mm):
+    status: dict[int, bool] = {}
+    lower = np.flatnonzero(anatomy.attachment_lower_third)
+    for j, seg in enumerate(_attachment_segments_mm(anatomy, nodes_mm)):
+        body = attachment_ids[lower[j]] if attachment_ids is not None else -1
+        if (
+            body >= 0
+            and frame.instances is not None
+            and int(np.sum((frame.instances == body) & frame.field)) >= 3
+        ):
+            plate_seen += 1
+            plate_attached += 1
+            status[j] = True
+            continue
         pts = seg[0] + np.linspace(0, 1, 5)[:, None] * (seg[1] - seg[0])
         px, z = cam.project(pts, w, h)
         ok = (z > 5) & np.all(np.isfinite(px), axis=1)
-        if not ok.any():
-            continue
         ij = np.round(px[ok]).astype(np.int64)
         inside = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
-        if not inside.any():
+        ij = ij[inside]
+        if not len(ij) or not frame.field[ij[:, 1], ij[:, 0]].any():
             continue
-        c = cls[ij[inside, 1], ij[inside, 0]]
-        if not frame.field[ij[inside, 1], ij[inside, 0]].any():
-            continue
-        n_att = int(np.sum(c == CLASS_ID["cystic_plate"]))
-        n_gap = int(
-            np.sum(
-                (c == CLASS_ID["liver"]) | (c == CLASS_ID["wall"]) | (c == CLASS_ID["background"])
-            )
-        )
-        if n_att >= 2:
-            plate_seen += 1
-            plate_attached += 1
-        elif n_gap >= 3:
-            plate_seen += 1
+        c = cls[ij[:, 1], ij[:, 0]]
+        gap = (c == CLASS_ID["liver"]) | (c == CLASS_ID["wall"]) | (c == CLASS_ID["background"])
+        if body < 0 and int(gap.sum()) >= 3:
+            plate_seen += 1  # freed: the plate shows where it ran
+            status[j] = False
     # 3. Tubular structures seen entering the gallbladder.
     near_gb = cv2.dilate(gbm.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
     seen: dict[str, float] = {}
     touching: list[str] = []
     for s in anatomy.structures:
-        name = (
-            s.name if s.name in CLASS_ID else ("other_duct" if s.kind == "duct" else "other_artery")
-        )
+        name = getattr(s, "cls", s.name)  # the physics' class for it (variants name theirs)
+        if name not in CLASS_ID:
+            name = "other_duct" if s.kind == "duct" else "other_artery"
         cid = CLASS_ID[name]
         if (near_gb & (cls == cid)).sum() >= 6 * scale:
             touching.append(s.name)
@@ -263,7 +272,7 @@ def judge_view(frame: Frame, cam: Any, anatomy: Any, nodes_mm: np.ndarray) -> Vi
     ring = _fill(px[z > 5], (h, w), poly=False) & frame.field & ~gbm & ~tool & ~tube
     neck_fat = float((ring & fatlike).sum() / max(int(ring.sum()), 1))
     return ViewJudgement(
-        window_px, window_fat, plate_seen, plate_attached, seen, touching, neck_fat
+        window_px, window_fat, plate_seen, plate_attached, seen, touching, neck_fat, status
     )
 
 
@@ -273,27 +282,31 @@ def judge_frames(
     cams: tuple[Any, Any],
     anatomy: Any,
     nodes_mm: np.ndarray | None = None,
+    attachment_ids: list[int] | None = None,
 ) -> VisualCVS:
+    """Judge the doublet; ``attachment_ids``: the pybullet body of each cystic-plate attachment
+    (-1 once freed), to read attachments in the instance image."""
     nodes = anatomy.gallbladder.mesh.nodes_mm if nodes_mm is None else nodes_mm
-    a = judge_view(anterior, cams[0], anatomy, nodes)
-    p = judge_view(posterior, cams[1], anatomy, nodes)
+    a = judge_view(anterior, cams[0], anatomy, nodes, attachment_ids)
+    p = judge_view(posterior, cams[1], anatomy, nodes, attachment_ids)
     scale = anterior.rgb.shape[0] * anterior.rgb.shape[1] / (WIDTH_PX * HEIGHT_PX)
     # The window must be shown in the trainee's (anterior) view; where a view shows it, no fat.
     shown = [v for v in (a, p) if v.window_px >= MIN_WINDOW_PX * scale]
     cleared = a in shown and all(v.window_fat <= MAX_WINDOW_FAT for v in shown)
-    # Each attachment judged in the view that shows it best (the posterior one first).
-    best = p if p.plate_seen >= a.plate_seen else a
-    plate_ok = (
-        best.plate_seen >= MIN_PLATE_SEEN
-        and best.plate_attached <= MAX_PLATE_ATTACHED * best.plate_seen
-    )
+    # Each attachment judged in the views that show it: attached if either shows it attached.
+    status = {**p.plate_status, **a.plate_status}
+    for j, att in p.plate_status.items():
+        status[j] = status[j] or att
+    n_judged, n_attached = len(status), sum(status.values())
+    plate_ok = n_judged >= MIN_PLATE_SEEN and n_attached <= MAX_PLATE_ATTACHED * n_judged
+    # Seen in the trainee's (anterior) view: fat and peritoneum lie in front of the structures,
+    # and from behind the neck hides their entry.
     seen_entering = [
         s.name
         for s in anatomy.structures
-        if (s.name in a.touching or s.name in p.touching)
-        and max(a.seen[s.name], p.seen[s.name]) >= MIN_SEEN_FRACTION
+        if (s.name in a.touching or s.name in p.touching) and a.seen[s.name] >= MIN_SEEN_FRACTION
     ]
-    two = len(seen_entering) == 2 and max(a.neck_fat, p.neck_fat) <= NECK_FAT_MAX
+    two = len(seen_entering) == 2
     crit = {"triangle_cleared": cleared, "lower_third_off_plate": plate_ok, "two_structures": two}
     return VisualCVS(crit, a, p, seen_entering, {"anterior": anterior, "posterior": posterior})
 
@@ -317,7 +330,8 @@ def judge(sim: Any, width_px: int = WIDTH_PX, height_px: int = HEIGHT_PX) -> Vis
     finally:
         for b, (pos, orn) in zip(hidden, saved, strict=True):
             physics.c.resetBasePositionAndOrientation(b, pos, orn)
-    return judge_frames(front, back, (sim.camera, back_cam), sim.anatomy, sim.nodes_mm)
+    ids = [int(b) for b in getattr(physics, "attachment_bodies", [])] or None
+    return judge_frames(front, back, (sim.camera, back_cam), sim.anatomy, sim.nodes_mm, ids)
 
 
 def class_colours(classes: np.ndarray) -> np.ndarray:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from portcas import wire
+from portcas.box import Box
 from services.simulator.render import CLASS_ID
 from services.simulator.scope import Laparoscope
 from services.simulator.sim import Simulator
@@ -47,12 +49,13 @@ def test_default_view_is_the_standard_lc_orientation(sim: Simulator) -> None:
     assert liver[1] < gb[1] - 20, (liver, gb)  # image rows grow downwards
     cam = sim.camera
     target = sim.anatomy.view_target_mm
-    px, z = cam.project(np.array([target + [-30.0, 0, 0], target + [30.0, 0, 0]]), 480, 270)
+    px, z = cam.project(np.array([target + [-40.0, 0, 0], target, target + [40.0, 0, 0]]), 480, 270)
     assert np.all(z > 0)
-    assert px[0, 0] < 240 - 40 and px[1, 0] > 240 + 40  # patient's right left, left right
-    # Cephalad and anterior is up: a point 30 mm cephalad of the target sits higher.
+    assert px[0, 0] < px[1, 0] - 30 and px[2, 0] > px[1, 0] + 30  # patient's right on the left
+    assert abs(px[0, 1] - px[2, 1]) < 10  # the horizon is level
+    # Cephalad and anterior is up: a point cephalad of the target sits higher.
     up, _ = cam.project(target + np.array([0.0, 30.0, 10.0]), 480, 270)
-    assert up[0, 1] < 135 - 20
+    assert up[0, 1] < px[1, 1] - 20
 
 
 def test_scope_pivots_about_the_umbilical_port_and_the_optic_is_angled() -> None:
@@ -75,3 +78,117 @@ def test_scope_pivots_about_the_umbilical_port_and_the_optic_is_angled() -> None
     assert abs(before @ cam.shaft_dir - cam.view_dir @ cam.shaft_dir) < 1e-9
     assert np.linalg.norm(before - cam.view_dir) > 0.3
     assert abs(cam.right_dir[2]) < 1e-9
+
+
+def _cvs_scene(sim: Simulator) -> None:
+    """Every strand divided and the lower third off the plate (the CVS scene)."""
+    for i in range(len(sim.anatomy.strands)):
+        sim.strands_divided[i] = True
+        sim.physics.remove_strand(i)
+    for k in np.flatnonzero(sim.anatomy.attachment_lower_third):
+        sim.attachments_released[k] = True
+        sim.physics.release_attachment(int(k))
+    for _ in range(8):
+        sim.frame()
+
+
+def test_visual_criteria_flip_when_the_fat_over_the_triangle_is_restored(sim: Simulator) -> None:
+    from services.simulator.visual_cvs import judge
+
+    _cvs_scene(sim)
+    seen = judge(sim, 480, 270)
+    assert seen.criteria == {
+        "triangle_cleared": True,
+        "lower_third_off_plate": True,
+        "two_structures": True,
+    }, seen.summary()
+    assert sorted(seen.seen_entering) == ["cystic_artery", "cystic_duct"]
+    # Restore the fat lying over the cystic duct and artery: the photographs now show it.
+    a = sim.anatomy
+    for i in np.flatnonzero(
+        np.isin(
+            a.strands.covers, [a.structure_index("cystic_duct"), a.structure_index("cystic_artery")]
+        )
+    ):
+        sim.physics.restore_strand(int(i))
+    again = judge(sim, 480, 270)
+    assert not again.criteria["two_structures"], again.summary()
+    assert again.criteria["lower_third_off_plate"]
+    # And the web across the window: the window is no longer clear.
+    for i in np.flatnonzero(a.strands.covers < 0):
+        sim.physics.restore_strand(int(i))
+    third = judge(sim, 480, 270)
+    assert not third.criteria["triangle_cleared"], third.summary()
+    assert max(third.anterior.window_fat, third.posterior.window_fat) > 0.1
+    # The doublet: two different photographs of the same moment.
+    front, back = third.frames["anterior"].rgb, third.frames["posterior"].rgb
+    assert front.shape == back.shape and np.mean(np.abs(front.astype(int) - back)) > 10
+
+
+def test_energy_with_the_hook_out_of_view_is_an_error(sim: Simulator) -> None:
+    from services.simulator.scripts import patient_to_box
+
+    def energise_at(p_mm: np.ndarray) -> list[str]:
+        sim.set_pose("right", patient_to_box(sim.box.patient, p_mm))
+        sim.frame()
+        sim.set_input("right", "hook", False, True)
+        sim.frame()
+        sim.set_input("right", "hook", False, False)
+        sim.frame()
+        return [e.name for e in sim.task.errors]
+
+    # In view, in the open (nothing to burn): no error.
+    free = sim.camera.look_at_mm(60.0)
+    assert sim.in_view(free)
+    assert "energy_out_of_view" not in energise_at(free)
+    # Beside the field of view, well away from the anatomy: flagged once.
+    off = sim.camera.tip_mm + 60.0 * sim.camera.view_dir + 80.0 * sim.camera.right_dir
+    assert not sim.in_view(off)
+    assert energise_at(off).count("energy_out_of_view") == 1
+
+
+def test_assessment_mode_publishes_no_criteria(box: Box) -> None:
+    """Assessment: sim/state has no criteria and no dissection progress, even with the CVS met;
+    training publishes all three."""
+    from services.simulator.node import SimulatorNode
+    from services.simulator.sim import SimConfig
+
+    for mode in ("assessment", "training"):
+        s = Simulator(box, SimConfig(seed=1, settle_s=0.2, mode=mode))
+        try:
+            node = SimulatorNode(s, "box1")
+            _cvs_scene(s)
+            s.command("right", "cvs_timeout")  # judged by sight: confirmed
+            state, events = node.tick()
+            msg = wire.decode(wire.encode(state), wire.SimState)
+            names = {e.name for e in events}
+            if mode == "assessment":
+                assert msg.criteria == {}
+                assert not any("fraction" in k or "seen" in k for k in msg.metrics)
+                assert not names & {"cvs_confirmed", "triangle_cleared", "hint"}
+                assert msg.n_errors == 0 and msg.score == 100.0
+            else:
+                assert set(msg.criteria) == {
+                    "triangle_cleared",
+                    "lower_third_off_plate",
+                    "two_structures",
+                }
+                assert all(msg.criteria.values())
+            assert s.task.cvs_confirmed  # the time-out counts in both modes
+        finally:
+            s.close()
+
+
+def test_assistant_holds_the_fundus_cephalad_and_the_scope_rolls_on_command(sim: Simulator) -> None:
+    fundus = np.flatnonzero(sim.anatomy.gallbladder.t_axial > 0.86)
+    before = sim.nodes_mm[fundus].mean(axis=0)
+    sim.command("right", "assistant")
+    for _ in range(50):
+        sim.frame()
+    moved = sim.nodes_mm[fundus].mean(axis=0) - before
+    assert moved[1] > 10.0 and moved[2] > 5.0, moved  # cephalad and anterior, over the liver
+    sim.command("right", "assistant")  # lets go
+    assert not sim.assistant.holding
+    view = sim.camera.view_dir.copy()
+    sim.command("right", "scope_roll", (45.0, 0.0, 0.0))
+    assert np.linalg.norm(sim.camera.view_dir - view) > 0.1
