@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 ANGLE_DEG = 30.0  # the optic's angle from the shaft axis
-PORT_OFFSET_MM = (0.0, -150.0, 80.0)  # umbilicus relative to the view target (caudal, anterior)
+PORT_OFFSET_MM = (0.0, -170.0, 45.0)  # umbilicus from the target: caudal, anterior, below the
+# working ports' shafts (measured: higher, the left shaft crosses the lens)
 VIEW_DISTANCE_MM = 85.0  # default tip-to-target distance along the view axis
 FOV_DEG = 70.0  # vertical field of view of the image (a 0°/30° HD laparoscope shows ~70-80°)
 
