@@ -124,7 +124,11 @@ def test_events_are_encoded_as_valid_wire_messages(sim: Simulator) -> None:
     )
     _, events = node.tick()
     decoded = [wire.decode(wire.encode(e), wire.SimEvent) for e in events]
-    assert [(e.kind, e.name, e.severity) for e in decoded] == [("error", "premature_cvs", "major")]
+    # Training mode: the time-out's verdict, then a hint saying what the photographs showed.
+    assert [(e.kind, e.name, e.severity) for e in decoded] == [
+        ("error", "premature_cvs", "major"),
+        ("info", "hint", "info"),
+    ]
 
 
 def test_input_lines_map_to_tool_jaw_energy_and_commands() -> None:
