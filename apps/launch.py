@@ -36,6 +36,13 @@ class Pipeline:
         self.procs.append((name, p))
         return p
 
+    def spawn_router(self) -> subprocess.Popen[bytes]:
+        """``portcas router`` on this pipeline's endpoint; returns once it accepts connections."""
+        p = self.spawn("router", "router", "--listen", self.endpoint)
+        if not wait_accepting(self.endpoint):
+            raise RuntimeError(f"the router on {self.endpoint} did not start (see its log above)")
+        return p
+
     def check(self) -> None:
         for name, p in self.procs:
             if p.poll() is not None:
@@ -80,9 +87,7 @@ def start_tracking(
     z = ["--connect", endpoint]
     traj = ["--trajectory", trajectory, "--epoch-ns", str(pipe.epoch_ns)]
     try:
-        pipe.spawn("router", "router", "--listen", endpoint)
-        if not wait_accepting(endpoint):
-            raise RuntimeError(f"the router on {endpoint} did not start (see its log above)")
+        pipe.spawn_router()
         pipe.spawn("triangulator", "triangulator", *box_args, "--method", method, *z)
         pipe.spawn("filter", "filter", *box_args, *z)
         pipe.spawn("virtualbox", "virtualbox", *box_args, *traj, *z)

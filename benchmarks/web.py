@@ -71,8 +71,7 @@ def _pipeline(with_tracking: bool, window_ms: float | None = None) -> Any:
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     pipe = Pipeline(endpoint, time.time_ns())
-    pipe.spawn("router", "router", "--listen", endpoint)
-    time.sleep(0.3)
+    pipe.spawn_router()
     if with_tracking:
         w = ["--window-ms", str(window_ms)] if window_ms else []
         pipe.spawn("triangulator", "triangulator", *w, "--connect", endpoint)

@@ -72,8 +72,7 @@ def test_three_camera_pages_track_within_1_mm_and_the_dashboard_shows_the_box(
     shots = _shots(tmp_path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with Pipeline(endpoint, time.time_ns()) as pipe:
-        pipe.spawn("router", "router", "--listen", endpoint)
-        time.sleep(0.3)
+        pipe.spawn_router()
         # free-running fake cameras at 15 fps: group frames within half their period
         pipe.spawn("triangulator", "triangulator", "--window-ms", "33", "--connect", endpoint)
         pipe.spawn("filter", "filter", "--connect", endpoint)
