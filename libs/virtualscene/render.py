@@ -185,6 +185,10 @@ class VirtualCamera:
         for k in range(noise_frames):
             noisy = base + field_[k * shift : k * shift + h]
             self._noisy.append(np.clip(noisy, 0, 255, out=noisy).astype(np.uint8))
+        # Widest tangent of the image (corners), with room: beyond it nothing is drawn.
+        corners = np.array([[0.0, 0.0], [w - 1.0, 0.0], [0.0, h - 1.0], [w - 1.0, h - 1.0]])
+        cr = self._pixel_rays(corners)
+        self._max_r2 = float(np.max((cr[:, 0] ** 2 + cr[:, 1] ** 2) / cr[:, 2] ** 2)) * 1.2**2
         self._margin_px = math.ceil(3.0 * self.blur_px) + 2
         if self.blur_px > 0:
             k = 2 * math.ceil(3.0 * self.blur_px) + 1
@@ -319,6 +323,14 @@ class VirtualCamera:
             a = a + (b - a) * ((z_near - a[2]) / (b[2] - a[2]))
         elif b[2] < z_near:
             b = b + (a - b) * ((z_near - b[2]) / (a[2] - b[2]))
+        # A lens polynomial folds points far outside its field of view back into the image, so
+        # only the part of the shaft within a little more than the field of view is drawn.
+        fine = a + (b - a) * np.linspace(0.0, 1.0, 240)[:, None]
+        r2 = (fine[:, 0] ** 2 + fine[:, 1] ** 2) / np.maximum(fine[:, 2], 1e-9) ** 2
+        inside = np.flatnonzero(r2 <= self._max_r2)
+        if not len(inside):
+            return None
+        a, b = fine[inside[0]], fine[inside[-1]]
         s = np.linspace(0.0, 1.0, 12)[:, None]
         pts = a + (b - a) * s
         view = pts / np.linalg.norm(pts, axis=1, keepdims=True)

@@ -174,9 +174,10 @@ def test_marker_cut_by_the_image_border_is_centred_from_its_arc(
     (det,) = Segmenter.for_instruments(box.instruments[:1], cfg, cam.model).process(img)
     assert det.occluded
     assert np.hypot(*(det.uv_px - truth)) < 0.6
-    # In pixels the outline near the edge is an ellipse, so a circle fit is off by pixels.
-    (flat,) = Segmenter.for_instruments(box.instruments[:1], cfg).process(img)
-    assert np.hypot(*(flat.uv_px - truth)) > 1.0
+    # In pixels the outline near the edge is an ellipse (and the lens bends it), so a circle fit
+    # without the camera model is off by pixels or finds no circle at all.
+    flat = Segmenter.for_instruments(box.instruments[:1], cfg).process(img)
+    assert not flat or np.hypot(*(flat[0].uv_px - truth)) > 1.0
 
 
 def test_markers_behind_shafts_are_recovered_along_a_trajectory(box: Box) -> None:
