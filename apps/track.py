@@ -21,7 +21,7 @@ frames' own timestamps). Phones are not synchronised, so:
 The JSON summary (``--json``) reports the offsets used (``offsets_s``, at the middle of the
 recording when a drift was found), how each was obtained (``offset_source``: reference / given /
 auto / not found), each clock's drift against the reference (``drift_ppm``, fitted on recordings
-of 15 s or more) and the alignment cost. No zenoh.
+of 20 s or more, when significant) and the alignment cost. No zenoh.
 """
 
 from __future__ import annotations

@@ -210,7 +210,8 @@ def _drift(
     """Clock drift from the offset in successive windows: ``(ppm, t_mid_ns, windows, offset at
     t_mid)``.
 
-    Returns 0 ppm unless at least 3 windows of ``window_s`` each found an offset.
+    Returns 0 ppm unless at least 4 windows of ``window_s`` each found an offset and the fitted
+    slope is at least three standard errors from zero.
     """
     t_all = np.concatenate([tr.t_ns for tr in ref.values()]) if ref else np.zeros(0, np.int64)
     if t_all.size < 2:
@@ -230,12 +231,21 @@ def _drift(
         centres.append(0.5 * (win[0] + win[1]) - t_mid)
         offsets.append(local)
         weights.append(curv)
-    if len(offsets) < 3:
+    if len(offsets) < 4:
         return 0.0, t_mid, len(offsets), best
     # Windows whose motion pins the offset sharply (high curvature) count more; a window where
     # the markers moved along the epipolar lines hardly constrains time at all.
     w = np.sqrt(np.asarray(weights))
-    slope, intercept = np.polyfit(np.asarray(centres), np.asarray(offsets), 1, w=w)
+    (slope, intercept), cov = np.polyfit(
+        np.asarray(centres), np.asarray(offsets), 1, w=w, cov="unscaled"
+    )
+    # Unscaled covariance -> scale by the weighted residual variance of the fit.
+    resid = np.asarray(offsets) - (slope * np.asarray(centres) + intercept)
+    dof = len(offsets) - 2
+    s2 = float(np.sum((w * resid) ** 2) / dof)
+    slope_sd = math.sqrt(max(float(cov[0, 0]) * s2, 0.0))
+    if abs(slope) < 3.0 * slope_sd:  # not distinguishable from no drift: keep the offset only
+        return 0.0, t_mid, len(offsets), best
     return float(slope) * 1e6, t_mid, len(offsets), float(intercept)
 
 
@@ -254,9 +264,10 @@ def align_offsets(
     """Clock offset of every camera to ``reference`` (default: the first camera observed).
 
     ``observations`` carry each camera's own stamps (``fixed_ns`` offsets already known are
-    applied first and those cameras are not searched). Recordings covering at least three
+    applied first and those cameras are not searched). Recordings covering at least four
     ``drift_window_s`` windows also get each clock's drift, from the offset found in each window
-    (a line fit; kept when at least ``min_drift_ppm``). Returns ``AlignResult``.
+    (a weighted line fit; kept when significant and at least ``min_drift_ppm``). Returns
+    ``AlignResult``.
     """
     if not (0 < search_s <= 3600 and 0 < coarse_ms <= 1000):
         raise ConfigError(f"alignment: search_s = {search_s}, coarse_ms = {coarse_ms}; both > 0")
@@ -303,7 +314,7 @@ def align_offsets(
         best = _refine(ref, other, best, (step / 8, step / 40), cap_mm)
         if drift_window_s > 0:
             ppm, t_mid, n_win, at_mid = _drift(ref, other, best, cap_mm, drift_window_s)
-            if n_win >= 3 and abs(ppm) >= min_drift_ppm:
+            if n_win >= 4 and abs(ppm) >= min_drift_ppm:
                 # The correction's slope is minus the clock's drift against the reference.
                 result.drift_ppm[cam_id] = round(-ppm, 2)
                 result.drift_ref_ns[cam_id] = t_mid
