@@ -196,7 +196,8 @@ def _render_fps(box: Any, frames: int) -> dict[str, float]:
         neck = a.gallbladder.shape.neck_mm
         target = a.view_target_mm
         sim.render(960, 540)  # warm-up: textures, GL buffers
-        times = []
+        times: list[float] = []
+        cpu: list[float] = []  # CPU seconds of this process (all threads: llvmpipe draws on both)
         for k in range(frames):
             u = 2 * np.pi * k / max(frames, 1)
             sim.set_pose(
@@ -208,9 +209,10 @@ def _render_fps(box: Any, frames: int) -> dict[str, float]:
             sim.frame()
             if k % 20 < 10:
                 sim.renderer.effects.energy_at(sim.hands["right"].tip_mm, sim.t_s)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             sim.render(960, 540)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         t0 = time.perf_counter()
         for _ in range(max(3, frames // 10)):
             sim.render_frame(960, 540, segmentation=True)
@@ -221,6 +223,7 @@ def _render_fps(box: Any, frames: int) -> dict[str, float]:
             "render_ms_mean": round(float(np.mean(ms)), 1),
             "render_ms_p95": round(float(np.percentile(ms, 95)), 1),
             "render_seg_ms": round(seg_ms, 1),
+            "render_cpu_ms_mean": round(1e3 * float(np.mean(cpu)), 1),
             "render_egl": bool(sim.physics.egl),
         }
     finally:

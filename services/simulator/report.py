@@ -304,7 +304,11 @@ def write_expert_reference(path: Path = EXPERT_REFERENCE) -> dict[str, Any]:
                     h: {k: round(v, 3) for k, v in m.items()} for h, m in sim.metrics().items()
                 },
             }
-            print(f"expert on {scenario}: complete {sim.task.complete}", file=sys.stderr)
+            errors = [e.name for e in sim.task.errors]
+            print(
+                f"expert on {scenario}: complete {sim.task.complete}, errors {errors}",
+                file=sys.stderr,
+            )
         finally:
             sim.close()
     path.write_text(json.dumps(ref, indent=2) + "\n", encoding="utf-8")
