@@ -210,20 +210,41 @@ class RealisticCamera(VirtualCamera):
         """Patches to ray-trace (merged) and each marker's box over the frame's exposure."""
         a, b = self._row_span_s(0.0, self.height_px - 1.0, t_s)
         per_inst: dict[str, tuple[int, int, int, int]] = {}
+        times = (a, 0.5 * (a + b), b)  # motion within a frame is nearly straight
+        tips = [tips_at(float(t)) for t in times]
+        f_px = float(getattr(self._model, "fx_px", 0.0))
         for inst in self.box.instruments:
-            x0 = y0 = math.inf
-            x1 = y1 = -math.inf
-            for t in (a, 0.5 * (a + b), b):  # motion within a frame is nearly straight
-                tip = tips_at(float(t)).get(inst.name)
-                if tip is None or not np.all(np.isfinite(tip)):
-                    continue
-                sp = self._sphere(np.asarray(tip), inst.marker_diameter_mm / 2.0, inst.marker_rgb)
-                if sp is None or sp.bbox is None:
-                    continue
-                x0, y0 = min(x0, sp.bbox[0]), min(y0, sp.bbox[1])
-                x1, y1 = max(x1, sp.bbox[2]), max(y1, sp.bbox[3])
-            if x1 > x0:
-                per_inst[inst.name] = (int(x0), int(y0), int(x1), int(y1))
+            pts = [tp.get(inst.name) for tp in tips]
+            if any(p is None or not np.all(np.isfinite(p)) for p in pts):
+                continue
+            r_mm = inst.marker_diameter_mm / 2.0
+            if not f_px:  # other lens models: the exact silhouette
+                boxes = [self._sphere(np.asarray(p), r_mm, inst.marker_rgb) for p in pts]
+                bbs = [sp.bbox for sp in boxes if sp is not None and sp.bbox is not None]
+                if bbs:
+                    per_inst[inst.name] = (
+                        min(x[0] for x in bbs),
+                        min(x[1] for x in bbs),
+                        max(x[2] for x in bbs),
+                        max(x[3] for x in bbs),
+                    )
+                continue
+            cam_pts = self.camera.pose.cam_from_box(np.asarray(pts, dtype=np.float64))
+            if np.any(cam_pts[:, 2] <= 2.0 * r_mm):
+                continue
+            uv = self._model.project(cam_pts)
+            if not np.all(np.isfinite(uv)):
+                continue
+            # Radius with room for perspective and the lens's local stretch.
+            rad = 1.3 * f_px * r_mm / float(cam_pts[:, 2].min()) + 2.0
+            bbox = self._clip_bbox(
+                float(uv[:, 0].min()) - rad,
+                float(uv[:, 1].min()) - rad,
+                float(uv[:, 0].max()) + rad,
+                float(uv[:, 1].max()) + rad,
+            )
+            if bbox is not None:
+                per_inst[inst.name] = bbox
         return _merge_boxes(list(per_inst.values())), per_inst
 
     def _forward(self, xy: FloatArray) -> FloatArray:

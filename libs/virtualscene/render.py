@@ -325,7 +325,7 @@ class VirtualCamera:
             b = b + (a - b) * ((z_near - b[2]) / (a[2] - b[2]))
         # A lens polynomial folds points far outside its field of view back into the image, so
         # only the part of the shaft within a little more than the field of view is drawn.
-        fine = a + (b - a) * np.linspace(0.0, 1.0, 240)[:, None]
+        fine = a + (b - a) * np.linspace(0.0, 1.0, 64)[:, None]
         r2 = (fine[:, 0] ** 2 + fine[:, 1] ** 2) / np.maximum(fine[:, 2], 1e-9) ** 2
         inside = np.flatnonzero(r2 <= self._max_r2)
         if not len(inside):

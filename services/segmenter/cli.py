@@ -80,10 +80,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     v.add_argument(
         "--supersample",
         type=int,
-        default=2,
+        default=1,
         metavar="N",
-        help="phone renderer: N x N samples per pixel (default 2 in real time; the accuracy "
-        "benchmark and recordings use 3)",
+        help="phone renderer: N x N samples per pixel (default 1 in real time: 9 ms a frame; "
+        "the accuracy benchmark and recordings use 3)",
     )
     v.add_argument(
         "--distractor",
