@@ -96,6 +96,14 @@ class _Page:
     frames: core.RateLimiter = field(default_factory=lambda: core.RateLimiter(35.0, 10.0))
 
 
+def _detections(msg: wire.Markers) -> dict[str, Any]:
+    return {
+        "type": "detections",
+        "seq": msg.seq,
+        "markers": [{"inst": m.inst, "uv_px": [float(x) for x in m.uv_px]} for m in msg.detections],
+    }
+
+
 class WebGateway:
     """``run()`` serves until ``stop`` is set (or SIGTERM / Ctrl-C); ``ready`` gets the base URL."""
 
@@ -298,6 +306,10 @@ class WebGateway:
                     fit=self._fitter(page.cam),
                 )
                 self._publish(msg)
+                if d.get("blobs"):
+                    # the page drew the unfitted blobs; tell it where the fitted markers are
+                    with contextlib.suppress(ConnectionError, RuntimeError):
+                        await page.ws.send_json(_detections(msg))
                 page.state = "segmenting in page"
                 return
             if not page.other.allow(now_ns / 1e9):
@@ -331,16 +343,7 @@ class WebGateway:
             self._publish(msg)
             page.state = "sending frames"
             with contextlib.suppress(ConnectionError, RuntimeError):
-                await page.ws.send_json(
-                    {
-                        "type": "detections",
-                        "seq": seq,
-                        "markers": [
-                            {"inst": m.inst, "uv_px": [float(x) for x in m.uv_px]}
-                            for m in msg.detections
-                        ],
-                    }
-                )
+                await page.ws.send_json(_detections(msg))
         except core.PageError as err:
             self._reject(err, page.cam)
 

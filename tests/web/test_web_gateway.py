@@ -215,3 +215,26 @@ def test_gateway_serves_https_with_a_portcas_certs_certificate(router: str, tmp_
     finally:
         stop.set()
         t.join(10)
+
+
+def test_a_flood_of_markers_is_rate_limited_and_counted(gateway: Any) -> None:
+    import aiohttp
+
+    gw = gateway.gw
+
+    async def flood() -> None:
+        url = f"{gateway.url}/ws/camera/cam0?t={gw.token('cam0')}".replace("https", "wss")
+        async with aiohttp.ClientSession() as s, s.ws_connect(url, ssl=_ssl()) as ws:
+            await ws.receive()
+            msg = {
+                "type": "markers", "seq": 0, "t_ns": time.time_ns(), "width_px": 1280,
+                "height_px": 720, "markers": [],
+            }  # fmt: skip
+            for k in range(300):  # far faster than 90 Hz
+                await ws.send_str(json.dumps({**msg, "seq": k}))
+            await asyncio.sleep(0.5)
+
+    asyncio.run(flood())
+    published = gw.node.counters.get("markers_cam0", 0)
+    assert gw.rejects.counts["rate"] >= 200
+    assert 25 <= published <= 100  # the burst of 30 plus what the rate allows in the meantime

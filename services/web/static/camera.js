@@ -102,6 +102,7 @@
       $("mode").textContent = state.mode + (state.threshold ? ` (threshold: ${state.threshold})` : "");
       if (!started) startCamera();
     } else if (d.type === "detections") {
+      // what the gateway published (fitted shaft-cut markers, or its JPEG segmentation)
       state.last = d.markers;
     }
   }
@@ -220,7 +221,7 @@
       // Shown: clean discs, and the largest candidate of instruments the gateway will fit.
       const shown = res.markers.slice();
       for (const b of res.blobs) if (!shown.some((d) => d.inst === b.inst)) shown.push(b);
-      state.last = shown;
+      if (!res.blobs.length) state.last = shown; // else the gateway's fitted answer replaces it
       const ok = send({ type: "markers", seq: mySeq, t_ns: tNs, width_px: w, height_px: h,
         markers: res.markers.map((d) => ({ inst: d.inst, uv_px: d.uv_px, area_px: d.area_px, roundness: d.roundness })),
         blobs: res.blobs, proc_ms: state.procMs });
