@@ -198,6 +198,7 @@ def _render_fps(box: Any, frames: int) -> dict[str, float]:
         sim.render(960, 540)  # warm-up: textures, GL buffers
         times: list[float] = []
         cpu: list[float] = []  # CPU seconds of this process (all threads: llvmpipe draws on both)
+        gl: list[float] = []  # of the wall time, pybullet's OpenGL pass (llvmpipe)
         for k in range(frames):
             u = 2 * np.pi * k / max(frames, 1)
             sim.set_pose(
@@ -213,6 +214,7 @@ def _render_fps(box: Any, frames: int) -> dict[str, float]:
             sim.render(960, 540)
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
+            gl.append(sim.renderer.last_gl_s)
         t0 = time.perf_counter()
         for _ in range(max(3, frames // 10)):
             sim.render_frame(960, 540, segmentation=True)
@@ -224,6 +226,7 @@ def _render_fps(box: Any, frames: int) -> dict[str, float]:
             "render_ms_p95": round(float(np.percentile(ms, 95)), 1),
             "render_seg_ms": round(seg_ms, 1),
             "render_cpu_ms_mean": round(1e3 * float(np.mean(cpu)), 1),
+            "render_gl_ms_mean": round(1e3 * float(np.mean(gl)), 1),
             "render_egl": bool(sim.physics.egl),
         }
     finally:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import logging
 import pkgutil
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -397,6 +398,7 @@ class Renderer:
         self._field: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._textured: dict[int, str] = {}
         self._n_bodies = -1
+        self.last_gl_s = 0.0  # wall time of the last pybullet (OpenGL) pass
         self._tex_ids: dict[str, int] = {}
         x = np.arange(256, dtype=np.float32) / 255.0
         # Display curve: a soft shoulder so wet highlights bloom instead of clipping hard.
@@ -515,7 +517,9 @@ class Renderer:
         if self._n_bodies != self.physics.c.getNumBodies() or segmentation:
             self._apply_textures(body_classes(self.physics))
             self._n_bodies = self.physics.c.getNumBodies()
+        t0 = time.perf_counter()
         rgb_pb, d, seg = self._buffers(scope, w, h, segmentation)
+        self.last_gl_s = time.perf_counter() - t0
         bg = d >= 0.99999
         # Light and speculars on a coarser grid (they vary smoothly), then upsampled.
         k = self.shading_scale
@@ -615,6 +619,9 @@ class Renderer:
         gx = np.exp(-((xs[None] - px[ok, :1]) ** 2) / (2 * radius_px[:, None] ** 2 + 1e-3))
         gy = np.exp(-((ys[None] - px[ok, 1:]) ** 2) / (2 * radius_px[:, None] ** 2 + 1e-3))
         fog = np.einsum("p,py,px->yx", density, gy, gx).astype(np.float32)
+        # Fog at 1/8 resolution, composited at full resolution with OpenCV (numpy: ~20 ms).
+        fog *= cv2.resize(self._field_mask(w, h)[1], (sw, sh), interpolation=cv2.INTER_AREA)
         fog = cv2.resize(np.clip(fog, 0, 0.85), (w, h), interpolation=cv2.INTER_LINEAR)
-        smoke = np.array([150.0, 144.0, 140.0], np.float32) * self._field_mask(w, h)[1][:, :, None]
-        return col * (1 - fog[:, :, None]) + smoke * fog[:, :, None]  # type: ignore[no-any-return]
+        keep = 1.0 - fog
+        col = cv2.multiply(col, cv2.merge((keep, keep, keep)))
+        return cv2.add(col, cv2.merge((150.0 * fog, 144.0 * fog, 140.0 * fog)))  # type: ignore[no-any-return]
