@@ -318,10 +318,12 @@ def judge(sim: Any, width_px: int = WIDTH_PX, height_px: int = HEIGHT_PX) -> Vis
     front = r.render(sim.camera, width_px, height_px, segmentation=True)
     back_cam = posterior_camera(sim.anatomy, sim.camera.fov_deg)
     physics = sim.physics
-    # The cavity floor would block the view from behind: hide it for this photograph.
+    # The cavity floor would block the view from behind, and the instruments work from the
+    # front: neither is in this photograph.
     hidden = [
         b for b in (getattr(physics, "wall_body", -1), getattr(physics, "back_body", -1)) if b >= 0
     ]
+    hidden += [int(b) for b in getattr(physics, "tool_body", {}).values()]
     saved = [physics.c.getBasePositionAndOrientation(b) for b in hidden]
     for b in hidden:
         physics.c.resetBasePositionAndOrientation(b, [0.0, 0.0, -5.0], [0, 0, 0, 1])
@@ -350,6 +352,8 @@ def class_colours(classes: np.ndarray) -> np.ndarray:
         "right_hepatic_artery": (200, 30, 200),
         "cystic_plate": (240, 240, 240),
         "tool": (120, 120, 120),
+        "wall": (55, 40, 40),
+        "peritoneum": (250, 190, 200),
     }
     for k, v in fixed.items():
         pal[CLASS_ID[k]] = v
