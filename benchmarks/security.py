@@ -50,6 +50,8 @@ from typing import Any
 
 import numpy as np
 
+from lab.router import stop_processes
+
 log = logging.getLogger("portcas.bench.security")
 
 BOX_ID = "lab1"
@@ -257,14 +259,7 @@ def flood_run(net: Any, baseline_s: float, flood_s: float, lie_s: float = 0.0) -
             if w.is_alive():
                 w.terminate()
         laptop.close()
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes(procs, 10)
 
     def window(
         rows: list[tuple[float, str, int, np.ndarray, str]], a: float, b: float

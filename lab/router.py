@@ -60,6 +60,16 @@ def stop_processes(procs: list[subprocess.Popen[Any]], timeout_s: float = 5.0) -
 
 
 @contextlib.contextmanager
+def running_processes(timeout_s: float = 5.0) -> Iterator[list[subprocess.Popen[Any]]]:
+    """A list to append started processes to; every one is stopped (``stop_processes``) on exit."""
+    procs: list[subprocess.Popen[Any]] = []
+    try:
+        yield procs
+    finally:
+        stop_processes(procs, timeout_s)
+
+
+@contextlib.contextmanager
 def start_router(
     endpoint: str | None = None,
     config: Path | None = None,

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from deploy.security import new_password, render, write_dictionary
+from lab.router import stop_process
 from portcas import wire
 from portcas.commands.certs import DeviceSpec, make_certs
 from portcas.errors import ConfigError, WireFormatError
@@ -97,15 +98,6 @@ def start_router(config: Path, log_path: Path) -> subprocess.Popen[bytes]:
     proc.kill()
     proc.wait()
     raise RuntimeError("router did not start listening")
-
-
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    proc.terminate()
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 def ids(scheme: str) -> dict[str, str]:
@@ -219,7 +211,7 @@ def lab(scheme: str, tmp: Path) -> Iterator[Net]:
     try:
         yield n
     finally:
-        stop(proc)
+        stop_process(proc)
 
 
 class Inbox:

@@ -19,9 +19,11 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from portcas.errors import ConfigError
+from portcas import wire
+from portcas.camera import Camera
+from portcas.errors import ConfigError, WireFormatError
 
-__all__ = ["REASONS", "Admission", "AdmissionConfig"]
+__all__ = ["REASONS", "Admission", "AdmissionConfig", "decode_markers"]
 
 REASONS = ("rate", "future", "too_old", "duplicate", "out_of_order")
 
@@ -112,3 +114,23 @@ class Admission:
         if not self.take_token(cam, now_ns):
             return "rate" if cam in self._cams else "unknown_camera"
         return self.check_time(cam, t_ns, seq, now_ns)
+
+
+def decode_markers(
+    key: str, payload: bytes, box_id: str, cameras: Mapping[str, Camera]
+) -> tuple[wire.Markers, Camera]:
+    """A ``Markers`` sample on ``key`` decoded and held to the box file: a known camera at its
+    calibrated resolution, each instrument at most once. Raises ``WireFormatError`` saying why."""
+    msg = wire.decode_on_key(key, payload, wire.Markers, box_id)
+    cam = cameras.get(msg.cam)
+    if cam is None:
+        raise WireFormatError(f"unknown camera {msg.cam!r}; the box has {', '.join(cameras)}")
+    if (msg.width_px, msg.height_px) != (cam.width_px, cam.height_px):
+        raise WireFormatError(
+            f"camera {msg.cam!r} sends {msg.width_px}x{msg.height_px} images; the box file "
+            f"says {cam.width_px}x{cam.height_px} (recalibrate or fix the segmenter's resolution)"
+        )
+    names = [d.inst for d in msg.detections]
+    if len(set(names)) != len(names):
+        raise WireFormatError(f"camera {msg.cam!r} reports an instrument twice: {names}")
+    return msg, cam

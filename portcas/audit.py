@@ -65,32 +65,36 @@ _USRPWD_REFUSED = re.compile(r"UsrPwd extension - Recv \w+\. ([A-Z][\w ]+)\.")
 _ACCEPTING = re.compile(r"Establishment Accept \w+: \S+ => (?:\w+/)?(\S+?)\.? Received")
 
 
+@dataclass(kw_only=True)
+class _Tally:
+    """How often one denial or refusal happened, when, and what of it was logged."""
+
+    count: int = 0
+    first_ns: int = 0
+    last_ns: int = 0
+    logged_count: int = 0
+    logged_t: float = 0.0
+
+    def times(self) -> dict[str, int]:
+        return {"count": self.count, "first_ns": self.first_ns, "last_ns": self.last_ns}
+
+
 @dataclass
-class Denial:
+class Denial(_Tally):
     """An ingress ACL denial: ``identity`` tried ``action`` on ``key`` (``count`` times)."""
 
     identity: str
     zid: str
     action: str
     key: str
-    count: int = 0
-    first_ns: int = 0
-    last_ns: int = 0
-    logged_count: int = 0
-    logged_t: float = 0.0
 
 
 @dataclass
-class Refusal:
+class Refusal(_Tally):
     """A refused connection: why, and from where when zenoh says."""
 
     reason: str
     remote: str
-    count: int = 0
-    first_ns: int = 0
-    last_ns: int = 0
-    logged_count: int = 0
-    logged_t: float = 0.0
 
 
 @dataclass
@@ -174,9 +178,7 @@ class AuditLog:
         if entry is None:
             entry = self.denials[k] = Denial(identity, zid, action, key, first_ns=t_ns)
             self._remember(("d", *k))
-        entry.count += 1
-        entry.last_ns = t_ns
-        self._maybe_log(entry, f"ACL denied {identity}: {action} on {key}")
+        self._count(entry, t_ns, f"ACL denied {identity}: {action} on {key}")
 
     def _refused(self, reason: str, remote: str, t_ns: int) -> None:
         k = (reason, remote)
@@ -184,9 +186,7 @@ class AuditLog:
         if entry is None:
             entry = self.refusals[k] = Refusal(reason, remote, first_ns=t_ns)
             self._remember(("r", *k))
-        entry.count += 1
-        entry.last_ns = t_ns
-        self._maybe_log(entry, f"refused connection from {remote}: {reason}")
+        self._count(entry, t_ns, f"refused connection from {remote}: {reason}")
 
     def _remember(self, k: tuple[str, ...]) -> None:
         self._order.append(k)
@@ -197,8 +197,10 @@ class AuditLog:
             else:
                 self.refusals.pop((old[1], old[2]), None)
 
-    def _maybe_log(self, entry: Denial | Refusal, text: str) -> None:
-        """The first occurrence at once; then at most one line per ``summary_s`` per entry."""
+    def _count(self, entry: _Tally, t_ns: int, text: str) -> None:
+        """Count one more; log the first at once, then at most one line per ``summary_s``."""
+        entry.count += 1
+        entry.last_ns = t_ns
         now = time.monotonic()
         if entry.logged_count == 0 or now - entry.logged_t >= self.summary_s:
             new = entry.count - entry.logged_count
@@ -218,9 +220,7 @@ class AuditLog:
                         "zid": d.zid,
                         "action": d.action,
                         "key": d.key,
-                        "count": d.count,
-                        "first_ns": d.first_ns,
-                        "last_ns": d.last_ns,
+                        **d.times(),
                     }
                     for d in sorted(self.denials.values(), key=lambda d: d.last_ns)
                 ],
@@ -228,9 +228,7 @@ class AuditLog:
                     {
                         "reason": r.reason,
                         "remote": r.remote,
-                        "count": r.count,
-                        "first_ns": r.first_ns,
-                        "last_ns": r.last_ns,
+                        **r.times(),
                     }
                     for r in sorted(self.refusals.values(), key=lambda r: r.last_ns)
                 ],

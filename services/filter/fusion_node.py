@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from portcas import wire
-from portcas.admission import Admission
+from portcas.admission import Admission, decode_markers
 from portcas.box import Box
 from portcas.errors import ConfigError, WireFormatError
 from portcas.fusion import Fused, Fusion
@@ -134,19 +134,7 @@ class FusionNode:
             self._update_details(rx_ns)
 
     def _validate(self, key: str, payload: bytes) -> wire.Markers:
-        msg = wire.decode_on_key(key, payload, wire.Markers, self.box_id)
-        cam = self._cams.get(msg.cam)
-        if cam is None:
-            raise WireFormatError(f"unknown camera {msg.cam!r}")
-        if (msg.width_px, msg.height_px) != (cam.width_px, cam.height_px):
-            raise WireFormatError(
-                f"camera {msg.cam!r} sends {msg.width_px}x{msg.height_px} images; the box file "
-                f"says {cam.width_px}x{cam.height_px}"
-            )
-        names = [d.inst for d in msg.detections]
-        if len(set(names)) != len(names):
-            raise WireFormatError(f"camera {msg.cam!r} reports an instrument twice: {names}")
-        return msg
+        return decode_markers(key, payload, self.box_id, self._cams)[0]
 
     # -- time
     def tick(self) -> None:

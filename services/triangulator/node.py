@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from portcas import wire
-from portcas.admission import Admission, AdmissionConfig
+from portcas.admission import Admission, AdmissionConfig, decode_markers
 from portcas.box import Box, dump_box, load_box
 from portcas.clocksync import ClockSync
 from portcas.errors import ConfigError, WireFormatError
@@ -113,7 +113,7 @@ class TriangulatorNode:
         self.publish = publish
         self.clock_ns = clock_ns
         self.cameras = self.box.cameras
-        self._cam_index = {c.id: i for i, c in enumerate(self.cameras)}
+        self._cams = {c.id: c for c in self.cameras}
         self._insts = set(self.box.instrument_names)
         self.grouper = Grouper(
             self.box.camera_ids, config.window_ns(self.box), int(config.camera_timeout_s * 1e9)
@@ -179,21 +179,7 @@ class TriangulatorNode:
         return ok
 
     def _validate(self, key: str, payload: bytes) -> wire.Markers:
-        msg = wire.decode_on_key(key, payload, wire.Markers, self.box_id)
-        idx = self._cam_index.get(msg.cam)
-        if idx is None:
-            raise WireFormatError(
-                f"unknown camera {msg.cam!r}; the box has {', '.join(self.box.camera_ids)}"
-            )
-        cam = self.cameras[idx]
-        if (msg.width_px, msg.height_px) != (cam.width_px, cam.height_px):
-            raise WireFormatError(
-                f"camera {msg.cam!r} sends {msg.width_px}x{msg.height_px} images; the box file "
-                f"says {cam.width_px}x{cam.height_px} (recalibrate or fix the segmenter's resolution)"
-            )
-        names = [d.inst for d in msg.detections]
-        if len(set(names)) != len(names):
-            raise WireFormatError(f"camera {msg.cam!r} reports an instrument twice: {names}")
+        msg, cam = decode_markers(key, payload, self.box_id, self._cams)
         if msg.detections:
             uv = np.stack([d.uv_px for d in msg.detections])
             inside = cam.in_image(uv)

@@ -12,8 +12,8 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from seclab import BOX, RATE_S, SETTLE_S, Inbox, Net, lab, markers, pose, sessions, sim, wait
 
+from lab.security import BOX, RATE_S, SETTLE_S, Inbox, Net, lab, markers, pose, sessions, sim, wait
 from portcas import wire
 from portcas.errors import ConfigError
 

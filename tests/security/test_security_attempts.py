@@ -1,7 +1,7 @@
 """What an authorised device may still try, and the router's answer (issue: a camera that lies or
 floods; identity all the way down; audit; the instructor's view), under mTLS and user/password.
 
-Each attempt runs against the shipped router template in the loopback security lab (``seclab``).
+Each attempt runs against the shipped router template in the loopback security lab (``lab.security``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from seclab import (
+
+from lab.security import (
     BOX,
     RATE_S,
     SETTLE_S,
@@ -33,7 +34,6 @@ from seclab import (
     tls_without_certificate,
     wait,
 )
-
 from portcas import wire
 from portcas.errors import ConfigError
 from portcas.session import Node, ZenohSettings, alive_tokens, query_stats

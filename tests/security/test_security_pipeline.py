@@ -4,12 +4,9 @@ with a certificate from another CA stops at start-up and says why."""
 from __future__ import annotations
 
 import contextlib
-import socket
 import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +14,7 @@ import numpy as np
 import pytest
 
 from deploy.security import render
+from lab.router import PORTCAS, running_processes, start_router
 from portcas import wire
 from portcas.box import load_box
 from portcas.commands.certs import DeviceSpec, make_certs
@@ -36,24 +34,6 @@ pytestmark = pytest.mark.zenoh
 
 BOX = load_box(None)
 BOX_ID = BOX.id
-CMD = [sys.executable, "-m", "apps.cli"]
-
-
-@contextlib.contextmanager
-def _procs() -> Iterator[list[subprocess.Popen[bytes]]]:
-    procs: list[subprocess.Popen[bytes]] = []
-    try:
-        yield procs
-    finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 def _configs(tmp: Path) -> tuple[str, dict[str, Path]]:
@@ -117,29 +97,26 @@ def _join(files: dict[str, Path], who: str) -> Any:
     )
 
 
-def _wait_port(ep: str) -> None:
-    port = int(ep.rsplit(":", 1)[1])
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
-            return
-        time.sleep(0.05)
-
-
 def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
     """Triangulator and filter as the Pi, three phones, the laptop: poses arrive, status works."""
     ep, files = _configs(tmp_path)
     sec = ["--mode", "client", "--require-router"]
-    with _procs() as procs:
+    with start_router(ep, files["router"]), running_processes() as procs:
         procs.append(
-            subprocess.Popen([*CMD, "-q", "router", "--zenoh-config", str(files["router"])])
-        )
-        _wait_port(ep)
-        procs.append(
-            subprocess.Popen([*CMD, "-q", "triangulator", *sec, "--zenoh-config", str(files["pi"])])
+            subprocess.Popen(
+                [*PORTCAS, "-q", "triangulator", *sec, "--zenoh-config", str(files["pi"])]
+            )
         )
         filt = subprocess.Popen(
-            [*CMD, "filter", *sec, "--zenoh-config", str(files["pi"]), "--fetch-timeout-s", "10"],
+            [
+                *PORTCAS,
+                "filter",
+                *sec,
+                "--zenoh-config",
+                str(files["pi"]),
+                "--fetch-timeout-s",
+                "10",
+            ],
             stderr=subprocess.PIPE,
         )
         procs.append(filt)
@@ -213,14 +190,10 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
 def test_service_with_a_foreign_certificate_stops_and_says_why(tmp_path: Path, mode: str) -> None:
     """A triangulator whose certificate comes from another CA exits 2 at start-up with a reason."""
     ep, files = _configs(tmp_path)
-    with _procs() as procs:
-        procs.append(
-            subprocess.Popen([*CMD, "-q", "router", "--zenoh-config", str(files["router"])])
-        )
-        _wait_port(ep)
+    with start_router(ep, files["router"]):
         rogue = subprocess.run(
             [
-                *CMD,
+                *PORTCAS,
                 "triangulator",
                 "--mode",
                 mode,

@@ -10,7 +10,6 @@ block's first line) is left out to spare the CPU; the laptop identity is exercis
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
@@ -18,11 +17,11 @@ import shlex
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from lab.router import running_processes
 from portcas.session import free_port
 
 pytestmark = pytest.mark.zenoh
@@ -55,23 +54,6 @@ def _env(tmp: Path) -> dict[str, str]:
     return env
 
 
-@contextlib.contextmanager
-def _running(tmp: Path) -> Iterator[list[subprocess.Popen[bytes]]]:
-    procs: list[subprocess.Popen[bytes]] = []
-    try:
-        yield procs
-    finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-
-
 @pytest.mark.parametrize("scheme", ["mtls", "usrpwd"])
 def test_readme_secured_setup_on_loopback(tmp_path: Path, scheme: str) -> None:
     env = _env(tmp_path)
@@ -96,7 +78,7 @@ def test_readme_secured_setup_on_loopback(tmp_path: Path, scheme: str) -> None:
     assert [c.split()[1] for c, _ in start] == ["router", "triangulator", "filter"] + [
         "segmenter"
     ] * 3
-    with _running(tmp_path) as procs:
+    with running_processes(10) as procs:
         logs = []
         for cmd, where in start:
             cmd = cmd.replace("--source 0", "--source virtual --max-fps 10")
