@@ -40,7 +40,7 @@ from typing import Annotated, Any, ClassVar, TypeVar, get_args, get_type_hints
 import msgpack
 import numpy as np
 
-from portcas.errors import WireFormatError
+from portcas.errors import ConfigError, WireFormatError
 
 VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024
@@ -61,6 +61,15 @@ def _check_name(kind: str, name: str) -> str:
     if not isinstance(name, str) or not _NAME_RE.match(name):
         raise WireFormatError(f"{kind} {name!r}: use 1-32 letters, digits, '-' or '_'")
     return name
+
+
+def check_box_id_option(box_id: str | None) -> None:
+    """``--box-id`` as given (None: not given); a ``ConfigError`` if it cannot name a box."""
+    if box_id is not None:
+        try:
+            _check_name("box", box_id)
+        except WireFormatError as exc:
+            raise ConfigError(f"--box-id: {exc}") from None
 
 
 def key_markers(box: str, cam: str = "*") -> str:

@@ -33,20 +33,12 @@ from portcas.errors import ConfigError, WireFormatError
 from portcas.fusion import Fused, Fusion
 from portcas.session import Node
 from services.filter.core import shaft_direction
+from services.filter.node import Track
 
 log = logging.getLogger("portcas.filter")
 
 LOST_REPEAT_S = 1.0
 DETAILS_PERIOD_S = 0.5
-
-
-@dataclass
-class _Out:
-    seq: int = 0
-    last_rx_ns: int = 0
-    last_t_ns: int = 0
-    last_pub_ns: int = 0
-    status: str = "waiting"
 
 
 class FusionNode:
@@ -75,7 +67,7 @@ class FusionNode:
         self.tick_period_s = tick_period_s
         self._cams = {c.id: c for c in box.cameras}
         self._ports = {i.name: np.asarray(i.port_mm, dtype=np.float64) for i in box.instruments}
-        self.out = {name: _Out() for name in self._ports}
+        self.out = {name: Track() for name in self._ports}
         self._lock = threading.Lock()
         self._details_ns = 0
         self._seen_counts: dict[str, dict[str, int]] = {}

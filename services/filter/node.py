@@ -68,16 +68,13 @@ class FilterNodeConfig:
             )
         if not (0 <= self.fetch_timeout_s <= 60):
             raise ConfigError(f"--fetch-timeout-s {self.fetch_timeout_s}; expected 0-60 s")
-        if self.box_id is not None:
-            try:
-                wire.key_pose(self.box_id)
-            except WireFormatError as exc:
-                raise ConfigError(f"--box-id: {exc}") from None
+        wire.check_box_id_option(self.box_id)
 
 
 @dataclass
-class _Track:
-    """Per-instrument bookkeeping of the node (the filter state lives in the bank)."""
+class Track:
+    """Per-instrument publishing bookkeeping of a filter or fusion node (the estimator's state
+    lives in the filter bank or the fusion)."""
 
     seq: int = 0
     last_t_ns: int = 0
@@ -105,7 +102,7 @@ class FilterNode:
         self.clock_ns = clock_ns
         ports = {inst.name: np.asarray(inst.port_mm, dtype=np.float64) for inst in box.instruments}
         self.bank = FilterBank(config.filter, ports)
-        self.tracks = {name: _Track() for name in ports}
+        self.tracks = {name: Track() for name in ports}
         for name in ports:
             self.node.details[name] = "waiting"
         self.node.details["model"] = config.filter.model

@@ -52,10 +52,7 @@ class RecordConfig:
     compress: bool = True
 
     def __post_init__(self) -> None:
-        try:
-            wire.key_config_box(self.box_id)
-        except WireFormatError as exc:
-            raise ConfigError(f"--box-id: {exc}") from None
+        wire.check_box_id_option(self.box_id)
         if self.duration_s is not None and not self.duration_s > 0:
             raise ConfigError(
                 f"--duration {self.duration_s}; expected a positive number of seconds"

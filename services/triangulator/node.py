@@ -76,11 +76,7 @@ class TriangulatorConfig:
             )
         if not (0 < self.camera_timeout_s <= 60):
             raise ConfigError(f"--camera-timeout-s {self.camera_timeout_s}; expected 0-60 s")
-        if self.box_id is not None:
-            try:
-                wire.key_config_box(self.box_id)
-            except WireFormatError as exc:
-                raise ConfigError(f"--box-id: {exc}") from None
+        wire.check_box_id_option(self.box_id)
 
     def window_ns(self, box: Box) -> int:
         if self.window_ms is not None:

@@ -17,18 +17,11 @@ from portcas.session import Node, ZenohSettings
 from services.filter.cli import config_from_args, configure
 from services.filter.core import FilterConfig
 from services.filter.node import FilterNode, FilterNodeConfig
+from tests.fakes import FakeClock
 
 BOX = load_box()
 MS = 1_000_000
 FRAME_NS = 33_333_333
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.now_ns = 5_000 * MS
-
-    def __call__(self) -> int:
-        return self.now_ns
 
 
 def _make(
@@ -36,7 +29,7 @@ def _make(
 ) -> tuple[FilterNode, list[wire.Pose], Node, FakeClock]:
     out: list[wire.Pose] = []
     node = Node("filter", BOX.id, ZenohSettings())  # counts without opening a session
-    clock = FakeClock()
+    clock = FakeClock(5_000 * MS)
     flt = FilterNode(
         BOX,
         config or FilterNodeConfig(box="default"),

@@ -14,8 +14,9 @@ unconstrained mutants (some schema-valid) and only asserts survival.
 from __future__ import annotations
 
 import random
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import pytest
@@ -31,20 +32,24 @@ from fuzz_inputs import (
 
 from portcas import wire
 from portcas.session import Node, ZenohSettings
+from tests.fakes import FakeClock
 
 N_MESSAGES = 100_000
 # one valid unit (a frame triple / one Raw / one pose) per this many messages
 VALID_BLOCK_EVERY = 20
 
+M = TypeVar("M", wire.Raw, wire.Pose)
 
-class FakeClock:
-    def __init__(self, step_ns: int = 100_000) -> None:
-        self.t_ns = 1_000_000_000
-        self.step_ns = step_ns
 
-    def __call__(self) -> int:
-        self.t_ns += self.step_ns
-        return self.t_ns
+def _valid_stream_kept(
+    node: Node, out: Sequence[M], truth: list[np.ndarray], n_total: int, n_hostile: int
+) -> list[M]:
+    """Every message counted, exactly the hostile ones rejected, one output per valid unit."""
+    left = [m for m in out if m.inst == "left"]
+    assert node.counters["received"] == n_total
+    assert node.counters["rejected"] == n_hostile
+    assert len(left) == len(truth) > 3000
+    return left
 
 
 def _tip(k: int) -> np.ndarray:
@@ -108,7 +113,11 @@ def _triangulator() -> tuple[object, Node, list[wire.Raw]]:
     out: list[wire.Raw] = []
     node = Node("triangulator", BOX_ID, ZenohSettings())
     tri = TriangulatorNode(
-        BOX, TriangulatorConfig(), node, lambda inst, raw: out.append(raw), FakeClock()
+        BOX,
+        TriangulatorConfig(),
+        node,
+        lambda inst, raw: out.append(raw),
+        FakeClock(1_000_000_000, 100_000),
     )
     return tri, node, out
 
@@ -167,10 +176,7 @@ def test_triangulator_survives_100k_hostile_markers() -> None:
             tri.on_payload(key, payload)
             n_hostile += 1
             n_total += 1
-    left = [r for r in out if r.inst == "left"]
-    assert node.counters["received"] == n_total
-    assert node.counters["rejected"] == n_hostile
-    assert len(left) == len(truth) > 3000
+    left = _valid_stream_kept(node, out, truth, n_total, n_hostile)
     err = np.linalg.norm(np.stack([r.p_mm for r in left]) - np.stack(truth), axis=1)
     assert err.max() < 1e-3, f"max error {err.max():.2e} mm"
     print(
@@ -193,7 +199,11 @@ def _filter() -> tuple[object, Node, list[wire.Pose]]:
     out: list[wire.Pose] = []
     node = Node("filter", BOX_ID, ZenohSettings())
     f = FilterNode(
-        BOX, FilterNodeConfig(box="default"), node, lambda inst, pose: out.append(pose), FakeClock()
+        BOX,
+        FilterNodeConfig(box="default"),
+        node,
+        lambda inst, pose: out.append(pose),
+        FakeClock(1_000_000_000, 100_000),
     )
     return f, node, out
 
@@ -228,10 +238,7 @@ def test_filter_survives_100k_hostile_raws() -> None:
                 f.on_payload(key, payload)
                 n_hostile += 1
             n_total += 1
-    left = [p for p in out if p.inst == "left"]
-    assert node.counters["received"] == n_total
-    assert node.counters["rejected"] == n_hostile
-    assert len(left) == len(truth) > 3000
+    left = _valid_stream_kept(node, out, truth, n_total, n_hostile)
     assert [p.seq for p in left] == list(range(len(left)))
     err = np.linalg.norm(np.stack([p.p_mm for p in left[100:]]) - np.stack(truth[100:]), axis=1)
     assert np.median(err) < 0.5 and err.max() < 3.0, (
@@ -257,7 +264,7 @@ def test_recorder_survives_100k_hostile_samples(tmp_path: Path) -> None:
     kept: list[tuple[str, bytes]] = []
     n_rejected = 0
     with watchdog(60.0), McapRecorder(tmp_path / "fuzz.mcap", BOX_ID, flush_interval_s=5.0) as rec:
-        rn = RecorderNode(BOX_ID, rec, node, FakeClock())
+        rn = RecorderNode(BOX_ID, rec, node, FakeClock(1_000_000_000, 100_000))
         for _ in range(N_MESSAGES):
             r = rng.random()
             if r < 0.5:

@@ -33,6 +33,7 @@ from portcas.box import load_box
 from portcas.session import Node, ZenohSettings
 from services.recorder.core import McapRecorder, read_recording
 from services.recorder.node import RecordConfig, ReplayConfig, record, replay
+from tests.fakes import FakeClock
 
 BOX = load_box(None)
 BOX_ID = BOX.id
@@ -51,20 +52,6 @@ class Pipeline:
     sim: object
     raws: list[wire.Raw] = field(default_factory=list)
     poses: list[wire.Pose] = field(default_factory=list)
-
-
-class FakeClock:
-    """A steady clock (1 us per call): no group times out; ``idle`` jumps like a quiet start-up."""
-
-    def __init__(self) -> None:
-        self.t_ns = 0
-
-    def __call__(self) -> int:
-        self.t_ns += 1000
-        return self.t_ns
-
-    def idle(self, dt_s: float) -> None:
-        self.t_ns += int(dt_s * 1e9)
 
 
 @contextlib.contextmanager
@@ -90,7 +77,7 @@ def _pipeline(on_raw: object = None, on_pose: object = None) -> Iterator[Pipelin
             FilterNodeConfig(box="default"),
             Node("filter", BOX_ID, ZenohSettings()),
             pose_out,
-            FakeClock(),
+            FakeClock(step_ns=1000),
         )
 
         def raw_out(inst: str, raw: wire.Raw) -> None:
@@ -99,7 +86,8 @@ def _pipeline(on_raw: object = None, on_pose: object = None) -> Iterator[Pipelin
                 on_raw(raw)
             flt.on_payload(wire.key_raw(BOX_ID, inst), wire.encode(raw))
 
-        clock = FakeClock()
+        # 1 us per call: no group times out; idle() jumps like a quiet start-up
+        clock = FakeClock(step_ns=1000)
         pipe.tri = TriangulatorNode(
             BOX, TriangulatorConfig(), Node("triangulator", BOX_ID, ZenohSettings()), raw_out, clock
         )

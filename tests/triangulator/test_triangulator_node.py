@@ -14,23 +14,16 @@ from portcas.errors import ConfigError
 from portcas.session import Node, ZenohSettings
 from services.triangulator.cli import config_from_args, configure
 from services.triangulator.node import TriangulatorConfig, TriangulatorNode
+from tests.fakes import FakeClock
 
 BOX = load_box()
 MS = 1_000_000
 
 
-class FakeClock:
-    def __init__(self) -> None:
-        self.now_ns = 1_000 * MS
-
-    def __call__(self) -> int:
-        return self.now_ns
-
-
 def _make(method: str = "lsq") -> tuple[TriangulatorNode, list[wire.Raw], Node, FakeClock]:
     out: list[wire.Raw] = []
     node = Node("triangulator", BOX.id, ZenohSettings())  # counts without opening a session
-    clock = FakeClock()
+    clock = FakeClock(1_000 * MS)
     tri = TriangulatorNode(
         BOX, TriangulatorConfig(method=method), node, lambda inst, raw: out.append(raw), clock
     )
