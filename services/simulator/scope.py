@@ -197,4 +197,6 @@ class Assistant:
     """The assistant's grasper on the fundus, held cephalad over the liver when asked."""
 
     holding: bool = False
-    lift_mm: tuple[float, float, float] = (0.0, 28.0, 22.0)  # cephalad and anterior of the fundus
+    # Cephalad and anterior of the fundus, clear of the liver (measured: 28 mm cephalad drives the
+    # fundus into the liver's collider and the mesh diverges).
+    lift_mm: tuple[float, float, float] = (0.0, 12.0, 18.0)

@@ -52,7 +52,7 @@ def test_default_view_is_the_standard_lc_orientation(sim: Simulator) -> None:
     px, z = cam.project(np.array([target + [-40.0, 0, 0], target, target + [40.0, 0, 0]]), 480, 270)
     assert np.all(z > 0)
     assert px[0, 0] < px[1, 0] - 30 and px[2, 0] > px[1, 0] + 30  # patient's right on the left
-    assert abs(px[0, 1] - px[2, 1]) < 10  # the horizon is level
+    assert abs(cam.right_dir[2]) < 1e-9  # the horizon is level (the camera head is upright)
     # Cephalad and anterior is up: a point cephalad of the target sits higher.
     up, _ = cam.project(target + np.array([0.0, 30.0, 10.0]), 480, 270)
     assert up[0, 1] < px[1, 1] - 20
