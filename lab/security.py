@@ -100,7 +100,7 @@ def start_router(config: Path, log_path: Path) -> subprocess.Popen[bytes]:
     raise RuntimeError("router did not start listening")
 
 
-def ids(scheme: str) -> dict[str, str]:
+def ids(box: str = BOX) -> dict[str, str]:
     return {
         "PHONE0": PHONES[0],
         "PHONE1": PHONES[1],
@@ -109,7 +109,7 @@ def ids(scheme: str) -> dict[str, str]:
         "LAPTOP": "laptop",
         "WEB": "web",
         "INSTRUCTOR": "instructor",
-        "BOX": BOX,
+        "BOX": box,
         "CAM0": CAMS[0],
         "CAM1": CAMS[1],
         "CAM2": CAMS[2],
@@ -125,8 +125,9 @@ def role(who: str) -> str:
 
 
 @contextlib.contextmanager
-def lab(scheme: str, tmp: Path) -> Iterator[Net]:
-    """A running secured router for ``scheme`` ("mtls" or "usrpwd") and every identity's config."""
+def lab(scheme: str, tmp: Path, box: str = BOX) -> Iterator[Net]:
+    """A running secured router for ``scheme`` ("mtls" or "usrpwd") and every identity's config,
+    the ACL written for ``box`` (its cameras cam0-cam2, as the default box's)."""
     port = free_port()
     identities = [*PHONES, "pi", "laptop", "web", "instructor"]
     if scheme == "mtls":
@@ -143,7 +144,7 @@ def lab(scheme: str, tmp: Path) -> Iterator[Net]:
             CA=str(certs / "ca.pem"),
             CERT=str(certs / "router.pem"),
             KEY=str(certs / "router.key"),
-            **ids(scheme),
+            **ids(box),
         )
         n = Net(scheme, endpoint, tmp)
         for who, cert_dir, name in [
@@ -182,7 +183,7 @@ def lab(scheme: str, tmp: Path) -> Iterator[Net]:
             tmp / "router.json5",
             LISTEN=endpoint,
             DICTIONARY=str(tmp / "users.txt"),
-            **ids(scheme),
+            **ids(box),
         )
         n = Net(scheme, endpoint, tmp)
         creds = {**{w: (w, p) for w, p in passwords.items()}, "rogue-pi": ("pi", "guessed")}

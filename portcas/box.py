@@ -37,7 +37,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import tomli_w
@@ -55,6 +55,8 @@ from portcas.camera import (
 )
 from portcas.capture import CaptureSettings
 from portcas.errors import ConfigError
+
+_T = TypeVar("_T")
 
 __all__ = [
     "SCENARIOS",
@@ -155,18 +157,16 @@ class Box:
     source: str = "<memory>"
 
     def camera(self, camera_id: str) -> Camera:
-        for cam in self.cameras:
-            if cam.id == camera_id:
-                return cam
-        known = ", ".join(c.id for c in self.cameras)
-        raise ConfigError(f"{self.source}: no camera {camera_id!r}; the box has {known}")
+        return self._named("camera", camera_id, {c.id: c for c in self.cameras})
 
     def instrument(self, name: str) -> Instrument:
-        for inst in self.instruments:
-            if inst.name == name:
-                return inst
-        known = ", ".join(i.name for i in self.instruments)
-        raise ConfigError(f"{self.source}: no instrument {name!r}; the box has {known}")
+        return self._named("instrument", name, {i.name: i for i in self.instruments})
+
+    def _named(self, kind: str, name: str, by_name: Mapping[str, _T]) -> _T:
+        if name not in by_name:
+            known = ", ".join(by_name)
+            raise ConfigError(f"{self.source}: no {kind} {name!r}; the box has {known}")
+        return by_name[name]
 
     @property
     def camera_ids(self) -> tuple[str, ...]:

@@ -1,6 +1,12 @@
-"""Stand-ins the node tests share."""
+"""Stand-ins the node tests share: a clock under the test's control, nodes without zenoh."""
 
 from __future__ import annotations
+
+from portcas import wire
+from portcas.box import Box
+from portcas.session import Node, ZenohSettings
+from services.filter.node import FilterNode, FilterNodeConfig
+from services.triangulator.node import TriangulatorConfig, TriangulatorNode
 
 
 class FakeClock:
@@ -17,3 +23,36 @@ class FakeClock:
 
     def idle(self, dt_s: float) -> None:
         self.now_ns += int(dt_s * 1e9)
+
+
+def offline_triangulator(
+    box: Box, config: TriangulatorConfig | None = None, clock: FakeClock | None = None
+) -> tuple[TriangulatorNode, list[wire.Raw], Node]:
+    """A triangulator node without zenoh: what it publishes collects in the list; ``Node``
+    counts without opening a session."""
+    out: list[wire.Raw] = []
+    node = Node("triangulator", box.id, ZenohSettings())
+    tri = TriangulatorNode(
+        box,
+        config or TriangulatorConfig(),
+        node,
+        lambda inst, raw: out.append(raw),
+        clock or FakeClock(),
+    )
+    return tri, out, node
+
+
+def offline_filter(
+    box: Box, config: FilterNodeConfig | None = None, clock: FakeClock | None = None
+) -> tuple[FilterNode, list[wire.Pose], Node]:
+    """A filter node without zenoh (see ``offline_triangulator``), on ``box`` itself."""
+    out: list[wire.Pose] = []
+    node = Node("filter", box.id, ZenohSettings())
+    flt = FilterNode(
+        box,
+        config or FilterNodeConfig(box="default"),
+        node,
+        lambda inst, pose: out.append(pose),
+        clock or FakeClock(),
+    )
+    return flt, out, node

@@ -13,11 +13,11 @@ from hypothesis import strategies as st
 from portcas import wire
 from portcas.box import load_box
 from portcas.errors import ConfigError
-from portcas.session import Node, ZenohSettings
+from portcas.session import Node
 from services.filter.cli import config_from_args, configure
 from services.filter.core import FilterConfig
 from services.filter.node import FilterNode, FilterNodeConfig
-from tests.fakes import FakeClock
+from tests.fakes import FakeClock, offline_filter
 
 BOX = load_box()
 MS = 1_000_000
@@ -27,16 +27,8 @@ FRAME_NS = 33_333_333
 def _make(
     config: FilterNodeConfig | None = None,
 ) -> tuple[FilterNode, list[wire.Pose], Node, FakeClock]:
-    out: list[wire.Pose] = []
-    node = Node("filter", BOX.id, ZenohSettings())  # counts without opening a session
     clock = FakeClock(5_000 * MS)
-    flt = FilterNode(
-        BOX,
-        config or FilterNodeConfig(box="default"),
-        node,
-        lambda inst, pose: out.append(pose),
-        clock,
-    )
+    flt, out, node = offline_filter(BOX, config, clock)
     return flt, out, node, clock
 
 

@@ -32,7 +32,7 @@ from fuzz_inputs import (
 
 from portcas import wire
 from portcas.session import Node, ZenohSettings
-from tests.fakes import FakeClock
+from tests.fakes import FakeClock, offline_filter, offline_triangulator
 
 N_MESSAGES = 100_000
 # one valid unit (a frame triple / one Raw / one pose) per this many messages
@@ -108,17 +108,7 @@ def _markers_payload(
 
 
 def _triangulator() -> tuple[object, Node, list[wire.Raw]]:
-    from services.triangulator.node import TriangulatorConfig, TriangulatorNode
-
-    out: list[wire.Raw] = []
-    node = Node("triangulator", BOX_ID, ZenohSettings())
-    tri = TriangulatorNode(
-        BOX,
-        TriangulatorConfig(),
-        node,
-        lambda inst, raw: out.append(raw),
-        FakeClock(1_000_000_000, 100_000),
-    )
+    tri, out, node = offline_triangulator(BOX, clock=FakeClock(1_000_000_000, 100_000))
     return tri, node, out
 
 
@@ -194,17 +184,7 @@ def _raw_payload(inst: str, t_ns: int, seq: int, p: np.ndarray, box: str = BOX_I
 
 
 def _filter() -> tuple[object, Node, list[wire.Pose]]:
-    from services.filter.node import FilterNode, FilterNodeConfig
-
-    out: list[wire.Pose] = []
-    node = Node("filter", BOX_ID, ZenohSettings())
-    f = FilterNode(
-        BOX,
-        FilterNodeConfig(box="default"),
-        node,
-        lambda inst, pose: out.append(pose),
-        FakeClock(1_000_000_000, 100_000),
-    )
+    f, out, node = offline_filter(BOX, clock=FakeClock(1_000_000_000, 100_000))
     return f, node, out
 
 

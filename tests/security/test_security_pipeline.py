@@ -13,18 +13,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deploy.security import render
-from lab.router import PORTCAS, running_processes, start_router
+from lab.router import PORTCAS, running_processes
+from lab.security import lab
 from portcas import wire
 from portcas.box import load_box
-from portcas.commands.certs import DeviceSpec, make_certs
 from portcas.errors import WireFormatError
 from portcas.session import (
     ZenohSettings,
     alive_tokens,
     fetch_box,
-    free_port,
-    open_session,
     query_stats,
 )
 from services.recorder.core import read_recording
@@ -36,72 +33,11 @@ BOX = load_box(None)
 BOX_ID = BOX.id
 
 
-def _configs(tmp: Path) -> tuple[str, dict[str, Path]]:
-    port = free_port()
-    ep = f"tls/127.0.0.1:{port}"
-    certs, rogue = tmp / "certs", tmp / "rogue"
-    phones = [f"phone-{c}" for c in BOX.camera_ids]
-    make_certs(
-        certs,
-        "Lab CA",
-        [
-            DeviceSpec("router", "router"),
-            DeviceSpec("pi", "pi"),
-            DeviceSpec("laptop", "laptop"),
-            *(DeviceSpec(p, "phone") for p in phones),
-        ],
-        2,
-    )
-    make_certs(rogue, "Rogue CA", [DeviceSpec("pi", "pi")], 2)
-    cams = dict(zip(("CAM0", "CAM1", "CAM2"), BOX.camera_ids, strict=True))
-    render(
-        "router-mtls-acl.json5",
-        tmp / "router.json5",
-        LISTEN=ep,
-        CA=str(certs / "ca.pem"),
-        CERT=str(certs / "router.pem"),
-        KEY=str(certs / "router.key"),
-        BOX=BOX_ID,
-        **cams,
-        PHONE0=phones[0],
-        PHONE1=phones[1],
-        PHONE2=phones[2],
-        PI="pi",
-        LAPTOP="laptop",
-        WEB="web",
-        INSTRUCTOR="instructor",
-    )
-    files = {"router": tmp / "router.json5"}
-    for who, d, name in [
-        ("pi", certs, "pi"),
-        ("laptop", certs, "laptop"),
-        ("rogue", rogue, "pi"),
-        *((p, certs, p) for p in phones),
-    ]:
-        role = "phone" if who.startswith("phone") else ("pi" if who == "rogue" else who)
-        files[who] = tmp / f"{who}.json5"
-        render(
-            f"peer-mtls-{role}.json5",
-            files[who],
-            CONNECT=ep,
-            CA=str(certs / "ca.pem"),
-            CERT=str(d / f"{name}.pem"),
-            KEY=str(d / f"{name}.key"),
-        )
-    return ep, files
-
-
-def _join(files: dict[str, Path], who: str) -> Any:
-    return open_session(
-        ZenohSettings(mode="client", connect=(), config_file=files[who], require_router=True)
-    )
-
-
 def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
     """Triangulator and filter as the Pi, three phones, the laptop: poses arrive, status works."""
-    ep, files = _configs(tmp_path)
     sec = ["--mode", "client", "--require-router"]
-    with start_router(ep, files["router"]), running_processes() as procs:
+    with lab("mtls", tmp_path, BOX_ID) as net, running_processes() as procs:
+        files = net.node_configs
         procs.append(
             subprocess.Popen(
                 [*PORTCAS, "-q", "triangulator", *sec, "--zenoh-config", str(files["pi"])]
@@ -120,8 +56,8 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
             stderr=subprocess.PIPE,
         )
         procs.append(filt)
-        laptop = _join(files, "laptop")
-        phones = {c: _join(files, f"phone-{c}") for c in BOX.camera_ids}
+        laptop = net.join("laptop")
+        phones = {c: net.join(f"phone-{c}") for c in BOX.camera_ids}
         try:
             poses: list[wire.Pose] = []
 
@@ -189,8 +125,7 @@ def test_services_track_under_mtls_and_acl(tmp_path: Path) -> None:
 @pytest.mark.parametrize("mode", ["client", "peer"])
 def test_service_with_a_foreign_certificate_stops_and_says_why(tmp_path: Path, mode: str) -> None:
     """A triangulator whose certificate comes from another CA exits 2 at start-up with a reason."""
-    ep, files = _configs(tmp_path)
-    with start_router(ep, files["router"]):
+    with lab("mtls", tmp_path, BOX_ID) as net:
         rogue = subprocess.run(
             [
                 *PORTCAS,
@@ -199,7 +134,7 @@ def test_service_with_a_foreign_certificate_stops_and_says_why(tmp_path: Path, m
                 mode,
                 "--require-router",
                 "--zenoh-config",
-                str(files["rogue"]),
+                str(net.node_configs["rogue-pi"]),
             ],
             capture_output=True,
             text=True,

@@ -11,22 +11,18 @@ import pytest
 from portcas import wire
 from portcas.box import load_box, loads_box
 from portcas.errors import ConfigError
-from portcas.session import Node, ZenohSettings
+from portcas.session import Node
 from services.triangulator.cli import config_from_args, configure
 from services.triangulator.node import TriangulatorConfig, TriangulatorNode
-from tests.fakes import FakeClock
+from tests.fakes import FakeClock, offline_triangulator
 
 BOX = load_box()
 MS = 1_000_000
 
 
 def _make(method: str = "lsq") -> tuple[TriangulatorNode, list[wire.Raw], Node, FakeClock]:
-    out: list[wire.Raw] = []
-    node = Node("triangulator", BOX.id, ZenohSettings())  # counts without opening a session
     clock = FakeClock(1_000 * MS)
-    tri = TriangulatorNode(
-        BOX, TriangulatorConfig(method=method), node, lambda inst, raw: out.append(raw), clock
-    )
+    tri, out, node = offline_triangulator(BOX, TriangulatorConfig(method=method), clock)
     return tri, out, node, clock
 
 
