@@ -10,8 +10,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from portcas.session import add_zenoh_arguments
+
+if TYPE_CHECKING:
+    from services.recorder.node import ReplayConfig
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -46,18 +50,23 @@ def configure(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p, box_id=False)
 
 
-def run(args: argparse.Namespace) -> int:
-    from portcas.session import settings_from_args
-    from services.recorder.node import ReplayConfig, replay
+def config_from_args(args: argparse.Namespace) -> ReplayConfig:
+    from services.recorder.node import ReplayConfig
 
-    config = ReplayConfig(
+    return ReplayConfig(
         path=args.file,
         speed=args.speed,
         topics=tuple(args.topics),
         as_box=args.as_box,
         serve_config=args.serve_config,
     )
-    summary = replay(config, settings_from_args(args))
+
+
+def run(args: argparse.Namespace) -> int:
+    from portcas.session import settings_from_args
+    from services.recorder.node import replay
+
+    summary = replay(config_from_args(args), settings_from_args(args))
     if args.json:
         json.dump(summary, sys.stdout)
         print()

@@ -61,17 +61,11 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TriangulatorConfig:
+    from portcas.session import config_from_namespace
     from services.triangulator.node import TriangulatorConfig
 
-    return TriangulatorConfig(
-        box_path=args.box,
-        box_id=args.box_id,
-        method=args.method,
-        window_ms=args.window_ms,
-        outlier_px=args.outlier_px,
-        sigma_px=args.sigma_px,
-        camera_timeout_s=args.camera_timeout_s,
-        check_stamps=not args.no_stamp_checks,
+    return config_from_namespace(
+        TriangulatorConfig, args, box_path=args.box, check_stamps=not args.no_stamp_checks
     )
 
 

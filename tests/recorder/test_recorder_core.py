@@ -231,15 +231,11 @@ def test_record_and_replay_flags_reach_their_configs(tmp_path: Path) -> None:
             "--serve-config",
         ]
     )
+    from services.recorder import replay_cli
     from services.recorder.node import ReplayConfig
 
-    rc = ReplayConfig(
-        path=args.file,
-        speed=args.speed,
-        topics=tuple(args.topics),
-        as_box=args.as_box,
-        serve_config=args.serve_config,
-    )
+    rc = replay_cli.config_from_args(args)
+    assert rc.path == path
     assert (rc.speed, rc.topics, rc.as_box, rc.serve_config) == (
         2.5,
         ("portcas/*/track/**",),
