@@ -1,6 +1,11 @@
-"""Stand-ins the node tests share: a clock under the test's control, nodes without zenoh."""
+"""What the node tests share: a clock under the test's control, nodes without zenoh, a node
+served in a thread."""
 
 from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Callable, Iterator
 
 from portcas import wire
 from portcas.box import Box
@@ -56,3 +61,19 @@ def offline_filter(
         clock or FakeClock(),
     )
     return flt, out, node
+
+
+@contextlib.contextmanager
+def serving(
+    run: Callable[..., object], *args: object, join_s: float = 5.0
+) -> Iterator[threading.Thread]:
+    """``run(*args, stop)`` in a thread for the block; then ``stop`` is set and the thread
+    joined for up to ``join_s`` (assert ``not worker.is_alive()`` to check it ended)."""
+    stop = threading.Event()
+    worker = threading.Thread(target=run, args=(*args, stop), daemon=True)
+    worker.start()
+    try:
+        yield worker
+    finally:
+        stop.set()
+        worker.join(join_s)

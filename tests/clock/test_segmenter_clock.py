@@ -4,7 +4,6 @@ publishes its frames' stamps in the router's clock (``--no-clock-sync``: as they
 from __future__ import annotations
 
 import dataclasses
-import threading
 import time
 
 import pytest
@@ -14,6 +13,7 @@ from portcas.box import Box, load_box
 from portcas.clocksync import serve_clock
 from portcas.session import ZenohSettings, open_session
 from services.segmenter.node import SegmenterNode, SegmenterSettings
+from tests.fakes import serving
 
 OFFSET_MS = 5000.0
 
@@ -46,15 +46,10 @@ def _stamps_minus_publish_s(router: str, clock_sync: bool) -> list[float]:
             zenoh=zs,
             clock_sync=clock_sync,
         )
-        node = SegmenterNode(settings, box=box)
-        stop = threading.Event()
-        worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
-        worker.start()
-        deadline = time.monotonic() + 30.0
-        while len(got) < 12 and time.monotonic() < deadline:
-            time.sleep(0.1)
-        stop.set()
-        worker.join(timeout=10)
+        with serving(SegmenterNode(settings, box=box).run, join_s=10):
+            deadline = time.monotonic() + 30.0
+            while len(got) < 12 and time.monotonic() < deadline:
+                time.sleep(0.1)
         sub.undeclare()
         clock_q.undeclare()
     finally:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import subprocess
-import threading
 import time
 
 import numpy as np
@@ -16,6 +15,7 @@ from portcas import wire
 from portcas.box import dump_box, load_box
 from portcas.session import ZenohSettings, alive_tokens, session_scope
 from services.filter.node import FilterNodeConfig, resolve_box, run
+from tests.fakes import serving
 
 pytestmark = pytest.mark.zenoh
 
@@ -25,46 +25,38 @@ BOX = load_box()
 def test_raw_in_pose_out_through_a_router(router: str) -> None:
     """Publish Raw for 'left' through the router; Poses come back tracking the point."""
     settings = ZenohSettings(connect=(router,))
-    stop = threading.Event()
-    worker = threading.Thread(
-        target=run,
-        args=(FilterNodeConfig(box="default", fusion=False), settings, stop),
-        daemon=True,
-    )
-    worker.start()
     received: list[wire.Pose] = []
     p_true = np.array([-12.0, 4.0, 33.0])
-    try:
-        with session_scope(settings) as session:
-            sub = session.declare_subscriber(
-                wire.key_pose(BOX.id),
-                lambda s: received.append(wire.decode(s.payload.to_bytes(), wire.Pose)),
+    with (
+        serving(run, FilterNodeConfig(box="default", fusion=False), settings) as worker,
+        session_scope(settings) as session,
+    ):
+        sub = session.declare_subscriber(
+            wire.key_pose(BOX.id),
+            lambda s: received.append(wire.decode(s.payload.to_bytes(), wire.Pose)),
+        )
+        pub = session.declare_publisher(wire.key_raw(BOX.id, "left"))
+        time.sleep(0.3)
+        deadline = time.monotonic() + 10.0
+        seq = 0
+        while len(received) < 3 and time.monotonic() < deadline:
+            t_ns = time.time_ns()
+            raw = wire.Raw(
+                BOX.id,
+                "left",
+                t_ns,
+                seq,
+                p_true,
+                np.eye(3) * 0.09,
+                0.1,
+                ("cam0", "cam1"),
+                t_obs_pub_ns=t_ns + 1000,
             )
-            pub = session.declare_publisher(wire.key_raw(BOX.id, "left"))
-            time.sleep(0.3)
-            deadline = time.monotonic() + 10.0
-            seq = 0
-            while len(received) < 3 and time.monotonic() < deadline:
-                t_ns = time.time_ns()
-                raw = wire.Raw(
-                    BOX.id,
-                    "left",
-                    t_ns,
-                    seq,
-                    p_true,
-                    np.eye(3) * 0.09,
-                    0.1,
-                    ("cam0", "cam1"),
-                    t_obs_pub_ns=t_ns + 1000,
-                )
-                pub.put(wire.encode(raw))
-                seq += 1
-                time.sleep(0.033)
-            pub.undeclare()
-            sub.undeclare()
-    finally:
-        stop.set()
-        worker.join(5.0)
+            pub.put(wire.encode(raw))
+            seq += 1
+            time.sleep(0.033)
+        pub.undeclare()
+        sub.undeclare()
     assert not worker.is_alive()
     assert len(received) >= 3, "no Pose arrived"
     tracking = [p for p in received if p.status == "tracking"]

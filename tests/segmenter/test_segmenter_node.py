@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +20,7 @@ from portcas import wire
 from portcas.box import dump_box, load_box
 from portcas.session import ZenohSettings, free_port, open_session
 from services.segmenter.node import SegmenterNode, SegmenterSettings
+from tests.fakes import serving
 
 PORTCAS = [sys.executable, "-m", "apps.cli"]
 
@@ -67,15 +67,11 @@ def test_segmenter_node_publishes_markers_at_the_projected_truth(tmp_path: Path)
                 camera_id="cam0", source="virtual", trajectory=spec, epoch_ns=epoch_ns, zenoh=zs
             )
             node = SegmenterNode(settings)
-            stop = threading.Event()
-            worker = threading.Thread(target=node.run, args=(stop,), daemon=True)
-            worker.start()
-            # Until enough frames arrived (a loaded machine renders phones slowly), at most 20 s.
-            deadline = time.monotonic() + 20.0
-            while len(payloads) < 8 and time.monotonic() < deadline:
-                time.sleep(0.2)
-            stop.set()
-            worker.join(timeout=5)
+            with serving(node.run) as worker:
+                # Until enough frames arrived (a loaded machine renders phones slowly), at most 20 s.
+                deadline = time.monotonic() + 20.0
+                while len(payloads) < 8 and time.monotonic() < deadline:
+                    time.sleep(0.2)
             assert not worker.is_alive()
             sub.undeclare()
             queryable.undeclare()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import subprocess
-import threading
 import time
 
 import numpy as np
@@ -14,6 +13,7 @@ from portcas import wire
 from portcas.box import load_box, loads_box
 from portcas.session import ZenohSettings, session_scope
 from services.triangulator.node import TriangulatorConfig, run
+from tests.fakes import serving
 
 pytestmark = pytest.mark.zenoh
 
@@ -23,56 +23,50 @@ BOX = load_box()
 def test_markers_from_three_cameras_come_back_as_raw_and_box_is_served(router: str) -> None:
     """Publish one frame per camera; receive a Raw within 0.01 mm of truth; get config/box."""
     settings = ZenohSettings(connect=(router,))
-    stop = threading.Event()
-    worker = threading.Thread(target=run, args=(TriangulatorConfig(), settings, stop), daemon=True)
-    worker.start()
     received: list[wire.Raw] = []
-    try:
-        with session_scope(settings) as session:
-            sub = session.declare_subscriber(
-                wire.key_raw(BOX.id),
-                lambda s: received.append(wire.decode(s.payload.to_bytes(), wire.Raw)),
-            )
-            pubs = {
-                c: session.declare_publisher(wire.key_markers(BOX.id, c)) for c in BOX.camera_ids
-            }
-            p_true = np.array([12.0, -8.0, 35.0])
-            box = None
-            deadline = time.monotonic() + 10.0
-            while box is None and time.monotonic() < deadline:
-                for reply in session.get(wire.key_config_box(BOX.id), timeout=1.0):
-                    if reply.ok is not None:
-                        cfg = wire.decode(reply.ok.payload.to_bytes(), wire.BoxConfig)
-                        box = loads_box(cfg.toml)
-                if box is None:
-                    time.sleep(0.1)
-            assert box is not None, "no reply on config/box"
-            assert box.camera_ids == BOX.camera_ids
-            time.sleep(0.3)
-            seq = 0
-            while not received and time.monotonic() < deadline:
-                t_ns = time.time_ns()
-                for cam in BOX.cameras:
-                    uv = cam.project_box(p_true[None, :])[0]
-                    msg = wire.Markers(
-                        BOX.id,
-                        cam.id,
-                        t_ns,
-                        seq,
-                        cam.width_px,
-                        cam.height_px,
-                        (wire.MarkerDetection("left", uv, 40.0),),
-                        time.time_ns(),
-                    )
-                    pubs[cam.id].put(wire.encode(msg))
-                seq += 1
+    with (
+        serving(run, TriangulatorConfig(), settings) as worker,
+        session_scope(settings) as session,
+    ):
+        sub = session.declare_subscriber(
+            wire.key_raw(BOX.id),
+            lambda s: received.append(wire.decode(s.payload.to_bytes(), wire.Raw)),
+        )
+        pubs = {c: session.declare_publisher(wire.key_markers(BOX.id, c)) for c in BOX.camera_ids}
+        p_true = np.array([12.0, -8.0, 35.0])
+        box = None
+        deadline = time.monotonic() + 10.0
+        while box is None and time.monotonic() < deadline:
+            for reply in session.get(wire.key_config_box(BOX.id), timeout=1.0):
+                if reply.ok is not None:
+                    cfg = wire.decode(reply.ok.payload.to_bytes(), wire.BoxConfig)
+                    box = loads_box(cfg.toml)
+            if box is None:
                 time.sleep(0.1)
-            for p in pubs.values():
-                p.undeclare()
-            sub.undeclare()
-    finally:
-        stop.set()
-        worker.join(5.0)
+        assert box is not None, "no reply on config/box"
+        assert box.camera_ids == BOX.camera_ids
+        time.sleep(0.3)
+        seq = 0
+        while not received and time.monotonic() < deadline:
+            t_ns = time.time_ns()
+            for cam in BOX.cameras:
+                uv = cam.project_box(p_true[None, :])[0]
+                msg = wire.Markers(
+                    BOX.id,
+                    cam.id,
+                    t_ns,
+                    seq,
+                    cam.width_px,
+                    cam.height_px,
+                    (wire.MarkerDetection("left", uv, 40.0),),
+                    time.time_ns(),
+                )
+                pubs[cam.id].put(wire.encode(msg))
+            seq += 1
+            time.sleep(0.1)
+        for p in pubs.values():
+            p.undeclare()
+        sub.undeclare()
     assert not worker.is_alive()
     assert received, "no Raw arrived"
     raw = received[0]
