@@ -219,8 +219,16 @@ def _render_fps(box: Any, frames: int) -> dict[str, float]:
         for _ in range(max(3, frames // 10)):
             sim.render_frame(960, 540, segmentation=True)
         seg_ms = 1e3 * (time.perf_counter() - t0) / max(3, frames // 10)
+        # For comparison (not the headline): pybullet draws at 2/3 size, the image is upscaled.
+        sim.renderer.gl_scale = 2.0 / 3.0
+        t0 = time.perf_counter()
+        for _ in range(max(5, frames // 5)):
+            sim.render(960, 540)
+        scaled_ms = 1e3 * (time.perf_counter() - t0) / max(5, frames // 5)
+        sim.renderer.gl_scale = 1.0
         ms = 1e3 * np.asarray(times)
         return {
+            "render_fps_gl_640x360_upscaled": round(1e3 / scaled_ms, 1),
             "render_fps": round(1e3 / float(np.mean(ms)), 1),
             "render_ms_mean": round(float(np.mean(ms)), 1),
             "render_ms_p95": round(float(np.percentile(ms, 95)), 1),

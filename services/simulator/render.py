@@ -387,9 +387,16 @@ class Renderer:
     """Renders the laparoscope view of one ``Physics`` (see the module docstring)."""
 
     def __init__(
-        self, physics: Any, shading_scale: int = 2, effects: Effects | None = None
+        self,
+        physics: Any,
+        shading_scale: int = 2,
+        effects: Effects | None = None,
+        gl_scale: float = 1.0,
     ) -> None:
         self.physics = physics
+        # < 1: pybullet draws at gl_scale x the output size and the image is upscaled (faster on
+        # llvmpipe, softer); the visual CVS always renders at full size.
+        self.gl_scale = float(np.clip(gl_scale, 0.25, 1.0))
         self.effects = effects if effects is not None else Effects()
         self.hardware = bool(getattr(physics, "egl", False) or getattr(physics, "gui", False))
         self.shading_scale = max(1, int(shading_scale))
@@ -518,7 +525,13 @@ class Renderer:
             self._apply_textures(body_classes(self.physics))
             self._n_bodies = self.physics.c.getNumBodies()
         t0 = time.perf_counter()
-        rgb_pb, d, seg = self._buffers(scope, w, h, segmentation)
+        if self.gl_scale < 1.0 and not segmentation:
+            gw, gh = max(16, round(w * self.gl_scale)), max(9, round(h * self.gl_scale))
+            rgb_pb, d, seg = self._buffers(scope, gw, gh, False)
+            rgb_pb = cv2.resize(rgb_pb, (w, h), interpolation=cv2.INTER_LINEAR)
+            d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
+        else:
+            rgb_pb, d, seg = self._buffers(scope, w, h, segmentation)
         self.last_gl_s = time.perf_counter() - t0
         bg = d >= 0.99999
         # Light and speculars on a coarser grid (they vary smoothly), then upsampled.
