@@ -139,18 +139,16 @@ def _rendered(seeds: list[int]) -> dict[str, Any]:
 
 
 def _intrinsics(n_views: int) -> dict[str, Any]:
-    from portcas.camera import PinholeModel, load_ocamcalib, save_ocamcalib
+    from portcas.camera import load_ocamcalib, save_ocamcalib
     from services.calibration.intrinsics import (
-        BoardSpec,
         calibrate_intrinsics,
         detect_corners,
         fit_scaramuzza,
         ocam_round_trip_px,
     )
-    from services.calibration.synthetic import synthetic_views
+    from services.calibration.synthetic import BOARD_9X6, PHONE_TRUTH, synthetic_views
 
-    truth = PinholeModel(1280, 720, 914.0, 912.5, 648.3, 353.2, (-0.06, 0.03, 0.0004, -0.0003, 0.0))
-    board = BoardSpec(9, 6, 20.0)
+    truth, board = PHONE_TRUTH, BOARD_9X6
     t0 = time.perf_counter()
     views = synthetic_views(truth, board, n_views, seed=21)
     t1 = time.perf_counter()

@@ -167,20 +167,9 @@ def _refine(
     steps_ns: Sequence[float],
     cap_mm: float,
     window_ns: tuple[int, int] | None = None,
-) -> float:
-    """Finer scans around ``best`` (21 points per step size), then a parabola through the best."""
-    return _refine_curv(ref, other, best, steps_ns, cap_mm, window_ns)[0]
-
-
-def _refine_curv(
-    ref: Mapping[str, _Rays],
-    other: Mapping[str, _Rays],
-    best: float,
-    steps_ns: Sequence[float],
-    cap_mm: float,
-    window_ns: tuple[int, int] | None = None,
 ) -> tuple[float, float]:
-    """``_refine`` and the cost's curvature there (mm / ms^2; how sharply the offset is known)."""
+    """Finer scans around ``best`` (21 points per step size), then a parabola through the best;
+    also the cost's curvature there (mm / ms^2; how sharply the offset is known)."""
     curv = 0.0
     for step in steps_ns:
         local = best + np.arange(-10, 11) * step
@@ -225,7 +214,7 @@ def _drift(
         cost, n = _cost(ref, other, best, cap_mm, win)
         if n < 20 or not math.isfinite(cost):
             continue
-        local, curv = _refine_curv(ref, other, best, (0.5e6, 0.2e6), cap_mm, win)
+        local, curv = _refine(ref, other, best, (0.5e6, 0.2e6), cap_mm, win)
         if curv <= 0:
             continue
         centres.append(0.5 * (win[0] + win[1]) - t_mid)
@@ -311,7 +300,7 @@ def align_offsets(
         best = float(grid[int(np.nanargmin(np.where(finite, costs, np.nan)))])
         contrast = float(np.nanmax(costs[finite]) - np.nanmin(costs[finite]))
         # Finer scans around the best offset, down to 0.1 ms, then a parabola.
-        best = _refine(ref, other, best, (step / 8, step / 40), cap_mm)
+        best = _refine(ref, other, best, (step / 8, step / 40), cap_mm)[0]
         if drift_window_s > 0:
             ppm, t_mid, n_win, at_mid = _drift(ref, other, best, cap_mm, drift_window_s)
             if n_win >= 4 and abs(ppm) >= min_drift_ppm:

@@ -22,6 +22,12 @@ from services.calibration.geometry import project_points
 from services.calibration.intrinsics import BoardSpec
 
 TEXTURE_BLUR_MM = 0.3
+# A 720p phone camera with mild barrel distortion and an off-centre principal point, and a
+# 9x6 board of 20 mm squares: the truth the intrinsics tests and benchmark recover.
+PHONE_TRUTH = PinholeModel(
+    1280, 720, 914.0, 912.5, 648.3, 353.2, (-0.06, 0.03, 0.0004, -0.0003, 0.0)
+)
+BOARD_9X6 = BoardSpec(9, 6, 20.0)
 
 __all__ = ["BoardPose", "observe_points", "random_board_poses", "render_view", "synthetic_views"]
 

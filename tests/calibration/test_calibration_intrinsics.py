@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from portcas.camera import PinholeModel, load_ocamcalib, save_ocamcalib
+from portcas.camera import load_ocamcalib, save_ocamcalib
 from portcas.errors import CalibrationError
 from services.calibration.intrinsics import (
     BoardSpec,
@@ -15,10 +15,16 @@ from services.calibration.intrinsics import (
     fit_scaramuzza,
     ocam_round_trip_px,
 )
-from services.calibration.synthetic import random_board_poses, render_view, synthetic_views
+from services.calibration.synthetic import (
+    BOARD_9X6,
+    PHONE_TRUTH,
+    random_board_poses,
+    render_view,
+    synthetic_views,
+)
 
-TRUTH = PinholeModel(1280, 720, 914.0, 912.5, 648.3, 353.2, (-0.06, 0.03, 0.0004, -0.0003, 0.0))
-BOARD = BoardSpec(9, 6, 20.0)
+TRUTH = PHONE_TRUTH
+BOARD = BOARD_9X6
 
 
 @pytest.fixture(scope="module")

@@ -19,21 +19,15 @@ PORTCAS = Path(sys.executable).parent / "portcas"
 ALL_SERVICES = ("router", "triangulator", "filter", "simulator", "virtualbox")
 
 
+def install_argv(prefix: Path, *args: str) -> list[str]:
+    """``portcas deploy install`` into ``prefix`` with ``args``."""
+    return ["deploy", "install", "--prefix", str(prefix), *args]
+
+
 def install(tmp_path: Path, *args: str) -> dict[str, object]:
     """Run the real CLI into ``tmp_path`` and return its JSON report."""
     out = subprocess.run(
-        [
-            str(PORTCAS),
-            "-q",
-            "deploy",
-            "install",
-            "--prefix",
-            str(tmp_path),
-            "--exec",
-            str(PORTCAS),
-            "--json",
-            *args,
-        ],
+        [str(PORTCAS), "-q", *install_argv(tmp_path, "--exec", str(PORTCAS), "--json", *args)],
         capture_output=True,
         text=True,
         check=False,
@@ -217,20 +211,9 @@ def test_camera_and_source_counts_must_match(
 ) -> None:
     """Two --camera with one --source is an error, not a silent pairing."""
     rc = portcas_main(
-        [
-            "deploy",
-            "install",
-            "--role",
-            "pi",
-            "--prefix",
-            str(tmp_path),
-            "--camera",
-            "cam0",
-            "--camera",
-            "cam1",
-            "--source",
-            "0",
-        ]
+        install_argv(
+            tmp_path, "--role", "pi", "--camera", "cam0", "--camera", "cam1", "--source", "0"
+        )
     )
     assert rc == 2
     assert "one --source per --camera" in capsys.readouterr().err
@@ -309,14 +292,7 @@ def test_systemd_analyze_verify_catches_a_missing_executable(tmp_path: Path) -> 
         [
             str(PORTCAS),
             "-q",
-            "deploy",
-            "install",
-            "--role",
-            "pi",
-            "--prefix",
-            str(tmp_path),
-            "--exec",
-            "/nonexistent/portcas",
+            *install_argv(tmp_path, "--role", "pi", "--exec", "/nonexistent/portcas"),
         ],
         check=True,
         capture_output=True,
