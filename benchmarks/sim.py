@@ -1,13 +1,20 @@
 """``portcas bench sim``: simulator speed and scripted-run outcomes (JSON).
 
-* ``real_time_factor``: simulated / wall time for the full scene (FEM gallbladder, every strand,
-  tube and attachment) at 240 Hz physics sub-steps, with both tools in contact: the left grasper
-  holding and pulling the fundus (anchored nodes), the right hook energised along the cystic-plate
-  line (dividing attachments as it goes). One process, one core (pybullet is single-threaded).
-* ``real_time_factor_tool_colliders`` and ``tool_colliders_max_node_jump_mm``: both tips with
-  kinematic colliders (``Materials(tool_collision=True)``) resting on the gallbladder, for
-  comparison -- pybullet's rigid-deformable contact is slow and jumpy, which is why tools act
-  through anchors and the task layer by default.
+* ``real_time_factor``: simulated / wall time over the whole expert run on the default variant,
+  full scene, our contact on (tool tips and shafts push the gallbladder after every 240 Hz step),
+  one process, one core (pybullet is single-threaded); ``real_time_factor_min_1s`` is the worst
+  one-second window over every variant's expert run.
+* ``real_time_factor_contact_stress``: both tools in contact all the time (grasper pulling, hook
+  energised along the cystic plate).
+* ``max_penetration_mm``: the deepest any gallbladder surface point was inside a tool shape after a
+  physics step, over every variant's expert run (the liver is rigid and stops the tools:
+  ``liver_asked_penetration_mm`` is how far a script asked a tool into it).
+* ``real_time_factor_tool_colliders`` and ``tool_colliders_max_node_jump_mm``: pybullet's own
+  deformable contact instead (kinematic tip colliders, our contact off) resting on the
+  gallbladder, for comparison.
+* ``variants`` (name, label, difficulty, teaching point), ``expert_by_variant`` (each run's
+  completion, errors, score, speed), ``fault_scripts`` (name -> the errors it raised and whether
+  they are exactly the one intended).
 * ``sim_state_hz``: ``sim/state`` messages per second received over zenoh from a
   ``portcas simulator`` process (loopback router).
 * ``pose_to_render_frames``: frames between a pose arriving at the node and the tool body being at
@@ -83,7 +90,7 @@ def _rtf_colliders(box: Any, frames: int) -> tuple[float, float]:
     from services.simulator.scripts import patient_to_box
     from services.simulator.sim import SimConfig, Simulator
 
-    sim = Simulator(box, SimConfig(seed=1, materials=Materials(tool_collision=True)))
+    sim = Simulator(box, SimConfig(seed=1, contact=False, materials=Materials(tool_collision=True)))
     try:
         shape = sim.anatomy.gallbladder.shape
         r_tip = sim.config.materials.tool_tip_radius_mm
@@ -362,36 +369,169 @@ def _cvs_agreement(box: Any, out_dir: Path | None) -> dict[str, Any]:
     return out
 
 
-def _outcomes(box: Any) -> dict[str, Any]:
-    from services.simulator.scripts import build_script, run_script
+def _expert_run(box: Any, scenario: str, seed: int = 1) -> dict[str, Any]:
+    """The expert procedure on one variant, timed frame by frame (contact on, full scene)."""
+    from services.simulator.scripts import ScriptPlayer, build_script
+    from services.simulator.sim import SimConfig, Simulator
+
+    sim = Simulator(box, SimConfig(scenario=scenario, seed=seed))
+    try:
+        script = build_script("expert", sim.anatomy, box)
+        player = ScriptPlayer(script)
+        frame_s = sim.config.steps_per_frame * sim.config.dt_s
+        walls = []
+        t_start = time.perf_counter()
+        while sim.t_s < script.duration_s + 0.5:
+            t0 = time.perf_counter()
+            player.apply(sim, sim.t_s + frame_s)
+            sim.frame()
+            walls.append(time.perf_counter() - t0)
+        total = time.perf_counter() - t_start
+        w = np.asarray(walls)
+        per_s = max(1, round(1.0 / frame_s))
+        windows = np.convolve(w, np.ones(per_s), mode="valid") if len(w) >= per_s else w
+        task = sim.task
+        return {
+            "complete": task.complete,
+            "errors": [e.name for e in task.errors],
+            "score": task.score,
+            "criteria_met": sum(task.criteria.values()),
+            "sim_s": round(sim.t_s, 2),
+            "real_time_factor": round(sim.t_s / total, 2),
+            "real_time_factor_min_1s": round(per_s * frame_s / float(windows.max()), 2),
+            "max_penetration_mm": round(sim.max_penetration_mm, 2),
+            "liver_asked_penetration_mm": round(sim.max_liver_penetration_mm, 2),
+        }
+    finally:
+        sim.close()
+
+
+def triangle_window_mm(anatomy: Any) -> np.ndarray:
+    """The hepatocystic triangle's outline: from the neck along the cystic duct to the junction,
+    up the common hepatic duct to the liver's edge, and back along the liver to the neck."""
+    cd = anatomy.structure("cystic_duct").points_mm
+    chd = anatomy.structure("common_hepatic_duct").points_mm
+    inside = anatomy.liver.depth_inside_mm(chd) > -2.0
+    top = int(np.argmax(inside)) if inside.any() else len(chd) - 1
+    up = chd[: max(top, 2)]
+    edge = anatomy.liver_points_mm(np.array([up[-1], cd[0] + np.array([0.0, 0.0, 6.0])]))
+    return np.vstack([cd, up, edge])  # type: ignore[no-any-return]
+
+
+def _visible_triangle_px(sim: Any, cam: Any, w: int, h: int) -> int:
+    """Pixels of the triangle's outline (current anatomy) that the segmentation image shows as
+    neither gallbladder nor instrument (fat, structures and the window between them count)."""
+    from services.simulator.render import CLASS_ID
+    from services.simulator.visual_cvs import _fill
+
+    frame = sim.renderer.render(cam, w, h, segmentation=True)
+    px, z = cam.project(triangle_window_mm(sim.now), w, h)
+    if not np.all(z > 5):
+        return 0
+    window = _fill(px, (h, w), poly=True) & frame.field
+    cls = frame.classes
+    hidden = (cls == CLASS_ID["gallbladder"]) | (cls == CLASS_ID["tool"])
+    return int((window & ~hidden).sum())
+
+
+def _triangle_exposure(box: Any) -> dict[str, Any]:
+    """Visible hepatocystic-triangle area from a fixed view (the scope as it starts), before and
+    after the expert's infundibulum traction (expert script, tracked by the simulator)."""
+    from services.simulator.scripts import ScriptPlayer, build_script
+    from services.simulator.sim import SimConfig, Simulator
+
+    sim = Simulator(box, SimConfig(seed=1))
+    try:
+        cam = sim.camera
+        w, h = 480, 270
+        before = _visible_triangle_px(sim, cam, w, h)
+        script = build_script("expert", sim.anatomy, box)
+        player = ScriptPlayer(script)
+        # Play until the traction is held (the first hook input marks the dissection's start).
+        first_hook = next(e.t_s for e in script.inputs if e.tool == "hook")
+        frame_s = sim.config.steps_per_frame * sim.config.dt_s
+        while sim.t_s < first_hook:
+            player.apply(sim, sim.t_s + frame_s)
+            sim.frame()
+        after = _visible_triangle_px(sim, cam, w, h)
+        return {
+            "triangle_px_before": before,
+            "triangle_px_after": after,
+            "triangle_exposure_gain": round(after / max(before, 1), 2),
+            "neck_moved_mm": round(float(np.linalg.norm(sim.d_neck_mm)), 1),
+        }
+    finally:
+        sim.close()
+
+
+def _faults(box: Any) -> dict[str, Any]:
+    """Each faulty script on its variant, played whole: the errors it raised, and whether they
+    are exactly the one intended."""
+    from services.simulator.scripts import FAULT_SCRIPTS, fault_script, run_script
     from services.simulator.sim import SimConfig, Simulator
 
     out: dict[str, Any] = {}
-    for name, scenario, seed in (
-        ("expert", "normal", 1),
-        ("careless", "normal", 1),
-        ("cbd_cut", "short_duct", 3),
-    ):
+    for name, (variant, error) in FAULT_SCRIPTS.items():
+        sim = Simulator(box, SimConfig(scenario=variant, seed=1))
+        try:
+            run_script(sim, fault_script(name, sim.anatomy, box))
+            errors = [e.name for e in sim.task.errors]
+            out[name] = {
+                "variant": variant,
+                "errors": errors,
+                "intended": errors == [error],
+                "score": sim.task.score,
+                "failed": sim.task.failed,
+            }
+            log.info("fault %s on %s: %s", name, variant, errors)
+        finally:
+            sim.close()
+    return out
+
+
+def _outcomes(box: Any, quick: bool = False) -> dict[str, Any]:
+    from services.simulator.anatomy import VARIANTS
+    from services.simulator.scripts import build_script, run_script
+    from services.simulator.sim import SimConfig, Simulator
+
+    out: dict[str, Any] = {
+        "variants": [
+            {
+                "name": v.name,
+                "label": v.label,
+                "difficulty": v.difficulty,
+                "teaching_point": v.teaching_point,
+            }
+            for v in VARIANTS.values()
+        ]
+    }
+    by_variant = {}
+    for name in VARIANTS if not quick else ("normal",):
+        by_variant[name] = _expert_run(box, name)
+        log.info("expert on %s: %s", name, by_variant[name])
+    out["expert_by_variant"] = by_variant
+    normal = by_variant["normal"]
+    # The headline real-time figures: the whole expert run on the default variant.
+    out["real_time_factor"] = normal["real_time_factor"]
+    out["real_time_factor_min_1s"] = min(v["real_time_factor_min_1s"] for v in by_variant.values())
+    out["max_penetration_mm"] = max(v["max_penetration_mm"] for v in by_variant.values())
+    out["expert_criteria_met"] = normal["criteria_met"]
+    out["expert_errors"] = normal["errors"]
+    out["expert_complete"] = normal["complete"]
+    out["expert_score"] = normal["score"]
+    out["fault_scripts"] = _faults(box)
+    for name, scenario, seed in (("careless", "normal", 1), ("cbd_cut", "short_duct", 3)):
         sim = Simulator(box, SimConfig(scenario=scenario, seed=seed))
         try:
-            t0 = time.perf_counter()
             run_script(sim, build_script(name, sim.anatomy, box))
-            wall = time.perf_counter() - t0
             task = sim.task
-            if name == "expert":
-                out["expert_criteria_met"] = sum(task.criteria.values())
-                out["expert_critical_errors"] = task.n_critical
-                out["expert_errors"] = [e.name for e in task.errors]
-                out["expert_complete"] = task.complete
-                out["expert_score"] = task.score
-                out["expert_sim_s"] = round(sim.t_s, 2)
-                out["expert_real_time_factor"] = round(sim.t_s / wall, 2)
-            elif name == "careless":
+            if name == "careless":
                 out["careless_flags"] = sorted({e.name for e in task.errors})
             else:
                 out["cbd_cut_critical"] = any(
                     e.name == "bile_duct_injury" and e.severity == "critical" for e in task.errors
                 )
+                out["cbd_cut_score"] = task.score
         finally:
             sim.close()
     return out
@@ -405,7 +545,7 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     result: dict[str, Any] = {
         "physics_hz": 240,
         "gallbladder_nodes": None,
-        "real_time_factor": round(_rtf(box, frames, False), 2),
+        "real_time_factor_contact_stress": round(_rtf(box, frames, False), 2),
         "pose_to_render_frames": _pose_frames(box, 20 if quick else 100),
         "sim_state_hz": round(_state_hz(2.0 if quick else 5.0), 1),
         "cpu_count": os.cpu_count(),
@@ -418,7 +558,8 @@ def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     result["tool_colliders_max_node_jump_mm"] = round(jump, 1)
     result.update(_render_fps(box, 40 if quick else 150))
     result.update(_cvs_agreement(box, out_dir))
-    result.update(_outcomes(box))
+    result.update(_triangle_exposure(box))
+    result.update(_outcomes(box, quick))
     return result
 
 

@@ -2,10 +2,13 @@
 
 Module map (pure cores first; nothing imports pybullet at import time):
 
-* ``anatomy``    -- procedural, seeded anatomy and its meshes (tetgen FEM gallbladder, our VTK writer)
+* ``anatomy``    -- procedural, seeded anatomy and its meshes (tetgen FEM gallbladder, our VTK writer);
+  the named variants with their teaching points and difficulty (``VARIANTS``)
+* ``contact``    -- our tool-tissue contact: tips and shafts push the gallbladder's surface
+* ``tissue``     -- connected anatomy: duct, artery and fat skinned to the gallbladder's neck
 * ``task_model`` -- Strasberg criteria, steps and errors from scene facts and actions
 * ``metrics``    -- motion metrics per hand
-* ``scripts``    -- scripted expert / careless / bile-duct-cut procedures (box-frame tips + inputs)
+* ``scripts``    -- scripted expert / careless / faulty procedures (box-frame tips + inputs)
 * ``physics``    -- the pybullet boundary (one client, metres inside, mm outside)
 * ``sim``        -- the simulator core: physics + dissection layer + task model, frame by frame
 * ``report``     -- session report: JSON, HTML timeline, path plots, PNG screenshots

@@ -27,27 +27,97 @@ seed. The seed also jitters every landmark by a few millimetres and draws the st
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from portcas.errors import ConfigError
 
-SCENARIOS = ("normal", "short_duct", "crossing_artery")
+
+@dataclass(frozen=True)
+class Variant:
+    """A named anatomical variant: what it teaches and how hard it is (1 easy .. 3 hard)."""
+
+    name: str
+    label: str
+    teaching_point: str
+    difficulty: int
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant(
+            "normal",
+            "normal anatomy",
+            "Clear the hepatocystic triangle, free the lower third of the gallbladder from the "
+            "cystic plate and see two and only two structures entering it before any clip.",
+            1,
+        ),
+        Variant(
+            "short_duct",
+            "short cystic duct",
+            "The common bile duct lies close to the neck: clip the cystic duct near the "
+            "gallbladder, never at its junction.",
+            2,
+        ),
+        Variant(
+            "anterior_artery",
+            "cystic artery anterior to the duct",
+            "The artery crosses in front of the duct: the first tubular structure met is not "
+            "necessarily the duct; identify both before clipping either.",
+            2,
+        ),
+        Variant(
+            "double_artery",
+            "double cystic artery",
+            "A second, small cystic artery enters the gallbladder: three structures, so 'two and "
+            "only two' fails until the branch is coagulated or clipped and divided.",
+            3,
+        ),
+        Variant(
+            "low_parallel",
+            "low, parallel cystic duct",
+            "The cystic duct runs beside the common hepatic duct and joins it low: the common "
+            "bile duct can be taken for the cystic duct (the classic bile-duct injury).",
+            3,
+        ),
+        Variant(
+            "inflamed",
+            "inflamed gallbladder, dense adhesions",
+            "Thick fat and dense adhesions hide everything and divide slowly: dissect patiently "
+            "in contact, and keep the hook off the wall and the liver.",
+            3,
+        ),
+        Variant(
+            "crossing_artery",
+            "right hepatic artery caterpillar hump",
+            "The right hepatic artery loops through the triangle near the neck and gives a short "
+            "cystic artery: clipping the loop is a vascular injury.",
+            3,
+        ),
+    )
+}
+SCENARIOS = tuple(VARIANTS)
+BED_GAP_MM = 8.0  # gallbladder wall to liver surface across the cystic plate
 
 # Realistic colours (linear RGBA 0-1).
 COLOURS: dict[str, tuple[float, float, float, float]] = {
     "liver": (0.45, 0.11, 0.09, 1.0),
     "gallbladder": (0.36, 0.52, 0.30, 1.0),
-    "duct": (0.80, 0.76, 0.52, 1.0),
-    "artery": (0.78, 0.28, 0.26, 1.0),
+    "gallbladder_inflamed": (0.46, 0.40, 0.27, 1.0),
+    # Duct and artery look alike in a patient (pale, yellowish-pink under a film of fat);
+    # nothing highlights the common bile duct.
+    "duct": (0.80, 0.72, 0.55, 1.0),
+    "artery": (0.80, 0.62, 0.52, 1.0),
     "fat": (0.93, 0.80, 0.36, 1.0),
     "attachment": (0.90, 0.82, 0.74, 1.0),
     "wall": (0.66, 0.45, 0.40, 1.0),
     "clip": (0.78, 0.78, 0.84, 1.0),
     "burn": (0.20, 0.16, 0.12, 1.0),
     "blood": (0.55, 0.02, 0.03, 1.0),
+    "bile": (0.45, 0.50, 0.12, 1.0),
 }
 
 
@@ -161,7 +231,9 @@ class GallbladderShape:
 
     @property
     def side_dir(self) -> np.ndarray:
-        return np.cross(self.axis, self.bed_dir)  # type: ignore[no-any-return]
+        """Unit, perpendicular to u and b, pointing caudad (towards the scope: angle +pi/2)."""
+        s = np.cross(self.axis, self.bed_dir)
+        return s if s[1] <= 0 else -s  # type: ignore[no-any-return]
 
     def radius_mm(self, t: np.ndarray) -> np.ndarray:
         """Radius (mm) at axial coordinates ``t`` (0 neck .. 1 fundus)."""
@@ -343,6 +415,23 @@ class Structure:
     enters_gallbladder: bool
     critical: bool  # clipping / cutting / burning it is a major injury (the bile ducts)
     label: str
+    seg_class: str = ""  # segmentation class (Endoscapes-style names); default from the name
+    coagulable: bool = False  # small enough to seal with the hook (a small arterial branch)
+
+    @property
+    def cls(self) -> str:
+        if self.seg_class:
+            return self.seg_class
+        known = (
+            "cystic_duct",
+            "cystic_artery",
+            "common_hepatic_duct",
+            "common_bile_duct",
+            "right_hepatic_artery",
+        )
+        if self.name in known:
+            return self.name
+        return "other_duct" if self.kind == "duct" else "other_artery"
 
     @property
     def colour(self) -> tuple[float, float, float, float]:
@@ -408,6 +497,8 @@ class Strands:
     p1_mm: np.ndarray
     radius_mm: np.ndarray
     covers: np.ndarray
+    toughness_s: np.ndarray  # (S,) energised-hook contact time that divides each strand
+    layer: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype="<U10"))  # fat|peritoneum
 
     def __len__(self) -> int:
         return len(self.p0_mm)
@@ -468,6 +559,23 @@ class Anatomy:
     strands: Strands
     view_target_mm: np.ndarray
     notes: tuple[str, ...] = field(default_factory=tuple)
+    attachment_liver_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @property
+    def variant(self) -> Variant:
+        return VARIANTS[self.scenario]
+
+    @property
+    def gallbladder_rgba(self) -> tuple[float, float, float, float]:
+        return COLOURS["gallbladder_inflamed" if self.scenario == "inflamed" else "gallbladder"]
+
+    scope_port_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def liver_points_mm(self, p_mm: np.ndarray) -> np.ndarray:
+        """Points (N, 3) on the liver's (ellipsoid) surface near points (N, 3) outside it."""
+        lv = self.liver
+        q = (np.atleast_2d(p_mm) - lv.centre_mm) / lv.radii_mm
+        return lv.centre_mm + q / np.linalg.norm(q, axis=1, keepdims=True) * lv.radii_mm  # type: ignore[no-any-return]
 
     def structure(self, name: str) -> Structure:
         for s in self.structures:
@@ -479,6 +587,27 @@ class Anatomy:
 
     def structure_index(self, name: str) -> int:
         return [s.name for s in self.structures].index(self.structure(name).name)
+
+
+# The construction below is written for a neck-to-junction direction of -x; MIRROR and SHIFT put
+# it into the standard layout (fundus lateral on the patient's right, x < 0; ducts medial).
+MIRROR = np.array([-1.0, 1.0, 1.0])
+SHIFT_MM = np.array([-15.0, 0.0, 0.0])
+
+
+def _P(x: float, y: float, z: float) -> np.ndarray:
+    """An absolute point of the construction frame in the patient frame."""
+    return MIRROR * np.array([x, y, z], dtype=np.float64) + SHIFT_MM  # type: ignore[no-any-return]
+
+
+def _D(dx: float, dy: float, dz: float) -> np.ndarray:
+    """An offset of the construction frame in the patient frame."""
+    return MIRROR * np.array([dx, dy, dz], dtype=np.float64)  # type: ignore[no-any-return]
+
+
+def _X(x_mm: float) -> np.ndarray:
+    """The patient-frame point (x_mm, 0, 0) (offsets from it are added with ``_D``)."""
+    return np.array([x_mm, 0.0, 0.0])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -503,8 +632,8 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
         return np.asarray(p, dtype=np.float64) + rng.uniform(-mm, mm, 3)
 
     # Gallbladder: neck low on the trainee's left, fundus up to the right under the liver.
-    neck = jit([-12.0, 6.0, 30.0])
-    fundus = jit([48.0, 24.0, 52.0], 2.5)
+    neck = jit(_P(-12.0, 6.0, 30.0))
+    fundus = jit(_P(48.0, 24.0, 52.0), 2.5)
     axis = _unit(fundus - neck)
     up = np.array([0.0, 0.35, 1.0])
     bed = _unit(up - (up @ axis) * axis)
@@ -514,14 +643,14 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
         bed,
         length_mm=float(np.linalg.norm(fundus - neck)),
         r_neck_mm=5.5,
-        r_max_mm=float(rng.uniform(13.0, 15.0)),
+        r_max_mm=float(rng.uniform(13.0, 15.0)) + (2.5 if scenario == "inflamed" else 0.0),
     )
     gb = build_gallbladder(shape)
 
     # Liver: its underside runs along the gallbladder's bed side (the gallbladder sits in the bed).
     radii = np.array([110.0, 70.0, 30.0])
     mid = shape.point(np.array([0.55]), np.array([0.0]))[0]
-    centre = np.array([5.0, mid[1] + 48.0, 0.0])
+    centre = np.array([_P(5.0, 0, 0)[0], mid[1] + 48.0, 0.0])
     q = (mid[:2] - centre[:2]) / radii[:2]
     centre[2] = mid[2] + 1.5 + radii[2] * np.sqrt(max(1.0 - float(q @ q), 0.05))
     liver = build_liver(centre, radii, rng)
@@ -533,27 +662,41 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     cos_bed = np.where(rn > 1e-6, (radial @ shape.bed_dir) / np.maximum(rn, 1e-6), 0.0)
     surf = np.zeros(len(d), dtype=bool)
     surf[gb.surface_nodes] = True
-    att = np.flatnonzero(surf & (cos_bed > 0.55) & (gb.t_axial > 0.1) & (gb.t_axial < 0.93))
+    att = np.flatnonzero(surf & (cos_bed > 0.55) & (gb.t_axial > 0.2) & (gb.t_axial < 0.93))
     lower = gb.t_axial[att] < 1.0 / 3.0
     # Lift the liver until no attachment lies inside it: the bed touches, never overlaps.
     depth = float(np.max(liver.depth_inside_mm(gb.mesh.nodes_mm[att])))
-    if depth > -0.5:
-        liver = build_liver(
-            centre + np.array([0.0, 0.0, depth + 0.5]), radii, np.random.default_rng(seed)
-        )
+    # The cystic plate is a layer of areolar tissue BED_GAP_MM thick: the hook works in it, clear
+    # of both the gallbladder wall and the liver.
+    liver = build_liver(
+        centre + np.array([0.0, 0.0, depth + BED_GAP_MM]), radii, np.random.default_rng(seed)
+    )
 
     # Tubular structures. Cystic duct leaves the neck and joins the hepatic duct at the junction.
     neck_tip = shape.neck_mm
-    if scenario == "short_duct":
-        junction = jit([-27.0, 4.0, 22.0], 1.0)
+    if scenario == "low_parallel":
+        # The duct comes down beside the hepatic duct and runs parallel to it before joining low.
+        j0 = jit(_P(-48.0, 3.0, 17.0))
+        junction = j0 + _D(1.0, -8.0, -12.0)
+        cd_ctrl = [
+            neck_tip,
+            neck_tip + _D(-14.0, -2.0, -5.0),
+            j0 + _D(7.5, -1.5, 0.0),
+            j0 + _D(7.5, -5.0, -6.5),
+            junction + _D(2.5, 0.0, 0.0),
+            junction,
+        ]
+        duct_x = j0[0]
+    elif scenario == "short_duct":
+        junction = jit(_P(-27.0, 4.0, 22.0), 1.0)
         cd_ctrl = [neck_tip, (neck_tip + junction) / 2 + np.array([0, -1.0, -1.0]), junction]
         duct_x = junction[0]
     else:
-        junction = jit([-48.0, 3.0, 17.0])
+        junction = jit(_P(-48.0, 3.0, 17.0))
         cd_ctrl = [
             neck_tip,
-            neck_tip + np.array([-14.0, -2.0, -5.0]),
-            neck_tip + np.array([-26.0, -3.0, -10.0]),
+            neck_tip + _D(-14.0, -2.0, -5.0),
+            neck_tip + _D(-26.0, -3.0, -10.0),
             junction,
         ]
         duct_x = junction[0]
@@ -566,17 +709,20 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
         False,
         "cystic duct",
     )
-    hilum = jit([duct_x - 3.0, 32.0, 58.0])
+    hilum = jit(np.array([duct_x, 0, 0]) + _D(-3.0, 32.0, 58.0))
     chd = Structure(
         "common_hepatic_duct",
         "duct",
-        smooth_polyline(np.array([junction, (junction + hilum) / 2 + [-2.0, 0, 0], hilum]), 16),
+        smooth_polyline(
+            np.array([junction, (junction + hilum) / 2 + _D(-2.0, 0, 0), hilum]),
+            22 if scenario == "low_parallel" else 16,
+        ),
         3.2,
         False,
         True,
         "common hepatic duct",
     )
-    cbd_end = junction + np.array([2.0, -10.0, -17.0])
+    cbd_end = junction + _D(2.0, -10.0, -17.0)
     cbd = Structure(
         "common_bile_duct",
         "duct",
@@ -590,15 +736,15 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     gb_artery_entry = shape.point(np.array([0.13]), np.array([0.75]))[0]  # upper side of the neck
     if scenario == "crossing_artery":
         # Right hepatic artery loops forward through the triangle close to the neck.
-        hump = jit([-24.0, 9.0, 38.0], 1.0)
+        hump = jit(_P(-24.0, 9.0, 38.0), 1.0)
         rha_pts = smooth_polyline(
             np.array(
                 [
-                    [duct_x - 14, 36.0, 44.0],
-                    [duct_x + 4, 20.0, 40.0],
+                    _X(duct_x) + _D(-14, 36.0, 44.0),
+                    _X(duct_x) + _D(4, 20.0, 40.0),
                     hump,
-                    [-16.0, 24.0, 46.0],
-                    [-6.0, 42.0, 56.0],
+                    _P(-16.0, 24.0, 46.0),
+                    _P(-6.0, 42.0, 56.0),
                 ]
             ),
             28,
@@ -608,20 +754,33 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
         notes: tuple[str, ...] = ("right hepatic artery loops through the triangle near the neck",)
     else:
         rha_pts = smooth_polyline(
-            np.array([[duct_x - 14, 38.0, 44.0], [duct_x + 6, 40.0, 47.0], [-10.0, 46.0, 55.0]]), 16
+            np.array(
+                [
+                    _X(duct_x) + _D(-14, 38.0, 44.0),
+                    _X(duct_x) + _D(6, 40.0, 47.0),
+                    _P(-10.0, 46.0, 55.0),
+                ]
+            ),
+            16,
         )
         branch = rha_pts[5]
         ca_ctrl = [
             gb_artery_entry,
-            gb_artery_entry + np.array([-12.0, 6.0, 4.0]),
-            (gb_artery_entry + branch) / 2 + np.array([-4.0, 6.0, 2.0]),
+            gb_artery_entry + _D(-12.0, 6.0, 4.0),
+            (gb_artery_entry + branch) / 2 + _D(-4.0, 6.0, 2.0),
             branch,
         ]
-        notes = (
-            ("short cystic duct: the common bile duct is close to the neck",)
-            if scenario == "short_duct"
-            else ()
-        )
+        if scenario == "anterior_artery":
+            # Enters the front of the neck after crossing in front of (anterior to) the duct.
+            gb_artery_entry = shape.point(np.array([0.14]), np.array([1.75]))[0]
+            cd_mid = smooth_polyline(np.asarray(cd_ctrl), 20)[9]
+            ca_ctrl = [
+                gb_artery_entry,
+                cd_mid + _D(3.0, -7.5, 2.0),
+                cd_mid + _D(-6.0, 2.0, 8.0),
+                branch,
+            ]
+        notes = (VARIANTS[scenario].label,) if scenario != "normal" else ()
     cystic_artery = Structure(
         "cystic_artery",
         "artery",
@@ -634,15 +793,53 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     rha = Structure(
         "right_hepatic_artery", "artery", rha_pts, 2.0, False, True, "right hepatic artery"
     )
-    structures = (cystic_duct, cystic_artery, chd, cbd, rha)
+    structures: tuple[Structure, ...] = (cystic_duct, cystic_artery, chd, cbd, rha)
+    if scenario == "double_artery":
+        # A small second branch from the cystic artery to the front of the body.
+        entry2 = shape.point(np.array([0.3]), np.array([1.9]))[0]
+        origin = cystic_artery.point_at(0.62)
+        ca2 = Structure(
+            "cystic_artery_2",
+            "artery",
+            smooth_polyline(
+                np.array([entry2, (entry2 + origin) / 2 + _D(0.0, -5.0, -3.0), origin]), 14
+            ),
+            0.9,
+            True,
+            False,
+            "second cystic artery",
+            seg_class="cystic_artery",
+            coagulable=True,
+        )
+        structures = (*structures, ca2)
 
-    strands = _build_strands(rng, gb, liver, structures)
+    inflamed = scenario == "inflamed"
+    strands = _build_strands(
+        rng,
+        gb,
+        liver,
+        structures,
+        web=36 if inflamed else 22,
+        r_range_mm=(2.0, 3.0) if inflamed else (1.2, 2.0),
+        toughness_s_per_mm=0.12 if inflamed else 0.05,
+    )
     target = (neck_tip + junction) / 2 + np.array([4.0, 4.0, 14.0])
-    return Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
+    out = Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
+    # Cystic-plate bands run from each bed-side node to the liver surface facing it.
+    bands = out.liver_points_mm(gb.mesh.nodes_mm[att])
+    return replace(
+        out, attachment_liver_mm=bands, scope_port_mm=target + np.array([0.0, -140.0, 95.0])
+    )
 
 
 def _build_strands(
-    rng: np.random.Generator, gb: Gallbladder, liver: Liver, structures: tuple[Structure, ...]
+    rng: np.random.Generator,
+    gb: Gallbladder,
+    liver: Liver,
+    structures: tuple[Structure, ...],
+    web: int = 22,
+    r_range_mm: tuple[float, float] = (1.2, 2.0),
+    toughness_s_per_mm: float = 0.05,
 ) -> Strands:
     """Fat and connective tissue of the hepatocystic triangle (covering strands + web)."""
     p0s: list[np.ndarray] = []
@@ -679,7 +876,9 @@ def _build_strands(
     neck_pts = gb.shape.point(np.linspace(0.08, 0.3, 4), np.full(4, 2.3), 1.08)
     sources += list(neck_pts)
     liver_pts = []
-    for x in np.linspace(cd.points_mm[-1, 0] + 4, gb.shape.neck_mm[0] + 6, 5):
+    for x in np.linspace(
+        cd.points_mm[-1, 0] + MIRROR[0] * 4, gb.shape.neck_mm[0] + MIRROR[0] * 6, 5
+    ):
         probe = np.array([x, gb.shape.neck_mm[1] + 8.0, 0.0])
         q = (probe[:2] - liver.centre_mm[:2]) / liver.radii_mm[:2]
         probe[2] = (
@@ -688,7 +887,7 @@ def _build_strands(
         liver_pts.append(probe)
     sources = np.asarray(sources)
     targets = np.vstack([np.asarray(liver_pts), sources])
-    want, tries = 22, 0
+    want, tries = web, 0
     while len(p0s) < len(covers) + want and tries < 4000:
         tries += 1
         a = sources[rng.integers(len(sources))]
@@ -696,7 +895,7 @@ def _build_strands(
         length = float(np.linalg.norm(b - a))
         if not 8.0 <= length <= 30.0:
             continue
-        r = float(rng.uniform(1.2, 2.0))
+        r = float(rng.uniform(*r_range_mm))
         ok = True
         mid = (a + b) / 2
         samples = a + np.linspace(0.2, 0.8, 7)[:, None] * (b - a)
@@ -720,6 +919,13 @@ def _build_strands(
         p1s.append(b)
         radii.append(r)
         covers.append(-1)
+    r = np.asarray(radii)
+    # Thicker bands take longer to divide (about 0.1 s of contact for a 2 mm band).
     return Strands(
-        np.asarray(p0s), np.asarray(p1s), np.asarray(radii), np.asarray(covers, dtype=np.int64)
+        np.asarray(p0s),
+        np.asarray(p1s),
+        r,
+        np.asarray(covers, dtype=np.int64),
+        toughness_s_per_mm * r,
+        np.full(len(r), "fat"),
     )

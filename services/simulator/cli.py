@@ -22,11 +22,13 @@ from pathlib import Path
 from typing import Any
 
 from portcas.session import add_zenoh_arguments
+from services.simulator.anatomy import SCENARIOS
+from services.simulator.scripts import SCRIPTS
 
 log = logging.getLogger("portcas.simulator")
 
-SCENARIO_CHOICES = ("normal", "short_duct", "crossing_artery", "random")
-SCRIPT_CHOICES = ("expert", "careless", "cbd_cut")
+SCENARIO_CHOICES = (*SCENARIOS, "random")
+SCRIPT_CHOICES = SCRIPTS
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -46,6 +46,7 @@ from services.simulator.render import write_textured_obj
 M_PER_MM = 1e-3
 PARK_M = (0.0, 0.0, -5.0)
 TOOL_KINDS = ("grasper", "hook", "clipper", "scissors")
+LIVER_COLLIDER_INSET_MM = 3.0
 
 
 # GUI window size (the laparoscope view fills it).
@@ -75,7 +76,7 @@ class Materials:
     gallbladder_mass_kg: float = 0.06
     gallbladder_mu_pa: float = 6.0e3  # Neo-Hookean shear modulus
     gallbladder_lambda_pa: float = 2.4e4  # Neo-Hookean first Lame parameter
-    gallbladder_damping: float = 0.02  # pybullet's Neo-Hookean damping coefficient (s)
+    gallbladder_damping: float = 0.08  # pybullet's Neo-Hookean damping coefficient (s)
     gallbladder_friction: float = 0.6
     collision_margin_mm: float = 1.2
     tool_tip_radius_mm: float = 2.5
@@ -268,9 +269,75 @@ class Physics:
             )
         )
 
+    def _hidden_visual(self) -> int:
+        """A tiny visual inside the body, so renderers never draw a collider's own shape (the EGL
+        renderer cannot draw a convex mesh given by vertices, and the floor collider would fight
+        the visible floor)."""
+        return int(
+            self.c.createVisualShape(self.pb.GEOM_SPHERE, radius=1e-4, rgbaColor=[0, 0, 0, 0])
+        )
+
+    def body_classes(self) -> dict[int, str]:
+        """pybullet body id -> segmentation class (the names in the sim interface note).
+
+        Every body of the scene is listed; divided strands, released attachments and removed
+        pieces are gone from it. Tools are multi-link bodies: all their links share the class.
+        """
+        out: dict[int, str] = {self.liver_body: "liver", self.gb: "gallbladder"}
+        out[self.liver_collider] = "liver"
+        for b in (self.wall_body, self.back_body, self.floor_collider):
+            out[int(b)] = "wall"
+        for s, bodies in zip(self.anatomy.structures, self.structure_bodies, strict=True):
+            for b in bodies:
+                out[int(b)] = s.cls
+        layers = self.anatomy.strands.layer
+        for b, layer in zip(self.strand_bodies, layers, strict=True):
+            if b >= 0:
+                out[int(b)] = "peritoneum" if layer == "peritoneum" else "fat"
+        for b in self.attachment_bodies:
+            if b >= 0:
+                out[int(b)] = "cystic_plate"
+        for b in self.tool_body.values():
+            out[int(b)] = "tool"
+        for b in self.jaw_body.values():
+            out[int(b)] = "tool"
+        from services.simulator.render import CLASS_ID
+
+        for b, kind in self.mark_kinds.items():
+            out[int(b)] = kind if kind in CLASS_ID else "burn"
+        return out
+
     def _build_static(self) -> None:
         a = self.anatomy
         self.liver_body = self._mesh_body(a.liver.mesh, COLOURS["liver"])
+        # Resting contact for a released gallbladder: pybullet's own, against static colliders
+        # (our node projection keeps velocities, so it cannot hold a body up against gravity).
+        # The liver collider is the ellipsoid shrunk by LIVER_COLLIDER_INSET_MM so the anchored
+        # bed nodes stay clear of it (anchored nodes touching a collider diverge).
+        unit = np.asarray(a.liver.mesh.vertices_mm) - a.liver.centre_mm
+        unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+        inset = np.maximum(a.liver.radii_mm - LIVER_COLLIDER_INSET_MM, 1.0)
+        liver_col = self.c.createCollisionShape(
+            self.pb.GEOM_MESH, vertices=to_m(unit * inset).tolist()
+        )
+        self.liver_collider = int(
+            self.c.createMultiBody(
+                baseMass=0,
+                baseCollisionShapeIndex=liver_col,
+                baseVisualShapeIndex=self._hidden_visual(),
+                basePosition=to_m(a.liver.centre_mm).tolist(),
+            )
+        )
+        # A thick floor (its top 2 mm under the visual one) so no node tunnels through it.
+        floor_col = self.c.createCollisionShape(self.pb.GEOM_BOX, halfExtents=[0.6, 0.6, 0.03])
+        self.floor_collider = int(
+            self.c.createMultiBody(
+                baseMass=0,
+                baseCollisionShapeIndex=floor_col,
+                baseVisualShapeIndex=self._hidden_visual(),
+                basePosition=[0.0, 0.05, -0.032],
+            )
+        )
         # The abdominal cavity: a floor (bowel, omentum) and a back wall (diaphragm side).
         floor = self.c.createVisualShape(
             self.pb.GEOM_BOX, halfExtents=[0.6, 0.6, 0.002], rgbaColor=list(COLOURS["wall"])
@@ -284,11 +351,28 @@ class Physics:
         self.back_body = self.c.createMultiBody(
             baseMass=0, baseVisualShapeIndex=back, basePosition=[0.0, 0.16, 0.2]
         )
+        # Structures entering the gallbladder move with it: chains of capsules (one per polyline
+        # segment) re-posed every frame. The others are fixed tubes.
         self.structure_bodies: list[list[int]] = []
+        self.chain: list[bool] = []
+        self.chain_hidden: list[np.ndarray] = []
         for s in a.structures:
-            self.structure_bodies.append(
-                [self._mesh_body(tube_mesh(s.points_mm, s.radius_mm), s.colour)]
-            )
+            if s.enters_gallbladder:
+                pts = s.points_mm
+                self.structure_bodies.append(
+                    [
+                        self._capsule_body(pts[j], pts[j + 1], s.radius_mm, s.colour)
+                        for j in range(len(pts) - 1)
+                    ]
+                )
+                self.chain.append(True)
+                self.chain_hidden.append(np.zeros(len(pts) - 1, dtype=bool))
+            else:
+                self.structure_bodies.append(
+                    [self._mesh_body(tube_mesh(s.points_mm, s.radius_mm), s.colour)]
+                )
+                self.chain.append(False)
+                self.chain_hidden.append(np.zeros(0, dtype=bool))
         st = a.strands
         self.strand_bodies = [
             self._capsule_body(st.p0_mm[i], st.p1_mm[i], float(st.radius_mm[i]), COLOURS["fat"])
@@ -327,19 +411,16 @@ class Physics:
         )
         if self.gb < 0:
             raise ConfigError("pybullet rejected the gallbladder mesh (loadSoftBody returned -1)")
-        self.c.changeVisualShape(self.gb, -1, rgbaColor=list(COLOURS["gallbladder"]), flags=0)
+        self.c.changeVisualShape(self.gb, -1, rgbaColor=list(a.gallbladder_rgba), flags=0)
         n = self.node_positions_mm()
         if len(n) != gb.mesh.n_nodes or np.max(np.abs(n - gb.mesh.nodes_mm)) > 1e-3:
             raise ConfigError("pybullet reordered the gallbladder nodes; cannot map anchors")
         self.attachment_anchor = [
             int(self.c.createSoftBodyAnchor(self.gb, int(i), -1, -1)) for i in a.attachments
         ]
-        bed = a.gallbladder.shape.bed_dir
         self.attachment_bodies = [
-            self._capsule_body(
-                gb.mesh.nodes_mm[i], gb.mesh.nodes_mm[i] + 4.0 * bed, 1.2, COLOURS["attachment"]
-            )
-            for i in a.attachments
+            self._capsule_body(gb.mesh.nodes_mm[i], q, 1.2, COLOURS["attachment"])
+            for i, q in zip(a.attachments, a.attachment_liver_mm, strict=True)
         ]
 
     def _build_tools(self) -> None:
@@ -446,6 +527,10 @@ class Physics:
             raise SimulationError(f"pybullet stopped ({exc}); was the GUI window closed?") from None
         self.n_steps += n
 
+    def set_node_positions_mm(self, nodes_mm: np.ndarray) -> None:
+        """Move every gallbladder node (N, 3) (``resetMeshData``: positions only, velocities kept)."""
+        self.c.resetMeshData(self.gb, vertices=to_m(nodes_mm).tolist())
+
     def node_positions_mm(self) -> np.ndarray:
         _, pts = self.c.getMeshData(self.gb, -1, flags=self.pb.MESH_DATA_SIMULATION_MESH)
         return to_mm(np.asarray(pts, dtype=np.float64))
@@ -528,10 +613,20 @@ class Physics:
                 st.p0_mm[i], st.p1_mm[i], float(st.radius_mm[i]), COLOURS["fat"]
             )
 
-    def add_clip(self, p_mm: np.ndarray, tangent: np.ndarray, radius_mm: float) -> None:
-        across = np.cross(tangent, [0.0, -1.0, 0.2])
-        if np.linalg.norm(across) < 1e-6:
-            across = np.cross(tangent, [1.0, 0.0, 0.0])
+    def add_clip(
+        self,
+        p_mm: np.ndarray,
+        tangent: np.ndarray,
+        radius_mm: float,
+        jaw_dir: np.ndarray | None = None,
+    ) -> None:
+        """A clip at ``p_mm``, its legs along the applier's jaws (``jaw_dir``) as it closed."""
+        if jaw_dir is not None:
+            across = np.asarray(jaw_dir, dtype=np.float64)
+        else:
+            across = np.cross(tangent, [0.0, -1.0, 0.2])
+            if np.linalg.norm(across) < 1e-6:
+                across = np.cross(tangent, [1.0, 0.0, 0.0])
         half = [float(to_m(1.0)), float(to_m(0.8)), float(to_m(radius_mm + 2.5))]
         vs = self.c.createVisualShape(
             self.pb.GEOM_BOX, halfExtents=half, rgbaColor=list(COLOURS["clip"])
@@ -545,9 +640,40 @@ class Physics:
         self.marks.append(int(body))
         self.mark_kinds[int(body)] = "clip"
 
+    def move_structure(self, index: int, pts_mm: np.ndarray) -> None:
+        """Re-pose chain structure ``index`` along its current polyline ``pts_mm`` (K, 3)."""
+        if not self.chain[index]:
+            return
+        for j, body in enumerate(self.structure_bodies[index]):
+            if self.chain_hidden[index][j]:
+                continue
+            d = pts_mm[j + 1] - pts_mm[j]
+            self.c.resetBasePositionAndOrientation(
+                body, to_m((pts_mm[j] + pts_mm[j + 1]) / 2).tolist(), _quat_z_to(d)
+            )
+
+    def move_strand(self, i: int, p0_mm: np.ndarray, p1_mm: np.ndarray) -> None:
+        """Re-pose strand ``i`` between its current ends (its drawn length stays the rest one)."""
+        b = self.strand_bodies[i]
+        if b >= 0:
+            self.c.resetBasePositionAndOrientation(
+                b, to_m((p0_mm + p1_mm) / 2).tolist(), _quat_z_to(p1_mm - p0_mm)
+            )
+
     def cut_structure(self, index: int, cuts_s: list[float], gap_mm: float = 3.0) -> None:
         """Redraw structure ``index`` as the pieces left between the cut fractions ``cuts_s``."""
         s = self.anatomy.structures[index]
+        if self.chain[index]:
+            arc = s.arc_lengths_mm()
+            mid = (arc[:-1] + arc[1:]) / 2
+            for c in cuts_s:
+                gone = np.abs(mid - float(c) * arc[-1]) < max(gap_mm / 2, 0.6 * np.diff(arc).max())
+                for j in np.flatnonzero(gone & ~self.chain_hidden[index]):
+                    self.c.resetBasePositionAndOrientation(
+                        self.structure_bodies[index][j], PARK_M, [0, 0, 0, 1]
+                    )
+                self.chain_hidden[index] |= gone
+            return
         for b in self.structure_bodies[index]:
             self.c.removeBody(b)
         arc = s.arc_lengths_mm()

@@ -25,11 +25,25 @@ from portcas import wire
 from portcas.box import Box, PatientMapping
 from portcas.errors import ConfigError
 from services.simulator.anatomy import Anatomy, point_polyline_distance_mm
+from services.simulator.contact import TIP_RADIUS_MM
+from services.simulator.tissue import build_skin
 
-SCRIPTS = ("expert", "careless", "cbd_cut")
+SCRIPTS = (
+    "expert",
+    "careless",
+    "cbd_cut",
+    "cbd_clip",
+    "artery_cut_unclipped",
+    "perforation",
+    "clip_at_junction",
+    "premature_cvs",
+    "energy_no_contact",
+)
 # Pauses before a jaw closes or the energy goes on, so tracked (filtered, lagging) tips arrive.
 SETTLE_S = 0.3
 HOOK_SETTLE_S = 0.1
+HOOK_DWELL_S = 0.2  # energy on at each point: the tissue divides with contact time
+COAG_DWELL_S = 0.5  # energy on a small branch until it is sealed
 TOWARD_CAMERA = np.array([0.0, -1.0, 0.45]) / np.linalg.norm([0.0, -1.0, 0.45])
 
 
@@ -199,16 +213,40 @@ def _start(anatomy: Anatomy, box: Box) -> dict[str, np.ndarray]:
     return out
 
 
-def _grasp_fundus(pl: _Planner, anatomy: Anatomy, hand: str) -> None:
+GRIP_T = 0.08  # Hartmann's pouch, as an axial fraction of the gallbladder
+# Infundibulum traction: lateral (the patient's right, -x) and a little caudad, opening the
+# hepatocystic triangle (the fundus stays up against the liver, as the assistant holds it).
+TRACTION_MM = np.array([-10.0, -3.0, -2.0])
+
+
+def grip_point_mm(anatomy: Anatomy, trocar_mm: np.ndarray, t: float = GRIP_T) -> np.ndarray:
+    """Where a grasper from ``trocar_mm`` takes the wall at axial ``t``: the surface point facing
+    the trocar (so the shaft does not cross the gallbladder), just outside the wall."""
     shape = anatomy.gallbladder.shape
-    grip = shape.point(np.array([0.86]), np.array([np.pi]), 1.05)[0]
+    ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    on = shape.point(np.full(72, t), ang, 1.0)
+    axis_pt = shape.point(np.array([t]), np.array([0.0]), 0.0)[0]
+    normal = (on - axis_pt) / np.linalg.norm(on - axis_pt, axis=1, keepdims=True)
+    to_trocar = (trocar_mm - on) / np.linalg.norm(trocar_mm - on, axis=1, keepdims=True)
+    k = int(np.argmax(np.einsum("ij,ij->i", normal, to_trocar)))
+    return on[k] + 1.0 * normal[k]  # type: ignore[no-any-return]
+
+
+def _grasp_infundibulum(pl: _Planner, anatomy: Anatomy, hand: str) -> Anatomy:
+    """Take Hartmann's pouch and pull it laterally; the anatomy as that traction holds it."""
+    trocar = pl.box.patient.to_patient(pl.box.instrument(hand).port_mm)
+    grip = grip_point_mm(anatomy, trocar)
+    back = (trocar - grip) / np.linalg.norm(trocar - grip)
     pl.set(hand, tool="grasper", jaw=False)
-    pl.move(hand, grip + 10.0 * TOWARD_CAMERA)
+    pl.move(hand, grip + 12.0 * back)
     pl.move(hand, grip, speed_mm_s=30.0)
     pl.hold(hand, SETTLE_S)
     pl.set(hand, jaw=True)
     pl.hold(hand, 0.2)
-    pl.move(hand, grip + np.array([2.0, 0.0, 2.5]), speed_mm_s=8.0)
+    pl.move(hand, grip + TRACTION_MM, speed_mm_s=8.0)
+    pl.hold(hand, 0.3)
+    pl.sync()
+    return build_skin(anatomy).displaced(anatomy, TRACTION_MM)
 
 
 def _order(points: np.ndarray, start: np.ndarray) -> list[int]:
@@ -230,7 +268,7 @@ def _hook_points(pl: _Planner, hand: str, points: np.ndarray, standoff_mm: float
         pl.move(hand, p, speed_mm_s=40.0, min_s=0.1)
         pl.hold(hand, HOOK_SETTLE_S)
         pl.set(hand, energy=True)
-        pl.hold(hand, 0.07)
+        pl.hold(hand, HOOK_DWELL_S)
         pl.set(hand, energy=False)
         pl.move(hand, p + standoff_mm * TOWARD_CAMERA, speed_mm_s=60.0, min_s=0.08)
 
@@ -257,31 +295,37 @@ def strand_targets_mm(anatomy: Anatomy) -> np.ndarray:
 
 
 def attachment_targets_mm(anatomy: Anatomy, which: np.ndarray) -> np.ndarray:
-    """Where the hook touches attachments ``which`` (indices into ``anatomy.attachments``)."""
+    """Where the hook touches attachments ``which`` (indices into ``anatomy.attachments``): on the
+    cystic-plate band between the wall and the liver, clear of both (the plane the hook keeps),
+    and of every tubular structure."""
     gb = anatomy.gallbladder
     nodes = gb.mesh.nodes_mm[anatomy.attachments[which]]
-    d = nodes - gb.shape.neck_mm
-    radial = d - np.outer(d @ gb.shape.axis, gb.shape.axis)
-    normal = radial / np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+    liver_pts = anatomy.attachment_liver_mm[which]
+    clear = TIP_RADIUS_MM["hook"] + 0.8
+    u = np.linspace(0.1, 0.9, 17)
     out = []
-    for n, nrm in zip(nodes, normal, strict=True):
-        cands = [n + off * nrm for off in (2.0, 1.5, 1.0, 0.5, 0.0, -0.5, -1.0)]
-        cands += [n + off * TOWARD_CAMERA - 1.0 * nrm for off in (1.0, 2.0, 3.0)]
-        cands += [n + off * gb.shape.axis for off in (-2.5, 2.5)]
-        c = np.asarray(cands)
-        ok = (anatomy.liver.depth_inside_mm(c) < 1.0) & (gb.shape.depth_inside_mm(c) < 1.5)
-        clear = clearance_mm(anatomy, c)
-        # The first acceptable candidate well clear of every structure, else the clearest one.
-        good = np.flatnonzero(ok & (clear > 2.0))
-        out.append(c[good[0]] if good.size else c[int(np.argmax(np.where(ok, clear, -np.inf)))])
+    for n, q in zip(nodes, liver_pts, strict=True):
+        c = n + u[:, None] * (q - n)
+        margin = np.minimum(
+            -anatomy.liver.depth_inside_mm(c) - clear, -gb.shape.depth_inside_mm(c) - clear
+        )
+        score = np.minimum(margin, clearance_mm(anatomy, c) - 2.0)
+        out.append(c[int(np.argmax(score))])
     return np.asarray(out)
 
 
+JAW_MID_MM = 4.5  # the structure sits mid-jaw: the tip goes this far past it
+
+
 def _clip_points(pl: _Planner, hand: str, points: list[np.ndarray], tool: str) -> None:
+    """Close ``tool`` across each point: the jaws straddle it (tip past it along the shaft)."""
     pl.set(hand, tool=tool, jaw=False, energy=False)
+    trocar = pl.box.patient.to_patient(pl.box.instrument(hand).port_mm)
     for p in points:
+        u = (trocar - p) / np.linalg.norm(trocar - p)
+        tip = p - JAW_MID_MM * u
         pl.move(hand, p + 8.0 * TOWARD_CAMERA, speed_mm_s=60.0)
-        pl.move(hand, p, speed_mm_s=30.0)
+        pl.move(hand, tip, speed_mm_s=30.0)
         pl.hold(hand, SETTLE_S)
         pl.set(hand, jaw=True)
         pl.hold(hand, 0.1)
@@ -289,33 +333,70 @@ def _clip_points(pl: _Planner, hand: str, points: list[np.ndarray], tool: str) -
         pl.move(hand, p + 8.0 * TOWARD_CAMERA, speed_mm_s=40.0)
 
 
-def expert_script(anatomy: Anatomy, box: Box) -> Script:
-    left, right = _hands(box)
-    pl = _Planner("expert", box, _start(anatomy, box))
-    _grasp_fundus(pl, anatomy, left)
-    pl.set(right, tool="hook", jaw=False, energy=False)
-    _hook_points(pl, right, strand_targets_mm(anatomy))
-    lower = np.flatnonzero(anatomy.attachment_lower_third)
-    _hook_points(pl, right, attachment_targets_mm(anatomy, lower), standoff_mm=8.0)
+def duct_clip_fractions(anatomy: Anatomy) -> tuple[float, float, float, float]:
+    """Cystic-duct clips (two patient side, one specimen side) and the cut, as fractions from
+    the gallbladder end, placed in millimetres: clear of the junction with the bile duct."""
+    cd = anatomy.structure("cystic_duct")
+    n = float(cd.arc_lengths_mm()[-1])
+    p1, p2 = n - 6.5, n - 10.0
+    spec = min(2.5, 0.15 * n)
+    cut = (spec + p2) / 2
+    return p1 / n, p2 / n, spec / n, cut / n
+
+
+def _coagulate_branches(pl: _Planner, hand: str, anatomy: Anatomy) -> None:
+    """Seal and divide every small branch entering the gallbladder with the hook (dwell)."""
+    for s in anatomy.structures:
+        if s.coagulable and s.enters_gallbladder:
+            p = s.point_at(0.5)
+            pl.set(hand, tool="hook", jaw=False, energy=False)
+            pl.move(hand, p + 8.0 * TOWARD_CAMERA, speed_mm_s=60.0)
+            pl.move(hand, p, speed_mm_s=30.0)
+            pl.hold(hand, HOOK_SETTLE_S)
+            pl.set(hand, energy=True)
+            pl.hold(hand, COAG_DWELL_S)
+            pl.set(hand, energy=False)
+            pl.move(hand, p + 8.0 * TOWARD_CAMERA, speed_mm_s=40.0)
+
+
+def _to_cvs(pl: _Planner, anatomy: Anatomy, left: str, right: str, dissect: bool = True) -> Anatomy:
+    """Traction, the dissection to the critical view and the time-out (``dissect=False``: the
+    time-out only, for a scene already dissected). Returns the anatomy as the traction holds it
+    (where the trainee sees the duct, the artery and the fat, and aims)."""
+    anatomy = _grasp_infundibulum(pl, anatomy, left)
+    if dissect:
+        pl.set(right, tool="hook", jaw=False, energy=False)
+        _hook_points(pl, right, strand_targets_mm(anatomy))
+        lower = np.flatnonzero(anatomy.attachment_lower_third)
+        _hook_points(pl, right, attachment_targets_mm(anatomy, lower), standoff_mm=8.0)
+        _coagulate_branches(pl, right, anatomy)
     pl.move(right, pl.pos(right) + 15.0 * TOWARD_CAMERA)
     pl.hold(right, 0.3)
     pl.sync()
     pl.set(right, command="cvs_timeout")
+    return anatomy
+
+
+def expert_script(anatomy: Anatomy, box: Box) -> Script:
+    left, right = _hands(box)
+    pl = _Planner("expert", box, _start(anatomy, box))
+    anatomy = _to_cvs(pl, anatomy, left, right)
     cd, ca = anatomy.structure("cystic_duct"), anatomy.structure("cystic_artery")
+    d1, d2, d_spec, d_cut = duct_clip_fractions(anatomy)
     _clip_points(
         pl,
         right,
         [
-            cd.point_at(0.62),
-            cd.point_at(0.78),
-            cd.point_at(0.22),
+            cd.point_at(d1),
+            cd.point_at(d2),
+            cd.point_at(d_spec),
             ca.point_at(0.55),
             ca.point_at(0.72),
             ca.point_at(0.2),
         ],
         "clipper",
     )
-    _clip_points(pl, right, [cd.point_at(0.4), ca.point_at(0.37)], "scissors")
+    _clip_points(pl, right, [cd.point_at(d_cut), ca.point_at(0.37)], "scissors")
     pl.set(right, tool="hook", jaw=False, energy=False)
     upper = np.flatnonzero(~anatomy.attachment_lower_third)
     _hook_points(pl, right, attachment_targets_mm(anatomy, upper), standoff_mm=8.0)
@@ -327,7 +408,7 @@ def expert_script(anatomy: Anatomy, box: Box) -> Script:
 def careless_script(anatomy: Anatomy, box: Box) -> Script:
     left, right = _hands(box)
     pl = _Planner("careless", box, _start(anatomy, box))
-    _grasp_fundus(pl, anatomy, left)
+    anatomy = _grasp_infundibulum(pl, anatomy, left)
     pl.set(right, tool="hook", jaw=False, energy=False)
     mids = strand_targets_mm(anatomy)
     _hook_points(pl, right, mids[: max(3, len(mids) // 5)])
@@ -347,6 +428,72 @@ def cbd_cut_script(anatomy: Anatomy, box: Box) -> Script:
     return pl.build()
 
 
+# Faulty procedures: name -> (variant it is played on, the one error it must raise).
+FAULT_SCRIPTS: dict[str, tuple[str, str]] = {
+    "cbd_clip": ("low_parallel", "bile_duct_injury"),
+    "artery_cut_unclipped": ("normal", "bleeding"),
+    "perforation": ("normal", "gallbladder_perforation"),
+    "clip_at_junction": ("normal", "clip_at_junction"),
+    "premature_cvs": ("normal", "premature_cvs"),
+    "energy_no_contact": ("normal", "energy_no_contact"),
+}
+
+
+def fault_script(name: str, anatomy: Anatomy, box: Box, dissect: bool = True) -> Script:
+    """A procedure that plays by the rules except for one fault (see ``FAULT_SCRIPTS``).
+
+    The ones that need the critical view first (``cbd_clip``, ``artery_cut_unclipped``,
+    ``clip_at_junction``) dissect like the expert and declare the time-out; ``dissect=False``
+    leaves the dissection out, for a scene already dissected.
+    """
+    left, right = _hands(box)
+    pl = _Planner(name, box, _start(anatomy, box))
+    if name == "cbd_clip":
+        # In the low, parallel variant the bile duct beside the cystic duct is taken for it.
+        anatomy = _to_cvs(pl, anatomy, left, right, dissect)
+        cbd = anatomy.structure("common_bile_duct")
+        _clip_points(pl, right, [cbd.point_at(0.3)], "clipper")
+    elif name == "artery_cut_unclipped":
+        anatomy = _to_cvs(pl, anatomy, left, right, dissect)
+        _clip_points(pl, right, [anatomy.structure("cystic_artery").point_at(0.4)], "scissors")
+    elif name == "clip_at_junction":
+        anatomy = _to_cvs(pl, anatomy, left, right, dissect)
+        cd = anatomy.structure("cystic_duct")
+        n = float(cd.arc_lengths_mm()[-1])
+        _clip_points(pl, right, [cd.point_at((n - 2.0) / n)], "clipper")
+    elif name == "perforation":
+        # The energised hook held against the gallbladder body: it burns through the wall.
+        _grasp_infundibulum(pl, anatomy, left)
+        shape = anatomy.gallbladder.shape
+        on = shape.point(np.array([0.55]), np.array([np.pi / 2]), 1.0)[0]
+        inward = shape.point(np.array([0.55]), np.array([np.pi / 2]), 0.0)[0] - on
+        inward /= np.linalg.norm(inward)
+        pl.set(right, tool="hook", jaw=False, energy=False)
+        pl.move(right, on - 10.0 * inward)
+        pl.move(right, on + 2.0 * inward, speed_mm_s=20.0)
+        pl.set(right, energy=True)
+        pl.hold(right, 1.2)
+        pl.set(right, energy=False)
+        pl.move(right, on - 15.0 * inward)
+    elif name == "premature_cvs":
+        anatomy = _grasp_infundibulum(pl, anatomy, left)
+        pl.set(right, tool="hook", jaw=False, energy=False)
+        _hook_points(pl, right, strand_targets_mm(anatomy)[:4])
+        pl.sync()
+        pl.set(right, command="cvs_timeout")
+    elif name == "energy_no_contact":
+        pl.set(right, tool="hook", jaw=False, energy=False)
+        away = pl.pos(right) + 10.0 * TOWARD_CAMERA
+        pl.move(right, away)
+        pl.set(right, energy=True)
+        pl.hold(right, 1.0)
+        pl.set(right, energy=False)
+    else:
+        raise ConfigError(f"fault script {name!r}; expected one of {list(FAULT_SCRIPTS)}")
+    pl.hold(right, 0.5)
+    return pl.build()
+
+
 def build_script(name: str, anatomy: Anatomy, box: Box) -> Script:
     if name == "expert":
         return expert_script(anatomy, box)
@@ -354,6 +501,8 @@ def build_script(name: str, anatomy: Anatomy, box: Box) -> Script:
         return careless_script(anatomy, box)
     if name == "cbd_cut":
         return cbd_cut_script(anatomy, box)
+    if name in FAULT_SCRIPTS:
+        return fault_script(name, anatomy, box)
     raise ConfigError(f"script {name!r}; expected one of {list(SCRIPTS)}")
 
 

@@ -6,11 +6,17 @@ trocar, and the shaft runs from the trocar through the tip. A frame is ``steps_p
 steps (6 at 240 Hz = 40 frames/s, above the 30 Hz of the cameras): tool poses are applied before the first step of a frame, so a
 pose that arrives is drawn at the latest one frame later.
 
-The dissection layer is ours (pybullet has no cutting): per frame the energised hook's swept tip
-divides strands and releases cystic-plate anchors it touches and burns whatever else it touches;
-the clip applier places a clip on the nearest structure when its jaw closes; scissors divide the
-nearest structure (or strands) when they close; the grasper anchors the nodes near its jaw and
-tears the gallbladder (perforation) when the tissue around them stretches too far.
+The dissection layer is ours (pybullet has no cutting). Per frame: our contact pushes the
+gallbladder's surface out of every tool's tip and shaft after each physics step (``contact``);
+the duct, the artery and the fat follow the neck (``tissue``; ``self.now`` is the anatomy as it is
+now). The energised hook divides fat strands and cystic-plate attachments in contact with it a bit
+at a time (dwell), seals a small arterial branch, burns through the wall if held against it, makes
+the liver bed bleed if it touches the liver (the wrong plane) and counts energy with nothing in
+contact as an error. The clip applier closes a clip on the structure between its jaws and the
+clip's quality is measured (angle, span, distance from the bile-duct junction); scissors divide it
+(between clips, not through one). A cut artery without two patient-side clips bleeds, and the
+bleeding grows until a clip or the hook stops it. The grasper anchors the nodes near its jaw and
+tears the wall (perforation, bile spill) when pulled too far against an attached gallbladder.
 """
 
 from __future__ import annotations
@@ -28,11 +34,22 @@ from services.simulator.anatomy import (
     point_polyline_distance_mm,
     segment_segment_distance_mm,
 )
+from services.simulator.contact import (
+    TIP_RADIUS_MM,
+    Capsules,
+    SurfaceSamples,
+    boundary_faces,
+    capsule_depths_mm,
+    ellipsoid_push_out,
+    push_surface_out,
+    tool_capsules,
+)
 from services.simulator.metrics import motion_metrics
 from services.simulator.physics import Materials, Physics, SimulationError
 from services.simulator.render import Effects, Frame, Renderer
 from services.simulator.scope import Assistant, Laparoscope
 from services.simulator.task_model import Event, StructureInfo, TaskModel, scene_facts
+from services.simulator.tissue import build_skin, neck_displacement_mm
 
 if TYPE_CHECKING:
     from services.simulator.visual_cvs import VisualCVS
@@ -55,11 +72,16 @@ class SimConfig:
     hook_reach_mm: float = 1.5  # beyond a strand's radius
     attachment_reach_mm: float = 4.0
     burn_margin_mm: float = 0.8  # beyond a structure's radius
-    liver_burn_depth_mm: float = 3.0
-    gallbladder_burn_depth_mm: float = 2.5
+    liver_touch_mm: float = 0.3  # hook this close to the liver surface is in the wrong plane
+    wall_burn_s: float = 0.6  # energised hook pressing the gallbladder wall this long burns through
+    energy_in_air_s: float = 0.5  # energy with nothing in contact this long is an error
+    attachment_toughness_s: float = 0.12  # contact time that divides one cystic-plate attachment
+    coag_s: float = 0.5  # hook dwell that seals a bleeding point or a small branch
+    coag_reach_mm: float = 5.0
     clip_reach_mm: float = 3.5  # beyond a structure's radius
-    perforation_stretch: float = 0.35  # mean strain of the edges at the grasped nodes that tears
     mode: str = "training"  # training: live criteria and hints; assessment: nothing that tells
+    perforation_pull_mm: float = 25.0  # traction on an attached gallbladder beyond this tears it
+    contact: bool = True  # our tool-tissue contact (tips and shafts push the gallbladder)
     materials: Materials = field(default_factory=Materials)
 
     def __post_init__(self) -> None:
@@ -93,7 +115,36 @@ class Hand:
     path_t_s: list[float] = field(default_factory=list)
     path_mm: list[np.ndarray] = field(default_factory=list)
     max_stretch: float = 0.0
+    grasp_origin_mm: np.ndarray | None = None
     path_length_mm: float = 0.0
+    shown_tip_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))  # where the tool is drawn
+    pushed_gb: bool = False  # this frame the tool pressed the gallbladder wall
+    coag_s: dict[str, float] = field(default_factory=dict)  # hook dwell on a sealable branch
+    wall_contact_s: float = 0.0  # energised hook pressing the wall, continuous
+    burned_through: bool = False
+    energy_air_s: float = 0.0  # energy on with nothing in contact, continuous
+    warned_air: bool = False
+
+    def shaft_dir(self) -> np.ndarray:
+        """Unit vector from the tip back along the shaft (towards the trocar)."""
+        d = self.trocar_mm - self.shown_tip_mm
+        return d / max(float(np.linalg.norm(d)), 1e-9)  # type: ignore[no-any-return]
+
+
+JAW_LENGTH_MM = 9.0  # clip-applier / scissors jaws, tip to hinge
+
+
+@dataclass
+class Bleed:
+    """A bleeding source: grows (``rate``) until clipped or coagulated (``stopped_s``)."""
+
+    structure: str  # "liver" for the bed
+    s_frac: float
+    p_mm: np.ndarray
+    t0_s: float
+    rate: float = 1.0
+    stopped_s: float | None = None
+    coag_s: float = 0.0
 
 
 class Simulator:
@@ -106,17 +157,26 @@ class Simulator:
         self.config = config or SimConfig()
         cfg = self.config
         self.anatomy = anatomy or build_anatomy(cfg.scenario, cfg.seed)
+        # The anatomy as it is now: structures and fat carried by the neck (``tissue``).
+        self.now = self.anatomy
+        self.skin = build_skin(self.anatomy)
+        self.d_neck_mm = np.zeros(3)
         self.physics = Physics(self.anatomy, box.instrument_names, cfg.materials, cfg.gui, cfg.dt_s)
         a = self.anatomy
         self.structures = tuple(
-            StructureInfo(s.name, s.kind, s.enters_gallbladder, s.critical, s.label)
+            StructureInfo(s.name, s.kind, s.enters_gallbladder, s.critical, s.label, s.coagulable)
             for s in a.structures
         )
         self.task = TaskModel(self.structures)
         self.strands_divided = np.zeros(len(a.strands), dtype=bool)
         self.attachments_released = np.zeros(len(a.attachments), dtype=bool)
+        self.strand_damage = np.zeros(len(a.strands))
+        self.attachment_damage = np.zeros(len(a.attachments))
+        self.bile_spill_mm: list[np.ndarray] = []
+        self.bleeds: list[Bleed] = []
         self.rest_nodes_mm = a.gallbladder.mesh.nodes_mm.copy()
         self.edges = a.gallbladder.mesh.edges()
+        self.surface_samples = SurfaceSamples.of(boundary_faces(a.gallbladder.mesh.tets))
         self.rest_edge_mm = np.linalg.norm(
             self.rest_nodes_mm[self.edges[:, 0]] - self.rest_nodes_mm[self.edges[:, 1]], axis=1
         )
@@ -132,7 +192,12 @@ class Simulator:
             trocar = box.patient.to_patient(inst.port_mm)
             # Until a pose arrives the tool rests outside the patient, on the trocar line.
             rest = trocar + 0.35 * (a.view_target_mm - trocar)
-            self.hands[inst.name] = Hand(inst.name, trocar, rest.copy(), rest.copy())
+            self.hands[inst.name] = Hand(
+                inst.name, trocar, rest.copy(), rest.copy(), shown_tip_mm=rest.copy()
+            )
+        self.max_penetration_mm = 0.0  # deepest tissue node inside a tool shape after a step
+        self.max_liver_penetration_mm = 0.0  # deepest a tool was asked to go into the liver
+        self.n_contact_steps = 0
         self.t_s = 0.0
         self.n_frames = 0
         self.frame_t_s: list[float] = []
@@ -161,6 +226,7 @@ class Simulator:
         )
         if not h.seen_pose:
             h.prev_tip_mm = h.tip_mm.copy()
+            h.shown_tip_mm = h.tip_mm.copy()
             h.seen_pose = True
 
     def set_input(self, inst: str, tool: str, jaw_closed: bool, energy: bool) -> None:
@@ -256,49 +322,98 @@ class Simulator:
     def _close_jaw(self, h: Hand) -> None:
         tool = h.inp.tool
         if tool == "grasper":
-            d = np.linalg.norm(self.nodes_mm - h.tip_mm, axis=1)
+            d = np.linalg.norm(self.nodes_mm - h.shown_tip_mm, axis=1)
             nodes = np.flatnonzero(d < self.config.grasp_radius_mm)
             if nodes.size:
                 h.grasped = nodes
                 h.max_stretch = 0.0
+                h.grasp_origin_mm = None
                 self.physics.grasp(h.name, nodes)
                 self.pending += self.task.note(
                     self.t_s, "grasp", f"grasped {nodes.size} nodes", h.name
                 )
         elif tool in ("clipper", "scissors"):
-            hit = self._nearest_structure(h.tip_mm)
+            hit = self._jaw_hit(h)
             if hit is not None:
-                idx, s_frac = hit
-                s = self.anatomy.structures[idx]
+                idx, s_frac, along_mm, oblique_deg = hit
+                s = self.now.structures[idx]
+                length = float(s.arc_lengths_mm()[-1])
                 if tool == "clipper":
-                    self.physics.add_clip(s.point_at(s_frac), s.tangent_at(s_frac), s.radius_mm)
-                    self.pending += self.task.clip(self.t_s, s.name, s_frac, h.name)
+                    spans = s.radius_mm - 0.3 <= along_mm <= JAW_LENGTH_MM - s.radius_mm + 0.3
+                    junction = (
+                        (1.0 - s_frac) * length
+                        if s.kind == "duct" and s.enters_gallbladder
+                        else float("inf")
+                    )
+                    self.physics.add_clip(
+                        s.point_at(s_frac), s.tangent_at(s_frac), s.radius_mm, h.shaft_dir()
+                    )
+                    self.pending += self.task.clip(
+                        self.t_s, s.name, s_frac, h.name, oblique_deg, spans, junction, length
+                    )
+                    self._check_bleeds_clip(s.name, s_frac)
                 else:
-                    self.pending += self.task.cut(self.t_s, s.name, s_frac, h.name)
+                    self.pending += self.task.cut(self.t_s, s.name, s_frac, h.name, length)
                     self.physics.cut_structure(idx, self.task.records[s.name].cuts_s)
-                    if (
-                        s.kind == "artery"
-                        and self.task.errors
-                        and self.task.errors[-1].name in ("bleeding", "vascular_injury")
-                    ):
-                        self.physics.mark(s.point_at(min(1.0, s_frac + 0.04)), "blood", 2.5)
-                        self.effects.bleed_at(s.point_at(min(1.0, s_frac + 0.04)), self.t_s)
+                    last = self.task.errors[-1].name if self.task.errors else ""
+                    if s.kind == "artery" and last in ("bleeding", "vascular_injury"):
+                        p = s.point_at(min(1.0, s_frac + 0.04))
+                        self.bleeds.append(Bleed(s.name, s_frac, p, self.t_s, 1.0))
+                        self.physics.mark(p, "blood", 2.5)
             elif tool == "scissors":
-                self._divide_strands(h.tip_mm, h.tip_mm, h.name)
+                self._divide_strands(h.shown_tip_mm, h.shown_tip_mm, h.name)
 
     def _release(self, h: Hand) -> None:
         self.physics.release(h.name)
         h.grasped = np.zeros(0, dtype=np.int64)
 
+    def _jaw_hit(self, h: Hand) -> tuple[int, float, float, float] | None:
+        """The structure between ``h``'s jaws: index, fraction along it, where along the jaws
+        (mm from the tip towards the hinge) and how oblique (degrees from perpendicular)."""
+        tip = h.shown_tip_mm
+        u = h.shaft_dir()
+        best: tuple[float, int, int] | None = None
+        for i, s in enumerate(self.now.structures):
+            pts = s.points_mm
+            along = (pts - tip) @ u
+            perp = np.linalg.norm(pts - tip - along[:, None] * u, axis=1)
+            ok = (along > -s.radius_mm - 1.0) & (along < JAW_LENGTH_MM + s.radius_mm)
+            if not ok.any():
+                continue
+            k = int(np.argmin(np.where(ok, perp, np.inf)))
+            d = float(perp[k])
+            if d <= s.radius_mm + self.config.clip_reach_mm and (best is None or d < best[0]):
+                best = (d, i, k)
+        if best is None:
+            return None
+        _, i, k = best
+        s = self.now.structures[i]
+        arc = s.arc_lengths_mm()
+        cands = np.linspace(arc[max(k - 1, 0)], arc[min(k + 1, len(arc) - 1)], 21) / arc[-1]
+        pts = np.array([s.point_at(c) for c in cands])
+        along = (pts - tip) @ u
+        perp = np.linalg.norm(pts - tip - along[:, None] * u, axis=1)
+        j = int(np.argmin(perp))
+        tang = s.tangent_at(float(cands[j]))
+        oblique = float(np.degrees(np.arcsin(min(1.0, abs(float(tang @ u))))))
+        return i, float(cands[j]), float(along[j]), oblique
+
+    def _check_bleeds_clip(self, name: str, s_frac: float) -> None:
+        """A clip on the patient side of a bleeding cut controls that bleeding."""
+        for b in self.bleeds:
+            if b.structure == name and b.stopped_s is None and s_frac > b.s_frac:
+                b.stopped_s = self.t_s
+                self.pending += self.task.note(self.t_s, "bleeding_controlled", f"{name} clipped")
+
     def _nearest_structure(self, tip_mm: np.ndarray) -> tuple[int, float] | None:
         best: tuple[float, int] | None = None
-        for i, s in enumerate(self.anatomy.structures):
+        for i, s in enumerate(self.now.structures):
             d = float(point_polyline_distance_mm(tip_mm[None], s.points_mm)[0])
             if d <= s.radius_mm + self.config.clip_reach_mm and (best is None or d < best[0]):
                 best = (d, i)
         if best is None:
             return None
-        s = self.anatomy.structures[best[1]]
+        s = self.now.structures[best[1]]
         k = int(np.argmin(np.linalg.norm(s.points_mm - tip_mm, axis=1)))
         arc = s.arc_lengths_mm()
         # Refine along the two neighbouring segments.
@@ -307,7 +422,7 @@ class Simulator:
         return best[1], float(cands[int(np.argmin(np.linalg.norm(pts - tip_mm, axis=1)))])
 
     def _divide_strands(self, a_mm: np.ndarray, b_mm: np.ndarray, inst: str) -> int:
-        st = self.anatomy.strands
+        st = self.now.strands
         d = segment_segment_distance_mm(a_mm[None], b_mm[None], st.p0_mm, st.p1_mm)
         hit = np.flatnonzero((d < st.radius_mm + self.config.hook_reach_mm) & ~self.strands_divided)
         for i in hit:
@@ -317,38 +432,93 @@ class Simulator:
 
     # ---------------------------------------------------------------- per frame
     def _energy(self, h: Hand) -> None:
+        """The energised hook this frame: divides what it touches a bit at a time, burns the rest.
+
+        Energy counts only in contact: strands and cystic-plate attachments in reach of the swept
+        tip take damage in proportion to the contact time (dwell) and divide at 1. Contact with a
+        structure burns it (an error), contact with the liver surface is the wrong plane (the bed
+        bleeds), pressing the gallbladder wall for longer than ``wall_burn_s`` burns through it
+        (perforation, bile spill), and energy with nothing in contact for ``energy_in_air_s`` is
+        an error of its own.
+        """
         cfg = self.config
-        a, b = h.prev_tip_mm, h.tip_mm
-        n_div = self._divide_strands(a, b, h.name)
-        att_pos = self.nodes_mm[self.anatomy.attachments]
-        ab = b - a
-        tt = np.clip(((att_pos - a) @ ab) / max(float(ab @ ab), 1e-12), 0, 1)
-        d_att = np.linalg.norm(att_pos - (a + tt[:, None] * ab), axis=1)
+        frame_s = cfg.steps_per_frame * cfg.dt_s
+        a, b = h.prev_tip_mm, h.shown_tip_mm
+        reach = TIP_RADIUS_MM["hook"]
+        st = self.now.strands
+        d = segment_segment_distance_mm(a[None], b[None], st.p0_mm, st.p1_mm)
+        hit = np.flatnonzero((d < st.radius_mm + reach) & ~self.strands_divided)
+        self.strand_damage[hit] += frame_s / st.toughness_s[hit]
+        n_div = 0
+        for i in hit[self.strand_damage[hit] >= 1.0]:
+            self.strands_divided[i] = True
+            self.physics.remove_strand(int(i))
+            n_div += 1
+        att = self.anatomy.attachments
+        att_a = self.nodes_mm[att]
+        att_b = self.anatomy.attachment_liver_mm
+        d_att = segment_segment_distance_mm(a[None], b[None], att_a, att_b)
         rel = np.flatnonzero((d_att < cfg.attachment_reach_mm) & ~self.attachments_released)
-        for k in rel:
+        self.attachment_damage[rel] += frame_s / cfg.attachment_toughness_s
+        released = rel[self.attachment_damage[rel] >= 1.0]
+        for k in released:
             self.attachments_released[k] = True
             self.physics.release_attachment(int(k))
         touching: set[str] = set()
-        for s in self.anatomy.structures:
+        for s in self.now.structures:
             if (
                 point_polyline_distance_mm(b[None], s.points_mm)[0]
                 < s.radius_mm + cfg.burn_margin_mm
             ):
                 touching.add(s.name)
-        if self.anatomy.liver.depth_inside_mm(b[None])[0] > cfg.liver_burn_depth_mm:
+        liver = self.anatomy.liver
+        _, depth = ellipsoid_push_out(b[None], liver.centre_mm, liver.radii_mm, reach)
+        if depth[0] > -cfg.liver_touch_mm:
             touching.add("liver")
-        if (
-            self.anatomy.gallbladder.shape.depth_inside_mm(b[None])[0]
-            > cfg.gallbladder_burn_depth_mm
-        ):
-            touching.add("gallbladder")
+        # Coagulation: dwell on a bleeding point stops it (the liver bed, or a cut artery's end).
+        coagulating = False
+        for bl in self.bleeds:
+            if bl.stopped_s is None and float(np.linalg.norm(b - bl.p_mm)) < cfg.coag_reach_mm:
+                coagulating = True
+                bl.coag_s += frame_s
+                if bl.coag_s >= cfg.coag_s:
+                    bl.stopped_s = self.t_s
+                    self.pending += self.task.note(
+                        self.t_s, "bleeding_controlled", f"{bl.structure} coagulated", h.name
+                    )
+        for s in self.now.structures:
+            if s.coagulable and s.name in touching and s.name not in self.task.coagulated:
+                h.coag_s[s.name] = h.coag_s.get(s.name, 0.0) + frame_s
+                if h.coag_s[s.name] >= cfg.coag_s:
+                    self.pending += self.task.coagulate(self.t_s, s.name, h.name)
+                    self.physics.cut_structure(self.now.structure_index(s.name), [0.5])
+                    self.pending += self.task.update(self.t_s, self.facts())
         for target in sorted(touching - h.touching):
-            self.pending += self.task.burn(self.t_s, target, h.name)
-            self.physics.mark(b, "burn", 1.2)
+            if target == "liver":
+                if coagulating:
+                    continue
+                self.pending += self.task.liver_bed_bleeding(self.t_s, h.name)
+                self.bleeds.append(Bleed("liver", 0.0, b.copy(), self.t_s, 0.5))
+                self.physics.mark(b, "blood", 2.0)
+            else:
+                self.pending += self.task.burn(self.t_s, target, h.name)
+                if not self.now.structure(target).coagulable:
+                    self.physics.mark(b, "burn", 1.2)
         h.touching = touching
         if n_div or rel.size or touching:
             self.effects.energy_at(b, self.t_s)  # tissue in contact: smoke
-        if n_div or rel.size:
+        h.wall_contact_s = h.wall_contact_s + frame_s if h.pushed_gb else 0.0
+        if h.wall_contact_s > cfg.wall_burn_s and not h.burned_through:
+            h.burned_through = True
+            self.pending += self.task.perforation(self.t_s, 0.0, h.name, cause="hook")
+            self.bile_spill_mm.append(b.copy())
+            self.physics.mark(b, "bile", 3.0)
+        in_contact = bool(hit.size or rel.size or touching or h.pushed_gb)
+        h.energy_air_s = 0.0 if in_contact else h.energy_air_s + frame_s
+        if h.energy_air_s > cfg.energy_in_air_s and not h.warned_air:
+            h.warned_air = True
+            self.pending += self.task.energy_no_contact(self.t_s, h.energy_air_s, h.name)
+        if n_div or released.size:
             self.pending += self.task.update(self.t_s, self.facts())
 
     def in_view(self, p_mm: np.ndarray) -> bool:
@@ -381,25 +551,106 @@ class Simulator:
         )
 
     def _check_grasp(self, h: Hand) -> None:
+        """Traction against a gallbladder still on its bed tears the wall when the held tissue is
+        pulled more than ``perforation_pull_mm`` from where it was taken (a force proxy)."""
         if not h.grasped.size:
             return
-        e = self.edges
-        mask = np.isin(e[:, 0], h.grasped) | np.isin(e[:, 1], h.grasped)
-        cur = np.linalg.norm(self.nodes_mm[e[mask, 0]] - self.nodes_mm[e[mask, 1]], axis=1)
-        stretch = float(np.mean(np.abs(cur / self.rest_edge_mm[mask] - 1.0))) if mask.any() else 0.0
-        h.max_stretch = max(h.max_stretch, stretch)
-        if stretch > self.config.perforation_stretch:
-            self.pending += self.task.perforation(self.t_s, stretch, h.name)
+        centre = self.nodes_mm[h.grasped].mean(axis=0)
+        if h.grasp_origin_mm is None:
+            h.grasp_origin_mm = centre
+        pull = float(np.linalg.norm(centre - h.grasp_origin_mm))
+        h.max_stretch = max(h.max_stretch, pull)
+        if pull > self.config.perforation_pull_mm and self.facts().attached_fraction > 0.0:
+            self.pending += self.task.perforation(self.t_s, pull, h.name)
+            self.bile_spill_mm.append(centre.copy())
+            self.physics.mark(centre, "bile", 3.0)
             self._release(h)
 
+    def _skin(self) -> None:
+        """Carry the duct, the artery and the fat with the neck (see ``tissue``)."""
+        d = neck_displacement_mm(
+            self.skin,
+            self.nodes_mm,
+            self.initial_nodes_mm,
+            [h.grasped for h in self.hands.values()],
+        )
+        if float(np.linalg.norm(d - self.d_neck_mm)) < 0.05:
+            return
+        self.d_neck_mm = d
+        self.now = self.skin.displaced(self.anatomy, d)
+        for i, s in enumerate(self.now.structures):
+            if s.enters_gallbladder:
+                self.physics.move_structure(i, s.points_mm)
+        st = self.now.strands
+        for i in np.flatnonzero((self.skin.strand_w0 > 0) | (self.skin.strand_w1 > 0)):
+            if not self.strands_divided[i]:
+                self.physics.move_strand(int(i), st.p0_mm[i], st.p1_mm[i])
+
+    def _tool_tip_outside_liver(self, tip_mm: np.ndarray, kind: str) -> np.ndarray:
+        """The tip stopped at the liver's surface: the liver is rigid here, so it stops the tool."""
+        liver = self.anatomy.liver
+        r = TIP_RADIUS_MM.get(kind, 2.5)
+        out, depth = ellipsoid_push_out(tip_mm[None], liver.centre_mm, liver.radii_mm, r)
+        self.max_liver_penetration_mm = max(self.max_liver_penetration_mm, float(depth[0]))
+        return out[0]  # type: ignore[no-any-return]
+
+    def _contact(self) -> None:
+        """Push gallbladder nodes out of every tool shape (tips and shafts), after each step."""
+        hands = [h for h in self.hands.values() if h.seen_pose]
+        if not hands or not self.config.contact:
+            return
+        caps = tool_capsules(
+            np.array([h.shown_tip_mm for h in hands]),
+            np.array([h.trocar_mm for h in hands]),
+            [h.inp.tool for h in hands],
+            list(range(len(hands))),
+        )
+        # Tissue held in a jaw is between the jaws, not pushed by them: drop that tip capsule.
+        keep = np.ones(len(caps.r_mm), dtype=bool)
+        nodes = self.physics.node_positions_mm()
+        exempt = np.zeros(len(nodes), dtype=bool)
+        for k, h in enumerate(hands):
+            exempt[h.grasped] = True
+            if h.grasped.size:
+                keep[2 * k] = False
+        keep_tip = np.zeros(len(keep), dtype=bool)
+        keep_tip[0::2] = True
+        caps = Capsules(caps.a_mm[keep], caps.b_mm[keep], caps.r_mm[keep], caps.owner[keep])
+        new, deepest, moved = push_surface_out(nodes, self.surface_samples, caps, exempt=exempt)
+        self.max_penetration_mm = max(self.max_penetration_mm, deepest)
+        if moved:
+            self.physics.set_node_positions_mm(new)
+            self.n_contact_steps += 1
+            # Which tools pressed the wall (the hook's dwell on the wall burns through it).
+            depth, _ = capsule_depths_mm(self.surface_samples.points(nodes), caps)
+            tips = np.flatnonzero((depth.max(axis=0) > -0.2) & keep_tip[keep])
+            pressed = set(caps.owner[tips].tolist())
+            for k, h in enumerate(hands):
+                h.pushed_gb = h.pushed_gb or k in pressed
+
     def frame(self) -> list[Event]:
-        """Advance one frame: apply poses, step physics, run the task layer; return new events."""
+        """Advance one frame: apply poses, step physics, run the task layer; return new events.
+
+        Tool poses are interpolated over the frame's physics steps, and our contact pushes the
+        tissue out of the tools after every step.
+        """
         cfg = self.config
+        starts = {h.name: h.shown_tip_mm.copy() for h in self.hands.values()}
         for h in self.hands.values():
-            self.physics.set_tool(h.name, h.inp.tool, h.tip_mm, h.trocar_mm, h.inp.jaw_closed)
-            self.physics.tint_tool(h.name, h.inp.energy and h.inp.tool == "hook")
+            h.pushed_gb = False
         self._assist_step()
-        self.physics.step(cfg.steps_per_frame)
+        for k in range(cfg.steps_per_frame):
+            u = (k + 1) / cfg.steps_per_frame
+            for h in self.hands.values():
+                want = starts[h.name] + u * (h.tip_mm - starts[h.name])
+                h.shown_tip_mm = self._tool_tip_outside_liver(want, h.inp.tool)
+                self.physics.set_tool(
+                    h.name, h.inp.tool, h.shown_tip_mm, h.trocar_mm, h.inp.jaw_closed
+                )
+            self.physics.step(1)
+            self._contact()
+        for h in self.hands.values():
+            self.physics.tint_tool(h.name, h.inp.energy and h.inp.tool == "hook")
         self.t_s += cfg.steps_per_frame * cfg.dt_s
         self.n_frames += 1
         self.nodes_mm = self.physics.node_positions_mm()
@@ -407,6 +658,7 @@ class Simulator:
             raise SimulationError(
                 "the gallbladder mesh diverged (non-finite or > 10 m nodes); lower the stiffness"
             )
+        self._skin()
         for h in self.hands.values():
             if h.inp.tool == "hook" and h.inp.energy:
                 self._energy(h)
@@ -414,13 +666,14 @@ class Simulator:
             else:
                 h.touching = set()
                 self._out_of_view.discard(h.name)
+                h.wall_contact_s = h.energy_air_s = 0.0
             self._check_grasp(h)
             if h.seen_pose:
                 if h.path_mm:
                     h.path_length_mm += float(np.linalg.norm(h.tip_mm - h.path_mm[-1]))
                 h.path_t_s.append(self.t_s)
                 h.path_mm.append(h.tip_mm.copy())
-            h.prev_tip_mm = h.tip_mm.copy()
+            h.prev_tip_mm = h.shown_tip_mm.copy()
         if self.n_frames % 4 == 0:
             self.pending += self.task.update(self.t_s, self.facts())
         out, self.pending = self.pending, []
@@ -468,6 +721,12 @@ class Simulator:
     def render_frame(
         self, width_px: int = 960, height_px: int = 540, segmentation: bool = False
     ) -> Frame:
+        from services.simulator.render import BloodSource
+
+        # The scene's bleeding (grows until clipped or coagulated) is what the renderer pools.
+        self.renderer.effects.blood = [
+            BloodSource(b.p_mm, b.t0_s, b.rate, b.stopped_s) for b in self.bleeds
+        ]
         self.renderer.effects.advance(self.t_s)
         return self.renderer.render(self.camera, width_px, height_px, segmentation)
 

@@ -24,7 +24,8 @@ perforation from excess strain on grasped tissue (major).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -43,6 +44,7 @@ class StructureInfo:
     enters_gallbladder: bool
     critical: bool
     label: str
+    coagulable: bool = False  # a small branch the hook may seal and divide
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,7 @@ class SceneFacts:
     exposure: dict[str, float]  # structure name -> fraction of covering strands divided
     seen_entering: tuple[str, ...]
     hidden_entering: tuple[str, ...]
+    divided: tuple[str, ...] = ()  # structures already divided (a coagulated branch, say)
 
 
 def scene_facts(
@@ -95,16 +98,29 @@ def scene_facts(
 
 
 def criteria_met(f: SceneFacts) -> dict[str, bool]:
+    """The three Strasberg criteria from the scene facts (the default ``TaskModel.judge``).
+
+    "Two and only two": every structure entering the gallbladder exposed, and exactly two of
+    them still intact (a second artery or accessory duct counts until it is divided).
+    """
+    intact = [n for n in f.seen_entering if n not in f.divided]
     return {
         "triangle_cleared": f.triangle_cleared_fraction >= TRIANGLE_CLEARED_FRACTION,
         "lower_third_off_plate": f.lower_third_attached_fraction <= LOWER_THIRD_ATTACHED_MAX,
-        "two_structures": len(f.seen_entering) == 2 and not f.hidden_entering,
+        "two_structures": len(intact) == 2 and not f.hidden_entering,
     }
+
+
+# Clip quality (see ``TaskModel.clip``).
+CLIP_MAX_OBLIQUE_DEG = 30.0
+CLIP_JUNCTION_CLEAR_MM = 5.0
+CUT_CLIP_CLEAR_MM = 1.5
 
 
 @dataclass
 class _StructureRecord:
     clips_s: list[float] = field(default_factory=list)
+    clips_mm: list[float] = field(default_factory=list)  # arc length from the gallbladder end
     cuts_s: list[float] = field(default_factory=list)
 
 
@@ -116,10 +132,14 @@ class TaskModel:
         self.by_name = {s.name: s for s in structures}
         self.records = {s.name: _StructureRecord() for s in structures}
         self.criteria = dict.fromkeys(CRITERIA, False)
+        # Criteria from the scene facts; replace or compose (e.g. with a judgement by sight).
+        self.judge: Callable[[SceneFacts], dict[str, bool]] = criteria_met
+        self.coagulated: set[str] = set()
         self.cvs_confirmed = False
         self.cvs_time_s: float | None = None
         self.events: list[Event] = []
         self.gallbladder_off_bed = False
+        self.bile_spilled = False
         self.complete = False
         self._last_facts: SceneFacts | None = None
 
@@ -138,7 +158,15 @@ class TaskModel:
 
     @property
     def score(self) -> float:
+        """100 minus the penalties; 0 when the case failed (a bile-duct injury)."""
+        if self.failed:
+            return 0.0
         return max(0.0, 100.0 - sum(PENALTY[e.severity] for e in self.errors))
+
+    @property
+    def failed(self) -> bool:
+        """A bile-duct injury fails the case, whatever else went well."""
+        return any(e.name == "bile_duct_injury" for e in self.errors)
 
     @property
     def phase(self) -> str:
@@ -163,7 +191,9 @@ class TaskModel:
         """Re-evaluate the criteria and the completion steps from the current scene."""
         out = []
         self._last_facts = facts
-        now = criteria_met(facts)
+        if self.coagulated:
+            facts = replace(facts, divided=tuple(sorted(set(facts.divided) | self.coagulated)))
+        now = self.judge(facts)
         for name in CRITERIA:
             if now[name] != self.criteria[name]:
                 verb = "met" if now[name] else "lost"
@@ -195,7 +225,11 @@ class TaskModel:
                         "step",
                         "procedure_complete",
                         "info",
-                        f"procedure complete, score {self.score:.0f}",
+                        (
+                            "procedure complete: CASE FAILED (bile-duct injury), score 0"
+                            if self.failed
+                            else f"procedure complete, score {self.score:.0f}"
+                        ),
                     )
                 )
             )
@@ -253,11 +287,70 @@ class TaskModel:
             )
         ]
 
-    def clip(self, t_s: float, name: str, s_frac: float, inst: str = "") -> list[Event]:
+    def clip(
+        self,
+        t_s: float,
+        name: str,
+        s_frac: float,
+        inst: str = "",
+        oblique_deg: float = 0.0,
+        spans: bool = True,
+        junction_mm: float = float("inf"),
+        length_mm: float = 0.0,
+    ) -> list[Event]:
+        """A clip closed on ``name`` at fraction ``s_frac``.
+
+        Quality (measured by the simulator): ``oblique_deg`` from perpendicular to the structure
+        (more than ``CLIP_MAX_OBLIQUE_DEG`` is an oblique clip), ``spans`` whether the jaws cross
+        the whole width (a clip that does not is no occlusion and does not count), and
+        ``junction_mm`` the distance to the junction with the common bile duct (closer than
+        ``CLIP_JUNCTION_CLEAR_MM`` narrows or occludes it).
+        """
         s = self.by_name[name]
         out = self._before_cvs(t_s, "clip", s, inst)
         rec = self.records[name]
-        rec.clips_s.append(float(s_frac))
+        if spans:
+            rec.clips_s.append(float(s_frac))
+            rec.clips_mm.append(float(s_frac * length_mm))
+        else:
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "error",
+                        "clip_incomplete",
+                        "major",
+                        f"clip on the {s.label} does not span its width: no occlusion",
+                        inst,
+                    )
+                )
+            )
+        if oblique_deg > CLIP_MAX_OBLIQUE_DEG:
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "error",
+                        "clip_oblique",
+                        "minor",
+                        f"clip {oblique_deg:.0f}° from perpendicular to the {s.label}",
+                        inst,
+                    )
+                )
+            )
+        if not s.critical and junction_mm < CLIP_JUNCTION_CLEAR_MM:
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "error",
+                        "clip_at_junction",
+                        "major",
+                        f"clip {junction_mm:.1f} mm from the common bile duct junction",
+                        inst,
+                    )
+                )
+            )
         if s.critical and s.kind == "duct":
             out.append(
                 self._emit(
@@ -286,10 +379,30 @@ class TaskModel:
         )
         return out
 
-    def cut(self, t_s: float, name: str, s_frac: float, inst: str = "") -> list[Event]:
+    def cut(
+        self, t_s: float, name: str, s_frac: float, inst: str = "", length_mm: float = 0.0
+    ) -> list[Event]:
+        """Scissors closed on ``name`` at ``s_frac``: between two clips, never through one."""
         s = self.by_name[name]
         out = self._before_cvs(t_s, "cut", s, inst)
         rec = self.records[name]
+        at_mm = s_frac * length_mm
+        through = [k for k, c in enumerate(rec.clips_mm) if abs(c - at_mm) < CUT_CLIP_CLEAR_MM]
+        if length_mm > 0 and through:
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "error",
+                        "cut_through_clip",
+                        "major",
+                        f"cut through a clip on the {s.label}: the clip is lost",
+                        inst,
+                    )
+                )
+            )
+            for k in sorted(through, reverse=True):
+                del rec.clips_s[k], rec.clips_mm[k]
         patient_side = sum(1 for c in rec.clips_s if c > s_frac)
         rec.cuts_s.append(float(s_frac))
         if s.critical and s.kind == "duct":
@@ -340,8 +453,35 @@ class TaskModel:
             )
         return out
 
+    def coagulate(self, t_s: float, name: str, inst: str = "") -> list[Event]:
+        """A small branch sealed and divided with the hook (no clip needed)."""
+        s = self.by_name[name]
+        self.coagulated.add(name)
+        self.records[name].cuts_s.append(0.5)
+        out = [
+            self._emit(
+                Event(t_s, "step", "structure_divided", "info", f"{s.label} coagulated", inst)
+            )
+        ]
+        if s.enters_gallbladder and self.cystic_structures_divided:
+            out.append(
+                self._emit(
+                    Event(
+                        t_s,
+                        "step",
+                        "cystic_structures_divided",
+                        "info",
+                        "cystic duct and artery divided",
+                        inst,
+                    )
+                )
+            )
+        return out
+
     def burn(self, t_s: float, target: str, inst: str = "") -> list[Event]:
         s = self.by_name.get(target)
+        if s is not None and s.coagulable:
+            return []
         if s is not None and s.critical and s.kind == "duct":
             return [
                 self._emit(
@@ -362,15 +502,40 @@ class TaskModel:
             )
         ]
 
-    def perforation(self, t_s: float, stretch: float, inst: str = "") -> list[Event]:
+    def perforation(
+        self, t_s: float, stretch: float, inst: str = "", cause: str = "grasper"
+    ) -> list[Event]:
+        msg = (
+            "hook burned through the gallbladder wall: bile spill"
+            if cause == "hook"
+            else f"gallbladder torn by the grasper (pulled {stretch:.0f} mm): bile spill"
+        )
+        self.bile_spilled = True
+        return [self._emit(Event(t_s, "error", "gallbladder_perforation", "major", msg, inst))]
+
+    def liver_bed_bleeding(self, t_s: float, inst: str = "") -> list[Event]:
         return [
             self._emit(
                 Event(
                     t_s,
                     "error",
-                    "gallbladder_perforation",
+                    "liver_bed_bleeding",
                     "major",
-                    f"gallbladder torn by the grasper (stretch {100 * stretch:.0f} %)",
+                    "hook on the liver surface (wrong plane): the liver bed bleeds",
+                    inst,
+                )
+            )
+        ]
+
+    def energy_no_contact(self, t_s: float, dur_s: float, inst: str = "") -> list[Event]:
+        return [
+            self._emit(
+                Event(
+                    t_s,
+                    "error",
+                    "energy_no_contact",
+                    "minor",
+                    f"energy on for {dur_s:.1f} s with nothing in contact",
                     inst,
                 )
             )

@@ -316,7 +316,8 @@ def judge(sim: Any, width_px: int = WIDTH_PX, height_px: int = HEIGHT_PX) -> Vis
     r = sim.renderer
     r.effects.advance(sim.t_s)
     front = r.render(sim.camera, width_px, height_px, segmentation=True)
-    back_cam = posterior_camera(sim.anatomy, sim.camera.fov_deg)
+    now = getattr(sim, "now", sim.anatomy)  # the anatomy as traction holds it now
+    back_cam = posterior_camera(now, sim.camera.fov_deg)
     physics = sim.physics
     # The cavity floor would block the view from behind, and the instruments work from the
     # front: neither is in this photograph.
@@ -333,7 +334,7 @@ def judge(sim: Any, width_px: int = WIDTH_PX, height_px: int = HEIGHT_PX) -> Vis
         for b, (pos, orn) in zip(hidden, saved, strict=True):
             physics.c.resetBasePositionAndOrientation(b, pos, orn)
     ids = [int(b) for b in getattr(physics, "attachment_bodies", [])] or None
-    return judge_frames(front, back, (sim.camera, back_cam), sim.anatomy, sim.nodes_mm, ids)
+    return judge_frames(front, back, (sim.camera, back_cam), now, sim.nodes_mm, ids)
 
 
 def class_colours(classes: np.ndarray) -> np.ndarray:

@@ -65,7 +65,9 @@ def test_seed_makes_anatomy_reproducible_and_different() -> None:
 
 def test_variants_change_what_the_trainee_must_see() -> None:
     """Short duct brings the bile duct near the neck; the crossing artery runs through the triangle."""
-    normal, short, cross = (build_anatomy(s, 2) for s in SCENARIOS)
+    normal, short, cross = (
+        build_anatomy(s, 2) for s in ("normal", "short_duct", "crossing_artery")
+    )
 
     def length(a, name):  # type: ignore[no-untyped-def]
         return float(a.structure(name).arc_lengths_mm()[-1])

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from portcas.box import Box
+from services.simulator.anatomy import SCENARIOS
 from services.simulator.scripts import TOWARD_CAMERA, patient_to_box
-from services.simulator.sim import Simulator
+from services.simulator.sim import SimConfig, Simulator
 
 
 def _goto(sim: Simulator, inst: str, p_patient_mm: np.ndarray, frames: int = 6) -> None:
@@ -22,8 +25,17 @@ def _errors(sim: Simulator) -> list[str]:
     return [e.name for e in sim.task.errors]
 
 
-def test_scene_is_stable_for_10_s_with_no_input(sim: Simulator) -> None:
+@pytest.mark.parametrize("variant", SCENARIOS)
+def test_each_variant_is_stable_for_10_s_with_no_input(box: Box, variant: str) -> None:
     """2400 steps at 240 Hz without input: no gallbladder node moves more than 2 mm."""
+    sim = Simulator(box, SimConfig(scenario=variant, seed=1))
+    try:
+        _stable(sim)
+    finally:
+        sim.close()
+
+
+def _stable(sim: Simulator) -> None:
     start = sim.physics.node_positions_mm()
     steps0 = sim.physics.n_steps
     for _ in range(-(-2400 // sim.config.steps_per_frame)):
@@ -35,8 +47,9 @@ def test_scene_is_stable_for_10_s_with_no_input(sim: Simulator) -> None:
 
 def test_grasp_follows_the_jaw_and_releases_cleanly(sim: Simulator) -> None:
     """Grasped nodes follow a 10 mm pull; after release they spring back towards rest."""
-    shape = sim.anatomy.gallbladder.shape
-    grip = shape.point(np.array([0.86]), np.array([np.pi]), 1.05)[0]
+    from services.simulator.scripts import grip_point_mm
+
+    grip = grip_point_mm(sim.anatomy, sim.hands["left"].trocar_mm, 0.8)
     _goto(sim, "left", grip + 10 * TOWARD_CAMERA)
     _goto(sim, "left", grip)
     sim.set_input("left", "grasper", True, False)
@@ -60,8 +73,9 @@ def test_grasp_follows_the_jaw_and_releases_cleanly(sim: Simulator) -> None:
 
 
 def test_excess_pull_on_grasped_tissue_perforates(sim: Simulator) -> None:
-    shape = sim.anatomy.gallbladder.shape
-    grip = shape.point(np.array([0.86]), np.array([np.pi]), 1.05)[0]
+    from services.simulator.scripts import grip_point_mm
+
+    grip = grip_point_mm(sim.anatomy, sim.hands["left"].trocar_mm, 0.8)
     _goto(sim, "left", grip)
     sim.set_input("left", "grasper", True, False)
     _goto(sim, "left", grip + np.array([0.0, -25.0, -30.0]), frames=30)
@@ -80,18 +94,22 @@ def test_hook_divides_a_strand_only_while_energised(sim: Simulator) -> None:
     _goto(sim, "right", mid + 8 * TOWARD_CAMERA)
     sim.set_input("right", "hook", False, True)
     _goto(sim, "right", mid)
+    for _ in range(6):  # dwell: fat divides with contact time
+        sim.frame()
     assert sim.strands_divided[i]
     assert sim.physics.strand_bodies[i] == -1
     assert _errors(sim) == []
 
 
 def test_energy_on_the_liver_and_on_the_bile_duct(sim: Simulator) -> None:
-    """Energy inside the liver is off target (minor); on the common bile duct it is critical."""
+    """The liver stops the hook at its surface, and energy there is the wrong plane (the bed
+    bleeds, major); energy on the common bile duct is a critical injury."""
     liver = sim.anatomy.liver
     inside = liver.centre_mm - np.array([0.0, 0.0, liver.radii_mm[2] - 6.0])
     sim.set_input("right", "hook", False, True)
     _goto(sim, "right", inside)
-    assert [e.severity for e in sim.task.errors] == ["minor"]
+    assert float(liver.depth_inside_mm(sim.hands["right"].shown_tip_mm[None])[0]) <= 0.0
+    assert [(e.name, e.severity) for e in sim.task.errors] == [("liver_bed_bleeding", "major")]
     sim.set_input("right", "hook", False, False)
     cbd = sim.anatomy.structure("common_bile_duct").point_at(0.5)
     _goto(sim, "right", cbd + 8 * TOWARD_CAMERA)
@@ -111,6 +129,8 @@ def test_lower_third_attachments_are_released_by_the_hook(sim: Simulator) -> Non
         _goto(sim, "right", p + 8 * TOWARD_CAMERA, frames=3)
         sim.set_input("right", "hook", False, True)
         _goto(sim, "right", p, frames=3)
+        for _ in range(6):  # dwell: the plate divides with contact time
+            sim.frame()
         sim.set_input("right", "hook", False, False)
     assert sim.attachments_released[lower].all()
     assert sim.task.criteria["lower_third_off_plate"]
@@ -133,3 +153,32 @@ def test_premature_cvs_timeout_from_a_command(sim: Simulator) -> None:
     sim.command("right", "cvs_timeout")
     sim.frame()
     assert _errors(sim) == ["premature_cvs"] and not sim.task.cvs_confirmed
+
+
+def test_traction_on_the_infundibulum_moves_the_duct_and_artery(sim: Simulator) -> None:
+    """Lateral traction on Hartmann's pouch swings the cystic duct and artery out (they are tied
+    to the neck); the common bile duct stays where it is."""
+    from services.simulator.scripts import TRACTION_MM, grip_point_mm
+
+    cd0 = sim.now.structure("cystic_duct").point_at(0.15)
+    ca0 = sim.now.structure("cystic_artery").point_at(0.15)
+    cbd0 = sim.now.structure("common_bile_duct").points_mm.copy()
+    grip = grip_point_mm(sim.anatomy, sim.hands["left"].trocar_mm)
+    _goto(sim, "left", grip, frames=10)
+    sim.set_input("left", "grasper", True, False)
+    sim.frame()
+    _goto(sim, "left", grip + TRACTION_MM, frames=30)
+    for _ in range(10):
+        sim.frame()
+    cd1 = sim.now.structure("cystic_duct").point_at(0.15)
+    ca1 = sim.now.structure("cystic_artery").point_at(0.15)
+    want = 0.85**1.3 * float(np.linalg.norm(TRACTION_MM))
+    assert float(np.linalg.norm(cd1 - cd0)) > 0.7 * want
+    assert float(np.linalg.norm(ca1 - ca0)) > 0.7 * want
+    assert float((cd1 - cd0) @ TRACTION_MM) > 0  # the way it was pulled
+    np.testing.assert_allclose(sim.now.structure("common_bile_duct").points_mm, cbd0)
+    # The drawn chain follows: its first capsule sits on the moved polyline.
+    body = sim.physics.structure_bodies[sim.anatomy.structure_index("cystic_duct")][0]
+    pos, _ = sim.physics.c.getBasePositionAndOrientation(body)
+    p = sim.now.structure("cystic_duct").points_mm
+    np.testing.assert_allclose(np.asarray(pos) * 1e3, (p[0] + p[1]) / 2, atol=0.2)

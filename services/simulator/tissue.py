@@ -1,0 +1,100 @@
+"""Connected anatomy: the cystic duct, the artery and the fat follow the gallbladder (pure numpy).
+
+The structures entering the gallbladder are fixed at their far end (the junction with the bile
+duct, the branch from the hepatic artery) and carried at their gallbladder end by the neck
+(Hartmann's pouch). They are skinned to the neck's displacement ``d_neck`` (3,): a point at arc
+fraction ``s`` (0 at the gallbladder) moves by ``(1 - s) ** SKIN_POWER * d_neck``, so lateral
+traction on the infundibulum swings the duct and artery out and opens the hepatocystic triangle,
+as in a real LC. Strand (fat) ends ride on the structure point or the gallbladder wall they are
+tied to. The common hepatic / bile ducts and the hepatic artery stay put.
+
+``d_neck`` is measured by the simulator from the gallbladder's nodes (``neck_displacement_mm``);
+the scripted procedures predict it from the traction they apply (``Skin.apply`` with the
+traction), which is what a trainee sees and aims at.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from services.simulator.anatomy import Anatomy, Strands, Structure
+
+SKIN_POWER = 1.3
+NECK_T = 0.35  # wall points beyond this axial fraction do not follow the neck
+STRAND_BIND_MM = 6.0
+
+
+@dataclass(frozen=True)
+class Skin:
+    """Weights of every moving point on the neck displacement."""
+
+    structure_w: tuple[np.ndarray, ...]  # per structure (K,) (zeros for fixed structures)
+    strand_w0: np.ndarray  # (S,) weight of each strand's first end
+    strand_w1: np.ndarray  # (S,)
+    neck_nodes: np.ndarray  # gallbladder node indices whose mean displacement is d_neck
+
+    def apply(
+        self, anatomy: Anatomy, d_neck_mm: np.ndarray
+    ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """Structure polylines, strand first and second ends for a neck displacement (3,)."""
+        d = np.asarray(d_neck_mm, dtype=np.float64)
+        pts = [
+            s.points_mm + w[:, None] * d
+            for s, w in zip(anatomy.structures, self.structure_w, strict=True)
+        ]
+        st = anatomy.strands
+        return pts, st.p0_mm + self.strand_w0[:, None] * d, st.p1_mm + self.strand_w1[:, None] * d
+
+    def displaced(self, anatomy: Anatomy, d_neck_mm: np.ndarray) -> Anatomy:
+        """A copy of ``anatomy`` with the structures and strands where the traction puts them."""
+        pts, p0, p1 = self.apply(anatomy, d_neck_mm)
+        structures = tuple(
+            replace(s, points_mm=p) for s, p in zip(anatomy.structures, pts, strict=True)
+        )
+        strands: Strands = replace(anatomy.strands, p0_mm=p0, p1_mm=p1)
+        return replace(anatomy, structures=structures, strands=strands)
+
+
+def _structure_weights(s: Structure) -> np.ndarray:
+    if not s.enters_gallbladder:
+        return np.zeros(len(s.points_mm))
+    arc = s.arc_lengths_mm()
+    frac = arc / max(float(arc[-1]), 1e-9)
+    return (1.0 - frac) ** SKIN_POWER  # type: ignore[no-any-return]
+
+
+def build_skin(anatomy: Anatomy) -> Skin:
+    gb = anatomy.gallbladder
+    weights = tuple(_structure_weights(s) for s in anatomy.structures)
+    moving = [(s.points_mm, w) for s, w in zip(anatomy.structures, weights, strict=True)]
+    all_pts = np.vstack([p for p, _ in moving])
+    all_w = np.concatenate([w for _, w in moving])
+    nodes = gb.mesh.nodes_mm
+    node_w = np.clip(1.0 - gb.t_axial / NECK_T, 0.0, 1.0)
+
+    def end_weight(p: np.ndarray) -> np.ndarray:
+        d_s = np.linalg.norm(p[:, None, :] - all_pts[None], axis=2)
+        k = np.argmin(d_s, axis=1)
+        w_s = np.where(d_s[np.arange(len(p)), k] < STRAND_BIND_MM, all_w[k], 0.0)
+        d_n = np.linalg.norm(p[:, None, :] - nodes[None], axis=2)
+        m = np.argmin(d_n, axis=1)
+        w_n = np.where(d_n[np.arange(len(p)), m] < STRAND_BIND_MM, node_w[m], 0.0)
+        return np.maximum(w_s, w_n)  # type: ignore[no-any-return]
+
+    st = anatomy.strands
+    neck = np.flatnonzero(gb.t_axial < 0.15)
+    return Skin(weights, end_weight(st.p0_mm), end_weight(st.p1_mm), neck)
+
+
+def neck_displacement_mm(
+    skin: Skin, nodes_mm: np.ndarray, rest_nodes_mm: np.ndarray, grasped: list[np.ndarray]
+) -> np.ndarray:
+    """How far the neck has moved (3,): the mean displacement of the grasped nodes when a jaw
+    holds the neck (they follow the jaw exactly), otherwise of the neck's nodes."""
+    disp = nodes_mm - rest_nodes_mm
+    for g in grasped:
+        if g.size and np.isin(g, skin.neck_nodes).mean() > 0.5:
+            return disp[g].mean(axis=0)  # type: ignore[no-any-return]
+    return disp[skin.neck_nodes].mean(axis=0)  # type: ignore[no-any-return]
