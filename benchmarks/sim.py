@@ -381,12 +381,14 @@ def _expert_run(box: Any, scenario: str, seed: int = 1) -> dict[str, Any]:
         frame_s = sim.config.steps_per_frame * sim.config.dt_s
         walls = []
         t_start = time.perf_counter()
+        cpu_start = time.process_time()
         while sim.t_s < script.duration_s + 0.5:
             t0 = time.perf_counter()
             player.apply(sim, sim.t_s + frame_s)
             sim.frame()
             walls.append(time.perf_counter() - t0)
         total = time.perf_counter() - t_start
+        cpu = time.process_time() - cpu_start
         w = np.asarray(walls)
         per_s = max(1, round(1.0 / frame_s))
         windows = np.convolve(w, np.ones(per_s), mode="valid") if len(w) >= per_s else w
@@ -398,6 +400,8 @@ def _expert_run(box: Any, scenario: str, seed: int = 1) -> dict[str, Any]:
             "criteria_met": sum(task.criteria.values()),
             "sim_s": round(sim.t_s, 2),
             "real_time_factor": round(sim.t_s / total, 2),
+            # Simulated time per CPU second of this process: what one free core would give.
+            "real_time_factor_cpu": round(sim.t_s / max(cpu, 1e-9), 2),
             "real_time_factor_min_1s": round(per_s * frame_s / float(windows.max()), 2),
             "max_penetration_mm": round(sim.max_penetration_mm, 2),
             "liver_asked_penetration_mm": round(sim.max_liver_penetration_mm, 2),
@@ -513,6 +517,7 @@ def _outcomes(box: Any, quick: bool = False) -> dict[str, Any]:
     normal = by_variant["normal"]
     # The headline real-time figures: the whole expert run on the default variant.
     out["real_time_factor"] = normal["real_time_factor"]
+    out["real_time_factor_cpu"] = normal["real_time_factor_cpu"]
     out["real_time_factor_min_1s"] = min(v["real_time_factor_min_1s"] for v in by_variant.values())
     out["max_penetration_mm"] = max(v["max_penetration_mm"] for v in by_variant.values())
     out["expert_criteria_met"] = normal["criteria_met"]

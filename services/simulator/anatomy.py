@@ -569,7 +569,7 @@ class Anatomy:
     def gallbladder_rgba(self) -> tuple[float, float, float, float]:
         return COLOURS["gallbladder_inflamed" if self.scenario == "inflamed" else "gallbladder"]
 
-    scope_port_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    scope_port_mm: np.ndarray | None = None  # None: the scope module's umbilical port
 
     def liver_points_mm(self, p_mm: np.ndarray) -> np.ndarray:
         """Points (N, 3) on the liver's (ellipsoid) surface near points (N, 3) outside it."""
@@ -827,9 +827,7 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     out = Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
     # Cystic-plate bands run from each bed-side node to the liver surface facing it.
     bands = out.liver_points_mm(gb.mesh.nodes_mm[att])
-    return replace(
-        out, attachment_liver_mm=bands, scope_port_mm=target + np.array([0.0, -140.0, 95.0])
-    )
+    return replace(out, attachment_liver_mm=bands)
 
 
 def _build_strands(

@@ -46,7 +46,6 @@ from services.simulator.render import write_textured_obj
 M_PER_MM = 1e-3
 PARK_M = (0.0, 0.0, -5.0)
 TOOL_KINDS = ("grasper", "hook", "clipper", "scissors")
-LIVER_COLLIDER_INSET_MM = 3.0
 
 
 # GUI window size (the laparoscope view fills it).
@@ -284,7 +283,6 @@ class Physics:
         pieces are gone from it. Tools are multi-link bodies: all their links share the class.
         """
         out: dict[int, str] = {self.liver_body: "liver", self.gb: "gallbladder"}
-        out[self.liver_collider] = "liver"
         for b in (self.wall_body, self.back_body, self.floor_collider):
             out[int(b)] = "wall"
         for s, bodies in zip(self.anatomy.structures, self.structure_bodies, strict=True):
@@ -310,24 +308,11 @@ class Physics:
     def _build_static(self) -> None:
         a = self.anatomy
         self.liver_body = self._mesh_body(a.liver.mesh, COLOURS["liver"])
-        # Resting contact for a released gallbladder: pybullet's own, against static colliders
-        # (our node projection keeps velocities, so it cannot hold a body up against gravity).
-        # The liver collider is the ellipsoid shrunk by LIVER_COLLIDER_INSET_MM so the anchored
-        # bed nodes stay clear of it (anchored nodes touching a collider diverge).
-        unit = np.asarray(a.liver.mesh.vertices_mm) - a.liver.centre_mm
-        unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-        inset = np.maximum(a.liver.radii_mm - LIVER_COLLIDER_INSET_MM, 1.0)
-        liver_col = self.c.createCollisionShape(
-            self.pb.GEOM_MESH, vertices=to_m(unit * inset).tolist()
-        )
-        self.liver_collider = int(
-            self.c.createMultiBody(
-                baseMass=0,
-                baseCollisionShapeIndex=liver_col,
-                baseVisualShapeIndex=self._hidden_visual(),
-                basePosition=to_m(a.liver.centre_mm).tolist(),
-            )
-        )
+        # Resting contact for a released gallbladder is pybullet's own, against a static floor
+        # collider (our node projection keeps velocities, so it cannot hold a body up against
+        # gravity). The liver gets no collider: the assistant lifts the fundus towards it, and
+        # anchored nodes meeting a collider make the solver diverge (measured).
+        self.liver_collider = -1
         # A thick floor (its top 2 mm under the visual one) so no node tunnels through it.
         floor_col = self.c.createCollisionShape(self.pb.GEOM_BOX, halfExtents=[0.6, 0.6, 0.03])
         self.floor_collider = int(
@@ -651,6 +636,16 @@ class Physics:
             self.c.resetBasePositionAndOrientation(
                 body, to_m((pts_mm[j] + pts_mm[j + 1]) / 2).tolist(), _quat_z_to(d)
             )
+
+    def hide_structure(self, index: int) -> None:
+        """Take chain structure ``index`` out of the view (a coagulated, divided branch)."""
+        if not self.chain[index]:
+            return
+        for j in np.flatnonzero(~self.chain_hidden[index]):
+            self.c.resetBasePositionAndOrientation(
+                self.structure_bodies[index][j], PARK_M, [0, 0, 0, 1]
+            )
+        self.chain_hidden[index][:] = True
 
     def move_strand(self, i: int, p0_mm: np.ndarray, p1_mm: np.ndarray) -> None:
         """Re-pose strand ``i`` between its current ends (its drawn length stays the rest one)."""

@@ -465,12 +465,13 @@ def fault_script(name: str, anatomy: Anatomy, box: Box, dissect: bool = True) ->
         # The energised hook held against the gallbladder body: it burns through the wall.
         _grasp_infundibulum(pl, anatomy, left)
         shape = anatomy.gallbladder.shape
-        on = shape.point(np.array([0.55]), np.array([np.pi / 2]), 1.0)[0]
-        inward = shape.point(np.array([0.55]), np.array([np.pi / 2]), 0.0)[0] - on
+        # The body where it lies on its bed (the assistant lifts the fundus, traction the neck).
+        on = shape.point(np.array([0.3]), np.array([np.pi / 2]), 1.0)[0]
+        inward = shape.point(np.array([0.3]), np.array([np.pi / 2]), 0.0)[0] - on
         inward /= np.linalg.norm(inward)
         pl.set(right, tool="hook", jaw=False, energy=False)
         pl.move(right, on - 10.0 * inward)
-        pl.move(right, on + 2.0 * inward, speed_mm_s=20.0)
+        pl.move(right, on + 3.0 * inward, speed_mm_s=20.0)
         pl.set(right, energy=True)
         pl.hold(right, 1.2)
         pl.set(right, energy=False)
@@ -482,9 +483,9 @@ def fault_script(name: str, anatomy: Anatomy, box: Box, dissect: bool = True) ->
         pl.sync()
         pl.set(right, command="cvs_timeout")
     elif name == "energy_no_contact":
+        # In view, in front of the triangle, touching nothing.
         pl.set(right, tool="hook", jaw=False, energy=False)
-        away = pl.pos(right) + 10.0 * TOWARD_CAMERA
-        pl.move(right, away)
+        pl.move(right, anatomy.view_target_mm + 25.0 * TOWARD_CAMERA)
         pl.set(right, energy=True)
         pl.hold(right, 1.0)
         pl.set(right, energy=False)

@@ -491,7 +491,9 @@ class Simulator:
                 h.coag_s[s.name] = h.coag_s.get(s.name, 0.0) + frame_s
                 if h.coag_s[s.name] >= cfg.coag_s:
                     self.pending += self.task.coagulate(self.t_s, s.name, h.name)
-                    self.physics.cut_structure(self.now.structure_index(s.name), [0.5])
+                    # A sealed small branch shrinks to char on both sides: nothing left to see.
+                    self.physics.hide_structure(self.now.structure_index(s.name))
+                    self.physics.mark(b, "burn", 1.0)
                     self.pending += self.task.update(self.t_s, self.facts())
         for target in sorted(touching - h.touching):
             if target == "liver":

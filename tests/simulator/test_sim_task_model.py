@@ -77,7 +77,8 @@ def test_common_bile_duct_clip_cut_or_burn_is_critical() -> None:
         )
         crit = [e for e in ev if e.severity == "critical"]
         assert crit and crit[0].name == "bile_duct_injury", act
-        assert tm.n_critical == 1 and tm.score == 60.0
+        # A bile-duct injury fails the case: no score above 0, and the completion says so.
+        assert tm.n_critical == 1 and tm.failed and tm.score == 0.0
 
 
 def test_artery_cut_needs_two_patient_side_clips() -> None:
