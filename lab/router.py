@@ -59,6 +59,20 @@ def stop_processes(procs: list[subprocess.Popen[Any]], timeout_s: float = 5.0) -
             p.wait()
 
 
+def portcas_status(*args: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    """``portcas status --json ARGS`` run as a user would; its JSON report (exit 0 or 1: 1 only
+    says that something is unhealthy)."""
+    r = subprocess.run(
+        [*PORTCAS, "-q", "status", "--json", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    assert r.returncode in (0, 1), r.stderr
+    report: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
+    return report
+
+
 @contextlib.contextmanager
 def running_processes(timeout_s: float = 5.0) -> Iterator[list[subprocess.Popen[Any]]]:
     """A list to append started processes to; every one is stopped (``stop_processes``) on exit."""

@@ -2,30 +2,22 @@
 
 from __future__ import annotations
 
-import json
-import subprocess
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import pytest
 
-from lab.router import PORTCAS
+from lab.router import portcas_status
 from portcas import wire
 from portcas.session import Node, ZenohSettings
 
 pytestmark = pytest.mark.zenoh
 
 
-def _status(router: str, *extra: str) -> dict:  # type: ignore[type-arg]
-    r = subprocess.run(
-        [*PORTCAS, "-q", "status", "--json", "--connect", router, *extra],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert r.returncode in (0, 1), r.stderr
-    return json.loads(r.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
+def _status(router: str, *extra: str) -> dict[str, Any]:
+    return portcas_status("--connect", router, *extra)
 
 
 def test_status_lists_services_cameras_and_trainee_progress(router: str) -> None:

@@ -7,9 +7,6 @@ Each attempt runs against the shipped router template in the loopback security l
 from __future__ import annotations
 
 import contextlib
-import json
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -19,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from lab.router import portcas_status
 from lab.security import (
     BOX,
     RATE_S,
@@ -170,28 +168,15 @@ def test_instructor_reads_every_key_and_publishes_nothing(net: Net) -> None:
 
 
 def _status_all(net: Net, who: str) -> dict[str, Any]:
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "apps.cli",
-            "-q",
-            "status",
-            "--all",
-            "--denials",
-            "--json",
-            "--mode",
-            "client",
-            "--require-router",
-            "--zenoh-config",
-            str(net.node_configs[who]),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
+    return portcas_status(
+        "--all",
+        "--denials",
+        "--mode",
+        "client",
+        "--require-router",
+        "--zenoh-config",
+        str(net.node_configs[who]),
     )
-    assert r.returncode in (0, 1), r.stderr
-    return json.loads(r.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
 
 
 def test_status_all_shows_the_box_with_identities(net: Net) -> None:
