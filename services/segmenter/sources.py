@@ -18,11 +18,12 @@ opened raises ``SourceError`` naming the source and what to check.
 from __future__ import annotations
 
 import csv
+import functools
 import logging
 import math
 import re
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -374,29 +375,22 @@ class VirtualSource(FrameSource):
             )
         except ConfigError as exc:
             raise SourceError(f"source 'virtual': distractor {opts.distractor!r}: {exc}") from None
-        self.phone: RealisticCamera | None = None
-        if self.ideal:
-            self.renderer = VirtualCamera(
-                self.camera,
-                box,
-                seed=cam_seed,
-                noise_dn=opts.noise_dn,
-                blur_px=opts.blur_px,
-                exposure=opts.exposure,
-                distractor=distractor,
-            )
-        else:
-            self.phone = RealisticCamera(
-                self.camera,
-                box,
-                seed=cam_seed,
-                noise_dn=opts.noise_dn,
-                blur_px=opts.blur_px,
-                exposure=opts.exposure,
-                distractor=distractor,
-                supersample=opts.supersample,
-            )
-            self.renderer = self.phone
+        # The phone renderer is the ideal one plus rolling shutter, blur, JPEG...: same sensor.
+        make: Callable[..., VirtualCamera] = (
+            VirtualCamera
+            if self.ideal
+            else functools.partial(RealisticCamera, supersample=opts.supersample)
+        )
+        self.renderer = make(
+            self.camera,
+            box,
+            seed=cam_seed,
+            noise_dn=opts.noise_dn,
+            blur_px=opts.blur_px,
+            exposure=opts.exposure,
+            distractor=distractor,
+        )
+        self.phone = self.renderer if isinstance(self.renderer, RealisticCamera) else None
         kind = "ideal" if self.ideal else "phone"
         self.description = (
             f"virtual camera {camera_id} ({kind}, {trajectory_spec}, {self.camera.fps:g} fps)"
