@@ -47,6 +47,16 @@ def test_default_view_is_the_standard_lc_orientation(sim: Simulator) -> None:
     liver = _centroid(f.classes == CLASS_ID["liver"])
     gb = _centroid(f.classes == CLASS_ID["gallbladder"])
     assert liver[1] < gb[1] - 20, (liver, gb)  # image rows grow downwards
+    # Standard four-port layout: the gallbladder (patient's right) left of the common ducts.
+    ducts = _centroid(
+        (f.classes == CLASS_ID["common_hepatic_duct"]) | (f.classes == CLASS_ID["common_bile_duct"])
+    )
+    assert gb[0] < ducts[0] - 40, (gb, ducts)
+    shape = sim.anatomy.gallbladder.shape
+    fundus = shape.neck_mm + shape.length_mm * shape.axis
+    cbd = sim.anatomy.structure("common_bile_duct").point_at(0.5)
+    px_f, _ = sim.camera.project(np.array([fundus, cbd]), 480, 270)
+    assert px_f[0, 0] < px_f[1, 0] - 60
     cam = sim.camera
     target = sim.anatomy.view_target_mm
     px, z = cam.project(np.array([target + [-40.0, 0, 0], target, target + [40.0, 0, 0]]), 480, 270)
