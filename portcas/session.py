@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, TypeVar
 
 from portcas import wire
 from portcas.errors import ConfigError, WireFormatError
@@ -39,6 +39,7 @@ CONGESTION = ("drop", "block")
 DRAIN_MAX = 256  # items handled in one go before the serve loop looks at its tick again
 
 log = logging.getLogger("portcas")
+_P = TypeVar("_P")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
@@ -549,11 +550,18 @@ class Node:
 
     def decode(self, sample: Any, cls: type[wire.M]) -> wire.M | None:
         """Decode a sample as ``cls``; count it as received or rejected."""
+        return self.accept(
+            str(sample.key_expr), sample.payload.to_bytes(), lambda _key, b: wire.decode(b, cls)
+        )
+
+    def accept(self, key: str, payload: bytes, parse: Callable[[str, bytes], _P]) -> _P | None:
+        """Count ``payload`` as received and ``parse`` it; a ``WireFormatError`` is counted and
+        logged as a rejection (None)."""
         self.count("received")
         try:
-            return wire.decode(sample.payload.to_bytes(), cls)
+            return parse(key, payload)
         except WireFormatError as exc:
-            self.reject(exc, str(sample.key_expr))
+            self.reject(exc, key)
             return None
 
     def put(self, publisher: Any, msg: wire.Message) -> None:

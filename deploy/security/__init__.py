@@ -146,31 +146,18 @@ def render_classroom(
         # The instructor reads every box with one identity: its rules (on portcas/**), subject and
         # policy are the same in every box, so they are taken once, from the first box.
         first = not merged["rules"]
-        for r in acl["rules"]:
-            if r["id"].startswith(SHARED_PREFIX):
-                if first:
-                    merged["rules"].append(r)
-                continue
-            merged["rules"].append({**r, "id": prefix + r["id"]})
-        for sj in acl["subjects"]:
-            if sj["id"].startswith(SHARED_PREFIX):
-                if first:
-                    merged["subjects"].append(sj)
-                continue
-            merged["subjects"].append({**sj, "id": prefix + sj["id"]})
-        for pol in acl["policies"]:
-            if str(pol.get("id", "")).startswith(SHARED_PREFIX):
-                if first:
-                    merged["policies"].append(pol)
-                continue
-            merged["policies"].append(
-                {
-                    **pol,
-                    "id": prefix + str(pol.get("id", "")),
-                    "rules": [prefix + r for r in pol["rules"]],
-                    "subjects": [prefix + sj for sj in pol["subjects"]],
-                }
-            )
+        for section in ("rules", "subjects", "policies"):
+            for entry in acl[section]:
+                entry_id = str(entry.get("id", ""))
+                if entry_id.startswith(SHARED_PREFIX):
+                    if first:
+                        merged[section].append(entry)
+                    continue
+                renamed = {**entry, "id": prefix + entry_id}
+                if section == "policies":  # a policy names its rules and subjects by id
+                    renamed["rules"] = [prefix + r for r in entry["rules"]]
+                    renamed["subjects"] = [prefix + sj for sj in entry["subjects"]]
+                merged[section].append(renamed)
     head = text[: text.index("  access_control: {")]
     result = head + "  access_control: " + json.dumps(merged, indent=2) + ",\n}\n"
     zenoh.Config.from_json5(result)  # must still be a valid config

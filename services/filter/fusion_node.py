@@ -29,7 +29,7 @@ import numpy as np
 from portcas import wire
 from portcas.admission import Admission, decode_markers
 from portcas.box import Box
-from portcas.errors import ConfigError, WireFormatError
+from portcas.errors import ConfigError
 from portcas.fusion import Fused, Fusion
 from portcas.session import Node
 from services.filter.core import shaft_direction
@@ -88,11 +88,8 @@ class FusionNode:
     def on_payload(self, key: str, payload: bytes) -> None:
         """Handle one ``markers`` sample; never raises on bad input (counts and logs it)."""
         rx_ns = self.clock_ns()
-        self.node.count("received")
-        try:
-            msg = self._validate(key, payload)
-        except WireFormatError as exc:
-            self.node.reject(exc, key)
+        msg = self.node.accept(key, payload, self._validate)
+        if msg is None:
             return
         with self._lock:
             reason = self.admission.check_time(msg.cam, msg.t_ns, msg.seq, self.shared_now_ns())

@@ -136,11 +136,8 @@ class TriangulatorNode:
     def on_payload(self, key: str, payload: bytes) -> None:
         """Handle one ``markers`` sample; never raises on bad input (counts and logs it)."""
         now_ns = self.clock_ns()
-        self.node.count("received")
-        try:
-            msg = self._validate(key, payload)
-        except WireFormatError as exc:
-            self.node.reject(exc, key)
+        msg = self.node.accept(key, payload, self._validate)
+        if msg is None:
             return
         if self.shared_now_ns is not None:
             with self._admission_lock:
