@@ -631,6 +631,24 @@ def add_scenario_arguments(p: Any) -> None:
     )
 
 
+def add_trajectory_arguments(p: Any, what: str) -> None:
+    """``--trajectory`` and ``--epoch-ns``: the virtual box and every virtual camera source are
+    given the same two (``portcas launch`` does) so that they move the same instruments."""
+    p.add_argument(
+        "--trajectory",
+        default="grid",
+        metavar="SPEC",
+        help=f"{what}: grid (default), reach[:seed=N], circle, static or file:PATH",
+    )
+    p.add_argument(
+        "--epoch-ns",
+        type=int,
+        default=0,
+        metavar="N",
+        help="trajectory time zero in ns since the Unix epoch (default 0); files: t_ns of frame 0",
+    )
+
+
 def box_from_args(args: Any) -> Box:
     """The box of ``--box`` / ``--scenario`` / ``--capture`` (see ``scenario_box``)."""
     return scenario_box(

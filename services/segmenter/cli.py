@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from portcas.box import add_trajectory_arguments
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
@@ -27,19 +28,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="box file; without it the box is fetched from config/box (triangulator)",
     )
-    p.add_argument(
-        "--trajectory",
-        default="grid",
-        metavar="SPEC",
-        help="virtual source: grid, reach[:seed=N], circle, static or file:PATH",
-    )
-    p.add_argument(
-        "--epoch-ns",
-        type=int,
-        default=0,
-        metavar="N",
-        help="trajectory time zero (ns since the Unix epoch); files: t_ns of frame 0",
-    )
+    add_trajectory_arguments(p, "virtual source")
     p.add_argument(
         "--max-fps",
         type=float,

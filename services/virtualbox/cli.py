@@ -13,25 +13,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from portcas.box import add_scenario_arguments
+from portcas.box import add_scenario_arguments, add_trajectory_arguments
 from portcas.session import add_zenoh_arguments
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--box", type=Path, metavar="FILE", help="box file (default: the default box)")
-    p.add_argument(
-        "--trajectory",
-        default="grid",
-        metavar="SPEC",
-        help="grid (default), reach[:seed=N], circle, static or file:PATH",
-    )
-    p.add_argument(
-        "--epoch-ns",
-        type=int,
-        default=0,
-        metavar="N",
-        help="trajectory time zero in ns since the Unix epoch (default 0)",
-    )
+    add_trajectory_arguments(p, "instrument motion")
     p.add_argument("--rate-hz", type=float, default=30.0, help="truth publish rate (default 30)")
     add_scenario_arguments(p)
     p.add_argument(
@@ -62,7 +50,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from portcas.box import box_from_args
     from portcas.errors import ConfigError
-    from portcas.session import settings_from_args
+    from portcas.session import config_from_namespace, settings_from_args
     from services.virtualbox.node import TruthSettings, VirtualBoxNode
 
     box = box_from_args(args)
@@ -88,13 +76,8 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(summary))
         return 0
-    settings = TruthSettings(
-        box_path=args.box,
-        box_id=args.box_id,
-        trajectory=args.trajectory,
-        epoch_ns=args.epoch_ns,
-        rate_hz=args.rate_hz,
-        zenoh=settings_from_args(args),
+    settings = config_from_namespace(
+        TruthSettings, args, box_path=args.box, zenoh=settings_from_args(args)
     )
     VirtualBoxNode(settings, box=box).run()
     return 0
