@@ -16,6 +16,7 @@ Every rejection is counted per camera and reason (``counts``) for ``portcas stat
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -55,7 +56,10 @@ class _Cam:
 
 
 class Admission:
-    """Per-camera admission (see the module docstring). ``fps_by_camera``: declared rates."""
+    """Per-camera admission (see the module docstring). ``fps_by_camera``: declared rates.
+
+    Thread-safe: a node checks the rate in its subscriber callback and the stamps in its
+    handler thread."""
 
     def __init__(
         self, fps_by_camera: Mapping[str, float], config: AdmissionConfig | None = None
@@ -65,11 +69,13 @@ class Admission:
             cam: _Cam(rate_hz=float(fps) * self.config.rate_tolerance, tokens=self.config.burst)
             for cam, fps in fps_by_camera.items()
         }
+        self._lock = threading.Lock()
 
     @property
     def counts(self) -> dict[str, dict[str, int]]:
         """Rejections so far: camera -> reason -> count (reasons that occurred only)."""
-        return {cam: dict(c.counts) for cam, c in self._cams.items()}
+        with self._lock:
+            return {cam: dict(c.counts) for cam, c in self._cams.items()}
 
     def _reject(self, c: _Cam, reason: str) -> str:
         c.counts[reason] = c.counts.get(reason, 0) + 1
@@ -77,6 +83,10 @@ class Admission:
 
     def take_token(self, cam: str, now_ns: int) -> bool:
         """Rate check alone (before decoding); False (and counted) when over the rate."""
+        with self._lock:
+            return self._take_token(cam, now_ns)
+
+    def _take_token(self, cam: str, now_ns: int) -> bool:
         c = self._cams.get(cam)
         if c is None:
             return False
@@ -93,6 +103,10 @@ class Admission:
 
     def check_time(self, cam: str, t_ns: int, seq: int, now_ns: int) -> str | None:
         """Stamp checks of a decoded frame; the rejection reason, or None when admitted."""
+        with self._lock:
+            return self._check_time(cam, t_ns, seq, now_ns)
+
+    def _check_time(self, cam: str, t_ns: int, seq: int, now_ns: int) -> str | None:
         c = self._cams.get(cam)
         if c is None:
             return "unknown_camera"

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -68,7 +67,6 @@ class FusionNode:
         self._cams = {c.id: c for c in box.cameras}
         self._ports = {i.name: np.asarray(i.port_mm, dtype=np.float64) for i in box.instruments}
         self.out = {name: Track() for name in self._ports}
-        self._lock = threading.Lock()
         self._details_ns = 0
         self._seen_counts: dict[str, dict[str, int]] = {}
         for name in self._ports:
@@ -79,8 +77,7 @@ class FusionNode:
     # -- input
     def take_token(self, cam: str) -> bool:
         """Rate check in the subscriber callback (before the payload is copied or decoded)."""
-        with self._lock:
-            ok = self.admission.take_token(cam, self.clock_ns())
+        ok = self.admission.take_token(cam, self.clock_ns())
         if not ok:
             self.node.count(f"{cam}.rejected_rate")
         return ok
@@ -91,8 +88,7 @@ class FusionNode:
         msg = self.node.accept(key, payload, self._validate)
         if msg is None:
             return
-        with self._lock:
-            reason = self.admission.check_time(msg.cam, msg.t_ns, msg.seq, self.shared_now_ns())
+        reason = self.admission.check_time(msg.cam, msg.t_ns, msg.seq, self.shared_now_ns())
         if reason is not None:
             self.node.count(f"{msg.cam}.rejected_{reason}")
             self.node.reject(f"camera {msg.cam}: frame {msg.seq} {reason.replace('_', ' ')}", key)

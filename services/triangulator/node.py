@@ -126,7 +126,6 @@ class TriangulatorNode:
             if shared_now_ns is None
             else AdmissionConfig(),
         )
-        self._admission_lock = threading.Lock()
         self.box_payload = wire.encode(wire.BoxConfig(self.box_id, dump_box(self.box)))
         self.node.details["method"] = config.method
         self.node.details["window_ms"] = f"{self.grouper.window_ns / 1e6:.1f}"
@@ -140,8 +139,7 @@ class TriangulatorNode:
         if msg is None:
             return
         if self.shared_now_ns is not None:
-            with self._admission_lock:
-                reason = self.admission.check_time(msg.cam, msg.t_ns, msg.seq, self.shared_now_ns())
+            reason = self.admission.check_time(msg.cam, msg.t_ns, msg.seq, self.shared_now_ns())
             if reason is not None:
                 self.node.count(f"{msg.cam}.rejected_{reason}")
                 self.node.reject(
@@ -165,8 +163,7 @@ class TriangulatorNode:
 
     def take_token(self, cam: str) -> bool:
         """Per-camera rate check in the subscriber callback, before anything is decoded."""
-        with self._admission_lock:
-            ok = self.admission.take_token(cam, self.clock_ns())
+        ok = self.admission.take_token(cam, self.clock_ns())
         if not ok:
             self.node.count(f"{cam}.rejected_rate")
         return ok
