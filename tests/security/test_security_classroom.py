@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -15,6 +12,7 @@ import numpy as np
 import pytest
 
 from deploy.security import new_password, render, render_classroom, write_dictionary
+from lab.router import start_router
 from portcas import wire
 from portcas.errors import ConfigError, WireFormatError
 from portcas.session import ZenohSettings, free_port, open_session
@@ -65,75 +63,60 @@ def test_classroom_router_keeps_boxes_apart(tmp_path: Path) -> None:
             ZenohSettings(mode="client", connect=(), config_file=f, require_router=True)
         )
 
-    router = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "apps.cli",
-            "-q",
-            "router",
-            "--zenoh-config",
-            str(tmp_path / "router.json5"),
-        ]
-    )
     sessions: list[Any] = []
-    try:
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
-                break
-            time.sleep(0.05)
-        phone_a, pi_b, lap_a, lap_b = (
-            join(u) for u in ("lab-a-phone0", "lab-b-pi", "lab-a-laptop", "lab-b-laptop")
-        )
-        sessions += [phone_a, pi_b, lap_a, lap_b]
-        got: dict[str, list[str]] = {"a": [], "b": [], "b_reads_a": []}
-
-        def keep(into: list[str], cls: type[wire.Message]) -> Any:
-            def on(sample: Any) -> None:
-                with contextlib.suppress(WireFormatError):
-                    wire.decode(sample.payload.to_bytes(), cls)
-                    into.append(str(sample.key_expr))
-
-            return on
-
-        subs = [
-            lap_a.declare_subscriber(wire.key_markers("lab-a"), keep(got["a"], wire.Markers)),
-            lap_a.declare_subscriber(wire.key_pose("lab-a"), keep(got["a"], wire.Pose)),
-            lap_b.declare_subscriber(wire.key_markers("lab-b"), keep(got["b"], wire.Markers)),
-            lap_b.declare_subscriber(wire.key_pose("lab-b"), keep(got["b"], wire.Pose)),
-            lap_b.declare_subscriber(wire.key_all("lab-a"), keep(got["b_reads_a"], wire.Markers)),
-        ]
-        time.sleep(0.5)
-        det = (wire.MarkerDetection("left", np.array([640.0, 360.0]), 50.0),)
-        for box in ("lab-a", "lab-b"):
-            phone_a.put(
-                wire.key_markers(box, "cam0"),
-                wire.encode(wire.Markers(box, "cam0", 1, 0, 1280, 720, det)),
+    with start_router(ep, tmp_path / "router.json5"):
+        try:
+            phone_a, pi_b, lap_a, lap_b = (
+                join(u) for u in ("lab-a-phone0", "lab-b-pi", "lab-a-laptop", "lab-b-laptop")
             )
-            pose = wire.Pose(
-                box,
-                "left",
-                1,
-                0,
-                np.zeros(3),
-                np.zeros(3),
-                np.eye(3),
-                np.array([0.0, 0, 1]),
-                "tracking",
-            )
-            pi_b.put(wire.key_pose(box, "left"), wire.encode(pose))
-        deadline = time.monotonic() + 10
-        while (len(got["a"]) < 1 or len(got["b"]) < 1) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        time.sleep(0.3)  # anything that should not arrive has had its chance
-        for s in subs:
-            s.undeclare()
-    finally:
-        for s in sessions:
-            s.close()
-        router.terminate()
-        router.wait(5)
+            sessions += [phone_a, pi_b, lap_a, lap_b]
+            got: dict[str, list[str]] = {"a": [], "b": [], "b_reads_a": []}
+
+            def keep(into: list[str], cls: type[wire.Message]) -> Any:
+                def on(sample: Any) -> None:
+                    with contextlib.suppress(WireFormatError):
+                        wire.decode(sample.payload.to_bytes(), cls)
+                        into.append(str(sample.key_expr))
+
+                return on
+
+            subs = [
+                lap_a.declare_subscriber(wire.key_markers("lab-a"), keep(got["a"], wire.Markers)),
+                lap_a.declare_subscriber(wire.key_pose("lab-a"), keep(got["a"], wire.Pose)),
+                lap_b.declare_subscriber(wire.key_markers("lab-b"), keep(got["b"], wire.Markers)),
+                lap_b.declare_subscriber(wire.key_pose("lab-b"), keep(got["b"], wire.Pose)),
+                lap_b.declare_subscriber(
+                    wire.key_all("lab-a"), keep(got["b_reads_a"], wire.Markers)
+                ),
+            ]
+            time.sleep(0.5)
+            det = (wire.MarkerDetection("left", np.array([640.0, 360.0]), 50.0),)
+            for box in ("lab-a", "lab-b"):
+                phone_a.put(
+                    wire.key_markers(box, "cam0"),
+                    wire.encode(wire.Markers(box, "cam0", 1, 0, 1280, 720, det)),
+                )
+                pose = wire.Pose(
+                    box,
+                    "left",
+                    1,
+                    0,
+                    np.zeros(3),
+                    np.zeros(3),
+                    np.eye(3),
+                    np.array([0.0, 0, 1]),
+                    "tracking",
+                )
+                pi_b.put(wire.key_pose(box, "left"), wire.encode(pose))
+            deadline = time.monotonic() + 10
+            while (len(got["a"]) < 1 or len(got["b"]) < 1) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.3)  # anything that should not arrive has had its chance
+            for s in subs:
+                s.undeclare()
+        finally:
+            for s in sessions:
+                s.close()
     assert got["a"] == [wire.key_markers("lab-a", "cam0")]  # phone A into A only; Pi B not into A
     assert got["b"] == [wire.key_pose("lab-b", "left")]  # Pi B into B; phone A not into B
     assert got["b_reads_a"] == []  # laptop B cannot read box A
