@@ -773,7 +773,8 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
         if scenario == "anterior_artery":
             # Enters the front of the neck after crossing in front of (anterior to) the duct.
             gb_artery_entry = shape.point(np.array([0.14]), np.array([1.75]))[0]
-            cd_mid = smooth_polyline(np.asarray(cd_ctrl), 20)[9]
+            # It crosses the duct's junction end, in front of it (most of the duct stays in view).
+            cd_mid = smooth_polyline(np.asarray(cd_ctrl), 20)[16]
             ca_ctrl = [
                 gb_artery_entry,
                 cd_mid + _D(3.0, -7.5, 2.0),

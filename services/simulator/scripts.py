@@ -261,14 +261,22 @@ def _order(points: np.ndarray, start: np.ndarray) -> list[int]:
     return order
 
 
-def _hook_points(pl: _Planner, hand: str, points: np.ndarray, standoff_mm: float = 6.0) -> None:
+def _hook_points(
+    pl: _Planner,
+    hand: str,
+    points: np.ndarray,
+    standoff_mm: float = 6.0,
+    dwell_s: np.ndarray | None = None,
+) -> None:
+    """Energy on at each point until the tissue parts (``dwell_s`` each, as the trainee sees it
+    divide; ``HOOK_DWELL_S`` at least)."""
     for k in _order(points, pl.pos(hand)):
         p = points[k]
         pl.move(hand, p + standoff_mm * TOWARD_CAMERA, speed_mm_s=80.0)
         pl.move(hand, p, speed_mm_s=40.0, min_s=0.1)
         pl.hold(hand, HOOK_SETTLE_S)
         pl.set(hand, energy=True)
-        pl.hold(hand, HOOK_DWELL_S)
+        pl.hold(hand, HOOK_DWELL_S if dwell_s is None else max(HOOK_DWELL_S, float(dwell_s[k])))
         pl.set(hand, energy=False)
         pl.move(hand, p + standoff_mm * TOWARD_CAMERA, speed_mm_s=60.0, min_s=0.08)
 
@@ -344,6 +352,41 @@ def duct_clip_fractions(anatomy: Anatomy) -> tuple[float, float, float, float]:
     return p1 / n, p2 / n, spec / n, cut / n
 
 
+def artery_clip_fractions(
+    anatomy: Anatomy, trocar_mm: np.ndarray, max_oblique_deg: float = 25.0
+) -> tuple[float, float, float, float]:
+    """Cystic-artery clips (two patient side, one specimen side) and the cut, as fractions from
+    the gallbladder end: where the applier from ``trocar_mm`` closes across the artery within
+    ``max_oblique_deg`` of perpendicular (the trainee picks the spot the jaws sit square on)."""
+    ca = anatomy.structure("cystic_artery")
+    n = float(ca.arc_lengths_mm()[-1])
+
+    def oblique(f: float) -> float:
+        p = ca.point_at(f)
+        u = (trocar_mm - p) / np.linalg.norm(trocar_mm - p)
+        return float(np.degrees(np.arcsin(min(1.0, abs(float(ca.tangent_at(f) @ u))))))
+
+    # A small branch is coagulated before the clips go on: it is not in the way.
+    others = [t for t in anatomy.structures if t.name != "cystic_artery" and not t.coagulable]
+
+    def ok(f: float) -> bool:
+        """Square enough, and no other structure near the jaws (it would be the one caught)."""
+        p = ca.point_at(f)
+        u = (trocar_mm - p) / np.linalg.norm(trocar_mm - p)
+        jaws = p + np.linspace(-JAW_MID_MM, JAW_MID_MM + 2.0, 9)[:, None] * u
+        return oblique(f) <= max_oblique_deg and all(
+            float(point_polyline_distance_mm(jaws, t.points_mm).min()) > t.radius_mm + 3.0
+            for t in others
+        )
+
+    cands = [float(f) for f in np.arange(0.35, 0.92, 0.01) if ok(float(f))]
+    p1 = 0.55 if ok(0.55) else min(cands, key=lambda f: abs(f - 0.55), default=0.55)
+    far = [f for f in cands if abs(f - p1) * n >= 3.0]
+    p2 = 0.72 if ok(0.72) else min(far, key=lambda f: abs(f - 0.72), default=0.72)
+    spec = 0.2 if oblique(0.2) <= max_oblique_deg else min(np.arange(0.12, 0.3, 0.01), key=oblique)
+    return float(p1), float(p2), float(spec), float((spec + min(p1, p2)) / 2)
+
+
 def _coagulate_branches(pl: _Planner, hand: str, anatomy: Anatomy) -> None:
     """Seal and divide every small branch entering the gallbladder with the hook (dwell)."""
     for s in anatomy.structures:
@@ -366,7 +409,9 @@ def _to_cvs(pl: _Planner, anatomy: Anatomy, left: str, right: str, dissect: bool
     anatomy = _grasp_infundibulum(pl, anatomy, left)
     if dissect:
         pl.set(right, tool="hook", jaw=False, energy=False)
-        _hook_points(pl, right, strand_targets_mm(anatomy))
+        _hook_points(
+            pl, right, strand_targets_mm(anatomy), dwell_s=anatomy.strands.toughness_s + 0.1
+        )
         lower = np.flatnonzero(anatomy.attachment_lower_third)
         _hook_points(pl, right, attachment_targets_mm(anatomy, lower), standoff_mm=8.0)
         _coagulate_branches(pl, right, anatomy)
@@ -383,6 +428,9 @@ def expert_script(anatomy: Anatomy, box: Box) -> Script:
     anatomy = _to_cvs(pl, anatomy, left, right)
     cd, ca = anatomy.structure("cystic_duct"), anatomy.structure("cystic_artery")
     d1, d2, d_spec, d_cut = duct_clip_fractions(anatomy)
+    a1, a2, a_spec, a_cut = artery_clip_fractions(
+        anatomy, box.patient.to_patient(box.instrument(right).port_mm)
+    )
     _clip_points(
         pl,
         right,
@@ -390,13 +438,13 @@ def expert_script(anatomy: Anatomy, box: Box) -> Script:
             cd.point_at(d1),
             cd.point_at(d2),
             cd.point_at(d_spec),
-            ca.point_at(0.55),
-            ca.point_at(0.72),
-            ca.point_at(0.2),
+            ca.point_at(a1),
+            ca.point_at(a2),
+            ca.point_at(a_spec),
         ],
         "clipper",
     )
-    _clip_points(pl, right, [cd.point_at(d_cut), ca.point_at(0.37)], "scissors")
+    _clip_points(pl, right, [cd.point_at(d_cut), ca.point_at(a_cut)], "scissors")
     pl.set(right, tool="hook", jaw=False, energy=False)
     upper = np.flatnonzero(~anatomy.attachment_lower_third)
     _hook_points(pl, right, attachment_targets_mm(anatomy, upper), standoff_mm=8.0)
