@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from services.simulator.anatomy import point_polyline_distance_mm
 from services.simulator.render import CLASS_ID, CLASSES, TUBULAR, Frame
 from services.simulator.scope import FOV_DEG, _unit
 
@@ -43,6 +44,7 @@ MAX_PLATE_ATTACHED = 0.2  # Strasberg: the lower third off the plate (task model
 MIN_PLATE_SEEN = 3  # attachments of the lower third that must be judged (attached or freed)
 MIN_SEEN_FRACTION = 0.85
 POSTERIOR_DISTANCE_MM = 80.0
+_COVER_IDS = [CLASS_ID["fat"], CLASS_ID["peritoneum"]]
 
 
 @dataclass
@@ -190,6 +192,10 @@ def _visible_fraction(
         patch = frame.classes[y - 1 : y + 2, x - 1 : x + 2]
         if np.all(patch == CLASS_ID["tool"]):
             continue  # an instrument in front: neither seen nor hidden by tissue
+        if not np.isin(patch, _COVER_IDS + [class_id]).any():
+            # Something that is not dissected away (liver, gallbladder, another tube) is in
+            # front: the sample is neither seen nor hidden by fat.
+            continue
         counted += 1
         dpatch = frame.depth_mm[y - 1 : y + 2, x - 1 : x + 2]
         hit = (patch == class_id) & (np.abs(dpatch - z[k]) < radius_mm + 3.0)
@@ -262,6 +268,13 @@ def judge_view(
         if (near_gb & (cls == cid)).sum() >= 6 * scale:
             touching.append(s.name)
         pts = np.array([s.point_at(t) for t in np.linspace(0.02, 0.8, 20)])
+        # Where it runs into another tube (the junction) it cannot be seen apart from it.
+        free = np.ones(len(pts), dtype=bool)
+        for o in anatomy.structures:
+            if o is not s:
+                d = point_polyline_distance_mm(pts, o.points_mm)
+                free &= d > o.radius_mm + s.radius_mm + 1.0
+        pts = pts[free] if free.sum() >= 5 else pts
         seen[s.name], _ = _visible_fraction(frame, cam, pts, s.radius_mm, cid)
     # Fat on the neck: the ring round the gallbladder's neck third in the image.
     shape = anatomy.gallbladder.shape
