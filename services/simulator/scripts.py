@@ -42,7 +42,10 @@ SCRIPTS = (
 # Pauses before a jaw closes or the energy goes on, so tracked (filtered, lagging) tips arrive.
 SETTLE_S = 0.3
 HOOK_SETTLE_S = 0.1
-HOOK_DWELL_S = 0.2  # energy on at each point: the tissue divides with contact time
+# Energy on at each point: the tissue divides with contact time. Held well past the tissue's
+# toughness, because tracked tools arrive late and a loaded simulator may run behind the clock.
+HOOK_DWELL_S = 0.3
+HOOK_DWELL_MAX_S = 0.55  # below the wall's burn-through time
 COAG_DWELL_S = 0.5  # energy on a small branch until it is sealed
 TOWARD_CAMERA = np.array([0.0, -1.0, 0.45]) / np.linalg.norm([0.0, -1.0, 0.45])
 
@@ -410,7 +413,10 @@ def _to_cvs(pl: _Planner, anatomy: Anatomy, left: str, right: str, dissect: bool
     if dissect:
         pl.set(right, tool="hook", jaw=False, energy=False)
         _hook_points(
-            pl, right, strand_targets_mm(anatomy), dwell_s=anatomy.strands.toughness_s + 0.1
+            pl,
+            right,
+            strand_targets_mm(anatomy),
+            dwell_s=np.minimum(HOOK_DWELL_MAX_S, 2.5 * anatomy.strands.toughness_s + 0.1),
         )
         lower = np.flatnonzero(anatomy.attachment_lower_third)
         _hook_points(pl, right, attachment_targets_mm(anatomy, lower), standoff_mm=8.0)

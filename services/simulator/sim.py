@@ -74,7 +74,7 @@ class SimConfig:
     burn_margin_mm: float = 0.8  # beyond a structure's radius
     liver_touch_mm: float = 0.3  # hook this close to the liver surface is in the wrong plane
     wall_burn_s: float = 0.6  # energised hook pressing the gallbladder wall this long burns through
-    energy_in_air_s: float = 0.5  # energy with nothing in contact this long is an error
+    energy_in_air_s: float = 0.8  # an activation touching nothing this long is an error
     attachment_toughness_s: float = 0.12  # contact time that divides one cystic-plate attachment
     coag_s: float = 0.5  # hook dwell that seals a bleeding point or a small branch
     coag_reach_mm: float = 5.0
@@ -124,6 +124,7 @@ class Hand:
     burned_through: bool = False
     energy_air_s: float = 0.0  # energy on with nothing in contact, continuous
     warned_air: bool = False
+    activation_contact: bool = False  # this activation has touched tissue
 
     def shaft_dir(self) -> np.ndarray:
         """Unit vector from the tip back along the shaft (towards the trocar)."""
@@ -516,8 +517,11 @@ class Simulator:
             self.bile_spill_mm.append(b.copy())
             self.physics.mark(b, "bile", 3.0)
         in_contact = bool(hit.size or rel.size or touching or h.pushed_gb)
-        h.energy_air_s = 0.0 if in_contact else h.energy_air_s + frame_s
-        if h.energy_air_s > cfg.energy_in_air_s and not h.warned_air:
+        # An activation that touches nothing for ``energy_in_air_s`` is the error (holding the
+        # pedal a moment after the tissue parts is not).
+        h.activation_contact = h.activation_contact or in_contact
+        h.energy_air_s += frame_s
+        if h.energy_air_s > cfg.energy_in_air_s and not h.activation_contact and not h.warned_air:
             h.warned_air = True
             self.pending += self.task.energy_no_contact(self.t_s, h.energy_air_s, h.name)
         if n_div or released.size:
@@ -669,6 +673,7 @@ class Simulator:
                 h.touching = set()
                 self._out_of_view.discard(h.name)
                 h.wall_contact_s = h.energy_air_s = 0.0
+                h.activation_contact = h.warned_air = False
             self._check_grasp(h)
             if h.seen_pose:
                 if h.path_mm:
