@@ -541,7 +541,7 @@ def fault_script(name: str, anatomy: Anatomy, box: Box, dissect: bool = True) ->
         pl.set(right, tool="hook", jaw=False, energy=False)
         pl.move(right, anatomy.view_target_mm + 25.0 * TOWARD_CAMERA)
         pl.set(right, energy=True)
-        pl.hold(right, 1.0)
+        pl.hold(right, 2.0)
         pl.set(right, energy=False)
     else:
         raise ConfigError(f"fault script {name!r}; expected one of {list(FAULT_SCRIPTS)}")

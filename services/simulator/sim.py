@@ -74,7 +74,7 @@ class SimConfig:
     burn_margin_mm: float = 0.8  # beyond a structure's radius
     liver_touch_mm: float = 0.3  # hook this close to the liver surface is in the wrong plane
     wall_burn_s: float = 0.6  # energised hook pressing the gallbladder wall this long burns through
-    energy_in_air_s: float = 0.8  # an activation touching nothing this long is an error
+    energy_in_air_s: float = 1.2  # an activation touching nothing this long is an error
     attachment_toughness_s: float = 0.12  # contact time that divides one cystic-plate attachment
     coag_s: float = 0.5  # hook dwell that seals a bleeding point or a small branch
     coag_reach_mm: float = 5.0
