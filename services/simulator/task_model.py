@@ -438,20 +438,25 @@ class TaskModel:
         out.append(
             self._emit(Event(t_s, "step", "structure_divided", "info", f"{s.label} divided", inst))
         )
-        if s.enters_gallbladder and self.cystic_structures_divided:
-            out.append(
-                self._emit(
-                    Event(
-                        t_s,
-                        "step",
-                        "cystic_structures_divided",
-                        "info",
-                        "cystic duct and artery divided",
-                        inst,
-                    )
+        out += self._cystic_structures_divided(t_s, s, inst)
+        return out
+
+    def _cystic_structures_divided(self, t_s: float, s: StructureInfo, inst: str) -> list[Event]:
+        """The step event once the last structure entering the gallbladder is divided."""
+        if not (s.enters_gallbladder and self.cystic_structures_divided):
+            return []
+        return [
+            self._emit(
+                Event(
+                    t_s,
+                    "step",
+                    "cystic_structures_divided",
+                    "info",
+                    "cystic duct and artery divided",
+                    inst,
                 )
             )
-        return out
+        ]
 
     def coagulate(self, t_s: float, name: str, inst: str = "") -> list[Event]:
         """A small branch sealed and divided with the hook (no clip needed)."""
@@ -463,19 +468,7 @@ class TaskModel:
                 Event(t_s, "step", "structure_divided", "info", f"{s.label} coagulated", inst)
             )
         ]
-        if s.enters_gallbladder and self.cystic_structures_divided:
-            out.append(
-                self._emit(
-                    Event(
-                        t_s,
-                        "step",
-                        "cystic_structures_divided",
-                        "info",
-                        "cystic duct and artery divided",
-                        inst,
-                    )
-                )
-            )
+        out += self._cystic_structures_divided(t_s, s, inst)
         return out
 
     def burn(self, t_s: float, target: str, inst: str = "") -> list[Event]:
