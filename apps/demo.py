@@ -24,27 +24,27 @@ import numpy as np
 from portcas import wire
 from portcas.box import Box, add_scenario_arguments
 from portcas.errors import WireFormatError
+from portcas.options import (
+    add_box_argument,
+    add_duration_argument,
+    add_json_argument,
+    add_method_argument,
+)
 
 log = logging.getLogger("portcas.demo")
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--duration",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="stop after S seconds (default: run until Ctrl-C)",
-    )
-    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
-    p.add_argument("--box", type=Path, default=None, help="box file (default: the built-in box)")
+    add_duration_argument(p, "stop after S seconds (default: run until Ctrl-C)", default=0.0)
+    add_json_argument(p, "a summary at the end")
+    add_box_argument(p)
     add_scenario_arguments(p)
     p.add_argument(
         "--trajectory",
         default="reach",
         help="virtual-box trajectory: grid, reach, circle, file:CSV",
     )
-    p.add_argument("--method", choices=("lsq", "paper"), default="lsq", help="triangulation method")
+    add_method_argument(p)
     p.add_argument(
         "--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)"
     )

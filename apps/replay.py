@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
+from portcas.options import add_box_argument
 from services.recorder import replay_cli
 
 
@@ -30,12 +30,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="the session's anatomical scenario (default normal)",
     )
     g.add_argument("--seed", type=int, default=0, help="the session's anatomy seed (default 0)")
-    g.add_argument(
-        "--box",
-        type=Path,
-        metavar="FILE",
-        help="box file (default: the recorded config/box, else the built-in box)",
-    )
+    add_box_argument(g, "box file (default: the recorded config/box, else the built-in box)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -42,6 +42,7 @@ import numpy as np
 from portcas.box import Box
 from portcas.errors import ConfigError
 from portcas.observation import Observation
+from portcas.options import add_box_argument, add_json_argument, add_method_argument
 
 log = logging.getLogger("portcas.track")
 
@@ -61,7 +62,7 @@ CSV_FIELDS = (
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--box", type=Path, default=None, help="box file (default: the built-in box)")
+    add_box_argument(p)
     p.add_argument(
         "--source",
         action="append",
@@ -91,7 +92,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="search offsets within +-S seconds (default 1)",
     )
-    p.add_argument("--method", choices=("lsq", "paper"), default="lsq", help="triangulation method")
+    add_method_argument(p)
     p.add_argument(
         "--fps",
         type=float,
@@ -103,7 +104,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="write raw triangulations at the reference camera's instants",
     )
-    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    add_json_argument(p, "a summary")
 
 
 def parse_sources(items: list[str], camera_ids: tuple[str, ...]) -> dict[str, str]:

@@ -36,8 +36,10 @@ log = logging.getLogger("portcas.bench")
 
 
 def configure(p: argparse.ArgumentParser) -> None:
+    from portcas.options import add_json_argument
+
     p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
-    p.add_argument("--json", action="store_true", help="print the JSON result on stdout")
+    add_json_argument(p)
     p.add_argument(
         "--out",
         type=Path,

@@ -18,6 +18,8 @@ from pathlib import Path
 
 
 def configure(p: argparse.ArgumentParser) -> None:
+    from portcas.options import add_box_argument, add_json_argument
+
     sub = p.add_subparsers(dest="deploy_command", metavar="ACTION")
     i = sub.add_parser(
         "install",
@@ -81,11 +83,9 @@ def configure(p: argparse.ArgumentParser) -> None:
         choices=("router", "triangulator", "filter", "simulator", "virtualbox"),
         help="also install SERVICE on this device (repeatable), e.g. triangulator on the laptop",
     )
-    i.add_argument(
-        "--box",
-        type=Path,
-        metavar="FILE",
-        help="box file to install as /etc/portcas/box.toml (default: the default box, kept if present)",
+    add_box_argument(
+        i,
+        "box file to install as /etc/portcas/box.toml (default: the default box, kept if present)",
     )
     i.add_argument(
         "--box-id",
@@ -115,7 +115,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run systemctl daemon-reload and enable --now the units (real installs, as root)",
     )
-    i.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    add_json_argument(i)
 
 
 def _options(args: argparse.Namespace) -> object:

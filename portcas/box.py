@@ -476,6 +476,14 @@ def _hsv(f: _Fields, key: str) -> tuple[int, int, int]:
     return (int(v[0]), int(v[1]), int(v[2]))
 
 
+def _tables(data: Mapping[str, Any], key: str, source: str, hint: str) -> list[_Fields]:
+    """The document's ``[[key]]`` tables; none at all is an error that ends with ``hint``."""
+    raw = data.get(key)
+    if not isinstance(raw, list) or not raw:
+        raise ConfigError(f"{source}: [[{key}]] is missing; {hint}")
+    return [_Fields(r, f"{key}[{i}]", source) for i, r in enumerate(raw)]
+
+
 def parse_box(
     data: Mapping[str, Any], source: str = "<memory>", base_dir: Path | None = None
 ) -> Box:
@@ -486,12 +494,8 @@ def parse_box(
     assert meta is not None
     meta.unknown({"id", "name", "sync_capture"})
     box_id = meta.text("id", pattern=_ID_RE)
-    cams_raw = data.get("cameras")
-    if not isinstance(cams_raw, list) or not cams_raw:
-        raise ConfigError(f"{source}: [[cameras]] is missing; a box needs at least 2 cameras")
     cameras: list[Camera] = []
-    for i, raw in enumerate(cams_raw):
-        cf = _Fields(raw, f"cameras[{i}]", source)
+    for cf in _tables(data, "cameras", source, "a box needs at least 2 cameras"):
         cf.unknown({"id", "fps", "intrinsics", "pose", "capture"})
         cam_id = cf.text("id", pattern=_ID_RE)
         if any(c.id == cam_id for c in cameras):
@@ -511,12 +515,8 @@ def parse_box(
         )
     if len(cameras) < 2:
         raise ConfigError(f"{source}: only {len(cameras)} camera; triangulation needs at least 2")
-    insts_raw = data.get("instruments")
-    if not isinstance(insts_raw, list) or not insts_raw:
-        raise ConfigError(f"{source}: [[instruments]] is missing; add at least one instrument")
     instruments: list[Instrument] = []
-    for i, raw in enumerate(insts_raw):
-        inf = _Fields(raw, f"instruments[{i}]", source)
+    for inf in _tables(data, "instruments", source, "add at least one instrument"):
         inf.unknown(
             {
                 "name",

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from portcas.errors import ConfigError
+from portcas.options import add_json_argument
 
 log = logging.getLogger("portcas.certs")
 
@@ -281,7 +282,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="extra DNS names / IPs for a device (e.g. the laptop's LAN address)",
     )
     p.add_argument("--days", type=int, default=825, help="validity in days (default 825)")
-    p.add_argument("--json", action="store_true", help="print the manifest as JSON on stdout")
+    add_json_argument(p, "the manifest")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -13,6 +13,7 @@ import json
 import sys
 import time
 
+from portcas.options import add_json_argument
 from portcas.session import add_zenoh_arguments, settings_from_args
 
 
@@ -29,7 +30,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         metavar="MS",
         help="pretend this host's clock is MS off (checks the measurement itself)",
     )
-    p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
+    add_json_argument(p, "the measurement")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -19,6 +19,8 @@ import json
 import math
 from pathlib import Path
 
+from portcas.options import add_json_argument
+
 # Fig. 6 caption: (A,D,G) theta = 80; (B,E,H) theta = 54.8; (C,F,I) theta = 85;
 # (A-C) phi = 150; (D-F) phi = 120; (G-I) phi = 60.
 SCENARIOS: dict[str, tuple[float, float]] = {
@@ -57,7 +59,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="grid step of the optimum search (default 0.05)",
     )
     p.add_argument("--map", type=Path, metavar="PNG", help="write a Fig. 7-style contour map")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_json_argument(p)
 
 
 def _check(args: argparse.Namespace) -> None:

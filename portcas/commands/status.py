@@ -18,6 +18,7 @@ from typing import Any
 
 from portcas import wire
 from portcas.errors import WireFormatError
+from portcas.options import add_json_argument
 from portcas.session import add_zenoh_arguments, settings_from_args
 
 TRIANGULATOR_SETTINGS = frozenset({"method", "window_ms", "outlier_px", "box_source"})
@@ -26,7 +27,7 @@ TRIANGULATOR_SETTINGS = frozenset({"method", "window_ms", "outlier_px", "box_sou
 def configure(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
     p.add_argument("--all", action="store_true", help="every box on the network (instructor view)")
-    p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
+    add_json_argument(p, "the status")
     p.add_argument(
         "--watch", type=float, metavar="S", default=0.0, help="refresh every S seconds until Ctrl-C"
     )

@@ -86,6 +86,7 @@ def _add_virtual_args(p: argparse.ArgumentParser) -> None:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from portcas.options import add_box_argument, add_json_argument, add_method_argument
     from portcas.session import add_zenoh_arguments
 
     sub = parser.add_subparsers(dest="calib_command", metavar="STEP", required=True)
@@ -150,12 +151,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--ocam-degree", type=int, default=4, help="Scaramuzza polynomial degree (default 4)"
     )
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default calib-<ID>)")
-    p.add_argument(
-        "--box",
-        type=Path,
-        metavar="FILE",
-        help="also write the intrinsics into this box file's camera (keeps a backup)",
-    )
+    add_box_argument(p, "also write the intrinsics into this box file's camera (keeps a backup)")
     p.add_argument(
         "--model",
         choices=("pinhole", "ocamcalib"),
@@ -171,7 +167,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "the box file's (hidden truth)",
     )
     p.add_argument("--seed", type=int, default=0, help="--source virtual: seed of poses and shift")
-    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    add_json_argument(p)
 
     p = sub.add_parser(
         "extrinsics",
@@ -179,7 +175,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         description="Solve every camera's pose from the tip placed on known points "
         "and write the poses into the box file.",
     )
-    p.add_argument("--box", required=True, type=Path, metavar="FILE", help="box file to calibrate")
+    add_box_argument(p, "box file to calibrate", required=True)
     _add_points_args(p, "grid2")
     src = p.add_mutually_exclusive_group()
     src.add_argument(
@@ -215,7 +211,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=Path, metavar="FILE", help="write the calibrated box here instead")
     p.add_argument("--dry-run", action="store_true", help="solve and report, write nothing")
-    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    add_json_argument(p)
     _add_virtual_args(p)
     add_zenoh_arguments(p)
 
@@ -224,7 +220,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="grid test: accuracy table and Fig. 9-style plots",
         description="Replay the grid test through a box and report its accuracy.",
     )
-    p.add_argument("--box", required=True, type=Path, metavar="FILE", help="box file to check")
+    add_box_argument(p, "box file to check", required=True)
     p.add_argument(
         "--before",
         type=Path,
@@ -240,12 +236,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="virtual: the as-built box the points are observed through",
     )
-    p.add_argument("--method", choices=("lsq", "paper"), default="lsq", help="triangulation method")
+    add_method_argument(p)
     p.add_argument("--plots", type=Path, metavar="DIR", help="write fig9.png here")
     _add_live_args(p)
     p.add_argument("--noise-px", type=float, default=0.3, help="virtual centroid noise (px)")
     p.add_argument("--seed", type=int, default=1, help="virtual noise seed")
-    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    add_json_argument(p)
     add_zenoh_arguments(p)
 
     p = sub.add_parser(
@@ -253,9 +249,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="write a badly built version of a box (virtual truth)",
         description="Perturb every camera of a box by the given amounts.",
     )
-    p.add_argument(
-        "--box", type=Path, metavar="FILE", help="nominal box (default: the default box)"
-    )
+    add_box_argument(p, "nominal box (default: the default box)")
     p.add_argument("--out", required=True, type=Path, metavar="FILE", help="where to write it")
     _add_virtual_args(p)
 

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from portcas.options import add_duration_argument, add_json_argument
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
@@ -33,15 +34,9 @@ def configure(p: argparse.ArgumentParser) -> None:
         metavar="KB",
         help="chunk size in KiB before an early flush (default 64)",
     )
-    p.add_argument(
-        "--duration",
-        type=float,
-        default=None,
-        metavar="S",
-        help="stop after S seconds (default: until SIGTERM / Ctrl-C)",
-    )
+    add_duration_argument(p, "stop after S seconds (default: until SIGTERM / Ctrl-C)")
     p.add_argument("--no-compress", action="store_true", help="store chunks uncompressed")
-    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
+    add_json_argument(p, "a summary at the end")
     add_zenoh_arguments(p)
 
 

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from portcas.options import add_json_argument
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
@@ -46,7 +47,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="answer config/box with the recorded box file (when no triangulator does)",
     )
-    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
+    add_json_argument(p, "a summary at the end")
     add_zenoh_arguments(p, box_id=False)
 
 

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import TYPE_CHECKING
 
+from portcas.options import add_box_argument, add_method_argument
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
@@ -13,14 +13,10 @@ if TYPE_CHECKING:
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--box", type=Path, metavar="FILE", help="box file (default: the built-in default box)"
-    )
-    p.add_argument(
-        "--method",
-        choices=("lsq", "paper"),
-        default="lsq",
-        help="lsq: least squares + reprojection refinement + outlier rejection "
+    add_box_argument(p, "box file (default: the built-in default box)")
+    add_method_argument(
+        p,
+        "lsq: least squares + reprojection refinement + outlier rejection "
         "(default); paper: mean of pairwise closest points (paper Eq. 6-7)",
     )
     p.add_argument(

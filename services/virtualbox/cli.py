@@ -14,11 +14,12 @@ import argparse
 from pathlib import Path
 
 from portcas.box import add_scenario_arguments, add_trajectory_arguments
+from portcas.options import add_box_argument, add_duration_argument, add_json_argument
 from portcas.session import add_zenoh_arguments
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--box", type=Path, metavar="FILE", help="box file (default: the default box)")
+    add_box_argument(p, "box file (default: the default box)")
     add_trajectory_arguments(p, "instrument motion")
     p.add_argument("--rate-hz", type=float, default=30.0, help="truth publish rate (default 30)")
     add_scenario_arguments(p)
@@ -29,13 +30,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="render --duration seconds of every camera into DIR (for portcas track) and exit",
     )
-    p.add_argument(
-        "--duration",
-        type=float,
-        default=10.0,
-        metavar="S",
-        help="length of a --record recording (default 10 s)",
-    )
+    add_duration_argument(p, "length of a --record recording (default 10 s)", default=10.0)
     p.add_argument(
         "--supersample",
         type=int,
@@ -43,7 +38,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="phone renderer samples per pixel along each axis (default 3)",
     )
-    p.add_argument("--json", action="store_true", help="--record: print the summary as JSON")
+    add_json_argument(p, "--record's summary")
     add_zenoh_arguments(p)
 
 
