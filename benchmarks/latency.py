@@ -1,23 +1,32 @@
-"""Latency: markers published by a segmenter -> pose received, through zenoh on loopback.
+"""Latency: a frame's capture -> pose received, through the real services over zenoh on loopback.
 
-``capture_to_pose_ms`` is the honest figure: from the frame's capture time (the pose's ``t_ns``,
-its observation's mid-exposure time in the box's shared clock) to the pose received, so it
-includes rendering/readout, segmentation, the network and the fusion. ``capture_to_markers_ms``
-is the camera side of it (the virtual phone's rendering stands in for a phone's readout and
-processing; on a loaded machine it dominates).
+``capture_to_pose_ms`` is the honest figure: from the capture time of the pose's observation (its
+``t_ns``, the marker row's mid-exposure time in the box's shared clock) to the pose received. It
+is split into two parts that add up to it, per pose:
+
+- ``sensor_delay_ms``: physics. A frame exists only once its bottom row has been exposed and read
+  out (``exposure_ms / 2 + readout_ms / 2`` after the middle row's mid-exposure), so the marker
+  row's observation waits ``exposure_ms / 2 + readout_ms * (1 - v / (H - 1))`` for its frame
+  (``services.segmenter.sources.sensor_delay_ns``). The virtual phones render ahead and release
+  each frame at exactly that time, so the host's rendering is not counted, the sensor's is.
+- ``pipeline_ms``: frame released -> pose received (segmentation, zenoh, fusion), itself split into
+  ``segment_ms`` (released -> markers published, on the camera host) and the markers -> pose
+  figures at the top level (``p50_ms`` ...: ``t_obs_pub_ns`` -> pose received).
 
 Runs the real services as processes (router, 3 virtual-camera segmenters at 30 fps, triangulator,
-filter, 2 instruments) and measures, for every pose, ``receive time - t_obs_pub_ns`` (the latest
-publish time of the markers the pose was made from). A growing backlog shows as a rising latency:
-we compare the median of the first and last thirds of the run.
+filter, 2 instruments). ``cpu_ms_per_s`` is each service's CPU time per second of the measured
+window (``/proc``): on a loaded machine it says more than the wall-clock latencies. A growing
+backlog shows as a rising latency: we compare the median of the first and last thirds of the run.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 import time
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -27,19 +36,45 @@ from portcas import wire
 log = logging.getLogger("portcas.bench.latency")
 
 
+def _pct(values: list[float] | np.ndarray, keys: tuple[int, ...] = (50, 90, 99)) -> dict[str, Any]:
+    a = np.asarray(values, dtype=np.float64)
+    if not len(a):
+        return {f"p{k}": None for k in keys} | {"max": None}
+    out: dict[str, Any] = {f"p{k}": round(float(np.percentile(a, k)), 3) for k in keys}
+    out["max"] = round(float(a.max()), 3)
+    return out
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (0 if it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> dict[str, Any]:
     from apps.launch import start_tracking
     from portcas.box import load_box
     from portcas.session import ZenohSettings, session_scope
+    from services.segmenter.sources import release_delay_ns
 
     if quick:
         seconds, warmup_s = 6.0, 4.0
     box = load_box()
+    release_ns = {c.id: release_delay_ns(c.capture) for c in box.cameras}
     lat_ms: list[float] = []
     cap_ms: list[float] = []
+    sensor_ms: list[float] = []
+    pipe_ms: list[float] = []
+    seg_ms: list[float] = []
     t_rx: list[float] = []
     n_markers = [0]
     lock = threading.Lock()
+    # Markers by publish time, so each pose finds the frame it was made from (t_obs_pub_ns).
+    frames: OrderedDict[int, tuple[str, int]] = OrderedDict()
 
     def on_pose(sample: Any) -> None:
         now_ns = time.time_ns()
@@ -49,38 +84,55 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
             return
         if pose.status == "tracking" and pose.t_obs_pub_ns:
             with lock:
+                frame = frames.get(pose.t_obs_pub_ns)
+                if frame is None:
+                    return
+                cam, t_frame_ns = frame
+                released_ns = t_frame_ns + release_ns[cam]
                 lat_ms.append((now_ns - pose.t_obs_pub_ns) / 1e6)
                 # The pose's t_ns is its observation's capture (row) time in the box's clock,
-                # which on this single host is time.time_ns: segmentation and fusion included.
+                # which on this single host is time.time_ns.
                 cap_ms.append((now_ns - pose.t_ns) / 1e6)
+                sensor_ms.append((released_ns - pose.t_ns) / 1e6)
+                pipe_ms.append((now_ns - released_ns) / 1e6)
                 t_rx.append(time.monotonic())
 
     cam_ms: list[float] = []
 
     def on_markers(sample: Any) -> None:
-        n_markers[0] += 1
         try:
             m = wire.decode(sample.payload.to_bytes(), wire.Markers)
         except wire.WireFormatError:
             return
-        # Capture to publication on the camera host: (virtual) readout and rendering, and
-        # the segmentation.
         with lock:
+            n_markers[0] += 1
+            frames[m.t_pub_ns] = (m.cam, m.t_ns)
+            while len(frames) > 2000:
+                frames.popitem(last=False)
+            # Capture (middle row) to publication on the camera host, and the segmenter's part.
             cam_ms.append((m.t_pub_ns - m.t_ns) / 1e6)
+            seg_ms.append((m.t_pub_ns - m.t_ns - release_ns[m.cam]) / 1e6)
 
     with (
         start_tracking(box.camera_ids, trajectory="reach") as pipe,
         session_scope(ZenohSettings(connect=(pipe.endpoint,))) as session,
     ):
         subs = [
-            session.declare_subscriber(wire.key_pose(box.id), on_pose),
             session.declare_subscriber(wire.key_markers(box.id), on_markers),
+            session.declare_subscriber(wire.key_pose(box.id), on_pose),
         ]
+        cpu0: dict[str, float] = {}
         try:
             t0 = time.monotonic()
             while time.monotonic() - t0 < warmup_s + seconds:
                 time.sleep(1.0)
                 pipe.check()
+                if not cpu0 and time.monotonic() - t0 >= warmup_s:
+                    cpu0 = {name: _cpu_s(p.pid) for name, p in pipe.procs}
+                    t_cpu0 = time.monotonic()
+                    with lock:
+                        seg_ms.clear()
+                        cam_ms.clear()
                 print(
                     f"\rlatency: {time.monotonic() - t0:4.0f}/{warmup_s + seconds:.0f} s, "
                     f"{len(lat_ms)} poses",
@@ -89,38 +141,43 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
                     flush=True,
                 )
             print("", file=sys.stderr)
+            window_s = time.monotonic() - t_cpu0
+            cpu = {
+                name: round(1e3 * (_cpu_s(p.pid) - cpu0[name]) / window_s, 1)
+                for name, p in pipe.procs
+            }
         finally:
             for s in subs:
                 s.undeclare()
     t_start = t0 + warmup_s
     with lock:
-        pairs = [(t, v) for t, v in zip(t_rx, lat_ms, strict=True) if t >= t_start]
-        caps = np.array([v for t, v in zip(t_rx, cap_ms, strict=True) if t >= t_start])
-    if not pairs:
+        keep = np.array([t >= t_start for t in t_rx], dtype=bool)
+        lat = np.array(lat_ms)[keep]
+        caps = np.array(cap_ms)[keep]
+        sensor = np.array(sensor_ms)[keep]
+        pipeline = np.array(pipe_ms)[keep]
+    if not len(lat):
         raise RuntimeError(
             "no poses arrived: the pipeline did not track (see the service logs above)"
         )
-    lat = np.array([v for _, v in pairs])
     thirds = np.array_split(lat, 3)
     return {
         "p50_ms": round(float(np.percentile(lat, 50)), 3),
         "p90_ms": round(float(np.percentile(lat, 90)), 3),
         "p99_ms": round(float(np.percentile(lat, 99)), 3),
         "max_ms": round(float(lat.max()), 3),
-        "capture_to_pose_ms": {
-            "p50": round(float(np.percentile(caps, 50)), 3),
-            "p90": round(float(np.percentile(caps, 90)), 3),
-            "p99": round(float(np.percentile(caps, 99)), 3),
-            "max": round(float(caps.max()), 3),
-        },
-        "capture_to_markers_ms": {
-            "p50": round(float(np.percentile(cam_ms, 50)), 3) if cam_ms else None,
-            "p99": round(float(np.percentile(cam_ms, 99)), 3) if cam_ms else None,
-        },
+        "capture_to_pose_ms": _pct(caps),
+        "sensor_delay_ms": _pct(sensor),
+        "pipeline_ms": _pct(pipeline),
+        "segment_ms": _pct(seg_ms),
+        "capture_to_markers_ms": _pct(cam_ms, (50, 99)),
+        "release_delay_ms": {c: round(v / 1e6, 3) for c, v in release_ns.items()},
+        "cpu_ms_per_s": cpu,
         "poses_per_s": round(len(lat) / seconds, 1),
         "markers_per_s": round(n_markers[0] / (warmup_s + seconds), 1),
         "backlog_growth_ms": round(float(np.median(thirds[-1]) - np.median(thirds[0])), 3),
         "cameras": len(box.cameras),
         "instruments": len(box.instruments),
         "seconds": seconds,
+        "load_average": [round(x, 2) for x in os.getloadavg()],
     }

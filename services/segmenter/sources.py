@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from portcas.box import Box
+from portcas.capture import CaptureSettings
 from portcas.errors import ConfigError, SourceError
 
 __all__ = [
@@ -43,6 +44,8 @@ __all__ = [
     "is_ideal",
     "open_source",
     "read_timestamps",
+    "release_delay_ns",
+    "sensor_delay_ns",
 ]
 
 log = logging.getLogger("portcas.segmenter.source")
@@ -336,8 +339,9 @@ class VirtualSource(FrameSource):
     common frame clock, ``t_ns = floor(now / period) * period``, instantaneous frames rendered by
     ``VirtualCamera``. Otherwise the camera is a free-running phone (``RealisticCamera``): frame
     ``k`` is captured (middle row, mid-exposure) at true time ``epoch + phase_ms + k / fps``, is
-    delivered once its last row is exposed, and carries the camera host's stamp of that time
-    (``clock_offset_ms``, ``clock_drift_ppm``; see ``portcas.capture``). Tips are
+    rendered ahead and released when a sensor could deliver it (its last row exposed and read
+    out: ``release_delay_ns``; frames the host renders too late are dropped), and carries the
+    camera host's stamp of that time (``clock_offset_ms``, ``clock_drift_ppm``; see ``portcas.capture``). Tips are
     ``trajectory.tips_at((t_true_ns - epoch_ns) / 1e9)`` at each sample's own instant.
     ``realtime=False`` renders back-to-back frames without waiting (tests, benchmarks), starting
     at frame 0 after ``epoch_ns``.
@@ -425,26 +429,51 @@ class VirtualSource(FrameSource):
         assert isinstance(phone, RealisticCamera)
         cam = self.camera
         cap = cam.capture
-        # A frame is delivered once its bottom row has been exposed.
-        done_ns = round((cap.exposure_ms + cap.readout_ms) / 2.0 * 1e6)
-        first = 0
+        done_ns = release_delay_ns(cap)
+        k = 0
         if self.realtime:
-            since = time.time_ns() - self.epoch_ns - cap.phase_ms * 1e6
-            first = max(0, int(since * cam.fps / 1e9) + 1)
-        k = first
+            k = self._newest_released(time.time_ns() + done_ns) + 1
         while True:
             t_true = int(cap.frame_time_ns(k, cam.fps, self.epoch_ns))
+            if self.realtime and time.time_ns() > t_true + done_ns:
+                # The host fell behind (this renderer, not a phone, is slow): the frames already
+                # released are dropped, as a phone drops what its app does not take in time.
+                k = max(k + 1, self._newest_released(time.time_ns()) + 1)
+                continue
+            # Rendered ahead (the phone knows its trajectory), released when a sensor could
+            # deliver it: the host's rendering time is not the camera's latency, its physics is.
+            frame = phone.render_at(self._tips_at, (t_true - self.epoch_ns) / 1e9)
             if self.realtime:
                 wait_s = (t_true + done_ns - time.time_ns()) / 1e9
                 if wait_s > 0:
                     time.sleep(wait_s)
-                elif -wait_s * 1e9 > self.period_ns:  # fell behind: skip to the newest frame
-                    since = time.time_ns() - done_ns - self.epoch_ns - cap.phase_ms * 1e6
-                    k = max(k + 1, int(since * cam.fps / 1e9))
-                    continue
-            frame = phone.render_at(self._tips_at, (t_true - self.epoch_ns) / 1e9)
             yield frame, int(cap.host_time_ns(t_true, self.epoch_ns))
             k += 1
+
+    def _newest_released(self, now_ns: int) -> int:
+        """Index of the newest frame whose release time is at or before ``now_ns`` (or -1)."""
+        cap = self.camera.capture
+        since = now_ns - release_delay_ns(cap) - self.epoch_ns - cap.phase_ms * 1e6
+        return max(-1, math.floor(since * self.camera.fps / 1e9))
+
+
+def release_delay_ns(cap: CaptureSettings) -> int:
+    """From a frame's capture time (middle row, mid-exposure) to when a sensor can deliver it.
+
+    The bottom row is read out ``readout_ms / 2`` after the middle row, at the end of its own
+    exposure, ``exposure_ms / 2`` after its mid-exposure: only then does the frame exist.
+    """
+    return round((cap.exposure_ms + cap.readout_ms) / 2.0 * 1e6)
+
+
+def sensor_delay_ns(cap: CaptureSettings, v_px: float, height_px: int) -> int:
+    """From row ``v_px``'s mid-exposure (an observation's ``t_ns``) to the frame's release.
+
+    ``exposure_ms / 2 + readout_ms * (1 - v / (H - 1))``: 4-14 ms for 8 ms exposure and 10 ms
+    readout (a marker at the top row waits for the whole readout).
+    """
+    row_ms = (v_px / max(1, height_px - 1) - 0.5) * cap.readout_ms
+    return release_delay_ns(cap) - round(row_ms * 1e6)
 
 
 _V4L2_RE = re.compile(r"^(?:v4l2:)?(\d+)$|^(?:v4l2:)?/dev/video(\d+)$")

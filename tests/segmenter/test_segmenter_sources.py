@@ -118,3 +118,36 @@ def test_free_running_virtual_source_when_capture_is_not_synchronised() -> None:
         assert t_ns == pytest.approx(t_true + 63_000_000 + drift_ns, abs=2)
         assert frame.shape == (cam.height_px, cam.width_px, 3)
     assert frames[1][1] - frames[0][1] != round(1e9 / 30.0)
+
+
+def test_sensor_delay_is_half_the_exposure_plus_the_readout_still_to_come() -> None:
+    """A marker row waits for its exposure to end and the rows below it to be read out."""
+    from services.segmenter.sources import release_delay_ns, sensor_delay_ns
+
+    cap = load_box().camera("cam0").capture  # 8 ms exposure, 10 ms readout, 720 rows
+    assert (cap.exposure_ms, cap.readout_ms) == (8.0, 10.0)
+    assert release_delay_ns(cap) == 9_000_000
+    assert sensor_delay_ns(cap, 0.0, 720) == 14_000_000  # top row: the whole readout
+    assert sensor_delay_ns(cap, 359.5, 720) == 9_000_000
+    assert sensor_delay_ns(cap, 719.0, 720) == 4_000_000  # bottom row: half its exposure
+
+
+def test_live_phone_releases_each_frame_when_its_last_row_is_read_out() -> None:
+    """Real time: never before the sensor could deliver the frame, and no frame twice."""
+    import time
+
+    from services.segmenter.sources import release_delay_ns
+
+    box = load_box()
+    epoch = time.time_ns()
+    src = VirtualSource(box, "cam1", "reach", epoch_ns=epoch, realtime=True)
+    cap = box.camera("cam1").capture
+    it = iter(src)
+    stamps = []
+    for _ in range(4):
+        _frame, t_host = next(it)
+        now_ns = time.time_ns()
+        t_true = int(cap.true_time_ns(t_host, epoch))
+        assert now_ns >= t_true + release_delay_ns(cap)
+        stamps.append(t_true)
+    assert np.all(np.diff(stamps) > 0)
