@@ -26,6 +26,7 @@ from portcas.box import Box, add_scenario_arguments
 from portcas.errors import WireFormatError
 from portcas.options import (
     add_box_argument,
+    add_choice_argument,
     add_duration_argument,
     add_json_argument,
     add_method_argument,
@@ -50,11 +51,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-sim", action="store_true", help="tracking only, without the simulator")
     p.add_argument("--gui", action="store_true", help="show the simulator in a pybullet window")
-    p.add_argument(
+    add_choice_argument(
+        p,
         "--script",
-        choices=("none", "expert", "careless"),
+        ("none", "expert", "careless"),
+        "scripted tool/jaw/energy inputs the simulator plays (default expert)",
         default="expert",
-        help="scripted tool/jaw/energy inputs the simulator plays (default expert)",
     )
     p.add_argument(
         "--report",

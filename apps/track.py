@@ -42,7 +42,13 @@ import numpy as np
 from portcas.box import Box
 from portcas.errors import ConfigError
 from portcas.observation import Observation
-from portcas.options import add_box_argument, add_json_argument, add_method_argument
+from portcas.options import (
+    add_box_argument,
+    add_choice_argument,
+    add_json_argument,
+    add_list_argument,
+    add_method_argument,
+)
 
 log = logging.getLogger("portcas.track")
 
@@ -72,18 +78,17 @@ def configure(p: argparse.ArgumentParser) -> None:
         "camera (>= 2); the first is the reference clock",
     )
     p.add_argument("--out", type=Path, required=True, help="CSV file to write")
-    p.add_argument(
+    add_list_argument(
+        p,
         "--offset",
-        action="append",
-        default=[],
-        metavar="CAM=SECONDS",
-        help="add SECONDS to camera CAM's timestamps (repeatable); not searched by --align",
+        "CAM=SECONDS",
+        "add SECONDS to camera CAM's timestamps (repeatable); not searched by --align",
     )
-    p.add_argument(
+    add_choice_argument(
+        p,
         "--align",
-        choices=("auto", "none"),
-        default="auto",
-        help="find the other cameras' clock offsets from the moving markers (default auto)",
+        ("auto", "none"),
+        "find the other cameras' clock offsets from the moving markers (default auto)",
     )
     p.add_argument(
         "--align-search-s",

@@ -18,7 +18,7 @@ from pathlib import Path
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    from portcas.options import add_box_argument, add_json_argument
+    from portcas.options import add_box_argument, add_json_argument, add_list_argument
 
     sub = p.add_subparsers(dest="deploy_command", metavar="ACTION")
     i = sub.add_parser(
@@ -41,19 +41,17 @@ def configure(p: argparse.ArgumentParser) -> None:
     i.add_argument(
         "--dry-run", action="store_true", help="print what would be written, write nothing"
     )
-    i.add_argument(
+    add_list_argument(
+        i,
         "--camera",
-        action="append",
-        default=[],
-        metavar="ID",
-        help="add a segmenter for camera ID (repeatable; pair each with --source)",
+        "ID",
+        "add a segmenter for camera ID (repeatable; pair each with --source)",
     )
-    i.add_argument(
+    add_list_argument(
+        i,
         "--source",
-        action="append",
-        default=[],
-        metavar="URI",
-        help="that camera's source: V4L2 index, http://phone:8080/video, rtsp://..., virtual",
+        "URI",
+        "that camera's source: V4L2 index, http://phone:8080/video, rtsp://..., virtual",
     )
     i.add_argument(
         "--router",
@@ -75,13 +73,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="install this zenoh client config (e.g. TLS / credentials from deploy/security) "
         "as /etc/portcas/zenoh-client.json5",
     )
-    i.add_argument(
+    add_list_argument(
+        i,
         "--add",
-        action="append",
-        default=[],
-        metavar="SERVICE",
+        "SERVICE",
+        "also install SERVICE on this device (repeatable), e.g. triangulator on the laptop",
         choices=("router", "triangulator", "filter", "simulator", "virtualbox"),
-        help="also install SERVICE on this device (repeatable), e.g. triangulator on the laptop",
     )
     add_box_argument(
         i,
@@ -102,12 +99,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     i.add_argument(
         "--user", default="portcas", help="system user the services run as (default portcas)"
     )
-    i.add_argument(
+    add_list_argument(
+        i,
         "--args",
-        action="append",
-        default=[],
-        metavar="SERVICE=ARGS",
-        help="extra command-line arguments for one service's env file, e.g. "
+        "SERVICE=ARGS",
+        "extra command-line arguments for one service's env file, e.g. "
         "'filter=--max-gap-s 0.5' or 'segmenter@cam0=--fps 15' (repeatable)",
     )
     i.add_argument(

@@ -5,7 +5,8 @@ One definition each, so that the flag, its type and its wording agree across com
 - ``--box FILE``: the box file (each command says what it uses without one);
 - ``--json``: machine-readable output on stdout (logs and progress stay on stderr);
 - ``--method``: the triangulation method (``portcas.triangulation``);
-- ``--duration S``: stop after S seconds.
+- ``--duration S``: stop after S seconds;
+- choices whose default is the first choice, and repeatable options that collect a list.
 
 The zenoh options are ``portcas.session.add_zenoh_arguments``; the built-in box and the virtual
 trajectory are ``portcas.box.add_scenario_arguments`` and ``add_trajectory_arguments``.
@@ -14,7 +15,9 @@ trajectory are ``portcas.box.add_scenario_arguments`` and ``add_trajectory_argum
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 TRIANGULATION_METHODS = ("lsq", "paper")
 
@@ -44,3 +47,29 @@ def add_duration_argument(
     p: argparse.ArgumentParser | argparse._ArgumentGroup, help: str, default: float | None = None
 ) -> None:
     p.add_argument("--duration", type=float, default=default, metavar="S", help=help)
+
+
+def add_choice_argument(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    flag: str,
+    choices: Sequence[str],
+    help: str,
+    default: str | None = None,
+) -> None:
+    """``flag {a,b,...}``; the default is the first choice unless given (argparse itself does not
+    check that a default is one of the choices, so this does)."""
+    default = choices[0] if default is None else default
+    if default not in choices:
+        raise ValueError(f"{flag}: default {default!r} is not one of {tuple(choices)}")
+    p.add_argument(flag, choices=choices, default=default, help=help)
+
+
+def add_list_argument(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    flag: str,
+    metavar: str,
+    help: str,
+    **kwargs: Any,
+) -> None:
+    """A repeatable ``flag VALUE``: the values in order, ``[]`` when it is not given."""
+    p.add_argument(flag, action="append", default=[], metavar=metavar, help=help, **kwargs)

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from portcas.errors import ConfigError
-from portcas.options import add_json_argument
+from portcas.options import add_json_argument, add_list_argument
 
 log = logging.getLogger("portcas.certs")
 
@@ -267,19 +267,17 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--out", type=Path, required=True, metavar="DIR", help="directory for the PEM files"
     )
     p.add_argument("--ca-name", default="PortCAS CA", metavar="NAME", help="CA common name")
-    p.add_argument(
+    add_list_argument(
+        p,
         "--device",
-        action="append",
-        default=[],
-        metavar="NAME[:ROLE]",
-        help=f"device to issue a certificate for (repeatable); ROLE in {', '.join(ROLES)}",
+        "NAME[:ROLE]",
+        f"device to issue a certificate for (repeatable); ROLE in {', '.join(ROLES)}",
     )
-    p.add_argument(
+    add_list_argument(
+        p,
         "--san",
-        action="append",
-        default=[],
-        metavar="NAME=HOST[,HOST]",
-        help="extra DNS names / IPs for a device (e.g. the laptop's LAN address)",
+        "NAME=HOST[,HOST]",
+        "extra DNS names / IPs for a device (e.g. the laptop's LAN address)",
     )
     p.add_argument("--days", type=int, default=825, help="validity in days (default 825)")
     add_json_argument(p, "the manifest")

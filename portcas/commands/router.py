@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from portcas.errors import ConfigError
+from portcas.options import add_choice_argument
 from portcas.session import install_sigterm
 
 log = logging.getLogger("portcas.router")
@@ -38,11 +39,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="router JSON5 config (TLS, auth, ACL); --listen overrides its endpoints",
     )
     p.add_argument("--scouting", action="store_true", help="answer multicast scouting (LAN only)")
-    p.add_argument(
+    add_choice_argument(
+        p,
         "--audit",
-        choices=("auto", "on", "off"),
-        default="auto",
-        help="log refused connections and ACL denials and serve them on portcas/_router/audit "
+        ("auto", "on", "off"),
+        "log refused connections and ACL denials and serve them on portcas/_router/audit "
         "(auto: on with --zenoh-config)",
     )
 

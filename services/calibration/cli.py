@@ -86,7 +86,12 @@ def _add_virtual_args(p: argparse.ArgumentParser) -> None:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from portcas.options import add_box_argument, add_json_argument, add_method_argument
+    from portcas.options import (
+        add_box_argument,
+        add_choice_argument,
+        add_json_argument,
+        add_method_argument,
+    )
     from portcas.session import add_zenoh_arguments
 
     sub = parser.add_subparsers(dest="calib_command", metavar="STEP", required=True)
@@ -152,11 +157,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default calib-<ID>)")
     add_box_argument(p, "also write the intrinsics into this box file's camera (keeps a backup)")
-    p.add_argument(
-        "--model",
-        choices=("pinhole", "ocamcalib"),
-        default="pinhole",
-        help="which model --box receives (default pinhole)",
+    add_choice_argument(
+        p, "--model", ("pinhole", "ocamcalib"), "which model --box receives (default pinhole)"
     )
     p.add_argument(
         "--virtual-principal-point-px",

@@ -3,12 +3,74 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from portcas.options import add_choice_argument
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
     from services.filter.node import FilterNodeConfig
+
+
+@dataclass(frozen=True)
+class _Override:
+    """A flag that overrides one ``FilterConfig`` field; left out, the field keeps its default."""
+
+    flag: str
+    type: type
+    metavar: str
+    field: str
+    help: str
+    in_ms: bool = False  # the flag is in milliseconds, the field in seconds
+
+
+_OVERRIDES = (
+    _Override(
+        "--accel-var",
+        float,
+        "MM2_S4",
+        "accel_var_mm2_s4",
+        "process noise of the moving model, mm^2/s^4 (default 3e5)",
+    ),
+    _Override(
+        "--rest-var",
+        float,
+        "MM2_S",
+        "rest_var_mm2_s",
+        "position random walk of the rest model, mm^2/s (default 0.003)",
+    ),
+    _Override(
+        "--gate",
+        float,
+        "SIGMA",
+        "gate_sigma",
+        "Mahalanobis gate on the prior (default 3.37 = sqrt(chi2_3(0.99)))",
+    ),
+    _Override(
+        "--max-rejections",
+        int,
+        "N",
+        "max_rejections",
+        "re-initialise on the measurement after N gated ones in a row (default 5)",
+    ),
+    _Override(
+        "--predict-timeout-ms",
+        float,
+        "MS",
+        "predict_timeout_s",
+        "no measurement this long: status predicting (default 100)",
+        in_ms=True,
+    ),
+    _Override(
+        "--lost-timeout-ms",
+        float,
+        "MS",
+        "lost_timeout_s",
+        "no measurement this long: status lost, position held (default 500)",
+        in_ms=True,
+    ),
+)
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -18,25 +80,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="box file, or 'default' for the built-in box (default: ask the "
         "triangulator's config/box, else the built-in box with a warning)",
     )
-    p.add_argument(
+    add_choice_argument(
+        p,
         "--model",
-        choices=("cv", "ca"),
-        default="cv",
-        help="moving model: constant velocity (default) or constant acceleration",
-    )
-    p.add_argument(
-        "--accel-var",
-        type=float,
-        metavar="MM2_S4",
-        default=None,
-        help="process noise of the moving model, mm^2/s^4 (default 3e5)",
-    )
-    p.add_argument(
-        "--rest-var",
-        type=float,
-        metavar="MM2_S",
-        default=None,
-        help="position random walk of the rest model, mm^2/s (default 0.003)",
+        ("cv", "ca"),
+        "moving model: constant velocity (default) or constant acceleration",
     )
     p.add_argument(
         "--no-rest-model",
@@ -49,39 +97,13 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="trust the triangulator's covariance alone (default: raise it to the noise "
         "measured from the data)",
     )
-    p.add_argument(
-        "--gate",
-        type=float,
-        metavar="SIGMA",
-        default=None,
-        help="Mahalanobis gate on the prior (default 3.37 = sqrt(chi2_3(0.99)))",
-    )
-    p.add_argument(
-        "--max-rejections",
-        type=int,
-        metavar="N",
-        default=None,
-        help="re-initialise on the measurement after N gated ones in a row (default 5)",
-    )
-    p.add_argument(
-        "--predict-timeout-ms",
-        type=float,
-        metavar="MS",
-        default=None,
-        help="no measurement this long: status predicting (default 100)",
-    )
-    p.add_argument(
-        "--lost-timeout-ms",
-        type=float,
-        metavar="MS",
-        default=None,
-        help="no measurement this long: status lost, position held (default 500)",
-    )
-    p.add_argument(
+    for o in _OVERRIDES:
+        p.add_argument(o.flag, type=o.type, metavar=o.metavar, default=None, help=o.help)
+    add_choice_argument(
+        p,
         "--fusion",
-        choices=("on", "off"),
-        default="on",
-        help="on (default): fuse every camera's markers at their own capture times (EKF on "
+        ("on", "off"),
+        "on (default): fuse every camera's markers at their own capture times (EKF on "
         "pixels); off: smooth the triangulator's raw positions",
     )
     p.add_argument(
@@ -110,18 +132,10 @@ def config_from_args(args: argparse.Namespace) -> FilterNodeConfig:
         "rest_model": not args.no_rest_model,
         "noise_estimate": not args.no_noise_estimate,
     }
-    if args.accel_var is not None:
-        kw["accel_var_mm2_s4"] = args.accel_var
-    if args.rest_var is not None:
-        kw["rest_var_mm2_s"] = args.rest_var
-    if args.gate is not None:
-        kw["gate_sigma"] = args.gate
-    if args.max_rejections is not None:
-        kw["max_rejections"] = args.max_rejections
-    if args.predict_timeout_ms is not None:
-        kw["predict_timeout_s"] = args.predict_timeout_ms / 1e3
-    if args.lost_timeout_ms is not None:
-        kw["lost_timeout_s"] = args.lost_timeout_ms / 1e3
+    for o in _OVERRIDES:
+        value = getattr(args, o.flag[2:].replace("-", "_"))
+        if value is not None:
+            kw[o.field] = value / 1e3 if o.in_ms else value
     return FilterNodeConfig(
         box=args.box,
         box_id=args.box_id,

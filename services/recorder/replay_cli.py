@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from portcas.options import add_json_argument
+from portcas.options import add_json_argument, add_list_argument
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
@@ -28,12 +28,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         metavar="X",
         help="time factor: 2 = twice as fast, 0 = as fast as possible (default 1)",
     )
-    p.add_argument(
+    add_list_argument(
+        p,
         "--topics",
-        action="append",
-        default=[],
-        metavar="GLOB",
-        help="only keys matching this glob, e.g. 'portcas/*/cam/*/markers' (repeatable)",
+        "GLOB",
+        "only keys matching this glob, e.g. 'portcas/*/cam/*/markers' (repeatable)",
     )
     p.add_argument(
         "--as-box",

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 from portcas.box import add_trajectory_arguments
+from portcas.options import add_box_argument, add_choice_argument
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
@@ -22,12 +22,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="V4L2 index (0, /dev/video0, v4l2:0), http(s)/rtsp URL, video file, image "
         "folder, or 'virtual' (default) for the virtual box camera",
     )
-    p.add_argument(
-        "--box",
-        type=Path,
-        metavar="FILE",
-        help="box file; without it the box is fetched from config/box (triangulator)",
-    )
+    add_box_argument(p, "box file; without it the box is fetched from config/box (triangulator)")
     add_trajectory_arguments(p, "virtual source")
     p.add_argument(
         "--max-fps",
@@ -36,11 +31,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         metavar="F",
         help="process at most F frames per second (0 = no limit)",
     )
-    p.add_argument(
+    add_choice_argument(
+        p,
         "--centroid",
-        choices=("contour", "weighted"),
-        default="contour",
-        help="centroid from contour moments (default) or colour-weighted",
+        ("contour", "weighted"),
+        "centroid from contour moments (default) or colour-weighted",
     )
     p.add_argument("--no-roi", action="store_true", help="search every frame in full")
     p.add_argument("--min-area-px", type=float, default=20.0, help="smallest marker blob (px)")
