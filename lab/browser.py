@@ -4,6 +4,12 @@ Used by the web tests and ``portcas bench web``. The flags are the ones this kin
 as root: no sandbox, no GPU, no background networking (a closed network refuses those
 connections), a fresh profile per launch; a fake camera plays a Y4M file
 (``services.web.fakecam``) through the real camera API.
+
+No GPU here: ``--disable-gpu`` leaves WebGL2 to SwiftShader (software; ``GlThreshold`` reports it
+and the camera page does not use it) and the page is composited in software (showing the video
+costs ~4 ms of CPU per 1280x720 frame that a phone's GPU does for nothing). The camera frames
+arrive as I420 in shared memory, which the page thresholds as they are (``YuvFrames``): no GPU
+is needed for that, here or on a phone.
 """
 
 from __future__ import annotations

@@ -137,7 +137,8 @@ def test_three_camera_pages_track_within_1_mm_and_the_dashboard_shows_the_box(
     for cam, st in states.items():
         assert st["link"] == "connected" and st["mode"] == "segmenting in page", (cam, st)
         assert st["sent"] > 20 and st["ts"] == "capture", (cam, st)
-        assert st["threshold"] in ("WebGL2", "lookup table"), (cam, st)
+        # Chromium's camera frames are I420: thresholded as they come (no RGB conversion)
+        assert st["threshold"] == "camera I420 table", (cam, st)
     assert any(len(c) == 3 for c in cams_used), (
         f"no triangulation used all three pages: {cams_used}"
     )

@@ -86,3 +86,78 @@ def test_page_centroids_match_the_python_segmenter_within_0_1_px() -> None:
                 compared += 1
                 occluded += d.occluded
         assert compared == 24 and occluded >= 12
+
+
+def test_camera_yuv_path_equals_the_rgba_path_and_the_python_segmenter() -> None:
+    """The camera path: I420 planes through the table built from the browser's own conversion.
+
+    The page never converts camera frames to RGB; what it finds must equal what it would find on
+    the RGBA the browser makes of the same frame (drawImage, VideoFrame.copyTo), and that RGBA
+    through the Python segmenter gives the same centroids within 0.1 px.
+    """
+    box = load_box(None)
+    frames = _frames()
+    cfg = core.page_config(box, "cam0", {})
+    with chromium() as browser:
+        page = browser.new_page()
+        page.set_content("<html><body></body></html>")
+        page.add_script_tag(path=str(STATIC / "seg.js"))
+        page.evaluate(
+            f"""async () => {{
+                window.seg = new PortcasSeg.Segmenter({json.dumps(cfg)});
+                window.yuvSeg = new PortcasSeg.Segmenter({json.dumps(cfg)}, false);
+                window.frames = new PortcasSeg.YuvFrames();
+            }}"""
+        )
+        compared = 0
+        for n, (cam_id, bgr) in enumerate(frames):
+            i420 = cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420)
+            h, w = bgr.shape[:2]
+            want_rgba = n % 3 == 0  # the RGBA back to Python for a third of the frames
+            res = page.evaluate(
+                """async ([b64, w, h, wantRgba]) => {
+                    const bin = atob(b64); const a = new Uint8Array(bin.length);
+                    for (let i = 0; i < bin.length; i++) a[i] = bin.charCodeAt(i);
+                    const f = new VideoFrame(a, {format: "I420", codedWidth: w, codedHeight: h,
+                        timestamp: 0});
+                    if (!window.ylut)
+                        window.ylut = await PortcasSeg.buildYuvLut(seg.colours, f.colorSpace.toJSON());
+                    const test = await PortcasSeg.YuvFrames.selfTest(f, ylut, seg.colours);
+                    const planes = await frames.read(f);
+                    const viaYuv = yuvSeg.processYuv(planes, ylut, w, h);
+                    const rgba = new Uint8Array(w * h * 4);
+                    await f.copyTo(rgba, {format: "RGBA"});
+                    f.close();
+                    const viaRgba = seg.process(rgba, w, h);
+                    let out = "";
+                    if (wantRgba) {
+                        for (let i = 0; i < rgba.length; i += 0x8000)
+                            out += String.fromCharCode.apply(null, rgba.subarray(i, i + 0x8000));
+                        out = btoa(out);
+                    }
+                    return {test, viaYuv, viaRgba, rgba: out};
+                }""",
+                [base64.b64encode(i420.tobytes()).decode(), w, h, want_rgba],
+            )
+            assert res["test"] and res["test"]["hits"] > 500, f"{cam_id}: YUV table self-test"
+            assert res["viaYuv"] == res["viaRgba"], f"{cam_id}: YUV and RGBA paths disagree"
+            if not want_rgba:
+                continue
+            rgba = np.frombuffer(base64.b64decode(res["rgba"]), np.uint8).reshape(h, w, 4)
+            seen = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR)
+            model = box.camera(cam_id).model
+            py = Segmenter.for_instruments(box.instruments, camera_model=model)
+            ref = {d.inst: d for d in py.process(seen)}
+            js = res["viaYuv"]
+            blobs = core.parse_blobs(js["blobs"], ("left", "right"), w, h)
+            fitted = core.resolve_blobs(
+                blobs, lambda o, a, m=model: fit_partial_marker(o, a, m), w, h
+            )
+            got = {d["inst"]: np.array(d["uv_px"]) for d in js["markers"]}
+            got.update({d.inst: d.uv_px for d in fitted if d.inst not in got})
+            assert set(got) == set(ref), f"{cam_id}: page {sorted(got)} vs python {sorted(ref)}"
+            for inst, d in ref.items():
+                err = float(np.hypot(*(got[inst] - d.uv_px)))
+                assert err <= 0.1, f"{cam_id} {inst}: page {got[inst]} vs python {d.uv_px}"
+                compared += 1
+        assert compared == 8

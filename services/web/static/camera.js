@@ -16,6 +16,11 @@
     cam, link: "connecting", config: null, seg: null, mode: "starting", caps: {}, missing: [],
     frames: 0, sent: 0, fps: 0, markersHz: 0, offsetMs: null, rttMs: null, last: [],
     procMs: 0, timeSource: "", errors: [], reconnects: 0, gl: null, glError: "", threshold: "",
+    yuv: null, ylut: null, yuvError: "",
+    // per-frame milliseconds (moving averages): acquire = drawImage / VideoFrame, read = pixel
+    // read-back (getImageData / copyTo), seg = segmentation, send = JSON + WebSocket send,
+    // preview = drawing the preview; frame = all of it. n = frames measured.
+    prof: { acquire: 0, read: 0, seg: 0, send: 0, preview: 0, frame: 0, n: 0 },
   };
   window.portcasCamera = state;
   $("title").textContent = `PortCAS camera ${cam}`;
@@ -90,8 +95,9 @@
           state.glError = String(e);
         }
         try {
-          state.seg = new PortcasSeg.Segmenter(d, state.gl ? false : undefined);
-          state.threshold = state.gl ? "WebGL2" : "lookup table";
+          // the lookup table waits for the camera: its own YUV samples are tried first
+          state.seg = new PortcasSeg.Segmenter(d, false);
+          state.threshold = state.gl ? "WebGL2" : "";
           state.mode = "segmenting in page";
         } catch (e) {
           state.mode = "sending JPEG frames (in-page segmenter failed: " + e + ")";
@@ -147,7 +153,6 @@
       try { await track.applyConstraints({ advanced: [{ torch: true }] }); } catch (e) { state.caps.torch = false; }
     }
     if (!state.caps.torch) missing.push("no torch control: light the box another way");
-    if (state.glError) missing.push(`no usable WebGL2 (${state.glError}): the threshold runs in JavaScript`);
     if (!state.caps.frame_callback) missing.push("no video frame callbacks: capture times are estimated (less accurate)");
     if ((st.width && st.width !== cfg.width_px) || (st.height && st.height !== cfg.height_px))
       missing.push(`camera gives ${st.width}x${st.height}, the box expects ${cfg.width_px}x${cfg.height_px}`);
@@ -167,9 +172,38 @@
       send({ type: "caps", caps: state.caps });
     }, 1500);
     wakeLock();
+    if (state.seg) await chooseThreshold(missing);
     note(missing);
     send({ type: "caps", caps: state.caps });
+    $("mode").textContent = state.mode + (state.threshold ? ` (threshold: ${state.threshold})` : "");
     loop();
+  }
+
+  // The camera's own YUV samples through a table built from this browser's conversion (checked
+  // on real frames); else the WebGL2 threshold (a real GPU); else RGBA from a canvas through a
+  // lookup table. All three give the exact integer HSV threshold.
+  async function chooseThreshold(missing) {
+    const cfg = state.config;
+    try {
+      if (params.get("yuv") === "0") throw new Error("turned off (?yuv=0)");
+      if (!PortcasSeg.YuvFrames.supported()) throw new Error("no WebCodecs VideoFrame");
+      await new Promise((r) => (video.readyState >= 2 ? r() : video.addEventListener("loadeddata", r, { once: true })));
+      const frames = new PortcasSeg.YuvFrames();
+      await frames.read(video);
+      const ylut = await PortcasSeg.buildYuvLut(cfg.colours, frames.colorSpace);
+      const ok = await PortcasSeg.YuvFrames.selfTest(video, ylut, cfg.colours);
+      if (!ok) throw new Error("the YUV table disagrees with this browser's RGB");
+      state.yuv = frames; state.ylut = ylut; state.gl = null;
+      state.threshold = `camera ${frames.format} table`;
+      return;
+    } catch (e) {
+      state.yuvError = String(e);
+    }
+    missing.push(`camera frames not readable as YUV (${state.yuvError}): slower RGBA path`);
+    if (state.gl) return;
+    state.seg.lut = PortcasSeg.buildLut(state.seg.colours);
+    state.threshold = "lookup table";
+    if (state.glError) missing.push(`no usable WebGL2 (${state.glError}): the threshold runs in JavaScript`);
   }
 
   async function wakeLock() {
@@ -198,7 +232,9 @@
     }
   }
 
-  function onFrame(tPerfMs, source) {
+  const ema = (k, v) => { state.prof[k] += (v - state.prof[k]) * (state.prof.n < 10 ? 0.5 : 0.1); };
+
+  async function onFrame(tPerfMs, source) {
     state.timeSource = source;
     const w = video.videoWidth, h = video.videoHeight;
     if (!w || !h || busy) return;
@@ -206,18 +242,36 @@
       canvas.width = w; canvas.height = h;
       ctx = canvas.getContext("2d", { willReadFrequently: true });
     }
-    const useGl = state.seg && state.gl;
-    if (!useGl || pvCount % 2 === 0) ctx.drawImage(video, 0, 0, w, h); // preview / JPEG / LUT
     state.frames++; fpsCount++;
     const tGwMs = performance.timeOrigin + tPerfMs + (state.offsetMs || 0);
     const tNs = Math.round(tGwMs * 1e6);
     const mySeq = seq++;
-    if (state.seg && state.offsetMs !== null) {
+    const seg = state.seg;
+    if (seg && state.offsetMs !== null && (state.yuv || state.gl || seg.lut)) {
+      busy = true;
       const t0 = performance.now();
-      const res = useGl
-        ? state.seg.processBits(state.gl.run(video, w, h), w, h)
-        : state.seg.process(ctx.getImageData(0, 0, w, h).data, w, h);
-      state.procMs = 0.9 * state.procMs + 0.1 * (performance.now() - t0);
+      let t1 = t0, t2, res;
+      try {
+        if (state.yuv) {
+          const planes = await state.yuv.read(video);
+          t2 = performance.now();
+          res = seg.processYuv(planes, state.ylut, w, h);
+        } else if (state.gl) {
+          const bits = state.gl.run(video, w, h);
+          t2 = performance.now();
+          res = seg.processBits(bits, w, h);
+        } else {
+          ctx.drawImage(video, 0, 0, w, h);
+          t1 = performance.now();
+          const data = ctx.getImageData(0, 0, w, h).data;
+          t2 = performance.now();
+          res = seg.process(data, w, h);
+        }
+      } finally {
+        busy = false;
+      }
+      const t3 = performance.now();
+      state.procMs = 0.9 * state.procMs + 0.1 * (t3 - t0);
       // Shown: clean discs, and the largest candidate of instruments the gateway will fit.
       const shown = res.markers.slice();
       for (const b of res.blobs) if (!shown.some((d) => d.inst === b.inst)) shown.push(b);
@@ -226,22 +280,30 @@
         markers: res.markers.map((d) => ({ inst: d.inst, uv_px: d.uv_px, area_px: d.area_px, roundness: d.roundness })),
         blobs: res.blobs, proc_ms: state.procMs });
       if (ok) { state.sent++; mCount++; }
-    } else if (state.config && state.offsetMs !== null && (forceJpeg || !state.seg)) {
-      busy = true;
-      canvas.toBlob((blob) => {
-        busy = false;
-        if (!blob) return;
-        blob.arrayBuffer().then((jpeg) => {
-          const buf = new ArrayBuffer(12 + jpeg.byteLength);
-          const dv = new DataView(buf);
-          dv.setBigUint64(0, BigInt(tNs), true);
-          dv.setUint32(8, mySeq, true);
-          new Uint8Array(buf, 12).set(new Uint8Array(jpeg));
-          if (send(buf)) { state.sent++; mCount++; }
-        });
-      }, "image/jpeg", 0.92);
+      const t4 = performance.now();
+      ema("acquire", t1 - t0); ema("read", t2 - t1); ema("seg", t3 - t2); ema("send", t4 - t3);
+      const tp = drawPreview(w, h);
+      ema("preview", tp); ema("frame", performance.now() - t0);
+      state.prof.n++;
+    } else {
+      if (state.config && state.offsetMs !== null && (forceJpeg || !seg)) {
+        ctx.drawImage(video, 0, 0, w, h);
+        busy = true;
+        canvas.toBlob((blob) => {
+          busy = false;
+          if (!blob) return;
+          blob.arrayBuffer().then((jpeg) => {
+            const buf = new ArrayBuffer(12 + jpeg.byteLength);
+            const dv = new DataView(buf);
+            dv.setBigUint64(0, BigInt(tNs), true);
+            dv.setUint32(8, mySeq, true);
+            new Uint8Array(buf, 12).set(new Uint8Array(jpeg));
+            if (send(buf)) { state.sent++; mCount++; }
+          });
+        }, "image/jpeg", 0.92);
+      }
+      drawPreview(w, h);
     }
-    drawPreview(w, h);
     const t = performance.now();
     if (t - fpsT >= 1000) {
       state.fps = (1000 * fpsCount) / (t - fpsT);
@@ -256,12 +318,16 @@
   }
 
   const pv = $("preview"), pctx = pv.getContext("2d");
-  let pvCount = 0;
+  // The video element is the preview; this canvas above it only marks the detections, redrawn
+  // when they change. Returns the milliseconds it took.
+  let drawn = "";
   function drawPreview(w, h) {
-    // Every other frame is enough for the eye and halves the cost.
-    if (pvCount++ % 2) return;
+    const key = state.last.map((d) => `${d.inst}${d.uv_px[0].toFixed(0)},${d.uv_px[1].toFixed(0)}`).join(";");
+    if (key === drawn) return 0;
+    drawn = key;
+    const t0 = performance.now();
     const sx = pv.width / w, sy = pv.height / h;
-    pctx.drawImage(canvas, 0, 0, pv.width, pv.height);
+    pctx.clearRect(0, 0, pv.width, pv.height);
     pctx.lineWidth = 3;
     const colours = state.config ? state.config.colours : [];
     for (const d of state.last) {
@@ -276,6 +342,7 @@
       pctx.moveTo(d.uv_px[0] * sx, d.uv_px[1] * sy - 20); pctx.lineTo(d.uv_px[0] * sx, d.uv_px[1] * sy + 20);
       pctx.stroke();
     }
+    return performance.now() - t0;
   }
 
   connect();

@@ -4,6 +4,9 @@
 // 1. HSV threshold: OpenCV's exact 8-bit BGR->HSV (fixed-point tables, hue 0-179) and inRange,
 //    with red hue wrap-around, precomputed for all 2^24 colours into a lookup table (one bit per
 //    instrument), so a pixel costs one lookup. WebGL can do the same per pixel (hsvShader below).
+//    Camera frames are read as their own YUV planes (YuvFrames: a 1.4 MB copy, no RGB at all)
+//    through a table indexed by (y, u, v) that the browser's own YUV -> RGBA conversion built
+//    (buildYuvLut), so every pixel gets the bits its RGBA would get (checked on real frames).
 // 2. Candidates on a 2x-downsampled mask (nearest pixel, as cv2.resize INTER_NEAREST), the same
 //    size and shape pre-filters, refined at full resolution in a padded ROI.
 // 3. In each ROI: morphological open then close with OpenCV's elliptic kernel (erode treats the
@@ -54,21 +57,90 @@
     return inRange(h, s, v, lo, [179, hi[1], hi[2]]) || inRange(h, s, v, [0, lo[1], lo[2]], hi);
   }
 
+  // Bit k set when (r, g, b) matches colour k: hsv() + matches() without allocating, for the
+  // 2^24-entry tables. The hue ranges are split into one or two [lo, hi] boxes per colour.
+  function colourBoxes(colours) {
+    const boxes = [];
+    colours.slice(0, 8).forEach((c, k) => {
+      const lo = c.hsv_low, hi = c.hsv_high;
+      if (lo[0] <= hi[0]) boxes.push([1 << k, lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]]);
+      else {
+        boxes.push([1 << k, lo[0], 179, lo[1], hi[1], lo[2], hi[2]]);
+        boxes.push([1 << k, 0, hi[0], lo[1], hi[1], lo[2], hi[2]]);
+      }
+    });
+    return boxes;
+  }
+
+  function colourBits(r, g, b, boxes) {
+    let v = b, vmin = b;
+    if (g > v) v = g;
+    if (r > v) v = r;
+    if (g < vmin) vmin = g;
+    if (r < vmin) vmin = r;
+    const diff = v - vmin;
+    const vr = v === r ? -1 : 0;
+    const vg = v === g ? -1 : 0;
+    const s = (diff * SDIV[v] + HALF) >> SHIFT;
+    let h = (vr & (g - b)) + (~vr & ((vg & (b - r + 2 * diff)) + (~vg & (r - g + 4 * diff))));
+    h = (h * HDIV[diff] + HALF) >> SHIFT;
+    if (h < 0) h += 180;
+    let bits = 0;
+    for (let i = 0; i < boxes.length; i++) {
+      const q = boxes[i];
+      if (h >= q[1] && h <= q[2] && s >= q[3] && s <= q[4] && v >= q[5] && v <= q[6]) bits |= q[0];
+    }
+    return bits;
+  }
+
   // 16 MB table: bit k of lut[(r << 16) | (g << 8) | b] is set when the colour matches colour k.
   function buildLut(colours) {
     const lut = new Uint8Array(1 << 24);
-    const n = Math.min(colours.length, 8);
+    const boxes = colourBoxes(colours);
     for (let r = 0; r < 256; r++) {
       for (let g = 0; g < 256; g++) {
         const base = (r << 16) | (g << 8);
-        for (let b = 0; b < 256; b++) {
-          const p = hsv(r, g, b);
-          let bits = 0;
-          for (let k = 0; k < n; k++) if (matches(p[0], p[1], p[2], colours[k])) bits |= 1 << k;
-          lut[base | b] = bits;
-        }
+        for (let b = 0; b < 256; b++) lut[base | b] = colourBits(r, g, b, boxes);
       }
     }
+    return lut;
+  }
+
+  // The same table indexed by the camera's own samples, lut[(y << 16) | (u << 8) | v], so a frame
+  // is thresholded without converting it to RGB at all. Built from the browser's own YUV -> RGBA
+  // conversion (VideoFrame.copyTo) of frames holding every (y, u, v) once, in the camera's colour
+  // space: a pixel then gets exactly the bits its RGBA (drawImage, getImageData) would get.
+  // YuvFrames.selfTest checks that on real frames (it fails if the browser filtered the chroma).
+  async function buildYuvLut(colours, colorSpace) {
+    const lut = new Uint8Array(1 << 24);
+    const boxes = colourBoxes(colours);
+    const W = 1024, H = 1024, CW = W / 2, CH = H / 2;
+    const planes = new Uint8Array(W * H + 2 * CW * CH);
+    const rgba = new Uint8Array(W * H * 4);
+    const yOff = 0, uOff = W * H, vOff = W * H + CW * CH;
+    // a chroma sample covers a 2x2 luma block: 64 samples x 4 luma values = all 256 y per (u, v)
+    const pairsPerFrame = (CW * CH) / 64;
+    for (let p0 = 0; p0 < 65536; p0 += pairsPerFrame) {
+      for (let s = 0; s < CW * CH; s++) {
+        const pair = p0 + (s >> 6), k = s & 63, cx = s % CW, cy = (s - cx) / CW;
+        planes[uOff + s] = pair >> 8;
+        planes[vOff + s] = pair & 255;
+        for (let d = 0; d < 4; d++) planes[yOff + (2 * cy + (d >> 1)) * W + 2 * cx + (d & 1)] = 4 * k + d;
+      }
+      const f = new VideoFrame(planes, { format: "I420", codedWidth: W, codedHeight: H, timestamp: 0,
+        colorSpace });
+      try { await f.copyTo(rgba, { format: "RGBA" }); } finally { f.close(); }
+      for (let i = 0, n = W * H; i < n; i++) {
+        const x = i % W, yy = (i - x) / W, c = (yy >> 1) * CW + (x >> 1);
+        lut[(planes[i] << 16) | (planes[uOff + c] << 8) | planes[vOff + c]] =
+          colourBits(rgba[4 * i], rgba[4 * i + 1], rgba[4 * i + 2], boxes);
+      }
+    }
+    // uvAny[(u << 8) | v]: 0 when no luma value gives that chroma a colour, so most background
+    // pixels are decided from their chroma without touching the 16 MB table (same answer).
+    const uvAny = new Uint8Array(65536);
+    for (let i = 0; i < 1 << 24; i++) uvAny[i & 0xffff] |= lut[i];
+    lut.uvAny = uvAny;
     return lut;
   }
 
@@ -116,12 +188,14 @@
   const DY = [0, -1, -1, -1, 0, 1, 1, 1];
 
   // Outer borders of the 8-connected blobs of mask (w x h, 0/1): list of point lists [x0,y0,...].
-  function outerContours(mask, w, h) {
-    const label = new Int32Array(w * h);
+  // labelBuf: a reused all-zero label image; rows: the only rows (ascending) with set pixels.
+  function outerContours(mask, w, h, labelBuf, rows) {
+    const label = labelBuf || new Int32Array(w * h);
     const contours = [];
     let next = 1;
     const stack = [];
-    for (let y = 0; y < h; y++) {
+    for (let r = 0, nr = rows ? rows.length : h; r < nr; r++) {
+      const y = rows ? rows[r] : r;
       for (let x = 0; x < w; x++) {
         const i = y * w + x;
         if (!mask[i] || label[i]) continue;
@@ -242,34 +316,64 @@
     // rgba: Uint8ClampedArray / Uint8Array of w*h*4. Returns {markers, blobs}: markers are final
     // (one per instrument, clean discs); blobs are the candidates of instruments whose best blob
     // is not clean, for the gateway to fit, in the order the Python segmenter considers them.
+    process(rgba, w, h) {
+      this.u32 = new Uint32Array(rgba.buffer, rgba.byteOffset, w * h);
+      try { return this._process(w, h); } finally { this.u32 = null; }
+    }
+
     // bits4: RGBA bytes whose red channel holds the colour bits (GlThreshold.run), row 0 = top.
     processBits(bits4, w, h) {
       this.gbits = bits4;
-      try { return this.process(null, w, h); } finally { this.gbits = null; }
+      try { return this._process(w, h); } finally { this.gbits = null; }
     }
 
-    process(rgba, w, h) {
-      const lut = this.lut, ds = this.cfg.downsample, gb = this.gbits;
+    // yuv: a camera frame's planes as YuvFrames.read gives them ({y, u, v, strideY, strideUV,
+    // stepUV}); thresholded with the table from buildYuvLut (no RGB conversion).
+    processYuv(yuv, ylut, w, h) {
+      this.yuv = yuv; this.ylut = ylut;
+      try { return this._process(w, h); } finally { this.yuv = null; }
+    }
+
+    // The colour bits of n pixels of row y starting at x with step dx into out[o..o+n).
+    _bitsRow(out, o, w, x, y, n, dx) {
+      const yuv = this.yuv, gb = this.gbits;
+      let any = 0;
+      if (yuv) {
+        const Y = yuv.y, U = yuv.u, V = yuv.v, lut = this.ylut, st = yuv.stepUV;
+        const uvAny = lut.uvAny, yRow = y * yuv.strideY, cRow = (y >> 1) * yuv.strideUV;
+        for (let i = 0, xx = x; i < n; i++, xx += dx) {
+          const c = cRow + (xx >> 1) * st, uv = (U[c] << 8) | V[c];
+          const b = uvAny[uv] === 0 ? 0 : lut[(Y[yRow + xx] << 16) | uv];
+          out[o + i] = b; any |= b;
+        }
+      } else if (gb) {
+        const row = y * w;
+        for (let i = 0, xx = x; i < n; i++, xx += dx) { const b = gb[4 * (row + xx)]; out[o + i] = b; any |= b; }
+      } else {
+        const u32 = this.u32, lut = this.lut, row = y * w;
+        for (let i = 0, xx = x; i < n; i++, xx += dx) {
+          const px = u32[row + xx]; // little-endian RGBA
+          const b = lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)];
+          out[o + i] = b; any |= b;
+        }
+      }
+      return any;
+    }
+
+    _process(w, h) {
+      const ds = this.cfg.downsample;
       const sw = Math.floor(w / ds), sh = Math.floor(h / ds);
       // Only the downsampled grid is thresholded for the whole frame (nearest pixel, as the
       // Python full search's INTER_NEAREST resize); full resolution only inside candidate ROIs.
-      this.u32 = gb ? null : new Uint32Array(rgba.buffer, rgba.byteOffset, w * h);
-      if (!this.small || this.small.length !== sw * sh) this.small = new Uint8Array(sw * sh);
-      const small = this.small, u32 = this.u32;
-      let any = 0;
-      for (let y = 0; y < sh; y++) {
-        const row = y * ds * w, out = y * sw;
-        if (gb) {
-          for (let x = 0; x < sw; x++) { const b = gb[4 * (row + x * ds)]; small[out + x] = b; any |= b; }
-          continue;
-        }
-        for (let x = 0; x < sw; x++) {
-          const px = u32[row + x * ds]; // little-endian RGBA
-          const b = lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)];
-          small[out + x] = b;
-          any |= b;
-        }
+      if (!this.small || this.small.length !== sw * sh) {
+        this.small = new Uint8Array(sw * sh);
+        this.smallK = new Uint8Array(sw * sh);
+        this.label = new Int32Array(sw * sh);
+        this.rowBits = new Uint8Array(sh);
       }
+      const small = this.small, rowBits = this.rowBits;
+      let any = 0;
+      for (let y = 0; y < sh; y++) any |= rowBits[y] = this._bitsRow(small, y * sw, w, 0, y * ds, sw, ds);
       const markers = [], blobs = [];
       for (let k = 0; k < this.colours.length; k++) {
         if (!(any & (1 << k))) continue;
@@ -283,11 +387,19 @@
     _searchFull(w, h, k) {
       const cfg = this.cfg, bit = 1 << k;
       const ds = cfg.downsample, sw = Math.floor(w / ds), sh = Math.floor(h / ds);
-      const small = new Uint8Array(sw * sh), grid = this.small;
-      for (let i = 0; i < small.length; i++) small[i] = (grid[i] & bit) ? 1 : 0;
+      // Only rows holding colour k are copied, searched and cleared again (smallK and label stay
+      // all zero between calls): most of the frame is background.
+      const small = this.smallK, grid = this.small, label = this.label, rows = [];
+      for (let y = 0; y < sh; y++) {
+        if (!(this.rowBits[y] & bit)) continue;
+        rows.push(y);
+        for (let i = y * sw, e = i + sw; i < e; i++) small[i] = (grid[i] & bit) ? 1 : 0;
+      }
       const minAreaSmall = Math.max(1, cfg.min_area_px / (ds * ds) * 0.5);
       const cands = [];
-      for (const pts of outerContours(small, sw, sh)) {
+      const contours = outerContours(small, sw, sh, label, rows);
+      for (const y of rows) { small.fill(0, y * sw, (y + 1) * sw); label.fill(0, y * sw, (y + 1) * sw); }
+      for (const pts of contours) {
         const [bx, by, bw, bh] = bbox(pts);
         const m = pts.length >= 6 ? contourMoments(pts) : null;
         const area = m ? m.m00 : 0;
@@ -319,20 +431,11 @@
 
     // Blobs of colour k in roi that pass the area limits, in contour order.
     _blobs(w, h, k, roi) {
-      const cfg = this.cfg, bit = 1 << k, u32 = this.u32, lut = this.lut, gb = this.gbits;
+      const cfg = this.cfg, bit = 1 << k;
       const [x0, y0, x1, y1] = roi, rw = x1 - x0, rh = y1 - y0;
       let mask = new Uint8Array(rw * rh);
-      for (let y = 0; y < rh; y++) {
-        const row = (y + y0) * w + x0;
-        if (gb) {
-          for (let x = 0; x < rw; x++) mask[y * rw + x] = (gb[4 * (row + x)] & bit) ? 1 : 0;
-          continue;
-        }
-        for (let x = 0; x < rw; x++) {
-          const px = u32[row + x];
-          mask[y * rw + x] = (lut[((px & 0xff) << 16) | (px & 0xff00) | ((px >>> 16) & 0xff)] & bit) ? 1 : 0;
-        }
-      }
+      for (let y = 0; y < rh; y++) this._bitsRow(mask, y * rw, w, x0, y + y0, rw, 1);
+      for (let i = 0; i < mask.length; i++) mask[i] = (mask[i] & bit) ? 1 : 0;
       if (this.openK) mask = morph(morph(mask, rw, rh, this.openK, true), rw, rh, this.openK, false);
       if (this.closeK) mask = morph(morph(mask, rw, rh, this.closeK, false), rw, rh, this.closeK, true);
       const out = [];
@@ -361,6 +464,70 @@
         out.push(b);
       }
       return out;
+    }
+  }
+
+  // Camera frames as their own YUV planes (WebCodecs VideoFrame from the video element): one
+  // copy of 1.4 MB instead of drawImage + getImageData of 3.7 MB of RGBA, and no conversion.
+  // I420 (Chrome's camera frames on desktop and most Android) and NV12 (interleaved chroma);
+  // other formats, or GPU-only frames (format null), are refused and the page uses a canvas.
+  class YuvFrames {
+    constructor() { this.buf = null; this.planes = null; this.format = ""; }
+
+    static supported() {
+      return typeof VideoFrame !== "undefined" && typeof VideoFrame.prototype.copyTo === "function";
+    }
+
+    // source: a video element (or a VideoFrame); returns the planes (valid until the next read).
+    async read(source) {
+      const f = source instanceof VideoFrame ? source : new VideoFrame(source);
+      try {
+        if (f.format !== "I420" && f.format !== "NV12") throw new Error(`camera frames are ${f.format}`);
+        const size = f.allocationSize();
+        if (!this.buf || this.buf.length !== size) this.buf = new Uint8Array(size);
+        const layout = await f.copyTo(this.buf);
+        const b = this.buf, nv12 = f.format === "NV12";
+        this.format = f.format;
+        this.colorSpace = f.colorSpace.toJSON ? f.colorSpace.toJSON() : {};
+        this.width = f.visibleRect ? f.visibleRect.width : f.codedWidth;
+        this.height = f.visibleRect ? f.visibleRect.height : f.codedHeight;
+        this.planes = {
+          y: b.subarray(layout[0].offset), strideY: layout[0].stride,
+          u: b.subarray(layout[1].offset), strideUV: layout[1].stride,
+          v: b.subarray(nv12 ? layout[1].offset + 1 : layout[2].offset), stepUV: nv12 ? 2 : 1,
+        };
+        return this.planes;
+      } finally {
+        if (f !== source) f.close();
+      }
+    }
+
+    // True when every pixel of a real frame gets the same colour bits from ylut as from the
+    // browser's RGBA of that frame (exact integer HSV); false if the browser filters chroma or
+    // converts differently from the frames buildYuvLut used.
+    static async selfTest(source, ylut, colours) {
+      const f = new VideoFrame(source);
+      try {
+        const w = f.visibleRect ? f.visibleRect.width : f.codedWidth;
+        const h = f.visibleRect ? f.visibleRect.height : f.codedHeight;
+        const rgba = new Uint8Array(w * h * 4);
+        await f.copyTo(rgba, { format: "RGBA" });
+        const planes = await new YuvFrames().read(f);
+        const boxes = colourBoxes(colours);
+        let hits = 0;
+        for (let y = 0; y < h; y++) {
+          const yRow = y * planes.strideY, cRow = (y >> 1) * planes.strideUV;
+          for (let x = 0; x < w; x++) {
+            const c = cRow + (x >> 1) * planes.stepUV, i = 4 * (y * w + x);
+            const want = colourBits(rgba[i], rgba[i + 1], rgba[i + 2], boxes);
+            if (ylut[(planes.y[yRow + x] << 16) | (planes.u[c] << 8) | planes.v[c]] !== want) return false;
+            if (want) hits++;
+          }
+        }
+        return { hits };
+      } finally {
+        f.close();
+      }
     }
   }
 
@@ -487,5 +654,5 @@ void main() {
     return true;
   }
 
-  global.PortcasSeg = { Segmenter, GlThreshold, glSelfTest, buildLut, hsv, ellipseKernel, outerContours, contourMoments, hsvShader };
+  global.PortcasSeg = { Segmenter, GlThreshold, glSelfTest, buildLut, buildYuvLut, YuvFrames, colourBits, colourBoxes, hsv, ellipseKernel, outerContours, contourMoments, hsvShader };
 })(typeof self !== "undefined" ? self : this);
