@@ -12,6 +12,7 @@ from __future__ import annotations
 import base64
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -38,6 +39,28 @@ def _frames() -> list[tuple[str, np.ndarray]]:
         for t_s in (0.4, 1.3, 2.9, 4.6):
             out.append((cam_id, vc.render(traj.tips_at(t_s))))
     return out
+
+
+def _compare(box: Any, cam_id: str, js: dict[str, Any], bgr: np.ndarray) -> int:
+    """Page result ``js`` (markers + blobs the gateway fits) vs the Python segmenter on ``bgr``.
+
+    Returns how many of the markers Python found were cut by a shaft or the border (occluded).
+    """
+    h, w = bgr.shape[:2]
+    model = box.camera(cam_id).model
+    py = Segmenter.for_instruments(box.instruments, camera_model=model)
+    ref = {d.inst: d for d in py.process(bgr)}
+    blobs = core.parse_blobs(js["blobs"], ("left", "right"), w, h)
+    fitted = core.resolve_blobs(blobs, lambda o, a, m=model: fit_partial_marker(o, a, m), w, h)
+    got = {d["inst"]: np.array(d["uv_px"]) for d in js["markers"]}
+    got.update({d.inst: d.uv_px for d in fitted if d.inst not in got})
+    assert set(got) == set(ref) == {"left", "right"}, (
+        f"{cam_id}: page {sorted(got)} vs python {sorted(ref)}"
+    )
+    for inst, d in ref.items():
+        err = float(np.hypot(*(got[inst] - d.uv_px)))
+        assert err <= 0.1, f"{cam_id} {inst}: page {got[inst]} vs python {d.uv_px}"
+    return sum(d.occluded for d in ref.values())
 
 
 def test_page_centroids_match_the_python_segmenter_within_0_1_px() -> None:
@@ -70,21 +93,8 @@ def test_page_centroids_match_the_python_segmenter_within_0_1_px() -> None:
                 [b64, w, h],
             )
             assert js_gl == js, f"{cam_id}: the WebGL2 threshold and the lookup table disagree"
-            model = box.camera(cam_id).model
-            py = Segmenter.for_instruments(box.instruments, camera_model=model)
-            ref = {d.inst: d for d in py.process(bgr)}
-            blobs = core.parse_blobs(js["blobs"], ("left", "right"), w, h)
-            fitted = core.resolve_blobs(
-                blobs, lambda o, a, m=model: fit_partial_marker(o, a, m), w, h
-            )
-            got = {d["inst"]: np.array(d["uv_px"]) for d in js["markers"]}
-            got.update({d.inst: d.uv_px for d in fitted if d.inst not in got})
-            assert set(got) == set(ref), f"{cam_id}: page {sorted(got)} vs python {sorted(ref)}"
-            for inst, d in ref.items():
-                err = float(np.hypot(*(got[inst] - d.uv_px)))
-                assert err <= 0.1, f"{cam_id} {inst}: page {got[inst]} vs python {d.uv_px}"
-                compared += 1
-                occluded += d.occluded
+            occluded += _compare(box, cam_id, js, bgr)
+            compared += 2
         assert compared == 24 and occluded >= 12
 
 
@@ -144,20 +154,6 @@ def test_camera_yuv_path_equals_the_rgba_path_and_the_python_segmenter() -> None
             if not want_rgba:
                 continue
             rgba = np.frombuffer(base64.b64decode(res["rgba"]), np.uint8).reshape(h, w, 4)
-            seen = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR)
-            model = box.camera(cam_id).model
-            py = Segmenter.for_instruments(box.instruments, camera_model=model)
-            ref = {d.inst: d for d in py.process(seen)}
-            js = res["viaYuv"]
-            blobs = core.parse_blobs(js["blobs"], ("left", "right"), w, h)
-            fitted = core.resolve_blobs(
-                blobs, lambda o, a, m=model: fit_partial_marker(o, a, m), w, h
-            )
-            got = {d["inst"]: np.array(d["uv_px"]) for d in js["markers"]}
-            got.update({d.inst: d.uv_px for d in fitted if d.inst not in got})
-            assert set(got) == set(ref), f"{cam_id}: page {sorted(got)} vs python {sorted(ref)}"
-            for inst, d in ref.items():
-                err = float(np.hypot(*(got[inst] - d.uv_px)))
-                assert err <= 0.1, f"{cam_id} {inst}: page {got[inst]} vs python {d.uv_px}"
-                compared += 1
+            _compare(box, cam_id, res["viaYuv"], cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR))
+            compared += 2
         assert compared == 8

@@ -30,35 +30,9 @@
   }
   const HALF = 1 << (SHIFT - 1);
 
-  // OpenCV RGB2HSV_b (8 bit, hrange 180) for one pixel; returns [h, s, v].
-  function hsv(r, g, b) {
-    let v = b, vmin = b;
-    if (g > v) v = g;
-    if (r > v) v = r;
-    if (g < vmin) vmin = g;
-    if (r < vmin) vmin = r;
-    const diff = v - vmin;
-    const vr = v === r ? -1 : 0;
-    const vg = v === g ? -1 : 0;
-    const s = (diff * SDIV[v] + HALF) >> SHIFT;
-    let h = (vr & (g - b)) + (~vr & ((vg & (b - r + 2 * diff)) + (~vg & (r - g + 4 * diff))));
-    h = (h * HDIV[diff] + HALF) >> SHIFT;
-    if (h < 0) h += 180;
-    return [h, s, v];
-  }
-
-  function inRange(h, s, v, lo, hi) {
-    return h >= lo[0] && h <= hi[0] && s >= lo[1] && s <= hi[1] && v >= lo[2] && v <= hi[2];
-  }
-
-  function matches(h, s, v, c) {
-    const lo = c.hsv_low, hi = c.hsv_high;
-    if (lo[0] <= hi[0]) return inRange(h, s, v, lo, hi);
-    return inRange(h, s, v, lo, [179, hi[1], hi[2]]) || inRange(h, s, v, [0, lo[1], lo[2]], hi);
-  }
-
-  // Bit k set when (r, g, b) matches colour k: hsv() + matches() without allocating, for the
-  // 2^24-entry tables. The hue ranges are split into one or two [lo, hi] boxes per colour.
+  // Bit k set when (r, g, b) matches colour k: OpenCV's RGB2HSV_b (8 bit, hue 0-179, fixed
+  // point) then inRange, the hue range of a colour split into one or two [lo, hi] boxes (red
+  // wraps around 180).
   function colourBoxes(colours) {
     const boxes = [];
     colours.slice(0, 8).forEach((c, k) => {
@@ -645,14 +619,12 @@ void main() {
       data[4 * i + 3] = 255;
     }
     const out = gl.run(new ImageData(data, w, h), w, h);
+    const boxes = colourBoxes(colours);
     for (let i = 0; i < w * h; i++) {
-      const p = hsv(data[4 * i], data[4 * i + 1], data[4 * i + 2]);
-      let bits = 0;
-      for (let k = 0; k < Math.min(colours.length, 8); k++) if (matches(p[0], p[1], p[2], colours[k])) bits |= 1 << k;
-      if (out[4 * i] !== bits) return false;
+      if (out[4 * i] !== colourBits(data[4 * i], data[4 * i + 1], data[4 * i + 2], boxes)) return false;
     }
     return true;
   }
 
-  global.PortcasSeg = { Segmenter, GlThreshold, glSelfTest, buildLut, buildYuvLut, YuvFrames, colourBits, colourBoxes, hsv, ellipseKernel, outerContours, contourMoments, hsvShader };
+  global.PortcasSeg = { Segmenter, GlThreshold, glSelfTest, buildLut, buildYuvLut, YuvFrames, colourBits, colourBoxes, ellipseKernel, outerContours, contourMoments, hsvShader };
 })(typeof self !== "undefined" ? self : this);
