@@ -1,11 +1,14 @@
 """What the node tests share: a clock under the test's control, nodes without zenoh, a node
-served in a thread."""
+served in a thread, a command line parsed as ``portcas`` parses it."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import threading
 from collections.abc import Callable, Iterator
+
+import msgpack
 
 from portcas import wire
 from portcas.box import Box
@@ -77,3 +80,20 @@ def serving(
     finally:
         stop.set()
         worker.join(join_s)
+
+
+def cli_args(command: str, *argv: str) -> argparse.Namespace:
+    """``portcas COMMAND ARGV...`` parsed by the real command line."""
+    from apps.cli import build_parser
+
+    return build_parser(command).parse_args([command, *argv])
+
+
+def malformed(key: str, good: dict[str, object]) -> list[tuple[str, bytes]]:
+    """On a node's own ``key``, payloads no node may accept: not msgpack, msgpack but not a
+    message, and the valid message ``good`` (its wire dict) with a text stamp."""
+    return [
+        (key, b"\xc1\xff not msgpack"),
+        (key, msgpack.packb([1, 2, 3])),
+        (key, msgpack.packb(dict(good, t_ns="yesterday"))),
+    ]

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
-
 import msgpack
 import numpy as np
 import pytest
@@ -14,10 +12,10 @@ from portcas import wire
 from portcas.box import load_box
 from portcas.errors import ConfigError
 from portcas.session import Node
-from services.filter.cli import config_from_args, configure
+from services.filter.cli import config_from_args
 from services.filter.core import FilterConfig
 from services.filter.node import FilterNode, FilterNodeConfig
-from tests.fakes import FakeClock, offline_filter
+from tests.fakes import FakeClock, cli_args, malformed, offline_filter
 
 BOX = load_box()
 MS = 1_000_000
@@ -53,13 +51,10 @@ def test_bad_payloads_are_counted_and_a_valid_raw_still_gives_a_pose() -> None:
     key = wire.key_raw(BOX.id, "left")
     good = _raw("left", np.array([1.0, 2.0, 30.0]), 10 * FRAME_NS).to_wire()
     nan_msg = dict(good, p_mm=[float("nan"), 2.0, 30.0])
-    wrong_type = dict(good, t_ns="yesterday")
     wrong_vec = dict(good, p_mm=["a", "b", "c"])
     bad_payloads = [
-        (key, b"\xc1\xff not msgpack"),
-        (key, msgpack.packb([1, 2, 3])),
+        *malformed(key, good),
         (key, msgpack.packb(nan_msg)),
-        (key, msgpack.packb(wrong_type)),
         (key, msgpack.packb(wrong_vec)),
         (key, msgpack.packb(dict(good, v=99))),
         (wire.key_raw(BOX.id, "middle"), wire.encode(_raw("middle", good["p_mm"], 10))),
@@ -144,35 +139,32 @@ def test_timer_publishes_predicting_then_lost_when_measurements_stop() -> None:
 
 def test_cli_flags_reach_the_config() -> None:
     """Every portcas filter flag ends up in FilterNodeConfig / FilterConfig."""
-    p = argparse.ArgumentParser()
-    configure(p)
-    args = p.parse_args(
-        [
-            "--box",
-            "my_box.toml",
-            "--box-id",
-            "trainer2",
-            "--model",
-            "ca",
-            "--accel-var",
-            "1e4",
-            "--rest-var",
-            "0.01",
-            "--gate",
-            "4.0",
-            "--max-rejections",
-            "7",
-            "--predict-timeout-ms",
-            "150",
-            "--lost-timeout-ms",
-            "800",
-            "--tick-ms",
-            "20",
-            "--fetch-timeout-s",
-            "1.5",
-            "--connect",
-            "tcp/127.0.0.1:7999",
-        ]
+    args = cli_args(
+        "filter",
+        "--box",
+        "my_box.toml",
+        "--box-id",
+        "trainer2",
+        "--model",
+        "ca",
+        "--accel-var",
+        "1e4",
+        "--rest-var",
+        "0.01",
+        "--gate",
+        "4.0",
+        "--max-rejections",
+        "7",
+        "--predict-timeout-ms",
+        "150",
+        "--lost-timeout-ms",
+        "800",
+        "--tick-ms",
+        "20",
+        "--fetch-timeout-s",
+        "1.5",
+        "--connect",
+        "tcp/127.0.0.1:7999",
     )
     c = config_from_args(args)
     assert c.box == "my_box.toml" and c.box_id == "trainer2"
@@ -187,14 +179,14 @@ def test_cli_flags_reach_the_config() -> None:
     )
     assert f.predict_timeout_s == pytest.approx(0.15) and f.lost_timeout_s == pytest.approx(0.8)
     assert f.rest_model
-    assert not config_from_args(p.parse_args(["--no-rest-model"])).filter.rest_model
+    assert not config_from_args(cli_args("filter", "--no-rest-model")).filter.rest_model
     assert f.noise_estimate
-    assert not config_from_args(p.parse_args(["--no-noise-estimate"])).filter.noise_estimate
-    assert config_from_args(p.parse_args([])).filter == FilterConfig()
+    assert not config_from_args(cli_args("filter", "--no-noise-estimate")).filter.noise_estimate
+    assert config_from_args(cli_args("filter")).filter == FilterConfig()
     with pytest.raises(ConfigError, match="gate"):
-        config_from_args(p.parse_args(["--gate", "-1"]))
+        config_from_args(cli_args("filter", "--gate", "-1"))
     with pytest.raises(ConfigError, match="box-id"):
-        config_from_args(p.parse_args(["--box-id", "bad id!"]))
+        config_from_args(cli_args("filter", "--box-id", "bad id!"))
 
 
 _scalars = st.one_of(

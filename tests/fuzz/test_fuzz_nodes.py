@@ -107,14 +107,14 @@ def _markers_payload(
     )
 
 
-def _triangulator() -> tuple[object, Node, list[wire.Raw]]:
-    tri, out, node = offline_triangulator(BOX, clock=FakeClock(1_000_000_000, 100_000))
-    return tri, node, out
+def _fuzz_clock() -> FakeClock:
+    """Starts at 1 s and steps 0.1 ms a call: the nodes' rate limits never throttle the stream."""
+    return FakeClock(1_000_000_000, 100_000)
 
 
 def test_triangulator_survives_100k_hostile_markers() -> None:
     """Garbage is rejected one for one; every valid frame triple is triangulated to the truth."""
-    tri, node, out = _triangulator()
+    tri, out, node = offline_triangulator(BOX, clock=_fuzz_clock())
     rng = random.Random(11)
     fz = PayloadFuzzer(wire.Markers, seed=12)
     uv_ok = {"left": np.array([640.0, 360.0])}
@@ -183,14 +183,9 @@ def _raw_payload(inst: str, t_ns: int, seq: int, p: np.ndarray, box: str = BOX_I
     )
 
 
-def _filter() -> tuple[object, Node, list[wire.Pose]]:
-    f, out, node = offline_filter(BOX, clock=FakeClock(1_000_000_000, 100_000))
-    return f, node, out
-
-
 def test_filter_survives_100k_hostile_raws() -> None:
     """Garbage is rejected one for one; every valid Raw yields a pose that tracks the truth."""
-    f, node, out = _filter()
+    f, out, node = offline_filter(BOX, clock=_fuzz_clock())
     rng = random.Random(21)
     fz = PayloadFuzzer(wire.Raw, seed=22)
     p0 = np.array([1.0, 2.0, 3.0])
@@ -244,7 +239,7 @@ def test_recorder_survives_100k_hostile_samples(tmp_path: Path) -> None:
     kept: list[tuple[str, bytes]] = []
     n_rejected = 0
     with watchdog(60.0), McapRecorder(tmp_path / "fuzz.mcap", BOX_ID, flush_interval_s=5.0) as rec:
-        rn = RecorderNode(BOX_ID, rec, node, FakeClock(1_000_000_000, 100_000))
+        rn = RecorderNode(BOX_ID, rec, node, _fuzz_clock())
         for _ in range(N_MESSAGES):
             r = rng.random()
             if r < 0.5:
@@ -280,7 +275,8 @@ def test_recorder_survives_100k_hostile_samples(tmp_path: Path) -> None:
 @pytest.mark.parametrize("which", ["triangulator", "filter"])
 def test_unconstrained_mutants_never_escape_on_payload(which: str) -> None:
     """20 000 mutants, schema-valid ones included, on the node's own keys: nothing raises."""
-    node_obj, node, _ = _triangulator() if which == "triangulator" else _filter()
+    offline = offline_triangulator if which == "triangulator" else offline_filter
+    node_obj, _, node = offline(BOX, clock=_fuzz_clock())
     cls = wire.Markers if which == "triangulator" else wire.Raw
     fz = PayloadFuzzer(cls, seed=41)
     rng = random.Random(42)
@@ -291,7 +287,7 @@ def test_unconstrained_mutants_never_escape_on_payload(which: str) -> None:
     )
     with watchdog(60.0):
         for _ in range(20_000):
-            node_obj.on_payload(rng.choice(keys), fz.garbage())  # type: ignore[attr-defined]
+            node_obj.on_payload(rng.choice(keys), fz.garbage())
     assert node.counters["received"] == 20_000
     assert 0 < node.counters["rejected"] <= 20_000
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
-
 import msgpack
 import numpy as np
 import pytest
@@ -12,9 +10,9 @@ from portcas import wire
 from portcas.box import load_box, loads_box
 from portcas.errors import ConfigError
 from portcas.session import Node
-from services.triangulator.cli import config_from_args, configure
+from services.triangulator.cli import config_from_args
 from services.triangulator.node import TriangulatorConfig, TriangulatorNode
-from tests.fakes import FakeClock, offline_triangulator
+from tests.fakes import FakeClock, cli_args, malformed, offline_triangulator
 
 BOX = load_box()
 MS = 1_000_000
@@ -58,13 +56,10 @@ def test_bad_payloads_are_counted_and_valid_ones_still_triangulate() -> None:
     key0 = wire.key_markers(BOX.id, "cam0")
     good = wire.Markers(BOX.id, "cam0", 5, 0, 1280, 720, ()).to_wire()
     nan_msg = dict(good, markers=[{"inst": "left", "uv_px": [float("nan"), 3.0], "area_px": 5.0}])
-    wrong_type = dict(good, t_ns="yesterday")
     outside_msg = dict(good, markers=[{"inst": "left", "uv_px": [1400.0, 3.0], "area_px": 5.0}])
     bad_payloads = [
-        (key0, b"\xc1\xff garbage"),
-        (key0, msgpack.packb([1, 2, 3])),
+        *malformed(key0, good),
         (key0, msgpack.packb(nan_msg)),
-        (key0, msgpack.packb(wrong_type)),
         (key0, msgpack.packb(outside_msg)),
         # Small image: the pixel is inside the message's 640x480 but the box camera is 1280x720.
         (key0, _markers("cam0", {"left": np.array([100.0, 100.0])}, 7, width=640, height=480)),
@@ -165,25 +160,22 @@ def test_box_queryable_payload_parses_back_to_the_box() -> None:
 
 def test_every_cli_flag_reaches_the_config() -> None:
     """portcas triangulator flags map onto TriangulatorConfig; bad values are ConfigErrors."""
-    p = argparse.ArgumentParser()
-    configure(p)
-    args = p.parse_args(
-        [
-            "--box",
-            "b.toml",
-            "--box-id",
-            "trainer2",
-            "--method",
-            "paper",
-            "--window-ms",
-            "12",
-            "--outlier-px",
-            "3.5",
-            "--sigma-px",
-            "0.5",
-            "--camera-timeout-s",
-            "2",
-        ]
+    args = cli_args(
+        "triangulator",
+        "--box",
+        "b.toml",
+        "--box-id",
+        "trainer2",
+        "--method",
+        "paper",
+        "--window-ms",
+        "12",
+        "--outlier-px",
+        "3.5",
+        "--sigma-px",
+        "0.5",
+        "--camera-timeout-s",
+        "2",
     )
     cfg = config_from_args(args)
     assert str(cfg.box_path) == "b.toml" and cfg.box_id == "trainer2" and cfg.method == "paper"
