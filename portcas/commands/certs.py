@@ -71,7 +71,8 @@ def parse_sans(items: list[str]) -> dict[str, tuple[str, ...]]:
     return out
 
 
-def _san_entries(hosts: tuple[str, ...]) -> list[Any]:
+def san_entries(hosts: tuple[str, ...]) -> list[Any]:
+    """Subject alternative names: an IP address entry for each address, DNS for the rest."""
     from cryptography import x509
 
     entries: list[Any] = []
@@ -87,7 +88,8 @@ def _san_entries(hosts: tuple[str, ...]) -> list[Any]:
     return entries
 
 
-def _write_key(path: Path, key: Any) -> None:
+def write_key(path: Path, key: Any) -> None:
+    """The private key as unencrypted PKCS#8 PEM, readable by its owner only (0600)."""
     from cryptography.hazmat.primitives import serialization
 
     data = key.private_bytes(
@@ -101,10 +103,27 @@ def _write_key(path: Path, key: Any) -> None:
     os.chmod(path, 0o600)
 
 
-def _write_cert(path: Path, cert: Any) -> None:
+def write_cert(path: Path, cert: Any) -> None:
     from cryptography.hazmat.primitives import serialization
 
     path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+
+
+def self_signed_builder(name: Any, key: Any, days: int) -> Any:
+    """An ``x509.CertificateBuilder`` for a certificate ``key`` signs itself (subject = issuer =
+    ``name``), valid from 5 minutes ago (clock skew) for ``days``; add extensions, then sign."""
+    from cryptography import x509
+
+    now = dt.datetime.now(dt.timezone.utc)
+    return (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+    )
 
 
 def _load_ca(out: Path) -> tuple[Any, Any] | None:
@@ -159,23 +178,16 @@ def create_ca(out: Path, ca_name: str, days: int) -> tuple[Any, Any]:
             x509.NameAttribute(NameOID.COMMON_NAME, ca_name),
         ]
     )
-    now = dt.datetime.now(dt.timezone.utc)
     ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
     cert = (
-        x509.CertificateBuilder()
-        .subject_name(name)
-        .issuer_name(name)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - dt.timedelta(minutes=5))
-        .not_valid_after(now + dt.timedelta(days=days))
+        self_signed_builder(name, key, days)
         .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
         .add_extension(_key_usage(ca=True), critical=True)
         .add_extension(ski, critical=False)
         .sign(key, hashes.SHA256())
     )
-    _write_key(out / "ca.key", key)
-    _write_cert(out / "ca.pem", cert)
+    write_key(out / "ca.key", key)
+    write_cert(out / "ca.pem", cert)
     log.info("created CA %r in %s", ca_name, out)
     return cert, key
 
@@ -216,7 +228,7 @@ def issue_device(out: Path, ca: tuple[Any, Any], spec: DeviceSpec, days: int) ->
             ),
             critical=False,
         )
-        .add_extension(x509.SubjectAlternativeName(_san_entries(hosts)), critical=False)
+        .add_extension(x509.SubjectAlternativeName(san_entries(hosts)), critical=False)
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
         .add_extension(
             x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False
@@ -224,8 +236,8 @@ def issue_device(out: Path, ca: tuple[Any, Any], spec: DeviceSpec, days: int) ->
         .sign(ca_key, hashes.SHA256())
     )
     cert_path, key_path = out / f"{spec.name}.pem", out / f"{spec.name}.key"
-    _write_key(key_path, key)
-    _write_cert(cert_path, cert)
+    write_key(key_path, key)
+    write_cert(cert_path, cert)
     return {
         "name": spec.name,
         "role": spec.role,
