@@ -409,99 +409,41 @@ class Physics:
         ]
 
     def _build_tools(self) -> None:
-        """Per instrument, tool kind and jaw state one kinematic body (fixed links only).
+        """The instruments' visual bodies (``instruments.InstrumentSet``), per instrument a
+        collider-free "jaw" body that grasped nodes are anchored to, and, only with
+        ``Materials.tool_collision``, a kinematic tip collider per instrument."""
+        from services.simulator.instruments import InstrumentSet
 
-        Jaws are drawn as two fixed links, open or closed; a jaw change swaps the body. Movable
-        (revolute) jaw links would put degrees of freedom into pybullet's deformable solve and
-        were measured to make every step with a deforming gallbladder ~15 times slower.
-        """
         pb, c = self.pb, self.c
-        r_tip = float(to_m(self.materials.tool_tip_radius_mm))
-        shaft_len = 0.28
-        self.tool_body: dict[tuple[str, str, bool], int] = {}
-        self.n_tip_links: dict[tuple[str, str, bool], int] = {}
-        tip_rgba = {
-            "grasper": [0.72, 0.72, 0.76, 1],
-            "hook": [0.85, 0.85, 0.9, 1],
-            "clipper": [0.6, 0.62, 0.7, 1],
-            "scissors": [0.8, 0.78, 0.7, 1],
+        self.instrument_set = InstrumentSet(c, pb, self.instruments, self._dir)
+        # Every instrument body: class "tool", hidden for the posterior CVS photograph.
+        self.tool_body: dict[tuple[str, int], int] = {
+            ("tool", k): b for k, b in enumerate(self.instrument_set.bodies())
         }
-        open_rad = float(np.radians(22.0))
-        for inst in self.instruments:
-            for kind in TOOL_KINDS:
-                for closed in (False, True):
-                    col = (
-                        c.createCollisionShape(pb.GEOM_SPHERE, radius=r_tip)
-                        if self.materials.tool_collision
-                        else -1
-                    )
-                    shaft = c.createVisualShape(
-                        pb.GEOM_CYLINDER,
-                        radius=0.0026,
-                        length=shaft_len,
-                        rgbaColor=[0.12, 0.12, 0.13, 1],
-                        visualFramePosition=[0, 0, -shaft_len / 2 - 0.006],
-                    )
-                    vis, pos, orn = [], [], []
-                    if kind == "hook":
-                        vis.append(
-                            c.createVisualShape(
-                                pb.GEOM_CAPSULE,
-                                radius=0.0009,
-                                length=0.006,
-                                rgbaColor=tip_rgba[kind],
-                                visualFramePosition=[0.002, 0, 0],
-                                visualFrameOrientation=_quat_z_to(np.array([1.0, 0, 0])),
-                            )
-                        )
-                        pos.append([0, 0, 0])
-                        orn.append([0, 0, 0, 1])
-                    else:
-                        # Two jaws hinged 10 mm behind the tip, opening about the x axis.
-                        half = {
-                            "grasper": [0.0018, 0.0007, 0.005],
-                            "clipper": [0.0026, 0.0008, 0.005],
-                            "scissors": [0.0009, 0.0005, 0.006],
-                        }[kind]
-                        for side in (1.0, -1.0):
-                            vis.append(
-                                c.createVisualShape(
-                                    pb.GEOM_BOX,
-                                    halfExtents=half,
-                                    rgbaColor=tip_rgba[kind],
-                                    visualFramePosition=[0, side * half[1], half[2]],
-                                )
-                            )
-                            pos.append([0, 0, -0.010])
-                            ang = 0.0 if closed else -side * open_rad
-                            orn.append([float(np.sin(ang / 2)), 0.0, 0.0, float(np.cos(ang / 2))])
-                    n = len(vis)
-                    body = c.createMultiBody(
+        self.tool_collider: dict[str, int] = {}
+        if self.materials.tool_collision:
+            r_tip = float(to_m(self.materials.tool_tip_radius_mm))
+            for inst in self.instruments:
+                col = c.createCollisionShape(pb.GEOM_SPHERE, radius=r_tip)
+                self.tool_collider[inst] = int(
+                    c.createMultiBody(
                         baseMass=0,
                         baseCollisionShapeIndex=col,
-                        baseVisualShapeIndex=shaft,
+                        baseVisualShapeIndex=self._hidden_visual(),
                         basePosition=PARK_M,
-                        linkMasses=[0] * n,
-                        linkCollisionShapeIndices=[-1] * n,
-                        linkVisualShapeIndices=vis,
-                        linkPositions=pos,
-                        linkOrientations=orn,
-                        linkInertialFramePositions=[[0, 0, 0]] * n,
-                        linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
-                        linkParentIndices=[0] * n,
-                        linkJointTypes=[pb.JOINT_FIXED] * n,
-                        linkJointAxis=[[0, 0, 1]] * n,
                     )
-                    self.tool_body[(inst, kind, closed)] = int(body)
-                    self.n_tip_links[(inst, kind, closed)] = n
+                )
         self.jaw_body = {
             inst: int(c.createMultiBody(baseMass=0, basePosition=PARK_M))
             for inst in self.instruments
         }
         self.active: dict[str, tuple[str, bool]] = {}
+        self.tip_mm: dict[str, np.ndarray] = {}
         self.grasp_anchor: dict[str, list[int]] = {inst: [] for inst in self.instruments}
-        self._tip_rgba = tip_rgba
-        self._tint: dict[tuple[str, str, bool], list[float]] = {}
+        # The instruments' jaws open in the plane the scope sees (the pin towards it), or square
+        # to a structure (``pin_hint``, set by the simulator per frame).
+        self.view_dir = np.array([0.0, 0.82, -0.57])
+        self.pin_hint: dict[str, np.ndarray | None] = {inst: None for inst in self.instruments}
 
     # ---------------------------------------------------------------- per step
     def step(self, n: int = 1) -> None:
@@ -528,41 +470,37 @@ class Physics:
         trocar_mm: np.ndarray,
         jaw_closed: bool = False,
     ) -> None:
-        """Place ``inst``'s ``kind`` tool with its tip at ``tip_mm``, its shaft through the trocar."""
-        now = (kind, bool(jaw_closed))
-        previous = self.active.get(inst)
-        if previous is not None and previous != now:
-            self.c.resetBasePositionAndOrientation(
-                self.tool_body[(inst, *previous)], PARK_M, [0, 0, 0, 1]
-            )
-        self.active[inst] = now
-        direction = np.asarray(tip_mm, float) - np.asarray(trocar_mm, float)
-        if float(np.linalg.norm(direction)) < 1e-6:
-            direction = np.array([0.0, 0.0, -1.0])
-        pos = to_m(tip_mm).tolist()
-        self.c.resetBasePositionAndOrientation(
-            self.tool_body[(inst, *now)], pos, _quat_z_to(direction)
+        """Place ``inst``'s ``kind`` tool with its tip at ``tip_mm``, its shaft through the trocar.
+
+        One call is one physics step for the jaws: they move towards ``jaw_closed`` by ``dt_s``.
+        """
+        self.active[inst] = (kind, bool(jaw_closed))
+        tip = np.asarray(tip_mm, float)
+        self.tip_mm[inst] = tip.copy()
+        hint = self.pin_hint.get(inst)
+        self.instrument_set.place(
+            inst,
+            kind,
+            tip,
+            np.asarray(trocar_mm, float),
+            bool(jaw_closed),
+            self.dt_s,
+            -self.view_dir if hint is None else hint,
+            holding=bool(self.grasp_anchor[inst]),
         )
+        pos = to_m(tip).tolist()
+        if inst in self.tool_collider:
+            self.c.resetBasePositionAndOrientation(self.tool_collider[inst], pos, [0, 0, 0, 1])
         self.c.resetBasePositionAndOrientation(self.jaw_body[inst], pos, [0, 0, 0, 1])
 
     def tool_tip_mm(self, inst: str) -> np.ndarray:
-        now = self.active.get(inst)
-        if now is None:
+        if inst not in self.tip_mm:
             return to_mm(PARK_M)
-        pos, _ = self.c.getBasePositionAndOrientation(self.tool_body[(inst, *now)])
-        return to_mm(pos)
+        return self.tip_mm[inst].copy()
 
     def tint_tool(self, inst: str, energy: bool) -> None:
-        """Colour the active tip: orange while energised."""
-        now = self.active.get(inst)
-        if now is None:
-            return
-        key = (inst, *now)
-        rgba = [1.0, 0.55, 0.1, 1.0] if energy else list(self._tip_rgba[now[0]])
-        if self._tint.get(key) != rgba:  # touch the renderer only when the look changes
-            self._tint[key] = rgba
-            for link in range(self.n_tip_links[key]):
-                self.c.changeVisualShape(self.tool_body[key], link, rgbaColor=rgba)
+        """Colour the hook orange while energised."""
+        self.instrument_set.tint(inst, energy)
 
     def grasp(self, inst: str, nodes: np.ndarray) -> None:
         self.release(inst)
@@ -612,16 +550,24 @@ class Physics:
             across = np.cross(tangent, [0.0, -1.0, 0.2])
             if np.linalg.norm(across) < 1e-6:
                 across = np.cross(tangent, [1.0, 0.0, 0.0])
-        half = [float(to_m(1.0)), float(to_m(0.8)), float(to_m(radius_mm + 2.5))]
-        vs = self.c.createVisualShape(
-            self.pb.GEOM_BOX, halfExtents=half, rgbaColor=list(COLOURS["clip"])
-        )
+        from services.simulator.instruments import frame_from, quat
+
+        # A U-shaped titanium clip across the structure: its legs along the jaws, lying on the
+        # structure's surface (slightly sunk: the clip flattens it), its crown towards the applier.
+        shape = self.instrument_set.clip_shape(2.0 * radius_mm + 5.0, gap_mm=1.7 * radius_mm)
         body = self.c.createMultiBody(
             baseMass=0,
-            baseVisualShapeIndex=vs,
+            baseVisualShapeIndex=shape,
             basePosition=to_m(p_mm).tolist(),
-            baseOrientation=_quat_z_to(across),
+            baseOrientation=quat(frame_from(across, np.asarray(tangent, dtype=np.float64))),
         )
+        # The applier that closed on it (the nearest) has fired its clip.
+        appliers = [i for i, (kind, _) in self.active.items() if kind == "clipper"]
+        if appliers:
+            p = np.asarray(p_mm, dtype=np.float64)
+            self.instrument_set.fired(
+                min(appliers, key=lambda i: float(np.linalg.norm(self.tip_mm[i] - p)))
+            )
         self.marks.append(int(body))
         self.mark_kinds[int(body)] = "clip"
 

@@ -592,6 +592,23 @@ class Simulator:
             if not self.strands_divided[i]:
                 self.physics.move_strand(int(i), st.p0_mm[i], st.p1_mm[i])
 
+    def _aim_jaws(self) -> None:
+        """Which way each instrument's jaws open (drawing only): towards the scope, or, for the
+        clip applier near a structure, square to it (the pin along the structure)."""
+        self.physics.view_dir = self.camera.view_dir
+        for h in self.hands.values():
+            hint = None
+            if h.inp.tool == "clipper":
+                best = 15.0  # mm: the surgeon turns the jaws as they come near
+                for s in self.now.structures:
+                    pts = s.points_mm
+                    d = np.linalg.norm(pts - h.shown_tip_mm, axis=1)
+                    k = int(np.argmin(d))
+                    if d[k] < best and len(pts) > 1:
+                        best = float(d[k])
+                        hint = pts[min(k + 1, len(pts) - 1)] - pts[max(k - 1, 0)]
+            self.physics.pin_hint[h.name] = hint
+
     def _tool_tip_outside_liver(self, tip_mm: np.ndarray, kind: str) -> np.ndarray:
         """The tip stopped at the liver's surface: the liver is rigid here, so it stops the tool."""
         liver = self.anatomy.liver
@@ -645,6 +662,7 @@ class Simulator:
         for h in self.hands.values():
             h.pushed_gb = False
         self._assist_step()
+        self._aim_jaws()
         for k in range(cfg.steps_per_frame):
             u = (k + 1) / cfg.steps_per_frame
             for h in self.hands.values():
