@@ -52,7 +52,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     view = parser.add_mutually_exclusive_group()
     view.add_argument(
-        "--gui", action="store_true", help="show the pybullet GUI (laparoscope view, keys)"
+        "--gui",
+        action="store_true",
+        help="a window with the laparoscope image (the reports' renderer) and the keys",
     )
     view.add_argument(
         "--headless", action="store_true", help="no window (DIRECT mode; the default)"
@@ -137,14 +139,13 @@ def _play_in_real_time(
     on_frame: Callable[[Any], None] | None,
 ) -> None:
     """Play ``script`` into ``sim`` (a ``Simulator``) one frame per frame period of wall time,
-    with the GUI keys and the laparoscope view, until the script ends or ``duration_s`` passes."""
+    with the window's keys and image (``gui``), until the script ends or ``duration_s`` passes."""
     from services.simulator.scripts import ScriptPlayer
 
     player = ScriptPlayer(script)
     frame_s = sim.config.steps_per_frame * sim.config.dt_s
     end_s = script.duration_s + 0.5
     wall_s = float("inf") if duration_s is None else duration_s
-    sim.physics.show_camera(sim.camera)
     t0_sim = sim.t_s
     t0 = time.monotonic()
     behind = False
@@ -162,7 +163,6 @@ def _play_in_real_time(
             )
         gui_keys(sim)
         player.apply(sim, sim.t_s - t0_sim + frame_s)
-        sim.physics.show_camera(sim.camera)
         sim.frame()
         if on_frame is not None:
             on_frame(sim)
@@ -230,9 +230,8 @@ def run(args: argparse.Namespace) -> int:
     from services.simulator.node import SimulatorNode
     from services.simulator.sim import SimConfig, Simulator
 
-    sim = Simulator(
-        cmd.box, SimConfig(scenario=cmd.scenario, seed=cmd.seed, gui=cmd.gui, mode=cmd.mode)
-    )
+    # The physics is headless in every case: the --gui window shows the shared renderer's image.
+    sim = Simulator(cmd.box, SimConfig(scenario=cmd.scenario, seed=cmd.seed, mode=cmd.mode))
     sim_node: SimulatorNode | None = None
     try:
         script = (
@@ -294,8 +293,9 @@ def run_offline(cmd: SimCommand, sim_node: Any, script: Any) -> str:
     """``--offline``: play the script without zenoh (as fast as possible, or in real time with
     ``--gui``); returns why it stopped early ("" if it did not)."""
     from portcas.session import install_sigterm
-    from services.simulator.node import GUI_HELP, gui_key_handler, screenshot_events
+    from services.simulator.node import screenshot_events
     from services.simulator.scripts import run_script
+    from services.simulator.window import GUI_HELP, live_view
 
     sim = sim_node.sim
     shots: dict[str, object] = {}
@@ -310,17 +310,22 @@ def run_offline(cmd: SimCommand, sim_node: Any, script: Any) -> str:
     stopped = ""
     if cmd.gui:
         names = cmd.box.instrument_names
+        window, view = live_view(names[-1], names[0])
         print(GUI_HELP, file=sys.stderr)
         install_sigterm()
-        stopped = _until_stopped(
-            lambda: _play_in_real_time(
-                sim,
-                script,
-                cmd.duration_s,
-                gui_key_handler(names[-1], names[0]),
-                on_frame if cmd.report is not None else None,
+        try:
+            stopped = _until_stopped(
+                lambda: _play_in_real_time(
+                    sim,
+                    script,
+                    cmd.duration_s,
+                    view,
+                    on_frame if cmd.report is not None else None,
+                )
             )
-        )
+        finally:
+            window.close()
+            sim_node.counters.update(view.counters())
     else:
         run_script(sim, script, on_frame=on_frame if cmd.report is not None else None)
     sim_node.screenshots.update(shots)
@@ -331,8 +336,8 @@ def run_live(cmd: SimCommand, sim_node: Any, script: Any) -> str:
     """On zenoh: poses and inputs in, state and events out, until the duration, the script's
     end, Ctrl-C or SIGTERM; returns why it stopped early ("" if it did not)."""
     from portcas.session import Node
-    from services.simulator.node import GUI_HELP, gui_key_handler
     from services.simulator.scripts import ScriptPlayer
+    from services.simulator.window import GUI_HELP, LiveView, SimWindow, live_view
 
     sim = sim_node.sim
     duration = cmd.duration_s
@@ -360,11 +365,11 @@ def run_live(cmd: SimCommand, sim_node: Any, script: Any) -> str:
         elif cmd.epoch_ns is not None:
             epoch_ns = cmd.epoch_ns
             sim_node.script_clock = lambda: (time.time_ns() - epoch_ns) / 1e9
-    keys = None
+    keys: LiveView | None = None
+    window: SimWindow | None = None
     if cmd.gui:
         names = cmd.box.instrument_names
-        keys = gui_key_handler(names[-1], names[0])
-        sim.physics.show_camera(sim.camera)
+        window, keys = live_view(names[-1], names[0])
         print(GUI_HELP, file=sys.stderr)
     stop = threading.Event()
     publisher: threading.Thread | None = None
@@ -385,4 +390,7 @@ def run_live(cmd: SimCommand, sim_node: Any, script: Any) -> str:
             stop.set()
             if publisher is not None:
                 publisher.join(timeout=2.0)
+            if window is not None and keys is not None:
+                window.close()
+                sim_node.counters.update(keys.counters())
     return stopped

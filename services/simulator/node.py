@@ -217,7 +217,6 @@ class SimulatorNode:
                     sim.command(msg.inst, msg.command, msg.camera_delta)
             except ConfigError as exc:
                 self._reject(str(exc), wire.key_input(self.box_id, msg.inst))
-        sim.physics.show_camera(sim.camera)  # the GUI view follows the laparoscope (no-op headless)
         events = sim.frame()
         if self.take_screenshots:
             if sim.n_frames == 1:
@@ -286,61 +285,3 @@ def screenshot_events(sim: Simulator, events: list[Event], shots: dict[str, np.n
             shots.setdefault(e.name, sim.render())
         if e.kind == "error" and e.severity in ("critical", "major"):
             shots.setdefault(f"error_{e.name}", sim.render())
-
-
-# ---------------------------------------------------------------- GUI keys
-
-GUI_HELP = (
-    "laparoscope: arrows pan/tilt, +/- zoom, ,/. roll the 30° optic | a assistant holds the "
-    "fundus | right hand: 1 grasper 2 hook 3 clipper 4 scissors, "
-    "j jaw, k energy (hold) | left hand: 5-8 tools, f jaw | c CVS time-out"
-)
-
-
-def gui_key_handler(right: str, left: str) -> Callable[[Simulator], None]:
-    """A per-frame GUI keyboard handler mapping keys onto the simulator (see ``GUI_HELP``)."""
-    import pybullet as pb
-
-    tools = ("grasper", "hook", "clipper", "scissors")
-
-    def handle(sim: Simulator) -> None:
-        keys = sim.physics.keyboard()
-        if not keys:
-            return
-        down = {k for k, v in keys.items() if v & pb.KEY_WAS_TRIGGERED}
-        held = {k for k, v in keys.items() if v & pb.KEY_IS_DOWN}
-        cam = [0.0, 0.0, 0.0]
-        if pb.B3G_LEFT_ARROW in held:
-            cam[0] -= 2.0
-        if pb.B3G_RIGHT_ARROW in held:
-            cam[0] += 2.0
-        if pb.B3G_UP_ARROW in held:
-            cam[1] -= 1.5
-        if pb.B3G_DOWN_ARROW in held:
-            cam[1] += 1.5
-        if ord("+") in held or ord("=") in held:
-            cam[2] += 3.0
-        if ord("-") in held:
-            cam[2] -= 3.0
-        if any(cam):
-            sim.command(right, "camera", (cam[0], cam[1], cam[2]))
-        for hand, base, jaw_key in ((right, ord("1"), ord("j")), (left, ord("5"), ord("f"))):
-            h = sim.hands[hand]
-            tool, jaw, energy = h.inp.tool, h.inp.jaw_closed, h.inp.energy
-            for i, t in enumerate(tools):
-                if base + i in down:
-                    tool = t
-            if jaw_key in down:
-                jaw = not jaw
-            if hand == right:
-                energy = ord("k") in held
-            if (tool, jaw, energy) != (h.inp.tool, h.inp.jaw_closed, h.inp.energy):
-                sim.set_input(hand, tool, jaw, energy)
-        if ord(",") in held or ord(".") in held:
-            sim.command(right, "scope_roll", (3.0 if ord(".") in held else -3.0, 0.0, 0.0))
-        if ord("a") in down:
-            sim.command(right, "assistant")
-        if ord("c") in down:
-            sim.command(right, "cvs_timeout")
-
-    return handle

@@ -1,9 +1,10 @@
-"""``portcas simulator --gui`` on a virtual screen: the window shows the laparoscope view.
+"""``portcas simulator --gui`` on a virtual screen: the window shows the shared renderer's view.
 
-Starts Xvfb on a free display, plays the expert script in the GUI, grabs the screen with
-ImageMagick's ``import`` and checks that the organ colours of the headless screenshot test fill it
-(not pybullet's far-away default camera: a small scene on a lavender background), then presses
-a GUI key through XTest and finds its effect in the session summary.
+Starts Xvfb on a free display, plays the expert script in the window, grabs the screen with
+ImageMagick's ``import`` and checks that where the headless renderer's segmentation of the same
+scene says liver, gallbladder and fat, the window shows their colours (and the black outside the
+scope's round field), then presses the time-out key through XTest and finds its verdict in the
+session summary.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import ctypes.util
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.simulator.physics import GUI_HEIGHT_PX, GUI_WIDTH_PX
+from services.simulator.window import HEIGHT_PX, IMAGE_HEIGHT_PX, WIDTH_PX
 
 pytestmark = pytest.mark.slow
 
@@ -46,7 +46,7 @@ def display() -> Iterator[str]:
     if IMPORT is None:
         pytest.skip("ImageMagick's import not installed (apt-get install imagemagick)")
     n = _free_display()
-    screen = f"{GUI_WIDTH_PX}x{GUI_HEIGHT_PX}x24"
+    screen = f"{WIDTH_PX}x{HEIGHT_PX}x24"
     proc = subprocess.Popen(
         [XVFB, f":{n}", "-screen", "0", screen, "-nolisten", "tcp"],
         stdout=subprocess.DEVNULL,
@@ -95,19 +95,19 @@ def _press_key(display: str, keysym: str, hold_s: float = 0.3) -> bool:
     return True
 
 
-def _organ_fractions(img: np.ndarray) -> dict[str, float]:
-    """Pixel fractions of the GUI's own flat body colours (dark-red liver, dark-green gallbladder,
-    yellow fat): the window has none of the headless renderer's lighting and textures."""
-    px = img.astype(int)
-    r, g, b = px[..., 0], px[..., 1], px[..., 2]
-    n = r.size
-    return {
-        "liver": float(((r > 45) & (r > 2.2 * g) & (r > 2.2 * b)).sum() / n),
-        "gallbladder": float(((g > 25) & (g > r + 8) & (g > b + 12)).sum() / n),
-        "fat": float(((r > 150) & (g > 110) & (b < 0.6 * g) & (r > b + 80)).sum() / n),
-        # pybullet's default GUI background (0.7, 0.7, 0.8)
-        "lavender": float(((abs(r - 179) < 25) & (abs(g - 179) < 25) & (b > 190)).sum() / n),
-    }
+def _expected_classes() -> tuple[np.ndarray, np.ndarray]:
+    """The class ids and the round field of the CLI's default scene at the window's image size,
+    from the headless renderer (the one the window shows)."""
+    from portcas.box import load_box
+    from services.simulator.sim import SimConfig, Simulator
+
+    sim = Simulator(load_box(None), SimConfig(scenario="normal", seed=0))
+    try:
+        f = sim.render_frame(WIDTH_PX, IMAGE_HEIGHT_PX, segmentation=True)
+    finally:
+        sim.close()
+    assert f.classes is not None
+    return f.classes, f.field
 
 
 def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> None:
@@ -126,7 +126,7 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
                 "--script",
                 "expert",
                 "--duration",
-                "8",
+                "10",
                 "--json",
             ],
             stdout=subprocess.PIPE,
@@ -137,7 +137,7 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
             t_start = time.monotonic()
             # The key help goes to stderr once the window is up; give the script a moment to run.
             while "laparoscope:" not in err_path.read_text(errors="replace"):
-                if proc.poll() is not None or time.monotonic() - t_start > 20:
+                if proc.poll() is not None or time.monotonic() - t_start > 90:
                     pytest.fail("no GUI help on stderr:\n" + err_path.read_text(errors="replace"))
                 time.sleep(0.1)
             time.sleep(3.0)
@@ -148,34 +148,52 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
                 env=env,
                 timeout=20,
             )
-            # "c" in the window declares the CVS time-out: this early it is premature.
+            # "c" in the window declares the CVS time-out: this early it is premature. The run
+            # ends by itself at --duration (wall clock), after the frame that took the key.
             pressed = _press_key(display, "c")
-            time.sleep(1.0)
-            proc.send_signal(signal.SIGTERM)
-            t_term = time.monotonic()
-            out, _ = proc.communicate(timeout=15)
+            out, _ = proc.communicate(timeout=120)
+            t_end = time.monotonic()
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    wall_s = t_term - t_start
+    wall_s = t_end - t_start
     img = np.asarray(Image.open(shot).convert("RGB"))
-    assert img.shape == (GUI_HEIGHT_PX, GUI_WIDTH_PX, 3)
-    f = _organ_fractions(img)
-    # The laparoscope view fills the window (the headless test asks 5 / 2 / 1 % of its image).
-    # The liver fills the top of the view; the grasper's shaft hides much of the gallbladder.
-    assert f["liver"] > 0.10, f
-    assert f["gallbladder"] > 0.005, f
-    assert f["fat"] > 0.01, f
-    assert f["lavender"] < 0.05, f
+    assert img.shape == (HEIGHT_PX, WIDTH_PX, 3)
+    view = img[:IMAGE_HEIGHT_PX].astype(float)
+    classes, field = _expected_classes()
+    import cv2
+
+    from services.simulator.render import CLASS_ID
+
+    # Where the headless segmentation of the same scene has liver, gallbladder and fat (eroded:
+    # the instruments and the tissue move a little in the seconds played), the window shows
+    # their colours, with the thresholds of the headless screenshot test.
+    for name in ("liver", "gallbladder", "fat"):
+        m = cv2.erode((classes == CLASS_ID[name]).astype(np.uint8), np.ones((9, 9), np.uint8))
+        assert m.sum() > 2000, (name, m.sum())
+        r, g, b = np.median(view[m > 0], axis=0)
+        if name == "liver":
+            assert r > 45 and r > 1.8 * g and r > 1.8 * b, (name, r, g, b)
+        elif name == "gallbladder":
+            assert g > r and g > b and g > 30, (name, r, g, b)
+        else:
+            assert r > b + 50 and g > b + 30 and r > 100, (name, r, g, b)
+    # The liver is at the top of the view; outside the scope's round field the image is black.
+    liver_rows = np.nonzero(classes == CLASS_ID["liver"])[0]
+    assert liver_rows.mean() < 0.4 * IMAGE_HEIGHT_PX
+    assert view[~field].mean() < 6.0
     assert proc.returncode == 0, err_path.read_text(errors="replace")[-2000:]
-    # stdout carries only the JSON summary; stopped by SIGTERM before the script's end, after
-    # playing at wall-clock speed (the expert script lasts far longer than this test).
+    # stdout carries only the JSON summary; the run ended at --duration, long before the
+    # script's end, after playing no faster than the wall clock.
     summary = json.loads(out)
     assert 0.0 < summary["sim_time_s"] < wall_s + 1.0, (summary["sim_time_s"], wall_s)
     assert not summary["complete"]
-    if pressed and "premature_cvs" not in summary["error_names"]:
-        # Known defect, open in issue 11: with the connected patient the window runs about 15x
-        # slower than real time on a software GL (Xvfb, llvmpipe) and the time-out key is not
-        # taken before SIGTERM. The headless tests cover the premature time-out itself.
-        pytest.xfail(f"GUI too slow here to take the time-out key (sim {summary['sim_time_s']} s)")
+    # The window showed frames of the physics' own run and kept the physics going between them.
+    counters = summary["counters"]
+    assert counters["window_frames_shown"] >= 2, counters
+    assert counters["window_physics_frames"] >= counters["window_frames_shown"], counters
+    if not pressed:
+        pytest.skip("libXtst is not installed: the time-out key could not be pressed")
+    # "c" in the window declared the CVS time-out: this early it is premature.
+    assert "premature_cvs" in summary["error_names"], summary["error_names"]
