@@ -44,10 +44,15 @@ class SimWindow:
     """The tkinter window: an image, a status line, and the keyboard state."""
 
     def __init__(self, title: str = "PortCAS laparoscope") -> None:
-        import tkinter as tk
+        try:
+            import tkinter as tk
 
-        from PIL import Image, ImageTk
-
+            from PIL import Image, ImageTk
+        except ImportError as exc:
+            raise ConfigError(
+                f"--gui needs tkinter and Pillow's ImageTk ({exc}); install python3-tk and "
+                "pillow, or run without --gui (headless)"
+            ) from None
         try:
             self.root = tk.Tk()
         except tk.TclError as exc:
@@ -224,7 +229,6 @@ class LiveView:
         self.render_cpu_s += time.process_time() - c0
         self._last_show = time.monotonic()
         self.n_shown += 1
-
 
     def counters(self) -> dict[str, int]:
         """For the session summary: frames the physics ran, frames shown, CPU ms drawing."""

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from services.simulator.window import HEIGHT_PX, IMAGE_HEIGHT_PX, WIDTH_PX
+from tests.simulator.tissue_colours import assert_tissue_colour
 
 pytestmark = pytest.mark.slow
 
@@ -172,13 +173,7 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
     for name in ("liver", "gallbladder", "fat"):
         m = cv2.erode((classes == CLASS_ID[name]).astype(np.uint8), np.ones((9, 9), np.uint8))
         assert m.sum() > 2000, (name, m.sum())
-        r, g, b = np.median(view[m > 0], axis=0)
-        if name == "liver":
-            assert r > 45 and r > 1.8 * g and r > 1.8 * b, (name, r, g, b)
-        elif name == "gallbladder":
-            assert g > r and g > b and g > 30, (name, r, g, b)
-        else:
-            assert r > b + 50 and g > b + 30 and r > 100, (name, r, g, b)
+        assert_tissue_colour(name, view[m > 0])
     # The liver is at the top of the view; outside the scope's round field the image is black.
     liver_rows = np.nonzero(classes == CLASS_ID["liver"])[0]
     assert liver_rows.mean() < 0.4 * IMAGE_HEIGHT_PX

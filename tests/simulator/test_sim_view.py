@@ -9,6 +9,7 @@ from portcas.box import Box
 from services.simulator.render import CLASS_ID
 from services.simulator.scope import Laparoscope
 from services.simulator.sim import Simulator
+from tests.simulator.tissue_colours import assert_tissue_colour
 
 
 def _centroid(mask: np.ndarray) -> np.ndarray:
@@ -26,13 +27,7 @@ def test_screenshot_colours_show_liver_gallbladder_and_fat_where_they_are(sim: S
     for name in ("liver", "gallbladder", "fat"):
         m = (f.classes == CLASS_ID[name]) & f.field
         seen[name] = m.sum() / n
-        r, g, b = np.median(rgb[m], axis=0)
-        if name == "liver":
-            assert r > 45 and r > 1.8 * g and r > 1.8 * b, (name, r, g, b)
-        elif name == "gallbladder":
-            assert g > r and g > b and g > 30, (name, r, g, b)
-        else:
-            assert r > b + 50 and g > b + 30 and r > 100, (name, r, g, b)
+        assert_tissue_colour(name, rgb[m])
     assert seen["liver"] > 0.10 and seen["gallbladder"] > 0.02 and seen["fat"] > 0.01, seen
     # Outside the scope's round field the frame is black (the optic's image is a circle).
     assert rgb[~f.field].mean() < 2.0
