@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from libs.virtualscene.render import (
+    _POLY_SHIFT,
     SHAFT_BGR,
     Distractor,
     U8Image,
@@ -46,6 +47,7 @@ from libs.virtualscene.render import (
     _overlap,
     _Shaft,
 )
+from libs.virtualscene.trajectory import Trajectory
 from portcas.box import Box
 from portcas.camera import Camera, FloatArray, PinholeModel
 from portcas.errors import ConfigError
@@ -65,6 +67,9 @@ SPECULAR = 0.32  # matte paint: a weak, broad sheen
 SHININESS = 18.0
 TIME_BIN_S = 0.5e-3  # motion is evaluated on this grid (+-0.04 mm at 150 mm/s, unbiased)
 DRIFT_PERIODS_S = (7.3, 11.9, 5.1)  # exposure, red/blue balance, ... (incommensurate)
+BG_STRIPS = 8  # the live background's gains are refreshed one of these strips per frame
+# Ordered dither (0..15) of a pixel's one instant within the exposure at 1 sample per pixel.
+BAYER_4 = np.array([[0, 8, 2, 10], [12, 4, 14, 6], [3, 11, 1, 9], [15, 7, 13, 5]])
 
 
 @dataclass(frozen=True)
@@ -85,6 +90,36 @@ def box_lights(box: Box) -> list[Light]:
             continue
         pos = cam.pose.box_from_cam(np.asarray(cap.flashlight_offset_mm).reshape(1, 3))[0]
         out.append(Light(pos, cam.pose.R_box_from_cam[:, 2].copy(), cap.flashlight_power))
+    return out
+
+
+@dataclass(frozen=True)
+class _Motion:
+    """The markers' centres (camera frame, mm) on a frame's time grid: bin ``k`` is at
+    ``t0_s + k * TIME_BIN_S``; (n, 3) per instrument, NaN rows where it is absent."""
+
+    t0_s: float
+    centres: dict[str, FloatArray]
+
+
+def _tips_many(tips_at: TipsAt, times: FloatArray) -> dict[str, FloatArray]:
+    """``{instrument: (T, 3)}`` at ``times``: vectorised when ``tips_at`` is a trajectory's."""
+    owner = getattr(tips_at, "__self__", None)
+    if isinstance(owner, Trajectory):
+        return owner.tips_many(times)
+    out: dict[str, FloatArray] = {}
+    for k, t in enumerate(times):
+        for name, p in tips_at(float(t)).items():
+            out.setdefault(name, np.full((len(times), 3), np.nan))[k] = p
+    return out
+
+
+def _gained(img: U8Image, gains: FloatArray) -> U8Image:
+    """``img`` with per-channel (BGR) ``gains`` applied (rounded, saturated)."""
+    if np.all(np.abs(gains - 1.0) <= 1e-4):
+        return img
+    lut = np.clip(np.arange(256.0)[:, None] * gains[None, :] + 0.5, 0, 255).astype(np.uint8)
+    out: U8Image = cv2.LUT(img, lut.reshape(1, 256, 3))
     return out
 
 
@@ -153,12 +188,20 @@ class RealisticCamera(VirtualCamera):
         # A live frame only re-compresses the 16-pixel-aligned blocks around the markers (JPEG
         # blocks are independent, so those come out as a whole-frame JPEG would give them).
         self._sent_bank = [self._jpeg_roundtrip(n) for n in self._noisy]
+        self._bg_sent: U8Image = self._sent_bank[0].copy()
+        self._bg_strip = 0
         rng = np.random.default_rng(seed + 7919)
         self._drift_phase = rng.uniform(0.0, 2.0 * math.pi, size=3)
         s = self.supersample
         self._strata = rng.permutation(s * s)
         self._model = camera.model
         self._pinhole = isinstance(camera.model, PinholeModel)
+        self._instruments = {i.name: i for i in box.instruments}
+        self._rays_table: NDArray[np.float32] | None = None
+        self._ports_cam = {
+            i.name: camera.pose.cam_from_box(np.asarray(i.port_mm).reshape(1, 3))[0]
+            for i in box.instruments
+        }
 
     # ------------------------------------------------------------ static parts
 
@@ -204,21 +247,36 @@ class RealisticCamera(VirtualCamera):
         b = t_s + (v1 / (h - 1) - 0.5) * ro + ex / 2.0
         return a, b
 
+    def _motion(self, tips_at: TipsAt, t_s: float) -> _Motion:
+        """Each marker's centre (camera frame) on the frame's time grid (one trajectory call)."""
+        a, b = self._row_span_s(-1.0, float(self.height_px), t_s)
+        t0 = a - TIME_BIN_S
+        n = math.ceil((b - t0) / TIME_BIN_S) + 2
+        times: FloatArray = t0 + np.arange(n, dtype=np.float64) * TIME_BIN_S
+        tips = _tips_many(tips_at, times)
+        pose = self.camera.pose
+        centres = {}
+        for inst in self.box.instruments:
+            p = tips.get(inst.name)
+            if p is not None and np.any(np.all(np.isfinite(p), axis=1)):
+                centres[inst.name] = pose.cam_from_box(p)
+        return _Motion(t0, centres)
+
     def _marker_boxes(
-        self, tips_at: TipsAt, t_s: float
+        self, tips_at: TipsAt, t_s: float, motion: _Motion
     ) -> tuple[list[tuple[int, int, int, int]], dict[str, tuple[int, int, int, int]]]:
         """Patches to ray-trace (merged) and each marker's box over the frame's exposure."""
-        a, b = self._row_span_s(0.0, self.height_px - 1.0, t_s)
         per_inst: dict[str, tuple[int, int, int, int]] = {}
-        times = (a, 0.5 * (a + b), b)  # motion within a frame is nearly straight
-        tips = [tips_at(float(t)) for t in times]
         f_px = float(getattr(self._model, "fx_px", 0.0))
+        if not f_px:  # other lens models: the exact silhouette at the start, middle and end
+            a, b = self._row_span_s(0.0, self.height_px - 1.0, t_s)
+            tips = [tips_at(float(t)) for t in (a, 0.5 * (a + b), b)]
         for inst in self.box.instruments:
-            pts = [tp.get(inst.name) for tp in tips]
-            if any(p is None or not np.all(np.isfinite(p)) for p in pts):
-                continue
             r_mm = inst.marker_diameter_mm / 2.0
-            if not f_px:  # other lens models: the exact silhouette
+            if not f_px:
+                pts = [tp.get(inst.name) for tp in tips]
+                if any(p is None or not np.all(np.isfinite(p)) for p in pts):
+                    continue
                 boxes = [self._sphere(np.asarray(p), r_mm, inst.marker_rgb) for p in pts]
                 bbs = [sp.bbox for sp in boxes if sp is not None and sp.bbox is not None]
                 if bbs:
@@ -229,14 +287,18 @@ class RealisticCamera(VirtualCamera):
                         max(x[3] for x in bbs),
                     )
                 continue
-            cam_pts = self.camera.pose.cam_from_box(np.asarray(pts, dtype=np.float64))
-            if np.any(cam_pts[:, 2] <= 2.0 * r_mm):
+            c_cam = motion.centres.get(inst.name)
+            if c_cam is None:
                 continue
-            uv = self._model.project(cam_pts)
+            c_cam = c_cam[np.all(np.isfinite(c_cam), axis=1)]
+            if np.any(c_cam[:, 2] <= 2.0 * r_mm):
+                continue
+            uv = self._model.project(c_cam)
             if not np.all(np.isfinite(uv)):
                 continue
-            # Radius with room for perspective and the lens's local stretch.
-            rad = 1.3 * f_px * r_mm / float(cam_pts[:, 2].min()) + 2.0
+            # Radius with room for perspective and the lens's local stretch; every time step of
+            # the frame is covered, so a curving move stays inside.
+            rad = 1.3 * f_px * r_mm / float(c_cam[:, 2].min()) + 2.0
             bbox = self._clip_bbox(
                 float(uv[:, 0].min()) - rad,
                 float(uv[:, 1].min()) - rad,
@@ -246,46 +308,6 @@ class RealisticCamera(VirtualCamera):
             if bbox is not None:
                 per_inst[inst.name] = bbox
         return _merge_boxes(list(per_inst.values())), per_inst
-
-    def _forward(self, xy: FloatArray) -> FloatArray:
-        """Ideal image-plane points ``(M, 2)`` (x/z, y/z) -> sensor pixels ``(M, 2)``."""
-        m = self._model
-        if not isinstance(m, PinholeModel):
-            return m.project(np.concatenate([xy, np.ones((len(xy), 1))], axis=1))
-        d = tuple(m.dist) + (0.0,) * (8 - len(m.dist))
-        k1, k2, p1, p2, k3, k4, k5, k6 = d[:8]
-        x, y = xy[:, 0], xy[:, 1]
-        x2, y2, xy2 = x * x, y * y, 2.0 * x * y
-        r2 = x2 + y2
-        num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
-        g = num / den
-        u = m.fx_px * (x * g + p1 * xy2 + p2 * (r2 + 2.0 * x2)) + m.cx_px
-        v = m.fy_px * (y * g + p1 * (r2 + 2.0 * y2) + p2 * xy2) + m.cy_px
-        return np.stack([u, v], axis=1)
-
-    def _plane_region(self, bbox: tuple[int, int, int, int]) -> tuple[float, float, float, float]:
-        """Ideal image-plane rectangle that covers pixel box ``bbox`` (with a margin)."""
-        x0, y0, x1, y1 = bbox
-        us = np.arange(x0 - 1.0, x1 + 1.0, 3.0)
-        vs = np.arange(y0 - 1.0, y1 + 1.0, 3.0)
-        border = np.concatenate(
-            [
-                np.stack([us, np.full_like(us, y0 - 1.0)], 1),
-                np.stack([us, np.full_like(us, y1 + 0.0)], 1),
-                np.stack([np.full_like(vs, x0 - 1.0), vs], 1),
-                np.stack([np.full_like(vs, x1 + 0.0), vs], 1),
-            ]
-        )
-        rays = self._pixel_rays(border)
-        xy = rays[:, :2] / rays[:, 2:3]
-        pad = 2.0 / float(getattr(self._model, "fx_px", 500.0))
-        return (
-            float(xy[:, 0].min()) - pad,
-            float(xy[:, 1].min()) - pad,
-            float(xy[:, 0].max()) + pad,
-            float(xy[:, 1].max()) + pad,
-        )
 
     def _shade(
         self,
@@ -320,77 +342,60 @@ class RealisticCamera(VirtualCamera):
         out: FloatArray = diffuse[:, None] * albedo[None, :] + (SPECULAR * 255.0) * spec[:, None]
         return out
 
-    def _patch_samples(
+    def _trace(
         self,
-        frame: U8Image,
         bbox: tuple[int, int, int, int],
-        tips_at: TipsAt,
         t_s: float,
-        noisy: U8Image,
-        spheres: dict[str, tuple[int, int, int, int]],
-        shafts: dict[str, _Shaft],
-    ) -> None:
+        motion: _Motion,
+        traced: list[str],
+    ) -> FloatArray:
+        """Clean colour (h, w, 3) of pixel box ``bbox``: samples ray-traced at their instants.
+
+        Each pixel takes ``supersample`` x ``supersample`` samples centred in it (their rays from
+        OpenCV's undistortion, converged to 1e-12), so a patch gives exactly the pixels a
+        whole-frame trace gives there (``render_full_at``) and no sample pattern shifts a
+        marker.
+        """
         x0, y0, x1, y1 = bbox
-        # Only what can reach this patch is traced (a shaft moves a few px during a frame).
-        wide = (x0 - 24, y0 - 24, x1 + 24, y1 + 24)
-        traced = [
-            inst
-            for inst in self.box.instruments
-            if (inst.name in spheres and _overlap(spheres[inst.name], bbox))
-            or (inst.name in shafts and _near_shaft(shafts[inst.name], wide))
-        ]
         s = self.supersample
-        fx = float(getattr(self._model, "fx_px", 500.0))
-        fy = float(getattr(self._model, "fy_px", fx))
-        ax0, ay0, ax1, ay1 = self._plane_region(bbox)
-        xs = np.arange(ax0, ax1, 1.0 / (s * fx))
-        ys = np.arange(ay0, ay1, 1.0 / (s * fy))
-        gx, gy = np.meshgrid(xs, ys)
-        ix, iy = np.meshgrid(np.arange(len(xs)), np.arange(len(ys)))
-        xy = np.stack([gx.ravel(), gy.ravel()], axis=1)
-        uv = self._forward(xy)
-        pu = np.floor(uv[:, 0] + 0.5)
-        pv = np.floor(uv[:, 1] + 0.5)
-        keep = (pu >= x0) & (pu < x1) & (pv >= y0) & (pv < y1)
-        gxk, gyk, v_s = xy[keep, 0], xy[keep, 1], uv[keep, 1]
-        pu_i, pv_i = pu[keep].astype(np.int64), pv[keep].astype(np.int64)
-        stratum = self._strata[((ix.ravel() % s) + s * (iy.ravel() % s))[keep]]
-        inv = 1.0 / np.sqrt(gxk * gxk + gyk * gyk + 1.0)
-        d = (gxk * inv, gyk * inv, inv)
-        m = len(inv)
+        w, h = x1 - x0, y1 - y0
+        offs = (np.arange(s) + 0.5) / s - 0.5
+        # Sample order: pixel by pixel (row-major), then sub-row j, then sub-column i.
+        u = (x0 + np.arange(w))[None, :, None, None] + offs[None, None, None, :]
+        v = (y0 + np.arange(h))[:, None, None, None] + offs[None, None, :, None]
+        shape = (h, w, s, s)
+        uv = np.stack([np.broadcast_to(u, shape).ravel(), np.broadcast_to(v, shape).ravel()], 1)
+        if s == 1:  # pixel centres: from a table made once per camera
+            d_all = self._centre_rays()[y0:y1, x0:x1].reshape(-1, 3).astype(np.float64)
+        else:
+            d_all = self._pixel_rays(uv)
+        d = (d_all[:, 0], d_all[:, 1], d_all[:, 2])
+        v_s = uv[:, 1]
+        if s == 1:
+            # One instant per pixel, dithered over the exposure (a 4 x 4 ordered pattern).
+            yy, xx = np.meshgrid(np.arange(y0, y1) % 4, np.arange(x0, x1) % 4, indexing="ij")
+            frac = (BAYER_4[yy, xx].ravel() + 0.5) / 16.0
+        else:
+            frac = (np.tile(self._strata, h * w) + 0.5) / (s * s)
+        m = len(v_s)
         # Each sample's instant: its row's time under the rolling shutter, plus its stratum's
         # offset within the exposure (stratified, so S*S samples of a pixel span the exposure).
         cap = self.capture
         t_row = t_s + (v_s / (self.height_px - 1) - 0.5) * cap.readout_ms * 1e-3
-        t_smp = t_row + ((stratum + 0.5) / (s * s) - 0.5) * cap.exposure_ms * 1e-3
-        t_lo = float(t_smp.min())
-        bins = np.round((t_smp - t_lo) / TIME_BIN_S).astype(np.int64)
-        n_bins = int(bins.max()) + 1
-        bin_t = t_lo + np.arange(n_bins) * TIME_BIN_S
-        used_bins = np.flatnonzero(np.bincount(bins, minlength=n_bins))
-        tips_bins = {int(k): tips_at(float(bin_t[k])) for k in used_bins}
-
-        colour = self._bg_clean[pv_i, pu_i].astype(np.float64)
+        t_smp = t_row + (frac - 0.5) * cap.exposure_ms * 1e-3
+        # Only what is hit gets a colour here; the rest is the background (added per pixel).
+        colour = np.zeros((m, 3))
         zbuf = np.full(m, np.inf)
-        pose = self.camera.pose
-        for inst in traced:
-            centres = np.zeros((n_bins, 3))
-            ok_bins = np.zeros(n_bins, dtype=bool)
-            for k, tips in tips_bins.items():
-                tip = tips.get(inst.name)
-                if tip is not None and np.all(np.isfinite(tip)):
-                    centres[k] = tip
-                    ok_bins[k] = True
-            if not ok_bins.any():
-                continue
-            c_cam = pose.cam_from_box(centres)
-            valid = ok_bins[bins]
-            c = (c_cam[bins, 0], c_cam[bins, 1], c_cam[bins, 2])
+        bins = np.round((t_smp - motion.t0_s) / TIME_BIN_S).astype(np.int64)
+        for name in traced:
+            centres = motion.centres[name]
+            cb = centres[np.clip(bins, 0, len(centres) - 1)]
+            valid = np.isfinite(cb[:, 0])
+            c = (cb[:, 0], cb[:, 1], cb[:, 2])
+            inst = self._instruments[name]
             r = inst.marker_diameter_mm / 2.0
             # Shaft first (it may be in front of the marker: depth test below).
-            if inst.name in shafts:
-                port = pose.cam_from_box(inst.port_mm.reshape(1, 3))[0]
-                self._trace_moving_shaft(d, c, valid, port, r, colour, zbuf)
+            self._trace_moving_shaft(d, c, valid, self._ports_cam[name], r, colour, zbuf)
             b = d[0] * c[0] + d[1] * c[1] + d[2] * c[2]
             c2 = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
             perp2 = c2 - b * b
@@ -407,23 +412,65 @@ class RealisticCamera(VirtualCamera):
                     albedo,
                 )
                 zbuf[front] = t_hit[front]
-        # Average the samples into the pixels they landed in.
-        w, h = x1 - x0, y1 - y0
-        idx = (pv_i - y0) * w + (pu_i - x0)
-        count = np.bincount(idx, minlength=w * h).astype(np.float64)
-        img = np.empty((h * w, 3), dtype=np.float64)
-        for ch in range(3):
-            img[:, ch] = np.bincount(idx, weights=colour[:, ch], minlength=w * h)
-        empty = count == 0
-        img[~empty] /= count[~empty, None]
-        img[empty] = self._bg_clean[y0:y1, x0:x1].reshape(-1, 3)[empty]
-        patch: np.ndarray = np.clip(img, 0.0, 255.0).reshape(h, w, 3).astype(np.float32)
+        # Average each pixel's samples; what nothing hit is the background.
+        bg = self._bg_clean[y0:y1, x0:x1].reshape(-1, 3).astype(np.float64)
+        hit = zbuf < np.inf
+        if s == 1:
+            img = np.where(hit[:, None], colour, bg)
+        else:
+            per = s * s
+            colour[~hit] = np.repeat(bg, per, axis=0)[~hit]
+            img = colour.reshape(h * w, per, 3).mean(axis=1)
+        out: FloatArray = img.reshape(h, w, 3)
+        return out
+
+    def _centre_rays(self) -> NDArray[np.float32]:
+        """(H, W, 3) unit rays of every pixel centre (``_pixel_rays``), made on first use."""
+        if self._rays_table is None:
+            h, w = self.height_px, self.width_px
+            uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+            rays = self._pixel_rays(np.stack([uu.ravel(), vv.ravel()], axis=1))
+            self._rays_table = rays.reshape(h, w, 3).astype(np.float32)
+        return self._rays_table
+
+    def _composite(
+        self,
+        frame: U8Image,
+        bbox: tuple[int, int, int, int],
+        clean: FloatArray,
+        noisy: U8Image,
+        origin: tuple[int, int] = (0, 0),
+    ) -> None:
+        """Optics blur and sensor noise on traced region ``bbox`` (frame pixels), written into
+        ``frame`` whose pixel (0, 0) is the frame's ``origin``."""
+        x0, y0, x1, y1 = bbox
+        patch: np.ndarray = np.clip(clean, 0.0, 255.0).astype(np.float32)
         if self.blur_px > 0:
             patch = cv2.GaussianBlur(
                 patch, self._blur_ksize, self.blur_px, borderType=cv2.BORDER_REPLICATE
             )
         noise = noisy[y0:y1, x0:x1].astype(np.float32) - self._bg_blur[y0:y1, x0:x1]
-        frame[y0:y1, x0:x1] = np.clip(patch + noise + 0.5, 0, 255).astype(np.uint8)
+        ox, oy = origin
+        frame[y0 - oy : y1 - oy, x0 - ox : x1 - ox] = np.clip(patch + noise + 0.5, 0, 255).astype(
+            np.uint8
+        )
+
+    def _traced_near(
+        self,
+        bbox: tuple[int, int, int, int],
+        motion: _Motion,
+        spheres: dict[str, tuple[int, int, int, int]],
+        shafts: dict[str, _Shaft],
+    ) -> list[str]:
+        """Instruments whose marker or shaft can reach ``bbox`` (a shaft moves a few px)."""
+        x0, y0, x1, y1 = bbox
+        wide = (x0 - 24, y0 - 24, x1 + 24, y1 + 24)
+        return [
+            name
+            for name in motion.centres
+            if (name in spheres and _overlap(spheres[name], bbox))
+            or (name in shafts and _near_shaft(shafts[name], wide))
+        ]
 
     def _trace_moving_shaft(
         self,
@@ -468,10 +515,17 @@ class RealisticCamera(VirtualCamera):
         colour[idx] = base[None, :] * (0.55 + 0.6 * lam)[:, None] + (110.0 * spec)[:, None]
         zbuf[idx] = th
 
-    def _draw(
-        self, frame: U8Image, noisy: U8Image, tips_at: TipsAt, t_s: float
-    ) -> list[tuple[int, int, int, int]]:
-        """Shafts and ray-traced marker patches into ``frame``; returns the patches."""
+    def _scene(
+        self, tips_at: TipsAt, t_s: float
+    ) -> tuple[
+        _Motion,
+        list[_Shaft],
+        dict[str, _Shaft],
+        list[tuple[int, int, int, int]],
+        dict[str, tuple[int, int, int, int]],
+    ]:
+        """The frame's geometry: motion, shafts (far to near, and by instrument), patches."""
+        motion = self._motion(tips_at, t_s)
         tips_mid = tips_at(t_s)
         shafts: dict[str, _Shaft] = {}
         for inst in self.box.instruments:
@@ -481,21 +535,57 @@ class RealisticCamera(VirtualCamera):
             sh = self._shaft(inst.port_mm, np.asarray(tip), inst.marker_diameter_mm / 2.0)
             if sh is not None:
                 shafts[inst.name] = sh
-        for sh in sorted(shafts.values(), key=lambda x: -x.depth_mm):
-            if sh.bbox is not None:
-                self._fill_shaft(frame, sh)
-        patches, spheres = self._marker_boxes(tips_at, t_s)
+        order = [sh for sh in sorted(shafts.values(), key=lambda x: -x.depth_mm) if sh.bbox]
+        patches, spheres = self._marker_boxes(tips_at, t_s, motion)
+        return motion, order, shafts, patches, spheres
+
+    def _draw(
+        self, frame: U8Image, noisy: U8Image, tips_at: TipsAt, t_s: float
+    ) -> list[tuple[int, int, int, int]]:
+        """Shafts and ray-traced marker patches into ``frame``; returns the patches."""
+        motion, order, shafts, patches, spheres = self._scene(tips_at, t_s)
+        for sh in order:
+            self._fill_shaft(frame, sh)
         for bbox in patches:
-            self._patch_samples(frame, bbox, tips_at, t_s, noisy, spheres, shafts)
+            traced = self._traced_near(bbox, motion, spheres, shafts)
+            self._composite(frame, bbox, self._trace(bbox, t_s, motion, traced), noisy)
         return patches
 
     def _apply_gains(self, frame: U8Image, t_s: float) -> U8Image:
-        gains = self.gains(t_s)
-        if np.all(np.abs(gains - 1.0) <= 1e-4):
-            return frame
-        lut = np.clip(np.arange(256.0)[:, None] * gains[None, :] + 0.5, 0, 255).astype(np.uint8)
-        out: U8Image = cv2.LUT(frame, lut.reshape(1, 256, 3))
-        return out
+        return _gained(frame, self.gains(t_s))
+
+    def _sent_background(self, gains: FloatArray) -> U8Image:
+        """The static background as sent (JPEG) at the drift's ``gains``, kept up to date one
+        strip of rows per frame (``BG_STRIPS``): nothing away from the markers is measured, and
+        over that many frames the drift moves the gains by 1.5 % at most."""
+        h = self.height_px
+        j = self._bg_strip % BG_STRIPS
+        self._bg_strip += 1
+        y0, y1 = j * h // BG_STRIPS, (j + 1) * h // BG_STRIPS
+        self._bg_sent[y0:y1] = _gained(self._sent_bank[0][y0:y1], gains)
+        return self._bg_sent
+
+    def _fill_shaft(
+        self,
+        frame: U8Image,
+        sh: _Shaft,
+        gains: FloatArray | None = None,
+        origin: tuple[int, int] = (0, 0),
+    ) -> None:
+        """The shaft's shaded polygons into ``frame`` (pixel (0, 0) = the frame's ``origin``);
+        with ``gains``, its flat silhouette in the drift's colours."""
+        sc = float(1 << _POLY_SHIFT)
+        if gains is not None:
+            # Away from the markers: one flat polygon in the drift's colours (cheaper; nothing
+            # there is measured).
+            poly = np.round(np.vstack([sh.left_px, sh.right_px[::-1]]) * sc).astype(np.int32)
+            bgr = np.mean([c for _, _, c in sh.strips], axis=0) * gains
+            cv2.fillPoly(frame, [poly], tuple(np.minimum(bgr, 255.0)), cv2.LINE_8, _POLY_SHIFT)
+            return
+        shift = np.array(origin, dtype=np.int32) << _POLY_SHIFT
+        for edge_a, edge_b, col in sh.strips:
+            poly = np.round(np.vstack([edge_a, edge_b[::-1]]) * sc).astype(np.int32) - shift
+            cv2.fillPoly(frame, [poly], col, cv2.LINE_AA, _POLY_SHIFT)
 
     def _jpeg_roundtrip(self, img: U8Image) -> U8Image:
         q = self.capture.jpeg_quality
@@ -529,8 +619,12 @@ class RealisticCamera(VirtualCamera):
     def render_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
         """What the tracker receives of the frame at ``t_s`` (JPEG-compressed if the phone does).
 
-        Fast path for live use: the static background comes pre-compressed and only the
-        16-pixel-aligned blocks around the markers are compressed per frame.
+        The cheap path of a live phone: the static background comes pre-compressed (with the
+        drift's gains to 1/256) and the shafts away from the markers are filled polygons. The
+        16-pixel-aligned blocks around the markers are made exactly as ``render_raw_at`` makes
+        them and compressed on their own: JPEG blocks are independent, so there the pixels are
+        a whole-frame JPEG's (but for the blocks' edge pixels, which the decoder's chroma
+        upsampling blends with their neighbours).
         """
         k = self._frame_index % len(self._noisy)
         self._frame_index += 1
@@ -539,17 +633,51 @@ class RealisticCamera(VirtualCamera):
             frame = noisy.copy()
             self._draw(frame, noisy, tips_at, t_s)
             return self._apply_gains(frame, t_s)
-        frame = self._sent_bank[k].copy()
-        patches = self._draw(frame, noisy, tips_at, t_s)
-        frame = self._apply_gains(frame, t_s)
+        gains = self.gains(t_s)
+        motion, order, shafts, patches, spheres = self._scene(tips_at, t_s)
+        frame = self._sent_background(gains).copy()
+        for sh in order:
+            self._fill_shaft(frame, sh, gains)
         h, w = self.height_px, self.width_px
-        blocks = [
-            (x0 // 16 * 16, y0 // 16 * 16, min(w, -(-x1 // 16) * 16), min(h, -(-y1 // 16) * 16))
-            for x0, y0, x1, y1 in patches
-        ]
-        for x0, y0, x1, y1 in _merge_boxes(blocks):
-            frame[y0:y1, x0:x1] = self._jpeg_roundtrip(np.ascontiguousarray(frame[y0:y1, x0:x1]))
+        blocks = _merge_boxes(
+            [
+                (x0 // 16 * 16, y0 // 16 * 16, min(w, -(-x1 // 16) * 16), min(h, -(-y1 // 16) * 16))
+                for x0, y0, x1, y1 in patches
+            ]
+        )
+        for blk in blocks:
+            bx0, by0, bx1, by1 = blk
+            raw = self._sent_bank[k][by0:by1, bx0:bx1].copy()
+            for sh in order:
+                if sh.bbox is not None and _overlap(sh.bbox, blk):
+                    self._fill_shaft(raw, sh, None, (bx0, by0))
+            for bbox in patches:
+                if _overlap(bbox, blk):
+                    traced = self._traced_near(bbox, motion, spheres, shafts)
+                    clean = self._trace(bbox, t_s, motion, traced)
+                    self._composite(raw, bbox, clean, noisy, (bx0, by0))
+            frame[by0:by1, bx0:bx1] = self._jpeg_roundtrip(_gained(raw, gains))
         return frame
+
+    def render_full_at(self, tips_at: TipsAt, t_s: float, strip_px: int = 48) -> U8Image:
+        """Reference render of the frame at ``t_s``: every pixel ray-traced, whole-frame JPEG.
+
+        Markers and shafts are traced at each sample's own instant everywhere (no patches, no
+        shaft polygons, no cached background JPEG): what ``render_at`` must match where the
+        markers are. Seconds per frame; for tests.
+        """
+        k = self._frame_index % len(self._noisy)
+        self._frame_index += 1
+        noisy = self._noisy[k]
+        motion = self._motion(tips_at, t_s)
+        h, w = self.height_px, self.width_px
+        clean = np.empty((h, w, 3), dtype=np.float64)
+        for y0 in range(0, h, strip_px):
+            bbox = (0, y0, w, min(h, y0 + strip_px))
+            clean[bbox[1] : bbox[3]] = self._trace(bbox, t_s, motion, list(motion.centres))
+        frame = np.empty_like(noisy)
+        self._composite(frame, (0, 0, w, h), clean, noisy)
+        return self._jpeg_roundtrip(self._apply_gains(frame, t_s))
 
     def render(self, tips_box_mm: Mapping[str, FloatArray]) -> U8Image:
         """A still scene (no motion): the same path with a constant trajectory."""

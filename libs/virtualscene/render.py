@@ -340,11 +340,14 @@ class VirtualCamera:
         toward *= np.sign(np.einsum("ij,ij->i", toward, -view))[:, None]
         # Lateral positions across the visible half of the cylinder: -1 (left) .. +1 (right).
         lateral = np.linspace(1.0, -1.0, 9)
-        edges = []
-        for f in lateral:
-            surf = pts + self.shaft_r_mm * (side * f + toward * math.sqrt(max(0.0, 1.0 - f * f)))
-            edges.append(self.camera.model.project(surf))
-        ok = np.all([np.isfinite(e).all(axis=1) for e in edges], axis=0)
+        across = np.sqrt(np.maximum(0.0, 1.0 - lateral * lateral))
+        # Every lateral line of the visible half at once: (9, 12, 3) -> one projection.
+        surf = pts[None] + self.shaft_r_mm * (
+            lateral[:, None, None] * side[None] + across[:, None, None] * toward[None]
+        )
+        proj = self.camera.model.project(surf.reshape(-1, 3)).reshape(len(lateral), len(pts), 2)
+        edges = list(proj)
+        ok = np.isfinite(proj).all(axis=2).all(axis=0)
         if ok.sum() < 2:
             return None
         lim = 4.0 * max(self.width_px, self.height_px)
@@ -356,22 +359,27 @@ class VirtualCamera:
         )
         mid = len(pts) // 2
         strips = []
-        for k in range(len(lateral) - 1):
-            f = 0.5 * (lateral[k] + lateral[k + 1])
-            nrm = side[mid] * f + toward[mid] * math.sqrt(max(0.0, 1.0 - f * f))
-            strips.append((edges[k], edges[k + 1], self._shaft_colour(nrm, view[mid])))
+        f = 0.5 * (lateral[:-1] + lateral[1:])
+        nrms = (
+            side[mid][None] * f[:, None]
+            + toward[mid][None] * np.sqrt(np.maximum(0.0, 1.0 - f * f))[:, None]
+        )
+        for k, col in enumerate(self._shaft_colours(nrms, view[mid])):
+            strips.append((edges[k], edges[k + 1], col))
         depth = float(np.linalg.norm((a + b) / 2.0))
         return _Shaft(a, b, self.shaft_r_mm, depth, left, right, bbox, tuple(strips))
 
-    def _shaft_colour(self, nrm: FloatArray, view: FloatArray) -> tuple[float, float, float]:
-        """BGR of the shaft surface with normal ``nrm`` seen along ``view`` (as ``_trace_shaft``)."""
+    def _shaft_colours(self, nrm: FloatArray, view: FloatArray) -> list[tuple[float, float, float]]:
+        """``_shaft_colour`` of normals ``nrm`` (K, 3), vectorised."""
         light = self._light_cam
-        lam = max(0.0, min(1.0, float(nrm @ light)))
-        refl = 2.0 * float(nrm @ light) * nrm - light
-        spec = max(0.0, min(1.0, float(-(refl @ view)))) ** 16
+        nl = nrm @ light
+        lam = np.clip(nl, 0.0, 1.0)
+        refl = 2.0 * nl[:, None] * nrm - light
+        spec = np.clip(-(refl @ view), 0.0, 1.0) ** 16
         base = np.asarray(SHAFT_BGR) * self.exposure
-        col = base * (0.55 + 0.6 * lam) + 110.0 * self.exposure * spec
-        return (float(min(255.0, col[0])), float(min(255.0, col[1])), float(min(255.0, col[2])))
+        col = base[None] * (0.55 + 0.6 * lam)[:, None] + (110.0 * self.exposure * spec)[:, None]
+        col = np.minimum(col, 255.0)
+        return [(float(c[0]), float(c[1]), float(c[2])) for c in col]
 
     # ------------------------------------------------------------ drawing
 

@@ -62,6 +62,17 @@ class Trajectory:
         """``{instrument: (3,) tip position in mm}`` at time ``t_s`` (any real number)."""
         raise NotImplementedError
 
+    def tips_many(self, t_s: FloatArray) -> dict[str, FloatArray]:
+        """``{instrument: (T, 3) tip positions in mm}`` at times ``t_s`` (T,) (the renderer's
+        per-sample instants: one call per frame instead of one per time step)."""
+        ts = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        out = {inst: np.full((len(ts), 3), np.nan) for inst in self.instruments}
+        for k, t in enumerate(ts):
+            for inst, p in self.tips_at(float(t)).items():
+                if inst in out:
+                    out[inst][k] = p
+        return out
+
 
 @dataclass(frozen=True)
 class _Track:
@@ -83,6 +94,16 @@ class _Track:
         w = float(minimum_jerk(s)) if self.smooth else min(max(s, 0.0), 1.0)
         return self.p_mm[i] + w * (self.p_mm[i + 1] - self.p_mm[i])  # type: ignore[no-any-return]
 
+    def at_many(self, t_s: FloatArray) -> FloatArray:
+        """``at`` for times ``t_s`` (T,) -> (T, 3)."""
+        t = self.t_s
+        i = np.clip(np.searchsorted(t, t_s, side="right") - 1, 0, len(t) - 2)
+        dt = t[i + 1] - t[i]
+        s = np.where(dt > 0, (t_s - t[i]) / np.where(dt > 0, dt, 1.0), 0.0)
+        w = minimum_jerk(s) if self.smooth else np.clip(s, 0.0, 1.0)
+        out: FloatArray = self.p_mm[i] + w[:, None] * (self.p_mm[i + 1] - self.p_mm[i])
+        return out
+
 
 class PiecewiseTrajectory(Trajectory):
     """Trajectory from per-instrument key frames, repeated with ``period_s``."""
@@ -100,6 +121,10 @@ class PiecewiseTrajectory(Trajectory):
         if phase < 0:
             phase += self.period_s
         return {inst: tr.at(phase) for inst, tr in self.tracks.items()}
+
+    def tips_many(self, t_s: FloatArray) -> dict[str, FloatArray]:
+        phase = np.mod(np.asarray(t_s, dtype=np.float64).reshape(-1), self.period_s)
+        return {inst: tr.at_many(phase) for inst, tr in self.tracks.items()}
 
 
 class CircleTrajectory(Trajectory):

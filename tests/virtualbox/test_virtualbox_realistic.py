@@ -122,3 +122,33 @@ def test_jpeg_and_drift_change_the_frame_over_time() -> None:
     gains = np.array([phone.gains(t) for t in np.linspace(0.0, 12.0, 49)])
     assert gains.std(axis=0).min() > 0.01
     assert np.all(np.abs(gains - 1.0) <= 0.05 * 1.04 + 0.04 + 1e-9)
+
+
+def test_live_phone_cheap_path_puts_moving_markers_where_a_whole_frame_trace_does() -> None:
+    """render_at (cached background, patches, block JPEG) vs every pixel traced + whole JPEG."""
+    from libs.virtualscene.trajectory import parse_trajectory
+
+    box = scenario_box("realistic")
+    traj = parse_trajectory("reach", box)
+    ts = np.arange(0.0, traj.period_s, 0.01)
+    speed = (
+        np.array(
+            [
+                np.linalg.norm(traj.tips_at(t + 5e-3)["left"] - traj.tips_at(t - 5e-3)["left"])
+                for t in ts
+            ]
+        )
+        / 1e-2
+    )
+    fastest = float(ts[int(np.argmax(speed))])
+    assert speed.max() > 140.0  # mm/s: the frames below are taken during the fastest reach
+    for cam_id, t_s in (("cam0", fastest), ("cam2", fastest + 1.0 / 30.0)):
+        cam = box.camera(cam_id)
+        cheap = RealisticCamera(cam, box, seed=3, supersample=1)
+        full = RealisticCamera(cam, box, seed=3, supersample=1)
+        seg = Segmenter.for_instruments(box.instruments, SegmenterConfig(use_roi=False), cam.model)
+        got = {d.inst: d.uv_px for d in seg.process(cheap.render_at(traj.tips_at, t_s))}
+        ref = {d.inst: d.uv_px for d in seg.process(full.render_full_at(traj.tips_at, t_s))}
+        assert set(got) == set(ref) == {"left", "right"}
+        for inst in ref:
+            assert np.all(np.abs(got[inst] - ref[inst]) <= 0.05), (cam_id, inst)
