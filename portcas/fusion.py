@@ -333,6 +333,7 @@ class Fusion:
             else {}
         )
         self._judged: tuple[FloatArray, FloatArray] | None = None
+        self._unjudged: list[ObservationLike] = []
 
     # ------------------------------------------------------------------ public
     def row_time(self, obs: ObservationLike) -> int:
@@ -342,9 +343,14 @@ class Fusion:
             obs.t_ns, float(np.asarray(obs.uv_px)[1]), cam.height_px, self._readout[c]
         )
 
-    def add(self, obs: ObservationLike) -> Fused:
+    def add(self, obs: ObservationLike, defer_judges: bool = False) -> Fused:
         """Fuse one observation; the estimate at its row time. ``KeyError``/``ConfigError`` for
-        an unknown camera or instrument or a non-finite pixel."""
+        an unknown camera or instrument or a non-finite pixel.
+
+        ``defer_judges``: the leave-one-out judges (two more filter steps) learn ``obs`` only at
+        the next ``settle()``, so a live node publishes the pose first. Settle before the next
+        frame's observations of the same instrument and the result is the same.
+        """
         c = self._cam_index.get(obs.cam)
         if c is None:
             raise ConfigError(
@@ -362,9 +368,9 @@ class Fusion:
         if self._judges:
             self._judged = self._judges[obs.cam].innovation(obs)
             if self.health[obs.cam].state != "excluded":
-                for cam, judge in self._judges.items():
-                    if cam != obs.cam:
-                        judge.add(obs)
+                self._unjudged.append(obs)
+                if not defer_judges:
+                    self.settle()
         hist = track.history
         if hist and t < hist[-1][0]:
             # Late observation: roll back to the state before it and re-apply the newer ones.
@@ -384,6 +390,14 @@ class Fusion:
             self._count("reordered")
             return out
         return self._step(track, t, c, uv, first=True)
+
+    def settle(self) -> None:
+        """Let the judges learn the observations ``add(..., defer_judges=True)`` left them."""
+        pending, self._unjudged = self._unjudged, []
+        for obs in pending:
+            for cam, judge in self._judges.items():
+                if cam != obs.cam:
+                    judge.add(obs)
 
     def innovation(self, obs: ObservationLike) -> tuple[FloatArray, FloatArray] | None:
         """(g, y) of ``obs`` against this filter's prediction, without fusing it: the predicted

@@ -98,7 +98,9 @@ class FusionNode:
                 self.node.reject(f"unknown instrument {det.inst!r}", key)
                 continue
             try:
-                fused = self.fusion.add(_Obs(msg.cam, det.inst, msg.t_ns, det.uv_px))
+                fused = self.fusion.add(
+                    _Obs(msg.cam, det.inst, msg.t_ns, det.uv_px), defer_judges=True
+                )
             except ConfigError as exc:
                 self.node.reject(exc, key)
                 continue
@@ -115,6 +117,9 @@ class FusionNode:
                     continue
             o.last_t_ns = fused.t_ns
             self._emit(fused, msg.t_pub_ns, rx_ns)
+        # The camera-health judges learn this frame after its poses are out (off the latency
+        # path; the same result as learning it first).
+        self.fusion.settle()
         if rx_ns - self._details_ns >= DETAILS_PERIOD_S * 1e9:
             self._update_details(rx_ns)
 
