@@ -36,6 +36,13 @@ RATE_S = 0.02  # between two markers of one phone: the router forwards at most 1
 WAIT_S = 10.0
 
 
+def paced(n: int) -> Iterator[int]:
+    """0 .. n-1, ``RATE_S`` apart: rounds of puts that stay under the router's rate cap."""
+    for i in range(n):
+        yield i
+        time.sleep(RATE_S)
+
+
 def wait(cond: Any, timeout_s: float = WAIT_S) -> None:
     """Wait until ``cond()`` holds (deliveries on a loaded host can take a while), then a little
     longer so that anything that should not arrive has had its chance."""

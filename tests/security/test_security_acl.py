@@ -9,21 +9,26 @@ and count what they accepted.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 
 import pytest
 
-from lab.security import BOX, RATE_S, SETTLE_S, Inbox, Net, lab, markers, pose, sessions, sim, wait
+from lab.security import (
+    BOX,
+    RATE_S,
+    SETTLE_S,
+    Inbox,
+    Net,
+    markers,
+    paced,
+    pose,
+    sessions,
+    sim,
+    wait,
+)
 from portcas import wire
 from portcas.errors import ConfigError
 
 pytestmark = pytest.mark.zenoh
-
-
-@pytest.fixture(scope="module", params=["mtls", "usrpwd"])
-def net(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Net]:
-    with lab(request.param, tmp_path_factory.mktemp(request.param)) as n:
-        yield n
 
 
 def test_authorised_identities_deliver_their_own_topics(net: Net) -> None:
@@ -34,11 +39,10 @@ def test_authorised_identities_deliver_their_own_topics(net: Net) -> None:
         lap_poses = Inbox(laptop, wire.key_pose(BOX), wire.Pose)
         lap_sim = Inbox(laptop2, wire.key_sim_state(BOX), wire.SimState)
         time.sleep(SETTLE_S)
-        for i in range(5):
+        for i in paced(5):
             phone.put(wire.key_markers(BOX, "cam0"), markers("cam0", i))
             pi.put(wire.key_pose(BOX, "left"), pose(i))
             laptop.put(wire.key_sim_state(BOX), sim(i))
-            time.sleep(RATE_S)  # the router caps each camera's markers at 100 Hz
         wait(
             lambda: min(len(x.accepted) for x in (pi_markers, lap_markers, lap_poses, lap_sim)) >= 5
         )
@@ -56,12 +60,11 @@ def test_phone_cannot_publish_another_cameras_markers_or_tracks(net: Net) -> Non
         lap_sim = Inbox(laptop, wire.key_sim_state(BOX), wire.SimState)
         lap_markers = Inbox(laptop, wire.key_markers(BOX), wire.Markers)
         time.sleep(SETTLE_S)
-        for i in range(5):
+        for i in paced(5):
             for cam in ("cam1", "cam2"):
                 phone.put(wire.key_markers(BOX, cam), markers(cam, i))
             phone.put(wire.key_pose(BOX, "left"), pose(i))
             phone.put(wire.key_sim_state(BOX), sim(i))
-            time.sleep(RATE_S)  # the router caps each camera's markers at 100 Hz
         time.sleep(RATE_S)
         phone.put(wire.key_markers(BOX, "cam0"), markers("cam0", 99))  # control: allowed
         wait(lambda: len(pi_markers.accepted) >= 1 and len(lap_markers.accepted) >= 1)
@@ -78,11 +81,10 @@ def test_only_pi_publishes_track_and_only_laptop_publishessim(net: Net) -> None:
         lap_poses = Inbox(laptop2, wire.key_pose(BOX), wire.Pose)
         lap_markers = Inbox(laptop2, wire.key_markers(BOX), wire.Markers)
         time.sleep(SETTLE_S)
-        for i in range(5):
+        for i in paced(5):
             pi.put(wire.key_sim_state(BOX), sim(i))
             pi.put(wire.key_markers(BOX, "cam0"), markers("cam0", i))
             laptop.put(wire.key_pose(BOX, "left"), pose(i))
-            time.sleep(RATE_S)  # the router caps each camera's markers at 100 Hz
         pi.put(wire.key_pose(BOX, "right"), pose(99))  # control: allowed, sent last
         laptop.put(wire.key_sim_state(BOX), sim(99))  # control: allowed, sent last
         wait(lambda: len(lap_poses.accepted) >= 1 and len(lap_sim.accepted) >= 1)

@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -23,7 +22,6 @@ from lab.security import (
     SETTLE_S,
     Inbox,
     Net,
-    lab,
     markers,
     plain_tcp,
     pose,
@@ -37,12 +35,6 @@ from portcas.errors import ConfigError
 from portcas.session import Node, ZenohSettings, alive_tokens, query_stats
 
 pytestmark = pytest.mark.zenoh
-
-
-@pytest.fixture(scope="module", params=["mtls", "usrpwd"])
-def net(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Net]:
-    with lab(request.param, tmp_path_factory.mktemp(request.param)) as n:
-        yield n
 
 
 def _settings(net: Net, who: str) -> ZenohSettings:
