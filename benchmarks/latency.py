@@ -72,6 +72,8 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
     seg_ms: list[float] = []
     t_rx: list[float] = []
     n_markers = [0]
+    per_cam: dict[str, int] = {}  # frames per camera in the measured window
+    cpu0: dict[str, float] = {}  # CPU seconds of each service when that window starts
     lock = threading.Lock()
     # Markers by publish time, so each pose finds the frame it was made from (t_obs_pub_ns).
     frames: OrderedDict[int, tuple[str, int]] = OrderedDict()
@@ -106,6 +108,8 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
             return
         with lock:
             n_markers[0] += 1
+            if cpu0:
+                per_cam[m.cam] = per_cam.get(m.cam, 0) + 1
             frames[m.t_pub_ns] = (m.cam, m.t_ns)
             while len(frames) > 2000:
                 frames.popitem(last=False)
@@ -121,7 +125,6 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
             session.declare_subscriber(wire.key_markers(box.id), on_markers),
             session.declare_subscriber(wire.key_pose(box.id), on_pose),
         ]
-        cpu0: dict[str, float] = {}
         try:
             t0 = time.monotonic()
             while time.monotonic() - t0 < warmup_s + seconds:
@@ -173,6 +176,14 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         "capture_to_markers_ms": _pct(cam_ms, (50, 99)),
         "release_delay_ms": {c: round(v / 1e6, 3) for c, v in release_ns.items()},
         "cpu_ms_per_s": cpu,
+        # CPU per frame of each virtual phone (render + segmentation + publishing): the figure
+        # that does not depend on how loaded the machine is.
+        "segmenter_cpu_ms_per_frame": {
+            c: round(cpu[f"segmenter {c}"] / max(1e-9, n / window_s), 2)
+            for c, n in sorted(per_cam.items())
+            if f"segmenter {c}" in cpu
+        },
+        "frames_per_s_by_camera": {c: round(n / window_s, 1) for c, n in sorted(per_cam.items())},
         "poses_per_s": round(len(lat) / seconds, 1),
         "markers_per_s": round(n_markers[0] / (warmup_s + seconds), 1),
         "backlog_growth_ms": round(float(np.median(thirds[-1]) - np.median(thirds[0])), 3),

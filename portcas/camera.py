@@ -137,25 +137,40 @@ class PinholeModel:
         yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         return np.stack([xd, yd], axis=1)
 
+    def _distort_jacobian(
+        self, xy: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``_distort`` of (N, 2) points and its analytic 2x2 Jacobian, as components:
+        xd, yd, dxd/dx, dxd/dy, dyd/dx, dyd/dy."""
+        k1, k2, p1, p2, k3, k4, k5, k6 = self._coeffs()
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        radial = num / den
+        # d(radial)/d(r2); d(r2)/dx = 2x, d(r2)/dy = 2y.
+        drad = (
+            (k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))
+        ) / (den * den)
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        cross = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+        a = radial + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+        d = radial + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+        return xd, yd, a, cross, cross, d
+
     def _undistort(self, xyd: FloatArray) -> FloatArray:
         if not any(self._coeffs()):
             return xyd.copy()
         xy = xyd.copy()
-        eps = 1e-7
         for _ in range(20):
-            f = self._distort(xy) - xyd
-            # Numerical 2x2 Jacobian per point; cheap and exact enough for Newton.
-            jx = (self._distort(xy + [eps, 0.0]) - self._distort(xy - [eps, 0.0])) / (2 * eps)
-            jy = (self._distort(xy + [0.0, eps]) - self._distort(xy - [0.0, eps])) / (2 * eps)
-            a, c = jx[:, 0], jx[:, 1]
-            b, d = jy[:, 0], jy[:, 1]
+            xd, yd, a, b, c, d = self._distort_jacobian(xy)
+            fx, fy = xd - xyd[:, 0], yd - xyd[:, 1]
             det = a * d - b * c
             det = np.where(np.abs(det) < 1e-12, 1e-12, det)
-            dx = (d * f[:, 0] - b * f[:, 1]) / det
-            dy = (-c * f[:, 0] + a * f[:, 1]) / det
-            xy[:, 0] -= dx
-            xy[:, 1] -= dy
-            if np.nanmax(np.abs(f)) < 1e-13:
+            xy[:, 0] -= (d * fx - b * fy) / det
+            xy[:, 1] -= (-c * fx + a * fy) / det
+            if np.nanmax(np.abs(fx)) < 1e-13 and np.nanmax(np.abs(fy)) < 1e-13:
                 break
         return xy
 

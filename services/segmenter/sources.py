@@ -442,7 +442,7 @@ class VirtualSource(FrameSource):
                 continue
             # Rendered ahead (the phone knows its trajectory), released when a sensor could
             # deliver it: the host's rendering time is not the camera's latency, its physics is.
-            frame = phone.render_at(self._tips_at, (t_true - self.epoch_ns) / 1e9)
+            frame = phone.render_at(self.trajectory.tips_at, (t_true - self.epoch_ns) / 1e9)
             if self.realtime:
                 wait_s = (t_true + done_ns - time.time_ns()) / 1e9
                 if wait_s > 0:
