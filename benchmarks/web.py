@@ -6,12 +6,21 @@ Debian's Chromium, headless, with a fake camera playing what the virtual box's c
 
 1. One camera page: ``browser_markers_hz``, the rate at which the gateway publishes that page's
    markers (frames the page segmented), over ``seconds``.
-2. Three camera pages at once: ``browser_pose_error_mm`` (mean distance of the filter's tracking
-   poses to the truth; a static pose: the fake camera loops its file, so its frames carry no
-   trajectory time; labelled ``pose_case``), ``browser_capture_to_pose_ms`` (pose received here
-   minus its capture time, which the page put on the gateway's clock; same machine), and the
-   markers rate of each page (``three_pages_markers_hz``: all keep tracking), and the
-   triangulator's error before the filter (``three_pages_raw_error_mm``).
+2. Three camera pages at once, the instruments moving (``pose_case``): the instruments run a
+   circle (20 mm radius, one turn per 90 frames at 30 fps, ~42 mm/s). Chromium's file camera
+   cannot play this (each browser's file starts when its page opens and slows down when the
+   machine is busy, so three files never show one scene), so here getUserMedia gives a synthetic
+   camera (``_SYNTHETIC_CAMERA``, injected by the bench; the page is served unchanged): I420
+   frames of the virtual box's render of that camera, frame k due at wall-clock t0 + k / 30 s in
+   all three pages, stamped with that time as a camera stamps its sensor time. The truth of a
+   pose at time t is the circle at t - t0. ``browser_pose_error_mm`` is the mean distance of the
+   filter's tracking poses to it; ``browser_capture_to_pose_ms`` is the pose received here minus
+   its capture time, which the page put on the gateway's clock (same machine), with the capture
+   -> markers published (``three_pages_capture_to_markers_ms``) and -> triangulated
+   (``three_pages_capture_to_raw_ms``) steps; which frame each page segmented is read back from
+   the markers it found, so ``three_pages_frame_time_offset_ms`` checks the pages' capture times
+   against the frames' due times; the markers rate of each page (``three_pages_markers_hz``: all
+   keep tracking) and the triangulator's error before the filter (``three_pages_raw_error_mm``).
 3. Dashboard: ``n_boxes`` synthetic boxes (one process publishing real wire messages: markers of
    3 cameras and poses of 2 instruments at 30 Hz, sim state at 10 Hz, a liveliness token and a
    stats queryable per box) and one dashboard page; ``dashboard_update_ms`` is the age of the
@@ -30,6 +39,9 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -83,56 +95,242 @@ def _box_arg() -> list[str]:
     return ["--box", str(ROOT / "portcas" / "data" / "default_box.toml")]
 
 
+@dataclass
+class MovingLoop:
+    """What the synthetic cameras show: ``n_frames`` of ``trajectory`` at ``fps``, looping.
+
+    Frame ``k`` of every camera is due at wall-clock ``t0_s + k / fps`` (all cameras in step),
+    so the truth at time ``t`` is ``trajectory`` at ``(t - t0_s) mod period``. ``frame_uv[cam]``
+    is (n_frames, n_insts, 2): where the Python segmenter finds each marker in each frame of
+    camera ``cam``'s loop (NaN where it does not), to tell which frame a page segmented.
+    """
+
+    trajectory: Any
+    fps: int
+    n_frames: int
+    insts: tuple[str, ...]
+    frame_uv: dict[str, np.ndarray]
+    frames_i420: dict[str, Path]
+    width_px: int
+    height_px: int
+    speed_mm_s: float
+    t0_s: float = 0.0
+
+    @property
+    def period_s(self) -> float:
+        return self.n_frames / self.fps
+
+    def frame_of(self, cam: str, uv: dict[str, np.ndarray]) -> int | None:
+        """The loop frame whose markers lie nearest to ``uv`` (None if nothing to compare)."""
+        ref = self.frame_uv[cam]
+        d = np.zeros(len(ref))
+        n = 0
+        for i, inst in enumerate(self.insts):
+            if inst in uv:
+                di = np.linalg.norm(ref[:, i] - uv[inst], axis=1)
+                d += np.where(np.isnan(di), 1e3, di)
+                n += 1
+        return int(np.argmin(d)) if n else None
+
+    def truth(self, inst: str, t_s: float) -> np.ndarray:
+        return np.asarray(self.trajectory.tips_at((t_s - self.t0_s) % self.period_s)[inst])
+
+    def init_script(self, cam: str, url: str) -> str:
+        """A page script: getUserMedia gives this camera's loop, frame k at t0 + k / fps."""
+        return (
+            _SYNTHETIC_CAMERA.replace("URL", json.dumps(url))
+            .replace("W_PX", str(self.width_px))
+            .replace("H_PX", str(self.height_px))
+            .replace("N_FRAMES", str(self.n_frames))
+            .replace("FPS", str(self.fps))
+            .replace("T0_MS", repr(self.t0_s * 1000))
+        )
+
+
+# The bench's synthetic camera (the page is served unchanged): getUserMedia returns a track of
+# I420 VideoFrames (MediaStreamTrackGenerator) of one camera's loop, frame k written at its due
+# wall-clock time and stamped with it. A real camera's frames carry their sensor time as
+# requestVideoFrameCallback's captureTime; generated frames carry it as their timestamp
+# (mediaTime), so the wrapper below hands it to the page as captureTime, as a camera would.
+_SYNTHETIC_CAMERA = """(() => {
+  const url = URL, w = W_PX, h = H_PX, n = N_FRAMES, fps = FPS, t0 = T0_MS;
+  const size = w * h * 3 / 2;
+  const md = navigator.mediaDevices;
+  if (!md) return;
+  md.getUserMedia = async () => {
+    const data = new Uint8Array(await (await fetch(url)).arrayBuffer());
+    const gen = new MediaStreamTrackGenerator({ kind: "video" });
+    const writer = gen.writable.getWriter();
+    const wall = () => performance.timeOrigin + performance.now();
+    let last = null;
+    const tick = async () => {
+      const k = Math.floor((wall() - t0) * fps / 1000);
+      if (k !== last) {
+        last = k;
+        const i = ((k % n) + n) % n;
+        const due = t0 + k * 1000 / fps;
+        const f = new VideoFrame(data.subarray(i * size, (i + 1) * size), { format: "I420",
+          codedWidth: w, codedHeight: h, timestamp: Math.round((due - performance.timeOrigin) * 1000) });
+        try { await writer.write(f); } catch (e) { return; }
+      }
+      setTimeout(tick, Math.max(0, t0 + (last + 1) * 1000 / fps - wall()));
+    };
+    tick();
+    return new MediaStream([gen]);
+  };
+  const rvfc = HTMLVideoElement.prototype.requestVideoFrameCallback;
+  HTMLVideoElement.prototype.requestVideoFrameCallback = function (cb) {
+    return rvfc.call(this, (now, m) => cb(now, { ...m, captureTime: m.mediaTime * 1000 }));
+  };
+})();"""
+
+
+def render_moving_loop(
+    box: Any, cams: tuple[str, ...], tmp: Path, fps: int = 30, n_frames: int = 90,
+    radius_mm: float = 20.0,
+) -> MovingLoop:  # fmt: skip
+    """Raw I420 loops of a circle (one turn = ``n_frames``) per camera, with each frame's markers."""
+    import cv2
+
+    from libs.segmentation.core import Segmenter
+    from libs.virtualscene.render import VirtualCamera
+    from libs.virtualscene.trajectory import parse_trajectory
+
+    speed_mm_s = 2 * np.pi * radius_mm / (n_frames / fps)
+    traj = parse_trajectory(f"circle:radius_mm={radius_mm},speed_mm_s={speed_mm_s!r}", box)
+    insts = tuple(i.name for i in box.instruments)
+    files, frame_uv = {}, {}
+    for cam in cams:
+        camera = box.camera(cam)
+        vc = VirtualCamera(camera, box, seed=0)
+        seg = Segmenter.for_instruments(box.instruments, camera_model=camera.model)
+        uv = np.full((n_frames, len(insts), 2), np.nan)
+        files[cam] = tmp / f"{cam}-moving.i420"
+        with open(files[cam], "wb") as f:
+            for k in range(n_frames):
+                frame = vc.render(traj.tips_at(k / fps))
+                for d in seg.process(frame):
+                    uv[k, insts.index(d.inst)] = d.uv_px
+                f.write(cv2.cvtColor(frame, cv2.COLOR_BGR2YUV_I420).tobytes())
+        frame_uv[cam] = uv
+        log.info("  %s: %d frames of a %.0f mm circle at %.0f mm/s", cam, n_frames, radius_mm,
+                 speed_mm_s)  # fmt: skip
+    return MovingLoop(
+        traj, fps, n_frames, insts, frame_uv, files, camera.width_px, camera.height_px, speed_mm_s
+    )
+
+
+def _wrap(d_s: np.ndarray, period_s: float) -> np.ndarray:
+    return (np.asarray(d_s) + period_s / 2) % period_s - period_s / 2
+
+
+def frame_time_offsets_ms(
+    loop: MovingLoop, markers: dict[str, list[tuple[int, dict[str, np.ndarray]]]]
+) -> dict[str, float | None]:
+    """Per camera, the median of (capture time the page gave a frame) - (time the frame was due).
+
+    Which frame a page segmented comes from what it found (nearest loop frame), so this checks
+    the page's capture times (frame callback + its clock offset) against the synthetic camera.
+    """
+    out: dict[str, float | None] = {}
+    for cam, samples in markers.items():
+        d = []
+        for t_ns, uv in samples:
+            k = loop.frame_of(cam, uv)
+            if k is not None:
+                d.append(_wrap(t_ns / 1e9 - loop.t0_s - k / loop.fps, loop.period_s))
+        out[cam] = round(float(np.median(d)) * 1e3, 2) if d else None
+    return out
+
+
+@contextmanager
+def _serve_files(files: dict[str, Path], tmp: Path) -> Iterator[str]:
+    """HTTPS on a free loopback port serving ``files`` by name (CORS open); yields the base URL.
+
+    The synthetic cameras fetch their frames (~120 MB each) from here: Playwright's request
+    interception would push them through its protocol, far too slowly.
+    """
+    import http.server
+    import ssl
+    import threading
+
+    from services.web.tls import self_signed, ssl_context
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            path = files.get(self.path.lstrip("/"))
+            if path is None:
+                self.send_error(404)
+                return
+            self.send_response(200)
+            self.send_header("Access-Control-Allow-Origin", "*")
+            self.send_header("Content-Type", "application/octet-stream")
+            self.send_header("Content-Length", str(path.stat().st_size))
+            self.end_headers()
+            with open(path, "rb") as f:
+                while chunk := f.read(1 << 20):
+                    self.wfile.write(chunk)
+
+        def log_message(self, *args: Any) -> None:
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    tmp.mkdir(parents=True, exist_ok=True)
+    cert, key = self_signed(tmp, ["127.0.0.1"])
+    ctx: ssl.SSLContext = ssl_context(cert, key)
+    srv.socket = ctx.wrap_socket(srv.socket, server_side=True)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    try:
+        yield f"https://127.0.0.1:{srv.server_address[1]}"
+    finally:
+        srv.shutdown()
+        srv.server_close()
+        t.join(5)
+
+
 def _camera_phase(
     videos: dict[str, Path], cams: tuple[str, ...], seconds: float, warmup_s: float, tmp: Path,
-    truth: dict[str, list[float]] | None, shots: Path | None,
+    loop: MovingLoop | None, shots: Path | None,
 ) -> dict[str, Any]:  # fmt: skip
-    """Pages for ``cams``; counts markers per camera and, with ``truth``, poses and latency."""
+    """Pages for ``cams``; counts markers per camera and, with ``loop``, poses and latency."""
     from lab.browser import browsers, camera_flags
     from portcas.session import ZenohSettings, session_scope
 
-    with _pipeline(truth is not None, window_ms=17.0) as pipe:
+    with _pipeline(loop is not None, window_ms=17.0) as pipe:
         info = _start_web(pipe, tmp / "state", *_box_arg(), "--no-qr")
-        with browsers(*(camera_flags(videos[c]) for c in cams)) as launched:
+        # the synthetic cameras need no camera flags
+        flags = [camera_flags(videos[c]) if loop is None else [] for c in cams]
+        files = {f"{c}.i420": loop.frames_i420[c] for c in cams} if loop is not None else {}
+        with _serve_files(files, tmp / "files") as files_url, browsers(*flags) as launched:
             pages = []
+            if loop is not None:
+                loop.t0_s = time.time()
             for cam, b in zip(cams, launched, strict=True):
                 pg = b.new_page(viewport={"width": 800, "height": 700})
+                if loop is not None:
+                    pg.add_init_script(loop.init_script(cam, f"{files_url}/{cam}.i420"))
+                log.info("opening the camera page of %s", cam)
                 pg.goto(info["cameras"][cam])
                 pages.append(pg)
-            counts = dict.fromkeys(cams, 0)
-            errs: dict[str, list[float]] = {"left": [], "right": []}
-            raw_errs: list[float] = []
-            n_cams: list[int] = []
-            lat_ms: list[float] = []
-            statuses: list[str] = []
+            # zenoh callbacks only keep (arrival, payload): decoding there would queue later
+            # samples behind it and add to the latencies measured; decoded after the run
+            got: dict[str, list[tuple[int, bytes]]] = {"markers": [], "raw": [], "pose": []}
             measuring = [False]
 
-            def on_markers(s: Any) -> None:
-                if measuring[0]:
-                    cam = str(s.key_expr).split("/")[3]
-                    counts[cam] = counts.get(cam, 0) + 1
+            def keep(kind: str) -> Any:
+                def cb(s: Any) -> None:
+                    now = time.time_ns()
+                    if measuring[0]:
+                        got[kind].append((now, s.payload.to_bytes()))
 
-            def on_raw(s: Any) -> None:
-                if measuring[0] and truth is not None:
-                    r = wire.decode(s.payload.to_bytes(), wire.Raw)
-                    raw_errs.append(float(np.linalg.norm(r.p_mm - np.array(truth[r.inst]))))
-                    n_cams.append(len(r.cameras))
-
-            def on_pose(s: Any) -> None:
-                now = time.time_ns()
-                if not measuring[0] or truth is None:
-                    return
-                p = wire.decode(s.payload.to_bytes(), wire.Pose)
-                statuses.append(p.status)
-                if p.status == "tracking":
-                    errs[p.inst].append(float(np.linalg.norm(p.p_mm - np.array(truth[p.inst]))))
-                    lat_ms.append((now - p.t_ns) / 1e6)
+                return cb
 
             with session_scope(ZenohSettings(connect=(pipe.endpoint,))) as session:
                 subs = [
-                    session.declare_subscriber(wire.key_markers("box1"), on_markers),
-                    session.declare_subscriber(wire.key_pose("box1"), on_pose),
-                    session.declare_subscriber(wire.key_raw("box1"), on_raw),
+                    session.declare_subscriber(wire.key_markers("box1"), keep("markers")),
+                    session.declare_subscriber(wire.key_pose("box1"), keep("pose")),
+                    session.declare_subscriber(wire.key_raw("box1"), keep("raw")),
                 ]
                 log.info("pages %s: warming up %.0f s", ",".join(cams), warmup_s)
                 time.sleep(warmup_s)
@@ -141,7 +339,10 @@ def _camera_phase(
                 while time.monotonic() - t0 < seconds:
                     time.sleep(1.0)
                     pipe.check()
-                    log.info("  %.0f/%.0f s: markers %s", time.monotonic() - t0, seconds, counts)
+                    log.info(
+                        "  %.0f/%.0f s: %d markers, %d poses", time.monotonic() - t0, seconds,
+                        len(got["markers"]), len(got["pose"]),
+                    )  # fmt: skip
                 measuring[0] = False
                 elapsed = time.monotonic() - t0
                 page_states = [
@@ -149,6 +350,7 @@ def _camera_phase(
                         "({fps: portcasCamera.fps, proc_ms: portcasCamera.procMs,"
                         " link: portcasCamera.link, mode: portcasCamera.mode,"
                         " threshold: portcasCamera.threshold, gl_error: portcasCamera.glError,"
+                        " yuv_error: portcasCamera.yuvError, per_frame_ms: portcasCamera.prof,"
                         " time_source: portcasCamera.timeSource, missing: portcasCamera.missing})"
                     )
                     for pg in pages
@@ -157,20 +359,58 @@ def _camera_phase(
                     pages[0].screenshot(path=str(shots / f"bench_camera_{cams[0]}.png"))
                 for s in subs:
                     s.undeclare()
+    counts = dict.fromkeys(cams, 0)
+    marks: dict[str, list[tuple[int, dict[str, np.ndarray]]]] = {c: [] for c in cams}
+    lat_ms: dict[str, list[float]] = {"markers": [], "raw": [], "pose": []}
+    for now, payload in got["markers"]:
+        m = wire.decode(payload, wire.Markers)
+        counts[m.cam] = counts.get(m.cam, 0) + 1
+        marks.setdefault(m.cam, []).append(
+            (m.t_ns, {d.inst: np.asarray(d.uv_px) for d in m.detections})
+        )
+        lat_ms["markers"].append((now - m.t_ns) / 1e6)
+    raws: list[tuple[int, str, np.ndarray, int]] = []
+    for now, payload in got["raw"]:
+        r = wire.decode(payload, wire.Raw)
+        raws.append((r.t_ns, r.inst, np.asarray(r.p_mm), len(r.cameras)))
+        lat_ms["raw"].append((now - r.t_ns) / 1e6)
+    poses: list[tuple[int, str, np.ndarray]] = []
+    statuses: list[str] = []
+    for now, payload in got["pose"]:
+        pose = wire.decode(payload, wire.Pose)
+        statuses.append(pose.status)
+        if pose.status == "tracking":
+            poses.append((pose.t_ns, pose.inst, np.asarray(pose.p_mm)))
+            lat_ms["pose"].append((now - pose.t_ns) / 1e6)
     out: dict[str, Any] = {
         "markers_hz": {c: round(counts[c] / elapsed, 2) for c in cams},
         "pages": dict(zip(cams, page_states, strict=True)),
+        "capture_to_markers_ms": {
+            "p50": _pct(lat_ms["markers"], 50),
+            "p95": _pct(lat_ms["markers"], 95),
+        },
     }
-    if truth is not None:
-        allerr = errs["left"] + errs["right"]
+    if loop is not None:
+        errs: dict[str, list[float]] = {i: [] for i in loop.insts}
+        for t_ns, inst, p in poses:
+            errs[inst].append(float(np.linalg.norm(p - loop.truth(inst, t_ns / 1e9))))
+        allerr = [e for v in errs.values() for e in v]
+        raw_all = [float(np.linalg.norm(p - loop.truth(i, t / 1e9))) for t, i, p, _n in raws]
+        n_cams = [n for *_x, n in raws]
         out.update(
             pose_error_mm={k: round(float(np.mean(v)), 3) if v else None for k, v in errs.items()},
             pose_error_mean_mm=round(float(np.mean(allerr)), 3) if allerr else None,
-            capture_to_pose_ms={"p50": _pct(lat_ms, 50), "p95": _pct(lat_ms, 95), "n": len(lat_ms)},
+            pose_error_p95_mm=_pct(allerr, 95),
+            frame_time_offset_ms=frame_time_offsets_ms(loop, marks),
+            capture_to_pose_ms={
+                "p50": _pct(lat_ms["pose"], 50), "p95": _pct(lat_ms["pose"], 95),
+                "n": len(lat_ms["pose"]),
+            },
+            capture_to_raw_ms={"p50": _pct(lat_ms["raw"], 50), "p95": _pct(lat_ms["raw"], 95)},
             tracking_fraction=round(statuses.count("tracking") / max(1, len(statuses)), 3),
-            raw_error_mm=round(float(np.mean(raw_errs)), 3) if raw_errs else None,
+            raw_error_mm=round(float(np.mean(raw_all)), 3) if raw_all else None,
             raw_three_camera_fraction=round(n_cams.count(3) / max(1, len(n_cams)), 3),
-        )
+        )  # fmt: skip
     return out
 
 
@@ -294,16 +534,16 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
     shots = Path(out_dir) if out_dir is not None else None
     with tempfile.TemporaryDirectory(prefix="portcas-bench-web-") as tmp_s:
         tmp = Path(tmp_s)
-        log.info("rendering the fake camera videos (1280x720, 30 fps)")
-        videos, truth = {}, {}
-        for cam in CAMS:
-            videos[cam], truth = render_camera_video(
-                box, cam, "static", tmp / f"{cam}.y4m", n_frames=6, fps=30
-            )
+        log.info("rendering the fake camera videos (1280x720, 30 fps, a moving circle)")
+        videos = {}
+        videos["cam0"], _tips = render_camera_video(
+            box, "cam0", "static", tmp / "cam0.y4m", n_frames=6, fps=30
+        )
+        loop = render_moving_loop(box, CAMS, tmp)
         log.info("phase 1: one camera page")
         one = _camera_phase(videos, ("cam0",), seconds, warmup_s, tmp, None, shots)
-        log.info("phase 2: three camera pages -> triangulator -> filter")
-        three = _camera_phase(videos, CAMS, seconds, warmup_s, tmp, truth, shots)
+        log.info("phase 2: three camera pages -> triangulator -> filter (moving)")
+        three = _camera_phase({}, CAMS, seconds, warmup_s, tmp, loop, shots)
         log.info("phase 3: dashboard with %d boxes publishing", n_boxes)
         dash = _dashboard_phase(n_boxes, seconds, warmup_s, tmp, shots)
     return {
@@ -311,7 +551,14 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
         "browser_pose_error_mm": three["pose_error_mean_mm"],
         "browser_capture_to_pose_ms": three["capture_to_pose_ms"],
         "dashboard_update_ms": dash["dashboard_update_ms"],
-        "pose_case": "static pose (fake cameras loop a file: no trajectory time in their frames)",
+        "pose_case": (
+            f"moving: circle of 20 mm radius at {loop.speed_mm_s:.0f} mm/s, synthetic cameras in "
+            "step with the wall clock, truth at each pose's time"
+        ),
+        "three_pages_pose_error_p95_mm": three["pose_error_p95_mm"],
+        "three_pages_frame_time_offset_ms": three["frame_time_offset_ms"],
+        "three_pages_capture_to_markers_ms": three["capture_to_markers_ms"],
+        "three_pages_capture_to_raw_ms": three["capture_to_raw_ms"],
         "three_pages_markers_hz": three["markers_hz"],
         "three_pages_pose_error_mm": three["pose_error_mm"],
         "three_pages_tracking_fraction": three["tracking_fraction"],
@@ -322,7 +569,7 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
         "dashboard_boxes": n_boxes,
         "dashboard_boxes_shown": dash["dashboard_boxes_shown"],
         "dashboard_updates_hz": dash["dashboard_updates_hz"],
-        "video": "1280x720 at 30 fps, Y4M 4:2:0, virtual box render",
+        "video": "1280x720 at 30 fps, Y4M 4:2:0, virtual box render of a moving circle",
         "load_avg": [round(x, 2) for x in os.getloadavg()],
         "cpu_count": os.cpu_count(),
     }
