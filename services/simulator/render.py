@@ -39,28 +39,7 @@ from services.simulator.scope import Laparoscope
 
 log = logging.getLogger("portcas.simulator.render")
 
-# Class ids of the segmentation image (Endoscapes2023-style names).
-CLASSES = (
-    "background",
-    "liver",
-    "gallbladder",
-    "cystic_plate",
-    "cystic_duct",
-    "cystic_artery",
-    "common_hepatic_duct",
-    "common_bile_duct",
-    "right_hepatic_artery",
-    "other_duct",
-    "other_artery",
-    "fat",
-    "peritoneum",
-    "tool",
-    "clip",
-    "blood",
-    "burn",
-    "wall",
-)
-CLASS_ID = {name: i for i, name in enumerate(CLASSES)}
+# The ducts and arteries (the structures the CVS judges), in class-id order.
 TUBULAR = (
     "cystic_duct",
     "cystic_artery",
@@ -70,6 +49,22 @@ TUBULAR = (
     "other_duct",
     "other_artery",
 )
+# Class ids of the segmentation image (Endoscapes2023-style names).
+CLASSES = (
+    "background",
+    "liver",
+    "gallbladder",
+    "cystic_plate",
+    *TUBULAR,
+    "fat",
+    "peritoneum",
+    "tool",
+    "clip",
+    "blood",
+    "burn",
+    "wall",
+)
+CLASS_ID = {name: i for i, name in enumerate(CLASSES)}
 
 NEAR_MM = 10.0  # also the depth buffer's precision: ~z²/(near·2¹⁶) mm per step
 FAR_MM = 500.0

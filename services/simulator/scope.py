@@ -22,6 +22,7 @@ applies it as an anchor at a fixed point.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -43,8 +44,45 @@ def _rotate(v: np.ndarray, axis: np.ndarray, angle_rad: float) -> np.ndarray:
     return v * c + np.cross(k, v) * s + k * (k @ v) * (1 - c)  # type: ignore[no-any-return]
 
 
+class CameraOptics:
+    """What a camera derives from where it looks: its right axis, the point it aims at and the
+    pixel projection. Subclasses give ``tip_mm``, unit ``view_dir`` and image-up ``up_dir`` (as
+    fields or properties) and the vertical field of view ``fov_deg``."""
+
+    if TYPE_CHECKING:
+
+        @property
+        def tip_mm(self) -> np.ndarray: ...
+        @property
+        def view_dir(self) -> np.ndarray: ...
+        @property
+        def up_dir(self) -> np.ndarray: ...
+
+        fov_deg: float
+
+    @property
+    def right_dir(self) -> np.ndarray:
+        return _unit(np.cross(self.view_dir, self.up_dir))
+
+    def look_at_mm(self, distance_mm: float = VIEW_DISTANCE_MM) -> np.ndarray:
+        return self.tip_mm + distance_mm * self.view_dir  # type: ignore[no-any-return]
+
+    def project(
+        self, p_mm: np.ndarray, width_px: int, height_px: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (N, 2) (x right, y down) of points (N, 3) and their depth (N,) mm."""
+        p = np.atleast_2d(np.asarray(p_mm, dtype=np.float64)) - self.tip_mm
+        z = p @ self.view_dir
+        x = p @ self.right_dir
+        y = p @ self.up_dir
+        f = 0.5 * height_px / np.tan(np.radians(self.fov_deg) / 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px = np.stack([width_px / 2 + f * x / z, height_px / 2 - f * y / z], axis=1)
+        return px, z
+
+
 @dataclass
-class Laparoscope:
+class Laparoscope(CameraOptics):
     """A 30° laparoscope pivoting at ``port_mm``.
 
     State: shaft yaw / pitch (deg, about the port), insertion ``depth_mm`` (port -> tip), optic
@@ -135,10 +173,6 @@ class Laparoscope:
             up = np.array([0.0, 1.0, 0.0]) - v[1] * v
         return _unit(up)
 
-    @property
-    def right_dir(self) -> np.ndarray:
-        return _unit(np.cross(self.view_dir, self.up_dir))
-
     def frame_axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(tip, right, up, view) for this pose, computed once (the renderer's per-frame call)."""
         v = self.view_dir
@@ -147,22 +181,6 @@ class Laparoscope:
             up = np.array([0.0, 1.0, 0.0]) - v[1] * v
         up = _unit(up)
         return self.tip_mm, _unit(np.cross(v, up)), up, v
-
-    def look_at_mm(self, distance_mm: float = VIEW_DISTANCE_MM) -> np.ndarray:
-        return self.tip_mm + distance_mm * self.view_dir  # type: ignore[no-any-return]
-
-    def project(
-        self, p_mm: np.ndarray, width_px: int, height_px: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel coordinates (N, 2) (x right, y down) of points (N, 3) and their depth (N,) mm."""
-        p = np.atleast_2d(np.asarray(p_mm, dtype=np.float64)) - self.tip_mm
-        z = p @ self.view_dir
-        x = p @ self.right_dir
-        y = p @ self.up_dir
-        f = 0.5 * height_px / np.tan(np.radians(self.fov_deg) / 2)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            px = np.stack([width_px / 2 + f * x / z, height_px / 2 - f * y / z], axis=1)
-        return px, z
 
     # ---------------------------------------------------------------- moves
     def move(

@@ -34,7 +34,7 @@ import numpy as np
 
 from services.simulator.anatomy import point_polyline_distance_mm
 from services.simulator.render import CLASS_ID, CLASSES, TUBULAR, Frame
-from services.simulator.scope import FOV_DEG, _unit
+from services.simulator.scope import FOV_DEG, CameraOptics, _unit
 
 WIDTH_PX = 960
 HEIGHT_PX = 540
@@ -48,36 +48,13 @@ _COVER_IDS = [CLASS_ID["fat"], CLASS_ID["peritoneum"]]
 
 
 @dataclass
-class FreeCamera:
-    """A camera pose without a port (the posterior view): same interface as ``Laparoscope``."""
+class FreeCamera(CameraOptics):
+    """A camera pose without a port (the posterior view): same optics as ``Laparoscope``."""
 
     tip_mm: np.ndarray
     view_dir: np.ndarray
     up_dir: np.ndarray
     fov_deg: float = FOV_DEG
-
-    @property
-    def right_dir(self) -> np.ndarray:
-        return _unit(np.cross(self.view_dir, self.up_dir))
-
-    def look_at_mm(self, distance_mm: float = 80.0) -> np.ndarray:
-        return self.tip_mm + distance_mm * self.view_dir  # type: ignore[no-any-return]
-
-    def project(
-        self, p_mm: np.ndarray, width_px: int, height_px: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        p = np.atleast_2d(np.asarray(p_mm, dtype=np.float64)) - self.tip_mm
-        z = p @ self.view_dir
-        f = 0.5 * height_px / np.tan(np.radians(self.fov_deg) / 2)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            px = np.stack(
-                [
-                    width_px / 2 + f * (p @ self.right_dir) / z,
-                    height_px / 2 - f * (p @ self.up_dir) / z,
-                ],
-                axis=1,
-            )
-        return px, z
 
 
 @dataclass

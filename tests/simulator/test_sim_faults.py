@@ -2,25 +2,19 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from portcas.box import Box
 from services.simulator.scripts import FAULT_SCRIPTS, fault_script, run_script
 from services.simulator.sim import SimConfig, Simulator
+from tests.simulator.scenes import dissect
 
 NEEDS_CVS = ("cbd_clip", "artery_cut_unclipped", "clip_at_junction")
 
 
 def _dissect(sim: Simulator) -> None:
-    """The scene after the expert's dissection (the expert run itself is in test_sim_runs):
-    every strand divided and the lower third off the plate."""
-    for i in range(len(sim.anatomy.strands)):
-        sim.strands_divided[i] = True
-        sim.physics.remove_strand(i)
-    for k in np.flatnonzero(sim.anatomy.attachment_lower_third):
-        sim.attachments_released[k] = True
-        sim.physics.release_attachment(int(k))
+    """The dissected scene, as the task model sees it."""
+    dissect(sim)
     sim.task.update(sim.t_s, sim.facts())
 
 

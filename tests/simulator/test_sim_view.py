@@ -9,6 +9,7 @@ from portcas.box import Box
 from services.simulator.render import CLASS_ID
 from services.simulator.scope import Laparoscope
 from services.simulator.sim import Simulator
+from tests.simulator.scenes import dissect
 from tests.simulator.tissue_colours import assert_tissue_colour
 
 
@@ -86,13 +87,8 @@ def test_scope_pivots_about_the_umbilical_port_and_the_optic_is_angled() -> None
 
 
 def _cvs_scene(sim: Simulator) -> None:
-    """Every strand divided and the lower third off the plate (the CVS scene)."""
-    for i in range(len(sim.anatomy.strands)):
-        sim.strands_divided[i] = True
-        sim.physics.remove_strand(i)
-    for k in np.flatnonzero(sim.anatomy.attachment_lower_third):
-        sim.attachments_released[k] = True
-        sim.physics.release_attachment(int(k))
+    """The dissected scene (the CVS scene), settled for a few frames."""
+    dissect(sim)
     for _ in range(8):
         sim.frame()
 
