@@ -182,7 +182,9 @@ class WebGateway:
             headers={"WWW-Authenticate": 'Basic realm="PortCAS dashboard"'},
         )
 
-    async def h_camera_page(self, request: Any) -> Any:
+    def _camera_refusal(self, request: Any) -> Any | None:
+        """For a camera's page and WebSocket: 404 for a camera the box does not have, a denial
+        for a missing or wrong token, ``None`` when the request may go on."""
         from aiohttp import web
 
         cam = request.match_info["cam"]
@@ -190,7 +192,13 @@ class WebGateway:
             return web.Response(status=404, text=f"no camera {cam!r} in box {self.box_id}\n")
         if not core.check_token(self.secret, self.box_id, cam, request.query.get("t")):
             return self._deny("bad_token")
-        return web.FileResponse(STATIC / "camera.html")
+        return None
+
+    async def h_camera_page(self, request: Any) -> Any:
+        from aiohttp import web
+
+        refusal = self._camera_refusal(request)
+        return refusal if refusal is not None else web.FileResponse(STATIC / "camera.html")
 
     async def h_dashboard(self, request: Any) -> Any:
         from aiohttp import web
@@ -243,11 +251,11 @@ class WebGateway:
     async def h_camera_ws(self, request: Any) -> Any:
         from aiohttp import WSMsgType, web
 
+        refusal = self._camera_refusal(request)
+        if refusal is not None:
+            return refusal
+        assert self.box is not None  # a known camera of a loaded box
         cam = request.match_info["cam"]
-        if self.box is None or cam not in {c.id for c in self.box.cameras}:
-            return web.Response(status=404, text=f"no camera {cam!r}\n")
-        if not core.check_token(self.secret, self.box_id, cam, request.query.get("t")):
-            return self._deny("bad_token")
         ws = web.WebSocketResponse(
             max_msg_size=core.MAX_JPEG_BYTES + core.JPEG_HEADER.size, heartbeat=10.0
         )

@@ -8,14 +8,13 @@ that signs camera tokens lives beside it, so QR codes stay valid across restarts
 
 from __future__ import annotations
 
-import datetime as dt
-import ipaddress
 import logging
 import os
 import secrets
 import ssl
 from pathlib import Path
 
+from portcas.commands.certs import san_entries, self_signed_builder, write_cert, write_key
 from portcas.errors import ConfigError
 
 log = logging.getLogger("portcas.web")
@@ -56,7 +55,7 @@ def self_signed(state_dir: Path, hosts: list[str]) -> tuple[Path, Path]:
         return cert_path, key_path
     try:
         from cryptography import x509
-        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives import hashes
         from cryptography.hazmat.primitives.asymmetric import ec
         from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
     except ModuleNotFoundError:
@@ -67,36 +66,16 @@ def self_signed(state_dir: Path, hosts: list[str]) -> tuple[Path, Path]:
     state_dir.mkdir(parents=True, exist_ok=True)
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "portcas-web")])
-    sans: list[x509.GeneralName] = []
-    for h in sorted(set(hosts)):
-        try:
-            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            sans.append(x509.DNSName(h))
-    now = dt.datetime.now(dt.timezone.utc)
+    sans = san_entries(tuple(sorted(set(hosts))))
     cert = (
-        x509.CertificateBuilder()
-        .subject_name(name)
-        .issuer_name(name)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - dt.timedelta(minutes=5))
-        .not_valid_after(now + dt.timedelta(days=825))
+        self_signed_builder(name, key, days=825)
         .add_extension(x509.SubjectAlternativeName(sans), critical=False)
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
         .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
         .sign(key, hashes.SHA256())
     )
-    fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(
-            key.private_bytes(
-                serialization.Encoding.PEM,
-                serialization.PrivateFormat.PKCS8,
-                serialization.NoEncryption(),
-            )
-        )
-    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    write_key(key_path, key)
+    write_cert(cert_path, cert)
     names_path.write_text(wanted + "\n")
     log.info("made a self-signed certificate for %s in %s", wanted, cert_path)
     return cert_path, key_path

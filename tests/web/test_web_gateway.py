@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 
+from lab.security import wait
 from portcas import wire
 from portcas.session import ZenohSettings, session_scope
 from services.web import core
@@ -82,9 +83,7 @@ def test_markers_over_the_websocket_reach_zenoh_and_bad_ones_are_counted(gateway
                 return config
 
         config = asyncio.run(talk())
-        deadline = time.monotonic() + 3
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait(lambda: got, timeout_s=3.0)
         sub.undeclare()
     assert config["cam"] == "cam1" and [c["inst"] for c in config["colours"]] == ["left", "right"]
     assert len(got) == 1 and got[0].cam == "cam1"
@@ -149,9 +148,7 @@ def test_jpeg_fallback_is_segmented_by_the_python_segmenter(gateway: Any) -> Non
                 return reply
 
         reply = asyncio.run(talk())
-        deadline = time.monotonic() + 3
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait(lambda: got, timeout_s=3.0)
         sub.undeclare()
     assert reply["type"] == "detections" and reply["seq"] == 5
     assert len(got) == 1 and {d.inst for d in got[0].detections} == set(ref) == {"left", "right"}
