@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -40,7 +41,6 @@ from numpy.typing import NDArray
 from libs.virtualscene.render import (
     _POLY_SHIFT,
     SHAFT_BGR,
-    Distractor,
     U8Image,
     VirtualCamera,
     _near_shaft,
@@ -152,15 +152,14 @@ class RealisticCamera(VirtualCamera):
         camera: Camera,
         box: Box,
         seed: int = 0,
-        noise_dn: float = 2.0,
+        *,
         blur_px: float = 0.6,
-        distractor: Distractor | None = None,
-        exposure: float = 1.0,
         supersample: int = 3,
-        noise_frames: int = 6,
-        shaft_diameter_mm: float = 5.0,
-        light_dir_box: tuple[float, float, float] = (0.3, -0.4, 1.0),
+        **sensor: Any,
     ) -> None:
+        """``supersample``: samples per pixel along each axis (1-8); a phone's optics blur
+        ``blur_px`` = 0.6 px by default; ``sensor``: the rest of ``VirtualCamera``'s options
+        (``noise_dn``, ``distractor``, ``exposure``, ...)."""
         if not 1 <= supersample <= 8:
             raise ConfigError(f"RealisticCamera: supersample = {supersample}; expected 1-8")
         self.capture = camera.capture
@@ -172,18 +171,7 @@ class RealisticCamera(VirtualCamera):
             (camera.pose.cam_from_box(li.pos_box_mm.reshape(1, 3))[0], li.axis_box @ R, li.power)
             for li in self.lights
         ]
-        super().__init__(
-            camera,
-            box,
-            seed=seed,
-            noise_dn=noise_dn,
-            blur_px=blur_px,
-            distractor=distractor,
-            exposure=exposure,
-            noise_frames=noise_frames,
-            shaft_diameter_mm=shaft_diameter_mm,
-            light_dir_box=light_dir_box,
-        )
+        super().__init__(camera, box, seed=seed, blur_px=blur_px, **sensor)
         # What a phone sends of the static scene: the noisy background bank, JPEG-compressed once.
         # A live frame only re-compresses the 16-pixel-aligned blocks around the markers (JPEG
         # blocks are independent, so those come out as a whole-frame JPEG would give them).
