@@ -262,6 +262,9 @@ class SegmenterNode:
                 node.details["fps"] = f"{self.stats()['fps']:.1f}"
                 node.details["roi_hits"] = str(seg.roi_hits)
                 node.details["full_searches"] = str(seg.full_searches)
+                dropped = getattr(source, "dropped_frames", None)
+                if dropped is not None:  # a live virtual phone whose renderer fell behind
+                    node.details["dropped_frames"] = str(dropped)
                 self._clock_details(node)
             if max_frames is not None and self.frames >= max_frames:
                 break

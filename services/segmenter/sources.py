@@ -17,6 +17,7 @@ opened raises ``SourceError`` naming the source and what to check.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import functools
 import logging
@@ -26,11 +27,13 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from portcas.box import Box
+from portcas.camera import Camera
 from portcas.capture import CaptureSettings
 from portcas.errors import ConfigError, SourceError
 
@@ -395,6 +398,9 @@ class VirtualSource(FrameSource):
             distractor=distractor,
         )
         self.phone = self.renderer if isinstance(self.renderer, RealisticCamera) else None
+        self._spec = (camera_id, trajectory_spec, opts)
+        self._worker: _RenderWorker | None = None
+        self.dropped_frames = 0
         kind = "ideal" if self.ideal else "phone"
         self.description = (
             f"virtual camera {camera_id} ({kind}, {trajectory_spec}, {self.camera.fps:g} fps)"
@@ -404,6 +410,9 @@ class VirtualSource(FrameSource):
         return self.trajectory.tips_at(t_s)
 
     def __iter__(self) -> Iterator[tuple[U8Image, int]]:
+        if self.phone is not None and self.realtime:
+            yield from self._released_by_worker()
+            return
         if self.phone is not None:
             yield from self._free_running(self.phone)
             return
@@ -450,11 +459,184 @@ class VirtualSource(FrameSource):
             yield frame, int(cap.host_time_ns(t_true, self.epoch_ns))
             k += 1
 
+    def _released_by_worker(self) -> Iterator[tuple[U8Image, int]]:
+        """Real time: a low-priority process renders ahead, this one releases on time.
+
+        The phone's rendering stands in for a phone's own hardware, so it runs beside the
+        pipeline at ``RENDER_NICE`` instead of in front of it: at release time this process
+        only copies the finished frame out of shared memory.
+        """
+        cam = self.camera
+        cap = cam.capture
+        done_ns = release_delay_ns(cap)
+        first = self._newest_released(time.time_ns() + done_ns) + 1
+        camera_id, trajectory_spec, opts = self._spec
+        worker = _RenderWorker(
+            self.box, camera_id, trajectory_spec, self.epoch_ns, opts, first, cam
+        )
+        self._worker = worker
+        try:
+            while True:
+                slot, k = worker.next_frame()
+                t_true = int(cap.frame_time_ns(k, cam.fps, self.epoch_ns))
+                late_ns = time.time_ns() - (t_true + done_ns)
+                if late_ns > self.period_ns:
+                    # Rendered too late (a starved host, not the phone): dropped, as a phone
+                    # drops what its app does not take in time.
+                    self.dropped_frames += 1
+                    worker.free(slot)
+                    continue
+                if late_ns < 0:
+                    time.sleep(-late_ns / 1e9)
+                frame = worker.frame(slot)
+                yield frame, int(cap.host_time_ns(t_true, self.epoch_ns))
+        finally:
+            worker.close()
+            self._worker = None
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
+
     def _newest_released(self, now_ns: int) -> int:
         """Index of the newest frame whose release time is at or before ``now_ns`` (or -1)."""
         cap = self.camera.capture
         since = now_ns - release_delay_ns(cap) - self.epoch_ns - cap.phase_ms * 1e6
         return max(-1, math.floor(since * self.camera.fps / 1e9))
+
+
+RENDER_NICE = 10  # the live phone renderer's niceness: the pipeline's work goes first
+RENDER_SLOTS = 3  # frames a live phone renders ahead
+
+
+class _RenderWorker:
+    """A spawned process rendering one live phone's frames ahead into shared memory.
+
+    ``next_frame()`` -> ``(slot, k)``: frame ``k`` is ready in ``slot``; ``frame(slot)`` copies
+    it out and gives the slot back. The process renders the next frame not yet released
+    whenever a slot is free, and exits when told to, when its parent is gone or on ``close``.
+    """
+
+    def __init__(
+        self,
+        box: Box,
+        camera_id: str,
+        trajectory_spec: str,
+        epoch_ns: int,
+        options: VirtualOptions,
+        first_k: int,
+        camera: Camera,
+    ) -> None:
+        import multiprocessing
+        from multiprocessing import shared_memory
+
+        self.shape = (RENDER_SLOTS, camera.height_px, camera.width_px, 3)
+        self.shm = shared_memory.SharedMemory(create=True, size=int(np.prod(self.shape)))
+        self.slots: np.ndarray = np.ndarray(self.shape, np.uint8, self.shm.buf)
+        ctx = multiprocessing.get_context("spawn")  # never fork a process that runs zenoh
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(
+            target=_render_worker,
+            args=(child, self.shm.name, box, camera_id, trajectory_spec, epoch_ns, options),
+            kwargs={"first_k": first_k, "shape": self.shape},
+            name=f"phone-render-{camera_id}",
+            daemon=True,
+        )
+        self.proc.start()
+        child.close()
+        self._closed = False
+
+    def next_frame(self) -> tuple[int, int]:
+        while not self.conn.poll(1.0):
+            if not self.proc.is_alive():
+                raise SourceError(
+                    f"source 'virtual': the phone renderer exited (code {self.proc.exitcode}); "
+                    "see its error above"
+                )
+        try:
+            slot, k = self.conn.recv()
+        except EOFError:
+            raise SourceError("source 'virtual': the phone renderer stopped") from None
+        return int(slot), int(k)
+
+    def frame(self, slot: int) -> U8Image:
+        out: U8Image = self.slots[slot].copy()
+        self.free(slot)
+        return out
+
+    def free(self, slot: int) -> None:
+        self.conn.send(slot)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(OSError, ValueError):
+            self.conn.send(None)
+        self.proc.join(2.0)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(2.0)
+        self.conn.close()
+        del self.slots
+        self.shm.close()
+        self.shm.unlink()
+
+
+def _render_worker(
+    conn: Any,
+    shm_name: str,
+    box: Box,
+    camera_id: str,
+    trajectory_spec: str,
+    epoch_ns: int,
+    options: VirtualOptions,
+    first_k: int,
+    shape: tuple[int, int, int, int],
+) -> None:
+    """The render process of ``_RenderWorker`` (module level: ``spawn`` imports it)."""
+    import os
+    from multiprocessing import shared_memory
+
+    with contextlib.suppress(OSError):
+        os.nice(RENDER_NICE)
+    parent = os.getppid()
+    shm = shared_memory.SharedMemory(name=shm_name)
+    slots: np.ndarray = np.ndarray(shape, np.uint8, shm.buf)
+    try:
+        src = VirtualSource(
+            box, camera_id, trajectory_spec, epoch_ns, realtime=False, options=options
+        )
+        phone, cam = src.phone, src.camera
+        assert phone is not None
+        cap = cam.capture
+        done_ns = release_delay_ns(cap)
+        free = list(range(shape[0]))
+        k = first_k
+        while True:
+            if conn.poll(0.0 if free else 0.5):
+                msg = conn.recv()
+                if msg is None:
+                    return
+                free.append(int(msg))
+                continue
+            if os.getppid() != parent:
+                return
+            if not free:
+                continue
+            if time.time_ns() > int(cap.frame_time_ns(k, cam.fps, epoch_ns)) + done_ns:
+                k = max(k, src._newest_released(time.time_ns()) + 1)
+            t_true = int(cap.frame_time_ns(k, cam.fps, epoch_ns))
+            slot = free.pop(0)
+            slots[slot] = phone.render_at(src.trajectory.tips_at, (t_true - epoch_ns) / 1e9)
+            conn.send((slot, k))
+            k += 1
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        return
+    finally:
+        del slots
+        shm.close()
 
 
 def release_delay_ns(cap: CaptureSettings) -> int:
