@@ -398,7 +398,7 @@ class VirtualSource(FrameSource):
             distractor=distractor,
         )
         self.phone = self.renderer if isinstance(self.renderer, RealisticCamera) else None
-        self._spec = (camera_id, trajectory_spec, opts)
+        self._spec = (camera_id, trajectory_spec, self.epoch_ns, opts)
         self._worker: _RenderWorker | None = None
         self.dropped_frames = 0
         kind = "ideal" if self.ideal else "phone"
@@ -470,10 +470,7 @@ class VirtualSource(FrameSource):
         cap = cam.capture
         done_ns = release_delay_ns(cap)
         first = self._newest_released(time.time_ns() + done_ns) + 1
-        camera_id, trajectory_spec, opts = self._spec
-        worker = _RenderWorker(
-            self.box, camera_id, trajectory_spec, self.epoch_ns, opts, first, cam
-        )
+        worker = _RenderWorker(_PhoneSpec(self.box, *self._spec), first, cam)
         self._worker = worker
         try:
             while True:
@@ -506,6 +503,17 @@ class VirtualSource(FrameSource):
         return max(-1, math.floor(since * self.camera.fps / 1e9))
 
 
+@dataclass(frozen=True)
+class _PhoneSpec:
+    """What a render process needs to build the same live phone (picklable)."""
+
+    box: Box
+    camera_id: str
+    trajectory: str
+    epoch_ns: int
+    options: VirtualOptions
+
+
 RENDER_NICE = 10  # the live phone renderer's niceness: the pipeline's work goes first
 RENDER_SLOTS = 3  # frames a live phone renders ahead
 
@@ -518,16 +526,7 @@ class _RenderWorker:
     whenever a slot is free, and exits when told to, when its parent is gone or on ``close``.
     """
 
-    def __init__(
-        self,
-        box: Box,
-        camera_id: str,
-        trajectory_spec: str,
-        epoch_ns: int,
-        options: VirtualOptions,
-        first_k: int,
-        camera: Camera,
-    ) -> None:
+    def __init__(self, spec: _PhoneSpec, first_k: int, camera: Camera) -> None:
         import multiprocessing
         from multiprocessing import shared_memory
 
@@ -538,9 +537,8 @@ class _RenderWorker:
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(
             target=_render_worker,
-            args=(child, self.shm.name, box, camera_id, trajectory_spec, epoch_ns, options),
-            kwargs={"first_k": first_k, "shape": self.shape},
-            name=f"phone-render-{camera_id}",
+            args=(child, self.shm.name, spec, first_k, self.shape),
+            name=f"phone-render-{spec.camera_id}",
             daemon=True,
         )
         self.proc.start()
@@ -585,15 +583,7 @@ class _RenderWorker:
 
 
 def _render_worker(
-    conn: Any,
-    shm_name: str,
-    box: Box,
-    camera_id: str,
-    trajectory_spec: str,
-    epoch_ns: int,
-    options: VirtualOptions,
-    first_k: int,
-    shape: tuple[int, int, int, int],
+    conn: Any, shm_name: str, spec: _PhoneSpec, first_k: int, shape: tuple[int, int, int, int]
 ) -> None:
     """The render process of ``_RenderWorker`` (module level: ``spawn`` imports it)."""
     import os
@@ -606,8 +596,9 @@ def _render_worker(
     slots: np.ndarray = np.ndarray(shape, np.uint8, shm.buf)
     try:
         src = VirtualSource(
-            box, camera_id, trajectory_spec, epoch_ns, realtime=False, options=options
+            spec.box, spec.camera_id, spec.trajectory, spec.epoch_ns, False, spec.options
         )
+        epoch_ns = spec.epoch_ns
         phone, cam = src.phone, src.camera
         assert phone is not None
         cap = cam.capture
