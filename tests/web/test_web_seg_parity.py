@@ -10,7 +10,9 @@ in cam1 and cam2 of the default box are cut by a shaft on the reach trajectory).
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +23,7 @@ import pytest
 from libs.segmentation.core import Segmenter, fit_partial_marker
 from libs.virtualscene.render import VirtualCamera
 from libs.virtualscene.trajectory import parse_trajectory
-from portcas.box import load_box
+from portcas.box import Box, load_box
 from services.web import core
 from tests.web.browser import chromium
 
@@ -39,6 +41,22 @@ def _frames() -> list[tuple[str, np.ndarray]]:
         for t_s in (0.4, 1.3, 2.9, 4.6):
             out.append((cam_id, vc.render(traj.tips_at(t_s))))
     return out
+
+
+def _scene() -> tuple[Box, list[tuple[str, np.ndarray]], dict[str, Any]]:
+    """The default box, the frames both segmenters see, and cam0's page configuration."""
+    box = load_box(None)
+    return box, _frames(), core.page_config(box, "cam0", {})
+
+
+@contextlib.contextmanager
+def _seg_page() -> Iterator[Any]:
+    """A blank page in Chromium with seg.js loaded."""
+    with chromium() as browser:
+        page = browser.new_page()
+        page.set_content("<html><body></body></html>")
+        page.add_script_tag(path=str(STATIC / "seg.js"))
+        yield page
 
 
 def _compare(box: Any, cam_id: str, js: dict[str, Any], bgr: np.ndarray) -> int:
@@ -64,13 +82,8 @@ def _compare(box: Any, cam_id: str, js: dict[str, Any], bgr: np.ndarray) -> int:
 
 
 def test_page_centroids_match_the_python_segmenter_within_0_1_px() -> None:
-    box = load_box(None)
-    frames = _frames()
-    cfg = core.page_config(box, "cam0", {})
-    with chromium() as browser:
-        page = browser.new_page()
-        page.set_content("<html><body></body></html>")
-        page.add_script_tag(path=str(STATIC / "seg.js"))
+    box, frames, cfg = _scene()
+    with _seg_page() as page:
         page.evaluate(
             f"window.seg = new PortcasSeg.Segmenter({json.dumps(cfg)});"
             f"window.gl = new PortcasSeg.GlThreshold({json.dumps(cfg['colours'])});"
@@ -105,13 +118,8 @@ def test_camera_yuv_path_equals_the_rgba_path_and_the_python_segmenter() -> None
     the RGBA the browser makes of the same frame (drawImage, VideoFrame.copyTo), and that RGBA
     through the Python segmenter gives the same centroids within 0.1 px.
     """
-    box = load_box(None)
-    frames = _frames()
-    cfg = core.page_config(box, "cam0", {})
-    with chromium() as browser:
-        page = browser.new_page()
-        page.set_content("<html><body></body></html>")
-        page.add_script_tag(path=str(STATIC / "seg.js"))
+    box, frames, cfg = _scene()
+    with _seg_page() as page:
         page.evaluate(
             f"""async () => {{
                 window.seg = new PortcasSeg.Segmenter({json.dumps(cfg)});
