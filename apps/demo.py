@@ -50,7 +50,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)"
     )
     p.add_argument("--no-sim", action="store_true", help="tracking only, without the simulator")
-    p.add_argument("--gui", action="store_true", help="show the simulator in a pybullet window")
+    p.add_argument(
+        "--gui",
+        action="store_true",
+        help="show the simulator in a window (laparoscope image, keys)",
+    )
     add_choice_argument(
         p,
         "--script",

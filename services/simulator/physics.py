@@ -2,8 +2,8 @@
 
 Everything outside speaks millimetres in the patient frame; ``to_m`` / ``to_mm`` are the one place
 where units change. The world is reset with ``RESET_USE_DEFORMABLE_WORLD`` and advanced with an
-explicit ``stepSimulation()`` at a fixed ``dt_s`` (1/240 s by default). DIRECT by default; GUI on
-request.
+explicit ``stepSimulation()`` at a fixed ``dt_s`` (1/240 s by default), always DIRECT (headless;
+the ``--gui`` window shows the renderer's image).
 
 What lives here, following the measured limits of pybullet's deformables:
 
@@ -48,12 +48,6 @@ PARK_M = (0.0, 0.0, -5.0)
 TOOL_KINDS = ("grasper", "hook", "clipper", "scissors")
 
 
-# GUI window size (the laparoscope view fills it).
-GUI_WIDTH_PX = 1280
-GUI_HEIGHT_PX = 800
-GUI_FOV_DEG = 90.0  # vertical field of view of pybullet's GUI camera (fixed)
-
-
 def to_m(p_mm: Any) -> np.ndarray:
     """Millimetres -> metres (the only conversion into pybullet)."""
     return np.asarray(p_mm, dtype=np.float64) * M_PER_MM
@@ -65,7 +59,7 @@ def to_mm(p_m: Any) -> np.ndarray:
 
 
 class SimulationError(PortcasError):
-    """The physics cannot go on (the GUI window was closed, or the solver diverged)."""
+    """The physics cannot go on (the simulator window was closed, or the solver diverged)."""
 
 
 @dataclass(frozen=True)
@@ -94,22 +88,6 @@ class Materials:
         ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"Materials.{name} = {getattr(self, name)}; expected > 0")
-
-
-@dataclass
-class Laparoscope:
-    """The laparoscope view: orbit about ``target_mm`` (patient frame)."""
-
-    target_mm: np.ndarray
-    distance_mm: float = 110.0
-    yaw_deg: float = 0.0
-    pitch_deg: float = -12.0
-    fov_deg: float = 62.0
-
-    def move(self, yaw_deg: float, pitch_deg: float, zoom_mm: float) -> None:
-        self.yaw_deg = (self.yaw_deg + yaw_deg + 180.0) % 360.0 - 180.0
-        self.pitch_deg = float(np.clip(self.pitch_deg + pitch_deg, -89.0, 10.0))
-        self.distance_mm = float(np.clip(self.distance_mm - zoom_mm, 40.0, 400.0))
 
 
 @contextlib.contextmanager
@@ -151,18 +129,16 @@ class Physics:
         anatomy: Anatomy,
         instruments: tuple[str, ...],
         materials: Materials | None = None,
-        gui: bool = False,
         dt_s: float = 1.0 / 240.0,
     ) -> None:
         with _stdout_to_stderr():
-            self._init(anatomy, instruments, materials, gui, dt_s)
+            self._init(anatomy, instruments, materials, dt_s)
 
     def _init(
         self,
         anatomy: Anatomy,
         instruments: tuple[str, ...],
         materials: Materials | None,
-        gui: bool,
         dt_s: float,
     ) -> None:
         import pybullet
@@ -173,40 +149,19 @@ class Physics:
         self.pb = pybullet
         self.materials = materials or Materials()
         self.dt_s = dt_s
-        self.gui = gui
         self.anatomy = anatomy
         self.instruments = instruments
         self._dir = Path(tempfile.mkdtemp(prefix="portcas-sim-"))
-        self._shown: tuple[float, ...] | None = None  # last laparoscope pose put on the GUI view
-        if gui:
-            # Window size and a dark abdominal background instead of the default lavender.
-            options = (
-                f"--width={GUI_WIDTH_PX} --height={GUI_HEIGHT_PX} --background_color_red=0.08 "
-                "--background_color_green=0.03 --background_color_blue=0.03"
-            )
-            self.c = bullet_client.BulletClient(connection_mode=pybullet.GUI, options=options)
-        else:
-            self.c = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        # Always headless: the laparoscope image (reports, tests, the --gui window) is
+        # ``services.simulator.render``'s.
+        self.c = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         c = self.c
-        if gui:
-            # Only the 3D view: no side panels, no buffer previews, no pybullet shortcuts or
-            # mouse picking (the keys belong to the trainee, the view to the laparoscope).
-            for flag in (
-                pybullet.COV_ENABLE_GUI,
-                pybullet.COV_ENABLE_KEYBOARD_SHORTCUTS,
-                pybullet.COV_ENABLE_MOUSE_PICKING,
-                pybullet.COV_ENABLE_RGB_BUFFER_PREVIEW,
-                pybullet.COV_ENABLE_DEPTH_BUFFER_PREVIEW,
-                pybullet.COV_ENABLE_SEGMENTATION_MARK_PREVIEW,
-                pybullet.COV_ENABLE_RENDERING,
-            ):
-                c.configureDebugVisualizer(flag, 0)
         c.resetSimulation(pybullet.RESET_USE_DEFORMABLE_WORLD)
         # Headless: pybullet's OpenGL renderer through EGL (before any body: it draws only bodies
         # made after it loads). The laparoscope image is ``services.simulator.render``'s.
         from services.simulator.render import load_egl
 
-        self.egl = False if gui else load_egl(c)
+        self.egl = load_egl(c)
         self.mark_kinds: dict[int, str] = {}
         self._n_obj = 0
         c.setTimeStep(dt_s)
@@ -214,10 +169,6 @@ class Physics:
         self._build_static()
         self._build_gallbladder()
         self._build_tools()
-        if gui:
-            # Draw when the physics steps, not continuously (halves the cost of a frame).
-            c.configureDebugVisualizer(pybullet.COV_ENABLE_SINGLE_STEP_RENDERING, 1)
-            c.configureDebugVisualizer(pybullet.COV_ENABLE_RENDERING, 1)
         self.n_steps = 0
 
     # ---------------------------------------------------------------- building
@@ -451,7 +402,7 @@ class Physics:
             for _ in range(n):
                 self.c.stepSimulation()
         except self.pb.error as exc:
-            raise SimulationError(f"pybullet stopped ({exc}); was the GUI window closed?") from None
+            raise SimulationError(f"pybullet stopped ({exc})") from None
         self.n_steps += n
 
     def set_node_positions_mm(self, nodes_mm: np.ndarray) -> None:
@@ -638,75 +589,9 @@ class Physics:
         self.marks.append(body)
         self.mark_kinds[body] = kind
 
-    # ---------------------------------------------------------------- views
-    def _view(self, cam: Laparoscope) -> tuple[Any, Any]:
-        view = self.c.computeViewMatrixFromYawPitchRoll(
-            to_m(cam.target_mm).tolist(),
-            float(to_m(cam.distance_mm)),
-            cam.yaw_deg,
-            cam.pitch_deg,
-            0.0,
-            2,
-        )
-        return view, None
-
-    def render(self, cam: Laparoscope, width_px: int = 640, height_px: int = 400) -> np.ndarray:
-        """The laparoscope view as an (H, W, 3) uint8 RGB image (TinyRenderer, works headless)."""
-        view, _ = self._view(cam)
-        proj = self.c.computeProjectionMatrixFOV(cam.fov_deg, width_px / height_px, 0.005, 2.0)
-        _, _, rgba, _, _ = self.c.getCameraImage(
-            width_px,
-            height_px,
-            view,
-            proj,
-            renderer=self.pb.ER_TINY_RENDERER,
-            lightDirection=[0.2, -1.0, 1.4],
-            lightAmbientCoeff=0.55,
-            lightDiffuseCoeff=0.6,
-            lightSpecularCoeff=0.1,
-            shadow=0,
-        )
-        img = np.reshape(np.asarray(rgba, dtype=np.uint8), (height_px, width_px, 4))
-        return img[:, :, :3].copy()
-
-    def show_camera(self, cam: Any) -> None:
-        """Point the GUI's main view along the laparoscope (no-op in DIRECT, cheap when unmoved).
-
-        ``cam`` is a ``scope.Laparoscope`` (its ``gui_pose``: the view axis, no roll in pybullet's
-        GUI) or an orbit ``Laparoscope``. The GUI lens is fixed at a 90° vertical field of view,
-        so it moves closer to frame the target plane as the scope's ``fov_deg`` does.
-        """
-        if not self.gui:
-            return
-        if hasattr(cam, "gui_pose"):
-            distance_mm, yaw_deg, pitch_deg, target_mm = cam.gui_pose()
-        else:
-            distance_mm, yaw_deg, pitch_deg = cam.distance_mm, cam.yaw_deg, cam.pitch_deg
-            target_mm = cam.target_mm
-        pose = (
-            float(distance_mm),
-            float(yaw_deg),
-            float(pitch_deg),
-            *(float(x) for x in target_mm),
-        )
-        if pose == self._shown:
-            return
-        with contextlib.suppress(self.pb.error):  # window closed: step() reports it
-            scale = np.tan(np.radians(cam.fov_deg) / 2.0) / np.tan(np.radians(GUI_FOV_DEG) / 2.0)
-            self.c.resetDebugVisualizerCamera(
-                float(to_m(distance_mm * scale)), yaw_deg, pitch_deg, to_m(target_mm).tolist()
-            )
-            self._shown = pose
-
-    def keyboard(self) -> dict[int, int]:
-        """GUI key events (key code -> state flags); empty in DIRECT."""
-        if not self.gui:
-            return {}
-        return dict(self.c.getKeyboardEvents())
-
     def close(self) -> None:
-        # Disconnecting twice (or after the GUI window was closed) raises pybullet.error.
-        # The GUI's shutdown messages go to stderr too: stdout is for --json.
+        # Disconnecting twice raises pybullet.error; the EGL plugin's shutdown messages go to
+        # stderr too: stdout is for --json.
         with _stdout_to_stderr(), contextlib.suppress(self.pb.error):
             self.c.disconnect()
         shutil.rmtree(self._dir, ignore_errors=True)

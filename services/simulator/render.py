@@ -393,7 +393,7 @@ class Renderer:
         # llvmpipe, softer); the visual CVS always renders at full size.
         self.gl_scale = float(np.clip(gl_scale, 0.25, 1.0))
         self.effects = effects if effects is not None else Effects()
-        self.hardware = bool(getattr(physics, "egl", False) or getattr(physics, "gui", False))
+        self.hardware = bool(getattr(physics, "egl", False))
         self.shading_scale = max(1, int(shading_scale))
         self.textures = textures()
         self._rays: dict[tuple[int, int, float], np.ndarray] = {}

@@ -201,14 +201,6 @@ class Laparoscope(CameraOptics):
     def reset(self) -> None:
         self.yaw_deg, self.pitch_deg, self.depth_mm, self.roll_deg = self.home
 
-    def gui_pose(self) -> tuple[float, float, float, np.ndarray]:
-        """(distance_mm, yaw_deg, pitch_deg, target_mm) for pybullet's GUI camera (no roll there)."""
-        v = self.view_dir
-        target = self.look_at_mm()
-        yaw = float(np.degrees(np.arctan2(-v[0], v[1])))
-        pitch = float(np.degrees(np.arcsin(np.clip(v[2], -1, 1))))
-        return VIEW_DISTANCE_MM, yaw, pitch, target
-
 
 @dataclass
 class Assistant:

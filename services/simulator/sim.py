@@ -64,7 +64,6 @@ class SimConfig:
 
     scenario: str = "normal"
     seed: int = 0
-    gui: bool = False
     dt_s: float = 1.0 / 240.0
     steps_per_frame: int = 6
     settle_s: float = 0.5
@@ -162,7 +161,7 @@ class Simulator:
         self.now = self.anatomy
         self.skin = build_skin(self.anatomy)
         self.d_neck_mm = np.zeros(3)
-        self.physics = Physics(self.anatomy, box.instrument_names, cfg.materials, cfg.gui, cfg.dt_s)
+        self.physics = Physics(self.anatomy, box.instrument_names, cfg.materials, cfg.dt_s)
         a = self.anatomy
         self.structures = tuple(
             StructureInfo(s.name, s.kind, s.enters_gallbladder, s.critical, s.label, s.coagulable)
@@ -254,7 +253,6 @@ class Simulator:
             self.pending += self.cvs_timeout(inst)
         elif command == "camera":
             self.camera.move(*camera_delta)
-            self.physics.show_camera(self.camera)
         elif command == "scope_roll":
             self.camera.move(roll_deg=float(camera_delta[0]))
         elif command == "assistant":
