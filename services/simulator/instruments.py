@@ -50,7 +50,7 @@ PARK_MM = (0.0, 0.0, -5000.0)
 BLACK = (0.05, 0.05, 0.055, 1.0)  # insulated shaft
 STEEL = (0.50, 0.51, 0.54, 1.0)
 DARK_STEEL = (0.42, 0.43, 0.46, 1.0)
-TITANIUM = (0.80, 0.79, 0.74, 1.0)
+TITANIUM = (0.86, 0.85, 0.80, 1.0)
 ENERGY = (1.0, 0.55, 0.1, 1.0)  # the hook while energised (a cue on screen)
 
 
@@ -169,7 +169,7 @@ def clipper_jaw(side: float) -> Mesh:
 def clip_leg(side: float) -> Mesh:
     """The loaded clip's leg, lying in a clipper jaw's groove (pivot at z = 0)."""
     z = np.array([0.8, HINGE_MM - 0.8])
-    sec = np.array([[-0.5, 0.04], [0.5, 0.04], [0.5, 0.42], [-0.5, 0.42]])
+    sec = np.array([[-0.5, -0.12], [0.5, -0.12], [0.5, 0.42], [-0.5, 0.42]])
     m = loft([sec, sec], z)
     return _mirror_y(m) if side < 0 else m
 
@@ -204,15 +204,22 @@ def clevis_mesh() -> Mesh:
     return merge(housing, pin)
 
 
+def hook_sleeve_mesh() -> Mesh:
+    """The L-hook's insulation: the shaft's end tapering down onto the electrode (black)."""
+    return loft(
+        [_circle(r, 20) for r in (SHAFT_RADIUS_MM, SHAFT_RADIUS_MM, 1.6, 0.95)],
+        np.array([-HINGE_MM - CLEVIS_MM, -HINGE_MM, -HINGE_MM + 2.0, -HINGE_MM + 3.5]),
+    )
+
+
 def hook_mesh() -> Mesh:
-    """The L-hook: insulation tapering off the shaft, a steel rod, and the 90° foot at the tip."""
-    taper = cylinder(SHAFT_RADIUS_MM, 0.95, -HINGE_MM, -HINGE_MM + 3.0, 20)
-    shank = cylinder(0.6, 0.6, -HINGE_MM + 2.5, 0.0, 10)
+    """The L-hook's bare electrode: a steel rod and the 90° foot at the tip."""
+    shank = cylinder(0.6, 0.6, -HINGE_MM + 3.0, 0.0, 10)
     foot = rod(np.array([0.0, -0.2, 0.0]), np.array([0.0, 2.0, -0.35]), 0.5, 10)
     elbow = loft(
         [_circle(0.6 * s, 10) for s in (0.3, 0.9, 1.0, 0.9, 0.3)], np.linspace(-0.6, 0.6, 5)
     )
-    return merge(taper, shank, foot, elbow)
+    return merge(shank, foot, elbow)
 
 
 def closed_clip_mesh(length_mm: float, gap_mm: float = 0.9) -> Mesh:
@@ -221,7 +228,7 @@ def closed_clip_mesh(length_mm: float, gap_mm: float = 0.9) -> Mesh:
     Clip frame: +z along the legs (from the open end to the crown), legs apart along y.
     """
     half = length_mm / 2
-    leg_x, leg_t = 0.55, 0.35  # 1.1 mm wide, 0.7 mm thick titanium
+    leg_x, leg_t = 0.8, 0.4  # 1.6 mm wide, 0.8 mm thick titanium
     legs = []
     for s in (1.0, -1.0):
         y = s * (gap_mm / 2 + leg_t)
@@ -327,6 +334,7 @@ class Instrument:
     heads: dict[str, int]
     jaws: dict[str, tuple[int, int]]
     clip_legs: tuple[int, int]
+    sleeve: int  # the hook's insulation
     kind: str = ""
     angle_deg: float = 0.0
     loaded: bool = True  # a clip in the applier's jaws
@@ -346,6 +354,7 @@ class InstrumentSet:
         meshes = {
             "clevis": clevis_mesh(),
             "hook": hook_mesh(),
+            "sleeve": hook_sleeve_mesh(),
             "grasper_u": grasper_jaw(1.0),
             "grasper_l": grasper_jaw(-1.0),
             "clipper_u": clipper_jaw(1.0),
@@ -355,7 +364,7 @@ class InstrumentSet:
             "leg_u": clip_leg(1.0),
             "leg_l": clip_leg(-1.0),
         }
-        colours = {"hook": STEEL, "leg_u": TITANIUM, "leg_l": TITANIUM}
+        colours = {"hook": STEEL, "sleeve": BLACK, "leg_u": TITANIUM, "leg_l": TITANIUM}
         for key, m in meshes.items():
             self._shapes[key] = self._mesh_shape(key, m, colours.get(key, STEEL))
         shaft = self.c.createVisualShape(
@@ -378,6 +387,7 @@ class InstrumentSet:
                 heads,
                 jaws,
                 (self._body("leg_u"), self._body("leg_l")),
+                self._body("sleeve"),
             )
 
     def _mesh_shape(self, key: str, m: Mesh, rgba: tuple[float, ...]) -> int:
@@ -404,7 +414,7 @@ class InstrumentSet:
         """Every instrument body (segmentation class ``tool``; hidden for the posterior view)."""
         out = []
         for it in self.items.values():
-            out += [it.shaft, *it.heads.values(), *it.clip_legs]
+            out += [it.shaft, it.sleeve, *it.heads.values(), *it.clip_legs]
             for u, lo in it.jaws.values():
                 out += [u, lo]
         return out
@@ -425,9 +435,11 @@ class InstrumentSet:
         dt_s: float,
         pin_hint: np.ndarray,
         holding: bool = False,
+        draw: bool = True,
     ) -> None:
         """Draw ``name``'s ``kind`` tool at ``tip_mm`` along the trocar line, its jaws one time
-        step (``dt_s``) further towards the jaw input (``holding``: closed on tissue)."""
+        step (``dt_s``) further towards the jaw input (``holding``: closed on tissue).
+        ``draw=False``: only the jaws' state moves on."""
         it = self.items[name]
         open_deg = OPEN_DEG.get(kind, 0.0)
         target = (GRASP_DEG if holding and kind == "grasper" else 0.0) if closed else open_deg
@@ -437,11 +449,17 @@ class InstrumentSet:
             it.angle_deg = step_angle(it.angle_deg, target, dt_s)
         if kind == "clipper" and not closed:
             it.loaded = True  # the applier reloads as its jaws open
+        if not draw:
+            it.kind = kind
+            return
         tip = np.asarray(tip_mm, float)
         rot = frame_from(tip - np.asarray(trocar_mm, float), pin_hint)
         shown = {it.shaft, it.heads[kind]}
         self._pose(it.shaft, tip, rot)
         self._pose(it.heads[kind], tip, rot)
+        if kind == "hook":
+            self._pose(it.sleeve, tip, rot)
+            shown.add(it.sleeve)
         if kind in it.jaws:
             hinge = tip - HINGE_MM * rot[:, 2]
             up, low = jaw_rotations(rot, it.angle_deg)

@@ -420,10 +420,12 @@ class Physics:
         tip_mm: np.ndarray,
         trocar_mm: np.ndarray,
         jaw_closed: bool = False,
+        draw: bool = True,
     ) -> None:
         """Place ``inst``'s ``kind`` tool with its tip at ``tip_mm``, its shaft through the trocar.
 
         One call is one physics step for the jaws: they move towards ``jaw_closed`` by ``dt_s``.
+        ``draw=False`` leaves the visual bodies where they are (a sub-step nobody renders).
         """
         self.active[inst] = (kind, bool(jaw_closed))
         tip = np.asarray(tip_mm, float)
@@ -438,6 +440,7 @@ class Physics:
             self.dt_s,
             -self.view_dir if hint is None else hint,
             holding=bool(self.grasp_anchor[inst]),
+            draw=draw,
         )
         pos = to_m(tip).tolist()
         if inst in self.tool_collider:

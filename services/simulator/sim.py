@@ -667,7 +667,12 @@ class Simulator:
                 want = starts[h.name] + u * (h.tip_mm - starts[h.name])
                 h.shown_tip_mm = self._tool_tip_outside_liver(want, h.inp.tool)
                 self.physics.set_tool(
-                    h.name, h.inp.tool, h.shown_tip_mm, h.trocar_mm, h.inp.jaw_closed
+                    h.name,
+                    h.inp.tool,
+                    h.shown_tip_mm,
+                    h.trocar_mm,
+                    h.inp.jaw_closed,
+                    draw=k == cfg.steps_per_frame - 1,  # the visuals only where they are seen
                 )
             self.physics.step(1)
             self._contact()

@@ -24,7 +24,7 @@ def test_closed_tool_fits_its_contact_capsules(kind: str) -> None:
     """Closed, what is drawn is within 1 mm of the contact model's tip and shaft capsules."""
     rot = ins.frame_from(np.array([0.3, 1.0, -0.6]), np.array([0.0, -1.0, 0.5]))
     tip = np.array([5.0, 10.0, 20.0])
-    parts = [ins.hook_mesh()] if kind == "hook" else [ins.clevis_mesh()]
+    parts = [ins.hook_mesh(), ins.hook_sleeve_mesh()] if kind == "hook" else [ins.clevis_mesh()]
     world = [m.vertices_mm @ rot.T + tip for m in parts]
     if kind != "hook":
         up, low = ins.jaw_rotations(rot, 0.0)
