@@ -507,10 +507,15 @@ def _dashboard_phase(
                 f"() => window.portcasDash && portcasDash.boxes >= {n_boxes}", timeout=30000
             )
             time.sleep(warmup_s)
-            page.evaluate("portcasDash.ages_ms.length = 0")
+            page.evaluate(
+                "portcasDash.ages_ms.length = portcasDash.render_ms.length ="
+                " portcasDash.lag_ms.length = 0"
+            )
             n0 = page.evaluate("portcasDash.updates")
             time.sleep(seconds)
             ages = page.evaluate("portcasDash.ages_ms.slice()")
+            render_ms = page.evaluate("portcasDash.render_ms.slice()")
+            lag_ms = page.evaluate("portcasDash.lag_ms.slice()")
             n1 = page.evaluate("portcasDash.updates")
             shown = page.evaluate("document.querySelectorAll('#grid .box').length")
             if shots is not None:
@@ -518,6 +523,8 @@ def _dashboard_phase(
             pipe.check()
     return {
         "dashboard_update_ms": {"p50": _pct(ages, 50), "p95": _pct(ages, 95), "n": len(ages)},
+        "dashboard_render_ms": {"p50": _pct(render_ms, 50), "p95": _pct(render_ms, 95)},
+        "dashboard_push_to_render_ms": {"p50": _pct(lag_ms, 50), "p95": _pct(lag_ms, 95)},
         "dashboard_updates_hz": round((n1 - n0) / seconds, 2),
         "dashboard_boxes_shown": shown,
     }
@@ -569,6 +576,8 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
         "dashboard_boxes": n_boxes,
         "dashboard_boxes_shown": dash["dashboard_boxes_shown"],
         "dashboard_updates_hz": dash["dashboard_updates_hz"],
+        "dashboard_render_ms": dash["dashboard_render_ms"],
+        "dashboard_push_to_render_ms": dash["dashboard_push_to_render_ms"],
         "video": "1280x720 at 30 fps, Y4M 4:2:0, virtual box render of a moving circle",
         "load_avg": [round(x, 2) for x in os.getloadavg()],
         "cpu_count": os.cpu_count(),

@@ -43,6 +43,8 @@ log = logging.getLogger("portcas.web")
 
 STATIC = Path(__file__).with_name("static")
 COOKIE = "portcas_dash"
+# The dashboard decodes each camera's newest markers at most this often (4 Hz).
+MARKERS_DECODE_PERIOD_NS = 250_000_000
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,7 @@ class WebGateway:
         self._latest: dict[str, tuple[int, bytes]] = {}
         self._counts: dict[str, int] = {}
         self._counted: dict[str, int] = {}
+        self._decoded_ns: dict[str, int] = {}
         self._inq: collections.deque[tuple[str, int, bytes | None, int]] = collections.deque(
             maxlen=10000
         )
@@ -445,8 +448,15 @@ class WebGateway:
                 self._counted[key] = n
                 self.dash.tick(key, now_ns, new)
         latest, self._latest = self._latest, {}
-        for key, (t_ns, payload) in latest.items():
-            self._decode_into(key, payload, t_ns)
+        for key, item in latest.items():
+            if key.endswith("/markers"):
+                # which markers a camera sees changes slowly: decoded a few times a second (the
+                # newest waits for its turn), every sample still counted for the rates
+                if now_ns - self._decoded_ns.get(key, 0) < MARKERS_DECODE_PERIOD_NS:
+                    self._latest.setdefault(key, item)  # unless a newer one has arrived
+                    continue
+                self._decoded_ns[key] = now_ns
+            self._decode_into(key, item[1], item[0])
 
     def _decode_into(self, key: str, payload: bytes, t_ns: int) -> None:
         try:

@@ -9,7 +9,10 @@
   const PALETTE = ["#e8a317", "#d13fd1", "#17c3e8", "#e84a17"];
   const colour = (inst, i) => COLOURS[inst] || PALETTE[i % PALETTE.length];
   const nowMs = () => performance.timeOrigin + performance.now();
-  const stats = { updates: 0, received: 0, ages_ms: [], offsetMs: 0, rttMs: null, boxes: 0 };
+  // ages_ms: age of the newest pose once an update is painted; render_ms: time to apply one
+  // update to the page; lag_ms: gateway push -> update starts (network, parse, waiting a frame).
+  const stats = { updates: 0, received: 0, ages_ms: [], render_ms: [], lag_ms: [], offsetMs: 0,
+    rttMs: null, boxes: 0 };
   window.portcasDash = stats;
   const cards = new Map();
   const esc = (s) => String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
@@ -60,7 +63,7 @@
       <div class="svc"></div><div class="views">
       <canvas class="top" width="72" height="72" title="top-down (x right, y away)"></canvas>
       <canvas class="side" width="72" height="72" title="side (x right, z up)"></canvas>
-      <div class="tips"></div></div><table class="cams"></table>
+      <div class="tips"></div></div><table><tbody class="cams"></tbody></table>
       <div class="sim"></div><div class="errs"></div>`;
     $("grid").appendChild(el);
     c = { el, parts: {} };
@@ -68,12 +71,36 @@
     c.top = el.querySelector(".top").getContext("2d");
     c.side = el.querySelector(".side").getContext("2d");
     c.last = {};
+    c.cells = {};
+    c.drawn = "";
     cards.set(name, c);
     return c;
   }
 
   function set(c, key, html) {
     if (c.last[key] !== html) { c.parts[key].innerHTML = html; c.last[key] = html; }
+  }
+
+  // Text and class of one element, touched only when they change (no layout work otherwise).
+  function txt(el, text, cls) {
+    if (el._t !== text) { el.textContent = text; el._t = text; }
+    if (cls !== undefined && el._c !== cls) { el.className = cls; el._c = cls; }
+  }
+
+  // Rows of a part built once per set of names (instruments, cameras); then only their text
+  // changes. make(name, i) returns [html of the row]; the row's elements with data-f are cells.
+  function rows(c, key, names, make) {
+    const sig = names.join("\u0000");
+    if (c.last[key] !== sig) {
+      c.parts[key].innerHTML = names.map(make).join("");
+      c.last[key] = sig;
+      c.cells[key] = Array.from(c.parts[key].children).map((row) => {
+        const cells = {};
+        for (const el of row.querySelectorAll("[data-f]")) cells[el.dataset.f] = el;
+        return cells;
+      });
+    }
+    return c.cells[key];
   }
 
   function view(ctx, tips, truth, ax, range) {
@@ -111,31 +138,56 @@
       const sim = b.sim;
       set(c, "score", sim ? `score ${sim.score}` : "");
       const insts = Object.keys(b.poses);
-      set(c, "tips", insts.map((inst, i) => {
-        const p = b.poses[inst];
-        return `<div><b style="color:${colour(inst, i)}">${esc(inst)}</b> <span class="${p.status === "tracking" ? "ok" : "bad"}">${esc(p.status)}</span> <span class="dim">${p.hz} Hz · ${p.latency_ms} ms</span><br>
-          (${p.p_mm.map((x) => x.toFixed(1)).join(", ")}) mm <span class="dim">σ ${p.sd_mm}</span></div>`;
-      }).join("") || `<span class="dim">no poses</span>`);
-      set(c, "cams", Object.entries(b.cams).map(([cam, v]) =>
-        `<tr><td>${esc(cam)}</td><td class="${v.stale ? "bad" : ""}">${v.sees.length ? "sees " + v.sees.map(esc).join(", ") : "sees nothing"}</td><td class="dim">${v.hz} Hz</td><td class="dim">${v.latency_ms} ms</td></tr>`).join(""));
+      if (!insts.length) set(c, "tips", `<span class="dim">no poses</span>`);
+      else {
+        const tipRows = rows(c, "tips", insts, (inst, i) =>
+          `<div><b style="color:${colour(inst, i)}">${esc(inst)}</b> <span data-f="st"></span> <span class="dim" data-f="rate"></span><br>
+          <span data-f="p"></span> <span class="dim" data-f="sd"></span></div>`);
+        insts.forEach((inst, i) => {
+          const p = b.poses[inst], r = tipRows[i];
+          txt(r.st, p.status, p.status === "tracking" ? "ok" : "bad");
+          txt(r.rate, `${p.hz} Hz · ${p.latency_ms} ms`);
+          txt(r.p, `(${p.p_mm.map((x) => x.toFixed(1)).join(", ")}) mm`);
+          txt(r.sd, `σ ${p.sd_mm}`);
+        });
+      }
+      const camNames = Object.keys(b.cams);
+      const camRows = rows(c, "cams", camNames, (cam) =>
+        `<tr><td>${esc(cam)}</td><td data-f="sees"></td><td class="dim" data-f="hz"></td><td class="dim" data-f="lat"></td></tr>`);
+      camNames.forEach((cam, i) => {
+        const v = b.cams[cam], r = camRows[i];
+        txt(r.sees, v.sees.length ? "sees " + v.sees.join(", ") : "sees nothing", v.stale ? "bad" : "");
+        txt(r.hz, `${v.hz} Hz`);
+        txt(r.lat, `${v.latency_ms} ms`);
+      });
       let simHtml = "";
       if (sim) {
-        simHtml = `phase <b>${esc(sim.phase)}</b> · ${esc(sim.mode)} · t ${sim.sim_time_s} s · errors ${sim.n_errors} (${sim.n_critical} critical)`;
+        simHtml = `phase <b>${esc(sim.phase)}</b> · ${esc(sim.mode)} · t <span class="t"></span> s · errors ${sim.n_errors} (${sim.n_critical} critical)`;
         if (sim.criteria) {
           const crit = Object.entries(sim.criteria);
           simHtml += `<div class="cvs">CVS ${crit.filter(([, v]) => v).length}/${crit.length}: ` +
             crit.map(([k, v]) => `<span title="${esc(k)}" class="${v ? "ok" : "dim"}">${v ? "✔" : "○"}</span>`).join("") + "</div>";
         }
       }
-      set(c, "sim", simHtml);
+      // the simulation time ticks every update: its own text node, the rest only on change
+      if (c.last.sim !== simHtml) { set(c, "sim", simHtml); c.simT = c.parts.sim.querySelector(".t"); }
+      if (sim && c.simT) txt(c.simT, String(sim.sim_time_s));
       set(c, "errs", b.errors.slice(-3).map((e) => `<div class="bad">${esc(e.severity)}: ${esc(e.name)} ${esc(e.message)}</div>`).join(""));
-      view(c.top, b.poses, b.truth, [0, 1], [[-100, 100], [-100, 100]]);
-      view(c.side, b.poses, b.truth, [0, 2], [[-100, 100], [-20, 180]]);
+      // redrawn only when a drawn tip moved by a pixel or changed state
+      const drawKey = JSON.stringify([insts.map((k) => { const p = b.poses[k];
+        return [p.p_mm.map((x) => Math.round(x / 2.5)), p.stale, p.status]; }), b.truth]);
+      if (drawKey !== c.drawn) {
+        c.drawn = drawKey;
+        view(c.top, b.poses, b.truth, [0, 1], [[-100, 100], [-100, 100]]);
+        view(c.side, b.poses, b.truth, [0, 2], [[-100, 100], [-20, 180]]);
+      }
       for (const p of Object.values(b.poses)) if (!p.stale && p.t_ns / 1e6 > newest) newest = p.t_ns / 1e6;
     }
     for (const [name, c] of cards) if (!(name in snap.boxes)) { c.el.remove(); cards.delete(name); }
     stats.updates++;
     stats.renderMs = performance.now() - t0;
+    stats.render_ms.push(stats.renderMs); stats.lag_ms.push(stats.lagMs);
+    if (stats.render_ms.length > 5000) { stats.render_ms.shift(); stats.lag_ms.shift(); }
     if (newest) {
       // age of the newest pose when this update is on screen (after the browser paints)
       requestAnimationFrame(() => {
