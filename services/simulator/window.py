@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -29,7 +30,10 @@ WIDTH_PX = 1280
 IMAGE_HEIGHT_PX = 720  # 16:9, the renderer's frame scaled up
 STATUS_HEIGHT_PX = 80
 HEIGHT_PX = IMAGE_HEIGHT_PX + STATUS_HEIGHT_PX
-RENDER_SIZE_PX = (960, 540)  # what the shared renderer draws for the window
+# What the shared renderer draws for the window, largest first: the window steps down when it
+# shows fewer than MIN_FPS frames a second (the physics keeps the CPU it needs), up above MAX_FPS.
+RENDER_SIZES_PX = ((960, 540), (800, 450), (640, 360))
+MIN_FPS, MAX_FPS = 8.0, 16.0
 RELEASE_S = 0.03  # a key release followed this soon by a press is X's auto-repeat, not a release
 
 GUI_HELP = (
@@ -193,8 +197,16 @@ class LiveView:
     """Called once per physics frame: the window's keys into the simulator, and the shared
     renderer's frame onto the window whenever the physics is not behind the wall clock."""
 
-    def __init__(self, window: SimWindow, right: str, left: str, max_gap_s: float = 0.5) -> None:
+    def __init__(
+        self,
+        window: SimWindow,
+        right: str,
+        left: str,
+        max_gap_s: float = 0.5,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.window = window
+        self.clock = clock
         self.right, self.left = right, left
         self.max_gap_s = max_gap_s
         self._sim: Any = None
@@ -205,6 +217,8 @@ class LiveView:
         self.n_frames = 0
         self.n_shown = 0
         self.render_cpu_s = 0.0  # CPU spent drawing and showing frames
+        self.size_index = 0  # into RENDER_SIZES_PX
+        self._size_since = clock()
 
     def __call__(self, sim: Any) -> None:
         win = self.window
@@ -212,7 +226,7 @@ class LiveView:
         if win.closed:
             raise SimulationError("the simulator window was closed")
         apply_keys(sim, self.right, self.left, down, win.held)
-        now = time.monotonic()
+        now = self.clock()
         frame_s = sim.config.steps_per_frame * sim.config.dt_s
         behind_s = (now - self._t0_wall) - (sim.t_s - self._t0_sim)
         if sim is not self._sim or behind_s > 1.0:
@@ -222,13 +236,32 @@ class LiveView:
         if behind_s > frame_s and now - self._last_show < self.max_gap_s:
             return  # drop this frame: the physics comes first
         c0 = time.process_time()
-        rgb = sim.render(*RENDER_SIZE_PX)
+        w, h = RENDER_SIZES_PX[self.size_index]
+        rgb = sim.render(w, h)
         self._shown_t = [t for t in self._shown_t if now - t < 2.0] + [now]
         fps = (len(self._shown_t) - 1) / max(now - self._shown_t[0], 1e-3)
-        win.show(rgb, status_line(sim, fps))
+        win.show(rgb, status_line(sim, fps) + f"   ({w}x{h})")
         self.render_cpu_s += time.process_time() - c0
-        self._last_show = time.monotonic()
+        self._last_show = self.clock()
         self.n_shown += 1
+        self._adapt(fps, now)
+
+    def _adapt(self, fps: float, now: float) -> None:
+        """A smaller image when the window falls under MIN_FPS, a larger one above MAX_FPS
+        (judged over 2 s at one size)."""
+        if now - self._size_since < 2.0 or len(self._shown_t) < 3:
+            return
+        step = 1 if fps < MIN_FPS else -1 if fps > MAX_FPS else 0
+        i = min(max(self.size_index + step, 0), len(RENDER_SIZES_PX) - 1)
+        if i != self.size_index:
+            log.info(
+                "window image %s -> %s (%.1f fps)",
+                RENDER_SIZES_PX[self.size_index],
+                RENDER_SIZES_PX[i],
+                fps,
+            )
+            self.size_index, self._size_since = i, now
+            self._shown_t = self._shown_t[-1:]
 
     def counters(self) -> dict[str, int]:
         """For the session summary: frames the physics ran, frames shown, CPU ms drawing."""
@@ -236,6 +269,7 @@ class LiveView:
             "window_physics_frames": self.n_frames,
             "window_frames_shown": self.n_shown,
             "window_render_cpu_ms": round(1000 * self.render_cpu_s),
+            "window_image_width_px": RENDER_SIZES_PX[self.size_index][0],
         }
 
 
