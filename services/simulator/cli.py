@@ -56,9 +56,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="a window with the laparoscope image (the reports' renderer) and the keys",
     )
-    view.add_argument(
-        "--headless", action="store_true", help="no window (DIRECT mode; the default)"
-    )
+    view.add_argument("--headless", action="store_true", help="no window (the default)")
     parser.add_argument(
         "--duration",
         type=float,
@@ -156,8 +154,8 @@ def _play_in_real_time(
         elif ahead_s < -1.0 and not behind:
             behind = True
             log.warning(
-                "the GUI runs slower than real time (%.1f s behind after %.1f s); the script "
-                "plays as fast as this machine draws",
+                "the simulator runs slower than real time (%.1f s behind after %.1f s); the "
+                "script plays as fast as this machine steps it",
                 -ahead_s,
                 sim.t_s - t0_sim,
             )

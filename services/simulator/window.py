@@ -4,7 +4,8 @@ The physics runs headless (pybullet DIRECT, the EGL renderer) exactly as for the
 tests; the window (tkinter) only shows ``Simulator.render()``'s post-processed frames and takes
 the keys. The physics keeps real time and the window drops frames: a frame is drawn only when the
 simulation is not behind the wall clock (or when nothing was drawn for ``max_gap_s``, so the
-window stays alive on a machine too slow for both).
+window stays alive on a machine too slow for both), and its image gets smaller while it shows
+fewer than ``MIN_FPS`` frames a second.
 
 Keys (the same map as ever, ``GUI_HELP``): arrows pan/tilt, +/- zoom, , and . roll the 30°
 optic, a the assistant, 1-4 / 5-8 the tools of the right / left hand, j / f their jaws, k energy
@@ -202,7 +203,7 @@ class LiveView:
         window: SimWindow,
         right: str,
         left: str,
-        max_gap_s: float = 0.5,
+        max_gap_s: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.window = window
@@ -229,8 +230,7 @@ class LiveView:
         now = self.clock()
         frame_s = sim.config.steps_per_frame * sim.config.dt_s
         behind_s = (now - self._t0_wall) - (sim.t_s - self._t0_sim)
-        if sim is not self._sim or behind_s > 1.0:
-            # A new simulator (reset), or a lag the loop will not make up: start the clock here.
+        if sim is not self._sim:  # the first frame, or a new simulator (reset): clock from here
             self._sim, self._t0_wall, self._t0_sim, behind_s = sim, now, sim.t_s, 0.0
         self.n_frames += 1
         if behind_s > frame_s and now - self._last_show < self.max_gap_s:

@@ -64,14 +64,14 @@ def test_frames_are_shown_on_time_and_dropped_when_the_physics_is_behind() -> No
         wall[0] += frame_s
     assert view.n_shown == 40
     # The wall clock runs 4x faster than the physics (0.1 s per frame): behind, so frames are
-    # dropped, but one is shown at least every max_gap_s (0.5 s) and the clock restarts after 1 s.
+    # dropped; one is shown only every max_gap_s (1 s), to keep the window alive.
     n0 = view.n_shown
     for _ in range(40):
         view(sim)
         sim.t_s += frame_s
         wall[0] += 0.1
     shown = view.n_shown - n0
-    assert 5 <= shown <= 14, shown
+    assert shown == 4, shown
     assert view.n_frames == 80
 
 
