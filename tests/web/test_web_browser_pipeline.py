@@ -1,9 +1,10 @@
 """Three camera pages in real browsers -> gateway -> triangulator -> filter -> pose; the dashboard.
 
-Each Chromium gets a fake camera playing what one camera of the virtual box sees (a static pose,
-labelled as such: the fake camera loops its file, so its frames carry no trajectory time; every
-frame shows the same truth). The pages segment in the browser, the gateway publishes their
-markers, and the filtered tips must lie within 1 mm of the truth. The dashboard, in a fourth
+Each Chromium gets a synthetic camera (``lab.synthcam``) showing what one camera of the virtual
+box sees while both instruments move along circles (10 mm radius at ~31 mm/s, 15 fps), all three
+pages in step with the wall clock, so the truth at each pose's time is known. The pages segment
+in the browser, the gateway publishes their markers, and the filtered tips must lie within 1 mm
+of the truth at each pose's time. The dashboard, in a fourth
 page, must show the live box: its text, and in a screenshot the tips drawn in the instruments'
 colours. Screenshots land in ``$PORTCAS_WEB_SCREENSHOTS`` (default: the test's tmp dir).
 """
@@ -22,11 +23,11 @@ import numpy as np
 import pytest
 
 from apps.launch import Pipeline
+from lab import synthcam
 from portcas import wire
 from portcas.box import load_box
 from portcas.session import ZenohSettings, free_port, session_scope
-from services.web.fakecam import render_camera_video
-from tests.web.browser import browsers, camera_flags, chromium_path
+from tests.web.browser import browsers, chromium_path
 
 pytestmark = [pytest.mark.slow, pytest.mark.zenoh]
 CAMS = ("cam0", "cam1", "cam2")
@@ -63,12 +64,8 @@ def test_three_camera_pages_track_within_1_mm_and_the_dashboard_shows_the_box(
 ) -> None:
     chromium_path()  # skips, saying why, without Debian's chromium
     box = load_box(None)
-    videos, truth = {}, {}
-    for cam in CAMS:
-        # 15 fps keeps three browsers within this machine's two cores
-        videos[cam], truth = render_camera_video(
-            box, cam, "static", tmp_path / f"{cam}.y4m", n_frames=6, fps=15
-        )
+    # 15 fps keeps three browsers within this machine's two cores
+    loop = synthcam.render_moving_loop(box, CAMS, tmp_path, fps=15, n_frames=30, radius_mm=10.0)
     shots = _shots(tmp_path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with Pipeline(endpoint, time.time_ns()) as pipe:
@@ -77,13 +74,19 @@ def test_three_camera_pages_track_within_1_mm_and_the_dashboard_shows_the_box(
         pipe.spawn("triangulator", "triangulator", "--window-ms", "33", "--connect", endpoint)
         pipe.spawn("filter", "filter", "--connect", endpoint)
         info = start_web(pipe, tmp_path / "state")
-        with browsers(*(camera_flags(videos[cam]) for cam in CAMS)) as launched:
+        files = {f"{c}.i420": loop.frames_i420[c] for c in CAMS}
+        with (
+            synthcam.serve_files(files, tmp_path / "files") as files_url,
+            browsers(*([] for _ in CAMS)) as launched,
+        ):
             pages = {}
+            loop.t0_s = time.time()
             for cam, browser in zip(CAMS, launched, strict=True):
                 page = browser.new_page(viewport={"width": 800, "height": 700})
+                page.add_init_script(loop.init_script(cam, f"{files_url}/{cam}.i420"))
                 page.goto(info["cameras"][cam])
                 pages[cam] = (browser, page)
-            poses: dict[str, list[np.ndarray]] = {"left": [], "right": []}
+            poses: dict[str, list[float]] = {"left": [], "right": []}
             cams_used: set[tuple[str, ...]] = set()
             with session_scope(ZenohSettings(connect=(endpoint,))) as session:
                 statuses: list[tuple[float, str, str]] = []
@@ -92,7 +95,8 @@ def test_three_camera_pages_track_within_1_mm_and_the_dashboard_shows_the_box(
                     p = wire.decode(s.payload.to_bytes(), wire.Pose)
                     statuses.append((time.monotonic(), p.inst, p.status))
                     if p.status == "tracking":
-                        poses[p.inst].append(p.p_mm)
+                        err = np.linalg.norm(p.p_mm - loop.truth(p.inst, p.t_ns / 1e9))
+                        poses[p.inst].append(float(err))
 
                 def on_raw(s: Any) -> None:
                     cams_used.add(wire.decode(s.payload.to_bytes(), wire.Raw).cameras)
@@ -144,8 +148,8 @@ def test_three_camera_pages_track_within_1_mm_and_the_dashboard_shows_the_box(
     )
     for inst, ps in poses.items():
         assert len(ps) >= 60, f"{inst}: only {len(ps)} tracking poses"
-        err = np.linalg.norm(np.array(ps[-60:]) - np.array(truth[inst]), axis=1)
-        assert err.mean() < 1.0, f"{inst}: mean error {err.mean():.3f} mm (static pose)"
+        err = np.array(ps[-60:])
+        assert err.mean() < 1.0, f"{inst}: mean error {err.mean():.3f} mm (moving)"
     for word in ("cam0", "cam1", "cam2", "sees left, right", "triangulator", "filter", "web"):
         assert word in text, f"dashboard lacks {word!r}:\n{text}"
     import cv2

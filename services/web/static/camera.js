@@ -224,7 +224,12 @@
 
   function loop() {
     if ("requestVideoFrameCallback" in video) {
-      const cb = (now, meta) => { onFrame(meta.captureTime ?? meta.receiveTime ?? now, meta.captureTime !== undefined ? "capture" : meta.receiveTime !== undefined ? "receive" : "callback"); video.requestVideoFrameCallback(cb); };
+      // captureTime / receiveTime are absent or null where the source has none
+      const cb = (now, meta) => {
+        onFrame(meta.captureTime ?? meta.receiveTime ?? now,
+          meta.captureTime != null ? "capture" : meta.receiveTime != null ? "receive" : "callback");
+        video.requestVideoFrameCallback(cb);
+      };
       video.requestVideoFrameCallback(cb);
     } else {
       const cb = (now) => { onFrame(now, "animation frame"); requestAnimationFrame(cb); };
