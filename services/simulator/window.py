@@ -220,6 +220,7 @@ class LiveView:
         self.render_cpu_s = 0.0  # CPU spent drawing and showing frames
         self.size_index = 0  # into RENDER_SIZES_PX
         self._size_since = clock()
+        self._n_at_size = 0
 
     def __call__(self, sim: Any) -> None:
         win = self.window
@@ -232,6 +233,8 @@ class LiveView:
         behind_s = (now - self._t0_wall) - (sim.t_s - self._t0_sim)
         if sim is not self._sim:  # the first frame, or a new simulator (reset): clock from here
             self._sim, self._t0_wall, self._t0_sim, behind_s = sim, now, sim.t_s, 0.0
+            if self.n_shown == 0:
+                self._size_since = now
         self.n_frames += 1
         if behind_s > frame_s and now - self._last_show < self.max_gap_s:
             return  # drop this frame: the physics comes first
@@ -244,13 +247,16 @@ class LiveView:
         self.render_cpu_s += time.process_time() - c0
         self._last_show = self.clock()
         self.n_shown += 1
-        self._adapt(fps, now)
+        self._adapt(now)
 
-    def _adapt(self, fps: float, now: float) -> None:
+    def _adapt(self, now: float) -> None:
         """A smaller image when the window falls under MIN_FPS, a larger one above MAX_FPS
-        (judged over 2 s at one size)."""
-        if now - self._size_since < 2.0 or len(self._shown_t) < 3:
+        (judged over at least 2 s at one size)."""
+        self._n_at_size += 1
+        span_s = now - self._size_since
+        if span_s < 2.0:
             return
+        fps = self._n_at_size / span_s
         step = 1 if fps < MIN_FPS else -1 if fps > MAX_FPS else 0
         i = min(max(self.size_index + step, 0), len(RENDER_SIZES_PX) - 1)
         if i != self.size_index:
@@ -260,8 +266,8 @@ class LiveView:
                 RENDER_SIZES_PX[i],
                 fps,
             )
-            self.size_index, self._size_since = i, now
-            self._shown_t = self._shown_t[-1:]
+            self.size_index = i
+        self._size_since, self._n_at_size = now, 0
 
     def counters(self) -> dict[str, int]:
         """For the session summary: frames the physics ran, frames shown, CPU ms drawing."""

@@ -79,13 +79,13 @@ def test_the_image_steps_down_when_the_window_is_slow() -> None:
     wall = [0.0]
     win, sim = FakeWindow(), FakeSim()
     view = LiveView(win, "right", "left", max_gap_s=10.0, clock=lambda: wall[0])  # type: ignore[arg-type]
-    # The physics is on time at every 10th frame only (0.05 s behind otherwise): 4 frames a
-    # second are shown, under MIN_FPS, so the image steps down to the smallest size.
+    # The physics is on time at every 40th frame only (0.05 s behind otherwise): 1 frame a
+    # second is shown, under MIN_FPS, so the image steps down to the smallest size.
     for i in range(400):
-        sim.t_s = wall[0] - (0.0 if i % 10 == 0 else 0.05)
+        sim.t_s = wall[0] - (0.0 if i % 40 == 0 else 0.05)
         view(sim)
         wall[0] += 0.025
-    assert view.n_shown == 40
+    assert view.n_shown == 10
     assert view.size_index == len(RENDER_SIZES_PX) - 1
     h, w = win.shown[-1]
     assert (w, h) == RENDER_SIZES_PX[-1]
