@@ -177,7 +177,7 @@ def apply_keys(sim: Any, right: str, left: str, down: set[str], held: set[str]) 
         sim.command(right, "cvs_timeout")
 
 
-def status_line(sim: Any, fps: float) -> str:
+def status_line(sim: Any, fps: float, size_px: tuple[int, int] = RENDER_SIZES_PX[0]) -> str:
     """The window's status: time, phase, tools; in training the criteria and the last message."""
     task = sim.task
     tools = "  ".join(
@@ -185,7 +185,10 @@ def status_line(sim: Any, fps: float) -> str:
         f"{' ENERGY' if h.inp.energy else ''}"
         for name, h in sim.hands.items()
     )
-    line = f"t {sim.t_s:6.1f} s   {task.phase}   {tools}   view {fps:4.1f} fps"
+    line = (
+        f"t {sim.t_s:6.1f} s   {task.phase}   {tools}   "
+        f"view {fps:4.1f} fps ({size_px[0]}x{size_px[1]})"
+    )
     if sim.config.mode != "training":
         return line + "\nassessment: the score and the errors are in the report"
     crit = "  ".join(f"{k.replace('_', ' ')} {'✓' if v else '·'}" for k, v in task.criteria.items())
@@ -243,7 +246,7 @@ class LiveView:
         rgb = sim.render(w, h)
         self._shown_t = [t for t in self._shown_t if now - t < 2.0] + [now]
         fps = (len(self._shown_t) - 1) / max(now - self._shown_t[0], 1e-3)
-        win.show(rgb, status_line(sim, fps) + f"   ({w}x{h})")
+        win.show(rgb, status_line(sim, fps, (w, h)))
         self.render_cpu_s += time.process_time() - c0
         self._last_show = self.clock()
         self.n_shown += 1
