@@ -248,8 +248,10 @@ def _publish_boxes(endpoint: str, n_boxes: int, seconds: float) -> None:
         t0 = time.monotonic()
         k = 0
         while time.monotonic() - t0 < seconds:
-            now = time.time_ns()
             for i, b in enumerate(boxes):
+                # stamped per box as it publishes: a box's filter stamps its own poses, and one
+                # stamp for all 30 boxes would count this process's own lateness as the page's
+                now = time.time_ns()
                 phase = 2 * np.pi * (k / 90.0 + i / n_boxes)
                 tips = {
                     "left": np.array([-20 + 15 * np.cos(phase), 15 * np.sin(phase), 30.0]),
@@ -262,9 +264,10 @@ def _publish_boxes(endpoint: str, n_boxes: int, seconds: float) -> None:
                     m = wire.Markers(b, cam, now, k, 1280, 720, dets, now)
                     pubs[f"{b}/{cam}"].put(wire.encode(m))
                 for inst, p in tips.items():
+                    t_ns = time.time_ns()
                     pose = wire.Pose(
-                        b, inst, now, k, p, np.zeros(3), np.eye(3) * 0.01,
-                        np.array([0.0, 0.0, 1.0]), "tracking", now,
+                        b, inst, t_ns, k, p, np.zeros(3), np.eye(3) * 0.01,
+                        np.array([0.0, 0.0, 1.0]), "tracking", t_ns,
                     )  # fmt: skip
                     pubs[f"{b}/{inst}"].put(wire.encode(pose))
                 if k % 3 == 0:
