@@ -15,7 +15,9 @@ is split into two parts that add up to it, per pose:
 
 Runs the real services as processes (router, 3 virtual-camera segmenters at 30 fps, triangulator,
 filter, 2 instruments). ``cpu_ms_per_s`` is each service's CPU time per second of the measured
-window (``/proc``): on a loaded machine it says more than the wall-clock latencies. A growing
+window (``/proc``; ``<segmenter> render`` is its phone's render process), and
+``segmenter_cpu_ms_per_frame`` / ``render_cpu_ms_per_frame`` the same per delivered frame: on a
+loaded machine they say more than the wall-clock latencies. A growing
 backlog shows as a rising latency: we compare the median of the first and last thirds of the run.
 """
 
@@ -53,6 +55,33 @@ def _cpu_s(pid: int) -> float:
     except OSError:
         return 0.0
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (a live phone's render process)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", encoding="ascii") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == pid:
+            out.append(int(entry))
+    return out
+
+
+def _cpu_by_service(procs: list[tuple[str, Any]]) -> dict[str, float]:
+    """CPU seconds of each service process and, as ``<name> render``, of its children."""
+    out = {}
+    for name, p in procs:
+        out[name] = _cpu_s(p.pid)
+        kids = _children(p.pid)
+        if kids:
+            out[f"{name} render"] = sum(_cpu_s(k) for k in kids)
+    return out
 
 
 def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> dict[str, Any]:
@@ -130,8 +159,13 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
             while time.monotonic() - t0 < warmup_s + seconds:
                 time.sleep(1.0)
                 pipe.check()
-                if not cpu0 and time.monotonic() - t0 >= warmup_s:
-                    cpu0 = {name: _cpu_s(p.pid) for name, p in pipe.procs}
+                ready = all(
+                    _children(p.pid) for name, p in pipe.procs if name.startswith("segmenter")
+                )
+                since = time.monotonic() - t0
+                if not cpu0 and since >= warmup_s and (ready or since >= warmup_s + 5.0):
+                    # The CPU window starts once the phones' render processes are up.
+                    cpu0 = _cpu_by_service(pipe.procs)
                     t_cpu0 = time.monotonic()
                     with lock:
                         seg_ms.clear()
@@ -145,9 +179,11 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
                 )
             print("", file=sys.stderr)
             window_s = time.monotonic() - t_cpu0
+            cpu1 = _cpu_by_service(pipe.procs)
             cpu = {
-                name: round(1e3 * (_cpu_s(p.pid) - cpu0[name]) / window_s, 1)
-                for name, p in pipe.procs
+                name: round(1e3 * (cpu1[name] - cpu0[name]) / window_s, 1)
+                for name in cpu0
+                if name in cpu1
             }
         finally:
             for s in subs:
@@ -182,6 +218,11 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
             c: round(cpu[f"segmenter {c}"] / max(1e-9, n / window_s), 2)
             for c, n in sorted(per_cam.items())
             if f"segmenter {c}" in cpu
+        },
+        "render_cpu_ms_per_frame": {
+            c: round(cpu[f"segmenter {c} render"] / max(1e-9, n / window_s), 2)
+            for c, n in sorted(per_cam.items())
+            if f"segmenter {c} render" in cpu
         },
         "frames_per_s_by_camera": {c: round(n / window_s, 1) for c, n in sorted(per_cam.items())},
         "poses_per_s": round(len(lat) / seconds, 1),

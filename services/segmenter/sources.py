@@ -342,9 +342,10 @@ class VirtualSource(FrameSource):
     common frame clock, ``t_ns = floor(now / period) * period``, instantaneous frames rendered by
     ``VirtualCamera``. Otherwise the camera is a free-running phone (``RealisticCamera``): frame
     ``k`` is captured (middle row, mid-exposure) at true time ``epoch + phase_ms + k / fps``, is
-    rendered ahead and released when a sensor could deliver it (its last row exposed and read
-    out: ``release_delay_ns``; frames the host renders too late are dropped), and carries the
-    camera host's stamp of that time (``clock_offset_ms``, ``clock_drift_ppm``; see ``portcas.capture``). Tips are
+    rendered ahead (in real time by a low-priority process) and released when a sensor could
+    deliver it (its last row exposed and read out: ``release_delay_ns``; when the host falls
+    behind, the newest finished frame wins), and carries the camera host's stamp of that time
+    (``clock_offset_ms``, ``clock_drift_ppm``; see ``portcas.capture``). Tips are
     ``trajectory.tips_at((t_true_ns - epoch_ns) / 1e9)`` at each sample's own instant.
     ``realtime=False`` renders back-to-back frames without waiting (tests, benchmarks), starting
     at frame 0 after ``epoch_ns``.
@@ -464,7 +465,8 @@ class VirtualSource(FrameSource):
 
         The phone's rendering stands in for a phone's own hardware, so it runs beside the
         pipeline at ``RENDER_NICE`` instead of in front of it: at release time this process
-        only copies the finished frame out of shared memory.
+        only copies the finished frame out of shared memory. (Not lower than that: on a busy
+        host a lower priority starves the phones.)
         """
         cam = self.camera
         cap = cam.capture
@@ -475,11 +477,16 @@ class VirtualSource(FrameSource):
         try:
             while True:
                 slot, k = worker.next_frame()
+                while worker.ready():
+                    # A starved host left frames waiting: the newest wins, as in a phone's
+                    # one-frame buffer.
+                    self.dropped_frames += 1
+                    worker.free(slot)
+                    slot, k = worker.next_frame()
                 t_true = int(cap.frame_time_ns(k, cam.fps, self.epoch_ns))
                 late_ns = time.time_ns() - (t_true + done_ns)
-                if late_ns > self.period_ns:
-                    # Rendered too late (a starved host, not the phone): dropped, as a phone
-                    # drops what its app does not take in time.
+                if late_ns > STALE_FRAME_NS:
+                    # So starved that no phone would send it (the fusion would reject it).
                     self.dropped_frames += 1
                     worker.free(slot)
                     continue
@@ -514,8 +521,9 @@ class _PhoneSpec:
     options: VirtualOptions
 
 
-RENDER_NICE = 10  # the live phone renderer's niceness: the pipeline's work goes first
+RENDER_NICE = 4  # the live phone renderer's niceness: the pipeline's work goes first
 RENDER_SLOTS = 3  # frames a live phone renders ahead
+STALE_FRAME_NS = 250_000_000  # a live frame rendered this late is dropped, not sent
 
 
 class _RenderWorker:
@@ -557,6 +565,10 @@ class _RenderWorker:
         except EOFError:
             raise SourceError("source 'virtual': the phone renderer stopped") from None
         return int(slot), int(k)
+
+    def ready(self) -> bool:
+        """Whether another finished frame is waiting."""
+        return bool(self.conn.poll(0.0))
 
     def frame(self, slot: int) -> U8Image:
         out: U8Image = self.slots[slot].copy()
