@@ -6,6 +6,7 @@ One definition each, so that the flag, its type and its wording agree across com
 - ``--json``: machine-readable output on stdout (logs and progress stay on stderr);
 - ``--method``: the triangulation method (``portcas.triangulation``);
 - ``--duration S``: stop after S seconds;
+- ``--supersample N``: the virtual phone renderer's samples per pixel;
 - choices whose default is the first choice, and repeatable options that collect a list.
 
 The zenoh options are ``portcas.session.add_zenoh_arguments``; the built-in box and the virtual
@@ -73,3 +74,16 @@ def add_list_argument(
 ) -> None:
     """A repeatable ``flag VALUE``: the values in order, ``[]`` when it is not given."""
     p.add_argument(flag, action="append", default=[], metavar=metavar, help=help, **kwargs)
+
+
+def add_supersample_argument(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup, default: int, why: str = ""
+) -> None:
+    """``--supersample N``: the virtual phone renderer's N x N samples per pixel (1-8)."""
+    p.add_argument(
+        "--supersample",
+        type=int,
+        default=default,
+        metavar="N",
+        help=f"phone renderer: N x N samples per pixel (default {default}{why})",
+    )

@@ -6,7 +6,7 @@ import argparse
 from typing import TYPE_CHECKING
 
 from portcas.box import add_trajectory_arguments
-from portcas.options import add_box_argument, add_choice_argument
+from portcas.options import add_box_argument, add_choice_argument, add_supersample_argument
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
@@ -61,13 +61,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     v.add_argument("--noise-dn", type=float, default=2.0, help="sensor noise sigma (default 2 DN)")
     v.add_argument("--blur-px", type=float, default=0.7, help="optical blur sigma (default 0.7 px)")
     v.add_argument("--exposure", type=float, default=1.0, help="brightness gain (default 1.0)")
-    v.add_argument(
-        "--supersample",
-        type=int,
-        default=1,
-        metavar="N",
-        help="phone renderer: N x N samples per pixel (default 1 in real time: 9 ms a frame; "
-        "the accuracy benchmark and recordings use 3)",
+    add_supersample_argument(
+        v, 1, " in real time: 9 ms a frame; the accuracy benchmark and recordings use 3"
     )
     v.add_argument(
         "--distractor",

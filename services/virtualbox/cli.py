@@ -14,7 +14,12 @@ import argparse
 from pathlib import Path
 
 from portcas.box import add_scenario_arguments, add_trajectory_arguments
-from portcas.options import add_box_argument, add_duration_argument, add_json_argument
+from portcas.options import (
+    add_box_argument,
+    add_duration_argument,
+    add_json_argument,
+    add_supersample_argument,
+)
 from portcas.session import add_zenoh_arguments
 
 
@@ -31,13 +36,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="render --duration seconds of every camera into DIR (for portcas track) and exit",
     )
     add_duration_argument(p, "length of a --record recording (default 10 s)", default=10.0)
-    p.add_argument(
-        "--supersample",
-        type=int,
-        default=3,
-        metavar="N",
-        help="phone renderer samples per pixel along each axis (default 3)",
-    )
+    add_supersample_argument(p, 3)
     add_json_argument(p, "--record's summary")
     add_zenoh_arguments(p)
 
