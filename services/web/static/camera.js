@@ -322,31 +322,29 @@
     }
   }
 
-  const pv = $("preview"), pctx = pv.getContext("2d");
-  // The video element is the preview; this canvas above it only marks the detections, redrawn
-  // when they change. Returns the milliseconds it took.
+  // The video element is the preview; each detection is a small ring + cross element above it,
+  // moved only when the detections change. (A full-size transparent canvas over the video cost
+  // ~3 ms of compositing per frame without a GPU; two small elements cost next to nothing.)
+  const marks = $("marks");
+  const pool = [];
   let drawn = "";
   function drawPreview(w, h) {
     const key = state.last.map((d) => `${d.inst}${d.uv_px[0].toFixed(0)},${d.uv_px[1].toFixed(0)}`).join(";");
     if (key === drawn) return 0;
     drawn = key;
     const t0 = performance.now();
-    const sx = pv.width / w, sy = pv.height / h;
-    pctx.clearRect(0, 0, pv.width, pv.height);
-    pctx.lineWidth = 3;
     const colours = state.config ? state.config.colours : [];
-    for (const d of state.last) {
+    state.last.forEach((d, i) => {
+      let el = pool[i];
+      if (!el) { el = pool[i] = document.createElement("div"); el.className = "mark"; marks.appendChild(el); }
       const c = colours.find((c) => c.inst === d.inst);
-      pctx.strokeStyle = c ? `rgb(${c.rgb.join(",")})` : "#ff0";
-      pctx.beginPath();
-      pctx.arc(d.uv_px[0] * sx, d.uv_px[1] * sy, 14, 0, 2 * Math.PI);
-      pctx.stroke();
-      pctx.strokeStyle = "#fff";
-      pctx.beginPath();
-      pctx.moveTo(d.uv_px[0] * sx - 20, d.uv_px[1] * sy); pctx.lineTo(d.uv_px[0] * sx + 20, d.uv_px[1] * sy);
-      pctx.moveTo(d.uv_px[0] * sx, d.uv_px[1] * sy - 20); pctx.lineTo(d.uv_px[0] * sx, d.uv_px[1] * sy + 20);
-      pctx.stroke();
-    }
+      el.style.color = c ? `rgb(${c.rgb.join(",")})` : "#ff0";
+      el.style.left = `${(100 * d.uv_px[0]) / w}%`;
+      el.style.top = `${(100 * d.uv_px[1]) / h}%`;
+      el.hidden = false;
+      el.title = d.inst;
+    });
+    for (let i = state.last.length; i < pool.length; i++) pool[i].hidden = true;
     return performance.now() - t0;
   }
 
