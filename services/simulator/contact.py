@@ -57,51 +57,73 @@ def tool_capsules(
     return Capsules(np.asarray(a), np.asarray(b), np.asarray(r), np.asarray(o, dtype=np.int64))
 
 
+def _depths_t(p: np.ndarray, caps: Capsules) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (N, C) of points (N, 3) inside each capsule and the axis parameter t (N, C)."""
+    ab = caps.b_mm - caps.a_mm
+    denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
+    pa = p[:, None, :] - caps.a_mm[None]
+    t = np.clip((pa * ab).sum(axis=2) / denom, 0.0, 1.0)
+    pa -= t[..., None] * ab
+    return caps.r_mm[None] - np.sqrt((pa * pa).sum(axis=2)), t
+
+
 def capsule_depths_mm(p_mm: np.ndarray, caps: Capsules) -> tuple[np.ndarray, np.ndarray]:
     """Depth (N, C) of points (N, 3) inside each capsule (>0 inside) and closest axis points (N, C, 3)."""
-    p = np.atleast_2d(p_mm)
-    ab = caps.b_mm - caps.a_mm
-    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-    t = np.clip(np.einsum("ncj,cj->nc", p[:, None, :] - caps.a_mm[None], ab) / denom, 0.0, 1.0)
-    closest = caps.a_mm[None] + t[..., None] * ab[None]
-    dist = np.linalg.norm(p[:, None, :] - closest, axis=2)
-    return caps.r_mm[None] - dist, closest
+    p = np.atleast_2d(np.asarray(p_mm, dtype=np.float64))
+    depth, t = _depths_t(p, caps)
+    return depth, caps.a_mm[None] + t[..., None] * (caps.b_mm - caps.a_mm)[None]
 
 
 def push_out(
-    p_mm: np.ndarray, caps: Capsules, skin_mm: float = 0.2, exempt: np.ndarray | None = None
+    p_mm: np.ndarray,
+    caps: Capsules,
+    skin_mm: float = 0.2,
+    exempt: np.ndarray | None = None,
+    depth0: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, np.ndarray]:
     """Points (N, 3) moved out of every capsule (to ``skin_mm`` beyond its surface).
 
     Returns the new points, the deepest penetration before the push (mm, 0 if none) and the mask
     (N,) of points moved. ``exempt`` (N,) bool marks points left alone (nodes held by a jaw).
-    Two passes resolve a point squeezed between two capsules (tip and shaft meet at an angle).
+    Two passes resolve a point squeezed between two capsules (tip and shaft meet at an angle);
+    the second tests only the points the first moved (the others did not change). ``depth0``
+    (N, C), if given, receives the depths before the push.
     """
     p = np.array(p_mm, dtype=np.float64)
     moved = np.zeros(len(p), dtype=bool)
     if not len(caps.r_mm) or not len(p):
         return p, 0.0, moved
+    ab = caps.b_mm - caps.a_mm
     deepest = 0.0
+    idx = np.arange(len(p))
     for k in range(2):
-        depth, closest = capsule_depths_mm(p, caps)
+        q = p[idx]
+        depth, t = _depths_t(q, caps)
         if exempt is not None:
-            depth[exempt] = -np.inf
-        inside = depth > -skin_mm
+            depth[exempt[idx]] = -np.inf
         if k == 0:
             deepest = float(max(0.0, depth.max()))
+            if depth0 is not None:
+                depth0[...] = depth
+        inside = depth > -skin_mm
         if not inside.any():
             break
-        for n, c in zip(*np.nonzero(inside), strict=True):
-            d = p[n] - closest[n, c]
-            dn = float(np.linalg.norm(d))
-            if dn < 1e-9:  # on the axis: push perpendicular to it
-                ax = caps.b_mm[c] - caps.a_mm[c]
-                d = np.cross(ax, [0.0, 0.0, 1.0])
-                if np.linalg.norm(d) < 1e-9:
-                    d = np.array([1.0, 0.0, 0.0])
-                dn = float(np.linalg.norm(d))
-            p[n] = closest[n, c] + d / dn * (caps.r_mm[c] + skin_mm)
-            moved[n] = True
+        # One push per (point, capsule) pair, in order; a point inside two capsules takes the
+        # last one's push (fancy assignment keeps the last), as a sequential loop would.
+        n_i, c_i = np.nonzero(inside)
+        closest = caps.a_mm[c_i] + t[n_i, c_i, None] * ab[c_i]
+        d = q[n_i] - closest
+        dn = np.sqrt((d * d).sum(axis=1))
+        on_axis = dn < 1e-9
+        if on_axis.any():  # on the axis: push perpendicular to it
+            perp = np.cross(ab[c_i[on_axis]], [0.0, 0.0, 1.0])
+            flat = np.linalg.norm(perp, axis=1) < 1e-9
+            perp[flat] = [1.0, 0.0, 0.0]
+            d[on_axis] = perp
+            dn[on_axis] = np.linalg.norm(perp, axis=1)
+        p[idx[n_i]] = closest + d * ((caps.r_mm[c_i] + skin_mm) / dn)[:, None]
+        moved[idx[n_i]] = True
+        idx = idx[np.unique(n_i)]
     return p, deepest, moved
 
 
@@ -170,6 +192,14 @@ class SurfaceSamples:
     def points(self, nodes_mm: np.ndarray) -> np.ndarray:
         return np.einsum("mk,mkj->mj", self.w, nodes_mm[self.nodes])  # type: ignore[no-any-return]
 
+    def near(self, nodes_mm: np.ndarray, caps: Capsules, reach_mm: float) -> SurfaceSamples:
+        """The samples that can touch a capsule: one of their nodes within ``reach_mm`` (the
+        longest surface edge or more) of its surface. The rest need no test this step."""
+        depth, _ = capsule_depths_mm(nodes_mm, caps)
+        close = depth.max(axis=1) > -reach_mm if len(caps.r_mm) else np.zeros(len(nodes_mm), bool)
+        keep = close[self.nodes].any(axis=1)
+        return SurfaceSamples(self.nodes[keep], self.w[keep])
+
 
 def push_surface_out(
     nodes_mm: np.ndarray,
@@ -177,36 +207,42 @@ def push_surface_out(
     caps: Capsules,
     exempt: np.ndarray | None = None,
     skin_mm: float = 0.2,
+    depth0: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, bool]:
     """Nodes (N, 3) moved so no surface sample lies inside a capsule.
 
     A sample inside is moved to the capsule surface; each of its nodes takes that displacement
     (a node touched by several samples takes the largest). Returns the new nodes, the deepest
     penetration before the push (mm) and whether anything moved. ``exempt`` (N,) nodes stay put.
+    ``depth0`` (M, C), if given, receives each sample's depth in each capsule before the push.
     """
     out = np.array(nodes_mm, dtype=np.float64)
     if not len(caps.r_mm):
         return out, 0.0, False
     deepest = 0.0
     any_moved = False
+    rows = np.arange(len(samples.w))  # the samples to test (the second pass: those that moved)
     for k in range(2):
-        pts = samples.points(out)
-        new, d, moved = push_out(pts, caps, skin_mm)
+        nodes_k, w_k = samples.nodes[rows], samples.w[rows]
+        pts = np.einsum("mk,mkj->mj", w_k, out[nodes_k])
+        new, d, moved = push_out(pts, caps, skin_mm, depth0=depth0 if k == 0 else None)
         if k == 0:
             deepest = d
         if not moved.any():
             break
         delta = np.zeros_like(out)
-        best = np.zeros(len(out))
-        for m in np.flatnonzero(moved):
-            dm = new[m] - pts[m]
-            nm = float(np.linalg.norm(dm))
-            for n, wk in zip(samples.nodes[m], samples.w[m], strict=True):
-                if wk > 0 and nm > best[n]:
-                    best[n] = nm
-                    delta[n] = dm
+        m_i = np.flatnonzero(moved)
+        dm = new[m_i] - pts[m_i]
+        nm = np.sqrt((dm * dm).sum(axis=1))
+        # Each node takes the largest displacement of the samples it is in (the first such
+        # sample on ties): assign in ascending size, so the largest is written last.
+        r_i, c_i = np.nonzero((w_k[m_i] > 0) & (nm[:, None] > 0))
+        order = np.lexsort((-r_i, nm[r_i]))
+        delta[nodes_k[m_i][r_i[order], c_i[order]]] = dm[r_i[order]]
         if exempt is not None:
             delta[exempt] = 0.0
         out += delta
         any_moved = True
+        changed = np.any(delta != 0.0, axis=1)
+        rows = np.flatnonzero(changed[samples.nodes].any(axis=1))
     return out, deepest, any_moved

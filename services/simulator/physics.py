@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import os
 import shutil
 import sys
@@ -109,16 +110,16 @@ def _stdout_to_stderr() -> Iterator[None]:
 
 def _quat_z_to(direction: np.ndarray) -> tuple[float, float, float, float]:
     """Quaternion (x, y, z, w) turning +z onto ``direction``."""
-    d = direction / max(float(np.linalg.norm(direction)), 1e-12)
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(z @ d)
-    if c < -0.999999:
+    # Scalar maths: called for every moved body every frame (numpy's overhead dominates here).
+    x, y, z = (float(v) for v in direction)
+    n = max(math.sqrt(x * x + y * y + z * z), 1e-12)
+    x, y, z = x / n, y / n, z / n
+    if z < -0.999999:
         return (1.0, 0.0, 0.0, 0.0)
-    axis = np.cross(z, d)
-    w = 1.0 + c
-    q = np.array([axis[0], axis[1], axis[2], w])
-    q /= np.linalg.norm(q)
-    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+    # axis = (0, 0, 1) x d = (-y, x, 0); w = 1 + cos
+    w = 1.0 + z
+    m = math.sqrt(y * y + x * x + w * w)
+    return (-y / m, x / m, 0.0, w / m)
 
 
 class Physics:

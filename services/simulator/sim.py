@@ -39,7 +39,6 @@ from services.simulator.contact import (
     Capsules,
     SurfaceSamples,
     boundary_faces,
-    capsule_depths_mm,
     ellipsoid_push_out,
     push_surface_out,
     tool_capsules,
@@ -132,6 +131,8 @@ class Hand:
 
 
 JAW_LENGTH_MM = 9.0  # clip-applier / scissors jaws, tip to hinge
+# How far the tissue can move within one frame (25 ms): the contact broad phase's margin.
+CONTACT_SLACK_MM = 6.0
 
 
 @dataclass
@@ -176,7 +177,13 @@ class Simulator:
         self.bleeds: list[Bleed] = []
         self.rest_nodes_mm = a.gallbladder.mesh.nodes_mm.copy()
         self.edges = a.gallbladder.mesh.edges()
-        self.surface_samples = SurfaceSamples.of(boundary_faces(a.gallbladder.mesh.tets))
+        faces = boundary_faces(a.gallbladder.mesh.tets)
+        self.surface_samples = SurfaceSamples.of(faces)
+        # A surface sample lies within this of one of its nodes (the longest edge, stretched).
+        rest = a.gallbladder.mesh.nodes_mm
+        self._contact_reach_mm = 1.5 * float(
+            np.linalg.norm(rest[faces] - rest[np.roll(faces, 1, axis=1)], axis=2).max()
+        )
         self.rest_edge_mm = np.linalg.norm(
             self.rest_nodes_mm[self.edges[:, 0]] - self.rest_nodes_mm[self.edges[:, 1]], axis=1
         )
@@ -611,40 +618,68 @@ class Simulator:
         """The tip stopped at the liver's surface: the liver is rigid here, so it stops the tool."""
         liver = self.anatomy.liver
         r = TIP_RADIUS_MM.get(kind, 2.5)
+        q = (tip_mm - liver.centre_mm) / liver.radii_mm
+        if float(np.sqrt(q @ q)) > 1.0 + 2.0 * r / float(liver.radii_mm.min()):
+            return tip_mm  # clear of the liver (depth below -r): nothing to stop
         out, depth = ellipsoid_push_out(tip_mm[None], liver.centre_mm, liver.radii_mm, r)
         self.max_liver_penetration_mm = max(self.max_liver_penetration_mm, float(depth[0]))
         return out[0]  # type: ignore[no-any-return]
 
-    def _contact(self) -> None:
-        """Push gallbladder nodes out of every tool shape (tips and shafts), after each step."""
-        hands = [h for h in self.hands.values() if h.seen_pose]
-        if not hands or not self.config.contact:
-            return
+    def _tool_caps(self, hands: list[Hand]) -> tuple[Capsules, np.ndarray]:
+        """The tools' capsules as they are drawn now, without the tip of a jaw holding tissue
+        (that tissue is between the jaws, not pushed by them); and which of them are tips."""
         caps = tool_capsules(
             np.array([h.shown_tip_mm for h in hands]),
             np.array([h.trocar_mm for h in hands]),
             [h.inp.tool for h in hands],
             list(range(len(hands))),
         )
-        # Tissue held in a jaw is between the jaws, not pushed by them: drop that tip capsule.
         keep = np.ones(len(caps.r_mm), dtype=bool)
-        nodes = self.physics.node_positions_mm()
-        exempt = np.zeros(len(nodes), dtype=bool)
         for k, h in enumerate(hands):
-            exempt[h.grasped] = True
             if h.grasped.size:
                 keep[2 * k] = False
-        keep_tip = np.zeros(len(keep), dtype=bool)
-        keep_tip[0::2] = True
+        tip = np.zeros(len(keep), dtype=bool)
+        tip[0::2] = True
         caps = Capsules(caps.a_mm[keep], caps.b_mm[keep], caps.r_mm[keep], caps.owner[keep])
-        new, deepest, moved = push_surface_out(nodes, self.surface_samples, caps, exempt=exempt)
+        return caps, tip[keep]
+
+    def _contact_candidates(self, move_mm: float) -> SurfaceSamples | None:
+        """Broad phase, once per frame: the surface samples the tools can reach this frame.
+
+        From the nodes as the last frame left them: a sample is a candidate when one of its
+        nodes is within reach (its distance to its nodes), the tissue's slack in one frame and
+        the tools' travel this frame (``move_mm``) of a tool. None: no contact this frame, and
+        the mesh need not be read at every step.
+        """
+        hands = [h for h in self.hands.values() if h.seen_pose]
+        if not hands or not self.config.contact:
+            return None
+        caps, _ = self._tool_caps(hands)
+        if not len(caps.r_mm):
+            return None
+        margin = self._contact_reach_mm + CONTACT_SLACK_MM + 1.5 * move_mm
+        near = self.surface_samples.near(self.nodes_mm, caps, margin)
+        return near if len(near.w) else None
+
+    def _contact(self, samples: SurfaceSamples | None) -> None:
+        """Push gallbladder nodes out of every tool shape (tips and shafts), after each step;
+        only ``samples`` (this frame's candidates) can be inside one."""
+        if samples is None:
+            return
+        hands = [h for h in self.hands.values() if h.seen_pose]
+        caps, is_tip = self._tool_caps(hands)
+        nodes = self.physics.node_positions_mm()
+        exempt = np.zeros(len(nodes), dtype=bool)
+        for h in hands:
+            exempt[h.grasped] = True
+        depth = np.zeros((len(samples.w), len(caps.r_mm)))
+        new, deepest, moved = push_surface_out(nodes, samples, caps, exempt=exempt, depth0=depth)
         self.max_penetration_mm = max(self.max_penetration_mm, deepest)
         if moved:
             self.physics.set_node_positions_mm(new)
             self.n_contact_steps += 1
             # Which tools pressed the wall (the hook's dwell on the wall burns through it).
-            depth, _ = capsule_depths_mm(self.surface_samples.points(nodes), caps)
-            tips = np.flatnonzero((depth.max(axis=0) > -0.2) & keep_tip[keep])
+            tips = np.flatnonzero((depth.max(axis=0) > -0.2) & is_tip)
             pressed = set(caps.owner[tips].tolist())
             for k, h in enumerate(hands):
                 h.pushed_gb = h.pushed_gb or k in pressed
@@ -661,21 +696,35 @@ class Simulator:
             h.pushed_gb = False
         self._assist_step()
         self._aim_jaws()
-        for k in range(cfg.steps_per_frame):
-            u = (k + 1) / cfg.steps_per_frame
+        n = cfg.steps_per_frame
+        # The tips at each step: interpolated towards the new pose, stopped at the liver.
+        tips = {
+            h.name: [
+                self._tool_tip_outside_liver(
+                    starts[h.name] + (k + 1) / n * (h.tip_mm - starts[h.name]), h.inp.tool
+                )
+                for k in range(n)
+            ]
+            for h in self.hands.values()
+        }
+        move_mm = max(
+            (float(np.linalg.norm(p - starts[name])) for name, ps in tips.items() for p in ps),
+            default=0.0,
+        )
+        candidates = self._contact_candidates(move_mm)
+        for k in range(n):
             for h in self.hands.values():
-                want = starts[h.name] + u * (h.tip_mm - starts[h.name])
-                h.shown_tip_mm = self._tool_tip_outside_liver(want, h.inp.tool)
+                h.shown_tip_mm = tips[h.name][k]
                 self.physics.set_tool(
                     h.name,
                     h.inp.tool,
                     h.shown_tip_mm,
                     h.trocar_mm,
                     h.inp.jaw_closed,
-                    draw=k == cfg.steps_per_frame - 1,  # the visuals only where they are seen
+                    draw=k == n - 1,  # the visuals only where they are seen
                 )
             self.physics.step(1)
-            self._contact()
+            self._contact(candidates)
         for h in self.hands.values():
             self.physics.tint_tool(h.name, h.inp.energy and h.inp.tool == "hook")
         self.t_s += cfg.steps_per_frame * cfg.dt_s
