@@ -111,6 +111,7 @@ _SPECULAR = {  # (strength, shininess)
 }
 _TUBE_SPECULAR = (0.5, 50.0)
 TILE_MM = 24.0
+GAIN_STEPS = 128.0  # the light's gain in 8 bits: 0 to 255/128
 TEX_PX = 256
 
 
@@ -505,6 +506,31 @@ class Renderer:
         return lut[uid]  # type: ignore[no-any-return]
 
     # ---------------------------------------------------------------- the image
+    def field_columns(self, w: int, h: int) -> tuple[int, int]:
+        """The first column and the width of the optic's round field in a w x h frame.
+
+        Outside the field the image is black, so the live image is drawn over these columns
+        only: the same rays (same vertical field of view, the frustum cropped at the sides), the
+        same pixels. The crop starts on a multiple of 8 columns so the coarser shading and smoke
+        grids are sub-grids of the whole frame's.
+        """
+        if w <= h:
+            return 0, w
+        half = int(np.ceil(0.56 * h)) + 8  # the field's radius and a margin for the upsampling
+        k = max(0, (w - 2 * half) // 16)
+        return 8 * k, w - 16 * k
+
+    def _statics(self, ws: int, hs: int, fov_deg: float) -> tuple[np.ndarray, ...]:
+        """Per shading-grid size: the rays' x, y (z = 1), the light's spot cone and the vignette."""
+        key = (ws, hs, fov_deg, "statics")
+        if key not in self._rays:
+            rays = self._ray_z(ws, hs, fov_deg)
+            x, y = np.ascontiguousarray(rays[:, :, 0]), np.ascontiguousarray(rays[:, :, 1])
+            spot = (1.0 - 0.3 * (x * x + y * y)).astype(np.float32)
+            self._rays[key] = np.stack([x, y, spot, self._field_mask(ws, hs)[1]])  # type: ignore[index]
+        x, y, spot, vig = self._rays[key]  # type: ignore[index]
+        return x, y, spot, vig
+
     def render(
         self,
         scope: Laparoscope,
@@ -512,86 +538,129 @@ class Renderer:
         height_px: int = 540,
         segmentation: bool = False,
     ) -> Frame:
-        """The laparoscope image; with ``segmentation`` also the class-id image (visual CVS)."""
+        """The laparoscope image; with ``segmentation`` also the class-id image (visual CVS).
+
+        The segmentation render is the whole frame (the visual CVS reads every pixel); the live
+        image only the field's columns (``field_columns``), pasted into a black frame.
+        """
         import cv2
 
         w, h = int(width_px), int(height_px)
         if self._n_bodies != self.physics.c.getNumBodies() or segmentation:
             self._apply_textures(body_classes(self.physics))
             self._n_bodies = self.physics.c.getNumBodies()
+        x0, wc = (0, w) if segmentation else self.field_columns(w, h)
         t0 = time.perf_counter()
         if self.gl_scale < 1.0 and not segmentation:
-            gw, gh = max(16, round(w * self.gl_scale)), max(9, round(h * self.gl_scale))
+            gw, gh = max(16, round(wc * self.gl_scale)), max(9, round(h * self.gl_scale))
             rgb_pb, d, seg = self._buffers(scope, gw, gh, False)
-            rgb_pb = cv2.resize(rgb_pb, (w, h), interpolation=cv2.INTER_LINEAR)
-            d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
+            rgb_pb = cv2.resize(rgb_pb, (wc, h), interpolation=cv2.INTER_LINEAR)
+            d = cv2.resize(d, (wc, h), interpolation=cv2.INTER_NEAREST)
         else:
-            rgb_pb, d, seg = self._buffers(scope, w, h, segmentation)
+            rgb_pb, d, seg = self._buffers(scope, wc, h, segmentation)
         self.last_gl_s = time.perf_counter() - t0
-        bg = d >= 0.99999
-        # Light and speculars on a coarser grid (they vary smoothly), then upsampled.
-        k = self.shading_scale
-        ds = d[::k, ::k]
-        n, f = NEAR_MM, FAR_MM
-        zs = f * n / (f - (f - n) * ds)
-        # The depth buffer is quantised: smooth it before differentiating, or far, grazing
-        # surfaces show stair-step normals.
-        zs = cv2.GaussianBlur(zs.astype(np.float32), (9, 9), 2.5)
-        hs, ws = zs.shape
-        rays = self._ray_z(ws, hs, scope.fov_deg)
-        P = rays * zs[:, :, None]
-        dx = np.zeros_like(P)
-        dy = np.zeros_like(P)
-        dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
-        dy[1:-1] = P[:-2] - P[2:]
-        N = np.cross(dx, dy)
-        dist = np.sqrt(np.einsum("ijk,ijk->ij", P, P))
-        nn = np.sqrt(np.einsum("ijk,ijk->ij", N, N))
-        ndl = np.abs(np.einsum("ijk,ijk->ij", N, P)) / np.maximum(dist * nn, 1e-6)
-        # Inverse-square fall-off from the tip (the camera's gain is set for ~80 mm), and a light
-        # cone a little narrower than the optic's field.
-        spot = 1.0 - 0.3 * (rays[:, :, 0] ** 2 + rays[:, :, 1] ** 2)
-        irr = np.minimum((80.0 / np.maximum(dist, 12.0)) ** 2 * spot, 3.0)
-        # Wet tissue: a broad sheen plus a sharp glint (the fluid film is a mirror).
-        spec = (0.12 * ndl**16 + 0.55 * ndl**140) * np.minimum(irr, 2.0)
-        _, vig = self._field_mask(ws, hs)
-        # Gain in display space: (albedo * irr)^(1/2.2) = rgb * irr^(1/2.2).
-        gain = np.power(0.8 * irr, 1 / 2.2) * vig
-        spec = 255.0 * np.power(np.clip(spec, 0, 1), 1 / 2.2) * vig
-        if self.effects.blood:
-            gain, spec, blood = self._blood(zs, scope, gain, spec)
+        shaded = self._shade(rgb_pb, d, scope, wc, h)
+        if wc < w:
+            out = np.zeros((h, w, 3), np.uint8)
+            out[:, x0 : x0 + wc] = shaded
         else:
-            blood = None
-        gain = cv2.resize(gain.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-        spec = cv2.resize(spec.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-        gain[bg] = 0.0
-        spec[bg] = 0.0
-        # Full-resolution compositing with OpenCV (vectorised and threaded; numpy is 3x slower).
-        col = rgb_pb.astype(np.float32)
-        if blood is not None:
-            m = cv2.resize(blood, (w, h), interpolation=cv2.INTER_LINEAR)[:, :, None]
-            col = col * (1 - m) + m * np.array([150.0, 8.0, 12.0], np.float32)
-        col = cv2.multiply(col, cv2.merge((gain, gain, gain)))
-        col = cv2.add(col, cv2.merge((spec, spec * 0.97, spec * 0.92)))
-        if self.effects.puffs:
-            col = self._smoke(col, scope, w, h)
-        out = cv2.LUT(cv2.convertScaleAbs(col), self._lut)
+            out = shaded
         inside, _ = self._field_mask(w, h)
         cls = self.classes_image(seg) if seg is not None else None
+        n, f = NEAR_MM, FAR_MM
         z = (f * n / (f - (f - n) * d)).astype(np.float32) if segmentation else None
         inst = None if seg is None else np.where(seg < 0, -1, seg & 0xFFFFFF).astype(np.int32)
         return Frame(out, cls, z, inside, inst)
+
+    def _shade(
+        self, rgb_pb: np.ndarray, d: np.ndarray, scope: Laparoscope, w: int, h: int
+    ) -> np.ndarray:
+        """Light at the scope tip, wet speculars, blood, smoke and the field on pybullet's
+        colour and depth buffers (w x h): the displayed image (h, w, 3) uint8.
+
+        float32 throughout; the light varies smoothly, so it is computed on a grid
+        ``shading_scale`` times coarser and upsampled (3 channels in one resize).
+        """
+        import cv2
+
+        k = self.shading_scale
+        ds = d[::k, ::k]
+        n, f = NEAR_MM, FAR_MM
+        zs = np.float32(f * n) / (np.float32(f) - np.float32(f - n) * ds)
+        # The depth buffer is quantised: smooth it before differentiating, or far, grazing
+        # surfaces show stair-step normals.
+        zs = cv2.GaussianBlur(zs, (9, 9), 2.5)
+        hs, ws = zs.shape
+        rx, ry, spot, vig = self._statics(ws, hs, scope.fov_deg)
+        # Points P = (rx z, ry z, z) in the camera frame; tangents by central differences.
+        px, py = rx * zs, ry * zs
+        ax = np.zeros((3, hs, ws), np.float32)  # d/dx of (px, py, z)
+        ay = np.zeros((3, hs, ws), np.float32)  # d/dy
+        for i, comp in enumerate((px, py, zs)):
+            ax[i, :, 1:-1] = comp[:, 2:] - comp[:, :-2]
+            ay[i, 1:-1] = comp[:-2] - comp[2:]
+        nx = ax[1] * ay[2] - ax[2] * ay[1]
+        ny = ax[2] * ay[0] - ax[0] * ay[2]
+        nz = ax[0] * ay[1] - ax[1] * ay[0]
+        dist = np.sqrt(px * px + py * py + zs * zs)
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        ndl = np.abs(nx * px + ny * py + nz * zs) / np.maximum(dist * nn, 1e-6)
+        # Inverse-square fall-off from the tip (the camera's gain is set for ~80 mm), and a light
+        # cone a little narrower than the optic's field.
+        irr = np.minimum((80.0 / np.maximum(dist, 12.0)) ** 2 * spot, 3.0)
+        # Wet tissue: a broad sheen plus a sharp glint (the fluid film is a mirror): powers by
+        # repeated squaring (ndl^16 and ndl^140 = ndl^128 ndl^8 ndl^4).
+        n2 = ndl * ndl
+        n4 = n2 * n2
+        n8 = n4 * n4
+        n16 = n8 * n8
+        n128 = n16 * n16
+        n128 *= n128
+        n128 *= n128
+        spec = (0.12 * n16 + 0.55 * (n128 * n8 * n4)) * np.minimum(irr, 2.0)
+        # Gain in display space: (albedo * irr)^(1/2.2) = rgb * irr^(1/2.2).
+        gain = cv2.pow(0.8 * irr, 1 / 2.2) * vig
+        spec = 255.0 * cv2.pow(np.clip(spec, 0, 1), 1 / 2.2) * vig
+        # Everything folds into two maps on the shading grid, per channel: the displayed colour
+        # is rgb * G + S, so the full-resolution work is one multiply and one add.
+        g3 = cv2.merge((gain, gain, gain))
+        s3 = cv2.merge((spec, spec * 0.97, spec * 0.92))
+        if self.effects.blood:
+            # Pooled blood replaces the tissue's colour (albedo) and is glossier than tissue.
+            pool = self._blood(zs, scope)
+            m = pool[:, :, None]
+            s3 *= 1.0 + 1.5 * m
+            s3 += m * gain[:, :, None] * np.array([150.0, 8.0, 12.0], np.float32)
+            g3 *= 1.0 - m
+        if self.effects.puffs:
+            # Smoke over everything: col (1 - fog) + grey fog.
+            fog = cv2.resize(self._fog(scope, w, h), (ws, hs), interpolation=cv2.INTER_LINEAR)
+            keep = (1.0 - fog)[:, :, None]
+            g3 *= keep
+            s3 *= keep
+            s3 += fog[:, :, None] * np.array([150.0, 144.0, 140.0], np.float32)
+        # Full resolution in 8 bits (OpenCV, saturating): the gain in steps of 1/GAIN_STEPS (it
+        # stays below 2), the specular light in display levels; upsampled, then rgb * G + S.
+        size = (w, h)
+        g8 = cv2.resize(
+            cv2.convertScaleAbs(g3, alpha=GAIN_STEPS), size, interpolation=cv2.INTER_LINEAR
+        )
+        s8 = cv2.resize(cv2.convertScaleAbs(s3), size, interpolation=cv2.INTER_LINEAR)
+        bg = d >= 0.99999
+        if bg.any():  # nothing drawn there: black (under any smoke)
+            g8[bg] = 0
+            s8[bg] = 0
+        col = cv2.add(cv2.multiply(rgb_pb, g8, scale=1.0 / GAIN_STEPS), s8)
+        return cv2.LUT(col, self._lut)  # type: ignore[no-any-return]
 
     @staticmethod
     def _rotation(scope: Laparoscope) -> np.ndarray:
         """Patient-from-camera rotation (columns: right, up, view)."""
         return np.stack([scope.right_dir, scope.up_dir, scope.view_dir], axis=1).astype(np.float32)
 
-    def _blood(
-        self, zs: np.ndarray, scope: Laparoscope, gain: np.ndarray, spec: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Blood pools (mask at the shading grid): round each source and down towards the
-        dependent (posterior, -z) side; pooled blood is glossier than tissue."""
+    def _blood(self, zs: np.ndarray, scope: Laparoscope) -> np.ndarray:
+        """Blood pools (mask 0-1 at the shading grid): round each source and down towards the
+        dependent (posterior, -z) side."""
         fx = self.effects
         hs, ws = zs.shape
         P = self._ray_z(ws, hs, scope.fov_deg) * zs[:, :, None]
@@ -607,10 +676,11 @@ class Renderer:
             reach = horiz + 2.5 * above - 0.5 * below
             pool = np.maximum(pool, np.clip((r - reach) / 1.5, 0.0, 1.0))
         pool[zs >= 0.999 * FAR_MM] = 0.0
-        return gain, spec * (1.0 + 1.5 * pool), pool.astype(np.float32)
+        return pool.astype(np.float32)  # type: ignore[no-any-return]
 
-    def _smoke(self, col: np.ndarray, scope: Laparoscope, w: int, h: int) -> np.ndarray:
-        """Surgical smoke: each puff rises (anterior) and spreads, drawn as soft grey fog."""
+    def _fog(self, scope: Laparoscope, w: int, h: int) -> np.ndarray:
+        """Surgical smoke at 1/8 of w x h: each puff rises (anterior) and spreads, soft grey fog
+        (0-0.85, faded with the vignette)."""
         import cv2
 
         fx = self.effects
@@ -627,9 +697,9 @@ class Renderer:
         gx = np.exp(-((xs[None] - px[ok, :1]) ** 2) / (2 * radius_px[:, None] ** 2 + 1e-3))
         gy = np.exp(-((ys[None] - px[ok, 1:]) ** 2) / (2 * radius_px[:, None] ** 2 + 1e-3))
         fog = np.einsum("p,py,px->yx", density, gy, gx).astype(np.float32)
-        # Fog at 1/8 resolution, composited at full resolution with OpenCV (numpy: ~20 ms).
-        fog *= cv2.resize(self._field_mask(w, h)[1], (sw, sh), interpolation=cv2.INTER_AREA)
-        fog = cv2.resize(np.clip(fog, 0, 0.85), (w, h), interpolation=cv2.INTER_LINEAR)
-        keep = 1.0 - fog
-        col = cv2.multiply(col, cv2.merge((keep, keep, keep)))
-        return cv2.add(col, cv2.merge((150.0 * fog, 144.0 * fog, 140.0 * fog)))  # type: ignore[no-any-return]
+        key = (w, h, "fog")
+        if key not in self._field:
+            vig = cv2.resize(self._field_mask(w, h)[1], (sw, sh), interpolation=cv2.INTER_AREA)
+            self._field[key] = (vig, vig)
+        fog *= self._field[key][0]
+        return np.clip(fog, 0, 0.85)  # type: ignore[no-any-return]

@@ -678,8 +678,10 @@ class Simulator:
         if moved:
             self.physics.set_node_positions_mm(new)
             self.n_contact_steps += 1
-            # Which tools pressed the wall (the hook's dwell on the wall burns through it).
-            tips = np.flatnonzero((depth.max(axis=0) > -0.2) & is_tip)
+        # Which tools pressed the wall (the hook's dwell on the wall burns through it): a tip
+        # with the surface at its skin (0.2 mm, where the last push left it) or inside.
+        if len(samples.w):
+            tips = np.flatnonzero((depth.max(axis=0) > -0.2 - 1e-6) & is_tip)
             pressed = set(caps.owner[tips].tolist())
             for k, h in enumerate(hands):
                 h.pushed_gb = h.pushed_gb or k in pressed
