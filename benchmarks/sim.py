@@ -16,7 +16,14 @@
   completion, errors, score, speed), ``fault_scripts`` (name -> the errors it raised and whether
   they are exactly the one intended).
 * ``sim_state_hz``: ``sim/state`` messages per second received over zenoh from a
-  ``portcas simulator`` process (loopback router).
+  ``portcas simulator --script expert`` process (loopback router), over ``STATE_WINDOW_S`` of the
+  expert's grasping and dissection (moving instruments, contact); ``sim_state_hz_min_1s`` is its
+  worst one-second bin.
+* Load-independent figures (the machine may be shared): ``sim_frame_cpu_ms`` (CPU per simulator
+  frame over the expert run), ``real_time_factor_cpu`` and ``real_time_factor_cpu_min_1s``
+  (simulated time per CPU second, whole run and worst one-second window), ``cvs_timeout_ms`` and
+  ``cvs_timeout_cpu_ms`` (the frame that renders and judges the CVS doublet); ``load_avg_1min``
+  at the start and the end of the benchmark.
 * ``pose_to_render_frames``: frames between a pose arriving at the node and the tool body being at
   that pose (the maximum over random poses); 1 means "drawn at the next frame".
 * ``expert_criteria_met`` (of 3), ``expert_critical_errors``, ``careless_flags``,
@@ -156,7 +163,13 @@ def _pose_frames(box: Any, trials: int) -> int:
     return worst
 
 
-def _state_hz(window_s: float) -> float:
+STATE_WINDOW_S = 10.0
+STATE_SKIP_S = 4.0  # the scene is built and the grasper has taken the pouch
+
+
+def _state_hz(window_s: float) -> tuple[float, float]:
+    """``sim/state`` rate (Hz) received from ``portcas simulator --script expert`` over
+    ``window_s`` once the procedure is under way, and the worst one-second bin."""
     from lab.router import PORTCAS, router_in_process
     from portcas import wire
 
@@ -166,17 +179,30 @@ def _state_hz(window_s: float) -> float:
             wire.key_sim_state("box1"), lambda s: times.append(time.monotonic())
         )
         proc = subprocess.Popen(
-            [*PORTCAS, "-q", "simulator", "--connect", endpoint, "--duration", str(window_s + 6.0)],
+            [
+                *PORTCAS,
+                "-q",
+                "simulator",
+                "--script",
+                "expert",
+                "--connect",
+                endpoint,
+                "--duration",
+                str(STATE_SKIP_S + window_s + 6.0),
+            ],
             stdout=subprocess.DEVNULL,
         )
         try:
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + 30
             while not times and time.monotonic() < deadline:
                 time.sleep(0.05)
-            time.sleep(1.0)
+            time.sleep(STATE_SKIP_S)
             n0, t0 = len(times), time.monotonic()
             time.sleep(window_s)
-            rate = (len(times) - n0) / (time.monotonic() - t0)
+            t1 = time.monotonic()
+            rate = (len(times) - n0) / (t1 - t0)
+            got = np.asarray([t for t in times if t0 <= t < t1])
+            bins = np.histogram(got, bins=np.arange(t0, t1 - 0.999, 1.0))[0] if len(got) else [0]
         finally:
             proc.send_signal(signal.SIGTERM)
             try:
@@ -184,7 +210,7 @@ def _state_hz(window_s: float) -> float:
             except subprocess.TimeoutExpired:
                 proc.kill()
             sub.undeclare()
-    return rate
+    return rate, float(np.min(bins))
 
 
 def _render_fps(box: Any, frames: int) -> dict[str, float]:
@@ -334,13 +360,15 @@ def _cvs_agreement(box: Any, out_dir: Path | None) -> dict[str, Any]:
     counts each (state, criterion) pair; ``..._states``: all three criteria agree.
     """
     from services.simulator import visual_cvs
+    from services.simulator.anatomy import build_anatomy
     from services.simulator.sim import SimConfig, Simulator
 
     pairs = agree = states_ok = 0
     rows = []
     for scenario, seed in CVS_VARIANTS:
+        anatomy = build_anatomy(scenario, seed)  # once per variant: every state starts from it
         for k, (name, fs, fa, keep) in enumerate(CVS_STATES):
-            sim = Simulator(box, SimConfig(scenario=scenario, seed=seed, settle_s=0.3))
+            sim = Simulator(box, SimConfig(scenario=scenario, seed=seed, settle_s=0.3), anatomy)
             try:
                 set_cvs_state(sim, fs, fa, keep, seed * 100 + k)
                 label = scene_labels(sim)
@@ -379,19 +407,28 @@ def _expert_run(box: Any, scenario: str, seed: int = 1) -> dict[str, Any]:
         script = build_script("expert", sim.anatomy, box)
         player = ScriptPlayer(script)
         frame_s = sim.config.steps_per_frame * sim.config.dt_s
-        walls = []
+        walls, cpus = [], []
+        timeouts: list[int] = []  # frames that took a CVS time-out (the doublet is rendered)
         t_start = time.perf_counter()
         cpu_start = time.process_time()
         while sim.t_s < script.duration_s + 0.5:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
+            n_doublets = len(sim.cvs_doublets)
             player.apply(sim, sim.t_s + frame_s)
             sim.frame()
             walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
+            if len(sim.cvs_doublets) > n_doublets:
+                timeouts.append(len(walls) - 1)
         total = time.perf_counter() - t_start
         cpu = time.process_time() - cpu_start
-        w = np.asarray(walls)
+        w, c = np.asarray(walls), np.asarray(cpus)
         per_s = max(1, round(1.0 / frame_s))
-        windows = np.convolve(w, np.ones(per_s), mode="valid") if len(w) >= per_s else w
+
+        def worst_1s(x: np.ndarray) -> float:
+            win = np.convolve(x, np.ones(per_s), mode="valid") if len(x) >= per_s else x
+            return float(win.max())
+
         task = sim.task
         return {
             "complete": task.complete,
@@ -402,7 +439,11 @@ def _expert_run(box: Any, scenario: str, seed: int = 1) -> dict[str, Any]:
             "real_time_factor": round(sim.t_s / total, 2),
             # Simulated time per CPU second of this process: what one free core would give.
             "real_time_factor_cpu": round(sim.t_s / max(cpu, 1e-9), 2),
-            "real_time_factor_min_1s": round(per_s * frame_s / float(windows.max()), 2),
+            "real_time_factor_min_1s": round(per_s * frame_s / worst_1s(w), 2),
+            "real_time_factor_cpu_min_1s": round(per_s * frame_s / worst_1s(c), 2),
+            "frame_cpu_ms": round(1e3 * float(c.mean()), 2),
+            "cvs_timeout_ms": round(1e3 * float(w[timeouts].max()), 1) if timeouts else None,
+            "cvs_timeout_cpu_ms": round(1e3 * float(c[timeouts].max()), 1) if timeouts else None,
             "max_penetration_mm": round(sim.max_penetration_mm, 2),
             "liver_asked_penetration_mm": round(sim.max_liver_penetration_mm, 2),
         }
@@ -493,10 +534,9 @@ def _faults(box: Any) -> dict[str, Any]:
     return out
 
 
-def _outcomes(box: Any, quick: bool = False) -> dict[str, Any]:
+def _experts(box: Any, quick: bool = False) -> dict[str, Any]:
+    """The expert on every variant (timed frame by frame) and the headline real-time figures."""
     from services.simulator.anatomy import VARIANTS
-    from services.simulator.scripts import build_script, run_script
-    from services.simulator.sim import SimConfig, Simulator
 
     out: dict[str, Any] = {
         "variants": [
@@ -515,16 +555,32 @@ def _outcomes(box: Any, quick: bool = False) -> dict[str, Any]:
         log.info("expert on %s: %s", name, by_variant[name])
     out["expert_by_variant"] = by_variant
     normal = by_variant["normal"]
-    # The headline real-time figures: the whole expert run on the default variant.
+    # The headline real-time figures: the whole expert run on the default variant; the worst
+    # one-second window over every variant.
     out["real_time_factor"] = normal["real_time_factor"]
     out["real_time_factor_cpu"] = normal["real_time_factor_cpu"]
     out["real_time_factor_min_1s"] = min(v["real_time_factor_min_1s"] for v in by_variant.values())
+    out["real_time_factor_cpu_min_1s"] = min(
+        v["real_time_factor_cpu_min_1s"] for v in by_variant.values()
+    )
+    out["sim_frame_cpu_ms"] = normal["frame_cpu_ms"]
+    timeouts = [v for v in by_variant.values() if v["cvs_timeout_ms"] is not None]
+    out["cvs_timeout_ms"] = max((v["cvs_timeout_ms"] for v in timeouts), default=None)
+    out["cvs_timeout_cpu_ms"] = max((v["cvs_timeout_cpu_ms"] for v in timeouts), default=None)
     out["max_penetration_mm"] = max(v["max_penetration_mm"] for v in by_variant.values())
     out["expert_criteria_met"] = normal["criteria_met"]
     out["expert_errors"] = normal["errors"]
     out["expert_complete"] = normal["complete"]
     out["expert_score"] = normal["score"]
-    out["fault_scripts"] = _faults(box)
+    return out
+
+
+def _scripts(box: Any) -> dict[str, Any]:
+    """The fault scripts, the careless procedure and the common-bile-duct cut."""
+    from services.simulator.scripts import build_script, run_script
+    from services.simulator.sim import SimConfig, Simulator
+
+    out: dict[str, Any] = {"fault_scripts": _faults(box)}
     for name, scenario, seed in (("careless", "normal", 1), ("cbd_cut", "short_duct", 3)):
         sim = Simulator(box, SimConfig(scenario=scenario, seed=seed))
         try:
@@ -542,29 +598,62 @@ def _outcomes(box: Any, quick: bool = False) -> dict[str, Any]:
     return out
 
 
+class _Progress:
+    """Progress on stderr: each part of the benchmark with its wall and CPU seconds."""
+
+    def __init__(self, parts: int) -> None:
+        self.parts = parts
+        self.done = 0
+        self.t0 = time.perf_counter()
+
+    def run(self, name: str, fn: Any, *args: Any) -> Any:
+        t0, c0 = time.perf_counter(), time.process_time()
+        log.info("sim bench [%d/%d] %s ...", self.done + 1, self.parts, name)
+        out = fn(*args)
+        self.done += 1
+        log.info(
+            "sim bench [%d/%d] %s: %.1f s (%.1f s CPU; %.0f s so far)",
+            self.done,
+            self.parts,
+            name,
+            time.perf_counter() - t0,
+            time.process_time() - c0,
+            time.perf_counter() - self.t0,
+        )
+        return out
+
+
 def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     from portcas.box import load_box
+    from services.simulator.anatomy import build_anatomy
 
     box = load_box(None)
     frames = 150 if quick else 600
+    progress = _Progress(9)
     result: dict[str, Any] = {
         "physics_hz": 240,
-        "gallbladder_nodes": None,
-        "real_time_factor_contact_stress": round(_rtf(box, frames, False), 2),
-        "pose_to_render_frames": _pose_frames(box, 20 if quick else 100),
-        "sim_state_hz": round(_state_hz(2.0 if quick else 5.0), 1),
         "cpu_count": os.cpu_count(),
+        "load_avg_1min_start": round(os.getloadavg()[0], 2),
+        "gallbladder_nodes": build_anatomy("normal", 1).gallbladder.mesh.n_nodes,
     }
-    from services.simulator.anatomy import build_anatomy
-
-    result["gallbladder_nodes"] = build_anatomy("normal", 1).gallbladder.mesh.n_nodes
-    rtf_c, jump = _rtf_colliders(box, frames // 4)
+    result["real_time_factor_contact_stress"] = round(
+        progress.run("contact stress", _rtf, box, frames, False), 2
+    )
+    result["pose_to_render_frames"] = progress.run(
+        "pose to render", _pose_frames, box, 20 if quick else 100
+    )
+    hz, hz_min = progress.run("sim/state rate", _state_hz, 4.0 if quick else STATE_WINDOW_S)
+    result["sim_state_hz"] = round(hz, 1)
+    result["sim_state_hz_min_1s"] = round(hz_min, 1)
+    rtf_c, jump = progress.run("pybullet's own contact", _rtf_colliders, box, frames // 4)
     result["real_time_factor_tool_colliders"] = round(rtf_c, 2)
     result["tool_colliders_max_node_jump_mm"] = round(jump, 1)
-    result.update(_render_fps(box, 40 if quick else 150))
-    result.update(_cvs_agreement(box, out_dir))
-    result.update(_triangle_exposure(box))
-    result.update(_outcomes(box, quick))
+    result.update(progress.run("render fps", _render_fps, box, 40 if quick else 150))
+    result.update(progress.run("CVS agreement", _cvs_agreement, box, out_dir))
+    result.update(progress.run("triangle exposure", _triangle_exposure, box))
+    result.update(progress.run("expert on every variant", _experts, box, quick))
+    result.update(progress.run("fault and other scripts", _scripts, box))
+    result["load_avg_1min_end"] = round(os.getloadavg()[0], 2)
     return result
 
 

@@ -401,6 +401,7 @@ class Renderer:
         self._field: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._textured: dict[int, str] = {}
         self._n_bodies = -1
+        self._prepared_bodies = -1
         self.last_gl_s = 0.0  # wall time of the last pybullet (OpenGL) pass
         self._tex_ids: dict[str, int] = {}
         x = np.arange(256, dtype=np.float32) / 255.0
@@ -423,12 +424,42 @@ class Renderer:
             self._tex_ids[name] = int(self.physics.c.loadTexture(str(path)))
         return self._tex_ids[name]
 
-    def _apply_textures(self, classes: dict[int, str]) -> None:
+    def prepare(self, max_bodies: int) -> bool:
+        """Texture up to ``max_bodies`` more bodies (and load at most one new texture); True
+        once every body is textured. The simulator calls this once a frame until it is done, so
+        the first image (often the CVS time-out's doublet) does not stall a frame with it."""
+        if self._prepared_bodies == self.physics.c.getNumBodies():
+            return True
+        self._apply_textures(body_classes(self.physics), max_bodies, max_new_textures=1)
+        pending = self._apply_textures(body_classes(self.physics), 0, max_new_textures=0)
+        if not pending:
+            self._prepared_bodies = self.physics.c.getNumBodies()
+        return not pending
+
+    def _apply_textures(
+        self,
+        classes: dict[int, str],
+        max_bodies: int | None = None,
+        max_new_textures: int | None = None,
+    ) -> int:
+        """Give each body its class's texture (at most ``max_bodies`` bodies and
+        ``max_new_textures`` textures loaded now); returns how many are still to do."""
         c = self.physics.c
+        done = 0
+        todo = 0
         for b, name in classes.items():
             # Metal keeps its own colour.
             if self._textured.get(b) == name or name in ("tool", "clip", "background"):
                 continue
+            new = name not in self._tex_ids
+            if (max_bodies is not None and done >= max_bodies) or (
+                new and max_new_textures is not None and max_new_textures <= 0
+            ):
+                todo += 1
+                continue
+            if new and max_new_textures is not None:
+                max_new_textures -= 1
+            done += 1
             self._textured[b] = name
             try:
                 c.changeVisualShape(
@@ -436,6 +467,7 @@ class Renderer:
                 )
             except self.physics.pb.error:  # a body removed since: nothing to texture
                 continue
+        return todo
 
     # ---------------------------------------------------------------- pybullet pass
     def _buffers(

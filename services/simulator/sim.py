@@ -133,6 +133,7 @@ class Hand:
 JAW_LENGTH_MM = 9.0  # clip-applier / scissors jaws, tip to hinge
 # How far the tissue can move within one frame (25 ms): the contact broad phase's margin.
 CONTACT_SLACK_MM = 6.0
+TEXTURED_PER_FRAME = 25  # bodies the renderer textures per frame until all are
 
 
 @dataclass
@@ -189,6 +190,8 @@ class Simulator:
         )
         self.camera = Laparoscope.standard_view(a)
         self._renderer: Renderer | None = None
+        self._render_ready = False
+        self._view_basis: tuple[tuple[float, ...], np.ndarray] | None = None
         self.effects = Effects()  # smoke and blood, drawn by the renderer
         self.cvs_doublets: list[tuple[float, VisualCVS]] = []  # each time-out's photographs
         self._out_of_view: set[str] = set()
@@ -534,11 +537,25 @@ class Simulator:
 
     def in_view(self, p_mm: np.ndarray) -> bool:
         """Whether a patient-frame point is inside the laparoscope's round field."""
-        px, z = self.camera.project(np.asarray(p_mm, float)[None], 960, 540)
-        if not z[0] > 10.0:
+        cam = self.camera
+        # The scope's axes, computed again only when it moves (this runs every energised frame).
+        names = ("yaw_deg", "pitch_deg", "depth_mm", "roll_deg", "fov_deg", "angle_deg")
+        key: tuple[float, ...] | None = None
+        if all(hasattr(cam, n) for n in names) and hasattr(cam, "port_mm"):
+            key = (float(id(cam)), *(float(getattr(cam, n)) for n in names))
+            key += tuple(float(x) for x in cam.port_mm)
+        if key is None or self._view_basis is None or self._view_basis[0] != key:
+            basis = np.stack([cam.tip_mm, cam.right_dir, cam.up_dir, cam.view_dir])
+            self._view_basis = (key or (), basis)
+        tip, right, up, view = self._view_basis[1]
+        p = np.asarray(p_mm, float) - tip
+        z = float(p @ view)
+        if not z > 10.0:
             return False
-        r = np.hypot(px[0, 0] - 480.0, px[0, 1] - 270.0)
-        return bool(r < 0.56 * 540 and 0 <= px[0, 1] < 540)
+        f = 0.5 * 540 / np.tan(np.radians(cam.fov_deg) / 2)
+        x, y = 480.0 + f * float(p @ right) / z, 270.0 - f * float(p @ up) / z
+        r = np.hypot(x - 480.0, y - 270.0)
+        return bool(r < 0.56 * 540 and 0 <= y < 540)
 
     def _energy_in_view(self, h: Hand) -> None:
         """Energy with the hook out of the scope's view is an error (once per activation)."""
@@ -755,6 +772,10 @@ class Simulator:
             h.prev_tip_mm = h.shown_tip_mm.copy()
         if self.n_frames % 4 == 0:
             self.pending += self.task.update(self.t_s, self.facts())
+        if not self._render_ready:
+            # The renderer's textures a few bodies a frame: the first image (often the CVS
+            # time-out's doublet) then costs only its renders.
+            self._render_ready = self.renderer.prepare(TEXTURED_PER_FRAME)
         out, self.pending = self.pending, []
         return out
 
