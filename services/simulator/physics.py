@@ -316,6 +316,7 @@ class Physics:
             for i in range(len(st))
         ]
         self.marks: list[int] = []
+        self.clip_on: dict[int, tuple[int, float, np.ndarray]] = {}  # clip body -> structure
 
     def _build_gallbladder(self) -> None:
         a = self.anatomy
@@ -497,8 +498,11 @@ class Physics:
         tangent: np.ndarray,
         radius_mm: float,
         jaw_dir: np.ndarray | None = None,
+        structure: int | None = None,
+        s_frac: float = 0.0,
     ) -> None:
-        """A clip at ``p_mm``, its legs along the applier's jaws (``jaw_dir``) as it closed."""
+        """A clip at ``p_mm``, its legs along the applier's jaws (``jaw_dir``) as it closed; on
+        chain structure ``structure`` at fraction ``s_frac`` it rides with it from then on."""
         if jaw_dir is not None:
             across = np.asarray(jaw_dir, dtype=np.float64)
         else:
@@ -525,6 +529,8 @@ class Physics:
             )
         self.marks.append(int(body))
         self.mark_kinds[int(body)] = "clip"
+        if structure is not None:
+            self.clip_on[int(body)] = (int(structure), float(s_frac), across)
 
     def move_structure(self, index: int, pts_mm: np.ndarray) -> None:
         """Re-pose chain structure ``index`` along its current polyline ``pts_mm`` (K, 3)."""
@@ -537,6 +543,21 @@ class Physics:
             self.c.resetBasePositionAndOrientation(
                 body, to_m((pts_mm[j] + pts_mm[j + 1]) / 2).tolist(), _quat_z_to(d)
             )
+        clips = [(b, s, a) for b, (i, s, a) in self.clip_on.items() if i == index]
+        if clips:
+            from services.simulator.instruments import frame_from, quat
+
+            arc = np.concatenate(
+                [[0.0], np.cumsum(np.linalg.norm(np.diff(pts_mm, axis=0), axis=1))]
+            )
+            for body, s_frac, across in clips:
+                at = [np.clip(s_frac + ds, 0.0, 1.0) * arc[-1] for ds in (0.0, -0.02, 0.02)]
+                p, p0, p1 = (
+                    np.array([np.interp(x, arc, pts_mm[:, k]) for k in range(3)]) for x in at
+                )
+                self.c.resetBasePositionAndOrientation(
+                    body, to_m(p).tolist(), quat(frame_from(across, p1 - p0))
+                )
 
     def hide_structure(self, index: int) -> None:
         """Take chain structure ``index`` out of the view (a coagulated, divided branch)."""

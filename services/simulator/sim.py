@@ -355,7 +355,12 @@ class Simulator:
                         else float("inf")
                     )
                     self.physics.add_clip(
-                        s.point_at(s_frac), s.tangent_at(s_frac), s.radius_mm, h.shaft_dir()
+                        s.point_at(s_frac),
+                        s.tangent_at(s_frac),
+                        s.radius_mm,
+                        h.shaft_dir(),
+                        structure=idx,
+                        s_frac=s_frac,
                     )
                     self.pending += self.task.clip(
                         self.t_s, s.name, s_frac, h.name, oblique_deg, spans, junction, length

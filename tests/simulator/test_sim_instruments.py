@@ -160,3 +160,9 @@ def test_a_clip_applied_stays_on_the_duct_and_in_the_image(sim: Simulator) -> No
     assert n_px > 40, n_px
     pos1, _ = sim.physics.c.getBasePositionAndOrientation(clips[0])
     assert np.allclose(pos0, pos1)
+    # Traction moves the duct: the clip rides on it (the chain is re-posed as the neck moves).
+    idx = sim.now.structure_index("cystic_duct")
+    shift = np.array([-3.0, 1.5, 2.0])
+    sim.physics.move_structure(idx, sim.now.structures[idx].points_mm + shift)
+    pos2, _ = sim.physics.c.getBasePositionAndOrientation(clips[0])
+    assert np.allclose(np.asarray(pos2) * 1e3, np.asarray(pos1) * 1e3 + shift, atol=0.3)
