@@ -19,6 +19,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "latency": ("benchmarks.latency", "frame published -> pose published over zenoh"),
     "filter": ("benchmarks.filter_quality", "filter jitter reduction and lag"),
     "sim": ("benchmarks.sim", "simulator real-time factor and scripted-run outcomes"),
+    "gui": ("benchmarks.gui", "instruments' and --gui window's CPU per frame; window frames/s"),
     "calibration": (
         "benchmarks.calibration",
         "extrinsic / intrinsic calibration on the virtual box",
