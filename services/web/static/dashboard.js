@@ -122,6 +122,7 @@
     }
   }
 
+  let lastSlow = 0;
   function render(snap) {
     const t0 = performance.now();
     stats.lagMs = nowMs() + stats.offsetMs - snap.t_gw_ns / 1e6; // gateway push -> drawing starts
@@ -129,6 +130,10 @@
     stats.boxes = names.length;
     $("summary").textContent = `${names.length} box${names.length === 1 ? "" : "es"}`;
     let newest = 0;
+    // Rates, latencies and the simulation clock are read, not watched: 2 updates a second is
+    // plenty and spares the browser re-laying-out and repainting every card 10 times a second.
+    const slow = performance.now() - lastSlow >= 500;
+    if (slow) lastSlow = performance.now();
     for (const name of names) {
       const b = snap.boxes[name], c = card(name);
       set(c, "svc", b.services.map((s) => {
@@ -146,7 +151,7 @@
         insts.forEach((inst, i) => {
           const p = b.poses[inst], r = tipRows[i];
           txt(r.st, p.status, p.status === "tracking" ? "ok" : "bad");
-          txt(r.rate, `${p.hz} Hz · ${p.latency_ms} ms`);
+          if (slow || !r.rate._t) txt(r.rate, `${p.hz} Hz · ${p.latency_ms} ms`);
           txt(r.p, `(${p.p_mm.map((x) => x.toFixed(1)).join(", ")}) mm`);
           txt(r.sd, `σ ${p.sd_mm}`);
         });
@@ -157,8 +162,7 @@
       camNames.forEach((cam, i) => {
         const v = b.cams[cam], r = camRows[i];
         txt(r.sees, v.sees.length ? "sees " + v.sees.join(", ") : "sees nothing", v.stale ? "bad" : "");
-        txt(r.hz, `${v.hz} Hz`);
-        txt(r.lat, `${v.latency_ms} ms`);
+        if (slow || !r.hz._t) { txt(r.hz, `${v.hz} Hz`); txt(r.lat, `${v.latency_ms} ms`); }
       });
       let simHtml = "";
       if (sim) {
@@ -171,7 +175,7 @@
       }
       // the simulation time ticks every update: its own text node, the rest only on change
       if (c.last.sim !== simHtml) { set(c, "sim", simHtml); c.simT = c.parts.sim.querySelector(".t"); }
-      if (sim && c.simT) txt(c.simT, String(sim.sim_time_s));
+      if (sim && c.simT && (slow || !c.simT._t)) txt(c.simT, String(sim.sim_time_s));
       set(c, "errs", b.errors.slice(-3).map((e) => `<div class="bad">${esc(e.severity)}: ${esc(e.name)} ${esc(e.message)}</div>`).join(""));
       // redrawn only when a drawn tip moved by a pixel or changed state
       const drawKey = JSON.stringify([insts.map((k) => { const p = b.poses[k];
