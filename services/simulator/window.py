@@ -190,7 +190,7 @@ def status_line(sim: Any, fps: float, size_px: tuple[int, int] = RENDER_SIZES_PX
         f"view {fps:4.1f} fps ({size_px[0]}x{size_px[1]})"
     )
     if sim.config.mode != "training":
-        return line + "\nassessment: the score and the errors are in the report"
+        return line + "\nassessment mode: the results come in the report at the end"
     crit = "  ".join(f"{k.replace('_', ' ')} {'✓' if v else '·'}" for k, v in task.criteria.items())
     last = next((e for e in reversed(task.events) if e.kind in ("error", "hint", "step")), None)
     msg = f"{last.name}: {last.message}" if last is not None else ""

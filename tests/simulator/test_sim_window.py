@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from services.simulator.physics import SimulationError
-from services.simulator.window import RENDER_SIZES_PX, LiveView, apply_keys
+from services.simulator.window import RENDER_SIZES_PX, LiveView, apply_keys, status_line
 
 
 @dataclass
@@ -107,3 +107,14 @@ def test_a_closed_window_stops_the_session() -> None:
     view = LiveView(win, "right", "left")  # type: ignore[arg-type]
     with pytest.raises(SimulationError, match="window was closed"):
         view(FakeSim())
+
+
+def test_the_status_line_gives_nothing_away_in_assessment() -> None:
+    sim = FakeSim()
+    sim.task.criteria = {"triangle_cleared": True, "two_structures": False}
+    sim.task.events = [SimpleNamespace(kind="hint", name="hint", message="fat over the window")]
+    training = status_line(sim, 5.0)
+    assert "triangle cleared ✓" in training and "fat over the window" in training
+    sim.config.mode = "assessment"
+    assessing = status_line(sim, 5.0)
+    assert "triangle" not in assessing and "fat" not in assessing and "score" not in assessing
