@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -202,6 +203,9 @@ class SimCommand:
             )
         if args.export_script is not None and not args.script:
             raise ConfigError("--export-script needs --script expert|careless|cbd_cut")
+        if args.gui and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+            # Before the scene is built (seconds): the window needs an X display.
+            raise ConfigError("--gui needs a display: set DISPLAY, or run without --gui")
         if not 0 < args.script_time_scale <= 100:
             raise ConfigError(f"--script-time-scale {args.script_time_scale}; expected 0-100")
         box = load_box(args.box)

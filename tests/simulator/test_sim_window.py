@@ -118,3 +118,22 @@ def test_the_status_line_gives_nothing_away_in_assessment() -> None:
     sim.config.mode = "assessment"
     assessing = status_line(sim, 5.0)
     assert "triangle" not in assessing and "fat" not in assessing and "score" not in assessing
+
+
+def test_gui_without_a_display_says_so_before_building_the_scene(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import argparse
+    import sys
+
+    from portcas.errors import ConfigError
+    from services.simulator.cli import SimCommand, configure
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the DISPLAY check is for X11 (Linux)")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    p = argparse.ArgumentParser()
+    configure(p)
+    args = p.parse_args(["--gui", "--offline", "--script", "expert"])
+    with pytest.raises(ConfigError, match="needs a display"):
+        SimCommand.from_args(args)
