@@ -46,6 +46,12 @@ def display() -> Iterator[str]:
         pytest.skip("Xvfb / xvfb-run not installed (apt-get install xvfb)")
     if IMPORT is None:
         pytest.skip("ImageMagick's import not installed (apt-get install imagemagick)")
+    try:
+        import tkinter  # noqa: F401  (the window is tkinter's)
+
+        from PIL import ImageTk  # noqa: F401
+    except ImportError as exc:
+        pytest.skip(f"no tkinter / ImageTk for the window ({exc}; apt-get install python3-tk)")
     n = _free_display()
     screen = f"{WIDTH_PX}x{HEIGHT_PX}x24"
     proc = subprocess.Popen(
