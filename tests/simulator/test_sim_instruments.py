@@ -166,3 +166,26 @@ def test_a_clip_applied_stays_on_the_duct_and_in_the_image(sim: Simulator) -> No
     sim.physics.move_structure(idx, sim.now.structures[idx].points_mm + shift)
     pos2, _ = sim.physics.c.getBasePositionAndOrientation(clips[0])
     assert np.allclose(np.asarray(pos2) * 1e3, np.asarray(pos1) * 1e3 + shift, atol=0.3)
+
+
+def test_a_grasper_closed_on_the_wall_holds_its_jaws_apart_by_the_tissue(sim: Simulator) -> None:
+    from services.simulator.scripts import grip_point_mm
+
+    inst = "left"
+    h = sim.hands[inst]
+    grip = grip_point_mm(sim.anatomy, h.trocar_mm)
+    sim.set_input(inst, "grasper", False, False)
+    sim.set_pose(inst, patient_to_box(sim.box.patient, grip))
+    for _ in range(6):
+        sim.frame()
+    assert sim.physics.instrument_set.jaw_angle_deg(inst) == ins.OPEN_DEG["grasper"]
+    sim.set_input(inst, "grasper", True, False)
+    for _ in range(8):  # 0.2 s
+        sim.frame()
+    assert h.grasped.size > 0, "nothing grasped"
+    assert sim.physics.instrument_set.jaw_angle_deg(inst) == ins.GRASP_DEG
+    # Let go: the jaws open again.
+    sim.set_input(inst, "grasper", False, False)
+    for _ in range(8):
+        sim.frame()
+    assert sim.physics.instrument_set.jaw_angle_deg(inst) == ins.OPEN_DEG["grasper"]
