@@ -195,6 +195,7 @@
       if (!ok) throw new Error("the YUV table disagrees with this browser's RGB");
       state.yuv = frames; state.ylut = ylut; state.gl = null;
       state.threshold = `camera ${frames.format} table`;
+      if (frames.rotation) missing.push(`the browser turns this camera's frames ${frames.rotation}° for display: markers are reported in the sensor's orientation`);
       return;
     } catch (e) {
       state.yuvError = String(e);
@@ -241,7 +242,7 @@
 
   async function onFrame(tPerfMs, source) {
     state.timeSource = source;
-    const w = video.videoWidth, h = video.videoHeight;
+    let w = video.videoWidth, h = video.videoHeight;
     if (!w || !h || busy) return;
     if (canvas.width !== w || canvas.height !== h) {
       canvas.width = w; canvas.height = h;
@@ -260,6 +261,8 @@
         if (state.yuv) {
           const planes = await state.yuv.read(video);
           t2 = performance.now();
+          // the frame's own size: a rotated phone shows the video turned, the planes are not
+          w = state.yuv.width; h = state.yuv.height;
           res = seg.processYuv(planes, state.ylut, w, h);
         } else if (state.gl) {
           const bits = state.gl.run(video, w, h);

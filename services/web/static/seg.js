@@ -465,6 +465,7 @@
         this.colorSpace = f.colorSpace.toJSON ? f.colorSpace.toJSON() : {};
         this.width = f.visibleRect ? f.visibleRect.width : f.codedWidth;
         this.height = f.visibleRect ? f.visibleRect.height : f.codedHeight;
+        this.rotation = f.rotation || 0; // degrees the browser turns the frame for display
         this.planes = {
           y: b.subarray(layout[0].offset), strideY: layout[0].stride,
           u: b.subarray(layout[1].offset), strideUV: layout[1].stride,
