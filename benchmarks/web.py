@@ -5,7 +5,9 @@ Debian's Chromium, headless, with a fake camera playing what the virtual box's c
 (``services.web.fakecam``, 1280x720 at 30 fps, Y4M 4:2:0):
 
 1. One camera page: ``browser_markers_hz``, the rate at which the gateway publishes that page's
-   markers (frames the page segmented), over ``seconds``.
+   markers (frames the page segmented) over ``seconds``, per second of the camera's clock (the
+   markers' first to last capture time; the camera gives 30 fps, so 30 is the most there is);
+   ``browser_markers_hz_wall`` counts them over the bench's wall-clock window instead.
 2. Three camera pages at once, the instruments moving (``pose_case``): the instruments run a
    circle (20 mm radius, one turn per 90 frames at 30 fps, ~42 mm/s). Chromium's file camera
    cannot play this (each browser's file starts when its page opens and slows down when the
@@ -54,6 +56,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _pct(a: list[float], q: float) -> float | None:
     return round(float(np.percentile(a, q)), 2) if a else None
+
+
+def _capture_rate_hz(t_ns: list[int]) -> float | None:
+    """Messages per second between the first and last capture time (None for fewer than 2)."""
+    if len(t_ns) < 2:
+        return None
+    span_s = (max(t_ns) - min(t_ns)) / 1e9
+    return round((len(t_ns) - 1) / span_s, 2) if span_s > 0 else None
 
 
 def _start_web(pipe: Any, state_dir: Path, *extra: str) -> dict[str, Any]:
@@ -187,7 +197,10 @@ def _camera_phase(
             poses.append((pose.t_ns, pose.inst, np.asarray(pose.p_mm)))
             lat_ms["pose"].append((now - pose.t_ns) / 1e6)
     out: dict[str, Any] = {
-        "markers_hz": {c: round(counts[c] / elapsed, 2) for c in cams},
+        # published markers per second of the camera's own clock (first to last capture time):
+        # the wall-clock count over the window also counts the window's edges
+        "markers_hz": {c: _capture_rate_hz([t for t, _uv in marks[c]]) for c in cams},
+        "markers_hz_wall": {c: round(counts[c] / elapsed, 2) for c in cams},
         "pages": dict(zip(cams, page_states, strict=True)),
         "capture_to_markers_ms": {
             "p50": _pct(lat_ms["markers"], 50),
@@ -373,6 +386,7 @@ def run(quick: bool = False, out_dir: Path | None = None) -> dict[str, Any]:
         "three_pages_frame_time_offset_ms": three["frame_time_offset_ms"],
         "three_pages_capture_to_markers_ms": three["capture_to_markers_ms"],
         "three_pages_capture_to_raw_ms": three["capture_to_raw_ms"],
+        "browser_markers_hz_wall": one["markers_hz_wall"]["cam0"],
         "three_pages_markers_hz": three["markers_hz"],
         "three_pages_pose_error_mm": three["pose_error_mm"],
         "three_pages_tracking_fraction": three["tracking_fraction"],
