@@ -402,6 +402,10 @@ class Renderer:
         self._textured: dict[int, str] = {}
         self._n_bodies = -1
         self._prepared_bodies = -1
+        # Segmentation images over the field's columns too (outside them: background, as the
+        # scope shows nothing there). Measured: the visual CVS judges the 24 labelled states of
+        # the bench exactly as on whole frames (same verdicts, same evidence numbers).
+        self.crop_segmentation = True
         self.last_gl_s = 0.0  # wall time of the last pybullet (OpenGL) pass
         self._tex_ids: dict[str, int] = {}
         x = np.arange(256, dtype=np.float32) / 255.0
@@ -572,8 +576,9 @@ class Renderer:
     ) -> Frame:
         """The laparoscope image; with ``segmentation`` also the class-id image (visual CVS).
 
-        The segmentation render is the whole frame (the visual CVS reads every pixel); the live
-        image only the field's columns (``field_columns``), pasted into a black frame.
+        pybullet draws only the field's columns (``field_columns``); the image is pasted into a
+        black frame, and the segmentation buffers into background (``crop_segmentation``
+        False: the whole frame).
         """
         import cv2
 
@@ -581,7 +586,8 @@ class Renderer:
         if self._n_bodies != self.physics.c.getNumBodies() or segmentation:
             self._apply_textures(body_classes(self.physics))
             self._n_bodies = self.physics.c.getNumBodies()
-        x0, wc = (0, w) if segmentation else self.field_columns(w, h)
+        full = segmentation and not self.crop_segmentation
+        x0, wc = (0, w) if full else self.field_columns(w, h)
         t0 = time.perf_counter()
         if self.gl_scale < 1.0 and not segmentation:
             gw, gh = max(16, round(wc * self.gl_scale)), max(9, round(h * self.gl_scale))
@@ -592,11 +598,19 @@ class Renderer:
             rgb_pb, d, seg = self._buffers(scope, wc, h, segmentation)
         self.last_gl_s = time.perf_counter() - t0
         shaded = self._shade(rgb_pb, d, scope, wc, h)
-        if wc < w:
-            out = np.zeros((h, w, 3), np.uint8)
-            out[:, x0 : x0 + wc] = shaded
-        else:
-            out = shaded
+
+        def whole(a: np.ndarray, fill: float) -> np.ndarray:
+            """The w-wide frame from the field's columns (``fill`` outside them)."""
+            if wc == w:
+                return a
+            out = np.full((h, w, *a.shape[2:]), fill, a.dtype)
+            out[:, x0 : x0 + wc] = a
+            return out
+
+        out = whole(shaded, 0)
+        if segmentation:  # outside the field: nothing seen (background, far, no body)
+            d = whole(d, 1.0)
+            seg = whole(seg, -1) if seg is not None else None
         inside, _ = self._field_mask(w, h)
         cls = self.classes_image(seg) if seg is not None else None
         n, f = NEAR_MM, FAR_MM
