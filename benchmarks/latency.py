@@ -37,6 +37,8 @@ from portcas import wire
 
 log = logging.getLogger("portcas.bench.latency")
 
+STARTUP_TIMEOUT_S = 60.0  # for the first pose after launching the services
+
 
 def _pct(values: list[float] | np.ndarray, keys: tuple[int, ...] = (50, 90, 99)) -> dict[str, Any]:
     a = np.asarray(values, dtype=np.float64)
@@ -100,7 +102,6 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
     pipe_ms: list[float] = []
     seg_ms: list[float] = []
     t_rx: list[float] = []
-    n_markers = [0]
     per_cam: dict[str, int] = {}  # frames per camera in the measured window
     cpu0: dict[str, float] = {}  # CPU seconds of each service when that window starts
     lock = threading.Lock()
@@ -136,7 +137,6 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         except wire.WireFormatError:
             return
         with lock:
-            n_markers[0] += 1
             if cpu0:
                 per_cam[m.cam] = per_cam.get(m.cam, 0) + 1
             frames[m.t_pub_ns] = (m.cam, m.t_ns)
@@ -155,10 +155,21 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
             session.declare_subscriber(wire.key_pose(box.id), on_pose),
         ]
         try:
-            t0 = time.monotonic()
+            # The warm-up counts from the first pose: services (and the phones' render
+            # processes) take a while to start on a busy host.
+            t_launch = time.monotonic()
+            t0 = t_launch
+            tracking = False
             while time.monotonic() - t0 < warmup_s + seconds:
                 time.sleep(1.0)
                 pipe.check()
+                if not tracking:
+                    with lock:
+                        tracking = bool(t_rx)
+                    t0 = time.monotonic()
+                    if time.monotonic() - t_launch > STARTUP_TIMEOUT_S:
+                        break
+                    continue
                 ready = all(
                     _children(p.pid) for name, p in pipe.procs if name.startswith("segmenter")
                 )
@@ -178,7 +189,7 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
                     flush=True,
                 )
             print("", file=sys.stderr)
-            window_s = time.monotonic() - t_cpu0
+            window_s = time.monotonic() - t_cpu0 if cpu0 else 0.0
             cpu1 = _cpu_by_service(pipe.procs)
             cpu = {
                 name: round(1e3 * (cpu1[name] - cpu0[name]) / window_s, 1)
@@ -226,7 +237,7 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         },
         "frames_per_s_by_camera": {c: round(n / window_s, 1) for c, n in sorted(per_cam.items())},
         "poses_per_s": round(len(lat) / seconds, 1),
-        "markers_per_s": round(n_markers[0] / (warmup_s + seconds), 1),
+        "markers_per_s": round(sum(per_cam.values()) / window_s, 1) if window_s else 0.0,
         "backlog_growth_ms": round(float(np.median(thirds[-1]) - np.median(thirds[0])), 3),
         "cameras": len(box.cameras),
         "instruments": len(box.instruments),

@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import cv2
 import numpy as np
@@ -36,6 +36,10 @@ from portcas.box import Box
 from portcas.camera import Camera
 from portcas.capture import CaptureSettings
 from portcas.errors import ConfigError, SourceError
+
+if TYPE_CHECKING:
+    from libs.virtualscene.realistic import RealisticCamera
+    from libs.virtualscene.render import VirtualCamera
 
 __all__ = [
     "FileSource",
@@ -389,7 +393,8 @@ class VirtualSource(FrameSource):
             if self.ideal
             else functools.partial(RealisticCamera, supersample=opts.supersample)
         )
-        self.renderer = make(
+        self._make_renderer = functools.partial(
+            make,
             self.camera,
             box,
             seed=cam_seed,
@@ -398,7 +403,7 @@ class VirtualSource(FrameSource):
             exposure=opts.exposure,
             distractor=distractor,
         )
-        self.phone = self.renderer if isinstance(self.renderer, RealisticCamera) else None
+        self._renderer: VirtualCamera | None = None
         self._spec = (camera_id, trajectory_spec, self.epoch_ns, opts)
         self._worker: _RenderWorker | None = None
         self.dropped_frames = 0
@@ -407,11 +412,24 @@ class VirtualSource(FrameSource):
             f"virtual camera {camera_id} ({kind}, {trajectory_spec}, {self.camera.fps:g} fps)"
         )
 
+    @property
+    def renderer(self) -> VirtualCamera:
+        """This camera's renderer, made on first use (a live phone's lives in its own process)."""
+        if self._renderer is None:
+            self._renderer = self._make_renderer()
+        return self._renderer
+
+    @property
+    def phone(self) -> RealisticCamera | None:
+        from libs.virtualscene.realistic import RealisticCamera
+
+        return None if self.ideal else cast(RealisticCamera, self.renderer)
+
     def _tips_at(self, t_s: float) -> dict[str, np.ndarray]:
         return self.trajectory.tips_at(t_s)
 
     def __iter__(self) -> Iterator[tuple[U8Image, int]]:
-        if self.phone is not None and self.realtime:
+        if not self.ideal and self.realtime:
             yield from self._released_by_worker()
             return
         if self.phone is not None:
@@ -552,6 +570,7 @@ class _RenderWorker:
         self.proc.start()
         child.close()
         self._closed = False
+        self._unlinked = False
 
     def next_frame(self) -> tuple[int, int]:
         while not self.conn.poll(1.0):
@@ -561,10 +580,21 @@ class _RenderWorker:
                     "see its error above"
                 )
         try:
-            slot, k = self.conn.recv()
+            msg = self.conn.recv()
         except EOFError:
             raise SourceError("source 'virtual': the phone renderer stopped") from None
+        if msg == "attached":
+            # Both processes have the memory mapped: its name can go now, so nothing is left
+            # behind in /dev/shm however either process ends.
+            self._unlink()
+            return self.next_frame()
+        slot, k = msg
         return int(slot), int(k)
+
+    def _unlink(self) -> None:
+        if not self._unlinked:
+            self._unlinked = True
+            self.shm.unlink()
 
     def ready(self) -> bool:
         """Whether another finished frame is waiting."""
@@ -582,16 +612,17 @@ class _RenderWorker:
         if self._closed:
             return
         self._closed = True
-        with contextlib.suppress(OSError, ValueError):
-            self.conn.send(None)
-        self.proc.join(2.0)
+        # Nothing to save in the render process: stop it now, not after its current frame
+        # (on a busy host that can take longer than a service has to stop).
+        self.proc.terminate()
+        self.proc.join(1.0)
         if self.proc.is_alive():
-            self.proc.terminate()
-            self.proc.join(2.0)
+            self.proc.kill()
+            self.proc.join(1.0)
         self.conn.close()
         del self.slots
         self.shm.close()
-        self.shm.unlink()
+        self._unlink()
 
 
 def _render_worker(
@@ -606,6 +637,7 @@ def _render_worker(
     parent = os.getppid()
     shm = shared_memory.SharedMemory(name=shm_name)
     slots: np.ndarray = np.ndarray(shape, np.uint8, shm.buf)
+    conn.send("attached")
     try:
         src = VirtualSource(
             spec.box, spec.camera_id, spec.trajectory, spec.epoch_ns, False, spec.options
