@@ -632,8 +632,9 @@ def _render_worker(
     import os
     from multiprocessing import shared_memory
 
-    with contextlib.suppress(OSError):
-        os.nice(RENDER_NICE)
+    if not _seccomp_filtered():  # a unit's SystemCallFilter=~@resources kills on setpriority
+        with contextlib.suppress(OSError):
+            os.nice(RENDER_NICE)
     parent = os.getppid()
     shm = shared_memory.SharedMemory(name=shm_name)
     slots: np.ndarray = np.ndarray(shape, np.uint8, shm.buf)
@@ -672,6 +673,15 @@ def _render_worker(
     finally:
         del slots
         shm.close()
+
+
+def _seccomp_filtered() -> bool:
+    """Whether this process runs under a seccomp syscall filter (``/proc/self/status``)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            return any(line.split()[1:2] == ["2"] for line in f if line.startswith("Seccomp:"))
+    except OSError:
+        return True
 
 
 def release_delay_ns(cap: CaptureSettings) -> int:
