@@ -346,7 +346,7 @@ class VirtualSource(FrameSource):
     common frame clock, ``t_ns = floor(now / period) * period``, instantaneous frames rendered by
     ``VirtualCamera``. Otherwise the camera is a free-running phone (``RealisticCamera``): frame
     ``k`` is captured (middle row, mid-exposure) at true time ``epoch + phase_ms + k / fps``, is
-    rendered ahead (in real time by a low-priority process) and released when a sensor could
+    rendered ahead (in real time by its own process) and released when a sensor could
     deliver it (its last row exposed and read out: ``release_delay_ns``; when the host falls
     behind, the newest finished frame wins), and carries the camera host's stamp of that time
     (``clock_offset_ms``, ``clock_drift_ppm``; see ``portcas.capture``). Tips are
@@ -479,12 +479,13 @@ class VirtualSource(FrameSource):
             k += 1
 
     def _released_by_worker(self) -> Iterator[tuple[U8Image, int]]:
-        """Real time: a low-priority process renders ahead, this one releases on time.
+        """Real time: a process of its own renders ahead, this one releases on time.
 
         The phone's rendering stands in for a phone's own hardware, so it runs beside the
-        pipeline at ``RENDER_NICE`` instead of in front of it: at release time this process
-        only copies the finished frame out of shared memory. (Not lower than that: on a busy
-        host a lower priority starves the phones.)
+        pipeline (on the other core) instead of in front of it: at release time this process
+        only copies the finished frame out of shared memory. ``RENDER_NICE`` is 0: on a busy
+        host (the test suite's) a lower priority starved the phones (nice 10: 0.1 fps at load
+        14; nice 4 left the multi-host lab's phones below 20 fps).
         """
         cam = self.camera
         cap = cam.capture
@@ -539,7 +540,7 @@ class _PhoneSpec:
     options: VirtualOptions
 
 
-RENDER_NICE = 4  # the live phone renderer's niceness: the pipeline's work goes first
+RENDER_NICE = 0  # the live phone renderer's niceness (see ``_released_by_worker``)
 RENDER_SLOTS = 3  # frames a live phone renders ahead
 STALE_FRAME_NS = 250_000_000  # a live frame rendered this late is dropped, not sent
 
