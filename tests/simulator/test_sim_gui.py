@@ -104,12 +104,17 @@ def _press_key(display: str, keysym: str, hold_s: float = 0.3) -> bool:
 
 def _expected_classes() -> tuple[np.ndarray, np.ndarray]:
     """The class ids and the round field of the CLI's default scene at the window's image size,
-    from the headless renderer (the one the window shows)."""
+    from the headless renderer (the one the window shows), with the expert script's first
+    frame played (the window plays it 20 times slower, so the scene barely moves)."""
     from portcas.box import load_box
+    from services.simulator.scripts import ScriptPlayer, build_script
     from services.simulator.sim import SimConfig, Simulator
 
-    sim = Simulator(load_box(None), SimConfig(scenario="normal", seed=0))
+    box = load_box(None)
+    sim = Simulator(box, SimConfig(scenario="normal", seed=0))
     try:
+        ScriptPlayer(build_script("expert", sim.anatomy, box)).apply(sim, 0.0)
+        sim.frame()
         f = sim.render_frame(WIDTH_PX, IMAGE_HEIGHT_PX, segmentation=True)
     finally:
         sim.close()
@@ -132,6 +137,10 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
                 "--offline",
                 "--script",
                 "expert",
+                # Slowed down so that the scene in the window stays the one the headless
+                # renderer draws at the script's start (traction moves the gallbladder).
+                "--script-time-scale",
+                "20",
                 "--duration",
                 "10",
                 "--json",
@@ -174,7 +183,7 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
     from services.simulator.render import CLASS_ID
 
     # Where the headless segmentation of the same scene has liver, gallbladder and fat (eroded:
-    # the instruments and the tissue move a little in the seconds played), the window shows
+    # the instruments and the tissue move a little in the half second of script played), the window shows
     # their colours, with the thresholds of the headless screenshot test.
     for name in ("liver", "gallbladder", "fat"):
         m = cv2.erode((classes == CLASS_ID[name]).astype(np.uint8), np.ones((9, 9), np.uint8))
