@@ -58,20 +58,19 @@ def tool_capsules(
 
 
 def _depths_t(p: np.ndarray, caps: Capsules) -> tuple[np.ndarray, np.ndarray]:
-    """Depth (N, C) of points (N, 3) inside each capsule and the axis parameter t (N, C)."""
+    """Depth (N, C) of points (N, 3) inside each capsule and the closest axis points (N, C, 3)
+    (the arithmetic of the per-point push: the same roundings at a point resting on the skin)."""
     ab = caps.b_mm - caps.a_mm
-    denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
-    pa = p[:, None, :] - caps.a_mm[None]
-    t = np.clip((pa * ab).sum(axis=2) / denom, 0.0, 1.0)
-    pa -= t[..., None] * ab
-    return caps.r_mm[None] - np.sqrt((pa * pa).sum(axis=2)), t
+    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    t = np.clip(np.einsum("ncj,cj->nc", p[:, None, :] - caps.a_mm[None], ab) / denom, 0.0, 1.0)
+    closest = caps.a_mm[None] + t[..., None] * ab[None]
+    dist = np.linalg.norm(p[:, None, :] - closest, axis=2)
+    return caps.r_mm[None] - dist, closest
 
 
 def capsule_depths_mm(p_mm: np.ndarray, caps: Capsules) -> tuple[np.ndarray, np.ndarray]:
     """Depth (N, C) of points (N, 3) inside each capsule (>0 inside) and closest axis points (N, C, 3)."""
-    p = np.atleast_2d(np.asarray(p_mm, dtype=np.float64))
-    depth, t = _depths_t(p, caps)
-    return depth, caps.a_mm[None] + t[..., None] * (caps.b_mm - caps.a_mm)[None]
+    return _depths_t(np.atleast_2d(np.asarray(p_mm, dtype=np.float64)), caps)
 
 
 def push_out(
@@ -93,12 +92,11 @@ def push_out(
     moved = np.zeros(len(p), dtype=bool)
     if not len(caps.r_mm) or not len(p):
         return p, 0.0, moved
-    ab = caps.b_mm - caps.a_mm
     deepest = 0.0
     idx = np.arange(len(p))
     for k in range(2):
         q = p[idx]
-        depth, t = _depths_t(q, caps)
+        depth, closest_all = _depths_t(q, caps)
         if exempt is not None:
             depth[exempt[idx]] = -np.inf
         if k == 0:
@@ -108,21 +106,20 @@ def push_out(
         inside = depth > -skin_mm
         if not inside.any():
             break
-        # One push per (point, capsule) pair, in order; a point inside two capsules takes the
-        # last one's push (fancy assignment keeps the last), as a sequential loop would.
+        # One push per (point, capsule) pair, in order (a point inside two takes both).
         n_i, c_i = np.nonzero(inside)
-        closest = caps.a_mm[c_i] + t[n_i, c_i, None] * ab[c_i]
-        d = q[n_i] - closest
-        dn = np.sqrt((d * d).sum(axis=1))
-        on_axis = dn < 1e-9
-        if on_axis.any():  # on the axis: push perpendicular to it
-            perp = np.cross(ab[c_i[on_axis]], [0.0, 0.0, 1.0])
-            flat = np.linalg.norm(perp, axis=1) < 1e-9
-            perp[flat] = [1.0, 0.0, 0.0]
-            d[on_axis] = perp
-            dn[on_axis] = np.linalg.norm(perp, axis=1)
-        p[idx[n_i]] = closest + d * ((caps.r_mm[c_i] + skin_mm) / dn)[:, None]
-        moved[idx[n_i]] = True
+        for n, c in zip(n_i.tolist(), c_i.tolist(), strict=True):
+            g = idx[n]
+            d = p[g] - closest_all[n, c]
+            dn = float(np.linalg.norm(d))
+            if dn < 1e-9:  # on the axis: push perpendicular to it
+                ax = caps.b_mm[c] - caps.a_mm[c]
+                d = np.cross(ax, [0.0, 0.0, 1.0])
+                if np.linalg.norm(d) < 1e-9:
+                    d = np.array([1.0, 0.0, 0.0])
+                dn = float(np.linalg.norm(d))
+            p[g] = closest_all[n, c] + d / dn * (caps.r_mm[c] + skin_mm)
+            moved[g] = True
         idx = idx[np.unique(n_i)]
     return p, deepest, moved
 
@@ -233,7 +230,7 @@ def push_surface_out(
         delta = np.zeros_like(out)
         m_i = np.flatnonzero(moved)
         dm = new[m_i] - pts[m_i]
-        nm = np.sqrt((dm * dm).sum(axis=1))
+        nm = np.linalg.norm(dm, axis=1)
         # Each node takes the largest displacement of the samples it is in (the first such
         # sample on ties): assign in ascending size, so the largest is written last.
         r_i, c_i = np.nonzero((w_k[m_i] > 0) & (nm[:, None] > 0))

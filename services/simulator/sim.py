@@ -134,6 +134,7 @@ JAW_LENGTH_MM = 9.0  # clip-applier / scissors jaws, tip to hinge
 # How far the tissue can move within one frame (25 ms): the contact broad phase's margin.
 CONTACT_SLACK_MM = 6.0
 TEXTURED_PER_FRAME = 25  # bodies the renderer textures per frame until all are
+CONTACT_SKIN_MM = 0.2  # pushed tissue rests this far outside a tool (``push_surface_out``)
 
 
 @dataclass
@@ -191,6 +192,7 @@ class Simulator:
         self.camera = Laparoscope.standard_view(a)
         self._renderer: Renderer | None = None
         self._render_ready = False
+        self._contact_clear_mm = -np.inf  # the surface's distance from every tool, last tested
         self._view_basis: tuple[tuple[float, ...], np.ndarray] | None = None
         self.effects = Effects()  # smoke and blood, drawn by the renderer
         self.cvs_doublets: list[tuple[float, VisualCVS]] = []  # each time-out's photographs
@@ -683,10 +685,17 @@ class Simulator:
         near = self.surface_samples.near(self.nodes_mm, caps, margin)
         return near if len(near.w) else None
 
-    def _contact(self, samples: SurfaceSamples | None) -> None:
+    def _contact(self, samples: SurfaceSamples | None, move_mm: float) -> None:
         """Push gallbladder nodes out of every tool shape (tips and shafts), after each step;
-        only ``samples`` (this frame's candidates) can be inside one."""
+        only ``samples`` (this frame's candidates) can be inside one.
+
+        A step is skipped when the last test found the surface farther from every tool than
+        the tools (``move_mm`` this step) and the tissue (its slack) can have closed since.
+        """
         if samples is None:
+            return
+        self._contact_clear_mm -= move_mm + CONTACT_SLACK_MM / self.config.steps_per_frame
+        if self._contact_clear_mm > CONTACT_SKIN_MM + 1e-6:
             return
         hands = [h for h in self.hands.values() if h.seen_pose]
         caps, is_tip = self._tool_caps(hands)
@@ -697,13 +706,15 @@ class Simulator:
         depth = np.zeros((len(samples.w), len(caps.r_mm)))
         new, deepest, moved = push_surface_out(nodes, samples, caps, exempt=exempt, depth0=depth)
         self.max_penetration_mm = max(self.max_penetration_mm, deepest)
+        # How far the surface is from every tool now (in contact: test again next step).
+        self._contact_clear_mm = (
+            -np.inf if moved else (-float(depth.max()) if depth.size else np.inf)
+        )
         if moved:
             self.physics.set_node_positions_mm(new)
             self.n_contact_steps += 1
-        # Which tools pressed the wall (the hook's dwell on the wall burns through it): a tip
-        # with the surface at its skin (0.2 mm, where the last push left it) or inside.
-        if len(samples.w):
-            tips = np.flatnonzero((depth.max(axis=0) > -0.2 - 1e-6) & is_tip)
+            # Which tools pressed the wall (the hook's dwell on the wall burns through it).
+            tips = np.flatnonzero((depth.max(axis=0) > -CONTACT_SKIN_MM) & is_tip)
             pressed = set(caps.owner[tips].tolist())
             for k, h in enumerate(hands):
                 h.pushed_gb = h.pushed_gb or k in pressed
@@ -736,6 +747,19 @@ class Simulator:
             default=0.0,
         )
         candidates = self._contact_candidates(move_mm)
+        self._contact_clear_mm = -np.inf  # the first step of a frame always tests
+        # How far any tool shape can move in each step (1.5: the tip capsule's far end swings).
+        step_move_mm = [
+            1.5
+            * max(
+                (
+                    float(np.linalg.norm(ps[k] - (ps[k - 1] if k else starts[name])))
+                    for name, ps in tips.items()
+                ),
+                default=0.0,
+            )
+            for k in range(n)
+        ]
         for k in range(n):
             for h in self.hands.values():
                 h.shown_tip_mm = tips[h.name][k]
@@ -748,7 +772,7 @@ class Simulator:
                     draw=k == n - 1,  # the visuals only where they are seen
                 )
             self.physics.step(1)
-            self._contact(candidates)
+            self._contact(candidates, step_move_mm[k])
         for h in self.hands.values():
             self.physics.tint_tool(h.name, h.inp.energy and h.inp.tool == "hook")
         self.t_s += cfg.steps_per_frame * cfg.dt_s
