@@ -150,7 +150,8 @@ def _pose_frames(box: Any, trials: int) -> int:
                 "tracking",
             )
             node.on_payload(wire.key_pose(box.id, inst), wire.encode(msg))
-            want = box.patient.to_patient(p)
+            # A pose inside the liver puts the tool at the liver's surface (it is rigid there).
+            want = sim._tool_tip_outside_liver(box.patient.to_patient(p), sim.hands[inst].inp.tool)
             for n in range(1, 5):
                 node.tick()
                 if np.allclose(sim.physics.tool_tip_mm(inst), want, atol=1e-6):
