@@ -363,6 +363,10 @@ def run_live(cmd: SimCommand, sim_node: Any, script: Any) -> str:
             epoch = cmd.epoch_ns if cmd.epoch_ns is not None else time.time_ns()
             # The virtual box loops a file trajectory with period = last stamp + 1 sample.
             loop_s = script.export_period_s(1.0 / 30.0)
+            # Join the cycle under way while the first input that acts (after t = 0, which only
+            # sets the tools) is still 0.5 s ahead: the pipeline's first poses may come late.
+            first_s = next((i.t_s for i in script.inputs if i.t_s > 0), 0.0)
+            sim_node.join_window_s = max(0.3, first_s - 0.5)
             sim_node.script_clock = lambda: sim_node.pose_clock(epoch, loop_s)
         elif cmd.epoch_ns is not None:
             epoch_ns = cmd.epoch_ns

@@ -54,6 +54,9 @@ class SimulatorNode:
         self._poses: dict[str, np.ndarray] = {}
         self.pose_t_ns: dict[str, int] = {}  # capture time of the latest pose per instrument
         self._loop_start_s: float | None = None
+        # How late into a cycle a simulator may still join it: while no input that acts has
+        # come due, joining loses nothing (set from the script; tracking can start seconds late).
+        self.join_window_s = 0.3
         self._inputs: deque[wire.Input] = deque(maxlen=1024)
         self._seq_state = 0
         self._seq_event = 0
@@ -138,7 +141,9 @@ class SimulatorNode:
         if self._loop_start_s is None:
             cycle = int(raw // loop_s)
             self._loop_start_s = (
-                cycle * loop_s if raw - cycle * loop_s < 0.3 else (cycle + 1) * loop_s
+                cycle * loop_s
+                if raw - cycle * loop_s < self.join_window_s
+                else (cycle + 1) * loop_s
             )
         return raw - self._loop_start_s
 

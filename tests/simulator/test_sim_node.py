@@ -206,32 +206,43 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
                         p.kill()
 
 
+def _feed_poses(node: SimulatorNode, t_ns: int) -> None:
+    """A tracking pose of both instruments captured at ``t_ns``."""
+    for inst in ("left", "right"):
+        msg = wire.Pose(
+            "box1",
+            inst,
+            t_ns,
+            1,
+            np.zeros(3),
+            np.zeros(3),
+            np.eye(3),
+            np.array([0.0, 0.0, -1.0]),
+            "tracking",
+        )
+        node.on_payload(wire.key_pose("box1", inst), wire.encode(msg))
+
+
 def test_pose_clock_follows_capture_time_and_waits_for_the_next_loop(sim: Simulator) -> None:
     """Inputs-only scripts run on the tracked poses' capture time; a late joiner waits a cycle."""
     node = SimulatorNode(sim, "box1")
     epoch = 1_000_000_000_000
     assert node.pose_clock(epoch, 10.0) == -1.0  # no poses yet
 
-    def feed(t_s: float) -> None:
-        for inst in ("left", "right"):
-            msg = wire.Pose(
-                "box1",
-                inst,
-                epoch + int(t_s * 1e9),
-                1,
-                np.zeros(3),
-                np.zeros(3),
-                np.eye(3),
-                np.array([0.0, 0.0, -1.0]),
-                "tracking",
-            )
-            node.on_payload(wire.key_pose("box1", inst), wire.encode(msg))
-
-    feed(25.0)
+    _feed_poses(node, epoch + int(25.0 * 1e9))
     assert node.pose_clock(epoch, 10.0) == pytest.approx(-5.0)
-    feed(30.4)
+    _feed_poses(node, epoch + int(30.4 * 1e9))
     assert node.pose_clock(epoch, 10.0) == pytest.approx(0.4)
     assert node.pose_clock(epoch) == pytest.approx(30.4)
+
+
+def test_pose_clock_joins_a_cycle_while_no_input_has_come_due(sim: Simulator) -> None:
+    """Tracking that starts 1.2 s into the procedure joins it when its first input is later."""
+    node = SimulatorNode(sim, "box1")
+    node.join_window_s = 2.0
+    epoch = 1_000_000_000_000
+    _feed_poses(node, epoch + int(21.2 * 1e9))
+    assert node.pose_clock(epoch, 10.0) == pytest.approx(1.2)
 
 
 def test_reset_input_starts_a_fresh_procedure(sim: Simulator) -> None:
