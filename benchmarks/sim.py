@@ -294,7 +294,11 @@ CVS_VARIANTS = (("normal", 1), ("short_duct", 3), ("crossing_artery", 2))
 def set_cvs_state(
     sim: Any, strand_fraction: float, attached_released: float, keep_covering: str, seed: int
 ) -> None:
-    """Put ``sim``'s scene into a dissection state (strands divided, lower third released)."""
+    """Put ``sim``'s scene into a dissection state (strands divided, lower third released),
+    with the infundibulum held in the opening traction (the triangle shown, as at a time-out)."""
+    from services.simulator.scripts import hold_traction
+
+    hold_traction(sim)
     rng = np.random.default_rng(seed)
     a = sim.anatomy
     n = len(a.strands)

@@ -16,8 +16,15 @@ Contents of an ``Anatomy``:
 * ``structures``: tubular structures as polylines with a radius: cystic duct and cystic artery
   (entering the gallbladder; their first point is the gallbladder end), common hepatic duct,
   common bile duct, right hepatic artery.
-* ``strands``: connective tissue and fat of the hepatocystic triangle as segments; strands that lie
-  over a structure ``cover`` it (the structure is not seen until they are divided).
+* ``strands``: connective tissue and fat of the hepatocystic triangle as segments, in layers: the
+  anterior peritoneal leaf lying over the duct and artery (it ``covers`` them: they are not seen
+  until it is divided), the fat web between them, and the posterior peritoneal leaf behind them.
+
+At rest (``build_anatomy``) Hartmann's pouch sags medially over the triangle and the triangle is
+folded shut under it (``fold``: the neck region of the gallbladder, and the duct, the artery, the
+junction and the fat tied to it, carried by the sag); the infundibulum traction that reverses the
+sag (lateral, ``OPENING_TRACTION_MM``) unfolds it. ``build_open_anatomy`` is the opened pose, the
+construction frame of every landmark.
 
 Scenarios: ``normal``; ``short_duct`` (a short cystic duct: the common bile duct lies close to the
 gallbladder neck); ``crossing_artery`` (the right hepatic artery loops through the triangle close to
@@ -101,6 +108,7 @@ VARIANTS: dict[str, Variant] = {
 }
 SCENARIOS = tuple(VARIANTS)
 BED_GAP_MM = 8.0  # gallbladder wall to liver surface across the cystic plate
+SAG_T = 0.25  # axial extent of the sagging neck region (Hartmann's pouch and infundibulum)
 
 # Realistic colours (linear RGBA 0-1).
 COLOURS: dict[str, tuple[float, float, float, float]] = {
@@ -112,6 +120,7 @@ COLOURS: dict[str, tuple[float, float, float, float]] = {
     "duct": (0.80, 0.72, 0.55, 1.0),
     "artery": (0.80, 0.62, 0.52, 1.0),
     "fat": (0.93, 0.80, 0.36, 1.0),
+    "peritoneum": (0.86, 0.76, 0.70, 1.0),
     "attachment": (0.90, 0.82, 0.74, 1.0),
     "wall": (0.66, 0.45, 0.40, 1.0),
     "clip": (0.78, 0.78, 0.84, 1.0),
@@ -228,6 +237,22 @@ class GallbladderShape:
     length_mm: float = 72.0
     r_neck_mm: float = 5.5
     r_max_mm: float = 14.0
+    # Hartmann's pouch at rest: the neck region is carried by ``sag_mm`` (3,), in full at the neck
+    # and fading to nothing at axial ``SAG_T`` (the body on its bed does not move).
+    sag_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def offset_mm(self, t: np.ndarray) -> np.ndarray:
+        """Displacement (..., 3) of the cross-section centre at ``t``: the sag of the neck."""
+        return self.sag_weight(t)[..., None] * self.sag_mm  # type: ignore[no-any-return]
+
+    def sag_weight(self, t: np.ndarray) -> np.ndarray:
+        """Share (0..1) of the sag carried at axial coordinates ``t``."""
+        return np.clip(1.0 - np.asarray(t, dtype=np.float64) / SAG_T, 0.0, 1.0)  # type: ignore[no-any-return]
+
+    @property
+    def neck_point_mm(self) -> np.ndarray:
+        """The neck (Hartmann's pouch end of the axis) where it lies, sag included."""
+        return self.neck_mm + self.sag_mm  # type: ignore[no-any-return]
 
     @property
     def side_dir(self) -> np.ndarray:
@@ -257,11 +282,23 @@ class GallbladderShape:
             + (t * self.length_mm)[..., None] * self.axis
             + (r * np.cos(a))[..., None] * self.bed_dir
             + (r * np.sin(a))[..., None] * self.side_dir
+            + self.offset_mm(t)
         )
+
+    def unsagged(self, p_mm: np.ndarray) -> np.ndarray:
+        """Points (N, 3) moved back by the sag: where they lie on the straight (open) body."""
+        p = np.atleast_2d(np.asarray(p_mm, dtype=np.float64))
+        if not np.any(self.sag_mm):
+            return p
+        q = p
+        for _ in range(4):  # the offset depends on t, which depends on the point: iterate
+            t = ((q - self.neck_mm) @ self.axis) / self.length_mm
+            q = p - self.offset_mm(t)
+        return q
 
     def local(self, p_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Axial coordinate ``t`` and radial distance (mm) of points (N, 3)."""
-        d = np.atleast_2d(p_mm) - self.neck_mm
+        d = self.unsagged(p_mm) - self.neck_mm
         along = d @ self.axis
         radial = np.linalg.norm(d - along[:, None] * self.axis, axis=1)
         return along / self.length_mm, radial
@@ -279,7 +316,7 @@ class GallbladderShape:
         T, A = np.meshgrid(ts, angles, indexing="ij")
         ring = self.point(T.ravel(), A.ravel())
         verts = np.vstack(
-            [self.neck_mm[None], ring, (self.neck_mm + self.length_mm * self.axis)[None]]
+            [self.neck_point_mm[None], ring, (self.neck_mm + self.length_mm * self.axis)[None]]
         )
         n_rings = len(ts)
         faces: list[list[int]] = []
@@ -623,8 +660,56 @@ def pick_scenario(scenario: str, seed: int) -> str:
     return scenario
 
 
+def _cystic_plate(gb: Gallbladder) -> tuple[np.ndarray, np.ndarray]:
+    """Bed-side surface nodes between the neck and the fundus (the cystic plate's attachments)
+    and which of them are in the lower third; judged on the straight body, sag taken out."""
+    shape = gb.shape
+    d = shape.unsagged(gb.mesh.nodes_mm) - shape.neck_mm
+    radial = d - np.outer(d @ shape.axis, shape.axis)
+    rn = np.linalg.norm(radial, axis=1)
+    cos_bed = np.where(rn > 1e-6, (radial @ shape.bed_dir) / np.maximum(rn, 1e-6), 0.0)
+    surf = np.zeros(len(d), dtype=bool)
+    surf[gb.surface_nodes] = True
+    att = np.flatnonzero(surf & (cos_bed > 0.55) & (gb.t_axial > 0.2) & (gb.t_axial < 0.93))
+    return att, gb.t_axial[att] < 1.0 / 3.0
+
+
+# Infundibulum traction that opens the hepatocystic triangle (lateral: the patient's right, -x,
+# a little caudad and posterior). At rest Hartmann's pouch sags the other way, medially over the
+# triangle, and the triangle is folded shut under it; this pull unfolds it.
+OPENING_TRACTION_MM = np.array([-16.0, -6.0, -4.0])
+SAG_PER_DUCT_MM = 0.45
+
+
 def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
-    """The hepatocystic region for ``scenario`` (one of ``SCENARIOS`` or ``random``), seeded."""
+    """The hepatocystic region for ``scenario`` (one of ``SCENARIOS`` or ``random``), seeded, at
+    rest: Hartmann's pouch sagging medially over the hepatocystic triangle, which is folded shut
+    under it (``fold``). ``OPENING_TRACTION_MM`` on the infundibulum opens it again."""
+    open_ = build_open_anatomy(scenario, seed)
+    # The duct tethers the pouch: it sags at most SAG_PER_DUCT_MM of the duct's length.
+    duct_mm = float(open_.structure("cystic_duct").arc_lengths_mm()[-1])
+    full = float(np.linalg.norm(OPENING_TRACTION_MM))
+    return fold(open_, -OPENING_TRACTION_MM * min(1.0, SAG_PER_DUCT_MM * duct_mm / full))
+
+
+def fold(open_anatomy: Anatomy, sag_mm: np.ndarray) -> Anatomy:
+    """The anatomy at rest from its opened pose: the neck region of the gallbladder carried by
+    ``sag_mm`` (3,), and the duct, the artery and the fat tied to it carried with it by the same
+    skinning the simulator applies under traction (``tissue``), so traction reverses it."""
+    from services.simulator.tissue import build_skin
+
+    a = open_anatomy
+    folded = build_skin(a).displaced(a, sag_mm)
+    shape = replace(a.gallbladder.shape, sag_mm=np.asarray(sag_mm, dtype=np.float64))
+    gb = build_gallbladder(shape)
+    att, lower = _cystic_plate(gb)
+    out = replace(folded, gallbladder=gb, attachments=att, attachment_lower_third=lower)
+    return replace(out, attachment_liver_mm=out.liver_points_mm(gb.mesh.nodes_mm[att]))
+
+
+def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
+    """The hepatocystic region with the triangle opened (as traction holds it): the
+    construction frame of every landmark."""
     scenario = pick_scenario(scenario, seed)
     rng = np.random.default_rng(seed)
 
@@ -655,15 +740,7 @@ def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     centre[2] = mid[2] + 1.5 + radii[2] * np.sqrt(max(1.0 - float(q @ q), 0.05))
     liver = build_liver(centre, radii, rng)
 
-    # Cystic plate: bed-side surface nodes between the neck and the fundus.
-    d = gb.mesh.nodes_mm - shape.neck_mm
-    radial = d - np.outer(d @ shape.axis, shape.axis)
-    rn = np.linalg.norm(radial, axis=1)
-    cos_bed = np.where(rn > 1e-6, (radial @ shape.bed_dir) / np.maximum(rn, 1e-6), 0.0)
-    surf = np.zeros(len(d), dtype=bool)
-    surf[gb.surface_nodes] = True
-    att = np.flatnonzero(surf & (cos_bed > 0.55) & (gb.t_axial > 0.2) & (gb.t_axial < 0.93))
-    lower = gb.t_axial[att] < 1.0 / 3.0
+    att, lower = _cystic_plate(gb)
     # Lift the liver until no attachment lies inside it: the bed touches, never overlaps.
     depth = float(np.max(liver.depth_inside_mm(gb.mesh.nodes_mm[att])))
     # The cystic plate is a layer of areolar tissue BED_GAP_MM thick: the hook works in it, clear
@@ -918,7 +995,33 @@ def _build_strands(
         p1s.append(b)
         radii.append(r)
         covers.append(-1)
+    n_web = len(p0s)
+    # 3. The posterior peritoneal leaf: bands behind the triangle, from the duct to the artery
+    # (seen in the posterior view; divided like the rest before the critical view).
+    away = -toward_cam
+    for s_frac in (0.25, 0.45, 0.65):
+        a = cd.point_at(s_frac)
+        b = ca.point_at(s_frac)
+        span = float(np.linalg.norm(b - a))
+        if span < 10.0:
+            continue
+        u = (b - a) / span
+        a_p = a + u * (cd.radius_mm + 2.5) + away * (cd.radius_mm + 3.0)
+        b_p = b - u * (ca.radius_mm + 2.5) + away * (ca.radius_mm + 3.0)
+        samples = a_p + np.linspace(0.0, 1.0, 9)[:, None] * (b_p - a_p)
+        if np.max(gb.shape.depth_inside_mm(samples)) > -1.0:
+            continue
+        if np.max(liver.depth_inside_mm(samples)) > -1.0:
+            continue
+        p0s.append(a_p)
+        p1s.append(b_p)
+        radii.append(1.4)
+        covers.append(-1)
     r = np.asarray(radii)
+    layer = np.full(len(r), "fat", dtype="<U10")
+    # The anterior peritoneal leaf lies over the structures; the posterior one behind them.
+    layer[np.asarray(covers) >= 0] = "peritoneum"
+    layer[n_web:] = "peritoneum"
     # Thicker bands take longer to divide (about 0.1 s of contact for a 2 mm band).
     return Strands(
         np.asarray(p0s),
@@ -926,5 +1029,5 @@ def _build_strands(
         r,
         np.asarray(covers, dtype=np.int64),
         toughness_s_per_mm * r,
-        np.full(len(r), "fat"),
+        layer,
     )

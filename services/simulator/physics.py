@@ -122,6 +122,37 @@ def _quat_z_to(direction: np.ndarray) -> tuple[float, float, float, float]:
     return (-y / m, x / m, 0.0, w / m)
 
 
+SHEET_FACING = np.array([0.0, -1.0, 0.45]) / np.linalg.norm([0.0, -1.0, 0.45])  # to the scope
+SHEET_OVERLAP_MM = 1.2  # fat / peritoneum pads overlap their neighbours: a sheet, not sticks
+
+
+def _sheet_quat(along: np.ndarray) -> tuple[float, float, float, float]:
+    """Quaternion (x, y, z, w) of a frame with z along ``along`` and y (the pad's thin side)
+    as close to ``SHEET_FACING`` as that allows."""
+    z = np.asarray(along, dtype=np.float64)
+    z = z / max(float(np.linalg.norm(z)), 1e-12)
+    y = SHEET_FACING - (SHEET_FACING @ z) * z
+    if float(np.linalg.norm(y)) < 1e-6:
+        y = np.array([0.0, 0.0, 1.0]) - z[2] * z
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    m = np.stack([x, y, z], axis=1)  # columns: the body axes in the world
+    # Rotation matrix -> quaternion from its largest diagonal term (stable for every angle).
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
+        q[i] = s / 4
+        q[j] = (m[j, i] + m[i, j]) / s
+        q[k] = (m[k, i] + m[i, k]) / s
+    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+
 class Physics:
     """The pybullet world of one simulator (owns its client; call ``close``)."""
 
@@ -210,6 +241,29 @@ class Physics:
             )
         )
 
+    def _strand_body(self, i: int) -> int:
+        """Strand ``i`` of the fat / peritoneum as a piece of a tissue sheet: a thin flat pad
+        along the strand, as wide as the hook's reach on it, its face towards the scope."""
+        st = self.anatomy.strands
+        p0, p1, r = st.p0_mm[i], st.p1_mm[i], float(st.radius_mm[i])
+        layer = str(st.layer[i]) if len(st.layer) else "fat"
+        half = [
+            float(to_m(r + SHEET_OVERLAP_MM)),
+            float(to_m(0.35 * r if layer == "peritoneum" else 0.6 * r)),
+            float(to_m(0.5 * float(np.linalg.norm(p1 - p0)) + r)),
+        ]
+        vs = self.c.createVisualShape(
+            self.pb.GEOM_BOX, halfExtents=half, rgbaColor=list(COLOURS[layer])
+        )
+        return int(
+            self.c.createMultiBody(
+                baseMass=0,
+                baseVisualShapeIndex=vs,
+                basePosition=to_m((p0 + p1) / 2).tolist(),
+                baseOrientation=_sheet_quat(p1 - p0),
+            )
+        )
+
     def _sphere_body(self, p_mm: np.ndarray, radius_mm: float, rgba: tuple[float, ...]) -> int:
         vs = self.c.createVisualShape(
             self.pb.GEOM_SPHERE, radius=float(to_m(radius_mm)), rgbaColor=list(rgba)
@@ -288,13 +342,14 @@ class Physics:
         self.back_body = self.c.createMultiBody(
             baseMass=0, baseVisualShapeIndex=back, basePosition=[0.0, 0.16, 0.2]
         )
-        # Structures entering the gallbladder move with it: chains of capsules (one per polyline
-        # segment) re-posed every frame. The others are fixed tubes.
+        # Structures entering the gallbladder move with it, and the bile ducts tent at the
+        # junction: chains of capsules (one per polyline segment) re-posed every frame. The
+        # others are fixed tubes.
         self.structure_bodies: list[list[int]] = []
         self.chain: list[bool] = []
         self.chain_hidden: list[np.ndarray] = []
         for s in a.structures:
-            if s.enters_gallbladder:
+            if s.enters_gallbladder or s.cls in ("common_hepatic_duct", "common_bile_duct"):
                 pts = s.points_mm
                 self.structure_bodies.append(
                     [
@@ -310,11 +365,7 @@ class Physics:
                 )
                 self.chain.append(False)
                 self.chain_hidden.append(np.zeros(0, dtype=bool))
-        st = a.strands
-        self.strand_bodies = [
-            self._capsule_body(st.p0_mm[i], st.p1_mm[i], float(st.radius_mm[i]), COLOURS["fat"])
-            for i in range(len(st))
-        ]
+        self.strand_bodies = [self._strand_body(i) for i in range(len(a.strands))]
         self.marks: list[int] = []
         self.clip_on: dict[int, tuple[int, float, np.ndarray]] = {}  # clip body -> structure
 
@@ -487,10 +538,7 @@ class Physics:
     def restore_strand(self, i: int) -> None:
         """Put strand ``i`` back (a scene state for the visual CVS checks: fat restored)."""
         if self.strand_bodies[i] < 0:
-            st = self.anatomy.strands
-            self.strand_bodies[i] = self._capsule_body(
-                st.p0_mm[i], st.p1_mm[i], float(st.radius_mm[i]), COLOURS["fat"]
-            )
+            self.strand_bodies[i] = self._strand_body(i)
 
     def add_clip(
         self,
@@ -574,7 +622,7 @@ class Physics:
         b = self.strand_bodies[i]
         if b >= 0:
             self.c.resetBasePositionAndOrientation(
-                b, to_m((p0_mm + p1_mm) / 2).tolist(), _quat_z_to(p1_mm - p0_mm)
+                b, to_m((p0_mm + p1_mm) / 2).tolist(), _sheet_quat(p1_mm - p0_mm)
             )
 
     def cut_structure(self, index: int, cuts_s: list[float], gap_mm: float = 3.0) -> None:

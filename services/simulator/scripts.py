@@ -24,7 +24,7 @@ import numpy as np
 from portcas import wire
 from portcas.box import Box, PatientMapping
 from portcas.errors import ConfigError
-from services.simulator.anatomy import Anatomy, point_polyline_distance_mm
+from services.simulator.anatomy import OPENING_TRACTION_MM, Anatomy, point_polyline_distance_mm
 from services.simulator.contact import TIP_RADIUS_MM
 from services.simulator.tissue import build_skin
 
@@ -64,6 +64,7 @@ class ScriptInput:
     jaw_closed: bool
     energy: bool
     command: str = ""
+    camera_delta: tuple[float, float, float] = (0.0, 0.0, 0.0)  # for ``camera``: pan, tilt, zoom
 
 
 @dataclass
@@ -90,7 +91,15 @@ class Script:
             {k: v * factor for k, v in self.times_s.items()},
             {k: v.copy() for k, v in self.tips_box_mm.items()},
             [
-                ScriptInput(e.t_s * factor, e.inst, e.tool, e.jaw_closed, e.energy, e.command)
+                ScriptInput(
+                    e.t_s * factor,
+                    e.inst,
+                    e.tool,
+                    e.jaw_closed,
+                    e.energy,
+                    e.command,
+                    e.camera_delta,
+                )
                 for e in self.inputs
             ],
         )
@@ -169,6 +178,7 @@ class _Planner:
         jaw: bool | None = None,
         energy: bool | None = None,
         command: str = "",
+        camera_delta: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
         st = self.state[inst]
         if tool is not None:
@@ -178,7 +188,9 @@ class _Planner:
         if energy is not None:
             st[2] = energy
         self.inputs.append(
-            ScriptInput(self.t[inst], inst, str(st[0]), bool(st[1]), bool(st[2]), command)
+            ScriptInput(
+                self.t[inst], inst, str(st[0]), bool(st[1]), bool(st[2]), command, camera_delta
+            )
         )
         self.t[inst] += 1.0 / 30.0
         self.keys[inst].append((self.t[inst], self.pos(inst).copy()))
@@ -217,9 +229,15 @@ def _start(anatomy: Anatomy, box: Box) -> dict[str, np.ndarray]:
 
 
 GRIP_T = 0.08  # Hartmann's pouch, as an axial fraction of the gallbladder
-# Infundibulum traction: lateral (the patient's right, -x) and a little caudad, opening the
-# hepatocystic triangle (the fundus stays up against the liver, as the assistant holds it).
-TRACTION_MM = np.array([-10.0, -3.0, -2.0])
+# Infundibulum traction: lateral (the patient's right, -x) and a little caudad, unfolding the
+# hepatocystic triangle that the sagging pouch folds shut at rest (``anatomy.fold``).
+TRACTION_MM = OPENING_TRACTION_MM
+
+
+def opening_traction_mm(anatomy: Anatomy) -> np.ndarray:
+    """The infundibulum traction that unfolds this anatomy's triangle: the sag reversed."""
+    sag = anatomy.gallbladder.shape.sag_mm
+    return -sag if np.any(sag) else TRACTION_MM  # type: ignore[no-any-return]
 
 
 def grip_point_mm(anatomy: Anatomy, trocar_mm: np.ndarray, t: float = GRIP_T) -> np.ndarray:
@@ -246,10 +264,29 @@ def _grasp_infundibulum(pl: _Planner, anatomy: Anatomy, hand: str) -> Anatomy:
     pl.hold(hand, SETTLE_S)
     pl.set(hand, jaw=True)
     pl.hold(hand, 0.2)
-    pl.move(hand, grip + TRACTION_MM, speed_mm_s=8.0)
+    pull = opening_traction_mm(anatomy)
+    pl.move(hand, grip + pull, speed_mm_s=8.0)
     pl.hold(hand, 0.3)
     pl.sync()
-    return build_skin(anatomy).displaced(anatomy, TRACTION_MM)
+    return build_skin(anatomy).displaced(anatomy, pull)
+
+
+def hold_traction(sim: object, frames: int = 24) -> None:
+    """In-process: the first instrument takes Hartmann's pouch and holds the opening traction,
+    as a surgeon shows the triangle (scene states for the CVS checks start from it)."""
+    hand = sim.box.instrument_names[0]  # type: ignore[attr-defined]
+    h = sim.hands[hand]  # type: ignore[attr-defined]
+    mapping = sim.box.patient  # type: ignore[attr-defined]
+    grip = grip_point_mm(sim.anatomy, h.trocar_mm)  # type: ignore[attr-defined]
+    start = h.tip_mm.copy()
+    for k in range(1, frames // 2 + 1):
+        sim.set_pose(hand, patient_to_box(mapping, start + (grip - start) * k / (frames // 2)))  # type: ignore[attr-defined]
+        sim.frame()  # type: ignore[attr-defined]
+    sim.set_input(hand, "grasper", True, False)  # type: ignore[attr-defined]
+    for k in range(1, frames + 1):
+        pull = opening_traction_mm(sim.anatomy)  # type: ignore[attr-defined]
+        sim.set_pose(hand, patient_to_box(mapping, grip + pull * k / frames))  # type: ignore[attr-defined]
+        sim.frame()  # type: ignore[attr-defined]
 
 
 def _order(points: np.ndarray, start: np.ndarray) -> list[int]:
@@ -421,7 +458,10 @@ def _to_cvs(pl: _Planner, anatomy: Anatomy, left: str, right: str, dissect: bool
         lower = np.flatnonzero(anatomy.attachment_lower_third)
         _hook_points(pl, right, attachment_targets_mm(anatomy, lower), standoff_mm=8.0)
         _coagulate_branches(pl, right, anatomy)
+    # Out of the photographs: the hook withdraws up its shaft before the time-out.
+    trocar = pl.box.patient.to_patient(pl.box.instrument(right).port_mm)
     pl.move(right, pl.pos(right) + 15.0 * TOWARD_CAMERA)
+    pl.move(right, pl.pos(right) + 0.45 * (trocar - pl.pos(right)))
     pl.hold(right, 0.3)
     pl.sync()
     pl.set(right, command="cvs_timeout")
@@ -576,7 +616,7 @@ class ScriptPlayer:
             e = ins[self._next]
             sim.set_input(e.inst, e.tool, e.jaw_closed, e.energy)  # type: ignore[attr-defined]
             if e.command:
-                sim.command(e.inst, e.command)  # type: ignore[attr-defined]
+                sim.command(e.inst, e.command, e.camera_delta)  # type: ignore[attr-defined]
             self._next += 1
         if not self.poses:
             return
@@ -621,7 +661,15 @@ def script_messages(
                 t,
                 wire.key_input(box.id, e.inst),
                 wire.Input(
-                    box.id, e.inst, int(t * 1e9), k, e.tool, e.jaw_closed, e.energy, e.command
+                    box.id,
+                    e.inst,
+                    int(t * 1e9),
+                    k,
+                    e.tool,
+                    e.jaw_closed,
+                    e.energy,
+                    e.command,
+                    e.camera_delta,
                 ),
             )
             k += 1

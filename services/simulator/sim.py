@@ -614,7 +614,7 @@ class Simulator:
         self.d_neck_mm = d
         self.now = self.skin.displaced(self.anatomy, d)
         for i, s in enumerate(self.now.structures):
-            if s.enters_gallbladder:
+            if self.skin.structure_w[i].any():
                 self.physics.move_structure(i, s.points_mm)
         st = self.now.strands
         for i in np.flatnonzero((self.skin.strand_w0 > 0) | (self.skin.strand_w1 > 0)):

@@ -6,7 +6,8 @@ duct, the branch from the hepatic artery) and carried at their gallbladder end b
 fraction ``s`` (0 at the gallbladder) moves by ``(1 - s) ** SKIN_POWER * d_neck``, so lateral
 traction on the infundibulum swings the duct and artery out and opens the hepatocystic triangle,
 as in a real LC. Strand (fat) ends ride on the structure point or the gallbladder wall they are
-tied to. The common hepatic / bile ducts and the hepatic artery stay put.
+tied to. The duct's far end tents the junction, and the common hepatic / bile ducts near it move
+with it (``JUNCTION_TENT``); the hepatic artery stays put.
 
 ``d_neck`` is measured by the simulator from the gallbladder's nodes (``neck_displacement_mm``);
 the scripted procedures predict it from the traction they apply (``Skin.apply`` with the
@@ -22,6 +23,13 @@ import numpy as np
 from services.simulator.anatomy import Anatomy, Strands, Structure
 
 SKIN_POWER = 1.3
+# Traction on the infundibulum tents the cystic duct's junction with the bile duct: the junction
+# moves this share of the neck's displacement, and the common hepatic / bile duct with it,
+# fading over TENT_MM along them (in a real LC this is how the bile duct gets pulled up into the
+# cystic duct's line).
+JUNCTION_TENT = 0.2
+TENT_MM = 12.0
+TENTING = ("common_hepatic_duct", "common_bile_duct")
 NECK_T = 0.35  # wall points beyond this axial fraction do not follow the neck
 STRAND_BIND_MM = 6.0
 
@@ -57,17 +65,29 @@ class Skin:
         return replace(anatomy, structures=structures, strands=strands)
 
 
-def _structure_weights(s: Structure) -> np.ndarray:
+def _structure_weights(s: Structure, junction_mm: np.ndarray) -> np.ndarray:
+    """Skin weights (K,) of a structure's points: the entering ones follow the neck, fading
+    towards their far end, which moves with the junction; the common hepatic and bile ducts tent
+    at the junction (``JUNCTION_TENT``), fading over ``TENT_MM`` along them to where the liver
+    and the duodenum hold them."""
+    if s.cls in TENTING:
+        arc = s.arc_lengths_mm()
+        d0 = float(np.linalg.norm(s.points_mm[0] - junction_mm))
+        from_junction = arc if d0 < 1.0 else arc[-1] - arc
+        held = 1.0 - from_junction / max(float(arc[-1]), 1e-9)  # 0 where liver / duodenum hold it
+        return JUNCTION_TENT * np.exp(-((from_junction / TENT_MM) ** 2)) * held  # type: ignore[no-any-return]
     if not s.enters_gallbladder:
         return np.zeros(len(s.points_mm))
     arc = s.arc_lengths_mm()
     frac = arc / max(float(arc[-1]), 1e-9)
-    return (1.0 - frac) ** SKIN_POWER  # type: ignore[no-any-return]
+    tent = JUNCTION_TENT if s.kind == "duct" else 0.0  # the duct's far end is the junction
+    return (1.0 - tent) * (1.0 - frac) ** SKIN_POWER + tent  # type: ignore[no-any-return]
 
 
 def build_skin(anatomy: Anatomy) -> Skin:
     gb = anatomy.gallbladder
-    weights = tuple(_structure_weights(s) for s in anatomy.structures)
+    junction = anatomy.structure("cystic_duct").points_mm[-1]
+    weights = tuple(_structure_weights(s, junction) for s in anatomy.structures)
     moving = [(s.points_mm, w) for s, w in zip(anatomy.structures, weights, strict=True)]
     all_pts = np.vstack([p for p, _ in moving])
     all_w = np.concatenate([w for _, w in moving])

@@ -43,6 +43,7 @@ MAX_WINDOW_FAT = 0.04
 MAX_PLATE_ATTACHED = 0.2  # Strasberg: the lower third off the plate (task model's threshold)
 MIN_PLATE_SEEN = 3  # attachments of the lower third that must be judged (attached or freed)
 MIN_SEEN_FRACTION = 0.85
+END_PX = 24  # at 960x540: how near a tube's end its image must meet the gallbladder's
 POSTERIOR_DISTANCE_MM = 80.0
 _COVER_IDS = [CLASS_ID["fat"], CLASS_ID["peritoneum"]]
 
@@ -242,7 +243,14 @@ def judge_view(
         if name not in CLASS_ID:
             name = "other_duct" if s.kind == "duct" else "other_artery"
         cid = CLASS_ID[name]
-        if (near_gb & (cls == cid)).sum() >= 6 * scale:
+        # Entering, not passing by: the tube's image meets the gallbladder's where it ends
+        # (a bile duct running behind the neck touches the gallbladder's image mid-length).
+        ends_px, ends_z = cam.project(s.points_mm[[0, -1]], w, h)
+        at_end = np.zeros((h, w), dtype=np.uint8)
+        for (ex, ey), ez in zip(ends_px, ends_z, strict=True):
+            if ez > 5 and -w < ex < 2 * w and -h < ey < 2 * h:
+                cv2.circle(at_end, (int(ex), int(ey)), int(END_PX * np.sqrt(scale)), 1, -1)
+        if (near_gb & (cls == cid) & at_end.astype(bool)).sum() >= 6 * scale:
             touching.append(s.name)
         pts = np.array([s.point_at(t) for t in np.linspace(0.02, 0.8, 20)])
         # Where it runs into another tube (the junction) it cannot be seen apart from it.
@@ -290,11 +298,12 @@ def judge_frames(
     n_judged, n_attached = len(status), sum(status.values())
     plate_ok = n_judged >= MIN_PLATE_SEEN and n_attached <= MAX_PLATE_ATTACHED * n_judged
     # Seen in the trainee's (anterior) view: fat and peritoneum lie in front of the structures,
-    # and from behind the neck hides their entry.
+    # and from behind the neck hides their entry (a bile duct running behind the neck looks as
+    # if it ran into it there).
     seen_entering = [
         s.name
         for s in anatomy.structures
-        if (s.name in a.touching or s.name in p.touching) and a.seen[s.name] >= MIN_SEEN_FRACTION
+        if s.name in a.touching and a.seen[s.name] >= MIN_SEEN_FRACTION
     ]
     two = len(seen_entering) == 2
     crit = {"triangle_cleared": cleared, "lower_third_off_plate": plate_ok, "two_structures": two}

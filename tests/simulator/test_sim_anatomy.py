@@ -112,3 +112,50 @@ def test_segment_distance_matches_known_cases() -> None:
     assert segment_segment_distance_mm(p0, p1, q0, q1)[0] == pytest.approx(3.0)
     q0, q1 = np.array([[13.0, 4, 0]]), np.array([[20.0, 4, 0]])
     assert segment_segment_distance_mm(p0, p1, q0, q1)[0] == pytest.approx(5.0)
+
+
+def test_rest_pose_folds_the_triangle_and_the_opening_traction_unfolds_it() -> None:
+    """At rest Hartmann's pouch sags medially over the hepatocystic triangle and the duct, the
+    artery and the junction are carried with it; the expert's traction on the neck puts them back
+    where the open construction has them, and the triangle's outline seen from the standard view
+    grows by the unfolding (not by any change of camera)."""
+    from benchmarks.sim import triangle_window_mm
+    from services.simulator.anatomy import build_open_anatomy
+    from services.simulator.scope import Laparoscope
+    from services.simulator.scripts import opening_traction_mm
+    from services.simulator.tissue import build_skin
+
+    rest, open_ = build_anatomy("normal", 1), build_open_anatomy("normal", 1)
+    pull = opening_traction_mm(rest)
+    neck_rest = rest.gallbladder.shape.neck_point_mm
+    sagged = neck_rest - open_.gallbladder.shape.neck_point_mm
+    assert float(sagged @ pull) / float(np.linalg.norm(pull)) < -15.0  # medially, against it
+    pulled = build_skin(rest).displaced(rest, pull)
+    for name in ("cystic_duct", "cystic_artery", "common_bile_duct"):
+        np.testing.assert_allclose(
+            pulled.structure(name).points_mm, open_.structure(name).points_mm, atol=1.5
+        )
+    cam = Laparoscope.standard_view(rest)
+
+    def area_px(a):  # type: ignore[no-untyped-def]
+        px, _ = cam.project(triangle_window_mm(a), 480, 270)
+        x, y = px[:, 0], px[:, 1]
+        return 0.5 * abs(float(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))))
+
+    assert area_px(pulled) > 1.5 * area_px(rest)
+
+
+def test_peritoneum_leaves_lie_in_front_of_and_behind_the_triangle() -> None:
+    """The anterior peritoneal leaf covers the duct and artery (towards the scope), the posterior
+    leaf runs behind them; the web between them is fat."""
+    a = build_anatomy("normal", 1)
+    st = a.strands
+    towards_scope = np.array([0.0, -1.0, 0.25]) / np.linalg.norm([0.0, -1.0, 0.25])
+    cd, ca = a.structure("cystic_duct"), a.structure("cystic_artery")
+    plane = np.vstack([cd.points_mm, ca.points_mm]).mean(axis=0)
+    peri = st.layer == "peritoneum"
+    front = peri & (st.covers >= 0)
+    back = peri & (st.covers < 0)
+    assert front.sum() >= 6 and back.sum() >= 2 and (st.layer == "fat").sum() >= 10
+    depth = (st.midpoints_mm - plane) @ towards_scope
+    assert float(np.median(depth[back])) < float(np.median(depth[front])) - 4.0

@@ -167,12 +167,15 @@ def test_premature_cvs_timeout_from_a_command(sim: Simulator) -> None:
 
 def test_traction_on_the_infundibulum_moves_the_duct_and_artery(sim: Simulator) -> None:
     """Lateral traction on Hartmann's pouch swings the cystic duct and artery out (they are tied
-    to the neck); the common bile duct stays where it is."""
+    to the neck) and tents the junction: the bile duct next to it follows a little, its far end
+    (held by the duodenum) and the hepatic duct at the liver stay where they are."""
     from services.simulator.scripts import TRACTION_MM, grip_point_mm
+    from services.simulator.tissue import JUNCTION_TENT
 
     cd0 = sim.now.structure("cystic_duct").point_at(0.15)
     ca0 = sim.now.structure("cystic_artery").point_at(0.15)
     cbd0 = sim.now.structure("common_bile_duct").points_mm.copy()
+    chd0 = sim.now.structure("common_hepatic_duct").points_mm.copy()
     grip = grip_point_mm(sim.anatomy, sim.hands["left"].trocar_mm)
     _goto(sim, "left", grip, frames=10)
     sim.set_input("left", "grasper", True, False)
@@ -186,7 +189,18 @@ def test_traction_on_the_infundibulum_moves_the_duct_and_artery(sim: Simulator) 
     assert float(np.linalg.norm(cd1 - cd0)) > 0.7 * want
     assert float(np.linalg.norm(ca1 - ca0)) > 0.7 * want
     assert float((cd1 - cd0) @ TRACTION_MM) > 0  # the way it was pulled
-    np.testing.assert_allclose(sim.now.structure("common_bile_duct").points_mm, cbd0)
+    cbd1 = sim.now.structure("common_bile_duct").points_mm
+    chd1 = sim.now.structure("common_hepatic_duct").points_mm
+    d_neck = float(np.linalg.norm(sim.d_neck_mm))
+    tent = float(np.linalg.norm(cbd1[0] - cbd0[0]))  # the junction
+    assert 0.6 * JUNCTION_TENT * d_neck < tent < 1.4 * JUNCTION_TENT * d_neck
+    assert float((cbd1[0] - cbd0[0]) @ TRACTION_MM) > 0
+    assert float(np.linalg.norm(cbd1[-1] - cbd0[-1])) < 0.1
+    assert float(np.linalg.norm(chd1[-1] - chd0[-1])) < 0.1
+    # The bile duct's chain is drawn where the traction holds it.
+    body = sim.physics.structure_bodies[sim.anatomy.structure_index("common_bile_duct")][0]
+    pos, _ = sim.physics.c.getBasePositionAndOrientation(body)
+    np.testing.assert_allclose(np.asarray(pos) * 1e3, (cbd1[0] + cbd1[1]) / 2, atol=0.2)
     # The drawn chain follows: its first capsule sits on the moved polyline.
     body = sim.physics.structure_bodies[sim.anatomy.structure_index("cystic_duct")][0]
     pos, _ = sim.physics.c.getBasePositionAndOrientation(body)

@@ -87,7 +87,11 @@ def test_scope_pivots_about_the_umbilical_port_and_the_optic_is_angled() -> None
 
 
 def _cvs_scene(sim: Simulator) -> None:
-    """The dissected scene (the CVS scene), settled for a few frames."""
+    """The dissected scene (the CVS scene), the triangle held open by traction on the
+    infundibulum, settled for a few frames."""
+    from services.simulator.scripts import hold_traction
+
+    hold_traction(sim)
     dissect(sim)
     for _ in range(8):
         sim.frame()
