@@ -678,7 +678,7 @@ def _cystic_plate(gb: Gallbladder) -> tuple[np.ndarray, np.ndarray]:
 # a little caudad and posterior). At rest Hartmann's pouch sags the other way, medially over the
 # triangle, and the triangle is folded shut under it; this pull unfolds it.
 OPENING_TRACTION_MM = np.array([-16.0, -6.0, -4.0])
-SAG_PER_DUCT_MM = 0.45
+SAG_PER_DUCT_MM = 0.6
 
 
 def build_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
@@ -1009,6 +1009,12 @@ def _build_strands(
         a_p = a + u * (cd.radius_mm + 2.5) + away * (cd.radius_mm + 3.0)
         b_p = b - u * (ca.radius_mm + 2.5) + away * (ca.radius_mm + 3.0)
         samples = a_p + np.linspace(0.0, 1.0, 9)[:, None] * (b_p - a_p)
+        # Clear of every tube (the hook divides it without touching one) and of both organs.
+        if any(
+            np.min(point_polyline_distance_mm(samples, s.points_mm)) < s.radius_mm + 3.0
+            for s in structures
+        ):
+            continue
         if np.max(gb.shape.depth_inside_mm(samples)) > -1.0:
             continue
         if np.max(liver.depth_inside_mm(samples)) > -1.0:

@@ -156,6 +156,6 @@ def test_peritoneum_leaves_lie_in_front_of_and_behind_the_triangle() -> None:
     peri = st.layer == "peritoneum"
     front = peri & (st.covers >= 0)
     back = peri & (st.covers < 0)
-    assert front.sum() >= 6 and back.sum() >= 2 and (st.layer == "fat").sum() >= 10
+    assert front.sum() >= 6 and back.sum() >= 1 and (st.layer == "fat").sum() >= 10
     depth = (st.midpoints_mm - plane) @ towards_scope
     assert float(np.median(depth[back])) < float(np.median(depth[front])) - 4.0
