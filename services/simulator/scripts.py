@@ -393,7 +393,7 @@ def duct_clip_fractions(anatomy: Anatomy) -> tuple[float, float, float, float]:
 
 
 def artery_clip_fractions(
-    anatomy: Anatomy, trocar_mm: np.ndarray, max_oblique_deg: float = 25.0
+    anatomy: Anatomy, trocar_mm: np.ndarray, max_oblique_deg: float = 20.0
 ) -> tuple[float, float, float, float]:
     """Cystic-artery clips (two patient side, one specimen side) and the cut, as fractions from
     the gallbladder end: where the applier from ``trocar_mm`` closes across the artery within
@@ -406,8 +406,8 @@ def artery_clip_fractions(
         u = (trocar_mm - p) / np.linalg.norm(trocar_mm - p)
         return float(np.degrees(np.arcsin(min(1.0, abs(float(ca.tangent_at(f) @ u))))))
 
-    # A small branch is coagulated before the clips go on: it is not in the way.
-    others = [t for t in anatomy.structures if t.name != "cystic_artery" and not t.coagulable]
+    # A coagulated small branch keeps its stump at the artery: the jaws keep clear of it too.
+    others = [t for t in anatomy.structures if t.name != "cystic_artery"]
 
     def ok(f: float) -> bool:
         """Square enough, and no other structure near the jaws (it would be the one caught)."""
