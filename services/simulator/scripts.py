@@ -393,7 +393,7 @@ def duct_clip_fractions(anatomy: Anatomy) -> tuple[float, float, float, float]:
 
 
 def artery_clip_fractions(
-    anatomy: Anatomy, trocar_mm: np.ndarray, max_oblique_deg: float = 20.0
+    anatomy: Anatomy, trocar_mm: np.ndarray, max_oblique_deg: float = 25.0
 ) -> tuple[float, float, float, float]:
     """Cystic-artery clips (two patient side, one specimen side) and the cut, as fractions from
     the gallbladder end: where the applier from ``trocar_mm`` closes across the artery within
