@@ -342,7 +342,7 @@ def scene_labels(sim: Any) -> dict[str, bool]:
     * lower third off the plate and two structures: the task model's criteria (fraction of the
       lower-third attachments still attached; every strand over the entering structures divided).
     """
-    a = sim.anatomy
+    a = getattr(sim, "now", sim.anatomy)  # the scene as traction holds it now
     st = a.strands
     left = np.flatnonzero(~sim.strands_divided)
     fat_inside = False
