@@ -496,9 +496,14 @@ class VirtualSource(FrameSource):
         try:
             while True:
                 slot, k = worker.next_frame()
-                while worker.ready():
-                    # A starved host left frames waiting: the newest wins, as in a phone's
-                    # one-frame buffer.
+                # The worker renders ahead, so a waiting frame is normal; only when the next
+                # frame is already due too has a starved host let this one go stale: the newest
+                # due frame wins, as in a phone's one-frame buffer.
+                while (
+                    time.time_ns()
+                    >= int(cap.frame_time_ns(k + 1, cam.fps, self.epoch_ns)) + done_ns
+                    and worker.ready()
+                ):
                     self.dropped_frames += 1
                     worker.free(slot)
                     slot, k = worker.next_frame()
