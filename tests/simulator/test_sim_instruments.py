@@ -159,7 +159,8 @@ def test_a_clip_applied_stays_on_the_duct_and_in_the_image(sim: Simulator) -> No
     n_px = clip_px()
     assert n_px > 40, n_px
     pos1, _ = sim.physics.c.getBasePositionAndOrientation(clips[0])
-    assert np.allclose(pos0, pos1)
+    # Where it was applied, within what the settling tissue carries the duct (and it) in 1 s.
+    assert np.allclose(np.asarray(pos1) * 1e3, np.asarray(pos0) * 1e3, atol=0.3)
     # Traction moves the duct: the clip rides on it (the chain is re-posed as the neck moves).
     idx = sim.now.structure_index("cystic_duct")
     shift = np.array([-3.0, 1.5, 2.0])
