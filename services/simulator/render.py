@@ -315,6 +315,74 @@ def load_egl(client: Any) -> bool:
     if plugin < 0:
         log.warning("pybullet's EGL renderer did not load; using the software renderer")
         return False
+    egl_shadow_map_off(loader.get_filename())
+    return True
+
+
+@functools.cache
+def _elf_symbol(path: str, name: str) -> tuple[int, int] | None:
+    """(value, size) of the symbol ``name`` in an ELF64 little-endian file's ``.symtab``."""
+    import struct
+
+    with open(path, "rb") as fh:
+        data = fh.read()
+    if data[:6] != b"\x7fELF\x02\x01":
+        return None
+    (shoff,) = struct.unpack_from("<Q", data, 0x28)
+    shentsize, shnum = struct.unpack_from("<HH", data, 0x3A)
+    sections = [
+        struct.unpack_from("<IIQQQQIIQQ", data, shoff + i * shentsize) for i in range(shnum)
+    ]
+    key = name.encode()
+    for sh in sections:
+        if sh[1] != 2:  # SHT_SYMTAB (the full table: the plugin's statics are not exported)
+            continue
+        strtab = sections[sh[6]]
+        str0, off, size, entsize = strtab[4], sh[4], sh[5], sh[9] or 24
+        for k in range(off, off + size, entsize):
+            st_name, _, _, _, value, sym_size = struct.unpack_from("<IBBHQQ", data, k)
+            end = data.find(b"\0", str0 + st_name)
+            if data[str0 + st_name : end] == key:
+                return int(value), int(sym_size)
+    return None
+
+
+def egl_shadow_map_off(path: str) -> bool:
+    """Switch off the shadow map of pybullet's EGL renderer (loaded from ``path``); True if done.
+
+    The plugin's OpenGL renderer draws the whole scene into a 4096x4096 shadow map before every
+    image, whatever ``getCameraImage(shadow=0)`` says (that flag does not reach it, and the
+    renderer's ``useShadowMap`` switch is set only by pybullet's GUI). Our light is a headlight at
+    the scope tip, which casts no visible shadows, so the pass is pure cost: measured 11 ms of a
+    16x16 image's 12 ms, and 54 -> 25 ms for the full scene at 624x540 (same image within 0.25
+    levels on average). The switch is a one-byte global in the plugin; it is found through the
+    library's symbol table and the address it is mapped at (again at every load: a client that
+    disconnects may unload the plugin), and written only if it reads 0 or 1.
+    """
+    import ctypes
+    import os
+
+    try:
+        sym = _elf_symbol(path, "useShadowMap")
+        real = os.path.realpath(path)
+        base = None
+        with open("/proc/self/maps", encoding="ascii", errors="replace") as maps:
+            for line in maps:
+                parts = line.split()
+                if len(parts) >= 6 and parts[5] == real and int(parts[2], 16) == 0:
+                    base = int(parts[0].split("-")[0], 16)
+                    break
+    except OSError as exc:
+        log.info("EGL shadow map left on (%s)", exc)
+        return False
+    if sym is None or sym[1] != 1 or base is None:
+        log.info("EGL shadow map left on (no useShadowMap flag found in %s)", path)
+        return False
+    flag = ctypes.c_uint8.from_address(base + sym[0])
+    if flag.value not in (0, 1):
+        log.info("EGL shadow map left on (useShadowMap reads %d)", flag.value)
+        return False
+    flag.value = 0
     return True
 
 
