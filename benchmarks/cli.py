@@ -13,25 +13,21 @@ import sys
 import time
 from pathlib import Path
 
-BENCHMARKS: dict[str, tuple[str, str]] = {
-    "accuracy": ("benchmarks.accuracy", "paper Fig. 9 grid test on the virtual box, both methods"),
-    "speed": ("benchmarks.speed", "segmenter frames/s, triangulations/s, filter updates/s"),
-    "latency": ("benchmarks.latency", "frame published -> pose published over zenoh"),
-    "filter": ("benchmarks.filter_quality", "filter jitter reduction and lag"),
-    "sim": ("benchmarks.sim", "simulator real-time factor and scripted-run outcomes"),
-    "gui": ("benchmarks.gui", "instruments' and --gui window's CPU per frame; window frames/s"),
-    "calibration": (
-        "benchmarks.calibration",
-        "extrinsic / intrinsic calibration on the virtual box",
-    ),
-    "faults": ("benchmarks.faults", "recovery after kills, router restarts and link faults"),
-    "scale": ("benchmarks.scale", "many boxes through one router"),
-    "web": ("benchmarks.web", "camera pages in Chromium -> pose; dashboard with 30 boxes"),
-    "security": (
-        "benchmarks.security",
-        "secured router: rogues, spoofed identities, oversize, a flooding camera",
-    ),
+# Name -> what it measures; the code is in benchmarks/<name>.py unless _MODULES says otherwise.
+BENCHMARKS: dict[str, str] = {
+    "accuracy": "paper Fig. 9 grid test on the virtual box, both methods",
+    "speed": "segmenter frames/s, triangulations/s, filter updates/s",
+    "latency": "frame published -> pose published over zenoh",
+    "filter": "filter jitter reduction and lag",
+    "sim": "simulator real-time factor and scripted-run outcomes",
+    "gui": "instruments' and --gui window's CPU per frame; window frames/s",
+    "calibration": "extrinsic / intrinsic calibration on the virtual box",
+    "faults": "recovery after kills, router restarts and link faults",
+    "scale": "many boxes through one router",
+    "web": "camera pages in Chromium -> pose; dashboard with 30 boxes",
+    "security": "secured router: rogues, spoofed identities, oversize, a flooding camera",
 }
+_MODULES = {"filter": "filter_quality"}
 
 log = logging.getLogger("portcas.bench")
 
@@ -53,8 +49,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    module, _ = BENCHMARKS[args.name]
-    mod = importlib.import_module(module)
+    mod = importlib.import_module(f"benchmarks.{_MODULES.get(args.name, args.name)}")
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     log.info("benchmark %s: running (progress on stderr)", args.name)

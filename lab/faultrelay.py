@@ -27,30 +27,37 @@ import json
 import random
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from portcas.bounds import bounded, check_bounds
+from portcas.errors import ConfigError
 
 
 @dataclass
 class Faults:
-    delay_ms: float = 0.0
-    jitter_ms: float = 0.0
-    flap_period_s: float = 0.0
-    flap_down_s: float = 0.0
+    delay_ms: float = bounded(0.0, ge=0)
+    jitter_ms: float = bounded(0.0, ge=0)
+    flap_period_s: float = bounded(0.0, ge=0)
+    flap_down_s: float = bounded(0.0, ge=0)
     flap_mode: str = "cut"
 
+    def __post_init__(self) -> None:
+        check_bounds(self, "")
+        if self.flap_mode not in ("cut", "stall"):
+            raise ConfigError(f"flap_mode {self.flap_mode!r}; expected cut or stall")
+
     def update(self, d: dict[str, object]) -> None:
-        for key, value in d.items():
-            if key == "flap_mode":
-                if value not in ("cut", "stall"):
-                    raise ValueError(f"flap_mode {value!r}; expected cut or stall")
-                self.flap_mode = str(value)
-            elif key in ("delay_ms", "jitter_ms", "flap_period_s", "flap_down_s"):
-                number = float(value)  # type: ignore[arg-type]
-                if number < 0:
-                    raise ValueError(f"{key} = {number}; expected >= 0")
-                setattr(self, key, number)
-            else:
+        """Set the faults named in ``d``, all or none; ``ValueError`` says which one is wrong."""
+        known = {f.name for f in fields(self)}
+        for key in d:
+            if key not in known:
                 raise ValueError(f"unknown fault {key!r}")
+        numbers = {k: float(v) for k, v in d.items() if k != "flap_mode"}  # type: ignore[arg-type]
+        try:
+            checked = replace(self, **{**d, **numbers})
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        self.__dict__.update(vars(checked))
 
 
 @dataclass

@@ -21,8 +21,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from portcas import wire
+from portcas.bounds import bounded, check_bounds
 from portcas.camera import Camera
-from portcas.errors import ConfigError, WireFormatError
+from portcas.errors import WireFormatError
 
 __all__ = ["REASONS", "Admission", "AdmissionConfig", "decode_markers"]
 
@@ -31,18 +32,13 @@ REASONS = ("rate", "future", "too_old", "duplicate", "out_of_order")
 
 @dataclass(frozen=True)
 class AdmissionConfig:
-    rate_tolerance: float = 1.5
-    burst: float = 4.0
-    max_future_ms: float = 20.0
-    max_age_ms: float = 500.0
+    rate_tolerance: float = bounded(1.5, ge=1, le=100)
+    burst: float = bounded(4.0, ge=1, le=1000)  # frames
+    max_future_ms: float = bounded(20.0, gt=0, le=1e4)
+    max_age_ms: float = bounded(500.0, gt=0, le=6e4)
 
     def __post_init__(self) -> None:
-        if not (1.0 <= self.rate_tolerance <= 100.0):
-            raise ConfigError(f"rate_tolerance = {self.rate_tolerance}; expected 1-100")
-        if not (1.0 <= self.burst <= 1000.0):
-            raise ConfigError(f"burst = {self.burst}; expected 1-1000 frames")
-        if not (0.0 < self.max_future_ms <= 1e4 and 0.0 < self.max_age_ms <= 6e4):
-            raise ConfigError("max_future_ms and max_age_ms must be positive (ms)")
+        check_bounds(self, "admission config: ")
 
 
 @dataclass

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from portcas.errors import ConfigError
+from portcas.bounds import bounded, check_bounds
 
 __all__ = ["CaptureSettings"]
 
@@ -44,33 +44,20 @@ class CaptureSettings:
     ``jpeg_quality`` 0 means frames are not compressed.
     """
 
-    phase_ms: float = 0.0
-    exposure_ms: float = 0.0
-    readout_ms: float = 0.0
-    clock_offset_ms: float = 0.0
-    clock_drift_ppm: float = 0.0
-    jpeg_quality: int = 0
-    exposure_drift: float = 0.0
-    white_balance_drift: float = 0.0
+    phase_ms: float = bounded(0.0, ge=-1e4, le=1e4)
+    exposure_ms: float = bounded(0.0, ge=0, le=1000)
+    readout_ms: float = bounded(0.0, ge=0, le=1000)
+    clock_offset_ms: float = bounded(0.0, ge=-1e7, le=1e7)
+    clock_drift_ppm: float = bounded(0.0, ge=-1e4, le=1e4)
+    jpeg_quality: int = bounded(0, ge=0, le=100)
+    exposure_drift: float = bounded(0.0, ge=0, le=0.9)
+    white_balance_drift: float = bounded(0.0, ge=0, le=0.9)
     flashlight: bool = False
     flashlight_offset_mm: tuple[float, float, float] = (15.0, 0.0, 0.0)
-    flashlight_power: float = 1.0
+    flashlight_power: float = bounded(1.0, ge=0, le=100)
 
     def __post_init__(self) -> None:
-        checks = (
-            ("phase_ms", self.phase_ms, -1e4, 1e4),
-            ("exposure_ms", self.exposure_ms, 0.0, 1000.0),
-            ("readout_ms", self.readout_ms, 0.0, 1000.0),
-            ("clock_offset_ms", self.clock_offset_ms, -1e7, 1e7),
-            ("clock_drift_ppm", self.clock_drift_ppm, -1e4, 1e4),
-            ("jpeg_quality", self.jpeg_quality, 0, 100),
-            ("exposure_drift", self.exposure_drift, 0.0, 0.9),
-            ("white_balance_drift", self.white_balance_drift, 0.0, 0.9),
-            ("flashlight_power", self.flashlight_power, 0.0, 100.0),
-        )
-        for name, value, lo, hi in checks:
-            if not (np.isfinite(value) and lo <= value <= hi):
-                raise ConfigError(f"capture.{name} = {value!r}; expected {lo:g}-{hi:g}")
+        check_bounds(self, "capture.")
 
     @property
     def ideal(self) -> bool:

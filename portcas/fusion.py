@@ -49,6 +49,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from portcas.bounds import bounded, check_bounds
 from portcas.box import Box
 from portcas.camera import Camera
 from portcas.errors import ConfigError
@@ -97,55 +98,29 @@ class ObservationLike(Protocol):
 class FusionConfig:
     """Tuning of the fusion (validated; raises ``ConfigError``)."""
 
-    accel_var_mm2_s4: float = 2.0e6
-    velocity_tau_s: float = 0.2
-    sigma_px: float = 0.4
-    gate_sigma: float = GATE_CHI2_2_999
-    max_rejections: int = 6
-    init_window_ms: float = 40.0
-    init_max_residual_px: float = 8.0
-    init_pos_var_mm2: float = 1.0
-    init_vel_var_mm2_s2: float = 150.0**2
-    reorder_ms: float = 150.0
-    predict_timeout_s: float = 0.1
-    lost_timeout_s: float = 0.5
-    health_forget: float = 0.97
-    health_window: int = 60
-    health_max_gap_ms: float = 50.0
-    downweight_lag_ms: float = 6.0
-    exclude_lag_ms: float = 15.0
-    lag_min_evidence_px_s: float = 300.0
-    downweight_factor: float = 9.0
-    exclude_reject_frac: float = 0.6
+    accel_var_mm2_s4: float = bounded(2.0e6, gt=0)
+    velocity_tau_s: float = bounded(0.2, gt=0)
+    sigma_px: float = bounded(0.4, gt=0)
+    gate_sigma: float = bounded(GATE_CHI2_2_999, gt=0)
+    max_rejections: int = bounded(6, ge=1)
+    init_window_ms: float = bounded(40.0, gt=0)
+    init_max_residual_px: float = bounded(8.0, gt=0)
+    init_pos_var_mm2: float = bounded(1.0, gt=0)
+    init_vel_var_mm2_s2: float = bounded(150.0**2, gt=0)
+    reorder_ms: float = bounded(150.0, gt=0)
+    predict_timeout_s: float = bounded(0.1, gt=0)
+    lost_timeout_s: float = bounded(0.5, gt=0)
+    health_forget: float = bounded(0.97, ge=0.5, lt=1)
+    health_window: int = bounded(60, ge=5)
+    health_max_gap_ms: float = bounded(50.0, gt=0)
+    downweight_lag_ms: float = bounded(6.0, gt=0)
+    exclude_lag_ms: float = bounded(15.0, gt=0)
+    lag_min_evidence_px_s: float = bounded(300.0, gt=0)
+    downweight_factor: float = bounded(9.0, gt=0)
+    exclude_reject_frac: float = bounded(0.6, gt=0, le=1)
 
     def __post_init__(self) -> None:
-        for name in (
-            "accel_var_mm2_s4",
-            "velocity_tau_s",
-            "sigma_px",
-            "gate_sigma",
-            "init_window_ms",
-            "init_max_residual_px",
-            "init_pos_var_mm2",
-            "init_vel_var_mm2_s2",
-            "reorder_ms",
-            "predict_timeout_s",
-            "lost_timeout_s",
-            "downweight_lag_ms",
-            "exclude_lag_ms",
-            "lag_min_evidence_px_s",
-            "health_max_gap_ms",
-            "downweight_factor",
-        ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v < 1e12):
-                raise ConfigError(f"fusion config: {name} = {v!r}; expected a number > 0")
-        if not (0.5 <= self.health_forget < 1.0):
-            raise ConfigError(f"fusion config: health_forget = {self.health_forget}; 0.5-1")
-        if not (0.0 < self.exclude_reject_frac <= 1.0):
-            raise ConfigError("fusion config: exclude_reject_frac must be in (0, 1]")
-        if self.max_rejections < 1 or self.health_window < 5:
-            raise ConfigError("fusion config: max_rejections >= 1, health_window >= 5")
+        check_bounds(self, "fusion config: ")
         if self.predict_timeout_s >= self.lost_timeout_s:
             raise ConfigError("fusion config: predict_timeout_s must be < lost_timeout_s")
 

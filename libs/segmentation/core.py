@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from portcas.bounds import bounded, check_bounds
 from portcas.box import Instrument
 from portcas.camera import CameraModel
 from portcas.errors import ConfigError
@@ -73,15 +74,15 @@ class ColourRange:
 class SegmenterConfig:
     """Blob limits and tracking parameters (pixels refer to the full-resolution frame)."""
 
-    min_area_px: float = 20.0
+    min_area_px: float = bounded(20.0, gt=0)
     max_area_px: float = 60000.0
-    min_circularity: float = 0.55
-    min_roundness: float = 0.75
-    open_px: int = 3
-    close_px: int = 3
+    min_circularity: float = bounded(0.55, ge=0, le=1)
+    min_roundness: float = bounded(0.75, ge=0, le=1)
+    open_px: int = bounded(3, ge=0)
+    close_px: int = bounded(3, ge=0)
     centroid: str = "contour"
     use_roi: bool = True
-    roi_min_half_px: int = 24
+    roi_min_half_px: int = bounded(24, ge=4)
     roi_radius_factor: float = 1.8
     downsample: int = 2
     candidates: int = 3
@@ -89,19 +90,16 @@ class SegmenterConfig:
     clean_roundness: float = 0.95
 
     def __post_init__(self) -> None:
+        check_bounds(self, "segmenter config: ")
         if self.centroid not in ("contour", "weighted"):
             raise ConfigError(f"centroid = {self.centroid!r}; expected 'contour' or 'weighted'")
-        if not 0 < self.min_area_px < self.max_area_px:
+        if not self.min_area_px < self.max_area_px:
             raise ConfigError(
                 f"min_area_px = {self.min_area_px}, max_area_px = {self.max_area_px}; "
                 "expected 0 < min < max"
             )
-        if not 0 <= self.min_circularity <= 1 or not 0 <= self.min_roundness <= 1:
-            raise ConfigError("min_circularity and min_roundness must be within 0-1")
         if self.downsample not in (1, 2, 4):
             raise ConfigError(f"downsample = {self.downsample}; expected 1, 2 or 4")
-        if self.open_px < 0 or self.close_px < 0 or self.roi_min_half_px < 4:
-            raise ConfigError("open_px and close_px must be >= 0, roi_min_half_px >= 4")
 
 
 @dataclass(frozen=True)

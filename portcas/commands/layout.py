@@ -21,18 +21,13 @@ from pathlib import Path
 
 from portcas.options import add_json_argument
 
-# Fig. 6 caption: (A,D,G) theta = 80; (B,E,H) theta = 54.8; (C,F,I) theta = 85;
-# (A-C) phi = 150; (D-F) phi = 120; (G-I) phi = 60.
+# Fig. 6 caption: a 3 x 3 grid, theta by column, phi by row.
+_THETA_DEG = (80.0, 54.8, 85.0)  # columns A,D,G / B,E,H / C,F,I
+_PHI_DEG = (150.0, 120.0, 60.0)  # rows A-C / D-F / G-I
 SCENARIOS: dict[str, tuple[float, float]] = {
-    "A": (80.0, 150.0),
-    "B": (54.8, 150.0),
-    "C": (85.0, 150.0),
-    "D": (80.0, 120.0),
-    "E": (54.8, 120.0),
-    "F": (85.0, 120.0),
-    "G": (80.0, 60.0),
-    "H": (54.8, 60.0),
-    "I": (85.0, 60.0),
+    "ABCDEFGHI"[3 * row + col]: (theta, phi)
+    for row, phi in enumerate(_PHI_DEG)
+    for col, theta in enumerate(_THETA_DEG)
 }
 
 

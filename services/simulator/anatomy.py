@@ -38,6 +38,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import tomllib
 
 from portcas.errors import ConfigError
 
@@ -110,23 +111,11 @@ SCENARIOS = tuple(VARIANTS)
 BED_GAP_MM = 8.0  # gallbladder wall to liver surface across the cystic plate
 SAG_T = 0.25  # axial extent of the sagging neck region (Hartmann's pouch and infundibulum)
 
-# Realistic colours (linear RGBA 0-1).
+# Realistic colours (linear RGBA 0-1), tuned by eye in colours.toml beside this module.
+COLOURS_FILE = Path(__file__).with_name("colours.toml")
+_TISSUE = tomllib.loads(COLOURS_FILE.read_text(encoding="utf-8"))["tissue"]
 COLOURS: dict[str, tuple[float, float, float, float]] = {
-    "liver": (0.45, 0.11, 0.09, 1.0),
-    "gallbladder": (0.36, 0.52, 0.30, 1.0),
-    "gallbladder_inflamed": (0.46, 0.40, 0.27, 1.0),
-    # Duct and artery look alike in a patient (pale, yellowish-pink under a film of fat);
-    # nothing highlights the common bile duct.
-    "duct": (0.80, 0.72, 0.55, 1.0),
-    "artery": (0.80, 0.62, 0.52, 1.0),
-    "fat": (0.93, 0.80, 0.36, 1.0),
-    "peritoneum": (0.86, 0.76, 0.70, 1.0),
-    "attachment": (0.90, 0.82, 0.74, 1.0),
-    "wall": (0.66, 0.45, 0.40, 1.0),
-    "clip": (0.78, 0.78, 0.84, 1.0),
-    "burn": (0.20, 0.16, 0.12, 1.0),
-    "blood": (0.55, 0.02, 0.03, 1.0),
-    "bile": (0.45, 0.50, 0.12, 1.0),
+    name: (r, g, b, a) for name, (r, g, b, a) in _TISSUE.items()
 }
 
 

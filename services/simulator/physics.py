@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from portcas.bounds import bounded, check_bounds
 from portcas.errors import ConfigError, PortcasError
 from services.simulator.anatomy import (
     COLOURS,
@@ -67,28 +68,20 @@ class SimulationError(PortcasError):
 class Materials:
     """Material and contact parameters (units in the names)."""
 
-    gallbladder_mass_kg: float = 0.06
-    gallbladder_mu_pa: float = 6.0e3  # Neo-Hookean shear modulus
-    gallbladder_lambda_pa: float = 2.4e4  # Neo-Hookean first Lame parameter
+    gallbladder_mass_kg: float = bounded(0.06, gt=0)
+    gallbladder_mu_pa: float = bounded(6.0e3, gt=0)  # Neo-Hookean shear modulus
+    gallbladder_lambda_pa: float = bounded(2.4e4, gt=0)  # Neo-Hookean first Lame parameter
     gallbladder_damping: float = 0.08  # pybullet's Neo-Hookean damping coefficient (s)
     gallbladder_friction: float = 0.6
-    collision_margin_mm: float = 1.2
-    tool_tip_radius_mm: float = 2.5
+    collision_margin_mm: float = bounded(1.2, gt=0)
+    tool_tip_radius_mm: float = bounded(2.5, gt=0)
     # Kinematic colliders pushed through FEM tissue make pybullet's deformable solver diverge
     # (measured: node jumps of 30-70 mm, then blow-up); tools act through anchors by default.
     tool_collision: bool = False
     gravity_m_s2: float = 9.81
 
     def __post_init__(self) -> None:
-        for name in (
-            "gallbladder_mass_kg",
-            "gallbladder_mu_pa",
-            "gallbladder_lambda_pa",
-            "collision_margin_mm",
-            "tool_tip_radius_mm",
-        ):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"Materials.{name} = {getattr(self, name)}; expected > 0")
+        check_bounds(self, "Materials.")
 
 
 @contextlib.contextmanager

@@ -31,8 +31,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import tomllib
 
-from services.simulator.anatomy import point_polyline_distance_mm
+from services.simulator.anatomy import COLOURS_FILE, point_polyline_distance_mm
 from services.simulator.render import CLASS_ID, CLASSES, TUBULAR, Frame
 from services.simulator.scope import FOV_DEG, CameraOptics, _unit
 
@@ -341,20 +342,7 @@ def class_colours(classes: np.ndarray) -> np.ndarray:
     rng = np.random.default_rng(7)
     pal = rng.integers(40, 255, (len(CLASSES), 3)).astype(np.uint8)
     pal[CLASS_ID["background"]] = 0
-    fixed = {
-        "liver": (150, 40, 30),
-        "gallbladder": (60, 140, 70),
-        "fat": (240, 200, 60),
-        "cystic_duct": (80, 200, 230),
-        "cystic_artery": (230, 60, 90),
-        "common_bile_duct": (40, 80, 230),
-        "common_hepatic_duct": (40, 120, 200),
-        "right_hepatic_artery": (200, 30, 200),
-        "cystic_plate": (240, 240, 240),
-        "tool": (120, 120, 120),
-        "wall": (55, 40, 40),
-        "peritoneum": (250, 190, 200),
-    }
+    fixed = tomllib.loads(COLOURS_FILE.read_text(encoding="utf-8"))["classes"]
     for k, v in fixed.items():
         pal[CLASS_ID[k]] = v
     return pal[classes]  # type: ignore[no-any-return]
