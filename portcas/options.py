@@ -7,7 +7,8 @@ One definition each, so that the flag, its type and its wording agree across com
 - ``--method``: the triangulation method (``portcas.triangulation``);
 - ``--duration S``: stop after S seconds;
 - ``--supersample N``: the virtual phone renderer's samples per pixel;
-- choices whose default is the first choice, and repeatable options that collect a list.
+- choices whose default is the first choice, repeatable options that collect a list, and options
+  that take one number or path whose type and stated default come from the default itself.
 
 The zenoh options are ``portcas.session.add_zenoh_arguments``; the built-in box and the virtual
 trajectory are ``portcas.box.add_scenario_arguments`` and ``add_trajectory_arguments``.
@@ -21,6 +22,8 @@ from pathlib import Path
 from typing import Any
 
 TRIANGULATION_METHODS = ("lsq", "paper")
+# Unit suffixes of flag names (``--timeout-s``) that serve as the metavar.
+_UNITS = ("s", "ms", "ns", "px", "mm", "deg", "hz", "kb", "ppm")
 
 
 def add_box_argument(
@@ -86,4 +89,26 @@ def add_supersample_argument(
         default=default,
         metavar="N",
         help=f"phone renderer: N x N samples per pixel (default {default}{why})",
+    )
+
+
+def add_value_argument(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    flag: str,
+    default: float | Path,
+    help: str,
+    *,
+    metavar: str | None = None,
+) -> None:
+    """``flag VALUE`` parsed as ``default``'s type (int, float or Path); the help ends with
+    ``(default ...)`` so the stated default cannot drift from the real one. The metavar is the
+    flag's unit (``--steady-s S``, ``--noise-px PX``), else ``N``, ``X`` or ``PATH``."""
+    if isinstance(default, bool):
+        raise TypeError(f"{flag}: a bool default wants action='store_true'")
+    kind = Path if isinstance(default, Path) else type(default)
+    if metavar is None:
+        unit = flag.rsplit("-", 1)[-1]
+        metavar = unit.upper() if unit in _UNITS else {int: "N", float: "X"}.get(kind, "PATH")
+    p.add_argument(
+        flag, type=kind, default=default, metavar=metavar, help=f"{help} (default {default})"
     )

@@ -13,22 +13,19 @@ import json
 import sys
 import time
 
-from portcas.options import add_json_argument
+from portcas.options import add_json_argument, add_value_argument
 from portcas.session import add_zenoh_arguments, settings_from_args
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
-    p.add_argument("--bursts", type=int, default=5, help="bursts of exchanges (default 5)")
-    p.add_argument(
-        "--interval", type=float, default=0.5, metavar="S", help="seconds between bursts"
-    )
-    p.add_argument(
+    add_value_argument(p, "--bursts", 5, "bursts of exchanges, 1-1000")
+    add_value_argument(p, "--interval", 0.5, "seconds between bursts", metavar="S")
+    add_value_argument(
+        p,
         "--simulate-offset-ms",
-        type=float,
-        default=0.0,
-        metavar="MS",
-        help="pretend this host's clock is MS off (checks the measurement itself)",
+        0.0,
+        "pretend this host's clock is MS off (checks the measurement itself)",
     )
     add_json_argument(p, "the measurement")
 

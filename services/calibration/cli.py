@@ -19,9 +19,18 @@ import dataclasses
 import json
 import logging
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from portcas.options import (
+    add_box_argument,
+    add_choice_argument,
+    add_json_argument,
+    add_method_argument,
+    add_value_argument,
+)
 
 log = logging.getLogger("portcas.calibration")
 
@@ -45,14 +54,18 @@ def _add_points_args(p: argparse.ArgumentParser, default: str) -> None:
         f"point_id,x_mm,y_mm,z_mm (default {default})",
     )
     p.add_argument("--heights", metavar="MM,MM", help="grid heights in mm, e.g. 0,20")
-    p.add_argument(
+    add_value_argument(
+        p,
         "--marker-offset-mm",
-        type=float,
-        default=0.0,
+        0.0,
+        "height of the marker centre above the touched point, e.g. 4 for an 8 mm marker "
+        "resting on it",
         metavar="DZ",
-        help="height of the marker centre above the touched point (e.g. 4 for an "
-        "8 mm marker resting on it); default 0",
     )
+
+
+def _add_plots_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--plots", type=Path, metavar="DIR", help=f"write {what} here")
 
 
 def _add_live_args(p: argparse.ArgumentParser) -> None:
@@ -60,47 +73,27 @@ def _add_live_args(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--instrument", metavar="NAME", help="whose marker to follow live (default: first)"
     )
-    g.add_argument("--steady-s", type=float, default=1.0, help="hold still this long (live)")
-    g.add_argument("--steady-px", type=float, default=1.5, help="allowed marker wobble (live)")
-    g.add_argument(
-        "--point-timeout-s", type=float, default=120.0, help="skip a point after this (live)"
-    )
+    add_value_argument(g, "--steady-s", 1.0, "hold still this long")
+    add_value_argument(g, "--steady-px", 1.5, "allowed marker wobble")
+    add_value_argument(g, "--point-timeout-s", 120.0, "skip a point after this")
 
 
 def _add_virtual_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("virtual box (no hardware)")
-    g.add_argument(
-        "--rotation-deg", type=float, default=2.0, help="as-built rotation error per camera"
-    )
-    g.add_argument(
-        "--position-mm", type=float, default=5.0, help="as-built position error per camera"
-    )
-    g.add_argument(
-        "--principal-point-px",
-        type=float,
-        default=0.0,
-        help="as-built principal point shift per camera",
-    )
-    g.add_argument("--noise-px", type=float, default=0.3, help="marker centroid noise (px)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the as-built errors and noise")
+    add_value_argument(g, "--rotation-deg", 2.0, "as-built rotation error per camera")
+    add_value_argument(g, "--position-mm", 5.0, "as-built position error per camera")
+    add_value_argument(g, "--principal-point-px", 0.0, "as-built principal point shift per camera")
+    add_value_argument(g, "--noise-px", 0.3, "marker centroid noise")
+    add_value_argument(g, "--seed", 0, "seed of the as-built errors and noise")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from portcas.options import (
-        add_box_argument,
-        add_choice_argument,
-        add_json_argument,
-        add_method_argument,
-    )
-    from portcas.session import add_zenoh_arguments
-
     sub = parser.add_subparsers(dest="calib_command", metavar="STEP", required=True)
+    for name, add_options, help, description in _STEPS:
+        add_options(sub.add_parser(name, help=help, description=description))
 
-    p = sub.add_parser(
-        "intrinsics",
-        help="checkerboard views -> pinhole + OCamCalib intrinsics",
-        description="Calibrate one camera's intrinsics from checkerboard views.",
-    )
+
+def _intrinsics_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", required=True, metavar="ID", help="camera id (names the outputs)")
     p.add_argument(
         "--source",
@@ -116,67 +109,51 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="COLSxROWS",
         help="inner corners of the checkerboard (default 9x6)",
     )
-    p.add_argument("--square-mm", type=float, default=20.0, help="checkerboard square size (mm)")
+    add_value_argument(p, "--square-mm", 20.0, "checkerboard square size")
     p.add_argument(
         "--charuco",
         action="store_true",
         help="the board is an OpenCV ChArUco board (COLSxROWS inner corners)",
     )
-    p.add_argument(
-        "--marker-mm",
-        type=float,
-        default=0.0,
-        help="ChArUco marker size (mm; default 0.75 x the square)",
-    )
+    add_value_argument(p, "--marker-mm", 0.0, "ChArUco marker size; 0 is 0.75 x the square")
     p.add_argument("--dictionary", default="DICT_5X5_100", help="ChArUco ArUco dictionary")
-    p.add_argument(
-        "--views", type=int, default=20, help="views to capture from a stream (default 20)"
-    )
-    p.add_argument(
+    add_value_argument(p, "--views", 20, "views to capture from a stream")
+    add_value_argument(
+        p,
         "--min-shift-px",
-        type=float,
-        default=40.0,
-        help="a stream view is kept only if the board moved this far (mean corner shift)",
+        40.0,
+        "a stream view is kept only if the board moved this far (mean corner shift)",
     )
-    p.add_argument(
-        "--timeout-s", type=float, default=300.0, help="give up capturing after this long"
-    )
-    p.add_argument(
-        "--max-view-error-px",
-        type=float,
-        default=1.0,
-        help="reject views whose rms reprojection error is above this (default 1.0)",
+    add_value_argument(p, "--timeout-s", 300.0, "give up capturing after this long")
+    add_value_argument(
+        p, "--max-view-error-px", 1.0, "reject views whose rms reprojection error is above this"
     )
     p.add_argument(
         "--zero-tangent",
         action="store_true",
         help="fix p1 = p2 = 0 (the OCamCalib polynomial has no tangential terms)",
     )
-    p.add_argument(
-        "--ocam-degree", type=int, default=4, help="Scaramuzza polynomial degree (default 4)"
-    )
+    add_value_argument(p, "--ocam-degree", 4, "Scaramuzza polynomial degree")
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default calib-<ID>)")
     add_box_argument(p, "also write the intrinsics into this box file's camera (keeps a backup)")
     add_choice_argument(
         p, "--model", ("pinhole", "ocamcalib"), "which model --box receives (default pinhole)"
     )
-    p.add_argument(
+    add_value_argument(
+        p,
         "--virtual-principal-point-px",
-        type=float,
-        default=0.0,
+        0.0,
+        "--source virtual: the rendering camera's principal point is this far off the box "
+        "file's (hidden truth)",
         metavar="PX",
-        help="--source virtual: the rendering camera's principal point is this far off "
-        "the box file's (hidden truth)",
     )
-    p.add_argument("--seed", type=int, default=0, help="--source virtual: seed of poses and shift")
+    add_value_argument(p, "--seed", 0, "--source virtual: seed of poses and shift")
     add_json_argument(p)
 
-    p = sub.add_parser(
-        "extrinsics",
-        help="tip on known points -> camera poses in the box file",
-        description="Solve every camera's pose from the tip placed on known points "
-        "and write the poses into the box file.",
-    )
+
+def _extrinsics_options(p: argparse.ArgumentParser) -> None:
+    from portcas.session import add_zenoh_arguments
+
     add_box_argument(p, "box file to calibrate", required=True)
     _add_points_args(p, "grid2")
     src = p.add_mutually_exclusive_group()
@@ -193,19 +170,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     _add_live_args(p)
     p.add_argument("--save-observations", type=Path, metavar="CSV", help="write what was observed")
-    p.add_argument(
-        "--plots",
-        type=Path,
-        metavar="DIR",
-        help="write fig9_extrinsics.png (all points, before and after) here",
-    )
-    p.add_argument(
+    _add_plots_arg(p, "fig9_extrinsics.png (all points, before and after)")
+    add_value_argument(
+        p,
         "--holdout-every",
-        type=int,
-        default=4,
-        help="keep every n-th point out of the fit to measure 3-D error (default 4; 0 = none)",
+        4,
+        "keep every n-th point out of the fit to measure 3-D error; 0 = none",
     )
-    p.add_argument("--f-scale-px", type=float, default=1.0, help="robust loss scale (px)")
+    add_value_argument(p, "--f-scale-px", 1.0, "robust loss scale")
     p.add_argument(
         "--refine-focal",
         action="store_true",
@@ -217,11 +189,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     _add_virtual_args(p)
     add_zenoh_arguments(p)
 
-    p = sub.add_parser(
-        "check",
-        help="grid test: accuracy table and Fig. 9-style plots",
-        description="Replay the grid test through a box and report its accuracy.",
-    )
+
+def _check_options(p: argparse.ArgumentParser) -> None:
+    from portcas.session import add_zenoh_arguments
+
     add_box_argument(p, "box file to check", required=True)
     p.add_argument(
         "--before",
@@ -239,21 +210,47 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="virtual: the as-built box the points are observed through",
     )
     add_method_argument(p)
-    p.add_argument("--plots", type=Path, metavar="DIR", help="write fig9.png here")
+    _add_plots_arg(p, "fig9.png")
     _add_live_args(p)
-    p.add_argument("--noise-px", type=float, default=0.3, help="virtual centroid noise (px)")
-    p.add_argument("--seed", type=int, default=1, help="virtual noise seed")
+    add_value_argument(p, "--noise-px", 0.3, "virtual centroid noise")
+    add_value_argument(p, "--seed", 1, "virtual noise seed")
     add_json_argument(p)
     add_zenoh_arguments(p)
 
-    p = sub.add_parser(
-        "as-built",
-        help="write a badly built version of a box (virtual truth)",
-        description="Perturb every camera of a box by the given amounts.",
-    )
+
+def _as_built_options(p: argparse.ArgumentParser) -> None:
     add_box_argument(p, "nominal box (default: the default box)")
     p.add_argument("--out", required=True, type=Path, metavar="FILE", help="where to write it")
     _add_virtual_args(p)
+
+
+_STEPS: tuple[tuple[str, Callable[[argparse.ArgumentParser], None], str, str], ...] = (
+    (
+        "intrinsics",
+        _intrinsics_options,
+        "checkerboard views -> pinhole + OCamCalib intrinsics",
+        "Calibrate one camera's intrinsics from checkerboard views.",
+    ),
+    (
+        "extrinsics",
+        _extrinsics_options,
+        "tip on known points -> camera poses in the box file",
+        "Solve every camera's pose from the tip placed on known points "
+        "and write the poses into the box file.",
+    ),
+    (
+        "check",
+        _check_options,
+        "grid test: accuracy table and Fig. 9-style plots",
+        "Replay the grid test through a box and report its accuracy.",
+    ),
+    (
+        "as-built",
+        _as_built_options,
+        "write a badly built version of a box (virtual truth)",
+        "Perturb every camera of a box by the given amounts.",
+    ),
+)
 
 
 # ---------------------------------------------------------------- configs (built once)

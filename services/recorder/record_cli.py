@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from portcas.options import add_duration_argument, add_json_argument
+from portcas.options import add_duration_argument, add_json_argument, add_value_argument
 from portcas.session import add_zenoh_arguments
 
 if TYPE_CHECKING:
@@ -19,21 +19,13 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out", type=Path, required=True, metavar="FILE.mcap", help="recording to write"
     )
-    p.add_argument(
+    add_value_argument(
+        p,
         "--flush-s",
-        type=float,
-        default=0.5,
-        metavar="S",
-        help="close the chunk, flush and fsync at least this often (default 0.5): "
-        "the most a kill -9 can lose",
+        0.5,
+        "close the chunk, flush and fsync at least this often, the most a kill -9 can lose",
     )
-    p.add_argument(
-        "--chunk-kb",
-        type=int,
-        default=64,
-        metavar="KB",
-        help="chunk size in KiB before an early flush (default 64)",
-    )
+    add_value_argument(p, "--chunk-kb", 64, "chunk size in KiB before an early flush")
     add_duration_argument(p, "stop after S seconds (default: until SIGTERM / Ctrl-C)")
     p.add_argument("--no-compress", action="store_true", help="store chunks uncompressed")
     add_json_argument(p, "a summary at the end")
