@@ -30,6 +30,7 @@ from portcas.options import (
     add_duration_argument,
     add_json_argument,
     add_method_argument,
+    add_value_argument,
 )
 
 log = logging.getLogger("portcas.demo")
@@ -62,11 +63,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         "scripted tool/jaw/energy inputs the simulator plays (default expert)",
         default="expert",
     )
-    p.add_argument(
+    add_value_argument(
+        p,
         "--report",
-        type=Path,
-        default=Path("portcas-report"),
-        help="directory for the simulator's session report (default ./portcas-report)",
+        Path("portcas-report"),
+        "directory for the simulator's session report",
+        metavar="DIR",
     )
 
 

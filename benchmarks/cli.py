@@ -33,15 +33,12 @@ log = logging.getLogger("portcas.bench")
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    from portcas.options import add_json_argument
+    from portcas.options import add_json_argument, add_value_argument
 
     p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
     add_json_argument(p)
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=Path("bench-out"),
-        help="directory for <name>.json and plots (default bench-out/)",
+    add_value_argument(
+        p, "--out", Path("bench-out"), "directory for <name>.json and plots", metavar="DIR"
     )
     p.add_argument(
         "--quick", action="store_true", help="shorter run (fewer samples), for smoke tests"

@@ -18,7 +18,12 @@ from pathlib import Path
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    from portcas.options import add_box_argument, add_json_argument, add_list_argument
+    from portcas.options import (
+        add_box_argument,
+        add_json_argument,
+        add_list_argument,
+        add_value_argument,
+    )
 
     sub = p.add_subparsers(dest="deploy_command", metavar="ACTION")
     i = sub.add_parser(
@@ -32,11 +37,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         choices=("pi", "laptop", "camera"),
         help="laptop: router + simulator; pi: triangulator + filter; camera: segmenters only",
     )
-    i.add_argument(
+    add_value_argument(
+        i,
         "--prefix",
-        type=Path,
-        default=Path("/"),
-        help="filesystem root to install under (default /; a directory for staging or tests)",
+        Path("/"),
+        "filesystem root to install under; a directory for staging or tests",
+        metavar="DIR",
     )
     i.add_argument(
         "--dry-run", action="store_true", help="print what would be written, write nothing"

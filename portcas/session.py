@@ -676,6 +676,7 @@ def wait_accepting(endpoint: str, timeout_s: float = 10.0) -> bool:
 
 def config_from_namespace(cls: type[Any], args: argparse.Namespace, **given: Any) -> Any:
     """A (frozen) config dataclass ``cls`` from the same-named command-line arguments; ``given``
-    supplies the fields that are computed or nested instead of read as they are."""
+    supplies the fields that are computed or nested instead of read as they are. A field with a
+    default that the command has no option for keeps its default."""
     names = [f.name for f in dataclasses.fields(cls) if f.name not in given]
-    return cls(**{n: getattr(args, n) for n in names}, **given)
+    return cls(**{n: getattr(args, n) for n in names if hasattr(args, n)}, **given)

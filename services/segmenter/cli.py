@@ -75,35 +75,19 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def settings_from(args: argparse.Namespace) -> SegmenterSettings:
     from libs.segmentation.core import SegmenterConfig
-    from portcas.session import settings_from_args
+    from portcas.session import config_from_namespace, settings_from_args
     from services.segmenter.node import SegmenterSettings
     from services.segmenter.sources import VirtualOptions
 
-    return SegmenterSettings(
+    return config_from_namespace(
+        SegmenterSettings,
+        args,
         camera_id=args.camera,
-        source=args.source,
         box_path=args.box,
-        box_id=args.box_id,
-        trajectory=args.trajectory,
-        epoch_ns=args.epoch_ns,
-        max_fps=args.max_fps,
-        json_stats=args.json_stats,
         clock_sync=not args.no_clock_sync,
         zenoh=settings_from_args(args),
-        segmenter=SegmenterConfig(
-            centroid=args.centroid,
-            use_roi=not args.no_roi,
-            min_area_px=args.min_area_px,
-            max_area_px=args.max_area_px,
-            min_circularity=args.min_circularity,
-        ),
-        virtual=VirtualOptions(
-            noise_dn=args.noise_dn,
-            blur_px=args.blur_px,
-            exposure=args.exposure,
-            distractor=args.distractor,
-            supersample=args.supersample,
-        ),
+        segmenter=config_from_namespace(SegmenterConfig, args, use_roi=not args.no_roi),
+        virtual=config_from_namespace(VirtualOptions, args),
     )
 
 

@@ -6,7 +6,7 @@ import argparse
 import asyncio
 from pathlib import Path
 
-from portcas.session import add_zenoh_arguments, settings_from_args
+from portcas.session import add_zenoh_arguments, config_from_namespace, settings_from_args
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -52,18 +52,13 @@ def run(args: argparse.Namespace) -> int:
     from services.web.node import WebGateway, WebSettings
     from services.web.tls import default_state_dir
 
-    settings = WebSettings(
-        host=args.host,
-        port=args.port,
-        public_host=args.public_host,
+    settings = config_from_namespace(
+        WebSettings,
+        args,
         box_path=args.box,
-        box_id=args.box_id,
-        cert=args.cert,
-        key=args.key,
         state_dir=args.state_dir or default_state_dir(),
         password=args.password or os.environ.get("PORTCAS_WEB_PASSWORD", ""),
         all_boxes=not args.own_box_only,
-        dashboard_hz=args.dashboard_hz,
         print_qr=not args.no_qr,
         json_out=args.json,
         zenoh=settings_from_args(args),
