@@ -3,7 +3,9 @@
 * ``real_time_factor``: simulated / wall time over the whole expert run on the default variant,
   full scene, our contact on (tool tips and shafts push the gallbladder after every 240 Hz step),
   one process, one core (pybullet is single-threaded); ``real_time_factor_min_1s`` is the worst
-  one-second window over every variant's expert run.
+  one-second window over every variant's expert run: over every run of consecutive frames that
+  simulates one second (inputs, commands and the CVS time-out included), one second over the
+  wall time those frames took; ``worst_1s_at_s`` (per variant) is where that window starts.
 * ``real_time_factor_contact_stress``: both tools in contact all the time (grasper pulling, hook
   energised along the cystic plate).
 * ``max_penetration_mm``: the deepest any gallbladder surface point was inside a tool shape after a
@@ -430,9 +432,14 @@ def _expert_run(box: Any, scenario: str, seed: int = 1) -> dict[str, Any]:
         w, c = np.asarray(walls), np.asarray(cpus)
         per_s = max(1, round(1.0 / frame_s))
 
+        def windows(x: np.ndarray) -> np.ndarray:
+            """Time taken by each run of ``per_s`` consecutive frames: every one-second window
+            of simulated time, from the first frame on (the scene is built and settled before
+            the clock starts)."""
+            return np.convolve(x, np.ones(per_s), mode="valid") if len(x) >= per_s else x
+
         def worst_1s(x: np.ndarray) -> float:
-            win = np.convolve(x, np.ones(per_s), mode="valid") if len(x) >= per_s else x
-            return float(win.max())
+            return float(windows(x).max())
 
         task = sim.task
         return {
@@ -446,7 +453,11 @@ def _expert_run(box: Any, scenario: str, seed: int = 1) -> dict[str, Any]:
             "real_time_factor_cpu": round(sim.t_s / max(cpu, 1e-9), 2),
             "real_time_factor_min_1s": round(per_s * frame_s / worst_1s(w), 2),
             "real_time_factor_cpu_min_1s": round(per_s * frame_s / worst_1s(c), 2),
+            # Where the worst window starts (simulated s), to tell a stall from a slow stretch.
+            "worst_1s_at_s": round(float(np.argmax(windows(w))) * frame_s, 2),
+            "worst_1s_cpu_at_s": round(float(np.argmax(windows(c))) * frame_s, 2),
             "frame_cpu_ms": round(1e3 * float(c.mean()), 2),
+            "frame_cpu_ms_max": round(1e3 * float(c.max()), 1),
             "cvs_timeout_ms": round(1e3 * float(w[timeouts].max()), 1) if timeouts else None,
             "cvs_timeout_cpu_ms": round(1e3 * float(c[timeouts].max()), 1) if timeouts else None,
             "max_penetration_mm": round(sim.max_penetration_mm, 2),

@@ -315,7 +315,13 @@ def judge(sim: Any, width_px: int = WIDTH_PX, height_px: int = HEIGHT_PX) -> Vis
     """Render the CVS doublet of ``sim`` (a ``Simulator``) and judge each criterion from it."""
     r = sim.renderer
     r.effects.advance(sim.t_s)
-    front = r.render(sim.camera, width_px, height_px, segmentation=True)
+    # The scope as it is now, with its axes fixed: the same rays, and each projection below
+    # costs no rotations (the scope recomputes them per call).
+    front_cam: Any = sim.camera
+    if hasattr(front_cam, "frame_axes"):
+        tip, _, up, view = front_cam.frame_axes()
+        front_cam = FreeCamera(tip, view, up, front_cam.fov_deg)
+    front = r.render(front_cam, width_px, height_px, segmentation=True)
     now = getattr(sim, "now", sim.anatomy)  # the anatomy as traction holds it now
     back_cam = posterior_camera(now, sim.camera.fov_deg)
     physics = sim.physics
@@ -334,7 +340,7 @@ def judge(sim: Any, width_px: int = WIDTH_PX, height_px: int = HEIGHT_PX) -> Vis
         for b, (pos, orn) in zip(hidden, saved, strict=True):
             physics.c.resetBasePositionAndOrientation(b, pos, orn)
     ids = [int(b) for b in getattr(physics, "attachment_bodies", [])] or None
-    return judge_frames(front, back, (sim.camera, back_cam), now, sim.nodes_mm, ids)
+    return judge_frames(front, back, (front_cam, back_cam), now, sim.nodes_mm, ids)
 
 
 def class_colours(classes: np.ndarray) -> np.ndarray:
