@@ -54,7 +54,7 @@ from portcas.camera import (
     look_at_rotation,
 )
 from portcas.capture import CaptureSettings
-from portcas.errors import ConfigError
+from portcas.errors import ConfigError, read_text
 
 _T = TypeVar("_T")
 
@@ -573,14 +573,8 @@ def parse_box(
 def load_box(path: str | Path | None = None) -> Box:
     """Load and validate a box file; ``None`` loads the default box."""
     p = default_box_path() if path is None else Path(path)
-    try:
-        raw = p.read_bytes()
-    except OSError as exc:
-        raise ConfigError(
-            f"{p}: cannot read box file ({exc.strerror}); pass --box with an existing file, "
-            "or omit it for the default box"
-        ) from None
-    return loads_box(raw.decode("utf-8", errors="replace"), str(p), p.parent)
+    hint = "pass --box with an existing file, or omit it for the default box"
+    return loads_box(read_text(p, "box file", hint=hint), str(p), p.parent)
 
 
 def loads_box(text: str, source: str = "<memory>", base_dir: Path | None = None) -> Box:

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from portcas.capture import CaptureSettings
-from portcas.errors import ConfigError
+from portcas.errors import ConfigError, read_text
 
 FloatArray = NDArray[np.float64]
 
@@ -313,10 +313,7 @@ def _numbers(line: str, path: Path, what: str) -> list[float]:
 def load_ocamcalib(path: str | Path) -> OCamCalibModel:
     """Read an OCamCalib ``calib_results.txt`` (C-toolbox format) into an ``OCamCalibModel``."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read OCamCalib file: {exc.strerror}") from None
+    text = read_text(p, "OCamCalib file")
     lines = [
         ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")
     ]

@@ -8,7 +8,13 @@
   - ``CalibrationError``: calibration input cannot give a trustworthy result (too few views,
     degenerate point sets, a camera that sees nothing).
   - ``SourceError``: a camera source cannot be opened or stopped delivering frames.
+
+``read_text`` reads a file the user named and says which file could not be read, and why.
 """
+
+from __future__ import annotations
+
+from pathlib import Path
 
 
 class PortcasError(Exception):
@@ -29,3 +35,17 @@ class CalibrationError(PortcasError):
 
 class SourceError(PortcasError):
     """A frame source cannot be opened or read."""
+
+
+def read_text(
+    path: str | Path, what: str, error: type[PortcasError] = ConfigError, hint: str = ""
+) -> str:
+    """The text of ``path`` (UTF-8, undecodable bytes replaced so the parser can say where).
+
+    An unreadable file raises ``error``: ``PATH: cannot read WHAT (reason)``, then ``; HINT``.
+    """
+    try:
+        return Path(path).read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        fix = f"; {hint}" if hint else ""
+        raise error(f"{path}: cannot read {what} ({exc.strerror}){fix}") from None

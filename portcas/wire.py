@@ -381,6 +381,7 @@ SimTimeS = Annotated[float, Float(lo=0.0, hi=1e7)]
 Position = Annotated[np.ndarray, Vec()]
 Covariance = Annotated[np.ndarray, Cov()]
 Flag = Annotated[bool, Bool()]
+Text = Annotated[str, Str()]  # free text of the default bounded length
 
 _SPECS: dict[type, tuple[tuple[str, str, Spec, Any], ...]] = {}
 
@@ -589,7 +590,7 @@ class SimEvent(BoxSample):
     KIND: ClassVar[str] = "sim/event"
     sim_time_s: SimTimeS
     kind: Annotated[str, Str(choices=EVENT_KINDS)]
-    name: Annotated[str, Str()]
+    name: Text
     severity: Annotated[str, Str(choices=SEVERITIES)] = "info"
     message: Annotated[str, Str(optional=True)] = ""
     inst: Annotated[str, Str(optional=True)] = ""
@@ -610,7 +611,7 @@ class SimState(BoxSample):
 
     KIND: ClassVar[str] = "sim/state"
     sim_time_s: SimTimeS
-    phase: Annotated[str, Str()]
+    phase: Text
     criteria: Annotated[dict[str, bool], ScalarMap(kind=bool)]
     score: Annotated[float, Float(lo=-1e6, hi=1e6)]
     n_errors: Annotated[int, Int(hi=10**6)]
@@ -636,8 +637,8 @@ class Stats(Message):
     KIND: ClassVar[str] = "stats"
     box: BoxId
     service: Annotated[str, Str(name=True)]
-    node_id: Annotated[str, Str()]
-    host: Annotated[str, Str()]
+    node_id: Text
+    host: Text
     pid: Annotated[int, Int()]
     started_ns: TimeNs
     counters: Annotated[dict[str, int], ScalarMap(kind=int)]

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from deploy.security import TEMPLATES, new_password, placeholders, render, write_dictionary
-from portcas.errors import ConfigError
+from portcas.errors import ConfigError, read_text
 
 
 def _values(items: list[str]) -> dict[str, str]:
@@ -33,10 +33,7 @@ def _values(items: list[str]) -> dict[str, str]:
 
 def read_dictionary(path: Path) -> dict[str, str]:
     """``user:password`` lines -> {user: password}."""
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise ConfigError(f"--dictionary {path}: {exc.strerror}") from None
+    lines = read_text(path, "the --dictionary").splitlines()
     return dict(line.split(":", 1) for line in lines if ":" in line)
 
 

@@ -34,7 +34,7 @@ import numpy as np
 
 from portcas.box import Box
 from portcas.camera import FloatArray
-from portcas.errors import ConfigError
+from portcas.errors import ConfigError, read_text
 
 __all__ = [
     "CircleTrajectory",
@@ -292,10 +292,7 @@ def _static(spec: str, opts_text: str, box: Box) -> Trajectory:
 
 def _file(spec: str, path_text: str, box: Box) -> Trajectory:
     path = Path(path_text)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"trajectory {spec!r}: cannot read {path}: {exc.strerror}") from None
+    text = read_text(path, f"trajectory {spec!r}")
     rows = list(csv.reader(text.splitlines()))
     header = [h.strip() for h in rows[0]] if rows else []
     need = ["t_s", "inst", "x_mm", "y_mm", "z_mm"]

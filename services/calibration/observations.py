@@ -13,6 +13,7 @@ point CSV path.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from portcas.camera import FloatArray
-from portcas.errors import CalibrationError
+from portcas.errors import CalibrationError, read_text
 from services.calibration.extrinsics import PointObservations
 from services.calibration.geometry import grid_points
 
@@ -77,41 +78,35 @@ def load_points(
 def read_observations(path: str | Path) -> PointObservations:
     """Read an observation CSV; cameras in order of first appearance."""
     p = Path(path)
-    try:
-        fh = p.open(newline="", encoding="utf-8")
-    except OSError as exc:
-        raise CalibrationError(f"{p}: cannot read observations ({exc.strerror})") from None
+    text = read_text(p, "observations", CalibrationError)
     points: dict[str, tuple[float, float, float]] = {}
     cams: list[str] = []
     seen: dict[tuple[str, str], tuple[float, float]] = {}
-    with fh:
-        reader = csv.DictReader(fh)
-        if not reader.fieldnames or not set(OBS_COLUMNS) <= set(reader.fieldnames):
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    if not reader.fieldnames or not set(OBS_COLUMNS) <= set(reader.fieldnames):
+        raise CalibrationError(f"{p}: needs columns {list(OBS_COLUMNS)}; has {reader.fieldnames}")
+    for n, row in enumerate(reader, start=2):
+        pid, cam = row["point_id"], row["cam"]
+        try:
+            xyz = (float(row["x_mm"]), float(row["y_mm"]), float(row["z_mm"]))
+        except (TypeError, ValueError):
+            raise CalibrationError(f"{p}:{n}: x_mm, y_mm, z_mm must be numbers") from None
+        if pid in points and points[pid] != xyz:
             raise CalibrationError(
-                f"{p}: needs columns {list(OBS_COLUMNS)}; has {reader.fieldnames}"
+                f"{p}:{n}: point {pid!r} given at {xyz}, earlier at {points[pid]}"
             )
-        for n, row in enumerate(reader, start=2):
-            pid, cam = row["point_id"], row["cam"]
-            try:
-                xyz = (float(row["x_mm"]), float(row["y_mm"]), float(row["z_mm"]))
-            except (TypeError, ValueError):
-                raise CalibrationError(f"{p}:{n}: x_mm, y_mm, z_mm must be numbers") from None
-            if pid in points and points[pid] != xyz:
-                raise CalibrationError(
-                    f"{p}:{n}: point {pid!r} given at {xyz}, earlier at {points[pid]}"
-                )
-            points[pid] = xyz
-            if cam and cam not in cams:
-                cams.append(cam)
-            if not cam or not (row["u_px"] or "").strip():
-                continue
-            try:
-                uv = (float(row["u_px"]), float(row["v_px"]))
-            except (TypeError, ValueError):
-                raise CalibrationError(f"{p}:{n}: u_px, v_px must be numbers or empty") from None
-            if (pid, cam) in seen:
-                raise CalibrationError(f"{p}:{n}: point {pid!r} in camera {cam!r} given twice")
-            seen[(pid, cam)] = uv
+        points[pid] = xyz
+        if cam and cam not in cams:
+            cams.append(cam)
+        if not cam or not (row["u_px"] or "").strip():
+            continue
+        try:
+            uv = (float(row["u_px"]), float(row["v_px"]))
+        except (TypeError, ValueError):
+            raise CalibrationError(f"{p}:{n}: u_px, v_px must be numbers or empty") from None
+        if (pid, cam) in seen:
+            raise CalibrationError(f"{p}:{n}: point {pid!r} in camera {cam!r} given twice")
+        seen[(pid, cam)] = uv
     ids = tuple(points)
     uv_px = np.full((len(cams), len(ids), 2), np.nan)
     for (pid, cam), uv in seen.items():
