@@ -235,8 +235,8 @@ class Physics:
         )
 
     def _strand_body(self, i: int) -> int:
-        """Strand ``i`` of the fat / peritoneum as a piece of a tissue sheet: a thin flat pad
-        along the strand, as wide as the hook's reach on it, its face towards the scope."""
+        """Strand ``i`` of the fat / peritoneum as a piece of a tissue sheet: a thin, lobulated
+        pad along the strand, as wide as the hook's reach on it, its face towards the scope."""
         st = self.anatomy.strands
         p0, p1, r = st.p0_mm[i], st.p1_mm[i], float(st.radius_mm[i])
         layer = str(st.layer[i]) if len(st.layer) else "fat"
@@ -246,7 +246,10 @@ class Physics:
             float(to_m(0.5 * float(np.linalg.norm(p1 - p0)) + r)),
         ]
         vs = self.c.createVisualShape(
-            self.pb.GEOM_BOX, halfExtents=half, rgbaColor=list(COLOURS[layer])
+            self.pb.GEOM_MESH,
+            fileName=str(self._pad_obj(i, np.asarray(half) * 1e3)),
+            meshScale=half,
+            rgbaColor=list(COLOURS[layer]),
         )
         return int(
             self.c.createMultiBody(
@@ -256,6 +259,20 @@ class Physics:
                 baseOrientation=_sheet_quat(p1 - p0),
             )
         )
+
+    def _pad_obj(self, i: int, half_mm: np.ndarray) -> Path:
+        """Strand ``i``'s unit tissue pad OBJ (``backdrop.tissue_pad``: lobulated, not a flat
+        box). One file per strand: loading one OBJ into many shapes crashes pybullet's later
+        soft-body load (measured: segfault in ``loadSoftBody``)."""
+        path = self._dir / f"tissue_pad{i}.obj"
+        if not path.exists():
+            from services.simulator.backdrop import tissue_pad
+
+            m = tissue_pad()
+            # Texture at the tissue's own scale (the pad is scaled by ``half_mm`` when drawn).
+            uv = m.uv * np.array([half_mm[0], half_mm[2]]) / 12.0
+            write_textured_obj(path, m.vertices_mm, m.faces, m.vertices_mm, uv=uv, smooth=True)
+        return path
 
     def _sphere_body(self, p_mm: np.ndarray, radius_mm: float, rgba: tuple[float, ...]) -> int:
         vs = self.c.createVisualShape(
@@ -282,7 +299,7 @@ class Physics:
         pieces are gone from it. Tools are multi-link bodies: all their links share the class.
         """
         out: dict[int, str] = {self.liver_body: "liver", self.gb: "gallbladder"}
-        for b in (self.wall_body, self.back_body, self.floor_collider):
+        for b in (self.wall_body, self.back_body, self.floor_collider, *self.backdrop):
             out[int(b)] = "wall"
         for s, bodies in zip(self.anatomy.structures, self.structure_bodies, strict=True):
             for b in bodies:
@@ -322,15 +339,13 @@ class Physics:
                 basePosition=[0.0, 0.05, -0.032],
             )
         )
-        # The abdominal cavity: a floor (bowel, omentum) and a back wall (diaphragm side).
-        floor = self.c.createVisualShape(
-            self.pb.GEOM_BOX, halfExtents=[0.6, 0.6, 0.002], rgbaColor=list(COLOURS["wall"])
-        )
+        # The abdominal cavity: a floor of bowel, omentum and posterior peritoneum
+        # (``backdrop.py``; the floor visual is its peritoneum, at the collider's top) and a back
+        # wall (diaphragm side).
+        self.backdrop = self._build_backdrop(floor_z_mm=-2.0)
+        self.wall_body = next(b for b, tex in self.backdrop.items() if tex == "wall")
         back = self.c.createVisualShape(
             self.pb.GEOM_BOX, halfExtents=[0.6, 0.002, 0.4], rgbaColor=[0.5, 0.3, 0.28, 1.0]
-        )
-        self.wall_body = self.c.createMultiBody(
-            baseMass=0, baseVisualShapeIndex=floor, basePosition=[0.0, 0.05, -0.004]
         )
         self.back_body = self.c.createMultiBody(
             baseMass=0, baseVisualShapeIndex=back, basePosition=[0.0, 0.16, 0.2]
@@ -361,6 +376,26 @@ class Physics:
         self.strand_bodies = [self._strand_body(i) for i in range(len(a.strands))]
         self.marks: list[int] = []
         self.clip_on: dict[int, tuple[int, float, np.ndarray]] = {}  # clip body -> structure
+
+    def _build_backdrop(self, floor_z_mm: float) -> dict[int, str]:
+        """The bowel and omentum on the cavity's floor (``backdrop.py``; visual only): body ->
+        its texture's name."""
+        from services.simulator.backdrop import build_backdrop
+
+        out: dict[int, str] = {}
+        for m in build_backdrop(self.anatomy, floor_z_mm):
+            self._n_obj += 1
+            obj = write_textured_obj(
+                self._dir / f"backdrop_{m.name}.obj",
+                to_m(m.vertices_mm),
+                m.faces,
+                m.vertices_mm,
+                uv=m.uv,
+                smooth=True,
+            )
+            vs = self.c.createVisualShape(self.pb.GEOM_MESH, fileName=str(obj))
+            out[int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs))] = m.texture
+        return out
 
     def _build_gallbladder(self) -> None:
         a = self.anatomy

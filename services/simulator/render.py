@@ -69,49 +69,58 @@ CLASS_ID = {name: i for i, name in enumerate(CLASSES)}
 NEAR_MM = 10.0  # also the depth buffer's precision: ~z²/(near·2¹⁶) mm per step
 FAR_MM = 500.0
 
-# Colour pairs per class (display sRGB 0-255): texture value 0 -> first, 1 -> second. Picked from
-# laparoscopic footage: a deep red-brown liver, an olive/blue-grey gallbladder, yellow fat, pale
-# ducts, pink-red arteries, whitish areolar tissue.
+# Colour pairs per texture (display sRGB 0-255): texture value 0 -> first, 1 -> second. Picked from
+# laparoscopic footage of the right upper quadrant under a xenon headlight: a dark red-brown liver,
+# a pale grey-green gallbladder wall, yellow fat, a whitish film of peritoneum, duct and artery the
+# same dull cream under their fat (nothing marks the common bile duct out), pink-tan bowel.
 _SRGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
-    "liver": ((92, 20, 16), (150, 42, 32)),
-    "gallbladder": ((46, 72, 52), (98, 122, 86)),
-    "cystic_plate": ((165, 112, 96), (218, 180, 160)),
-    "cystic_duct": ((170, 152, 112), (214, 200, 152)),
-    # Duct and artery look alike under their film of fat (the artery a little pinker); nothing
-    # marks the common bile duct out.
-    "cystic_artery": ((170, 122, 98), (212, 170, 136)),
-    "common_hepatic_duct": ((170, 152, 112), (214, 200, 152)),
-    "common_bile_duct": ((170, 152, 112), (214, 200, 152)),
-    "right_hepatic_artery": ((170, 122, 98), (212, 170, 136)),
-    "other_duct": ((170, 152, 112), (214, 200, 152)),
-    "other_artery": ((170, 122, 98), (212, 170, 136)),
-    "fat": ((186, 132, 40), (246, 204, 104)),
-    "peritoneum": ((190, 162, 128), (232, 210, 178)),
+    "liver": ((52, 18, 15), (108, 40, 30)),
+    "gallbladder": ((80, 100, 90), (138, 156, 136)),
+    "cystic_plate": ((176, 140, 124), (226, 206, 190)),
+    "cystic_duct": ((168, 146, 112), (214, 196, 156)),
+    "cystic_artery": ((168, 146, 112), (214, 196, 156)),
+    "common_hepatic_duct": ((168, 146, 112), (214, 196, 156)),
+    "common_bile_duct": ((168, 146, 112), (214, 196, 156)),
+    "right_hepatic_artery": ((168, 146, 112), (214, 196, 156)),
+    "other_duct": ((168, 146, 112), (214, 196, 156)),
+    "other_artery": ((168, 146, 112), (214, 196, 156)),
+    "fat": ((178, 124, 36), (244, 200, 96)),
+    "peritoneum": ((196, 178, 160), (238, 228, 214)),
     "blood": ((60, 0, 4), (112, 6, 12)),
     "burn": ((30, 22, 15), (84, 62, 42)),
-    "wall": ((104, 46, 38), (140, 70, 58)),
+    "wall": ((92, 54, 46), (150, 104, 90)),
+    # The backdrop (``backdrop.py``): what lies below and beside the gallbladder in a patient.
+    "bowel": ((150, 88, 74), (222, 160, 136)),
+    "colon": ((134, 96, 84), (206, 170, 150)),
+    "omentum": ((176, 122, 40), (240, 196, 96)),
 }
-# Which procedural texture each class uses, its tile size (mm) and wetness / shininess.
+# Which procedural pattern each texture uses (tubes: striae).
 _TEXTURE = {
     "liver": "lobules",
     "gallbladder": "vessels",
     "cystic_plate": "areolar",
     "fat": "globules",
     "peritoneum": "areolar",
-    "wall": "lobules",
+    "wall": "serosa",
     "burn": "areolar",
     "blood": "areolar",
+    "bowel": "serosa",
+    "colon": "serosa",
+    "omentum": "omentum",
 }
 _TUBE_TEXTURE = "striae"
-_SPECULAR = {  # (strength, shininess)
-    "liver": (0.55, 60.0),
-    "gallbladder": (0.75, 80.0),
-    "fat": (0.45, 40.0),
-    "blood": (1.1, 120.0),
-    "tool": (0.9, 30.0),
-    "clip": (1.4, 50.0),
+# Thin films: drawn translucent over what lies behind them (pybullet blends bodies whose alpha < 1;
+# the segmentation still sees them whole).
+_ALPHA = {"peritoneum": 0.5, "cystic_plate": 0.55}
+# Fine vessels painted over a texture: (mask, sRGB colour, opacity).
+_VESSELS = {
+    "gallbladder": ("vessel_mask", (118, 52, 62), 0.55),
+    "bowel": ("serosa_vessels", (150, 40, 44), 0.5),
+    "colon": ("serosa_vessels", (140, 52, 56), 0.35),
+    "omentum": ("omentum_vessels", (160, 60, 40), 0.45),
+    "fat": ("fat_vessels", (176, 84, 40), 0.35),
+    "wall": ("serosa_vessels", (120, 42, 40), 0.3),
 }
-_TUBE_SPECULAR = (0.5, 50.0)
 TILE_MM = 24.0
 GAIN_STEPS = 128.0  # the light's gain in 8 bits: 0 to 255/128
 TEX_PX = 256
@@ -131,7 +140,8 @@ def _blur_noise(rng: np.random.Generator, n: int, sigma_px: float) -> np.ndarray
 
 
 def _cells(rng: np.random.Generator, n: int, n_cells: int) -> np.ndarray:
-    """Tileable distance-to-nearest-seed field (0 at seeds, ~1 at cell borders)."""
+    """Tileable cell field: distance to the nearest seed over that to the second nearest (0 at
+    seeds, ~1 on cell borders)."""
     pts = rng.uniform(0, n, (n_cells, 2))
     yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
     best = np.full((n, n), np.inf, dtype=np.float32)
@@ -145,6 +155,32 @@ def _cells(rng: np.random.Generator, n: int, n_cells: int) -> np.ndarray:
     return (best / np.maximum(second, 1e-3)).astype(np.float32)  # type: ignore[no-any-return]
 
 
+def _vessel_tree(
+    rng: np.random.Generator, n: int, count: int, step_px: float, width_px: int, wiggle: float
+) -> np.ndarray:
+    """Tileable mask (0-1) of thin branching vessels: random walks that fork once in a while."""
+    import cv2
+
+    canvas = np.zeros((3 * n, 3 * n), np.float32)
+    todo = [
+        (rng.uniform(n, 2 * n, 2), rng.uniform(0, 2 * np.pi), width_px, 18) for _ in range(count)
+    ]
+    while todo:
+        p, ang, wpx, steps = todo.pop()
+        pts = [p.copy()]
+        for _ in range(steps):
+            ang += rng.normal(0, wiggle)
+            p = p + step_px * np.array([np.cos(ang), np.sin(ang)])
+            pts.append(p.copy())
+            if wpx > 1 and rng.random() < 0.12:  # a thinner branch
+                todo.append((p.copy(), ang + rng.choice([-1, 1]) * rng.uniform(0.5, 1.1), 1, 8))
+        poly = np.asarray(pts, np.int32)
+        for dx in (-n, 0, n):
+            for dy in (-n, 0, n):
+                cv2.polylines(canvas, [poly + [dx, dy]], False, 1.0, int(wpx), cv2.LINE_AA)
+    return np.clip(cv2.GaussianBlur(canvas, (3, 3), 0.7)[n : 2 * n, n : 2 * n], 0, 1)  # type: ignore[no-any-return]
+
+
 @functools.lru_cache(maxsize=1)
 def textures() -> dict[str, np.ndarray]:
     """Tileable textures (TEX_PX², float32 0-1), one per tissue pattern (seeded, built once)."""
@@ -153,42 +189,45 @@ def textures() -> dict[str, np.ndarray]:
     rng = np.random.default_rng(1995)  # Strasberg's year: any fixed seed
     n = TEX_PX
     out: dict[str, np.ndarray] = {}
-    # Liver: hexagonal-ish lobules (~1.5 mm) with darker portal specks and a slow mottle.
+    # Liver: blotchy mottle (congestion), fine lobules with darker portal specks, a few pale
+    # capsule flecks: what a wet liver shows under the scope's light.
     lob = _cells(rng, n, 260)
+    specks = np.clip(_blur_noise(rng, n, 1.0) - 1.8, 0, None)
     out["lobules"] = np.clip(
-        0.55 + 0.25 * (1 - lob) + 0.12 * _blur_noise(rng, n, 14) + 0.06 * _blur_noise(rng, n, 1.5),
+        0.55
+        + 0.16 * (1 - lob)
+        + 0.2 * _blur_noise(rng, n, 22)
+        + 0.1 * _blur_noise(rng, n, 6)
+        - 0.25 * specks,
         0,
         1,
     )
-    # Gallbladder wall: smooth mottle with thin branching vessels (dark red lines).
-    base = 0.5 + 0.18 * _blur_noise(rng, n, 18) + 0.05 * _blur_noise(rng, n, 2)
-    vessels = np.zeros((3 * n, 3 * n), np.float32)
-    for _ in range(22):
-        p = rng.uniform(n, 2 * n, 2)
-        ang = rng.uniform(0, 2 * np.pi)
-        pts = [p.copy()]
-        for _ in range(14):
-            ang += rng.normal(0, 0.35)
-            p = p + 9.0 * np.array([np.cos(ang), np.sin(ang)])
-            pts.append(p.copy())
-        poly = np.asarray(pts, np.int32)
-        for dx in (-n, 0, n):
-            for dy in (-n, 0, n):
-                cv2.polylines(vessels, [poly + [dx, dy]], False, 1.0, 1, cv2.LINE_AA)
-    vessels = cv2.GaussianBlur(vessels, (3, 3), 0.8)[n : 2 * n, n : 2 * n]
-    out["vessels"] = np.clip(base - 0.55 * vessels, 0, 1)
-    out["vessel_mask"] = np.clip(vessels, 0, 1)
-    # Fat: bright lobules (3-5 mm) with darker septa.
-    glob = _cells(rng, n, 70)
-    out["globules"] = np.clip(1.0 - 0.8 * glob**2 + 0.08 * _blur_noise(rng, n, 3), 0, 1)
+    # Gallbladder wall: a pale, slightly blotchy serosa; the fine vessels are painted on.
+    out["vessels"] = np.clip(
+        0.55 + 0.16 * _blur_noise(rng, n, 20) + 0.06 * _blur_noise(rng, n, 3), 0, 1
+    )
+    out["vessel_mask"] = _vessel_tree(rng, n, 9, 8.0, 2, 0.3)
+    # Fat: domed lobules (each one bulges and catches the light) parted by darker septa.
+    cell = _cells(rng, n, 48)
+    dome = np.sqrt(np.clip(1.0 - cell**1.5, 0, 1))
+    out["globules"] = np.clip(0.2 + 0.75 * dome + 0.06 * _blur_noise(rng, n, 4), 0, 1)
+    out["fat_vessels"] = _vessel_tree(rng, n, 3, 9.0, 1, 0.25)
+    # Omentum: larger fat lobules in a veil, with vessels running through it.
+    cell = _cells(rng, n, 26)
+    dome = np.sqrt(np.clip(1.0 - cell**1.6, 0, 1))
+    out["omentum"] = np.clip(0.15 + 0.8 * dome + 0.08 * _blur_noise(rng, n, 10), 0, 1)
+    out["omentum_vessels"] = _vessel_tree(rng, n, 5, 10.0, 2, 0.2)
+    # Serosa of the bowel: smooth, glossy, gently mottled; vessels come from the mesentery.
+    out["serosa"] = np.clip(
+        0.55 + 0.1 * _blur_noise(rng, n, 16) + 0.05 * _blur_noise(rng, n, 2), 0, 1
+    )
+    out["serosa_vessels"] = _vessel_tree(rng, n, 7, 9.0, 1, 0.35)
     # Areolar tissue / peritoneum: fibrous streaks.
     streak = cv2.GaussianBlur(rng.standard_normal((n, n)).astype(np.float32), (1, 31), 0, 6)
     streak = (streak - streak.mean()) / max(float(streak.std()), 1e-6)
     out["areolar"] = np.clip(0.5 + 0.2 * streak + 0.1 * _blur_noise(rng, n, 8), 0, 1)
     # Tubes: longitudinal striae and a slow mottle.
     out["striae"] = np.clip(0.55 + 0.15 * _blur_noise(rng, n, 10) + 0.1 * streak, 0, 1)
-    # Wetness (where the film of fluid catches the light).
-    out["wet"] = np.clip(0.6 + 0.35 * _blur_noise(rng, n, 6), 0, 1)
     return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
 
 
@@ -405,8 +444,12 @@ def write_textured_obj(
     faces: np.ndarray,
     vertices_mm: np.ndarray,
     texture: str | None = None,
+    uv: np.ndarray | None = None,
+    smooth: bool = False,
 ) -> Any:
-    """Wavefront OBJ with texture coordinates (``vertices`` as pybullet gets them, UVs from mm).
+    """Wavefront OBJ with texture coordinates (``vertices`` as pybullet gets them; UVs (V, 2) as
+    given, else the planar projection of the vertices in mm); with ``smooth``, vertex normals
+    (area-weighted face normals: pybullet shades a mesh without normals flat, facet by facet).
 
     With ``texture`` (a class name) the OBJ names a material whose map is that class's texture:
     the only way a soft body gets a texture in pybullet's EGL renderer (``changeVisualShape``
@@ -417,7 +460,7 @@ def write_textured_obj(
     import cv2
 
     p = Path(path)
-    uv = planar_uvs(vertices_mm)
+    uv = planar_uvs(vertices_mm) if uv is None else np.asarray(uv, dtype=np.float64)
     lines = []
     if texture is not None:
         png = p.with_name(f"{p.stem}_{texture}.png")
@@ -427,25 +470,36 @@ def write_textured_obj(
         lines += [f"mtllib {mtl.name}", "usemtl tissue"]
     lines += [f"v {q[0]:.7f} {q[1]:.7f} {q[2]:.7f}" for q in np.asarray(vertices, dtype=np.float64)]
     lines += [f"vt {t[0]:.5f} {t[1]:.5f}" for t in uv]
-    lines += [
-        f"f {f[0] + 1}/{f[0] + 1} {f[1] + 1}/{f[1] + 1} {f[2] + 1}/{f[2] + 1}"
-        for f in np.asarray(faces, dtype=np.int64)
-    ]
+    fs = np.asarray(faces, dtype=np.int64)
+    if smooth:
+        v = np.asarray(vertices_mm, dtype=np.float64)
+        fn = np.cross(v[fs[:, 1]] - v[fs[:, 0]], v[fs[:, 2]] - v[fs[:, 0]])
+        vn = np.zeros_like(v)
+        for k in range(3):
+            np.add.at(vn, fs[:, k], fn)
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+        lines += [f"vn {q[0]:.4f} {q[1]:.4f} {q[2]:.4f}" for q in vn]
+        lines += [
+            f"f {a + 1}/{a + 1}/{a + 1} {b + 1}/{b + 1}/{b + 1} {c + 1}/{c + 1}/{c + 1}"
+            for a, b, c in fs
+        ]
+    else:
+        lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in fs]
     p.write_text("\n".join(lines) + "\n", encoding="ascii")
     return p
 
 
 def texture_image(name: str) -> np.ndarray:
-    """The colour texture (TEX_PX, TEX_PX, 3) uint8 RGB of class ``name`` (sRGB)."""
+    """The colour texture (TEX_PX, TEX_PX, 3) uint8 RGB of texture ``name`` (sRGB): a class name
+    or a backdrop tissue (``bowel``, ``colon``, ``omentum``)."""
     tex = textures()
     lo, hi = (np.array(c, np.float32) for c in _SRGB.get(name, _SRGB["wall"]))
-    if name == "wall":  # a flat backdrop: pybullet's box UVs would show any pattern as tiles
-        return np.broadcast_to((lo + hi) / 2, (8, 8, 3)).astype(np.uint8)  # type: ignore[no-any-return]
     t = tex[_TEXTURE.get(name, _TUBE_TEXTURE)]
     img = lo + (hi - lo) * t[:, :, None]
-    if name == "gallbladder":
-        vm = tex["vessel_mask"][:, :, None]
-        img = img * (1 - 0.7 * vm) + 0.7 * vm * np.array([105.0, 30.0, 40.0], np.float32)
+    if name in _VESSELS:
+        mask, colour, opacity = _VESSELS[name]
+        vm = opacity * tex[mask][:, :, None]
+        img = img * (1 - vm) + vm * np.array(colour, np.float32)
     return np.clip(img, 0, 255).astype(np.uint8)  # type: ignore[no-any-return]
 
 
@@ -481,12 +535,6 @@ class Renderer:
         x = np.arange(256, dtype=np.float32) / 255.0
         # Display curve: a soft shoulder so wet highlights bloom instead of clipping hard.
         self._lut = np.clip(255.0 * x * 1.2 / (1.0 + 0.2 * x), 0, 255).astype(np.uint8)
-        self._strength = np.zeros(len(CLASSES) + 1, np.float32)
-        self._shininess = np.ones(len(CLASSES) + 1, np.float32)
-        for cname, i in CLASS_ID.items():
-            st, k = _SPECULAR.get(cname, _TUBE_SPECULAR if cname in TUBULAR else (0.3, 30.0))
-            self._strength[i], self._shininess[i] = st, k
-        self._strength[CLASS_ID["background"]] = 0.0
 
     # ---------------------------------------------------------------- textures on bodies
     def _texture_id(self, name: str) -> int:
@@ -516,12 +564,15 @@ class Renderer:
         max_bodies: int | None = None,
         max_new_textures: int | None = None,
     ) -> int:
-        """Give each body its class's texture (at most ``max_bodies`` bodies and
-        ``max_new_textures`` textures loaded now); returns how many are still to do."""
+        """Give each body its class's texture (a backdrop body its own: ``physics.backdrop``),
+        at most ``max_bodies`` bodies and ``max_new_textures`` textures loaded now; returns how
+        many are still to do."""
         c = self.physics.c
+        own: dict[int, str] = getattr(self.physics, "backdrop", {})
         done = 0
         todo = 0
-        for b, name in classes.items():
+        for b, cls in classes.items():
+            name = own.get(b, cls)
             # Metal keeps its own colour.
             if self._textured.get(b) == name or name in ("tool", "clip", "background"):
                 continue
@@ -537,7 +588,10 @@ class Renderer:
             self._textured[b] = name
             try:
                 c.changeVisualShape(
-                    b, -1, textureUniqueId=self._texture_id(name), rgbaColor=[1, 1, 1, 1]
+                    b,
+                    -1,
+                    textureUniqueId=self._texture_id(name),
+                    rgbaColor=[1, 1, 1, _ALPHA.get(name, 1.0)],
                 )
             except self.physics.pb.error:  # a body removed since: nothing to texture
                 continue
@@ -724,6 +778,17 @@ class Renderer:
         # Inverse-square fall-off from the tip (the camera's gain is set for ~80 mm), and a light
         # cone a little narrower than the optic's field.
         irr = np.minimum((80.0 / np.maximum(dist, 12.0)) ** 2 * spot, 3.0)
+        # Crevices and what lies behind an edge (the bed under the liver's inferior border, the
+        # gaps between bowel loops) get less of the headlight's scattered light: darken where a
+        # point is deeper than its neighbourhood (depth unsharp masking, a cheap ambient
+        # occlusion).
+        behind = zs - cv2.blur(zs, (15, 15))
+        irr *= 1.0 - 0.55 * np.clip(behind / (0.08 * zs), 0.0, 1.0)
+        # The wet film follows the tissue's relief: the texture's fine detail (lobules, vessels,
+        # fat lobules) tilts the mirror a little, so the glints break up along it.
+        lum = cv2.cvtColor(rgb_pb[::k, ::k], cv2.COLOR_RGB2GRAY).astype(np.float32)
+        relief = lum - cv2.blur(lum, (5, 5))
+        ndl = np.clip(ndl + 0.0016 * relief, 0.0, 1.0)
         # Wet tissue: a broad sheen plus a sharp glint (the fluid film is a mirror): powers by
         # repeated squaring (ndl^16 and ndl^140 = ndl^128 ndl^8 ndl^4).
         n2 = ndl * ndl

@@ -330,6 +330,7 @@ def judge(sim: Any, width_px: int = WIDTH_PX, height_px: int = HEIGHT_PX) -> Vis
     hidden = [
         b for b in (getattr(physics, "wall_body", -1), getattr(physics, "back_body", -1)) if b >= 0
     ]
+    hidden += list(getattr(physics, "backdrop", {}))  # the bowel and omentum on the floor
     hidden += [int(b) for b in getattr(physics, "tool_body", {}).values()]
     saved = [physics.c.getBasePositionAndOrientation(b) for b in hidden]
     for b in hidden:

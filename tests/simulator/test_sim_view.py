@@ -19,17 +19,27 @@ def _centroid(mask: np.ndarray) -> np.ndarray:
 
 
 def test_screenshot_colours_show_liver_gallbladder_and_fat_where_they_are(sim: Simulator) -> None:
-    """Where the segmentation says liver, the pixels are liver-red; gallbladder olive; fat yellow."""
+    """Where the segmentation says liver, the pixels are red-brown; gallbladder pale grey-green;
+    fat yellow; behind them bowel, not a flat floor; the liver's surface mottled, not smooth."""
     f = sim.render_frame(480, 270, segmentation=True)
     assert f.classes is not None
     rgb = f.rgb.astype(float)
     n = f.field.sum()
     seen = {}
-    for name in ("liver", "gallbladder", "fat"):
+    for name in ("liver", "gallbladder", "fat", "wall"):
         m = (f.classes == CLASS_ID[name]) & f.field
         seen[name] = m.sum() / n
         assert_tissue_colour(name, rgb[m])
     assert seen["liver"] > 0.10 and seen["gallbladder"] > 0.02 and seen["fat"] > 0.01, seen
+    assert seen["wall"] > 0.15, seen  # the backdrop fills the lower field
+    # Mottled and wet, not a smooth dome: the liver's red varies from pixel to pixel by more
+    # than the light's smooth fall-off accounts for (high-pass spread of the red channel).
+    import cv2
+
+    red = rgb[:, :, 0].astype(np.float32)
+    detail = red - cv2.GaussianBlur(red, (0, 0), 4.0)
+    inner = cv2.erode((f.classes == CLASS_ID["liver"]).astype(np.uint8), np.ones((9, 9)))
+    assert float(np.std(detail[inner.astype(bool) & f.field])) > 4.0
     # Outside the scope's round field the frame is black (the optic's image is a circle).
     assert rgb[~f.field].mean() < 2.0
     for corner in (rgb[:30, :30], rgb[:30, -30:], rgb[-30:, :30], rgb[-30:, -30:]):
@@ -197,3 +207,23 @@ def test_assistant_holds_the_fundus_cephalad_and_the_scope_rolls_on_command(sim:
     view = sim.camera.view_dir.copy()
     sim.command("right", "scope_roll", (45.0, 0.0, 0.0))
     assert np.linalg.norm(sim.camera.view_dir - view) > 0.1
+
+
+def test_duct_and_artery_look_alike_and_nothing_highlights_the_common_bile_duct(
+    sim: Simulator,
+) -> None:
+    """Dissected, the cystic duct, the cystic artery and the common bile duct show the same dull
+    cream: no tube is told apart by its colour (the trap the trainee must see through)."""
+    dissect(sim)
+    f = sim.render_frame(960, 540, segmentation=True)
+    assert f.classes is not None
+    rgb = f.rgb.astype(float)
+    med = {}
+    for name in ("cystic_duct", "cystic_artery", "common_bile_duct"):
+        m = (f.classes == CLASS_ID[name]) & f.field
+        assert m.sum() > 150, (name, m.sum())
+        med[name] = np.median(rgb[m], axis=0)
+    duct, artery, cbd = med["cystic_duct"], med["cystic_artery"], med["common_bile_duct"]
+    assert np.all(np.abs(duct - artery) < 30), med
+    assert np.all(cbd - duct < 25), med  # not brighter or more saturated than the cystic duct
+    assert np.all(cbd - artery < 25), med

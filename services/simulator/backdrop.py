@@ -1,0 +1,258 @@
+"""What lies below and beside the gallbladder in a patient: the backdrop of the laparoscope's view.
+
+In the standard view of a laparoscopic cholecystectomy the gallbladder and the hepatocystic
+triangle are seen against the bowel, not a floor: the duodenum curving below the common bile duct
+(which runs behind it), the stomach's antrum on the patient's left, the hepatic flexure of the colon
+with its haustra on the patient's right, the greater omentum's yellow veil caudally, and between
+them the pink-tan peritoneum of the posterior wall.
+
+These are static, visual-only meshes (no collider, no mass: they cost the physics nothing and the
+renderer a few thousand triangles), built here as plain arrays (``BackdropMesh``: vertices in mm,
+faces, texture coordinates) and placed from the anatomy's landmarks, so every variant gets them in
+the right place. ``Physics`` creates their bodies; they are class ``wall`` in the segmentation
+(the visual CVS counts the wall as "seen through the window", like the liver), and each has its
+own texture (``render.texture_image``: ``bowel``, ``colon``, ``omentum``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.simulator.anatomy import Anatomy, tube_mesh
+
+TEXTURE_TILE_MM = 24.0  # one texture repeat, as the organs' planar mapping (render.TILE_MM)
+
+
+@dataclass(frozen=True)
+class BackdropMesh:
+    """One backdrop organ: vertices (V, 3) mm, faces (F, 3), uv (V, 2) and its texture's name."""
+
+    name: str
+    texture: str
+    vertices_mm: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+
+
+def _smooth_path(points_mm: np.ndarray, step_mm: float) -> np.ndarray:
+    """A polyline (K, 3) resampled every ``step_mm`` along a Catmull-Rom curve through it."""
+    p = np.asarray(points_mm, dtype=np.float64)
+    ext = np.vstack([2 * p[0] - p[1], p, 2 * p[-1] - p[-2]])
+    out = []
+    for i in range(1, len(ext) - 2):
+        p0, p1, p2, p3 = ext[i - 1 : i + 3]
+        n = max(2, int(np.ceil(np.linalg.norm(p2 - p1) / step_mm)))
+        t = np.linspace(0, 1, n, endpoint=False)[:, None]
+        out.append(
+            0.5
+            * (
+                2 * p1
+                + (p2 - p0) * t
+                + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2
+                + (3 * p1 - p0 - 3 * p2 + p3) * t**3
+            )
+        )
+    out.append(p[-1:])
+    return np.vstack(out)
+
+
+def bowel_tube(
+    name: str,
+    texture: str,
+    points_mm: np.ndarray,
+    radius_mm: float,
+    haustra_mm: float = 0.0,
+    n_around: int = 18,
+) -> BackdropMesh:
+    """A loop of bowel along ``points_mm`` (K, 3): a tube, its ends tapered shut, its wall
+    pouched every ``haustra_mm`` (the colon's haustra; 0: smooth, as the duodenum)."""
+    path = _smooth_path(points_mm, 3.0)
+    mesh = tube_mesh(path, radius_mm, n_around)
+    k = len(path)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s_mm = np.concatenate([[0.0], np.cumsum(seg)])
+    # Radius along the loop: tapered over the last 12 mm at each end (a loop leaving the view
+    # under its neighbours), pouched between haustral folds.
+    taper = np.clip(np.minimum(s_mm, s_mm[-1] - s_mm) / 12.0, 0.25, 1.0)
+    pouch = 1.0
+    if haustra_mm > 0:
+        pouch = 1.0 + 0.13 * np.abs(np.sin(np.pi * s_mm / haustra_mm)) ** 0.6 - 0.07
+    scale = np.repeat(taper * pouch, n_around)
+    v = mesh.vertices_mm.copy()
+    rings = v[: k * n_around]
+    centres = np.repeat(path, n_around, axis=0)
+    v[: k * n_around] = centres + scale[:, None] * (rings - centres)
+    circumference = 2 * np.pi * radius_mm
+    around = np.tile(np.arange(n_around) / n_around, k) * max(1, round(circumference / 24.0))
+    along = np.repeat(s_mm, n_around) / TEXTURE_TILE_MM
+    uv = np.stack([along, around], axis=1)
+    uv = np.vstack([uv, [[0.0, 0.0], [along[-1], 0.0]]])  # the two cap centres
+    return BackdropMesh(name, texture, v, mesh.faces, uv)
+
+
+def lumpy_sheet(
+    name: str,
+    texture: str,
+    x_mm: tuple[float, float],
+    y_mm: tuple[float, float],
+    z_mm: float,
+    bulges: np.ndarray,
+    edge_sink_mm: float,
+) -> BackdropMesh:
+    """A sheet facing up (+z) over ``x_mm`` x ``y_mm`` at height ``z_mm``, raised by Gaussian
+    ``bulges`` (B, 4: x, y, radius, height in mm) and sinking by ``edge_sink_mm`` over its last
+    10 mm (so it tucks under its neighbours)."""
+    nx, ny = 48, 32
+    xs = np.linspace(*x_mm, nx)
+    ys = np.linspace(*y_mm, ny)
+    X, Y = np.meshgrid(xs, ys)  # (ny, nx)
+    Z = np.full_like(X, z_mm)
+    for cx, cy, r, hgt in np.asarray(bulges, dtype=np.float64):
+        Z += hgt * np.exp(-((X - cx) ** 2 + (Y - cy) ** 2) / (2 * r * r))
+    u = np.minimum(X - x_mm[0], x_mm[1] - X)
+    w = np.minimum(Y - y_mm[0], y_mm[1] - Y)
+    Z -= edge_sink_mm * (1 - np.clip(np.minimum(u, w) / 10.0, 0, 1))
+    v = np.stack([X, Y, Z], axis=2).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1))
+    a = (j * nx + i).ravel()
+    faces = np.concatenate(
+        [np.stack([a, a + 1, a + nx], 1), np.stack([a + 1, a + nx + 1, a + nx], 1)]
+    )
+    uv = v[:, :2] / TEXTURE_TILE_MM
+    return BackdropMesh(name, texture, v, faces.astype(np.int64), uv)
+
+
+def _bulges(
+    rng: np.random.Generator,
+    n: int,
+    x_mm: tuple[float, float],
+    y_mm: tuple[float, float],
+    r_mm: tuple[float, float],
+    h_mm: tuple[float, float],
+) -> np.ndarray:
+    return np.stack(
+        [
+            rng.uniform(*x_mm, n),
+            rng.uniform(*y_mm, n),
+            rng.uniform(*r_mm, n),
+            rng.uniform(*h_mm, n),
+        ],
+        axis=1,
+    )
+
+
+def build_backdrop(anatomy: Anatomy, floor_z_mm: float) -> list[BackdropMesh]:
+    """The backdrop organs of ``anatomy``'s patient on the cavity's floor at ``floor_z_mm``:
+    the posterior peritoneum, duodenum, antrum, hepatic flexure and omentum (module docstring).
+
+    Placed around the standard view's aim point (``view_target_mm``), so each lies where the
+    standard view sees the floor: the flexure at the lower left (the patient's right, caudal),
+    the duodenum below the common bile duct's end, the antrum at the right, the omentum along the
+    bottom of the field."""
+    t = anatomy.view_target_mm
+    x0, y0, z0 = float(t[0]), float(t[1]), float(floor_z_mm)
+    d = anatomy.structure("common_bile_duct").points_mm[-1]
+    rng = np.random.default_rng(7)
+    # Posterior peritoneum: the kidney's bulge under the right lobe (Morison's pouch), gentle
+    # folds elsewhere; it covers the cavity's flat floor.
+    folds = _bulges(rng, 14, (x0 - 150, x0 + 150), (y0 - 100, y0 + 150), (15, 40), (1, 5))
+    kidney = np.array([[x0 - 80, y0 + 40, 40, 8]])
+    retro = lumpy_sheet(
+        "retroperitoneum",
+        "wall",
+        (x0 - 200, x0 + 220),
+        (y0 - 160, y0 + 170),
+        z0,
+        np.vstack([folds, kidney]),
+        0.0,
+    )
+    # The duodenum's first part comes from the pylorus (patient's left) across the distal bile
+    # duct, which runs on behind it; its second part descends on the patient's right.
+    r_duo = 11.0
+    zd = z0 + r_duo
+    duodenum = np.array(
+        [
+            [d[0] + 58, d[1] + 18, zd + 1],
+            [d[0] + 28, d[1] - 2, zd + 2],
+            [d[0] + 2, d[1] - 14, zd + 1],
+            [d[0] - 14, d[1] - 38, zd],
+            [d[0] - 18, d[1] - 90, zd - 2],
+        ]
+    )
+    r_ant = 22.0
+    antrum = np.array(
+        [
+            [d[0] + 150, d[1] + 84, z0 + r_ant + 4],
+            [d[0] + 104, d[1] + 44, z0 + r_ant + 2],
+            [d[0] + 74, d[1] + 26, zd + 5],
+            [d[0] + 58, d[1] + 18, zd + 1],
+        ]
+    )
+    # The hepatic flexure: from under the right lobe, lateral and caudal to the fundus, turning
+    # medially into the transverse colon along the bottom of the field.
+    r_col = 16.0
+    zc = z0 + r_col - 3
+    colon = np.array(
+        [
+            [x0 - 150, y0 + 30, zc],
+            [x0 - 112, y0 - 12, zc],
+            [x0 - 76, y0 - 34, zc],
+            [x0 - 30, y0 - 52, zc],
+            [x0 + 40, y0 - 66, zc],
+            [x0 + 160, y0 - 74, zc],
+        ]
+    )
+    # The greater omentum hangs from the transverse colon caudally; its upper edge lies over
+    # the colon at the bottom of the field.
+    veil = _bulges(rng, 30, (x0 - 40, x0 + 170), (y0 - 150, y0 - 40), (6, 14), (2, 6))
+    omentum = lumpy_sheet(
+        "omentum", "omentum", (x0 - 50, x0 + 180), (y0 - 160, y0 - 44), z0 + 26.0, veil, 10.0
+    )
+    return [
+        retro,
+        bowel_tube("duodenum", "bowel", duodenum, r_duo),
+        bowel_tube("antrum", "bowel", antrum, r_ant),
+        bowel_tube("colon", "colon", colon, r_col, haustra_mm=24.0, n_around=22),
+        omentum,
+    ]
+
+
+def tissue_pad(seed: int = 3, n_around: int = 14, n_rings: int = 8) -> BackdropMesh:
+    """A unit pad of fat or peritoneum (within [-1, 1]³; ``Physics`` scales it to each strand):
+    a rounded, boxy lens (superellipsoid, exponent 4 across, so it covers the strand's sheet as
+    the old flat pad did) whose surface bulges in lobules instead of showing flat faces."""
+    rng = np.random.default_rng(seed)
+    theta = np.linspace(0, np.pi, n_rings + 1)[1:-1]  # polar angle from +y (the face's normal)
+    phi = 2 * np.pi * np.arange(n_around) / n_around
+
+    def spow(c: np.ndarray, e: float) -> np.ndarray:
+        return np.sign(c) * np.abs(c) ** e  # type: ignore[no-any-return]
+
+    T, P = np.meshgrid(theta, phi, indexing="ij")  # (rings, around)
+    e = 0.5  # superellipsoid exponent 2 / 4: boxy, rounded corners
+    x = spow(np.sin(T), e) * spow(np.cos(P), e)
+    z = spow(np.sin(T), e) * spow(np.sin(P), e)
+    y = spow(np.cos(T), 1.0)
+    lumps = (
+        1.0
+        + 0.08 * np.sin(3 * P + rng.uniform(0, 6)) * np.sin(2 * T)
+        + 0.06 * np.sin(5 * P + rng.uniform(0, 6)) * np.sin(3 * T)
+    )
+    v = np.stack([x * lumps, y * lumps, z * lumps], axis=2).reshape(-1, 3)
+    v = np.vstack([v, [[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]])
+    top, bottom = len(v) - 2, len(v) - 1
+    faces = []
+    for i in range(n_rings - 2):
+        for j in range(n_around):
+            a = i * n_around + j
+            b = i * n_around + (j + 1) % n_around
+            faces += [[a, a + n_around, b], [b, a + n_around, b + n_around]]
+    last = (n_rings - 2) * n_around
+    for j in range(n_around):
+        faces.append([top, j, (j + 1) % n_around])
+        faces.append([bottom, last + (j + 1) % n_around, last + j])
+    uv = np.stack([v[:, 0], v[:, 2]], axis=1) * 0.5
+    faces_out = np.asarray(faces, np.int64)[:, ::-1]  # counter-clockwise seen from outside
+    return BackdropMesh("pad", "fat", np.clip(v, -1.0, 1.0), np.ascontiguousarray(faces_out), uv)
