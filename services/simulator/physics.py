@@ -197,7 +197,13 @@ class Physics:
         self.n_steps = 0
 
     # ---------------------------------------------------------------- building
-    def _mesh_body(self, mesh: SurfaceMesh, rgba: tuple[float, ...]) -> int:
+    def _mesh_body(
+        self,
+        mesh: SurfaceMesh,
+        rgba: tuple[float, ...],
+        uv: np.ndarray | None = None,
+        smooth: bool = False,
+    ) -> int:
         # From an OBJ file: pybullet's EGL renderer crashes on meshes given as vertex lists.
         self._n_obj += 1
         obj = write_textured_obj(
@@ -205,6 +211,8 @@ class Physics:
             to_m(mesh.vertices_mm),
             mesh.faces,
             mesh.vertices_mm,
+            uv=uv,
+            smooth=smooth,
         )
         vs = self.c.createVisualShape(
             self.pb.GEOM_MESH,
@@ -384,17 +392,8 @@ class Physics:
 
         out: dict[int, str] = {}
         for m in build_backdrop(self.anatomy, floor_z_mm):
-            self._n_obj += 1
-            obj = write_textured_obj(
-                self._dir / f"backdrop_{m.name}.obj",
-                to_m(m.vertices_mm),
-                m.faces,
-                m.vertices_mm,
-                uv=m.uv,
-                smooth=True,
-            )
-            vs = self.c.createVisualShape(self.pb.GEOM_MESH, fileName=str(obj))
-            out[int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs))] = m.texture
+            mesh = SurfaceMesh(m.vertices_mm, m.faces)
+            out[self._mesh_body(mesh, (1.0, 1.0, 1.0, 1.0), uv=m.uv, smooth=True)] = m.texture
         return out
 
     def _build_gallbladder(self) -> None:
