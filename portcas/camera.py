@@ -20,17 +20,21 @@ Models:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from portcas.capture import CaptureSettings
 from portcas.errors import ConfigError, read_text
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 FloatArray = NDArray[np.float64]
 
@@ -195,16 +199,19 @@ class PinholeModel:
         return out
 
     def to_dict(self) -> dict[str, object]:
-        return {
-            "model": "pinhole",
-            "width_px": self.width_px,
-            "height_px": self.height_px,
-            "fx_px": self.fx_px,
-            "fy_px": self.fy_px,
-            "cx_px": self.cx_px,
-            "cy_px": self.cy_px,
-            "dist": list(self.dist),
-        }
+        return _model_dict(self, "pinhole")
+
+
+def _model_dict(
+    model: DataclassInstance, name: str, leave_out: tuple[str, ...] = ()
+) -> dict[str, object]:
+    """A model's box-file table: ``model = name``, then its fields in order (tuples as lists)."""
+    out: dict[str, object] = {"model": name}
+    for f in dataclasses.fields(model):
+        if f.name not in leave_out:
+            value = getattr(model, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
 
 
 # OCamCalib axes (x down the rows, y along columns, z backwards) -> ours (x right, y down, z fwd).
@@ -291,16 +298,10 @@ class OCamCalibModel:
         return out
 
     def to_dict(self) -> dict[str, object]:
-        return {
-            "model": "ocamcalib",
-            "width_px": self.width_px,
-            "height_px": self.height_px,
-            "ss": list(self.ss),
-            "invpol": list(self.invpol),
-            "center_row_px": self.center_row_px,
-            "center_col_px": self.center_col_px,
-            "affine_cde": [self.c, self.d, self.e],
-        }
+        # The box file keeps the affine terms together as affine_cde.
+        out = _model_dict(self, "ocamcalib", leave_out=("c", "d", "e"))
+        out["affine_cde"] = [self.c, self.d, self.e]
+        return out
 
 
 def _numbers(line: str, path: Path, what: str) -> list[float]:

@@ -10,6 +10,7 @@ Module map:
   ordinary zenoh ``Node`` (liveliness, stats) that publishes ``cam/<cam>/markers`` and feeds the
   dashboard.
 - ``cli``: ``portcas web`` arguments.
-- ``static/``: the camera page (``camera.html``, ``camera.js``, ``seg.js``: the in-page segmenter,
-  the Python segmenter's algorithm) and the dashboard (``dashboard.html``, ``dashboard.js``).
+- ``static/``: the camera page (``camera.body.html``, ``camera.js``, ``seg.js``: the in-page
+  segmenter, the Python segmenter's algorithm) and the dashboard (``dashboard.body.html``,
+  ``dashboard.js``); ``page.html`` is the head every page shares (``node.html_page``).
 """

@@ -20,11 +20,13 @@ import asyncio
 import base64
 import collections
 import contextlib
+import functools
 import hashlib
 import hmac
 import json
 import logging
 import socket
+import string
 import threading
 import time
 from collections.abc import Callable
@@ -42,6 +44,20 @@ from services.web.tls import default_state_dir, load_secret, self_signed, ssl_co
 log = logging.getLogger("portcas.web")
 
 STATIC = Path(__file__).with_name("static")
+
+
+def html_page(title: str, body_class: str, body: str) -> str:
+    """``body`` in the head every gateway page shares (``static/page.html``)."""
+    page = string.Template((STATIC / "page.html").read_text(encoding="utf-8"))
+    return page.substitute(title=title, body_class=body_class, body=body.rstrip("\n"))
+
+
+@functools.cache
+def static_page(name: str, title: str, body_class: str) -> str:
+    """The page around ``static/<name>.body.html`` (read once)."""
+    return html_page(title, body_class, (STATIC / f"{name}.body.html").read_text(encoding="utf-8"))
+
+
 COOKIE = "portcas_dash"
 # The dashboard decodes each camera's newest markers at most this often (4 Hz).
 MARKERS_DECODE_PERIOD_NS = 250_000_000
@@ -201,14 +217,18 @@ class WebGateway:
         from aiohttp import web
 
         refusal = self._camera_refusal(request)
-        return refusal if refusal is not None else web.FileResponse(STATIC / "camera.html")
+        if refusal is not None:
+            return refusal
+        page = static_page("camera", "PortCAS camera", "camera")
+        return web.Response(text=page, content_type="text/html")
 
     async def h_dashboard(self, request: Any) -> Any:
         from aiohttp import web
 
         if not self._dash_ok(request):
             return self._need_login()
-        resp = web.FileResponse(STATIC / "dashboard.html")
+        page = static_page("dashboard", "PortCAS dashboard", "dash")
+        resp = web.Response(text=page, content_type="text/html")
         if self.s.password:
             resp.set_cookie(
                 COOKIE, self._cookie_value(), secure=True, httponly=True, samesite="Strict"
@@ -243,10 +263,8 @@ class WebGateway:
             f'<a href="{url}">{url}</a></figcaption></figure>'
             for cam, url in self.camera_urls().items()
         )
-        html = (
-            "<!doctype html><meta charset=utf-8><title>PortCAS cameras</title>"
-            '<link rel=stylesheet href="/static/style.css"><body class=qr>'
-            f"<h1>Box {self.box_id}: scan one code per phone</h1>{rows}</body>"
+        html = html_page(
+            "PortCAS cameras", "qr", f"<h1>Box {self.box_id}: scan one code per phone</h1>{rows}"
         )
         return web.Response(text=html, content_type="text/html")
 
