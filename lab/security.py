@@ -14,7 +14,7 @@ import ssl
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -238,6 +238,22 @@ class Inbox:
 
     def received_keys(self) -> list[str]:
         return [k for k, _ in self.accepted]
+
+
+# What a test listens to, by name: the key (all of BOX's) and the message its samples decode as.
+_TOPICS: dict[str, tuple[Callable[[str], str], type[wire.Message]]] = {
+    "markers": (wire.key_markers, wire.Markers),
+    "pose": (wire.key_pose, wire.Pose),
+    "sim": (wire.key_sim_state, wire.SimState),
+}
+
+
+def listening(*subscriptions: tuple[Any, str]) -> list[Inbox]:
+    """An ``Inbox`` per ``(session, topic)`` (``"markers"``, ``"pose"`` or ``"sim"`` of ``BOX``),
+    returned after ``SETTLE_S`` so that every subscription has reached the router."""
+    inboxes = [Inbox(s, _TOPICS[t][0](BOX), _TOPICS[t][1]) for s, t in subscriptions]
+    time.sleep(SETTLE_S)
+    return inboxes
 
 
 def markers(cam: str, seq: int) -> bytes:

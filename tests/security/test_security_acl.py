@@ -15,9 +15,9 @@ import pytest
 from lab.security import (
     BOX,
     RATE_S,
-    SETTLE_S,
     Inbox,
     Net,
+    listening,
     markers,
     paced,
     pose,
@@ -34,11 +34,9 @@ pytestmark = pytest.mark.zenoh
 def test_authorised_identities_deliver_their_own_topics(net: Net) -> None:
     """A phone's own markers reach the Pi and the laptop; the Pi's poses and laptop's sim state arrive."""
     with sessions(net, "phone-cam0", "pi", "laptop", "laptop") as (phone, pi, laptop, laptop2):
-        pi_markers = Inbox(pi, wire.key_markers(BOX), wire.Markers)
-        lap_markers = Inbox(laptop, wire.key_markers(BOX), wire.Markers)
-        lap_poses = Inbox(laptop, wire.key_pose(BOX), wire.Pose)
-        lap_sim = Inbox(laptop2, wire.key_sim_state(BOX), wire.SimState)
-        time.sleep(SETTLE_S)
+        pi_markers, lap_markers, lap_poses, lap_sim = listening(
+            (pi, "markers"), (laptop, "markers"), (laptop, "pose"), (laptop2, "sim")
+        )
         for i in paced(5):
             phone.put(wire.key_markers(BOX, "cam0"), markers("cam0", i))
             pi.put(wire.key_pose(BOX, "left"), pose(i))
@@ -55,11 +53,9 @@ def test_authorised_identities_deliver_their_own_topics(net: Net) -> None:
 def test_phone_cannot_publish_another_cameras_markers_or_tracks(net: Net) -> None:
     """phone-cam0 putting cam1 markers, a pose or a sim state is dropped by the router."""
     with sessions(net, "phone-cam0", "pi", "laptop") as (phone, pi, laptop):
-        pi_markers = Inbox(pi, wire.key_markers(BOX), wire.Markers)
-        lap_poses = Inbox(laptop, wire.key_pose(BOX), wire.Pose)
-        lap_sim = Inbox(laptop, wire.key_sim_state(BOX), wire.SimState)
-        lap_markers = Inbox(laptop, wire.key_markers(BOX), wire.Markers)
-        time.sleep(SETTLE_S)
+        pi_markers, lap_poses, lap_sim, lap_markers = listening(
+            (pi, "markers"), (laptop, "pose"), (laptop, "sim"), (laptop, "markers")
+        )
         for i in paced(5):
             for cam in ("cam1", "cam2"):
                 phone.put(wire.key_markers(BOX, cam), markers(cam, i))
@@ -77,10 +73,9 @@ def test_phone_cannot_publish_another_cameras_markers_or_tracks(net: Net) -> Non
 def test_only_pi_publishes_track_and_only_laptop_publishessim(net: Net) -> None:
     """The Pi's sim/markers puts and the laptop's track puts are dropped (their allowed ones pass)."""
     with sessions(net, "pi", "laptop", "laptop") as (pi, laptop, laptop2):
-        lap_sim = Inbox(laptop2, wire.key_sim_state(BOX), wire.SimState)
-        lap_poses = Inbox(laptop2, wire.key_pose(BOX), wire.Pose)
-        lap_markers = Inbox(laptop2, wire.key_markers(BOX), wire.Markers)
-        time.sleep(SETTLE_S)
+        lap_sim, lap_poses, lap_markers = listening(
+            (laptop2, "sim"), (laptop2, "pose"), (laptop2, "markers")
+        )
         for i in paced(5):
             pi.put(wire.key_sim_state(BOX), sim(i))
             pi.put(wire.key_markers(BOX, "cam0"), markers("cam0", i))
@@ -96,10 +91,9 @@ def test_only_pi_publishes_track_and_only_laptop_publishessim(net: Net) -> None:
 def test_phone_identity_cannot_read_poses(net: Net) -> None:
     """A phone subscribing to track/** or sim/** receives nothing while the laptop does."""
     with sessions(net, "phone-cam1", "pi", "laptop") as (phone, pi, laptop):
-        phone_poses = Inbox(phone, wire.key_pose(BOX), wire.Pose)
-        phone_markers = Inbox(phone, wire.key_markers(BOX), wire.Markers)
-        lap_poses = Inbox(laptop, wire.key_pose(BOX), wire.Pose)
-        time.sleep(SETTLE_S)
+        phone_poses, phone_markers, lap_poses = listening(
+            (phone, "pose"), (phone, "markers"), (laptop, "pose")
+        )
         for i in range(5):
             pi.put(wire.key_pose(BOX, "left"), pose(i))
         wait(lambda: len(lap_poses.accepted) >= 5)
@@ -123,10 +117,8 @@ def test_rogue_peer_can_neither_inject_nor_read(net: Net, rogue: str) -> None:
         rogue_session = net.join(rogue, mode="peer", require_router=False)
         try:
             assert list(rogue_session.info.routers_zid()) == []
-            lap_poses = Inbox(laptop, wire.key_pose(BOX), wire.Pose)
-            lap_markers = Inbox(laptop, wire.key_markers(BOX), wire.Markers)
             rogue_poses = Inbox(rogue_session, wire.key_all(BOX), wire.Pose)
-            time.sleep(SETTLE_S)
+            lap_poses, lap_markers = listening((laptop, "pose"), (laptop, "markers"))
             for i in range(5):
                 rogue_session.put(wire.key_pose(BOX, "left"), pose(100 + i))
                 rogue_session.put(wire.key_markers(BOX, "cam0"), markers("cam0", 100 + i))
