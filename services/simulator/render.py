@@ -601,6 +601,8 @@ class Renderer:
     def _buffers(
         self, scope: Laparoscope, w: int, h: int, segmentation: bool
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        import cv2
+
         from services.simulator.physics import _stdout_to_stderr
 
         pb, c = self.physics.pb, self.physics.c
@@ -630,7 +632,10 @@ class Renderer:
                 lightDiffuseCoeff=0.75,
                 lightSpecularCoeff=0.0,
             )
-        rgb = np.reshape(np.asarray(rgba, dtype=np.uint8), (h, w, 4))[:, :, :3]
+        # Contiguous RGB (OpenCV copies a strided view slowly: measured 2.7 -> 1.2 ms a frame).
+        rgb = cv2.cvtColor(
+            np.reshape(np.asarray(rgba, dtype=np.uint8), (h, w, 4)), cv2.COLOR_RGBA2RGB
+        )
         d = np.reshape(np.asarray(depth, dtype=np.float32), (h, w))
         s = np.reshape(np.asarray(seg, dtype=np.int32), (h, w)) if segmentation else None
         return rgb, d, s
@@ -681,15 +686,18 @@ class Renderer:
         return 8 * k, w - 16 * k
 
     def _statics(self, ws: int, hs: int, fov_deg: float) -> tuple[np.ndarray, ...]:
-        """Per shading-grid size: the rays' x, y (z = 1), the light's spot cone and the vignette."""
+        """Per shading-grid size: the rays' slopes x, y (z = 1) and length, the light's spot
+        cone and the vignette."""
         key = (ws, hs, fov_deg, "statics")
         if key not in self._rays:
             rays = self._ray_z(ws, hs, fov_deg)
             x, y = np.ascontiguousarray(rays[:, :, 0]), np.ascontiguousarray(rays[:, :, 1])
+            length = np.sqrt(x * x + y * y + 1.0)
             spot = (1.0 - 0.3 * (x * x + y * y)).astype(np.float32)
-            self._rays[key] = np.stack([x, y, spot, self._field_mask(ws, hs)[1]])  # type: ignore[index]
-        x, y, spot, vig = self._rays[key]  # type: ignore[index]
-        return x, y, spot, vig
+            vig = self._field_mask(ws, hs)[1]
+            self._rays[key] = np.stack([x, y, length, spot, vig]).astype(np.float32)  # type: ignore[index]
+        x, y, length, spot, vig = self._rays[key]  # type: ignore[index]
+        return x, y, length, spot, vig
 
     def render(
         self,
@@ -707,6 +715,13 @@ class Renderer:
         import cv2
 
         w, h = int(width_px), int(height_px)
+        if hasattr(scope, "frame_axes"):
+            # The scope's axes once per image: the laparoscope recomputes its rotations at every
+            # call, and the pass, the shading, smoke and blood each ask for them.
+            from services.simulator.visual_cvs import FreeCamera
+
+            tip, _, up, view = scope.frame_axes()
+            scope = FreeCamera(tip, view, up, scope.fov_deg)
         if self._n_bodies != self.physics.c.getNumBodies() or segmentation:
             self._apply_textures(body_classes(self.physics))
             self._n_bodies = self.physics.c.getNumBodies()
@@ -727,7 +742,8 @@ class Renderer:
             """The w-wide frame from the field's columns (``fill`` outside them)."""
             if wc == w:
                 return a
-            out = np.full((h, w, *a.shape[2:]), fill, a.dtype)
+            shape = (h, w, *a.shape[2:])
+            out = np.zeros(shape, a.dtype) if fill == 0 else np.full(shape, fill, a.dtype)
             out[:, x0 : x0 + wc] = a
             return out
 
@@ -761,34 +777,33 @@ class Renderer:
         # surfaces show stair-step normals.
         zs = cv2.GaussianBlur(zs, (9, 9), 2.5)
         hs, ws = zs.shape
-        rx, ry, spot, vig = self._statics(ws, hs, scope.fov_deg)
-        # Points P = (rx z, ry z, z) in the camera frame; tangents by central differences.
-        px, py = rx * zs, ry * zs
-        ax = np.zeros((3, hs, ws), np.float32)  # d/dx of (px, py, z)
-        ay = np.zeros((3, hs, ws), np.float32)  # d/dy
-        for i, comp in enumerate((px, py, zs)):
-            ax[i, :, 1:-1] = comp[:, 2:] - comp[:, :-2]
-            ay[i, 1:-1] = comp[:-2] - comp[2:]
-        nx = ax[1] * ay[2] - ax[2] * ay[1]
-        ny = ax[2] * ay[0] - ax[0] * ay[2]
-        nz = ax[0] * ay[1] - ax[1] * ay[0]
-        dist = np.sqrt(px * px + py * py + zs * zs)
-        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
-        ndl = np.abs(nx * px + ny * py + nz * zs) / np.maximum(dist * nn, 1e-6)
+        a, b, rn, spot, vig = self._statics(ws, hs, scope.fov_deg)
+        # Normals from the depth's gradient: with P = z (a, b, 1) (a, b the ray's slopes, f_s the
+        # grid's focal length in pixels), dP/du x dP/dv is parallel to (z_u, -z_v, b z_v - a z_u
+        # - z / f_s), and its dot with the ray (a, b, 1) is -z / f_s. The Sobel taps (ksize 1)
+        # give 2 z_u and 2 z_v.
+        two_z_f = zs * np.float32(1.0 / (0.25 * hs / np.tan(np.radians(scope.fov_deg) / 2)))
+        sx = cv2.Sobel(zs, cv2.CV_32F, 1, 0, ksize=1)
+        sy = cv2.Sobel(zs, cv2.CV_32F, 0, 1, ksize=1)
+        nz = b * sy - a * sx - two_z_f
+        nn = cv2.sqrt(sx * sx + sy * sy + nz * nz)
+        ndl = two_z_f / (nn * rn + np.float32(1e-6))
+        dist = zs * rn
         # Inverse-square fall-off from the tip (the camera's gain is set for ~80 mm), and a light
         # cone a little narrower than the optic's field.
-        irr = np.minimum((80.0 / np.maximum(dist, 12.0)) ** 2 * spot, 3.0)
+        q = np.float32(80.0) / np.maximum(dist, np.float32(12.0))
+        irr = np.minimum(q * q * spot, np.float32(3.0))
         # Crevices and what lies behind an edge (the bed under the liver's inferior border, the
         # gaps between bowel loops) get less of the headlight's scattered light: darken where a
         # point is deeper than its neighbourhood (depth unsharp masking, a cheap ambient
         # occlusion).
-        behind = zs - cv2.blur(zs, (15, 15))
-        irr *= 1.0 - 0.55 * np.clip(behind / (0.08 * zs), 0.0, 1.0)
+        behind = (zs - cv2.blur(zs, (15, 15))) / zs
+        irr *= 1.0 - 0.55 * np.clip(12.5 * behind, 0.0, 1.0)
         # The wet film follows the tissue's relief: the texture's fine detail (lobules, vessels,
         # fat lobules) tilts the mirror a little, so the glints break up along it.
-        lum = cv2.cvtColor(rgb_pb[::k, ::k], cv2.COLOR_RGB2GRAY).astype(np.float32)
-        relief = lum - cv2.blur(lum, (5, 5))
-        ndl = np.clip(ndl + 0.0016 * relief, 0.0, 1.0)
+        lum = np.ascontiguousarray(rgb_pb[::k, ::k, 0])  # red: the textures' widest range
+        relief = cv2.subtract(lum, cv2.blur(lum, (5, 5)), dtype=cv2.CV_32F)
+        ndl = np.clip(cv2.scaleAdd(relief, 0.0016, ndl), 0.0, 1.0)
         # Wet tissue: a broad sheen plus a sharp glint (the fluid film is a mirror): powers by
         # repeated squaring (ndl^16 and ndl^140 = ndl^128 ndl^8 ndl^4).
         n2 = ndl * ndl
@@ -802,24 +817,34 @@ class Renderer:
         # Gain in display space: (albedo * irr)^(1/2.2) = rgb * irr^(1/2.2).
         gain = cv2.pow(0.8 * irr, 1 / 2.2) * vig
         spec = 255.0 * cv2.pow(np.clip(spec, 0, 1), 1 / 2.2) * vig
+        # Nothing drawn there: black (under any smoke too), decided on the shading grid.
+        bg = ds >= 0.99999
+        gain[bg] = 0.0
+        spec[bg] = 0.0
         # Everything folds into two maps on the shading grid, per channel: the displayed colour
-        # is rgb * G + S, so the full-resolution work is one multiply and one add.
-        g3 = cv2.merge((gain, gain, gain))
-        s3 = cv2.merge((spec, spec * 0.97, spec * 0.92))
+        # is rgb * G + S, so the full-resolution work is one multiply and one add. The gain is
+        # grey; the specular light has a colour per channel (single-channel maps until merged).
+        sc = [spec, spec * np.float32(0.97), spec * np.float32(0.92)]
         if self.effects.blood:
             # Pooled blood replaces the tissue's colour (albedo) and is glossier than tissue.
-            pool = self._blood(zs, scope)
-            m = pool[:, :, None]
-            s3 *= 1.0 + 1.5 * m
-            s3 += m * gain[:, :, None] * np.array([150.0, 8.0, 12.0], np.float32)
-            g3 *= 1.0 - m
+            m = self._blood(zs, scope)
+            gloss = 1.0 + 1.5 * m
+            mg = m * gain
+            sc = [
+                c * gloss + np.float32(v) * mg for c, v in zip(sc, (150.0, 8.0, 12.0), strict=True)
+            ]
+            gain = gain * (1.0 - m)
         if self.effects.puffs:
             # Smoke over everything: col (1 - fog) + grey fog.
             fog = cv2.resize(self._fog(scope, w, h), (ws, hs), interpolation=cv2.INTER_LINEAR)
-            keep = (1.0 - fog)[:, :, None]
-            g3 *= keep
-            s3 *= keep
-            s3 += fog[:, :, None] * np.array([150.0, 144.0, 140.0], np.float32)
+            keep = 1.0 - fog
+            gain = gain * keep
+            sc = [
+                c * keep + np.float32(v) * fog
+                for c, v in zip(sc, (150.0, 144.0, 140.0), strict=True)
+            ]
+        g3 = cv2.merge((gain, gain, gain))
+        s3 = cv2.merge(sc)
         # Full resolution in 8 bits (OpenCV, saturating): the gain in steps of 1/GAIN_STEPS (it
         # stays below 2), the specular light in display levels; upsampled, then rgb * G + S.
         size = (w, h)
@@ -827,10 +852,6 @@ class Renderer:
             cv2.convertScaleAbs(g3, alpha=GAIN_STEPS), size, interpolation=cv2.INTER_LINEAR
         )
         s8 = cv2.resize(cv2.convertScaleAbs(s3), size, interpolation=cv2.INTER_LINEAR)
-        bg = d >= 0.99999
-        if bg.any():  # nothing drawn there: black (under any smoke)
-            g8[bg] = 0
-            s8[bg] = 0
         col = cv2.add(cv2.multiply(rgb_pb, g8, scale=1.0 / GAIN_STEPS), s8)
         return cv2.LUT(col, self._lut)  # type: ignore[no-any-return]
 
