@@ -65,11 +65,7 @@ class SimConfig:
     seed: int = 0
     dt_s: float = 1.0 / 240.0
     steps_per_frame: int = 6
-    # The rest pose settles under gravity before the clock starts. pybullet's deformable solver
-    # costs 4-6 ms a step while the body moves and about 0.3 ms once it has rested for 2 s, so
-    # a shorter settle puts that cost into the trainee's first second (measured: 30-45 ms of
-    # CPU a 25 ms frame). Settled at SETTLE_DT_S the pose is the same to 0.001 mm.
-    settle_s: float = 2.5
+    settle_s: float = 0.5
     grasp_radius_mm: float = 8.0
     hook_reach_mm: float = 1.5  # beyond a strand's radius
     attachment_reach_mm: float = 4.0
@@ -137,9 +133,11 @@ class Hand:
 JAW_LENGTH_MM = 9.0  # clip-applier / scissors jaws, tip to hinge
 # How far the tissue can move within one frame (25 ms): the contact broad phase's margin.
 CONTACT_SLACK_MM = 6.0
-SETTLE_DT_S = 1.0 / 60.0  # the physics step while the rest pose settles (before the clock starts)
-# Throw-away images once the textures are on (shader set-up), ending at the doublet's size.
+# Throw-away images once the textures are on (shader set-up), ending at the doublet's size;
+# not before WARM_AFTER_S: until pybullet lets the settled gallbladder rest (about 2 s after it is
+# built) each physics step costs 4-6 ms of CPU instead of 0.3, and that second is the run's worst.
 WARM_SIZES_PX = ((64, 36), (64, 36), (960, 540))
+WARM_AFTER_S = 2.0
 TEXTURED_PER_FRAME = 25  # bodies the renderer textures per frame until all are
 CONTACT_SKIN_MM = 0.2  # pushed tissue rests this far outside a tool (``push_surface_out``)
 
@@ -223,12 +221,7 @@ class Simulator:
         self.frame_t_s: list[float] = []
         self.nodes_mm = self.physics.node_positions_mm()
         if cfg.settle_s > 0:
-            settle_dt_s = max(cfg.dt_s, SETTLE_DT_S)
-            self.physics.c.setTimeStep(settle_dt_s)
-            try:
-                self.physics.step(round(cfg.settle_s / settle_dt_s))
-            finally:
-                self.physics.c.setTimeStep(cfg.dt_s)
+            self.physics.step(round(cfg.settle_s / cfg.dt_s))
         for h in self.hands.values():
             self.physics.set_tool(h.name, h.inp.tool, h.tip_mm, h.trocar_mm)
         self.nodes_mm = self.physics.node_positions_mm()
@@ -818,7 +811,7 @@ class Simulator:
             # The renderer's textures a few bodies a frame: the first image (often the CVS
             # time-out's doublet) then costs only its renders.
             self._render_ready = self.renderer.prepare(TEXTURED_PER_FRAME)
-        elif self._warm_sizes_px:
+        elif self._warm_sizes_px and self.t_s >= WARM_AFTER_S:
             # Then one throw-away image a frame: pybullet's EGL pass (llvmpipe) compiles its
             # shaders on the first two images of any size and sets up each new size (measured
             # 190, 140 and 40 ms of CPU), which would otherwise all land in the CVS time-out.

@@ -15,7 +15,7 @@ def test_time_out_verdict_and_doublet_are_the_scene_at_the_time_out(sim: Simulat
     moves on after it."""
     from services.simulator.scripts import hold_traction, patient_to_box
 
-    hold_traction(sim)  # 36 frames: the renderer's textures and shaders are ready by then
+    hold_traction(sim)
     dissect(sim)
     for _ in range(10):  # the freed neck settles
         sim.frame()
