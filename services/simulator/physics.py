@@ -406,7 +406,8 @@ class Physics:
             to_m(gb.render.vertices_mm),
             gb.render.faces,
             gb.render.vertices_mm,
-            texture="gallbladder",
+            # An inflamed wall looks other than a normal one (thick, dusky, injected).
+            texture="gallbladder_inflamed" if a.scenario == "inflamed" else "gallbladder",
         )
         self.gb = int(
             self.c.loadSoftBody(

@@ -76,6 +76,8 @@ FAR_MM = 500.0
 _SRGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
     "liver": ((52, 18, 15), (108, 40, 30)),
     "gallbladder": ((80, 100, 90), (138, 156, 136)),
+    # Acute cholecystitis: an oedematous, hyperaemic wall, dusky red-grey with whitish fibrin.
+    "gallbladder_inflamed": ((92, 58, 56), (170, 134, 118)),
     "cystic_plate": ((176, 140, 124), (226, 206, 190)),
     "cystic_duct": ((168, 146, 112), (214, 196, 156)),
     "cystic_artery": ((168, 146, 112), (214, 196, 156)),
@@ -98,6 +100,7 @@ _SRGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
 _TEXTURE = {
     "liver": "lobules",
     "gallbladder": "vessels",
+    "gallbladder_inflamed": "vessels",
     "cystic_plate": "areolar",
     "fat": "globules",
     "peritoneum": "areolar",
@@ -111,10 +114,11 @@ _TEXTURE = {
 _TUBE_TEXTURE = "striae"
 # Thin films: drawn translucent over what lies behind them (pybullet blends bodies whose alpha < 1;
 # the segmentation still sees them whole).
-_ALPHA = {"peritoneum": 0.5, "cystic_plate": 0.55}
+_ALPHA = {"peritoneum": 0.42, "cystic_plate": 0.55}
 # Fine vessels painted over a texture: (mask, sRGB colour, opacity).
 _VESSELS = {
     "gallbladder": ("vessel_mask", (118, 52, 62), 0.55),
+    "gallbladder_inflamed": ("vessel_mask", (140, 30, 40), 0.8),
     "bowel": ("serosa_vessels", (150, 40, 44), 0.5),
     "colon": ("serosa_vessels", (140, 52, 56), 0.35),
     "omentum": ("omentum_vessels", (160, 60, 40), 0.45),
@@ -799,6 +803,9 @@ class Renderer:
         # occlusion).
         behind = (zs - cv2.blur(zs, (15, 15))) / zs
         irr *= 1.0 - 0.55 * np.clip(12.5 * behind, 0.0, 1.0)
+        # An edge standing in front of what lies behind it (the liver's thin inferior border, a
+        # bowel loop's flank) catches the light on its wet rim.
+        irr *= 1.0 + 0.35 * np.clip(-20.0 * behind - 0.5, 0.0, 1.0)
         # The wet film follows the tissue's relief: the texture's fine detail (lobules, vessels,
         # fat lobules) tilts the mirror a little, so the glints break up along it.
         lum = np.ascontiguousarray(rgb_pb[::k, ::k, 0])  # red: the textures' widest range
