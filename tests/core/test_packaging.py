@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import subprocess
 import sys
 from pathlib import Path
 
 import tomllib
+
+from tests.processes import run_text
 
 PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"
 
@@ -28,5 +29,5 @@ def test_segmenter_node_imports_without_the_simulator() -> None:
         "assert 'pybullet' not in sys.modules, 'pybullet imported';"
         "assert 'filterpy' not in sys.modules, 'filterpy imported'"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    r = run_text([sys.executable, "-c", code], timeout=60)
     assert r.returncode == 0, r.stderr

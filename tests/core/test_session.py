@@ -23,6 +23,7 @@ from portcas.session import (
     query_stats,
     session_scope,
 )
+from tests.processes import run_text
 
 pytestmark = pytest.mark.zenoh
 
@@ -116,11 +117,6 @@ def test_every_command_has_help() -> None:
     from apps.cli import COMMANDS
 
     for name in COMMANDS:
-        r = subprocess.run(
-            [sys.executable, "-m", "apps.cli", name, "--help"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        r = run_text([sys.executable, "-m", "apps.cli", name, "--help"], timeout=60)
         assert r.returncode == 0, f"portcas {name} --help: {r.stderr[-400:]}"
         assert "usage: portcas" in r.stdout

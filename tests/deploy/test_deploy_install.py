@@ -14,6 +14,7 @@ from apps.cli import main as portcas_main
 from deploy.install import InstallOptions, plan, unit_names
 from deploy.units import expand_exec, parse_env_file, parse_timespan_s, service_command
 from portcas.errors import ConfigError
+from tests.processes import run_text
 
 PORTCAS = Path(sys.executable).parent / "portcas"
 ALL_SERVICES = ("router", "triangulator", "filter", "simulator", "virtualbox")
@@ -26,11 +27,8 @@ def install_argv(prefix: Path, *args: str) -> list[str]:
 
 def install(tmp_path: Path, *args: str) -> dict[str, object]:
     """Run the real CLI into ``tmp_path`` and return its JSON report."""
-    out = subprocess.run(
-        [str(PORTCAS), "-q", *install_argv(tmp_path, "--exec", str(PORTCAS), "--json", *args)],
-        capture_output=True,
-        text=True,
-        check=False,
+    out = run_text(
+        [str(PORTCAS), "-q", *install_argv(tmp_path, "--exec", str(PORTCAS), "--json", *args)]
     )
     assert out.returncode == 0, out.stderr
     report: dict[str, object] = json.loads(out.stdout)
@@ -274,13 +272,7 @@ def test_systemd_analyze_verify_passes_on_every_unit(tmp_path: Path) -> None:
     assert isinstance(units, list)
     assert len(units) == 6
     unit_dir = tmp_path / "etc/systemd/system"
-    result = subprocess.run(
-        ["systemd-analyze", "verify", *units],
-        cwd=unit_dir,
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    result = run_text(["systemd-analyze", "verify", *units], cwd=unit_dir)
     assert result.returncode == 0, result.stderr
     assert result.stderr.strip() == ""
 
@@ -297,12 +289,9 @@ def test_systemd_analyze_verify_catches_a_missing_executable(tmp_path: Path) -> 
         check=True,
         capture_output=True,
     )
-    result = subprocess.run(
+    result = run_text(
         ["systemd-analyze", "verify", "portcas-filter.service"],
         cwd=tmp_path / "etc/systemd/system",
-        capture_output=True,
-        text=True,
-        check=False,
     )
     assert result.returncode != 0
     assert "/nonexistent/portcas" in result.stderr
@@ -319,12 +308,8 @@ def test_units_are_hardened(tmp_path: Path) -> None:
     assert isinstance(units, list)
     unit_dir = tmp_path / "etc/systemd/system"
     for unit in units:
-        result = subprocess.run(
-            ["systemd-analyze", "security", "--offline=yes", "--threshold=20", unit],
-            cwd=unit_dir,
-            capture_output=True,
-            text=True,
-            check=False,
+        result = run_text(
+            ["systemd-analyze", "security", "--offline=yes", "--threshold=20", unit], cwd=unit_dir
         )
         assert result.returncode == 0, f"{unit}: {result.stdout[-400:]}"
     text = (unit_dir / "portcas-filter.service").read_text()

@@ -23,6 +23,7 @@ import pytest
 
 from lab.router import running_processes
 from portcas.session import free_port
+from tests.processes import run_text
 
 pytestmark = pytest.mark.zenoh
 
@@ -60,14 +61,7 @@ def test_readme_secured_setup_on_loopback(tmp_path: Path, scheme: str) -> None:
     port = free_port()
     setup = readme_block(f"setup-{scheme}")
     setup = setup.replace("LAPTOP_IP=192.168.1.10 PORT=7447", f"LAPTOP_IP=127.0.0.1 PORT={port}")
-    r = subprocess.run(
-        ["bash", "-euo", "pipefail", "-c", setup],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    r = run_text(["bash", "-euo", "pipefail", "-c", setup], cwd=tmp_path, env=env, timeout=120)
     assert r.returncode == 0, r.stderr
     for dev in ("laptop", "instructor", "web", "pi", "phone-cam0", "phone-cam1", "phone-cam2"):
         assert (tmp_path / dev / "zenoh.json5").exists()
@@ -99,13 +93,8 @@ def test_readme_secured_setup_on_loopback(tmp_path: Path, scheme: str) -> None:
         snap: dict[str, object] = {}
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            r = subprocess.run(
-                [*shlex.split(status_cmd), "--json"],
-                cwd=tmp_path / status_dir,
-                env=env,
-                capture_output=True,
-                text=True,
-                timeout=60,
+            r = run_text(
+                [*shlex.split(status_cmd), "--json"], cwd=tmp_path / status_dir, env=env, timeout=60
             )
             assert r.returncode in (0, 1), r.stderr
             snap = json.loads(r.stdout.strip().splitlines()[-1])
