@@ -812,11 +812,15 @@ class Simulator:
             # time-out's doublet) then costs only its renders.
             self._render_ready = self.renderer.prepare(TEXTURED_PER_FRAME)
         elif self._warm_sizes_px and self.t_s >= WARM_AFTER_S:
-            # Then one throw-away image a frame: pybullet's EGL pass (llvmpipe) compiles its
-            # shaders on the first two images of any size and sets up each new size (measured
-            # 190, 140 and 40 ms of CPU), which would otherwise all land in the CVS time-out.
-            w, h = self._warm_sizes_px.pop(0)
-            self.renderer.render(self.camera, w, h, segmentation=True)
+            if len(self._warm_sizes_px) == len(WARM_SIZES_PX) and self.renderer.last_gl_s > 0:
+                self._warm_sizes_px = []  # images drawn already (the --gui window): set up
+            else:
+                # Then one throw-away image a frame: pybullet's EGL pass (llvmpipe) compiles its
+                # shaders on the first two images of any size and sets up each new size
+                # (measured 190, 140 and 40 ms of CPU), which would otherwise all land in the CVS
+                # time-out.
+                w, h = self._warm_sizes_px.pop(0)
+                self.renderer.render(self.camera, w, h, segmentation=True)
         out, self.pending = self.pending, []
         return out
 
