@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import tomllib
@@ -408,6 +409,25 @@ def build_liver(centre_mm: np.ndarray, radii_mm: np.ndarray, rng: np.random.Gene
     )
 
 
+def _tube(
+    name: str,
+    kind: str,
+    control_mm: Any,
+    n: int,
+    radius_mm: float,
+    *,
+    enters_gallbladder: bool,
+    critical: bool,
+    label: str = "",
+    **extra: Any,
+) -> Structure:
+    """Structure ``name`` along the spline through ``control_mm`` (``n`` points); its label is
+    its name in words unless ``label`` says otherwise."""
+    points_mm = smooth_polyline(np.asarray(control_mm), n)
+    label = label or name.replace("_", " ")
+    return Structure(name, kind, points_mm, radius_mm, enters_gallbladder, critical, label, **extra)
+
+
 def smooth_polyline(control_mm: np.ndarray, n: int = 24) -> np.ndarray:
     """Catmull-Rom spline through control points (K, 3), resampled to ``n`` points."""
     c = np.asarray(control_mm, dtype=np.float64)
@@ -766,37 +786,28 @@ def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
             junction,
         ]
         duct_x = junction[0]
-    cystic_duct = Structure(
-        "cystic_duct",
-        "duct",
-        smooth_polyline(np.asarray(cd_ctrl), 20),
-        2.2,
-        True,
-        False,
-        "cystic duct",
+    cystic_duct = _tube(
+        "cystic_duct", "duct", cd_ctrl, 20, 2.2, enters_gallbladder=True, critical=False
     )
     hilum = jit(np.array([duct_x, 0, 0]) + _D(-3.0, 32.0, 58.0))
-    chd = Structure(
+    chd = _tube(
         "common_hepatic_duct",
         "duct",
-        smooth_polyline(
-            np.array([junction, (junction + hilum) / 2 + _D(-2.0, 0, 0), hilum]),
-            22 if scenario == "low_parallel" else 16,
-        ),
+        [junction, (junction + hilum) / 2 + _D(-2.0, 0, 0), hilum],
+        22 if scenario == "low_parallel" else 16,
         3.2,
-        False,
-        True,
-        "common hepatic duct",
+        enters_gallbladder=False,
+        critical=True,
     )
     cbd_end = junction + _D(2.0, -10.0, -17.0)
-    cbd = Structure(
+    cbd = _tube(
         "common_bile_duct",
         "duct",
-        smooth_polyline(np.array([junction, cbd_end]), 10),
+        [junction, cbd_end],
+        10,
         3.4,
-        False,
-        True,
-        "common bile duct",
+        enters_gallbladder=False,
+        critical=True,
     )
 
     gb_artery_entry = shape.point(np.array([0.13]), np.array([0.75]))[0]  # upper side of the neck
@@ -848,14 +859,8 @@ def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
                 branch,
             ]
         notes = (VARIANTS[scenario].label,) if scenario != "normal" else ()
-    cystic_artery = Structure(
-        "cystic_artery",
-        "artery",
-        smooth_polyline(np.asarray(ca_ctrl), 18),
-        1.3,
-        True,
-        False,
-        "cystic artery",
+    cystic_artery = _tube(
+        "cystic_artery", "artery", ca_ctrl, 18, 1.3, enters_gallbladder=True, critical=False
     )
     rha = Structure(
         "right_hepatic_artery", "artery", rha_pts, 2.0, False, True, "right hepatic artery"
@@ -865,16 +870,15 @@ def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
         # A small second branch from the cystic artery to the front of the body.
         entry2 = shape.point(np.array([0.3]), np.array([1.9]))[0]
         origin = cystic_artery.point_at(0.62)
-        ca2 = Structure(
+        ca2 = _tube(
             "cystic_artery_2",
             "artery",
-            smooth_polyline(
-                np.array([entry2, (entry2 + origin) / 2 + _D(0.0, -5.0, -3.0), origin]), 14
-            ),
+            [entry2, (entry2 + origin) / 2 + _D(0.0, -5.0, -3.0), origin],
+            14,
             0.9,
-            True,
-            False,
-            "second cystic artery",
+            enters_gallbladder=True,
+            critical=False,
+            label="second cystic artery",
             seg_class="cystic_artery",
             coagulable=True,
         )
