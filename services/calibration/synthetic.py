@@ -29,7 +29,24 @@ PHONE_TRUTH = PinholeModel(
 )
 BOARD_9X6 = BoardSpec(9, 6, 20.0)
 
-__all__ = ["BoardPose", "observe_points", "random_board_poses", "render_view", "synthetic_views"]
+__all__ = [
+    "BoardImaging",
+    "BoardPose",
+    "observe_points",
+    "random_board_poses",
+    "render_view",
+    "synthetic_views",
+]
+
+
+@dataclass(frozen=True)
+class BoardImaging:
+    """How a rendered view images the board: sensor noise and optical blur of the camera, and the
+    resolution of the board texture it looks up."""
+
+    noise_dn: float = 2.0
+    blur_px: float = 0.6
+    px_per_mm: float = 8.0
 
 
 @dataclass(frozen=True)
@@ -138,14 +155,14 @@ def render_view(
     model: PinholeModel,
     board: BoardSpec,
     pose: BoardPose,
-    noise_dn: float = 2.0,
-    blur_px: float = 0.6,
     seed: int = 0,
-    px_per_mm: float = 8.0,
+    imaging: BoardImaging = BoardImaging(),
 ) -> np.ndarray:
-    """A grey ``uint8`` image of ``board`` at ``pose`` as ``model`` (with distortion) sees it."""
+    """A grey ``uint8`` image of ``board`` at ``pose`` as ``model`` (with distortion) sees it;
+    ``seed`` draws the sensor noise."""
     import cv2
 
+    px_per_mm = imaging.px_per_mm
     tex, origin_px = _filtered_texture(board, px_per_mm)
     w, h = model.width_px, model.height_px
     norm = _normalised_pixels(model)
@@ -171,21 +188,19 @@ def render_view(
         borderValue=110,
     )
     out = img.astype(np.float32)
-    if blur_px > 0:
-        out = cv2.GaussianBlur(out, (0, 0), blur_px)
+    if imaging.blur_px > 0:
+        out = cv2.GaussianBlur(out, (0, 0), imaging.blur_px)
     rng = np.random.default_rng(seed)
-    out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(noise_dn)
+    out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(imaging.noise_dn)
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
 def synthetic_views(
-    model: PinholeModel, board: BoardSpec, n: int, seed: int = 0, **render: float
+    model: PinholeModel, board: BoardSpec, n: int, seed: int = 0
 ) -> list[np.ndarray]:
     """``n`` rendered views of ``board`` through ``model`` at random, well-spread poses."""
     poses = random_board_poses(model, board, n, seed)
-    return [
-        render_view(model, board, p, seed=seed * 1000 + i, **render) for i, p in enumerate(poses)
-    ]
+    return [render_view(model, board, p, seed * 1000 + i) for i, p in enumerate(poses)]
 
 
 def observe_points(
