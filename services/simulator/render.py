@@ -74,18 +74,18 @@ FAR_MM = 500.0
 # a pale grey-green gallbladder wall, yellow fat, a whitish film of peritoneum, duct and artery the
 # same dull cream under their fat (nothing marks the common bile duct out), pink-tan bowel.
 _SRGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
-    "liver": ((52, 18, 15), (108, 40, 30)),
+    "liver": ((56, 24, 17), (112, 50, 35)),
     "gallbladder": ((80, 100, 90), (138, 156, 136)),
     # Acute cholecystitis: an oedematous, hyperaemic wall, dusky red-grey with whitish fibrin.
     "gallbladder_inflamed": ((92, 58, 56), (170, 134, 118)),
     "cystic_plate": ((176, 140, 124), (226, 206, 190)),
-    "cystic_duct": ((168, 146, 112), (214, 196, 156)),
-    "cystic_artery": ((168, 146, 112), (214, 196, 156)),
-    "common_hepatic_duct": ((168, 146, 112), (214, 196, 156)),
-    "common_bile_duct": ((168, 146, 112), (214, 196, 156)),
-    "right_hepatic_artery": ((168, 146, 112), (214, 196, 156)),
-    "other_duct": ((168, 146, 112), (214, 196, 156)),
-    "other_artery": ((168, 146, 112), (214, 196, 156)),
+    "cystic_duct": ((146, 126, 98), (196, 178, 144)),
+    "cystic_artery": ((146, 126, 98), (196, 178, 144)),
+    "common_hepatic_duct": ((146, 126, 98), (196, 178, 144)),
+    "common_bile_duct": ((146, 126, 98), (196, 178, 144)),
+    "right_hepatic_artery": ((146, 126, 98), (196, 178, 144)),
+    "other_duct": ((146, 126, 98), (196, 178, 144)),
+    "other_artery": ((146, 126, 98), (196, 178, 144)),
     "fat": ((178, 124, 36), (244, 200, 96)),
     "peritoneum": ((196, 178, 160), (238, 228, 214)),
     "blood": ((60, 0, 4), (112, 6, 12)),
@@ -776,10 +776,11 @@ class Renderer:
         k = self.shading_scale
         ds = d[::k, ::k]
         n, f = NEAR_MM, FAR_MM
-        zs = np.float32(f * n) / (np.float32(f) - np.float32(f - n) * ds)
+        z_raw = np.float32(f * n) / (np.float32(f) - np.float32(f - n) * ds)
         # The depth buffer is quantised: smooth it before differentiating, or far, grazing
-        # surfaces show stair-step normals.
-        zs = cv2.GaussianBlur(zs, (9, 9), 2.5)
+        # surfaces show stair-step normals. The light's fall-off takes the sharp depth (smoothed,
+        # a near edge over a far background would get a dark rim, like an ink outline).
+        zs = cv2.GaussianBlur(z_raw, (9, 9), 2.5)
         hs, ws = zs.shape
         a, b, rn, spot, vig = self._statics(ws, hs, scope.fov_deg)
         # Normals from the depth's gradient: with P = z (a, b, 1) (a, b the ray's slopes, f_s the
@@ -792,7 +793,7 @@ class Renderer:
         nz = b * sy - a * sx - two_z_f
         nn = cv2.sqrt(sx * sx + sy * sy + nz * nz)
         ndl = two_z_f / (nn * rn + np.float32(1e-6))
-        dist = zs * rn
+        dist = z_raw * rn
         # Inverse-square fall-off from the tip (the camera's gain is set for ~80 mm), and a light
         # cone a little narrower than the optic's field.
         q = np.float32(80.0) / np.maximum(dist, np.float32(12.0))
@@ -801,8 +802,8 @@ class Renderer:
         # gaps between bowel loops) get less of the headlight's scattered light: darken where a
         # point is deeper than its neighbourhood (depth unsharp masking, a cheap ambient
         # occlusion).
-        behind = (zs - cv2.blur(zs, (15, 15))) / zs
-        irr *= 1.0 - 0.55 * np.clip(12.5 * behind, 0.0, 1.0)
+        behind = (zs - cv2.blur(zs, (31, 31))) / zs
+        irr *= 1.0 - 0.45 * np.clip(12.5 * behind, 0.0, 1.0)
         # An edge standing in front of what lies behind it (the liver's thin inferior border, a
         # bowel loop's flank) catches the light on its wet rim.
         irr *= 1.0 + 0.35 * np.clip(-20.0 * behind - 0.5, 0.0, 1.0)
@@ -823,7 +824,10 @@ class Renderer:
         spec = (0.12 * n16 + 0.55 * (n128 * n8 * n4)) * np.minimum(irr, 2.0)
         # Gain in display space: (albedo * irr)^(1/2.2) = rgb * irr^(1/2.2).
         gain = cv2.pow(0.8 * irr, 1 / 2.2) * vig
-        spec = 255.0 * cv2.pow(np.clip(spec, 0, 1), 1 / 2.2) * vig
+        # In display space, with a toe: the faintest sheen (below ~0.4 % linear) would lift every
+        # surface by ~15 levels, and its absence along silhouettes (normals turned away by the
+        # smoothed depth) drew dark outlines round every tube.
+        spec = (255.0 / 0.92) * np.maximum(cv2.pow(np.clip(spec, 0, 1), 1 / 2.2) - 0.08, 0) * vig
         # Nothing drawn there: black (under any smoke too), decided on the shading grid.
         bg = ds >= 0.99999
         gain[bg] = 0.0
