@@ -239,7 +239,7 @@ def run(out_dir: Path = Path("bench-out"), quick: bool = False) -> dict[str, Any
 
 def ideal_grid(out_dir: Path, quick: bool, stage: Any) -> dict[str, Any]:
     """The paper's still grid with ideal cameras (synchronised, instantaneous, no distortion)."""
-    from libs.virtualscene.build_errors import perturb_box
+    from libs.virtualscene.build_errors import BuildErrors, perturb_box
     from portcas.box import ideal_box_path, load_box
     from portcas.triangulation import triangulate
 
@@ -280,7 +280,7 @@ def ideal_grid(out_dir: Path, quick: bool, stage: Any) -> dict[str, Any]:
     seeds = (1,) if quick else (1, 2, 3)
     mount = []
     for seed in seeds:
-        as_built = perturb_box(box, rotation_deg=1.0, position_mm=2.0, seed=seed)
+        as_built = perturb_box(box, BuildErrors(rotation_deg=1.0, position_mm=2.0), seed=seed)
         uv_m = observe(as_built, pts, seed=10 * seed)
         mount.append(
             {

@@ -27,7 +27,7 @@ log = logging.getLogger("portcas.bench")
 def _extrinsics(
     seeds: list[int], out_dir: Path | None, principal_point_px: float = 0.0
 ) -> dict[str, Any]:
-    from libs.virtualscene.build_errors import perturb_box
+    from libs.virtualscene.build_errors import BuildErrors, perturb_box
     from portcas.box import load_box
     from services.calibration.check import grid_check, plot_fig9
     from services.calibration.extrinsics import calibrate_extrinsics, rotation_angle_deg
@@ -38,7 +38,7 @@ def _extrinsics(
     before, after, check_b, check_a, rot, pos, solve_s = [], [], [], [], [], [], []
     axes_b, axes_a = [], []
     for seed in seeds:
-        truth = perturb_box(nominal, 2.0, 5.0, principal_point_px, seed=seed)
+        truth = perturb_box(nominal, BuildErrors(2.0, 5.0, principal_point_px), seed=seed)
         obs = observe_points(truth, grid_points((0.0, 20.0)), 0.3, seed=1000 + seed)
         t0 = time.perf_counter()
         res = calibrate_extrinsics(nominal, obs)
@@ -110,7 +110,7 @@ def rendered_observations(truth: Any, points_mm: np.ndarray, seed: int = 0) -> A
 
 def _rendered(seeds: list[int]) -> dict[str, Any]:
     """The same as ``_extrinsics`` but observed through rendered frames and the real segmenter."""
-    from libs.virtualscene.build_errors import perturb_box
+    from libs.virtualscene.build_errors import BuildErrors, perturb_box
     from portcas.box import load_box
     from services.calibration.check import grid_check
     from services.calibration.extrinsics import calibrate_extrinsics
@@ -119,7 +119,7 @@ def _rendered(seeds: list[int]) -> dict[str, Any]:
     nominal = load_box()
     before, after, check_b, check_a = [], [], [], []
     for seed in seeds:
-        truth = perturb_box(nominal, 2.0, 5.0, seed=seed)
+        truth = perturb_box(nominal, BuildErrors(2.0, 5.0), seed=seed)
         res = calibrate_extrinsics(
             nominal, rendered_observations(truth, grid_points((0.0, 20.0)), seed)
         )

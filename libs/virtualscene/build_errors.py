@@ -11,14 +11,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
+from portcas.bounds import bounded, check_bounds
 from portcas.box import Box
 from portcas.camera import Camera, CameraModel, CameraPose, FloatArray, OCamCalibModel, PinholeModel
 from portcas.errors import ConfigError
 
-__all__ = ["axis_angle_matrix", "perturb_box", "shift_principal_point"]
+__all__ = ["BuildErrors", "axis_angle_matrix", "perturb_box", "shift_principal_point"]
 
 
 def axis_angle_matrix(axis: FloatArray, angle_rad: float) -> FloatArray:
@@ -50,30 +52,29 @@ def _unit(rng: np.random.Generator, n: int) -> FloatArray:
     return v / np.linalg.norm(v)
 
 
-def perturb_box(
-    box: Box,
-    rotation_deg: float = 2.0,
-    position_mm: float = 5.0,
-    principal_point_px: float = 0.0,
-    seed: int = 0,
-) -> Box:
+@dataclass(frozen=True)
+class BuildErrors:
+    """How far off its nominal pose the box puts every camera (see the module docstring)."""
+
+    rotation_deg: float = bounded(2.0, ge=0)
+    position_mm: float = bounded(5.0, ge=0)
+    principal_point_px: float = bounded(0.0, ge=0)
+
+    def __post_init__(self) -> None:
+        check_bounds(self, "build errors: ")
+
+
+def perturb_box(box: Box, errors: BuildErrors = BuildErrors(), seed: int = 0) -> Box:
     """The as-built version of ``box`` (see the module docstring); deterministic for a ``seed``."""
-    for name, value in (
-        ("rotation_deg", rotation_deg),
-        ("position_mm", position_mm),
-        ("principal_point_px", principal_point_px),
-    ):
-        if not math.isfinite(value) or value < 0:
-            raise ConfigError(f"perturb_box: {name} = {value}; expected a finite number >= 0")
     rng = np.random.default_rng(seed)
     cams = []
     for cam in box.cameras:
-        R_err = axis_angle_matrix(_unit(rng, 3), math.radians(rotation_deg))
+        R_err = axis_angle_matrix(_unit(rng, 3), math.radians(errors.rotation_deg))
         R = R_err @ cam.pose.R_box_from_cam
-        p = cam.pose.position_mm + position_mm * _unit(rng, 3)
-        shift = principal_point_px * _unit(rng, 2)
+        p = cam.pose.position_mm + errors.position_mm * _unit(rng, 3)
+        shift = errors.principal_point_px * _unit(rng, 2)
         model = cam.model
-        if principal_point_px > 0:
+        if errors.principal_point_px > 0:
             model = shift_principal_point(model, float(shift[0]), float(shift[1]))
         cams.append(Camera(cam.id, model, CameraPose(R, p), cam.fps, dict(cam.extra)))
     return box.with_cameras(cams)

@@ -285,11 +285,10 @@ class AsBuilt:
     seed: int
 
     def truth(self, box: Any) -> Any:
-        from libs.virtualscene.build_errors import perturb_box
+        from libs.virtualscene.build_errors import BuildErrors, perturb_box
 
-        return perturb_box(
-            box, self.rotation_deg, self.position_mm, self.principal_point_px, seed=self.seed
-        )
+        errors = BuildErrors(self.rotation_deg, self.position_mm, self.principal_point_px)
+        return perturb_box(box, errors, seed=self.seed)
 
 
 @dataclass(frozen=True)

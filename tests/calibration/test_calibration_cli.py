@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from apps.cli import main
-from libs.virtualscene.build_errors import perturb_box
+from libs.virtualscene.build_errors import BuildErrors, perturb_box
 from portcas.box import load_box, write_box
 from portcas.camera import PinholeModel, load_ocamcalib
 from services.calibration.geometry import grid_points
@@ -68,7 +68,7 @@ def test_check_prints_before_and_after_tables_and_writes_the_fig9_plot(
     box_file, tmp_path, capsys
 ) -> None:
     """check --before: both boxes on the same virtual grid; fig9.png written."""
-    truth = perturb_box(load_box(box_file), 2.0, 5.0, seed=4)
+    truth = perturb_box(load_box(box_file), BuildErrors(2.0, 5.0), seed=4)
     truth_file = tmp_path / "truth.toml"
     write_box(truth, truth_file)
     obs = observe_points(truth, grid_points((0.0, 20.0)), 0.3, seed=3)
@@ -109,7 +109,7 @@ def test_a_blind_camera_exits_with_an_error_and_leaves_the_box_file_alone(
     box_file, tmp_path, capsys
 ) -> None:
     """Observations without cam2: exit 2, message names cam2, no file written or backed up."""
-    truth = perturb_box(load_box(box_file), 2.0, 5.0, seed=4)
+    truth = perturb_box(load_box(box_file), BuildErrors(2.0, 5.0), seed=4)
     obs = observe_points(truth, grid_points((0.0, 20.0)), 0.3)
     obs.uv_px[2] = np.nan
     write_observations(obs, tmp_path / "obs.csv")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from lab.router import PORTCAS
-from libs.virtualscene.build_errors import perturb_box
+from libs.virtualscene.build_errors import BuildErrors, perturb_box
 from portcas import wire
 from portcas.box import load_box, write_box
 from portcas.session import ZenohSettings, session_scope
@@ -26,7 +26,7 @@ def test_live_extrinsics_records_each_prompted_point_and_writes_the_box(
 ) -> None:
     """8 points at two heights; markers follow the prompts; the written box matches the truth."""
     nominal = load_box()
-    truth = perturb_box(nominal, 2.0, 5.0, seed=12)
+    truth = perturb_box(nominal, BuildErrors(2.0, 5.0), seed=12)
     box_file = tmp_path / "box.toml"
     write_box(nominal, box_file)
     g = grid_points((0.0, 20.0))
