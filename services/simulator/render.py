@@ -230,8 +230,9 @@ def textures() -> dict[str, np.ndarray]:
     streak = cv2.GaussianBlur(rng.standard_normal((n, n)).astype(np.float32), (1, 31), 0, 6)
     streak = (streak - streak.mean()) / max(float(streak.std()), 1e-6)
     out["areolar"] = np.clip(0.5 + 0.2 * streak + 0.1 * _blur_noise(rng, n, 8), 0, 1)
-    # Tubes: longitudinal striae and a slow mottle.
-    out["striae"] = np.clip(0.55 + 0.15 * _blur_noise(rng, n, 10) + 0.1 * streak, 0, 1)
+    # Tubes: faint longitudinal striae and a slow mottle (faint: pybullet maps a capsule's
+    # texture by its normals, so every link of a chain repeats it, and strong detail bands them).
+    out["striae"] = np.clip(0.55 + 0.06 * _blur_noise(rng, n, 10) + 0.05 * streak, 0, 1)
     return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
 
 
