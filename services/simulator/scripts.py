@@ -26,6 +26,7 @@ from portcas.box import Box, PatientMapping
 from portcas.errors import ConfigError
 from services.simulator.anatomy import OPENING_TRACTION_MM, Anatomy, point_polyline_distance_mm
 from services.simulator.contact import TIP_RADIUS_MM
+from services.simulator.task_model import CLIP_MAX_OBLIQUE_DEG
 from services.simulator.tissue import build_skin
 
 SCRIPTS = (
@@ -392,19 +393,36 @@ def duct_clip_fractions(anatomy: Anatomy) -> tuple[float, float, float, float]:
     return p1 / n, p2 / n, spec / n, cut / n
 
 
+# Where a clip lands can differ from where it was aimed by up to this much along the structure
+# (the tissue shifts as the jaws close on it), and the predicted axis from the one the jaws meet
+# by up to this much (short_duct, measured: 0.1 mm and 0.3°).
+CLIP_LANDING_MM = 1.0
+OBLIQUE_ALLOWANCE_DEG = 1.5
+CLIP_MIN_SPACING_MM = 2.0  # two clips side by side: a clip is 1 mm wide, 1 mm between them
+
+
 def artery_clip_fractions(
-    anatomy: Anatomy, trocar_mm: np.ndarray, max_oblique_deg: float = 25.0
+    anatomy: Anatomy,
+    trocar_mm: np.ndarray,
+    max_oblique_deg: float = CLIP_MAX_OBLIQUE_DEG - OBLIQUE_ALLOWANCE_DEG,
 ) -> tuple[float, float, float, float]:
     """Cystic-artery clips (two patient side, one specimen side) and the cut, as fractions from
-    the gallbladder end: where the applier from ``trocar_mm`` closes across the artery within
-    ``max_oblique_deg`` of perpendicular (the trainee picks the spot the jaws sit square on)."""
+    the gallbladder end: where the applier from ``trocar_mm`` closes across the artery as
+    ``anatomy`` shows it (the scene as the traction holds it at the time the clip closes),
+    within ``max_oblique_deg`` of perpendicular wherever within ``CLIP_LANDING_MM`` of the aim
+    it lands (the trainee picks the spot the jaws sit square on)."""
     ca = anatomy.structure("cystic_artery")
     n = float(ca.arc_lengths_mm()[-1])
+    land = CLIP_LANDING_MM / n
 
-    def oblique(f: float) -> float:
+    def oblique_at(f: float) -> float:
         p = ca.point_at(f)
         u = (trocar_mm - p) / np.linalg.norm(trocar_mm - p)
         return float(np.degrees(np.arcsin(min(1.0, abs(float(ca.tangent_at(f) @ u))))))
+
+    def oblique(f: float) -> float:
+        """The worst angle over where the clip may land."""
+        return max(oblique_at(float(g)) for g in np.linspace(f - land, f + land, 5))
 
     # A coagulated small branch keeps its stump at the artery: the jaws keep clear of it too.
     others = [t for t in anatomy.structures if t.name != "cystic_artery"]
@@ -420,9 +438,27 @@ def artery_clip_fractions(
         )
 
     cands = [float(f) for f in np.arange(0.35, 0.92, 0.01) if ok(float(f))]
-    p1 = 0.55 if ok(0.55) else min(cands, key=lambda f: abs(f - 0.55), default=0.55)
+    if not cands:  # nowhere square enough: the squarest spot the jaws can reach
+        cands = [min((float(f) for f in np.arange(0.35, 0.92, 0.01)), key=oblique)]
+    p1 = 0.55 if ok(0.55) else min(cands, key=lambda f: abs(f - 0.55))
     far = [f for f in cands if abs(f - p1) * n >= 3.0]
-    p2 = 0.72 if ok(0.72) else min(far, key=lambda f: abs(f - 0.72), default=0.72)
+    if not far:
+        # The square stretch is short: the squarest pair that fits on it, the clips side by
+        # side (their own width and as much again between them) if 3 mm apart do not fit.
+        pairs = [(a, b) for a in cands for b in cands if b > a]
+        for gap_mm in (3.0, CLIP_MIN_SPACING_MM):
+            fit = [(a, b) for a, b in pairs if (b - a) * n >= gap_mm - 1e-6]
+            if fit:
+                p1, p2 = min(fit, key=lambda ab: max(oblique(ab[0]), oblique(ab[1])))
+                break
+        else:
+            p2 = min(cands, key=lambda f: -abs(f - p1))
+    else:
+        p2 = (
+            0.72
+            if ok(0.72) and abs(0.72 - p1) * n >= 3.0
+            else min(far, key=lambda f: abs(f - 0.72))
+        )
     spec = 0.2 if oblique(0.2) <= max_oblique_deg else min(np.arange(0.12, 0.3, 0.01), key=oblique)
     return float(p1), float(p2), float(spec), float((spec + min(p1, p2)) / 2)
 

@@ -9,18 +9,21 @@ criterion is judged from the class-id images of those views (Endoscapes2023 defi
 * ``triangle_cleared`` -- "only liver seen through the window between duct, artery and
   gallbladder": the window is the image polygon bounded by the cystic duct, the cystic artery and
   the neck; in each view it must be open (at least ``MIN_WINDOW_PX`` visible pixels) and fat or
-  peritoneum may cover at most ``MAX_WINDOW_FAT`` of it;
+  peritoneum may cover at most ``MAX_WINDOW_FAT`` of it, counted ``WINDOW_MARGIN_MM`` inside the
+  duct and artery (tissue on their edge is their sheath: a divided strand's stump);
 * ``lower_third_off_plate`` -- "the cystic plate visible behind the lower third": where each
   areolar attachment of the lower third runs from the gallbladder to its bed, the images show
-  either the attachment (still attached), or the plate / liver through the gap (freed), or the
-  gallbladder in front (not judged); at most ``MAX_PLATE_ATTACHED`` of the judged ones may be
+  either the attachment (still attached: its own pixels in the instance image), or what lies
+  past that path (freed: the plate, the liver, the cavity or anything farther, by depth), or
+  tissue in front (not judged); at most ``MAX_PLATE_ATTACHED`` of the judged ones may be
   attached, and at least ``MIN_PLATE_SEEN`` must be judged;
 * ``two_structures`` -- "exactly two tubular structures seen entering the gallbladder": a tubular
   structure is *seen entering* when its image touches the gallbladder's and at least
   ``MIN_SEEN_FRACTION`` of its length near the gallbladder is visible in the anterior view (a
   sample on its centre line counts when the pixel it projects to shows that structure at that
-  depth); the criterion needs exactly two such structures. ``neck_fat`` (fat round the neck in
-  the image) is reported as evidence.
+  depth, the tube's surface lying up to ``radius / sin(angle to the ray)`` in front of its axis
+  where it runs towards the scope); the criterion needs exactly two such structures.
+  ``neck_fat`` (fat round the neck in the image) is reported as evidence.
 
 Pure apart from the renders (``judge(sim)`` renders; ``judge_frames`` is numpy on two ``Frame``s).
 """
@@ -41,12 +44,19 @@ WIDTH_PX = 960
 HEIGHT_PX = 540
 MIN_WINDOW_PX = 150  # at 960x540: below this the window is not shown (nothing to judge)
 MAX_WINDOW_FAT = 0.04
+WINDOW_MARGIN_MM = 2.0  # next to the duct and artery: their sheath, not the window
 MAX_PLATE_ATTACHED = 0.2  # Strasberg: the lower third off the plate (task model's threshold)
 MIN_PLATE_SEEN = 3  # attachments of the lower third that must be judged (attached or freed)
 MIN_SEEN_FRACTION = 0.85
+MIN_RAY_SIN = 0.25  # a tube within ~15° of the line of sight: its depth no longer says much
 END_PX = 24  # at 960x540: how near a tube's end its image must meet the gallbladder's
 POSTERIOR_DISTANCE_MM = 80.0
 _COVER_IDS = [CLASS_ID["fat"], CLASS_ID["peritoneum"]]
+# What lies behind the lower third once it is off the plate: the plate (liver) or the cavity.
+_PLATE_IDS = [CLASS_ID["liver"], CLASS_ID["wall"], CLASS_ID["background"]]
+PLATE_SAMPLES = 9  # along each attachment's path, wall to bed
+MIN_PLATE_GAP_SAMPLES = 3  # of those, seen past the path: the attachment is seen freed
+PLATE_DEPTH_MM = 3.0  # beyond the path by this much: the image shows what lies behind it
 
 
 @dataclass
@@ -125,16 +135,25 @@ def posterior_camera(anatomy: Any, fov_deg: float = FOV_DEG) -> FreeCamera:
 
 
 def _attachment_segments_mm(anatomy: Any, nodes_mm: np.ndarray) -> np.ndarray:
-    """(A, 2, 3): where each lower-third attachment runs, from its node towards the bed."""
-    idx = anatomy.attachments[anatomy.attachment_lower_third]
-    p0 = nodes_mm[idx]
-    return np.stack(
-        [
-            p0 + 0.8 * anatomy.gallbladder.shape.bed_dir,
-            p0 + 3.5 * anatomy.gallbladder.shape.bed_dir,
-        ],
-        axis=1,
-    )  # type: ignore[no-any-return]
+    """(A, 2, 3): where each lower-third attachment runs, from its node on the wall (as the
+    mesh is now) to where it joins the liver bed."""
+    which = anatomy.attachment_lower_third
+    p0 = nodes_mm[anatomy.attachments[which]]
+    liver = np.asarray(anatomy.attachment_liver_mm)
+    if len(liver) != len(anatomy.attachments):  # no bed points: a short band off the wall
+        return np.stack(  # type: ignore[no-any-return]
+            [
+                p0 + 0.8 * anatomy.gallbladder.shape.bed_dir,
+                p0 + 3.5 * anatomy.gallbladder.shape.bed_dir,
+            ],
+            axis=1,
+        )
+    return np.stack([p0, liver[which]], axis=1)  # type: ignore[no-any-return]
+
+
+def _focal_px(cam: Any, height_px: int) -> float:
+    """Pixels per mm at 1 mm depth (so a length in mm at depth z spans f / z px)."""
+    return 0.5 * height_px / float(np.tan(np.radians(cam.fov_deg) / 2))
 
 
 def _fill(px: np.ndarray, shape: tuple[int, int], poly: bool) -> np.ndarray:
@@ -153,14 +172,36 @@ def _fill(px: np.ndarray, shape: tuple[int, int], poly: bool) -> np.ndarray:
     return mask.astype(bool)
 
 
+def _surface_depth_tolerance_mm(
+    cam: Any, pts_mm: np.ndarray, tangents: np.ndarray, radius_mm: float
+) -> np.ndarray:
+    """How far in front of a centre-line sample its tube's visible surface may lie (N,): the ray
+    through the sample meets the tube ``radius / sin(angle between ray and tube)`` before its
+    axis, so a tube running towards the scope is seen well in front of its centre line."""
+    ray = pts_mm - cam.tip_mm
+    ray = ray / np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+    sin = np.linalg.norm(np.cross(ray, tangents), axis=1)
+    return radius_mm / np.maximum(sin, MIN_RAY_SIN) + 3.0  # type: ignore[no-any-return]
+
+
 def _visible_fraction(
-    frame: Frame, cam: Any, pts_mm: np.ndarray, radius_mm: float, class_id: int
+    frame: Frame,
+    cam: Any,
+    pts_mm: np.ndarray,
+    radius_mm: float,
+    class_id: int,
+    tangents: np.ndarray | None = None,
 ) -> tuple[float, int]:
     """Fraction of the centre-line samples that the image shows as this structure (and how many
-    samples were not hidden by an instrument)."""
+    samples were not hidden by an instrument); ``tangents`` (N, 3): the tube's direction at each
+    sample (foreshortening; without them the tube is taken as square to the view)."""
     assert frame.classes is not None and frame.depth_mm is not None
     h, w = frame.classes.shape
     px, z = cam.project(pts_mm, w, h)
+    if tangents is None:
+        tol = np.full(len(pts_mm), radius_mm + 3.0)
+    else:
+        tol = _surface_depth_tolerance_mm(cam, pts_mm, tangents, radius_mm)
     ok = (z > 5) & np.all(np.isfinite(px), axis=1)
     ij = np.round(px).astype(np.int64)
     ok &= (ij[:, 0] >= 1) & (ij[:, 0] < w - 1) & (ij[:, 1] >= 1) & (ij[:, 1] < h - 1)
@@ -177,10 +218,37 @@ def _visible_fraction(
             continue
         counted += 1
         dpatch = frame.depth_mm[y - 1 : y + 2, x - 1 : x + 2]
-        hit = (patch == class_id) & (np.abs(dpatch - z[k]) < radius_mm + 3.0)
+        hit = (patch == class_id) & (np.abs(dpatch - z[k]) < tol[k])
         if hit.any() and bool(frame.field[y, x]):
             seen += 1
     return (seen / counted if counted else 0.0), counted
+
+
+def _seen_past(c: np.ndarray, d_mm: np.ndarray, z_mm: np.ndarray) -> np.ndarray:
+    """Samples (N,) along where an attachment ran, with the class ``c`` and depth ``d_mm`` the
+    image shows there and the place's own depth ``z_mm``: True where the image shows what lies
+    past that place (anything farther; or the plate, liver or cavity just behind it). An
+    instrument, or tissue at or in front of the place, tells nothing either way."""
+    past = (d_mm > z_mm + PLATE_DEPTH_MM) | (
+        np.isin(c, _PLATE_IDS) & (d_mm > z_mm - PLATE_DEPTH_MM)
+    )
+    return past & (c != CLASS_ID["tool"])  # type: ignore[no-any-return]
+
+
+def _window_fat(open_px: np.ndarray, cls: np.ndarray, margin_px: float) -> float:
+    """Fraction of the open window covered by fat or peritoneum, counted ``margin_px`` inside
+    the cystic duct and artery: tissue on a bounding structure's edge is its sheath, not the
+    window."""
+    import cv2
+
+    bounds = np.isin(cls, [CLASS_ID["cystic_duct"], CLASS_ID["cystic_artery"]])
+    k = 2 * round(margin_px) + 1
+    if k > 1:
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+        bounds = cv2.dilate(bounds.astype(np.uint8), disc).astype(bool)
+    inner = open_px & ~bounds
+    fatlike = np.isin(cls, _COVER_IDS)
+    return float((inner & fatlike).sum() / max(int(inner.sum()), 1))
 
 
 def judge_view(
@@ -205,7 +273,9 @@ def judge_view(
     window = _fill(px, (h, w), poly=True) & frame.field if np.all(z > 5) else np.zeros_like(gbm)
     open_px = window & ~tube & ~gbm & ~tool
     window_px = int(open_px.sum())
-    window_fat = float((open_px & fatlike).sum() / max(window_px, 1))
+    zs = z[z > 5]
+    margin_px = WINDOW_MARGIN_MM * _focal_px(cam, h) / float(np.median(zs)) if len(zs) else 0.0
+    window_fat = _window_fat(open_px, cls, margin_px)
     # 2. The cystic plate behind the lower third: per attachment, is it seen (its own pixels in
     # the instance image), or is the plate seen through the gap where it ran?
     plate_seen = plate_attached = 0
@@ -222,18 +292,26 @@ def judge_view(
             plate_attached += 1
             status[j] = True
             continue
-        pts = seg[0] + np.linspace(0, 1, 5)[:, None] * (seg[1] - seg[0])
+        # Freed: the image shows what lies past the place where it ran (the plate, the liver,
+        # the cavity or anything else behind it); something in front of that place tells
+        # nothing either way.
+        pts = seg[0] + np.linspace(0.1, 0.9, PLATE_SAMPLES)[:, None] * (seg[1] - seg[0])
         px, z = cam.project(pts, w, h)
-        ok = (z > 5) & np.all(np.isfinite(px), axis=1)
-        ij = np.round(px[ok]).astype(np.int64)
-        inside = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
-        ij = ij[inside]
-        if not len(ij) or not frame.field[ij[:, 1], ij[:, 0]].any():
+        ij = np.round(px).astype(np.int64)
+        inside = (z > 5) & np.all(np.isfinite(px), axis=1)
+        inside &= (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+        ij, z = ij[inside], z[inside]
+        if not len(ij):
             continue
         c = cls[ij[:, 1], ij[:, 0]]
-        gap = (c == CLASS_ID["liver"]) | (c == CLASS_ID["wall"]) | (c == CLASS_ID["background"])
-        if body < 0 and int(gap.sum()) >= 3:
-            plate_seen += 1  # freed: the plate shows where it ran
+        d = (
+            frame.depth_mm[ij[:, 1], ij[:, 0]]
+            if frame.depth_mm is not None
+            else np.full(len(ij), np.inf)
+        )
+        seen_past = _seen_past(c, d, z) & frame.field[ij[:, 1], ij[:, 0]]
+        if int(seen_past.sum()) >= MIN_PLATE_GAP_SAMPLES:
+            plate_seen += 1
             status[j] = False
     # 3. Tubular structures seen entering the gallbladder.
     near_gb = cv2.dilate(gbm.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
@@ -253,15 +331,18 @@ def judge_view(
                 cv2.circle(at_end, (int(ex), int(ey)), int(END_PX * np.sqrt(scale)), 1, -1)
         if (near_gb & (cls == cid) & at_end.astype(bool)).sum() >= 6 * scale:
             touching.append(s.name)
-        pts = np.array([s.point_at(t) for t in np.linspace(0.02, 0.8, 20)])
+        ts = np.linspace(0.02, 0.8, 20)
+        pts = np.array([s.point_at(t) for t in ts])
+        tangents = np.array([s.tangent_at(t) for t in ts])
         # Where it runs into another tube (the junction) it cannot be seen apart from it.
         free = np.ones(len(pts), dtype=bool)
         for o in anatomy.structures:
             if o is not s:
                 d = point_polyline_distance_mm(pts, o.points_mm)
                 free &= d > o.radius_mm + s.radius_mm + 1.0
-        pts = pts[free] if free.sum() >= 5 else pts
-        seen[s.name], _ = _visible_fraction(frame, cam, pts, s.radius_mm, cid)
+        if free.sum() >= 5:
+            pts, tangents = pts[free], tangents[free]
+        seen[s.name], _ = _visible_fraction(frame, cam, pts, s.radius_mm, cid, tangents)
     # Fat on the neck: the ring round the gallbladder's neck third in the image.
     shape = anatomy.gallbladder.shape
     neck_pts = shape.point(
