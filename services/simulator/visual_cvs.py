@@ -48,6 +48,7 @@ WINDOW_MARGIN_MM = 2.0  # next to the duct and artery: their sheath, not the win
 MAX_PLATE_ATTACHED = 0.2  # Strasberg: the lower third off the plate (task model's threshold)
 MIN_PLATE_SEEN = 3  # attachments of the lower third that must be judged (attached or freed)
 MIN_SEEN_FRACTION = 0.85
+MIN_GLIMPSE_FRACTION = 0.2  # of a tube touching the gallbladder: seen, if only in part
 MIN_RAY_SIN = 0.25  # a tube within ~15° of the line of sight: its depth no longer says much
 END_PX = 24  # at 960x540: how near a tube's end its image must meet the gallbladder's
 POSTERIOR_DISTANCE_MM = 80.0
@@ -251,6 +252,41 @@ def _window_fat(open_px: np.ndarray, cls: np.ndarray, margin_px: float) -> float
     return float((inner & fatlike).sum() / max(int(inner.sum()), 1))
 
 
+def _emerges_from_under_tool(
+    cls: np.ndarray,
+    tool: np.ndarray,
+    near_gb: np.ndarray,
+    cam: Any,
+    s: Any,
+    end: int,
+    cid: int,
+    end_px: float,
+) -> bool:
+    """The tube's ``end`` (0: its first point) lies under an instrument that lies on the
+    gallbladder (the grasper holding the neck), and the image shows the tube coming out from
+    under that instrument: it is seen running into the gallbladder under it."""
+    h, w = cls.shape
+    t = np.linspace(0.0, 0.5, 26) if end == 0 else np.linspace(1.0, 0.5, 26)
+    px, z = cam.project(np.array([s.point_at(float(x)) for x in t]), w, h)
+    ij = np.round(px).astype(np.int64)
+    ok = (z > 5) & np.all(np.isfinite(px), axis=1)
+    ok &= (ij[:, 0] >= 1) & (ij[:, 0] < w - 1) & (ij[:, 1] >= 1) & (ij[:, 1] < h - 1)
+    if not ok[0] or not tool[ij[0, 1], ij[0, 0]]:
+        return False
+    x0, y0 = ij[0]
+    r = max(1, round(end_px))
+    if not near_gb[max(0, y0 - r) : y0 + r + 1, max(0, x0 - r) : x0 + r + 1].any():
+        return False  # an instrument over the end, but not on the gallbladder
+    for k in range(1, len(t)):
+        if not ok[k]:
+            return False
+        x, y = ij[k]
+        if tool[y, x]:
+            continue
+        return bool((cls[y - 1 : y + 2, x - 1 : x + 2] == cid).any())  # out from under it
+    return False
+
+
 def judge_view(
     frame: Frame,
     cam: Any,
@@ -329,7 +365,10 @@ def judge_view(
         for (ex, ey), ez in zip(ends_px, ends_z, strict=True):
             if ez > 5 and -w < ex < 2 * w and -h < ey < 2 * h:
                 cv2.circle(at_end, (int(ex), int(ey)), int(END_PX * np.sqrt(scale)), 1, -1)
-        if (near_gb & (cls == cid) & at_end.astype(bool)).sum() >= 6 * scale:
+        if (near_gb & (cls == cid) & at_end.astype(bool)).sum() >= 6 * scale or any(
+            _emerges_from_under_tool(cls, tool, near_gb, cam, s, end, cid, END_PX * np.sqrt(scale))
+            for end in (0, 1)
+        ):
             touching.append(s.name)
         ts = np.linspace(0.02, 0.8, 20)
         pts = np.array([s.point_at(t) for t in ts])
@@ -354,6 +393,19 @@ def judge_view(
     return ViewJudgement(
         window_px, window_fat, plate_seen, plate_attached, seen, touching, neck_fat, status
     )
+
+
+def _entering(
+    names: list[str], touching: list[str], seen: dict[str, float]
+) -> tuple[list[str], list[str]]:
+    """The tubes seen entering the gallbladder (touching it where they end, and seen along
+    ``MIN_SEEN_FRACTION`` of their length), and those only glimpsed entering (partly seen): one
+    more structure that may enter, so "two and only two" cannot be confirmed while it is hidden."""
+    entering = [n for n in names if n in touching and seen[n] >= MIN_SEEN_FRACTION]
+    glimpsed = [
+        n for n in names if n in touching and MIN_GLIMPSE_FRACTION <= seen[n] < MIN_SEEN_FRACTION
+    ]
+    return entering, glimpsed
 
 
 def judge_frames(
@@ -382,12 +434,8 @@ def judge_frames(
     # Seen in the trainee's (anterior) view: fat and peritoneum lie in front of the structures,
     # and from behind the neck hides their entry (a bile duct running behind the neck looks as
     # if it ran into it there).
-    seen_entering = [
-        s.name
-        for s in anatomy.structures
-        if s.name in a.touching and a.seen[s.name] >= MIN_SEEN_FRACTION
-    ]
-    two = len(seen_entering) == 2
+    seen_entering, glimpsed = _entering([s.name for s in anatomy.structures], a.touching, a.seen)
+    two = len(seen_entering) == 2 and not glimpsed
     crit = {"triangle_cleared": cleared, "lower_third_off_plate": plate_ok, "two_structures": two}
     return VisualCVS(crit, a, p, seen_entering, {"anterior": anterior, "posterior": posterior})
 

@@ -7,6 +7,8 @@ import numpy as np
 from services.simulator.render import CLASS_ID, Frame
 from services.simulator.visual_cvs import (
     FreeCamera,
+    _emerges_from_under_tool,
+    _entering,
     _seen_past,
     _visible_fraction,
     _window_fat,
@@ -68,6 +70,55 @@ def test_fat_on_the_edge_of_the_duct_is_its_sheath_not_the_window() -> None:
     assert _window_fat(open_px, cls, margin_px=0.0) > 0.02
     cls[45:55, 60:100] = CLASS_ID["peritoneum"]  # across the middle of the window
     assert _window_fat(open_px, cls, margin_px=6.0) > 0.08
+
+
+class _Line:
+    """A straight tube from ``a`` (its gallbladder end) to ``b``."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray) -> None:
+        self.a, self.b = a, b
+
+    def point_at(self, t: float) -> np.ndarray:
+        return self.a + t * (self.b - self.a)  # type: ignore[no-any-return]
+
+
+def test_a_second_artery_entering_under_the_grasper_is_seen_coming_out_from_under_it() -> None:
+    """double_artery: the small branch runs into the gallbladder under the grasper holding the
+    neck; its end is hidden, but it comes out from under the instrument, so it counts."""
+    cam, w, h = _camera(), 320, 180
+    cls = np.zeros((h, w), np.uint8)
+    cls[60:120, 40:200] = CLASS_ID["gallbladder"]
+    tool = np.zeros((h, w), bool)
+    tool[70:100, 150:210] = True  # the grasper's jaws on the neck
+    branch = _Line(np.array([-25.0, 0.0, 100.0]), np.array([60.0, 0.0, 100.0]))
+    px, _ = cam.project(np.array([branch.point_at(t) for t in np.linspace(0, 1, 200)]), w, h)
+    ij = np.round(px).astype(int)
+    cid = CLASS_ID["cystic_artery"]
+    cls[ij[:, 1], ij[:, 0]] = cid
+    cls[tool] = CLASS_ID["tool"]
+    near_gb = cls == CLASS_ID["gallbladder"]
+    assert tool[ij[0, 1], ij[0, 0]]  # its gallbladder end is under the instrument
+    assert _emerges_from_under_tool(cls, tool, near_gb, cam, branch, 0, cid, 12.0)
+    # The same instrument away from the gallbladder: nothing is seen entering.
+    assert not _emerges_from_under_tool(
+        cls, tool, np.zeros_like(near_gb), cam, branch, 0, cid, 12.0
+    )
+    # Under the instrument and never seen coming out: not seen.
+    cls[ij[:, 1], ij[:, 0]] = 0
+    assert not _emerges_from_under_tool(cls, tool, near_gb, cam, branch, 0, cid, 12.0)
+
+
+def test_a_third_structure_glimpsed_entering_blocks_two_and_only_two() -> None:
+    names = ["cystic_duct", "cystic_artery", "cystic_artery_2"]
+    touching = list(names)
+    two, glimpsed = _entering(
+        names, touching, {"cystic_duct": 1.0, "cystic_artery": 0.95, "cystic_artery_2": 0.46}
+    )
+    assert two == ["cystic_duct", "cystic_artery"] and glimpsed == ["cystic_artery_2"]
+    seen, glimpsed = _entering(
+        names, touching[:2], {"cystic_duct": 1.0, "cystic_artery": 0.95, "cystic_artery_2": 0.46}
+    )
+    assert len(seen) == 2 and not glimpsed  # not touching the gallbladder: not entering it
 
 
 def test_the_expert_clips_the_short_artery_square_where_it_lies_under_traction() -> None:
