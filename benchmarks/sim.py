@@ -290,7 +290,9 @@ CVS_STATES = (
     ("cvs_just_met", 0.95, 0.9, ""),
     ("cvs", 1.0, 1.0, ""),
 )
-CVS_VARIANTS = (("normal", 1), ("short_duct", 3), ("crossing_artery", 2))
+# double_artery: a third structure enters until the small branch is dealt with, so "two and
+# only two" must fail in every one of its states (the bench's labels say so).
+CVS_VARIANTS = (("normal", 1), ("short_duct", 3), ("crossing_artery", 2), ("double_artery", 1))
 
 
 def set_cvs_state(
