@@ -69,7 +69,7 @@ def test_nodes_count_rejects_and_answer_status(router: str) -> None:
                 time.sleep(0.3)
                 services = sorted(t["service"] for t in alive_tokens(probe, "box1"))
                 stats = {st.service: st for st in query_stats(probe, "box1")}
-                if len(stats) == 2 or time.monotonic() > deadline:
+                if (len(stats) == 2 and len(services) == 2) or time.monotonic() > deadline:
                     break
         assert services == ["filter", "triangulator"]
         assert stats["filter"].counters["rejected"] == 1
