@@ -205,12 +205,16 @@ def _visible_fraction(
         tol = _surface_depth_tolerance_mm(cam, pts_mm, tangents, radius_mm)
     ok = (z > 5) & np.all(np.isfinite(px), axis=1)
     ij = np.round(px).astype(np.int64)
-    ok &= (ij[:, 0] >= 1) & (ij[:, 0] < w - 1) & (ij[:, 1] >= 1) & (ij[:, 1] < h - 1)
+    # The neighbourhood looked at round each sample: 3x3 px at 960x540, the same part of the
+    # field at any other size (at half size, the pixel itself).
+    r = round(np.sqrt(w * h / (WIDTH_PX * HEIGHT_PX)) - 1e-9)
+    b = max(r, 1)
+    ok &= (ij[:, 0] >= b) & (ij[:, 0] < w - b) & (ij[:, 1] >= b) & (ij[:, 1] < h - b)
     seen = 0
     counted = 0
     for k in np.flatnonzero(ok):
         x, y = ij[k]
-        patch = frame.classes[y - 1 : y + 2, x - 1 : x + 2]
+        patch = frame.classes[y - r : y + r + 1, x - r : x + r + 1]
         if np.all(patch == CLASS_ID["tool"]):
             continue  # an instrument in front: neither seen nor hidden by tissue
         if not np.isin(patch, _COVER_IDS + [class_id]).any():
@@ -218,7 +222,7 @@ def _visible_fraction(
             # front: the sample is neither seen nor hidden by fat.
             continue
         counted += 1
-        dpatch = frame.depth_mm[y - 1 : y + 2, x - 1 : x + 2]
+        dpatch = frame.depth_mm[y - r : y + r + 1, x - r : x + r + 1]
         hit = (patch == class_id) & (np.abs(dpatch - z[k]) < tol[k])
         if hit.any() and bool(frame.field[y, x]):
             seen += 1
