@@ -111,6 +111,7 @@ VARIANTS: dict[str, Variant] = {
 SCENARIOS = tuple(VARIANTS)
 BED_GAP_MM = 8.0  # gallbladder wall to liver surface across the cystic plate
 SAG_T = 0.25  # axial extent of the sagging neck region (Hartmann's pouch and infundibulum)
+PLATE_T0 = 0.2  # the cystic plate holds the body from here to the fundus
 
 # Realistic colours (linear RGBA 0-1), tuned by eye in colours.toml beside this module.
 COLOURS_FILE = Path(__file__).with_name("colours.toml")
@@ -606,6 +607,7 @@ class Anatomy:
     view_target_mm: np.ndarray
     notes: tuple[str, ...] = field(default_factory=tuple)
     attachment_liver_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    attachment_radius_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (A,) bands
 
     @property
     def variant(self) -> Variant:
@@ -679,14 +681,21 @@ def _cystic_plate(gb: Gallbladder) -> tuple[np.ndarray, np.ndarray]:
     cos_bed = np.where(rn > 1e-6, (radial @ shape.bed_dir) / np.maximum(rn, 1e-6), 0.0)
     surf = np.zeros(len(d), dtype=bool)
     surf[gb.surface_nodes] = True
-    att = np.flatnonzero(surf & (cos_bed > 0.55) & (gb.t_axial > 0.2) & (gb.t_axial < 0.93))
+    # The plate holds the body from PLATE_T0: the infundibulum below it folds over the triangle
+    # at rest and is what the grasper pulls out laterally (fewer lower-third attachments leave
+    # too few for the CVS photographs to judge; more leave the pouch hanging, measured).
+    att = np.flatnonzero(surf & (cos_bed > 0.55) & (gb.t_axial > PLATE_T0) & (gb.t_axial < 0.93))
     return att, gb.t_axial[att] < 1.0 / 3.0
 
 
 # Infundibulum traction that opens the hepatocystic triangle (lateral: the patient's right, -x,
-# a little caudad and posterior). At rest Hartmann's pouch sags the other way, medially over the
-# triangle, and the triangle is folded shut under it; this pull unfolds it.
-OPENING_TRACTION_MM = np.array([-16.0, -6.0, -4.0])
+# and down, away from the liver's edge, a little caudad). At rest Hartmann's pouch is folded the
+# other way, medially and up against the liver's edge, so the cystic duct lies close under the
+# liver and beside the common hepatic duct and the triangle is nearly shut; this pull unfolds it.
+# Its size is bounded by what the pouch holds: a longer fold hangs on under gravity after the
+# settle (more than 2 mm creep in the first seconds at 21.7 mm; grasp misses at 25 mm and more),
+# and it stays under the traction that tears an attached wall (``perforation_pull_mm``, 25 mm).
+OPENING_TRACTION_MM = np.array([-16.0, -6.0, -8.0])
 SAG_PER_DUCT_MM = 0.6
 
 
@@ -713,7 +722,7 @@ def fold(open_anatomy: Anatomy, sag_mm: np.ndarray) -> Anatomy:
     gb = build_gallbladder(shape)
     att, lower = _cystic_plate(gb)
     out = replace(folded, gallbladder=gb, attachments=att, attachment_lower_third=lower)
-    return replace(out, attachment_liver_mm=out.liver_points_mm(gb.mesh.nodes_mm[att]))
+    return _plate_bands(out)
 
 
 def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
@@ -896,9 +905,23 @@ def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
     )
     target = (neck_tip + junction) / 2 + np.array([4.0, 4.0, 14.0])
     out = Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
-    # Cystic-plate bands run from each bed-side node to the liver surface facing it.
-    bands = out.liver_points_mm(gb.mesh.nodes_mm[att])
-    return replace(out, attachment_liver_mm=bands)
+    return _plate_bands(out)
+
+
+def _plate_bands(anatomy: Anatomy) -> Anatomy:
+    """The cystic-plate bands, from each attachment node to the liver surface near the one facing
+    it. Seeded and irregular, as areolar tissue is: each band's liver end slides a few mm along
+    the liver (the bands fan out and cross instead of running parallel like a comb's teeth) and
+    its thickness varies from thin threads to broad bands."""
+    rng = np.random.default_rng([anatomy.seed, 7])
+    nodes = anatomy.gallbladder.mesh.nodes_mm[anatomy.attachments]
+    n = len(nodes)
+    liver_mm = anatomy.liver_points_mm(nodes + rng.normal(0.0, PLATE_SLIDE_MM, (n, 3)))
+    radius_mm = np.clip(rng.lognormal(np.log(1.0), 0.45, n), 0.7, 2.4)
+    return replace(anatomy, attachment_liver_mm=liver_mm, attachment_radius_mm=radius_mm)
+
+
+PLATE_SLIDE_MM = 3.0  # spread of a band's liver end along the liver
 
 
 def _build_strands(

@@ -276,7 +276,8 @@ class Physics:
         if not path.exists():
             from services.simulator.backdrop import tissue_pad
 
-            m = tissue_pad()
+            # Seeded per strand: no two pads bulge alike.
+            m = tissue_pad(seed=1000 * self.anatomy.seed + i)
             # Texture at the tissue's own scale (the pad is scaled by ``half_mm`` when drawn).
             uv = m.uv * np.array([half_mm[0], half_mm[2]]) / 12.0
             write_textured_obj(path, m.vertices_mm, m.faces, m.vertices_mm, uv=uv, smooth=True)
@@ -435,9 +436,15 @@ class Physics:
         self.attachment_anchor = [
             int(self.c.createSoftBodyAnchor(self.gb, int(i), -1, -1)) for i in a.attachments
         ]
+        # Seeded, uneven thickness (``anatomy._plate_bands``): not a comb of equal teeth.
+        radii = (
+            a.attachment_radius_mm
+            if len(a.attachment_radius_mm)
+            else np.full(len(a.attachments), 1.2)
+        )
         self.attachment_bodies = [
-            self._capsule_body(gb.mesh.nodes_mm[i], q, 1.2, COLOURS["attachment"])
-            for i, q in zip(a.attachments, a.attachment_liver_mm, strict=True)
+            self._capsule_body(gb.mesh.nodes_mm[i], q, float(r), COLOURS["attachment"])
+            for i, q, r in zip(a.attachments, a.attachment_liver_mm, radii, strict=True)
         ]
 
     def _build_tools(self) -> None:

@@ -22,7 +22,7 @@ import numpy as np
 
 from services.simulator.anatomy import Anatomy, Strands, Structure
 
-SKIN_POWER = 1.3
+SKIN_POWER = 0.6
 # Traction on the infundibulum tents the cystic duct's junction with the bile duct: the junction
 # moves this share of the neck's displacement, and the common hepatic / bile duct with it,
 # fading over TENT_MM along them (in a real LC this is how the bile duct gets pulled up into the

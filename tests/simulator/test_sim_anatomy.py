@@ -95,15 +95,20 @@ def test_random_scenario_is_chosen_by_seed_and_unknown_is_rejected() -> None:
 
 
 def test_strands_cover_the_structures_entering_the_gallbladder() -> None:
-    """Each entering structure has covering strands; web strands keep clear of every structure."""
+    """Each entering structure has covering strands; web strands keep clear of every structure
+    where the hook divides them (the triangle opened by traction) and, pressed together in the
+    folded rest pose, still lie outside each one."""
+    from services.simulator.anatomy import build_open_anatomy
+
     a = build_anatomy("normal", 1)
     for name in ("cystic_duct", "cystic_artery"):
         assert np.sum(a.strands.covers == a.structure_index(name)) >= 3
     web = a.strands.covers < 0
     assert web.sum() >= 8
-    mids = a.strands.midpoints_mm[web]
-    for s in a.structures:
-        assert np.all(point_polyline_distance_mm(mids, s.points_mm) > s.radius_mm + 2.0)
+    for pose, clear_mm in ((build_open_anatomy("normal", 1), 2.0), (a, 1.0)):
+        mids = pose.strands.midpoints_mm[web]
+        for s in pose.structures:
+            assert np.all(point_polyline_distance_mm(mids, s.points_mm) > s.radius_mm + clear_mm)
 
 
 def test_segment_distance_matches_known_cases() -> None:
@@ -130,6 +135,7 @@ def test_rest_pose_folds_the_triangle_and_the_opening_traction_unfolds_it() -> N
     neck_rest = rest.gallbladder.shape.neck_point_mm
     sagged = neck_rest - open_.gallbladder.shape.neck_point_mm
     assert float(sagged @ pull) / float(np.linalg.norm(pull)) < -15.0  # medially, against it
+    assert sagged[2] > 5.0  # up against the liver's edge: the duct lies close under the liver
     pulled = build_skin(rest).displaced(rest, pull)
     for name in ("cystic_duct", "cystic_artery", "common_bile_duct"):
         np.testing.assert_allclose(
@@ -142,7 +148,24 @@ def test_rest_pose_folds_the_triangle_and_the_opening_traction_unfolds_it() -> N
         x, y = px[:, 0], px[:, 1]
         return 0.5 * abs(float(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))))
 
-    assert area_px(pulled) > 1.5 * area_px(rest)
+    assert area_px(pulled) > 1.6 * area_px(rest)  # 1.79 for this seed
+
+
+def test_cystic_plate_bands_are_irregular() -> None:
+    """The cystic-plate bands fan out and vary in thickness (not a comb of equal, parallel
+    teeth), the same for the same seed."""
+    a = build_anatomy("normal", 1)
+    r = a.attachment_radius_mm
+    assert len(r) == len(a.attachments) and r.min() >= 0.7 and r.max() <= 2.4
+    assert float(r.std()) > 0.2
+    nodes = a.gallbladder.mesh.nodes_mm[a.attachments]
+    facing = a.liver_points_mm(nodes)
+    slide = np.linalg.norm(a.attachment_liver_mm - facing, axis=1)
+    assert float(np.median(slide)) > 1.0
+    # The bands end on the liver's surface.
+    q = (a.attachment_liver_mm - a.liver.centre_mm) / a.liver.radii_mm
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+    assert np.array_equal(build_anatomy("normal", 1).attachment_radius_mm, r)  # seeded
 
 
 def test_peritoneum_leaves_lie_in_front_of_and_behind_the_triangle() -> None:

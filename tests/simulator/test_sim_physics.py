@@ -170,7 +170,7 @@ def test_traction_on_the_infundibulum_moves_the_duct_and_artery(sim: Simulator) 
     to the neck) and tents the junction: the bile duct next to it follows a little, its far end
     (held by the duodenum) and the hepatic duct at the liver stay where they are."""
     from services.simulator.scripts import TRACTION_MM, grip_point_mm
-    from services.simulator.tissue import JUNCTION_TENT
+    from services.simulator.tissue import JUNCTION_TENT, SKIN_POWER
 
     cd0 = sim.now.structure("cystic_duct").point_at(0.15)
     ca0 = sim.now.structure("cystic_artery").point_at(0.15)
@@ -185,7 +185,7 @@ def test_traction_on_the_infundibulum_moves_the_duct_and_artery(sim: Simulator) 
         sim.frame()
     cd1 = sim.now.structure("cystic_duct").point_at(0.15)
     ca1 = sim.now.structure("cystic_artery").point_at(0.15)
-    want = 0.85**1.3 * float(np.linalg.norm(TRACTION_MM))
+    want = 0.85**SKIN_POWER * float(np.linalg.norm(TRACTION_MM))
     assert float(np.linalg.norm(cd1 - cd0)) > 0.7 * want
     assert float(np.linalg.norm(ca1 - ca0)) > 0.7 * want
     assert float((cd1 - cd0) @ TRACTION_MM) > 0  # the way it was pulled
@@ -206,3 +206,30 @@ def test_traction_on_the_infundibulum_moves_the_duct_and_artery(sim: Simulator) 
     pos, _ = sim.physics.c.getBasePositionAndOrientation(body)
     p = sim.now.structure("cystic_duct").points_mm
     np.testing.assert_allclose(np.asarray(pos) * 1e3, (p[0] + p[1]) / 2, atol=0.2)
+
+
+def test_expert_traction_opens_the_triangle_seen_from_the_start_view(box: Box) -> None:
+    """The bench's measure on a reduced run (seed 1, until the dissection starts): the visible
+    hepatocystic triangle from the starting scope grows by the expert's infundibulum traction
+    (1.78 here), with the neck moved by the pull."""
+    from benchmarks.sim import _visible_triangle_px
+    from services.simulator.scripts import ScriptPlayer, build_script, opening_traction_mm
+
+    sim = Simulator(box, SimConfig(seed=1))
+    try:
+        cam = sim.camera
+        before = _visible_triangle_px(sim, cam, 480, 270)
+        script = build_script("expert", sim.anatomy, box)
+        player = ScriptPlayer(script)
+        first_hook = next(e.t_s for e in script.inputs if e.tool == "hook")
+        frame_s = sim.config.steps_per_frame * sim.config.dt_s
+        while sim.t_s < first_hook:
+            player.apply(sim, sim.t_s + frame_s)
+            sim.frame()
+        after = _visible_triangle_px(sim, cam, 480, 270)
+        assert after > 1.6 * before
+        pull = opening_traction_mm(sim.anatomy)
+        assert float(np.linalg.norm(sim.d_neck_mm - pull)) < 0.15 * float(np.linalg.norm(pull))
+        assert not sim.task.errors
+    finally:
+        sim.close()
