@@ -497,10 +497,23 @@ def _visible_triangle_px(sim: Any, cam: Any, w: int, h: int) -> int:
     return int((window & ~hidden).sum())
 
 
+def play_to_dissection(sim: Any, box: Any) -> None:
+    """Play the expert until the traction is held (its first hook input marks the dissection's
+    start)."""
+    from services.simulator.scripts import ScriptPlayer, build_script
+
+    script = build_script("expert", sim.anatomy, box)
+    player = ScriptPlayer(script)
+    first_hook = next(e.t_s for e in script.inputs if e.tool == "hook")
+    frame_s = sim.config.steps_per_frame * sim.config.dt_s
+    while sim.t_s < first_hook:
+        player.apply(sim, sim.t_s + frame_s)
+        sim.frame()
+
+
 def _triangle_exposure(box: Any) -> dict[str, Any]:
     """Visible hepatocystic-triangle area from a fixed view (the scope as it starts), before and
     after the expert's infundibulum traction (expert script, tracked by the simulator)."""
-    from services.simulator.scripts import ScriptPlayer, build_script
     from services.simulator.sim import SimConfig, Simulator
 
     sim = Simulator(box, SimConfig(seed=1))
@@ -508,14 +521,7 @@ def _triangle_exposure(box: Any) -> dict[str, Any]:
         cam = sim.camera
         w, h = 480, 270
         before = _visible_triangle_px(sim, cam, w, h)
-        script = build_script("expert", sim.anatomy, box)
-        player = ScriptPlayer(script)
-        # Play until the traction is held (the first hook input marks the dissection's start).
-        first_hook = next(e.t_s for e in script.inputs if e.tool == "hook")
-        frame_s = sim.config.steps_per_frame * sim.config.dt_s
-        while sim.t_s < first_hook:
-            player.apply(sim, sim.t_s + frame_s)
-            sim.frame()
+        play_to_dissection(sim, box)
         after = _visible_triangle_px(sim, cam, w, h)
         return {
             "triangle_px_before": before,

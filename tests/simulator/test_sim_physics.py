@@ -212,20 +212,14 @@ def test_expert_traction_opens_the_triangle_seen_from_the_start_view(box: Box) -
     """The bench's measure on a reduced run (seed 1, until the dissection starts): the visible
     hepatocystic triangle from the starting scope grows by the expert's infundibulum traction
     (1.78 here), with the neck moved by the pull."""
-    from benchmarks.sim import _visible_triangle_px
-    from services.simulator.scripts import ScriptPlayer, build_script, opening_traction_mm
+    from benchmarks.sim import _visible_triangle_px, play_to_dissection
+    from services.simulator.scripts import opening_traction_mm
 
     sim = Simulator(box, SimConfig(seed=1))
     try:
         cam = sim.camera
         before = _visible_triangle_px(sim, cam, 480, 270)
-        script = build_script("expert", sim.anatomy, box)
-        player = ScriptPlayer(script)
-        first_hook = next(e.t_s for e in script.inputs if e.tool == "hook")
-        frame_s = sim.config.steps_per_frame * sim.config.dt_s
-        while sim.t_s < first_hook:
-            player.apply(sim, sim.t_s + frame_s)
-            sim.frame()
+        play_to_dissection(sim, box)
         after = _visible_triangle_px(sim, cam, 480, 270)
         assert after > 1.6 * before
         pull = opening_traction_mm(sim.anatomy)
