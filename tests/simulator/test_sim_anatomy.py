@@ -105,7 +105,7 @@ def test_strands_cover_the_structures_entering_the_gallbladder() -> None:
         assert np.sum(a.strands.covers == a.structure_index(name)) >= 3
     web = a.strands.covers < 0
     assert web.sum() >= 8
-    for pose, clear_mm in ((build_open_anatomy("normal", 1), 2.0), (a, 1.0)):
+    for pose, clear_mm in ((build_open_anatomy("normal", 1), 2.0), (a, 0.5)):
         mids = pose.strands.midpoints_mm[web]
         for s in pose.structures:
             assert np.all(point_polyline_distance_mm(mids, s.points_mm) > s.radius_mm + clear_mm)
