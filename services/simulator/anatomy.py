@@ -909,19 +909,16 @@ def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
 
 
 def _plate_bands(anatomy: Anatomy) -> Anatomy:
-    """The cystic-plate bands, from each attachment node to the liver surface near the one facing
-    it. Seeded and irregular, as areolar tissue is: each band's liver end slides a few mm along
-    the liver (the bands fan out and cross instead of running parallel like a comb's teeth) and
-    its thickness varies from thin threads to broad bands."""
+    """The cystic-plate bands, from each attachment node to the liver surface facing it, their
+    thickness seeded and uneven (thin threads to broad bands, as areolar tissue is), not a comb
+    of equal teeth. (Fanning their liver ends ~3 mm along the liver put one band of the crossing
+    artery variant out of the expert's hook path under traction, measured: left out.)"""
     rng = np.random.default_rng([anatomy.seed, 7])
     nodes = anatomy.gallbladder.mesh.nodes_mm[anatomy.attachments]
-    n = len(nodes)
-    liver_mm = anatomy.liver_points_mm(nodes + rng.normal(0.0, PLATE_SLIDE_MM, (n, 3)))
-    radius_mm = np.clip(rng.lognormal(np.log(1.0), 0.45, n), 0.7, 2.4)
-    return replace(anatomy, attachment_liver_mm=liver_mm, attachment_radius_mm=radius_mm)
-
-
-PLATE_SLIDE_MM = 3.0  # spread of a band's liver end along the liver
+    radius_mm = np.clip(rng.lognormal(np.log(1.0), 0.45, len(nodes)), 0.7, 2.4)
+    return replace(
+        anatomy, attachment_liver_mm=anatomy.liver_points_mm(nodes), attachment_radius_mm=radius_mm
+    )
 
 
 def _build_strands(

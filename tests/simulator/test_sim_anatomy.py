@@ -152,16 +152,12 @@ def test_rest_pose_folds_the_triangle_and_the_opening_traction_unfolds_it() -> N
 
 
 def test_cystic_plate_bands_are_irregular() -> None:
-    """The cystic-plate bands fan out and vary in thickness (not a comb of equal, parallel
-    teeth), the same for the same seed."""
+    """The cystic-plate bands vary in thickness (not a comb of equal teeth), the same for the
+    same seed."""
     a = build_anatomy("normal", 1)
     r = a.attachment_radius_mm
     assert len(r) == len(a.attachments) and r.min() >= 0.7 and r.max() <= 2.4
     assert float(r.std()) > 0.2
-    nodes = a.gallbladder.mesh.nodes_mm[a.attachments]
-    facing = a.liver_points_mm(nodes)
-    slide = np.linalg.norm(a.attachment_liver_mm - facing, axis=1)
-    assert float(np.median(slide)) > 1.0
     # The bands end on the liver's surface.
     q = (a.attachment_liver_mm - a.liver.centre_mm) / a.liver.radii_mm
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
