@@ -399,6 +399,7 @@ def duct_clip_fractions(anatomy: Anatomy) -> tuple[float, float, float, float]:
 CLIP_LANDING_MM = 1.0
 OBLIQUE_ALLOWANCE_DEG = 1.5
 CLIP_MIN_SPACING_MM = 2.0  # two clips side by side: a clip is 1 mm wide, 1 mm between them
+CLIP_CLOSE_CLEAR_MM = 1.5  # jaws to a neighbouring structure's wall, where 3 mm leaves no room
 
 
 def artery_clip_fractions(
@@ -427,17 +428,23 @@ def artery_clip_fractions(
     # A coagulated small branch keeps its stump at the artery: the jaws keep clear of it too.
     others = [t for t in anatomy.structures if t.name != "cystic_artery"]
 
-    def ok(f: float) -> bool:
+    def ok(f: float, clear_mm: float = 3.0) -> bool:
         """Square enough, and no other structure near the jaws (it would be the one caught)."""
         p = ca.point_at(f)
         u = (trocar_mm - p) / np.linalg.norm(trocar_mm - p)
         jaws = p + np.linspace(-JAW_MID_MM, JAW_MID_MM + 2.0, 9)[:, None] * u
         return oblique(f) <= max_oblique_deg and all(
-            float(point_polyline_distance_mm(jaws, t.points_mm).min()) > t.radius_mm + 3.0
+            float(point_polyline_distance_mm(jaws, t.points_mm).min()) > t.radius_mm + clear_mm
             for t in others
         )
 
-    cands = [float(f) for f in np.arange(0.35, 0.92, 0.01) if ok(float(f))]
+    spots = [float(f) for f in np.arange(0.35, 0.92, 0.01)]
+    cands = [f for f in spots if ok(f)]
+    if not cands or (max(cands) - min(cands)) * n < CLIP_MIN_SPACING_MM:
+        # A short artery whose square stretch runs up beside the hepatic duct or the right
+        # hepatic artery: the jaws may come closer to them (still clear) rather than stack both
+        # clips on one spot.
+        cands = [f for f in spots if ok(f, CLIP_CLOSE_CLEAR_MM)] or cands
     if not cands:  # nowhere square enough: the squarest spot the jaws can reach
         cands = [min((float(f) for f in np.arange(0.35, 0.92, 0.01)), key=oblique)]
     p1 = 0.55 if ok(0.55) else min(cands, key=lambda f: abs(f - 0.55))

@@ -42,7 +42,7 @@ from services.simulator.scope import FOV_DEG, CameraOptics, _unit
 
 WIDTH_PX = 960
 HEIGHT_PX = 540
-MIN_WINDOW_PX = 150  # at 960x540: below this the window is not shown (nothing to judge)
+MIN_WINDOW_PX = 120  # at 960x540 (~11 px square): below this nothing to judge is shown
 MAX_WINDOW_FAT = 0.04
 WINDOW_MARGIN_MM = 2.0  # next to the duct and artery: their sheath, not the window
 MAX_PLATE_ATTACHED = 0.2  # Strasberg: the lower third off the plate (task model's threshold)

@@ -178,3 +178,28 @@ def test_peritoneum_leaves_lie_in_front_of_and_behind_the_triangle() -> None:
     assert front.sum() >= 6 and back.sum() >= 1 and (st.layer == "fat").sum() >= 10
     depth = (st.midpoints_mm - plane) @ towards_scope
     assert float(np.median(depth[back])) < float(np.median(depth[front])) - 4.0
+
+
+@pytest.mark.parametrize(
+    ("scenario", "seed"), [("normal", 1), ("short_duct", 3), ("crossing_artery", 2)]
+)
+def test_peritoneum_over_a_structure_stays_over_it_at_rest_and_under_traction(
+    scenario: str, seed: int
+) -> None:
+    """A peritoneal strand laid over the duct or the artery rides with it through the rest
+    pose's fold and the expert's traction, so the structure stays hidden until the layer is
+    divided (they had been left 11-18 mm away by the fold, exposing the artery undissected)."""
+    from services.simulator.anatomy import point_polyline_distance_mm
+    from services.simulator.scripts import opening_traction_mm
+    from services.simulator.tissue import build_skin
+
+    rest = build_anatomy(scenario, seed)
+    pulled = build_skin(rest).displaced(rest, opening_traction_mm(rest))
+    for a in (rest, pulled):
+        st = a.strands
+        covering = np.flatnonzero(st.covers >= 0)
+        assert covering.size >= 10
+        for i in covering:
+            mid = 0.5 * (st.p0_mm[i] + st.p1_mm[i])
+            poly = a.structures[int(st.covers[i])].points_mm
+            assert point_polyline_distance_mm(mid[None], poly)[0] < 7.0  # laid ~5.5 mm over it

@@ -185,9 +185,11 @@ def test_gui_window_shows_the_laparoscope_view(display: str, tmp_path: Path) -> 
     # Where the headless segmentation of the same scene has liver, gallbladder and fat (eroded:
     # the instruments and the tissue move a little in the half second of script played), the window shows
     # their colours, with the thresholds of the headless screenshot test.
-    for name in ("liver", "gallbladder", "fat"):
+    # (The fat web in the triangle lies behind the translucent peritoneal leaf, which takes its
+    # pixels' class: less of it is fat by class than of the organs.)
+    for name, min_px in (("liver", 2000), ("gallbladder", 2000), ("fat", 500)):
         m = cv2.erode((classes == CLASS_ID[name]).astype(np.uint8), np.ones((9, 9), np.uint8))
-        assert m.sum() > 2000, (name, m.sum())
+        assert m.sum() > min_px, (name, m.sum())
         assert_tissue_colour(name, view[m > 0])
     # The liver is at the top of the view; outside the scope's round field the image is black.
     liver_rows = np.nonzero(classes == CLASS_ID["liver"])[0]
