@@ -42,6 +42,8 @@ from services.segmenter.sources import (
 )
 
 log = logging.getLogger("portcas.segmenter")
+# At start, live frames wait at most this long for the first clock exchange (seconds).
+CLOCK_WAIT_S = 3.0
 
 __all__ = ["SegmenterNode", "SegmenterSettings"]
 
@@ -117,6 +119,9 @@ class SegmenterNode:
         log.info("asking %s for the box file", wire.key_config_box(self.box_id))
         box: Box = fetch_box(node.session, self.box_id, timeout_s=self.settings.box_timeout_s)
         return box
+
+    def _clock_known(self) -> bool:
+        return self.clock is None or self.clock.estimate().known
 
     def _clock_details(self, node: Node) -> None:
         est = self.clock.estimate() if self.clock is not None else None
@@ -210,10 +215,19 @@ class SegmenterNode:
         last_details = 0.0
         warned_size = False
         self.started = time.monotonic()
+        clock_settled = self.clock is None
         for seq, (frame, t_ns) in enumerate(source):
             if stop is not None and stop.is_set():
                 break
             now = time.monotonic()
+            if not clock_settled:
+                # A stamp in this host's uncorrected clock reads downstream as a future or a
+                # stale frame: at start, live frames wait (counted) for the first clock
+                # exchange, then go out uncorrected (status says "unknown") if none answers.
+                clock_settled = self._clock_known() or now - self.started >= CLOCK_WAIT_S
+                if not clock_settled:
+                    node.count("clock_wait")
+                    continue
             if min_dt_s:
                 if now < next_allowed:
                     if not offline:
