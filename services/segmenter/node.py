@@ -120,9 +120,6 @@ class SegmenterNode:
         box: Box = fetch_box(node.session, self.box_id, timeout_s=self.settings.box_timeout_s)
         return box
 
-    def _clock_known(self) -> bool:
-        return self.clock is None or self.clock.estimate().known
-
     def _clock_details(self, node: Node) -> None:
         est = self.clock.estimate() if self.clock is not None else None
         node.details.update(clock_details(est, list(self._intervals_ns)))
@@ -224,7 +221,8 @@ class SegmenterNode:
                 # A stamp in this host's uncorrected clock reads downstream as a future or a
                 # stale frame: at start, live frames wait (counted) for the first clock
                 # exchange, then go out uncorrected (status says "unknown") if none answers.
-                clock_settled = self._clock_known() or now - self.started >= CLOCK_WAIT_S
+                known = self.clock is None or self.clock.estimate().known
+                clock_settled = known or now - self.started >= CLOCK_WAIT_S
                 if not clock_settled:
                     node.count("clock_wait")
                     continue
