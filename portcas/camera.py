@@ -21,11 +21,12 @@ Models:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -37,6 +38,13 @@ if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
 FloatArray = NDArray[np.float64]
+_F = TypeVar("_F", float, FloatArray)
+# (u, v, du/dp, dv/dp) of one point, plain floats (``project_jacobian``).
+PointJacobian = tuple[float, float, tuple[float, float, float], tuple[float, float, float]]
+_JAC_STEP_MM = 1e-3  # central differences for models without an analytic Jacobian
+_JAC_OFFSETS = np.concatenate(
+    [np.zeros((1, 3)), _JAC_STEP_MM * np.eye(3), -_JAC_STEP_MM * np.eye(3)]
+)
 
 __all__ = [
     "Camera",
@@ -146,8 +154,12 @@ class PinholeModel:
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
         """``_distort`` of (N, 2) points and its analytic 2x2 Jacobian, as components:
         xd, yd, dxd/dx, dxd/dy, dyd/dx, dyd/dy."""
+        xd, yd, a, cross, d = self._distort_terms(xy[:, 0], xy[:, 1])
+        return xd, yd, a, cross, cross, d
+
+    def _distort_terms(self, x: _F, y: _F) -> tuple[_F, _F, _F, _F, _F]:
+        """Distorted ``xd, yd`` and ``dxd/dx, dxd/dy (= dyd/dx), dyd/dy``, for arrays or floats."""
         k1, k2, p1, p2, k3, k4, k5, k6 = self._coeffs()
-        x, y = xy[:, 0], xy[:, 1]
         r2 = x * x + y * y
         num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
         den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
@@ -161,7 +173,7 @@ class PinholeModel:
         cross = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
         a = radial + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
         d = radial + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
-        return xd, yd, a, cross, cross, d
+        return xd, yd, a, cross, d
 
     def _undistort(self, xyd: FloatArray) -> FloatArray:
         if not any(self._coeffs()):
@@ -197,6 +209,26 @@ class PinholeModel:
         out = np.stack([uv[:, 0] * self.fx_px + self.cx_px, uv[:, 1] * self.fy_px + self.cy_px], 1)
         out[z <= 1e-9] = np.nan
         return out
+
+    def project_jacobian(self, xyz_cam: Sequence[float]) -> PointJacobian:
+        """``project`` of one camera-frame point and its analytic Jacobian, in plain floats:
+        ``(u, v, du/dxyz, dv/dxyz)``; all NaN behind the camera.
+
+        A filter step projects one point at a time, where numpy's per-call overhead is most of
+        the cost. ``u, v`` are computed exactly as ``project`` computes them.
+        """
+        X, Y, Z = float(xyz_cam[0]), float(xyz_cam[1]), float(xyz_cam[2])
+        if not Z > 1e-9:
+            nan = math.nan
+            return nan, nan, (nan, nan, nan), (nan, nan, nan)
+        x, y = X / Z, Y / Z
+        xd, yd, a, b, d = self._distort_terms(x, y)
+        # d(xd, yd)/d(x, y), then d(x, y)/d(X, Y, Z) = [[1, 0, -x], [0, 1, -y]] / Z.
+        iz = 1.0 / Z
+        fx, fy = self.fx_px, self.fy_px
+        ju = (fx * a * iz, fx * b * iz, -fx * (a * x + b * y) * iz)
+        jv = (fy * b * iz, fy * d * iz, -fy * (b * x + d * y) * iz)
+        return xd * fx + self.cx_px, yd * fy + self.cy_px, ju, jv
 
     def to_dict(self) -> dict[str, object]:
         return _model_dict(self, "pinhole")
@@ -477,6 +509,47 @@ class Camera:
     def project_box(self, p_box_mm: FloatArray) -> FloatArray:
         """(N, 3) box points in mm -> (N, 2) pixels; NaN behind the camera."""
         return self.model.project(self.pose.cam_from_box(p_box_mm))
+
+    def project_box_jacobian(self, p_box_mm: Sequence[float]) -> PointJacobian:
+        """One box point (mm) -> ``(u, v, du/dp, dv/dp)`` in plain floats (NaN behind the
+        camera): analytic for the pinhole model, central differences (1e-3 mm) otherwise."""
+        jac = getattr(self.model, "project_jacobian", None)
+        if jac is None:
+            p = np.asarray(p_box_mm, dtype=np.float64).reshape(1, 3)
+            proj = self.project_box(p + _JAC_OFFSETS)
+            J = (proj[1:4] - proj[4:7]) / (2 * _JAC_STEP_MM)
+            ju, jv = J[:, 0].tolist(), J[:, 1].tolist()
+            return (
+                float(proj[0, 0]),
+                float(proj[0, 1]),
+                (ju[0], ju[1], ju[2]),
+                (jv[0], jv[1], jv[2]),
+            )
+        R, c = self._rotation_rows
+        d0, d1, d2 = (float(p_box_mm[i]) - c[i] for i in range(3))
+        # x_cam = (p - c) @ R, so d x_cam_j / d p_i = R[i][j].
+        xc = [d0 * R[0][j] + d1 * R[1][j] + d2 * R[2][j] for j in range(3)]
+        u, v, (a0, a1, a2), (b0, b1, b2) = jac(xc)
+        r0, r1, r2 = R
+        return (
+            u,
+            v,
+            (
+                a0 * r0[0] + a1 * r0[1] + a2 * r0[2],
+                a0 * r1[0] + a1 * r1[1] + a2 * r1[2],
+                a0 * r2[0] + a1 * r2[1] + a2 * r2[2],
+            ),
+            (
+                b0 * r0[0] + b1 * r0[1] + b2 * r0[2],
+                b0 * r1[0] + b1 * r1[1] + b2 * r1[2],
+                b0 * r2[0] + b1 * r2[1] + b2 * r2[2],
+            ),
+        )
+
+    @functools.cached_property
+    def _rotation_rows(self) -> tuple[list[list[float]], list[float]]:
+        """``R_box_from_cam`` and the centre as plain floats (for one-point maths)."""
+        return self.pose.R_box_from_cam.tolist(), self.pose.position_mm.tolist()
 
     def in_image(self, uv_px: FloatArray, margin_px: float = 0.0) -> NDArray[np.bool_]:
         uv = np.asarray(uv_px, dtype=np.float64)

@@ -10,7 +10,8 @@ a measurement of its own in an extended Kalman filter:
   velocity decays with ``velocity_tau_s`` so a direction no camera observes (along the ray of the
   only camera that sees the marker) stays put instead of running away;
 - measurement: the marker's pixel ``uv_px`` (2,), predicted by the camera model's ``project_box``
-  (any model: pinhole with distortion, OCamCalib) with a numerical Jacobian, noise ``sigma_px``;
+  (any model: pinhole with distortion, OCamCalib) with its Jacobian (``project_box_jacobian``:
+  analytic for the pinhole, central differences otherwise), noise ``sigma_px``;
 - time of a measurement: the row time ``t_ns + (v / (H - 1) - 0.5) * readout_ms``
   (``portcas.capture`` conventions: ``t_ns`` is the frame's mid-exposure time of its middle row,
   every camera in the box's shared clock);
@@ -41,6 +42,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import statistics
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -72,10 +74,8 @@ NS_PER_S = 1_000_000_000
 CAMERA_STATES = ("ok", "downweighted", "excluded")
 # sqrt of the 99.9 % quantile of chi-square with 2 degrees of freedom (13.82).
 GATE_CHI2_2_999 = math.sqrt(13.815510557964274)
-_JAC_STEP_MM = 1e-3
 _HUBER_PX = 3.0
 _INIT_WINDOW_SCALES = (1.0, 3.0, 6.0)
-_OFFSETS = np.concatenate([np.zeros((1, 3)), _JAC_STEP_MM * np.eye(3), -_JAC_STEP_MM * np.eye(3)])
 
 
 class ObservationLike(Protocol):
@@ -166,30 +166,50 @@ def row_time_ns(t_ns: int, v_px: float, height_px: int, readout: float) -> int:
     return int(t_ns) + round((v_px / (height_px - 1) - 0.5) * readout * 1e6)
 
 
-def _F(dt_s: float, tau_s: float) -> FloatArray:
-    """Constant velocity decaying with time constant ``tau_s`` (bounds unobserved directions)."""
-    F = np.eye(6)
+# The filter's maths works on plain floats: a step is a handful of 6x6 and 2x2 products, where
+# numpy's per-call overhead (about 1 us a call) costs more than the arithmetic. The state is a
+# 6-tuple and the covariance a tuple of six 6-tuples (immutable, so snapshots share them).
+Vec = tuple[float, ...]
+Mat = tuple[tuple[float, ...], ...]
+# (g, y) of one observation for the camera-health lag: predicted image velocity, innovation.
+_Judged = tuple[tuple[float, float], tuple[float, float]]
+
+
+def _transition(dt_s: float, tau_s: float) -> tuple[float, float]:
+    """``F = [[I, a I], [0, e I]]``: position gain ``a`` of the velocity and its decay ``e``."""
     e = math.exp(-abs(dt_s) / tau_s)
-    F[0:3, 3:6] = math.copysign(tau_s * (1.0 - e), dt_s) * np.eye(3)
-    F[3:6, 3:6] = e * np.eye(3)
-    return F
+    return math.copysign(tau_s * (1.0 - e), dt_s), e
 
 
-def _Q(dt_s: float, var: float) -> FloatArray:
-    """Piecewise white acceleration (per axis [[dt^4/4, dt^3/2], [dt^3/2, dt^2]] * var)."""
-    q = np.zeros((6, 6))
-    i3 = np.eye(3)
-    q[0:3, 0:3] = 0.25 * dt_s**4 * var * i3
-    q[0:3, 3:6] = q[3:6, 0:3] = 0.5 * dt_s**3 * var * i3
-    q[3:6, 3:6] = dt_s**2 * var * i3
-    return q
+def _predict_x(x: Vec, a: float, e: float) -> Vec:
+    return (x[0] + a * x[3], x[1] + a * x[4], x[2] + a * x[5], e * x[3], e * x[4], e * x[5])
 
 
-def _project_jacobian(cam: Camera, p_mm: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Projection (2,) of ``p_mm`` and its Jacobian (2, 3) by central differences."""
-    proj = cam.project_box(p_mm[None, :] + _OFFSETS)
-    J = ((proj[1:4] - proj[4:7]) / (2 * _JAC_STEP_MM)).T
-    return proj[0], J
+def _predict(x: Vec, P: Mat, dt_s: float, dt_q_s: float, cfg: FusionConfig) -> tuple[Vec, Mat]:
+    """``F x`` and ``F P F^T + Q(dt_q_s)`` (piecewise white acceleration, per axis
+    ``[[dt^4/4, dt^3/2], [dt^3/2, dt^2]] * var``)."""
+    a, e = _transition(dt_s, cfg.velocity_tau_s)
+    var = cfg.accel_var_mm2_s4
+    qpp, qpv, qvv = 0.25 * dt_q_s**4 * var, 0.5 * dt_q_s**3 * var, dt_q_s**2 * var
+    # F P: rows 0-2 are P[i] + a P[i+3], rows 3-5 are e P[i]; then (F P) F^T the same by columns.
+    FP = [[P[i][j] + a * P[i + 3][j] for j in range(6)] for i in range(3)]
+    FP += [[e * P[i][j] for j in range(6)] for i in range(3, 6)]
+    rows = []
+    for i, r in enumerate(FP):
+        row = [r[0] + a * r[3], r[1] + a * r[4], r[2] + a * r[5], e * r[3], e * r[4], e * r[5]]
+        k = i % 3
+        if i < 3:
+            row[k] += qpp
+            row[k + 3] += qpv
+        else:
+            row[k] += qpv
+            row[k + 3] += qvv
+        rows.append(tuple(row))
+    return _predict_x(x, a, e), tuple(rows)
+
+
+def _as_vec(a: Any) -> Vec:
+    return tuple(float(v) for v in np.ravel(a))
 
 
 def intersect_rays(cams: Sequence[Camera], uv_px: FloatArray) -> tuple[FloatArray, float]:
@@ -242,39 +262,48 @@ class CameraHealth:
 @dataclass
 class _Snapshot:
     t_ns: int
-    x: FloatArray
-    P: FloatArray
+    x: Vec
+    P: Mat
     t_accept_ns: int
     rejections: int
     initialised: bool
 
 
+_ZERO6: Vec = (0.0,) * 6
+_EYE6: Mat = tuple(tuple(float(i == j) for j in range(6)) for i in range(6))
+
+
 class _Track:
-    """One instrument's filter with its rollback history."""
+    """One instrument's filter with its rollback history (state and covariance as floats)."""
 
     def __init__(self, inst: str) -> None:
         self.inst = inst
         self.initialised = False
-        self.x = np.zeros(6)
-        self.P = np.eye(6)
+        self.xs: Vec = _ZERO6
+        self.Ps: Mat = _EYE6
         self.t_ns = 0
         self.t_accept_ns = 0
         self.rejections = 0
         # Time-ordered (t_row_ns, cam index, uv) of recent observations and the state after each.
-        self.history: deque[tuple[int, int, FloatArray, _Snapshot]] = deque()
+        self.history: deque[tuple[int, int, tuple[float, float], _Snapshot]] = deque()
+
+    @property
+    def x(self) -> FloatArray:
+        """State ``[p_mm, v_mm_s]`` (6,) as an array."""
+        return np.array(self.xs)
+
+    @property
+    def P(self) -> FloatArray:
+        """Covariance (6, 6) as an array."""
+        return np.array(self.Ps)
 
     def snapshot(self) -> _Snapshot:
         return _Snapshot(
-            self.t_ns,
-            self.x.copy(),
-            self.P.copy(),
-            self.t_accept_ns,
-            self.rejections,
-            self.initialised,
+            self.t_ns, self.xs, self.Ps, self.t_accept_ns, self.rejections, self.initialised
         )
 
     def restore(self, s: _Snapshot) -> None:
-        self.t_ns, self.x, self.P = s.t_ns, s.x.copy(), s.P.copy()
+        self.t_ns, self.xs, self.Ps = s.t_ns, s.x, s.P
         self.t_accept_ns, self.rejections, self.initialised = (
             s.t_accept_ns,
             s.rejections,
@@ -307,7 +336,7 @@ class Fusion:
             if skip is None and len(self.cameras) >= 3
             else {}
         )
-        self._judged: tuple[FloatArray, FloatArray] | None = None
+        self._judged: _Judged | None = None
         self._unjudged: list[ObservationLike] = []
 
     # ------------------------------------------------------------------ public
@@ -334,9 +363,13 @@ class Fusion:
         track = self.tracks.get(obs.inst)
         if track is None:
             raise ConfigError(f"instrument {obs.inst!r} is not in the box")
-        uv = np.asarray(obs.uv_px, dtype=np.float64).reshape(2)
-        if not np.all(np.isfinite(uv)):
+        try:
+            u, v = (float(a) for a in np.ravel(obs.uv_px))
+        except (TypeError, ValueError):
+            raise ConfigError(f"uv_px = {obs.uv_px!r}: expected 2 finite pixels") from None
+        if not (math.isfinite(u) and math.isfinite(v)):
             raise ConfigError(f"uv_px = {obs.uv_px!r}: expected 2 finite pixels")
+        uv = (u, v)
         t = self.row_time(obs)
         cfg = self.config
         self._judged = None
@@ -374,7 +407,7 @@ class Fusion:
                 if cam != obs.cam:
                     judge.add(obs)
 
-    def innovation(self, obs: ObservationLike) -> tuple[FloatArray, FloatArray] | None:
+    def innovation(self, obs: ObservationLike) -> _Judged | None:
         """(g, y) of ``obs`` against this filter's prediction, without fusing it: the predicted
         image velocity ``J v`` (px/s) and the innovation (px). None before a track exists."""
         track = self.tracks.get(obs.inst)
@@ -384,12 +417,19 @@ class Fusion:
         t = self.row_time(obs)
         if abs(t - track.t_ns) > self.config.health_max_gap_ms * 1e6:
             return None  # a long prediction measures the motion model, not the camera
-        x = _F((t - track.t_ns) / NS_PER_S, self.config.velocity_tau_s) @ track.x
-        h, J = _project_jacobian(self.cameras[c], x[0:3])
-        y = np.asarray(obs.uv_px, dtype=np.float64).reshape(2) - h
-        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(J))):
+        x = _predict_x(
+            track.xs, *_transition((t - track.t_ns) / NS_PER_S, self.config.velocity_tau_s)
+        )
+        u, v, ju, jv = self.cameras[c].project_box_jacobian(x[0:3])
+        uv = np.ravel(obs.uv_px)
+        y = (float(uv[0]) - u, float(uv[1]) - v)
+        if not all(map(math.isfinite, (*y, *ju, *jv))):
             return None
-        return J @ x[3:6], y
+        g = (
+            ju[0] * x[3] + ju[1] * x[4] + ju[2] * x[5],
+            jv[0] * x[3] + jv[1] * x[4] + jv[2] * x[5],
+        )
+        return g, y
 
     def latest(self, inst: str, cam: str = "") -> Fused:
         """The estimate of ``inst`` at its newest fused time (after a late observation)."""
@@ -402,11 +442,19 @@ class Fusion:
         if not track.initialised:
             return self._fused(track, t_ns, "", False, "waiting")
         dt = (t_ns - track.t_ns) / NS_PER_S
-        F = _F(dt, self.config.velocity_tau_s)
-        x = F @ track.x
-        P = F @ track.P @ F.T + _Q(abs(dt), self.config.accel_var_mm2_s4)
+        x, P = _predict(track.xs, track.Ps, dt, abs(dt), self.config)
         status = self._status(track, t_ns)
-        return Fused(inst, int(t_ns), x[0:3], x[3:6], P[0:3, 0:3], status, "", False, "predict")
+        return Fused(
+            inst,
+            int(t_ns),
+            np.array(x[0:3]),
+            np.array(x[3:6]),
+            np.array([r[0:3] for r in P[0:3]]),
+            status,
+            "",
+            False,
+            "predict",
+        )
 
     def camera_state(self, cam: str) -> str:
         return self.health[cam].state
@@ -440,12 +488,13 @@ class Fusion:
                 event,
                 res,
             )
-        cov = 0.5 * (track.P[0:3, 0:3] + track.P[0:3, 0:3].T)
+        P, x = track.Ps, track.xs
+        cov = np.array([[0.5 * (P[i][j] + P[j][i]) for j in range(3)] for i in range(3)])
         return Fused(
             track.inst,
             t,
-            track.x[0:3].copy(),
-            track.x[3:6].copy(),
+            np.array(x[0:3]),
+            np.array(x[3:6]),
             cov,
             self._status(track, t),
             cam,
@@ -454,7 +503,7 @@ class Fusion:
             res,
         )
 
-    def _remember(self, track: _Track, t: int, c: int, uv: FloatArray) -> None:
+    def _remember(self, track: _Track, t: int, c: int, uv: tuple[float, float]) -> None:
         hist = track.history
         hist.append((t, c, uv, track.snapshot()))
         keep_ms = self.config.reorder_ms
@@ -474,7 +523,7 @@ class Fusion:
 
     def _init_within(self, track: _Track, t: int, window_ns: float) -> bool:
         cfg = self.config
-        latest: dict[int, tuple[int, FloatArray]] = {}
+        latest: dict[int, tuple[int, tuple[float, float]]] = {}
         for t_k, c_k, uv_k, _ in track.history:
             if t - t_k <= window_ns:
                 latest[c_k] = (t_k, uv_k)
@@ -487,7 +536,7 @@ class Fusion:
         for size in range(len(usable), 1, -1):
             for cs in itertools.combinations(usable, size):
                 p, err = intersect_rays(
-                    [self.cameras[c] for c in cs], np.stack([latest[c][1] for c in cs])
+                    [self.cameras[c] for c in cs], np.array([latest[c][1] for c in cs])
                 )
                 ok = bool(np.all(np.isfinite(p))) and err <= cfg.init_max_residual_px
                 if ok and (found is None or err < found[1]):
@@ -497,15 +546,16 @@ class Fusion:
         if found is None:
             return False
         p = found[0]
-        track.x = np.concatenate([p, np.zeros(3)])
-        track.P = np.diag([cfg.init_pos_var_mm2] * 3 + [cfg.init_vel_var_mm2_s2] * 3)
+        track.xs = (*_as_vec(p), 0.0, 0.0, 0.0)
+        diag = [cfg.init_pos_var_mm2] * 3 + [cfg.init_vel_var_mm2_s2] * 3
+        track.Ps = tuple(tuple(diag[i] if i == j else 0.0 for j in range(6)) for i in range(6))
         track.t_ns = t
         track.t_accept_ns = t
         track.rejections = 0
         track.initialised = True
         return True
 
-    def _step(self, track: _Track, t: int, c: int, uv: FloatArray, first: bool) -> Fused:
+    def _step(self, track: _Track, t: int, c: int, uv: tuple[float, float], first: bool) -> Fused:
         cfg = self.config
         cam = self.cameras[c]
         cam_id = cam.id
@@ -520,32 +570,55 @@ class Fusion:
                 return self._fused(track, t, cam_id, True, "init")
             return self._fused(track, t, cam_id, False, "waiting")
         dt = (t - track.t_ns) / NS_PER_S
-        F = _F(dt, self.config.velocity_tau_s)
-        x = F @ track.x
-        P = F @ track.P @ F.T + _Q(dt, cfg.accel_var_mm2_s4)
-        h, J = _project_jacobian(cam, x[0:3])
+        x, P = _predict(track.xs, track.Ps, dt, dt, cfg)
+        hu, hv, ju, jv = cam.project_box_jacobian(x[0:3])
         health = self.health[cam_id]
-        if not (np.all(np.isfinite(h)) and np.all(np.isfinite(J))):
+        if not all(map(math.isfinite, (hu, hv, *ju, *jv))):
             self._remember(track, t, c, uv)
             return self._fused(track, t, cam_id, False, "rejected")
-        y = uv - h
-        H = np.zeros((2, 6))
-        H[:, 0:3] = J
+        y0, y1 = uv[0] - hu, uv[1] - hv
         weight = cfg.downweight_factor if health.state == "downweighted" else 1.0
-        R = np.eye(2) * (cfg.sigma_px**2 * weight)
-        S = H @ P @ H.T + R
-        d2 = float(y @ np.linalg.solve(S, y))
-        d = math.sqrt(max(d2, 0.0))
-        res = float(np.linalg.norm(y))
+        r = cfg.sigma_px**2 * weight
+        # H = [J 0]: M = P H^T (6, 2), S = H P H^T + R (2, 2).
+        M = [
+            (
+                Pi[0] * ju[0] + Pi[1] * ju[1] + Pi[2] * ju[2],
+                Pi[0] * jv[0] + Pi[1] * jv[1] + Pi[2] * jv[2],
+            )
+            for Pi in P
+        ]
+        s00 = ju[0] * M[0][0] + ju[1] * M[1][0] + ju[2] * M[2][0] + r
+        s01 = ju[0] * M[0][1] + ju[1] * M[1][1] + ju[2] * M[2][1]
+        s10 = jv[0] * M[0][0] + jv[1] * M[1][0] + jv[2] * M[2][0]
+        s11 = jv[0] * M[0][1] + jv[1] * M[1][1] + jv[2] * M[2][1] + r
+        det = s00 * s11 - s01 * s10
+        if not det > 0.0:  # S = H P H^T + R is positive definite unless P went bad
+            self._remember(track, t, c, uv)
+            return self._fused(track, t, cam_id, False, "rejected")
+        # S^-1 = [[i00, i01], [i10, i11]]
+        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+        d2 = y0 * (i00 * y0 + i01 * y1) + y1 * (i10 * y0 + i11 * y1)
+        d = math.sqrt(max(d2, 0.0)) if math.isfinite(d2) else math.inf
+        res = math.hypot(y0, y1)
         gated = d > cfg.gate_sigma
         if first and self._skip is None:
-            judged = (J @ x[3:6], y) if not self._judges else self._judged
-            if not self._judges and abs(dt) > cfg.health_max_gap_ms * 1e-3:
+            judged: _Judged | None
+            if self._judges:
+                judged = self._judged
+            elif abs(dt) > cfg.health_max_gap_ms * 1e-3:
                 judged = None
+            else:
+                judged = (
+                    (
+                        ju[0] * x[3] + ju[1] * x[4] + ju[2] * x[5],
+                        jv[0] * x[3] + jv[1] * x[4] + jv[2] * x[5],
+                    ),
+                    (y0, y1),
+                )
             self._observe_health(health, judged, gated)
         if health.state == "excluded":
             # Not used, but the track advances in time so it stays causal.
-            track.x, track.P, track.t_ns = x, P, t
+            track.xs, track.Ps, track.t_ns = x, P, t
             self._remember(track, t, c, uv)
             if first:
                 self._count("excluded")
@@ -564,14 +637,24 @@ class Fusion:
                         self._count("reinit")
                     return self._fused(track, t, cam_id, True, "init", res)
                 return self._fused(track, t, cam_id, False, "rejected", res)
-            track.x, track.P, track.t_ns = x, P, t
+            track.xs, track.Ps, track.t_ns = x, P, t
             self._remember(track, t, c, uv)
             return self._fused(track, t, cam_id, False, "rejected", res)
-        K = P @ H.T @ np.linalg.inv(S)
-        x = x + K @ y
-        IKH = np.eye(6) - K @ H
-        P = IKH @ P @ IKH.T + K @ R @ K.T
-        track.x, track.P, track.t_ns = x, 0.5 * (P + P.T), t
+        # K = M S^-1; x += K y; P -= K M^T (the Joseph form with the optimal gain), symmetric.
+        K = [(m0 * i00 + m1 * i10, m0 * i01 + m1 * i11) for m0, m1 in M]
+        x = tuple(xi + k0 * y0 + k1 * y1 for xi, (k0, k1) in zip(x, K, strict=True))
+        # Symmetrised: each entry is the mean of (i, j) and (j, i), computed once.
+        Pn = [[0.0] * 6 for _ in range(6)]
+        for i in range(6):
+            Pi, (ki0, ki1), (mi0, mi1) = P[i], K[i], M[i]
+            for j in range(i, 6):
+                kj, mj = K[j], M[j]
+                Pn[i][j] = Pn[j][i] = 0.5 * (
+                    (Pi[j] - (ki0 * mj[0] + ki1 * mj[1])) + (P[j][i] - (kj[0] * mi0 + kj[1] * mi1))
+                )
+        track.xs = x
+        track.Ps = tuple(map(tuple, Pn))
+        track.t_ns = t
         track.t_accept_ns = t
         track.rejections = 0
         if first:
@@ -580,9 +663,7 @@ class Fusion:
         self._remember(track, t, c, uv)
         return self._fused(track, t, cam_id, True, "update", res)
 
-    def _observe_health(
-        self, h: CameraHealth, judged: tuple[FloatArray, FloatArray] | None, gated: bool
-    ) -> None:
+    def _observe_health(self, h: CameraHealth, judged: _Judged | None, gated: bool) -> None:
         h.outcomes.append(gated)
         if judged is None:
             self._update_states()
@@ -592,10 +673,10 @@ class Fusion:
         # Huber weight on the residual of the current lag model: a stray blob (large, in no
         # particular direction) barely moves the lag, a consistent offset still pulls it over.
         lag_s = h.lag_ms / 1e3 if math.isfinite(h.lag_ms) else 0.0
-        r = float(np.linalg.norm(y + g * lag_s))
+        r = math.hypot(y[0] + g[0] * lag_s, y[1] + g[1] * lag_s)
         w = 1.0 if r <= _HUBER_PX else _HUBER_PX / r
-        h.sum_gy = lam * h.sum_gy + w * float(g @ y)
-        h.sum_gg = lam * h.sum_gg + w * float(g @ g)
+        h.sum_gy = lam * h.sum_gy + w * (g[0] * y[0] + g[1] * y[1])
+        h.sum_gg = lam * h.sum_gg + w * (g[0] * g[0] + g[1] * g[1])
         self._update_states()
 
     def _update_states(self) -> None:
@@ -603,7 +684,7 @@ class Fusion:
         hs = list(self.health.values())
         lags = {h.cam: h.lag_ms for h in hs if h.evidence_px_s() >= cfg.lag_min_evidence_px_s}
         finite = [v for v in lags.values() if math.isfinite(v)]
-        ref = float(np.median(finite)) if len(finite) >= 3 else (0.0 if finite else math.nan)
+        ref = statistics.median(finite) if len(finite) >= 3 else (0.0 if finite else math.nan)
         for h in hs:
             rel = abs(lags[h.cam] - ref) if h.cam in lags and math.isfinite(ref) else 0.0
             others = [o.reject_frac for o in hs if o is not h and o.outcomes]

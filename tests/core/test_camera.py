@@ -138,3 +138,33 @@ def test_look_at_keeps_up_in_the_image() -> None:
     assert R[:, 2] == pytest.approx([0, 1, 0])
     assert R[:, 1] == pytest.approx([0, 0, -1])  # camera y (down in image) is box -z
     assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("analytic", [True, False])
+def test_point_jacobian_matches_central_differences_of_project_box(analytic: bool) -> None:
+    """The filter's one-point projection: the pinhole's analytic Jacobian (and the numerical
+    fallback other models get) against central differences of ``project_box``."""
+    from portcas.box import load_box
+    from portcas.camera import Camera
+
+    class NoJacobian:  # a model with only ``project`` (as OCamCalib has): the fallback path
+        def __init__(self, m: PinholeModel) -> None:
+            self.m, self.width_px, self.height_px = m, m.width_px, m.height_px
+
+        def project(self, xyz: np.ndarray) -> np.ndarray:
+            return self.m.project(xyz)
+
+    rng = np.random.default_rng(3)
+    h = 1e-3
+    for cam in load_box().cameras:
+        c: Camera = cam if analytic else Camera(cam.id, NoJacobian(cam.model), cam.pose)  # type: ignore[arg-type]
+        for p in rng.uniform([-60, -60, 0], [60, 60, 90], size=(50, 3)):
+            u, v, ju, jv = c.project_box_jacobian(p)
+            steps = np.concatenate([h * np.eye(3), -h * np.eye(3)]) + p
+            proj = cam.project_box(np.vstack([p, steps]))
+            J = ((proj[1:4] - proj[4:7]) / (2 * h)).T
+            assert (u, v) == pytest.approx(tuple(proj[0]), abs=1e-9)
+            np.testing.assert_allclose(np.array([ju, jv]), J, rtol=1e-6, atol=1e-6)
+    behind = load_box().cameras[0]
+    p_behind = behind.pose.box_from_cam(np.array([[0.0, 0.0, -50.0]]))[0]
+    assert all(np.isnan(behind.project_box_jacobian(p_behind)[:2]))
