@@ -41,6 +41,7 @@ FloatArray = NDArray[np.float64]
 _F = TypeVar("_F", float, FloatArray)
 # (u, v, du/dp, dv/dp) of one point, plain floats (``project_jacobian``).
 PointJacobian = tuple[float, float, tuple[float, float, float], tuple[float, float, float]]
+_FEW_POINTS = 8  # up to this many points, undistortion runs per point in plain floats
 _JAC_STEP_MM = 1e-3  # central differences for models without an analytic Jacobian
 _JAC_OFFSETS = np.concatenate(
     [np.zeros((1, 3)), _JAC_STEP_MM * np.eye(3), -_JAC_STEP_MM * np.eye(3)]
@@ -162,12 +163,14 @@ class PinholeModel:
         k1, k2, p1, p2, k3, k4, k5, k6 = self._coeffs()
         r2 = x * x + y * y
         num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
-        radial = num / den
         # d(radial)/d(r2); d(r2)/dx = 2x, d(r2)/dy = 2y.
-        drad = (
-            (k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))
-        ) / (den * den)
+        dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+        if k4 or k5 or k6:  # the rational model (with k4-k6 zero, den = 1: the same values)
+            den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+            radial = num / den
+            drad = (dnum * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
+        else:
+            radial, drad = num, dnum
         xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
         yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         cross = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
@@ -178,6 +181,11 @@ class PinholeModel:
     def _undistort(self, xyd: FloatArray) -> FloatArray:
         if not any(self._coeffs()):
             return xyd.copy()
+        if len(xyd) <= _FEW_POINTS:
+            # A few points (a triangulation, a segmenter's pixel scale): Newton per point in
+            # plain floats, where numpy's per-call overhead would be most of the cost.
+            pts = [self._undistort_point(xd, yd) for xd, yd in xyd.tolist()]
+            return np.array(pts, dtype=np.float64).reshape(-1, 2)
         xy = xyd.copy()
         for _ in range(20):
             xd, yd, a, b, c, d = self._distort_jacobian(xy)
@@ -189,6 +197,21 @@ class PinholeModel:
             if np.nanmax(np.abs(fx)) < 1e-13 and np.nanmax(np.abs(fy)) < 1e-13:
                 break
         return xy
+
+    def _undistort_point(self, x0: float, y0: float) -> tuple[float, float]:
+        """``_undistort`` of one point (the same Newton steps and stopping rule)."""
+        x, y = x0, y0
+        for _ in range(20):
+            xd, yd, a, b, d = self._distort_terms(x, y)
+            fx, fy = xd - x0, yd - y0
+            det = a * d - b * b
+            if abs(det) < 1e-12:
+                det = 1e-12
+            x -= (d * fx - b * fy) / det
+            y -= (-b * fx + a * fy) / det
+            if abs(fx) < 1e-13 and abs(fy) < 1e-13:
+                break
+        return x, y
 
     def pixel_to_ray(self, uv_px: FloatArray) -> FloatArray:
         uv = _as_points(uv_px, 2, "uv_px")
