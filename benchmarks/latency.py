@@ -12,6 +12,11 @@ is split into two parts that add up to it, per pose:
 - ``pipeline_ms``: frame released -> pose received (segmentation, zenoh, fusion), itself split into
   ``segment_ms`` (released -> markers published, on the camera host) and the markers -> pose
   figures at the top level (``p50_ms`` ...: ``t_obs_pub_ns`` -> pose received).
+- ``hops_ms``: the pipeline after segmentation, hop by hop. ``markers_hop``: markers published ->
+  received by the bench's subscriber, which sits beside the filter's on the same router;
+  ``filter_and_pose_hop``: that reception -> the pose received (per pose, ``segment_ms`` +
+  ``markers_hop`` + ``filter_and_pose_hop`` = ``pipeline_ms``); ``filter_fuse``: the filter's
+  own share of it, markers taken from its inbox -> pose published (its ``fuse_ms`` status).
 
 Runs the real services as processes (router, 3 virtual-camera segmenters at 30 fps, triangulator,
 filter, 2 instruments). ``cpu_ms_per_s`` is each service's CPU time per second of the measured
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import sys
 import threading
 import time
@@ -86,6 +92,18 @@ def _cpu_by_service(procs: list[tuple[str, Any]]) -> dict[str, float]:
     return out
 
 
+def _filter_fuse_ms(session: Any, box_id: str) -> dict[str, Any]:
+    """The filter's ``fuse_ms`` status detail (markers taken -> pose published) as numbers."""
+    from portcas.session import query_stats
+
+    for st in query_stats(session, box_id):
+        text = st.details.get("fuse_ms", "") if st.service == "filter" else ""
+        found = dict(re.findall(r"(p\d+) ([\d.]+)", text))
+        if found:
+            return {k: float(v) for k, v in found.items()}
+    return {}
+
+
 def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> dict[str, Any]:
     from apps.launch import start_tracking
     from portcas.box import load_box
@@ -106,7 +124,9 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
     cpu0: dict[str, float] = {}  # CPU seconds of each service when that window starts
     lock = threading.Lock()
     # Markers by publish time, so each pose finds the frame it was made from (t_obs_pub_ns).
-    frames: OrderedDict[int, tuple[str, int]] = OrderedDict()
+    frames: OrderedDict[int, tuple[str, int, int]] = OrderedDict()
+    hop_ms: list[float] = []  # markers published -> received here (the filter's inbound hop)
+    rest_ms: list[float] = []  # markers received here -> their pose received
 
     def on_pose(sample: Any) -> None:
         now_ns = time.time_ns()
@@ -119,7 +139,7 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
                 frame = frames.get(pose.t_obs_pub_ns)
                 if frame is None:
                     return
-                cam, t_frame_ns = frame
+                cam, t_frame_ns, markers_rx_ns = frame
                 released_ns = t_frame_ns + release_ns[cam]
                 lat_ms.append((now_ns - pose.t_obs_pub_ns) / 1e6)
                 # The pose's t_ns is its observation's capture (row) time in the box's clock,
@@ -127,11 +147,14 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
                 cap_ms.append((now_ns - pose.t_ns) / 1e6)
                 sensor_ms.append((released_ns - pose.t_ns) / 1e6)
                 pipe_ms.append((now_ns - released_ns) / 1e6)
+                hop_ms.append((markers_rx_ns - pose.t_obs_pub_ns) / 1e6)
+                rest_ms.append((now_ns - markers_rx_ns) / 1e6)
                 t_rx.append(time.monotonic())
 
     cam_ms: list[float] = []
 
     def on_markers(sample: Any) -> None:
+        rx_ns = time.time_ns()
         try:
             m = wire.decode(sample.payload.to_bytes(), wire.Markers)
         except wire.WireFormatError:
@@ -139,7 +162,7 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         with lock:
             if cpu0:
                 per_cam[m.cam] = per_cam.get(m.cam, 0) + 1
-            frames[m.t_pub_ns] = (m.cam, m.t_ns)
+            frames[m.t_pub_ns] = (m.cam, m.t_ns, rx_ns)
             while len(frames) > 2000:
                 frames.popitem(last=False)
             # Capture (middle row) to publication on the camera host, and the segmenter's part.
@@ -191,6 +214,7 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
             print("", file=sys.stderr)
             window_s = time.monotonic() - t_cpu0 if cpu0 else 0.0
             cpu1 = _cpu_by_service(pipe.procs)
+            filter_fuse = _filter_fuse_ms(session, box.id)
             cpu = {
                 name: round(1e3 * (cpu1[name] - cpu0[name]) / window_s, 1)
                 for name in cpu0
@@ -206,6 +230,8 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         caps = np.array(cap_ms)[keep]
         sensor = np.array(sensor_ms)[keep]
         pipeline = np.array(pipe_ms)[keep]
+        hops = np.array(hop_ms)[keep]
+        rest = np.array(rest_ms)[keep]
     if not len(lat):
         raise RuntimeError(
             "no poses arrived: the pipeline did not track (see the service logs above)"
@@ -220,6 +246,15 @@ def run(seconds: float = 20.0, warmup_s: float = 5.0, quick: bool = False) -> di
         "sensor_delay_ms": _pct(sensor),
         "pipeline_ms": _pct(pipeline),
         "segment_ms": _pct(seg_ms),
+        # The pipeline hop by hop (per pose they add up to pipeline_ms with segment_ms):
+        # markers published -> received by a subscriber beside the filter, then -> the pose
+        # received; the filter's own part of that (markers taken -> pose published) as the
+        # filter measures it (``fuse_ms`` in its status).
+        "hops_ms": {
+            "markers_hop": _pct(hops),
+            "filter_and_pose_hop": _pct(rest),
+            "filter_fuse": filter_fuse,
+        },
         "capture_to_markers_ms": _pct(cam_ms, (50, 99)),
         "release_delay_ms": {c: round(v / 1e6, 3) for c, v in release_ns.items()},
         "cpu_ms_per_s": cpu,

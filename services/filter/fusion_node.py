@@ -12,7 +12,9 @@ A tick publishes ``predicting`` / ``lost`` poses when observations stop.
 (``portcas.clocksync.ClockSync``; identity on the router host).
 
 ``node.details`` per camera (``portcas status``): ``fusion.<cam>`` = ``ok`` / ``downweighted`` /
-``excluded`` with the camera's apparent lag; counters ``<cam>.rejected_<reason>``.
+``excluded`` with the camera's apparent lag; counters ``<cam>.rejected_<reason>``; ``fuse_ms``:
+the filter's own latency, markers taken from the inbox -> pose published (p50, p90, p99 over the
+last ``FUSE_WINDOW`` poses).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -37,6 +40,7 @@ from services.filter.node import Track
 log = logging.getLogger("portcas.filter")
 
 LOST_REPEAT_S = 1.0
+FUSE_WINDOW = 2000  # poses over which ``fuse_ms`` (markers taken -> pose published) is given
 DETAILS_PERIOD_S = 0.5
 
 
@@ -68,6 +72,8 @@ class FusionNode:
         self._ports = {i.name: np.asarray(i.port_mm, dtype=np.float64) for i in box.instruments}
         self.out = {name: Track() for name in self._ports}
         self._details_ns = 0
+        self._taken_ns = 0
+        self._fuse_ms: deque[float] = deque(maxlen=FUSE_WINDOW)
         self._seen_counts: dict[str, dict[str, int]] = {}
         for name in self._ports:
             self.node.details[name] = "waiting"
@@ -85,6 +91,7 @@ class FusionNode:
     def on_payload(self, key: str, payload: bytes) -> None:
         """Handle one ``markers`` sample; never raises on bad input (counts and logs it)."""
         rx_ns = self.clock_ns()
+        self._taken_ns = time.perf_counter_ns()
         msg = self.node.accept(key, payload, self._validate)
         if msg is None:
             return
@@ -182,10 +189,15 @@ class FusionNode:
         o.seq += 1
         o.last_pub_ns = now_ns
         self.publish(fused.inst, pose)
+        if t_obs_pub_ns:  # a pose from a frame: markers taken -> this pose published
+            self._fuse_ms.append((time.perf_counter_ns() - self._taken_ns) / 1e6)
 
     def _update_details(self, now_ns: int) -> None:
         """Per camera: fusion state and apparent lag (``fusion.<cam>``) for ``portcas status``."""
         self._details_ns = now_ns
+        if self._fuse_ms:
+            p50, p90, p99 = np.percentile(np.asarray(self._fuse_ms), (50, 90, 99))
+            self.node.details["fuse_ms"] = f"p50 {p50:.3f}, p90 {p90:.3f}, p99 {p99:.3f}"
         for cam, h in self.fusion.health.items():
             lag = h.lag_ms
             lag_text = f", lag {lag:+.1f} ms" if math.isfinite(lag) else ""

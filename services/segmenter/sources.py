@@ -483,7 +483,8 @@ class VirtualSource(FrameSource):
 
         The phone's rendering stands in for a phone's own hardware, so it runs beside the
         pipeline (on the other core) instead of in front of it: at release time this process
-        only copies the finished frame out of shared memory. ``RENDER_NICE`` is 0: on a busy
+        hands out the finished frame where it lies in shared memory (a read-only view, valid
+        until the next frame is taken). ``RENDER_NICE`` is 0: on a busy
         host (the test suite's) a lower priority starved the phones (nice 10: 0.1 fps at load
         14; nice 4 left the multi-host lab's phones below 20 fps).
         """
@@ -516,8 +517,10 @@ class VirtualSource(FrameSource):
                     continue
                 if late_ns < 0:
                     time.sleep(-late_ns / 1e9)
-                frame = worker.frame(slot)
-                yield frame, int(cap.host_time_ns(t_true, self.epoch_ns))
+                # Segmented where it lies (no 2.7 MB copy on the latency path): the slot goes
+                # back to the renderer when the next frame is asked for.
+                yield worker.frame_view(slot), int(cap.host_time_ns(t_true, self.epoch_ns))
+                worker.free(slot)
         finally:
             worker.close()
             self._worker = None
@@ -553,8 +556,8 @@ STALE_FRAME_NS = 250_000_000  # a live frame rendered this late is dropped, not 
 class _RenderWorker:
     """A spawned process rendering one live phone's frames ahead into shared memory.
 
-    ``next_frame()`` -> ``(slot, k)``: frame ``k`` is ready in ``slot``; ``frame(slot)`` copies
-    it out and gives the slot back. The process renders the next frame not yet released
+    ``next_frame()`` -> ``(slot, k)``: frame ``k`` is ready in ``slot``; ``frame_view(slot)``
+    shows it and ``free(slot)`` gives the slot back. The process renders the next frame not yet released
     whenever a slot is free, and exits when told to, when its parent is gone or on ``close``.
     """
 
@@ -606,9 +609,10 @@ class _RenderWorker:
         """Whether another finished frame is waiting."""
         return bool(self.conn.poll(0.0))
 
-    def frame(self, slot: int) -> U8Image:
-        out: U8Image = self.slots[slot].copy()
-        self.free(slot)
+    def frame_view(self, slot: int) -> U8Image:
+        """Read-only view of ``slot``'s frame: valid until the slot is freed."""
+        out: U8Image = self.slots[slot].view()
+        out.flags.writeable = False
         return out
 
     def free(self, slot: int) -> None:
@@ -627,7 +631,8 @@ class _RenderWorker:
             self.proc.join(1.0)
         self.conn.close()
         del self.slots
-        self.shm.close()
+        with contextlib.suppress(BufferError):  # a frame view still held: freed with it
+            self.shm.close()
         self._unlink()
 
 

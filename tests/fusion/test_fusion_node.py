@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -113,6 +115,9 @@ def test_camera_50ms_off_uncorrected_shows_in_status_and_does_not_corrupt(box: B
         rig.send(o.cam, o.t_ns, o.uv_px)
     assert rig.node.details["fusion.cam2"].startswith("excluded")
     assert rig.node.details["fusion.cam0"].startswith("ok")
+    # The filter's own latency (markers taken -> pose published), for status and the bench.
+    fuse = dict(re.findall(r"(p\d+) ([\d.]+)", rig.node.details["fuse_ms"]))
+    assert 0.0 < float(fuse["p50"]) <= float(fuse["p90"]) <= float(fuse["p99"]) < 1000.0
     tracked = [p for p in rig.poses if p.status == "tracking" and p.t_ns > 10**12 + 5e8]
     assert len(tracked) > 250  # cam2 excluded: two cameras, 5 s at 30 fps
     err = np.array([np.linalg.norm(p.p_mm - truth(p.t_ns)[0]) for p in tracked])
