@@ -20,7 +20,6 @@ from typing import Any
 
 from portcas.errors import ConfigError
 from portcas.options import add_choice_argument
-from portcas.sched import ShortSlice
 from portcas.session import install_sigterm
 
 log = logging.getLogger("portcas.router")
@@ -115,11 +114,8 @@ def _serve(conf: Any, args: argparse.Namespace, audit: Any) -> int:
             args.listen or "config endpoints",
             "; audit on" if audit is not None else "",
         )
-        # Every message wakes the router: a short slice lets it preempt CPU-bound work.
-        slicer = ShortSlice()
         try:
             while True:
-                slicer.refresh()
                 time.sleep(0.5)
         finally:
             clock_q.undeclare()

@@ -34,7 +34,6 @@ import numpy as np
 from portcas import wire
 from portcas.box import Box, load_box
 from portcas.errors import ConfigError, WireFormatError
-from portcas.sched import ShortSlice
 from portcas.session import Node, ZenohSettings, fetch_box, install_sigterm, session_scope
 from services.filter.core import FilterBank, FilterConfig, FilterOutput
 
@@ -209,16 +208,12 @@ def run(
         box = dataclasses.replace(box, id=box_id)
     with Node(SERVICE, box_id, settings) as node:
         pubs = {i: node.publisher(wire.key_pose(box_id, i)) for i in box.instrument_names}
-        # Each frame wakes this process: a short slice lets it preempt CPU-bound work (its
-        # ticks pick up threads zenoh starts later).
-        slicer = ShortSlice()
-        slicer.refresh()
 
         def publish(inst: str, pose: wire.Pose) -> None:
             node.put(pubs[inst], pose)
 
         if config.fusion:
-            return _run_fusion(box, box_id, config, node, publish, stop, slicer)
+            return _run_fusion(box, box_id, config, node, publish, stop)
         flt = FilterNode(box, config, node, publish)
         inbox = node.inbox(wire.key_raw(box_id), FIFO_DEPTH)
         log.info(
@@ -227,13 +222,8 @@ def run(
             box_id,
             config.filter.model,
         )
-
         # Wakes on each sample at once; otherwise at the next dropout tick.
-        def tick(_t_ns: int) -> None:
-            flt.tick()
-            slicer.refresh()
-
-        node.serve(inbox, flt.on_payload, tick, config.tick_period_s, stop)
+        node.serve(inbox, flt.on_payload, lambda _t_ns: flt.tick(), config.tick_period_s, stop)
     return 0
 
 
@@ -244,7 +234,6 @@ def _run_fusion(
     node: Node,
     publish: Callable[[str, wire.Pose], None],
     stop: threading.Event | None,
-    slicer: ShortSlice,
 ) -> int:
     from portcas.clocksync import ClockSync
     from services.filter.fusion_node import FusionNode
@@ -271,7 +260,6 @@ def _run_fusion(
 
         def tick(_t_ns: int) -> None:
             fus.tick()
-            slicer.refresh()
             est = clock.estimate()
             node.details["clock"] = (
                 f"{est.offset_ns / 1e6:+.3f} ms +- {est.uncertainty_ns / 1e6:.3f}"

@@ -32,7 +32,6 @@ from portcas.box import Box, load_box
 from portcas.clock import ClockEstimate
 from portcas.clocksync import ClockSync
 from portcas.errors import ConfigError
-from portcas.sched import ShortSlice
 from portcas.session import Node, ZenohSettings, fetch_box
 from services.segmenter.sources import (
     FileSource,
@@ -112,7 +111,6 @@ class SegmenterNode:
         # This host's clock (the one the source stamps frames with).
         self.local_clock_ns: Callable[[], int] = time.time_ns
         self._intervals_ns: deque[int] = deque(maxlen=120)
-        self.slicer = ShortSlice()
         self._last_t_ns: int | None = None
 
     def _box(self, node: Node) -> Box:
@@ -158,8 +156,6 @@ class SegmenterNode:
                     start_ns=s.epoch_ns,
                     virtual=s.virtual,
                 )
-                # Frames wake this process: a short slice lets it preempt CPU-bound work.
-                self.slicer.refresh()
                 node.details["source"] = source.description
                 node.details["camera"] = s.camera_id
                 pub = node.publisher(wire.key_markers(self.box_id, s.camera_id))
@@ -273,7 +269,6 @@ class SegmenterNode:
             node.put(pub, msg)
             if now - last_details >= 0.5:
                 last_details = now
-                self.slicer.refresh()  # threads zenoh started since
                 node.details["seen"] = ",".join(d.inst for d in dets) or "-"
                 node.details["occluded"] = ",".join(d.inst for d in dets if d.occluded) or "-"
                 node.details["fps"] = f"{self.stats()['fps']:.1f}"

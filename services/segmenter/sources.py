@@ -36,7 +36,6 @@ from portcas.box import Box
 from portcas.camera import Camera
 from portcas.capture import CaptureSettings
 from portcas.errors import ConfigError, SourceError
-from portcas.sched import seccomp_filtered, set_thread_slice
 
 if TYPE_CHECKING:
     from libs.virtualscene.realistic import RealisticCamera
@@ -644,11 +643,9 @@ def _render_worker(
     import os
     from multiprocessing import shared_memory
 
-    if not seccomp_filtered():  # a unit's SystemCallFilter=~@resources kills on setpriority
+    if not _seccomp_filtered():  # a unit's SystemCallFilter=~@resources kills on setpriority
         with contextlib.suppress(OSError):
             os.nice(RENDER_NICE)
-        # The renderer is CPU-bound work: not the short slice of the segmenter it came from.
-        set_thread_slice(0, 0.0)
     parent = os.getppid()
     shm = shared_memory.SharedMemory(name=shm_name)
     slots: np.ndarray = np.ndarray(shape, np.uint8, shm.buf)
@@ -687,6 +684,15 @@ def _render_worker(
     finally:
         del slots
         shm.close()
+
+
+def _seccomp_filtered() -> bool:
+    """Whether this process runs under a seccomp syscall filter (``/proc/self/status``)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            return any(line.split()[1:2] == ["2"] for line in f if line.startswith("Seccomp:"))
+    except OSError:
+        return True
 
 
 def release_delay_ns(cap: CaptureSettings) -> int:
