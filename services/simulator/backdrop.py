@@ -124,6 +124,71 @@ def lumpy_sheet(
     return BackdropMesh(name, texture, v, faces.astype(np.int64), uv)
 
 
+def cove_sheet(
+    name: str,
+    texture: str,
+    x_mm: tuple[float, float],
+    y_mm: tuple[float, float],
+    z_mm: float,
+    bulges: np.ndarray,
+    cove_radius_mm: float,
+    wall_top_mm: float,
+) -> BackdropMesh:
+    """The cavity's floor (facing up at ``z_mm`` over ``x_mm`` x ``y_mm``) curving up at its
+    cephalad end (``y_mm[1]``) in a cove of ``cove_radius_mm`` into the back wall, which rises
+    to ``wall_top_mm``: one surface, so no straight edge shows where floor and wall meet.
+    ``bulges`` (B, 4: x, s, radius, height in mm; s is the distance along the surface from
+    ``y_mm[0]``, which is y on the floor) raise it along its normal."""
+    y0, y1 = y_mm
+    r = cove_radius_mm
+    yc = y1 - r  # where the floor starts to curve up
+    flat = np.linspace(y0, yc, 40)
+    ang = np.linspace(0.0, np.pi / 2, 10)[1:]
+    rise = np.linspace(z_mm + r, wall_top_mm, 10)[1:]
+    # Profile (y, z), its unit normal (towards the cavity) and arc length s.
+    py = np.concatenate([flat, yc + r * np.sin(ang), np.full(len(rise), y1)])
+    pz = np.concatenate([np.full(len(flat), z_mm), z_mm + r - r * np.cos(ang), rise])
+    ny = np.concatenate([np.zeros(len(flat)), -np.sin(ang), -np.ones(len(rise))])
+    nz = np.concatenate([np.ones(len(flat)), np.cos(ang), np.zeros(len(rise))])
+    s_mm = y0 + np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(py), np.diff(pz)))])
+    nx = 48
+    xs = np.linspace(*x_mm, nx)
+    X, S = np.meshgrid(xs, s_mm)  # (rows, nx)
+    lift = np.zeros_like(X)
+    for cx, cs, rad, hgt in np.asarray(bulges, dtype=np.float64):
+        lift += hgt * np.exp(-((X - cx) ** 2 + (S - cs) ** 2) / (2 * rad * rad))
+    Y = py[:, None] + lift * ny[:, None]
+    Z = pz[:, None] + lift * nz[:, None]
+    v = np.stack([X, Y, Z], axis=2).reshape(-1, 3)
+    rows = len(s_mm)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(rows - 1))
+    a = (j * nx + i).ravel()
+    faces = np.concatenate(
+        [np.stack([a, a + 1, a + nx], 1), np.stack([a + 1, a + nx + 1, a + nx], 1)]
+    )
+    uv = np.stack([X.ravel(), S.ravel()], axis=1) / TEXTURE_TILE_MM
+    return BackdropMesh(name, texture, v, faces.astype(np.int64), uv)
+
+
+def anterior_wall(anatomy: Anatomy, clearance_mm: float = 40.0) -> BackdropMesh:
+    """The parietal peritoneum of the anterior abdominal wall, facing down into the cavity
+    ``clearance_mm`` above the liver's highest point: what the posterior (gallbladder flipped)
+    view sees beyond the triangle and round the liver, instead of a black void. The standard
+    view looks down and never reaches it."""
+    t = anatomy.view_target_mm
+    x0, y0 = float(t[0]), float(t[1])
+    z = float(anatomy.liver.mesh.vertices_mm[:, 2].max()) + clearance_mm
+    rng = np.random.default_rng(11)
+    folds = _bulges(rng, 16, (x0 - 250, x0 + 250), (y0 - 300, y0 + 200), (20, 50), (2, 8))
+    m = lumpy_sheet(
+        "anterior_wall", "wall", (x0 - 300, x0 + 300), (y0 - 360, y0 + 240), z, folds, 0.0
+    )
+    # Facing down: bulges hang into the cavity, faces wound the other way.
+    v = m.vertices_mm.copy()
+    v[:, 2] = 2 * z - v[:, 2]
+    return BackdropMesh(m.name, m.texture, v, np.ascontiguousarray(m.faces[:, ::-1]), m.uv)
+
+
 def _bulges(
     rng: np.random.Generator,
     n: int,
@@ -143,7 +208,9 @@ def _bulges(
     )
 
 
-def build_backdrop(anatomy: Anatomy, floor_z_mm: float) -> list[BackdropMesh]:
+def build_backdrop(
+    anatomy: Anatomy, floor_z_mm: float, back_y_mm: float = 160.0
+) -> list[BackdropMesh]:
     """The backdrop organs of ``anatomy``'s patient on the cavity's floor at ``floor_z_mm``:
     the posterior peritoneum, duodenum, antrum, hepatic flexure and omentum (module docstring).
 
@@ -156,17 +223,22 @@ def build_backdrop(anatomy: Anatomy, floor_z_mm: float) -> list[BackdropMesh]:
     d = anatomy.structure("common_bile_duct").points_mm[-1]
     rng = np.random.default_rng(7)
     # Posterior peritoneum: the kidney's bulge under the right lobe (Morison's pouch), gentle
-    # folds elsewhere; it covers the cavity's flat floor.
+    # folds elsewhere; it covers the cavity's flat floor and curves up into the back wall (the
+    # diaphragm's side) at ``back_y_mm``.
     folds = _bulges(rng, 14, (x0 - 150, x0 + 150), (y0 - 100, y0 + 150), (15, 40), (1, 5))
     kidney = np.array([[x0 - 80, y0 + 40, 40, 8]])
-    retro = lumpy_sheet(
+    back = _bulges(
+        rng, 10, (x0 - 200, x0 + 220), (back_y_mm + 20, back_y_mm + 200), (20, 45), (2, 7)
+    )
+    retro = cove_sheet(
         "retroperitoneum",
         "wall",
         (x0 - 200, x0 + 220),
-        (y0 - 160, y0 + 170),
+        (y0 - 160, back_y_mm),
         z0,
-        np.vstack([folds, kidney]),
-        0.0,
+        np.vstack([folds, kidney, back]),
+        60.0,
+        400.0,
     )
     # The duodenum's first part comes from the pylorus (patient's left) across the distal bile
     # duct, which runs on behind it; its second part descends on the patient's right.

@@ -40,9 +40,10 @@ from services.simulator.anatomy import (
     COLOURS,
     Anatomy,
     SurfaceMesh,
-    tube_mesh,
     write_vtk,
 )
+from services.simulator.backdrop import _smooth_path
+from services.simulator.meshes import VisualMesh, capsule, plate_band, swept_tube
 from services.simulator.render import write_textured_obj
 
 M_PER_MM = 1e-3
@@ -222,25 +223,54 @@ class Physics:
         )
         return int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs))
 
-    def _capsule_body(
-        self, p0_mm: np.ndarray, p1_mm: np.ndarray, radius_mm: float, rgba: tuple[float, ...]
+    def _visual_body(
+        self,
+        mesh: VisualMesh,
+        rgba: tuple[float, ...],
+        position_mm: np.ndarray | None = None,
+        orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0),
     ) -> int:
-        d = np.asarray(p1_mm) - np.asarray(p0_mm)
-        length = float(np.linalg.norm(d))
-        vs = self.c.createVisualShape(
-            self.pb.GEOM_CAPSULE,
-            radius=float(to_m(radius_mm)),
-            length=float(to_m(length)),
-            rgbaColor=list(rgba),
+        """A visual-only body from a ``meshes.VisualMesh`` (its own normals and UVs; one OBJ
+        file each: one file loaded into many shapes crashes the later soft-body load)."""
+        self._n_obj += 1
+        obj = write_textured_obj(
+            self._dir / f"visual{self._n_obj}.obj",
+            to_m(mesh.vertices_mm),
+            mesh.faces,
+            mesh.vertices_mm,
+            uv=mesh.uv,
+            normals=mesh.normals,
         )
+        vs = self.c.createVisualShape(
+            self.pb.GEOM_MESH,
+            fileName=str(obj),
+            rgbaColor=list(rgba),
+            specularColor=[0.25, 0.2, 0.2],
+        )
+        at = [0.0, 0.0, 0.0] if position_mm is None else to_m(position_mm).tolist()
         return int(
             self.c.createMultiBody(
                 baseMass=0,
                 baseVisualShapeIndex=vs,
-                basePosition=to_m((np.asarray(p0_mm) + p1_mm) / 2).tolist(),
-                baseOrientation=_quat_z_to(d),
+                basePosition=at,
+                baseOrientation=list(orientation),
             )
         )
+
+    def _link_body(
+        self,
+        p0_mm: np.ndarray,
+        p1_mm: np.ndarray,
+        radius_mm: float,
+        rgba: tuple[float, ...],
+        arc_mm: float,
+    ) -> int:
+        """One link of a chain structure: a smooth capsule (``meshes.capsule``; pybullet's own
+        capsule visual is a faceted hull with pointed ends) centred between its ends, its
+        texture running on from the structure's arc length ``arc_mm`` at ``p0_mm``."""
+        d = np.asarray(p1_mm) - np.asarray(p0_mm)
+        mesh = capsule(float(np.linalg.norm(d)), radius_mm, v0_mm=arc_mm)
+        return self._visual_body(mesh, rgba, (np.asarray(p0_mm) + p1_mm) / 2, _quat_z_to(d))
 
     def _strand_body(self, i: int) -> int:
         """Strand ``i`` of the fat / peritoneum as a piece of a tissue sheet: a thin, lobulated
@@ -308,7 +338,8 @@ class Physics:
         pieces are gone from it. Tools are multi-link bodies: all their links share the class.
         """
         out: dict[int, str] = {self.liver_body: "liver", self.gb: "gallbladder"}
-        for b in (self.wall_body, self.back_body, self.floor_collider, *self.backdrop):
+        walls = (self.wall_body, self.back_body, self.floor_collider, self.anterior_wall_body)
+        for b in (*walls, *self.backdrop):
             out[int(b)] = "wall"
         for s, bodies in zip(self.anatomy.structures, self.structure_bodies, strict=True):
             for b in bodies:
@@ -353,32 +384,41 @@ class Physics:
         # wall (diaphragm side).
         self.backdrop = self._build_backdrop(floor_z_mm=-2.0)
         self.wall_body = next(b for b, tex in self.backdrop.items() if tex == "wall")
-        back = self.c.createVisualShape(
-            self.pb.GEOM_BOX, halfExtents=[0.6, 0.002, 0.4], rgbaColor=[0.5, 0.3, 0.28, 1.0]
-        )
+        # The back wall is the floor's peritoneum curving up (a box there drew a straight edge
+        # across the field); the body stays, drawn as nothing, for whoever hides it.
         self.back_body = self.c.createMultiBody(
-            baseMass=0, baseVisualShapeIndex=back, basePosition=[0.0, 0.16, 0.2]
+            baseMass=0, baseVisualShapeIndex=self._hidden_visual(), basePosition=[0.0, 0.16, 0.2]
+        )
+        # The anterior abdominal wall: only the posterior CVS photograph looks up at it.
+        from services.simulator.backdrop import anterior_wall
+
+        m = anterior_wall(a)
+        self.anterior_wall_body = self._mesh_body(
+            SurfaceMesh(m.vertices_mm, m.faces), (1.0, 1.0, 1.0, 1.0), uv=m.uv, smooth=True
         )
         # Structures entering the gallbladder move with it, and the bile ducts tent at the
-        # junction: chains of capsules (one per polyline segment) re-posed every frame. The
-        # others are fixed tubes.
+        # junction: chains of smooth capsule meshes (one per polyline segment, ``meshes``)
+        # re-posed every frame. The others are fixed smooth tubes.
         self.structure_bodies: list[list[int]] = []
         self.chain: list[bool] = []
         self.chain_hidden: list[np.ndarray] = []
         for s in a.structures:
             if s.enters_gallbladder or s.cls in ("common_hepatic_duct", "common_bile_duct"):
                 pts = s.points_mm
+                arc = s.arc_lengths_mm()
                 self.structure_bodies.append(
                     [
-                        self._capsule_body(pts[j], pts[j + 1], s.radius_mm, s.colour)
+                        self._link_body(pts[j], pts[j + 1], s.radius_mm, s.colour, float(arc[j]))
                         for j in range(len(pts) - 1)
                     ]
                 )
                 self.chain.append(True)
                 self.chain_hidden.append(np.zeros(len(pts) - 1, dtype=bool))
             else:
+                # Resampled along a spline: a kink at each polyline point shows as a glint.
+                path = _smooth_path(s.points_mm, 0.8)
                 self.structure_bodies.append(
-                    [self._mesh_body(tube_mesh(s.points_mm, s.radius_mm), s.colour)]
+                    [self._visual_body(swept_tube(path, s.radius_mm), s.colour)]
                 )
                 self.chain.append(False)
                 self.chain_hidden.append(np.zeros(0, dtype=bool))
@@ -442,10 +482,19 @@ class Physics:
             if len(a.attachment_radius_mm)
             else np.full(len(a.attachments), 1.2)
         )
-        self.attachment_bodies = [
-            self._capsule_body(gb.mesh.nodes_mm[i], q, float(r), COLOURS["attachment"])
-            for i, q, r in zip(a.attachments, a.attachment_liver_mm, radii, strict=True)
-        ]
+        # Each a web of areolar tissue (``meshes.plate_band``: uneven, bowed, fanning into
+        # the liver bed), its wide side towards its nearest neighbour in the row, seeded.
+        rng = np.random.default_rng(7919 * a.seed + 17)
+        g = gb.mesh.nodes_mm[a.attachments]
+        gap = np.linalg.norm(g[:, None] - g[None], axis=2)
+        np.fill_diagonal(gap, np.inf)
+        near = np.argmin(gap, axis=1) if len(g) > 1 else np.zeros(len(g), dtype=np.int64)
+        self.attachment_bodies = []
+        for k, (q, r) in enumerate(zip(a.attachment_liver_mm, radii, strict=True)):
+            spacing = float(gap[k, near[k]]) if len(g) > 1 else 4.0
+            across = g[near[k]] - g[k] if len(g) > 1 else np.array([1.0, 0.0, 0.0])
+            band = plate_band(g[k], q, float(r), across, 0.5 * spacing, rng)
+            self.attachment_bodies.append(self._visual_body(band, COLOURS["attachment"]))
 
     def _build_tools(self) -> None:
         """The instruments' visual bodies (``instruments.InstrumentSet``), per instrument a
@@ -688,7 +737,7 @@ class Physics:
             if hi_i - lo_i < 1.0:
                 continue
             pts = np.array([s.point_at(x / total) for x in np.linspace(lo_i, hi_i, 12)])
-            bodies.append(self._mesh_body(tube_mesh(pts, s.radius_mm), s.colour))
+            bodies.append(self._visual_body(swept_tube(pts, s.radius_mm, v0_mm=lo_i), s.colour))
         self.structure_bodies[index] = bodies
 
     def mark(self, p_mm: np.ndarray, kind: str, radius_mm: float = 1.6) -> None:

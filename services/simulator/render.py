@@ -78,7 +78,7 @@ _SRGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
     "gallbladder": ((80, 100, 90), (138, 156, 136)),
     # Acute cholecystitis: an oedematous, hyperaemic wall, dusky red-grey with whitish fibrin.
     "gallbladder_inflamed": ((92, 58, 56), (170, 134, 118)),
-    "cystic_plate": ((176, 140, 124), (226, 206, 190)),
+    "cystic_plate": ((150, 112, 92), (214, 184, 158)),
     "cystic_duct": ((146, 126, 98), (196, 178, 144)),
     "cystic_artery": ((146, 126, 98), (196, 178, 144)),
     "common_hepatic_duct": ((146, 126, 98), (196, 178, 144)),
@@ -114,7 +114,7 @@ _TEXTURE = {
 _TUBE_TEXTURE = "striae"
 # Thin films: drawn translucent over what lies behind them (pybullet blends bodies whose alpha < 1;
 # the segmentation still sees them whole).
-_ALPHA = {"peritoneum": 0.42, "cystic_plate": 0.55}
+_ALPHA = {"peritoneum": 0.42, "cystic_plate": 0.9}
 # Fine vessels painted over a texture: (mask, sRGB colour, opacity).
 _VESSELS = {
     "gallbladder": ("vessel_mask", (118, 52, 62), 0.55),
@@ -230,8 +230,8 @@ def textures() -> dict[str, np.ndarray]:
     streak = cv2.GaussianBlur(rng.standard_normal((n, n)).astype(np.float32), (1, 31), 0, 6)
     streak = (streak - streak.mean()) / max(float(streak.std()), 1e-6)
     out["areolar"] = np.clip(0.5 + 0.2 * streak + 0.1 * _blur_noise(rng, n, 8), 0, 1)
-    # Tubes: faint longitudinal striae and a slow mottle (faint: pybullet maps a capsule's
-    # texture by its normals, so every link of a chain repeats it, and strong detail bands them).
+    # Tubes: faint longitudinal striae and a slow mottle (the chains' links carry texture
+    # coordinates that run on along the structure: ``meshes``).
     out["striae"] = np.clip(0.55 + 0.06 * _blur_noise(rng, n, 10) + 0.05 * streak, 0, 1)
     return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
 
@@ -451,10 +451,12 @@ def write_textured_obj(
     texture: str | None = None,
     uv: np.ndarray | None = None,
     smooth: bool = False,
+    normals: np.ndarray | None = None,
 ) -> Any:
     """Wavefront OBJ with texture coordinates (``vertices`` as pybullet gets them; UVs (V, 2) as
     given, else the planar projection of the vertices in mm); with ``smooth``, vertex normals
-    (area-weighted face normals: pybullet shades a mesh without normals flat, facet by facet).
+    (area-weighted face normals: pybullet shades a mesh without normals flat, facet by facet);
+    ``normals`` (V, 3): those vertex normals instead.
 
     With ``texture`` (a class name) the OBJ names a material whose map is that class's texture:
     the only way a soft body gets a texture in pybullet's EGL renderer (``changeVisualShape``
@@ -476,13 +478,16 @@ def write_textured_obj(
     lines += [f"v {q[0]:.7f} {q[1]:.7f} {q[2]:.7f}" for q in np.asarray(vertices, dtype=np.float64)]
     lines += [f"vt {t[0]:.5f} {t[1]:.5f}" for t in uv]
     fs = np.asarray(faces, dtype=np.int64)
-    if smooth:
-        v = np.asarray(vertices_mm, dtype=np.float64)
-        fn = np.cross(v[fs[:, 1]] - v[fs[:, 0]], v[fs[:, 2]] - v[fs[:, 0]])
-        vn = np.zeros_like(v)
-        for k in range(3):
-            np.add.at(vn, fs[:, k], fn)
-        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+    if smooth or normals is not None:
+        if normals is not None:
+            vn = np.asarray(normals, dtype=np.float64)
+        else:
+            v = np.asarray(vertices_mm, dtype=np.float64)
+            fn = np.cross(v[fs[:, 1]] - v[fs[:, 0]], v[fs[:, 2]] - v[fs[:, 0]])
+            vn = np.zeros_like(v)
+            for k in range(3):
+                np.add.at(vn, fs[:, k], fn)
+            vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
         lines += [f"vn {q[0]:.4f} {q[1]:.4f} {q[2]:.4f}" for q in vn]
         lines += [
             f"f {a + 1}/{a + 1}/{a + 1} {b + 1}/{b + 1}/{b + 1} {c + 1}/{c + 1}/{c + 1}"
