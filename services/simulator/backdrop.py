@@ -292,7 +292,7 @@ def build_backdrop(
 
 
 def tissue_pad(seed: int = 3, n_around: int = 14, n_rings: int = 8) -> BackdropMesh:
-    """A unit pad of fat or peritoneum (within [-1, 1]³; ``Physics`` scales it to each strand):
+    """A unit pad of fat or peritoneum (about [-1, 1]³; ``Physics`` scales it to each strand):
     a rounded, boxy lens (superellipsoid, exponent 4 across, so it covers the strand's sheet as
     the old flat pad did) whose surface bulges in lobules instead of showing flat faces."""
     rng = np.random.default_rng(seed)
@@ -312,7 +312,14 @@ def tissue_pad(seed: int = 3, n_around: int = 14, n_rings: int = 8) -> BackdropM
         + 0.08 * np.sin(3 * P + rng.uniform(0, 6)) * np.sin(2 * T)
         + 0.06 * np.sin(5 * P + rng.uniform(0, 6)) * np.sin(3 * T)
     )
-    v = np.stack([x * lumps, y * lumps, z * lumps], axis=2).reshape(-1, 3)
+    # An uneven outline (tissue torn and stretched, not cut with a ruler): a seeded scallop
+    # round the rim, as much out as in (the pad covers what the flat pad covered).
+    rim = 1.0 + (
+        0.05 * np.sin(2 * P + rng.uniform(0, 6))
+        + 0.04 * np.sin(5 * P + rng.uniform(0, 6))
+        + 0.03 * np.sin(9 * P + rng.uniform(0, 6))
+    )
+    v = np.stack([x * lumps * rim, y * lumps, z * lumps * rim], axis=2).reshape(-1, 3)
     v = np.vstack([v, [[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]])
     top, bottom = len(v) - 2, len(v) - 1
     faces = []
@@ -327,4 +334,5 @@ def tissue_pad(seed: int = 3, n_around: int = 14, n_rings: int = 8) -> BackdropM
         faces.append([bottom, last + (j + 1) % n_around, last + j])
     uv = np.stack([v[:, 0], v[:, 2]], axis=1) * 0.5
     faces_out = np.asarray(faces, np.int64)[:, ::-1]  # counter-clockwise seen from outside
-    return BackdropMesh("pad", "fat", np.clip(v, -1.0, 1.0), np.ascontiguousarray(faces_out), uv)
+    v[:, 1] = np.clip(v[:, 1], -1.0, 1.0)  # its thickness stays the strand's
+    return BackdropMesh("pad", "fat", v, np.ascontiguousarray(faces_out), uv)

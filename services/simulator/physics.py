@@ -116,6 +116,11 @@ def _quat_z_to(direction: np.ndarray) -> tuple[float, float, float, float]:
     return (-y / m, x / m, 0.0, w / m)
 
 
+# The ducts and arteries are drawn this much thicker than their lumen-and-wall radius: their
+# sheath of areolar tissue (pybullet's capsule visual, which they were drawn with before, added
+# about 1 mm; the visual CVS's thresholds were measured on that).
+SHEATH_MM = 0.6
+TAIL_MM = 40.0  # the common bile duct drawn on past its modelled end (into the pancreas)
 SHEET_FACING = np.array([0.0, -1.0, 0.45]) / np.linalg.norm([0.0, -1.0, 0.45])  # to the scope
 SHEET_OVERLAP_MM = 1.2  # fat / peritoneum pads overlap their neighbours: a sheet, not sticks
 
@@ -344,6 +349,8 @@ class Physics:
         for s, bodies in zip(self.anatomy.structures, self.structure_bodies, strict=True):
             for b in bodies:
                 out[int(b)] = s.cls
+        for k, b in self.tail_bodies.items():
+            out[int(b)] = self.anatomy.structures[k].cls
         layers = self.anatomy.strands.layer
         for b, layer in zip(self.strand_bodies, layers, strict=True):
             if b >= 0:
@@ -408,7 +415,9 @@ class Physics:
                 arc = s.arc_lengths_mm()
                 self.structure_bodies.append(
                     [
-                        self._link_body(pts[j], pts[j + 1], s.radius_mm, s.colour, float(arc[j]))
+                        self._link_body(
+                            pts[j], pts[j + 1], s.radius_mm + SHEATH_MM, s.colour, float(arc[j])
+                        )
                         for j in range(len(pts) - 1)
                     ]
                 )
@@ -418,10 +427,21 @@ class Physics:
                 # Resampled along a spline: a kink at each polyline point shows as a glint.
                 path = _smooth_path(s.points_mm, 0.8)
                 self.structure_bodies.append(
-                    [self._visual_body(swept_tube(path, s.radius_mm), s.colour)]
+                    [self._visual_body(swept_tube(path, s.radius_mm + SHEATH_MM), s.colour)]
                 )
                 self.chain.append(False)
                 self.chain_hidden.append(np.zeros(0, dtype=bool))
+        # The common bile duct runs on behind the duodenum into the pancreas' head: drawn on
+        # past its modelled end (fixed, as that end is), so no view shows it ending in the air.
+        self.tail_bodies: dict[int, int] = {}
+        for k, s in enumerate(a.structures):
+            if s.cls == "common_bile_duct" and len(s.points_mm) > 1:
+                p = s.points_mm
+                t = (p[-1] - p[-2]) / max(float(np.linalg.norm(p[-1] - p[-2])), 1e-9)
+                path = p[-1] + np.linspace(-1.0, TAIL_MM, 12)[:, None] * t
+                arc = float(s.arc_lengths_mm()[-1]) - 1.0
+                tail = swept_tube(path, s.radius_mm + SHEATH_MM, v0_mm=arc)
+                self.tail_bodies[k] = self._visual_body(tail, s.colour)
         self.strand_bodies = [self._strand_body(i) for i in range(len(a.strands))]
         self.marks: list[int] = []
         self.clip_on: dict[int, tuple[int, float, np.ndarray]] = {}  # clip body -> structure
@@ -737,7 +757,8 @@ class Physics:
             if hi_i - lo_i < 1.0:
                 continue
             pts = np.array([s.point_at(x / total) for x in np.linspace(lo_i, hi_i, 12)])
-            bodies.append(self._visual_body(swept_tube(pts, s.radius_mm, v0_mm=lo_i), s.colour))
+            tube = swept_tube(pts, s.radius_mm + SHEATH_MM, v0_mm=lo_i)
+            bodies.append(self._visual_body(tube, s.colour))
         self.structure_bodies[index] = bodies
 
     def mark(self, p_mm: np.ndarray, kind: str, radius_mm: float = 1.6) -> None:

@@ -114,7 +114,7 @@ _TEXTURE = {
 _TUBE_TEXTURE = "striae"
 # Thin films: drawn translucent over what lies behind them (pybullet blends bodies whose alpha < 1;
 # the segmentation still sees them whole).
-_ALPHA = {"peritoneum": 0.42, "cystic_plate": 0.9}
+_ALPHA = {"peritoneum": 0.55, "cystic_plate": 0.9}
 # Fine vessels painted over a texture: (mask, sRGB colour, opacity).
 _VESSELS = {
     "gallbladder": ("vessel_mask", (118, 52, 62), 0.55),
