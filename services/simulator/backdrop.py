@@ -115,22 +115,27 @@ def lumpy_sheet(
     w = np.minimum(Y - y_mm[0], y_mm[1] - Y)
     Z -= edge_sink_mm * (1 - np.clip(np.minimum(u, w) / 10.0, 0, 1))
     v = np.stack([X, Y, Z], axis=2).reshape(-1, 3)
-    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1))
-    a = (j * nx + i).ravel()
-    faces = np.concatenate(
-        [np.stack([a, a + 1, a + nx], 1), np.stack([a + 1, a + nx + 1, a + nx], 1)]
-    )
     uv = v[:, :2] / TEXTURE_TILE_MM
-    return BackdropMesh(name, texture, v, faces.astype(np.int64), uv)
+    return BackdropMesh(name, texture, v, _grid_faces(ny, nx), uv)
+
+
+def _grid_faces(rows: int, cols: int) -> np.ndarray:
+    """Triangles (F, 3) of a rows x cols grid of vertices stored row by row."""
+    i, j = np.meshgrid(np.arange(cols - 1), np.arange(rows - 1))
+    a = (j * cols + i).ravel()
+    faces = np.concatenate(
+        [np.stack([a, a + 1, a + cols], 1), np.stack([a + 1, a + cols + 1, a + cols], 1)]
+    )
+    return faces.astype(np.int64)
 
 
 def cove_sheet(
     name: str,
     texture: str,
+    bulges: np.ndarray,
     x_mm: tuple[float, float],
     y_mm: tuple[float, float],
     z_mm: float,
-    bulges: np.ndarray,
     cove_radius_mm: float,
     wall_top_mm: float,
 ) -> BackdropMesh:
@@ -160,14 +165,8 @@ def cove_sheet(
     Y = py[:, None] + lift * ny[:, None]
     Z = pz[:, None] + lift * nz[:, None]
     v = np.stack([X, Y, Z], axis=2).reshape(-1, 3)
-    rows = len(s_mm)
-    i, j = np.meshgrid(np.arange(nx - 1), np.arange(rows - 1))
-    a = (j * nx + i).ravel()
-    faces = np.concatenate(
-        [np.stack([a, a + 1, a + nx], 1), np.stack([a + 1, a + nx + 1, a + nx], 1)]
-    )
     uv = np.stack([X.ravel(), S.ravel()], axis=1) / TEXTURE_TILE_MM
-    return BackdropMesh(name, texture, v, faces.astype(np.int64), uv)
+    return BackdropMesh(name, texture, v, _grid_faces(len(s_mm), nx), uv)
 
 
 def anterior_wall(anatomy: Anatomy, clearance_mm: float = 40.0) -> BackdropMesh:
@@ -233,10 +232,10 @@ def build_backdrop(
     retro = cove_sheet(
         "retroperitoneum",
         "wall",
+        np.vstack([folds, kidney, back]),
         (x0 - 200, x0 + 220),
         (y0 - 160, back_y_mm),
         z0,
-        np.vstack([folds, kidney, back]),
         60.0,
         400.0,
     )

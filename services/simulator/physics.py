@@ -210,23 +210,7 @@ class Physics:
         uv: np.ndarray | None = None,
         smooth: bool = False,
     ) -> int:
-        # From an OBJ file: pybullet's EGL renderer crashes on meshes given as vertex lists.
-        self._n_obj += 1
-        obj = write_textured_obj(
-            self._dir / f"mesh{self._n_obj}.obj",
-            to_m(mesh.vertices_mm),
-            mesh.faces,
-            mesh.vertices_mm,
-            uv=uv,
-            smooth=smooth,
-        )
-        vs = self.c.createVisualShape(
-            self.pb.GEOM_MESH,
-            fileName=str(obj),
-            rgbaColor=list(rgba),
-            specularColor=[0.25, 0.2, 0.2],
-        )
-        return int(self.c.createMultiBody(baseMass=0, baseVisualShapeIndex=vs))
+        return self._obj_body(mesh.vertices_mm, mesh.faces, rgba, uv=uv, smooth=smooth)
 
     def _visual_body(
         self,
@@ -235,16 +219,39 @@ class Physics:
         position_mm: np.ndarray | None = None,
         orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0),
     ) -> int:
-        """A visual-only body from a ``meshes.VisualMesh`` (its own normals and UVs; one OBJ
-        file each: one file loaded into many shapes crashes the later soft-body load)."""
-        self._n_obj += 1
-        obj = write_textured_obj(
-            self._dir / f"visual{self._n_obj}.obj",
-            to_m(mesh.vertices_mm),
-            mesh.faces,
+        """A visual-only body from a ``meshes.VisualMesh`` (its own normals and UVs)."""
+        return self._obj_body(
             mesh.vertices_mm,
+            mesh.faces,
+            rgba,
             uv=mesh.uv,
             normals=mesh.normals,
+            position_mm=position_mm,
+            orientation=orientation,
+        )
+
+    def _obj_body(
+        self,
+        vertices_mm: np.ndarray,
+        faces: np.ndarray,
+        rgba: tuple[float, ...],
+        uv: np.ndarray | None = None,
+        smooth: bool = False,
+        normals: np.ndarray | None = None,
+        position_mm: np.ndarray | None = None,
+        orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0),
+    ) -> int:
+        # From an OBJ file, one per body: pybullet's EGL renderer crashes on meshes given as
+        # vertex lists, and one file loaded into many shapes crashes the later soft-body load.
+        self._n_obj += 1
+        obj = write_textured_obj(
+            self._dir / f"mesh{self._n_obj}.obj",
+            to_m(vertices_mm),
+            faces,
+            vertices_mm,
+            uv=uv,
+            smooth=smooth,
+            normals=normals,
         )
         vs = self.c.createVisualShape(
             self.pb.GEOM_MESH,
@@ -439,8 +446,8 @@ class Physics:
                 p = s.points_mm
                 t = (p[-1] - p[-2]) / max(float(np.linalg.norm(p[-1] - p[-2])), 1e-9)
                 path = p[-1] + np.linspace(-1.0, TAIL_MM, 12)[:, None] * t
-                arc = float(s.arc_lengths_mm()[-1]) - 1.0
-                tail = swept_tube(path, s.radius_mm + SHEATH_MM, v0_mm=arc)
+                end_mm = float(s.arc_lengths_mm()[-1]) - 1.0
+                tail = swept_tube(path, s.radius_mm + SHEATH_MM, v0_mm=end_mm)
                 self.tail_bodies[k] = self._visual_body(tail, s.colour)
         self.strand_bodies = [self._strand_body(i) for i in range(len(a.strands))]
         self.marks: list[int] = []
