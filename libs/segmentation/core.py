@@ -172,6 +172,7 @@ class Segmenter:
         self.colours = tuple(colours)
         self.config = config or SegmenterConfig()
         self.camera_model = camera_model
+        self._rays: _RayTable | None = None  # whole pixels' rays, for the outline fits
         self.state: dict[str, RoiState] = {c.inst: RoiState() for c in self.colours}
         self._open = _kernel(self.config.open_px)
         self._close = _kernel(self.config.close_px)
@@ -310,7 +311,11 @@ class Segmenter:
                 if cfg.fit_occluded:
                     outline = cnt[:, 0, :].astype(np.float64) + np.array([x0, y0])
                     if self.camera_model is not None:
-                        fit = _fit_partial_cone(outline, area, self.camera_model)
+                        if self._rays is None:
+                            self._rays = _RayTable(self.camera_model)
+                        fit = _fit_partial_cone(
+                            outline, area, self.camera_model, self._rays.rays(outline)
+                        )
                     else:
                         fit = _fit_partial_circle(outline, area)
                 if fit is not None and 0.0 <= fit[0][0] <= w - 1 and 0.0 <= fit[0][1] <= h - 1:
@@ -476,18 +481,77 @@ def _fit_partial_circle(
     return centre, radius, on_circle
 
 
+def _cross3(
+    a: Sequence[float] | NDArray[np.float64], b: Sequence[float] | NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """``np.cross`` of two 3-vectors (the same products), without its per-call overhead."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+class _RayTable:
+    """Rays of whole pixels (contour points are whole pixels), made on first use tile by tile.
+
+    The cone fit needs the rays of each blob's outline, about 120 points a frame and marker: a
+    table lookup instead of undistorting them again every frame. A tile's rays come from the
+    model's own ``pixel_to_ray`` (equal to a per-blob call within its 1e-13 convergence).
+    """
+
+    TILE = 64
+
+    def __init__(self, model: CameraModel) -> None:
+        self.model = model
+        self.width, self.height = model.width_px, model.height_px
+        t = self.TILE
+        self.table = np.zeros((self.height, self.width, 3))
+        self.done = np.zeros(((self.height + t - 1) // t, (self.width + t - 1) // t), dtype=bool)
+
+    def rays(self, pts_px: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        """Rays of ``pts_px`` (N, 2) whole pixels inside the image, else None (fit them anew)."""
+        u, v = pts_px[:, 0].astype(np.intp), pts_px[:, 1].astype(np.intp)
+        if (
+            not len(u)
+            or u.min() < 0
+            or v.min() < 0
+            or u.max() >= self.width
+            or v.max() >= self.height
+            or not (np.array_equal(u, pts_px[:, 0]) and np.array_equal(v, pts_px[:, 1]))
+        ):
+            return None
+        t = self.TILE
+        for tv, tu in set(zip((v // t).tolist(), (u // t).tolist(), strict=True)):
+            if not self.done[tv, tu]:
+                self._fill(tv, tu)
+        out: NDArray[np.float64] = self.table[v, u]
+        return out
+
+    def _fill(self, tv: int, tu: int) -> None:
+        t = self.TILE
+        v0, u0 = tv * t, tu * t
+        v1, u1 = min(self.height, v0 + t), min(self.width, u0 + t)
+        uu, vv = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
+        pix = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)
+        self.table[v0:v1, u0:u1] = self.model.pixel_to_ray(pix).reshape(v1 - v0, u1 - u0, 3)
+        self.done[tv, tu] = True
+
+
 def _fit_partial_cone(
-    pts_px: NDArray[np.float64], area_px: float, model: CameraModel
+    pts_px: NDArray[np.float64],
+    area_px: float,
+    model: CameraModel,
+    rays: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], float, float] | None:
     """``_fit_partial_circle`` in ray space: a sphere's outline is a cone of rays ``r . a = cos b``.
 
     Returns the projected cone axis (the sphere centre's pixel), the radius in pixels and the
-    fraction of the outline on the cone.
+    fraction of the outline on the cone. ``rays``: the outline's rays if known (``_RayTable``).
     """
     n = len(pts_px)
     if n < 12:
         return None
-    rays = model.pixel_to_ray(pts_px)
+    if rays is None:
+        rays = model.pixel_to_ray(pts_px)
     mid = pts_px.mean(axis=0)
     pair = model.pixel_to_ray(np.array([mid, mid + [1.0, 0.0]]))
     px_rad = float(np.arccos(np.clip(pair[0] @ pair[1], -1.0, 1.0)))
@@ -524,11 +588,11 @@ def _fit_partial_cone(
     radius_px = b / px_rad
     if not 0.9 * b_area < b < 2.2 * b_area or area_px < 0.3 * math.pi * radius_px**2:
         return None
-    e1 = np.cross(a, [0.0, 0.0, 1.0] if abs(a[2]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 = _cross3(a, (0.0, 0.0, 1.0) if abs(a[2]) < 0.9 else (1.0, 0.0, 0.0))
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(a, e1)
+    e2 = _cross3(a, e1)
     phi = np.arctan2(r_in @ e2, r_in @ e1)
-    arc_bins = len(np.unique(((phi + math.pi) / (2 * math.pi) * 12).astype(np.int64) % 12))
+    arc_bins = len(set((((phi + math.pi) / (2 * math.pi) * 12).astype(np.int64) % 12).tolist()))
     if arc_bins < 7:
         return None
     inside = np.arccos(np.clip(rays @ a, -1.0, 1.0)) < b + 1.5 * px_rad

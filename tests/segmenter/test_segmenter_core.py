@@ -195,3 +195,20 @@ def test_markers_behind_shafts_are_recovered_along_a_trajectory(box: Box) -> Non
         errs.append(float(np.hypot(*(dets["left"].uv_px - vc.project_tips(tips)["left"]))))
     assert occluded >= 12  # the shaft really is in the way
     assert max(errs) < 0.6
+
+
+def test_outline_rays_from_the_table_equal_the_camera_models(box: Box) -> None:
+    """The cone fit's whole-pixel ray table gives the model's rays (and refuses other points)."""
+    from libs.segmentation.core import _RayTable
+
+    model = box.camera("cam1").model
+    table = _RayTable(model)
+    rng = np.random.default_rng(5)
+    pts = np.column_stack(
+        [rng.integers(0, model.width_px, 300), rng.integers(0, model.height_px, 300)]
+    ).astype(np.float64)
+    rays = table.rays(pts)
+    assert rays is not None
+    np.testing.assert_allclose(rays, model.pixel_to_ray(pts), rtol=0, atol=1e-12)
+    assert table.rays(pts + 0.5) is None  # not whole pixels
+    assert table.rays(np.array([[model.width_px, 0.0]])) is None  # outside the image
