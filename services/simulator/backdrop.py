@@ -100,11 +100,12 @@ def lumpy_sheet(
     z_mm: float,
     bulges: np.ndarray,
     edge_sink_mm: float,
+    n_xy: tuple[int, int] = (48, 32),
 ) -> BackdropMesh:
     """A sheet facing up (+z) over ``x_mm`` x ``y_mm`` at height ``z_mm``, raised by Gaussian
     ``bulges`` (B, 4: x, y, radius, height in mm) and sinking by ``edge_sink_mm`` over its last
-    10 mm (so it tucks under its neighbours)."""
-    nx, ny = 48, 32
+    10 mm (so it tucks under its neighbours); ``n_xy`` vertices along x and y."""
+    nx, ny = n_xy
     xs = np.linspace(*x_mm, nx)
     ys = np.linspace(*y_mm, ny)
     X, Y = np.meshgrid(xs, ys)  # (ny, nx)
@@ -147,7 +148,7 @@ def cove_sheet(
     y0, y1 = y_mm
     r = cove_radius_mm
     yc = y1 - r  # where the floor starts to curve up
-    flat = np.linspace(y0, yc, 40)
+    flat = np.linspace(y0, yc, 30)
     ang = np.linspace(0.0, np.pi / 2, 10)[1:]
     rise = np.linspace(z_mm + r, wall_top_mm, 10)[1:]
     # Profile (y, z), its unit normal (towards the cavity) and arc length s.
@@ -156,7 +157,7 @@ def cove_sheet(
     ny = np.concatenate([np.zeros(len(flat)), -np.sin(ang), -np.ones(len(rise))])
     nz = np.concatenate([np.ones(len(flat)), np.cos(ang), np.zeros(len(rise))])
     s_mm = y0 + np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(py), np.diff(pz)))])
-    nx = 48
+    nx = 40
     xs = np.linspace(*x_mm, nx)
     X, S = np.meshgrid(xs, s_mm)  # (rows, nx)
     lift = np.zeros_like(X)
@@ -180,7 +181,14 @@ def anterior_wall(anatomy: Anatomy, clearance_mm: float = 40.0) -> BackdropMesh:
     rng = np.random.default_rng(11)
     folds = _bulges(rng, 16, (x0 - 250, x0 + 250), (y0 - 300, y0 + 200), (20, 50), (2, 8))
     m = lumpy_sheet(
-        "anterior_wall", "wall", (x0 - 300, x0 + 300), (y0 - 360, y0 + 240), z, folds, 0.0
+        "anterior_wall",
+        "wall",
+        (x0 - 300, x0 + 300),
+        (y0 - 360, y0 + 240),
+        z,
+        folds,
+        0.0,
+        n_xy=(24, 24),  # seen far off, dim: coarse is enough
     )
     # Facing down: bulges hang into the cavity, faces wound the other way.
     v = m.vertices_mm.copy()

@@ -135,7 +135,7 @@ def capsule(length_mm: float, radius_mm: float, v0_mm: float = 0.0) -> VisualMes
     return swept_tube(
         np.array([[0.0, 0.0, -half], [0.0, 0.0, half]]),
         radius_mm,
-        n_around=12,
+        n_around=10,
         v0_mm=v0_mm,
         cap_rings=3,
     )
@@ -156,7 +156,7 @@ def plate_band(
     p0, p1 = np.asarray(p0_mm, float), np.asarray(p1_mm, float)
     d = p1 - p0
     length = max(float(np.linalg.norm(d)), 1e-6)
-    n = 7
+    n = 5
     f = np.linspace(0.0, 1.0, n)
     # A gentle bow sideways (the band is not a ruler), in its own plane.
     bow = rng.uniform(-0.1, 0.1) * length * np.sin(np.pi * f)

@@ -432,10 +432,9 @@ class Physics:
                 self.chain_hidden.append(np.zeros(len(pts) - 1, dtype=bool))
             else:
                 # Resampled along a spline: a kink at each polyline point shows as a glint.
-                path = _smooth_path(s.points_mm, 0.8)
-                self.structure_bodies.append(
-                    [self._visual_body(swept_tube(path, s.radius_mm + SHEATH_MM), s.colour)]
-                )
+                path = _smooth_path(s.points_mm, 2.0)
+                tube = swept_tube(path, s.radius_mm + SHEATH_MM, n_around=12)
+                self.structure_bodies.append([self._visual_body(tube, s.colour)])
                 self.chain.append(False)
                 self.chain_hidden.append(np.zeros(0, dtype=bool))
         # The common bile duct runs on behind the duodenum into the pancreas' head: drawn on
