@@ -78,7 +78,7 @@ _SRGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
     "gallbladder": ((80, 100, 90), (138, 156, 136)),
     # Acute cholecystitis: an oedematous, hyperaemic wall, dusky red-grey with whitish fibrin.
     "gallbladder_inflamed": ((92, 58, 56), (170, 134, 118)),
-    "cystic_plate": ((150, 112, 92), (214, 184, 158)),
+    "cystic_plate": ((138, 108, 78), (204, 178, 140)),
     "cystic_duct": ((146, 126, 98), (196, 178, 144)),
     "cystic_artery": ((146, 126, 98), (196, 178, 144)),
     "common_hepatic_duct": ((146, 126, 98), (196, 178, 144)),
@@ -114,7 +114,7 @@ _TEXTURE = {
 _TUBE_TEXTURE = "striae"
 # Thin films: drawn translucent over what lies behind them (pybullet blends bodies whose alpha < 1;
 # the segmentation still sees them whole).
-_ALPHA = {"peritoneum": 0.55, "cystic_plate": 0.9}
+_ALPHA = {"peritoneum": 0.42, "cystic_plate": 0.9}
 # Fine vessels painted over a texture: (mask, sRGB colour, opacity).
 _VESSELS = {
     "gallbladder": ("vessel_mask", (118, 52, 62), 0.55),
