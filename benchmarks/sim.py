@@ -481,19 +481,53 @@ def triangle_window_mm(anatomy: Any) -> np.ndarray:
     return np.vstack([cd, up, edge])  # type: ignore[no-any-return]
 
 
-def _visible_triangle_px(sim: Any, cam: Any, w: int, h: int) -> int:
+# What hides the triangle when it lies nearer the camera than the triangle's own plane: the
+# organs and the instruments (fat, peritoneum and the structures are the triangle's contents).
+OCCLUDERS = ("liver", "gallbladder", "tool", "wall")
+PLANE_TOL_MM = 2.0  # nearer than the plane by more than this (the plane is a fit to the outline)
+
+
+def _plane_depth_mm(cam: Any, outline_mm: np.ndarray, w: int, h: int) -> np.ndarray:
+    """(H, W) depth along the view axis at which each pixel's ray meets the triangle's plane
+    (the least-squares plane through its outline); inf where the ray runs parallel to it."""
+    centre = outline_mm.mean(axis=0)
+    normal = np.linalg.svd(outline_mm - centre)[2][-1]
+    f = 0.5 * h / np.tan(np.radians(cam.fov_deg) / 2)
+    u = (np.arange(w) - w / 2 + 0.5) / f
+    v = -(np.arange(h) - h / 2 + 0.5) / f
+    # A ray's direction scaled to unit depth along the view axis: view + u * right + v * up.
+    d_n = (
+        float(cam.view_dir @ normal)
+        + u[None, :] * float(cam.right_dir @ normal)
+        + v[:, None] * float(cam.up_dir @ normal)
+    )
+    with np.errstate(divide="ignore"):
+        z = float((centre - cam.tip_mm) @ normal) / d_n
+    return np.where(z > 0, z, np.inf)  # type: ignore[no-any-return]
+
+
+def _visible_triangle_px(sim: Any, cam: Any, w: int, h: int, depth_tested: bool = True) -> int:
     """Pixels of the triangle's outline (current anatomy) that the segmentation image shows as
-    neither gallbladder nor instrument (fat, structures and the window between them count)."""
+    neither gallbladder nor instrument (fat, structures and the window between them count).
+
+    ``depth_tested`` (the default): also hidden is any organ or instrument (``OCCLUDERS``: the
+    liver's edge, the bowel) nearer the camera than the triangle's plane. It only adds to what
+    hides (the gallbladder and the instruments hide wherever they are), so it is never easier
+    than the classes-only measure (``depth_tested=False``)."""
     from services.simulator.render import CLASS_ID
     from services.simulator.visual_cvs import _fill
 
     frame = sim.renderer.render(cam, w, h, segmentation=True)
-    px, z = cam.project(triangle_window_mm(sim.now), w, h)
+    outline = triangle_window_mm(sim.now)
+    px, z = cam.project(outline, w, h)
     if not np.all(z > 5):
         return 0
     window = _fill(px, (h, w), poly=True) & frame.field
     cls = frame.classes
     hidden = (cls == CLASS_ID["gallbladder"]) | (cls == CLASS_ID["tool"])
+    if depth_tested:
+        near = frame.depth_mm < _plane_depth_mm(cam, outline, w, h) - PLANE_TOL_MM
+        hidden |= near & np.isin(cls, [CLASS_ID[c] for c in OCCLUDERS])
     return int((window & ~hidden).sum())
 
 
@@ -521,12 +555,18 @@ def _triangle_exposure(box: Any) -> dict[str, Any]:
         cam = sim.camera
         w, h = 480, 270
         before = _visible_triangle_px(sim, cam, w, h)
+        before_cls = _visible_triangle_px(sim, cam, w, h, depth_tested=False)
         play_to_dissection(sim, box)
         after = _visible_triangle_px(sim, cam, w, h)
+        after_cls = _visible_triangle_px(sim, cam, w, h, depth_tested=False)
         return {
             "triangle_px_before": before,
             "triangle_px_after": after,
             "triangle_exposure_gain": round(after / max(before, 1), 2),
+            # The classes-only measure (gallbladder and instrument pixels hide, at any depth).
+            "triangle_px_before_classes_only": before_cls,
+            "triangle_px_after_classes_only": after_cls,
+            "triangle_exposure_gain_classes_only": round(after_cls / max(before_cls, 1), 2),
             "neck_moved_mm": round(float(np.linalg.norm(sim.d_neck_mm)), 1),
         }
     finally:

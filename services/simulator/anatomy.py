@@ -7,7 +7,8 @@ this module builds.
 
 Contents of an ``Anatomy``:
 
-* ``liver``: a static, slightly lumpy ellipsoid (surface mesh).
+* ``liver``: a static, slightly lumpy ellipsoid (its collider and surface functions); the drawn
+  surface thins in front to a sharp anterior border (``thin_anterior_edge``).
 * ``gallbladder``: a pear-shaped FEM tetrahedral mesh (``nodes_mm`` (N, 3), ``tets`` (M, 4), every
   tet positively oriented) of ~200 simulation nodes, plus a finer render surface. Its local frame
   (neck point, long axis ``u``, liver-bed direction ``b``) gives each node an axial coordinate
@@ -904,8 +905,44 @@ def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
         toughness_s_per_mm=0.12 if inflamed else 0.05,
     )
     target = (neck_tip + junction) / 2 + np.array([4.0, 4.0, 14.0])
-    out = Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
-    return _plate_bands(out)
+    out = _plate_bands(
+        Anatomy(scenario, seed, liver, gb, att, lower, structures, strands, target, notes)
+    )
+    tied = np.vstack(
+        [out.attachment_liver_mm, strands.p0_mm, strands.p1_mm, *(s.points_mm for s in structures)]
+    )
+    return replace(out, liver=thin_anterior_edge(liver, tied))
+
+
+# The liver's anterior border: the front of the ellipsoid thins to a sharp edge (a real liver's
+# inferior border, where the diaphragmatic and visceral surfaces meet), not a rounded dome. Only
+# the drawn surface changes: the upper (diaphragmatic) surface tapers over the front half, the
+# lower (visceral) one only in front of everything tied to the liver (bands, fat, ducts), so
+# nothing attached to it or judged on it moves. The tools are still stopped by the ellipsoid
+# (``Liver.depth_inside_mm``); nothing works on the liver that far forward.
+EDGE_TOP_FROM = 0.45  # fraction of the front half-depth (y) where the upper surface tapers
+EDGE_FROM = 0.8  # where the lower surface starts to, at the least
+EDGE_CLEAR = 0.06  # and this far (in y fraction) in front of anything tied to it
+EDGE_THICKNESS = 0.08  # what is left of the thickness at the border
+EDGE_DROP_MM = 6.0  # the border lies this far below the ellipsoid's equator
+
+
+def thin_anterior_edge(liver: Liver, keep_mm: np.ndarray) -> Liver:
+    """``liver`` with its drawn surface thinned towards the anterior border; the lower surface
+    only in front of every point of ``keep_mm`` (N, 3) lying within 12 mm of the liver."""
+    c, r = liver.centre_mm, liver.radii_mm
+    keep = np.atleast_2d(np.asarray(keep_mm, dtype=np.float64))
+    near = keep[liver.depth_inside_mm(keep) > -12.0]
+    s_keep = float(np.max(-(near[:, 1] - c[1]) / r[1])) if len(near) else 0.0
+    v = liver.mesh.vertices_mm.copy()
+    front = -(v[:, 1] - c[1]) / r[1]
+    upper = v[:, 2] > c[2]
+    s0 = np.where(upper, EDGE_TOP_FROM, min(0.95, max(EDGE_FROM, s_keep + EDGE_CLEAR)))
+    u = np.clip((front - s0) / (1.0 - s0), 0.0, 1.0)
+    thin = 1.0 - (1.0 - EDGE_THICKNESS) * u * u * (3.0 - 2.0 * u)  # smooth: no ridge
+    border_z = c[2] - EDGE_DROP_MM * np.clip((front - EDGE_TOP_FROM) / (1 - EDGE_TOP_FROM), 0, 1)
+    v[:, 2] = border_z + (v[:, 2] - border_z) * thin
+    return replace(liver, mesh=SurfaceMesh(v, liver.mesh.faces))
 
 
 def _plate_bands(anatomy: Anatomy) -> Anatomy:

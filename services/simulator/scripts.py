@@ -233,12 +233,25 @@ GRIP_T = 0.08  # Hartmann's pouch, as an axial fraction of the gallbladder
 # Infundibulum traction: lateral (the patient's right, -x) and a little caudad, unfolding the
 # hepatocystic triangle that the sagging pouch folds shut at rest (``anatomy.fold``).
 TRACTION_MM = OPENING_TRACTION_MM
+# The expert pulls past where the fold is undone, caudad (towards the scope), as a surgeon draws
+# the infundibulum out and down: the triangle opens wider (normal, seed 1: visible triangle x1.87
+# where undoing the fold alone gives x1.78) and the grasp's stretch stays well under
+# ``perforation_pull_mm`` (20.5 of 25 mm). Measured and left: (-2, -4, 0) gave x1.92 but showed the
+# crossing-artery variant's artery to the photographs with a covering strand still on it (the
+# visual CVS judge then disagreed with the scene), and (-3, -5, 0) x1.97 pressed the double-artery
+# variant's wall 1.98 mm into a tool (the limit is 2).
+BEYOND_MM = np.array([0.0, -4.0, 0.0])
 
 
 def opening_traction_mm(anatomy: Anatomy) -> np.ndarray:
-    """The infundibulum traction that unfolds this anatomy's triangle: the sag reversed."""
+    """The infundibulum traction that unfolds this anatomy's triangle: the sag reversed, and on
+    past it by ``BEYOND_MM`` (scaled as the sag is)."""
     sag = anatomy.gallbladder.shape.sag_mm
-    return -sag if np.any(sag) else TRACTION_MM  # type: ignore[no-any-return]
+    if not np.any(sag):
+        return TRACTION_MM
+    # Past the unfolded pose: on by BEYOND_MM, in the share the duct lets the pouch sag.
+    share = float(np.linalg.norm(sag) / np.linalg.norm(OPENING_TRACTION_MM))
+    return -sag + share * BEYOND_MM  # type: ignore[no-any-return]
 
 
 def grip_point_mm(anatomy: Anatomy, trocar_mm: np.ndarray, t: float = GRIP_T) -> np.ndarray:

@@ -97,19 +97,21 @@ def build_skin(anatomy: Anatomy) -> Skin:
     owner = np.concatenate([np.full(len(p), i) for i, (p, _) in enumerate(moving)])
     st = anatomy.strands
 
+    # A peritoneal strand over a structure rides on that structure however far its ends lie,
+    # both ends with the structure's point under its middle (the strand moves with that point,
+    # not askew): traction must not pull the structure out from under the layer that hides it.
+    d_mid = np.linalg.norm(st.midpoints_mm[:, None, :] - all_pts[None], axis=2)
+    k_own = np.argmin(np.where(owner[None, :] == st.covers[:, None], d_mid, np.inf), axis=1)
+
     def end_weight(p: np.ndarray) -> np.ndarray:
         d_s = np.linalg.norm(p[:, None, :] - all_pts[None], axis=2)
         k = np.argmin(d_s, axis=1)
         w_s = np.where(d_s[np.arange(len(p)), k] < STRAND_BIND_MM, all_w[k], 0.0)
-        # A peritoneal strand over a structure rides on that structure however far its end
-        # lies: traction must not pull the structure out from under the layer that hides it.
-        on_own = np.where(owner[None, :] == st.covers[:, None], d_s, np.inf)
-        k_own = np.argmin(on_own, axis=1)
         w_s = np.where(st.covers >= 0, all_w[k_own], w_s)
         d_n = np.linalg.norm(p[:, None, :] - nodes[None], axis=2)
         m = np.argmin(d_n, axis=1)
         w_n = np.where(d_n[np.arange(len(p)), m] < STRAND_BIND_MM, node_w[m], 0.0)
-        return np.maximum(w_s, w_n)  # type: ignore[no-any-return]
+        return np.where(st.covers >= 0, w_s, np.maximum(w_s, w_n))  # type: ignore[no-any-return]
 
     neck = np.flatnonzero(gb.t_axial < 0.15)
     return Skin(weights, end_weight(st.p0_mm), end_weight(st.p1_mm), neck)

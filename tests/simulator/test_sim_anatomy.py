@@ -136,11 +136,13 @@ def test_rest_pose_folds_the_triangle_and_the_opening_traction_unfolds_it() -> N
     sagged = neck_rest - open_.gallbladder.shape.neck_point_mm
     assert float(sagged @ pull) / float(np.linalg.norm(pull)) < -15.0  # medially, against it
     assert sagged[2] > 5.0  # up against the liver's edge: the duct lies close under the liver
-    pulled = build_skin(rest).displaced(rest, pull)
+    # Undoing the sag puts them back; the expert's pull goes on past that (``BEYOND_MM``).
+    unfolded = build_skin(rest).displaced(rest, -rest.gallbladder.shape.sag_mm)
     for name in ("cystic_duct", "cystic_artery", "common_bile_duct"):
         np.testing.assert_allclose(
-            pulled.structure(name).points_mm, open_.structure(name).points_mm, atol=1.5
+            unfolded.structure(name).points_mm, open_.structure(name).points_mm, atol=1.5
         )
+    pulled = build_skin(rest).displaced(rest, pull)
     cam = Laparoscope.standard_view(rest)
 
     def area_px(a):  # type: ignore[no-untyped-def]
@@ -148,7 +150,8 @@ def test_rest_pose_folds_the_triangle_and_the_opening_traction_unfolds_it() -> N
         x, y = px[:, 0], px[:, 1]
         return 0.5 * abs(float(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))))
 
-    assert area_px(pulled) > 1.6 * area_px(rest)  # 1.79 for this seed
+    assert area_px(unfolded) > 1.6 * area_px(rest)  # 1.79 for this seed
+    assert area_px(pulled) > 1.03 * area_px(unfolded)  # 1.04
 
 
 def test_cystic_plate_bands_are_irregular() -> None:
@@ -203,3 +206,27 @@ def test_peritoneum_over_a_structure_stays_over_it_at_rest_and_under_traction(
             mid = 0.5 * (st.p0_mm[i] + st.p1_mm[i])
             poly = a.structures[int(st.covers[i])].points_mm
             assert point_polyline_distance_mm(mid[None], poly)[0] < 7.0  # laid ~5.5 mm over it
+
+
+def test_liver_has_a_thin_anterior_border_and_keeps_its_surface_where_tissue_is_tied() -> None:
+    """The drawn liver thins to a sharp anterior border (not an ellipsoid's round front); where
+    the bands, the fat and the ducts meet it, its lower surface is the ellipsoid's."""
+    from services.simulator.anatomy import build_liver
+
+    a = build_anatomy("normal", 1)
+    lv = a.liver
+    plain = build_liver(lv.centre_mm, lv.radii_mm, np.random.default_rng(1)).mesh.vertices_mm
+    v = lv.mesh.vertices_mm
+    c, r = lv.centre_mm, lv.radii_mm
+    # Thickness (z extent) near the front of the central part: an ellipsoid is 2 r_z sqrt(1-s^2)
+    # there (about 19 mm at s = 0.95); the border keeps less than a third of that.
+    central = np.abs(v[:, 0] - c[0]) < 0.3 * r[0]
+    front = central & (-(v[:, 1] - c[1]) / r[1] > 0.93)
+    assert np.ptp(v[front, 2]) < 0.33 * np.ptp(plain[front, 2])
+    # Behind the border nothing moved, above all the lower surface the tissue is tied to.
+    tied = np.vstack([a.attachment_liver_mm, a.strands.p0_mm, a.strands.p1_mm])
+    tied = tied[lv.depth_inside_mm(tied) > -12.0]
+    behind = -(plain[:, 1] - c[1]) / r[1] <= float(np.max(-(tied[:, 1] - c[1]) / r[1]))
+    lower = behind & (plain[:, 2] < c[2])
+    assert lower.sum() > 500
+    assert np.abs(v[lower] - plain[lower]).max() < 1e-9

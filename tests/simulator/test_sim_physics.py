@@ -208,10 +208,32 @@ def test_traction_on_the_infundibulum_moves_the_duct_and_artery(sim: Simulator) 
     np.testing.assert_allclose(np.asarray(pos) * 1e3, (p[0] + p[1]) / 2, atol=0.2)
 
 
+def test_triangle_plane_depth_is_where_each_pixel_ray_meets_the_plane() -> None:
+    """The depth test of the exposure measure: at the pixel a point of the triangle's plane
+    projects to, the plane's depth is that point's depth (a tilted plane, off-centre points)."""
+    from benchmarks.sim import _plane_depth_mm
+    from services.simulator.visual_cvs import FreeCamera
+
+    view = np.array([0.0, 0.887, -0.461])
+    cam = FreeCamera(np.array([3.0, -80.0, 90.0]), view, np.array([0.0, 0.461, 0.887]), 70.0)
+    e1, e2 = np.array([1.0, 0.0, 0.2]), np.array([0.0, 0.6, 0.8])
+    centre = cam.tip_mm + 110.0 * view
+    outline = centre + np.array([[-20, -15], [25, -10], [15, 20], [-10, 25], [0, 0]]) @ np.stack(
+        [e1, e2]
+    )
+    w, h = 480, 270
+    plane = _plane_depth_mm(cam, outline, w, h)
+    probe = centre + np.array([[12.0, 7.0], [-16.0, -9.0]]) @ np.stack([e1, e2])
+    px, z = cam.project(probe, w, h)
+    for (x, y), zz in zip(px, z, strict=True):
+        assert plane[int(y), int(x)] == pytest.approx(zz, abs=1.0)
+
+
 def test_expert_traction_opens_the_triangle_seen_from_the_start_view(box: Box) -> None:
     """The bench's measure on a reduced run (seed 1, until the dissection starts): the visible
     hepatocystic triangle from the starting scope grows by the expert's infundibulum traction
-    (1.78 here), with the neck moved by the pull."""
+    (x1.87 here, depth-tested; the classes-only measure agrees), with the neck moved by the
+    pull."""
     from benchmarks.sim import _visible_triangle_px, play_to_dissection
     from services.simulator.scripts import opening_traction_mm
 
@@ -219,9 +241,10 @@ def test_expert_traction_opens_the_triangle_seen_from_the_start_view(box: Box) -
     try:
         cam = sim.camera
         before = _visible_triangle_px(sim, cam, 480, 270)
+        assert before <= _visible_triangle_px(sim, cam, 480, 270, depth_tested=False)
         play_to_dissection(sim, box)
         after = _visible_triangle_px(sim, cam, 480, 270)
-        assert after > 1.6 * before
+        assert after > 1.8 * before
         pull = opening_traction_mm(sim.anatomy)
         assert float(np.linalg.norm(sim.d_neck_mm - pull)) < 0.15 * float(np.linalg.norm(pull))
         assert not sim.task.errors
