@@ -201,6 +201,7 @@ class Physics:
         self._build_gallbladder()
         self._build_tools()
         self.n_steps = 0
+        self.n_wakes = 0
 
     # ---------------------------------------------------------------- building
     def _mesh_body(
@@ -554,12 +555,26 @@ class Physics:
         self.active: dict[str, tuple[str, bool]] = {}
         self.tip_mm: dict[str, np.ndarray] = {}
         self.grasp_anchor: dict[str, list[int]] = {inst: [] for inst in self.instruments}
+        self._jaw_pos: dict[str, list[float]] = {}
         # The instruments' jaws open in the plane the scope sees (the pin towards it), or square
         # to a structure (``pin_hint``, set by the simulator per frame).
         self.view_dir = np.array([0.0, 0.82, -0.57])
         self.pin_hint: dict[str, np.ndarray | None] = {inst: None for inst in self.instruments}
 
     # ---------------------------------------------------------------- per step
+    def wake(self) -> None:
+        """Wake the gallbladder (pybullet's ``WAKE_UP``; measured to restart a sleeping soft
+        body's FEM).
+
+        pybullet puts a soft body to sleep once its nodes have moved slower than its sleeping
+        threshold for 2 s (about 2 s after it is built), and then only anchors and
+        ``resetMeshData`` move nodes: a pull moves the grasped nodes alone. Moving an anchor's
+        body, adding or removing an anchor or setting nodes does not wake it, so everything
+        that acts on the tissue calls this.
+        """
+        self.c.changeDynamics(self.gb, -1, activationState=self.pb.ACTIVATION_STATE_WAKE_UP)
+        self.n_wakes += 1
+
     def step(self, n: int = 1) -> None:
         try:
             for _ in range(n):
@@ -569,8 +584,10 @@ class Physics:
         self.n_steps += n
 
     def set_node_positions_mm(self, nodes_mm: np.ndarray) -> None:
-        """Move every gallbladder node (N, 3) (``resetMeshData``: positions only, velocities kept)."""
+        """Move every gallbladder node (N, 3) (``resetMeshData``: positions only, velocities kept)
+        and wake the body, so the rest of the tissue answers the push."""
         self.c.resetMeshData(self.gb, vertices=to_m(nodes_mm).tolist())
+        self.wake()
 
     def node_positions_mm(self) -> np.ndarray:
         _, pts = self.c.getMeshData(self.gb, -1, flags=self.pb.MESH_DATA_SIMULATION_MESH)
@@ -608,7 +625,11 @@ class Physics:
         pos = to_m(tip).tolist()
         if inst in self.tool_collider:
             self.c.resetBasePositionAndOrientation(self.tool_collider[inst], pos, [0, 0, 0, 1])
-        self.c.resetBasePositionAndOrientation(self.jaw_body[inst], pos, [0, 0, 0, 1])
+        if pos != self._jaw_pos.get(inst):
+            self._jaw_pos[inst] = pos
+            self.c.resetBasePositionAndOrientation(self.jaw_body[inst], pos, [0, 0, 0, 1])
+            if self.grasp_anchor[inst]:
+                self.wake()  # a moving jaw pulls the tissue it holds
 
     def tool_tip_mm(self, inst: str) -> np.ndarray:
         if inst not in self.tip_mm:
@@ -625,11 +646,14 @@ class Physics:
             int(self.c.createSoftBodyAnchor(self.gb, int(i), self.jaw_body[inst], -1))
             for i in nodes
         ]
+        self.wake()
 
     def release(self, inst: str) -> None:
-        for anchor in self.grasp_anchor[inst]:
-            self.c.removeConstraint(anchor)
-        self.grasp_anchor[inst] = []
+        if self.grasp_anchor[inst]:
+            for anchor in self.grasp_anchor[inst]:
+                self.c.removeConstraint(anchor)
+            self.grasp_anchor[inst] = []
+            self.wake()  # let go: the tissue springs back
 
     def release_attachment(self, k: int) -> None:
         """Free attachment ``k`` (index into ``anatomy.attachments``) from the liver bed."""
@@ -638,6 +662,7 @@ class Physics:
             self.attachment_anchor[k] = -1
             self.c.removeBody(self.attachment_bodies[k])
             self.attachment_bodies[k] = -1
+            self.wake()
 
     # ---------------------------------------------------------------- task-layer visuals
     def remove_strand(self, i: int) -> None:

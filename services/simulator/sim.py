@@ -205,6 +205,7 @@ class Simulator:
         self._out_of_view: set[str] = set()
         self.assistant = Assistant()
         self._assist: tuple[int, list[int], np.ndarray, float] = (-1, [], np.zeros(3), 0.0)
+        self._assist_done = False  # the assistant's lift is complete
         self.hands: dict[str, Hand] = {}
         for inst in box.instruments:
             trocar = box.patient.to_patient(inst.port_mm)
@@ -295,7 +296,9 @@ class Simulator:
                 int(c.createSoftBodyAnchor(self.physics.gb, int(i), body, -1)) for i in nodes
             ]
             self._assist = (body, anchors, centre, self.t_s)
+            self._assist_done = False
             self.assistant.holding = True
+            self.physics.wake()
             self.pending += self.task.note(self.t_s, "assistant", "assistant holds the fundus")
         elif not hold and self.assistant.holding:
             body, anchors, _, _ = self._assist
@@ -303,6 +306,7 @@ class Simulator:
                 c.removeConstraint(a)
             c.removeBody(body)
             self.assistant.holding = False
+            self.physics.wake()
             self.pending += self.task.note(self.t_s, "assistant", "assistant lets go")
 
     def _assist_step(self) -> None:
@@ -310,8 +314,12 @@ class Simulator:
             return
         body, _, start, t0 = self._assist
         u = min(1.0, (self.t_s - t0) / 1.0)  # lifted over one second
+        if u >= 1.0 and self._assist_done:
+            return  # held still: the tissue may come to rest (and pybullet let it sleep)
+        self._assist_done = u >= 1.0
         p = start + u * np.asarray(self.assistant.lift_mm)
         self.physics.c.resetBasePositionAndOrientation(body, (p * 1e-3).tolist(), [0, 0, 0, 1])
+        self.physics.wake()
 
     def cvs_timeout(self, inst: str = "") -> list[Event]:
         """The CVS time-out, judged by sight: the doublet is rendered and each criterion read
