@@ -361,10 +361,17 @@ class Gallbladder:
     surface_nodes: np.ndarray  # indices of nodes on the boundary
 
 
+# The FEM mesh's surface grid. pybullet's deformable solver (a conjugate-residual solve to an
+# absolute 1e-8 each step) costs about 5 ms a step at 14 x 17 (262 nodes) while the body is awake,
+# and it must be awake whenever the tissue is touched; at 10 x 12 (122 nodes) 1-2 ms (measured).
+# The render mesh stays fine (``render_*``).
+GB_FEM_AROUND, GB_FEM_ALONG = 10, 12
+
+
 def build_gallbladder(
     shape: GallbladderShape,
-    n_around: int = 14,
-    n_along: int = 17,
+    n_around: int = GB_FEM_AROUND,
+    n_along: int = GB_FEM_ALONG,
     render_around: int = 36,
     render_along: int = 48,
 ) -> Gallbladder:

@@ -133,11 +133,12 @@ class Hand:
 JAW_LENGTH_MM = 9.0  # clip-applier / scissors jaws, tip to hinge
 # How far the tissue can move within one frame (25 ms): the contact broad phase's margin.
 CONTACT_SLACK_MM = 6.0
-# Throw-away images once the textures are on (shader set-up), ending at the doublet's size;
-# not before WARM_AFTER_S: until pybullet lets the settled gallbladder rest (about 2 s after it is
-# built) each physics step costs 4-6 ms of CPU instead of 0.3, and that second is the run's worst.
+# Throw-away images once the textures are on (shader set-up), ending at the doublet's size; the
+# first at WARM_AFTER_S, then one every WARM_EVERY_S, so no one-second window pays for two of them
+# (measured 190, 140 and 40 ms of CPU) on top of the physics of a gallbladder being handled.
 WARM_SIZES_PX = ((64, 36), (64, 36), (960, 540))
 WARM_AFTER_S = 2.0
+WARM_EVERY_S = 1.05
 TEXTURED_PER_FRAME = 25  # bodies the renderer textures per frame until all are
 CONTACT_SKIN_MM = 0.2  # pushed tissue rests this far outside a tool (``push_surface_out``)
 
@@ -198,6 +199,7 @@ class Simulator:
         self._renderer: Renderer | None = None
         self._render_ready = False
         self._warm_sizes_px = list(WARM_SIZES_PX)
+        self._warm_at_s = WARM_AFTER_S
         self._contact_clear_mm = -np.inf  # the surface's distance from every tool, last tested
         self._view_basis: tuple[tuple[float, ...], np.ndarray] | None = None
         self.effects = Effects()  # smoke and blood, drawn by the renderer
@@ -819,15 +821,16 @@ class Simulator:
             # The renderer's textures a few bodies a frame: the first image (often the CVS
             # time-out's doublet) then costs only its renders.
             self._render_ready = self.renderer.prepare(TEXTURED_PER_FRAME)
-        elif self._warm_sizes_px and self.t_s >= WARM_AFTER_S:
+        elif self._warm_sizes_px and self.t_s >= self._warm_at_s:
             if len(self._warm_sizes_px) == len(WARM_SIZES_PX) and self.renderer.last_gl_s > 0:
                 self._warm_sizes_px = []  # images drawn already (the --gui window): set up
             else:
-                # Then one throw-away image a frame: pybullet's EGL pass (llvmpipe) compiles its
+                # Then one throw-away image at a time: pybullet's EGL pass (llvmpipe) compiles its
                 # shaders on the first two images of any size and sets up each new size
                 # (measured 190, 140 and 40 ms of CPU), which would otherwise all land in the CVS
                 # time-out.
                 w, h = self._warm_sizes_px.pop(0)
+                self._warm_at_s = self.t_s + WARM_EVERY_S
                 self.renderer.render(self.camera, w, h, segmentation=True)
         out, self.pending = self.pending, []
         return out

@@ -29,7 +29,7 @@ def test_every_tet_of_every_generated_mesh_has_positive_volume(scenario: str, se
     m = a.gallbladder.mesh
     vol = m.volumes_mm3()
     assert np.all(vol > 1e-3)
-    assert 120 <= m.n_nodes <= 400
+    assert 80 <= m.n_nodes <= 400
     assert len(a.gallbladder.render.vertices_mm) > 4 * m.n_nodes
     # The tets fill the gallbladder: total volume close to the body of revolution's.
     t = np.linspace(0, 1, 2001)
