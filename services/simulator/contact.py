@@ -21,6 +21,15 @@ TIP_LENGTH_MM = 10.0
 SHAFT_RADIUS_MM = 2.5
 # Contact radii of the tips: the L-hook is a 1 mm wire but its elbow sweeps a 4 mm width.
 TIP_RADIUS_MM = {"grasper": 2.2, "hook": 2.0, "clipper": 2.4, "scissors": 2.0}
+# Surface samples' barycentric weights: in a face (its centroid, half-way from it to each corner)
+# and along an edge (its midpoint and quarter points).
+FACE_WEIGHTS = (
+    (1 / 3, 1 / 3, 1 / 3),
+    (2 / 3, 1 / 6, 1 / 6),
+    (1 / 6, 2 / 3, 1 / 6),
+    (1 / 6, 1 / 6, 2 / 3),
+)
+EDGE_WEIGHTS = (0.5, 0.25, 0.75)
 
 
 @dataclass(frozen=True)
@@ -157,7 +166,9 @@ class SurfaceSamples:
     """Contact samples of a tet surface: each a weighted sum of up to three nodes.
 
     ``nodes`` (M, 3) node indices, ``w`` (M, 3) weights (rows sum to 1): the nodes themselves,
-    the face centroids and the edge midpoints, so a thin tip cannot slip between nodes.
+    the face centroids, points half-way from each centroid to a corner, and each edge's midpoint
+    and quarter points, so a thin tip (a 2 mm hook) cannot slip between samples of the coarse FEM
+    mesh (edges up to about 10 mm).
     """
 
     nodes: np.ndarray
@@ -170,20 +181,15 @@ class SurfaceSamples:
         edges = np.unique(
             np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [0, 2]]]), 1), axis=0
         )
+        on_edges = np.stack([edges[:, 0], edges[:, 1], edges[:, 1]], 1)
+        in_face = [np.tile(w, (len(f), 1)) for w in FACE_WEIGHTS]
+        on_edge = [np.tile([a, 1.0 - a, 0.0], (len(edges), 1)) for a in EDGE_WEIGHTS]
         nodes = np.concatenate(
-            [
-                np.stack([verts, verts, verts], 1),
-                f,
-                np.stack([edges[:, 0], edges[:, 1], edges[:, 1]], 1),
-            ]
+            [np.stack([verts, verts, verts], 1)]
+            + [f] * len(FACE_WEIGHTS)
+            + [on_edges] * len(EDGE_WEIGHTS)
         )
-        w = np.concatenate(
-            [
-                np.tile([1.0, 0.0, 0.0], (len(verts), 1)),
-                np.full((len(f), 3), 1.0 / 3.0),
-                np.tile([0.5, 0.5, 0.0], (len(edges), 1)),
-            ]
-        )
+        w = np.concatenate([np.tile([1.0, 0.0, 0.0], (len(verts), 1)), *in_face, *on_edge])
         return SurfaceSamples(nodes, w)
 
     def points(self, nodes_mm: np.ndarray) -> np.ndarray:
