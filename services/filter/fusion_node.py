@@ -116,13 +116,14 @@ class FusionNode:
                 continue
             o = self.out[det.inst]
             o.last_rx_ns = rx_ns
-            if fused.t_ns <= o.last_t_ns:
-                # A late observation was fused in the past: publish the newest state it
-                # changed, so each instrument's poses stay in time order.
+            o.last_t_ns = max(o.last_t_ns, fused.t_ns)
+            if fused.t_ns <= o.last_pose_t_ns:
+                # A late observation was fused in the past, or a prediction bridged a stall
+                # past it: publish the newest state, so each instrument's poses stay in time
+                # order.
                 fused = self.fusion.latest(det.inst, msg.cam)
-                if fused.t_ns <= o.last_t_ns:
+                if fused.t_ns <= o.last_pose_t_ns:
                     continue
-            o.last_t_ns = fused.t_ns
             self._emit(fused, msg.t_pub_ns, rx_ns)
         # The camera-health judges learn this frame after its poses are out (off the latency
         # path; the same result as learning it first).
@@ -188,6 +189,7 @@ class FusionNode:
         )
         o.seq += 1
         o.last_pub_ns = now_ns
+        o.last_pose_t_ns = pose.t_ns
         self.publish(fused.inst, pose)
         if t_obs_pub_ns:  # a pose from a frame: markers taken -> this pose published
             self._fuse_ms.append((time.perf_counter_ns() - self._taken_ns) / 1e6)

@@ -78,6 +78,7 @@ class Track:
 
     seq: int = 0
     last_t_ns: int = 0
+    last_pose_t_ns: int = 0  # newest pose time published (predictions included)
     last_rx_ns: int = 0
     last_pub_ns: int = 0
     status: str = "waiting"

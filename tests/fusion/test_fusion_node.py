@@ -173,3 +173,33 @@ def test_a_camera_flooding_wrong_markers_is_excluded_and_the_pose_holds(box: Box
     assert len(err) > 150
     assert err.mean() < 0.3
     assert err.max() < 1.5
+
+
+def test_poses_stay_in_time_order_when_frames_resume_after_a_stall(box: Box) -> None:
+    """The host stalls 300 ms: the filter bridges the gap with predictions, then the frames held
+    up arrive at once. No pose may go back in time, and tracking resumes from the frames."""
+    obs, truth = observe(box, duration_s=3.0, seed=14)
+    obs = sorted(obs, key=lambda o: o.t_ns)
+    rig = Rig(box)
+    t_stall = obs[0].t_ns + 1_500_000_000
+    resume_ns = t_stall + 300_000_000
+    predicted = 0
+    for o in obs:
+        if o.t_ns < t_stall:
+            rig.now = o.t_ns + 4_000_000
+        elif rig.now < resume_ns:
+            for k in range(1, 31):  # the filter's clock ticks through the stall
+                rig.now = t_stall + k * 10_000_000
+                n = len(rig.poses)
+                rig.fus.tick()
+                predicted += len(rig.poses) - n
+        else:
+            rig.now = max(rig.now, o.t_ns + 4_000_000)
+        rig.send(o.cam, o.t_ns, o.uv_px)
+    assert predicted > 0  # the stall was bridged by predictions
+    left = [p.t_ns for p in rig.poses if p.inst == "left"]
+    assert np.all(np.diff(left) > 0)
+    late = [p for p in rig.poses if p.t_ns > resume_ns + 200_000_000]
+    assert len(late) > 30 and all(p.status == "tracking" for p in late)
+    err = np.array([np.linalg.norm(p.p_mm - truth(p.t_ns)[0]) for p in late])
+    assert err.mean() < 0.25
