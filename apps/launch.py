@@ -49,16 +49,21 @@ class Pipeline:
                 raise RuntimeError(f"{name} exited with code {p.returncode}")
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        for _name, p in reversed(self.procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        for _name, p in self.procs:
-            try:
-                p.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        """The services first, then the router they talk through (stopped together, a service
+        still shutting down lost its clock exchange and warned of a missing router)."""
+        services = [p for name, p in self.procs if name != "router"]
+        routers = [p for name, p in self.procs if name == "router"]
+        for group in (services, routers):
+            for p in reversed(group):
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + timeout_s
+            for p in group:
+                try:
+                    p.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
 
     def __enter__(self) -> Pipeline:
         return self
