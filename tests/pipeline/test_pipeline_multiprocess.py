@@ -58,7 +58,13 @@ def test_virtual_frames_to_pose_within_1_mm_of_truth() -> None:
                 if n >= 60:
                     break
                 time.sleep(0.2)
-            services = {t["service"] for t in alive_tokens(session, box.id)}
+            # A liveliness query from a session a second old has come back empty once with
+            # every service publishing (zenoh 1.x): ask again for up to 5 s before judging.
+            want = {"segmenter", "triangulator", "filter", "virtualbox"}
+            services: set[str] = set()
+            ask_until = time.monotonic() + 5.0
+            while not want <= services and time.monotonic() < ask_until:
+                services = {t["service"] for t in alive_tokens(session, box.id)}
             stats = {s.service: s for s in query_stats(session, box.id)}
             for s in subs:
                 s.undeclare()
@@ -67,6 +73,6 @@ def test_virtual_frames_to_pose_within_1_mm_of_truth() -> None:
         e = np.asarray(errs[len(errs) // 3 :])
         assert float(np.median(e)) < 1.0, f"{inst}: median error {np.median(e):.3f} mm"
         assert float(np.percentile(e, 95)) < 1.5
-    assert {"segmenter", "triangulator", "filter", "virtualbox"} <= services
+    assert want <= services
     assert stats["triangulator"].counters["rejected"] == 0
     assert np.median(cams_used) >= 2
