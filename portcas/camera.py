@@ -150,14 +150,6 @@ class PinholeModel:
         yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         return np.stack([xd, yd], axis=1)
 
-    def _distort_jacobian(
-        self, xy: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        """``_distort`` of (N, 2) points and its analytic 2x2 Jacobian, as components:
-        xd, yd, dxd/dx, dxd/dy, dyd/dx, dyd/dy."""
-        xd, yd, a, cross, d = self._distort_terms(xy[:, 0], xy[:, 1])
-        return xd, yd, a, cross, cross, d
-
     def _distort_terms(self, x: _F, y: _F) -> tuple[_F, _F, _F, _F, _F]:
         """Distorted ``xd, yd`` and ``dxd/dx, dxd/dy (= dyd/dx), dyd/dy``, for arrays or floats."""
         k1, k2, p1, p2, k3, k4, k5, k6 = self._coeffs()
@@ -188,12 +180,12 @@ class PinholeModel:
             return np.array(pts, dtype=np.float64).reshape(-1, 2)
         xy = xyd.copy()
         for _ in range(20):
-            xd, yd, a, b, c, d = self._distort_jacobian(xy)
+            xd, yd, a, b, d = self._distort_terms(xy[:, 0], xy[:, 1])  # dxd/dy = dyd/dx = b
             fx, fy = xd - xyd[:, 0], yd - xyd[:, 1]
-            det = a * d - b * c
+            det = a * d - b * b
             det = np.where(np.abs(det) < 1e-12, 1e-12, det)
             xy[:, 0] -= (d * fx - b * fy) / det
-            xy[:, 1] -= (-c * fx + a * fy) / det
+            xy[:, 1] -= (-b * fx + a * fy) / det
             if np.nanmax(np.abs(fx)) < 1e-13 and np.nanmax(np.abs(fy)) < 1e-13:
                 break
         return xy
