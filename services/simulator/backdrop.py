@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.simulator.anatomy import Anatomy, tube_mesh
+from services.simulator.meshes import smooth_path
 
 TEXTURE_TILE_MM = 24.0  # one texture repeat, as the organs' planar mapping (render.TILE_MM)
 
@@ -36,28 +37,6 @@ class BackdropMesh:
     uv: np.ndarray
 
 
-def _smooth_path(points_mm: np.ndarray, step_mm: float) -> np.ndarray:
-    """A polyline (K, 3) resampled every ``step_mm`` along a Catmull-Rom curve through it."""
-    p = np.asarray(points_mm, dtype=np.float64)
-    ext = np.vstack([2 * p[0] - p[1], p, 2 * p[-1] - p[-2]])
-    out = []
-    for i in range(1, len(ext) - 2):
-        p0, p1, p2, p3 = ext[i - 1 : i + 3]
-        n = max(2, int(np.ceil(np.linalg.norm(p2 - p1) / step_mm)))
-        t = np.linspace(0, 1, n, endpoint=False)[:, None]
-        out.append(
-            0.5
-            * (
-                2 * p1
-                + (p2 - p0) * t
-                + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2
-                + (3 * p1 - p0 - 3 * p2 + p3) * t**3
-            )
-        )
-    out.append(p[-1:])
-    return np.vstack(out)
-
-
 def bowel_tube(
     name: str,
     texture: str,
@@ -68,7 +47,7 @@ def bowel_tube(
 ) -> BackdropMesh:
     """A loop of bowel along ``points_mm`` (K, 3): a tube, its ends tapered shut, its wall
     pouched every ``haustra_mm`` (the colon's haustra; 0: smooth, as the duodenum)."""
-    path = _smooth_path(points_mm, 3.0)
+    path = smooth_path(points_mm, 3.0)
     mesh = tube_mesh(path, radius_mm, n_around)
     k = len(path)
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)

@@ -177,3 +177,25 @@ def plate_band(
         wobble=wobble,
         across=across,
     )
+
+
+def smooth_path(points_mm: np.ndarray, step_mm: float) -> np.ndarray:
+    """A polyline (K, 3) resampled every ``step_mm`` along a Catmull-Rom curve through it."""
+    p = np.asarray(points_mm, dtype=np.float64)
+    ext = np.vstack([2 * p[0] - p[1], p, 2 * p[-1] - p[-2]])
+    out = []
+    for i in range(1, len(ext) - 2):
+        p0, p1, p2, p3 = ext[i - 1 : i + 3]
+        n = max(2, int(np.ceil(np.linalg.norm(p2 - p1) / step_mm)))
+        t = np.linspace(0, 1, n, endpoint=False)[:, None]
+        out.append(
+            0.5
+            * (
+                2 * p1
+                + (p2 - p0) * t
+                + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2
+                + (3 * p1 - p0 - 3 * p2 + p3) * t**3
+            )
+        )
+    out.append(p[-1:])
+    return np.vstack(out)

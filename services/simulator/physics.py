@@ -42,8 +42,8 @@ from services.simulator.anatomy import (
     SurfaceMesh,
     write_vtk,
 )
-from services.simulator.backdrop import _smooth_path
-from services.simulator.meshes import VisualMesh, capsule, plate_band, swept_tube
+from services.simulator.backdrop import anterior_wall, build_backdrop, tissue_pad
+from services.simulator.meshes import VisualMesh, capsule, plate_band, smooth_path, swept_tube
 from services.simulator.render import write_textured_obj
 
 M_PER_MM = 1e-3
@@ -317,8 +317,6 @@ class Physics:
         soft-body load (measured: segfault in ``loadSoftBody``)."""
         path = self._dir / f"tissue_pad{i}.obj"
         if not path.exists():
-            from services.simulator.backdrop import tissue_pad
-
             # Seeded per strand: no two pads bulge alike.
             m = tissue_pad(seed=1000 * self.anatomy.seed + i)
             # Texture at the tissue's own scale (the pad is scaled by ``half_mm`` when drawn).
@@ -405,8 +403,6 @@ class Physics:
             baseMass=0, baseVisualShapeIndex=self._hidden_visual(), basePosition=[0.0, 0.16, 0.2]
         )
         # The anterior abdominal wall: only the posterior CVS photograph looks up at it.
-        from services.simulator.backdrop import anterior_wall
-
         m = anterior_wall(a)
         self.anterior_wall_body = self._mesh_body(
             SurfaceMesh(m.vertices_mm, m.faces), (1.0, 1.0, 1.0, 1.0), uv=m.uv, smooth=True
@@ -433,7 +429,7 @@ class Physics:
                 self.chain_hidden.append(np.zeros(len(pts) - 1, dtype=bool))
             else:
                 # Resampled along a spline: a kink at each polyline point shows as a glint.
-                path = _smooth_path(s.points_mm, 2.0)
+                path = smooth_path(s.points_mm, 2.0)
                 tube = swept_tube(path, s.radius_mm + SHEATH_MM, n_around=12)
                 self.structure_bodies.append([self._visual_body(tube, s.colour)])
                 self.chain.append(False)
@@ -456,8 +452,6 @@ class Physics:
     def _build_backdrop(self, floor_z_mm: float) -> dict[int, str]:
         """The bowel and omentum on the cavity's floor (``backdrop.py``; visual only): body ->
         its texture's name."""
-        from services.simulator.backdrop import build_backdrop
-
         out: dict[int, str] = {}
         for m in build_backdrop(self.anatomy, floor_z_mm):
             mesh = SurfaceMesh(m.vertices_mm, m.faces)
