@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import subprocess
 import sys
 import tempfile
@@ -175,6 +176,72 @@ class DemoMonitor:
         }
 
 
+PRESSURE_FILE = Path("/proc/pressure/cpu")
+# Above these the host cannot run the pipeline and the simulator in real time (measured: the
+# demo alone keeps its CPU wait well under this; beside a full test suite, load 8-9 on 2 cores,
+# the expert's procedure fails).
+BUSY_CPU_WAIT_PCT = 50.0
+BUSY_LOAD_PER_CORE = 2.5
+
+
+def cpu_pressure_some_us(text: str) -> int | None:
+    """Total time (µs) some runnable task waited for a CPU, from ``/proc/pressure/cpu``."""
+    for line in text.splitlines():
+        if line.startswith("some "):
+            for field_ in line.split()[1:]:
+                key, _, value = field_.partition("=")
+                if key == "total" and value.isdigit():
+                    return int(value)
+    return None
+
+
+def _read_pressure_us() -> int | None:
+    try:
+        return cpu_pressure_some_us(PRESSURE_FILE.read_text())
+    except OSError:
+        return None  # no PSI (older kernel, container): the load average still tells
+
+
+@dataclass
+class HostLoad:
+    """How busy the host was while the demo ran.
+
+    The scripted expert is played in real time through the tracking, so a starved host fails
+    it; the demo says so instead of blaming the procedure."""
+
+    t0_s: float
+    wait0_us: int | None
+    load_per_core: list[float] = field(default_factory=list)
+
+    @classmethod
+    def start(cls) -> HostLoad:
+        return cls(time.monotonic(), _read_pressure_us())
+
+    def sample(self) -> None:
+        self.load_per_core.append(os.getloadavg()[0] / (os.cpu_count() or 1))
+
+    def summary(self) -> dict[str, Any]:
+        wait_pct = None
+        wait1_us = _read_pressure_us()
+        elapsed_s = time.monotonic() - self.t0_s
+        if self.wait0_us is not None and wait1_us is not None and elapsed_s > 0:
+            wait_pct = round(100.0 * (wait1_us - self.wait0_us) / 1e6 / elapsed_s, 1)
+        load = self.load_per_core
+        return {
+            "cpu_count": os.cpu_count(),
+            "cpu_wait_pct": wait_pct,
+            "load_per_core_mean": round(float(np.mean(load)), 2) if load else None,
+        }
+
+    @staticmethod
+    def too_busy(summary: dict[str, Any]) -> bool:
+        wait = summary.get("cpu_wait_pct")
+        load = summary.get("load_per_core_mean")
+        return (wait is not None and wait > BUSY_CPU_WAIT_PCT) or (
+            load is not None and load > BUSY_LOAD_PER_CORE
+        )
+
+
 # Scripted procedures play slower than written so tracked poses (a few frames behind) keep up.
 SCRIPT_TIME_SCALE = 1.5
 SIM_STARTUP_S = 12.0
@@ -219,6 +286,46 @@ def _line(summary: dict[str, Any]) -> str:
         f"  latency p50 {lat['p50'] or 0:.1f} ms p99 {lat['p99'] or 0:.1f} ms  error {errs or '-'}"
         f"  [{status}]{sim_txt}"
     )
+
+
+def _outcome(summary: dict[str, Any], judge_procedure: bool) -> int:
+    """Exit code: poses flowed and (a whole scripted run) the procedure completed. When it did
+    not and the host was busy, the busy host is named as the likely cause."""
+    host = summary["host"]
+    busy_txt = (
+        f"the host was busy (CPU wait {host['cpu_wait_pct']} %, load "
+        f"{host['load_per_core_mean']} per core on {host['cpu_count']} cores)"
+    )
+    busy = HostLoad.too_busy(host)
+    if summary["rates_hz"].get("pose", 0) <= 0:
+        log.error(
+            "no poses arrived: see the services' logs above%s", f"; {busy_txt}" if busy else ""
+        )
+        return 1
+    procedure = summary.get("procedure")
+    if procedure is not None:
+        sim = summary["sim"]
+        met = sum(bool(v) for v in sim.get("criteria", {}).values())
+        result = (
+            f"the {procedure['script']} procedure "
+            f"{'completed' if procedure['completed'] else 'ended without completing'} "
+            f"(phase {sim.get('phase', 'not started')}, CVS {met}/{len(sim.get('criteria', {}))}, "
+            f"score {sim.get('score', 0.0):.0f}, errors {sim.get('errors', 0)})"
+        )
+        failed = judge_procedure and not procedure["completed"]
+        (log.error if failed else log.info)("%s", result)
+    if judge_procedure and procedure is not None and not procedure["completed"]:
+        if busy:
+            # The expert is played in real time through the tracking: a starved host fails it.
+            log.error(
+                "most likely because %s: the simulator and the tracking could not keep real "
+                "time; run the demo on an otherwise idle machine",
+                busy_txt,
+            )
+        return 1
+    if busy:
+        log.info("%s; the figures above reflect that", busy_txt)
+    return 0
 
 
 def demo_box(args: argparse.Namespace) -> tuple[Box, Path | None]:
@@ -287,6 +394,7 @@ def run(args: argparse.Namespace) -> int:
             pipe.spawn("simulator", *sim)
 
         monitor = DemoMonitor(box, trajectory, pipe.epoch_ns)
+        host = HostLoad.start()
         with session_scope(ZenohSettings(connect=(endpoint,))) as session:
             sub = session.declare_subscriber(wire.key_all(box.id), monitor.on_sample)
             try:
@@ -299,12 +407,16 @@ def run(args: argparse.Namespace) -> int:
                 )
                 while not limit_s or time.monotonic() - t0 < limit_s:
                     time.sleep(0.1)
-                    pipe.check()
+                    # The scripted simulator stops by itself at its script's end, done or not.
+                    if pipe.check(may_finish=("simulator",) if scripted else ()):
+                        log.info("the simulator reached the end of the %s script", args.script)
+                        break
                     if scripted and not args.duration and monitor.sim.get("phase") == "complete":
                         time.sleep(1.0)  # let the last events arrive
                         break
                     if time.monotonic() - last >= 1.0:
                         last = time.monotonic()
+                        host.sample()
                         text = _line(monitor.summary())
                         print(
                             ("\r" + text[:200]) if interactive else text,
@@ -317,13 +429,17 @@ def run(args: argparse.Namespace) -> int:
         summary = monitor.summary()
         summary["services"] = [name for name, _ in pipe.procs]
         summary["endpoint"] = endpoint
+        summary["host"] = host.summary()
+        completed = monitor.sim.get("phase") == "complete"
+        if scripted:
+            summary["procedure"] = {"script": args.script, "completed": completed}
         if args.json:
             print(json.dumps(summary, indent=2))
         else:
             print("", file=sys.stderr)
             print(_line(summary), file=sys.stderr)
-        ok = summary["rates_hz"].get("pose", 0) > 0
-        return 0 if ok else 1
+        # Only the expert is expected to complete; another script (careless) shows its errors.
+        return _outcome(summary, scripted and not args.duration and args.script == "expert")
     finally:
         # The simulator writes its session report (plots, screenshots) when it is stopped.
         pipe.stop(timeout_s=30.0)

@@ -43,10 +43,21 @@ class Pipeline:
             raise RuntimeError(f"the router on {self.endpoint} did not start (see its log above)")
         return p
 
-    def check(self) -> None:
+    def check(self, may_finish: tuple[str, ...] = ()) -> list[str]:
+        """Raise if a service has stopped; return the ``may_finish`` services that ended cleanly.
+
+        A scripted simulator ends by itself (exit 0) when its script does: that is a finished
+        run, not a crash."""
+        finished = []
         for name, p in self.procs:
-            if p.poll() is not None:
-                raise RuntimeError(f"{name} exited with code {p.returncode}")
+            code = p.poll()
+            if code is None:
+                continue
+            if code == 0 and name in may_finish:
+                finished.append(name)
+            else:
+                raise RuntimeError(f"{name} exited with code {code}")
+        return finished
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """The services first, then the router they talk through (stopped together, a service

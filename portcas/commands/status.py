@@ -265,6 +265,13 @@ def run(args: argparse.Namespace) -> int:
         time.sleep(0.3)  # let the router forward declarations before we ask
         while True:
             snap = collect(session, box_id, args.timeout)
+            for _ in range(2 if args.watch <= 0 else 0):
+                if snap["boxes"]:
+                    break
+                # A fresh session's first liveliness query has come back empty while every
+                # service published: ask again before reporting that nothing runs.
+                time.sleep(0.5)
+                snap = collect(session, box_id, args.timeout)
             if args.denials:
                 snap["audit"] = collect_denials(session, args.timeout)
             if args.json:
