@@ -104,6 +104,9 @@ class ClockEstimator:
     min_drift_span_s: float = 5.0
     _points: deque[tuple[int, float, float]] = field(default_factory=deque)  # (t, offset, delay)
     rejected: int = 0
+    # The drift line and best recent delay of the current points: every stamp a node converts
+    # asks for them, while the points change only once per burst (a few seconds).
+    _fitted: tuple[float, float, float, int, float] | None = field(default=None, repr=False)
 
     def add_burst(self, samples: Sequence[ClockSample]) -> ClockSample | None:
         """Keep the burst's smallest-delay valid exchange; returns it (None if none was valid)."""
@@ -119,6 +122,7 @@ class ClockEstimator:
         self._points.append((t_mid, best.offset_ns, best.delay_ns))
         while len(self._points) > self.history:
             self._points.popleft()
+        self._fitted = None
         return best
 
     def _fit(self) -> tuple[float, float, float, int]:
@@ -148,11 +152,13 @@ class ClockEstimator:
         t = time.time_ns() if t_local_ns is None else int(t_local_ns)
         if not self._points:
             return ClockEstimate(t, math.nan, math.nan, math.nan, 0, math.inf, "unknown")
-        off_last, slope_ns_per_s, rms, n = self._fit()
+        if self._fitted is None:
+            best_delay = min(p[2] for p in list(self._points)[-3:])
+            self._fitted = (*self._fit(), best_delay)
+        off_last, slope_ns_per_s, rms, n, best_delay = self._fitted
         t_last = self._points[-1][0]
         dt_s = (t - t_last) / NS_PER_S
         offset = off_last + slope_ns_per_s * dt_s
-        best_delay = min(p[2] for p in list(self._points)[-3:])
         # Half the best recent delay bounds the asymmetry error; the fit's scatter and an
         # extrapolation allowance (10 % of the drift correction) add to it.
         unc = math.hypot(best_delay / 2.0, rms) + 0.1 * abs(slope_ns_per_s * dt_s)
