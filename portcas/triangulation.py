@@ -60,6 +60,8 @@ OPTIMUM_PHI_DEG = 120.0
 # Central-difference step for the reprojection Jacobian (mm); the projection is smooth on the
 # scale of the camera distance (~100 mm), so truncation error is ~1e-10 of the derivative.
 _JAC_STEP_MM = 1e-3
+# Up to this many points a camera's Jacobians are taken point by point (a live triangulation).
+_FEW_POINTS = 8
 _GN_ITERATIONS = 6
 _GN_TOL_MM = 1e-7
 # Smallest eigenvalue of sum(I - t t^T) below which the rays are (nearly) parallel.
@@ -159,7 +161,9 @@ def _pair_mean(origins: FloatArray, rays: FloatArray, mask: BoolArray) -> FloatA
 def _project_with_jacobian(
     cameras: Sequence[Camera], p_mm: FloatArray, need: BoolArray
 ) -> tuple[FloatArray, FloatArray]:
-    """Projections (C, N, 2) and central-difference Jacobians (C, N, 2, 3) where ``need``."""
+    """Projections (C, N, 2) and Jacobians (C, N, 2, 3) where ``need``: for a few points the
+    camera's own ``project_box_jacobian`` (analytic for the pinhole), point by point in floats;
+    for many, central differences over the whole batch (numpy's per-call cost then amortised)."""
     C, N = need.shape
     uv = np.full((C, N, 2), np.nan)
     J = np.full((C, N, 2, 3), np.nan)
@@ -168,6 +172,13 @@ def _project_with_jacobian(
     for c, cam in enumerate(cameras):
         sel = need[c]
         if not sel.any():
+            continue
+        idx = np.flatnonzero(sel)
+        if len(idx) <= _FEW_POINTS:
+            for n in idx:
+                u, v, ju, jv = cam.project_box_jacobian(p_mm[n].tolist())
+                uv[c, n] = (u, v)
+                J[c, n] = (ju, jv)
             continue
         P = p_mm[sel]
         pts = (P[None, :, :] + offsets[:, None, :]).reshape(-1, 3)
