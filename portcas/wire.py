@@ -252,14 +252,14 @@ class Vec(Spec):
             raise WireFormatError(f"{where}: expected a list of {self.n} numbers")
         if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
             raise WireFormatError(f"{where}: expected numbers, got {[type(x).__name__ for x in v]}")
-        a = np.asarray(v, dtype=np.float64)
-        if not np.all(np.isfinite(a)) or np.any(np.abs(a) > self.lim):
-            raise WireFormatError(
-                f"{where} = {v!r:.80}: expected finite values within ±{self.lim:g}"
-            )
-        if self.unit and abs(np.linalg.norm(a) - 1.0) > 1e-3:
-            raise WireFormatError(f"{where} = {list(a)}: expected a unit vector")
-        return tuple(float(x) for x in a) if self.as_tuple else a
+        # Checked in plain floats: a handful of numbers, where numpy's per-call cost dominates.
+        f = [float(x) for x in v]
+        lim = self.lim
+        if not all(math.isfinite(x) and abs(x) <= lim for x in f):
+            raise WireFormatError(f"{where} = {v!r:.80}: expected finite values within ±{lim:g}")
+        if self.unit and abs(math.hypot(*f) - 1.0) > 1e-3:
+            raise WireFormatError(f"{where} = {f}: expected a unit vector")
+        return tuple(f) if self.as_tuple else np.array(f)
 
     def dump(self, v: Any) -> list[float]:
         return [float(x) for x in np.ravel(v)]
@@ -274,9 +274,16 @@ class Cov(Vec):
 
     def load(self, v: Any, where: str) -> np.ndarray:
         cov: np.ndarray = super().load(v, where).reshape(3, 3)
-        if not np.allclose(cov, cov.T, atol=1e-6 * (1 + np.abs(cov).max())) or np.any(
-            np.diag(cov) < 0
-        ):
+        c = [float(x) for x in v]
+        # np.allclose(cov, cov.T, atol) entry by entry: |a - b| <= atol + 1e-5 |b|.
+        atol = 1e-6 * (1 + max(abs(x) for x in c))
+        symmetric = all(
+            abs(c[3 * i + j] - c[3 * j + i]) <= atol + 1e-5 * abs(c[3 * j + i])
+            for i in range(3)
+            for j in range(3)
+            if i != j
+        )
+        if not symmetric or min(c[0], c[4], c[8]) < 0:
             raise WireFormatError(f"{where}: expected a symmetric 3x3 covariance")
         return cov
 
