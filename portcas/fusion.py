@@ -338,6 +338,9 @@ class Fusion:
         )
         self._judged: _Judged | None = None
         self._unjudged: list[ObservationLike] = []
+        # Steps whose estimate nobody reads (a judge learning, newer observations re-applied
+        # after a late one) skip building it: a third of a judge step's cost.
+        self._quiet = False
 
     # ------------------------------------------------------------------ public
     def row_time(self, obs: ObservationLike) -> int:
@@ -393,8 +396,12 @@ class Fusion:
             if not hist:
                 track.initialised = False
             out = self._step(track, t, c, uv, first=True)
-            for t_k, c_k, uv_k, _ in later:
-                self._step(track, t_k, c_k, uv_k, first=False)
+            self._quiet = True
+            try:
+                for t_k, c_k, uv_k, _ in later:
+                    self._step(track, t_k, c_k, uv_k, first=False)
+            finally:
+                self._quiet = False
             self._count("reordered")
             return out
         return self._step(track, t, c, uv, first=True)
@@ -405,7 +412,11 @@ class Fusion:
         for obs in pending:
             for cam, judge in self._judges.items():
                 if cam != obs.cam:
-                    judge.add(obs)
+                    judge._quiet = True
+                    try:
+                        judge.add(obs)
+                    finally:
+                        judge._quiet = False
 
     def innovation(self, obs: ObservationLike) -> _Judged | None:
         """(g, y) of ``obs`` against this filter's prediction, without fusing it: the predicted
@@ -474,6 +485,8 @@ class Fusion:
     def _fused(
         self, track: _Track, t: int, cam: str, accepted: bool, event: str, res: float = math.nan
     ) -> Fused:
+        if self._quiet:
+            return _UNREAD
         if not track.initialised:
             nan3 = np.full(3, np.nan)
             return Fused(
@@ -707,6 +720,20 @@ class Fusion:
                 if trusted < 2:
                     want = "downweighted"
             h.state = want
+
+
+# What a quiet step returns (see ``Fusion._quiet``); never published or compared.
+_UNREAD = Fused(
+    "",
+    0,
+    np.full(3, np.nan),
+    np.full(3, np.nan),
+    np.full((3, 3), np.nan),
+    "lost",
+    "",
+    False,
+    "unread",
+)
 
 
 def fuse_offline(

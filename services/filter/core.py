@@ -542,6 +542,13 @@ def shaft_direction(port_mm: np.ndarray, tip_mm: np.ndarray) -> np.ndarray:
     tip = np.asarray(tip_mm, dtype=np.float64)
     if port.shape[-1:] != (3,) or tip.shape[-1:] != (3,):
         raise ConfigError(f"shaft_direction: port {port.shape}, tip {tip.shape}; expected (..., 3)")
+    if port.shape == (3,) and tip.shape == (3,):
+        # One tip (a live pose): plain floats, where numpy's per-call cost dominates.
+        d0, d1, d2 = (float(t) - float(q) for t, q in zip(tip, port, strict=True))
+        n = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if not (math.isfinite(n) and n > 1e-9):
+            return DEFAULT_SHAFT_DIR.copy()
+        return np.array((d0 / n, d1 / n, d2 / n))
     d = tip - port
     with np.errstate(invalid="ignore"):
         n = np.linalg.norm(d, axis=-1, keepdims=True)

@@ -173,7 +173,7 @@ class FusionNode:
             log.info("%s: %s -> %s (%s)", fused.inst, o.status, fused.status, fused.event)
             o.status = fused.status
             self.node.details[fused.inst] = fused.status
-        if not fused.ok or not np.all(np.isfinite(fused.cov_mm2)):
+        if not fused.ok or not np.isfinite(fused.cov_mm2).all():
             return
         pose = wire.Pose(
             box=self.box_id,
@@ -181,8 +181,8 @@ class FusionNode:
             t_ns=max(int(fused.t_ns), 0),
             seq=o.seq,
             p_mm=fused.p_mm,
-            v_mm_s=np.clip(fused.v_mm_s, -1e5, 1e5),
-            cov_mm2=np.clip(fused.cov_mm2, -1e7, 1e7),
+            v_mm_s=_clip(fused.v_mm_s, 1e5),
+            cov_mm2=_clip(fused.cov_mm2, 1e7),
             shaft_dir=shaft_direction(self._ports[fused.inst], fused.p_mm),
             status=fused.status,
             t_obs_pub_ns=int(t_obs_pub_ns),
@@ -206,6 +206,11 @@ class FusionNode:
             self.node.details[f"fusion.{cam}"] = (
                 f"{h.state}{lag_text}, used {h.n_used}, gated {h.n_rejected}"
             )
+
+
+def _clip(a: np.ndarray, lim: float) -> np.ndarray:
+    """``np.clip(a, -lim, lim)``, without the copy when nothing is out of range (a pose)."""
+    return a if float(np.abs(a).max()) <= lim else np.clip(a, -lim, lim)
 
 
 @dataclass(frozen=True)
