@@ -515,11 +515,14 @@ class VirtualSource(FrameSource):
                     self.dropped_frames += 1
                     worker.free(slot)
                     continue
+                # Stamped before the wait, so the released frame goes straight on.
+                t_host = int(cap.host_time_ns(t_true, self.epoch_ns))
+                view = worker.frame_view(slot)
                 if late_ns < 0:
                     time.sleep(-late_ns / 1e9)
                 # Segmented where it lies (no 2.7 MB copy on the latency path): the slot goes
                 # back to the renderer when the next frame is asked for.
-                yield worker.frame_view(slot), int(cap.host_time_ns(t_true, self.epoch_ns))
+                yield view, t_host
                 worker.free(slot)
         finally:
             worker.close()
