@@ -31,6 +31,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -320,6 +321,197 @@ def _select_subsets(
     return best_p, best_used, flagged
 
 
+# ---------------------------------------------------------------- one point (a live triangulation)
+#
+# The same algorithm as above for N = 1, in plain floats per camera: a triangulator triangulates
+# one marker at a time, where the batch code's ~100 numpy calls cost more than the arithmetic.
+
+_Pt = tuple[float, float, float]
+_NAN2 = (math.nan, math.nan)
+_NAN23 = ((math.nan,) * 3, (math.nan,) * 3)
+
+
+def _finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def _add_normal(
+    H: list[float],
+    g: list[float] | None,
+    ju: Sequence[float],
+    jv: Sequence[float],
+    r0: float,
+    r1: float,
+) -> None:
+    """``H += J^T J`` (row-major 3x3) and ``g += J^T r`` for one camera's ``J = [ju; jv]``."""
+    for i in range(3):
+        for j in range(3):
+            H[3 * i + j] += ju[i] * ju[j] + jv[i] * jv[j]
+        if g is not None:
+            g[i] += ju[i] * r0 + jv[i] * r1
+
+
+def _lsq_one(origins: FloatArray, rays: list[FloatArray | None], mask: list[bool]) -> _Pt | None:
+    """``_lsq_point`` of one point."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    n = 0
+    for c, on in enumerate(mask):
+        t = rays[c]
+        if on and t is not None:
+            P = np.eye(3) - np.outer(t, t)
+            A += P
+            b += P @ origins[c]
+            n += 1
+    if n < 2 or not np.linalg.eigvalsh(A)[0] > _MIN_RAY_EIG:
+        return None
+    p = np.linalg.solve(A, b)
+    return float(p[0]), float(p[1]), float(p[2])
+
+
+def _solve_one(
+    cameras: Sequence[Camera],
+    uvs: list[tuple[float, float]],
+    origins: FloatArray,
+    rays: list[FloatArray | None],
+    mask: list[bool],
+) -> tuple[_Pt | None, list[float], list[tuple[float, float]], list[Any]]:
+    """``_solve`` (lsq) of one point: the point, per-camera errors, projections, Jacobians."""
+    C = len(cameras)
+    p = _lsq_one(origins, rays, mask)
+    out_uv: list[tuple[float, float]] = [_NAN2] * C
+    out_J: list[Any] = [_NAN23] * C
+    active = p is not None
+    for _ in range(_GN_ITERATIONS):
+        if not active:
+            break
+        assert p is not None
+        Hf = [0.0] * 9
+        gf = [0.0] * 3
+        n_valid = 0
+        proj: list[Any] = [None] * C
+        for c, on in enumerate(mask):
+            if on:
+                u, v, ju, jv = cameras[c].project_box_jacobian(p)
+                proj[c] = (u, v, ju, jv)
+                r0, r1 = u - uvs[c][0], v - uvs[c][1]
+                if _finite(r0, r1, *ju, *jv):
+                    _add_normal(Hf, gf, ju, jv, r0, r1)
+                    n_valid += 1
+        H = np.array(Hf).reshape(3, 3)
+        solvable = n_valid >= 2 and np.linalg.det(H) > 1e-12
+        dp = -np.linalg.solve(H, np.array(gf)) if solvable else np.zeros(3)
+        p = (p[0] + float(dp[0]), p[1] + float(dp[1]), p[2] + float(dp[2]))
+        for c, pr in enumerate(proj):
+            if pr is None:
+                out_uv[c], out_J[c] = _NAN2, _NAN23
+                continue
+            u, v, ju, jv = pr
+            du = sum(j * d for j, d in zip(ju, dp.tolist(), strict=True) if math.isfinite(j))
+            dv = sum(j * d for j, d in zip(jv, dp.tolist(), strict=True) if math.isfinite(j))
+            out_uv[c], out_J[c] = (u + du, v + dv), (ju, jv)
+        active = solvable and float(np.abs(dp).max()) > _GN_TOL_MM
+    if active and p is not None:  # not converged: evaluate at the final iterate
+        for c, on in enumerate(mask):
+            if on:
+                u, v, ju, jv = cameras[c].project_box_jacobian(p)
+                out_uv[c], out_J[c] = (u, v), (ju, jv)
+    if p is not None and not _finite(*p):
+        p = None
+    err = [math.nan] * C
+    if p is not None:
+        for c, on in enumerate(mask):
+            if on:
+                e = math.hypot(out_uv[c][0] - uvs[c][0], out_uv[c][1] - uvs[c][1])
+                err[c] = e if math.isfinite(e) else math.inf
+    return p, err, out_uv, out_J
+
+
+def _rms_one(err: list[float]) -> float:
+    """``_rms`` of one point's errors (NaN: camera not used)."""
+    used = [e for e in err if not math.isnan(e)]
+    if not used:
+        return math.nan
+    return math.sqrt(sum(e * e for e in used) / len(used))
+
+
+def _triangulate_one(
+    cameras: Sequence[Camera], uv: FloatArray, outlier_px: float, sigma_px: float
+) -> Triangulation:
+    """``triangulate(method="lsq")`` of one point ``uv`` (C, 1, 2)."""
+    C = len(cameras)
+    uvs = [(float(uv[c, 0, 0]), float(uv[c, 0, 1])) for c in range(C)]
+    rays: list[FloatArray | None] = [None] * C
+    for c, cam in enumerate(cameras):
+        if _finite(*uvs[c]):
+            t = cam.rays_box(uv[c])[0]
+            if np.isfinite(t).all():
+                rays[c] = t
+    seen = [t is not None for t in rays]
+    used = seen if sum(seen) >= 2 else [False] * C
+    origins = np.stack([cam.pose.position_mm for cam in cameras])
+    p, err, proj, J = _solve_one(cameras, uvs, origins, rays, used)
+    flagged = False
+    worst = max((e for e in err if not math.isnan(e)), default=-1.0)
+    if worst > outlier_px or (any(used) and p is None):
+        if sum(used) <= 2:
+            flagged = True
+        else:
+            best: tuple[_Pt | None, list[bool], float, int] = (None, [False] * C, math.inf, 0)
+            pair: tuple[_Pt | None, list[bool], float] = (None, [False] * C, math.inf)
+            for size in range(C, 1, -1):
+                for subset in itertools.combinations(range(C), size):
+                    if not all(used[c] for c in subset) or best[3] > size:
+                        continue
+                    mask = [c in subset for c in range(C)]
+                    p_s, err_s, _, _ = _solve_one(cameras, uvs, origins, rays, mask)
+                    rms = _rms_one(err_s)
+                    if p_s is None or not math.isfinite(rms):
+                        continue
+                    worst_s = max(e for e in err_s if not math.isnan(e))
+                    if worst_s <= outlier_px and rms < best[2]:
+                        best = (p_s, mask, rms, size)
+                    if size == 2 and rms < pair[2]:
+                        pair = (p_s, mask, rms)
+            flagged = best[3] == 0
+            p, used = (pair[0], pair[1]) if flagged else (best[0], best[1])
+            proj, J = [_NAN2] * C, [_NAN23] * C
+            if p is not None:
+                for c in range(C):
+                    if used[c]:
+                        u, v, ju, jv = cameras[c].project_box_jacobian(p)
+                        proj[c], J[c] = (u, v), (ju, jv)
+    ok = p is not None
+    used = [u and ok for u in used]
+    residual = math.nan
+    cov = np.full((1, 3, 3), np.nan)
+    if ok:
+        residual = _rms_one(
+            [
+                math.hypot(proj[c][0] - uvs[c][0], proj[c][1] - uvs[c][1]) if used[c] else math.nan
+                for c in range(C)
+            ]
+        )
+        Hf = [0.0] * 9
+        for c in range(C):
+            if used[c]:
+                fu, fv = (tuple(x if math.isfinite(x) else 0.0 for x in row) for row in J[c])
+                _add_normal(Hf, None, fu, fv, 0.0, 0.0)
+        H = np.array(Hf).reshape(3, 3)
+        if abs(np.linalg.det(H)) > 1e-18:
+            inv = sigma_px**2 * np.linalg.inv(H)
+            cov[0] = 0.5 * (inv + inv.T)
+    return Triangulation(
+        p_mm=np.array([p if p is not None else (math.nan,) * 3], dtype=np.float64),
+        cov_mm2=cov,
+        residual_px=np.array([residual]),
+        used=np.array(used, dtype=bool)[:, None],
+        n_used=np.array([sum(used)], dtype=np.int64),
+        flagged=np.array([flagged and ok]),
+        method="lsq",
+    )
+
+
 # ---------------------------------------------------------------- public API
 
 
@@ -352,6 +544,8 @@ def triangulate(
     if C < 2:
         raise ValueError(f"triangulation needs at least 2 cameras; got {C}")
     N = uv.shape[1]
+    if method == "lsq" and N == 1 and C <= _FEW_POINTS:
+        return _triangulate_one(cameras, uv, outlier_px, sigma_px)
     seen = _rows_finite(uv, axis=2)
     rays, origins = _rays_and_origins(cameras, uv, seen)
     seen &= np.isfinite(rays).all(axis=2)

@@ -247,3 +247,30 @@ def test_degenerate_layout_has_infinite_condition_number() -> None:
     """theta = 90, phi = 180: all rays in one plane -> inf."""
     assert math.isinf(condition_number(90.0, 180.0))
     assert math.isinf(float(condition_number_grid(np.array(90.0), np.array(180.0))))
+
+
+def test_one_point_gives_what_the_batch_gives() -> None:
+    """A single point (the triangulator's case, solved in floats) matches the same point in a
+    batch: same cameras used and flags, positions within 1e-9 mm, with outliers and gaps."""
+    rng = np.random.default_rng(11)
+    cams5 = _ring_cameras(5)
+    n_flagged = n_subset = 0
+    for k in range(300):
+        cams = cams5 if k % 3 == 0 else CAMS
+        uv = _project(_points(1, seed=k), cams)[:, 0] + rng.normal(0.0, 0.3, (len(cams), 2))
+        if k % 4 == 1:
+            uv[rng.integers(len(cams))] += rng.normal(0.0, 20.0, 2)  # one camera far off
+        if k % 7 == 2:
+            uv[rng.integers(len(cams))] = np.nan  # one camera did not see it
+        if k % 11 == 3:
+            uv += rng.normal(0.0, 15.0, uv.shape)  # nobody agrees: flagged
+        one = triangulate(cams, uv[:, None, :])
+        batch = triangulate(cams, np.stack([uv, uv], axis=1))
+        assert np.array_equal(one.used[:, 0], batch.used[:, 0])
+        assert one.flagged[0] == batch.flagged[0] and one.n_used[0] == batch.n_used[0]
+        np.testing.assert_allclose(one.p_mm[0], batch.p_mm[0], atol=1e-9)
+        np.testing.assert_allclose(one.cov_mm2[0], batch.cov_mm2[0], rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(one.residual_px[0], batch.residual_px[0], atol=1e-9)
+        n_flagged += bool(one.flagged[0])
+        n_subset += bool(one.n_used[0] < np.isfinite(uv[:, 0]).sum())
+    assert n_flagged >= 5 and n_subset >= 30  # both the subset search and the flag were tried
