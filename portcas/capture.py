@@ -70,14 +70,21 @@ class CaptureSettings:
 
     def frame_time_ns(self, k: int | ArrayLike, fps: float, epoch_ns: int = 0) -> NDArray[np.int64]:
         """True capture time(s) of frame(s) ``k`` (middle row, mid-exposure), in ns."""
-        kk = np.asarray(k, dtype=np.float64)
         # Relative to the epoch in float (ns resolution), then the integer epoch: a Unix epoch
         # in float64 would round to 256 ns.
+        if isinstance(k, int):  # one frame (a live phone, per frame): the same sums in floats
+            one = round(self.phase_ms * NS_PER_MS + float(k) * (1e9 / fps))
+            return np.asarray(one + int(epoch_ns), dtype=np.int64)
+        kk = np.asarray(k, dtype=np.float64)
         rel = np.round(self.phase_ms * NS_PER_MS + kk * (1e9 / fps)).astype(np.int64)
         return np.asarray(rel + np.int64(epoch_ns), dtype=np.int64)
 
     def host_time_ns(self, t_true_ns: int | ArrayLike, epoch_ns: int = 0) -> NDArray[np.int64]:
         """Stamp the camera host gives to true time(s) ``t_true_ns``."""
+        if isinstance(t_true_ns, int):  # one stamp: the same sums in floats
+            one = round(float(t_true_ns - epoch_ns) * (self.clock_drift_ppm * 1e-6))
+            out_one = t_true_ns + round(self.clock_offset_ms * NS_PER_MS) + one
+            return np.asarray(out_one, dtype=np.int64)
         t = np.asarray(t_true_ns, dtype=np.int64)
         drift = np.round((t - epoch_ns).astype(np.float64) * (self.clock_drift_ppm * 1e-6))
         out = t + np.int64(round(self.clock_offset_ms * NS_PER_MS)) + drift.astype(np.int64)

@@ -598,7 +598,9 @@ def _fit_partial_cone(
     inside = np.arccos(np.clip(rays @ a, -1.0, 1.0)) < b + 1.5 * px_rad
     if inside.mean() < 0.95:
         return None
-    uv = model.project(a[None, :])[0]
+    jac = getattr(model, "project_jacobian", None)
+    # One point: the pinhole's float projection (the same u, v as ``project``), else the model's.
+    uv = np.array(jac(a.tolist())[:2]) if jac is not None else model.project(a[None, :])[0]
     if not np.all(np.isfinite(uv)):
         return None
     return uv, radius_px, on_circle
