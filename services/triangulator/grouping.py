@@ -59,6 +59,9 @@ class Group:
         return int(self.seen.sum())
 
 
+_NEVER = 2**63 - 1
+
+
 @dataclass
 class _Pending:
     anchor_ns: int
@@ -100,6 +103,9 @@ class Grouper:
         self._start_ns: int | None = None
         self._insts: dict[str, _InstState] = {}
         self.dropped: dict[str, int] = {"stale": 0, "out_of_order": 0, "unknown_camera": 0}
+        # Until when a flush without new frames can emit nothing: no pending window expires and
+        # no camera times out before it (a triangulator's timer flushes 200 times a second).
+        self._quiet_until_ns = -1
 
     # -- state
     def live_cameras(self, now_ns: int) -> NDArray[np.bool_]:
@@ -147,6 +153,7 @@ class Grouper:
             self.dropped["unknown_camera"] += 1
             return []
         self._last_rx_ns[c] = now_ns
+        self._quiet_until_ns = -1
         out: list[Group] = []
         for inst, uv in uv_by_inst.items():
             st = self._insts.setdefault(inst, _InstState())
@@ -210,6 +217,8 @@ class Grouper:
 
     def flush(self, now_ns: int) -> list[Group]:
         """Emit every group that is complete or whose window has expired (in capture order)."""
+        if now_ns < self._quiet_until_ns:
+            return []
         live = self.live_cameras(now_ns)
         out: list[Group] = []
         for inst, st in self._insts.items():
@@ -239,4 +248,21 @@ class Grouper:
                     )
                 )
             del st.pending[: ready_upto + 1]
+        self._quiet_until_ns = self._next_change_ns(live)
         return out
+
+    def _next_change_ns(self, live: NDArray[np.bool_]) -> int:
+        """The first instant a flush could emit more: a pending window expiring or a live camera
+        timing out (which completes the groups waiting for it)."""
+        expiries = [
+            g.first_rx_ns + self.window_ns for st in self._insts.values() for g in st.pending
+        ]
+        if not expiries:
+            return _NEVER  # nothing pending: nothing to emit until a frame comes
+        start = self._start_ns if self._start_ns is not None else 0
+        timeouts = [
+            self._last_rx_ns.get(i, start) + self.camera_timeout_ns + 1
+            for i in range(len(self.camera_ids))
+            if live[i]
+        ]
+        return min(expiries + timeouts)

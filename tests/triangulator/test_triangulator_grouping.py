@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.triangulator.grouping import Grouper
+from services.triangulator.grouping import Group, Grouper
 
 MS = 1_000_000
 CAMS = ("cam0", "cam1", "cam2")
@@ -115,3 +115,40 @@ def test_grouper_rejects_bad_arguments() -> None:
         Grouper(("a", "a"), MS)
     with pytest.raises(ValueError, match="window"):
         Grouper(CAMS, 0)
+
+
+def test_timer_flushes_between_frames_emit_what_a_full_flush_emits() -> None:
+    """A flush that finds no window expiring and no camera timing out returns at once; frames
+    from free-running cameras, one of them silent for longer than its timeout, give the same
+    groups at the same instants as flushing everything every millisecond."""
+
+    def run(skip: bool) -> list[tuple[int, str, int, bool, int]]:
+        g = Grouper(CAMS, 16 * MS, camera_timeout_ns=191 * MS)  # times out mid-window
+        frames = sorted(
+            (round(k * 1e9 / fps + phase), c)
+            for c, fps, phase in ((0, 30.0, 0), (1, 29.97, 11 * MS), (2, 30.03, 24 * MS))
+            for k in range(60)
+            if not (c == 2 and 20 <= k < 35)  # cam2 silent for 0.5 s, then back
+        )
+        out = []
+        i = 0
+        for now in range(0, 2_100 * MS, MS):
+            while i < len(frames) and frames[i][0] <= now:
+                t, c = frames[i]
+                seen = {"left": _uv(c)}
+                out += [(now, *x) for x in _keys(g.add_frame(CAMS[c], t, t, seen, now))]
+                i += 1
+            if not skip:
+                g._quiet_until_ns = -1  # the reference: every flush does the whole work
+            out += [(now, *x) for x in _keys(g.flush(now))]
+        return out
+
+    fast, full = run(True), run(False)
+    assert fast == full
+    assert len(fast) > 60
+    assert any(not complete for _, _, _, complete, _ in fast)  # windows that expired
+    assert any(complete and n == 2 for _, _, _, complete, n in fast)  # cam2 timed out
+
+
+def _keys(groups: list[Group]) -> list[tuple[str, int, bool, int]]:
+    return [(x.inst, x.t_ns, x.complete, x.n_seen) for x in groups]
