@@ -191,19 +191,23 @@ def _predict(x: Vec, P: Mat, dt_s: float, dt_q_s: float, cfg: FusionConfig) -> t
     a, e = _transition(dt_s, cfg.velocity_tau_s)
     var = cfg.accel_var_mm2_s4
     qpp, qpv, qvv = 0.25 * dt_q_s**4 * var, 0.5 * dt_q_s**3 * var, dt_q_s**2 * var
-    # F P: rows 0-2 are P[i] + a P[i+3], rows 3-5 are e P[i]; then (F P) F^T the same by columns.
-    FP = [[P[i][j] + a * P[i + 3][j] for j in range(6)] for i in range(3)]
-    FP += [[e * P[i][j] for j in range(6)] for i in range(3, 6)]
+    # F P: rows 0-2 are P[i] + a P[i+3], rows 3-5 are e P[i]; then (F P) F^T the same by columns
+    # (written out: the same sums as the loops over i and j, without their overhead).
     rows = []
-    for i, r in enumerate(FP):
-        row = [r[0] + a * r[3], r[1] + a * r[4], r[2] + a * r[5], e * r[3], e * r[4], e * r[5]]
-        k = i % 3
+    for i in range(6):
         if i < 3:
-            row[k] += qpp
-            row[k + 3] += qpv
+            p, q = P[i], P[i + 3]
+            r0, r1, r2 = p[0] + a * q[0], p[1] + a * q[1], p[2] + a * q[2]
+            r3, r4, r5 = p[3] + a * q[3], p[4] + a * q[4], p[5] + a * q[5]
+            add_p, add_v = qpp, qpv
         else:
-            row[k] += qpv
-            row[k + 3] += qvv
+            p = P[i]
+            r0, r1, r2, r3, r4, r5 = e * p[0], e * p[1], e * p[2], e * p[3], e * p[4], e * p[5]
+            add_p, add_v = qpv, qvv
+        row = [r0 + a * r3, r1 + a * r4, r2 + a * r5, e * r3, e * r4, e * r5]
+        k = i % 3
+        row[k] += add_p
+        row[k + 3] += add_v
         rows.append(tuple(row))
     return _predict_x(x, a, e), tuple(rows)
 
@@ -698,12 +702,13 @@ class Fusion:
         lags = {h.cam: h.lag_ms for h in hs if h.evidence_px_s() >= cfg.lag_min_evidence_px_s}
         finite = [v for v in lags.values() if math.isfinite(v)]
         ref = statistics.median(finite) if len(finite) >= 3 else (0.0 if finite else math.nan)
-        for h in hs:
+        fracs = [h.reject_frac for h in hs]  # once per camera, not once per pair
+        for k, h in enumerate(hs):
             rel = abs(lags[h.cam] - ref) if h.cam in lags and math.isfinite(ref) else 0.0
-            others = [o.reject_frac for o in hs if o is not h and o.outcomes]
+            others = [fracs[j] for j, o in enumerate(hs) if o is not h and o.outcomes]
             rej_bad = (
                 len(h.outcomes) >= 10
-                and h.reject_frac > cfg.exclude_reject_frac
+                and fracs[k] > cfg.exclude_reject_frac
                 and bool(others)
                 and max(others) < 0.5 * cfg.exclude_reject_frac
             )
