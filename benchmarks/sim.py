@@ -546,8 +546,10 @@ def play_to_dissection(sim: Any, box: Any) -> None:
 
 
 def _triangle_exposure(box: Any) -> dict[str, Any]:
-    """Visible hepatocystic-triangle area from a fixed view (the scope as it starts), before and
-    after the expert's infundibulum traction (expert script, tracked by the simulator)."""
+    """Visible hepatocystic-triangle area from a fixed view (the scope as it starts), at rest
+    (the liver's free border hanging over the hilum, the pouch folded over the triangle) and
+    after the expert's traction: the infundibulum drawn out and the assistant's fundus lift
+    that rolls the border up (expert script, through its inputs, tracked by the simulator)."""
     from services.simulator.sim import SimConfig, Simulator
 
     sim = Simulator(box, SimConfig(seed=1))

@@ -9,6 +9,8 @@ Contents of an ``Anatomy``:
 
 * ``liver``: a static, slightly lumpy ellipsoid (its collider and surface functions); the drawn
   surface thins in front to a sharp anterior border (``thin_anterior_edge``).
+* ``liver_edge``: the liver's free border over the hilum, hanging in front of the hepatocystic
+  triangle at rest and rolled up off it, in stages, by the assistant's fundus lift (``LiverEdge``).
 * ``gallbladder``: a pear-shaped FEM tetrahedral mesh (``nodes_mm`` (N, 3), ``tets`` (M, 4), every
   tet positively oriented) of ~200 simulation nodes, plus a finer render surface. Its local frame
   (neck point, long axis ``u``, liver-bed direction ``b``) gives each node an axial coordinate
@@ -21,8 +23,8 @@ Contents of an ``Anatomy``:
   anterior peritoneal leaf lying over the duct and artery (it ``covers`` them: they are not seen
   until it is divided), the fat web between them, and the posterior peritoneal leaf behind them.
 
-At rest (``build_anatomy``) Hartmann's pouch sags medially over the triangle and the triangle is
-folded shut under it (``fold``: the neck region of the gallbladder, and the duct, the artery, the
+At rest (``build_anatomy``) the liver's free border hangs over the hilum, Hartmann's pouch sags
+medially over the triangle and the triangle is folded shut under it (``fold``: the neck region of the gallbladder, and the duct, the artery, the
 junction and the fat tied to it, carried by the sag); the infundibulum traction that reverses the
 sag (lateral, ``OPENING_TRACTION_MM``) unfolds it. ``build_open_anatomy`` is the opened pose, the
 construction frame of every landmark.
@@ -307,31 +309,40 @@ class GallbladderShape:
         angles = 2 * np.pi * np.arange(n_around) / n_around
         T, A = np.meshgrid(ts, angles, indexing="ij")
         ring = self.point(T.ravel(), A.ravel())
-        verts = np.vstack(
-            [self.neck_point_mm[None], ring, (self.neck_mm + self.length_mm * self.axis)[None]]
+        return capped_surface(
+            self.neck_point_mm, ring, self.neck_mm + self.length_mm * self.axis, n_around
         )
-        n_rings = len(ts)
-        faces: list[list[int]] = []
-        k = np.arange(n_around)
+
+
+def capped_surface(
+    pole0_mm: np.ndarray, rings_mm: np.ndarray, pole1_mm: np.ndarray, n_around: int
+) -> SurfaceMesh:
+    """Closed surface through rings of ``n_around`` points ((R * n_around, 3), ring by ring)
+    closed by a pole at each end; outward winding (for a body that is star-shaped about its
+    vertex mean)."""
+    verts = np.vstack([pole0_mm[None], rings_mm, pole1_mm[None]])
+    n_rings = len(rings_mm) // n_around
+    faces: list[list[int]] = []
+    k = np.arange(n_around)
+    for j in k:
+        faces.append([0, 1 + (j + 1) % n_around, 1 + j])
+    for i in range(n_rings - 1):
         for j in k:
-            faces.append([0, 1 + (j + 1) % n_around, 1 + j])
-        for i in range(n_rings - 1):
-            for j in k:
-                a = 1 + i * n_around + j
-                b = 1 + i * n_around + (j + 1) % n_around
-                faces += [[a, b, b + n_around], [a, b + n_around, a + n_around]]
-        last = len(verts) - 1
-        base = 1 + (n_rings - 1) * n_around
-        for j in k:
-            faces.append([last, base + j, base + (j + 1) % n_around])
-        f = np.asarray(faces, dtype=np.int64)
-        # Make the winding outward whatever the handedness of (u, b, side).
-        centre = verts.mean(axis=0)
-        tri = verts[f]
-        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        if np.sum(np.einsum("ij,ij->i", normal, tri.mean(axis=1) - centre)) < 0:
-            f = f[:, [0, 2, 1]]
-        return SurfaceMesh(verts, f)
+            a = 1 + i * n_around + j
+            b = 1 + i * n_around + (j + 1) % n_around
+            faces += [[a, b, b + n_around], [a, b + n_around, a + n_around]]
+    last = len(verts) - 1
+    base = 1 + (n_rings - 1) * n_around
+    for j in k:
+        faces.append([last, base + j, base + (j + 1) % n_around])
+    f = np.asarray(faces, dtype=np.int64)
+    # Make the winding outward whatever the handedness of the rings.
+    centre = verts.mean(axis=0)
+    tri = verts[f]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    if np.sum(np.einsum("ij,ij->i", normal, tri.mean(axis=1) - centre)) < 0:
+        f = f[:, [0, 2, 1]]
+    return SurfaceMesh(verts, f)
 
 
 def tetrahedralize(surface: SurfaceMesh, minratio: float = 1.8) -> TetMesh:
@@ -616,6 +627,7 @@ class Anatomy:
     notes: tuple[str, ...] = field(default_factory=tuple)
     attachment_liver_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     attachment_radius_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (A,) bands
+    liver_edge: LiverEdge | None = None  # the free border over the hilum (at rest only)
 
     @property
     def variant(self) -> Variant:
@@ -729,8 +741,10 @@ def fold(open_anatomy: Anatomy, sag_mm: np.ndarray) -> Anatomy:
     shape = replace(a.gallbladder.shape, sag_mm=np.asarray(sag_mm, dtype=np.float64))
     gb = build_gallbladder(shape)
     att, lower = _cystic_plate(gb)
-    out = replace(folded, gallbladder=gb, attachments=att, attachment_lower_third=lower)
-    return _plate_bands(out)
+    out = _plate_bands(
+        replace(folded, gallbladder=gb, attachments=att, attachment_lower_third=lower)
+    )
+    return replace(out, liver_edge=liver_edge(out, (a,)))
 
 
 def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
@@ -950,6 +964,142 @@ def thin_anterior_edge(liver: Liver, keep_mm: np.ndarray) -> Liver:
     border_z = c[2] - EDGE_DROP_MM * np.clip((front - EDGE_TOP_FROM) / (1 - EDGE_TOP_FROM), 0, 1)
     v[:, 2] = border_z + (v[:, 2] - border_z) * thin
     return replace(liver, mesh=SurfaceMesh(v, liver.mesh.faces))
+
+
+# The liver's free (inferior) border over the hilum. On the table, before any traction, the edge
+# of segments IV and V hangs down in front of the hepatocystic triangle and hides most of it; the
+# assistant pushing the fundus cephalad over the liver lifts the edge off the hilum with it. The
+# liver is static (no collider, as before), so the border is drawn as a lobe hanging from inside
+# its anterior border, in stages: stage 0 at rest, each later one hanging less, the last inside
+# the liver. The simulator shows the stage of the fundus' lift (``Simulator._liver_edge_step``).
+EDGE_HANG_MM = 32.0  # at rest the free edge hangs this far below the anterior border
+EDGE_STAGES = 9
+EDGE_CLEAR_MM = 4.0  # at rest the lobe keeps this far in front of the tissue behind it
+EDGE_HALF_THICK_MM = 5.0  # at its root, inside the liver; it thins to a sharp free edge
+
+
+@dataclass(frozen=True)
+class LiverEdge:
+    """The liver's hanging free border: ``stages[k]`` is its surface lifted by k / (n - 1),
+    hanging ``hang_mm[k]`` from ``root_mm`` along ``down``, ``2 half_width_mm`` wide."""
+
+    stages: tuple[SurfaceMesh, ...]
+    root_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    down: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -1.0]))
+    half_width_mm: float = 0.0
+    hang_mm: tuple[float, ...] = ()
+
+    def push_out_mm(self, stage: int, p_mm: np.ndarray, r_mm: float) -> tuple[np.ndarray, float]:
+        """A sphere of radius ``r_mm`` at ``p_mm`` (3,) moved out of the lobe of ``stage`` to its
+        nearer face (the lobe's drawn shape without its lumps), and how deep it was (0: clear).
+        Only the part hanging below its root: the liver itself stops what is above."""
+        hang = self.hang_mm[stage]
+        ex = np.array([1.0, 0.0, 0.0])
+        n = np.cross(ex, self.down)
+        d = np.asarray(p_mm, dtype=np.float64) - self.root_mm
+        s = float(d @ self.down) / hang
+        width = self.half_width_mm * (1.0 - 0.45 * s * s)
+        if not 0.0 <= s <= 1.0 or abs(float(d @ ex)) >= width:
+            return p_mm, 0.0
+        cx = float(d @ ex) / width
+        if s > 1.0 - 0.5 * cx**4:  # the rounded free border
+            return p_mm, 0.0
+        thick = (EDGE_HALF_THICK_MM * (1.0 - 0.8 * s**1.4) + 0.4) * np.sqrt(1.0 - cx**4)
+        across = float(d @ n) - 6.0 * s * s * (hang / EDGE_HANG_MM)  # from the curled mid-sheet
+        depth = thick + r_mm - abs(across)
+        if depth <= 0.0:
+            return p_mm, 0.0
+        side = 1.0 if across > 0 else -1.0  # behind (towards the hilum) or in front
+        return np.asarray(p_mm, dtype=np.float64) + side * depth * n, float(depth)
+
+
+def _edge_lobe(
+    root_mm: np.ndarray,
+    down: np.ndarray,
+    half_width_mm: float,
+    hang_mm: float,
+    bumps: np.ndarray,
+    n_along: int = 14,
+    n_around: int = 32,
+) -> SurfaceMesh:
+    """A lobe hanging ``hang_mm`` from ``root_mm`` along ``down`` (unit, in the y-z plane), as wide
+    as ``2 half_width_mm`` along x: thick at the root, thinning to a sharp, rounded free edge that
+    curls back under, towards the hilum (its face turns from the scope as it rolls over, as a
+    liver's edge does); ``bumps`` (4,) seed its unevenness."""
+    ex = np.array([1.0, 0.0, 0.0])
+    n = np.cross(ex, down)  # behind the lobe (towards the hilum)
+    s = np.linspace(0.0, 1.0, n_along)
+    a = 2 * np.pi * np.arange(n_around) / n_around
+    S, A = np.meshgrid(s, a, indexing="ij")
+    # A boxy (superelliptic) section, wide along x and thin across.
+    cx = np.sign(np.cos(A)) * np.abs(np.cos(A)) ** 0.5
+    cn = np.sin(A)
+    lumpy = 1.0 + 0.06 * np.sin(3.0 * cx + bumps[0]) * np.sin(4.0 * S + bumps[1])
+    width = half_width_mm * (1.0 - 0.45 * S**2) * lumpy
+    thick = (EDGE_HALF_THICK_MM * (1.0 - 0.8 * S**1.4) + 0.4) * lumpy
+    # The free border is rounded: its sides hang less than its middle, and it is not straight.
+    along = hang_mm * S * (1.0 - 0.5 * cx**4) * (1.0 + 0.05 * np.sin(2.5 * cx + bumps[2]) * S)
+    curl = 6.0 * S**2 * (hang_mm / EDGE_HANG_MM)
+    p = (
+        root_mm
+        + along[..., None] * down
+        + (width * cx)[..., None] * ex
+        + (thick * cn + curl)[..., None] * n
+    )
+    top = root_mm - 0.8 * EDGE_HALF_THICK_MM * down
+    tip = root_mm + (hang_mm + 0.6) * down + curl[-1, 0] * n
+    return capped_surface(top, p.reshape(-1, 3), tip, n_around)
+
+
+def liver_edge(anatomy: Anatomy, others: tuple[Anatomy, ...] = ()) -> LiverEdge:
+    """The hanging border over ``anatomy``'s hilum: from the gallbladder's neck to beyond the
+    common hepatic duct, in front of everything of ``anatomy`` (and ``others``, the same patient in
+    other poses) by ``EDGE_CLEAR_MM``; tilted forward as far as that needs."""
+    rng = np.random.default_rng([anatomy.seed, 11])
+    liver = anatomy.liver
+    chd = anatomy.structure("common_hepatic_duct").points_mm
+    x0 = float(anatomy.gallbladder.shape.neck_point_mm[0]) - 24.0
+    x1 = float(chd[:, 0].max()) + 8.0
+    xc, half = 0.5 * (x0 + x1), 0.5 * (x1 - x0)
+    v = liver.mesh.vertices_mm
+    near = v[np.abs(v[:, 0] - xc) < 6.0]
+    border = near[np.argmin(near[:, 1])]  # the drawn anterior border above the hilum
+    root = np.array([xc, border[1] + 9.0, border[2] - 2.0])  # inside the liver, behind it
+    bumps = rng.uniform(0, 2 * np.pi, 4)
+    scenes = (anatomy, *others)
+
+    def clear(mesh: SurfaceMesh) -> bool:
+        pts = mesh.vertices_mm
+        for a in scenes:
+            if np.max(a.gallbladder.shape.depth_inside_mm(pts)) > -EDGE_CLEAR_MM:
+                return False
+            for st in a.structures:
+                d = point_polyline_distance_mm(pts, st.points_mm) - st.radius_mm
+                if np.min(d) < EDGE_CLEAR_MM:
+                    return False
+            st_ = a.strands
+            for p0, p1, r in zip(st_.p0_mm, st_.p1_mm, st_.radius_mm, strict=True):
+                if np.min(point_polyline_distance_mm(pts, np.stack([p0, p1]))) < r + EDGE_CLEAR_MM:
+                    return False
+        return True
+
+    # Tilted forward, then (if nothing clears) hanging less: the first lobe clear of it all.
+    for drop_mm in np.arange(EDGE_HANG_MM - 2.0, 9.0, -4.0):  # root to free edge, vertically
+        for forward in np.linspace(0.28, 0.9, 14):
+            down = _unit(np.array([0.0, -forward, -1.0]))
+            hang = float(drop_mm / -down[2])
+            if clear(_edge_lobe(root, down, half, hang, bumps)):
+                hangs = tuple(
+                    max(2.0, (1 - k / (EDGE_STAGES - 1)) * hang) for k in range(EDGE_STAGES)
+                )
+                return LiverEdge(
+                    tuple(_edge_lobe(root, down, half, h, bumps) for h in hangs),
+                    root,
+                    down,
+                    half,
+                    hangs,
+                )
+    return LiverEdge(())  # nothing hangs over this hilum
 
 
 def _plate_bands(anatomy: Anatomy) -> Anatomy:

@@ -349,6 +349,8 @@ class Physics:
         pieces are gone from it. Tools are multi-link bodies: all their links share the class.
         """
         out: dict[int, str] = {self.liver_body: "liver", self.gb: "gallbladder"}
+        for b in self.liver_edge_bodies:
+            out[int(b)] = "liver"
         walls = (self.wall_body, self.back_body, self.floor_collider, self.anterior_wall_body)
         for b in (*walls, *self.backdrop):
             out[int(b)] = "wall"
@@ -382,6 +384,13 @@ class Physics:
         # gravity). The liver gets no collider: the assistant lifts the fundus towards it, and
         # anchored nodes meeting a collider make the solver diverge (measured).
         self.liver_collider = -1
+        # The liver's hanging free border, one body per stage of its lift (``anatomy.LiverEdge``);
+        # only the stage shown is in place, the others wait far outside every view.
+        edge = a.liver_edge.stages if a.liver_edge is not None else ()
+        self.liver_edge_bodies = [self._mesh_body(m, COLOURS["liver"], smooth=True) for m in edge]
+        self.liver_edge_stage = 0
+        for b in self.liver_edge_bodies[1:]:
+            self.c.resetBasePositionAndOrientation(b, PARK_M, [0, 0, 0, 1])
         # A thick floor (its top 2 mm under the visual one) so no node tunnels through it.
         floor_col = self.c.createCollisionShape(self.pb.GEOM_BOX, halfExtents=[0.6, 0.6, 0.03])
         self.floor_collider = int(
@@ -648,6 +657,19 @@ class Physics:
                 self.c.removeConstraint(anchor)
             self.grasp_anchor[inst] = []
             self.wake()  # let go: the tissue springs back
+
+    def set_liver_edge(self, lifted: float) -> None:
+        """Show the liver's free border lifted by ``lifted`` (0 at rest .. 1 off the hilum)."""
+        n = len(self.liver_edge_bodies)
+        if n == 0:
+            return
+        stage = round(float(np.clip(lifted, 0.0, 1.0)) * (n - 1))
+        if stage == self.liver_edge_stage:
+            return
+        bodies = self.liver_edge_bodies
+        self.c.resetBasePositionAndOrientation(bodies[self.liver_edge_stage], PARK_M, [0, 0, 0, 1])
+        self.c.resetBasePositionAndOrientation(bodies[stage], [0, 0, 0], [0, 0, 0, 1])
+        self.liver_edge_stage = stage
 
     def release_attachment(self, k: int) -> None:
         """Free attachment ``k`` (index into ``anatomy.attachments``) from the liver bed."""

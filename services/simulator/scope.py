@@ -207,6 +207,10 @@ class Assistant:
     """The assistant's grasper on the fundus, held cephalad over the liver when asked."""
 
     holding: bool = False
-    # Cephalad and anterior of the fundus, clear of the liver (measured: 28 mm cephalad drives the
-    # fundus into the liver's collider and the mesh diverges).
-    lift_mm: tuple[float, float, float] = (0.0, 12.0, 18.0)
+    # Cephalad, over the liver, a little anterior; it rolls the liver's free border up off the
+    # hilum (``Simulator._liver_edge_step``). Bounded by the expert's critical view (seed 1):
+    # with the neck held, a longer lift draws the wall at the cystic artery's entry away from
+    # the artery's end, which rides on the neck's displacement, and the photographs see one
+    # structure entering ((0, 12, 18) and (0, 6, 9): normal; (0, 10, 4): low_parallel and
+    # anterior_artery). 28 mm cephalad drove the fundus into the liver's old collider.
+    lift_mm: tuple[float, float, float] = (0.0, 6.0, 2.0)

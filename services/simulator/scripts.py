@@ -285,6 +285,9 @@ def _grasp_infundibulum(pl: _Planner, anatomy: Anatomy, hand: str) -> Anatomy:
     return build_skin(anatomy).displaced(anatomy, pull)
 
 
+ASSIST_FRAMES = 44  # the assistant's lift takes 1 s (40 frames)
+
+
 def hold_traction(sim: object, frames: int = 24) -> None:
     """In-process: the first instrument takes Hartmann's pouch and holds the opening traction,
     as a surgeon shows the triangle (scene states for the CVS checks start from it)."""
@@ -300,6 +303,10 @@ def hold_traction(sim: object, frames: int = 24) -> None:
     for k in range(1, frames + 1):
         pull = opening_traction_mm(sim.anatomy)  # type: ignore[attr-defined]
         sim.set_pose(hand, patient_to_box(mapping, grip + pull * k / frames))  # type: ignore[attr-defined]
+        sim.frame()  # type: ignore[attr-defined]
+    # The assistant lifts the fundus and with it the liver's edge off the hilum (over 1 s).
+    sim.assist(True)  # type: ignore[attr-defined]
+    for _ in range(ASSIST_FRAMES):
         sim.frame()  # type: ignore[attr-defined]
 
 
@@ -503,6 +510,10 @@ def _to_cvs(pl: _Planner, anatomy: Anatomy, left: str, right: str, dissect: bool
     time-out only, for a scene already dissected). Returns the anatomy as the traction holds it
     (where the trainee sees the duct, the artery and the fat, and aims)."""
     anatomy = _grasp_infundibulum(pl, anatomy, left)
+    # The assistant takes the fundus and holds it cephalad over the liver, lifting the liver's
+    # edge off the hilum (the neck is already held, so the plan's anatomy stays where it is).
+    pl.set(right, command="assistant")
+    pl.hold(right, 1.2)
     if dissect:
         pl.set(right, tool="hook", jaw=False, energy=False)
         _hook_points(

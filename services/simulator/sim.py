@@ -218,6 +218,7 @@ class Simulator:
             )
         self.max_penetration_mm = 0.0  # deepest tissue node inside a tool shape after a step
         self.max_liver_penetration_mm = 0.0  # deepest a tool was asked to go into the liver
+        self.n_edge_stops = 0  # tool steps the liver's hanging border stopped
         self.n_contact_steps = 0
         self.t_s = 0.0
         self.n_frames = 0
@@ -290,8 +291,7 @@ class Simulator:
         """The assistant grasps the fundus and holds it cephalad over the liver (or lets go)."""
         c = self.physics.c
         if hold and not self.assistant.holding:
-            gb = self.anatomy.gallbladder
-            nodes = np.intersect1d(np.flatnonzero(gb.t_axial > 0.86), gb.surface_nodes)
+            nodes = self._fundus_nodes()
             centre = self.nodes_mm[nodes].mean(axis=0)
             body = int(c.createMultiBody(baseMass=0, basePosition=(centre * 1e-3).tolist()))
             anchors = [
@@ -322,6 +322,25 @@ class Simulator:
         p = start + u * np.asarray(self.assistant.lift_mm)
         self.physics.c.resetBasePositionAndOrientation(body, (p * 1e-3).tolist(), [0, 0, 0, 1])
         self.physics.wake()
+
+    def _liver_edge_step(self) -> None:
+        """The liver's free border rides on the fundus the assistant holds up under it: lifted
+        in the share of the lift the fundus has made (it falls back when the fundus is let go)."""
+        lifted = 0.0
+        if self.assistant.holding:
+            lift = np.asarray(self.assistant.lift_mm, dtype=np.float64)
+            nodes = self._fundus_nodes()
+            moved = self.nodes_mm[nodes] - self.initial_nodes_mm[nodes]
+            lifted = float(moved.mean(axis=0) @ lift) / float(lift @ lift)
+        self.physics.set_liver_edge(lifted)
+
+    def _fundus_nodes(self) -> np.ndarray:
+        """The fundus' surface nodes where the assistant takes it: not those the cystic plate
+        holds (a node anchored twice crashed pybullet's step once its plate anchor was removed
+        in the dissection of the bed, measured)."""
+        gb = self.anatomy.gallbladder
+        fundus = np.intersect1d(np.flatnonzero(gb.t_axial > 0.86), gb.surface_nodes)
+        return np.setdiff1d(fundus, self.anatomy.attachments)
 
     def cvs_timeout(self, inst: str = "") -> list[Event]:
         """The CVS time-out, judged by sight: the doublet is rendered and each criterion read
@@ -665,6 +684,18 @@ class Simulator:
         self.max_liver_penetration_mm = max(self.max_liver_penetration_mm, float(depth[0]))
         return out[0]  # type: ignore[no-any-return]
 
+    def _tool_tip_outside_edge(self, tip_mm: np.ndarray, kind: str) -> np.ndarray:
+        """The tip stopped at the liver's hanging border, as it hangs now."""
+        edge = self.anatomy.liver_edge
+        if edge is None or not edge.hang_mm:
+            return tip_mm
+        r = TIP_RADIUS_MM.get(kind, 2.5)
+        out, depth = edge.push_out_mm(self.physics.liver_edge_stage, tip_mm, r)
+        if depth > 0.0:
+            self.n_edge_stops += 1
+            self.max_liver_penetration_mm = max(self.max_liver_penetration_mm, depth)
+        return out
+
     def _tool_caps(self, hands: list[Hand]) -> tuple[Capsules, np.ndarray]:
         """The tools' capsules as they are drawn now, without the tip of a jaw holding tissue
         (that tissue is between the jaws, not pushed by them); and which of them are tips."""
@@ -746,13 +777,17 @@ class Simulator:
         for h in self.hands.values():
             h.pushed_gb = False
         self._assist_step()
+        self._liver_edge_step()
         self._aim_jaws()
         n = cfg.steps_per_frame
         # The tips at each step: interpolated towards the new pose, stopped at the liver.
         tips = {
             h.name: [
-                self._tool_tip_outside_liver(
-                    starts[h.name] + (k + 1) / n * (h.tip_mm - starts[h.name]), h.inp.tool
+                self._tool_tip_outside_edge(
+                    self._tool_tip_outside_liver(
+                        starts[h.name] + (k + 1) / n * (h.tip_mm - starts[h.name]), h.inp.tool
+                    ),
+                    h.inp.tool,
                 )
                 for k in range(n)
             ]

@@ -230,3 +230,32 @@ def test_liver_has_a_thin_anterior_border_and_keeps_its_surface_where_tissue_is_
     lower = behind & (plain[:, 2] < c[2])
     assert lower.sum() > 500
     assert np.abs(v[lower] - plain[lower]).max() < 1e-9
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_liver_edge_hangs_in_front_of_the_hilum_at_rest_and_lifts_into_the_liver(
+    scenario: str,
+) -> None:
+    """At rest the liver's free border hangs well below its anterior border, in front of the
+    triangle and clear of the gallbladder, the tubes and the fat; each stage of its lift hangs
+    less, and the last lies within the liver's drawn front (nothing below the border's root)."""
+    from services.simulator.anatomy import EDGE_CLEAR_MM
+
+    a = build_anatomy(scenario, 1)
+    assert a.liver_edge is not None
+    stages = a.liver_edge.stages
+    assert len(stages) >= 5
+    lowest = [float(m.vertices_mm[:, 2].min()) for m in stages]
+    assert all(np.diff(lowest) > 0)  # every stage hangs less than the one before
+    rest = stages[0].vertices_mm
+    liver = a.liver.mesh.vertices_mm
+    border_z = float(liver[np.argmin(liver[:, 1]), 2])
+    assert border_z - lowest[0] > 25.0  # hangs over the hilum
+    assert lowest[-1] > border_z - 8.0  # lifted: tucked up behind the border
+    assert np.max(a.gallbladder.shape.depth_inside_mm(rest)) < -EDGE_CLEAR_MM
+    for s in a.structures:
+        d = point_polyline_distance_mm(rest, s.points_mm) - s.radius_mm
+        assert float(d.min()) > EDGE_CLEAR_MM - 0.01, s.name
+    # In front of the triangle: the hepatic duct, where the lobe hangs, lies behind its front.
+    chd = a.structure("common_hepatic_duct").points_mm
+    assert float(rest[:, 1].min()) < float(chd[chd[:, 2] > lowest[0], 1].min())

@@ -68,6 +68,7 @@ def _side_on(sim: Simulator) -> tuple[np.ndarray, np.ndarray]:
     cam = Laparoscope.aimed_at(target, view_distance_mm=45.0)
     sim.camera = cam
     sim.physics.view_dir = cam.view_dir
+    sim.physics.set_liver_edge(1.0)  # rolled up, as the assistant holds it: not in front
     return target, target - 200.0 * cam.right_dir
 
 

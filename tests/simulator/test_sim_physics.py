@@ -230,10 +230,11 @@ def test_triangle_plane_depth_is_where_each_pixel_ray_meets_the_plane() -> None:
 
 
 def test_expert_traction_opens_the_triangle_seen_from_the_start_view(box: Box) -> None:
-    """The bench's measure on a reduced run (seed 1, until the dissection starts): the visible
-    hepatocystic triangle from the starting scope grows by the expert's infundibulum traction
-    (x1.87 here, depth-tested; the classes-only measure agrees), with the neck moved by the
-    pull."""
+    """The bench's measure on a reduced run (seed 1, until the dissection starts): at rest the
+    liver's free border hangs over the hilum and hides most of the hepatocystic triangle from the
+    starting scope (depth-tested: the classes alone see it); the expert's infundibulum traction
+    and the assistant's fundus lift, which rolls the border up, show it (x4.97 here), with the
+    neck moved by the pull."""
     from benchmarks.sim import _visible_triangle_px, play_to_dissection
     from services.simulator.scripts import opening_traction_mm
 
@@ -241,12 +242,42 @@ def test_expert_traction_opens_the_triangle_seen_from_the_start_view(box: Box) -
     try:
         cam = sim.camera
         before = _visible_triangle_px(sim, cam, 480, 270)
-        assert before <= _visible_triangle_px(sim, cam, 480, 270, depth_tested=False)
+        assert before < 0.5 * _visible_triangle_px(sim, cam, 480, 270, depth_tested=False)
+        assert sim.physics.liver_edge_stage == 0
         play_to_dissection(sim, box)
+        assert sim.assistant.holding
+        assert sim.physics.liver_edge_stage == len(sim.physics.liver_edge_bodies) - 1
         after = _visible_triangle_px(sim, cam, 480, 270)
-        assert after > 1.8 * before
+        assert after > 4.0 * before
+        # Lifted, the border is inside the liver: the classes-only view sees what it sees.
+        assert after > 0.97 * _visible_triangle_px(sim, cam, 480, 270, depth_tested=False)
         pull = opening_traction_mm(sim.anatomy)
         assert float(np.linalg.norm(sim.d_neck_mm - pull)) < 0.15 * float(np.linalg.norm(pull))
         assert not sim.task.errors
     finally:
         sim.close()
+
+
+def test_the_hanging_liver_border_stops_a_tool_until_the_fundus_lift_rolls_it_up(
+    sim: Simulator,
+) -> None:
+    """A hook pushed into the liver's free border from the scope's side stops on its face, as
+    the liver stops it; once the assistant lifts the fundus the border is up and the same pose
+    is reached."""
+    edge = sim.anatomy.liver_edge
+    assert edge is not None
+    mid = edge.root_mm + 0.5 * edge.hang_mm[0] * edge.down
+    n = np.cross([1.0, 0.0, 0.0], edge.down)  # from the scope's side through the lobe
+    h = sim.hands["right"]
+    mapping = sim.box.patient
+    sim.set_input("right", "hook", False, False)
+    for k in range(1, 9):  # from in front of the border into it
+        sim.set_pose("right", patient_to_box(mapping, mid - (24.0 - 3.0 * k) * n))
+        sim.frame()
+    assert sim.n_edge_stops > 0
+    assert float((h.shown_tip_mm - mid) @ n) < -2.0  # held on the border's face
+    sim.assist(True)
+    for _ in range(44):
+        sim.frame()
+    assert sim.physics.liver_edge_stage == len(edge.stages) - 1
+    assert float(np.linalg.norm(h.shown_tip_mm - mid)) < 0.5
