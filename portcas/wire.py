@@ -262,7 +262,8 @@ class Vec(Spec):
         return tuple(f) if self.as_tuple else np.array(f)
 
     def dump(self, v: Any) -> list[float]:
-        return [float(x) for x in np.ravel(v)]
+        out: list[float] = np.asarray(v, dtype=np.float64).ravel().tolist()
+        return out
 
 
 @dataclass(frozen=True)
