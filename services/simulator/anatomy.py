@@ -994,9 +994,13 @@ class LiverEdge:
         nearer face (the lobe's drawn shape without its lumps), and how deep it was (0: clear).
         Only the part hanging below its root: the liver itself stops what is above."""
         hang = self.hang_mm[stage]
+        d = np.asarray(p_mm, dtype=np.float64) - self.root_mm
+        # Far from the lobe (the common case, every physics step for every tool): done.
+        reach = hang + self.half_width_mm + EDGE_HALF_THICK_MM + r_mm
+        if float(d @ d) > reach * reach:
+            return p_mm, 0.0
         ex = np.array([1.0, 0.0, 0.0])
         n = np.cross(ex, self.down)
-        d = np.asarray(p_mm, dtype=np.float64) - self.root_mm
         s = float(d @ self.down) / hang
         width = self.half_width_mm * (1.0 - 0.45 * s * s)
         if not 0.0 <= s <= 1.0 or abs(float(d @ ex)) >= width:

@@ -19,7 +19,7 @@ TOOLS = ("grasper", "hook", "clipper", "scissors")
 KEY_HELP = (
     "keys: tab switch hand | 1 grasper 2 hook 3 clipper 4 scissors | space jaw | e energy | "
     "c CVS time-out | a/d/w/s camera yaw/pitch, z/x zoom, ,/. roll the 30° optic | "
-    "f assistant holds the fundus | r reset | q quit"
+    "f assistant lifts the fundus and the liver's edge | r reset | q quit"
 )
 
 

@@ -687,10 +687,11 @@ class Simulator:
     def _tool_tip_outside_edge(self, tip_mm: np.ndarray, kind: str) -> np.ndarray:
         """The tip stopped at the liver's hanging border, as it hangs now."""
         edge = self.anatomy.liver_edge
-        if edge is None or not edge.hang_mm:
+        stage = self.physics.liver_edge_stage
+        if edge is None or stage >= len(edge.hang_mm) - 1:  # none, or lifted into the liver
             return tip_mm
         r = TIP_RADIUS_MM.get(kind, 2.5)
-        out, depth = edge.push_out_mm(self.physics.liver_edge_stage, tip_mm, r)
+        out, depth = edge.push_out_mm(stage, tip_mm, r)
         if depth > 0.0:
             self.n_edge_stops += 1
             self.max_liver_penetration_mm = max(self.max_liver_penetration_mm, depth)

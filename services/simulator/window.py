@@ -38,8 +38,8 @@ MIN_FPS, MAX_FPS = 8.0, 16.0
 RELEASE_S = 0.03  # a key release followed this soon by a press is X's auto-repeat, not a release
 
 GUI_HELP = (
-    "laparoscope: arrows pan/tilt, +/- zoom, ,/. roll the 30° optic | a assistant holds the "
-    "fundus | right hand: 1 grasper 2 hook 3 clipper 4 scissors, "
+    "laparoscope: arrows pan/tilt, +/- zoom, ,/. roll the 30° optic | a assistant lifts the "
+    "fundus and the liver's edge | right hand: 1 grasper 2 hook 3 clipper 4 scissors, "
     "j jaw, k energy (hold) | left hand: 5-8 tools, f jaw | c CVS time-out"
 )
 TOOLS = ("grasper", "hook", "clipper", "scissors")
