@@ -177,11 +177,11 @@ class DemoMonitor:
 
 
 PRESSURE_FILE = Path("/proc/pressure/cpu")
-# Above these the host cannot run the pipeline and the simulator in real time (measured: the
-# demo alone keeps its CPU wait well under this; beside a full test suite, load 8-9 on 2 cores,
-# the expert's procedure fails).
-BUSY_CPU_WAIT_PCT = 50.0
-BUSY_LOAD_PER_CORE = 2.5
+# Above these the host cannot run the pipeline and the simulator in real time (measured on 2
+# cores: beside a full test suite the CPU wait was 92 % at load 4.8 per core and the expert's
+# procedure failed; the demo with the machine to itself completes well below both).
+BUSY_CPU_WAIT_PCT = 70.0
+BUSY_LOAD_PER_CORE = 3.0
 
 
 def cpu_pressure_some_us(text: str) -> int | None:
@@ -323,8 +323,13 @@ def _outcome(summary: dict[str, Any], judge_procedure: bool) -> int:
                 busy_txt,
             )
         return 1
-    if busy:
-        log.info("%s; the figures above reflect that", busy_txt)
+    log.info(
+        "host: CPU wait %s %%, load %s per core on %s cores%s",
+        host["cpu_wait_pct"],
+        host["load_per_core_mean"],
+        host["cpu_count"],
+        " (busy: the figures above reflect that)" if busy else "",
+    )
     return 0
 
 

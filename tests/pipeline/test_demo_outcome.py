@@ -52,10 +52,11 @@ def test_an_incomplete_procedure_fails_the_demo_and_names_a_busy_host(
 ) -> None:
     with caplog.at_level(logging.INFO):
         assert _outcome(_summary(True, 8.0, 0.9), judge_procedure=True) == 0
-        assert [r.levelname for r in caplog.records] == ["INFO"]  # the result, said
+        assert [r.levelname for r in caplog.records] == ["INFO", "INFO"]  # result and host
         caplog.clear()
         assert _outcome(_summary(True, 85.0, 4.3), judge_procedure=True) == 0
         assert [r.levelname for r in caplog.records] == ["INFO", "INFO"]  # said, not blamed
+        assert "host: CPU wait 85.0 %, load 4.3 per core on 2 cores (busy" in caplog.text
         caplog.clear()
         assert _outcome(_summary(False, 8.0, 0.9), judge_procedure=True) == 1
         assert "ended without completing (phase clipping, CVS 1/3, score 10, errors 0)" in (
@@ -70,11 +71,11 @@ def test_an_incomplete_procedure_fails_the_demo_and_names_a_busy_host(
         caplog.clear()
         # A --duration run (or the careless script) is not expected to complete: said, not failed.
         assert _outcome(_summary(False, 8.0, 0.9), judge_procedure=False) == 0
-        assert [r.levelname for r in caplog.records] == ["INFO"]
+        assert [r.levelname for r in caplog.records] == ["INFO", "INFO"]
 
 
 def test_busy_means_cpu_wait_or_load_above_the_marks() -> None:
     assert not HostLoad.too_busy({"cpu_wait_pct": 20.0, "load_per_core_mean": 1.0})
-    assert HostLoad.too_busy({"cpu_wait_pct": 70.0, "load_per_core_mean": 1.0})
+    assert HostLoad.too_busy({"cpu_wait_pct": 92.0, "load_per_core_mean": 1.0})
     assert HostLoad.too_busy({"cpu_wait_pct": None, "load_per_core_mean": 4.0})
     assert not HostLoad.too_busy({"cpu_wait_pct": None, "load_per_core_mean": None})
