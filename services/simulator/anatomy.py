@@ -975,19 +975,60 @@ def thin_anterior_edge(liver: Liver, keep_mm: np.ndarray) -> Liver:
 EDGE_HANG_MM = 32.0  # at rest the free edge hangs this far below the anterior border
 EDGE_STAGES = 9
 EDGE_CLEAR_MM = 4.0  # at rest the lobe keeps this far in front of the tissue behind it
-EDGE_HALF_THICK_MM = 5.0  # at its root, inside the liver; it thins to a sharp free edge
+EDGE_HALF_THICK_MM = 4.0  # at its root, where its face is the liver's upper surface
+EDGE_LIP_MM = 1.2  # half-thickness at the free border: a thin lip (rounded by its section)
+EDGE_SIDE_HANG = 0.15  # the border's ends hang this fraction of its middle: it tapers into the
+# liver's anterior border to each side
+EDGE_BEND_MM = 8.0  # over its first this much the face rolls from the upper surface's slope
+EDGE_ROLL_MAX_MM = 7.0  # bringing the sheet forward over the liver's drawn border, this far at most
+EDGE_CURL_MM = 3.0  # the free border curls back this far, towards the hilum
+EDGE_SIDE_MM = 10.0  # the lobe reaches this far beyond the hilum to each side
+EDGE_JOIN_MM = 1.5  # the face leaves the liver's upper surface this far behind its border
+
+
+def _edge_column(cx: np.ndarray) -> np.ndarray:
+    """How far (a fraction of its middle's) the lobe hangs at across-fraction ``cx``: its free
+    border is a broad, rounded arc, its ends rising into the liver's anterior border."""
+    return EDGE_SIDE_HANG + (1.0 - EDGE_SIDE_HANG) * np.clip(1.0 - cx * cx, 0.0, 1.0) ** 0.7  # type: ignore[no-any-return]
+
+
+def _edge_sheet(
+    along_mm: np.ndarray, s: np.ndarray, cx: np.ndarray, hang_mm: float, roll_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The lobe's mid-sheet offset along its back normal and its half-thickness (mm), at
+    ``along_mm`` below the root (fraction ``s`` of the column's hang) and across-fraction ``cx``:
+    the face rolls forward ``roll_mm`` over the liver's border (leaving the root along the
+    liver's upper surface), thins to a lip and curls back under."""
+    u = np.clip(along_mm / EDGE_BEND_MM, 0.0, 1.0)
+    roll = roll_mm * (1.0 - (1.0 - u) ** 2)
+    curl = EDGE_CURL_MM * s**2 * (hang_mm / EDGE_HANG_MM)
+    thick = (EDGE_LIP_MM + (EDGE_HALF_THICK_MM - EDGE_LIP_MM) * (1.0 - s) ** 1.5) * np.sqrt(
+        np.clip(1.0 - cx * cx, 0.0, 1.0)
+    )
+    return curl - roll, thick
 
 
 @dataclass(frozen=True)
 class LiverEdge:
     """The liver's hanging free border: ``stages[k]`` is its surface lifted by k / (n - 1),
-    hanging ``hang_mm[k]`` from ``root_mm`` along ``down``, ``2 half_width_mm`` wide."""
+    hanging ``hang_mm[k]`` from ``root_mm`` along ``down``, ``2 half_width_mm`` wide; its root
+    follows the liver's drawn border, ``root_mm`` + (0, y, z) of ``root_fit`` (2, 3), the
+    quadratics (``np.polyval``) in x of that border's offset from where it is at ``root_mm``."""
 
     stages: tuple[SurfaceMesh, ...]
     root_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
     down: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -1.0]))
     half_width_mm: float = 0.0
     hang_mm: tuple[float, ...] = ()
+    root_fit: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
+    roll_mm: float = 0.0
+
+    def sheet_point_mm(self, stage: int, s: float) -> np.ndarray:
+        """The point (3,) of the lobe's mid-sheet at fraction ``s`` of its middle's hang."""
+        hang = self.hang_mm[stage]
+        off, _ = _edge_sheet(np.array(s * hang), np.array(s), np.array(0.0), hang, self.roll_mm)
+        n = np.cross(np.array([1.0, 0.0, 0.0]), self.down)
+        return self.root_mm + s * hang * self.down + float(off) * n  # type: ignore[no-any-return]
 
     def push_out_mm(self, stage: int, p_mm: np.ndarray, r_mm: float) -> tuple[np.ndarray, float]:
         """A sphere of radius ``r_mm`` at ``p_mm`` (3,) moved out of the lobe of ``stage`` to its
@@ -996,21 +1037,23 @@ class LiverEdge:
         hang = self.hang_mm[stage]
         d = np.asarray(p_mm, dtype=np.float64) - self.root_mm
         # Far from the lobe (the common case, every physics step for every tool): done.
-        reach = hang + self.half_width_mm + EDGE_HALF_THICK_MM + r_mm
+        reach = hang + self.half_width_mm + 2.0 * EDGE_HALF_THICK_MM + self.roll_mm + r_mm
         if float(d @ d) > reach * reach:
             return p_mm, 0.0
-        ex = np.array([1.0, 0.0, 0.0])
-        n = np.cross(ex, self.down)
-        s = float(d @ self.down) / hang
-        width = self.half_width_mm * (1.0 - 0.45 * s * s)
-        if not 0.0 <= s <= 1.0 or abs(float(d @ ex)) >= width:
+        x = float(d[0])
+        d = d - np.array([0.0, np.polyval(self.root_fit[0], x), np.polyval(self.root_fit[1], x)])
+        n = np.cross(np.array([1.0, 0.0, 0.0]), self.down)
+        along = float(d @ self.down)
+        s0 = along / hang
+        cx = x / (self.half_width_mm * (1.0 - 0.12 * min(max(s0, 0.0), 1.0) ** 2))
+        column = hang * _edge_column(np.array(cx))  # the rounded free border
+        if abs(cx) >= 1.0 or not 0.0 <= along <= column:
             return p_mm, 0.0
-        cx = float(d @ ex) / width
-        if s > 1.0 - 0.5 * cx**4:  # the rounded free border
-            return p_mm, 0.0
-        thick = (EDGE_HALF_THICK_MM * (1.0 - 0.8 * s**1.4) + 0.4) * np.sqrt(1.0 - cx**4)
-        across = float(d @ n) - 6.0 * s * s * (hang / EDGE_HANG_MM)  # from the curled mid-sheet
-        depth = thick + r_mm - abs(across)
+        off, thick = _edge_sheet(
+            np.array(along), np.array(along / column), np.array(cx), hang, self.roll_mm
+        )
+        across = float(d @ n) - float(off)  # from the mid-sheet
+        depth = float(thick) + r_mm - abs(across)
         if depth <= 0.0:
             return p_mm, 0.0
         side = 1.0 if across > 0 else -1.0  # behind (towards the hilum) or in front
@@ -1023,36 +1066,60 @@ def _edge_lobe(
     half_width_mm: float,
     hang_mm: float,
     bumps: np.ndarray,
-    n_along: int = 14,
-    n_around: int = 32,
+    root_fit: np.ndarray,
+    roll_mm: float,
+    n_along: int = 16,
+    n_around: int = 36,
 ) -> SurfaceMesh:
     """A lobe hanging ``hang_mm`` from ``root_mm`` along ``down`` (unit, in the y-z plane), as wide
-    as ``2 half_width_mm`` along x: thick at the root, thinning to a sharp, rounded free edge that
-    curls back under, towards the hilum (its face turns from the scope as it rolls over, as a
-    liver's edge does); ``bumps`` (4,) seed its unevenness."""
+    as ``2 half_width_mm`` along x, its root following the liver's border (``root_fit``, as in
+    ``LiverEdge``): its face continues the liver's upper surface, rolls forward over the border
+    and down, thinning to a rounded lip that curls back under, towards the hilum; its free border
+    is an arc, its ends tapering into the liver's anterior border. ``bumps`` (4,) seed its
+    unevenness."""
     ex = np.array([1.0, 0.0, 0.0])
     n = np.cross(ex, down)  # behind the lobe (towards the hilum)
-    s = np.linspace(0.0, 1.0, n_along)
+    s = np.linspace(0.0, 1.0, n_along) ** 0.8  # finer where the face rolls over the border
     a = 2 * np.pi * np.arange(n_around) / n_around
     S, A = np.meshgrid(s, a, indexing="ij")
-    # A boxy (superelliptic) section, wide along x and thin across.
-    cx = np.sign(np.cos(A)) * np.abs(np.cos(A)) ** 0.5
+    # A lens-shaped section, wide along x and thin across: its sides are sharp, as the border is.
+    cx = np.cos(A)
     cn = np.sin(A)
-    lumpy = 1.0 + 0.06 * np.sin(3.0 * cx + bumps[0]) * np.sin(4.0 * S + bumps[1])
-    width = half_width_mm * (1.0 - 0.45 * S**2) * lumpy
-    thick = (EDGE_HALF_THICK_MM * (1.0 - 0.8 * S**1.4) + 0.4) * lumpy
-    # The free border is rounded: its sides hang less than its middle, and it is not straight.
-    along = hang_mm * S * (1.0 - 0.5 * cx**4) * (1.0 + 0.05 * np.sin(2.5 * cx + bumps[2]) * S)
-    curl = 6.0 * S**2 * (hang_mm / EDGE_HANG_MM)
-    p = (
-        root_mm
-        + along[..., None] * down
-        + (width * cx)[..., None] * ex
-        + (thick * cn + curl)[..., None] * n
-    )
-    top = root_mm - 0.8 * EDGE_HALF_THICK_MM * down
-    tip = root_mm + (hang_mm + 0.6) * down + curl[-1, 0] * n
-    return capped_surface(top, p.reshape(-1, 3), tip, n_around)
+    lumpy = 1.0 + 0.04 * np.sin(3.0 * cx + bumps[0]) * np.sin(4.0 * S + bumps[1])
+    width = half_width_mm * (1.0 - 0.12 * S**2)
+    column = hang_mm * _edge_column(cx)
+    along = column * S * (1.0 + 0.04 * np.sin(2.5 * cx + bumps[2]) * S)
+    off, thick = _edge_sheet(along, S, cx, hang_mm, roll_mm)
+    x = width * cx
+    shift = np.polyval(root_fit[0], x)[..., None] * np.array([0.0, 1.0, 0.0]) + np.polyval(
+        root_fit[1], x
+    )[..., None] * np.array([0.0, 0.0, 1.0])
+    p = root_mm + shift + along[..., None] * down + x[..., None] * ex
+    p = p + (thick * lumpy * cn + off)[..., None] * n
+    top = root_mm - 0.6 * EDGE_HALF_THICK_MM * down
+    # The lip's pole inside its last ring (not below it: that drew a point on the border).
+    ring = p.reshape(-1, 3)
+    return capped_surface(top, ring, ring[-n_around:].mean(axis=0), n_around)
+
+
+def _border_fit(liver: Liver, x0_mm: float, x1_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The liver's drawn anterior border over x0..x1: its point above the middle (3,) and the
+    quadratics in (x - middle) of its y and z offsets from that point (2, 3)."""
+    v = liver.mesh.vertices_mm
+    xs = np.linspace(x0_mm, x1_mm, 9)
+    pts = []
+    for x in xs:
+        near = v[np.abs(v[:, 0] - x) < 5.0]
+        if len(near):
+            pts.append(near[np.argmin(near[:, 1])])
+    b = np.asarray(pts)
+    xc = 0.5 * (x0_mm + x1_mm)
+    fit_y = np.polyfit(b[:, 0] - xc, b[:, 1], 2)
+    fit_z = np.polyfit(b[:, 0] - xc, b[:, 2], 2)
+    mid = np.array([xc, np.polyval(fit_y, 0.0), np.polyval(fit_z, 0.0)])
+    fit_y[-1] -= mid[1]
+    fit_z[-1] -= mid[2]
+    return mid, np.stack([fit_y, fit_z])
 
 
 def liver_edge(anatomy: Anatomy, others: tuple[Anatomy, ...] = ()) -> LiverEdge:
@@ -1064,11 +1131,19 @@ def liver_edge(anatomy: Anatomy, others: tuple[Anatomy, ...] = ()) -> LiverEdge:
     chd = anatomy.structure("common_hepatic_duct").points_mm
     x0 = float(anatomy.gallbladder.shape.neck_point_mm[0]) - 24.0
     x1 = float(chd[:, 0].max()) + 8.0
-    xc, half = 0.5 * (x0 + x1), 0.5 * (x1 - x0)
+    # Broader than the hilum: its ends taper into the liver's anterior border to each side.
+    x0, x1 = x0 - EDGE_SIDE_MM, x1 + EDGE_SIDE_MM
+    half = 0.5 * (x1 - x0)
+    border, root_fit = _border_fit(liver, x0, x1)  # the drawn anterior border above the hilum
+    # Where the lobe's face leaves the liver's upper surface: a little behind the border, just
+    # under that surface (so the two meet without a seam and do not fight over depth).
     v = liver.mesh.vertices_mm
-    near = v[np.abs(v[:, 0] - xc) < 6.0]
-    border = near[np.argmin(near[:, 1])]  # the drawn anterior border above the hilum
-    root = np.array([xc, border[1] + 9.0, border[2] - 2.0])  # inside the liver, behind it
+    up = v[(np.abs(v[:, 0] - border[0]) < 6.0) & (v[:, 2] > border[2] + 0.3)]
+    up = up[(up[:, 1] > border[1] + 1.0) & (up[:, 1] < border[1] + 9.0)]
+    slope = (
+        float(np.polyfit(up[:, 1] - border[1], up[:, 2] - border[2], 1)[0]) if len(up) > 2 else 0.5
+    )
+    join = border + np.array([0.0, EDGE_JOIN_MM, EDGE_JOIN_MM * slope - 0.25])
     bumps = rng.uniform(0, 2 * np.pi, 4)
     scenes = (anatomy, *others)
 
@@ -1088,20 +1163,27 @@ def liver_edge(anatomy: Anatomy, others: tuple[Anatomy, ...] = ()) -> LiverEdge:
         return True
 
     # Tilted forward, then (if nothing clears) hanging less: the first lobe clear of it all.
-    for drop_mm in np.arange(EDGE_HANG_MM - 2.0, 9.0, -4.0):  # root to free edge, vertically
-        for forward in np.linspace(0.28, 0.9, 14):
+    for drop_mm in np.arange(EDGE_HANG_MM, 9.0, -4.0):  # root to free edge, vertically
+        for forward in np.linspace(0.0, 0.9, 19):
             down = _unit(np.array([0.0, -forward, -1.0]))
+            n = np.cross([1.0, 0.0, 0.0], down)
+            root = join + EDGE_HALF_THICK_MM * n
+            # The face leaves the root along the upper surface: the roll's initial slope is its.
+            t = _unit(np.array([0.0, -1.0, -slope]))
+            roll = float(np.clip(-0.5 * EDGE_BEND_MM * (t @ n) / (t @ down), 0.0, EDGE_ROLL_MAX_MM))
             hang = float(drop_mm / -down[2])
-            if clear(_edge_lobe(root, down, half, hang, bumps)):
+            if clear(_edge_lobe(root, down, half, hang, bumps, root_fit, roll)):
                 hangs = tuple(
                     max(2.0, (1 - k / (EDGE_STAGES - 1)) * hang) for k in range(EDGE_STAGES)
                 )
                 return LiverEdge(
-                    tuple(_edge_lobe(root, down, half, h, bumps) for h in hangs),
+                    tuple(_edge_lobe(root, down, half, h, bumps, root_fit, roll) for h in hangs),
                     root,
                     down,
                     half,
                     hangs,
+                    root_fit,
+                    roll,
                 )
     return LiverEdge(())  # nothing hangs over this hilum
 
