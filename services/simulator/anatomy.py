@@ -744,7 +744,8 @@ def fold(open_anatomy: Anatomy, sag_mm: np.ndarray) -> Anatomy:
     out = _plate_bands(
         replace(folded, gallbladder=gb, attachments=att, attachment_lower_third=lower)
     )
-    return replace(out, liver_edge=liver_edge(out, (a,)))
+    edge = liver_edge(out, (a,))
+    return replace(out, liver=_recess_border(out.liver, edge), liver_edge=edge)
 
 
 def build_open_anatomy(scenario: str = "normal", seed: int = 0) -> Anatomy:
@@ -1100,6 +1101,32 @@ def _edge_lobe(
     # The lip's pole inside its last ring (not below it: that drew a point on the border).
     ring = p.reshape(-1, 3)
     return capped_surface(top, ring, ring[-n_around:].mean(axis=0), n_around)
+
+
+def _recess_border(liver: Liver, edge: LiverEdge) -> Liver:
+    """``liver`` with its drawn anterior border set back just behind the hanging lobe's face, where
+    the lobe hangs from it: the border's rounded tip lies a little in front of the upper
+    surface's slope, and drew a seam across the lobe's face."""
+    if not edge.stages:
+        return liver
+    v = liver.mesh.vertices_mm.copy()
+    d = v - edge.root_mm
+    x = d[:, 0]
+    d[:, 1] -= np.polyval(edge.root_fit[0], x)
+    d[:, 2] -= np.polyval(edge.root_fit[1], x)
+    n = np.cross(np.array([1.0, 0.0, 0.0]), edge.down)
+    cx = x / edge.half_width_mm
+    hang = edge.hang_mm[0]
+    along = d @ edge.down
+    column = hang * _edge_column(cx)
+    s = np.clip(along / column, 0.0, 1.0)
+    off, thick = _edge_sheet(np.maximum(along, 0.0), s, cx, hang, edge.roll_mm)
+    across = d @ n
+    face = off - thick - 0.6  # just behind the lobe's face
+    move = (np.abs(cx) < 1.0) & (along > -1.0) & (along < column) & (across < face)
+    move &= across > face - 6.0  # the border only, not what lies far in front
+    v[move] += (face[move] - across[move])[:, None] * n
+    return replace(liver, mesh=SurfaceMesh(v, liver.mesh.faces))
 
 
 def _border_fit(liver: Liver, x0_mm: float, x1_mm: float) -> tuple[np.ndarray, np.ndarray]:
