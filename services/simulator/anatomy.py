@@ -970,9 +970,10 @@ def thin_anterior_edge(liver: Liver, keep_mm: np.ndarray) -> Liver:
 # The liver's free (inferior) border over the hilum. On the table, before any traction, the edge
 # of segments IV and V hangs down in front of the hepatocystic triangle and hides most of it; the
 # assistant pushing the fundus cephalad over the liver lifts the edge off the hilum with it. The
-# liver is static (no collider, as before), so the border is drawn as a lobe hanging from inside
-# its anterior border, in stages: stage 0 at rest, each later one hanging less, the last inside
-# the liver. The simulator shows the stage of the fundus' lift (``Simulator._liver_edge_step``).
+# liver is static (no collider, as before), so the border is drawn as a lobe that continues the
+# liver's upper surface over its anterior border (the same texture projection, no seam), in
+# stages: stage 0 at rest, each later one hanging less, the last tucked under the border. The
+# simulator shows the stage of the fundus' lift (``Simulator._liver_edge_step``).
 EDGE_HANG_MM = 32.0  # at rest the free edge hangs this far below the anterior border
 EDGE_STAGES = 9
 EDGE_CLEAR_MM = 4.0  # at rest the lobe keeps this far in front of the tissue behind it
