@@ -179,8 +179,9 @@ class DemoMonitor:
 PRESSURE_FILE = Path("/proc/pressure/cpu")
 # Above these the host cannot run the pipeline and the simulator in real time (measured on 2
 # cores: beside a full test suite the CPU wait was 92 % at load 4.8 per core and the expert's
-# procedure failed; the demo with the machine to itself completes well below both).
-BUSY_CPU_WAIT_PCT = 70.0
+# procedure failed; the demo with the machine to itself completed at 68.5 % and 2.0 per core:
+# its own services keep a core's queue busy, so only a wait well above that means starved).
+BUSY_CPU_WAIT_PCT = 85.0
 BUSY_LOAD_PER_CORE = 3.0
 
 
