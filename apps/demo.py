@@ -243,8 +243,11 @@ class HostLoad:
         )
 
 
-# Scripted procedures play slower than written so tracked poses (a few frames behind) keep up.
-SCRIPT_TIME_SCALE = 1.5
+# Scripted procedures play slower than written so tracked poses (a few frames behind) keep up,
+# and so a simulator a little behind real time (frames caught up back to back take the newest
+# pose) still sees the hook dwell where it cuts: at 1.5 an idle 2-core host once left the lower
+# third on the plate at the time-out (CPU wait 89 %).
+SCRIPT_TIME_SCALE = 2.0
 SIM_STARTUP_S = 12.0
 
 
