@@ -177,12 +177,10 @@ class DemoMonitor:
 
 
 PRESSURE_FILE = Path("/proc/pressure/cpu")
-# Above these the host cannot run the pipeline and the simulator in real time (measured on 2
-# cores: beside a full test suite the CPU wait was 92 % at load 4.8 per core and the expert's
-# procedure failed; the demo with the machine to itself completed at 68.5 % and 2.0 per core:
-# its own services keep a core's queue busy, so only a wait well above that means starved).
-BUSY_CPU_WAIT_PCT = 85.0
-BUSY_LOAD_PER_CORE = 3.0
+# The demo's own ten processes keep the CPU queue busy (CPU wait 68-89 %, load 2.0-2.9 per core
+# in idle runs on 2 cores), so only a load above that says another job shares the host (beside a
+# full test suite: 4.8 per core, and the expert failed). The CPU wait is reported, not judged.
+BUSY_LOAD_PER_CORE = 3.5
 
 
 def cpu_pressure_some_us(text: str) -> int | None:
@@ -236,11 +234,8 @@ class HostLoad:
 
     @staticmethod
     def too_busy(summary: dict[str, Any]) -> bool:
-        wait = summary.get("cpu_wait_pct")
         load = summary.get("load_per_core_mean")
-        return (wait is not None and wait > BUSY_CPU_WAIT_PCT) or (
-            load is not None and load > BUSY_LOAD_PER_CORE
-        )
+        return load is not None and load > BUSY_LOAD_PER_CORE
 
 
 # Scripted procedures play slower than written so tracked poses (a few frames behind) keep up,

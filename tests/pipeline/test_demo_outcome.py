@@ -74,10 +74,10 @@ def test_an_incomplete_procedure_fails_the_demo_and_names_a_busy_host(
         assert [r.levelname for r in caplog.records] == ["INFO", "INFO"]
 
 
-def test_busy_means_cpu_wait_or_load_above_the_marks() -> None:
+def test_busy_means_load_above_the_demos_own() -> None:
     assert not HostLoad.too_busy({"cpu_wait_pct": 20.0, "load_per_core_mean": 1.0})
     # The demo with the machine to itself (its own services queue for a core): not busy.
-    assert not HostLoad.too_busy({"cpu_wait_pct": 68.5, "load_per_core_mean": 1.96})
-    assert HostLoad.too_busy({"cpu_wait_pct": 92.0, "load_per_core_mean": 1.0})
+    assert not HostLoad.too_busy({"cpu_wait_pct": 88.7, "load_per_core_mean": 2.92})
+    assert HostLoad.too_busy({"cpu_wait_pct": 91.8, "load_per_core_mean": 4.84})
     assert HostLoad.too_busy({"cpu_wait_pct": None, "load_per_core_mean": 4.0})
     assert not HostLoad.too_busy({"cpu_wait_pct": None, "load_per_core_mean": None})
