@@ -302,6 +302,7 @@ def _outcome(summary: dict[str, Any], judge_procedure: bool) -> int:
         )
         return 1
     procedure = summary.get("procedure")
+    failed = judge_procedure and procedure is not None and not procedure["completed"]
     if procedure is not None:
         sim = summary["sim"]
         met = sum(bool(v) for v in sim.get("criteria", {}).values())
@@ -311,9 +312,8 @@ def _outcome(summary: dict[str, Any], judge_procedure: bool) -> int:
             f"(phase {sim.get('phase', 'not started')}, CVS {met}/{len(sim.get('criteria', {}))}, "
             f"score {sim.get('score', 0.0):.0f}, errors {sim.get('errors', 0)})"
         )
-        failed = judge_procedure and not procedure["completed"]
         (log.error if failed else log.info)("%s", result)
-    if judge_procedure and procedure is not None and not procedure["completed"]:
+    if failed:
         if busy:
             # The expert is played in real time through the tracking: a starved host fails it.
             log.error(
@@ -434,8 +434,8 @@ def run(args: argparse.Namespace) -> int:
         summary["services"] = [name for name, _ in pipe.procs]
         summary["endpoint"] = endpoint
         summary["host"] = host.summary()
-        completed = monitor.sim.get("phase") == "complete"
         if scripted:
+            completed = monitor.sim.get("phase") == "complete"
             summary["procedure"] = {"script": args.script, "completed": completed}
         if args.json:
             print(json.dumps(summary, indent=2))
