@@ -411,7 +411,8 @@ def _expert_run(box: Any, scenario: str, seed: int = 1) -> dict[str, Any]:
     from services.simulator.scripts import ScriptPlayer, build_script
     from services.simulator.sim import SimConfig, Simulator
 
-    sim = Simulator(box, SimConfig(scenario=scenario, seed=seed))
+    # Set up as the live simulator (``portcas simulator``) is: the renderer ready before the clock.
+    sim = Simulator(box, SimConfig(scenario=scenario, seed=seed, prepare_render=True))
     try:
         script = build_script("expert", sim.anatomy, box)
         player = ScriptPlayer(script)

@@ -233,7 +233,10 @@ def run(args: argparse.Namespace) -> int:
     from services.simulator.sim import SimConfig, Simulator
 
     # The physics is headless in every case: the --gui window shows the shared renderer's image.
-    sim = Simulator(cmd.box, SimConfig(scenario=cmd.scenario, seed=cmd.seed, mode=cmd.mode))
+    sim = Simulator(
+        cmd.box,
+        SimConfig(scenario=cmd.scenario, seed=cmd.seed, mode=cmd.mode, prepare_render=True),
+    )
     sim_node: SimulatorNode | None = None
     try:
         script = (

@@ -80,6 +80,9 @@ class SimConfig:
     mode: str = "training"  # training: live criteria and hints; assessment: nothing that tells
     perforation_pull_mm: float = 25.0  # traction on an attached gallbladder beyond this tears it
     contact: bool = True  # our tool-tissue contact (tips and shafts push the gallbladder)
+    # Texture the scene and draw the renderer's throw-away images while the scene is built,
+    # before the procedure's clock starts (the live simulator); else a few a frame, in play.
+    prepare_render: bool = False
     materials: Materials = field(default_factory=Materials)
 
     def __post_init__(self) -> None:
@@ -232,6 +235,20 @@ class Simulator:
         self.initial_nodes_mm = self.nodes_mm.copy()
         self.task.update(0.0, self.facts())
         self.pending: list[Event] = list(self.task.events)
+        self._fundus = self._fundus_nodes()
+        if cfg.prepare_render:
+            self.prepare_renderer()
+
+    def prepare_renderer(self) -> None:
+        """Texture every body and draw the throw-away images that set up the renderer's shaders
+        and sizes now, not in play: spread over the first seconds they cost 90-145 ms of CPU
+        each in frames that handle the gallbladder (the assistant's lift), measured."""
+        while not self.renderer.prepare(TEXTURED_PER_FRAME):
+            pass
+        self._render_ready = True
+        for w, h in self._warm_sizes_px:
+            self.renderer.render(self.camera, w, h, segmentation=True)
+        self._warm_sizes_px = []
 
     # ---------------------------------------------------------------- inputs
     def _hand(self, inst: str) -> Hand:
@@ -291,7 +308,7 @@ class Simulator:
         """The assistant grasps the fundus and holds it cephalad over the liver (or lets go)."""
         c = self.physics.c
         if hold and not self.assistant.holding:
-            nodes = self._fundus_nodes()
+            nodes = self._fundus
             centre = self.nodes_mm[nodes].mean(axis=0)
             body = int(c.createMultiBody(baseMass=0, basePosition=(centre * 1e-3).tolist()))
             anchors = [
@@ -329,7 +346,7 @@ class Simulator:
         lifted = 0.0
         if self.assistant.holding:
             lift = np.asarray(self.assistant.lift_mm, dtype=np.float64)
-            nodes = self._fundus_nodes()
+            nodes = self._fundus
             moved = self.nodes_mm[nodes] - self.initial_nodes_mm[nodes]
             lifted = float(moved.mean(axis=0) @ lift) / float(lift @ lift)
         self.physics.set_liver_edge(lifted)

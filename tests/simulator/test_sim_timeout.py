@@ -55,3 +55,29 @@ def test_time_out_verdict_and_doublet_are_the_scene_at_the_time_out(sim: Simulat
         assert np.array_equal(seen.frames[view].classes, cls), view  # type: ignore[arg-type]
     moved = np.mean(np.abs(later.frames["anterior"].rgb.astype(int) - kept["anterior"][0]))
     assert moved > 2.0, moved  # the later scene looks different: the doublet is not a live view
+
+
+def test_a_prepared_renderer_draws_nothing_in_play(box, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """``prepare_render`` (the live simulator) textures the scene and sets up the renderer while
+    the scene is built: no frame of the procedure pays for a throw-away image."""
+    from services.simulator.render import Renderer
+    from services.simulator.sim import WARM_AFTER_S, WARM_EVERY_S, WARM_SIZES_PX, SimConfig
+
+    drawn: list[tuple[int, int]] = []
+    real = Renderer.render
+
+    def counted(self, scope, width_px=960, height_px=540, **kw):  # type: ignore[no-untyped-def]
+        drawn.append((width_px, height_px))
+        return real(self, scope, width_px, height_px, **kw)
+
+    monkeypatch.setattr(Renderer, "render", counted)
+    sim = Simulator(box, SimConfig(seed=1, settle_s=0.2, prepare_render=True))
+    try:
+        assert drawn == list(WARM_SIZES_PX)  # every size the time-out draws, before the clock
+        assert sim.renderer.prepare(0)  # and every body textured
+        drawn.clear()
+        while sim.t_s < WARM_AFTER_S + len(WARM_SIZES_PX) * WARM_EVERY_S + 0.2:
+            sim.frame()
+        assert drawn == []
+    finally:
+        sim.close()
