@@ -21,6 +21,7 @@ tears the wall (perforation, bile spill) when pulled too far against an attached
 
 from __future__ import annotations
 
+import gc
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -249,6 +250,9 @@ class Simulator:
         for w, h in self._warm_sizes_px:
             self.renderer.render(self.camera, w, h, segmentation=True)
         self._warm_sizes_px = []
+        # A scene replaced before (a reset) leaves cycles behind: collected now, not by a full
+        # collection in play (49 ms in one frame of a second run, measured).
+        gc.collect()
 
     # ---------------------------------------------------------------- inputs
     def _hand(self, inst: str) -> Hand:
