@@ -22,8 +22,10 @@ import csv
 import functools
 import logging
 import math
+import os
 import re
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -486,7 +488,9 @@ class VirtualSource(FrameSource):
         hands out the finished frame where it lies in shared memory (a read-only view, valid
         until the next frame is taken). ``RENDER_NICE`` is 0: on a busy
         host (the test suite's) a lower priority starved the phones (nice 10: 0.1 fps at load
-        14; nice 4 left the multi-host lab's phones below 20 fps).
+        14; nice 4 left the multi-host lab's phones below 20 fps). But a phone that is a frame
+        ahead yields the host's cores to the pipeline (``SCHED_IDLE``, see ``_RenderWorker``)
+        where the host lets it take its priority back when it falls behind.
         """
         cam = self.camera
         cap = cam.capture
@@ -552,7 +556,10 @@ class _PhoneSpec:
 
 
 RENDER_NICE = 0  # the live phone renderer's niceness (see ``_released_by_worker``)
-RENDER_SLOTS = 3  # frames a live phone renders ahead
+RENDER_SLOTS = 4  # frames a live phone renders ahead
+# A phone with this many finished frames beyond the one being segmented renders the next at
+# idle priority; with fewer, at normal priority (it is due within this many frame periods).
+IDLE_LEAD = 2
 STALE_FRAME_NS = 250_000_000  # a live frame rendered this late is dropped, not sent
 
 
@@ -562,6 +569,14 @@ class _RenderWorker:
     ``next_frame()`` -> ``(slot, k)``: frame ``k`` is ready in ``slot``; ``frame_view(slot)``
     shows it and ``free(slot)`` gives the slot back. The process renders the next frame not yet released
     whenever a slot is free, and exits when told to, when its parent is gone or on ``close``.
+
+    Priority: the phone's rendering stands in for a phone's own hardware, not for work of the
+    host's. So while it is ahead (``IDLE_LEAD`` frames finished beyond the one being segmented)
+    the process renders at ``SCHED_IDLE``: any pipeline work that wakes takes the core from it
+    at once. When a frame is taken and fewer are left, this side puts it back to normal priority,
+    so on a busy host each frame still has ``IDLE_LEAD`` frame periods at normal priority before
+    it is due. Only where the priority can be raised again (``can_raise_priority``); else it
+    renders at normal priority throughout.
     """
 
     def __init__(self, spec: _PhoneSpec, first_k: int, camera: Camera) -> None:
@@ -573,9 +588,10 @@ class _RenderWorker:
         self.slots: np.ndarray = np.ndarray(self.shape, np.uint8, self.shm.buf)
         ctx = multiprocessing.get_context("spawn")  # never fork a process that runs zenoh
         self.conn, child = ctx.Pipe()
+        self.idles = can_raise_priority()
         self.proc = ctx.Process(
             target=_render_worker,
-            args=(child, self.shm.name, spec, first_k, self.shape),
+            args=(child, self.shm.name, spec, first_k, self.shape, self.idles),
             name=f"phone-render-{spec.camera_id}",
             daemon=True,
         )
@@ -583,25 +599,44 @@ class _RenderWorker:
         child.close()
         self._closed = False
         self._unlinked = False
+        self._finished: deque[tuple[int, int]] = deque()  # (slot, k) sent, not yet taken
+
+    def _take_messages(self, wait_s: float) -> None:
+        """Move what the process has sent into ``_finished`` (waiting up to ``wait_s``)."""
+        while self.conn.poll(wait_s):
+            wait_s = 0.0
+            try:
+                msg = self.conn.recv()
+            except EOFError:
+                raise SourceError("source 'virtual': the phone renderer stopped") from None
+            if msg == "attached":
+                # Both processes have the memory mapped: its name can go now, so nothing is
+                # left behind in /dev/shm however either process ends.
+                self._unlink()
+                continue
+            slot, k = msg
+            self._finished.append((int(slot), int(k)))
 
     def next_frame(self) -> tuple[int, int]:
-        while not self.conn.poll(1.0):
-            if not self.proc.is_alive():
+        self._take_messages(0.0)
+        while not self._finished:
+            self._raise_priority()
+            self._take_messages(1.0)
+            if not self._finished and not self.proc.is_alive():
                 raise SourceError(
                     f"source 'virtual': the phone renderer exited (code {self.proc.exitcode}); "
                     "see its error above"
                 )
-        try:
-            msg = self.conn.recv()
-        except EOFError:
-            raise SourceError("source 'virtual': the phone renderer stopped") from None
-        if msg == "attached":
-            # Both processes have the memory mapped: its name can go now, so nothing is left
-            # behind in /dev/shm however either process ends.
-            self._unlink()
-            return self.next_frame()
-        slot, k = msg
-        return int(slot), int(k)
+        if len(self._finished) <= IDLE_LEAD:
+            # Fewer than IDLE_LEAD left once this one is taken: the frame being rendered
+            # is due within IDLE_LEAD periods, so it goes on at normal priority.
+            self._raise_priority()
+        return self._finished.popleft()
+
+    def _raise_priority(self) -> None:
+        if self.idles:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(self.proc.pid, os.SCHED_OTHER, os.sched_param(0))
 
     def _unlink(self) -> None:
         if not self._unlinked:
@@ -610,7 +645,8 @@ class _RenderWorker:
 
     def ready(self) -> bool:
         """Whether another finished frame is waiting."""
-        return bool(self.conn.poll(0.0))
+        self._take_messages(0.0)
+        return bool(self._finished)
 
     def frame_view(self, slot: int) -> U8Image:
         """Read-only view of ``slot``'s frame: valid until the slot is freed."""
@@ -640,10 +676,15 @@ class _RenderWorker:
 
 
 def _render_worker(
-    conn: Any, shm_name: str, spec: _PhoneSpec, first_k: int, shape: tuple[int, int, int, int]
+    conn: Any,
+    shm_name: str,
+    spec: _PhoneSpec,
+    first_k: int,
+    shape: tuple[int, int, int, int],
+    idles: bool = False,
 ) -> None:
-    """The render process of ``_RenderWorker`` (module level: ``spawn`` imports it)."""
-    import os
+    """The render process of ``_RenderWorker`` (module level: ``spawn`` imports it); with
+    ``idles``, frames rendered ahead are rendered at ``SCHED_IDLE``."""
     from multiprocessing import shared_memory
 
     if not _seccomp_filtered():  # a unit's SystemCallFilter=~@resources kills on setpriority
@@ -678,6 +719,12 @@ def _render_worker(
             if time.time_ns() > int(cap.frame_time_ns(k, cam.fps, epoch_ns)) + done_ns:
                 k = max(k, src._newest_released(time.time_ns()) + 1)
             t_true = int(cap.frame_time_ns(k, cam.fps, epoch_ns))
+            if idles:
+                # Finished frames beyond the one being segmented: ahead, or due soon.
+                ahead = shape[0] - len(free) - 1 >= IDLE_LEAD
+                with contextlib.suppress(OSError):
+                    policy = os.SCHED_IDLE if ahead else os.SCHED_OTHER
+                    os.sched_setscheduler(0, policy, os.sched_param(0))
             slot = free.pop(0)
             slots[slot] = phone.render_at(src.trajectory.tips_at, (t_true - epoch_ns) / 1e9)
             conn.send((slot, k))
@@ -687,6 +734,25 @@ def _render_worker(
     finally:
         del slots
         shm.close()
+
+
+def can_raise_priority() -> bool:
+    """Whether this process may lower its scheduling priority and raise it again: not under a
+    seccomp filter, and with ``CAP_SYS_NICE`` or an ``RLIMIT_NICE`` that allows nice 0 (leaving
+    ``SCHED_IDLE`` needs the same as lowering one's nice)."""
+    import resource
+
+    if _seccomp_filtered() or not hasattr(os, "SCHED_IDLE"):
+        return False
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            cap_eff = next((ln.split()[1] for ln in f if ln.startswith("CapEff:")), "0")
+        if int(cap_eff, 16) >> 23 & 1:  # CAP_SYS_NICE
+            return True
+    except (OSError, ValueError, IndexError):
+        return False
+    soft, _hard = resource.getrlimit(resource.RLIMIT_NICE)
+    return soft == resource.RLIM_INFINITY or soft >= 20 - os.getpriority(os.PRIO_PROCESS, 0)
 
 
 def _seccomp_filtered() -> bool:

@@ -151,3 +151,42 @@ def test_live_phone_releases_each_frame_when_its_last_row_is_read_out() -> None:
         assert now_ns >= t_true + release_delay_ns(cap)
         stamps.append(t_true)
     assert np.all(np.diff(stamps) > 0)
+
+
+def test_live_phone_ahead_renders_at_idle_priority_and_normal_when_its_lead_runs_short() -> None:
+    """The phone's rendering stands in for a phone's own hardware: ahead, it yields the host's
+    cores; once the host has taken all but IDLE_LEAD of its frames, it is back to normal."""
+    import os
+    import time
+
+    from services.segmenter import sources
+
+    if not sources.can_raise_priority():
+        pytest.skip("this host may not raise a process's priority again (CAP_SYS_NICE)")
+    box = load_box()
+    src = VirtualSource(box, "cam0", "reach", epoch_ns=time.time_ns(), realtime=True)
+    it = iter(src)
+    next(it)
+    worker = src._worker
+    assert worker is not None and worker.idles
+    pid = worker.proc.pid
+    policies = set()
+    for _ in range(12):  # at the phone's pace: it gets ahead
+        next(it)
+        policies.add(os.sched_getscheduler(pid))
+        if os.SCHED_IDLE in policies:
+            break
+    assert os.SCHED_IDLE in policies
+    # The phone fills its slots and waits (the iterator holds one); then the host takes frames
+    # without giving slots back: the phone stays idle with 2 left, is raised with 1 left.
+    t_end = time.monotonic() + 20.0
+    while len(worker._finished) < sources.RENDER_SLOTS - 1 and time.monotonic() < t_end:
+        worker.ready()
+        time.sleep(0.01)
+    assert len(worker._finished) == sources.RENDER_SLOTS - 1
+    os.sched_setscheduler(pid, os.SCHED_IDLE, os.sched_param(0))
+    worker.next_frame()
+    assert os.sched_getscheduler(pid) == os.SCHED_IDLE
+    worker.next_frame()
+    assert os.sched_getscheduler(pid) == os.SCHED_OTHER
+    src.close()
