@@ -192,6 +192,14 @@ class Segmenter:
     def reset(self) -> None:
         self.state = {c.inst: RoiState() for c in self.colours}
 
+    def prepare(self) -> None:
+        """Make the cone fit's whole-frame ray table now (a live node, before its first frame):
+        made tile by tile on first use it costs 1-3 ms in the frame that first meets a tile."""
+        if self.camera_model is not None and self.config.fit_occluded:
+            if self._rays is None:
+                self._rays = _RayTable(self.camera_model)
+            self._rays.fill_all()
+
     # ------------------------------------------------------------ public
 
     def process(self, frame_bgr: U8Image) -> list[Detection]:
@@ -525,6 +533,11 @@ class _RayTable:
                 self._fill(tv, tu)
         out: NDArray[np.float64] = self.table[v, u]
         return out
+
+    def fill_all(self) -> None:
+        """Every tile not made yet (each as a first use would make it: the same rays)."""
+        for tv, tu in zip(*np.nonzero(~self.done), strict=True):
+            self._fill(int(tv), int(tu))
 
     def _fill(self, tv: int, tu: int) -> None:
         t = self.TILE

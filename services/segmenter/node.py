@@ -146,6 +146,7 @@ class SegmenterNode:
                 box = self._box(node)
                 camera = box.camera(s.camera_id)
                 seg = Segmenter.for_instruments(box.instruments, s.segmenter, camera.model)
+                seg.prepare()
                 source = open_source(
                     s.source,
                     box,

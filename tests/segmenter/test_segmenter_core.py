@@ -212,3 +212,12 @@ def test_outline_rays_from_the_table_equal_the_camera_models(box: Box) -> None:
     np.testing.assert_allclose(rays, model.pixel_to_ray(pts), rtol=0, atol=1e-12)
     assert table.rays(pts + 0.5) is None  # not whole pixels
     assert table.rays(np.array([[model.width_px, 0.0]])) is None  # outside the image
+    # Made whole before the first frame: the same rays as tile by tile on first use.
+    lazy = table.table.copy()
+    whole = _RayTable(model)
+    whole.fill_all()
+    assert whole.done.all()
+    done = np.repeat(np.repeat(table.done, _RayTable.TILE, 0), _RayTable.TILE, 1)
+    done = done[: model.height_px, : model.width_px]
+    assert done.any() and not done.all()
+    assert np.array_equal(whole.table[done], lazy[done])
