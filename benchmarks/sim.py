@@ -1,7 +1,7 @@
 """``portcas bench sim``: simulator speed and scripted-run outcomes (JSON).
 
 * ``real_time_factor``: simulated / wall time over the whole expert run on the default variant,
-  full scene, our contact on (tool tips and shafts push the gallbladder after every 240 Hz step),
+  full scene, our contact on (tool tips and shafts push the gallbladder after every 160 Hz physics step),
   one process, one core (pybullet is single-threaded); ``real_time_factor_min_1s`` is the worst
   one-second window over every variant's expert run: over every run of consecutive frames that
   simulates one second (inputs, commands and the CVS time-out included), one second over the
@@ -693,12 +693,13 @@ class _Progress:
 def run(out_dir: Path | None = None, quick: bool = False) -> dict[str, Any]:
     from portcas.box import load_box
     from services.simulator.anatomy import build_anatomy
+    from services.simulator.sim import SimConfig
 
     box = load_box(None)
     frames = 150 if quick else 600
     progress = _Progress(9)
     result: dict[str, Any] = {
-        "physics_hz": 240,
+        "physics_hz": round(1.0 / SimConfig().dt_s),
         "cpu_count": os.cpu_count(),
         "load_avg_1min_start": round(os.getloadavg()[0], 2),
         "gallbladder_nodes": build_anatomy("normal", 1).gallbladder.mesh.n_nodes,

@@ -2,7 +2,7 @@
 
 Everything outside speaks millimetres in the patient frame; ``to_m`` / ``to_mm`` are the one place
 where units change. The world is reset with ``RESET_USE_DEFORMABLE_WORLD`` and advanced with an
-explicit ``stepSimulation()`` at a fixed ``dt_s`` (1/240 s by default), always DIRECT (headless;
+explicit ``stepSimulation()`` at a fixed ``dt_s`` (1/160 s by default), always DIRECT (headless;
 the ``--gui`` window shows the renderer's image).
 
 What lives here, following the measured limits of pybullet's deformables:
@@ -74,7 +74,9 @@ class Materials:
     gallbladder_lambda_pa: float = bounded(2.4e4, gt=0)  # Neo-Hookean first Lame parameter
     gallbladder_damping: float = 0.08  # pybullet's Neo-Hookean damping coefficient (s)
     gallbladder_friction: float = 0.6
-    collision_margin_mm: float = bounded(1.2, gt=0)
+    # The floor is the gallbladder's one collider: a detached body resting on it at 160 Hz sinks
+    # 19.6 mm into it with a 1.2 mm margin, 10.7 mm with 3 mm (12.3 mm at 240 Hz with 1.2).
+    collision_margin_mm: float = bounded(3.0, gt=0)
     tool_tip_radius_mm: float = bounded(2.5, gt=0)
     # Kinematic colliders pushed through FEM tissue make pybullet's deformable solver diverge
     # (measured: node jumps of 30-70 mm, then blow-up); tools act through anchors by default.
@@ -160,7 +162,7 @@ class Physics:
         anatomy: Anatomy,
         instruments: tuple[str, ...],
         materials: Materials | None = None,
-        dt_s: float = 1.0 / 240.0,
+        dt_s: float = 1.0 / 160.0,
     ) -> None:
         with _stdout_to_stderr():
             self._init(anatomy, instruments, materials, dt_s)

@@ -3,7 +3,7 @@
 No zenoh here (the node wraps it). Poses arrive in the box frame and are mapped to the patient
 frame by the box file's ``PatientMapping``; each instrument's port maps the same way to a virtual
 trocar, and the shaft runs from the trocar through the tip. A frame is ``steps_per_frame`` physics
-steps (6 at 240 Hz = 40 frames/s, above the 30 Hz of the cameras): tool poses are applied before the first step of a frame, so a
+steps (4 at 160 Hz = 40 frames/s, above the 30 Hz of the cameras): tool poses are applied before the first step of a frame, so a
 pose that arrives is drawn at the latest one frame later.
 
 The dissection layer is ours (pybullet has no cutting). Per frame: our contact pushes the
@@ -64,8 +64,11 @@ class SimConfig:
 
     scenario: str = "normal"
     seed: int = 0
-    dt_s: float = 1.0 / 240.0
-    steps_per_frame: int = 6
+    # 160 Hz: every variant's expert completes as at 240 Hz (0 errors, tissue within 1.9 mm of
+    # the tools) for two thirds of the FEM solves, whose cost (pybullet's conjugate-residual
+    # iterations) is most of a frame whenever the gallbladder is handled (measured).
+    dt_s: float = 1.0 / 160.0
+    steps_per_frame: int = 4
     settle_s: float = 0.5
     grasp_radius_mm: float = 8.0
     hook_reach_mm: float = 1.5  # beyond a strand's radius

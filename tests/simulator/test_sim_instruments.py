@@ -94,11 +94,12 @@ def test_grasper_jaws_in_the_image_follow_the_grasp_input(sim: Simulator) -> Non
     ph.set_tool(inst, "grasper", tip, trocar, False)
     opened = _jaws_angle_in_image_deg(sim, inst)
     assert ph.instrument_set.jaw_angle_deg(inst) == ins.OPEN_DEG["grasper"]
-    # Half-way: 14 physics steps (58 ms) after the jaw input closed.
-    for _ in range(14):
+    # Half-way: the physics steps of 58 ms after the jaw input closed.
+    n = round(0.058 / ph.dt_s)
+    for _ in range(n):
         ph.set_tool(inst, "grasper", tip, trocar, True)
     half_deg = ph.instrument_set.jaw_angle_deg(inst)
-    assert half_deg == pytest.approx(ins.OPEN_DEG["grasper"] - 14 * ins.JAW_SPEED_DEG_S / 240)
+    assert half_deg == pytest.approx(ins.OPEN_DEG["grasper"] - n * ins.JAW_SPEED_DEG_S * ph.dt_s)
     half = _jaws_angle_in_image_deg(sim, inst)
     for _ in range(40):
         ph.set_tool(inst, "grasper", tip, trocar, True)

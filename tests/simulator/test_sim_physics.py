@@ -27,7 +27,7 @@ def _errors(sim: Simulator) -> list[str]:
 
 @pytest.mark.parametrize("variant", SCENARIOS)
 def test_each_variant_is_stable_for_10_s_with_no_input(box: Box, variant: str) -> None:
-    """2400 steps at 240 Hz without input: no gallbladder node moves more than 2 mm."""
+    """10 s of physics steps without input: no gallbladder node moves more than 2 mm."""
     sim = Simulator(box, SimConfig(scenario=variant, seed=1))
     try:
         _stable(sim)
@@ -38,9 +38,10 @@ def test_each_variant_is_stable_for_10_s_with_no_input(box: Box, variant: str) -
 def _stable(sim: Simulator) -> None:
     start = sim.physics.node_positions_mm()
     steps0 = sim.physics.n_steps
-    for _ in range(-(-2400 // sim.config.steps_per_frame)):
+    n = round(10.0 / sim.config.dt_s)
+    for _ in range(-(-n // sim.config.steps_per_frame)):
         sim.frame()
-    assert sim.physics.n_steps - steps0 >= 2400
+    assert sim.physics.n_steps - steps0 >= n
     moved = np.linalg.norm(sim.physics.node_positions_mm() - start, axis=1)
     assert float(moved.max()) < 2.0
 
