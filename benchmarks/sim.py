@@ -99,7 +99,12 @@ def _rtf_colliders(box: Any, frames: int) -> tuple[float, float]:
     from services.simulator.scripts import patient_to_box
     from services.simulator.sim import SimConfig, Simulator
 
-    sim = Simulator(box, SimConfig(seed=1, contact=False, materials=Materials(tool_collision=True)))
+    # pybullet's own contact at the settings it needs: 240 Hz and a 1.2 mm margin (at the
+    # simulator's 160 Hz a node jumped 712 mm; with its 3 mm margin the solver diverged: measured).
+    own = Materials(tool_collision=True, collision_margin_mm=1.2)
+    sim = Simulator(
+        box, SimConfig(seed=1, contact=False, dt_s=1 / 240, steps_per_frame=6, materials=own)
+    )
     try:
         shape = sim.anatomy.gallbladder.shape
         r_tip = sim.config.materials.tool_tip_radius_mm
