@@ -604,8 +604,10 @@ class RealisticCamera(VirtualCamera):
             raise RuntimeError("encoding a virtual frame failed")
         return bytes(buf.tobytes())
 
-    def render_at(self, tips_at: TipsAt, t_s: float) -> U8Image:
-        """What the tracker receives of the frame at ``t_s`` (JPEG-compressed if the phone does).
+    def render_at(self, tips_at: TipsAt, t_s: float, out: U8Image | None = None) -> U8Image:
+        """What the tracker receives of the frame at ``t_s`` (JPEG-compressed if the phone does),
+        rendered into ``out`` (an (H, W, 3) uint8 array, e.g. a live phone's shared-memory slot:
+        no frame-sized copy made and copied again) and returned.
 
         The cheap path of a live phone: the static background comes pre-compressed (with the
         drift's gains to 1/256) and the shafts away from the markers are filled polygons. The
@@ -620,10 +622,18 @@ class RealisticCamera(VirtualCamera):
         if self.capture.jpeg_quality <= 0:
             frame = noisy.copy()
             self._draw(frame, noisy, tips_at, t_s)
-            return self._apply_gains(frame, t_s)
+            img = self._apply_gains(frame, t_s)
+            if out is None:
+                return img
+            np.copyto(out, img)
+            return out
         gains = self.gains(t_s)
         motion, order, shafts, patches, spheres = self._scene(tips_at, t_s)
-        frame = self._sent_background(gains).copy()
+        if out is None:
+            frame = self._sent_background(gains).copy()
+        else:
+            np.copyto(out, self._sent_background(gains))
+            frame = out
         for sh in order:
             self._fill_shaft(frame, sh, gains)
         h, w = self.height_px, self.width_px

@@ -726,7 +726,7 @@ def _render_worker(
                     policy = os.SCHED_IDLE if ahead else os.SCHED_OTHER
                     os.sched_setscheduler(0, policy, os.sched_param(0))
             slot = free.pop(0)
-            slots[slot] = phone.render_at(src.trajectory.tips_at, (t_true - epoch_ns) / 1e9)
+            phone.render_at(src.trajectory.tips_at, (t_true - epoch_ns) / 1e9, out=slots[slot])
             conn.send((slot, k))
             k += 1
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
