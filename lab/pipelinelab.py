@@ -18,6 +18,7 @@ import contextlib
 import itertools
 import json
 import logging
+import math
 import subprocess
 import sys
 import time
@@ -125,31 +126,37 @@ class PipelineLab:
         return self.camera_sets(1.0)
 
     def camera_sets(self, window_s: float) -> dict[str, tuple[str, ...]]:
-        """The most common camera set of each instrument's ``Raw`` over the last ``window_s``."""
+        """The cameras each instrument's ``Raw`` used over the last ``window_s``.
+
+        Every camera in at least a tenth of them counts: free-running cameras drift through each
+        other's phases, so at one moment an instrument is triangulated from all three in each Raw
+        and a few seconds later from alternating pairs, with the same cameras in use.
+        """
         self.poll()
         recent = self.probe.since("raw", time.time() - window_s)
         out: dict[str, tuple[str, ...]] = {}
         for inst in self.instruments():
-            sets = Counter(tuple(sorted(r["cameras"])) for r in recent if r["inst"] == inst)
-            out[inst] = sets.most_common(1)[0][0] if sets else ()
+            mine = [r for r in recent if r["inst"] == inst]
+            uses = Counter(c for r in mine for c in r["cameras"])
+            out[inst] = tuple(sorted(c for c, n in uses.items() if n >= 0.1 * len(mine)))
         return out
 
+    @staticmethod
+    def _all_used_ns(raws: list[dict[str, Any]], inst: str, cams: tuple[str, ...]) -> int | None:
+        """Receive time by which each of ``cams`` has been in some Raw of ``inst`` (None: not yet)."""
+        first: dict[str, int] = {}
+        for r in raws:
+            if r["inst"] == inst:
+                for c in r["cameras"]:
+                    first.setdefault(c, r["rx_ns"])
+        if not cams or any(c not in first for c in cams):
+            return None
+        return max(first[c] for c in cams)
+
     def back_to(self, baseline: dict[str, tuple[str, ...]], after_s: float) -> bool:
-        """Every instrument has, after ``after_s``, a Raw from its baseline cameras, then a tracking pose."""
-        raws = self.probe.since("raw", after_s)
-        poses = self.probe.since("pose", after_s)
-        for inst, cams in baseline.items():
-            full = [
-                r["rx_ns"] for r in raws if r["inst"] == inst and set(cams) <= set(r["cameras"])
-            ]
-            if not full:
-                return False
-            if not any(
-                p["rx_ns"] >= full[0] and p["status"] == "tracking" and p["inst"] == inst
-                for p in poses
-            ):
-                return False
-        return True
+        """Every instrument has, after ``after_s``, used each of its baseline cameras again in a
+        Raw, then a tracking pose."""
+        return math.isfinite(self.first_back(baseline, after_s))
 
     def first_back(self, baseline: dict[str, tuple[str, ...]], after_s: float) -> float:
         """Wall-clock time at which ``back_to`` first became true (from the records, not polling)."""
@@ -157,16 +164,14 @@ class PipelineLab:
         poses = self.probe.since("pose", after_s)
         t_back = after_s
         for inst, cams in baseline.items():
-            full = [
-                r["rx_ns"] for r in raws if r["inst"] == inst and set(cams) <= set(r["cameras"])
-            ]
+            used_ns = self._all_used_ns(raws, inst, cams)
             track = [
                 p["rx_ns"]
                 for p in poses
                 if p["inst"] == inst
                 and p["status"] == "tracking"
-                and full
-                and p["rx_ns"] >= full[0]
+                and used_ns is not None
+                and p["rx_ns"] >= used_ns
             ]
             if not track:
                 return float("nan")

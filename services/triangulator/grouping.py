@@ -11,6 +11,13 @@ group) and emits the group
 - when ``window_ns`` has passed (receiver clock, ``now_ns``) since its first observation arrived,
   so a camera that missed the frame costs at most one window of latency.
 
+Free-running cameras (given their ``frame_period_ns``) are predicted: from a camera's last capture
+time and period the grouper knows whether it has a frame within the window of a group at all
+(if not, the group does not wait for it) and when that frame should arrive (its capture time plus
+the camera's highest receive delay over its last ``LATENCY_FRAMES`` frames). A camera whose phase
+lags the group's first one, or whose link is a few milliseconds slower, is waited for until then,
+up to ``MAX_WAIT_WINDOWS`` windows after the first arrival; a camera later than that is not.
+
 A camera that has sent nothing for ``camera_timeout_ns`` (default 1 s) is no longer waited for;
 every camera counts as live from the grouper's first call until that timeout has passed.
 Groups of one instrument are emitted in capture order. An observation that belongs to an instant
@@ -23,6 +30,7 @@ both, plus ``unknown_camera``.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -32,6 +40,14 @@ from numpy.typing import NDArray
 __all__ = ["Group", "Grouper"]
 
 DEFAULT_CAMERA_TIMEOUT_NS = 1_000_000_000
+# A second of frames at 30 fps: long enough to catch a link's jitter, short enough to follow it.
+LATENCY_FRAMES = 32
+# A camera expected later than this many windows after a group's first arrival is not waited for:
+# the pose stream would fall more than a frame behind for it.
+MAX_WAIT_WINDOWS = 3
+# Slack on a predicted capture time (a phone's frame interval jitters by a millisecond or two) and
+# on a predicted arrival (scheduling on the receiving host).
+PREDICTION_SLACK_NS = 3_000_000
 
 
 @dataclass(frozen=True)
@@ -88,6 +104,7 @@ class Grouper:
         camera_ids: Sequence[str],
         window_ns: int,
         camera_timeout_ns: int = DEFAULT_CAMERA_TIMEOUT_NS,
+        frame_period_ns: Sequence[int] | None = None,
     ) -> None:
         if len(camera_ids) < 1 or len(set(camera_ids)) != len(camera_ids):
             raise ValueError(f"camera_ids = {list(camera_ids)}: expected distinct camera ids")
@@ -95,9 +112,21 @@ class Grouper:
             raise ValueError(f"window_ns = {window_ns}; expected a positive window")
         if camera_timeout_ns <= 0:
             raise ValueError(f"camera_timeout_ns = {camera_timeout_ns}; expected > 0")
+        if frame_period_ns is not None and (
+            len(frame_period_ns) != len(camera_ids) or min(frame_period_ns) <= 0
+        ):
+            raise ValueError(
+                f"frame_period_ns = {list(frame_period_ns)}: expected one positive period "
+                f"per camera ({len(camera_ids)})"
+            )
         self.camera_ids = tuple(camera_ids)
         self.window_ns = int(window_ns)
         self.camera_timeout_ns = int(camera_timeout_ns)
+        self.frame_period_ns = None if frame_period_ns is None else tuple(map(int, frame_period_ns))
+        # Per camera: newest capture time placed, and recent receive delays (now - capture).
+        self._last_t_cam_ns: dict[int, int] = {}
+        self._delays_ns: dict[int, deque[int]] = {}
+        self._delay_hi_ns: dict[int, int] = {}
         self._index = {c: i for i, c in enumerate(self.camera_ids)}
         self._last_rx_ns: dict[int, int] = {}
         self._start_ns: int | None = None
@@ -154,6 +183,11 @@ class Grouper:
             return []
         self._last_rx_ns[c] = now_ns
         self._quiet_until_ns = -1
+        if t_ns > self._last_t_cam_ns.get(c, -_NEVER):
+            self._last_t_cam_ns[c] = t_ns
+            delays = self._delays_ns.setdefault(c, deque(maxlen=LATENCY_FRAMES))
+            delays.append(now_ns - t_ns)
+            self._delay_hi_ns[c] = max(delays)
         out: list[Group] = []
         for inst, uv in uv_by_inst.items():
             st = self._insts.setdefault(inst, _InstState())
@@ -223,14 +257,14 @@ class Grouper:
         out: list[Group] = []
         for inst, st in self._insts.items():
             ready_upto = -1
-            for k, g in enumerate(st.pending):
-                complete = bool(np.all(g.reported | ~live))
-                if complete or now_ns - g.first_rx_ns >= self.window_ns:
+            deadlines = [self._deadline_ns(g, live) for g in st.pending]
+            for k, deadline in enumerate(deadlines):
+                if deadline is None or now_ns >= deadline:
                     ready_upto = k
             if ready_upto < 0:
                 continue
-            for g in st.pending[: ready_upto + 1]:
-                complete = bool(np.all(g.reported | ~live))
+            for g, deadline in zip(st.pending[: ready_upto + 1], deadlines, strict=False):
+                complete = deadline is None
                 if st.last_emitted_anchor_ns is None or g.anchor_ns >= st.last_emitted_anchor_ns:
                     st.last_emitted_anchor_ns = g.anchor_ns
                     st.last_emitted_reported = g.reported
@@ -255,9 +289,12 @@ class Grouper:
         """The first instant a flush could emit more: a pending window expiring or a live camera
         timing out (which completes the groups waiting for it)."""
         expiries = [
-            g.first_rx_ns + self.window_ns for st in self._insts.values() for g in st.pending
+            d
+            for st in self._insts.values()
+            for g in st.pending
+            if (d := self._deadline_ns(g, live)) is not None
         ]
-        if not expiries:
+        if not any(st.pending for st in self._insts.values()):
             return _NEVER  # nothing pending: nothing to emit until a frame comes
         start = self._start_ns if self._start_ns is not None else 0
         timeouts = [
@@ -265,4 +302,40 @@ class Grouper:
             for i in range(len(self.camera_ids))
             if live[i]
         ]
-        return min(expiries + timeouts)
+        return min(expiries + timeouts, default=_NEVER)
+
+    def _deadline_ns(self, g: _Pending, live: NDArray[np.bool_]) -> int | None:
+        """When ``g`` is emitted without the cameras still missing; None: nothing is missing (every
+        live camera reported, or has no frame within ``g``'s window)."""
+        expected_ns = -1
+        missing = False
+        for c in np.flatnonzero(live & ~g.reported):
+            arrival_ns = self._expected_arrival_ns(int(c), g.anchor_ns)
+            if arrival_ns is None:
+                continue  # its frames fall outside this group's window
+            missing = True
+            expected_ns = max(expected_ns, arrival_ns)
+        if not missing:
+            return None
+        window_end_ns = g.first_rx_ns + self.window_ns
+        if expected_ns > g.first_rx_ns + MAX_WAIT_WINDOWS * self.window_ns:
+            return window_end_ns  # too late to be worth waiting for: one window, as for a miss
+        return max(window_end_ns, expected_ns)
+
+    def _expected_arrival_ns(self, c: int, anchor_ns: int) -> int | None:
+        """Receive time by which camera ``c``'s frame within the window of ``anchor_ns`` should be
+        here; None when its next frames fall outside that window; -1 when unknown (no period or
+        history: the window alone decides)."""
+        if self.frame_period_ns is None:
+            return -1
+        last_ns = self._last_t_cam_ns.get(c)
+        delay_ns = self._delay_hi_ns.get(c)
+        if last_ns is None or delay_ns is None:
+            return -1
+        period_ns = self.frame_period_ns[c]
+        # Its first frame after the last one placed that is not before the window's start.
+        k = max(1, -(-(anchor_ns - self.window_ns - last_ns) // period_ns))
+        t_next_ns = last_ns + k * period_ns
+        if t_next_ns > anchor_ns + self.window_ns + PREDICTION_SLACK_NS:
+            return None
+        return t_next_ns + delay_ns + PREDICTION_SLACK_NS

@@ -112,7 +112,10 @@ class TriangulatorNode:
         self._cams = {c.id: c for c in self.cameras}
         self._insts = set(self.box.instrument_names)
         self.grouper = Grouper(
-            self.box.camera_ids, config.window_ns(self.box), int(config.camera_timeout_s * 1e9)
+            self.box.camera_ids,
+            config.window_ns(self.box),
+            int(config.camera_timeout_s * 1e9),
+            frame_period_ns=[round(1e9 / c.fps) for c in self.cameras],
         )
         self._dropped_seen = dict(self.grouper.dropped)
         self._seq: dict[str, int] = {}

@@ -9,6 +9,9 @@ from services.triangulator.grouping import Group, Grouper
 
 MS = 1_000_000
 CAMS = ("cam0", "cam1", "cam2")
+FPS = (30.0, 29.97, 30.03)
+PERIODS_NS = tuple(round(1e9 / f) for f in FPS)
+WINDOW_NS = round(0.5e9 / max(FPS))
 
 
 def _uv(c: int) -> list[float]:
@@ -117,13 +120,17 @@ def test_grouper_rejects_bad_arguments() -> None:
         Grouper(CAMS, 0)
 
 
-def test_timer_flushes_between_frames_emit_what_a_full_flush_emits() -> None:
+@pytest.mark.parametrize("periods", [None, PERIODS_NS])
+def test_timer_flushes_between_frames_emit_what_a_full_flush_emits(
+    periods: tuple[int, ...] | None,
+) -> None:
     """A flush that finds no window expiring and no camera timing out returns at once; frames
     from free-running cameras, one of them silent for longer than its timeout, give the same
     groups at the same instants as flushing everything every millisecond."""
 
     def run(skip: bool) -> list[tuple[int, str, int, bool, int]]:
-        g = Grouper(CAMS, 16 * MS, camera_timeout_ns=191 * MS)  # times out mid-window
+        # cam2 times out mid-window
+        g = Grouper(CAMS, 16 * MS, camera_timeout_ns=191 * MS, frame_period_ns=periods)
         frames = sorted(
             (round(k * 1e9 / fps + phase), c)
             for c, fps, phase in ((0, 30.0, 0), (1, 29.97, 11 * MS), (2, 30.03, 24 * MS))
@@ -152,3 +159,92 @@ def test_timer_flushes_between_frames_emit_what_a_full_flush_emits() -> None:
 
 def _keys(groups: list[Group]) -> list[tuple[str, int, bool, int]]:
     return [(x.inst, x.t_ns, x.complete, x.n_seen) for x in groups]
+
+
+def _stream(
+    periods: tuple[int, ...] | None,
+    phase_ms: tuple[float, float, float],
+    delay_ms: tuple[float, float, float],
+    duration_s: float = 2.0,
+) -> tuple[Grouper, list[tuple[int, Group]]]:
+    """Three free-running cameras seeing ``left`` in every frame, each message arriving
+    ``delay_ms`` after capture; the triangulator's timer flushes every 5 ms. Returns the grouper
+    and (emit time, group) for every group."""
+    g = Grouper(CAMS, WINDOW_NS, frame_period_ns=periods)
+    n = int(duration_s * 30)
+    events = sorted(
+        (round(k * 1e9 / FPS[c] + phase_ms[c] * MS + delay_ms[c] * MS), c, k)
+        for c in range(3)
+        for k in range(n)
+    )
+    out: list[tuple[int, Group]] = []
+    i = 0
+    for now in range(0, int(duration_s * 1e9), MS):
+        while i < len(events) and events[i][0] <= now:
+            rx, c, k = events[i]
+            t = round(k * 1e9 / FPS[c] + phase_ms[c] * MS)
+            out += [(now, x) for x in g.add_frame(CAMS[c], t, t, {"left": _uv(c)}, rx)]
+            i += 1
+        if now % (5 * MS) == 0:
+            out += [(now, x) for x in g.flush(now)]
+    return g, out
+
+
+def test_a_lagging_camera_on_a_slower_link_is_waited_for_until_its_frame_is_due() -> None:
+    """cam2 captures 14 ms after cam0 and its link is 12 ms slower: its frame arrives 26 ms
+    after the group's first one, beyond the 16.7 ms window. Knowing the cameras' periods, the
+    grouper waits for it (every group has all three cameras); without them it is dropped."""
+    phases, delays = (0.0, 2.0, 14.0), (10.0, 10.0, 22.0)
+    g, out = _stream(PERIODS_NS, phases, delays)
+    late = [x for t, x in out if t > 500 * MS]  # after the first half second of history
+    assert len(late) >= 40
+    assert all(x.n_seen == 3 and x.complete for x in late), [x.n_seen for x in late]
+    assert g.dropped["stale"] <= 1  # its very first frame, before the grouper knew its delay
+    # Emitted as soon as cam2's frame is in: within one 5 ms tick of its arrival.
+    for t, x in out:
+        if t > 500 * MS:
+            assert t - (x.t_cam_ns[2] + 22 * MS) <= 5 * MS
+
+    legacy, out_legacy = _stream(None, phases, delays)
+    assert all(x.n_seen == 2 for t, x in out_legacy if t > 500 * MS)
+    assert legacy.dropped["stale"] >= 40
+
+
+def test_a_camera_with_no_frame_in_the_window_is_not_waited_for() -> None:
+    """Phases -11 / 0 / +13 ms span more than a window: groups are pairs. A pair is complete
+    once both are in (the third camera's next frame falls outside the window), so it costs no
+    waiting; without the periods every pair waits out the window."""
+    phases, delays = (11.0, 0.0, 24.0), (10.0, 10.0, 10.0)
+    _, out = _stream(PERIODS_NS, phases, delays)
+    late = [(t, x) for t, x in out if t > 500 * MS]
+    assert len(late) >= 40
+    for t, x in late:
+        assert x.complete and x.n_seen >= 2
+        newest_rx = int(x.t_cam_ns[x.seen].max()) + 10 * MS
+        assert t - newest_rx <= 1 * MS  # emitted with the frame that completed it
+
+    _, out_legacy = _stream(None, phases, delays)
+    waited = [t - (int(x.t_cam_ns[x.seen].max()) + 10 * MS) for t, x in out_legacy if t > 500 * MS]
+    assert np.median(waited) >= 5 * MS
+
+
+def test_a_camera_far_too_late_costs_one_window_as_a_miss_does() -> None:
+    """cam2's link adds 60 ms: waiting for it would hold every pose back by more than a frame,
+    so the group goes out one window after its first arrival without it (counted stale)."""
+    phases, delays = (0.0, 2.0, 5.0), (10.0, 10.0, 70.0)
+    g, out = _stream(PERIODS_NS, phases, delays)
+    late = [(t, x) for t, x in out if t > 500 * MS]
+    assert len(late) >= 40
+    for t, x in late:
+        assert x.n_seen == 2 and not x.complete
+        first_rx = int(x.t_cam_ns[0]) + 10 * MS
+        assert WINDOW_NS <= t - first_rx <= WINDOW_NS + 5 * MS
+    assert g.dropped["stale"] >= 40
+
+
+def test_grouper_rejects_bad_frame_periods() -> None:
+    """One positive period per camera, or a clear error."""
+    with pytest.raises(ValueError, match="one positive period per camera"):
+        Grouper(CAMS, WINDOW_NS, frame_period_ns=(33, 33))
+    with pytest.raises(ValueError, match="one positive period per camera"):
+        Grouper(CAMS, WINDOW_NS, frame_period_ns=(33, 0, 33))
