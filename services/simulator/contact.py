@@ -211,20 +211,25 @@ def push_surface_out(
     exempt: np.ndarray | None = None,
     skin_mm: float = 0.2,
     depth0: np.ndarray | None = None,
+    rows0: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, bool]:
     """Nodes (N, 3) moved so no surface sample lies inside a capsule.
 
     A sample inside is moved to the capsule surface; each of its nodes takes that displacement
     (a node touched by several samples takes the largest). Returns the new nodes, the deepest
     penetration before the push (mm) and whether anything moved. ``exempt`` (N,) nodes stay put.
-    ``depth0`` (M, C), if given, receives each sample's depth in each capsule before the push.
+    ``rows0`` (ascending indices), if given, are the only samples that can be inside (the rest
+    are known to be clear): the first pass tests those alone, the second every sample on a node
+    that moved. ``depth0`` (len(rows0) or M, C), if given, receives the tested samples' depth
+    in each capsule before the push.
     """
     out = np.array(nodes_mm, dtype=np.float64)
     if not len(caps.r_mm):
         return out, 0.0, False
     deepest = 0.0
     any_moved = False
-    rows = np.arange(len(samples.w))  # the samples to test (the second pass: those that moved)
+    # The samples to test (the second pass: those on nodes that moved).
+    rows = np.arange(len(samples.w)) if rows0 is None else rows0
     for k in range(2):
         nodes_k, w_k = samples.nodes[rows], samples.w[rows]
         pts = np.einsum("mk,mkj->mj", w_k, out[nodes_k])

@@ -207,7 +207,9 @@ class Simulator:
         self._render_ready = False
         self._warm_sizes_px = list(WARM_SIZES_PX)
         self._warm_at_s = WARM_AFTER_S
-        self._contact_clear_mm = -np.inf  # the surface's distance from every tool, last tested
+        # Each contact candidate's distance from every tool when last tested, less what the
+        # tools and the tissue can have closed since (mm; this frame's candidates).
+        self._contact_clear_mm = np.zeros(0)
         self._view_basis: tuple[tuple[float, ...], np.ndarray] | None = None
         self.effects = Effects()  # smoke and blood, drawn by the renderer
         self.cvs_doublets: list[tuple[float, VisualCVS]] = []  # each time-out's photographs
@@ -601,10 +603,10 @@ class Simulator:
         if n_div or released.size:
             self.pending += self.task.update(self.t_s, self.facts())
 
-    def in_view(self, p_mm: np.ndarray) -> bool:
-        """Whether a patient-frame point is inside the laparoscope's round field."""
+    def _scope_axes(self) -> np.ndarray:
+        """The scope's tip, right, up and view axes (4, 3), computed again only when it moves
+        (read every frame)."""
         cam = self.camera
-        # The scope's axes, computed again only when it moves (this runs every energised frame).
         names = ("yaw_deg", "pitch_deg", "depth_mm", "roll_deg", "fov_deg", "angle_deg")
         key: tuple[float, ...] | None = None
         if all(hasattr(cam, n) for n in names) and hasattr(cam, "port_mm"):
@@ -613,7 +615,12 @@ class Simulator:
         if key is None or self._view_basis is None or self._view_basis[0] != key:
             basis = np.stack([cam.tip_mm, cam.right_dir, cam.up_dir, cam.view_dir])
             self._view_basis = (key or (), basis)
-        tip, right, up, view = self._view_basis[1]
+        return self._view_basis[1]
+
+    def in_view(self, p_mm: np.ndarray) -> bool:
+        """Whether a patient-frame point is inside the laparoscope's round field."""
+        cam = self.camera
+        tip, right, up, view = self._scope_axes()
         p = np.asarray(p_mm, float) - tip
         z = float(p @ view)
         if not z > 10.0:
@@ -683,7 +690,7 @@ class Simulator:
     def _aim_jaws(self) -> None:
         """Which way each instrument's jaws open (drawing only): towards the scope, or, for the
         clip applier near a structure, square to it (the pin along the structure)."""
-        self.physics.view_dir = self.camera.view_dir
+        self.physics.view_dir = self._scope_axes()[3].copy()
         for h in self.hands.values():
             hint = None
             if h.inp.tool == "clipper":
@@ -761,13 +768,16 @@ class Simulator:
         """Push gallbladder nodes out of every tool shape (tips and shafts), after each step;
         only ``samples`` (this frame's candidates) can be inside one.
 
-        A step is skipped when the last test found the surface farther from every tool than
-        the tools (``move_mm`` this step) and the tissue (its slack) can have closed since.
+        A candidate is tested only when it can be inside a tool: its distance from the tools,
+        as last tested, less what the tools (``move_mm`` this step) and the tissue (its slack)
+        can have closed since, is within the skin. A step with none to test reads nothing.
         """
         if samples is None:
             return
-        self._contact_clear_mm -= move_mm + CONTACT_SLACK_MM / self.config.steps_per_frame
-        if self._contact_clear_mm > CONTACT_SKIN_MM + 1e-6:
+        clear = self._contact_clear_mm
+        clear -= move_mm + CONTACT_SLACK_MM / self.config.steps_per_frame
+        rows = np.flatnonzero(clear <= CONTACT_SKIN_MM + 1e-6)
+        if not len(rows):
             return
         hands = [h for h in self.hands.values() if h.seen_pose]
         caps, is_tip = self._tool_caps(hands)
@@ -775,13 +785,16 @@ class Simulator:
         exempt = np.zeros(len(nodes), dtype=bool)
         for h in hands:
             exempt[h.grasped] = True
-        depth = np.zeros((len(samples.w), len(caps.r_mm)))
-        new, deepest, moved = push_surface_out(nodes, samples, caps, exempt=exempt, depth0=depth)
-        self.max_penetration_mm = max(self.max_penetration_mm, deepest)
-        # How far the surface is from every tool now (in contact: test again next step).
-        self._contact_clear_mm = (
-            -np.inf if moved else (-float(depth.max()) if depth.size else np.inf)
+        depth = np.zeros((len(rows), len(caps.r_mm)))
+        new, deepest, moved = push_surface_out(
+            nodes, samples, caps, exempt=exempt, depth0=depth, rows0=rows
         )
+        self.max_penetration_mm = max(self.max_penetration_mm, deepest)
+        # How far the tested candidates are from every tool now (after a push: test all again).
+        if moved:
+            clear[:] = -np.inf
+        else:
+            clear[rows] = -depth.max(axis=1) if depth.size else np.inf
         if moved:
             self.physics.set_node_positions_mm(new)
             self.n_contact_steps += 1
@@ -823,7 +836,8 @@ class Simulator:
             default=0.0,
         )
         candidates = self._contact_candidates(move_mm)
-        self._contact_clear_mm = -np.inf  # the first step of a frame always tests
+        # The first step of a frame tests every candidate.
+        self._contact_clear_mm = np.full(0 if candidates is None else len(candidates.w), -np.inf)
         # How far any tool shape can move in each step (1.5: the tip capsule's far end swings).
         step_move_mm = [
             1.5
