@@ -57,8 +57,6 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
 from portcas.errors import ConfigError
 
@@ -223,6 +221,12 @@ class TipFilter:
         self._n = 3 * c.order
         self._H = np.hstack([np.eye(3), np.zeros((3, self._n - 3))])
         self._kinds = ("rest", "move") if c.rest_model else ("move",)
+        # filterpy pulls in scipy (0.6-1.2 s of start-up): imported when a Kalman filter is
+        # built, so the fusion filter (the default, which needs none) restarts without it.
+        from filterpy.common import Q_discrete_white_noise
+        from filterpy.kalman import KalmanFilter
+
+        self._white_noise_q = Q_discrete_white_noise
         self._kfs = []
         for _ in self._kinds:
             kf = KalmanFilter(dim_x=self._n, dim_z=3)
@@ -303,7 +307,7 @@ class TipFilter:
             q[3:, 3:] = np.eye(self._n - 3) * _REST_DERIV_VAR
             return q
         return np.asarray(
-            Q_discrete_white_noise(
+            self._white_noise_q(
                 c.order, dt=dt_s, var=c.accel_var_mm2_s4, block_size=3, order_by_dim=False
             ),
             dtype=np.float64,
