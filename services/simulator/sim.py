@@ -791,11 +791,10 @@ class Simulator:
         )
         self.max_penetration_mm = max(self.max_penetration_mm, deepest)
         # How far the tested candidates are from every tool now (after a push: test all again).
-        if moved:
-            clear[:] = -np.inf
-        else:
+        if not moved:
             clear[rows] = -depth.max(axis=1) if depth.size else np.inf
-        if moved:
+        else:
+            clear[:] = -np.inf
             self.physics.set_node_positions_mm(new)
             self.n_contact_steps += 1
             # Which tools pressed the wall (the hook's dwell on the wall burns through it).

@@ -255,12 +255,14 @@ class Grouper:
             return []
         live = self.live_cameras(now_ns)
         out: list[Group] = []
+        waiting_ns: list[int] = []  # the deadlines of the groups left pending
         for inst, st in self._insts.items():
             ready_upto = -1
             deadlines = [self._deadline_ns(g, live) for g in st.pending]
             for k, deadline in enumerate(deadlines):
                 if deadline is None or now_ns >= deadline:
                     ready_upto = k
+            waiting_ns += [d for d in deadlines[ready_upto + 1 :] if d is not None]
             if ready_upto < 0:
                 continue
             for g, deadline in zip(st.pending[: ready_upto + 1], deadlines, strict=False):
@@ -282,19 +284,13 @@ class Grouper:
                     )
                 )
             del st.pending[: ready_upto + 1]
-        self._quiet_until_ns = self._next_change_ns(live)
+        self._quiet_until_ns = self._next_change_ns(live, waiting_ns)
         return out
 
-    def _next_change_ns(self, live: NDArray[np.bool_]) -> int:
-        """The first instant a flush could emit more: a pending window expiring or a live camera
-        timing out (which completes the groups waiting for it)."""
-        expiries = [
-            d
-            for st in self._insts.values()
-            for g in st.pending
-            if (d := self._deadline_ns(g, live)) is not None
-        ]
-        if not any(st.pending for st in self._insts.values()):
+    def _next_change_ns(self, live: NDArray[np.bool_], waiting_ns: list[int]) -> int:
+        """The first instant a flush could emit more: a pending group's deadline (``waiting_ns``)
+        or a live camera timing out (which completes the groups waiting for it)."""
+        if not waiting_ns:
             return _NEVER  # nothing pending: nothing to emit until a frame comes
         start = self._start_ns if self._start_ns is not None else 0
         timeouts = [
@@ -302,7 +298,7 @@ class Grouper:
             for i in range(len(self.camera_ids))
             if live[i]
         ]
-        return min(expiries + timeouts, default=_NEVER)
+        return min(waiting_ns + timeouts)
 
     def _deadline_ns(self, g: _Pending, live: NDArray[np.bool_]) -> int | None:
         """When ``g`` is emitted without the cameras still missing; None: nothing is missing (every
