@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import ipaddress
 import json
 import logging
 import os
@@ -42,6 +43,19 @@ log = logging.getLogger("portcas")
 _P = TypeVar("_P")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"  # any free port, loopback only
+
+
+def _loopback(endpoint: str) -> bool:
+    """Whether ``endpoint`` (``proto/host:port``) names this host's loopback."""
+    address = endpoint.split("/", 1)[1].split("?", 1)[0].split("#", 1)[0]  # no metadata
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 @dataclass(frozen=True)
@@ -144,6 +158,11 @@ def build_config(s: ZenohSettings) -> Any:
         conf.insert_json5("connect/endpoints", json.dumps(list(s.connect)))
     if s.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(s.listen)))
+    elif s.config_file is None and mode == "peer" and s.connect and all(map(_loopback, s.connect)):
+        # zenoh's own peer listener is every interface (tcp/[::]:0), and gossip then links the
+        # peers through the host's network address (measured: [fd00::2]); peers of a router on
+        # this host listen on loopback only, where the others still reach them directly.
+        conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
     if s.config_file is None or s.multicast_scouting:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(s.multicast_scouting))
     if s.config_file is None:

@@ -34,6 +34,62 @@ def test_default_config_has_multicast_off_and_router_endpoint() -> None:
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
 
 
+def test_peers_of_a_loopback_router_listen_on_loopback_only() -> None:
+    """zenoh's own peer listener is every interface; beside a router on this host, a peer
+    listens on loopback only. Given listeners, a config file or a remote router are kept."""
+
+    def listen(s: ZenohSettings) -> list[str] | None:
+        text = build_config(s).get_json("listen/endpoints")
+        out = json.loads(text)
+        return out if isinstance(out, list) else None
+
+    for ep in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447", "tcp/127.0.0.2:1#x"):
+        assert listen(ZenohSettings(connect=(ep,))) == ["tcp/127.0.0.1:0"], ep
+    assert listen(ZenohSettings(connect=("tcp/127.0.0.1:1", "tcp/10.77.0.2:7447"))) != [
+        "tcp/127.0.0.1:0"
+    ]
+    given = ZenohSettings(connect=("tcp/127.0.0.1:1",), listen=("tcp/127.0.0.1:7448",))
+    assert listen(given) == ["tcp/127.0.0.1:7448"]
+    assert listen(ZenohSettings(mode="client")) != ["tcp/127.0.0.1:0"]
+
+
+def _listening_addresses() -> list[str]:
+    """The local addresses of this process's listening TCP sockets (``/proc``)."""
+    fds = Path("/proc/self/fd")
+    inodes = set()
+    for fd in fds.iterdir():
+        try:
+            target = fd.readlink().name
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for table in ("/proc/self/net/tcp", "/proc/self/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            cols = line.split()
+            if cols[3] == "0A" and cols[9] in inodes:  # 0A: LISTEN
+                out.append(cols[1].rsplit(":", 1)[0])
+    return out
+
+
+def test_peer_nodes_beside_a_loopback_router_listen_nowhere_else(router: str) -> None:
+    """Two nodes exchange data over their direct link, and every socket this process listens
+    on (the router's and both peers') is bound to loopback, not to any interface."""
+    s = ZenohSettings(connect=(router,))
+    with Node("filter", "box1", s) as a, Node("triangulator", "box1", s) as b:
+        sub = a.subscriber(wire.key_raw("box1"), fifo=16)
+        pub = b.publisher(wire.key_raw("box1", "left"))
+        time.sleep(0.3)
+        b.put(pub, wire.Raw("box1", "left", 1, 1, np.ones(3), np.eye(3), 0.1, ("cam0", "cam1")))
+        got = a.decode(sub.recv(), wire.Raw)
+        assert got is not None and got.p_mm.tolist() == [1, 1, 1]
+        addresses = _listening_addresses()
+    assert len(addresses) >= 3, addresses  # the router and both peers
+    # IPv4 127.0.0.1 is 0100007F in /proc; IPv6 ::1 is 0...01.
+    assert all(a == "0100007F" or a == "0" * 31 + "1" for a in addresses), addresses
+
+
 def test_bad_endpoint_and_bad_config_file_are_config_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="endpoint"):
         ZenohSettings(connect=("localhost",))
