@@ -115,9 +115,18 @@ def push_out(
         inside = depth > -skin_mm
         if not inside.any():
             break
-        # One push per (point, capsule) pair, in order (a point inside two takes both).
         n_i, c_i = np.nonzero(inside)
-        for n, c in zip(n_i.tolist(), c_i.tolist(), strict=True):
+        # A point inside one capsule (nearly every one) off its axis: one push, all at once.
+        d_all = q[n_i] - closest_all[n_i, c_i]
+        dn_all = np.linalg.norm(d_all, axis=1)
+        single = (np.bincount(n_i, minlength=len(idx))[n_i] == 1) & (dn_all >= 1e-9)
+        if single.any():
+            ns, cs = n_i[single], c_i[single]
+            out_mm = (caps.r_mm[cs] + skin_mm)[:, None]
+            p[idx[ns]] = closest_all[ns, cs] + d_all[single] / dn_all[single, None] * out_mm
+            moved[idx[ns]] = True
+        # The rest one push per (point, capsule) pair, in order (a point inside two takes both).
+        for n, c in zip(n_i[~single].tolist(), c_i[~single].tolist(), strict=True):
             g = idx[n]
             d = p[g] - closest_all[n, c]
             dn = float(np.linalg.norm(d))
