@@ -372,14 +372,11 @@ class Gallbladder:
     surface_nodes: np.ndarray  # indices of nodes on the boundary
 
 
-# The FEM mesh's surface grid. While the body is awake (whenever the tissue is touched),
-# pybullet's deformable solve runs its conjugate-residual iterations to their cap of 300 every
-# step at any damping or mass, so a step costs what one iteration costs, about the number of
-# tets: 5 ms at 14 x 17 (262 nodes), 3.1 ms at 10 x 12 (122 nodes, 277 tets), 2.3 ms at 9 x 11
-# (93 nodes, 212 tets), measured. At 9 x 11 every variant's expert still completes with 0 errors
-# and the tissue within 1.5 mm of the tools; at 8 x 10 the low-insertion expert no longer frees
-# the lower third of the plate. The render mesh stays fine (``render_*``).
-GB_FEM_AROUND, GB_FEM_ALONG = 9, 11
+# The FEM mesh's surface grid. pybullet's deformable solver (a conjugate-residual solve to an
+# absolute 1e-8 each step) costs about 5 ms a step at 14 x 17 (262 nodes) while the body is awake,
+# and it must be awake whenever the tissue is touched; at 10 x 12 (122 nodes) 1-2 ms (measured).
+# The render mesh stays fine (``render_*``).
+GB_FEM_AROUND, GB_FEM_ALONG = 10, 12
 
 
 def build_gallbladder(

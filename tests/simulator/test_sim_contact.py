@@ -88,8 +88,8 @@ def test_detached_released_gallbladder_stays_in_the_scene(sim: Simulator) -> Non
         lows.append(float(sim.nodes_mm[:, 2].min()))
     assert np.all(np.isfinite(sim.nodes_mm))
     # The floor's top is at z = -2 mm and its collider 60 mm thick: pybullet's soft contact
-    # lets a node rest a few mm inside it (-6.1 mm with the 9 x 11 FEM mesh, -12.3 mm with the
-    # 10 x 12 one, -8.8 mm with 14 x 17: measured), none through.
+    # lets a node rest a few mm inside it (-12.3 mm with the 10 x 12 FEM mesh, whose nodes are
+    # twice as heavy as the 14 x 17 mesh's at -8.8 mm), none through.
     assert min(lows) > -15.0, "gallbladder fell through the floor"
     assert float(sim.nodes_mm[:, 2].max()) < z_top  # it did drop
     late = np.array(lows[-40:])

@@ -46,8 +46,7 @@ def test_late_grasp_pulls_the_neighbours_and_a_release_comes_to_rest(sim: Simula
     assert float(moved[held].mean()) > 0.8 * pull
     # Asleep, only the held nodes follow (the neighbours moved < 0.1 mm): tissue drags them.
     assert float(moved[near].mean()) > 0.25 * pull, moved[near]
-    # (The nearest free neighbour of the 9 x 11 mesh's grip moved 4.6 mm of the 10.)
-    assert float(moved[near].max()) > 0.4 * pull
+    assert float(moved[near].max()) > 0.5 * pull
     sim.set_input("left", "grasper", False, False)
     _goto(sim, grip + 25 * TOWARD_CAMERA, 8)  # the jaw leaves the tissue
     for _ in range(100):
