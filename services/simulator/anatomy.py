@@ -372,9 +372,11 @@ class Gallbladder:
     surface_nodes: np.ndarray  # indices of nodes on the boundary
 
 
-# The FEM mesh's surface grid. pybullet's deformable solver (a conjugate-residual solve to an
-# absolute 1e-8 each step) costs about 5 ms a step at 14 x 17 (262 nodes) while the body is awake,
-# and it must be awake whenever the tissue is touched; at 10 x 12 (122 nodes) 1-2 ms (measured).
+# The FEM mesh's surface grid. While the body is awake (whenever the tissue is touched),
+# pybullet's conjugate-residual solve runs to its cap of 300 iterations every step, at any
+# damping or mass, so a step costs what its tets cost: about 5 ms at 14 x 17 (262 nodes),
+# 3.1 ms at 10 x 12 (122 nodes, 277 tets), 2.3 ms at 9 x 11 (measured). 9 x 11 changes where
+# the hook meets the wall: the live demo's tracked expert burned through it in 2 of 4 runs.
 # The render mesh stays fine (``render_*``).
 GB_FEM_AROUND, GB_FEM_ALONG = 10, 12
 
