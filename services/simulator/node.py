@@ -6,6 +6,11 @@ it validates key and payload with ``portcas.wire``, checks box and instrument, a
 message is counted and logged (rate-limited) and never stops the simulation. ``tick()`` applies
 what was queued, advances one frame and returns the messages to publish, so tests drive the node
 without zenoh. ``run(node)`` is the real-time loop on a ``portcas.session.Node``.
+
+A message takes effect at its own time: at the first frame scheduled at or after its stamp (or
+its arrival, if that is earlier: a clock ahead of ours cannot hold it back). When frames run late
+and then back to back to catch up, poses and inputs are replayed at the frames they belong to, so
+a pedal held for 0.5 s is 0.5 s of energy in the simulation however the host stalled.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ log = logging.getLogger("portcas.simulator")
 
 # Tips farther than this from the box origin are not on the trainer.
 MAX_TIP_MM = 1000.0
+MAX_QUEUED_POSES = 256  # per instrument: 2 s of poses at 3 cameras x 30 fps, waiting for a frame
 
 
 class SimulatorNode:
@@ -51,13 +57,14 @@ class SimulatorNode:
         self.last_error = ""
         self._reject_cb = reject
         self._lock = threading.Lock()
-        self._poses: dict[str, np.ndarray] = {}
-        self.pose_t_ns: dict[str, int] = {}  # capture time of the latest pose per instrument
+        # Per instrument: (due_ns, p_mm, t_ns) of the poses not yet applied, oldest first.
+        self._poses: dict[str, deque[tuple[int, np.ndarray, int]]] = {}
+        self.pose_t_ns: dict[str, int] = {}  # capture time of the latest applied pose
         self._loop_start_s: float | None = None
         # How late into a cycle a simulator may still join it: while no input that acts has
         # come due, joining loses nothing (set from the script; tracking can start seconds late).
         self.join_window_s = 0.3
-        self._inputs: deque[wire.Input] = deque(maxlen=1024)
+        self._inputs: deque[tuple[int, wire.Input]] = deque(maxlen=1024)  # (due_ns, input)
         self._seq_state = 0
         self._seq_event = 0
         self.player: ScriptPlayer | None = None
@@ -99,14 +106,15 @@ class SimulatorNode:
                     )
                 if pose.status == "lost":
                     return
+                due_ns = min(pose.t_ns, time.time_ns())
                 with self._lock:
-                    self._poses[inst] = pose.p_mm.copy()
-                    self.pose_t_ns[inst] = max(self.pose_t_ns.get(inst, 0), pose.t_ns)
+                    queue = self._poses.setdefault(inst, deque(maxlen=MAX_QUEUED_POSES))
+                    queue.append((due_ns, pose.p_mm.copy(), pose.t_ns))
                     self.counters["poses"] += 1
             elif parts["kind"] == "input":
                 msg = wire.decode_on_key(key, payload, wire.Input, self.box_id)
                 with self._lock:
-                    self._inputs.append(msg)
+                    self._inputs.append((min(msg.t_ns, time.time_ns()), msg))
                     self.counters["inputs"] += 1
             else:
                 raise WireFormatError(f"the simulator does not take {parts['kind']} messages")
@@ -195,17 +203,33 @@ class SimulatorNode:
             e.inst,
         )
 
-    def tick(self) -> tuple[wire.SimState, list[wire.SimEvent]]:
-        """Apply queued poses and inputs, advance one frame; the state and events to publish."""
+    def _due(self, t_ns: int | None) -> tuple[dict[str, np.ndarray], list[wire.Input]]:
+        """Take the queued poses (the latest per instrument) and inputs (in arrival order) due
+        by a frame scheduled at ``t_ns`` (None: everything queued)."""
+        limit = t_ns if t_ns is not None else np.iinfo(np.int64).max
+        poses: dict[str, np.ndarray] = {}
+        with self._lock:
+            for inst, queue in self._poses.items():
+                while queue and queue[0][0] <= limit:
+                    _, p, stamp_ns = queue.popleft()
+                    poses[inst] = p
+                    self.pose_t_ns[inst] = max(self.pose_t_ns.get(inst, 0), stamp_ns)
+            inputs = [msg for due, msg in self._inputs if due <= limit]
+            if inputs:
+                self._inputs = deque(
+                    ((due, msg) for due, msg in self._inputs if due > limit), maxlen=1024
+                )
+        return poses, inputs
+
+    def tick(self, t_ns: int | None = None) -> tuple[wire.SimState, list[wire.SimEvent]]:
+        """Apply the poses and inputs due by this frame's scheduled wall time ``t_ns`` (None:
+        all that are queued), advance one frame; the state and events to publish."""
         sim = self.sim
         frame_s = sim.config.steps_per_frame * sim.config.dt_s
+        poses, inputs = self._due(t_ns)
         if self.player is not None:
             t_script = self.script_clock() if self.script_clock is not None else sim.t_s + frame_s
             self.player.apply(sim, t_script)
-        with self._lock:
-            poses, self._poses = self._poses, {}
-            inputs = list(self._inputs)
-            self._inputs.clear()
         if self.player is not None and self.player.poses:
             # The script drives the tools; tracked poses are counted but do not move them.
             self.counters["poses_ignored"] = self.counters.get("poses_ignored", 0) + len(poses)
@@ -269,7 +293,7 @@ class SimulatorNode:
                 self.counters["late_frames"] += 1
             if gui_keys is not None:
                 gui_keys(self.sim)
-            state, events = self.tick()
+            state, events = self.tick(t_ns)
             for ev in events:
                 node.put(pub_event, ev)
             node.put(pub_state, state)

@@ -207,7 +207,7 @@ def test_simulator_node_over_zenoh_publishes_state_and_takes_input_lines(box: Bo
 
 
 def _feed_poses(node: SimulatorNode, t_ns: int) -> None:
-    """A tracking pose of both instruments captured at ``t_ns``."""
+    """A tracking pose of both instruments captured at ``t_ns``, and the frame that takes it."""
     for inst in ("left", "right"):
         msg = wire.Pose(
             "box1",
@@ -221,6 +221,45 @@ def _feed_poses(node: SimulatorNode, t_ns: int) -> None:
             "tracking",
         )
         node.on_payload(wire.key_pose("box1", inst), wire.encode(msg))
+    node.tick()
+
+
+def test_frames_that_catch_up_take_poses_and_inputs_at_their_own_time(sim: Simulator) -> None:
+    """After a stall, frames run back to back: each takes only what was stamped by its own
+    scheduled time, so a pedal held 0.5 s gives 0.5 s of energy, not 0.5 s plus the stall."""
+    node = SimulatorNode(sim, "box1")
+    mapping = sim.box.patient
+    t0 = time.time_ns() - 2_000_000_000  # everything below arrived during a 2 s stall
+    a = sim.anatomy.view_target_mm + np.array([0.0, -30.0, 0.0])
+    b = a + np.array([10.0, 0.0, 0.0])
+    for k, (t_s, p) in enumerate([(0.0, a), (0.5, b)]):
+        msg = wire.Pose(
+            "box1", "right", t0 + int(t_s * 1e9), k + 1, patient_to_box(mapping, p),
+            np.zeros(3), np.eye(3), np.array([0.0, 0.0, -1.0]), "tracking",
+        )  # fmt: skip
+        node.on_payload(wire.key_pose("box1", "right"), wire.encode(msg))
+    for k, (t_s, energy) in enumerate([(0.1, True), (0.6, False)]):
+        msg_in = wire.Input("box1", "right", t0 + int(t_s * 1e9), k + 1, "hook", False, energy)
+        node.on_payload(wire.key_input("box1", "right"), wire.encode(msg_in))
+    seen = []
+    for k in range(30):  # 25 ms frames scheduled from t0 on
+        state, _ = node.tick(t0 + k * 25_000_000)
+        seen.append((state.tools["right"].energy, state.tools["right"].tip_mm.copy()))
+    energy = np.array([e for e, _ in seen])
+    assert np.flatnonzero(energy).tolist() == list(range(4, 24))  # 0.1 s to 0.6 s: 20 frames
+    np.testing.assert_allclose(seen[19][1], a, atol=1e-6)  # the later pose waits for its time
+    np.testing.assert_allclose(seen[20][1], b, atol=1e-6)
+    assert node.pose_t_ns["right"] == t0 + 500_000_000
+
+
+def test_a_stamp_ahead_of_our_clock_is_taken_when_it_arrives(sim: Simulator) -> None:
+    """A sender whose clock runs ahead does not hold its input back."""
+    node = SimulatorNode(sim, "box1")
+    ahead_ns = time.time_ns() + 5_000_000_000
+    msg = wire.Input("box1", "right", ahead_ns, 1, "hook", False, False)
+    node.on_payload(wire.key_input("box1", "right"), wire.encode(msg))
+    state, _ = node.tick(time.time_ns())
+    assert state.tools["right"].tool == "hook"
 
 
 def test_pose_clock_follows_capture_time_and_waits_for_the_next_loop(sim: Simulator) -> None:
