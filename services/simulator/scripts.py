@@ -351,15 +351,62 @@ def clearance_mm(anatomy: Anatomy, p_mm: np.ndarray) -> np.ndarray:
     )
 
 
+def nearest_structure_point_mm(anatomy: Anatomy, p_mm: np.ndarray) -> tuple[float, np.ndarray]:
+    """Clearance (mm) from a point (3,) to the nearest tubular structure's surface, and the
+    point on that structure's centre line nearest to it (3,)."""
+    best, at = np.inf, p_mm
+    for s in anatomy.structures:
+        a, b = s.points_mm[:-1], s.points_mm[1:]
+        ab = b - a
+        t = np.clip(
+            np.einsum("kj,kj->k", p_mm - a, ab) / np.maximum(np.sum(ab * ab, 1), 1e-12), 0, 1
+        )
+        closest = a + t[:, None] * ab
+        d = np.linalg.norm(closest - p_mm, axis=1)
+        k = int(np.argmin(d))
+        if d[k] - s.radius_mm < best:
+            best, at = float(d[k] - s.radius_mm), closest[k]
+    return best, at
+
+
+# The hook tip burns a structure when its centre comes this close to the structure's surface
+# (the simulator's burn margin), and the liver this close (its wrong-plane distance).
+STRUCTURE_TOUCH_MM = 0.8
+LIVER_TOUCH_MM = 0.3
+# Aim at least this much clear of touching a structure (a strand point nearer than that is taken
+# from the strand's far side, see ``strand_targets_mm``).
+STRUCTURE_SPARE_MM = 0.7
+# Taken from its far side, a strand is still in reach with the tip this much inside its limit
+# (the strand's radius plus the tip's), for a tracked tip's wander.
+STRAND_REACH_SPARE_MM = 0.7
+
+
 def strand_targets_mm(anatomy: Anatomy) -> np.ndarray:
-    """Where the hook touches each strand: the point along it farthest from structures and liver."""
+    """Where the hook touches each strand: the point along it farthest from structures and liver.
+
+    Where even that point lies nearer a structure than the hook may come (a strand running over
+    the duct), the tip takes the strand from its far side: it stands off the strand, away from the
+    structure, by as little as clears it and no more than its reach allows, as a surgeon hooks the
+    fat up off the duct before the energy goes on.
+    """
     st = anatomy.strands
     u = np.linspace(0.1, 0.9, 17)
     out = []
-    for a, b in zip(st.p0_mm, st.p1_mm, strict=True):
+    for a, b, r in zip(st.p0_mm, st.p1_mm, st.radius_mm, strict=True):
         pts = a + u[:, None] * (b - a)
         score = np.minimum(clearance_mm(anatomy, pts), -anatomy.liver.depth_inside_mm(pts))
-        out.append(pts[int(np.argmax(score))])
+        p = pts[int(np.argmax(score))]
+        clear, on_structure = nearest_structure_point_mm(anatomy, p)
+        if clear < STRUCTURE_TOUCH_MM + STRUCTURE_SPARE_MM:
+            away = (p - on_structure) / max(float(np.linalg.norm(p - on_structure)), 1e-9)
+            lift_mm = np.linspace(0.0, r + TIP_RADIUS_MM["hook"] - STRAND_REACH_SPARE_MM, 12)
+            cand = p + lift_mm[:, None] * away
+            margin = np.minimum(
+                np.minimum(clearance_mm(anatomy, cand) - STRUCTURE_TOUCH_MM, STRUCTURE_SPARE_MM),
+                -anatomy.liver.depth_inside_mm(cand) - LIVER_TOUCH_MM,
+            )
+            p = cand[int(np.argmax(margin))]  # the first (least lift) of the best
+        out.append(p)
     return np.asarray(out)
 
 
