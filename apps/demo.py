@@ -238,10 +238,12 @@ class HostLoad:
         return load is not None and load > BUSY_LOAD_PER_CORE
 
 
-# Scripted procedures play slower than written so tracked poses (a few frames behind) keep up,
-# and so a simulator a little behind real time (frames caught up back to back take the newest
-# pose) still sees the hook dwell where it cuts: at 1.5 an idle 2-core host once left the lower
-# third on the plate at the time-out (CPU wait 89 %).
+# Scripted procedures play slower than written so tracked poses (a few frames behind) keep up
+# on a busy host: at 1.5 an idle 2-core host once left the lower third on the plate at the
+# time-out (CPU wait 89 %, before frames that catch up took their poses at their own time), and
+# at 1.0 a loaded one (CPU wait 94 %) failed the case. The slower play also doubles every
+# energised dwell: the default scene (normal, seed 0) never rests the hook on the wall, but seeds
+# whose plan touches it for 0.35 s offline would burn through (0.6 s) when played live.
 SCRIPT_TIME_SCALE = 2.0
 SIM_STARTUP_S = 12.0
 
