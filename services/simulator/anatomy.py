@@ -576,15 +576,25 @@ class Strands:
         return (self.p0_mm + self.p1_mm) / 2.0  # type: ignore[no-any-return]
 
 
-def point_polyline_distance_mm(p_mm: np.ndarray, poly_mm: np.ndarray) -> np.ndarray:
-    """Distance (N,) of points (N, 3) to a polyline (K, 3)."""
+def point_polyline_closest_mm(
+    p_mm: np.ndarray, poly_mm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (N,) of points (N, 3) to a polyline (K, 3), and the nearest polyline points (N, 3)."""
     p = np.atleast_2d(p_mm)
     a, b = poly_mm[:-1], poly_mm[1:]
     ab = b - a
     denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
     t = np.clip(np.einsum("nkj,kj->nk", p[:, None, :] - a[None], ab) / denom, 0.0, 1.0)
     closest = a[None] + t[..., None] * ab[None]
-    return np.min(np.linalg.norm(p[:, None, :] - closest, axis=2), axis=1)  # type: ignore[no-any-return]
+    d = np.linalg.norm(p[:, None, :] - closest, axis=2)
+    k = np.argmin(d, axis=1)
+    rows = np.arange(len(p))
+    return d[rows, k], closest[rows, k]
+
+
+def point_polyline_distance_mm(p_mm: np.ndarray, poly_mm: np.ndarray) -> np.ndarray:
+    """Distance (N,) of points (N, 3) to a polyline (K, 3)."""
+    return point_polyline_closest_mm(p_mm, poly_mm)[0]
 
 
 def segment_segment_distance_mm(

@@ -35,6 +35,7 @@ log = logging.getLogger("portcas.simulator")
 # Tips farther than this from the box origin are not on the trainer.
 MAX_TIP_MM = 1000.0
 MAX_QUEUED_POSES = 256  # per instrument: 2 s of poses at 3 cameras x 30 fps, waiting for a frame
+MAX_QUEUED_INPUTS = 1024
 
 
 class SimulatorNode:
@@ -64,7 +65,9 @@ class SimulatorNode:
         # How late into a cycle a simulator may still join it: while no input that acts has
         # come due, joining loses nothing (set from the script; tracking can start seconds late).
         self.join_window_s = 0.3
-        self._inputs: deque[tuple[int, wire.Input]] = deque(maxlen=1024)  # (due_ns, input)
+        self._inputs: deque[tuple[int, wire.Input]] = deque(
+            maxlen=MAX_QUEUED_INPUTS
+        )  # (due_ns, input)
         self._seq_state = 0
         self._seq_event = 0
         self.player: ScriptPlayer | None = None
@@ -217,7 +220,8 @@ class SimulatorNode:
             inputs = [msg for due, msg in self._inputs if due <= limit]
             if inputs:
                 self._inputs = deque(
-                    ((due, msg) for due, msg in self._inputs if due > limit), maxlen=1024
+                    ((due, msg) for due, msg in self._inputs if due > limit),
+                    maxlen=MAX_QUEUED_INPUTS,
                 )
         return poses, inputs
 

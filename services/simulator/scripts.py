@@ -24,8 +24,14 @@ import numpy as np
 from portcas import wire
 from portcas.box import Box, PatientMapping
 from portcas.errors import ConfigError
-from services.simulator.anatomy import OPENING_TRACTION_MM, Anatomy, point_polyline_distance_mm
+from services.simulator.anatomy import (
+    OPENING_TRACTION_MM,
+    Anatomy,
+    point_polyline_closest_mm,
+    point_polyline_distance_mm,
+)
 from services.simulator.contact import TIP_RADIUS_MM
+from services.simulator.sim import SimConfig
 from services.simulator.task_model import CLIP_MAX_OBLIQUE_DEG
 from services.simulator.tissue import build_skin
 
@@ -356,23 +362,16 @@ def nearest_structure_point_mm(anatomy: Anatomy, p_mm: np.ndarray) -> tuple[floa
     point on that structure's centre line nearest to it (3,)."""
     best, at = np.inf, p_mm
     for s in anatomy.structures:
-        a, b = s.points_mm[:-1], s.points_mm[1:]
-        ab = b - a
-        t = np.clip(
-            np.einsum("kj,kj->k", p_mm - a, ab) / np.maximum(np.sum(ab * ab, 1), 1e-12), 0, 1
-        )
-        closest = a + t[:, None] * ab
-        d = np.linalg.norm(closest - p_mm, axis=1)
-        k = int(np.argmin(d))
-        if d[k] - s.radius_mm < best:
-            best, at = float(d[k] - s.radius_mm), closest[k]
+        d, closest = point_polyline_closest_mm(p_mm, s.points_mm)
+        if d[0] - s.radius_mm < best:
+            best, at = float(d[0] - s.radius_mm), closest[0]
     return best, at
 
 
-# The hook tip burns a structure when its centre comes this close to the structure's surface
-# (the simulator's burn margin), and the liver this close (its wrong-plane distance).
-STRUCTURE_TOUCH_MM = 0.8
-LIVER_TOUCH_MM = 0.3
+# The hook tip burns a structure when its centre comes this close to the structure's surface,
+# and the liver this close (the simulator's own thresholds).
+STRUCTURE_TOUCH_MM = SimConfig.burn_margin_mm
+LIVER_TOUCH_MM = SimConfig.liver_touch_mm
 # Aim at least this much clear of touching a structure (a strand point nearer than that is taken
 # from the strand's far side, see ``strand_targets_mm``).
 STRUCTURE_SPARE_MM = 0.7
