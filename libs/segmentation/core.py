@@ -322,7 +322,11 @@ class Segmenter:
                         if self._rays is None:
                             self._rays = _RayTable(self.camera_model)
                         fit = _fit_partial_cone(
-                            outline, area, self.camera_model, self._rays.rays(outline)
+                            outline,
+                            area,
+                            self.camera_model,
+                            self._rays.rays(outline),
+                            self._rays.pixel_angle_rad(outline.mean(axis=0)),
                         )
                     else:
                         fit = _fit_partial_circle(outline, area)
@@ -498,6 +502,24 @@ def _cross3(
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
+def _solve3(m: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """``np.linalg.solve`` of one 3x3 system by Cramer's rule (a tenth of its call overhead);
+    None if ``m`` is singular."""
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    y0, y1, y2 = y.tolist()
+    c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g  # cofactors of the first row
+    det = a * c0 + b * c1 + c * c2
+    if not abs(det) > 1e-300:
+        return None
+    x = [
+        y0 * c0 + y1 * (c * h - b * i) + y2 * (b * f - c * e),
+        y0 * c1 + y1 * (a * i - c * g) + y2 * (c * d - a * f),
+        y0 * c2 + y1 * (b * g - a * h) + y2 * (a * e - b * d),
+    ]
+    out: NDArray[np.float64] = np.array(x) / det
+    return out
+
+
 class _RayTable:
     """Rays of whole pixels (contour points are whole pixels), made on first use tile by tile.
 
@@ -534,6 +556,19 @@ class _RayTable:
         out: NDArray[np.float64] = self.table[v, u]
         return out
 
+    def pixel_angle_rad(self, uv_px: NDArray[np.float64]) -> float | None:
+        """Angle between the rays of the whole pixel nearest ``uv_px`` and of its right-hand
+        neighbour (the cone fit's pixel size), or None outside the image."""
+        u, v = round(float(uv_px[0])), round(float(uv_px[1]))
+        if not (0 <= u < self.width - 1 and 0 <= v < self.height):
+            return None
+        t = self.TILE
+        for tu in {u // t, (u + 1) // t}:
+            if not self.done[v // t, tu]:
+                self._fill(v // t, tu)
+        cos_px = float(self.table[v, u] @ self.table[v, u + 1])
+        return math.acos(min(1.0, max(-1.0, cos_px)))
+
     def fill_all(self) -> None:
         """Every tile not made yet (each as a first use would make it: the same rays)."""
         for tv, tu in zip(*np.nonzero(~self.done), strict=True):
@@ -554,32 +589,44 @@ def _fit_partial_cone(
     area_px: float,
     model: CameraModel,
     rays: NDArray[np.float64] | None = None,
+    px_rad: float | None = None,
 ) -> tuple[NDArray[np.float64], float, float] | None:
     """``_fit_partial_circle`` in ray space: a sphere's outline is a cone of rays ``r . a = cos b``.
 
     Returns the projected cone axis (the sphere centre's pixel), the radius in pixels and the
-    fraction of the outline on the cone. ``rays``: the outline's rays if known (``_RayTable``).
+    fraction of the outline on the cone. ``rays``: the outline's rays if known (``_RayTable``);
+    ``px_rad``: the angle one pixel subtends at the outline's centre, if known.
+
+    It runs on most markers of an oblique camera every frame (about 0.3 ms each), so the small
+    solves are written out: the 3x3 hypotheses by Cramer's rule, the refit by its normal
+    equations (rays within a few degrees of each other: condition number ~1e4, far from harm).
     """
     n = len(pts_px)
     if n < 12:
         return None
     if rays is None:
         rays = model.pixel_to_ray(pts_px)
-    mid = pts_px.mean(axis=0)
-    pair = model.pixel_to_ray(np.array([mid, mid + [1.0, 0.0]]))
-    px_rad = float(np.arccos(np.clip(pair[0] @ pair[1], -1.0, 1.0)))
+    if px_rad is None:
+        mid = pts_px.mean(axis=0)
+        pair = model.pixel_to_ray(np.array([mid, mid + [1.0, 0.0]]))
+        px_rad = math.acos(min(1.0, max(-1.0, float(pair[0] @ pair[1]))))
     if not np.all(np.isfinite(rays)) or px_rad <= 0:
         return None
     idx = np.minimum((_TRIPLES * n).astype(np.int64), n - 1)
-    M = rays[idx]  # (H, 3, 3): three rays per hypothesis
-    det = np.linalg.det(M)
+    # x with r_i . x = 1 for the hypothesis' three rays: x = (r2 x r3 + r3 x r1 + r1 x r2) / det.
+    # (np.cross costs more than its products on 64 rows: they are written out, column-wise.)
+    ax, ay, az = rays[idx[:, [1, 2, 0]].ravel()].T
+    bx, by, bz = rays[idx[:, [2, 0, 1]].ravel()].T
+    crosses = np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
+    crosses = crosses.reshape(len(idx), 3, 3)  # per hypothesis: r2 x r3, r3 x r1, r1 x r2
+    det = np.einsum("ij,ij->i", rays[idx[:, 0]], crosses[:, 0])
     valid = np.abs(det) > 1e-12
-    M = np.where(valid[:, None, None], M, np.eye(3))
-    x = np.linalg.solve(M, np.ones((len(M), 3, 1)))[:, :, 0]  # r_i . x = 1
-    norm = np.linalg.norm(x, axis=1)
+    x = crosses.sum(axis=1) / np.where(valid, det, 1.0)[:, None]
+    norm = np.sqrt(np.einsum("ij,ij->i", x, x))
+    valid &= norm > 1.0  # cos b < 1
+    norm = np.where(valid, norm, 2.0)
     axis = x / norm[:, None]
-    cos_b = 1.0 / norm
-    beta = np.arccos(np.clip(cos_b, -1.0, 1.0))
+    beta = np.arccos(1.0 / norm)
     b_area = math.sqrt(area_px / math.pi) * px_rad
     valid &= (beta > 0.9 * b_area) & (beta < 2.2 * b_area) & (axis @ rays.mean(axis=0) > 0)
     if not valid.any():
@@ -589,27 +636,30 @@ def _fit_partial_cone(
     cos_hi = np.cos(np.maximum(beta - px_rad, 0.0))[:, None]
     cos_lo = np.cos(beta + px_rad)[:, None]
     inliers = (dots <= cos_hi) & (dots >= cos_lo)
-    counts = np.where(valid, inliers.sum(axis=1), 0)
+    counts = np.where(valid, np.count_nonzero(inliers, axis=1), 0)
     h = int(np.argmax(counts))
     if counts[h] < 0.4 * n:
         return None
     on_circle = float(counts[h]) / n
     r_in = rays[inliers[h]]
-    sol = np.linalg.lstsq(r_in, np.ones(len(r_in)), rcond=None)[0]
-    a = sol / np.linalg.norm(sol)
-    b = float(np.arccos(np.clip(1.0 / np.linalg.norm(sol), -1.0, 1.0)))
+    sol = _solve3(r_in.T @ r_in, r_in.sum(axis=0))  # least squares r . sol = 1
+    if sol is None:
+        return None
+    sol_norm = math.sqrt(float(sol @ sol))
+    a = sol / sol_norm
+    b = math.acos(min(1.0, 1.0 / sol_norm))
     radius_px = b / px_rad
     if not 0.9 * b_area < b < 2.2 * b_area or area_px < 0.3 * math.pi * radius_px**2:
         return None
     e1 = _cross3(a, (0.0, 0.0, 1.0) if abs(a[2]) < 0.9 else (1.0, 0.0, 0.0))
-    e1 /= np.linalg.norm(e1)
+    e1 /= math.sqrt(float(e1 @ e1))
     e2 = _cross3(a, e1)
     phi = np.arctan2(r_in @ e2, r_in @ e1)
     arc_bins = len(set((((phi + math.pi) / (2 * math.pi) * 12).astype(np.int64) % 12).tolist()))
     if arc_bins < 7:
         return None
-    inside = np.arccos(np.clip(rays @ a, -1.0, 1.0)) < b + 1.5 * px_rad
-    if inside.mean() < 0.95:
+    # Inside the cone (plus 1.5 pixels): angle < b + 1.5 px, compared as cosines.
+    if np.count_nonzero(rays @ a > math.cos(b + 1.5 * px_rad)) < 0.95 * n:
         return None
     jac = getattr(model, "project_jacobian", None)
     # One point: the pinhole's float projection (the same u, v as ``project``), else the model's.

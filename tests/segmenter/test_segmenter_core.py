@@ -221,3 +221,26 @@ def test_outline_rays_from_the_table_equal_the_camera_models(box: Box) -> None:
     done = done[: model.height_px, : model.width_px]
     assert done.any() and not done.all()
     assert np.array_equal(whole.table[done], lazy[done])
+
+
+def test_the_cone_fits_small_solves_equal_numpys(box: Box) -> None:
+    """The cone fit's written-out 3x3 solve and its table pixel size match numpy and the model."""
+    from libs.segmentation.core import _RayTable, _solve3
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        m = rng.normal(size=(3, 3))
+        m = m @ m.T + 0.1 * np.eye(3)  # a normal-equations matrix
+        y = rng.normal(size=3)
+        x = _solve3(m, y)
+        assert x is not None
+        np.testing.assert_allclose(x, np.linalg.solve(m, y), rtol=1e-9, atol=1e-12)
+    assert _solve3(np.ones((3, 3)), np.ones(3)) is None  # singular
+    model = box.camera("cam1").model
+    table = _RayTable(model)
+    for uv in ([640.2, 360.4], [3.0, 700.0], [1200.6, 20.1]):
+        pair = model.pixel_to_ray(np.array([uv, [uv[0] + 1.0, uv[1]]]))
+        want = float(np.arccos(pair[0] @ pair[1]))
+        got = table.pixel_angle_rad(np.array(uv))
+        assert got is not None and abs(got - want) < 1e-3 * want  # half a pixel away at most
+    assert table.pixel_angle_rad(np.array([model.width_px - 0.2, 10.0])) is None
