@@ -267,9 +267,18 @@ class Inbox:
         self.dropped = 0
 
     def __call__(self, sample: Any) -> None:
-        item: tuple[Any, ...] = (str(sample.key_expr), sample.payload.to_bytes())
+        t_pub_ns = sample_timestamp_ns(sample) if self.stamped else None
+        self._put(str(sample.key_expr), sample.payload.to_bytes(), t_pub_ns)
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Queue a payload that came another way than this inbox's subscriber (a query's
+        reply), as if it had arrived now."""
+        self._put(key, payload, None)
+
+    def _put(self, key: str, payload: bytes, t_pub_ns: int | None) -> None:
+        item: tuple[Any, ...] = (key, payload)
         if self.stamped:
-            item += (sample_timestamp_ns(sample), time.time_ns())
+            item += (t_pub_ns, time.time_ns())
         try:
             self._q.put_nowait(item)
         except queue.Full:

@@ -2,9 +2,9 @@
 
 ``RecorderNode`` subscribes ``portcas/<box>/**`` with a callback that only stamps the arrival time
 and queues the sample (unbounded: every sample matters); the main loop appends each to an
-``McapRecorder``; liveliness and stats keys are not data and are skipped. At start it asks once for
-the box file (``config/box``) and records the reply, so a recording can be re-tracked without the
-original box file. Rejected (counted, logged at most once a second): keys outside the box,
+``McapRecorder``; liveliness and stats keys are not data and are skipped. At start it asks for the box
+file (``config/box``), beside the recording (samples are written from the first one on), and
+records the reply, so a recording can be re-tracked without the original box file. Rejected (counted, logged at most once a second): keys outside the box,
 payloads larger than ``MAX_RECORD_PAYLOAD_BYTES``. Payloads are stored byte for byte, not decoded:
 a recording keeps what was on the wire, hostile messages included.
 
@@ -38,6 +38,9 @@ from services.recorder.core import (
 )
 
 log = logging.getLogger("portcas.recorder")
+
+BOX_CONFIG_TIMEOUT_S = 2.0  # how long a recorder asks for the box file
+BOX_CONFIG_ASK_S = 0.5  # one question's wait: a stop is heard within it
 
 
 @dataclass(frozen=True)
@@ -103,15 +106,24 @@ class RecorderNode:
         self.recorder.add(key, bytes(payload), t_ns, publish_time_ns)
         self.node.count("recorded")
 
-    def record_box_config(self, session: Any, timeout_s: float = 2.0) -> bool:
-        """Ask ``config/box`` until a valid reply comes (at most ``timeout_s``) and record it.
+    def record_box_config(
+        self,
+        session: Any,
+        timeout_s: float = BOX_CONFIG_TIMEOUT_S,
+        deliver: Callable[[str, bytes], None] | None = None,
+        stop: threading.Event | None = None,
+    ) -> bool:
+        """Ask ``config/box`` until a valid reply comes (at most ``timeout_s``, or until
+        ``stop``) and record it, or hand it to ``deliver(key, payload)`` (another thread's
+        recording loop).
 
         Asks repeatedly: right after a session opens the queryable may not be known yet.
         """
         key = wire.key_config_box(self.box_id)
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for reply in session.get(key, timeout=max(0.1, deadline - time.monotonic())):
+        while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
+            wait_s = min(BOX_CONFIG_ASK_S, max(0.1, deadline - time.monotonic()))
+            for reply in session.get(key, timeout=wait_s):
                 if reply.ok is None:
                     continue
                 payload = reply.ok.payload.to_bytes()
@@ -120,7 +132,7 @@ class RecorderNode:
                 except WireFormatError as exc:
                     self.node.reject(exc, key)
                     continue
-                self.on_payload(key, payload)
+                (deliver or self.on_payload)(key, payload)
                 return True
             time.sleep(0.1)
         log.info("no config/box reply for box %s; recording without the box file", self.box_id)
@@ -151,14 +163,29 @@ def record(
                     t_end is not None and time.monotonic() >= t_end
                 )
 
+            # The box file is asked for beside the loop, not before it: samples that arrive
+            # while no one answers (up to BOX_CONFIG_TIMEOUT_S) are written and flushed like
+            # any others, so a recorder killed in its first seconds still keeps them.
+            asked: list[bool] = []
+            stop_asking = threading.Event()
+            asker = threading.Thread(
+                target=lambda: asked.append(
+                    rn.record_box_config(node.session, deliver=inbox.put, stop=stop_asking)
+                ),
+                name="recorder-box-config",
+                daemon=True,
+            )
+            asker.start()
             try:
-                n_box = int(rn.record_box_config(node.session))
                 node.serve(inbox, rn.on_payload, lambda _t_ns: recorder.maybe_flush(), 0.05, done)
             except (KeyboardInterrupt, SystemExit):
                 log.info("stop requested; finishing %s", config.out)  # the normal way to end
             finally:
+                stop_asking.set()
+                asker.join(BOX_CONFIG_ASK_S + 1.0)  # before the session closes
                 for item in inbox.drain():  # keep what already arrived
                     rn.on_payload(*item)
+                n_box = int(bool(asked and asked[0]))
             counters = dict(node.counters)
     finally:
         recorder.close()

@@ -55,8 +55,20 @@ def _wait_for_subscriber(pub: Any, timeout_s: float = 10.0) -> None:
     assert pub.matching_status.matching, "recorder never subscribed"
 
 
-def test_kill_9_loses_at_most_one_second(router: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "send_s",
+    [
+        2.5,
+        # Killed while it still asks for the box file (no one answers here for 2 s): what
+        # came meanwhile is written and flushed all the same.
+        pytest.param(1.5, id="while-asking-for-the-box-file"),
+    ],
+)
+def test_kill_9_loses_at_most_one_second(router: str, tmp_path: Path, send_s: float) -> None:
     """A recorder killed with SIGKILL mid-stream keeps everything but (at most) the last second."""
+    from services.recorder.node import BOX_CONFIG_TIMEOUT_S
+
+    assert send_s > BOX_CONFIG_TIMEOUT_S or send_s + 0.3 < BOX_CONFIG_TIMEOUT_S
     out = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
         [*PORTCAS, "-q", "record", "--box-id", BOX, "--out", str(out), "--connect", router],
@@ -69,7 +81,7 @@ def test_kill_9_loses_at_most_one_second(router: str, tmp_path: Path) -> None:
             _wait_for_subscriber(pub)
             time.sleep(0.3)
             t0 = time.monotonic()
-            for seq in range(int(2.5 * rate_hz)):
+            for seq in range(int(send_s * rate_hz)):
                 while time.monotonic() < t0 + seq / rate_hz:
                     time.sleep(0.0005)
                 pub.put(_markers("cam0", seq))
@@ -88,7 +100,7 @@ def test_kill_9_loses_at_most_one_second(router: str, tmp_path: Path) -> None:
     assert seqs == list(range(len(seqs)))  # an unbroken prefix
     last_kept_t = sent_t[seqs[-1]]
     lost_s = t_kill - last_kept_t
-    assert len(seqs) >= 100 and lost_s <= 1.0, (
+    assert len(seqs) >= 40 * send_s and lost_s <= 1.0, (
         f"kept {len(seqs)}/{len(sent_t)}, lost {lost_s:.2f} s"
     )
     print(f"kill -9: kept {len(seqs)} of {len(sent_t)} messages, lost the last {lost_s:.3f} s")
@@ -211,3 +223,51 @@ def test_replay_serves_the_recorded_box_file(router: str, tmp_path: Path) -> Non
     finally:
         th.join(10)
     assert got.camera_ids == box.camera_ids and got.instrument_names == box.instrument_names
+
+
+def test_a_box_file_answered_late_is_recorded_beside_the_samples(
+    router: str, tmp_path: Path
+) -> None:
+    """The recorder writes samples while it still asks for the box file, and records the box
+    file when it comes (here 0.8 s after the first sample)."""
+    from portcas.box import dump_box, load_box
+
+    box_payload = wire.encode(wire.BoxConfig(BOX, dump_box(load_box())))
+    out = tmp_path / "late-box.mcap"
+    stop = threading.Event()
+    result: dict[str, Any] = {}
+    settings = ZenohSettings(connect=(router,))
+    th = threading.Thread(
+        target=lambda: result.update(record(RecordConfig(BOX, out), settings, stop))
+    )
+    th.start()
+    sent: list[bytes] = []
+    try:
+        with _session(router) as s:
+            pub = s.declare_publisher(wire.key_markers(BOX, "cam0"))
+            _wait_for_subscriber(pub)
+            for seq in range(40):
+                sent.append(_markers("cam0", seq))
+                pub.put(sent[-1])
+                time.sleep(0.02)
+            q = s.declare_queryable(
+                wire.key_config_box(BOX),
+                lambda query: query.reply(wire.key_config_box(BOX), box_payload),
+            )
+            for seq in range(40, 60):
+                sent.append(_markers("cam0", seq))
+                pub.put(sent[-1])
+                time.sleep(0.02)
+            time.sleep(1.0)  # the recorder asks again within its 2 s
+            q.undeclare()
+            pub.undeclare()
+    finally:
+        stop.set()
+        th.join(10)
+    recorded, info = read_recording(out)
+    assert info.complete
+    boxes = [m.payload for m in recorded if m.key == wire.key_config_box(BOX)]
+    markers = [m.payload for m in recorded if m.key == wire.key_markers(BOX, "cam0")]
+    assert boxes == [box_payload]
+    assert markers == sent
+    assert result["box_config_recorded"] is True
