@@ -43,6 +43,24 @@ def _session(endpoint: str) -> Iterator[Any]:
         s.close()
 
 
+@contextlib.contextmanager
+def _recording(router: str, out: Path) -> Iterator[dict[str, Any]]:
+    """``record`` into ``out`` in a thread until the block ends; yields its summary (filled in
+    once it has stopped)."""
+    stop = threading.Event()
+    result: dict[str, Any] = {}
+    settings = ZenohSettings(connect=(router,))
+    th = threading.Thread(
+        target=lambda: result.update(record(RecordConfig(BOX, out), settings, stop))
+    )
+    th.start()
+    try:
+        yield result
+    finally:
+        stop.set()
+        th.join(10)
+
+
 def _markers(cam: str, seq: int) -> bytes:
     det = wire.MarkerDetection("left", np.array([100.0 + 0.25 * seq, 200.0]), 40.0)
     return wire.encode(wire.Markers(BOX, cam, time.time_ns(), seq, 1280, 720, (det,)))
@@ -153,34 +171,22 @@ def test_replay_republishes_the_same_bytes_in_order_with_the_timing(
 ) -> None:
     """Record three cameras, replay at 2x to a subscriber: identical payloads, order, and pacing."""
     out = tmp_path / "session.mcap"
-    stop = threading.Event()
-    result: dict[str, Any] = {}
     settings = ZenohSettings(connect=(router,))
-    th = threading.Thread(
-        target=lambda: result.update(record(RecordConfig(BOX, out), settings, stop))
-    )
-    th.start()
     sent: list[tuple[str, bytes]] = []
-    try:
-        with _session(router) as s:
-            pubs = {
-                c: s.declare_publisher(wire.key_markers(BOX, c)) for c in ("cam0", "cam1", "cam2")
-            }
-            for p in pubs.values():
-                _wait_for_subscriber(p)
-            time.sleep(0.3)
-            for seq in range(60):
-                for cam, p in pubs.items():
-                    payload = _markers(cam, seq)
-                    p.put(payload)
-                    sent.append((wire.key_markers(BOX, cam), payload))
-                time.sleep(1 / 60)
-            time.sleep(1.0)
-            for p in pubs.values():
-                p.undeclare()
-    finally:
-        stop.set()
-        th.join(10)
+    with _recording(router, out) as result, _session(router) as s:
+        pubs = {c: s.declare_publisher(wire.key_markers(BOX, c)) for c in ("cam0", "cam1", "cam2")}
+        for p in pubs.values():
+            _wait_for_subscriber(p)
+        time.sleep(0.3)
+        for seq in range(60):
+            for cam, p in pubs.items():
+                payload = _markers(cam, seq)
+                p.put(payload)
+                sent.append((wire.key_markers(BOX, cam), payload))
+            time.sleep(1 / 60)
+        time.sleep(1.0)
+        for p in pubs.values():
+            p.undeclare()
     recorded, info = read_recording(out)
     assert info.complete and result["messages"] == len(sent) == 180
     assert [(m.key, m.payload) for m in recorded] == sent
@@ -234,36 +240,25 @@ def test_a_box_file_answered_late_is_recorded_beside_the_samples(
 
     box_payload = wire.encode(wire.BoxConfig(BOX, dump_box(load_box())))
     out = tmp_path / "late-box.mcap"
-    stop = threading.Event()
-    result: dict[str, Any] = {}
-    settings = ZenohSettings(connect=(router,))
-    th = threading.Thread(
-        target=lambda: result.update(record(RecordConfig(BOX, out), settings, stop))
-    )
-    th.start()
     sent: list[bytes] = []
-    try:
-        with _session(router) as s:
-            pub = s.declare_publisher(wire.key_markers(BOX, "cam0"))
-            _wait_for_subscriber(pub)
-            for seq in range(40):
-                sent.append(_markers("cam0", seq))
-                pub.put(sent[-1])
-                time.sleep(0.02)
-            q = s.declare_queryable(
-                wire.key_config_box(BOX),
-                lambda query: query.reply(wire.key_config_box(BOX), box_payload),
-            )
-            for seq in range(40, 60):
-                sent.append(_markers("cam0", seq))
-                pub.put(sent[-1])
-                time.sleep(0.02)
-            time.sleep(1.0)  # the recorder asks again within its 2 s
-            q.undeclare()
-            pub.undeclare()
-    finally:
-        stop.set()
-        th.join(10)
+    with _recording(router, out) as result, _session(router) as s:
+        pub = s.declare_publisher(wire.key_markers(BOX, "cam0"))
+        _wait_for_subscriber(pub)
+        for seq in range(40):
+            sent.append(_markers("cam0", seq))
+            pub.put(sent[-1])
+            time.sleep(0.02)
+        q = s.declare_queryable(
+            wire.key_config_box(BOX),
+            lambda query: query.reply(wire.key_config_box(BOX), box_payload),
+        )
+        for seq in range(40, 60):
+            sent.append(_markers("cam0", seq))
+            pub.put(sent[-1])
+            time.sleep(0.02)
+        time.sleep(1.0)  # the recorder asks again within its 2 s
+        q.undeclare()
+        pub.undeclare()
     recorded, info = read_recording(out)
     assert info.complete
     boxes = [m.payload for m in recorded if m.key == wire.key_config_box(BOX)]
