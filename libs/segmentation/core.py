@@ -550,9 +550,7 @@ class _RayTable:
         ):
             return None
         t = self.TILE
-        for tv, tu in set(zip((v // t).tolist(), (u // t).tolist(), strict=True)):
-            if not self.done[tv, tu]:
-                self._fill(tv, tu)
+        self._made(set(zip((v // t).tolist(), (u // t).tolist(), strict=True)))
         out: NDArray[np.float64] = self.table[v, u]
         return out
 
@@ -563,11 +561,15 @@ class _RayTable:
         if not (0 <= u < self.width - 1 and 0 <= v < self.height):
             return None
         t = self.TILE
-        for tu in {u // t, (u + 1) // t}:
-            if not self.done[v // t, tu]:
-                self._fill(v // t, tu)
+        self._made({(v // t, u // t), (v // t, (u + 1) // t)})
         cos_px = float(self.table[v, u] @ self.table[v, u + 1])
         return math.acos(min(1.0, max(-1.0, cos_px)))
+
+    def _made(self, tiles: set[tuple[int, int]]) -> None:
+        """Make the tiles ``(tv, tu)`` not made yet."""
+        for tv, tu in tiles:
+            if not self.done[tv, tu]:
+                self._fill(tv, tu)
 
     def fill_all(self) -> None:
         """Every tile not made yet (each as a first use would make it: the same rays)."""

@@ -2,10 +2,11 @@
 
 ``RecorderNode`` subscribes ``portcas/<box>/**`` with a callback that only stamps the arrival time
 and queues the sample (unbounded: every sample matters); the main loop appends each to an
-``McapRecorder``; liveliness and stats keys are not data and are skipped. At start it asks for the box
-file (``config/box``), beside the recording (samples are written from the first one on), and
-records the reply, so a recording can be re-tracked without the original box file. Rejected (counted, logged at most once a second): keys outside the box,
-payloads larger than ``MAX_RECORD_PAYLOAD_BYTES``. Payloads are stored byte for byte, not decoded:
+``McapRecorder``; liveliness and stats keys are not data and are skipped. At start it asks for
+the box file (``config/box``) beside the recording (samples are written from the first one on)
+and records the reply, so a recording can be re-tracked without the original box file. Rejected
+(counted, logged at most once a second): keys outside the box, payloads larger than
+``MAX_RECORD_PAYLOAD_BYTES``. Payloads are stored byte for byte, not decoded:
 a recording keeps what was on the wire, hostile messages included.
 
 ``replay`` republishes a recording with its original inter-message timing (``speed`` scales it).
@@ -106,22 +107,22 @@ class RecorderNode:
         self.recorder.add(key, bytes(payload), t_ns, publish_time_ns)
         self.node.count("recorded")
 
-    def record_box_config(
+    def ask_box_config(
         self,
         session: Any,
+        deliver: Callable[[str, bytes], None],
+        stop: threading.Event,
         timeout_s: float = BOX_CONFIG_TIMEOUT_S,
-        deliver: Callable[[str, bytes], None] | None = None,
-        stop: threading.Event | None = None,
     ) -> bool:
         """Ask ``config/box`` until a valid reply comes (at most ``timeout_s``, or until
-        ``stop``) and record it, or hand it to ``deliver(key, payload)`` (another thread's
-        recording loop).
+        ``stop``) and hand it to ``deliver(key, payload)``: the recording loop's inbox, so
+        only that loop writes the file. True if a reply came.
 
         Asks repeatedly: right after a session opens the queryable may not be known yet.
         """
         key = wire.key_config_box(self.box_id)
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
+        while time.monotonic() < deadline and not stop.is_set():
             wait_s = min(BOX_CONFIG_ASK_S, max(0.1, deadline - time.monotonic()))
             for reply in session.get(key, timeout=wait_s):
                 if reply.ok is None:
@@ -132,7 +133,7 @@ class RecorderNode:
                 except WireFormatError as exc:
                     self.node.reject(exc, key)
                     continue
-                (deliver or self.on_payload)(key, payload)
+                deliver(key, payload)
                 return True
             time.sleep(0.1)
         log.info("no config/box reply for box %s; recording without the box file", self.box_id)
@@ -146,7 +147,7 @@ def record(
     recorder = McapRecorder(
         config.out, config.box_id, config.chunk_bytes, config.flush_interval_s, config.compress
     )
-    n_box = 0
+    asked: list[bool] = []  # [True] once the asking thread has had the box file recorded
     counters: dict[str, int] = {}
     try:
         with Node("recorder", config.box_id, settings) as node:
@@ -166,11 +167,10 @@ def record(
             # The box file is asked for beside the loop, not before it: samples that arrive
             # while no one answers (up to BOX_CONFIG_TIMEOUT_S) are written and flushed like
             # any others, so a recorder killed in its first seconds still keeps them.
-            asked: list[bool] = []
             stop_asking = threading.Event()
             asker = threading.Thread(
                 target=lambda: asked.append(
-                    rn.record_box_config(node.session, deliver=inbox.put, stop=stop_asking)
+                    rn.ask_box_config(node.session, inbox.put, stop_asking)
                 ),
                 name="recorder-box-config",
                 daemon=True,
@@ -185,7 +185,6 @@ def record(
                 asker.join(BOX_CONFIG_ASK_S + 1.0)  # before the session closes
                 for item in inbox.drain():  # keep what already arrived
                     rn.on_payload(*item)
-                n_box = int(bool(asked and asked[0]))
             counters = dict(node.counters)
     finally:
         recorder.close()
@@ -193,7 +192,7 @@ def record(
         "file": str(config.out),
         "box": config.box_id,
         "messages": recorder.n_messages,
-        "box_config_recorded": bool(n_box),
+        "box_config_recorded": asked == [True],
         "flushes": recorder.n_flushes,
         "rejected": counters.get("rejected", 0),
     }

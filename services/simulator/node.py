@@ -35,7 +35,7 @@ log = logging.getLogger("portcas.simulator")
 # Tips farther than this from the box origin are not on the trainer.
 MAX_TIP_MM = 1000.0
 MAX_QUEUED_POSES = 256  # per instrument: 2 s of poses at 3 cameras x 30 fps, waiting for a frame
-MAX_QUEUED_INPUTS = 1024
+MAX_QUEUED_INPUTS = 1024  # tool, jaw and energy messages waiting for their frame
 
 
 class SimulatorNode:

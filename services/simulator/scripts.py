@@ -348,24 +348,20 @@ def _hook_points(
         pl.move(hand, p + standoff_mm * TOWARD_CAMERA, speed_mm_s=60.0, min_s=0.08)
 
 
+def nearest_structure_mm(anatomy: Anatomy, p_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (N,) from points (N, 3) to the surface of the nearest tubular structure, and the
+    point on that structure's centre line nearest each (N, 3)."""
+    p = np.atleast_2d(p_mm)
+    found = [point_polyline_closest_mm(p, s.points_mm) for s in anatomy.structures]
+    clear = np.stack([d - s.radius_mm for (d, _), s in zip(found, anatomy.structures, strict=True)])
+    k = np.argmin(clear, axis=0)
+    rows = np.arange(len(p))
+    return clear[k, rows], np.stack([c for _, c in found])[k, rows]
+
+
 def clearance_mm(anatomy: Anatomy, p_mm: np.ndarray) -> np.ndarray:
     """Distance (N,) from points (N, 3) to the surface of the nearest tubular structure."""
-    p = np.atleast_2d(p_mm)
-    return np.min(  # type: ignore[no-any-return]
-        [point_polyline_distance_mm(p, s.points_mm) - s.radius_mm for s in anatomy.structures],
-        axis=0,
-    )
-
-
-def nearest_structure_point_mm(anatomy: Anatomy, p_mm: np.ndarray) -> tuple[float, np.ndarray]:
-    """Clearance (mm) from a point (3,) to the nearest tubular structure's surface, and the
-    point on that structure's centre line nearest to it (3,)."""
-    best, at = np.inf, p_mm
-    for s in anatomy.structures:
-        d, closest = point_polyline_closest_mm(p_mm, s.points_mm)
-        if d[0] - s.radius_mm < best:
-            best, at = float(d[0] - s.radius_mm), closest[0]
-    return best, at
+    return nearest_structure_mm(anatomy, p_mm)[0]
 
 
 # The hook tip burns a structure when its centre comes this close to the structure's surface,
@@ -395,9 +391,10 @@ def strand_targets_mm(anatomy: Anatomy) -> np.ndarray:
         pts = a + u[:, None] * (b - a)
         score = np.minimum(clearance_mm(anatomy, pts), -anatomy.liver.depth_inside_mm(pts))
         p = pts[int(np.argmax(score))]
-        clear, on_structure = nearest_structure_point_mm(anatomy, p)
-        if clear < STRUCTURE_TOUCH_MM + STRUCTURE_SPARE_MM:
-            away = (p - on_structure) / max(float(np.linalg.norm(p - on_structure)), 1e-9)
+        clear, on_structure = nearest_structure_mm(anatomy, p)
+        if clear[0] < STRUCTURE_TOUCH_MM + STRUCTURE_SPARE_MM:
+            off = p - on_structure[0]
+            away = off / max(float(np.linalg.norm(off)), 1e-9)
             lift_mm = np.linspace(0.0, r + TIP_RADIUS_MM["hook"] - STRAND_REACH_SPARE_MM, 12)
             cand = p + lift_mm[:, None] * away
             margin = np.minimum(
